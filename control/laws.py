@@ -1,30 +1,37 @@
 """Hogan's stiffness and damping law (1985, Part II, eq. 4 and 7).
 
-T_act = J'(θ) ( K (X0 − L(θ)) + B (V0 − J(θ) ω) ) + S(θ)
+T_act = J'(θ) ( K[X0 − L(θ)] + B[V0 − J(θ) ω] ) + S(θ) + V(ω)
 
 Only forward kinematics and the Jacobian transpose are needed: no inverse kinematics and no
-inverse Jacobian, so the law works unchanged on redundant arms.
+inverse Jacobian, so the law works unchanged on redundant arms and through singularities.
+K[·] and B[·] are matrices or nonlinear callables (see :mod:`control.relations`); S(θ) is gravity
+compensation and V(ω) an optional friction-compensation callable.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 
+from control.errors import finite_or_raise
 from control.model import RobotModel
+from control.relations import Relation, apply_relation
 
 
 class Setpoint(NamedTuple):
     """The commanded end-point impedance.
 
     x0: (m,) virtual position [m, rad]; v0: (m,) virtual velocity [m/s, rad/s];
-    K: (m, m) stiffness [N/m]; B: (m, m) damping [N s/m].
+    K: (m, m) stiffness [N/m] or a callable K[e]; B: (m, m) damping [N s/m] or a callable B[ė];
+    M: (m, m) apparent inertia [kg, kg m²], used by the inertia-shaping law only
+    (diag(m, m, m, I, I, I) in 6-D, eq. 8, or its planar reduction).
     """
 
     x0: np.ndarray
     v0: np.ndarray
-    K: np.ndarray
-    B: np.ndarray
+    K: Relation
+    B: Relation
+    M: Optional[np.ndarray] = None
 
 
 class StiffnessTerms(NamedTuple):
@@ -32,11 +39,15 @@ class StiffnessTerms(NamedTuple):
 
     x: np.ndarray  # L(θ)
     v: np.ndarray  # J ω
-    f_elastic: np.ndarray  # K (X0 − X) [N]
-    f_viscous: np.ndarray  # B (V0 − V) [N]
+    f_elastic: np.ndarray  # K[X0 − X] [N]
+    f_viscous: np.ndarray  # B[V0 − V] [N]
     tau_impedance: np.ndarray  # J' (f_elastic + f_viscous) [N m]
     tau_gravity: np.ndarray  # S(θ) [N m], zeros when compensation is off
     tau: np.ndarray  # total actuator torque T_act [N m]
+    tau_friction: Optional[np.ndarray] = None  # V(ω) [N m], zeros when compensation is off
+
+
+FrictionModel = Callable[[np.ndarray], np.ndarray]
 
 
 def stiffness_damping(
@@ -45,11 +56,23 @@ def stiffness_damping(
     dq: np.ndarray,
     sp: Setpoint,
     gravity_compensation: bool = True,
+    friction: FrictionModel | None = None,
 ) -> StiffnessTerms:
-    """Joint torques that make the end-point behave like spring K and damper B about X0, V0."""
+    """Joint torques that make the end-point behave like spring K and damper B about X0, V0.
+
+    friction: V(ω) → (n,) joint friction torques to compensate, or None. Raises
+    :class:`control.errors.NonFiniteTorque` rather than return a NaN.
+    """
     kin = model.kinematics(q, dq)
-    f_el = sp.K @ (sp.x0 - kin.x)
-    f_vi = sp.B @ (sp.v0 - kin.v)
+    f_el = apply_relation(sp.K, model.task_error(sp.x0, kin.x))
+    f_vi = apply_relation(sp.B, sp.v0 - kin.v)
     tau_imp = kin.J.T @ (f_el + f_vi)
     tau_g = model.gravity(q) if gravity_compensation else np.zeros(model.nv)
-    return StiffnessTerms(kin.x, kin.v, f_el, f_vi, tau_imp, tau_g, tau_imp + tau_g)
+    tau = tau_imp + tau_g
+    if friction is None:
+        tau_f = np.zeros(model.nv)
+    else:
+        tau_f = np.asarray(friction(dq), dtype=float)
+        tau = tau + tau_f
+    finite_or_raise(tau, q, dq, "stiffness_damping")
+    return StiffnessTerms(kin.x, kin.v, f_el, f_vi, tau_imp, tau_g, tau, tau_f)

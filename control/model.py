@@ -5,10 +5,21 @@ in which the impedance is expressed. It answers the questions the laws ask — f
 L(θ), the Jacobian J(θ), the drift J̇ω, the joint inertia I(θ), the Coriolis/centrifugal vector
 C(θ, ω), gravity S(θ) and forward dynamics — and nothing else. Pinocchio's mutable ``Data`` lives
 inside the object, so one instance must not be shared between threads.
+
+Task-space coordinates X (shape (m,)):
+
+- ``XY``: (x, y) [m]; ``XYPHI``: (x, y, φ) [m, m, rad], φ the rotation about world z;
+- ``SPATIAL``: (x, y, z, rx, ry, rz) [m, rad]: position and the rotation vector log3(R) of the
+  end-point orientation R in the world frame.
+
+Velocities V = J ω are (linear, angular) in world-aligned axes at the end-point. The difference
+X0 − X is :meth:`RobotModel.task_error`: a plain difference for positions, wrapped to (−π, π] for
+φ, and log3(R0 Rᵀ) (world frame) for a spatial orientation, so orientation errors live on SO(3).
 """
 from __future__ import annotations
 
 import enum
+import math
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -20,10 +31,15 @@ class TaskSpace(enum.Enum):
 
     XY = "xy"  # planar position (x, y) [m]
     XYPHI = "xyphi"  # planar position and orientation (x [m], y [m], φ [rad])
+    SPATIAL = "spatial"  # position [m] and rotation vector [rad], 6-D
 
     @property
     def dim(self) -> int:
-        return {TaskSpace.XY: 2, TaskSpace.XYPHI: 3}[self]
+        return _DIMS[self]
+
+
+_DIMS = {TaskSpace.XY: 2, TaskSpace.XYPHI: 3, TaskSpace.SPATIAL: 6}
+_ROWS = {TaskSpace.XY: [0, 1], TaskSpace.XYPHI: [0, 1, 5], TaskSpace.SPATIAL: [0, 1, 2, 3, 4, 5]}
 
 
 class Kinematics(NamedTuple):
@@ -39,7 +55,20 @@ class Kinematics(NamedTuple):
     dJ_dq: np.ndarray
 
 
+class Dynamics(NamedTuple):
+    """Everything the inertia-shaping law needs at one joint state, from one Pinocchio pass.
+
+    kin: end-point kinematics; mass: (n, n) I(θ); nle: (n,) C(θ, ω) + S(θ); gravity: (n,) S(θ).
+    """
+
+    kin: Kinematics
+    mass: np.ndarray
+    nle: np.ndarray
+    gravity: np.ndarray
+
+
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_TWO_PI = 2.0 * math.pi
 
 
 class RobotModel:
@@ -49,15 +78,23 @@ class RobotModel:
         if not model.existFrame(tip_frame):
             names = [f.name for f in model.frames]
             raise ValueError(f"tip frame {tip_frame!r} not in the model; frames are {names}")
+        if not isinstance(task_space, TaskSpace):
+            raise ValueError(
+                f"task_space must be one of {[t.value for t in TaskSpace]}, got {task_space!r}"
+            )
         self.name = name
         self.pin_model = model
         self.data = model.createData()
         self.tip_id = model.getFrameId(tip_frame)
         self.task_space = task_space
-        if task_space is TaskSpace.XY:
-            self._rows = np.array([0, 1])
-        else:
-            self._rows = np.array([0, 1, 5])
+        self._rows = np.array(_ROWS[task_space])
+        self._all_rows = task_space is TaskSpace.SPATIAL
+        self._zero_v = np.zeros(model.nv)
+        # Live views into ``data`` (Pinocchio updates them in place): no per-call lookups.
+        self._oMf = self.data.oMf[self.tip_id]
+        self._M, self._nle, self._g = self.data.M, self.data.nle, self.data.g
+        for view in (self._M, self._nle, self._g):
+            view.setflags(write=False)
 
     @property
     def nq(self) -> int:
@@ -72,12 +109,27 @@ class RobotModel:
         return self.task_space.dim
 
     def _pose(self) -> np.ndarray:
-        oMf = self.data.oMf[self.tip_id]
+        oMf = self._oMf
         p = oMf.translation
         if self.task_space is TaskSpace.XY:
-            return np.array([p[0], p[1]])
+            return p[:2].copy()  # p is a live view into Data: copy
         R = oMf.rotation
-        return np.array([p[0], p[1], np.arctan2(R[1, 0], R[0, 0])])
+        if self.task_space is TaskSpace.XYPHI:
+            return np.array([p[0], p[1], math.atan2(R[1, 0], R[0, 0])])
+        return np.concatenate((p, pin.log3(R)))
+
+    def task_error(self, x0: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """X0 − X in the task space, shape (m,): orientation parts on S¹ or SO(3), see module doc."""
+        d = x0 - x
+        if self.task_space is TaskSpace.XYPHI:
+            phi = d[2]
+            if phi > math.pi or phi <= -math.pi:  # only out-of-range values are touched
+                d[2] = phi - _TWO_PI * math.floor((phi + math.pi) / _TWO_PI)
+                if d[2] <= -math.pi:
+                    d[2] += _TWO_PI
+        elif self.task_space is TaskSpace.SPATIAL:
+            d[3:] = pin.log3(pin.exp3(x0[3:]) @ pin.exp3(-x[3:]))  # exp3(−r) = exp3(r)ᵀ
+        return d
 
     def endpoint(self, q: np.ndarray) -> np.ndarray:
         """L(θ): end-point coordinates, shape (m,)."""
@@ -87,12 +139,40 @@ class RobotModel:
     def kinematics(self, q: np.ndarray, dq: np.ndarray) -> Kinematics:
         """L(θ), J(θ), V = J ω and J̇ ω in one pass."""
         m, d, fid = self.pin_model, self.data, self.tip_id
-        pin.forwardKinematics(m, d, q, dq, np.zeros(m.nv))
+        pin.forwardKinematics(m, d, q, dq, self._zero_v)
         pin.updateFramePlacement(m, d, fid)
-        J6 = pin.computeFrameJacobian(m, d, q, fid, _LWA)
-        J = J6[self._rows]
-        drift = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).vector[self._rows]
+        J = self._select_rows(pin.computeFrameJacobian(m, d, q, fid, _LWA))
+        drift = self._drift()
         return Kinematics(self._pose(), J, J @ dq, drift)
+
+    def _select_rows(self, J6: np.ndarray) -> np.ndarray:
+        """The task rows of a fresh 6×n frame Jacobian (``take``: 3× cheaper than fancy indexing)."""
+        if self._all_rows:
+            return J6
+        if self.task_space is TaskSpace.XY:
+            return J6[:2]
+        return J6.take(self._rows, axis=0)
+
+    def _drift(self) -> np.ndarray:
+        """J̇ω from the frame's classical acceleration at zero dω/dt, a copy of the task rows."""
+        acc = pin.getFrameClassicalAcceleration(self.pin_model, self.data, self.tip_id, _LWA)
+        # Motion.vector is a view into ``acc`` that does not keep it alive: copy before ``acc`` dies.
+        return np.array(acc.vector) if self._all_rows else acc.vector[self._rows]
+
+    def dynamics(self, q: np.ndarray, dq: np.ndarray) -> Dynamics:
+        """Kinematics, I(θ), C + S and S(θ) from one ``pin.computeAllTerms`` pass (copies)."""
+        dyn = self.dynamics_views(q, dq)
+        return Dynamics(dyn.kin, dyn.mass.copy(), dyn.nle.copy(), dyn.gravity.copy())
+
+    def dynamics_views(self, q: np.ndarray, dq: np.ndarray) -> Dynamics:
+        """As :meth:`dynamics`, but mass, nle and gravity are read-only views into this model's
+        Pinocchio Data, overwritten by the next call on the model: for the laws, which use them
+        at once and copy what they return. Kinematics arrays are fresh."""
+        m, d, fid = self.pin_model, self.data, self.tip_id
+        pin.computeAllTerms(m, d, q, dq)  # fills oMi, J, a (at zero dω/dt), M (symmetric), nle, g
+        pin.updateFramePlacement(m, d, fid)
+        J = self._select_rows(pin.getFrameJacobian(m, d, fid, _LWA))
+        return Dynamics(Kinematics(self._pose(), J, J @ dq, self._drift()), self._M, self._nle, self._g)
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """S(θ): joint torques that hold the arm against gravity, shape (n,)."""
@@ -139,6 +219,8 @@ def planar_chain(
     lengths = [float(v) for v in lengths]
     if not lengths or any(not np.isfinite(v) or v <= 0 for v in lengths):
         raise ValueError(f"link lengths must be a non-empty list of positive metres, got {lengths}")
+    if masses is not None and density is not None:
+        raise ValueError("give link masses or a density, not both")
     if masses is None:
         rho = 1.0 if density is None else float(density)
         if not np.isfinite(rho) or rho <= 0:
@@ -149,9 +231,12 @@ def planar_chain(
         raise ValueError(
             f"masses must be {len(lengths)} positive kg values (one per link), got {masses}"
         )
+    gravity = [float(g) for g in gravity]
+    if len(gravity) != 3 or not all(np.isfinite(gravity)):
+        raise ValueError(f"gravity must be 3 finite values in m/s², got {gravity}")
     model = pin.Model()
     model.name = name
-    model.gravity = pin.Motion(np.array([float(g) for g in gravity]), np.zeros(3))
+    model.gravity = pin.Motion(np.array(gravity), np.zeros(3))
     parent = 0
     offset = 0.0
     for i, (length, mass) in enumerate(zip(lengths, masses), start=1):

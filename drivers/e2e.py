@@ -1,0 +1,107 @@
+"""End-to-end protection in the style of AUTOSAR E2E profile 11: CRC-8 and a rolling counter.
+
+Layout in every protected frame (see the DBC): byte 0 is the CRC, the low nibble of byte 1 the
+counter. The CRC is CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xor-out 0xFF) over the data ID — the
+frame's arbitration ID, two bytes little-endian — followed by payload bytes 1..n-1. Including the
+data ID means a frame copied onto another ID fails its CRC.
+"""
+from __future__ import annotations
+
+import enum
+from collections import Counter
+
+_POLY = 0x1D
+
+
+def _make_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ _POLY) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_TABLE = _make_table()
+
+
+def crc8_sae_j1850(data: bytes | bytearray, init: int = 0xFF) -> int:
+    """CRC-8 SAE J1850 of ``data``. Check value: crc8_sae_j1850(b"123456789") == 0x4B."""
+    crc = init
+    table = _TABLE
+    for b in data:
+        crc = table[crc ^ b]
+    return crc ^ 0xFF
+
+
+def frame_crc(data_id: int, payload: bytes | bytearray) -> int:
+    """The E2E CRC of a frame: over the data ID (2 bytes LE) and payload bytes 1..n-1."""
+    crc = 0xFF
+    table = _TABLE
+    crc = table[crc ^ (data_id & 0xFF)]
+    crc = table[crc ^ ((data_id >> 8) & 0xFF)]
+    for b in payload[1:]:
+        crc = table[crc ^ b]
+    return crc ^ 0xFF
+
+
+class E2EStatus(enum.Enum):
+    """Verdict on one received frame (or on one expected frame that never came)."""
+
+    OK = "ok"
+    REPEATED = "repeated"  # same counter as the previous frame of this ID
+    WRONG_SEQUENCE = "wrong_sequence"  # counter jumped further than allowed
+    BAD_CRC = "bad_crc"
+    MISSING = "missing"  # expected this cycle, not received before the reply deadline
+
+
+COUNTER_MODULO = 16
+
+
+class E2EChecker:
+    """Counter supervision per frame ID, and counts of every verdict per ID.
+
+    A counter step of 1..max_delta is accepted (max_delta − 1 frames may have been lost); 0 is a
+    repeat; anything else is a wrong sequence. The first frame of an ID is accepted and sets the
+    reference. A rejected frame does not move the reference, so one bad frame does not make the
+    next good one look out of sequence.
+    """
+
+    def __init__(self, max_delta: int = 2):
+        if not 1 <= max_delta < COUNTER_MODULO:
+            raise ValueError(f"max_delta must be in 1..{COUNTER_MODULO - 1}, got {max_delta}")
+        self.max_delta = max_delta
+        self._last: dict[int, int] = {}
+        self.counts: Counter[tuple[int, E2EStatus]] = Counter()
+
+    def check(self, frame_id: int, counter: int) -> E2EStatus:
+        last = self._last.get(frame_id)
+        if last is None:
+            status = E2EStatus.OK
+        else:
+            delta = (counter - last) % COUNTER_MODULO
+            if delta == 0:
+                status = E2EStatus.REPEATED
+            elif delta <= self.max_delta:
+                status = E2EStatus.OK
+            else:
+                status = E2EStatus.WRONG_SEQUENCE
+        if status is E2EStatus.OK:
+            self._last[frame_id] = counter
+        self.counts[(frame_id, status)] += 1
+        return status
+
+    def count(self, frame_id: int, status: E2EStatus) -> None:
+        """Count a verdict decided elsewhere (BAD_CRC at decode, MISSING at the deadline)."""
+        self.counts[(frame_id, status)] += 1
+
+    def reset(self, frame_id: int | None = None) -> None:
+        """Forget the counter reference (after a drive reset), for one ID or all."""
+        if frame_id is None:
+            self._last.clear()
+        else:
+            self._last.pop(frame_id, None)
+
+    def rejected(self) -> int:
+        return sum(n for (_, s), n in self.counts.items() if s is not E2EStatus.OK)

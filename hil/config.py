@@ -1,0 +1,314 @@
+"""One TOML file → frozen dataclasses, validated at load.
+
+Every error names the key, the value found and what is allowed, and is a
+:class:`~hil.errors.ConfigError`. Nothing outside this module reads the TOML.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.errors import ConfigError
+
+EMBEDDED_DEFAULT = "embedded-sim.toml"
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    name: str
+    links_m: tuple[float, ...]
+    masses_kg: tuple[float, ...]
+    gravity_m_s2: tuple[float, float, float]
+    q_init_rad: tuple[float, ...]
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.links_m)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float
+    spin_us: float  # busy-wait this long before each deadline instead of sleeping
+    reply_timeout_us: float  # after SYNC, wait at most this long for all replies
+    cpu_affinity: str | int  # "auto" (last CPU), "off", or a CPU number
+    sched_fifo_priority: int  # 0 = normal scheduling
+    lock_memory: bool  # mlockall
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.rate_hz))
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: str
+    channel: str
+    fd: bool
+    bitrate: int
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    listen: tuple[str, ...]
+    connect: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    law: str
+    gravity_compensation: bool
+    x0_m: tuple[float, ...]
+    stiffness_n_m: tuple[tuple[float, ...], ...]
+    damping_n_s_m: tuple[tuple[float, ...], ...]
+    max_x0_speed_m_s: float
+    max_stiffness_rate_n_m_s: float
+    max_damping_rate_n_s_m_s: float
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    torque_nm: tuple[float, ...]
+    stiffness_max_n_m: float
+    damping_max_n_s_m: float
+    workspace_min_m: tuple[float, ...]
+    workspace_max_m: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    embedded: bool
+    substeps: int
+    wall_x_m: float | None
+    wall_stiffness_n_m: float
+    wall_damping_n_s_m: float
+    watchdog_ms: float
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    dir: str
+
+
+@dataclass(frozen=True)
+class Config:
+    robot: RobotConfig
+    loop: LoopConfig
+    bus: BusConfig
+    zenoh: ZenohConfig
+    controller: ControllerConfig
+    limits: LimitsConfig
+    sim: SimConfig
+    record: RecordConfig
+    source: str  # the TOML text, recorded in the MCAP metadata
+
+
+# --- validation helpers ------------------------------------------------------------------------
+_MISSING = object()
+
+
+def _req(table: dict, section: str, key: str, default: Any = _MISSING) -> Any:
+    if key in table:
+        return table[key]
+    if default is _MISSING:
+        raise ConfigError(f"[{section}] {key}: missing; it is required")
+    return default
+
+
+def _num(section: str, key: str, value: Any, lo: float | None = None, hi: float | None = None,
+         lo_open: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be a finite number")
+    bad_lo = lo is not None and (value <= lo if lo_open else value < lo)
+    bad_hi = hi is not None and value > hi
+    if bad_lo or bad_hi:
+        lo_s = "-inf" if lo is None else f"{lo}"
+        hi_s = "inf" if hi is None else f"{hi}"
+        bracket = "(" if lo_open else "["
+        raise ConfigError(f"[{section}] {key} = {value!r}: allowed range is {bracket}{lo_s}, {hi_s}]")
+    return float(value)
+
+
+def _vec(section: str, key: str, value: Any, n: int | None = None, lo=None, lo_open=False) -> tuple:
+    if not isinstance(value, list):
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be a list of numbers")
+    if n is not None and len(value) != n:
+        raise ConfigError(f"[{section}] {key} = {value!r}: must have {n} entries, has {len(value)}")
+    return tuple(_num(section, f"{key}[{i}]", v, lo=lo, lo_open=lo_open) for i, v in enumerate(value))
+
+
+def _mat(section: str, key: str, value: Any, n: int) -> tuple:
+    if not isinstance(value, list) or len(value) != n:
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be a {n}x{n} list of lists")
+    rows = tuple(_vec(section, f"{key}[{i}]", row, n) for i, row in enumerate(value))
+    a = np.array(rows)
+    if not np.allclose(a, a.T, atol=1e-9):
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be symmetric")
+    if np.linalg.eigvalsh(a).min() < -1e-9:
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be positive semi-definite")
+    return rows
+
+
+def _str(section: str, key: str, value: Any, allowed: tuple[str, ...] | None = None) -> str:
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be a non-empty string")
+    if allowed is not None and value not in allowed:
+        raise ConfigError(f"[{section}] {key} = {value!r}: allowed values are {list(allowed)}")
+    return value
+
+
+def _bool(section: str, key: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be true or false")
+    return value
+
+
+def _cpu(section: str, key: str, value: Any) -> str | int:
+    if value in ("auto", "off"):
+        return value
+    if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
+        return value
+    raise ConfigError(f"[{section}] {key} = {value!r}: allowed are \"auto\", \"off\" or a CPU number >= 0")
+
+
+def _endpoints(section: str, key: str, value: Any) -> tuple[str, ...]:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be a list of endpoint strings")
+    for v in value:
+        proto, _, rest = v.partition("/")
+        if proto not in ("tcp", "tls", "quic", "udp") or not rest:
+            raise ConfigError(
+                f"[{section}] {key}: endpoint {v!r} must look like 'tcp/127.0.0.1:7447'"
+            )
+    return tuple(value)
+
+
+def _table(raw: dict, name: str) -> dict:
+    t = raw.get(name, {})
+    if not isinstance(t, dict):
+        raise ConfigError(f"[{name}]: must be a table, got {t!r}")
+    return t
+
+
+SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "sim", "record")
+
+
+def parse_config(text: str, origin: str = "<string>") -> Config:
+    """Validate TOML text into a :class:`Config`."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{origin}: not valid TOML: {exc}") from exc
+    unknown = sorted(set(raw) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(f"{origin}: unknown section(s) {unknown}; allowed are {list(SECTIONS)}")
+
+    t = _table(raw, "robot")
+    links = _vec("robot", "links_m", _req(t, "robot", "links_m"), lo=0, lo_open=True)
+    n = len(links)
+    if not 1 <= n <= 7:
+        raise ConfigError(f"[robot] links_m = {list(links)}: 1 to 7 links are supported, got {n}")
+    robot = RobotConfig(
+        name=_str("robot", "name", _req(t, "robot", "name")),
+        links_m=links,
+        masses_kg=_vec("robot", "masses_kg", _req(t, "robot", "masses_kg"), n, lo=0, lo_open=True),
+        gravity_m_s2=_vec("robot", "gravity_m_s2", _req(t, "robot", "gravity_m_s2", [0.0, -9.81, 0.0]), 3),
+        q_init_rad=tuple(float(v) for v in np.deg2rad(_vec("robot", "q_init_deg", _req(t, "robot", "q_init_deg"), n))),
+    )
+    if not all(c.isalnum() or c in "-_" for c in robot.name):
+        raise ConfigError(f"[robot] name = {robot.name!r}: use letters, digits, '-' and '_' only "
+                          "(it is part of Zenoh key expressions)")
+
+    t = _table(raw, "loop")
+    loop = LoopConfig(
+        rate_hz=_num("loop", "rate_hz", _req(t, "loop", "rate_hz", 1000.0), 10.0, 4000.0),
+        spin_us=_num("loop", "spin_us", _req(t, "loop", "spin_us", 300.0), 0.0, 5000.0),
+        reply_timeout_us=_num("loop", "reply_timeout_us", _req(t, "loop", "reply_timeout_us", 500.0), 10.0, 100000.0),
+        cpu_affinity=_cpu("loop", "cpu_affinity", _req(t, "loop", "cpu_affinity", "auto")),
+        sched_fifo_priority=int(_num("loop", "sched_fifo_priority", _req(t, "loop", "sched_fifo_priority", 0), 0, 99)),
+        lock_memory=_bool("loop", "lock_memory", _req(t, "loop", "lock_memory", False)),
+    )
+    if loop.reply_timeout_us * 1e3 >= loop.period_ns:
+        raise ConfigError(f"[loop] reply_timeout_us = {loop.reply_timeout_us}: must be shorter than "
+                          f"the period {loop.period_ns / 1e3:.0f} us")
+
+    t = _table(raw, "bus")
+    bus = BusConfig(
+        interface=_str("bus", "interface", _req(t, "bus", "interface", "inproc"), ("inproc", "virtual", "socketcan")),
+        channel=_str("bus", "channel", _req(t, "bus", "channel", "hil0")),
+        fd=_bool("bus", "fd", _req(t, "bus", "fd", False)),
+        bitrate=int(_num("bus", "bitrate", _req(t, "bus", "bitrate", 1_000_000), 10_000, 1_000_000)),
+    )
+
+    t = _table(raw, "zenoh")
+    zenoh = ZenohConfig(
+        listen=_endpoints("zenoh", "listen", _req(t, "zenoh", "listen", ["tcp/127.0.0.1:7447"])),
+        connect=_endpoints("zenoh", "connect", _req(t, "zenoh", "connect", [])),
+    )
+
+    t = _table(raw, "limits")
+    m = 2
+    limits = LimitsConfig(
+        torque_nm=_vec("limits", "torque_nm", _req(t, "limits", "torque_nm"), n, lo=0, lo_open=True),
+        stiffness_max_n_m=_num("limits", "stiffness_max_n_m", _req(t, "limits", "stiffness_max_n_m", 5000.0), 0, lo_open=True),
+        damping_max_n_s_m=_num("limits", "damping_max_n_s_m", _req(t, "limits", "damping_max_n_s_m", 500.0), 0, lo_open=True),
+        workspace_min_m=_vec("limits", "workspace_min_m", _req(t, "limits", "workspace_min_m", [-2.0, -2.0]), m),
+        workspace_max_m=_vec("limits", "workspace_max_m", _req(t, "limits", "workspace_max_m", [2.0, 2.0]), m),
+    )
+    if any(lo >= hi for lo, hi in zip(limits.workspace_min_m, limits.workspace_max_m)):
+        raise ConfigError(f"[limits] workspace_min_m = {list(limits.workspace_min_m)} must be below "
+                          f"workspace_max_m = {list(limits.workspace_max_m)} on every axis")
+
+    t = _table(raw, "controller")
+    controller = ControllerConfig(
+        law=_str("controller", "law", _req(t, "controller", "law", "stiffness"), ("stiffness",)),
+        gravity_compensation=_bool("controller", "gravity_compensation", _req(t, "controller", "gravity_compensation", True)),
+        x0_m=_vec("controller", "x0_m", _req(t, "controller", "x0_m"), m),
+        stiffness_n_m=_mat("controller", "stiffness_n_m", _req(t, "controller", "stiffness_n_m"), m),
+        damping_n_s_m=_mat("controller", "damping_n_s_m", _req(t, "controller", "damping_n_s_m"), m),
+        max_x0_speed_m_s=_num("controller", "max_x0_speed_m_s", _req(t, "controller", "max_x0_speed_m_s", 0.5), 0, lo_open=True),
+        max_stiffness_rate_n_m_s=_num("controller", "max_stiffness_rate_n_m_s", _req(t, "controller", "max_stiffness_rate_n_m_s", 2000.0), 0, lo_open=True),
+        max_damping_rate_n_s_m_s=_num("controller", "max_damping_rate_n_s_m_s", _req(t, "controller", "max_damping_rate_n_s_m_s", 200.0), 0, lo_open=True),
+    )
+
+    t = _table(raw, "sim")
+    wall = _req(t, "sim", "wall_x_m", None)
+    sim = SimConfig(
+        embedded=_bool("sim", "embedded", _req(t, "sim", "embedded", False)),
+        substeps=int(_num("sim", "substeps", _req(t, "sim", "substeps", 4), 1, 100)),
+        wall_x_m=None if wall is None else _num("sim", "wall_x_m", wall),
+        wall_stiffness_n_m=_num("sim", "wall_stiffness_n_m", _req(t, "sim", "wall_stiffness_n_m", 5000.0), 0),
+        wall_damping_n_s_m=_num("sim", "wall_damping_n_s_m", _req(t, "sim", "wall_damping_n_s_m", 20.0), 0),
+        watchdog_ms=_num("sim", "watchdog_ms", _req(t, "sim", "watchdog_ms", 20.0), 1.0, 1000.0),
+    )
+    if sim.embedded and bus.interface not in ("inproc", "virtual"):
+        raise ConfigError(f"[sim] embedded = true needs [bus] interface = 'inproc' or 'virtual' "
+                          f"(in-process), got {bus.interface!r}")
+
+    t = _table(raw, "record")
+    record = RecordConfig(dir=_str("record", "dir", _req(t, "record", "dir", "runs")))
+    return Config(robot, loop, bus, zenoh, controller, limits, sim, record, source=text)
+
+
+def load_config(path: str | Path) -> Config:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {p}: {exc.strerror}") from exc
+    return parse_config(text, str(p))
+
+
+def embedded_default_text() -> str:
+    return resources.files("hil").joinpath("configs", EMBEDDED_DEFAULT).read_text()
+
+
+def embedded_default() -> Config:
+    """The shipped config that runs the sim target inside the process, on the virtual bus."""
+    return parse_config(embedded_default_text(), f"hil/configs/{EMBEDDED_DEFAULT}")

@@ -1,0 +1,214 @@
+"""``hil demo``: the whole loop on the embedded default, pushing against a wall.
+
+The sim target runs in-process on the virtual bus; a second, separate Zenoh session publishes
+the scripted task: approach the wall in free space, press X0 5 cm into it with K = 300 N/m,
+double the stiffness part-way, and send one invalid setpoint that must be refused. Every cycle
+goes to MCAP; afterwards the file is read back to measure the rendered stiffness: at rest in
+contact, the wall's force on the end-point must balance K (X0 − X).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+from hil import rt
+from hil.config import Config, embedded_default
+from hil.service import Service, write_json
+from hil.zenoh_io import free_tcp_port
+from logs.reader import iter_cycles
+
+WALL_DEPTH_M = 0.05  # how far X0 is pressed past the wall
+
+
+def script(cfg: Config, duration_s: float) -> list[tuple[float, dict, str]]:
+    """(time from loop start [s], setpoint, what it does)."""
+    wall = cfg.sim.wall_x_m
+    y = 0.40
+    d = duration_s
+    return [
+        (0.0, {"x0": [wall - 0.10, y], "K": 300.0, "B": 30.0}, "free space, 10 cm before the wall"),
+        (0.2 * d, {"x0": [wall + WALL_DEPTH_M, y]}, "press X0 5 cm into the wall, K = 300 N/m"),
+        (0.55 * d, {"K": 600.0}, "double the stiffness to K = 600 N/m"),
+        (0.75 * d, {"K": [[600.0, 50.0], [0.0, 600.0]]}, "an invalid, non-symmetric K: must be refused"),
+    ]
+
+
+PHASES = (("K = 300 N/m", 0.42, 0.55), ("K = 600 N/m", 0.85, 1.0))
+
+
+def _off_loop_cpu() -> None:
+    """In the child before exec: keep the publisher off the CPU the loop will be pinned to."""
+    cpu = rt.loop_cpu(None)
+    if cpu is not None:
+        os.sched_setaffinity(0, rt.other_cpus(cpu, os.sched_getaffinity(0)))
+
+
+def start_publisher(endpoint: str, robot: str, steps) -> subprocess.Popen:
+    """The setpoint application, in its own process; returns once it is connected and matched."""
+    proc = subprocess.Popen([sys.executable, "-m", "hil.demo_publisher", endpoint, robot],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            preexec_fn=_off_loop_cpu)
+    proc.stdin.write(json.dumps([[t, sp] for t, sp, _ in steps]) + "\n")
+    proc.stdin.flush()
+    line = proc.stdout.readline().strip()
+    if line != "ready":
+        proc.kill()
+        raise RuntimeError(f"the demo's setpoint publisher did not connect to {endpoint} "
+                           f"(exit {proc.wait()})")
+    return proc
+
+
+def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
+    """Read the log back: contact force against commanded stiffness in each phase."""
+    recs = list(iter_cycles(mcap_path))
+    t = np.array([r["cycle"] for r in recs]) / cfg.loop.rate_hz
+    x = np.array([r["x"] for r in recs])
+    x0 = np.array([r["x0"] for r in recs])
+    K = np.array([r["K"] for r in recs])
+    f = -np.array([r["f_int"][0] for r in recs])  # the wall pushes along -x
+    tau = np.array([r["tau_limited"] for r in recs])
+    wall, kw = cfg.sim.wall_x_m, cfg.sim.wall_stiffness_n_m
+    phases = []
+    for name, a, b in PHASES:
+        sel = (t >= a * duration_s) & (t < b * duration_s)
+        if not np.any(sel):
+            continue
+        k_cmd = float(np.mean(K[sel, 0, 0]))
+        f_meas = float(np.mean(f[sel]))
+        spring = float(np.mean(K[sel, 0, 0] * (x0[sel, 0] - x[sel, 0])))
+        d = float(np.mean(x0[sel, 0])) - wall
+        predicted = k_cmd * kw * d / (k_cmd + kw)  # springs K and K_wall in series
+        disp = float(np.mean(x0[sel, 0] - x[sel, 0]))
+        phases.append({
+            "phase": name, "k_cmd_n_m": k_cmd, "contact_force_n": f_meas,
+            "k_times_displacement_n": spring, "predicted_force_n": predicted,
+            "rendered_stiffness_n_m": f_meas / disp if disp > 0 else float("nan"),
+            "penetration_mm": float(np.mean(x[sel, 0]) - wall) * 1e3,
+            "force_error_percent": 100.0 * (f_meas - spring) / spring if spring else float("nan"),
+        })
+    return {"phases": phases, "max_contact_force_n": float(f.max()) if len(f) else 0.0,
+            "series": (t, x, x0, f, K[:, 0, 0], tau)}
+
+
+def plot(series, cfg: Config, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t, x, x0, f, kxx, tau = series
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    ax[0].plot(t, x[:, 0], label="X (end-point x)")
+    ax[0].plot(t, x0[:, 0], "--", label="X0 (virtual position x)")
+    ax[0].axhline(cfg.sim.wall_x_m, color="k", lw=0.8, label="wall")
+    ax[0].set_ylabel("x [m]")
+    ax[0].legend(loc="lower right")
+    ax[1].plot(t, f, label="contact force (F/T)")
+    ax[1].plot(t, kxx * (x0[:, 0] - x[:, 0]), "--", label="K (X0 - X)")
+    ax[1].set_ylabel("force [N]")
+    ax[1].legend(loc="upper left")
+    for j in range(tau.shape[1]):
+        ax[2].plot(t, tau[:, j], label=f"joint {j + 1}")
+    ax[2].set_ylabel("torque [N m]")
+    ax[2].set_xlabel("time [s]")
+    ax[2].legend(loc="upper left")
+    fig.suptitle("hil demo: Hogan stiffness control against a wall")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bool = True) -> dict:
+    if not duration_s > 0:
+        raise ValueError(f"--duration must be a positive number of seconds, got {duration_s}")
+    base = embedded_default()
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = dataclasses.replace(
+        base,
+        zenoh=dataclasses.replace(base.zenoh, listen=(endpoint,), connect=()),
+        bus=dataclasses.replace(base.bus, channel=f"hil-demo-{port}"),
+    )
+    out = Path(out_dir) if out_dir is not None else Path("runs") / datetime.now().strftime("demo-%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    mcap_path = out / "run.mcap"
+    steps = script(cfg, duration_s)
+    service = Service(cfg, mcap_path)
+    publisher = None
+    try:
+        publisher = start_publisher(endpoint, cfg.robot.name, steps)
+        service.loop.startup()
+        publisher.stdin.write("go\n")
+        publisher.stdin.flush()
+        try:
+            summary = service.loop.run(duration_s)
+        finally:
+            service.loop.shutdown()
+    finally:
+        if publisher is not None:
+            try:
+                publisher.communicate(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                publisher.kill()
+                publisher.wait()
+        service.close()
+    counts = service.writer_counts or {}
+    result = analyse(mcap_path, cfg, duration_s)
+    series = result.pop("series")
+    files = {"mcap": str(mcap_path)}
+    if make_plot:
+        plot(series, cfg, out / "demo.png")
+        files["plot"] = str(out / "demo.png")
+    report = {
+        "cycles": summary.cycles,
+        "rate_hz": summary.rate_hz,
+        "deadline_misses": summary.deadline_misses,
+        "resyncs": summary.resyncs,
+        "wake_late_p99_us": summary.wake_late_p99_us,
+        "compute_p50_us": summary.compute_p50_us,
+        "compute_p99_us": summary.compute_p99_us,
+        "records": counts.get("cycles", 0),
+        "dropped_records": summary.dropped_records,
+        "can_frames_logged": counts.get("frames", 0),
+        "rejected_frames": summary.rejected_frames,
+        "missing_frames": summary.missing_frames,
+        "setpoints_accepted": summary.setpoints_accepted,
+        "setpoints_rejected": summary.setpoints_rejected,
+        "max_contact_force_n": result["max_contact_force_n"],
+        "phases": result["phases"],
+        "script": [{"t_s": t, "setpoint": sp, "what": what} for t, sp, what in steps],
+        "mcap": str(mcap_path),
+        "files": files,
+    }
+    write_json(out / "summary.json", report)
+    files["summary"] = str(out / "summary.json")
+    return report
+
+
+def format_report(r: dict) -> str:
+    lines = [
+        "hil demo: planar 2-link arm, Hogan stiffness law, wall at x = 0.6 m",
+        f"  loop      {r['cycles']} cycles at {r['rate_hz']:.1f} Hz, {r['deadline_misses']} deadline misses, "
+        f"wake p99 {r['wake_late_p99_us']:.0f} us, compute p50/p99 {r['compute_p50_us']:.0f}/{r['compute_p99_us']:.0f} us",
+        f"  log       {r['records']} cycle records, {r['dropped_records']} dropped, {r['can_frames_logged']} CAN frames",
+        f"  setpoints {r['setpoints_accepted']} accepted, {r['setpoints_rejected']} refused (one invalid K on purpose)",
+        "",
+        f"  {'phase':<13}{'K cmd':>9}{'F contact':>11}{'K(X0-X)':>10}{'predicted':>11}{'K rendered':>12}{'error':>8}",
+        f"  {'':<13}{'[N/m]':>9}{'[N]':>11}{'[N]':>10}{'[N]':>11}{'[N/m]':>12}{'[%]':>8}",
+    ]
+    for p in r["phases"]:
+        lines.append(f"  {p['phase']:<13}{p['k_cmd_n_m']:9.1f}{p['contact_force_n']:11.3f}"
+                     f"{p['k_times_displacement_n']:10.3f}{p['predicted_force_n']:11.3f}"
+                     f"{p['rendered_stiffness_n_m']:12.1f}{p['force_error_percent']:8.2f}")
+    lines.append("")
+    lines.append("  files:")
+    for k, v in r["files"].items():
+        lines.append(f"    {k:<8} {v}")
+    lines.append("  open the MCAP in Foxglove and plot /hil/cycle.x[0], /hil/cycle.f_int[0]")
+    return "\n".join(lines)

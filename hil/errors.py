@@ -1,0 +1,58 @@
+"""The project's exception tree: every error it raises on purpose is a :class:`HilError`.
+
+HilError
+├── ConfigError        a config file or value is invalid (names key, value and what is allowed)
+├── ProtocolError      a CAN frame cannot be encoded or decoded
+│   ├── UnknownFrameError   an ID that the DBC does not define or we do not read
+│   ├── FrameLengthError    a payload shorter/longer than the DBC says
+│   ├── CrcError            the E2E CRC does not match (frame rejected whole)
+│   └── EncodeRangeError    a value outside the signal's range in the DBC
+├── SetpointError      a setpoint or command was refused (the active setpoint is untouched)
+├── BusError           the CAN bus cannot be opened or used
+├── StartupError       drives or sensor did not come up (wrong protocol version, no answer)
+└── LogError           an MCAP log cannot be written, read or replayed
+"""
+
+
+class HilError(Exception):
+    """Root of every error the project raises on purpose."""
+
+
+class ConfigError(HilError, ValueError):
+    """Invalid configuration. Example: ``loop.rate_hz = -5`` → names the key and the range."""
+
+
+class ProtocolError(HilError):
+    """A CAN frame could not be encoded or decoded."""
+
+
+class UnknownFrameError(ProtocolError):
+    """Example: a frame with ID 0x7FF on our bus, which the DBC does not define."""
+
+
+class FrameLengthError(ProtocolError):
+    """Example: a joint-state frame with 5 data bytes where the DBC says 8."""
+
+
+class CrcError(ProtocolError):
+    """Example: a bit flipped on the wire; the frame is rejected whole and counted."""
+
+
+class EncodeRangeError(ProtocolError):
+    """Example: a torque of 400 N m where the DBC signal spans ±327.68 N m."""
+
+
+class SetpointError(HilError, ValueError):
+    """Example: a stiffness matrix that is not symmetric; the active setpoint stays."""
+
+
+class BusError(HilError):
+    """Example: ``socketcan`` channel ``can0`` does not exist."""
+
+
+class StartupError(HilError):
+    """Example: a drive reports protocol version 2 where this controller speaks 1."""
+
+
+class LogError(HilError):
+    """Example: replaying an MCAP file that has no ``/hil/cycle`` channel."""

@@ -1,0 +1,343 @@
+"""The fixed-rate control loop: SYNC, collect replies, law, safety, torques, record.
+
+Timing: cycle k starts at t0 + k·T on CLOCK_MONOTONIC (absolute deadlines, no drift). The loop
+sleeps until ``spin_us`` before the start, then spins. A cycle whose torque frames leave after
+its period has ended is an overrun: counted, recorded in that cycle's record, never absorbed.
+If the loop falls more than ``RESYNC_PERIODS`` behind, it restarts the schedule from now and
+counts a resync.
+
+Nothing on this thread blocks except the bus: setpoints are polled from Zenoh's own FIFO (no
+Python callback thread competes for the GIL), records leave through the non-blocking
+:class:`~logs.recorder.Recorder`.
+"""
+from __future__ import annotations
+
+import array
+import json
+import sys
+import time
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from drivers.e2e import E2EChecker, E2EStatus
+from drivers.protocol import (
+    ID_FT_FORCE,
+    ID_FT_TORQUE,
+    ID_SYNC,
+    PROTOCOL_VERSION,
+    DriveState,
+    FrameKind,
+    NmtCommand,
+    Protocol,
+    TorqueMode,
+)
+from hil import rt
+from hil.config import Config
+from hil.controller import Controller
+from hil.errors import ProtocolError, StartupError
+from hil.safety import Fault
+from hil.setpoint import Smoother
+from logs.recorder import Recorder
+from logs.schema import FRAME_REJECTED, FRAME_TX, CycleLayout
+
+RESYNC_PERIODS = 10
+
+
+@dataclass
+class LoopSummary:
+    cycles: int
+    duration_s: float
+    rate_hz: float
+    deadline_misses: int
+    resyncs: int
+    wake_late_p50_us: float
+    wake_late_p99_us: float
+    wake_late_max_us: float
+    compute_p50_us: float
+    compute_p99_us: float
+    records: int
+    dropped_records: int
+    rejected_frames: int
+    missing_frames: int
+    setpoints_accepted: int
+    setpoints_rejected: int
+
+
+def _pct(a: array.array, p: float) -> float:
+    return float(np.percentile(np.frombuffer(a, dtype=float), p)) if len(a) else 0.0
+
+
+class ControlLoop:
+    def __init__(self, cfg: Config, controller: Controller, protocol: Protocol, bus: can.BusABC,
+                 recorder: Recorder | None, setpoints, embedded=None):
+        """setpoints: has ``poll() -> list[SetpointMessage]`` (a SetpointServer, or a fake).
+        embedded: optional (SimTarget, its bus), served from this thread right after SYNC."""
+        self.cfg, self.controller, self.protocol, self.bus = cfg, controller, protocol, bus
+        self.recorder, self.setpoints, self.embedded = recorder, setpoints, embedded
+        self.model = controller.model
+        n, m = protocol.n_joints, self.model.task_dim
+        self.layout = CycleLayout(n, m)
+        self._vals = np.zeros(self.layout.size)
+        self._sl = {k: v[0] for k, v in self.layout.slices.items()}
+        self.e2e = E2EChecker()
+        self.q = np.zeros(n)
+        self.dq = np.zeros(n)
+        self.f_int = np.zeros(6)
+        self.drive_state = [DriveState.BOOT] * n
+        self.drive_fault_code = [0] * n
+        self._state_ids = protocol.joint_state_ids()
+        self._expected = frozenset(self._state_ids + [ID_FT_FORCE, ID_FT_TORQUE])
+        self._tx_counter: dict[int, int] = {}
+        self.smoother: Smoother | None = None
+        self.period_ns = cfg.loop.period_ns
+        self.dt_s = self.period_ns / 1e9
+        self.spin_ns = int(cfg.loop.spin_us * 1e3)
+        self.reply_timeout_ns = int(cfg.loop.reply_timeout_us * 1e3)
+        self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
+        self.enabled = False
+        self.rt_report: rt.RtReport | None = None
+        # statistics
+        self.late_us = array.array("d")
+        self.compute_us = array.array("d")
+        self.deadline_misses = 0
+        self.resyncs = 0
+        self.cycles = 0
+        self.rejected_frames = 0
+        self.missing_frames = 0
+        self.setpoints_accepted = 0
+        self.setpoints_rejected = 0
+        self._frames: list[bytes] = []
+
+    # --- bus helpers ---------------------------------------------------------------------------
+    def _counter(self, frame_id: int) -> int:
+        c = (self._tx_counter.get(frame_id, -1) + 1) % 16
+        self._tx_counter[frame_id] = c
+        return c
+
+    def _send(self, frame_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        if self.recorder is not None:
+            t = time.monotonic_ns() + self.wall_offset_ns
+            self._frames.append(Recorder.pack_frame(t, frame_id, FRAME_TX, data))
+
+    def _serve_embedded(self) -> None:
+        if self.embedded is not None:
+            target, target_bus = self.embedded
+            target.serve(target_bus)
+
+    def _receive(self, deadline_ns: int) -> tuple[set[int], dict]:
+        """Read replies until every expected frame is in or the deadline passes."""
+        got: set[int] = set()
+        ft: dict = {}
+        embedded = self.embedded is not None
+        while True:
+            if embedded:
+                msg = self.bus.recv(timeout=0.0)
+            else:
+                remaining = deadline_ns - time.monotonic_ns()
+                if remaining <= 0 or got >= self._expected:
+                    break
+                msg = self.bus.recv(timeout=remaining / 1e9)
+            if msg is None:
+                break
+            self._on_frame(msg, got, ft)
+        return got, ft
+
+    def _on_frame(self, msg: can.Message, got: set[int], ft: dict) -> None:
+        fid, data = msg.arbitration_id, msg.data
+        flags = 0
+        try:
+            dec = self.protocol.decode(fid, data)
+            status = self.e2e.check(fid, dec.counter)
+        except ProtocolError:
+            self.e2e.count(fid, E2EStatus.BAD_CRC)
+            dec, status = None, E2EStatus.BAD_CRC
+        if status is not E2EStatus.OK:
+            self.rejected_frames += 1
+            flags = FRAME_REJECTED
+        else:
+            kind, s = dec.kind, dec.signals
+            if kind is FrameKind.JOINT_STATE:
+                j = dec.joint
+                if j < len(self.q):
+                    self.q[j], self.dq[j] = s["Position"], s["Velocity"]
+                    self.drive_state[j] = DriveState(s["State"])
+                    got.add(fid)
+            elif kind is FrameKind.FT_FORCE or kind is FrameKind.FT_TORQUE:
+                ft[fid] = dec
+                got.add(fid)
+            elif kind is FrameKind.HEARTBEAT and dec.joint < len(self.q):
+                self._on_heartbeat(dec.joint, s)
+        if self.recorder is not None:
+            t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
+            self._frames.append(Recorder.pack_frame(t, fid, flags, data))
+
+    def _on_heartbeat(self, j: int, s: dict) -> None:
+        if s["ProtocolVersion"] != PROTOCOL_VERSION:
+            raise StartupError(f"joint {j + 1} drive speaks protocol version {s['ProtocolVersion']}; "
+                               f"this controller speaks version {PROTOCOL_VERSION}")
+        self.drive_state[j] = DriveState(s["State"])
+        self.drive_fault_code[j] = s["FaultCode"]
+
+    # --- start-up and shut-down ----------------------------------------------------------------
+    def startup(self, timeout_s: float = 1.0) -> None:
+        """Read the arm's position with drives disabled, then enable every drive."""
+        self._send(ID_SYNC, self.protocol.encode_sync(self._counter(ID_SYNC)))
+        self._serve_embedded()
+        got, _ = self._receive(time.monotonic_ns() + int(timeout_s * 1e9))
+        missing = [i for i in self._state_ids if i not in got]
+        if missing:
+            raise StartupError("no joint state from drive(s) " + ", ".join(f"0x{i:03X}" for i in missing)
+                               + f" within {timeout_s} s of SYNC")
+        self.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q))
+        self._send(0, self.protocol.encode_nmt(self._counter(0), NmtCommand.ENABLE, 0))
+        self._serve_embedded()
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        while time.monotonic_ns() < deadline:
+            self._receive(time.monotonic_ns() + 1_000_000)
+            if all(s is DriveState.ENABLED for s in self.drive_state):
+                break
+        not_enabled = [f"joint {j + 1}: {s.name.lower()}" for j, s in enumerate(self.drive_state)
+                       if s is not DriveState.ENABLED]
+        if not_enabled:
+            raise StartupError("drives did not enable: " + "; ".join(not_enabled))
+        self.enabled = True
+        self._frames.clear()
+
+    def shutdown(self) -> None:
+        """Torque off, drives disabled."""
+        for j in range(self.protocol.n_joints):
+            fid = self.protocol.torque_ids()[j]
+            self._send(fid, self.protocol.encode_torque(j, self._counter(fid), 0.0, TorqueMode.OFF))
+        self._send(0, self.protocol.encode_nmt(self._counter(0), NmtCommand.DISABLE, 0))
+        self._serve_embedded()
+        self._receive(time.monotonic_ns() + 2_000_000)
+        self.enabled = False
+
+    # --- the cycle -----------------------------------------------------------------------------
+    def _drain_setpoints(self) -> None:
+        for m in self.setpoints.poll():
+            if m.request is not None:
+                self.smoother.apply(m.request)
+                self.setpoints_accepted += 1
+            else:
+                self.setpoints_rejected += 1
+            if self.recorder is not None:
+                try:
+                    sp = json.loads(m.raw)
+                    sp = sp if isinstance(sp, dict) else {"raw": m.raw}
+                except json.JSONDecodeError:
+                    sp = {"raw": m.raw}
+                self.recorder.setpoint(m.t_ns, {"accepted": m.request is not None, "error": m.error,
+                                                "source": m.source, "setpoint": sp})
+
+    def cycle(self, k: int, t_start_ns: int) -> None:
+        t_wake = time.monotonic_ns()
+        self._drain_setpoints()
+        self._send(ID_SYNC, self.protocol.encode_sync(self._counter(ID_SYNC)))
+        self._serve_embedded()
+        rejected_before = self.rejected_frames
+        got, ft = self._receive(t_wake + self.reply_timeout_ns)
+        rejected = self.rejected_frames - rejected_before
+        flags = Fault.NONE
+        missing = len(self._expected - got)
+        if missing:
+            self.missing_frames += missing
+            for fid in self._expected - got:
+                self.e2e.count(fid, E2EStatus.MISSING)
+            if any(i not in got for i in self._state_ids):
+                flags |= Fault.STALE_STATE
+        f, t = ft.get(ID_FT_FORCE), ft.get(ID_FT_TORQUE)
+        if f is not None and t is not None and f.counter == t.counter:
+            fs, ts = f.signals, t.signals
+            self.f_int[:] = (fs["Fx"], fs["Fy"], fs["Fz"], ts["Tx"], ts["Ty"], ts["Tz"])
+        else:
+            flags |= Fault.STALE_FT
+        if any(s is DriveState.FAULT for s in self.drive_state):
+            flags |= Fault.DRIVE_FAULT
+        sp = self.smoother.step(self.dt_s)
+        out = self.controller.compute(self.q, self.dq, self.f_int, sp)
+        flags |= out.flags
+        mode = TorqueMode.TORQUE if self.enabled else TorqueMode.OFF
+        for j, fid in enumerate(self.protocol.torque_ids()):
+            self._send(fid, self.protocol.encode_torque(j, self._counter(fid), float(out.tau_limited[j]), mode))
+        t_end = time.monotonic_ns()
+        overrun = t_end > t_start_ns + self.period_ns
+        if overrun:
+            self.deadline_misses += 1
+        late_us = (t_wake - t_start_ns) / 1e3
+        compute_us = (t_end - t_wake) / 1e3
+        self.late_us.append(late_us)
+        self.compute_us.append(compute_us)
+        self.cycles += 1
+        if self.recorder is not None:
+            v, sl, terms = self._vals, self._sl, out.terms
+            v[sl["wake_late_us"]] = late_us
+            v[sl["compute_us"]] = compute_us
+            v[sl["q"]] = self.q
+            v[sl["dq"]] = self.dq
+            v[sl["f_int"]] = self.f_int
+            v[sl["x"]] = terms.x
+            v[sl["v"]] = terms.v
+            v[sl["x0"]] = sp.x0
+            v[sl["v0"]] = sp.v0
+            v[sl["K"]] = sp.K.ravel()
+            v[sl["B"]] = sp.B.ravel()
+            v[sl["f_elastic"]] = terms.f_elastic
+            v[sl["f_viscous"]] = terms.f_viscous
+            v[sl["tau_impedance"]] = terms.tau_impedance
+            v[sl["tau_gravity"]] = terms.tau_gravity
+            v[sl["tau_cmd"]] = terms.tau
+            v[sl["tau_limited"]] = out.tau_limited
+            header = (k, t_start_ns, t_start_ns + self.wall_offset_ns, int(flags),
+                      min(rejected, 65535), min(missing, 65535), int(overrun))
+            self.recorder.cycle(header, v, self._frames)
+            self._frames = []
+
+    def run(self, duration_s: float | None = None, stop=None) -> LoopSummary:
+        """Run cycles for ``duration_s`` (or until ``stop`` is set); returns the statistics."""
+        n_cycles = None if duration_s is None else int(round(duration_s * self.cfg.loop.rate_hz))
+        old_switch = sys.getswitchinterval()
+        sys.setswitchinterval(0.0005)
+        lc = self.cfg.loop
+        cpu = None if lc.cpu_affinity == "off" else rt.loop_cpu(None if lc.cpu_affinity == "auto" else lc.cpu_affinity)
+        writer_pid = None if self.recorder is None else self.recorder.proc.pid
+        self.rt_report = rt.apply(cpu, lc.sched_fifo_priority, lc.lock_memory, writer_pid)
+        period, spin = self.period_ns, self.spin_ns
+        t_first = time.monotonic_ns() + period
+        t_next = t_first
+        k = 0
+        try:
+            while (n_cycles is None or k < n_cycles) and not (stop is not None and stop.is_set()):
+                rem = t_next - time.monotonic_ns() - spin
+                if rem > 0:
+                    time.sleep(rem / 1e9)
+                while time.monotonic_ns() < t_next:
+                    pass
+                self.cycle(k, t_next)
+                k += 1
+                t_next += period
+                if time.monotonic_ns() - t_next > RESYNC_PERIODS * period:
+                    self.resyncs += 1
+                    t_next = time.monotonic_ns() + period
+        finally:
+            sys.setswitchinterval(old_switch)
+            rt.restore()
+        elapsed = (time.monotonic_ns() - t_first) / 1e9
+        return self.summary(elapsed)
+
+    def summary(self, elapsed_s: float) -> LoopSummary:
+        rec = self.recorder
+        return LoopSummary(
+            cycles=self.cycles, duration_s=elapsed_s,
+            rate_hz=self.cycles / elapsed_s if elapsed_s > 0 else 0.0,
+            deadline_misses=self.deadline_misses, resyncs=self.resyncs,
+            wake_late_p50_us=_pct(self.late_us, 50), wake_late_p99_us=_pct(self.late_us, 99),
+            wake_late_max_us=max(self.late_us) if self.late_us else 0.0,
+            compute_p50_us=_pct(self.compute_us, 50), compute_p99_us=_pct(self.compute_us, 99),
+            records=0 if rec is None else rec.handed, dropped_records=0 if rec is None else rec.dropped,
+            rejected_frames=self.rejected_frames, missing_frames=self.missing_frames,
+            setpoints_accepted=self.setpoints_accepted, setpoints_rejected=self.setpoints_rejected,
+        )

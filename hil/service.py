@@ -1,0 +1,106 @@
+"""Assembling the running service from a config: bus, drives (or the embedded sim), Zenoh,
+recorder, loop. ``hil demo`` and ``hil run`` both start here.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drivers.bus import BusSpec, open_bus
+from drivers.protocol import Protocol
+from hil import __version__
+from hil.config import Config
+from hil.controller import Controller, build_model
+from hil.loop import ControlLoop, LoopSummary
+from hil.zenoh_io import SetpointServer
+from logs.recorder import Recorder
+from sim_target.plant import WallSpec
+from sim_target.target import SimSpec, SimTarget
+
+
+def sim_spec(cfg: Config) -> SimSpec:
+    s = cfg.sim
+    return SimSpec(wall=WallSpec(s.wall_x_m, s.wall_stiffness_n_m, s.wall_damping_n_s_m),
+                   substeps=s.substeps, watchdog_s=s.watchdog_ms / 1e3)
+
+
+def run_meta(cfg: Config, model) -> dict:
+    import can
+    import mcap
+    import pinocchio
+    import zenoh
+    return {
+        "n_joints": model.nv,
+        "task_dim": model.task_dim,
+        "config_toml": cfg.source,
+        "run": {
+            "hil": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "pinocchio": pinocchio.__version__, "python-can": can.__version__,
+            "mcap": getattr(mcap, "__version__", "?"), "zenoh": getattr(zenoh, "__version__", "1.x"),
+            "host": platform.node(), "started_unix_ns": time.time_ns(),
+        },
+    }
+
+
+class Service:
+    """Everything one run needs, opened in order and closed in reverse."""
+
+    def __init__(self, cfg: Config, mcap_path: Path | None):
+        self.cfg = cfg
+        self.model = build_model(cfg)
+        self.protocol = Protocol(cfg.robot.n_joints)
+        self.controller = Controller(cfg, self.model)
+        self._closers: list = []
+        self.recorder = None
+        self.mcap_path = mcap_path
+        self.writer_counts: dict | None = None
+        try:
+            spec = BusSpec(cfg.bus.interface, cfg.bus.channel, cfg.bus.fd, cfg.bus.bitrate)
+            self.bus = open_bus(spec)
+            self._closers.append(self.bus.shutdown)
+            embedded = None
+            if cfg.sim.embedded:
+                target_bus = open_bus(spec)
+                self._closers.append(target_bus.shutdown)
+                target = SimTarget(build_model(cfg), self.protocol, 1.0 / cfg.loop.rate_hz,
+                                   cfg.robot.q_init_rad, sim_spec(cfg))
+                embedded = (target, target_bus)
+            self.embedded = embedded
+            if mcap_path is not None:
+                self.recorder = Recorder(mcap_path, run_meta(cfg, self.model))
+            self.zenoh = SetpointServer(cfg, self.model.task_dim)
+            self.zenoh.open()
+            self._closers.append(self.zenoh.close)
+            self.loop = ControlLoop(cfg, self.controller, self.protocol, self.bus, self.recorder,
+                                    self.zenoh, embedded)
+        except BaseException:
+            self.close()
+            raise
+
+    def run(self, duration_s: float | None = None, stop=None) -> LoopSummary:
+        self.loop.startup()
+        try:
+            return self.loop.run(duration_s, stop)
+        finally:
+            self.loop.shutdown()
+
+    def close(self) -> None:
+        """Close Zenoh and the buses even if finishing the log fails; then re-raise that."""
+        try:
+            if self.recorder is not None and not self.recorder.closed:
+                self.writer_counts = self.recorder.close()
+        finally:
+            for close in reversed(self._closers):
+                try:
+                    close()
+                except Exception:  # noqa: BLE001 - keep closing the rest
+                    pass
+            self._closers.clear()
+
+
+def write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, indent=2) + "\n")

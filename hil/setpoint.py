@@ -1,0 +1,153 @@
+"""Setpoint validation and smoothing: pure functions, no Zenoh, no clock.
+
+A setpoint message (JSON) may carry any of ``x0`` [m], ``v0`` [m/s], ``K`` [N/m], ``B`` [N s/m];
+absent keys keep their current target. K and B may be a number (isotropic), a list of m numbers
+(diagonal) or an m×m matrix. Every accepted value is finite, of the right shape, inside the
+configured limits, with K and B symmetric positive semi-definite and X0 inside the workspace box.
+A refused setpoint raises :class:`~hil.errors.SetpointError` naming what was wrong and what is
+allowed; the caller leaves the active setpoint untouched.
+
+The :class:`Smoother` moves the active setpoint toward the target along the straight segment
+between them, at most ``max_x0_speed`` for X0 and ``max_*_rate`` per second for the largest
+element change of K and B; a convex combination of PSD matrices stays PSD, so every
+intermediate gain is valid.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.laws import Setpoint
+from hil.config import ControllerConfig, LimitsConfig
+from hil.errors import SetpointError
+
+SETPOINT_KEYS = ("x0", "v0", "K", "B")
+
+
+@dataclass(frozen=True)
+class SetpointRequest:
+    """A validated change of target; None keeps the current value."""
+
+    x0: np.ndarray | None = None
+    v0: np.ndarray | None = None
+    K: np.ndarray | None = None
+    B: np.ndarray | None = None
+
+
+def _finite_array(key: str, value, shape_hint: str) -> np.ndarray:
+    try:
+        a = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise SetpointError(f"{key} = {value!r}: must be numbers ({shape_hint})") from None
+    if not np.all(np.isfinite(a)):
+        raise SetpointError(f"{key} = {value!r}: every value must be finite")
+    return a
+
+
+def _vector(key: str, value, m: int) -> np.ndarray:
+    a = _finite_array(key, value, f"a list of {m} numbers")
+    if a.shape != (m,):
+        raise SetpointError(f"{key} = {value!r}: must be a list of {m} numbers, got shape {a.shape}")
+    return a
+
+
+def _gain(key: str, value, m: int, max_value: float, unit: str) -> np.ndarray:
+    a = _finite_array(key, value, f"a number, {m} numbers or an {m}x{m} matrix")
+    if a.ndim == 0:
+        a = float(a) * np.eye(m)
+    elif a.shape == (m,):
+        a = np.diag(a)
+    elif a.shape != (m, m):
+        raise SetpointError(f"{key}: shape {a.shape} not allowed; give a number, {m} numbers or "
+                            f"an {m}x{m} matrix")
+    if not np.allclose(a, a.T, rtol=0, atol=1e-9 * max(1.0, np.abs(a).max())):
+        raise SetpointError(f"{key} = {a.tolist()}: must be symmetric")
+    a = 0.5 * (a + a.T)
+    eig = np.linalg.eigvalsh(a)
+    if eig.min() < -1e-9 * max(1.0, np.abs(a).max()):
+        raise SetpointError(f"{key} = {a.tolist()}: must be positive semi-definite "
+                            f"(smallest eigenvalue {eig.min():.6g})")
+    if eig.max() > max_value:
+        raise SetpointError(f"{key}: largest eigenvalue {eig.max():.6g} {unit} exceeds the limit "
+                            f"{max_value:g} {unit}")
+    return a
+
+
+def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: int) -> SetpointRequest:
+    """Validate a setpoint message into a :class:`SetpointRequest` or raise SetpointError."""
+    if isinstance(payload, (bytes, str)):
+        try:
+            msg = json.loads(payload)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise SetpointError(f"setpoint is not valid JSON: {exc}") from None
+    else:
+        msg = payload
+    if not isinstance(msg, dict):
+        raise SetpointError(f"setpoint must be a JSON object with keys {list(SETPOINT_KEYS)}")
+    unknown = sorted(set(msg) - set(SETPOINT_KEYS))
+    if unknown:
+        raise SetpointError(f"unknown setpoint key(s) {unknown}; allowed are {list(SETPOINT_KEYS)}")
+    if not msg:
+        raise SetpointError(f"empty setpoint; give at least one of {list(SETPOINT_KEYS)}")
+    m = task_dim
+    x0 = v0 = K = B = None
+    if "x0" in msg:
+        x0 = _vector("x0", msg["x0"], m)
+        lo, hi = np.array(limits.workspace_min_m), np.array(limits.workspace_max_m)
+        if np.any(x0[:2] < lo) or np.any(x0[:2] > hi):
+            raise SetpointError(f"x0 = {x0.tolist()} is outside the workspace box "
+                                f"{list(lo)} .. {list(hi)} m")
+    if "v0" in msg:
+        v0 = _vector("v0", msg["v0"], m)
+    if "K" in msg:
+        K = _gain("K", msg["K"], m, limits.stiffness_max_n_m, "N/m")
+    if "B" in msg:
+        B = _gain("B", msg["B"], m, limits.damping_max_n_s_m, "N s/m")
+    return SetpointRequest(x0, v0, K, B)
+
+
+def request_to_json(req: SetpointRequest) -> dict:
+    return {k: getattr(req, k).tolist() for k in SETPOINT_KEYS if getattr(req, k) is not None}
+
+
+def _toward(active: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
+    delta = target - active
+    size = float(np.abs(delta).max()) if delta.size else 0.0
+    if size <= max_step:
+        return target.copy()
+    return active + (max_step / size) * delta
+
+
+class Smoother:
+    """Rate-limited motion of the active setpoint toward the target."""
+
+    def __init__(self, cfg: ControllerConfig, x_start: np.ndarray):
+        m = len(cfg.x0_m)
+        K = np.array(cfg.stiffness_n_m, dtype=float)
+        B = np.array(cfg.damping_n_s_m, dtype=float)
+        self.active = Setpoint(np.array(x_start, dtype=float), np.zeros(m), K, B)
+        self.target = Setpoint(np.array(cfg.x0_m, dtype=float), np.zeros(m), K.copy(), B.copy())
+        self.cfg = cfg
+
+    def apply(self, req: SetpointRequest) -> None:
+        t = self.target
+        self.target = Setpoint(
+            t.x0 if req.x0 is None else req.x0, t.v0 if req.v0 is None else req.v0,
+            t.K if req.K is None else req.K, t.B if req.B is None else req.B,
+        )
+
+    def step(self, dt_s: float) -> Setpoint:
+        a, t, c = self.active, self.target, self.cfg
+        dx = t.x0 - a.x0
+        dist = math.sqrt(float(dx @ dx))
+        max_dx = c.max_x0_speed_m_s * dt_s
+        x0 = t.x0.copy() if dist <= max_dx else a.x0 + (max_dx / dist) * dx
+        self.active = Setpoint(
+            x0, t.v0.copy(),
+            _toward(a.K, t.K, c.max_stiffness_rate_n_m_s * dt_s),
+            _toward(a.B, t.B, c.max_damping_rate_n_s_m_s * dt_s),
+        )
+        return self.active

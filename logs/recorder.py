@@ -1,0 +1,167 @@
+"""The loop's side of recording: pack records and hand them to the writer process, never block.
+
+Records go down a pipe to ``python -m logs.writer``. The pipe is non-blocking and enlarged to
+1 MiB; if it is full, records wait in a local backlog (in order) and go out on the next call.
+Only if the backlog outgrows ``max_backlog_bytes`` (the writer is dead or far behind) are new
+records dropped, and each dropped record is counted in ``dropped``: never silently.
+
+Single-threaded by design: only the loop thread calls it.
+"""
+from __future__ import annotations
+
+import collections
+import fcntl
+import json
+import os
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil.errors import LogError
+from logs.schema import (
+    CYCLE_HEADER,
+    FRAME_HEADER,
+    KIND_CYCLE,
+    KIND_EVENT,
+    KIND_FRAMES,
+    KIND_META,
+    KIND_SETPOINT,
+    RECORD_HEADER,
+)
+
+F_SETPIPE_SZ = 1031
+PIPE_BYTES = 1 << 20
+
+
+class Recorder:
+    def __init__(self, path: str | Path, meta: dict, max_backlog_bytes: int = 256 << 20):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "logs.writer", str(self.path)],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
+            )
+        except OSError as exc:
+            raise LogError(f"cannot start the MCAP writer process: {exc}") from exc
+        ready = self._wait_ready(10.0)
+        if ready != "ready":
+            self.proc.kill()
+            raise LogError(f"the MCAP writer for {self.path} did not start (said {ready!r})")
+        self._fd = self.proc.stdin.fileno()
+        try:
+            fcntl.fcntl(self._fd, F_SETPIPE_SZ, PIPE_BYTES)
+        except OSError:
+            pass  # the default 64 KiB pipe still works; the backlog absorbs bursts
+        os.set_blocking(self._fd, False)
+        self._backlog: collections.deque[memoryview] = collections.deque()
+        self._backlog_bytes = 0
+        self.max_backlog_bytes = max_backlog_bytes
+        self.handed = 0  # records accepted (written or queued)
+        self.dropped = 0  # records lost because the backlog was full
+        self.closed = False
+        self._put(KIND_META, json.dumps(meta).encode())
+
+    def _wait_ready(self, timeout_s: float) -> str:
+        r, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        if not r:
+            return "<nothing within %g s>" % timeout_s
+        return self.proc.stdout.readline().decode(errors="replace").strip()
+
+    # --- packing -------------------------------------------------------------------------------
+    @staticmethod
+    def pack_frame(t_ns: int, frame_id: int, flags: int, data: bytes) -> bytes:
+        return FRAME_HEADER.pack(t_ns, frame_id, flags, len(data)) + bytes(data)
+
+    def cycle(self, header: tuple, values: np.ndarray, frames: list[bytes]) -> None:
+        """One cycle record, and the CAN frames it sent and received, in one write."""
+        body = CYCLE_HEADER.pack(*header) + values.astype("<f8", copy=False).tobytes()
+        parts = [RECORD_HEADER.pack(KIND_CYCLE, len(body)), body]
+        if frames:
+            fb = b"".join(frames)
+            parts += [RECORD_HEADER.pack(KIND_FRAMES, len(fb)), fb]
+        self._write(b"".join(parts), 2 if frames else 1)
+
+    def setpoint(self, t_ns: int, record: dict) -> None:
+        self._put(KIND_SETPOINT, json.dumps({"t_ns": t_ns, **record}).encode())
+
+    def event(self, t_ns: int, level: int, name: str, message: str) -> None:
+        rec = {"t_ns": t_ns, "level": level, "name": name, "message": message, "file": "", "line": 0}
+        self._put(KIND_EVENT, json.dumps(rec).encode())
+
+    def _put(self, kind: int, payload: bytes) -> None:
+        self._write(RECORD_HEADER.pack(kind, len(payload)) + payload, 1)
+
+    # --- non-blocking hand-off -----------------------------------------------------------------
+    def _flush_backlog(self) -> None:
+        while self._backlog:
+            head = self._backlog[0]
+            try:
+                n = os.write(self._fd, head)
+            except BlockingIOError:
+                return
+            except BrokenPipeError:
+                return
+            self._backlog_bytes -= n
+            if n < len(head):
+                self._backlog[0] = head[n:]
+                return
+            self._backlog.popleft()
+
+    def _write(self, data: bytes, n_records: int) -> None:
+        if self.closed:
+            raise LogError("recorder is closed")
+        if self._backlog:
+            self._flush_backlog()
+        if not self._backlog:
+            try:
+                n = os.write(self._fd, data)
+            except BlockingIOError:
+                n = 0
+            except BrokenPipeError:
+                self.dropped += n_records
+                return
+            if n == len(data):
+                self.handed += n_records
+                return
+            data = data[n:]
+        if self._backlog_bytes + len(data) > self.max_backlog_bytes:
+            self.dropped += n_records
+            return
+        self._backlog.append(memoryview(data))
+        self._backlog_bytes += len(data)
+        self.handed += n_records
+
+    @property
+    def backlog_bytes(self) -> int:
+        return self._backlog_bytes
+
+    def close(self, timeout_s: float = 30.0) -> dict:
+        """Send what is left, close the pipe, wait for the writer; returns its counts."""
+        if self.closed:
+            return self._result
+        deadline = time.monotonic() + timeout_s
+        while self._backlog and time.monotonic() < deadline and self.proc.poll() is None:
+            self._flush_backlog()
+            if self._backlog:
+                time.sleep(0.001)
+        self.closed = True
+        try:
+            self.proc.stdin.close()
+        except BrokenPipeError:
+            pass
+        self.proc.stdin = None  # communicate() must not touch it again
+        try:
+            out, _ = self.proc.communicate(timeout=max(1.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired as exc:
+            self.proc.kill()
+            raise LogError(f"MCAP writer did not finish {self.path} within {timeout_s} s") from exc
+        if self.proc.returncode != 0:
+            raise LogError(f"MCAP writer exited with status {self.proc.returncode} for {self.path}")
+        self._result = json.loads(out.decode().strip().splitlines()[-1])
+        self._result["dropped"] = self.dropped
+        return self._result

@@ -1,0 +1,149 @@
+"""What a run's MCAP file holds: topics, JSON Schemas, and the binary hand-off layout.
+
+The loop thread packs each cycle into a fixed binary layout (a small header and one float64
+array) and hands the bytes to the writer process, which turns them into JSON messages with JSON
+Schemas, so Foxglove plots every field as is (``/hil/cycle.q[0]``, ``/hil/cycle.tau_cmd[1]``...).
+JSON rather than protobuf: float64 values round-trip exactly through Python's ``repr``, which
+``hil replay --verify`` needs to reproduce torques bit for bit, and the encoding cost is paid in
+the writer process, off the loop.
+"""
+from __future__ import annotations
+
+import struct
+from typing import NamedTuple
+
+import numpy as np
+
+TOPIC_CYCLE = "/hil/cycle"
+TOPIC_CAN = "/hil/can"
+TOPIC_SETPOINT = "/hil/setpoint"
+TOPIC_LOG = "/hil/log"
+
+# Record kinds on the loop → writer pipe: u8 kind, u32 length, payload.
+KIND_META, KIND_CYCLE, KIND_FRAMES, KIND_SETPOINT, KIND_EVENT = 1, 2, 3, 4, 5
+RECORD_HEADER = struct.Struct("<BI")
+# Cycle header: cycle index, monotonic ns, wall ns, fault flags, rejected frames this cycle,
+# missing frames this cycle, overrun (0/1)
+CYCLE_HEADER = struct.Struct("<qqqIHHB")
+# One CAN frame: wall ns, arbitration id, flags (bit0 tx, bit1 fd, bit2 rejected), dlc; then data.
+FRAME_HEADER = struct.Struct("<qIBB")
+FRAME_TX, FRAME_FD, FRAME_REJECTED = 1, 2, 4
+
+
+class Field(NamedTuple):
+    name: str
+    shape: tuple[int, ...]
+    description: str
+
+
+def cycle_fields(n_joints: int, task_dim: int) -> list[Field]:
+    n, m = n_joints, task_dim
+    return [
+        Field("wake_late_us", (), "how late the loop woke after the cycle's start time [us]"),
+        Field("compute_us", (), "from cycle start to the torque frames sent [us]"),
+        Field("q", (n,), "joint positions theta [rad]"),
+        Field("dq", (n,), "joint velocities omega [rad/s]"),
+        Field("f_int", (6,), "F/T sample: force on the end-point [N] then torque [N m]"),
+        Field("x", (m,), "end-point X = L(theta) [m]"),
+        Field("v", (m,), "end-point velocity V = J omega [m/s]"),
+        Field("x0", (m,), "active virtual position X0, after smoothing [m]"),
+        Field("v0", (m,), "active virtual velocity V0 [m/s]"),
+        Field("K", (m, m), "active stiffness [N/m]"),
+        Field("B", (m, m), "active damping [N s/m]"),
+        Field("f_elastic", (m,), "K (X0 - X) [N]"),
+        Field("f_viscous", (m,), "B (V0 - V) [N]"),
+        Field("tau_impedance", (n,), "J' (f_elastic + f_viscous) [N m]"),
+        Field("tau_gravity", (n,), "gravity compensation S(theta) [N m]"),
+        Field("tau_cmd", (n,), "law output T_act, before the safety stage [N m]"),
+        Field("tau_limited", (n,), "torque sent, after the safety stage [N m]"),
+    ]
+
+
+class CycleLayout:
+    """Offsets of each field in the float64 array of a cycle record."""
+
+    def __init__(self, n_joints: int, task_dim: int):
+        self.n_joints, self.task_dim = n_joints, task_dim
+        self.fields = cycle_fields(n_joints, task_dim)
+        self.slices: dict[str, tuple[slice, tuple[int, ...]]] = {}
+        off = 0
+        for f in self.fields:
+            size = int(np.prod(f.shape)) if f.shape else 1
+            self.slices[f.name] = (slice(off, off + size), f.shape)
+            off += size
+        self.size = off
+
+    def unpack(self, values: np.ndarray) -> dict:
+        out = {}
+        for name, (sl, shape) in self.slices.items():
+            a = values[sl]
+            out[name] = float(a[0]) if not shape else a.reshape(shape).tolist()
+        return out
+
+
+def _array_schema(shape: tuple[int, ...], description: str) -> dict:
+    if not shape:
+        return {"type": "number", "description": description}
+    inner: dict = {"type": "number"}
+    for dim in reversed(shape):
+        inner = {"type": "array", "items": inner, "minItems": dim, "maxItems": dim}
+    inner["description"] = description
+    return inner
+
+
+def cycle_json_schema(layout: CycleLayout) -> dict:
+    props = {
+        "cycle": {"type": "integer", "description": "cycle index from 0"},
+        "t_mono_ns": {"type": "integer", "description": "cycle start, CLOCK_MONOTONIC [ns]"},
+        "fault_flags": {"type": "integer", "description": "bit set of active safety faults"},
+        "rejected_frames": {"type": "integer", "description": "frames rejected by E2E this cycle"},
+        "missing_frames": {"type": "integer", "description": "replies missing at the deadline"},
+        "overrun": {"type": "boolean", "description": "the cycle ended after its deadline"},
+    }
+    for f in layout.fields:
+        props[f.name] = _array_schema(f.shape, f.description)
+    return {"title": "hil.Cycle", "type": "object", "properties": props,
+            "required": list(props)}
+
+
+CAN_FRAME_SCHEMA = {
+    "title": "hil.CanFrame",
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer", "description": "wall-clock time [ns]"},
+        "id": {"type": "integer", "description": "11-bit arbitration ID"},
+        "dir": {"type": "string", "enum": ["rx", "tx"]},
+        "fd": {"type": "boolean"},
+        "rejected": {"type": "boolean", "description": "rejected by E2E checks (CRC, counter)"},
+        "dlc": {"type": "integer"},
+        "data": {"type": "array", "items": {"type": "integer"}},
+    },
+    "required": ["t_ns", "id", "dir", "dlc", "data"],
+}
+
+SETPOINT_SCHEMA = {
+    "title": "hil.SetpointVerdict",
+    "type": "object",
+    "properties": {
+        "accepted": {"type": "boolean"},
+        "error": {"type": ["string", "null"], "description": "why it was refused"},
+        "source": {"type": "string", "description": "zenoh key or 'cmd'"},
+        "setpoint": {"type": ["object", "null"], "description": "the setpoint as received"},
+    },
+    "required": ["accepted", "setpoint"],
+}
+
+# Foxglove's Log schema, so the Log panel shows faults and events.
+FOXGLOVE_LOG_SCHEMA = {
+    "title": "foxglove.Log",
+    "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"},
+                                                       "nsec": {"type": "integer"}}},
+        "level": {"type": "integer", "description": "1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL"},
+        "message": {"type": "string"},
+        "name": {"type": "string"},
+        "file": {"type": "string"},
+        "line": {"type": "integer"},
+    },
+}

@@ -1,0 +1,58 @@
+"""Config: the embedded default loads; every bad value is named with what is allowed."""
+import pytest
+
+from hil.config import embedded_default, embedded_default_text, load_config, parse_config
+from hil.errors import ConfigError
+
+
+def test_embedded_default_loads():
+    cfg = embedded_default()
+    assert cfg.robot.n_joints == 2 and cfg.loop.rate_hz == 1000
+    assert cfg.sim.embedded and cfg.bus.interface == "inproc"
+    assert all(e.startswith("tcp/127.0.0.1:") for e in cfg.zenoh.listen)
+
+
+def _with(old: str, new: str) -> str:
+    text = embedded_default_text()
+    assert old in text, old
+    return text.replace(old, new, 1)
+
+
+BAD = [
+    ("rate_hz = 1000", "rate_hz = -5", r"\[loop\] rate_hz = -5: allowed range is \[10.0, 4000.0\]"),
+    ("rate_hz = 1000", 'rate_hz = "fast"', r"\[loop\] rate_hz = 'fast': must be a finite number"),
+    ('interface = "inproc"', 'interface = "udp_multicast"', r"\[bus\] interface = 'udp_multicast': allowed values are \['inproc', 'virtual', 'socketcan'\]"),
+    ("masses_kg = [2.0, 1.5]", "masses_kg = [2.0]", r"\[robot\] masses_kg = \[2.0\]: must have 2 entries, has 1"),
+    ("links_m = [0.5, 0.4]", "links_m = [0.5, -0.4]", r"\[robot\] links_m\[1\] = -0.4: allowed range is \(0, inf\]"),
+    ("stiffness_n_m = [[300.0, 0.0], [0.0, 300.0]]", "stiffness_n_m = [[300.0, 5.0], [0.0, 300.0]]", "must be symmetric"),
+    ("stiffness_n_m = [[300.0, 0.0], [0.0, 300.0]]", "stiffness_n_m = [[-300.0, 0.0], [0.0, 300.0]]", "positive semi-definite"),
+    ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["127.0.0.1:7447"]', "must look like 'tcp/127.0.0.1:7447'"),
+    ('name = "demo-arm"', 'name = "demo arm/1"', "letters, digits"),
+    ("reply_timeout_us = 500", "reply_timeout_us = 2000", "must be shorter than the period 1000 us"),
+    ('cpu_affinity = "auto"', 'cpu_affinity = "fast"', 'allowed are "auto", "off" or a CPU number'),
+    ("embedded = true", "embedded = 1", r"\[sim\] embedded = 1: must be true or false"),
+    ("[record]", "[recording]", r"unknown section\(s\) \['recording'\]"),
+]
+
+
+@pytest.mark.parametrize("old,new,message", BAD, ids=[b[1] for b in BAD])
+def test_bad_values_name_key_value_and_what_is_allowed(old, new, message):
+    with pytest.raises(ConfigError, match=message):
+        parse_config(_with(old, new))
+
+
+def test_missing_required_key_is_named():
+    with pytest.raises(ConfigError, match=r"\[robot\] links_m: missing"):
+        parse_config(_with("links_m = [0.5, 0.4]", ""))
+
+
+def test_embedded_sim_needs_an_in_process_bus():
+    with pytest.raises(ConfigError, match="embedded = true needs"):
+        parse_config(_with('interface = "inproc"', 'interface = "socketcan"'))
+
+
+def test_not_toml_and_unreadable_file(tmp_path):
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        parse_config("[robot\nname=")
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        load_config(tmp_path / "absent.toml")

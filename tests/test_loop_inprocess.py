@@ -1,0 +1,108 @@
+"""The loop with the sim target in-process: lockstep, every cycle recorded, bit-exact replay."""
+import json
+
+import numpy as np
+import pytest
+
+from hil.service import Service
+from hil.zenoh_io import SetpointPublisher
+from logs.reader import iter_cycles, iter_messages
+from logs.replay import verify
+from logs.schema import TOPIC_CAN, TOPIC_SETPOINT
+
+
+@pytest.fixture
+def ran(embedded_cfg, tmp_path):
+    """1.5 s at 1 kHz, with setpoints published from a second Zenoh session."""
+    cfg = embedded_cfg
+    path = tmp_path / "run.mcap"
+    service = Service(cfg, path)
+    pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
+    try:
+        assert pub.wait_for_subscriber(5.0), "publisher never matched the loop's subscriber"
+        service.loop.startup()
+        pub.put({"x0": [0.5, 0.35], "K": 400.0, "B": 40.0})
+        pub.put({"K": [[400.0, 1.0], [0.0, 400.0]]})  # refused: not symmetric
+        summary = service.loop.run(1.5)
+        service.loop.shutdown()
+    finally:
+        pub.close()
+        service.close()
+    return cfg, path, summary, service.writer_counts
+
+
+def test_every_cycle_is_recorded_once_in_order(ran):
+    cfg, path, summary, counts = ran
+    cycles = [r["cycle"] for r in iter_cycles(path)]
+    assert summary.cycles == 1500
+    assert cycles == list(range(summary.cycles))
+    assert counts["cycles"] == summary.cycles and counts["dropped"] == 0
+    # Every overrun the loop counted is in the log, and no other.
+    overruns = sum(r["overrun"] for r in iter_cycles(path))
+    assert overruns == summary.deadline_misses
+
+
+def test_setpoints_are_recorded_with_their_verdict(ran):
+    cfg, path, summary, _ = ran
+    verdicts = [m for _t, m in iter_messages(path, TOPIC_SETPOINT)]
+    assert [v["accepted"] for v in verdicts] == [True, False]
+    assert "symmetric" in verdicts[1]["error"]
+    assert summary.setpoints_accepted == 1 and summary.setpoints_rejected == 1
+
+
+def test_end_point_tracks_x0_in_free_space(ran):
+    cfg, path, _, _ = ran
+    last = list(iter_cycles(path))[-1]
+    np.testing.assert_allclose(last["x0"], [0.5, 0.35])
+    np.testing.assert_allclose(last["x"], last["x0"], atol=2e-3)  # gravity compensated, at rest
+    np.testing.assert_allclose(last["K"], 400.0 * np.eye(2))
+
+
+def test_can_frames_are_logged_both_ways_and_decode(ran):
+    from drivers.protocol import Protocol
+
+    cfg, path, summary, counts = ran
+    proto = Protocol(2)
+    frames = [m for _t, m in iter_messages(path, TOPIC_CAN)]
+    assert counts["frames"] == len(frames)
+    tx = [f for f in frames if f["dir"] == "tx"]
+    rx = [f for f in frames if f["dir"] == "rx"]
+    # Per cycle: SYNC + 2 torques out, 2 joint states + 2 F/T halves in.
+    assert len(tx) >= 3 * summary.cycles and len(rx) >= 4 * summary.cycles
+    for f in frames[:200]:
+        proto.decode(f["id"], bytes(f["data"]))
+
+
+def test_replay_reproduces_torques_bit_exactly(ran):
+    cfg, path, summary, _ = ran
+    result = verify(path)
+    assert result["cycles"] == summary.cycles
+    assert result["max_abs_torque_diff"] == 0.0 and result["bit_exact"]
+
+
+def test_replay_reports_the_first_differing_cycle(ran, tmp_path):
+    """Tamper with the recorded config (stiffer arm mass): replay must notice and say where."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    cfg, path, _, _ = ran
+    out = tmp_path / "tampered.mcap"
+    with open(path, "rb") as f_in, open(out, "wb") as f_out:
+        reader = make_reader(f_in)
+        w = Writer(f_out)
+        w.start()
+        for meta in reader.iter_metadata():
+            data = dict(meta.metadata)
+            if meta.name == "config":
+                data["toml"] = data["toml"].replace("masses_kg = [2.0, 1.5]", "masses_kg = [2.0, 1.6]")
+            w.add_metadata(meta.name, data)
+        channels = {}
+        for schema, channel, message in reader.iter_messages():
+            if channel.id not in channels:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
+        w.finish()
+    result = verify(out)
+    assert not result["ok"] and result["first_differing_cycle"] == 0
+    assert result["max_abs_torque_diff"] > 0.1

@@ -1,0 +1,73 @@
+"""Setpoint validation (every branch) and smoothing."""
+import json
+
+import numpy as np
+import pytest
+
+from hil.config import embedded_default
+from hil.errors import SetpointError
+from hil.setpoint import SetpointRequest, Smoother, parse_setpoint
+
+CFG = embedded_default()
+
+
+def parse(msg):
+    return parse_setpoint(json.dumps(msg) if not isinstance(msg, (bytes, str)) else msg, CFG.limits, 2)
+
+
+def test_accepts_scalar_diagonal_and_matrix_gains():
+    np.testing.assert_array_equal(parse({"K": 400}).K, 400 * np.eye(2))
+    np.testing.assert_array_equal(parse({"K": [400, 200]}).K, np.diag([400, 200]))
+    np.testing.assert_array_equal(parse({"B": [[20, 1], [1, 10]]}).B, [[20, 1], [1, 10]])
+    req = parse({"x0": [0.5, 0.3], "v0": [0.0, 0.1]})
+    assert req.K is None and req.B is None
+    np.testing.assert_array_equal(req.x0, [0.5, 0.3])
+
+
+REFUSED = [
+    (b"{not json", "not valid JSON"),
+    ("[1, 2]", "must be a JSON object"),
+    ({}, "empty setpoint"),
+    ({"stiffness": 3}, r"unknown setpoint key\(s\) \['stiffness'\]"),
+    ({"x0": [0.5]}, "x0 = \\[0.5\\]: must be a list of 2 numbers"),
+    ({"x0": [0.5, "a"]}, "must be numbers"),
+    ({"x0": [0.5, float("nan")]}, "must be finite"),
+    ({"x0": [5.0, 0.0]}, "outside the workspace box"),
+    ({"K": [[300, 10], [0, 300]]}, "must be symmetric"),
+    ({"K": [[-1, 0], [0, 300]]}, "positive semi-definite"),
+    ({"K": 1e6}, "exceeds the limit 5000 N/m"),
+    ({"B": 1e6}, "exceeds the limit 500 N s/m"),
+    ({"K": [1, 2, 3]}, r"shape \(3,\) not allowed"),
+]
+
+
+@pytest.mark.parametrize("msg,reason", REFUSED, ids=[str(r[0]) for r in REFUSED])
+def test_refused_with_a_reason(msg, reason):
+    with pytest.raises(SetpointError, match=reason):
+        parse(msg if isinstance(msg, (bytes, str)) else json.dumps(msg).replace("NaN", "NaN"))
+
+
+def test_smoother_rate_limits_x0_and_gains_and_stays_psd():
+    sm = Smoother(CFG.controller, np.array([0.4, 0.4]))
+    sm.apply(SetpointRequest(x0=np.array([0.6, 0.4]), K=np.array([[1300.0, 400.0], [400.0, 500.0]])))
+    dt = 1e-3
+    xs, Ks = [], []
+    for _ in range(1000):
+        a = sm.step(dt)
+        xs.append(a.x0.copy())
+        Ks.append(a.K.copy())
+    steps = np.linalg.norm(np.diff(xs, axis=0), axis=1)
+    assert steps.max() <= CFG.controller.max_x0_speed_m_s * dt + 1e-12
+    np.testing.assert_allclose(xs[-1], [0.6, 0.4])
+    kstep = np.abs(np.diff(Ks, axis=0)).max()
+    assert kstep <= CFG.controller.max_stiffness_rate_n_m_s * dt + 1e-9
+    np.testing.assert_allclose(Ks[-1], [[1300.0, 400.0], [400.0, 500.0]])
+    assert min(np.linalg.eigvalsh(K).min() for K in Ks) >= -1e-9
+
+
+def test_a_refused_setpoint_leaves_the_target_untouched():
+    sm = Smoother(CFG.controller, np.array([0.4, 0.4]))
+    before = sm.target
+    with pytest.raises(SetpointError):
+        sm.apply(parse({"K": [[300, 10], [0, 300]]}))
+    assert sm.target is before
