@@ -82,6 +82,21 @@ class LimitsConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    torque_rate_nm_s: tuple[float, ...]
+    joint_min_rad: tuple[float, ...]
+    joint_max_rad: tuple[float, ...]
+    stale_cycles: int
+    ramp_time_s: float
+    hold_damping_nm_s: tuple[float, ...]
+    reactions: tuple[tuple[str, int], ...]  # (fault name, stop category 0/1/2)
+
+
+REACTION_DEFAULTS = {"stale_state": 1, "stale_ft": 2, "non_finite": 0, "drive_fault": 0,
+                     "joint_limit": 2, "bus_error": 1}
+
+
+@dataclass(frozen=True)
 class SimConfig:
     embedded: bool
     substeps: int
@@ -104,6 +119,7 @@ class Config:
     zenoh: ZenohConfig
     controller: ControllerConfig
     limits: LimitsConfig
+    safety: SafetyConfig
     sim: SimConfig
     record: RecordConfig
     source: str  # the TOML text, recorded in the MCAP metadata
@@ -196,7 +212,7 @@ def _table(raw: dict, name: str) -> dict:
     return t
 
 
-SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "sim", "record")
+SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "safety", "sim", "record")
 
 
 def parse_config(text: str, origin: str = "<string>") -> Config:
@@ -277,6 +293,34 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         max_damping_rate_n_s_m_s=_num("controller", "max_damping_rate_n_s_m_s", _req(t, "controller", "max_damping_rate_n_s_m_s", 200.0), 0, lo_open=True),
     )
 
+    t = _table(raw, "safety")
+    r = t.get("reactions", {})
+    if not isinstance(r, dict):
+        raise ConfigError(f"[safety.reactions]: must be a table of fault = category, got {r!r}")
+    unknown = sorted(set(r) - set(REACTION_DEFAULTS))
+    if unknown:
+        raise ConfigError(f"[safety.reactions] unknown fault(s) {unknown}; allowed are {sorted(REACTION_DEFAULTS)}")
+    reactions = []
+    for name, default in REACTION_DEFAULTS.items():
+        v = r.get(name, default)
+        if v not in (0, 1, 2) or isinstance(v, bool):
+            raise ConfigError(f"[safety.reactions] {name} = {v!r}: allowed stop categories are 0 (torque off), "
+                              "1 (ramp down then disable), 2 (hold with damping)")
+        reactions.append((name, int(v)))
+    safety = SafetyConfig(
+        torque_rate_nm_s=_vec("safety", "torque_rate_nm_s", _req(t, "safety", "torque_rate_nm_s", [2000.0] * n), n, lo=0, lo_open=True),
+        joint_min_rad=tuple(float(v) for v in np.deg2rad(_vec("safety", "joint_min_deg", _req(t, "safety", "joint_min_deg", [-180.0] * n), n))),
+        joint_max_rad=tuple(float(v) for v in np.deg2rad(_vec("safety", "joint_max_deg", _req(t, "safety", "joint_max_deg", [180.0] * n), n))),
+        stale_cycles=int(_num("safety", "stale_cycles", _req(t, "safety", "stale_cycles", 3), 1, 1000)),
+        ramp_time_s=_num("safety", "ramp_time_s", _req(t, "safety", "ramp_time_s", 0.2), 0, 10.0, lo_open=True),
+        hold_damping_nm_s=_vec("safety", "hold_damping_nm_s", _req(t, "safety", "hold_damping_nm_s", [1.0] * n), n, lo=0),
+        reactions=tuple(reactions),
+    )
+    if any(lo >= hi for lo, hi in zip(safety.joint_min_rad, safety.joint_max_rad)):
+        raise ConfigError("[safety] joint_min_deg must be below joint_max_deg for every joint")
+    if any(not lo <= q <= hi for lo, q, hi in zip(safety.joint_min_rad, robot.q_init_rad, safety.joint_max_rad)):
+        raise ConfigError("[robot] q_init_deg must lie inside [safety] joint_min_deg .. joint_max_deg")
+
     t = _table(raw, "sim")
     wall = _req(t, "sim", "wall_x_m", None)
     sim = SimConfig(
@@ -293,7 +337,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
 
     t = _table(raw, "record")
     record = RecordConfig(dir=_str("record", "dir", _req(t, "record", "dir", "runs")))
-    return Config(robot, loop, bus, zenoh, controller, limits, sim, record, source=text)
+    return Config(robot, loop, bus, zenoh, controller, limits, safety, sim, record, source=text)
 
 
 def load_config(path: str | Path) -> Config:

@@ -7,7 +7,8 @@ HilError
 │   ├── FrameLengthError    a payload shorter/longer than the DBC says
 │   ├── CrcError            the E2E CRC does not match (frame rejected whole)
 │   └── EncodeRangeError    a value outside the signal's range in the DBC
-├── SetpointError      a setpoint or command was refused (the active setpoint is untouched)
+├── SetpointError      a setpoint was refused (the active setpoint is untouched)
+├── CommandError       a command over Zenoh was malformed or unknown
 ├── BusError           the CAN bus cannot be opened or used
 ├── StartupError       drives or sensor did not come up (wrong protocol version, no answer)
 └── LogError           an MCAP log cannot be written, read or replayed
@@ -44,6 +45,10 @@ class EncodeRangeError(ProtocolError):
 
 class SetpointError(HilError, ValueError):
     """Example: a stiffness matrix that is not symmetric; the active setpoint stays."""
+
+
+class CommandError(HilError, ValueError):
+    """Example: ``{"cmd": "explode"}`` on hil/<robot>/cmd; the reply lists the commands."""
 
 
 class BusError(HilError):

@@ -37,12 +37,27 @@ from hil import rt
 from hil.config import Config
 from hil.controller import Controller
 from hil.errors import ProtocolError, StartupError
-from hil.safety import Fault
+from hil.commands import parse_command, reply_error, reply_ok
+from hil.errors import CommandError
+from hil.safety import FAULT_NAMES, Fault, Health
 from hil.setpoint import Smoother
 from logs.recorder import Recorder
-from logs.schema import FRAME_REJECTED, FRAME_TX, CycleLayout
+from logs.schema import (
+    COMMAND_DISABLE,
+    COMMAND_ENABLE,
+    COMMAND_RESET,
+    FRAME_REJECTED,
+    FRAME_TX,
+    HEALTH_BUS_ERROR,
+    HEALTH_DRIVE_FAULT,
+    HEALTH_FT_FRESH,
+    HEALTH_STATE_FRESH,
+    CycleLayout,
+)
 
 RESYNC_PERIODS = 10
+STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
+RESET_TIMEOUT_CYCLES = 200  # a reset_fault waits this long for the drives to leave FAULT
 
 
 @dataclass
@@ -97,6 +112,12 @@ class ControlLoop:
         self.reply_timeout_ns = int(cfg.loop.reply_timeout_us * 1e3)
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self.enabled = False
+        self.safety = controller.safety
+        self._pending: dict[str, list] = {"enable": [], "disable": [], "reset_fault": []}
+        self._reset_deadline = 0
+        self._last_health = Health(True, True, False, False)
+        self._last_x = np.zeros(self.model.task_dim)
+        self.events: list[dict] = []  # faults and command results, newest last (bounded)
         self.rt_report: rt.RtReport | None = None
         # statistics
         self.late_us = array.array("d")
@@ -219,50 +240,142 @@ class ControlLoop:
     # --- the cycle -----------------------------------------------------------------------------
     def _drain_setpoints(self) -> None:
         for m in self.setpoints.poll():
-            if m.request is not None:
-                self.smoother.apply(m.request)
-                self.setpoints_accepted += 1
-            else:
-                self.setpoints_rejected += 1
-            if self.recorder is not None:
-                try:
-                    sp = json.loads(m.raw)
-                    sp = sp if isinstance(sp, dict) else {"raw": m.raw}
-                except json.JSONDecodeError:
-                    sp = {"raw": m.raw}
-                self.recorder.setpoint(m.t_ns, {"accepted": m.request is not None, "error": m.error,
-                                                "source": m.source, "setpoint": sp})
+            self._take_setpoint(m)
+        self._handle_commands()
+
+    # --- commands and events ------------------------------------------------------------------
+    def _event(self, level: int, name: str, message: str) -> None:
+        t = time.time_ns()
+        ev = {"t_ns": t, "level": level, "name": name, "message": message, "cycle": self.cycles}
+        self.events.append(ev)
+        del self.events[:-100]
+        if self.recorder is not None:
+            self.recorder.event(t, level, name, message)
+        publish = getattr(self.setpoints, "publish_event", None)
+        if publish is not None:
+            publish(ev)
+
+    def status(self) -> dict:
+        sp = self.smoother.active if self.smoother is not None else None
+        return {
+            "robot": self.cfg.robot.name, "cycles": self.cycles, "rate_hz": self.cfg.loop.rate_hz,
+            "deadline_misses": self.deadline_misses, "enabled": self.safety.enabled and not self.safety.latched,
+            "stop_category": self.safety.category,
+            "latched_faults": {FAULT_NAMES[f]: r for f, r in self.safety.latched.items()},
+            "drives": [s.name.lower() for s in self.drive_state],
+            "rejected_frames": self.rejected_frames, "missing_frames": self.missing_frames,
+            "x": self._last_x.tolist(),
+            "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist()},
+        }
+
+    def _nmt(self, command: NmtCommand) -> None:
+        self._send(0, self.protocol.encode_nmt(self._counter(0), command, 0))
+
+    def _handle_commands(self) -> None:
+        poll = getattr(self.setpoints, "poll_commands", None)
+        if poll is None:
+            return
+        for query in poll():
+            reply = self._command(query)
+            if reply is not None:
+                self.setpoints.reply(query, reply)
+
+    def _command(self, query) -> bytes | None:
+        """Run one command; returns the reply, or None when it is answered later."""
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            cmd = parse_command(raw)
+        except CommandError as exc:
+            return reply_error(str(exc))
+        if cmd.name == "status":
+            return reply_ok(**self.status())
+        if cmd.name == "setpoint":
+            msg = self.setpoints.verdict("cmd", json.dumps(cmd.args["setpoint"]).encode())
+            self._take_setpoint(msg)
+            return reply_ok(accepted=True) if msg.request is not None else reply_error(msg.error)
+        if cmd.name == "reset_fault" and not self._pending["reset_fault"]:
+            self._nmt(NmtCommand.RESET_FAULT)  # the drives first; our latches once they are clear
+            self._reset_deadline = self.cycles + RESET_TIMEOUT_CYCLES
+        self._pending[cmd.name].append(query)
+        return None
+
+    def _safety_commands(self) -> int:
+        """Apply pending enable / disable / reset_fault to the safety stage; returns the bits."""
+        p = self._pending
+        bits = (COMMAND_DISABLE if p["disable"] else 0) | (COMMAND_ENABLE if p["enable"] else 0)
+        if p["reset_fault"]:
+            if not self._last_health.drive_fault:
+                bits |= COMMAND_RESET
+            elif self.cycles >= self._reset_deadline:
+                for q in p["reset_fault"]:
+                    self.setpoints.reply(q, reply_error("reset_fault: the drives still report FAULT "
+                                                        f"after {RESET_TIMEOUT_CYCLES} cycles"))
+                p["reset_fault"] = []
+        if not bits:
+            return 0
+        for name, (ok, why) in self.safety.apply_commands(bits).items():
+            if name == "enable" and ok:
+                self.smoother.rebase(self._last_x)
+                if any(s is not DriveState.ENABLED for s in self.drive_state):
+                    self._nmt(NmtCommand.ENABLE)
+            self._event(2 if ok else 3, "command", f"{name}: {why}")
+            reply = reply_ok(message=why) if ok else reply_error(f"{name} refused: {why}")
+            for q in p[name]:
+                self.setpoints.reply(q, reply)
+            p[name] = []
+        return bits
+
+    def _take_setpoint(self, m) -> None:
+        if m.request is not None:
+            self.smoother.apply(m.request)
+            self.setpoints_accepted += 1
+        else:
+            self.setpoints_rejected += 1
+            self._event(3, "setpoint_refused", m.error)
+        if self.recorder is not None:
+            try:
+                sp = json.loads(m.raw)
+                sp = sp if isinstance(sp, dict) else {"raw": m.raw}
+            except json.JSONDecodeError:
+                sp = {"raw": m.raw}
+            self.recorder.setpoint(m.t_ns, {"accepted": m.request is not None, "error": m.error,
+                                            "source": m.source, "setpoint": sp})
 
     def cycle(self, k: int, t_start_ns: int) -> None:
         t_wake = time.monotonic_ns()
         self._drain_setpoints()
+        cmd_bits = self._safety_commands()
         self._send(ID_SYNC, self.protocol.encode_sync(self._counter(ID_SYNC)))
         self._serve_embedded()
         rejected_before = self.rejected_frames
         got, ft = self._receive(t_wake + self.reply_timeout_ns)
         rejected = self.rejected_frames - rejected_before
-        flags = Fault.NONE
         missing = len(self._expected - got)
         if missing:
             self.missing_frames += missing
             for fid in self._expected - got:
                 self.e2e.count(fid, E2EStatus.MISSING)
-            if any(i not in got for i in self._state_ids):
-                flags |= Fault.STALE_STATE
+        state_fresh = all(i in got for i in self._state_ids)
         f, t = ft.get(ID_FT_FORCE), ft.get(ID_FT_TORQUE)
-        if f is not None and t is not None and f.counter == t.counter:
+        ft_fresh = f is not None and t is not None and f.counter == t.counter
+        if ft_fresh:
             fs, ts = f.signals, t.signals
             self.f_int[:] = (fs["Fx"], fs["Fy"], fs["Fz"], ts["Tx"], ts["Ty"], ts["Tz"])
-        else:
-            flags |= Fault.STALE_FT
-        if any(s is DriveState.FAULT for s in self.drive_state):
-            flags |= Fault.DRIVE_FAULT
+        health = Health(state_fresh, ft_fresh, any(s is DriveState.FAULT for s in self.drive_state), False)
         sp = self.smoother.step(self.dt_s)
-        out = self.controller.compute(self.q, self.dq, self.f_int, sp)
-        flags |= out.flags
-        mode = TorqueMode.TORQUE if self.enabled else TorqueMode.OFF
+        out = self.controller.compute(self.q, self.dq, self.f_int, sp, health)
+        res = out.safety
+        flags = res.flags
+        for fault, reason in res.new_faults:
+            self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}")
+        mode = TorqueMode.TORQUE if res.torque_on else TorqueMode.OFF
         for j, fid in enumerate(self.protocol.torque_ids()):
-            self._send(fid, self.protocol.encode_torque(j, self._counter(fid), float(out.tau_limited[j]), mode))
+            self._send(fid, self.protocol.encode_torque(j, self._counter(fid), float(res.tau[j]), mode))
+        if res.disable:
+            self._nmt(NmtCommand.DISABLE)
+        if np.all(np.isfinite(out.terms.x)):
+            self._last_x = out.terms.x
+        self._last_health = health
         t_end = time.monotonic_ns()
         overrun = t_end > t_start_ns + self.period_ns
         if overrun:
@@ -290,11 +403,20 @@ class ControlLoop:
             v[sl["tau_impedance"]] = terms.tau_impedance
             v[sl["tau_gravity"]] = terms.tau_gravity
             v[sl["tau_cmd"]] = terms.tau
-            v[sl["tau_limited"]] = out.tau_limited
+            v[sl["tau_limited"]] = res.tau
+            hbits = ((HEALTH_STATE_FRESH if health.state_fresh else 0) | (HEALTH_FT_FRESH if health.ft_fresh else 0)
+                     | (HEALTH_DRIVE_FAULT if health.drive_fault else 0) | (HEALTH_BUS_ERROR if health.bus_error else 0))
             header = (k, t_start_ns, t_start_ns + self.wall_offset_ns, int(flags),
-                      min(rejected, 65535), min(missing, 65535), int(overrun))
+                      min(rejected, 65535), min(missing, 65535), int(overrun), hbits, cmd_bits, res.category)
             self.recorder.cycle(header, v, self._frames)
             self._frames = []
+        if k % STATE_DECIMATION == 0:
+            publish = getattr(self.setpoints, "publish_state", None)
+            if publish is not None:
+                publish({"cycle": k, "t_ns": t_start_ns + self.wall_offset_ns, "q": self.q.tolist(),
+                         "dq": self.dq.tolist(), "x": out.terms.x.tolist(), "x0": sp.x0.tolist(),
+                         "f_int": self.f_int.tolist(), "tau": res.tau.tolist(),
+                         "stop_category": res.category, "fault_flags": int(flags)})
 
     def run(self, duration_s: float | None = None, stop=None) -> LoopSummary:
         """Run cycles for ``duration_s`` (or until ``stop`` is set); returns the statistics."""

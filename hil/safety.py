@@ -1,37 +1,225 @@
-"""The safety stage: after the law, before the encoder. Nothing reaches the drives around it."""
+"""The safety stage: after the law, before the encoder. Nothing reaches the drives around it.
+
+Each cycle it takes the law's torque and the cycle's health (missing or rejected frames, drive
+faults, joint positions) and returns the torque to send and whether the drives stay enabled.
+
+Faults latch. Each kind of fault has a stop category, chosen in config ([safety.reactions]):
+
+- category 2, hold with damping: drives stay enabled, torque = gravity compensation − D ω, so
+  the arm stops and holds where it is;
+- category 1, ramp down then disable: the torque at the fault ramps linearly to zero over
+  ``ramp_time_s``, then the drives are disabled;
+- category 0, torque off: zero torque and drives disabled at once.
+
+The most severe latched category (the lowest number) wins. Latched faults clear only through
+:meth:`SafetyStage.reset` (the ``reset_fault`` command), and only once their cause is gone;
+then the drives need an explicit ``enable``. In every state torques are clamped to the per-joint
+limit and their change per cycle to the torque-rate limit.
+
+The stage is deterministic given its inputs, so log replay re-runs it over the recorded health.
+"""
 from __future__ import annotations
 
 import enum
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
+from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET
+
 
 class Fault(enum.IntFlag):
-    """Bits of the per-cycle ``fault_flags`` field."""
+    """Bits of the per-cycle ``fault_flags`` field: what the stage saw or did this cycle."""
 
     NONE = 0
     TORQUE_LIMITED = 1  # the law asked for more than the per-joint limit; clamped
-    STALE_STATE = 2  # a joint-state reply was missing or rejected; last good value held
-    STALE_FT = 4  # an F/T sample was missing, rejected or mismatched
-    NON_FINITE = 8  # the law produced NaN or inf; torque zeroed
-    DRIVE_FAULT = 16  # a drive reports FAULT (latched in the drive)
+    STALE_STATE = 2  # joint-state replies missing or rejected for too many cycles
+    STALE_FT = 4  # F/T samples missing, rejected or mismatched for too many cycles
+    NON_FINITE = 8  # the law produced NaN or inf
+    DRIVE_FAULT = 16  # a drive reports FAULT (latched in the drive, e.g. its watchdog)
+    JOINT_LIMIT = 32  # a joint is outside its configured range
+    RATE_LIMITED = 64  # the torque change was clamped to the rate limit
+    BUS_ERROR = 128  # the bus is error-passive / bus-off, or transmit failed
+
+
+LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
+            Fault.JOINT_LIMIT, Fault.BUS_ERROR)
+FAULT_NAMES = {f: f.name.lower() for f in LATCHING}
+
+
+class StopCategory(enum.IntEnum):
+    TORQUE_OFF = 0
+    RAMP_DOWN = 1
+    HOLD = 2
+
+
+class Health(NamedTuple):
+    """What the loop observed this cycle (inputs of the stage), recorded for replay."""
+
+    state_fresh: bool  # every joint state arrived and passed E2E
+    ft_fresh: bool  # a complete, matched F/T sample arrived
+    drive_fault: bool  # some drive reports FAULT
+    bus_error: bool  # bus state degraded or a send failed
+
+
+@dataclass(frozen=True)
+class SafetySpec:
+    torque_limit_nm: tuple[float, ...]
+    torque_rate_nm_s: tuple[float, ...]
+    joint_min_rad: tuple[float, ...]
+    joint_max_rad: tuple[float, ...]
+    stale_cycles: int  # consecutive bad cycles before a stale-data fault
+    ramp_time_s: float
+    hold_damping_nm_s: tuple[float, ...]  # D in category 2 [N m s/rad]
+    reactions: dict  # Fault -> StopCategory
 
 
 class SafetyResult(NamedTuple):
     tau: np.ndarray  # torque to send [N m]
-    flags: Fault
+    torque_on: bool  # drives in torque mode (False: mode off)
+    disable: bool  # the drives must be disabled now (sent once by the loop)
+    flags: Fault  # what was seen or done this cycle
+    new_faults: list  # [(Fault, reason)] latched this cycle
+    category: int  # active stop category, -1 when none
 
 
 class SafetyStage:
-    """Per-joint torque limits and a zero-torque reaction to non-finite law output."""
+    def __init__(self, spec: SafetySpec, dt_s: float):
+        self.spec, self.dt = spec, dt_s
+        self.limit = np.array(spec.torque_limit_nm, dtype=float)
+        self.rate = np.array(spec.torque_rate_nm_s, dtype=float) * dt_s
+        self.qmin = np.array(spec.joint_min_rad)
+        self.qmax = np.array(spec.joint_max_rad)
+        self.D = np.array(spec.hold_damping_nm_s)
+        self.latched: dict[Fault, str] = {}
+        self.enabled = True  # the operator's wish: enable / disable commands
+        self._bad_state = 0
+        self._bad_ft = 0
+        self._tau_prev = np.zeros_like(self.limit)
+        self._ramp_from: np.ndarray | None = None
+        self._ramp_t = 0.0
+        self._disabled_sent = False
+        self._cause_present: set[Fault] = set()
 
-    def __init__(self, torque_limit_nm):
-        self.limit = np.array(torque_limit_nm, dtype=float)
+    # --- commands ------------------------------------------------------------------------------
+    @property
+    def category(self) -> int:
+        if not self.latched:
+            return -1
+        return min(int(self.spec.reactions[f]) for f in self.latched)
 
-    def apply(self, tau: np.ndarray) -> SafetyResult:
-        if not np.all(np.isfinite(tau)):
-            return SafetyResult(np.zeros_like(self.limit), Fault.NON_FINITE)
-        limited = np.clip(tau, -self.limit, self.limit)
-        flags = Fault.TORQUE_LIMITED if np.any(limited != tau) else Fault.NONE
-        return SafetyResult(limited, flags)
+    def reset(self) -> tuple[bool, str]:
+        """Clear latched faults whose cause is gone. Returns (ok, reason)."""
+        if not self.latched:
+            return True, "no latched fault"
+        still = [FAULT_NAMES[f] for f in self.latched if f in self._cause_present]
+        if still:
+            return False, "cause still present: " + ", ".join(still)
+        cleared = ", ".join(FAULT_NAMES[f] for f in self.latched)
+        self.latched.clear()
+        self._ramp_from = None
+        self.enabled = False  # after a fault the drives need an explicit enable
+        return True, f"cleared {cleared}; send 'enable' to resume"
+
+    def enable(self) -> tuple[bool, str]:
+        if self.latched:
+            return False, "latched fault(s) " + ", ".join(FAULT_NAMES[f] for f in self.latched) + \
+                "; send 'reset_fault' first"
+        self.enabled = True
+        self._disabled_sent = False
+        return True, "enabled"
+
+    def disable(self) -> tuple[bool, str]:
+        self.enabled = False
+        return True, "disabled"
+
+    def apply_commands(self, bits: int) -> dict[str, tuple[bool, str]]:
+        """Apply operator commands in one fixed order (disable, enable, reset_fault).
+
+        The loop and log replay both go through here with the recorded bits, so the stage's
+        state is reproduced exactly.
+        """
+        results = {}
+        if bits & COMMAND_DISABLE:
+            results["disable"] = self.disable()
+        if bits & COMMAND_ENABLE:
+            results["enable"] = self.enable()
+        if bits & COMMAND_RESET:
+            results["reset_fault"] = self.reset()
+        return results
+
+    # --- the cycle -----------------------------------------------------------------------------
+    def _latch(self, fault: Fault, reason: str, new: list) -> None:
+        if fault not in self.latched:
+            self.latched[fault] = reason
+            new.append((fault, reason))
+
+    def step(self, tau_law: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_gravity: np.ndarray,
+             health: Health) -> SafetyResult:
+        spec, new, flags = self.spec, [], Fault.NONE
+        present: set[Fault] = set()
+        self._bad_state = 0 if health.state_fresh else self._bad_state + 1
+        self._bad_ft = 0 if health.ft_fresh else self._bad_ft + 1
+        if self._bad_state >= spec.stale_cycles:
+            present.add(Fault.STALE_STATE)
+            self._latch(Fault.STALE_STATE, f"no valid joint state for {self._bad_state} cycles", new)
+        if self._bad_ft >= spec.stale_cycles:
+            present.add(Fault.STALE_FT)
+            self._latch(Fault.STALE_FT, f"no valid F/T sample for {self._bad_ft} cycles", new)
+        if health.drive_fault:
+            present.add(Fault.DRIVE_FAULT)
+            self._latch(Fault.DRIVE_FAULT, "a drive reports FAULT", new)
+        if health.bus_error:
+            present.add(Fault.BUS_ERROR)
+            self._latch(Fault.BUS_ERROR, "bus error state or failed transmit", new)
+        out = np.nonzero((q < self.qmin) | (q > self.qmax))[0]
+        if out.size:
+            present.add(Fault.JOINT_LIMIT)
+            j = int(out[0])
+            self._latch(Fault.JOINT_LIMIT, f"joint {j + 1} at {np.degrees(q[j]):.1f} deg is outside "
+                        f"[{np.degrees(self.qmin[j]):.1f}, {np.degrees(self.qmax[j]):.1f}] deg", new)
+        if not np.all(np.isfinite(tau_law)):
+            present.add(Fault.NON_FINITE)
+            self._latch(Fault.NON_FINITE, "the law produced a non-finite torque", new)
+        self._cause_present = present
+        for f in present:
+            flags |= f
+
+        category = self.category
+        disable = False
+        torque_on = self.enabled
+        if category == StopCategory.TORQUE_OFF:
+            tau, torque_on = np.zeros_like(self.limit), False
+        elif category == StopCategory.RAMP_DOWN:
+            if self._ramp_from is None:
+                self._ramp_from, self._ramp_t = self._tau_prev.copy(), 0.0
+            self._ramp_t += self.dt
+            frac = max(0.0, 1.0 - self._ramp_t / spec.ramp_time_s)
+            tau = self._ramp_from * frac
+            torque_on = frac > 0.0
+        elif category == StopCategory.HOLD:
+            g = tau_gravity if np.all(np.isfinite(tau_gravity)) else np.zeros_like(self.limit)
+            v = dq if np.all(np.isfinite(dq)) else np.zeros_like(self.limit)
+            tau = g - self.D * v
+        elif not self.enabled:
+            tau, torque_on = np.zeros_like(self.limit), False
+        else:
+            tau = tau_law
+        if not torque_on:
+            tau = np.zeros_like(self.limit)
+            if not self._disabled_sent:
+                disable, self._disabled_sent = True, True
+        else:
+            self._disabled_sent = False
+            clamped = np.clip(tau, -self.limit, self.limit)
+            if np.any(clamped != tau):
+                flags |= Fault.TORQUE_LIMITED
+            step = np.clip(clamped - self._tau_prev, -self.rate, self.rate)
+            if category != StopCategory.RAMP_DOWN and np.any(step != clamped - self._tau_prev):
+                flags |= Fault.RATE_LIMITED
+                tau = self._tau_prev + step
+            else:
+                tau = clamped
+        self._tau_prev = tau
+        return SafetyResult(tau, torque_on, disable, flags, new, category)

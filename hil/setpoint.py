@@ -26,6 +26,25 @@ from hil.errors import SetpointError
 
 SETPOINT_KEYS = ("x0", "v0", "K", "B")
 
+_GAIN = {"oneOf": [{"type": "number", "minimum": 0}, {"type": "array", "items": {"type": "number"}},
+                   {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}]}
+SETPOINT_JSON_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "hil setpoint",
+    "description": "Published on hil/<robot>/setpoint, or sent as {\"cmd\": \"setpoint\", "
+                   "\"setpoint\": ...} on hil/<robot>/cmd. Absent keys keep their current target.",
+    "type": "object",
+    "additionalProperties": False,
+    "minProperties": 1,
+    "properties": {
+        "x0": {"type": "array", "items": {"type": "number"}, "description": "virtual position X0 [m]"},
+        "v0": {"type": "array", "items": {"type": "number"}, "description": "virtual velocity V0 [m/s]"},
+        "K": dict(_GAIN, description="stiffness [N/m]: number (isotropic), list (diagonal) or "
+                  "matrix; symmetric positive semi-definite, within limits"),
+        "B": dict(_GAIN, description="damping [N s/m]: same forms as K"),
+    },
+}
+
 
 @dataclass(frozen=True)
 class SetpointRequest:
@@ -131,6 +150,11 @@ class Smoother:
         self.active = Setpoint(np.array(x_start, dtype=float), np.zeros(m), K, B)
         self.target = Setpoint(np.array(cfg.x0_m, dtype=float), np.zeros(m), K.copy(), B.copy())
         self.cfg = cfg
+
+    def rebase(self, x_now: np.ndarray) -> None:
+        """Restart the active X0 from the measured end-point (after a stop): no jump on enable."""
+        a = self.active
+        self.active = Setpoint(np.array(x_now, dtype=float), np.zeros_like(a.v0), a.K, a.B)
 
     def apply(self, req: SetpointRequest) -> None:
         t = self.target

@@ -17,7 +17,7 @@ import zenoh
 
 from hil.config import Config
 from hil.errors import SetpointError
-from hil.setpoint import SetpointRequest, parse_setpoint
+from hil.setpoint import SETPOINT_JSON_SCHEMA, SetpointRequest, parse_setpoint
 
 
 def session_config(listen=(), connect=()) -> zenoh.Config:
@@ -45,13 +45,20 @@ class SetpointMessage(NamedTuple):
 
 
 SETPOINT_FIFO = 1024  # samples Zenoh holds for the loop between two polls
+COMMAND_FIFO = 64
 
 
 class SetpointServer:
-    """Subscribes to ``hil/<robot>/setpoint``; declares the liveliness token ``hil/<robot>/alive``.
+    """The robot's Zenoh face.
 
-    ``poll()`` is called by the loop once per cycle and returns every setpoint that arrived,
-    validated, with its verdict.
+    - subscriber ``hil/<robot>/setpoint`` (streamed setpoints), polled by ``poll()``;
+    - queryable ``hil/<robot>/cmd`` (commands), polled by ``poll_commands()``;
+    - queryable ``hil/<robot>/schema``: the setpoint JSON Schema;
+    - publishers ``hil/<robot>/state`` (decimated telemetry) and ``hil/<robot>/events``
+      (refused setpoints, faults, command results);
+    - liveliness token ``hil/<robot>/alive``.
+
+    Everything is polled or put from the loop thread; no Python callback runs on Zenoh's threads.
     """
 
     def __init__(self, cfg: Config, task_dim: int):
@@ -64,7 +71,41 @@ class SetpointServer:
         robot = self.cfg.robot.name
         self._sub = self.session.declare_subscriber(key(robot, "setpoint"),
                                                     zenoh.handlers.FifoChannel(SETPOINT_FIFO))
+        self._cmd = self.session.declare_queryable(key(robot, "cmd"),
+                                                   zenoh.handlers.FifoChannel(COMMAND_FIFO))
+        self._schema = self.session.declare_queryable(key(robot, "schema"),
+                                                      zenoh.handlers.FifoChannel(COMMAND_FIFO))
+        self._state = self.session.declare_publisher(key(robot, "state"),
+                                                     congestion_control=zenoh.CongestionControl.DROP)
+        self._events = self.session.declare_publisher(key(robot, "events"))
         self._token = self.session.liveliness().declare_token(key(robot, "alive"))
+
+    def poll_commands(self) -> list:
+        """Queries waiting on hil/<robot>/cmd; each must get ``reply()``. Schema queries are
+        answered here."""
+        while True:
+            q = self._schema.try_recv()
+            if q is None:
+                break
+            q.reply(q.key_expr, json.dumps(SETPOINT_JSON_SCHEMA).encode())
+            q.drop()
+        out = []
+        while True:
+            q = self._cmd.try_recv()
+            if q is None:
+                return out
+            out.append(q)
+
+    @staticmethod
+    def reply(query, payload: bytes) -> None:
+        query.reply(query.key_expr, payload)
+        query.drop()
+
+    def publish_state(self, state: dict) -> None:
+        self._state.put(json.dumps(state).encode())
+
+    def publish_event(self, event: dict) -> None:
+        self._events.put(json.dumps(event).encode())
 
     def poll(self) -> list[SetpointMessage]:
         out = []
@@ -85,8 +126,8 @@ class SetpointServer:
 
     def close(self) -> None:
         if self.session is not None:
-            self._token.undeclare()
-            self._sub.undeclare()
+            for entity in (self._token, self._sub, self._cmd, self._schema, self._state, self._events):
+                entity.undeclare()
             self.session.close()
             self.session = None
 

@@ -1,7 +1,8 @@
 """``hil replay --verify``: re-run the controller over a log's recorded inputs, compare torques.
 
 The law and the safety stage are the same code the loop ran (:class:`hil.controller.Controller`),
-fed with the recorded joint state, F/T sample and active setpoint of each cycle. For the same
+fed with the recorded joint state, F/T sample and active setpoint of each cycle; the stateful
+safety stage is re-run in order over the recorded health bits and commands. For the same
 code and config the torques are bit-exact: JSON keeps every float64 exactly.
 """
 from __future__ import annotations
@@ -12,7 +13,20 @@ from control.laws import Setpoint
 from hil.config import parse_config
 from hil.controller import Controller
 from hil.errors import LogError
+from hil.safety import Health
 from logs.reader import config_text, iter_cycles
+from logs.schema import (
+    HEALTH_BUS_ERROR,
+    HEALTH_DRIVE_FAULT,
+    HEALTH_FT_FRESH,
+    HEALTH_STATE_FRESH,
+)
+
+
+def health_of(bits: int) -> Health:
+    return Health(bool(bits & HEALTH_STATE_FRESH), bool(bits & HEALTH_FT_FRESH),
+                  bool(bits & HEALTH_DRIVE_FAULT), bool(bits & HEALTH_BUS_ERROR))
+
 
 
 def verify(path, tolerance: float = 0.0) -> dict:
@@ -23,7 +37,9 @@ def verify(path, tolerance: float = 0.0) -> dict:
     first_diff = None
     for rec in iter_cycles(path):
         sp = Setpoint(np.array(rec["x0"]), np.array(rec["v0"]), np.array(rec["K"]), np.array(rec["B"]))
-        out = ctrl.compute(np.array(rec["q"]), np.array(rec["dq"]), np.array(rec["f_int"]), sp)
+        ctrl.safety.apply_commands(rec["commands"])
+        out = ctrl.compute(np.array(rec["q"]), np.array(rec["dq"]), np.array(rec["f_int"]), sp,
+                           health_of(rec["health"]))
         d_cmd = float(np.max(np.abs(out.terms.tau - np.array(rec["tau_cmd"]))))
         d_lim = float(np.max(np.abs(out.tau_limited - np.array(rec["tau_limited"]))))
         if first_diff is None and max(d_cmd, d_lim) > tolerance:

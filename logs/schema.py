@@ -23,8 +23,12 @@ TOPIC_LOG = "/hil/log"
 KIND_META, KIND_CYCLE, KIND_FRAMES, KIND_SETPOINT, KIND_EVENT = 1, 2, 3, 4, 5
 RECORD_HEADER = struct.Struct("<BI")
 # Cycle header: cycle index, monotonic ns, wall ns, fault flags, rejected frames this cycle,
-# missing frames this cycle, overrun (0/1)
-CYCLE_HEADER = struct.Struct("<qqqIHHB")
+# missing frames this cycle, overrun (0/1), health bits (HEALTH_*: the safety stage's inputs),
+# command bits (COMMAND_*: commands applied to the safety stage before this cycle's step),
+# stop category (-1 none, 0, 1, 2)
+CYCLE_HEADER = struct.Struct("<qqqIHHBBBb")
+HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR = 1, 2, 4, 8
+COMMAND_ENABLE, COMMAND_DISABLE, COMMAND_RESET = 1, 2, 4
 # One CAN frame: wall ns, arbitration id, flags (bit0 tx, bit1 fd, bit2 rejected), dlc; then data.
 FRAME_HEADER = struct.Struct("<qIBB")
 FRAME_TX, FRAME_FD, FRAME_REJECTED = 1, 2, 4
@@ -99,6 +103,11 @@ def cycle_json_schema(layout: CycleLayout) -> dict:
         "rejected_frames": {"type": "integer", "description": "frames rejected by E2E this cycle"},
         "missing_frames": {"type": "integer", "description": "replies missing at the deadline"},
         "overrun": {"type": "boolean", "description": "the cycle ended after its deadline"},
+        "health": {"type": "integer", "description": "safety inputs: 1 state fresh, 2 F/T fresh, "
+                   "4 drive fault, 8 bus error"},
+        "commands": {"type": "integer", "description": "applied before this cycle: 1 enable, "
+                     "2 disable, 4 reset_fault"},
+        "stop_category": {"type": "integer", "description": "-1 none, 0 torque off, 1 ramp down, 2 hold"},
     }
     for f in layout.fields:
         props[f.name] = _array_schema(f.shape, f.description)

@@ -78,10 +78,12 @@ class McapSink:
         self.w.add_metadata("run", {k: str(v) for k, v in meta["run"].items()})
 
     def cycle(self, payload: bytes) -> None:
-        cycle, t_mono, t_wall, faults, rejected, missing, overrun = CYCLE_HEADER.unpack_from(payload)
+        (cycle, t_mono, t_wall, faults, rejected, missing, overrun, health, commands,
+         category) = CYCLE_HEADER.unpack_from(payload)
         values = np.frombuffer(payload, dtype="<f8", offset=CYCLE_HEADER.size)
         rec = {"cycle": cycle, "t_mono_ns": t_mono, "fault_flags": faults,
-               "rejected_frames": rejected, "missing_frames": missing, "overrun": bool(overrun)}
+               "rejected_frames": rejected, "missing_frames": missing, "overrun": bool(overrun),
+               "health": health, "commands": commands, "stop_category": category}
         rec.update(self.layout.unpack(values))
         self.w.add_message(self.ch_cycle, log_time=t_wall, publish_time=t_wall, sequence=cycle,
                            data=json.dumps(rec).encode())
