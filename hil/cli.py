@@ -38,6 +38,75 @@ def _cmd_replay(args) -> int:
     return EXIT_OK if result["ok"] else EXIT_FAIL
 
 
+def _cmd_run(args) -> int:
+    from hil.daemon import main as daemon_main
+
+    try:
+        return daemon_main(args.config, args.check)
+    except HilError as exc:
+        print(f"hil run: error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+
+
+def _client(args):
+    from hil.client import HilClient
+    from hil.config import load_config
+
+    if args.config:
+        cfg = load_config(args.config)
+        robot = cfg.robot.name
+        connect = tuple(cfg.zenoh.connect) or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in cfg.zenoh.listen)
+    else:
+        if not (args.connect and args.robot):
+            raise HilError("give --config FILE, or both --connect ENDPOINT and --robot NAME")
+        robot, connect = args.robot, tuple(args.connect)
+    return HilClient(robot, connect)
+
+
+def _floats(text: str, what: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise HilError(f"{what} {text!r}: give comma-separated numbers, e.g. 0.55,0.40") from None
+
+
+def _gain(text: str, what: str):
+    vals = _floats(text, what)
+    if len(vals) == 1:
+        return vals[0]
+    if len(vals) == 4:
+        return [vals[:2], vals[2:]]
+    if len(vals) == 9:
+        return [vals[:3], vals[3:6], vals[6:]]
+    return vals  # a diagonal
+
+
+def _cmd_send(args) -> int:
+    with _client(args) as client:
+        if args.what == "setpoint":
+            sp = {}
+            if args.x0:
+                sp["x0"] = _floats(args.x0, "--x0")
+            if args.v0:
+                sp["v0"] = _floats(args.v0, "--v0")
+            if args.k:
+                sp["K"] = _gain(args.k, "--k")
+            if args.b:
+                sp["B"] = _gain(args.b, "--b")
+            if not sp:
+                raise HilError("hil send setpoint: give at least one of --x0, --v0, --k, --b")
+            reply = client.command("setpoint", timeout_s=args.timeout, setpoint=sp)
+        else:
+            reply = client.command(args.name, timeout_s=args.timeout)
+    if args.json:
+        print(json.dumps(reply))
+    elif reply.get("ok"):
+        print("ok: " + json.dumps({k: v for k, v in reply.items() if k != "ok"}))
+    else:
+        print("refused: " + reply.get("error", "?"))
+    return EXIT_OK if reply.get("ok") else EXIT_FAIL
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hil", description="HIL CAN impedance controller (Hogan 1985).")
     sub = p.add_subparsers(dest="command", required=True)
@@ -55,6 +124,31 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--tolerance", type=float, default=0.0, help="allowed |difference| [N m]")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_cmd_replay)
+
+    rn = sub.add_parser("run", help="the daemon (systemd Type=notify)")
+    rn.add_argument("--config", required=True, help="the TOML config file")
+    rn.add_argument("--check", action="store_true", help="validate the config and exit 0 or 2")
+    rn.set_defaults(func=_cmd_run)
+
+    se = sub.add_parser("send", help="send a setpoint or a command to a running controller")
+    se_sub = se.add_subparsers(dest="what", required=True)
+    for name in ("setpoint", "cmd"):
+        sp = se_sub.add_parser(name)
+        sp.add_argument("--config", help="find robot and endpoints in this config")
+        sp.add_argument("--connect", action="append", help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+        sp.add_argument("--robot", help="robot name (the <robot> in hil/<robot>/...)")
+        sp.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the reply")
+        sp.add_argument("--json", action="store_true")
+        sp.set_defaults(func=_cmd_send)
+        if name == "setpoint":
+            sp.add_argument("--x0", help="virtual position [m], e.g. 0.55,0.40")
+            sp.add_argument("--v0", help="virtual velocity [m/s]")
+            sp.add_argument("--k", help="stiffness [N/m]: one number, a diagonal, or a matrix row-major")
+            sp.add_argument("--b", help="damping [N s/m]: same forms as --k")
+        else:
+            from hil.commands import COMMANDS
+
+            sp.add_argument("name", choices=[c for c in COMMANDS if c != "setpoint"])
 
     from hil.analyze_cli import register
 

@@ -418,8 +418,9 @@ class ControlLoop:
                          "f_int": self.f_int.tolist(), "tau": res.tau.tolist(),
                          "stop_category": res.category, "fault_flags": int(flags)})
 
-    def run(self, duration_s: float | None = None, stop=None) -> LoopSummary:
-        """Run cycles for ``duration_s`` (or until ``stop`` is set); returns the statistics."""
+    def run(self, duration_s: float | None = None, stop=None, hook=None, hook_every: int = 50) -> LoopSummary:
+        """Run cycles for ``duration_s`` (or until ``stop`` is set, or ``hook(self)`` returns
+        True; the hook runs on this thread every ``hook_every`` cycles). Returns statistics."""
         n_cycles = None if duration_s is None else int(round(duration_s * self.cfg.loop.rate_hz))
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(0.0005)
@@ -440,6 +441,8 @@ class ControlLoop:
                     pass
                 self.cycle(k, t_next)
                 k += 1
+                if hook is not None and k % hook_every == 0 and hook(self):
+                    break
                 t_next += period
                 if time.monotonic_ns() - t_next > RESYNC_PERIODS * period:
                     self.resyncs += 1

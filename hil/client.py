@@ -1,0 +1,63 @@
+"""A Python client for a running controller: setpoints, commands, state, schema.
+
+    from hil.client import HilClient
+    with HilClient("demo-arm", ("tcp/127.0.0.1:7447",)) as arm:
+        print(arm.command("status"))
+        arm.command("setpoint", setpoint={"x0": [0.55, 0.4], "K": 500})
+        arm.stream({"x0": [0.56, 0.4]})        # streamed, no reply (refusals go to .../events)
+
+Its Zenoh session, like every session of this project, has multicast scouting and gossip off and
+connects only to the endpoints given.
+"""
+from __future__ import annotations
+
+import json
+
+import zenoh
+
+from hil.errors import HilError
+from hil.zenoh_io import key, session_config, wait_for_subscriber
+
+
+class HilClient:
+    def __init__(self, robot: str, connect: tuple[str, ...]):
+        if not connect:
+            raise HilError("give at least one endpoint to connect to, e.g. tcp/127.0.0.1:7447")
+        self.robot = robot
+        self.session = zenoh.open(session_config(connect=connect))
+        self._pub = self.session.declare_publisher(key(robot, "setpoint"))
+
+    def __enter__(self) -> "HilClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def wait_for_robot(self, timeout_s: float = 5.0) -> bool:
+        """True once the robot's setpoint subscriber is reachable."""
+        return wait_for_subscriber(self._pub, timeout_s)
+
+    def stream(self, setpoint: dict) -> None:
+        self._pub.put(json.dumps(setpoint).encode())
+
+    def _query(self, leaf: str, payload: bytes | None, timeout_s: float) -> dict:
+        replies = self.session.get(key(self.robot, leaf), payload=payload, timeout=timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            raise HilError(f"hil/{self.robot}/{leaf}: error reply {reply.err.payload.to_bytes()!r}")
+        raise HilError(f"no reply on hil/{self.robot}/{leaf} within {timeout_s} s "
+                       "(is the controller running, and are the endpoints right?)")
+
+    def command(self, name: str, timeout_s: float = 3.0, **args) -> dict:
+        """Send a command; returns the reply ``{"ok": ..., ...}``."""
+        return self._query("cmd", json.dumps({"cmd": name, **args}).encode(), timeout_s)
+
+    def schema(self, timeout_s: float = 3.0) -> dict:
+        return self._query("schema", None, timeout_s)
+
+    def close(self) -> None:
+        if self.session is not None:
+            self._pub.undeclare()
+            self.session.close()
+            self.session = None

@@ -1,0 +1,145 @@
+"""``hil run --config FILE``: the service under systemd (``Type=notify``).
+
+- READY=1 once the bus, the drives, Zenoh and the recorder are up; STATUS= with rate and faults;
+  WATCHDOG=1 from the loop itself at half of ``$WATCHDOG_USEC`` (a stalled loop stops pinging,
+  and systemd restarts the service); STOPPING=1 on the way out.
+- SIGTERM / SIGINT: controlled stop — torque off, drives disabled, MCAP finished, Zenoh closed,
+  exit 0.
+- SIGHUP: reload gains and limits from the same file (RELOADING=1, then READY=1). An invalid
+  file, or one that changes what cannot change live, is refused and the running config stays.
+
+Logs go to stderr, one line per event, for journald.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import signal
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+from hil.config import Config, load_config
+from hil.controller import safety_spec
+from hil.errors import ConfigError
+from hil.sdnotify import Notifier
+from hil.service import Service
+
+log = logging.getLogger("hil")
+HOOK_EVERY = 50  # the daemon's per-cycle hook runs every 50th cycle (20 Hz at 1 kHz)
+LIVE = ("limits", "safety", "controller")  # what SIGHUP may change
+
+
+def setup_logging() -> None:
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def reload_config(service: Service, path: Path) -> tuple[bool, str]:
+    """Apply gains and limits from ``path``; anything else must be unchanged."""
+    try:
+        new = load_config(path)
+    except ConfigError as exc:
+        return False, f"reload refused, old config stays: {exc}"
+    old = service.cfg
+    fixed = [f.name for f in dataclasses.fields(Config)
+             if f.name not in LIVE + ("source",) and getattr(new, f.name) != getattr(old, f.name)]
+    if fixed:
+        return False, f"reload refused, old config stays: [{', '.join(fixed)}] cannot change while running; restart"
+    loop = service.loop
+    stage = loop.safety
+    spec = safety_spec(new)
+    stage.spec = spec
+    stage.limit = np.array(spec.torque_limit_nm, dtype=float)
+    stage.rate = np.array(spec.torque_rate_nm_s, dtype=float) * stage.dt
+    stage.qmin, stage.qmax = np.array(spec.joint_min_rad), np.array(spec.joint_max_rad)
+    stage.D = np.array(spec.hold_damping_nm_s)
+    service.zenoh.cfg = new  # setpoint validation uses the new limits
+    loop.smoother.cfg = new.controller
+    t = loop.smoother.target
+    loop.smoother.target = t._replace(K=np.array(new.controller.stiffness_n_m, dtype=float),
+                                      B=np.array(new.controller.damping_n_s_m, dtype=float))
+    loop.cfg = dataclasses.replace(loop.cfg, limits=new.limits, safety=new.safety, controller=new.controller)
+    service.cfg = loop.cfg
+    return True, "reloaded gains and limits"
+
+
+class Daemon:
+    def __init__(self, config_path: Path):
+        self.path = Path(config_path)
+        self.cfg = load_config(self.path)
+        self.notifier = Notifier()
+        self.stop_requested = False
+        self.reload_requested = False
+        self._t0 = 0.0
+
+    def _on_term(self, signum, _frame) -> None:
+        self.stop_requested = True
+
+    def _on_hup(self, _signum, _frame) -> None:
+        self.reload_requested = True
+
+    def status_line(self, loop) -> str:
+        elapsed = max(time.monotonic() - self._t0, 1e-9)
+        faults = ", ".join(f"{k}" for k in loop.status()["latched_faults"]) or "none"
+        return (f"{loop.cycles / elapsed:.1f} Hz, {loop.deadline_misses} deadline misses, "
+                f"faults: {faults}")
+
+    def hook(self, loop) -> bool:
+        """Every HOOK_EVERY cycles, on the loop thread: watchdog, status, reload. True = stop."""
+        now = time.monotonic()
+        if self.notifier.watchdog_due(now):
+            self.notifier.notify("WATCHDOG=1", f"STATUS={self.status_line(loop)}")
+        if self.reload_requested:
+            self.reload_requested = False
+            self.notifier.reloading()
+            ok, message = reload_config(self.service, self.path)
+            (log.info if ok else log.error)("SIGHUP: %s", message)
+            loop._event(2 if ok else 4, "reload", message)
+            self.notifier.ready(self.status_line(loop))
+        return self.stop_requested
+
+    def run(self) -> int:
+        cfg = self.cfg
+        out = Path(cfg.record.dir) / f"{cfg.robot.name}-{datetime.now():%Y%m%d-%H%M%S}.mcap"
+        signal.signal(signal.SIGTERM, self._on_term)
+        signal.signal(signal.SIGINT, self._on_term)
+        signal.signal(signal.SIGHUP, self._on_hup)
+        self.service = service = Service(cfg, out)
+        try:
+            loop = service.loop
+            loop.startup()
+            log.info("up: robot %s, %s bus %s, %g Hz, zenoh %s, recording %s", cfg.robot.name,
+                     cfg.bus.interface, cfg.bus.channel, cfg.loop.rate_hz, ",".join(cfg.zenoh.listen), out)
+            self._t0 = time.monotonic()
+            self.notifier.ready(f"running, recording {out}")
+            try:
+                summary = loop.run(None, hook=self.hook, hook_every=HOOK_EVERY)
+            finally:
+                self.notifier.stopping()
+                loop.shutdown()
+            for line in (loop.rt_report.applied if loop.rt_report else []):
+                log.info("rt: %s", line)
+            log.info("stopped: %d cycles, %.1f Hz, %d deadline misses, %d records dropped",
+                     summary.cycles, summary.rate_hz, summary.deadline_misses, summary.dropped_records)
+        finally:
+            service.close()
+            self.notifier.close()
+        log.info("log finished: %s (%s cycles)", out, (service.writer_counts or {}).get("cycles"))
+        return 0
+
+
+def main(config: str, check: bool) -> int:
+    setup_logging()
+    try:
+        daemon = Daemon(Path(config))
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return 2
+    if check:
+        print(f"{config}: OK")
+        return 0
+    return daemon.run()
