@@ -1,0 +1,125 @@
+"""`hil run` under a fake systemd: READY, WATCHDOG, SIGHUP valid and invalid, SIGTERM exit 0."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.client import HilClient
+from hil.config import embedded_default_text
+from hil.zenoh_io import free_tcp_port
+from logs.reader import iter_cycles
+
+
+class FakeSystemd:
+    def __init__(self, path: Path):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.settimeout(0.2)
+        self.messages: list[str] = []
+
+    def wait_for(self, field: str, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                msg = self.sock.recv(4096).decode()
+            except socket.timeout:
+                continue
+            self.messages.append(msg)
+            if field in msg.splitlines():
+                return msg
+        raise AssertionError(f"no {field} within {timeout_s} s; got {self.messages}")
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    port = free_tcp_port()
+    text = embedded_default_text().replace("7447", str(port)).replace(
+        'dir = "runs"', f'dir = "{tmp_path / "runs"}"').replace(
+        'channel = "hil-demo"', f'channel = "daemon-{port}"')
+    cfg = tmp_path / "arm.toml"
+    cfg.write_text(text)
+    systemd = FakeSystemd(tmp_path / "notify.sock")
+    env = dict(os.environ, NOTIFY_SOCKET=str(tmp_path / "notify.sock"), WATCHDOG_USEC="400000")
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--config", str(cfg)],
+                            env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        yield proc, systemd, cfg, port, tmp_path
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_ready_watchdog_reload_and_controlled_stop(daemon):
+    proc, systemd, cfg, port, tmp_path = daemon
+    systemd.wait_for("READY=1", 30.0)
+    systemd.wait_for("WATCHDOG=1", 2.0)
+    systemd.wait_for("WATCHDOG=1", 2.0)  # pinged repeatedly from the loop
+    with HilClient("demo-arm", (f"tcp/127.0.0.1:{port}",)) as client:
+        assert client.command("status")["ok"]
+        # A valid reload: new stiffness and torque limits.
+        cfg.write_text(cfg.read_text().replace("stiffness_n_m = [[300.0, 0.0], [0.0, 300.0]]",
+                                               "stiffness_n_m = [[500.0, 0.0], [0.0, 500.0]]"))
+        proc.send_signal(signal.SIGHUP)
+        systemd.wait_for("RELOADING=1", 3.0)
+        systemd.wait_for("READY=1", 3.0)
+        time.sleep(0.5)
+        assert client.command("status")["setpoint"]["K"] == [[500.0, 0.0], [0.0, 500.0]]
+        # An invalid file: refused, the old config stays and the loop runs on.
+        good = cfg.read_text()
+        cfg.write_text(good.replace("rate_hz = 1000", "rate_hz = -3"))
+        proc.send_signal(signal.SIGHUP)
+        systemd.wait_for("READY=1", 3.0)
+        status = client.command("status")
+        assert status["ok"] and status["setpoint"]["K"] == [[500.0, 0.0], [0.0, 500.0]]
+        cycles_before = status["cycles"]
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    systemd.wait_for("STOPPING=1", 3.0)
+    rc = proc.wait(timeout=10.0)
+    stop_s = time.monotonic() - t0
+    stderr = proc.stderr.read()
+    assert rc == 0, stderr
+    assert stop_s < 2.0, f"SIGTERM to exit took {stop_s:.2f} s"
+    assert "reload refused, old config stays: [loop] rate_hz = -3" in stderr
+    logs = list((tmp_path / "runs").glob("*.mcap"))
+    assert len(logs) == 1
+    cycles = [r["cycle"] for r in iter_cycles(logs[0])]  # a finished, indexed file
+    assert cycles == list(range(len(cycles))) and len(cycles) > cycles_before
+
+
+def test_check_mode_exit_codes(tmp_path):
+    good = tmp_path / "good.toml"
+    good.write_text(embedded_default_text())
+    bad = tmp_path / "bad.toml"
+    bad.write_text(embedded_default_text().replace("substeps = 4", "substeps = 0"))
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(good), "--check"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "OK" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(bad), "--check"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "[sim] substeps = 0: allowed range is [1, 100]" in r.stderr
+
+
+def test_send_prints_reply_and_exits_1_when_refused(daemon):
+    proc, systemd, cfg, port, _ = daemon
+    systemd.wait_for("READY=1", 30.0)
+    base = [sys.executable, "-m", "hil.cli", "send"]
+    r = subprocess.run(base + ["setpoint", "--config", str(cfg), "--x0", "0.5,0.3", "--k", "400", "--json"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and json.loads(r.stdout) == {"ok": True, "accepted": True}
+    r = subprocess.run(base + ["setpoint", "--config", str(cfg), "--k", "400,1,0,400"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "must be symmetric" in r.stdout
+    r = subprocess.run(base + ["cmd", "status", "--connect", f"tcp/127.0.0.1:{port}", "--robot", "demo-arm", "--json"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and json.loads(r.stdout)["robot"] == "demo-arm"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10.0) == 0

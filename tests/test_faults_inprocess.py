@@ -1,0 +1,73 @@
+"""Fault reactions end to end in-process: the sim goes silent, the loop stops the arm, and
+the operator recovers it over Zenoh with reset_fault and enable."""
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hil.client import HilClient
+from hil.service import Service
+from logs.reader import iter_cycles, iter_messages
+from logs.replay import verify
+from logs.schema import TOPIC_LOG
+
+
+def test_silent_target_ramps_down_disables_and_recovers_on_command(embedded_cfg, tmp_path):
+    cfg = embedded_cfg
+    path = tmp_path / "fault.mcap"
+    service = Service(cfg, path)
+    target, _bus = service.embedded
+    real_handle = target.handle
+    silent = {"on": False}
+
+    def handle(msg):
+        replies = real_handle(msg)
+        return [] if silent["on"] else replies
+
+    target.handle = handle
+    replies = {}
+    client = HilClient(cfg.robot.name, cfg.zenoh.listen)
+
+    def operator():
+        time.sleep(0.5)
+        silent["on"] = True  # the drives stop answering SYNC
+        time.sleep(0.4)
+        silent["on"] = False
+        time.sleep(0.1)
+        replies["enable_while_latched"] = client.command("enable")
+        replies["reset"] = client.command("reset_fault")
+        replies["enable"] = client.command("enable")
+        replies["status"] = client.command("status")
+
+    try:
+        assert client.wait_for_robot(5.0)
+        service.loop.startup()
+        th = threading.Thread(target=operator)
+        th.start()
+        service.loop.run(2.0)
+        th.join(5.0)
+        service.loop.shutdown()
+    finally:
+        client.close()
+        service.close()
+
+    assert replies["enable_while_latched"]["ok"] is False
+    assert "reset_fault" in replies["enable_while_latched"]["error"]
+    assert replies["reset"]["ok"] is True, replies["reset"]
+    assert replies["enable"]["ok"] is True, replies["enable"]
+    assert replies["status"]["latched_faults"] == {} and replies["status"]["enabled"] is True
+
+    recs = list(iter_cycles(path))
+    cats = np.array([r["stop_category"] for r in recs])
+    first = int(np.argmax(cats == 1))
+    assert cats[first] == 1 and first > 400  # stale state -> category 1 (ramp down, disable)
+    ramp = np.array([r["tau_limited"] for r in recs[first:first + 250]])
+    assert np.all(ramp[-1] == 0.0)
+    assert cats[-1] == -1 and np.any(np.array(recs[-1]["tau_limited"]) != 0.0)  # running again
+    events = [m["message"] for _t, m in iter_messages(path, TOPIC_LOG)]
+    assert any("no valid joint state" in e for e in events)
+    assert any(e.startswith("reset_fault: cleared stale_state") for e in events)
+    # The stateful safety stage replays bit-exactly over the recorded health and commands.
+    result = verify(path)
+    assert result["bit_exact"], result

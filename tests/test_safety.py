@@ -1,0 +1,120 @@
+"""The safety stage: limits on both sides, each stop category, latching and reset."""
+import numpy as np
+import pytest
+
+from hil.config import embedded_default
+from hil.controller import safety_spec
+from hil.safety import Fault, Health, SafetyStage, StopCategory
+from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET
+
+CFG = embedded_default()
+DT = 1e-3
+OK = Health(True, True, False, False)
+NO_STATE = Health(False, True, False, False)
+Q, DQ, G = np.array([0.2, 1.0]), np.array([0.5, -0.3]), np.array([10.0, 3.0])
+
+
+def stage(**reactions):
+    spec = safety_spec(CFG)
+    spec.reactions.update({Fault[k.upper()]: StopCategory(v) for k, v in reactions.items()})
+    return SafetyStage(spec, DT)
+
+
+def settle(s, tau, n=200, health=OK, q=Q):
+    for _ in range(n):
+        r = s.step(np.array(tau, dtype=float), q, DQ, G, health)
+    return r
+
+
+@pytest.mark.parametrize("j", [0, 1])
+def test_torque_limit_on_both_sides(j):
+    lim = CFG.limits.torque_nm[j]
+    for sign in (1, -1):
+        for frac, clamped in ((0.99, False), (1.0, False), (1.01, True)):
+            s = stage()
+            tau = np.zeros(2)
+            tau[j] = sign * frac * lim
+            r = settle(s, tau)
+            assert r.tau[j] == pytest.approx(sign * min(frac, 1.0) * lim)
+            assert bool(r.flags & Fault.TORQUE_LIMITED) is clamped
+
+
+def test_torque_rate_limit():
+    s = stage()
+    r = s.step(np.array([30.0, 0.0]), Q, DQ, G, OK)
+    step = CFG.safety.torque_rate_nm_s[0] * DT
+    assert r.tau[0] == pytest.approx(step) and r.flags & Fault.RATE_LIMITED
+    r = s.step(np.array([30.0, 0.0]), Q, DQ, G, OK)
+    assert r.tau[0] == pytest.approx(2 * step)
+    small = stage()
+    r = small.step(np.array([0.5 * step, 0.0]), Q, DQ, G, OK)
+    assert r.tau[0] == 0.5 * step and not r.flags & Fault.RATE_LIMITED
+
+
+def test_stale_state_needs_n_cycles_then_latches_category_1_ramp_then_disable():
+    s = stage(stale_state=1)
+    settle(s, [5.0, 2.0])
+    for _ in range(CFG.safety.stale_cycles - 1):
+        r = s.step(np.array([5.0, 2.0]), Q, DQ, G, NO_STATE)
+        assert r.category == -1 and not r.new_faults
+    r = s.step(np.array([5.0, 2.0]), Q, DQ, G, NO_STATE)
+    assert r.new_faults and r.new_faults[0][0] is Fault.STALE_STATE and r.category == 1
+    taus, disables = [r.tau.copy()], []
+    for _ in range(int(CFG.safety.ramp_time_s / DT) + 5):
+        r = s.step(np.array([5.0, 2.0]), Q, DQ, G, OK)  # data is back: the fault stays latched
+        taus.append(r.tau.copy())
+        disables.append(r.disable)
+    taus = np.array(taus)
+    assert np.all(np.diff(np.abs(taus[:, 0])) <= 1e-12)  # monotone ramp down
+    assert np.all(taus[-1] == 0.0) and not r.torque_on
+    assert disables.count(True) == 1  # the disable is requested once
+
+
+def test_category_0_is_torque_off_at_once():
+    s = stage(drive_fault=0)
+    settle(s, [5.0, 2.0])
+    r = s.step(np.array([5.0, 2.0]), Q, DQ, G, Health(True, True, True, False))
+    assert r.category == 0 and np.all(r.tau == 0.0) and not r.torque_on and r.disable
+
+
+def test_category_2_holds_with_gravity_and_damping():
+    s = stage(joint_limit=2)
+    q_out = np.array([np.radians(175.0), 1.0])
+    r = settle(s, [5.0, 2.0], n=400, q=q_out)
+    assert r.category == 2 and r.torque_on
+    np.testing.assert_allclose(r.tau, G - np.array(CFG.safety.hold_damping_nm_s) * DQ)
+    assert "joint 1 at 175.0 deg is outside" in s.latched[Fault.JOINT_LIMIT]
+
+
+def test_latched_fault_needs_reset_with_cause_gone_then_enable():
+    s = stage(drive_fault=0)
+    s.step(np.zeros(2), Q, DQ, G, Health(True, True, True, False))
+    ok, why = s.reset()
+    assert not ok and "cause still present: drive_fault" in why  # the drive still reports FAULT
+    r = s.step(np.array([1.0, 1.0]), Q, DQ, G, OK)
+    assert r.category == 0 and np.all(r.tau == 0.0)  # still latched though the cause is gone
+    ok, why = s.enable()
+    assert not ok and "reset_fault" in why
+    res = s.apply_commands(COMMAND_RESET)
+    assert res["reset_fault"][0]
+    r = s.step(np.array([1.0, 1.0]), Q, DQ, G, OK)
+    assert not r.torque_on  # reset does not re-enable by itself
+    res = s.apply_commands(COMMAND_ENABLE)
+    assert res["enable"] == (True, "enabled")
+    r = s.step(np.array([1.0, 1.0]), Q, DQ, G, OK)
+    assert r.torque_on and r.tau[0] > 0
+
+
+def test_disable_command_turns_torque_off_once():
+    s = stage()
+    settle(s, [1.0, 1.0])
+    s.apply_commands(COMMAND_DISABLE)
+    r1 = s.step(np.array([1.0, 1.0]), Q, DQ, G, OK)
+    r2 = s.step(np.array([1.0, 1.0]), Q, DQ, G, OK)
+    assert not r1.torque_on and r1.disable and not r2.disable and np.all(r2.tau == 0)
+
+
+def test_non_finite_law_output_never_reaches_the_drives():
+    s = stage(non_finite=0)
+    r = s.step(np.array([np.nan, 1.0]), Q, DQ, G, OK)
+    assert np.all(np.isfinite(r.tau)) and np.all(r.tau == 0.0) and r.flags & Fault.NON_FINITE
