@@ -60,7 +60,8 @@ def _client(args):
         if not (args.connect and args.robot):
             raise HilError("give --config FILE, or both --connect ENDPOINT and --robot NAME")
         robot, connect = args.robot, tuple(args.connect)
-    return HilClient(robot, connect)
+    zenoh_file = args.zenoh_config or (cfg.zenoh.config_file if args.config else None)
+    return HilClient(robot, connect, zenoh_file)
 
 
 def _floats(text: str, what: str) -> list[float]:
@@ -137,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--config", help="find robot and endpoints in this config")
         sp.add_argument("--connect", action="append", help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
         sp.add_argument("--robot", help="robot name (the <robot> in hil/<robot>/...)")
+        sp.add_argument("--zenoh-config", help="Zenoh JSON5 file with TLS / user-password settings")
         sp.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the reply")
         sp.add_argument("--json", action="store_true")
         sp.set_defaults(func=_cmd_send)

@@ -20,11 +20,12 @@ from hil.zenoh_io import key, session_config, wait_for_subscriber
 
 
 class HilClient:
-    def __init__(self, robot: str, connect: tuple[str, ...]):
+    def __init__(self, robot: str, connect: tuple[str, ...], config_file: str | None = None):
+        """config_file: a Zenoh JSON5 config for TLS / user-password (see docs/zenoh-security.md)."""
         if not connect:
             raise HilError("give at least one endpoint to connect to, e.g. tcp/127.0.0.1:7447")
         self.robot = robot
-        self.session = zenoh.open(session_config(connect=connect))
+        self.session = zenoh.open(session_config(connect=connect, config_file=config_file))
         self._pub = self.session.declare_publisher(key(robot, "setpoint"))
 
     def __enter__(self) -> "HilClient":

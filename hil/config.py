@@ -58,6 +58,7 @@ class BusConfig:
 class ZenohConfig:
     listen: tuple[str, ...]
     connect: tuple[str, ...]
+    config_file: str | None = None  # Zenoh JSON5 with TLS / user-password / access control
 
 
 @dataclass(frozen=True)
@@ -193,6 +194,15 @@ def _cpu(section: str, key: str, value: Any) -> str | int:
     raise ConfigError(f"[{section}] {key} = {value!r}: allowed are \"auto\", \"off\" or a CPU number >= 0")
 
 
+def _security_file(section: str, key: str, value: Any) -> str | None:
+    if value is None:
+        return None
+    if not isinstance(value, str) or not Path(value).is_file():
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be the path of an existing Zenoh "
+                          "JSON5 config file")
+    return value
+
+
 def _endpoints(section: str, key: str, value: Any) -> tuple[str, ...]:
     if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
         raise ConfigError(f"[{section}] {key} = {value!r}: must be a list of endpoint strings")
@@ -266,6 +276,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
     zenoh = ZenohConfig(
         listen=_endpoints("zenoh", "listen", _req(t, "zenoh", "listen", ["tcp/127.0.0.1:7447"])),
         connect=_endpoints("zenoh", "connect", _req(t, "zenoh", "connect", [])),
+        config_file=_security_file("zenoh", "config_file", _req(t, "zenoh", "config_file", None)),
     )
 
     t = _table(raw, "limits")

@@ -16,12 +16,25 @@ from typing import NamedTuple
 import zenoh
 
 from hil.config import Config
-from hil.errors import SetpointError
+from hil.errors import ConfigError, SetpointError
 from hil.setpoint import SETPOINT_JSON_SCHEMA, SetpointRequest, parse_setpoint
 
 
-def session_config(listen=(), connect=()) -> zenoh.Config:
-    conf = zenoh.Config()
+def session_config(listen=(), connect=(), config_file: str | None = None) -> zenoh.Config:
+    """A peer session on exactly these endpoints, scouting and gossip off.
+
+    ``config_file``: a Zenoh JSON5 config whose security settings (TLS, user/password
+    authentication, access control) are used as they are; endpoints, mode and scouting are then
+    set here, so a file can never turn multicast scouting back on.
+    """
+    if config_file:
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except Exception as exc:  # zenoh raises its own ZError
+            raise ConfigError(f"[zenoh] config_file = {str(config_file)!r}: not a usable Zenoh "
+                              f"config ({exc})") from exc
+    else:
+        conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
@@ -67,7 +80,7 @@ class SetpointServer:
 
     def open(self) -> None:
         z = self.cfg.zenoh
-        self.session = zenoh.open(session_config(z.listen, z.connect))
+        self.session = zenoh.open(session_config(z.listen, z.connect, z.config_file))
         robot = self.cfg.robot.name
         self._sub = self.session.declare_subscriber(key(robot, "setpoint"),
                                                     zenoh.handlers.FifoChannel(SETPOINT_FIFO))

@@ -1,4 +1,6 @@
 """Config: the embedded default loads; every bad value is named with what is allowed."""
+from pathlib import Path
+
 import pytest
 
 from hil.config import embedded_default, embedded_default_text, load_config, parse_config
@@ -56,3 +58,21 @@ def test_not_toml_and_unreadable_file(tmp_path):
         parse_config("[robot\nname=")
     with pytest.raises(ConfigError, match="cannot read config file"):
         load_config(tmp_path / "absent.toml")
+
+
+SHIPPED = sorted((Path(__file__).parent.parent / "hil" / "configs").glob("*.toml"))
+
+
+def test_the_three_example_configs_are_shipped():
+    assert {p.name for p in SHIPPED} >= {"embedded-sim.toml", "vcan-sim.toml", "can0-arm.toml"}
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_every_shipped_config_is_valid(path):
+    cfg = load_config(path)
+    assert cfg.zenoh.listen and all("127.0.0.1" in e for e in cfg.zenoh.listen)
+
+
+def test_zenoh_config_file_must_exist(tmp_path):
+    with pytest.raises(ConfigError, match=r"\[zenoh\] config_file = .*existing Zenoh"):
+        parse_config(_with("connect = []", f'connect = []\nconfig_file = "{tmp_path}/none.json5"'))
