@@ -40,6 +40,7 @@ class LoopConfig:
     cpu_affinity: str | int  # "auto" (last CPU), "off", or a CPU number
     sched_fifo_priority: int  # 0 = normal scheduling
     lock_memory: bool  # mlockall
+    cpu_dma_latency_us: int  # PM QoS request while running; -1 = none
 
     @property
     def period_ns(self) -> int:
@@ -259,6 +260,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         cpu_affinity=_cpu("loop", "cpu_affinity", _req(t, "loop", "cpu_affinity", "auto")),
         sched_fifo_priority=int(_num("loop", "sched_fifo_priority", _req(t, "loop", "sched_fifo_priority", 0), 0, 99)),
         lock_memory=_bool("loop", "lock_memory", _req(t, "loop", "lock_memory", False)),
+        cpu_dma_latency_us=int(_num("loop", "cpu_dma_latency_us", _req(t, "loop", "cpu_dma_latency_us", -1), -1, 10000)),
     )
     if loop.reply_timeout_us * 1e3 >= loop.period_ns:
         raise ConfigError(f"[loop] reply_timeout_us = {loop.reply_timeout_us}: must be shorter than "

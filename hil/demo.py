@@ -169,7 +169,8 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         "cycles": summary.cycles,
         "rate_hz": summary.rate_hz,
         "deadline_misses": summary.deadline_misses,
-        "resyncs": summary.resyncs,
+        "overrun_max_us": summary.overrun_max_us,
+        "skipped_periods": summary.skipped_periods,
         "wake_late_p99_us": summary.wake_late_p99_us,
         "compute_p50_us": summary.compute_p50_us,
         "compute_p99_us": summary.compute_p99_us,
@@ -194,7 +195,8 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
 def format_report(r: dict) -> str:
     lines = [
         "hil demo: planar 2-link arm, Hogan stiffness law, wall at x = 0.6 m",
-        f"  loop      {r['cycles']} cycles at {r['rate_hz']:.1f} Hz, {r['deadline_misses']} deadline misses, "
+        f"  loop      {r['cycles']} cycles at {r['rate_hz']:.1f} Hz, {r['deadline_misses']} deadline misses "
+        f"(worst {r['overrun_max_us']:.0f} us over), {r['skipped_periods']} periods skipped, "
         f"wake p99 {r['wake_late_p99_us']:.0f} us, compute p50/p99 {r['compute_p50_us']:.0f}/{r['compute_p99_us']:.0f} us",
         f"  log       {r['records']} cycle records, {r['dropped_records']} dropped, {r['can_frames_logged']} CAN frames",
         f"  setpoints {r['setpoints_accepted']} accepted, {r['setpoints_rejected']} refused (one invalid K on purpose)",

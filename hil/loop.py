@@ -2,9 +2,11 @@
 
 Timing: cycle k starts at t0 + k·T on CLOCK_MONOTONIC (absolute deadlines, no drift). The loop
 sleeps until ``spin_us`` before the start, then spins. A cycle whose torque frames leave after
-its period has ended is an overrun: counted, recorded in that cycle's record, never absorbed.
-If the loop falls more than ``RESYNC_PERIODS`` behind, it restarts the schedule from now and
-counts a resync.
+its period has ended is an overrun: counted with its size, recorded in that cycle's record, never
+absorbed. A cycle that ends more than half a period into the next slot makes the loop skip to
+the next period boundary rather than run cycles back to back; skipped slots are counted. (On
+this project's VMs the vCPU itself stalls for 1-7 ms a few times a second — measured with a bare
+spin loop — and each such stall is one overrun and a few skipped slots.)
 
 Nothing on this thread blocks except the bus: setpoints are polled from Zenoh's own FIFO (no
 Python callback thread competes for the GIL), records leave through the non-blocking
@@ -55,7 +57,6 @@ from logs.schema import (
     CycleLayout,
 )
 
-RESYNC_PERIODS = 10
 STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
 RESET_TIMEOUT_CYCLES = 200  # a reset_fault waits this long for the drives to leave FAULT
 
@@ -66,7 +67,8 @@ class LoopSummary:
     duration_s: float
     rate_hz: float
     deadline_misses: int
-    resyncs: int
+    overrun_max_us: float
+    skipped_periods: int
     wake_late_p50_us: float
     wake_late_p99_us: float
     wake_late_max_us: float
@@ -123,7 +125,9 @@ class ControlLoop:
         self.late_us = array.array("d")
         self.compute_us = array.array("d")
         self.deadline_misses = 0
-        self.resyncs = 0
+        self.overrun_us = array.array("d")  # size of each overrun past the deadline
+        self.skipped_periods = 0  # schedule slots dropped after a late cycle
+        self.skip_events = 0
         self.cycles = 0
         self.rejected_frames = 0
         self.missing_frames = 0
@@ -380,6 +384,7 @@ class ControlLoop:
         overrun = t_end > t_start_ns + self.period_ns
         if overrun:
             self.deadline_misses += 1
+            self.overrun_us.append((t_end - t_start_ns - self.period_ns) / 1e3)
         late_us = (t_wake - t_start_ns) / 1e3
         compute_us = (t_end - t_wake) / 1e3
         self.late_us.append(late_us)
@@ -421,19 +426,20 @@ class ControlLoop:
     def run(self, duration_s: float | None = None, stop=None, hook=None, hook_every: int = 50) -> LoopSummary:
         """Run cycles for ``duration_s`` (or until ``stop`` is set, or ``hook(self)`` returns
         True; the hook runs on this thread every ``hook_every`` cycles). Returns statistics."""
-        n_cycles = None if duration_s is None else int(round(duration_s * self.cfg.loop.rate_hz))
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(0.0005)
         lc = self.cfg.loop
         cpu = None if lc.cpu_affinity == "off" else rt.loop_cpu(None if lc.cpu_affinity == "auto" else lc.cpu_affinity)
         writer_pid = None if self.recorder is None else self.recorder.proc.pid
-        self.rt_report = rt.apply(cpu, lc.sched_fifo_priority, lc.lock_memory, writer_pid)
+        self.rt_report = rt.apply(cpu, lc.sched_fifo_priority, lc.lock_memory, writer_pid,
+                                  lc.cpu_dma_latency_us)
         period, spin = self.period_ns, self.spin_ns
         t_first = time.monotonic_ns() + period
+        t_end = None if duration_s is None else t_first + int(round(duration_s * 1e9))
         t_next = t_first
         k = 0
         try:
-            while (n_cycles is None or k < n_cycles) and not (stop is not None and stop.is_set()):
+            while (t_end is None or t_next < t_end) and not (stop is not None and stop.is_set()):
                 rem = t_next - time.monotonic_ns() - spin
                 if rem > 0:
                     time.sleep(rem / 1e9)
@@ -444,9 +450,14 @@ class ControlLoop:
                 if hook is not None and k % hook_every == 0 and hook(self):
                     break
                 t_next += period
-                if time.monotonic_ns() - t_next > RESYNC_PERIODS * period:
-                    self.resyncs += 1
-                    t_next = time.monotonic_ns() + period
+                late = time.monotonic_ns() - t_next
+                if late > period // 2:
+                    # Too late to start this slot usefully: skip to the next period boundary
+                    # instead of running cycles back to back. Counted, never absorbed.
+                    n = late // period + 1
+                    t_next += n * period
+                    self.skipped_periods += n
+                    self.skip_events += 1
         finally:
             sys.setswitchinterval(old_switch)
             rt.restore()
@@ -458,7 +469,9 @@ class ControlLoop:
         return LoopSummary(
             cycles=self.cycles, duration_s=elapsed_s,
             rate_hz=self.cycles / elapsed_s if elapsed_s > 0 else 0.0,
-            deadline_misses=self.deadline_misses, resyncs=self.resyncs,
+            deadline_misses=self.deadline_misses,
+            overrun_max_us=max(self.overrun_us) if self.overrun_us else 0.0,
+            skipped_periods=self.skipped_periods,
             wake_late_p50_us=_pct(self.late_us, 50), wake_late_p99_us=_pct(self.late_us, 99),
             wake_late_max_us=max(self.late_us) if self.late_us else 0.0,
             compute_p50_us=_pct(self.compute_us, 50), compute_p99_us=_pct(self.compute_us, 99),

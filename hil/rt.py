@@ -15,6 +15,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import struct
 import threading
 from dataclasses import dataclass, field
 
@@ -59,9 +60,30 @@ def pin_other_threads(rest: set[int], report: RtReport) -> None:
     report.applied.append(f"{moved} other thread(s) moved to CPUs {sorted(rest)}")
 
 
-def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, writer_pid: int | None) -> RtReport:
+_qos_fd: int | None = None
+
+
+def hold_cpu_latency(max_us: int, report: RtReport) -> None:
+    """Ask the kernel (PM QoS, /dev/cpu_dma_latency) to keep CPUs out of idle states slower than
+    ``max_us`` while the loop runs, as cyclictest does. On this VM's haltpoll idle driver it
+    took the compute time of a cycle after a sleep from ~500 us back to ~280 us (measured)."""
+    global _qos_fd
+    if max_us < 0 or _qos_fd is not None:
+        return
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+        os.write(fd, struct.pack("i", max_us))
+        _qos_fd = fd
+        report.applied.append(f"cpu_dma_latency {max_us} us")
+    except OSError as exc:
+        report.refused.append(f"cpu_dma_latency {max_us} us: {exc.strerror}")
+
+
+def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, writer_pid: int | None,
+          cpu_latency_us: int = -1) -> RtReport:
     """Apply the settings to the calling thread (the loop); returns what took effect."""
     report = RtReport()
+    hold_cpu_latency(cpu_latency_us, report)
     if cpu is not None:
         rest = other_cpus(cpu, os.sched_getaffinity(0))
         try:
@@ -94,4 +116,8 @@ def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, writer_pid: in
 
 
 def restore() -> None:
+    global _qos_fd
     gc.unfreeze()
+    if _qos_fd is not None:
+        os.close(_qos_fd)  # closing the file ends the request
+        _qos_fd = None

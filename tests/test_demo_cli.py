@@ -24,7 +24,8 @@ def test_demo_json_contract(demo):
     report, out = demo
     for key in ("cycles", "rate_hz", "deadline_misses", "records", "mcap", "max_contact_force_n"):
         assert key in report, key
-    assert report["cycles"] == 3000
+    assert report["cycles"] + report["skipped_periods"] in (3000, 3001)
+    assert report["deadline_misses"] <= report["cycles"]
     assert report["records"] == report["cycles"]
     assert report["dropped_records"] == 0
     assert Path(report["mcap"]).is_file() and Path(report["mcap"]).parent == out

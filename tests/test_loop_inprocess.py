@@ -34,7 +34,9 @@ def ran(embedded_cfg, tmp_path):
 def test_every_cycle_is_recorded_once_in_order(ran):
     cfg, path, summary, counts = ran
     cycles = [r["cycle"] for r in iter_cycles(path)]
-    assert summary.cycles == 1500
+    # 1.5 s of 1 ms slots: each ran a cycle or was skipped after a late one (counted).
+    assert summary.cycles + summary.skipped_periods in (1500, 1501)
+    assert summary.cycles > 1000
     assert cycles == list(range(summary.cycles))
     assert counts["cycles"] == summary.cycles and counts["dropped"] == 0
     # Every overrun the loop counted is in the log, and no other.
