@@ -72,6 +72,8 @@ class ControllerConfig:
     max_x0_speed_m_s: float
     max_stiffness_rate_n_m_s: float
     max_damping_rate_n_s_m_s: float
+    inertia_kg: tuple[tuple[float, ...], ...]
+    max_inertia_rate_kg_s: float
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,8 @@ class LimitsConfig:
     torque_nm: tuple[float, ...]
     stiffness_max_n_m: float
     damping_max_n_s_m: float
+    inertia_min_kg: float
+    inertia_max_kg: float
     workspace_min_m: tuple[float, ...]
     workspace_max_m: tuple[float, ...]
 
@@ -287,6 +291,8 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         torque_nm=_vec("limits", "torque_nm", _req(t, "limits", "torque_nm"), n, lo=0, lo_open=True),
         stiffness_max_n_m=_num("limits", "stiffness_max_n_m", _req(t, "limits", "stiffness_max_n_m", 5000.0), 0, lo_open=True),
         damping_max_n_s_m=_num("limits", "damping_max_n_s_m", _req(t, "limits", "damping_max_n_s_m", 500.0), 0, lo_open=True),
+        inertia_min_kg=_num("limits", "inertia_min_kg", _req(t, "limits", "inertia_min_kg", 0.2), 0, lo_open=True),
+        inertia_max_kg=_num("limits", "inertia_max_kg", _req(t, "limits", "inertia_max_kg", 50.0), 0, lo_open=True),
         workspace_min_m=_vec("limits", "workspace_min_m", _req(t, "limits", "workspace_min_m", [-2.0, -2.0]), m),
         workspace_max_m=_vec("limits", "workspace_max_m", _req(t, "limits", "workspace_max_m", [2.0, 2.0]), m),
     )
@@ -296,7 +302,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
 
     t = _table(raw, "controller")
     controller = ControllerConfig(
-        law=_str("controller", "law", _req(t, "controller", "law", "stiffness"), ("stiffness",)),
+        law=_str("controller", "law", _req(t, "controller", "law", "stiffness"), ("stiffness", "inertia")),
         gravity_compensation=_bool("controller", "gravity_compensation", _req(t, "controller", "gravity_compensation", True)),
         x0_m=_vec("controller", "x0_m", _req(t, "controller", "x0_m"), m),
         stiffness_n_m=_mat("controller", "stiffness_n_m", _req(t, "controller", "stiffness_n_m"), m),
@@ -304,7 +310,12 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         max_x0_speed_m_s=_num("controller", "max_x0_speed_m_s", _req(t, "controller", "max_x0_speed_m_s", 0.5), 0, lo_open=True),
         max_stiffness_rate_n_m_s=_num("controller", "max_stiffness_rate_n_m_s", _req(t, "controller", "max_stiffness_rate_n_m_s", 2000.0), 0, lo_open=True),
         max_damping_rate_n_s_m_s=_num("controller", "max_damping_rate_n_s_m_s", _req(t, "controller", "max_damping_rate_n_s_m_s", 200.0), 0, lo_open=True),
+        inertia_kg=_mat("controller", "inertia_kg", _req(t, "controller", "inertia_kg", [[2.0, 0.0], [0.0, 2.0]]), m),
+        max_inertia_rate_kg_s=_num("controller", "max_inertia_rate_kg_s", _req(t, "controller", "max_inertia_rate_kg_s", 10.0), 0, lo_open=True),
     )
+    if np.linalg.eigvalsh(np.array(controller.inertia_kg)).min() < limits.inertia_min_kg:
+        raise ConfigError(f"[controller] inertia_kg = {[list(r) for r in controller.inertia_kg]}: must be "
+                          f"positive definite with eigenvalues >= [limits] inertia_min_kg = {limits.inertia_min_kg}")
 
     t = _table(raw, "safety")
     r = t.get("reactions", {})

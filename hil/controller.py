@@ -9,8 +9,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from control.errors import NonFiniteTorque
-from control.laws import Setpoint, StiffnessTerms, stiffness_damping
+from control.errors import ControlError
+from control.inertia_shaping import inertia_shaping
+from control.laws import Setpoint, stiffness_damping
 from control.model import RobotModel, TaskSpace, planar_chain
 from hil.config import Config
 from hil.safety import Fault, Health, SafetyResult, SafetySpec, SafetyStage, StopCategory
@@ -33,8 +34,36 @@ def safety_spec(cfg: Config) -> SafetySpec:
     )
 
 
+LAW_STIFFNESS, LAW_INERTIA = 0, 1
+LAWS = {"stiffness": LAW_STIFFNESS, "inertia": LAW_INERTIA}
+
+
+class LawTerms(NamedTuple):
+    """The terms of either law in one shape, for the loop, the log and replay."""
+
+    law: int  # LAW_STIFFNESS or LAW_INERTIA
+    x: np.ndarray  # L(θ) (m,)
+    v: np.ndarray  # J ω (m,)
+    f_elastic: np.ndarray  # K (X0 − X) (m,)
+    f_viscous: np.ndarray  # B (V0 − V) (m,)
+    tau_impedance: np.ndarray  # torque of spring and damper (n,)
+    tau_force: np.ndarray  # F_int feedback torques, inertia shaping only (n,)
+    tau_dynamics: np.ndarray  # −I J⁻¹ G + C + null space, inertia shaping only (n,)
+    tau_gravity: np.ndarray  # S(θ) (n,)
+    tau: np.ndarray  # T_act (n,)
+
+
+def task_force(f_int: np.ndarray, task_dim: int) -> np.ndarray:
+    """The F/T sample (fx, fy, fz, tx, ty, tz, world frame, on the end-point) in task coordinates."""
+    if task_dim == 2:
+        return f_int[:2].copy()
+    if task_dim == 3:
+        return np.array([f_int[0], f_int[1], f_int[5]])
+    return f_int[:6].copy()
+
+
 class CycleOutput(NamedTuple):
-    terms: StiffnessTerms
+    terms: LawTerms
     safety: SafetyResult
 
     @property
@@ -51,16 +80,27 @@ class Controller:
         self.safety = SafetyStage(safety_spec(cfg), 1.0 / cfg.loop.rate_hz)
         self.gravity_compensation = cfg.controller.gravity_compensation
 
-    def law(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint) -> StiffnessTerms:
-        """Every term of the law; NaN-filled terms when it cannot give a finite torque."""
+    def law(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
+            law: int = LAW_STIFFNESS) -> LawTerms:
+        """Every term of the chosen law; NaN-filled terms when it cannot give a finite torque
+        (the safety stage then latches NON_FINITE)."""
+        n = self.model.nv
         try:
-            return stiffness_damping(self.model, q, dq, sp, self.gravity_compensation)
-        except NonFiniteTorque:
-            n, m = self.model.nv, self.model.task_dim
+            if law == LAW_INERTIA:
+                t = inertia_shaping(self.model, q, dq, sp, task_force(f_int, self.model.task_dim),
+                                    gravity_compensation=self.gravity_compensation)
+                return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_elastic + t.tau_viscous,
+                                t.tau_force, t.tau_drift + t.tau_coriolis + t.tau_null, t.tau_gravity, t.tau)
+            t = stiffness_damping(self.model, q, dq, sp, self.gravity_compensation)
+            zero = np.zeros(n)
+            return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_impedance, zero, zero,
+                            t.tau_gravity, t.tau)
+        except ControlError:
+            m = self.model.task_dim
             nan_m, nan_n = np.full(m, np.nan), np.full(n, np.nan)
-            return StiffnessTerms(nan_m, nan_m, nan_m, nan_m, nan_n, nan_n, nan_n, nan_n)
+            return LawTerms(law, nan_m, nan_m, nan_m, nan_m, nan_n, nan_n, nan_n, nan_n, nan_n)
 
     def compute(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
-                health: Health) -> CycleOutput:
-        terms = self.law(q, dq, f_int, sp)
+                health: Health, law: int = LAW_STIFFNESS) -> CycleOutput:
+        terms = self.law(q, dq, f_int, sp, law)
         return CycleOutput(terms, self.safety.step(terms.tau, q, dq, terms.tau_gravity, health))

@@ -68,7 +68,8 @@ def start_publisher(endpoint: str, robot: str, steps) -> subprocess.Popen:
 def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
     """Read the log back: contact force against commanded stiffness in each phase."""
     recs = list(iter_cycles(mcap_path))
-    t = np.array([r["cycle"] for r in recs]) / cfg.loop.rate_hz
+    t_ns = np.array([r["t_mono_ns"] for r in recs])
+    t = (t_ns - t_ns[0]) / 1e9 if len(t_ns) else t_ns  # wall time: skipped periods leave gaps
     x = np.array([r["x"] for r in recs])
     x0 = np.array([r["x0"] for r in recs])
     K = np.array([r["K"] for r in recs])

@@ -10,6 +10,7 @@ HilError
 ├── SetpointError      a setpoint was refused (the active setpoint is untouched)
 ├── CommandError       a command over Zenoh was malformed or unknown
 ├── BusError           the CAN bus cannot be opened or used
+│   └── BusLoadError        the configured cycle needs more than the allowed bus load (70 %)
 ├── StartupError       drives or sensor did not come up (wrong protocol version, no answer)
 └── LogError           an MCAP log cannot be written, read or replayed
 """
@@ -61,3 +62,8 @@ class StartupError(HilError):
 
 class LogError(HilError):
     """Example: replaying an MCAP file that has no ``/hil/cycle`` channel."""
+
+
+class BusLoadError(BusError):
+    """Example: 7 joints and F/T at 1 kHz need ~200 % of a classic 1 Mbit/s bus; refused at start."""
+

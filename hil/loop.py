@@ -37,7 +37,7 @@ from drivers.protocol import (
 )
 from hil import rt
 from hil.config import Config
-from hil.controller import Controller
+from hil.controller import LAWS, Controller
 from hil.errors import ProtocolError, StartupError
 from hil.commands import parse_command, reply_error, reply_ok
 from hil.errors import CommandError
@@ -269,7 +269,8 @@ class ControlLoop:
             "drives": [s.name.lower() for s in self.drive_state],
             "rejected_frames": self.rejected_frames, "missing_frames": self.missing_frames,
             "x": self._last_x.tolist(),
-            "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist()},
+            "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
+                                                 "M": sp.M.tolist(), "law": self.smoother.law},
         }
 
     def _nmt(self, command: NmtCommand) -> None:
@@ -367,7 +368,8 @@ class ControlLoop:
             self.f_int[:] = (fs["Fx"], fs["Fy"], fs["Fz"], ts["Tx"], ts["Ty"], ts["Tz"])
         health = Health(state_fresh, ft_fresh, any(s is DriveState.FAULT for s in self.drive_state), False)
         sp = self.smoother.step(self.dt_s)
-        out = self.controller.compute(self.q, self.dq, self.f_int, sp, health)
+        law = LAWS[self.smoother.law]
+        out = self.controller.compute(self.q, self.dq, self.f_int, sp, health, law)
         res = out.safety
         flags = res.flags
         for fault, reason in res.new_faults:
@@ -409,6 +411,10 @@ class ControlLoop:
             v[sl["tau_gravity"]] = terms.tau_gravity
             v[sl["tau_cmd"]] = terms.tau
             v[sl["tau_limited"]] = res.tau
+            v[sl["law"]] = law
+            v[sl["M"]] = sp.M.ravel()
+            v[sl["tau_force"]] = terms.tau_force
+            v[sl["tau_dynamics"]] = terms.tau_dynamics
             hbits = ((HEALTH_STATE_FRESH if health.state_fresh else 0) | (HEALTH_FT_FRESH if health.ft_fresh else 0)
                      | (HEALTH_DRIVE_FAULT if health.drive_fault else 0) | (HEALTH_BUS_ERROR if health.bus_error else 0))
             header = (k, t_start_ns, t_start_ns + self.wall_offset_ns, int(flags),

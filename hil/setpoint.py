@@ -24,7 +24,8 @@ from control.laws import Setpoint
 from hil.config import ControllerConfig, LimitsConfig
 from hil.errors import SetpointError
 
-SETPOINT_KEYS = ("x0", "v0", "K", "B")
+SETPOINT_KEYS = ("x0", "v0", "K", "B", "M", "law")
+LAW_NAMES = ("stiffness", "inertia")
 
 _GAIN = {"oneOf": [{"type": "number", "minimum": 0}, {"type": "array", "items": {"type": "number"}},
                    {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}]}
@@ -42,6 +43,10 @@ SETPOINT_JSON_SCHEMA = {
         "K": dict(_GAIN, description="stiffness [N/m]: number (isotropic), list (diagonal) or "
                   "matrix; symmetric positive semi-definite, within limits"),
         "B": dict(_GAIN, description="damping [N s/m]: same forms as K"),
+        "M": dict(_GAIN, description="apparent inertia [kg] for the inertia-shaping law: same forms, "
+                  "positive definite, within limits"),
+        "law": {"enum": list(LAW_NAMES), "description": "stiffness: Jacobian-transpose K, B (eq. 4, 7); "
+                "inertia: inertia shaping with force feedback (eq. 15)"},
     },
 }
 
@@ -54,6 +59,8 @@ class SetpointRequest:
     v0: np.ndarray | None = None
     K: np.ndarray | None = None
     B: np.ndarray | None = None
+    M: np.ndarray | None = None
+    law: str | None = None
 
 
 def _finite_array(key: str, value, shape_hint: str) -> np.ndarray:
@@ -112,7 +119,7 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
     if not msg:
         raise SetpointError(f"empty setpoint; give at least one of {list(SETPOINT_KEYS)}")
     m = task_dim
-    x0 = v0 = K = B = None
+    x0 = v0 = K = B = M = law = None
     if "x0" in msg:
         x0 = _vector("x0", msg["x0"], m)
         lo, hi = np.array(limits.workspace_min_m), np.array(limits.workspace_max_m)
@@ -125,11 +132,24 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
         K = _gain("K", msg["K"], m, limits.stiffness_max_n_m, "N/m")
     if "B" in msg:
         B = _gain("B", msg["B"], m, limits.damping_max_n_s_m, "N s/m")
-    return SetpointRequest(x0, v0, K, B)
+    if "M" in msg:
+        M = _gain("M", msg["M"], m, limits.inertia_max_kg, "kg")
+        low = float(np.linalg.eigvalsh(M).min())
+        if low < limits.inertia_min_kg:
+            raise SetpointError(f"M: smallest eigenvalue {low:.6g} kg is below the limit "
+                                f"{limits.inertia_min_kg:g} kg (M must be positive definite)")
+    if "law" in msg:
+        law = msg["law"]
+        if law not in LAW_NAMES:
+            raise SetpointError(f"law = {law!r}: allowed are {list(LAW_NAMES)}")
+    return SetpointRequest(x0, v0, K, B, M, law)
 
 
 def request_to_json(req: SetpointRequest) -> dict:
-    return {k: getattr(req, k).tolist() for k in SETPOINT_KEYS if getattr(req, k) is not None}
+    out = {k: getattr(req, k).tolist() for k in SETPOINT_KEYS[:5] if getattr(req, k) is not None}
+    if req.law is not None:
+        out["law"] = req.law
+    return out
 
 
 def _toward(active: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
@@ -147,21 +167,26 @@ class Smoother:
         m = len(cfg.x0_m)
         K = np.array(cfg.stiffness_n_m, dtype=float)
         B = np.array(cfg.damping_n_s_m, dtype=float)
-        self.active = Setpoint(np.array(x_start, dtype=float), np.zeros(m), K, B)
-        self.target = Setpoint(np.array(cfg.x0_m, dtype=float), np.zeros(m), K.copy(), B.copy())
+        M = np.array(cfg.inertia_kg, dtype=float)
+        self.active = Setpoint(np.array(x_start, dtype=float), np.zeros(m), K, B, M)
+        self.target = Setpoint(np.array(cfg.x0_m, dtype=float), np.zeros(m), K.copy(), B.copy(), M.copy())
+        self.law = cfg.law  # switches at once; the torque-rate limit smooths the change
         self.cfg = cfg
 
     def rebase(self, x_now: np.ndarray) -> None:
         """Restart the active X0 from the measured end-point (after a stop): no jump on enable."""
         a = self.active
-        self.active = Setpoint(np.array(x_now, dtype=float), np.zeros_like(a.v0), a.K, a.B)
+        self.active = Setpoint(np.array(x_now, dtype=float), np.zeros_like(a.v0), a.K, a.B, a.M)
 
     def apply(self, req: SetpointRequest) -> None:
         t = self.target
         self.target = Setpoint(
             t.x0 if req.x0 is None else req.x0, t.v0 if req.v0 is None else req.v0,
             t.K if req.K is None else req.K, t.B if req.B is None else req.B,
+            t.M if req.M is None else req.M,
         )
+        if req.law is not None:
+            self.law = req.law
 
     def step(self, dt_s: float) -> Setpoint:
         a, t, c = self.active, self.target, self.cfg
@@ -173,5 +198,6 @@ class Smoother:
             x0, t.v0.copy(),
             _toward(a.K, t.K, c.max_stiffness_rate_n_m_s * dt_s),
             _toward(a.B, t.B, c.max_damping_rate_n_s_m_s * dt_s),
+            _toward(a.M, t.M, c.max_inertia_rate_kg_s * dt_s),
         )
         return self.active

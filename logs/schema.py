@@ -18,9 +18,13 @@ TOPIC_CYCLE = "/hil/cycle"
 TOPIC_CAN = "/hil/can"
 TOPIC_SETPOINT = "/hil/setpoint"
 TOPIC_LOG = "/hil/log"
+TOPIC_PERTURBATION = "/hil/perturbation"
 
 # Record kinds on the loop → writer pipe: u8 kind, u32 length, payload.
 KIND_META, KIND_CYCLE, KIND_FRAMES, KIND_SETPOINT, KIND_EVENT = 1, 2, 3, 4, 5
+# JSON payloads: the recorder's own counts (handed, dropped), sent when drops happen and at
+# close; a known external force applied to the end-point (PERTURBATION_SCHEMA below).
+KIND_STATS, KIND_PERTURBATION = 6, 7
 RECORD_HEADER = struct.Struct("<BI")
 # Cycle header: cycle index, monotonic ns, wall ns, fault flags, rejected frames this cycle,
 # missing frames this cycle, overrun (0/1), health bits (HEALTH_*: the safety stage's inputs),
@@ -56,10 +60,15 @@ def cycle_fields(n_joints: int, task_dim: int) -> list[Field]:
         Field("B", (m, m), "active damping [N s/m]"),
         Field("f_elastic", (m,), "K (X0 - X) [N]"),
         Field("f_viscous", (m,), "B (V0 - V) [N]"),
-        Field("tau_impedance", (n,), "J' (f_elastic + f_viscous) [N m]"),
+        Field("tau_impedance", (n,), "torque of the spring and damper: J' (f_elastic + f_viscous), "
+              "or I J^-1 M^-1 (f_elastic + f_viscous) in inertia shaping [N m]"),
         Field("tau_gravity", (n,), "gravity compensation S(theta) [N m]"),
         Field("tau_cmd", (n,), "law output T_act, before the safety stage [N m]"),
         Field("tau_limited", (n,), "torque sent, after the safety stage [N m]"),
+        Field("law", (), "law of this cycle: 0 stiffness + damping (eq. 4, 7), 1 inertia shaping (eq. 15)"),
+        Field("M", (m, m), "active apparent inertia [kg] (used by the inertia-shaping law)"),
+        Field("tau_force", (n,), "inertia shaping: I J^-1 M^-1 F_int - J' F_int [N m]; 0 otherwise"),
+        Field("tau_dynamics", (n,), "inertia shaping: -I J^-1 G + C + null-space terms [N m]; 0 otherwise"),
     ]
 
 
@@ -156,3 +165,36 @@ FOXGLOVE_LOG_SCHEMA = {
         "line": {"type": "integer"},
     },
 }
+
+
+# A known external force applied to the end-point (the sim's scripted pulses, or a test rig),
+# recorded so ``hil identify`` can regress on it. Zero-order hold: ``force`` acts from the state
+# sample of ``cycle`` (or, without ``cycle``, from wall time ``t_ns``) until the next message, so
+# a pulse is two messages: its force at its start, zeros at its end.
+PERTURBATION_SCHEMA = {
+    "title": "hil.Perturbation",
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer", "description": "wall-clock time the force starts to act [ns]"},
+        "cycle": {"type": ["integer", "null"],
+                  "description": "first cycle whose state sample precedes the force (exact alignment)"},
+        "force": {"type": "array", "items": {"type": "number"},
+                  "description": "force on the end-point in task coordinates [N] (then torque [N m] "
+                                 "for orientation axes); task_dim or 6 entries"},
+        "source": {"type": "string", "description": "who applied it, e.g. 'sim'"},
+    },
+    "required": ["t_ns", "force"],
+}
+
+# Metadata names (MCAP metadata records) beside "config" and "run".
+META_SEGMENT = "segment"  # this file's place in a rotated run: index, first cycle, previous file
+META_RECORDER = "recorder"  # the recorder's counts at close: handed, dropped
+META_RECOVERY = "recovery"  # written by ``hil logs recover``: source, what was lost
+
+
+def segment_path(base, index: int):
+    """File ``index`` (1-based) of a rotated run: ``run.mcap`` → ``run-0001.mcap``."""
+    from pathlib import Path
+
+    base = Path(base)
+    return base.with_name(f"{base.stem}-{index:04d}{base.suffix or '.mcap'}")

@@ -61,7 +61,7 @@ def test_silent_target_ramps_down_disables_and_recovers_on_command(embedded_cfg,
     recs = list(iter_cycles(path))
     cats = np.array([r["stop_category"] for r in recs])
     first = int(np.argmax(cats == 1))
-    assert cats[first] == 1 and first > 400  # stale state -> category 1 (ramp down, disable)
+    assert cats[first] == 1 and first > 100 and np.all(cats[:first] == -1)  # stale -> category 1
     ramp = np.array([r["tau_limited"] for r in recs[first:first + 250]])
     assert np.all(ramp[-1] == 0.0)
     assert cats[-1] == -1 and np.any(np.array(recs[-1]["tau_limited"]) != 0.0)  # running again

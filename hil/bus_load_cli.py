@@ -1,0 +1,141 @@
+"""``hil analyze bus-load``: the worst-case CAN bus budget of a configuration (drivers/bus_load.py).
+
+:func:`register` adds the subcommand to the sub-parsers of ``hil analyze``. Either a config file
+(``--config FILE``: joints from ``[robot] links_m``, rate from ``[loop] rate_hz``, bus from
+``[bus]``; the F/T sensor is always on a configured arm) or flags (``--joints N --rate HZ
+[--ft] --bitrate B [--fd --data-bitrate D]``). Exit code 0 if the load fits the limit, 1 if not,
+2 for bad input. ``--json`` prints one object with ``frames_per_cycle``, ``bits_per_cycle``,
+``load_percent``, ``fits`` and the cost of every frame.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from hil.errors import HilError
+
+EXIT_FITS, EXIT_DOES_NOT_FIT, EXIT_BAD_INPUT = 0, 1, 2
+DEFAULT_DATA_BITRATE = 5_000_000
+
+
+def _positive_int(option: str):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer; give a positive integer for {option}")
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"{text!r} is not > 0; give a positive integer for {option}")
+        return v
+
+    parse.__name__ = option
+    return parse
+
+
+def _positive_float(option: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number; give a positive number for {option}")
+        if not v > 0 or v == float("inf"):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a positive finite number for {option}")
+        return v
+
+    parse.__name__ = option
+    return parse
+
+
+def _fail(message: str) -> int:
+    print(f"hil analyze bus-load: error: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def load_for_config(cfg, data_bitrate: int | None = None, limit_percent: float | None = None):
+    """The :class:`~drivers.bus_load.BusLoad` of a loaded :class:`~hil.config.Config`.
+
+    ``[bus] data_bitrate`` is used when the config has it, else ``data_bitrate`` (default 5 Mbit/s).
+    This is the check the service should run at start (``check_bus_load`` raises above 70 %).
+    """
+    from drivers.bus_load import DEFAULT_LIMIT_PERCENT, bus_load
+
+    bus = cfg.bus
+    dbr = data_bitrate or getattr(bus, "data_bitrate", None) or DEFAULT_DATA_BITRATE
+    return bus_load(cfg.robot.n_joints, cfg.loop.rate_hz, ft=True, bitrate=bus.bitrate, fd=bus.fd,
+                    data_bitrate=dbr if bus.fd else None,
+                    limit_percent=DEFAULT_LIMIT_PERCENT if limit_percent is None else limit_percent)
+
+
+def run_bus_load(args: argparse.Namespace) -> int:
+    from drivers.bus_load import bus_load
+
+    if args.config is not None:
+        given = [o for o, v in (("--joints", args.joints), ("--rate", args.rate), ("--bitrate", args.bitrate))
+                 if v is not None] + (["--fd"] if args.fd else []) + (["--ft"] if args.ft else [])
+        if given:
+            return _fail(f"--config FILE takes the arm and bus from the file; drop {', '.join(given)}")
+        from hil.config import load_config
+
+        try:
+            cfg = load_config(args.config)
+            load = load_for_config(cfg, args.data_bitrate, args.limit)
+        except HilError as exc:
+            return _fail(str(exc))
+        source = args.config
+    else:
+        missing = [o for o, v in (("--joints", args.joints), ("--rate", args.rate), ("--bitrate", args.bitrate))
+                   if v is None]
+        if missing:
+            return _fail(f"give --config FILE, or {', '.join(missing)} (with --joints N --rate HZ "
+                         "--bitrate B [--ft] [--fd --data-bitrate D])")
+        if args.data_bitrate is not None and not args.fd:
+            return _fail("--data-bitrate is for CAN FD: add --fd")
+        if not 1 <= args.joints <= 7:
+            return _fail(f"--joints {args.joints}: the DBC defines 1..7 joints")
+        try:
+            load = bus_load(args.joints, args.rate, ft=args.ft, bitrate=args.bitrate, fd=args.fd,
+                            data_bitrate=(args.data_bitrate or DEFAULT_DATA_BITRATE) if args.fd else None,
+                            limit_percent=args.limit)
+        except ValueError as exc:
+            return _fail(str(exc))
+        source = None
+    if args.json:
+        out = load.to_dict()
+        out["config"] = source
+        print(json.dumps(out))
+    else:
+        kind = (f"CAN FD {load.bitrate / 1e6:g}/{load.data_bitrate / 1e6:g} Mbit/s" if load.fd
+                else f"classic CAN {load.bitrate / 1e6:g} Mbit/s")
+        print(f"{load.n_joints} joints{' + F/T' if load.ft else ''} at {load.rate_hz:g} Hz on {kind}")
+        print(f"{'frame':14s} {'id':>6s} {'bytes':>5s} {'per cycle':>9s} {'bits':>9s} {'us':>8s}")
+        for f in load.frames:
+            bits = f"{f.nominal_bits}+{f.data_bits}" if f.fd else f"{f.nominal_bits}"
+            print(f"{f.name:14s} 0x{f.frame_id:03X} {f.length:5d} {f.per_cycle:9.3g} {bits:>9s} {f.time_us:8.1f}")
+        print(f"frames a cycle  {load.frames_per_cycle} (+ {load.heartbeat_frames_per_cycle:.3g} heartbeats)")
+        print(f"bits a cycle    {load.bits_per_cycle:.0f} worst case ({load.bus_time_per_cycle_us:.0f} us "
+              f"of {load.period_us:.0f} us)")
+        print(f"load            {load.load_percent:.1f} % (limit {load.limit_percent:g} %): "
+              + ("fits" if load.fits else "DOES NOT FIT"))
+    return EXIT_FITS if load.fits else EXIT_DOES_NOT_FIT
+
+
+def register(subparsers) -> None:
+    """Add ``bus-load`` to the sub-parsers of ``hil analyze``."""
+    p = subparsers.add_parser(
+        "bus-load", help="worst-case CAN bus load of a configuration (bit stuffing, 70 %% limit)",
+        description="Frames, worst-case bits (bit stuffing) and load of one control cycle on "
+                    "classic CAN or CAN FD, from the DBC. Exit 0 if it fits the limit, 1 if not.")
+    p.add_argument("--config", metavar="FILE", help="a hil TOML config (arm, loop rate, bus)")
+    p.add_argument("--joints", type=_positive_int("--joints"), metavar="N", help="number of joints (1..7)")
+    p.add_argument("--rate", type=_positive_float("--rate"), metavar="HZ", help="loop rate [Hz]")
+    p.add_argument("--ft", action="store_true", help="a F/T sensor on the bus")
+    p.add_argument("--bitrate", type=_positive_int("--bitrate"), metavar="B",
+                   help="(nominal) bit rate [bit/s], e.g. 1000000")
+    p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switch and packed frames")
+    p.add_argument("--data-bitrate", type=_positive_int("--data-bitrate"), metavar="D",
+                   help=f"CAN FD data-phase bit rate [bit/s] (default {DEFAULT_DATA_BITRATE})")
+    p.add_argument("--limit", type=_positive_float("--limit"), default=70.0, metavar="PERCENT",
+                   help="the highest acceptable load [%%] (default 70)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=run_bus_load)

@@ -1,0 +1,203 @@
+"""The log commands of ``hil``: ``replay``, ``logs info|recover`` and ``identify``.
+
+``register(subparsers)`` adds them to the ``hil`` parser; each sets ``func`` returning an exit
+code: 0 ok, 1 the check failed (replay --verify found a difference), 2 bad input (a missing
+file, not an MCAP file, no /hil/cycle channel, a bad option), with a message that names the
+file and what was expected. ``python -m hil.logs_cli ...`` runs them on their own.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from hil.errors import HilError
+
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+
+def _guard(name: str, fn):
+    """Run ``fn(args)``; a HilError (LogError, BusError...) becomes a message and exit 2."""
+
+    def run(args) -> int:
+        try:
+            return fn(args)
+        except HilError as exc:
+            print(f"hil {name}: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+
+    return run
+
+
+def _progress(args) -> bool | None:
+    return True if getattr(args, "progress", False) else None
+
+
+def _emit(args, result: dict, text: str) -> None:
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(text)
+
+
+# --- replay ------------------------------------------------------------------------------------
+def _cmd_replay(args) -> int:
+    modes = [m for m in ("verify", "to_can", "to_zenoh", "csv", "plot") if getattr(args, m)]
+    if not modes:
+        print("hil replay: give at least one of --verify, --to-can CHANNEL, --to-zenoh, --csv FILE, "
+              "--plot FILE", file=sys.stderr)
+        return EXIT_USAGE
+    if args.to_zenoh and not args.connect:
+        print("hil replay: --to-zenoh needs --connect ENDPOINT (e.g. tcp/127.0.0.1:7447)", file=sys.stderr)
+        return EXIT_USAGE
+    from logs.info import check_hil_log
+
+    for path in args.log:
+        check_hil_log(path)
+    result: dict = {}
+    lines: list[str] = []
+    code = EXIT_OK
+    prog = _progress(args)
+    if args.verify:
+        from logs.replay import format_verify, verify
+
+        r = verify(args.log, args.tolerance, progress=prog)
+        result.update(r)  # top-level keys kept as before (cycles, max_abs_torque_diff, ok...)
+        lines.append(format_verify(r))
+        if not r["ok"]:
+            code = EXIT_FAIL
+    if args.csv:
+        from logs.export import to_csv
+
+        r = to_csv(args.log, args.csv, progress=prog)
+        result["csv"] = r
+        lines.append(f"csv: {r['rows']} rows x {r['columns']} columns -> {r['csv']}")
+    if args.plot:
+        from logs.export import plot
+
+        r = plot(args.log, args.plot, progress=prog, title=", ".join(args.log))
+        result["plot"] = r
+        lines.append(f"plot: {r['cycles']} cycles -> {r['plot']}")
+    if args.to_can:
+        from logs.player import to_can
+
+        r = to_can(args.log, args.to_can, args.interface, args.speed, args.direction, args.fd,
+                   args.skip_rejected, progress=prog)
+        result["to_can"] = r
+        lines.append(f"to-can: {r['frames_sent']} frames to {r['to_can']} in {r['elapsed_s']:.3f} s "
+                     f"(recorded {r['recorded_s']:.3f} s at speed {r['speed']:g}); late p99 {r['late_p99_us']:.0f} us")
+    if args.to_zenoh:
+        from logs.player import to_zenoh
+
+        r = to_zenoh(args.log, args.connect, args.robot, args.speed, args.state_every,
+                     not args.no_setpoints, args.accepted_only, progress=prog)
+        result["to_zenoh"] = r
+        lines.append(f"to-zenoh: {r['state']} states to {r['state_key']}, {r['setpoints']} setpoints to "
+                     f"{r['setpoint_key']} in {r['elapsed_s']:.3f} s"
+                     + ("" if r["matched_subscriber"] else " (no subscriber was listening)"))
+    _emit(args, result, "\n".join(lines))
+    return code
+
+
+# --- logs info / recover -----------------------------------------------------------------------
+def _cmd_info(args) -> int:
+    from logs.info import format_info, info
+
+    results = [info(p, progress=_progress(args)) for p in args.file]
+    if args.json:
+        print(json.dumps(results[0] if len(results) == 1 else results))
+    else:
+        print("\n".join(format_info(r) for r in results))
+    return EXIT_OK
+
+
+def _cmd_recover(args) -> int:
+    from logs.recover import format_recover, recover
+
+    r = recover(args.input, args.output, progress=_progress(args))
+    _emit(args, r, format_recover(r))
+    return EXIT_OK
+
+
+# --- identify ----------------------------------------------------------------------------------
+def _cmd_identify(args) -> int:
+    from logs.identify import format_identify, identify
+
+    r = identify(args.log, force_source=args.force, start_s=args.start, end_s=args.end,
+                 cutoff_hz=args.cutoff_hz, max_lag=args.max_lag)
+    _emit(args, r, format_identify(r))
+    return EXIT_OK
+
+
+def register(sub) -> None:
+    """Add ``replay``, ``logs`` (info, recover) and ``identify`` to ``hil``'s subparsers."""
+    r = sub.add_parser("replay", help="replay a run's MCAP file: verify, to a CAN bus, to Zenoh, CSV, plot",
+                       description="Replay one run (several files of a rotated run, in order).")
+    r.add_argument("log", nargs="+", help="the run's .mcap file(s)")
+    r.add_argument("--verify", action="store_true", help="re-run the controller over the recorded inputs "
+                   "and compare torques; exit 1 and name the first differing cycle if not equal")
+    r.add_argument("--tolerance", type=float, default=0.0, help="allowed |difference| for --verify [N m]")
+    r.add_argument("--to-can", metavar="CHANNEL", help="re-send the recorded CAN frames with their timing")
+    r.add_argument("--interface", choices=("socketcan", "virtual", "inproc"), default="socketcan",
+                   help="bus interface for --to-can [default socketcan]")
+    r.add_argument("--fd", action="store_true", help="open the --to-can bus in CAN FD mode")
+    r.add_argument("--direction", choices=("rx", "tx", "both"), default="both",
+                   help="which recorded frames --to-can sends [default both]")
+    r.add_argument("--skip-rejected", action="store_true", help="--to-can: leave out frames that failed E2E")
+    r.add_argument("--to-zenoh", action="store_true",
+                   help="re-publish state to hil/<robot>/state and setpoints to hil/<robot>/setpoint")
+    r.add_argument("--connect", metavar="ENDPOINT", help="Zenoh endpoint for --to-zenoh, e.g. tcp/127.0.0.1:7447")
+    r.add_argument("--robot", help="robot name in the Zenoh keys [default: the recorded config's]")
+    r.add_argument("--state-every", type=int, default=1, help="--to-zenoh: publish every Nth cycle [default 1]")
+    r.add_argument("--no-setpoints", action="store_true", help="--to-zenoh: state only")
+    r.add_argument("--accepted-only", action="store_true", help="--to-zenoh: leave out refused setpoints")
+    r.add_argument("--speed", type=float, default=1.0, help="playback speed for --to-can/--to-zenoh [default 1]")
+    r.add_argument("--csv", metavar="FILE", help="write one row per cycle, fields flattened (q_0, K_0_1...)")
+    r.add_argument("--plot", metavar="FILE", help="write a PNG: tracking, force, torques, timing")
+    r.add_argument("--progress", action="store_true", help="progress bar on stderr even when not a terminal")
+    r.add_argument("--json", action="store_true", help="print one JSON object")
+    r.set_defaults(func=_guard("replay", _cmd_replay))
+
+    lg = sub.add_parser("logs", help="inspect and repair run logs: info, recover")
+    lsub = lg.add_subparsers(dest="logs_command", required=True)
+    i = lsub.add_parser("info", help="channels, counts, duration, cycle gaps, overruns, dropped records")
+    i.add_argument("file", nargs="+", help=".mcap file(s)")
+    i.add_argument("--progress", action="store_true")
+    i.add_argument("--json", action="store_true", help="print JSON (one object per file)")
+    i.set_defaults(func=_guard("logs info", _cmd_info))
+    rc = lsub.add_parser("recover", help="a complete copy of what a killed run left in its file")
+    rc.add_argument("input", help="the (truncated) .mcap file")
+    rc.add_argument("-o", "--output", required=True, help="the complete .mcap file to write")
+    rc.add_argument("--progress", action="store_true")
+    rc.add_argument("--json", action="store_true", help="print JSON: recovered_cycles, first_cycle, last_cycle...")
+    rc.set_defaults(func=_guard("logs recover", _cmd_recover))
+
+    d = sub.add_parser("identify", help="estimate the rendered K, B, M per axis from a logged perturbation")
+    d.add_argument("log", help="the run's .mcap file")
+    d.add_argument("--force", choices=("auto", "perturbation", "f_int"), default="auto",
+                   help="external force: the recorded pulses (/hil/perturbation) or the F/T sample "
+                        "[default: pulses when recorded]")
+    d.add_argument("--start", type=float, default=None, help="window start, from the first cycle [s]")
+    d.add_argument("--end", type=float, default=None, help="window end, from the first cycle [s]")
+    d.add_argument("--cutoff-hz", type=float, default=20.0, help="low-pass on every signal [Hz, default 20]")
+    d.add_argument("--max-lag", type=int, default=2, help="search force timing offsets up to N cycles")
+    d.add_argument("--json", action="store_true", help='print {"axes": [{"axis", "k_cmd", "k_est", ...}]}')
+    d.set_defaults(func=_guard("identify", _cmd_identify))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hil", description="hil log commands: replay, logs, identify")
+    register(p.add_subparsers(dest="command", required=True))
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
