@@ -108,3 +108,28 @@ def test_replay_reports_the_first_differing_cycle(ran, tmp_path):
     result = verify(out)
     assert not result["ok"] and result["first_differing_cycle"] == 0
     assert result["max_abs_torque_diff"] > 0.1
+
+
+def test_inertia_shaping_law_in_the_loop_tracks_and_replays(embedded_cfg, tmp_path):
+    cfg = embedded_cfg
+    path = tmp_path / "inertia.mcap"
+    service = Service(cfg, path)
+    pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
+    try:
+        assert pub.wait_for_subscriber(5.0)
+        service.loop.startup()
+        pub.put({"law": "inertia", "M": 1.5, "x0": [0.5, 0.35], "K": 300.0, "B": 40.0})
+        service.loop.run(1.5)
+        service.loop.shutdown()
+    finally:
+        pub.close()
+        service.close()
+    recs = list(iter_cycles(path))
+    laws = [r["law"] for r in recs]
+    assert set(laws) <= {0, 1} and laws[-1] == 1  # the setpoint switched the law to inertia shaping
+    last = recs[-1]
+    np.testing.assert_allclose(last["M"], 1.5 * np.eye(2))
+    np.testing.assert_allclose(last["x"], [0.5, 0.35], atol=3e-3)
+    assert any(abs(v) > 0 for r in recs[-50:] for v in r["tau_dynamics"])
+    result = verify(path)
+    assert result["bit_exact"], result
