@@ -74,6 +74,7 @@ class ControllerConfig:
     max_damping_rate_n_s_m_s: float
     inertia_kg: tuple[tuple[float, ...], ...]
     max_inertia_rate_kg_s: float
+    setpoint_timeout_s: float  # a moving stream (V0 != 0) silent this long → hold the pose
 
 
 @dataclass(frozen=True)
@@ -312,6 +313,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         max_damping_rate_n_s_m_s=_num("controller", "max_damping_rate_n_s_m_s", _req(t, "controller", "max_damping_rate_n_s_m_s", 200.0), 0, lo_open=True),
         inertia_kg=_mat("controller", "inertia_kg", _req(t, "controller", "inertia_kg", [[2.0, 0.0], [0.0, 2.0]]), m),
         max_inertia_rate_kg_s=_num("controller", "max_inertia_rate_kg_s", _req(t, "controller", "max_inertia_rate_kg_s", 10.0), 0, lo_open=True),
+        setpoint_timeout_s=_num("controller", "setpoint_timeout_s", _req(t, "controller", "setpoint_timeout_s", 0.2), 0.001, 60.0),
     )
     if np.linalg.eigvalsh(np.array(controller.inertia_kg)).min() < limits.inertia_min_kg:
         raise ConfigError(f"[controller] inertia_kg = {[list(r) for r in controller.inertia_kg]}: must be "

@@ -118,6 +118,8 @@ class ControlLoop:
         self._pending: dict[str, list] = {"enable": [], "disable": [], "reset_fault": []}
         self._reset_deadline = 0
         self._last_health = Health(True, True, False, False)
+        self._last_setpoint_cycle = 0
+        self._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
         self._last_x = np.zeros(self.model.task_dim)
         self.events: list[dict] = []  # faults and command results, newest last (bounded)
         self.rt_report: rt.RtReport | None = None
@@ -243,8 +245,19 @@ class ControlLoop:
 
     # --- the cycle -----------------------------------------------------------------------------
     def _drain_setpoints(self) -> None:
+        got = False
         for m in self.setpoints.poll():
             self._take_setpoint(m)
+            got = got or m.request is not None
+        now = self.cycles
+        if got:
+            self._last_setpoint_cycle = now
+        elif (np.any(self.smoother.target.v0 != 0.0)
+              and now - self._last_setpoint_cycle > self._stale_cycles):
+            # A moving stream went silent: stop following V0, hold the pose where X0 is now.
+            self.smoother.hold()
+            self._event(3, "setpoint_stale", f"no setpoint for {self.cfg.controller.setpoint_timeout_s} s "
+                        "while V0 != 0: holding the last pose")
         self._handle_commands()
 
     # --- commands and events ------------------------------------------------------------------

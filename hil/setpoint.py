@@ -178,6 +178,11 @@ class Smoother:
         a = self.active
         self.active = Setpoint(np.array(x_now, dtype=float), np.zeros_like(a.v0), a.K, a.B, a.M)
 
+    def hold(self) -> None:
+        """Stop where the active X0 is now: target X0 = active X0, V0 = 0 (a stale stream)."""
+        a, t = self.active, self.target
+        self.target = Setpoint(a.x0.copy(), np.zeros_like(t.v0), t.K, t.B, t.M)
+
     def apply(self, req: SetpointRequest) -> None:
         t = self.target
         self.target = Setpoint(

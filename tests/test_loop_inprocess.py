@@ -133,3 +133,26 @@ def test_inertia_shaping_law_in_the_loop_tracks_and_replays(embedded_cfg, tmp_pa
     assert any(abs(v) > 0 for r in recs[-50:] for v in r["tau_dynamics"])
     result = verify(path)
     assert result["bit_exact"], result
+
+
+def test_a_stale_moving_stream_holds_the_last_pose(embedded_cfg, tmp_path):
+    cfg = embedded_cfg
+    path = tmp_path / "stale.mcap"
+    service = Service(cfg, path)
+    pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
+    try:
+        assert pub.wait_for_subscriber(5.0)
+        service.loop.startup()
+        pub.put({"x0": [0.5, 0.4], "v0": [0.05, 0.0]})  # then silence
+        service.loop.run(1.0)
+        service.loop.shutdown()
+    finally:
+        pub.close()
+        service.close()
+    from logs.schema import TOPIC_LOG
+
+    events = [m for _t, m in iter_messages(path, TOPIC_LOG) if m["name"] == "setpoint_stale"]
+    assert len(events) == 1 and "holding the last pose" in events[0]["message"]
+    recs = list(iter_cycles(path))
+    assert recs[-1]["v0"] == [0.0, 0.0]
+    np.testing.assert_allclose(recs[-1]["x0"], recs[-100]["x0"])  # X0 no longer moves

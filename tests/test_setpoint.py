@@ -71,3 +71,25 @@ def test_a_refused_setpoint_leaves_the_target_untouched():
     with pytest.raises(SetpointError):
         sm.apply(parse({"K": [[300, 10], [0, 300]]}))
     assert sm.target is before
+
+
+def test_hold_stops_at_the_active_x0():
+    sm = Smoother(CFG.controller, np.array([0.4, 0.4]))
+    sm.apply(SetpointRequest(x0=np.array([0.6, 0.4]), v0=np.array([0.1, 0.0])))
+    for _ in range(100):
+        sm.step(1e-3)
+    here = sm.active.x0.copy()
+    sm.hold()
+    for _ in range(100):
+        a = sm.step(1e-3)
+    np.testing.assert_allclose(a.x0, here)
+    assert np.all(a.v0 == 0.0)
+
+
+def test_inertia_and_law_are_validated():
+    np.testing.assert_array_equal(parse({"M": 2.0}).M, 2.0 * np.eye(2))
+    assert parse({"law": "inertia"}).law == "inertia"
+    with pytest.raises(SetpointError, match="below the limit 0.2 kg"):
+        parse({"M": [2.0, 0.0]})
+    with pytest.raises(SetpointError, match=r"law = 'admittance': allowed are \['stiffness', 'inertia'\]"):
+        parse({"law": "admittance"})
