@@ -19,17 +19,35 @@ from hil.errors import ConfigError
 EMBEDDED_DEFAULT = "embedded-sim.toml"
 
 
+ROBOT_MODELS = ("planar", "panda", "urdf")
+TASK_SPACES = {"xy": 2, "xyphi": 3, "spatial": 6}
+PANDA_JOINTS = 7
+
+
 @dataclass(frozen=True)
 class RobotConfig:
     name: str
-    links_m: tuple[float, ...]
-    masses_kg: tuple[float, ...]
+    model: str  # "planar" (uniform rods: links_m, masses_kg), "panda" (shipped URDF), "urdf"
+    links_m: tuple[float, ...]  # planar only
+    masses_kg: tuple[float, ...]  # planar only
     gravity_m_s2: tuple[float, float, float]
     q_init_rad: tuple[float, ...]
+    task_space: str = "xy"
+    urdf: str | None = None
+    tip_frame: str | None = None
+    joints: int = 0  # from the model; set at load
 
     @property
     def n_joints(self) -> int:
-        return len(self.links_m)
+        return self.joints or len(self.links_m)
+
+    @property
+    def task_dim(self) -> int:
+        return TASK_SPACES[self.task_space]
+
+    @property
+    def position_dim(self) -> int:
+        return 3 if self.task_space == "spatial" else 2
 
 
 @dataclass(frozen=True)
@@ -75,6 +93,7 @@ class ControllerConfig:
     inertia_kg: tuple[tuple[float, ...], ...]
     max_inertia_rate_kg_s: float
     setpoint_timeout_s: float  # a moving stream (V0 != 0) silent this long → hold the pose
+    max_rotation_speed_rad_s: float = 1.0  # smoothing of the orientation part of X0
 
 
 @dataclass(frozen=True)
@@ -242,16 +261,38 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         raise ConfigError(f"{origin}: unknown section(s) {unknown}; allowed are {list(SECTIONS)}")
 
     t = _table(raw, "robot")
-    links = _vec("robot", "links_m", _req(t, "robot", "links_m"), lo=0, lo_open=True)
-    n = len(links)
-    if not 1 <= n <= 7:
-        raise ConfigError(f"[robot] links_m = {list(links)}: 1 to 7 links are supported, got {n}")
+    kind = _str("robot", "model", _req(t, "robot", "model", "planar"), ROBOT_MODELS)
+    urdf = tip = None
+    links: tuple = ()
+    masses: tuple = ()
+    if kind == "planar":
+        links = _vec("robot", "links_m", _req(t, "robot", "links_m"), lo=0, lo_open=True)
+        n = len(links)
+        if not 1 <= n <= 7:
+            raise ConfigError(f"[robot] links_m = {list(links)}: 1 to 7 links are supported, got {n}")
+        masses = _vec("robot", "masses_kg", _req(t, "robot", "masses_kg"), n, lo=0, lo_open=True)
+        default_space, default_g = "xy", [0.0, -9.81, 0.0]
+    else:
+        if kind == "urdf":
+            urdf = _str("robot", "urdf", _req(t, "robot", "urdf"))
+            if not Path(urdf).is_file():
+                raise ConfigError(f"[robot] urdf = {urdf!r}: no such file")
+            tip = _str("robot", "tip_frame", _req(t, "robot", "tip_frame"))
+        n = len(_req(t, "robot", "q_init_deg")) if isinstance(t.get("q_init_deg"), list) else PANDA_JOINTS
+        if kind == "panda" and n != PANDA_JOINTS:
+            raise ConfigError(f"[robot] q_init_deg: the Panda has {PANDA_JOINTS} joints, got {n} values")
+        if not 1 <= n <= 7:
+            raise ConfigError(f"[robot] q_init_deg: 1 to 7 joints are supported, got {n}")
+        default_space, default_g = "spatial", [0.0, 0.0, -9.81]
     robot = RobotConfig(
         name=_str("robot", "name", _req(t, "robot", "name")),
+        model=kind,
         links_m=links,
-        masses_kg=_vec("robot", "masses_kg", _req(t, "robot", "masses_kg"), n, lo=0, lo_open=True),
-        gravity_m_s2=_vec("robot", "gravity_m_s2", _req(t, "robot", "gravity_m_s2", [0.0, -9.81, 0.0]), 3),
+        masses_kg=masses,
+        gravity_m_s2=_vec("robot", "gravity_m_s2", _req(t, "robot", "gravity_m_s2", default_g), 3),
         q_init_rad=tuple(float(v) for v in np.deg2rad(_vec("robot", "q_init_deg", _req(t, "robot", "q_init_deg"), n))),
+        task_space=_str("robot", "task_space", _req(t, "robot", "task_space", default_space), tuple(TASK_SPACES)),
+        urdf=urdf, tip_frame=tip, joints=n,
     )
     if not all(c.isalnum() or c in "-_" for c in robot.name):
         raise ConfigError(f"[robot] name = {robot.name!r}: use letters, digits, '-' and '_' only "
@@ -287,15 +328,16 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
     )
 
     t = _table(raw, "limits")
-    m = 2
+    m = robot.task_dim
+    pd = robot.position_dim
     limits = LimitsConfig(
         torque_nm=_vec("limits", "torque_nm", _req(t, "limits", "torque_nm"), n, lo=0, lo_open=True),
         stiffness_max_n_m=_num("limits", "stiffness_max_n_m", _req(t, "limits", "stiffness_max_n_m", 5000.0), 0, lo_open=True),
         damping_max_n_s_m=_num("limits", "damping_max_n_s_m", _req(t, "limits", "damping_max_n_s_m", 500.0), 0, lo_open=True),
         inertia_min_kg=_num("limits", "inertia_min_kg", _req(t, "limits", "inertia_min_kg", 0.2), 0, lo_open=True),
         inertia_max_kg=_num("limits", "inertia_max_kg", _req(t, "limits", "inertia_max_kg", 50.0), 0, lo_open=True),
-        workspace_min_m=_vec("limits", "workspace_min_m", _req(t, "limits", "workspace_min_m", [-2.0, -2.0]), m),
-        workspace_max_m=_vec("limits", "workspace_max_m", _req(t, "limits", "workspace_max_m", [2.0, 2.0]), m),
+        workspace_min_m=_vec("limits", "workspace_min_m", _req(t, "limits", "workspace_min_m", [-2.0] * pd), pd),
+        workspace_max_m=_vec("limits", "workspace_max_m", _req(t, "limits", "workspace_max_m", [2.0] * pd), pd),
     )
     if any(lo >= hi for lo, hi in zip(limits.workspace_min_m, limits.workspace_max_m)):
         raise ConfigError(f"[limits] workspace_min_m = {list(limits.workspace_min_m)} must be below "
@@ -311,9 +353,10 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         max_x0_speed_m_s=_num("controller", "max_x0_speed_m_s", _req(t, "controller", "max_x0_speed_m_s", 0.5), 0, lo_open=True),
         max_stiffness_rate_n_m_s=_num("controller", "max_stiffness_rate_n_m_s", _req(t, "controller", "max_stiffness_rate_n_m_s", 2000.0), 0, lo_open=True),
         max_damping_rate_n_s_m_s=_num("controller", "max_damping_rate_n_s_m_s", _req(t, "controller", "max_damping_rate_n_s_m_s", 200.0), 0, lo_open=True),
-        inertia_kg=_mat("controller", "inertia_kg", _req(t, "controller", "inertia_kg", [[2.0, 0.0], [0.0, 2.0]]), m),
+        inertia_kg=_mat("controller", "inertia_kg", _req(t, "controller", "inertia_kg", (2.0 * np.eye(m)).tolist()), m),
         max_inertia_rate_kg_s=_num("controller", "max_inertia_rate_kg_s", _req(t, "controller", "max_inertia_rate_kg_s", 10.0), 0, lo_open=True),
         setpoint_timeout_s=_num("controller", "setpoint_timeout_s", _req(t, "controller", "setpoint_timeout_s", 0.2), 0.001, 60.0),
+        max_rotation_speed_rad_s=_num("controller", "max_rotation_speed_rad_s", _req(t, "controller", "max_rotation_speed_rad_s", 1.0), 0, lo_open=True),
     )
     if np.linalg.eigvalsh(np.array(controller.inertia_kg)).min() < limits.inertia_min_kg:
         raise ConfigError(f"[controller] inertia_kg = {[list(r) for r in controller.inertia_kg]}: must be "

@@ -13,14 +13,24 @@ from control.errors import ControlError
 from control.inertia_shaping import inertia_shaping
 from control.laws import Setpoint, stiffness_damping
 from control.model import RobotModel, TaskSpace, planar_chain
+from control.urdf import load_urdf, panda
+from hil.errors import ConfigError
 from hil.config import Config
 from hil.safety import Fault, Health, SafetyResult, SafetySpec, SafetyStage, StopCategory
 
 
 def build_model(cfg: Config) -> RobotModel:
+    """The robot model the config names: planar rods, the shipped Panda, or a URDF by path."""
     r = cfg.robot
-    return planar_chain(r.links_m, r.masses_kg, gravity=r.gravity_m_s2, task_space=TaskSpace.XY,
-                        name=r.name)
+    space = TaskSpace(r.task_space)
+    if r.model == "planar":
+        return planar_chain(r.links_m, r.masses_kg, gravity=r.gravity_m_s2, task_space=space, name=r.name)
+    if r.model == "panda":
+        return panda(task_space=space, gravity=r.gravity_m_s2)
+    model = load_urdf(r.urdf, r.tip_frame, space, r.gravity_m_s2, name=r.name)
+    if model.nv != r.n_joints:
+        raise ConfigError(f"[robot] urdf = {r.urdf!r} has {model.nv} joints; q_init_deg has {r.n_joints}")
+    return model
 
 
 def safety_spec(cfg: Config) -> SafetySpec:

@@ -123,7 +123,8 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
     if "x0" in msg:
         x0 = _vector("x0", msg["x0"], m)
         lo, hi = np.array(limits.workspace_min_m), np.array(limits.workspace_max_m)
-        if np.any(x0[:2] < lo) or np.any(x0[:2] > hi):
+        pos = x0[:len(lo)]
+        if np.any(pos < lo) or np.any(pos > hi):
             raise SetpointError(f"x0 = {x0.tolist()} is outside the workspace box "
                                 f"{list(lo)} .. {list(hi)} m")
     if "v0" in msg:
@@ -158,6 +159,25 @@ def _toward(active: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarr
     if size <= max_step:
         return target.copy()
     return active + (max_step / size) * delta
+
+
+def _toward_orientation(ra: np.ndarray, rt: np.ndarray, max_angle: float) -> np.ndarray:
+    """Step from orientation ``ra`` toward ``rt`` by at most ``max_angle`` [rad] along the
+    shortest way: φ on the circle (1 value), or the geodesic on SO(3) (rotation vectors, 3 values).
+    Interpolating rotation vectors linearly would swing the wrong way round near |r| = π."""
+    if ra.size == 1:
+        d = math.remainder(float(rt[0] - ra[0]), 2 * math.pi)
+        if abs(d) <= max_angle:
+            return rt.copy()
+        return np.array([ra[0] + math.copysign(max_angle, d)])
+    import pinocchio as pin
+
+    Ra = pin.exp3(ra)
+    dr = pin.log3(pin.exp3(rt) @ Ra.T)
+    angle = float(np.linalg.norm(dr))
+    if angle <= max_angle:
+        return rt.copy()
+    return pin.log3(pin.exp3(dr * (max_angle / angle)) @ Ra)
 
 
 class Smoother:
@@ -195,10 +215,16 @@ class Smoother:
 
     def step(self, dt_s: float) -> Setpoint:
         a, t, c = self.active, self.target, self.cfg
-        dx = t.x0 - a.x0
+        m = len(t.x0)
+        npos = 3 if m == 6 else 2
+        dx = t.x0[:npos] - a.x0[:npos]
         dist = math.sqrt(float(dx @ dx))
         max_dx = c.max_x0_speed_m_s * dt_s
-        x0 = t.x0.copy() if dist <= max_dx else a.x0 + (max_dx / dist) * dx
+        x0 = t.x0.copy()
+        if dist > max_dx:
+            x0[:npos] = a.x0[:npos] + (max_dx / dist) * dx
+        if m > npos:
+            x0[npos:] = _toward_orientation(a.x0[npos:], t.x0[npos:], c.max_rotation_speed_rad_s * dt_s)
         self.active = Setpoint(
             x0, t.v0.copy(),
             _toward(a.K, t.K, c.max_stiffness_rate_n_m_s * dt_s),

@@ -1,5 +1,6 @@
 """Setpoint validation (every branch) and smoothing."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -93,3 +94,33 @@ def test_inertia_and_law_are_validated():
         parse({"M": [2.0, 0.0]})
     with pytest.raises(SetpointError, match=r"law = 'admittance': allowed are \['stiffness', 'inertia'\]"):
         parse({"law": "admittance"})
+
+
+def test_orientation_is_smoothed_along_the_geodesic_on_so3():
+    import dataclasses
+
+    import pinocchio as pin
+
+    from hil.config import load_config
+
+    cfg = load_config(Path(__file__).parent.parent / "hil" / "configs" / "panda-embedded.toml")
+    c = dataclasses.replace(cfg.controller, x0_m=(0.4, 0.0, 0.5, np.pi - 0.01, 0.0, 0.0))
+    # Start near the same rotation written the other way round (|r| close to pi).
+    start = np.array([0.4, 0.0, 0.5, -(np.pi - 0.03), 0.0, 0.0])
+    sm = Smoother(c, start)
+    angles = []
+    for _ in range(200):
+        a = sm.step(1e-3)
+        R = pin.exp3(a.x0[3:])
+        angles.append(np.linalg.norm(pin.log3(R @ pin.exp3(np.array(c.x0_m[3:])).T)))
+    # The two are 0.04 rad apart: reached in a few steps, never swinging through a large angle.
+    assert max(angles) <= 0.04 + 1e-9 and angles[-1] < 1e-9
+
+
+def test_planar_angle_takes_the_short_way_round():
+    import dataclasses
+
+    c = dataclasses.replace(CFG.controller, x0_m=(0.5, 0.4, np.pi - 0.05))
+    sm = Smoother(c, np.array([0.5, 0.4, -np.pi + 0.05]))
+    phis = [sm.step(1e-3).x0[2] for _ in range(200)]
+    assert all(abs(abs(p) - np.pi) < 0.06 for p in phis)  # stays near ±π, the short way

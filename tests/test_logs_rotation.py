@@ -1,0 +1,70 @@
+"""Rotation by time and by size: every cycle in exactly one file, each file self-contained."""
+import json
+
+import pytest
+
+from logs.reader import LogFile
+from logs.schema import TOPIC_CAN, TOPIC_CYCLE, TOPIC_LOG, TOPIC_PERTURBATION, TOPIC_SETPOINT, segment_path
+from logs.synthetic import FRAME_PLAN, SyntheticSpec, write_synthetic
+
+ALL_TOPICS = {TOPIC_CYCLE, TOPIC_CAN, TOPIC_SETPOINT, TOPIC_LOG, TOPIC_PERTURBATION}
+
+
+def read_segment(path):
+    lf = LogFile(path)
+    cycles, frame_cycles = [], []
+    for ch, m in lf.messages():
+        if ch.topic == TOPIC_CYCLE:
+            cycles.append(json.loads(m.data)["cycle"])
+        elif ch.topic == TOPIC_CAN:
+            d = json.loads(m.data)["data"]
+            frame_cycles.append(d[0] | d[1] << 8 | d[2] << 16)  # synthetic frames carry their cycle
+    return lf, cycles, frame_cycles
+
+
+def check_segments(files, n_cycles):
+    all_cycles = []
+    for i, f in enumerate(files, start=1):
+        lf, cycles, frame_cycles = read_segment(f)
+        assert not lf.truncated
+        assert set(lf.topics()) == ALL_TOPICS, f  # schemas and channels in every file
+        assert all(lf.schemas[c.schema_id].encoding == "jsonschema" for c in lf.channels.values())
+        assert "[robot]" in lf.metadata["config"]["toml"] and "run" in lf.metadata
+        seg = lf.metadata["segment"]
+        assert seg["index"] == str(i) and seg["previous"] == ("" if i == 1 else files[i - 2].name)
+        assert lf.metadata["segment_end"]["next"] == ("" if i == len(files) else files[i].name)
+        # The frames of a cycle are in that cycle's file, all of them.
+        assert sorted(set(frame_cycles)) == cycles and len(frame_cycles) == len(FRAME_PLAN) * len(cycles)
+        all_cycles += cycles
+    assert all_cycles == list(range(n_cycles))  # none lost, none duplicated, in order
+
+
+def test_rotation_by_time(tmp_path):
+    spec = SyntheticSpec(duration_s=2.0)
+    counts = write_synthetic(tmp_path / "run.mcap", spec, rotate_s=0.5)
+    files = [tmp_path / f"run-{i:04d}.mcap" for i in range(1, 5)]
+    assert counts["files"] == [str(f) for f in files] and not (tmp_path / "run.mcap").exists()
+    assert not segment_path(tmp_path / "run.mcap", 5).exists()
+    check_segments(files, 2000)
+    assert [s["cycles"] for s in counts["segments"]] == [500, 500, 500, 500]
+
+
+def test_rotation_by_size(tmp_path):
+    spec = SyntheticSpec(duration_s=3.0)
+    counts = write_synthetic(tmp_path / "run.mcap", spec, rotate_mib=0.1)
+    files = [tmp_path / p.rsplit("/", 1)[1] for p in counts["files"]]
+    assert len(files) >= 3
+    check_segments(files, 3000)
+    for f in files[:-1]:
+        # A file ends at the first cycle boundary after N MiB: at most one chunk (256 KiB
+        # uncompressed, ~40 KiB here) past the limit.
+        assert 0.1 * 2**20 <= f.stat().st_size <= 0.1 * 2**20 + 64 * 1024
+
+
+def test_rotation_options_are_checked(tmp_path):
+    from hil.errors import LogError
+    from logs.recorder import Recorder
+    from logs.synthetic import run_meta
+
+    with pytest.raises(LogError, match="rotate_s = 0"):
+        Recorder(tmp_path / "x.mcap", run_meta(SyntheticSpec()), rotate_s=0)
