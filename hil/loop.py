@@ -37,7 +37,7 @@ from drivers.protocol import (
 )
 from hil import rt
 from hil.config import Config
-from hil.controller import LAWS, Controller
+from hil.controller import LAWS, Controller, CycleOutput
 from hil.errors import ProtocolError, StartupError
 from hil.commands import parse_command, reply_error, reply_ok
 from hil.errors import CommandError
@@ -129,6 +129,9 @@ class ControlLoop:
         self.deadline_misses = 0
         self.overrun_us = array.array("d")  # size of each overrun past the deadline
         self.skipped_periods = 0  # schedule slots dropped after a late cycle
+        # Per cycle, ns: setpoints+SYNC, embedded sim, receive+decode, law, safety, encode+send
+        self.phase_ns = array.array("q")
+        self.record_ns = array.array("q")  # the recorder hand-off, after the torques are out
         self.skip_events = 0
         self.cycles = 0
         self.rejected_frames = 0
@@ -364,7 +367,9 @@ class ControlLoop:
         self._drain_setpoints()
         cmd_bits = self._safety_commands()
         self._send(ID_SYNC, self.protocol.encode_sync(self._counter(ID_SYNC)))
+        t_sync = time.monotonic_ns()
         self._serve_embedded()
+        t_served = time.monotonic_ns()
         rejected_before = self.rejected_frames
         got, ft = self._receive(t_wake + self.reply_timeout_ns)
         rejected = self.rejected_frames - rejected_before
@@ -382,8 +387,12 @@ class ControlLoop:
         health = Health(state_fresh, ft_fresh, any(s is DriveState.FAULT for s in self.drive_state), False)
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
-        out = self.controller.compute(self.q, self.dq, self.f_int, sp, health, law)
-        res = out.safety
+        t_decoded = time.monotonic_ns()
+        terms = self.controller.law(self.q, self.dq, self.f_int, sp, law)
+        t_law = time.monotonic_ns()
+        res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health)
+        t_safety = time.monotonic_ns()
+        out = CycleOutput(terms, res)
         flags = res.flags
         for fault, reason in res.new_faults:
             self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}")
@@ -405,6 +414,13 @@ class ControlLoop:
         self.late_us.append(late_us)
         self.compute_us.append(compute_us)
         self.cycles += 1
+        ph = self.phase_ns
+        ph.append(t_sync - t_wake)
+        ph.append(t_served - t_sync)
+        ph.append(t_decoded - t_served)
+        ph.append(t_law - t_decoded)
+        ph.append(t_safety - t_law)
+        ph.append(t_end - t_safety)
         if self.recorder is not None:
             v, sl, terms = self._vals, self._sl, out.terms
             v[sl["wake_late_us"]] = late_us
@@ -434,6 +450,7 @@ class ControlLoop:
                       min(rejected, 65535), min(missing, 65535), int(overrun), hbits, cmd_bits, res.category)
             self.recorder.cycle(header, v, self._frames)
             self._frames = []
+            self.record_ns.append(time.monotonic_ns() - t_end)
         if k % STATE_DECIMATION == 0:
             publish = getattr(self.setpoints, "publish_state", None)
             if publish is not None:
@@ -482,6 +499,20 @@ class ControlLoop:
             rt.restore()
         elapsed = (time.monotonic_ns() - t_first) / 1e9
         return self.summary(elapsed)
+
+    PHASES = ("setpoints_sync", "sim", "receive_decode", "law", "safety", "encode_send")
+
+    def phase_percentiles(self, pct=(50, 99)) -> dict:
+        """Per phase of the cycle, the given percentiles [us]; ``record`` is the hand-off."""
+        out = {}
+        if len(self.phase_ns):
+            a = np.frombuffer(self.phase_ns, dtype=np.int64).reshape(-1, len(self.PHASES)) / 1e3
+            for i, name in enumerate(self.PHASES):
+                out[name] = {f"p{p}": float(np.percentile(a[:, i], p)) for p in pct}
+        if len(self.record_ns):
+            r = np.frombuffer(self.record_ns, dtype=np.int64) / 1e3
+            out["record"] = {f"p{p}": float(np.percentile(r, p)) for p in pct}
+        return out
 
     def summary(self, elapsed_s: float) -> LoopSummary:
         rec = self.recorder
