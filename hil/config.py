@@ -94,6 +94,7 @@ class ControllerConfig:
     max_inertia_rate_kg_s: float
     setpoint_timeout_s: float  # a moving stream (V0 != 0) silent this long → hold the pose
     max_rotation_speed_rad_s: float = 1.0  # smoothing of the orientation part of X0
+    max_wrench_rate_n_s: float = 200.0  # smoothing of the feed-forward wrench
 
 
 @dataclass(frozen=True)
@@ -103,6 +104,7 @@ class LimitsConfig:
     damping_max_n_s_m: float
     inertia_min_kg: float
     inertia_max_kg: float
+    wrench_max_n: float
     workspace_min_m: tuple[float, ...]
     workspace_max_m: tuple[float, ...]
 
@@ -336,6 +338,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         damping_max_n_s_m=_num("limits", "damping_max_n_s_m", _req(t, "limits", "damping_max_n_s_m", 500.0), 0, lo_open=True),
         inertia_min_kg=_num("limits", "inertia_min_kg", _req(t, "limits", "inertia_min_kg", 0.2), 0, lo_open=True),
         inertia_max_kg=_num("limits", "inertia_max_kg", _req(t, "limits", "inertia_max_kg", 50.0), 0, lo_open=True),
+        wrench_max_n=_num("limits", "wrench_max_n", _req(t, "limits", "wrench_max_n", 50.0), 0),
         workspace_min_m=_vec("limits", "workspace_min_m", _req(t, "limits", "workspace_min_m", [-2.0] * pd), pd),
         workspace_max_m=_vec("limits", "workspace_max_m", _req(t, "limits", "workspace_max_m", [2.0] * pd), pd),
     )
@@ -357,6 +360,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         max_inertia_rate_kg_s=_num("controller", "max_inertia_rate_kg_s", _req(t, "controller", "max_inertia_rate_kg_s", 10.0), 0, lo_open=True),
         setpoint_timeout_s=_num("controller", "setpoint_timeout_s", _req(t, "controller", "setpoint_timeout_s", 0.2), 0.001, 60.0),
         max_rotation_speed_rad_s=_num("controller", "max_rotation_speed_rad_s", _req(t, "controller", "max_rotation_speed_rad_s", 1.0), 0, lo_open=True),
+        max_wrench_rate_n_s=_num("controller", "max_wrench_rate_n_s", _req(t, "controller", "max_wrench_rate_n_s", 200.0), 0, lo_open=True),
     )
     if np.linalg.eigvalsh(np.array(controller.inertia_kg)).min() < limits.inertia_min_kg:
         raise ConfigError(f"[controller] inertia_kg = {[list(r) for r in controller.inertia_kg]}: must be "

@@ -91,10 +91,15 @@ class Controller:
         self.gravity_compensation = cfg.controller.gravity_compensation
 
     def law(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
-            law: int = LAW_STIFFNESS) -> LawTerms:
+            law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None) -> LawTerms:
         """Every term of the chosen law; NaN-filled terms when it cannot give a finite torque
         (the safety stage then latches NON_FINITE)."""
         n = self.model.nv
+        if wrench is not None and np.any(wrench != 0.0):
+            # The feed-forward force joins the spring: K[e] + F_ff, inside either law, so with
+            # inertia shaping it too goes through I J⁻¹ M⁻¹ (not a bare J' F_ff).
+            K, f_ff = sp.K, wrench
+            sp = sp._replace(K=lambda e: (K(e) if callable(K) else K @ e) + f_ff)
         try:
             if law == LAW_INERTIA:
                 t = inertia_shaping(self.model, q, dq, sp, task_force(f_int, self.model.task_dim),
@@ -111,6 +116,6 @@ class Controller:
             return LawTerms(law, nan_m, nan_m, nan_m, nan_m, nan_n, nan_n, nan_n, nan_n, nan_n)
 
     def compute(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
-                health: Health, law: int = LAW_STIFFNESS) -> CycleOutput:
-        terms = self.law(q, dq, f_int, sp, law)
+                health: Health, law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None) -> CycleOutput:
+        terms = self.law(q, dq, f_int, sp, law, wrench)
         return CycleOutput(terms, self.safety.step(terms.tau, q, dq, terms.tau_gravity, health))

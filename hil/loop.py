@@ -388,7 +388,8 @@ class ControlLoop:
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
         t_decoded = time.monotonic_ns()
-        terms = self.controller.law(self.q, self.dq, self.f_int, sp, law)
+        wrench = self.smoother.wrench
+        terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench)
         t_law = time.monotonic_ns()
         res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health)
         t_safety = time.monotonic_ns()
@@ -444,6 +445,7 @@ class ControlLoop:
             v[sl["M"]] = sp.M.ravel()
             v[sl["tau_force"]] = terms.tau_force
             v[sl["tau_dynamics"]] = terms.tau_dynamics
+            v[sl["wrench"]] = wrench
             hbits = ((HEALTH_STATE_FRESH if health.state_fresh else 0) | (HEALTH_FT_FRESH if health.ft_fresh else 0)
                      | (HEALTH_DRIVE_FAULT if health.drive_fault else 0) | (HEALTH_BUS_ERROR if health.bus_error else 0))
             header = (k, t_start_ns, t_start_ns + self.wall_offset_ns, int(flags),

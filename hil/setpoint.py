@@ -24,7 +24,7 @@ from control.laws import Setpoint
 from hil.config import ControllerConfig, LimitsConfig
 from hil.errors import SetpointError
 
-SETPOINT_KEYS = ("x0", "v0", "K", "B", "M", "law")
+SETPOINT_KEYS = ("x0", "v0", "K", "B", "M", "wrench", "law")
 LAW_NAMES = ("stiffness", "inertia")
 
 _GAIN = {"oneOf": [{"type": "number", "minimum": 0}, {"type": "array", "items": {"type": "number"}},
@@ -45,6 +45,8 @@ SETPOINT_JSON_SCHEMA = {
         "B": dict(_GAIN, description="damping [N s/m]: same forms as K"),
         "M": dict(_GAIN, description="apparent inertia [kg] for the inertia-shaping law: same forms, "
                   "positive definite, within limits"),
+        "wrench": {"type": "array", "items": {"type": "number"},
+                   "description": "feed-forward end-point force [N] (and torque [N m]) added to the spring"},
         "law": {"enum": list(LAW_NAMES), "description": "stiffness: Jacobian-transpose K, B (eq. 4, 7); "
                 "inertia: inertia shaping with force feedback (eq. 15)"},
     },
@@ -61,6 +63,7 @@ class SetpointRequest:
     B: np.ndarray | None = None
     M: np.ndarray | None = None
     law: str | None = None
+    wrench: np.ndarray | None = None
 
 
 def _finite_array(key: str, value, shape_hint: str) -> np.ndarray:
@@ -119,7 +122,7 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
     if not msg:
         raise SetpointError(f"empty setpoint; give at least one of {list(SETPOINT_KEYS)}")
     m = task_dim
-    x0 = v0 = K = B = M = law = None
+    x0 = v0 = K = B = M = law = wrench = None
     if "x0" in msg:
         x0 = _vector("x0", msg["x0"], m)
         lo, hi = np.array(limits.workspace_min_m), np.array(limits.workspace_max_m)
@@ -139,15 +142,21 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
         if low < limits.inertia_min_kg:
             raise SetpointError(f"M: smallest eigenvalue {low:.6g} kg is below the limit "
                                 f"{limits.inertia_min_kg:g} kg (M must be positive definite)")
+    if "wrench" in msg:
+        wrench = _vector("wrench", msg["wrench"], m)
+        if np.abs(wrench).max() > limits.wrench_max_n:
+            raise SetpointError(f"wrench = {wrench.tolist()}: largest component exceeds the limit "
+                                f"{limits.wrench_max_n:g} N")
     if "law" in msg:
         law = msg["law"]
         if law not in LAW_NAMES:
             raise SetpointError(f"law = {law!r}: allowed are {list(LAW_NAMES)}")
-    return SetpointRequest(x0, v0, K, B, M, law)
+    return SetpointRequest(x0, v0, K, B, M, law, wrench)
 
 
 def request_to_json(req: SetpointRequest) -> dict:
-    out = {k: getattr(req, k).tolist() for k in SETPOINT_KEYS[:5] if getattr(req, k) is not None}
+    out = {k: getattr(req, k).tolist() for k in ("x0", "v0", "K", "B", "M", "wrench")
+           if getattr(req, k) is not None}
     if req.law is not None:
         out["law"] = req.law
     return out
@@ -191,6 +200,8 @@ class Smoother:
         self.active = Setpoint(np.array(x_start, dtype=float), np.zeros(m), K, B, M)
         self.target = Setpoint(np.array(cfg.x0_m, dtype=float), np.zeros(m), K.copy(), B.copy(), M.copy())
         self.law = cfg.law  # switches at once; the torque-rate limit smooths the change
+        self.wrench_target = np.zeros(m)
+        self.wrench = np.zeros(m)  # active feed-forward force, rate-limited like the gains
         self.cfg = cfg
 
     def rebase(self, x_now: np.ndarray) -> None:
@@ -212,6 +223,8 @@ class Smoother:
         )
         if req.law is not None:
             self.law = req.law
+        if req.wrench is not None:
+            self.wrench_target = req.wrench
 
     def step(self, dt_s: float) -> Setpoint:
         a, t, c = self.active, self.target, self.cfg
@@ -231,4 +244,5 @@ class Smoother:
             _toward(a.B, t.B, c.max_damping_rate_n_s_m_s * dt_s),
             _toward(a.M, t.M, c.max_inertia_rate_kg_s * dt_s),
         )
+        self.wrench = _toward(self.wrench, self.wrench_target, c.max_wrench_rate_n_s * dt_s)
         return self.active

@@ -58,7 +58,7 @@ def cycle_fields(n_joints: int, task_dim: int) -> list[Field]:
         Field("v0", (m,), "active virtual velocity V0 [m/s]"),
         Field("K", (m, m), "active stiffness [N/m]"),
         Field("B", (m, m), "active damping [N s/m]"),
-        Field("f_elastic", (m,), "K (X0 - X) [N]"),
+        Field("f_elastic", (m,), "K (X0 - X), plus the feed-forward wrench when one is set [N]"),
         Field("f_viscous", (m,), "B (V0 - V) [N]"),
         Field("tau_impedance", (n,), "torque of the spring and damper: J' (f_elastic + f_viscous), "
               "or I J^-1 M^-1 (f_elastic + f_viscous) in inertia shaping [N m]"),
@@ -69,6 +69,7 @@ def cycle_fields(n_joints: int, task_dim: int) -> list[Field]:
         Field("M", (m, m), "active apparent inertia [kg] (used by the inertia-shaping law)"),
         Field("tau_force", (n,), "inertia shaping: I J^-1 M^-1 F_int - J' F_int [N m]; 0 otherwise"),
         Field("tau_dynamics", (n,), "inertia shaping: -I J^-1 G + C + null-space terms [N m]; 0 otherwise"),
+        Field("wrench", (m,), "feed-forward end-point force added to the spring and damper [N]"),
     ]
 
 

@@ -156,3 +156,25 @@ def test_a_stale_moving_stream_holds_the_last_pose(embedded_cfg, tmp_path):
     recs = list(iter_cycles(path))
     assert recs[-1]["v0"] == [0.0, 0.0]
     np.testing.assert_allclose(recs[-1]["x0"], recs[-100]["x0"])  # X0 no longer moves
+
+
+@pytest.mark.parametrize("law", ["stiffness", "inertia"])
+def test_feed_forward_wrench_shifts_the_equilibrium_by_k_inverse_f(embedded_cfg, tmp_path, law):
+    """At rest in free space with gravity compensated, K (X0 - X) + F_ff = 0: X = X0 + F_ff / K."""
+    cfg = embedded_cfg
+    path = tmp_path / f"wrench-{law}.mcap"
+    service = Service(cfg, path)
+    pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
+    try:
+        assert pub.wait_for_subscriber(5.0)
+        service.loop.startup()
+        pub.put({"x0": [0.5, 0.35], "K": 400.0, "B": 40.0, "M": 1.5, "law": law, "wrench": [8.0, -4.0]})
+        service.loop.run(2.0)
+        service.loop.shutdown()
+    finally:
+        pub.close()
+        service.close()
+    last = list(iter_cycles(path))[-1]
+    np.testing.assert_allclose(last["wrench"], [8.0, -4.0])
+    np.testing.assert_allclose(last["x"], [0.5 + 8.0 / 400.0, 0.35 - 4.0 / 400.0], atol=1.5e-3)
+    assert verify(path)["bit_exact"]
