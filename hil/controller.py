@@ -61,7 +61,21 @@ class LawTerms(NamedTuple):
     tau_dynamics: np.ndarray  # −I J⁻¹ G + C + null space, inertia shaping only (n,)
     tau_gravity: np.ndarray  # S(θ) (n,)
     tau: np.ndarray  # T_act (n,)
+    tau_posture: np.ndarray | None = None  # null-space posture torque (n,), zeros when off
 
+
+def posture_torque(J: np.ndarray, q: np.ndarray, dq: np.ndarray, posture: np.ndarray,
+                   k: float, d: float) -> np.ndarray:
+    """N' (k (q_d − q) − d ω) with N = 1 − J⁺J, J⁺ = J'(J J')⁻¹: joint torque in the null space of
+    J', which changes no end-point force at rest (J'⁺ N' = 0), so a redundant arm can hold a
+    posture while the end-point keeps its impedance. Zero for a square J (no null space)."""
+    m, n = J.shape
+    if n <= m:
+        return np.zeros(n)
+    JJt = J @ J.T
+    Jpinv = J.T @ np.linalg.solve(JJt + 1e-9 * np.eye(m), np.eye(m))
+    N = np.eye(n) - Jpinv @ J
+    return N.T @ (k * (posture - q) - d * dq)
 
 def task_force(f_int: np.ndarray, task_dim: int) -> np.ndarray:
     """The F/T sample (fx, fy, fz, tx, ty, tz, world frame, on the end-point) in task coordinates."""
@@ -91,9 +105,20 @@ class Controller:
         self.gravity_compensation = cfg.controller.gravity_compensation
 
     def law(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
-            law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None) -> LawTerms:
-        """Every term of the chosen law; NaN-filled terms when it cannot give a finite torque
-        (the safety stage then latches NON_FINITE)."""
+            law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None,
+            posture: tuple | None = None) -> LawTerms:
+        """Every term of the chosen law, plus the null-space posture torque when ``posture`` is
+        (q_d, k, d) with k or d > 0; NaN-filled terms when no finite torque results (the safety
+        stage then latches NON_FINITE)."""
+        terms = self._law(q, dq, f_int, sp, law, wrench)
+        n = self.model.nv
+        if posture is None or (posture[1] == 0.0 and posture[2] == 0.0) or n <= self.model.task_dim:
+            return terms._replace(tau_posture=np.zeros(n))
+        J = self.model.kinematics(q, dq).J
+        tp = posture_torque(J, q, dq, posture[0], posture[1], posture[2])
+        return terms._replace(tau=terms.tau + tp, tau_posture=tp)
+
+    def _law(self, q, dq, f_int, sp, law, wrench) -> LawTerms:
         n = self.model.nv
         if wrench is not None and np.any(wrench != 0.0):
             # The feed-forward force joins the spring: K[e] + F_ff, inside either law, so with
@@ -116,6 +141,7 @@ class Controller:
             return LawTerms(law, nan_m, nan_m, nan_m, nan_m, nan_n, nan_n, nan_n, nan_n, nan_n)
 
     def compute(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
-                health: Health, law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None) -> CycleOutput:
-        terms = self.law(q, dq, f_int, sp, law, wrench)
+                health: Health, law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None,
+                posture: tuple | None = None) -> CycleOutput:
+        terms = self.law(q, dq, f_int, sp, law, wrench, posture)
         return CycleOutput(terms, self.safety.step(terms.tau, q, dq, terms.tau_gravity, health))

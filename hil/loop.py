@@ -389,7 +389,8 @@ class ControlLoop:
         law = LAWS[self.smoother.law]
         t_decoded = time.monotonic_ns()
         wrench = self.smoother.wrench
-        terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench)
+        posture = self.smoother.posture_args(self.q)
+        terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench, posture)
         t_law = time.monotonic_ns()
         res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health)
         t_safety = time.monotonic_ns()
@@ -446,6 +447,9 @@ class ControlLoop:
             v[sl["tau_force"]] = terms.tau_force
             v[sl["tau_dynamics"]] = terms.tau_dynamics
             v[sl["wrench"]] = wrench
+            v[sl["posture"]] = posture[0]
+            v[sl["posture_gains"]] = (posture[1], posture[2])
+            v[sl["tau_posture"]] = terms.tau_posture
             hbits = ((HEALTH_STATE_FRESH if health.state_fresh else 0) | (HEALTH_FT_FRESH if health.ft_fresh else 0)
                      | (HEALTH_DRIVE_FAULT if health.drive_fault else 0) | (HEALTH_BUS_ERROR if health.bus_error else 0))
             header = (k, t_start_ns, t_start_ns + self.wall_offset_ns, int(flags),

@@ -24,7 +24,8 @@ from control.laws import Setpoint
 from hil.config import ControllerConfig, LimitsConfig
 from hil.errors import SetpointError
 
-SETPOINT_KEYS = ("x0", "v0", "K", "B", "M", "wrench", "law")
+SETPOINT_KEYS = ("x0", "v0", "K", "B", "M", "wrench", "posture", "posture_stiffness",
+                 "posture_damping", "law")
 LAW_NAMES = ("stiffness", "inertia")
 
 _GAIN = {"oneOf": [{"type": "number", "minimum": 0}, {"type": "array", "items": {"type": "number"}},
@@ -47,6 +48,10 @@ SETPOINT_JSON_SCHEMA = {
                   "positive definite, within limits"),
         "wrench": {"type": "array", "items": {"type": "number"},
                    "description": "feed-forward end-point force [N] (and torque [N m]) added to the spring"},
+        "posture": {"type": "array", "items": {"type": "number"},
+                    "description": "null-space posture q_d [rad], one per joint (redundant arms)"},
+        "posture_stiffness": {"type": "number", "minimum": 0, "description": "[N m/rad]"},
+        "posture_damping": {"type": "number", "minimum": 0, "description": "[N m s/rad]"},
         "law": {"enum": list(LAW_NAMES), "description": "stiffness: Jacobian-transpose K, B (eq. 4, 7); "
                 "inertia: inertia shaping with force feedback (eq. 15)"},
     },
@@ -64,6 +69,9 @@ class SetpointRequest:
     M: np.ndarray | None = None
     law: str | None = None
     wrench: np.ndarray | None = None
+    posture: np.ndarray | None = None
+    posture_stiffness: float | None = None
+    posture_damping: float | None = None
 
 
 def _finite_array(key: str, value, shape_hint: str) -> np.ndarray:
@@ -105,7 +113,8 @@ def _gain(key: str, value, m: int, max_value: float, unit: str) -> np.ndarray:
     return a
 
 
-def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: int) -> SetpointRequest:
+def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: int,
+                   n_joints: int | None = None) -> SetpointRequest:
     """Validate a setpoint message into a :class:`SetpointRequest` or raise SetpointError."""
     if isinstance(payload, (bytes, str)):
         try:
@@ -151,7 +160,23 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
         law = msg["law"]
         if law not in LAW_NAMES:
             raise SetpointError(f"law = {law!r}: allowed are {list(LAW_NAMES)}")
-    return SetpointRequest(x0, v0, K, B, M, law, wrench)
+    posture = pk = pd = None
+    if "posture" in msg:
+        if n_joints is None:
+            raise SetpointError("posture: this controller does not know its joint count")
+        posture = _vector("posture", msg["posture"], n_joints)
+    for key in ("posture_stiffness", "posture_damping"):
+        if key in msg:
+            v = msg[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise SetpointError(f"{key} = {v!r}: must be a finite number >= 0")
+            if v > limits.posture_gain_max:
+                raise SetpointError(f"{key} = {v!r}: exceeds the limit {limits.posture_gain_max:g}")
+            if key == "posture_stiffness":
+                pk = float(v)
+            else:
+                pd = float(v)
+    return SetpointRequest(x0, v0, K, B, M, law, wrench, posture, pk, pd)
 
 
 def request_to_json(req: SetpointRequest) -> dict:
@@ -202,6 +227,8 @@ class Smoother:
         self.law = cfg.law  # switches at once; the torque-rate limit smooths the change
         self.wrench_target = np.zeros(m)
         self.wrench = np.zeros(m)  # active feed-forward force, rate-limited like the gains
+        self.posture: np.ndarray | None = None  # null-space posture target (q_d)
+        self.posture_gains = np.zeros(2)  # k [N m/rad], d [N m s/rad]
         self.cfg = cfg
 
     def rebase(self, x_now: np.ndarray) -> None:
@@ -225,6 +252,18 @@ class Smoother:
             self.law = req.law
         if req.wrench is not None:
             self.wrench_target = req.wrench
+        if req.posture is not None:
+            self.posture = req.posture
+        if req.posture_stiffness is not None:
+            self.posture_gains[0] = req.posture_stiffness
+        if req.posture_damping is not None:
+            self.posture_gains[1] = req.posture_damping
+
+    def posture_args(self, q_now: np.ndarray) -> tuple:
+        """(q_d, k, d) for the law; without a posture target the current q is held softly."""
+        if self.posture is None:
+            self.posture = np.array(q_now, dtype=float)
+        return self.posture, float(self.posture_gains[0]), float(self.posture_gains[1])
 
     def step(self, dt_s: float) -> Setpoint:
         a, t, c = self.active, self.target, self.cfg

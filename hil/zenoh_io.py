@@ -132,7 +132,7 @@ class SetpointServer:
         t = time.time_ns()
         text = raw.decode("utf-8", errors="replace")
         try:
-            req = parse_setpoint(raw, self.cfg.limits, self.task_dim)
+            req = parse_setpoint(raw, self.cfg.limits, self.task_dim, self.cfg.robot.n_joints)
         except SetpointError as exc:
             return SetpointMessage(t, source, None, str(exc), text)
         return SetpointMessage(t, source, req, None, text)

@@ -70,6 +70,9 @@ def cycle_fields(n_joints: int, task_dim: int) -> list[Field]:
         Field("tau_force", (n,), "inertia shaping: I J^-1 M^-1 F_int - J' F_int [N m]; 0 otherwise"),
         Field("tau_dynamics", (n,), "inertia shaping: -I J^-1 G + C + null-space terms [N m]; 0 otherwise"),
         Field("wrench", (m,), "feed-forward end-point force added to the spring and damper [N]"),
+        Field("posture", (n,), "null-space posture target q_d [rad] (redundant arms)"),
+        Field("posture_gains", (2,), "null-space stiffness [N m/rad] and damping [N m s/rad]; 0 = off"),
+        Field("tau_posture", (n,), "null-space posture torque N' (k (q_d - q) - d omega) [N m]"),
     ]
 
 

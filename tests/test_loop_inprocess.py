@@ -178,3 +178,61 @@ def test_feed_forward_wrench_shifts_the_equilibrium_by_k_inverse_f(embedded_cfg,
     np.testing.assert_allclose(last["wrench"], [8.0, -4.0])
     np.testing.assert_allclose(last["x"], [0.5 + 8.0 / 400.0, 0.35 - 4.0 / 400.0], atol=1.5e-3)
     assert verify(path)["bit_exact"]
+
+
+def three_link_cfg(embedded_cfg):
+    """The embedded default with a redundant planar 3-link arm (XY task: one null-space DOF)."""
+    from hil.config import parse_config
+
+    text = embedded_cfg.source
+    for old, new in [
+        ("links_m = [0.5, 0.4]", "links_m = [0.4, 0.3, 0.25]"),
+        ("masses_kg = [2.0, 1.5]", "masses_kg = [2.0, 1.5, 1.0]"),
+        ("q_init_deg = [10.0, 80.0]", "q_init_deg = [10.0, 60.0, 40.0]"),
+        ("torque_nm = [60.0, 30.0]", "torque_nm = [60.0, 30.0, 20.0]"),
+        ("torque_rate_nm_s = [2000.0, 2000.0]", "torque_rate_nm_s = [2000.0, 2000.0, 2000.0]"),
+        ("joint_min_deg = [-170.0, -170.0]", "joint_min_deg = [-170.0, -170.0, -170.0]"),
+        ("joint_max_deg = [170.0, 170.0]", "joint_max_deg = [170.0, 170.0, 170.0]"),
+        ("hold_damping_nm_s = [2.0, 1.0]", "hold_damping_nm_s = [2.0, 1.0, 0.5]"),
+        ('channel = "hil-demo"', f'channel = "{embedded_cfg.bus.channel}-3"'),
+    ]:
+        assert old in text, old
+        text = text.replace(old, new)
+    text = text.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["{embedded_cfg.zenoh.listen[0]}"]')
+    text = text.replace('cpu_affinity = "auto"', 'cpu_affinity = "off"')
+    return parse_config(text)
+
+
+def test_null_space_posture_moves_joints_without_moving_the_end_point(embedded_cfg, tmp_path):
+    cfg = three_link_cfg(embedded_cfg)
+    path = tmp_path / "posture.mcap"
+    service = Service(cfg, path)
+    pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
+    x_start = service.model.endpoint(np.array(cfg.robot.q_init_rad))
+    try:
+        assert pub.wait_for_subscriber(5.0)
+        service.loop.startup()
+        pub.put({"x0": x_start.tolist(), "K": 800.0, "B": 60.0, "posture": [0.6, 0.6, 0.6],
+                 "posture_stiffness": 4.0, "posture_damping": 0.8})
+        service.loop.run(2.0)
+        service.loop.shutdown()
+    finally:
+        pub.close()
+        service.close()
+    recs = list(iter_cycles(path))
+    q0, q1 = np.array(recs[0]["q"]), np.array(recs[-1]["q"])
+    target = np.array([0.6, 0.6, 0.6])
+
+    def null_error(q):
+        """The posture error along the self-motion direction (the null space of J)."""
+        J = service.model.kinematics(q, np.zeros(3)).J
+        n = np.linalg.svd(J)[2][-1]
+        return abs(float(n @ (target - q)))
+
+    # The self-motion removes the part of the posture error it can reach...
+    assert null_error(q1) < 0.1 * null_error(q0)
+    assert np.linalg.norm(q1 - q0) > 0.05
+    # ...while the end-point stays where it is held (within the spring's sag of the motion).
+    np.testing.assert_allclose(recs[-1]["x"], x_start, atol=3e-3)
+    assert max(abs(v) for v in recs[-1]["tau_posture"]) > 0
+    assert verify(path)["bit_exact"]
