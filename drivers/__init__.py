@@ -1,14 +1,22 @@
 """The CAN protocol: the DBC (single definition of every frame), E2E protection, codecs, bus."""
-from drivers.e2e import E2EChecker, E2EStatus, crc8_sae_j1850
+from drivers.cycle_codec import CycleCodec, CycleReplies, Heartbeat, ReplyCollector, TxCounters, check_protocol_versions
+from drivers.e2e import E2EChecker, E2EStatus, crc8_sae_j1850, crc16_ccitt_false
 from drivers.protocol import DEFAULT_DBC, PROTOCOL_VERSION, Decoded, FrameKind, Protocol
 
 __all__ = [
     "DEFAULT_DBC",
     "PROTOCOL_VERSION",
+    "CycleCodec",
+    "CycleReplies",
     "Decoded",
     "E2EChecker",
     "E2EStatus",
     "FrameKind",
+    "Heartbeat",
     "Protocol",
+    "ReplyCollector",
+    "TxCounters",
+    "check_protocol_versions",
+    "crc16_ccitt_false",
     "crc8_sae_j1850",
 ]

@@ -1,7 +1,23 @@
-"""Opening the CAN bus from config. The only place that constructs a ``can.Bus``."""
+"""The CAN bus: opening it from config, its health, and sending that never raises into the loop.
+
+- :func:`open_bus` is the only place that constructs a ``can.Bus``: ``socketcan`` (classic, or
+  CAN FD with ``fd=True``), python-can's ``virtual``, or this project's ``inproc``. With
+  ``receive_ids`` set, the kernel (socketcan) or python-can filters reception to those IDs; on
+  socketcan, error frames still arrive (they have their own kernel filter).
+- :class:`BusHealth` turns error frames into a bus state. python-can's socketcan bus always
+  reports ``BusState.ACTIVE``; the kernel's error frames (``linux/can/error.h``) say more.
+- :class:`SafeSender` wraps ``bus.send``: a full TX queue (``ENOBUFS``, or python-can's
+  "Transmit buffer full"), a bus that went down, or any other send failure is counted and
+  reported, never raised into the loop. ``tripped`` says when failures have lasted long enough
+  for the loop to treat the bus as lost.
+"""
 from __future__ import annotations
 
+import enum
+import errno
+from collections import Counter
 from dataclasses import dataclass, field
+from typing import Iterable, NamedTuple
 
 import can
 
@@ -15,7 +31,11 @@ class BusSpec:
     """Where the bus is.
 
     interface: ``inproc`` (this project's lock-free in-process bus, for the embedded sim),
-    ``virtual`` (python-can's in-process bus) or ``socketcan`` (vcan0, can0...).
+    ``virtual`` (python-can's in-process bus) or ``socketcan`` (vcan0, can0...). fd: open for
+    CAN FD frames (socketcan needs an interface with MTU 72). bitrate / data_bitrate [bit/s]:
+    what the bus budget is computed for (:mod:`drivers.bus_load`); the kernel's bit timing is
+    set with ``ip link``, not here. receive_ids: the frames to receive (kernel filters);
+    empty: all. receive_error_frames: ask socketcan for error frames (for :class:`BusHealth`).
     """
 
     interface: str = "virtual"
@@ -24,6 +44,11 @@ class BusSpec:
     bitrate: int = 1_000_000
     data_bitrate: int = 5_000_000
     receive_ids: tuple[int, ...] = field(default=())
+    receive_error_frames: bool = True
+
+
+def _filters(ids: Iterable[int]) -> list[dict] | None:
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids] or None
 
 
 def open_bus(spec: BusSpec) -> can.BusABC:
@@ -35,7 +60,7 @@ def open_bus(spec: BusSpec) -> can.BusABC:
         raise BusError(
             f"bus interface {spec.interface!r} is not supported; use one of {SUPPORTED_INTERFACES}"
         )
-    filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in spec.receive_ids] or None
+    filters = _filters(spec.receive_ids)
     if spec.interface == "inproc":
         from drivers.inproc import InProcessBus
 
@@ -43,9 +68,195 @@ def open_bus(spec: BusSpec) -> can.BusABC:
     kwargs: dict = {"interface": spec.interface, "channel": spec.channel, "can_filters": filters}
     if spec.interface == "socketcan":
         kwargs["fd"] = spec.fd
+        kwargs["ignore_rx_error_frames"] = not spec.receive_error_frames
     else:
         kwargs["receive_own_messages"] = False
+        kwargs["protocol"] = can.CanProtocol.CAN_FD if spec.fd else can.CanProtocol.CAN_20
     try:
         return can.Bus(**kwargs)
     except (OSError, can.CanError, ValueError) as exc:
         raise BusError(f"cannot open {spec.interface} bus {spec.channel!r}: {exc}") from exc
+
+
+# --- bus health from error frames ---------------------------------------------------------------
+# linux/can/error.h: error class (in the CAN ID of an error frame) and controller status (data[1]).
+CAN_ERR_TX_TIMEOUT = 0x001
+CAN_ERR_LOSTARB = 0x002
+CAN_ERR_CRTL = 0x004
+CAN_ERR_PROT = 0x008
+CAN_ERR_TRX = 0x010
+CAN_ERR_ACK = 0x020
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_BUSERROR = 0x080
+CAN_ERR_RESTARTED = 0x100
+CAN_ERR_CNT = 0x200
+CAN_ERR_CRTL_RX_OVERFLOW = 0x01
+CAN_ERR_CRTL_TX_OVERFLOW = 0x02
+CAN_ERR_CRTL_RX_WARNING = 0x04
+CAN_ERR_CRTL_TX_WARNING = 0x08
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+CAN_ERR_CRTL_ACTIVE = 0x40
+
+_CLASS_NAMES = {CAN_ERR_TX_TIMEOUT: "tx_timeout", CAN_ERR_LOSTARB: "lost_arbitration",
+                CAN_ERR_CRTL: "controller", CAN_ERR_PROT: "protocol_violation",
+                CAN_ERR_TRX: "transceiver", CAN_ERR_ACK: "no_ack", CAN_ERR_BUSOFF: "bus_off",
+                CAN_ERR_BUSERROR: "bus_error", CAN_ERR_RESTARTED: "restarted"}
+
+
+class BusState(enum.Enum):
+    """The controller's fault confinement state (ISO 11898-1)."""
+
+    ERROR_ACTIVE = "error_active"
+    ERROR_PASSIVE = "error_passive"
+    BUS_OFF = "bus_off"
+
+
+class BusHealth:
+    """Bus state derived from error frames. Feed every received message to :meth:`observe`.
+
+    state: ERROR_ACTIVE until error frames say otherwise; warning: an error counter passed 96;
+    tx_error_counter / rx_error_counter: the last values the kernel reported (CAN_ERR_CNT);
+    error_frames: how many were seen; by_class: {class name: n}, e.g. ``no_ack``, ``bus_off``.
+    """
+
+    def __init__(self) -> None:
+        self.state = BusState.ERROR_ACTIVE
+        self.warning = False
+        self.tx_error_counter = 0
+        self.rx_error_counter = 0
+        self.error_frames = 0
+        self.by_class: Counter = Counter()
+        self.transitions = 0
+
+    def _set(self, state: BusState) -> None:
+        if state is not self.state:
+            self.state = state
+            self.transitions += 1
+
+    def observe(self, msg: can.Message) -> bool:
+        """True if ``msg`` was an error frame (consumed here), False for a data frame."""
+        if not msg.is_error_frame:
+            return False
+        self.error_frames += 1
+        cls = msg.arbitration_id
+        data = bytes(msg.data) + bytes(8 - len(msg.data)) if len(msg.data) < 8 else bytes(msg.data)
+        for bit, name in _CLASS_NAMES.items():
+            if cls & bit:
+                self.by_class[name] += 1
+        if cls & CAN_ERR_CNT:
+            self.tx_error_counter, self.rx_error_counter = data[6], data[7]
+        ctrl = data[1] if cls & CAN_ERR_CRTL else 0
+        if cls & CAN_ERR_BUSOFF:
+            self._set(BusState.BUS_OFF)
+            return True
+        if cls & CAN_ERR_RESTARTED or ctrl & CAN_ERR_CRTL_ACTIVE:
+            self._set(BusState.ERROR_ACTIVE)
+            self.warning = False
+        if ctrl & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
+            self._set(BusState.ERROR_PASSIVE)
+        if ctrl & (CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING):
+            self.warning = True
+        if cls & CAN_ERR_CNT:
+            worst = max(self.tx_error_counter, self.rx_error_counter)
+            if worst >= 128:
+                self._set(BusState.ERROR_PASSIVE)
+            elif self.state is BusState.ERROR_PASSIVE and not ctrl & (
+                    CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
+                self._set(BusState.ERROR_ACTIVE)
+            self.warning = worst >= 96
+        return True
+
+
+# --- sending that never raises ------------------------------------------------------------------
+class TxStats(NamedTuple):
+    """Counts of :class:`SafeSender`. queue_full: ENOBUFS or a full TX buffer; bus_down: the
+    interface is down or gone; other: any other send failure."""
+
+    sent: int
+    failed: int
+    queue_full: int
+    bus_down: int
+    other: int
+    consecutive_failures: int
+    last_error: str
+
+
+_DOWN = {errno.ENETDOWN, errno.ENXIO, errno.ENODEV, errno.EBADF}
+
+
+def _errno_of(exc: BaseException) -> int | None:
+    for e in (exc, exc.__cause__, exc.__context__):
+        if e is None:
+            continue
+        code = getattr(e, "error_code", None)
+        if isinstance(code, int):
+            return code
+        code = getattr(e, "errno", None)
+        if isinstance(code, int):
+            return code
+    return None
+
+
+class SafeSender:
+    """``bus.send`` that counts failures instead of raising them (module doc).
+
+    trip_after: this many failed sends in a row set ``tripped`` (the loop's cue to stop: a bus
+    whose queue stays full carries no torque commands). A successful send clears the run.
+    """
+
+    def __init__(self, bus: can.BusABC, trip_after: int = 10):
+        if trip_after < 1:
+            raise ValueError(f"trip_after must be >= 1, got {trip_after}")
+        self.bus = bus
+        self.trip_after = trip_after
+        self.sent = 0
+        self.queue_full = 0
+        self.bus_down = 0
+        self.other = 0
+        self.consecutive_failures = 0
+        self.last_error = ""
+
+    @property
+    def failed(self) -> int:
+        return self.queue_full + self.bus_down + self.other
+
+    @property
+    def tripped(self) -> bool:
+        return self.consecutive_failures >= self.trip_after
+
+    def send(self, msg: can.Message) -> bool:
+        """Send ``msg``; True if it was handed to the bus. Never raises for a send failure."""
+        try:
+            self.bus.send(msg, timeout=0.0)
+        except (can.CanError, OSError, ValueError) as exc:
+            code = _errno_of(exc)
+            if code == errno.ENOBUFS or code == errno.EAGAIN or "buffer full" in str(exc).lower():
+                self.queue_full += 1
+            elif code in _DOWN:
+                self.bus_down += 1
+            else:
+                self.other += 1
+            self.consecutive_failures += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return False
+        self.sent += 1
+        self.consecutive_failures = 0
+        return True
+
+    def send_frame(self, frame_id: int, data: bytes) -> bool:
+        """Send one ``(frame_id, data)``; frames longer than 8 bytes go as CAN FD with BRS."""
+        fd = len(data) > 8
+        return self.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
+                                     is_fd=fd, bitrate_switch=fd))
+
+    def send_frames(self, frames: Iterable[tuple[int, bytes]]) -> int:
+        """Send every frame (a failure does not stop the rest); returns how many were sent."""
+        n = 0
+        for fid, data in frames:
+            n += self.send_frame(fid, data)
+        return n
+
+    def stats(self) -> TxStats:
+        return TxStats(self.sent, self.failed, self.queue_full, self.bus_down, self.other,
+                       self.consecutive_failures, self.last_error)

@@ -1,12 +1,21 @@
-"""End-to-end protection in the style of AUTOSAR E2E profile 11: CRC-8 and a rolling counter.
+"""End-to-end protection in the style of AUTOSAR E2E profiles 11 and 5: a CRC and a rolling counter.
 
-Layout in every protected frame (see the DBC): byte 0 is the CRC, the low nibble of byte 1 the
-counter. The CRC is CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xor-out 0xFF) over the data ID — the
-frame's arbitration ID, two bytes little-endian — followed by payload bytes 1..n-1. Including the
-data ID means a frame copied onto another ID fails its CRC.
+Classic frames (≤ 8 bytes, see the DBC): byte 0 is the CRC, the low nibble of byte 1 the counter.
+The CRC is CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xor-out 0xFF) over the data ID — the frame's
+arbitration ID, two bytes little-endian — followed by payload bytes 1..n-1.
+
+CAN FD frames (16 to 64 bytes): bytes 0-1 are the CRC (little-endian), the low nibble of byte 2
+the counter. A CRC-8 over 64 bytes would let one corrupted frame in 256 through; the FD frames use
+CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, xor-out 0 — the polynomial of
+AUTOSAR E2E profile 5) over the same data ID followed by payload bytes 2..n-1. Its check value is
+crc16_ccitt_false(b"123456789") == 0x29B1; it is computed by ``binascii.crc_hqx`` (C speed).
+
+Including the data ID means a frame copied onto another ID fails its CRC. Which CRC a frame uses
+follows from the DBC: the width of its ``CRC`` signal (8 or 16 bits, always at bit 0).
 """
 from __future__ import annotations
 
+import binascii
 import enum
 from collections import Counter
 
@@ -44,6 +53,28 @@ def frame_crc(data_id: int, payload: bytes | bytearray) -> int:
     for b in payload[1:]:
         crc = table[crc ^ b]
     return crc ^ 0xFF
+
+
+def crc16_ccitt_false(data: bytes | bytearray, init: int = 0xFFFF) -> int:
+    """CRC-16/CCITT-FALSE of ``data``. Check value: crc16_ccitt_false(b"123456789") == 0x29B1."""
+    return binascii.crc_hqx(data, init)
+
+
+def frame_crc16(data_id: int, payload: bytes | bytearray) -> int:
+    """The E2E CRC of a CAN FD frame: over the data ID (2 bytes LE) and payload bytes 2..n-1."""
+    crc = binascii.crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), 0xFFFF)
+    return binascii.crc_hqx(memoryview(payload)[2:], crc)
+
+
+def crc8_init_for(data_id: int) -> int:
+    """The CRC-8 register after the data ID: a constant per frame ID, cached by the codecs."""
+    crc = _TABLE[0xFF ^ (data_id & 0xFF)]
+    return _TABLE[crc ^ ((data_id >> 8) & 0xFF)]
+
+
+def crc16_init_for(data_id: int) -> int:
+    """The CRC-16 register after the data ID (see :func:`crc8_init_for`)."""
+    return binascii.crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), 0xFFFF)
 
 
 class E2EStatus(enum.Enum):

@@ -1,5 +1,8 @@
 """The simulated motor drives and F/T sensor: the hardware stand-in, speaking the DBC protocol."""
-from sim_target.plant import Plant, WallSpec
-from sim_target.target import SimSpec, SimTarget
+from sim_target.faults import FaultSpec, load_faults
+from sim_target.plant import ForcePulse, FrictionSpec, Plant, WallSpec
+from sim_target.sensors import SensorSpec
+from sim_target.target import SimSpec, SimTarget, WireSpec
 
-__all__ = ["Plant", "SimSpec", "SimTarget", "WallSpec"]
+__all__ = ["FaultSpec", "ForcePulse", "FrictionSpec", "Plant", "SensorSpec", "SimSpec", "SimTarget",
+           "WallSpec", "WireSpec", "load_faults"]

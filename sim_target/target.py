@@ -1,48 +1,109 @@
-"""N simulated motor drives and a F/T sensor on one CAN bus, in lockstep with SYNC.
+"""N simulated motor drives and a F/T sensor on one CAN bus: the hardware stand-in.
 
-Each SYNC advances the plant exactly one period under the torques commanded since the last one,
-then every drive replies with its joint state and the sensor with one F/T sample. Drives have a
-disabled / enabled / fault state machine and a watchdog that latches a fault and removes torque
-when no valid command came for ``watchdog_s`` of simulated time.
+Each SYNC advances the plant — exactly one period (``mode = "lockstep"``: deterministic, for CI)
+or up to the wall clock in whole periods (``"realtime"``: true HIL timing; :meth:`SimTarget.tick`
+also advances it between SYNCs, so an arm whose controller stopped still falls and its watchdog
+still trips) — under the torques commanded since the last one. Then every drive replies with
+its joint state and the sensor with one F/T sample (classic frames, or one packed CAN FD frame
+each with ``fd=True``), all carrying the SYNC's counter as their sample counter.
+
+Drives: disabled / enabled / fault state machine driven by NMT commands; torque limits; a
+watchdog that latches a fault (code WATCHDOG) and removes torque when no valid torque command
+came for ``watchdog_s`` [s] of plant time, until RESET_FAULT; heartbeats with state, fault code
+and protocol version every ``heartbeat_period_s`` and after every NMT command.
+
+Frames from the controller are checked end to end (CRC, counter sequence) and rejected whole.
+Replies pass through the scripted :class:`~sim_target.faults.FaultInjector`. With ``wire`` set,
+every frame — received or sent — occupies the bus for its worst-case duration at the
+configured bit rate(s) (:mod:`drivers.bus_load`), and replies are released only when the
+emulated bus has carried them: an overloaded bus shows up as late frames.
 """
 from __future__ import annotations
 
+import collections
+import time
 from dataclasses import dataclass, field
+from typing import Callable, Sequence
 
 import can
 import numpy as np
 
 from control.model import RobotModel
+from drivers.bus import SafeSender
+from drivers.bus_load import frame_time_s
+from drivers.cycle_codec import TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
 from drivers.protocol import (
+    ID_FT_FD,
     ID_FT_FORCE,
     ID_FT_TORQUE,
     ID_HEARTBEAT,
     ID_JOINT_STATE,
+    ID_NMT,
+    ID_STATE_FD,
+    ID_SYNC,
+    ID_TORQUE_FD,
     PROTOCOL_VERSION,
     DriveState,
+    FaultCode,
     FrameKind,
     NmtCommand,
     Protocol,
     TorqueMode,
 )
 from hil.errors import ProtocolError
-from sim_target.plant import Plant, WallSpec
+from sim_target.faults import FaultInjector, FaultSpec
+from sim_target.plant import ForcePulse, FrictionSpec, Plant, WallSpec
+from sim_target.sensors import JointSensors, FtSensor, SensorSpec
 
-FAULT_NONE = 0
-FAULT_WATCHDOG = 1
+FAULT_NONE = int(FaultCode.NONE)
+FAULT_WATCHDOG = int(FaultCode.WATCHDOG)
+FAULT_POSITION_LIMIT = int(FaultCode.POSITION_LIMIT)
+MODES = ("lockstep", "realtime")
+POSITION_RANGE_RAD = 8.388607
+VELOCITY_RANGE_RAD_S = 83.88607
+
+
+@dataclass(frozen=True)
+class WireSpec:
+    """Emulated wire: nominal and (CAN FD) data-phase bit rates [bit/s]."""
+
+    bitrate: int = 1_000_000
+    data_bitrate: int = 5_000_000
 
 
 @dataclass(frozen=True)
 class SimSpec:
-    """Simulated target settings. torque_limit_nm: per-drive saturation [N m]."""
+    """Simulated target settings.
+
+    torque_limit_nm: per-drive saturation [N m] (one value, or one per joint). fd: reply with
+    the packed CAN FD frames. mode: ``lockstep`` or ``realtime`` (module doc). friction,
+    payload_kg (a body of mass Me held at the end-point), pulses (external force pulses),
+    integrator: see :mod:`sim_target.plant`. sensors: :mod:`sim_target.sensors`. wire: emulate
+    frame durations (None: frames take no time). faults: a fault script.
+    """
 
     wall: WallSpec = field(default_factory=WallSpec)
     substeps: int = 4
     watchdog_s: float = 0.020
     heartbeat_period_s: float = 0.100
-    torque_limit_nm: float = 100.0
+    torque_limit_nm: float | tuple[float, ...] = 100.0
     protocol_version: int = PROTOCOL_VERSION
+    fd: bool = False
+    mode: str = "lockstep"
+    friction: FrictionSpec = field(default_factory=FrictionSpec)
+    payload_kg: float = 0.0
+    pulses: tuple[ForcePulse, ...] = ()
+    integrator: str = "semi_implicit_euler"
+    sensors: SensorSpec = field(default_factory=SensorSpec)
+    wire: WireSpec | None = None
+    faults: tuple[FaultSpec, ...] = ()
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not self.watchdog_s > 0:
+            raise ValueError(f"watchdog_s must be > 0, got {self.watchdog_s}")
 
 
 class Drive:
@@ -60,53 +121,96 @@ class Drive:
             return float(np.clip(self.torque_cmd, -limit, limit))
         return 0.0
 
+    def trip(self, code: int) -> None:
+        """Latch a fault: torque off until RESET_FAULT."""
+        self.state, self.fault_code, self.torque_cmd, self.mode = DriveState.FAULT, code, 0.0, TorqueMode.OFF
+
 
 class SimTarget:
-    """Reacts to frames from the controller; ``serve(bus)`` drains the bus and replies."""
+    """Reacts to frames from the controller; ``serve(bus)`` drains the bus and replies.
 
-    def __init__(self, model: RobotModel, protocol: Protocol, period_s: float, q0, spec: SimSpec):
+    clock: wall clock [s] for realtime mode and wire-time emulation (monotonic by default).
+    """
+
+    def __init__(self, model: RobotModel, protocol: Protocol, period_s: float, q0, spec: SimSpec,
+                 clock: Callable[[], float] = time.monotonic):
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s}")
         self.protocol = protocol
         self.period_s = period_s
         self.spec = spec
-        self.plant = Plant(model, q0, spec.wall, spec.substeps)
-        self.drives = [Drive() for _ in range(protocol.n_joints)]
+        n = protocol.n_joints
+        self.plant = Plant(model, q0, spec.wall, spec.substeps, spec.friction, spec.payload_kg,
+                           spec.pulses, spec.integrator)
+        self.drives = [Drive() for _ in range(n)]
+        lim = spec.torque_limit_nm
+        self.torque_limits = tuple(float(v) for v in lim) if isinstance(lim, (tuple, list)) else (float(lim),) * n
+        if len(self.torque_limits) != n:
+            raise ValueError(f"torque_limit_nm has {len(self.torque_limits)} values for {n} joints")
         self.e2e = E2EChecker()
         self.rejected_frames = 0
         self.syncs = 0
-        self._tx_counter: dict[int, int] = {}
+        self.joint_sensors = JointSensors(spec.sensors, n)
+        self.ft_sensor = FtSensor(spec.sensors)
+        self.faults = FaultInjector(spec.faults, protocol)
+        self.clock = clock
+        self.tx_counters = TxCounters()
         self._next_heartbeat_t = 0.0
+        self._t0_wall: float | None = None
+        self._outbox: collections.deque[tuple[float, can.Message]] = collections.deque()
+        self._bus_free_t = 0.0
+        self.sender: SafeSender | None = None
+        self._state_fd = protocol.codec(ID_STATE_FD)
+        names = self._state_fd.payload_names
+        self._state_fd_idx = tuple((names.index(f"J{j + 1}_State"), names.index(f"J{j + 1}_Position"),
+                                    names.index(f"J{j + 1}_Velocity")) for j in range(n))
+        self.last_ft_reading = np.zeros(6)
 
     # --- frame handling (pure reaction: returns the frames to send) ----------------------------
-    def _frame(self, frame_id: int, data: bytes) -> can.Message:
-        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
-
-    def _next_counter(self, frame_id: int) -> int:
-        c = (self._tx_counter.get(frame_id, -1) + 1) % 16
-        self._tx_counter[frame_id] = c
-        return c
+    @staticmethod
+    def _frame(frame_id: int, data: bytes) -> can.Message:
+        fd = len(data) > 8
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=fd,
+                           bitrate_switch=fd)
 
     def handle(self, msg: can.Message) -> list[can.Message]:
+        """React to one frame from the controller; returns the replies (after fault injection)."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            return []
         try:
             dec = self.protocol.decode(msg.arbitration_id, msg.data)
         except ProtocolError:
             self.rejected_frames += 1
             return []
         if dec.kind is FrameKind.SYNC:
-            return self._on_sync()
-        if dec.kind is FrameKind.TORQUE:
-            if self.e2e.check(msg.arbitration_id, dec.counter) is E2EStatus.OK:
-                d = self.drives[dec.joint]
-                d.torque_cmd = dec.signals["Torque"]
-                d.mode = TorqueMode(dec.signals["Mode"])
-                d.last_cmd_t = self.plant.t
-            else:
+            return self._on_sync(dec.counter)
+        if dec.kind is FrameKind.TORQUE or dec.kind is FrameKind.TORQUE_FD:
+            if self.e2e.check(msg.arbitration_id, dec.counter) is not E2EStatus.OK:
                 self.rejected_frames += 1
+                return []
+            s = dec.signals
+            if dec.kind is FrameKind.TORQUE:
+                if dec.joint < len(self.drives):
+                    self._command(dec.joint, s["Torque"], s["Mode"])
+            else:
+                for j in range(len(self.drives)):
+                    self._command(j, s[f"J{j + 1}_Torque"], s[f"J{j + 1}_Mode"])
             return []
         if dec.kind is FrameKind.NMT:
-            return self._on_nmt(NmtCommand(dec.signals["Command"]), dec.signals["Node"])
+            return self._on_nmt(NmtCommand(dec.signals["Command"]) if dec.signals["Command"] in (1, 2, 3)
+                                else None, dec.signals["Node"])
         return []
 
-    def _on_nmt(self, command: NmtCommand, node: int) -> list[can.Message]:
+    def _command(self, j: int, torque: float, mode: int) -> None:
+        d = self.drives[j]
+        d.torque_cmd = torque
+        d.mode = TorqueMode.TORQUE if mode == 1 else TorqueMode.OFF
+        d.last_cmd_t = self.plant.t
+
+    def _on_nmt(self, command: NmtCommand | None, node: int) -> list[can.Message]:
+        if command is None:
+            self.rejected_frames += 1
+            return []
         targets = range(len(self.drives)) if node == 0 else [node - 1]
         for j in targets:
             if not 0 <= j < len(self.drives):
@@ -115,51 +219,172 @@ class SimTarget:
             if command is NmtCommand.ENABLE and d.state is DriveState.DISABLED:
                 d.state, d.last_cmd_t, d.torque_cmd = DriveState.ENABLED, self.plant.t, 0.0
             elif command is NmtCommand.DISABLE and d.state is not DriveState.FAULT:
-                d.state = DriveState.DISABLED
+                d.state, d.mode, d.torque_cmd = DriveState.DISABLED, TorqueMode.OFF, 0.0
             elif command is NmtCommand.RESET_FAULT and d.state is DriveState.FAULT:
                 d.state, d.fault_code = DriveState.DISABLED, FAULT_NONE
-        return self._heartbeats()
+        return self._send_list(self._heartbeats(), cycle_start=False)
 
-    def _heartbeats(self) -> list[can.Message]:
+    def _heartbeats(self) -> list[tuple[int, bytes]]:
         out = []
         for j, d in enumerate(self.drives):
             fid = ID_HEARTBEAT + j + 1
-            data = self.protocol.encode_heartbeat(j, self._next_counter(fid), d.state, d.fault_code,
-                                                  self.spec.protocol_version)
-            out.append(self._frame(fid, data))
+            c = self.faults.counter(fid, self.tx_counters.next(fid), max(self.syncs - 1, 0), self.plant.t)
+            out.append((fid, self.protocol.encode_heartbeat(j, c, d.state, d.fault_code,
+                                                             self.spec.protocol_version)))
         return out
 
-    def _on_sync(self) -> list[can.Message]:
-        spec, t = self.spec, self.plant.t
+    def _send_list(self, frames: list[tuple[int, bytes]], cycle_start: bool,
+                   cycle: int | None = None) -> list[can.Message]:
+        """Frames through the fault injector. cycle: the SYNC they answer (default: the last)."""
+        cycle = max(self.syncs - 1, 0) if cycle is None else cycle
+        frames = self.faults.transform(cycle, self.plant.t, frames, cycle_start)
+        return [self._frame(fid, data) for fid, data in frames]
+
+    # --- the plant -----------------------------------------------------------------------------
+    def _watchdog(self) -> None:
+        t, wd = self.plant.t, self.spec.watchdog_s
         for d in self.drives:
-            if d.state is DriveState.ENABLED and t - d.last_cmd_t > spec.watchdog_s + 1e-12:
-                d.state, d.fault_code, d.torque_cmd = DriveState.FAULT, FAULT_WATCHDOG, 0.0
-        tau = np.array([d.applied_torque(spec.torque_limit_nm) for d in self.drives])
+            if d.state is DriveState.ENABLED and t - d.last_cmd_t > wd + 1e-12:
+                d.trip(FAULT_WATCHDOG)
+
+    def _step_period(self) -> None:
+        self._watchdog()
+        tau = np.array([d.applied_torque(lim) for d, lim in zip(self.drives, self.torque_limits)])
         self.plant.step(tau, self.period_s)
-        self.syncs += 1
-        out = []
-        for j, d in enumerate(self.drives):
-            fid = ID_JOINT_STATE + j + 1
-            data = self.protocol.encode_joint_state(j, self._next_counter(fid), self.plant.q[j],
-                                                    self.plant.dq[j], d.state)
-            out.append(self._frame(fid, data))
-        f = self.plant.last_contact_force
-        sample = self._next_counter(ID_FT_FORCE)
-        self._tx_counter[ID_FT_TORQUE] = sample
-        ff, ft = self.protocol.encode_ft(sample, f, (0.0, 0.0, 0.0))
-        out += [self._frame(ID_FT_FORCE, ff), self._frame(ID_FT_TORQUE, ft)]
+
+    def _wall_t(self) -> float:
+        now = self.clock()
+        if self._t0_wall is None:
+            self._t0_wall = now - self.plant.t
+        return now - self._t0_wall
+
+    def tick(self) -> list[can.Message]:
+        """Realtime mode: advance the plant to the wall clock without a SYNC (watchdog included),
+        and return the heartbeats that fell due. Lockstep: nothing happens."""
+        if self.spec.mode != "realtime":
+            return []
+        target = self._wall_t()
+        while self.plant.t + self.period_s <= target + 1e-9:
+            self._step_period()
+        return self._due_heartbeats()
+
+    def _due_heartbeats(self) -> list[can.Message]:
         if self.plant.t + 1e-12 >= self._next_heartbeat_t:
-            out += self._heartbeats()
-            self._next_heartbeat_t += spec.heartbeat_period_s
+            self._next_heartbeat_t += self.spec.heartbeat_period_s
+            if self._next_heartbeat_t <= self.plant.t:  # long stall: don't send a burst
+                self._next_heartbeat_t = self.plant.t + self.spec.heartbeat_period_s
+            return self._send_list(self._heartbeats(), cycle_start=False)
+        return []
+
+    def _on_sync(self, counter: int) -> list[can.Message]:
+        if self.spec.mode == "realtime":
+            target = self._wall_t()
+            while self.plant.t + self.period_s <= target + 1e-9:
+                self._step_period()
+        else:
+            self._step_period()
+        cycle, t = self.syncs, self.plant.t
+        self.syncs += 1
+        frames = self._sample(counter, cycle, t)
+        out = self._send_list(frames, cycle_start=True, cycle=cycle)
+        return out + self._due_heartbeats()
+
+    def _sample(self, counter: int, cycle: int, t: float) -> list[tuple[int, bytes]]:
+        """Measure and encode this cycle's replies, each with the SYNC's counter."""
+        p, inj = self.protocol, self.faults
+        q, dq = self.joint_sensors.measure(self.plant.q, self.plant.dq, self.period_s)
+        for j, d in enumerate(self.drives):
+            if abs(q[j]) > POSITION_RANGE_RAD and d.state is not DriveState.FAULT:
+                d.trip(FAULT_POSITION_LIMIT)
+        q = np.clip(q, -POSITION_RANGE_RAD, POSITION_RANGE_RAD).tolist()
+        dq = np.clip(dq, -VELOCITY_RANGE_RAD_S, VELOCITY_RANGE_RAD_S).tolist()
+        states = [int(d.state) for d in self.drives]
+        f = self.plant.last_contact_force
+        reading, ft_status = self.ft_sensor.measure(f, np.zeros(3), inj.ft_fault(cycle, t))
+        self.last_ft_reading = reading
+        out = []
+        if self.spec.fd:
+            values = [0] * len(self._state_fd.payload_names)
+            for j, (i_s, i_p, i_v) in enumerate(self._state_fd_idx):
+                values[i_s], values[i_p], values[i_v] = states[j], q[j], dq[j]
+            out.append((ID_STATE_FD, self._state_fd.encode_seq(inj.counter(ID_STATE_FD, counter, cycle, t), values)))
+            out.append((ID_FT_FD, p.encode_ft_fd(inj.counter(ID_FT_FD, counter, cycle, t), reading[:3],
+                                                 reading[3:], ft_status)))
+            return out
+        for j in range(len(self.drives)):
+            fid = ID_JOINT_STATE + j + 1
+            out.append((fid, p.codec(fid).encode(inj.counter(fid, counter, cycle, t),
+                                                 {"State": states[j], "Position": q[j], "Velocity": dq[j]})))
+        fx, fy, fz, tx, ty, tz = reading.tolist()
+        s = int(ft_status)
+        out.append((ID_FT_FORCE, p.codec(ID_FT_FORCE).encode(
+            inj.counter(ID_FT_FORCE, counter, cycle, t), {"Status": s, "Fx": fx, "Fy": fy, "Fz": fz})))
+        out.append((ID_FT_TORQUE, p.codec(ID_FT_TORQUE).encode(
+            inj.counter(ID_FT_TORQUE, counter, cycle, t), {"Status": s, "Tx": tx, "Ty": ty, "Tz": tz})))
         return out
+
+    # --- the bus -------------------------------------------------------------------------------
+    def _frame_time(self, msg: can.Message) -> float:
+        w = self.spec.wire
+        return frame_time_s(len(msg.data), bool(msg.is_fd), w.bitrate, w.data_bitrate)
+
+    def _queue(self, msgs: Sequence[can.Message], now: float) -> None:
+        for m in msgs:
+            self._bus_free_t = max(self._bus_free_t, now) + self._frame_time(m)
+            self._outbox.append((self._bus_free_t, m))
+
+    def next_release_s(self) -> float | None:
+        """When the next emulated-wire frame is due (clock time), or None."""
+        return self._outbox[0][0] if self._outbox else None
 
     def serve(self, bus: can.BusABC) -> int:
-        """Handle every frame waiting on ``bus`` and send the replies. Returns frames handled."""
+        """Handle every frame waiting on ``bus`` and send the replies. Returns frames handled.
+
+        Sends go through a :class:`~drivers.bus.SafeSender` (``self.sender``): a full TX queue
+        is counted, never raised. With wire emulation, replies leave when the wire has carried
+        them; call again (or :meth:`flush`) to release later ones.
+        """
         n = 0
         while True:
             msg = bus.recv(timeout=0.0)
             if msg is None:
-                return n
+                break
             n += 1
-            for reply in self.handle(msg):
-                bus.send(reply)
+            self.process(msg, bus)
+        self._emit(self.tick(), bus)
+        if self.spec.wire is not None:
+            self.flush(bus)
+        return n
+
+    def process(self, msg: can.Message, bus: can.BusABC) -> None:
+        """Handle one received frame and send (or, with wire emulation, queue) its replies."""
+        replies = self.handle(msg)
+        if self.spec.wire is not None:
+            now = self.clock()
+            self._bus_free_t = max(self._bus_free_t, now) + self._frame_time(msg)
+        self._emit(replies, bus)
+
+    def _emit(self, msgs: list[can.Message], bus: can.BusABC) -> None:
+        if self.sender is None or self.sender.bus is not bus:
+            self.sender = SafeSender(bus)
+        if self.spec.wire is not None:
+            self._queue(msgs, self.clock())
+        else:
+            for m in msgs:
+                self.sender.send(m)
+
+    def read_ids(self) -> tuple[int, ...]:
+        """The frames the target reads (for kernel filters): NMT, SYNC, torque commands."""
+        p = self.protocol
+        return tuple(sorted({ID_NMT, ID_SYNC, ID_TORQUE_FD, *p.torque_ids()}))
+
+    def flush(self, bus: can.BusABC) -> int:
+        """Send every emulated-wire frame whose time has come; returns how many."""
+        if self.sender is None or self.sender.bus is not bus:
+            self.sender = SafeSender(bus)
+        now = self.clock()
+        k = 0
+        while self._outbox and self._outbox[0][0] <= now:
+            self.sender.send(self._outbox.popleft()[1])
+            k += 1
+        return k

@@ -5,8 +5,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pathlib import Path
+
 from drivers.e2e import E2EChecker, E2EStatus, crc8_sae_j1850, frame_crc
 from drivers.protocol import (
+    DEFAULT_DBC,
     ID_FT_FORCE,
     ID_JOINT_STATE,
     ID_SYNC,
@@ -147,3 +150,199 @@ def test_e2e_checker_classifies_every_case():
     assert e.rejected() == 2
     with pytest.raises(ValueError, match="max_delta"):
         E2EChecker(max_delta=0)
+
+
+# --- CAN FD frames, the fast codec against cantools, every decoder ---------------------------------
+from drivers.e2e import crc16_ccitt_false, frame_crc16  # noqa: E402
+from drivers.protocol import (  # noqa: E402
+    ID_FT_FD,
+    ID_HEARTBEAT,
+    ID_NMT,
+    ID_STATE_FD,
+    ID_TORQUE_FD,
+    FaultCode,
+    FtStatus,
+)
+
+
+def _crc16_bitwise(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE bit by bit, independent of binascii."""
+    crc = 0xFFFF
+    for b in data:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def test_crc16_check_value_and_bitwise_agreement():
+    assert crc16_ccitt_false(b"123456789") == 0x29B1 == _crc16_bitwise(b"123456789")
+
+
+GOLDEN_FD = [
+    ("STATE_FD 2 joints", lambda p: p.encode_state_fd(5, [1.2345, -3.0], [-0.5, 12.5],
+                                                      [DriveState.ENABLED, DriveState.FAULT]),
+     "173d0500000000000244d612b03cff00034039d2d01213" + "00" * 41),
+    ("TORQUE_FD 2 joints", lambda p: p.encode_torque_fd(7, [-12.34, 5.0], [TorqueMode.TORQUE, TorqueMode.OFF]),
+     "5f460700012efb0000f40100" + "00" * 20),
+    ("FT_FD", lambda p: p.encode_ft_fd(9, (1.5, -2.25, 100.0), (0.1, -0.2, 0.003)),
+     "f9210996001fff1027640038ff030000"),
+    ("J1 heartbeat watchdog fault", lambda p: p.encode_heartbeat(0, 3, DriveState.FAULT, FaultCode.WATCHDOG),
+     "7b330101"),
+]
+
+
+@pytest.mark.parametrize("name,make,hexbytes", GOLDEN_FD, ids=[g[0] for g in GOLDEN_FD])
+def test_golden_bytes_fd(proto, name, make, hexbytes):
+    assert make(proto).hex() == hexbytes
+
+
+def test_golden_fd_state_by_hand(proto):
+    data = proto.encode_state_fd(5, [1.2345, -3.0], [-0.5, 12.5], [DriveState.ENABLED, DriveState.FAULT])
+    assert len(data) == 64 and data[2] == 0x05  # counter in the low nibble of byte 2
+    # Joint 1's slot is bytes 8..15: state, position (24 bit LE, 1e-6 rad), velocity (1e-5 rad/s).
+    assert data[8] == 2 and int.from_bytes(data[9:12], "little", signed=True) == 1234500
+    assert int.from_bytes(data[12:15], "little", signed=True) == -50000
+    crc = _crc16_bitwise(bytes([ID_STATE_FD & 0xFF, ID_STATE_FD >> 8]) + data[2:])
+    assert int.from_bytes(data[:2], "little") == crc == frame_crc16(ID_STATE_FD, data)
+
+
+def test_fd_frames_are_fd_in_the_dbc_and_classic_ones_are_not(proto):
+    for fid in (ID_STATE_FD, ID_TORQUE_FD, ID_FT_FD):
+        assert proto.is_fd(fid) and proto.codec(fid).crc_bytes == 2
+    for fid in proto.cyclic_ids() + proto.heartbeat_ids() + [ID_NMT]:
+        assert not proto.is_fd(fid) and proto.codec(fid).crc_bytes == 1
+
+
+def _ranges_strategy(codec):
+    """Values inside every payload signal's DBC range, on its scale grid."""
+    strategies = []
+    for name in codec.payload_names:
+        lo, hi, scale = codec.ranges[name]
+        raw_lo, raw_hi = round(lo / scale), round(hi / scale)
+        strategies.append(st.integers(raw_lo, raw_hi).map(lambda r, s=scale: r * s))
+    return st.tuples(*strategies)
+
+
+ALL7 = Protocol(7)
+
+
+@pytest.mark.parametrize("fid", sorted(ALL7.codecs), ids=[ALL7.codecs[f].name for f in sorted(ALL7.codecs)])
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), counter=st.integers(0, 15))
+def test_fast_codec_matches_cantools_for_every_frame(fid, data, counter):
+    codec = ALL7.codecs[fid]
+    values = data.draw(_ranges_strategy(codec))
+    encoded = codec.encode_seq(counter, values)
+    msg = ALL7.message(fid)
+    reference = bytearray(msg.encode({**dict(zip(codec.payload_names, values)), "CRC": 0, "Counter": counter},
+                                     scaling=True, padding=False, strict=False))
+    crc = codec.crc(reference)
+    reference[0] = crc & 0xFF
+    if codec.crc_bytes == 2:
+        reference[1] = crc >> 8
+    assert encoded == bytes(reference)
+    ours = ALL7.decode(fid, encoded).signals
+    theirs = msg.decode(encoded, decode_choices=False, scaling=True)
+    assert ours.keys() == theirs.keys()
+    for k in ours:
+        assert ours[k] == pytest.approx(theirs[k], abs=1e-12)
+        if k in codec.payload_names:  # round trip within half a step of the scale
+            assert ours[k] == pytest.approx(dict(zip(codec.payload_names, values))[k],
+                                            abs=codec.ranges[k][2] / 2 + 1e-12)
+
+
+@settings(max_examples=150, deadline=None)
+@given(counter=st.integers(0, 15),
+       pos=st.lists(st.floats(-8.3, 8.3), min_size=7, max_size=7),
+       vel=st.lists(st.floats(-83.0, 83.0), min_size=7, max_size=7),
+       states=st.lists(st.sampled_from(list(DriveState)), min_size=7, max_size=7))
+def test_state_fd_round_trip(counter, pos, vel, states):
+    dec = ALL7.decode(ID_STATE_FD, ALL7.encode_state_fd(counter, pos, vel, states))
+    assert dec.kind is FrameKind.STATE_FD and dec.counter == counter
+    for j in range(7):
+        assert abs(dec.signals[f"J{j + 1}_Position"] - pos[j]) <= 0.5e-6 + 1e-12
+        assert abs(dec.signals[f"J{j + 1}_Velocity"] - vel[j]) <= 0.5e-5 + 1e-12
+        assert dec.signals[f"J{j + 1}_State"] == states[j]
+
+
+@settings(max_examples=150, deadline=None)
+@given(counter=st.integers(0, 15), f=st.lists(st.floats(-327.0, 327.0), min_size=3, max_size=3),
+       t=st.lists(st.floats(-32.0, 32.0), min_size=3, max_size=3), status=st.sampled_from(list(FtStatus)))
+def test_ft_round_trips_classic_and_fd(counter, f, t, status):
+    fd = ALL7.decode(ID_FT_FD, ALL7.encode_ft_fd(counter, f, t, status)).signals
+    ff, tt = (ALL7.decode(fid, d).signals for fid, d in zip((ID_FT_FORCE, ID_FT_FORCE + 1),
+                                                             ALL7.encode_ft(counter, f, t, status)))
+    for i, (a, b) in enumerate(zip("xyz", "xyz")):
+        assert abs(fd[f"F{a}"] - f[i]) <= 0.005 + 1e-9 and abs(ff[f"F{a}"] - f[i]) <= 0.005 + 1e-9
+        assert abs(fd[f"T{b}"] - t[i]) <= 0.0005 + 1e-9 and abs(tt[f"T{b}"] - t[i]) <= 0.0005 + 1e-9
+    assert fd["Status"] == ff["Status"] == tt["Status"] == status
+
+
+EVERY_ID = sorted(ALL7.codecs) + [0x7FF, 0x123, 0x001]
+
+
+@settings(max_examples=400, deadline=None)
+@given(frame_id=st.sampled_from(EVERY_ID), data=st.binary(min_size=0, max_size=64))
+def test_random_bytes_into_every_decoder_raise_only_protocol_errors(frame_id, data):
+    try:
+        dec = ALL7.decode(frame_id, data)
+    except ProtocolError:
+        return
+    codec = ALL7.codecs[frame_id]
+    assert len(data) == codec.length
+    assert int.from_bytes(data[:codec.crc_bytes], "little") == codec.crc(data)
+    assert dec.counter == dec.signals["Counter"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(frame_id=st.sampled_from(sorted(ALL7.codecs)), data=st.data())
+def test_right_length_random_payloads_are_rejected_by_crc(frame_id, data):
+    codec = ALL7.codecs[frame_id]
+    payload = data.draw(st.binary(min_size=codec.length, max_size=codec.length))
+    good_crc = codec.crc(payload)
+    if int.from_bytes(payload[:codec.crc_bytes], "little") == good_crc:
+        return  # the 1 in 256 (or 65536) that is valid by chance
+    with pytest.raises(CrcError):
+        ALL7.decode(frame_id, payload)
+
+
+def test_fd_one_flipped_bit_anywhere_is_rejected(proto):
+    data = proto.encode_state_fd(3, [0.5, -0.5], [0.1, 0.2], [DriveState.ENABLED] * 2)
+    for byte in range(64):
+        for bit in range(8):
+            bad = bytearray(data)
+            bad[byte] ^= 1 << bit
+            with pytest.raises(CrcError):
+                proto.decode(ID_STATE_FD, bytes(bad))
+
+
+def test_fd_encoders_refuse_wrong_joint_counts_and_bad_values(proto):
+    with pytest.raises(EncodeRangeError, match="3 values for 2 joints"):
+        proto.encode_torque_fd(0, [1.0, 2.0, 3.0], [TorqueMode.TORQUE] * 3)
+    with pytest.raises(EncodeRangeError, match="J2_Torque = nan"):
+        proto.encode_torque_fd(0, [1.0, math.nan], [TorqueMode.TORQUE] * 2)
+    with pytest.raises(EncodeRangeError, match="must be numbers"):
+        proto.codec(ID_TORQUE + 1).encode_seq(0, ("x", 1.0))
+
+
+def test_dbc_version_is_the_protocol_version_and_heartbeats_carry_it(proto, tmp_path):
+    assert proto.db.version == "hil-arm protocol 1"
+    dec = proto.decode(ID_HEARTBEAT + 1, proto.encode_heartbeat(0, 0, DriveState.ENABLED, 0))
+    assert dec.signals["ProtocolVersion"] == 1
+    other = tmp_path / "v2.dbc"
+    other.write_text(Path(DEFAULT_DBC).read_text().replace('VERSION "hil-arm protocol 1"',
+                                                           'VERSION "hil-arm protocol 2"'))
+    with pytest.raises(ProtocolError, match="version 2"):
+        Protocol(2, other)
+
+
+def test_cantools_dump_of_the_dbc_works():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(DEFAULT_DBC)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    for name in ("STATE_FD", "TORQUE_FD", "FT_FD", "J7_STATE", "J7_HEARTBEAT"):
+        assert f"Name:           {name}" in out.stdout

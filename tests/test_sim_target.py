@@ -139,3 +139,154 @@ def test_free_arm_falls_as_aba_predicts():
     # After one short step from rest, dq ≈ ddq0 · t (semi-implicit Euler, error O(t²)).
     np.testing.assert_allclose(plant.dq, ddq0 * 1e-3, rtol=2e-3)
     assert ddq0[0] < 0  # it falls
+
+
+# --- through the controller's codec: watchdog, FD, realtime, version, a full TX queue -------------
+import errno  # noqa: E402
+
+from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions  # noqa: E402
+from drivers.e2e import E2EStatus  # noqa: E402
+from hil.errors import StartupError  # noqa: E402
+
+
+class CodecMaster:
+    def __init__(self, target, fd):
+        self.t = target
+        self.codec = CycleCodec(target.protocol, fd=fd)
+        self.col = self.codec.collector()
+        self.tx = TxCounters()
+
+    def send(self, fid, data):
+        replies = self.t.handle(self.codec.to_message(fid, data))
+        self.col.start_cycle(self.tx.get(ID_SYNC))
+        for r in replies:
+            self.col.feed(r.arbitration_id, r.data)
+        return replies
+
+    def nmt(self, cmd):
+        self.send(*self.codec.nmt_frame(cmd, 0, self.tx))
+        return self.col.finish()
+
+    def cycle(self, torques=None):
+        replies = self.t.handle(self.codec.to_message(*self.codec.sync_frame(self.tx)))
+        self.col.start_cycle(self.tx[ID_SYNC])
+        for r in replies:
+            self.col.feed(r.arbitration_id, r.data)
+        res = self.col.finish()
+        if torques is not None:
+            for fid, data in self.codec.command_frames(torques, TorqueMode.TORQUE, self.tx):
+                self.t.handle(self.codec.to_message(fid, data))
+        return res
+
+
+def horizontal_target(fd=False, **kw):
+    model = planar_chain([0.5, 0.4], [2.0, 1.5], gravity=(0, 0, -9.81))
+    return SimTarget(model, Protocol(2), PERIOD, [0.3, 1.2], SimSpec(fd=fd, **kw))
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_watchdog_zero_torque_within_watchdog_plus_one_cycle_and_until_reset(fd):
+    target = horizontal_target(fd, watchdog_s=0.020)
+    m = CodecMaster(target, fd)
+    m.nmt(NmtCommand.ENABLE)
+    for _ in range(10):
+        m.cycle([2.0, 1.0])
+    t_last = target.plant.t  # the last command came just now
+    torque_on_at = []
+    for _ in range(60):
+        t_step = target.plant.t  # the plant steps from here under the torque the drives apply
+        r = m.cycle()  # SYNC only: no more torque commands
+        on = any(d.applied_torque(100.0) != 0.0 for d in target.drives)
+        torque_on_at.append((t_step, on, r.drive_state))
+    off_t = next(t for t, on, _ in torque_on_at if not on)
+    assert off_t - t_last <= 0.020 + PERIOD + 1e-9
+    assert all(not on for t, on, _ in torque_on_at if t >= off_t)  # and it stays off
+    # The controller sees the fault in the drive state of the very replies.
+    assert torque_on_at[-1][2] == (DriveState.FAULT, DriveState.FAULT)
+    m.cycle([2.0, 1.0])  # commands do not revive it
+    assert all(d.applied_torque(100.0) == 0.0 for d in target.drives)
+    r = m.nmt(NmtCommand.RESET_FAULT)
+    assert [h.state for h in r.heartbeats] == [DriveState.DISABLED] * 2 and r.heartbeats[0].fault_code == 0
+    m.nmt(NmtCommand.ENABLE)
+    m.cycle([2.0, 1.0])
+    assert target.drives[0].applied_torque(100.0) == 2.0
+
+
+def test_fd_target_replies_with_packed_frames_and_takes_packed_torques():
+    target = horizontal_target(fd=True, torque_limit_nm=(1.5, 100.0))
+    m = CodecMaster(target, True)
+    r = m.cycle()
+    ids = [ID_JOINT_STATE + 8, ID_FT_FORCE + 2]
+    assert r.all_fresh and r.q == pytest.approx([0.3, 1.2], abs=1e-6)
+    assert m.codec.expected_reply_ids() == set(ids)
+    m.nmt(NmtCommand.ENABLE)
+    m.cycle([5.0, -1.0])
+    assert [d.torque_cmd for d in target.drives] == pytest.approx([5.0, -1.0])
+    assert target.drives[0].applied_torque(target.torque_limits[0]) == 1.5  # the drive's limit
+
+
+def test_reply_counters_are_the_sync_counter():
+    target = horizontal_target()
+    m = CodecMaster(target, False)
+    for k in range(20):
+        replies = target.handle(frame(ID_SYNC, target.protocol.encode_sync(k % 16)))
+        assert {target.protocol.decode(r.arbitration_id, r.data).counter
+                for r in replies if r.arbitration_id < ID_HEARTBEAT} == {k % 16}
+
+
+def test_realtime_mode_follows_the_clock_and_the_watchdog_trips_without_syncs():
+    clock = {"t": 100.0}
+    model = planar_chain([0.5, 0.4], [2.0, 1.5], gravity=(0, -9.81, 0))
+    target = SimTarget(model, Protocol(2), PERIOD, [0.0, 0.0], SimSpec(mode="realtime"), clock=lambda: clock["t"])
+    m = Master(target, target.protocol)
+    m.sync()
+    assert target.plant.t == 0.0
+    clock["t"] += 0.0105
+    m.sync()
+    assert target.plant.t == pytest.approx(0.010)  # whole periods up to the wall clock
+    assert target.plant.dq[0] < 0  # and the arm fell meanwhile
+    m.nmt(NmtCommand.ENABLE)
+    m.torque(0, 1.0)
+    clock["t"] += 0.1
+    beats = target.tick()  # no SYNC: the plant still advances and the watchdog trips
+    assert target.plant.t == pytest.approx(0.110) and target.drives[0].state is DriveState.FAULT
+    assert [b.arbitration_id for b in beats] == [ID_HEARTBEAT + 1, ID_HEARTBEAT + 2]
+    with pytest.raises(ValueError, match="mode"):
+        SimSpec(mode="fast")
+
+
+def test_drives_of_another_protocol_version_are_refused_at_startup():
+    target = horizontal_target(protocol_version=2)
+    m = CodecMaster(target, False)
+    r = m.nmt(NmtCommand.DISABLE)
+    with pytest.raises(StartupError, match="joint 1: protocol version 2; joint 2: protocol version 2"):
+        check_protocol_versions(r.heartbeats, 2)
+
+
+class FullQueueBus(can.BusABC):
+    def __init__(self, inbox):
+        super().__init__(channel="full")
+        self.inbox = list(inbox)
+
+    def send(self, msg, timeout=None):
+        raise OSError(errno.ENOBUFS, "No buffer space available")
+
+    def _recv_internal(self, timeout):
+        return (self.inbox.pop(0) if self.inbox else None), False
+
+
+def test_target_counts_a_full_tx_queue_and_keeps_serving():
+    target = horizontal_target()
+    p = target.protocol
+    bus = FullQueueBus([frame(ID_SYNC, p.encode_sync(k)) for k in range(3)])
+    assert target.serve(bus) == 3 and target.syncs == 3
+    assert target.sender.queue_full == 3 * 4 + 2  # 2 states + 2 F/T halves a SYNC, 2 heartbeats
+    assert target.sender.sent == 0
+
+
+def test_payload_weight_reaches_the_controller_through_the_ft_frames():
+    model = planar_chain([0.5, 0.4], [2.0, 1.5], gravity=(0, -9.81, 0))
+    target = SimTarget(model, Protocol(2), PERIOD, [0.0, 0.0], SimSpec(payload_kg=2.0))
+    m = CodecMaster(target, False)
+    r = m.cycle()
+    assert r.ft_fresh and r.f_int[1] < 0 and E2EStatus.OK is r.ft_status

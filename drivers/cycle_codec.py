@@ -1,0 +1,453 @@
+"""The per-cycle codec for the control loop: the frames to send, and the replies to collect.
+
+Pure: no bus, no clock. The loop asks :class:`CycleCodec` for the SYNC and the torque frames as
+``(frame_id, data)`` pairs, sends them, and feeds every received frame to a
+:class:`ReplyCollector`, which decodes it, supervises it end to end and applies it only if it is
+valid. Classic CAN (one state and one torque frame per joint, F/T in two halves) and CAN FD (one
+packed frame each) have the same interface; the loop does not know which it runs.
+
+Sample counters. Every reply to SYNC (joint state, both F/T halves, the FD frames) carries the
+counter of the SYNC it answers. Given that counter (:meth:`ReplyCollector.start_cycle`), each
+received frame is classified:
+
+- ``BAD_CRC``: the length or the CRC check failed (the frame is corrupt);
+- ``REPEATED``: the same counter as the last accepted frame of that ID (a duplicate, or a drive
+  whose counter froze);
+- ``WRONG_SEQUENCE``: any other counter than this cycle's (a late, reordered or stale frame);
+- ``OK``: this cycle's counter, first copy.
+
+A frame that is not OK is rejected whole: it is decoded into locals and nothing is applied. An
+expected frame with no OK copy by :meth:`ReplyCollector.finish` is ``MISSING``. Without a SYNC
+counter (``start_cycle(None)``) the sequence rule of :class:`~drivers.e2e.E2EChecker` is used
+(a step of 1..max_delta). Heartbeats have their own counters and always use that rule.
+
+The F/T sample of a cycle is applied only when both halves of the same sample counter are OK
+(never mixed across samples) and the sensor did not flag it as a fault.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from typing import Iterable, MutableMapping, NamedTuple, Sequence
+
+import can
+import numpy as np
+
+from drivers.e2e import COUNTER_MODULO, E2EStatus
+from drivers.protocol import (
+    ID_FT_FD,
+    ID_FT_FORCE,
+    ID_FT_TORQUE,
+    ID_JOINT_STATE,
+    ID_NMT,
+    ID_STATE_FD,
+    ID_SYNC,
+    ID_TORQUE_FD,
+    PROTOCOL_VERSION,
+    DriveState,
+    FtStatus,
+    NmtCommand,
+    Protocol,
+    TorqueMode,
+)
+from hil.errors import ProtocolError, StartupError
+
+OK, REPEATED, WRONG_SEQUENCE, BAD_CRC, MISSING = (E2EStatus.OK, E2EStatus.REPEATED,
+                                                  E2EStatus.WRONG_SEQUENCE, E2EStatus.BAD_CRC,
+                                                  E2EStatus.MISSING)
+_DRIVE_STATES = tuple(DriveState(i) for i in range(4))
+_STATE, _STATE_FD, _FT, _HEARTBEAT = "state", "state_fd", "ft", "heartbeat"  # kinds of frame read
+
+
+class TxCounters(dict):
+    """The last E2E counter sent, per frame ID (a plain dict: ``{frame_id: 0..15}``)."""
+
+    def next(self, frame_id: int) -> int:
+        c = (self.get(frame_id, -1) + 1) % COUNTER_MODULO
+        self[frame_id] = c
+        return c
+
+
+def _next(counters: MutableMapping[int, int], frame_id: int) -> int:
+    c = (counters.get(frame_id, -1) + 1) % COUNTER_MODULO
+    counters[frame_id] = c
+    return c
+
+
+class Heartbeat(NamedTuple):
+    """One accepted heartbeat. joint: 0-based."""
+
+    joint: int
+    state: DriveState
+    fault_code: int
+    protocol_version: int
+
+
+class CycleReplies(NamedTuple):
+    """What one cycle's replies gave. Arrays are copies; shapes (n,) or (6,).
+
+    q [rad], dq [rad/s]: the latest accepted joint sample (held from an earlier cycle where
+    ``joint_fresh`` is False). joint_status: the cycle's verdict per joint — OK if a valid sample
+    was applied, else why not (the rejection reason of the last bad frame, or MISSING).
+    f_int: (Fx, Fy, Fz [N], Tx, Ty, Tz [N m]), the latest applied F/T sample; ft_status its
+    verdict like joint_status; ft_sensor: the sensor's own status of the sample received this
+    cycle (a FAULT sample is not applied; a SATURATED one is, and is flagged). rejected: frames
+    rejected this cycle; missing: expected frames without a valid copy; foreign: frames with IDs
+    this codec does not read (another node, a babbling one). heartbeats: accepted this cycle.
+    """
+
+    q: np.ndarray
+    dq: np.ndarray
+    drive_state: tuple[DriveState, ...]
+    joint_fresh: tuple[bool, ...]
+    joint_status: tuple[E2EStatus, ...]
+    f_int: np.ndarray
+    ft_fresh: bool
+    ft_status: E2EStatus
+    ft_sensor: FtStatus
+    heartbeats: tuple[Heartbeat, ...]
+    rejected: int
+    missing: int
+    foreign: int
+
+    @property
+    def all_fresh(self) -> bool:
+        return all(self.joint_fresh) and self.ft_fresh
+
+
+class CycleCodec:
+    """Frames of one cycle for ``protocol.n_joints`` joints, classic (``fd=False``) or CAN FD.
+
+    ft: whether a F/T sensor is on the bus (its replies are then expected every cycle).
+    """
+
+    def __init__(self, protocol: Protocol, fd: bool, ft: bool = True):
+        self.protocol = protocol
+        self.fd = bool(fd)
+        self.ft = bool(ft)
+        self.n_joints = n = protocol.n_joints
+        self._sync = protocol.codec(ID_SYNC)
+        self._nmt = protocol.codec(ID_NMT)
+        if self.fd:
+            c = protocol.codec(ID_TORQUE_FD)
+            names = c.payload_names
+            self._tq_fd = c
+            self._tq_fd_len = len(names)
+            self._tq_fd_mode_idx = tuple(names.index(f"J{j + 1}_Mode") for j in range(n))
+            self._tq_fd_torque_idx = tuple(names.index(f"J{j + 1}_Torque") for j in range(n))
+            expected = [ID_STATE_FD] + ([ID_FT_FD] if ft else [])
+        else:
+            self._tq = []
+            for fid in protocol.torque_ids():
+                c = protocol.codec(fid)
+                names = c.payload_names
+                if sorted(names) != ["Mode", "Torque"]:
+                    raise ProtocolError(f"{c.name}: expected signals Mode and Torque, has {list(names)}")
+                self._tq.append((fid, c, names.index("Mode") == 0))
+            expected = protocol.joint_state_ids() + ([ID_FT_FORCE, ID_FT_TORQUE] if ft else [])
+        self._expected = frozenset(expected)
+        self._read = tuple(sorted(self._expected | set(protocol.heartbeat_ids())))
+
+    # --- what the loop sends -------------------------------------------------------------------
+    def sync_frame(self, counters: MutableMapping[int, int]) -> tuple[int, bytes]:
+        """The cycle's SYNC; its counter (``counters[ID_SYNC]`` after the call) is the sample
+        counter the replies must carry: pass it to :meth:`ReplyCollector.start_cycle`."""
+        return ID_SYNC, self._sync.encode_seq(_next(counters, ID_SYNC), ())
+
+    def command_frames(self, torques_nm: Sequence[float], mode: TorqueMode | Sequence[TorqueMode],
+                       counters: MutableMapping[int, int]) -> list[tuple[int, bytes]]:
+        """The torque command(s) of this cycle: one frame per joint (classic) or one (FD).
+
+        torques_nm: (n,) [N m]; mode: one TorqueMode for all joints, or one per joint.
+        counters: the loop's last counter per frame ID, advanced here (a :class:`TxCounters`).
+        Raises :class:`~hil.errors.EncodeRangeError` for a non-finite or out-of-range torque.
+        """
+        tau = torques_nm.tolist() if isinstance(torques_nm, np.ndarray) else list(torques_nm)
+        n = self.n_joints
+        if len(tau) != n:
+            raise ProtocolError(f"command_frames: {len(tau)} torques for {n} joints")
+        modes = [int(mode)] * n if isinstance(mode, (int, TorqueMode)) else [int(m) for m in mode]
+        if len(modes) != n:
+            raise ProtocolError(f"command_frames: {len(modes)} modes for {n} joints")
+        if self.fd:
+            values = [0] * self._tq_fd_len
+            for j in range(n):
+                values[self._tq_fd_mode_idx[j]] = modes[j]
+                values[self._tq_fd_torque_idx[j]] = tau[j]
+            return [(ID_TORQUE_FD, self._tq_fd.encode_seq(_next(counters, ID_TORQUE_FD), values))]
+        out = []
+        for (fid, c, mode_first), t, m in zip(self._tq, tau, modes):
+            out.append((fid, c.encode_seq(_next(counters, fid), (m, t) if mode_first else (t, m))))
+        return out
+
+    def nmt_frame(self, command: NmtCommand, node: int, counters: MutableMapping[int, int]) -> tuple[int, bytes]:
+        """An NMT-like command; node 0 addresses every drive, n the drive of joint n."""
+        return ID_NMT, self.protocol.encode(ID_NMT, _next(counters, ID_NMT),
+                                            {"Command": int(command), "Node": node})
+
+    def to_message(self, frame_id: int, data: bytes) -> can.Message:
+        """A python-can message for ``(frame_id, data)``: CAN FD with bit-rate switch where the
+        DBC says the frame is FD. Constructing a message is not I/O; sending it is the bus's."""
+        fd = len(data) > 8
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=fd,
+                           bitrate_switch=fd)
+
+    # --- what the loop reads -------------------------------------------------------------------
+    def expected_reply_ids(self) -> frozenset[int]:
+        """The frames that must arrive every cycle after SYNC."""
+        return self._expected
+
+    def read_ids(self) -> tuple[int, ...]:
+        """Every ID the controller reads (replies and heartbeats): the bus's kernel filters."""
+        return self._read
+
+    def collector(self, max_delta: int = 2) -> "ReplyCollector":
+        return ReplyCollector(self, max_delta)
+
+
+class ReplyCollector:
+    """Decodes, supervises and applies one cycle's replies (module doc). Not thread-safe.
+
+    counts: {(frame_id, E2EStatus): n} since creation; joint_counts[j]: {E2EStatus: n} per joint;
+    ft_counts: {E2EStatus: n} for the F/T sample; foreign_frames: frames of IDs not read.
+    """
+
+    def __init__(self, codec: CycleCodec, max_delta: int = 2):
+        if not 1 <= max_delta < COUNTER_MODULO:
+            raise ValueError(f"max_delta must be in 1..{COUNTER_MODULO - 1}, got {max_delta}")
+        self.codec = codec
+        self.max_delta = max_delta
+        p = codec.protocol
+        n = self.n = codec.n_joints
+        self.q = np.zeros(n)
+        self.dq = np.zeros(n)
+        self.f_int = np.zeros(6)
+        self.drive_state = [DriveState.BOOT] * n
+        self.fault_code = [0] * n
+        self.protocol_version: list[int | None] = [None] * n
+        self.counts: Counter = Counter()
+        self.joint_counts = [Counter() for _ in range(n)]
+        self.ft_counts: Counter = Counter()
+        self.ft_sensor_counts: Counter = Counter()
+        self.foreign_frames = 0
+        self._last: dict[int, int] = {}
+        self._expected_ids = codec.expected_reply_ids()
+        self._handlers: dict = {}
+        if codec.fd:
+            c = p.codec(ID_STATE_FD)
+            idx = [(c.index[f"J{j + 1}_State"], c.index[f"J{j + 1}_Position"], c.index[f"J{j + 1}_Velocity"])
+                   for j in range(n)]
+            self._handlers[ID_STATE_FD] = (self._on_state_fd, c, tuple(idx), _STATE_FD)
+            if codec.ft:
+                c = p.codec(ID_FT_FD)
+                self._handlers[ID_FT_FD] = (self._on_ft_fd, c, self._ft_layout(c, "FxFyFzTxTyTz"), _FT)
+        else:
+            for j, fid in enumerate(p.joint_state_ids()):
+                c = p.codec(fid)
+                self._handlers[fid] = (self._on_state, c, (j, c.index["State"], c.index["Position"],
+                                                          c.index["Velocity"]), _STATE)
+            if codec.ft:
+                for half, fid, axes in ((0, ID_FT_FORCE, "FxFyFz"), (1, ID_FT_TORQUE, "TxTyTz")):
+                    c = p.codec(fid)
+                    self._handlers[fid] = (self._on_ft_half, c, (half,) + self._ft_layout(c, axes), _FT)
+        for j, fid in enumerate(p.heartbeat_ids()):
+            c = p.codec(fid)
+            self._handlers[fid] = (self._on_heartbeat, c, (j, c.index["State"], c.index["FaultCode"],
+                                                          c.index["ProtocolVersion"]), _HEARTBEAT)
+        self.start_cycle(None)
+
+    @staticmethod
+    def _ft_layout(c, axes: str) -> tuple:
+        names = [axes[i:i + 2] for i in range(0, len(axes), 2)]
+        idx = tuple(c.index[a] for a in names)
+        # Saturated: within half a step of the end of the signal's range.
+        limits = tuple((lo + scale / 2, hi - scale / 2) for lo, hi, scale in (c.ranges[a] for a in names))
+        return c.index["Status"], idx, limits
+
+    # --- the cycle -------------------------------------------------------------------------------
+    def start_cycle(self, sync_counter: int | None) -> None:
+        """Begin a cycle whose replies must carry ``sync_counter`` (None: sequence rule only)."""
+        self._expect = None if sync_counter is None else sync_counter % COUNTER_MODULO
+        n = self.n
+        self._fresh = [False] * n
+        self._status = [MISSING] * n
+        self._got: set[int] = set()
+        self._ft_halves: list = [None, None]  # (counter, values, status) per accepted half
+        self._ft_fresh = False
+        self._ft_status = MISSING
+        self._ft_sensor = FtStatus.OK
+        self._heartbeats: list[Heartbeat] = []
+        self._rejected = 0
+        self._foreign = 0
+
+    @property
+    def complete(self) -> bool:
+        """Every expected reply of this cycle is in (valid)."""
+        return self._got >= self._expected_ids
+
+    def _classify(self, frame_id: int, counter: int, sample: bool) -> E2EStatus:
+        last = self._last.get(frame_id)
+        if counter == last:
+            return REPEATED
+        if sample and self._expect is not None:
+            return OK if counter == self._expect else WRONG_SEQUENCE
+        if last is None:
+            return OK
+        return OK if (counter - last) % COUNTER_MODULO <= self.max_delta else WRONG_SEQUENCE
+
+    def feed(self, frame_id: int, data: bytes | bytearray) -> E2EStatus | None:
+        """Handle one received frame. Returns its verdict, or None for an ID this codec does not
+        read (counted in ``foreign_frames``). Never raises for bad frame content."""
+        h = self._handlers.get(frame_id)
+        if h is None:
+            self.foreign_frames += 1
+            self._foreign += 1
+            return None
+        handler, codec, layout, kind = h
+        try:
+            values = codec.decode_values(data)
+        except ProtocolError:
+            self._reject(frame_id, BAD_CRC, kind)
+            return BAD_CRC
+        counter = values[codec.counter_index]
+        status = self._classify(frame_id, counter, kind is not _HEARTBEAT)
+        if status is not OK:
+            self._reject(frame_id, status, kind)
+            return status
+        self._last[frame_id] = counter
+        self.counts[(frame_id, OK)] += 1
+        handler(frame_id, values, layout, counter)
+        return OK
+
+    def _reject(self, frame_id: int, status: E2EStatus, kind: str) -> None:
+        self.counts[(frame_id, status)] += 1
+        self._rejected += 1
+        if kind is _STATE:
+            j = frame_id - ID_JOINT_STATE - 1
+            self.joint_counts[j][status] += 1
+            if not self._fresh[j]:
+                self._status[j] = status
+        elif kind is _STATE_FD:
+            for j in range(self.n):
+                self.joint_counts[j][status] += 1
+                if not self._fresh[j]:
+                    self._status[j] = status
+        elif kind is _FT:
+            self.ft_counts[status] += 1
+            if self._ft_status is not OK:
+                self._ft_status = status
+
+    # --- handlers: called with fully decoded, accepted frames only ------------------------------
+    def _on_state(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
+        j, i_state, i_pos, i_vel = layout
+        self.q[j] = v[i_pos]
+        self.dq[j] = v[i_vel]
+        self.drive_state[j] = _DRIVE_STATES[v[i_state] & 3]
+        self._fresh[j] = True
+        self._status[j] = OK
+        self.joint_counts[j][OK] += 1
+        self._got.add(frame_id)
+
+    def _on_state_fd(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
+        q, dq, ds, cnt = self.q, self.dq, self.drive_state, self.joint_counts
+        for j, (i_state, i_pos, i_vel) in enumerate(layout):
+            q[j] = v[i_pos]
+            dq[j] = v[i_vel]
+            ds[j] = _DRIVE_STATES[v[i_state] & 3]
+            self._fresh[j] = True
+            self._status[j] = OK
+            cnt[j][OK] += 1
+        self._got.add(frame_id)
+
+    @staticmethod
+    def _sensor_status(v: list, i_status: int, idx: tuple, limits: tuple) -> FtStatus:
+        s = v[i_status]
+        status = FtStatus(s) if s in (0, 1, 2) else FtStatus.FAULT
+        if status is FtStatus.OK:
+            for i, (lo, hi) in zip(idx, limits):
+                if v[i] <= lo or v[i] >= hi:  # at the end of the range: saturated, whatever it says
+                    return FtStatus.SATURATED
+        return status
+
+    def _apply_ft(self, values: Sequence[float], sensor: FtStatus) -> None:
+        """A whole, valid sample: applied unless the sensor says it could not measure."""
+        self._ft_sensor = sensor
+        self._ft_status = OK
+        self.ft_counts[OK] += 1
+        self.ft_sensor_counts[sensor] += 1
+        if sensor is not FtStatus.FAULT:
+            self.f_int[:] = values
+            self._ft_fresh = True
+
+    def _on_ft_fd(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
+        i_status, idx, limits = layout
+        self._got.add(frame_id)
+        self._apply_ft([v[i] for i in idx], self._sensor_status(v, i_status, idx, limits))
+
+    def _on_ft_half(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
+        half, i_status, idx, limits = layout
+        self._got.add(frame_id)
+        self._ft_halves[half] = (counter, [v[i] for i in idx], self._sensor_status(v, i_status, idx, limits))
+        a, b = self._ft_halves
+        if a is not None and b is not None and a[0] == b[0]:  # both halves of one sample
+            self._apply_ft(a[1] + b[1], max(a[2], b[2]))
+            self._ft_halves = [None, None]
+
+    def _on_heartbeat(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
+        j, i_state, i_fault, i_version = layout
+        if j >= self.n:
+            return
+        state = _DRIVE_STATES[v[i_state] & 3]
+        self.drive_state[j] = state
+        self.fault_code[j] = v[i_fault]
+        self.protocol_version[j] = v[i_version]
+        self._heartbeats.append(Heartbeat(j, state, v[i_fault], v[i_version]))
+
+    # --- end of cycle ----------------------------------------------------------------------------
+    def finish(self) -> CycleReplies:
+        """Close the cycle: count every expected frame without a valid copy as MISSING."""
+        missing = 0
+        for fid in self._expected_ids - self._got:
+            self.counts[(fid, MISSING)] += 1
+            missing += 1
+        for j in range(self.n):
+            if not self._fresh[j]:
+                self.joint_counts[j][MISSING] += 1
+        if self.codec.ft and self._ft_status is not OK:
+            self.ft_counts[MISSING] += 1
+        return CycleReplies(
+            self.q.copy(), self.dq.copy(), tuple(self.drive_state), tuple(self._fresh),
+            tuple(self._status), self.f_int.copy(), self._ft_fresh,
+            self._ft_status if self.codec.ft else OK, self._ft_sensor, tuple(self._heartbeats),
+            self._rejected, missing, self._foreign)
+
+    def reset(self, frame_id: int | None = None) -> None:
+        """Forget the counter reference (after a drive reset), for one ID or all."""
+        if frame_id is None:
+            self._last.clear()
+        else:
+            self._last.pop(frame_id, None)
+
+    def rejected_total(self) -> int:
+        return sum(n for (_, s), n in self.counts.items() if s is not OK and s is not MISSING)
+
+
+def check_protocol_versions(heartbeats: Iterable[Heartbeat], n_joints: int,
+                            expected: int = PROTOCOL_VERSION) -> None:
+    """Refuse to start unless every joint's drive said, in a heartbeat, that it speaks ``expected``.
+
+    Pure: give it the heartbeats collected at start-up. Raises :class:`~hil.errors.StartupError`
+    naming every joint with another version or without a heartbeat.
+    """
+    seen: dict[int, int] = {}
+    for hb in heartbeats:
+        seen[hb.joint] = hb.protocol_version
+    problems = []
+    for j in range(n_joints):
+        v = seen.get(j)
+        if v is None:
+            problems.append(f"joint {j + 1}: no heartbeat")
+        elif v != expected:
+            problems.append(f"joint {j + 1}: protocol version {v}")
+    if problems:
+        raise StartupError("drives refused: " + "; ".join(problems)
+                           + f" (this controller speaks protocol version {expected})")

@@ -1,0 +1,198 @@
+"""``hil sim``: the simulated drives and F/T sensor as their own process, serving a CAN bus.
+
+    hil sim --channel vcan0 --model planar2 [--mode lockstep|realtime] [--faults FILE]
+            [--interface socketcan|virtual|inproc] [--rate HZ] [--fd] ...
+
+It serves until SIGTERM or SIGINT (or ``--duration`` seconds) and exits 0, printing one line
+``hil sim: ready ...`` on stderr once the bus is open (wait for it, not for a fixed time) and a
+summary at the end (``--json`` prints the summary as JSON on stdout). :func:`register` adds the
+subcommand to ``hil``'s sub-parsers; ``python -m sim_target.cli ARGS`` runs it stand-alone.
+
+``virtual`` and ``inproc`` are in-process buses: useful only when the controller runs in the same
+process (tests run :func:`run_sim` in a thread); between processes use socketcan (vcan0).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+import time
+
+EXIT_OK, EXIT_USAGE = 0, 2
+
+
+def _floats(option: str, count: tuple[int, ...] | None = None):
+    def parse(text: str) -> list[float]:
+        try:
+            values = [float(p) for p in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{option} {text!r}: give comma-separated numbers")
+        if not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"{option} {text!r}: numbers must be finite")
+        if count is not None and len(values) not in count:
+            raise argparse.ArgumentTypeError(f"{option} {text!r}: give {' or '.join(map(str, count))} numbers")
+        return values
+
+    parse.__name__ = option
+    return parse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from sim_target.models import GRAVITY, MODELS
+    from sim_target.plant import INTEGRATORS
+
+    p.add_argument("--channel", required=True, help="bus channel, e.g. vcan0")
+    p.add_argument("--model", required=True, choices=MODELS, help="the simulated arm")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: one period per SYNC (deterministic); realtime: follow the wall clock")
+    p.add_argument("--faults", metavar="FILE", help="fault script, TOML or JSON (sim_target/faults.py)")
+    p.add_argument("--interface", choices=("socketcan", "virtual", "inproc"), default="socketcan")
+    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="control period = 1/HZ [default 1000]")
+    p.add_argument("--fd", action="store_true", help="CAN FD: packed state, torque and F/T frames")
+    p.add_argument("--q0", type=_floats("--q0"), metavar="DEG,...", help="initial joint angles [deg]")
+    p.add_argument("--gravity", choices=tuple(GRAVITY), default="vertical")
+    p.add_argument("--links", type=_floats("--links"), metavar="L1,L2,...", help="link lengths [m]")
+    p.add_argument("--density", type=float, metavar="RHO", help="linear density of the rods [kg/m]")
+    p.add_argument("--substeps", type=int, default=4)
+    p.add_argument("--integrator", choices=INTEGRATORS, default="semi_implicit_euler")
+    p.add_argument("--viscous", type=float, default=0.0, metavar="B", help="joint viscous friction [N m s/rad]")
+    p.add_argument("--coulomb", type=float, default=0.0, metavar="C", help="joint Coulomb friction [N m]")
+    p.add_argument("--wall", type=float, metavar="X", help="a wall at x = X [m] (default: free space)")
+    p.add_argument("--wall-stiffness", type=float, default=5000.0, metavar="K")
+    p.add_argument("--wall-damping", type=float, default=20.0, metavar="B")
+    p.add_argument("--payload", type=float, default=0.0, metavar="KG", help="rigid body held at the end-point")
+    p.add_argument("--pulse", type=_floats("--pulse", (4, 5)), action="append", default=[],
+                   metavar="T,DUR,FX,FY[,FZ]", help="external force pulse [s, s, N...] (repeatable)")
+    p.add_argument("--watchdog-ms", type=float, default=20.0)
+    p.add_argument("--torque-limit", type=float, default=100.0, metavar="NM")
+    p.add_argument("--encoder-cpr", type=int, metavar="N", help="encoder counts per revolution (default exact)")
+    p.add_argument("--velocity-filter-hz", type=float, metavar="HZ")
+    p.add_argument("--ft-noise", type=_floats("--ft-noise", (1, 2)), metavar="N[,NM]",
+                   help="F/T noise standard deviation [N] (and [N m])")
+    p.add_argument("--ft-bias", type=_floats("--ft-bias", (3, 6)), metavar="FX,FY,FZ[,TX,TY,TZ]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--wire-time", action="store_true", help="emulate each frame's duration on the wire")
+    p.add_argument("--bitrate", type=int, default=1_000_000)
+    p.add_argument("--data-bitrate", type=int, default=5_000_000)
+    p.add_argument("--protocol-version", type=int, default=None,
+                   help="the version the drives announce (to test the controller's refusal)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--json", action="store_true", help="print the final summary as JSON on stdout")
+
+
+def build_target(args):
+    """The (SimTarget, Protocol) that ``args`` describe."""
+    import numpy as np
+
+    from drivers.protocol import PROTOCOL_VERSION, Protocol
+    from sim_target.faults import load_faults
+    from sim_target.models import build_sim_model
+    from sim_target.plant import ForcePulse, FrictionSpec, WallSpec
+    from sim_target.sensors import SensorSpec
+    from sim_target.target import SimSpec, SimTarget, WireSpec
+
+    model = build_sim_model(args.model, args.gravity, args.links, args.density)
+    n = model.nv
+    q0 = args.q0 if args.q0 is not None else ([10.0, 80.0] if n == 2 else [10.0, 60.0, 30.0])
+    if len(q0) != n:
+        raise ValueError(f"--q0: {len(q0)} angles for the {n} joints of {args.model}")
+    noise = args.ft_noise or [0.0]
+    bias = (args.ft_bias or [0.0] * 3) + [0.0] * 3
+    spec = SimSpec(
+        wall=WallSpec(args.wall, args.wall_stiffness, args.wall_damping),
+        substeps=args.substeps, watchdog_s=args.watchdog_ms / 1e3, torque_limit_nm=args.torque_limit,
+        protocol_version=PROTOCOL_VERSION if args.protocol_version is None else args.protocol_version,
+        fd=args.fd, mode=args.mode, friction=FrictionSpec(args.viscous, args.coulomb),
+        payload_kg=args.payload,
+        pulses=tuple(ForcePulse(p[0], p[1], tuple((p[2:] + [0.0])[:3])) for p in args.pulse),
+        integrator=args.integrator,
+        sensors=SensorSpec(args.encoder_cpr, args.velocity_filter_hz, noise[0],
+                           noise[1] if len(noise) > 1 else 0.0, tuple(bias[:3]), tuple(bias[3:6]), args.seed),
+        wire=WireSpec(args.bitrate, args.data_bitrate) if args.wire_time else None,
+        faults=load_faults(args.faults) if args.faults else (),
+    )
+    protocol = Protocol(n)
+    return SimTarget(model, protocol, 1.0 / args.rate, np.radians(q0), spec), protocol
+
+
+def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | None = None) -> int:
+    """Serve the bus until ``stop`` is set (or SIGTERM/SIGINT in the main thread)."""
+    from drivers.bus import BusSpec, open_bus
+
+    stop = stop or threading.Event()
+    if not args.rate > 0:
+        raise ValueError(f"--rate {args.rate}: must be > 0")
+    target, protocol = build_target(args)
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            handlers[sig] = signal.signal(sig, lambda *_: stop.set())
+    bus = open_bus(BusSpec(args.interface, args.channel, args.fd, args.bitrate, args.data_bitrate,
+                           receive_ids=target.read_ids()))
+    t_start = time.monotonic()
+    try:
+        print(f"hil sim: ready: {args.model} ({protocol.n_joints} joints) on {args.interface} "
+              f"{args.channel!r}, {args.mode}, {'CAN FD' if args.fd else 'classic CAN'}, "
+              f"{args.rate:g} Hz", file=sys.stderr, flush=True)
+        if ready is not None:
+            ready.set()
+        period = target.period_s
+        while not stop.is_set():
+            if args.duration is not None and time.monotonic() - t_start >= args.duration:
+                break
+            timeout = period if args.mode == "realtime" else 0.05
+            nxt = target.next_release_s()
+            if nxt is not None:
+                timeout = max(0.0, min(timeout, nxt - target.clock()))
+            msg = bus.recv(timeout=timeout)
+            if msg is not None:
+                target.process(msg, bus)
+            target.serve(bus)  # drain the rest, tick (realtime), release due wire frames
+    finally:
+        bus.shutdown()
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
+    tx = target.sender.stats() if target.sender is not None else None
+    summary = {"syncs": target.syncs, "plant_time_s": target.plant.t,
+               "rejected_frames": target.rejected_frames, "faults_injected": dict(target.faults.counts),
+               "drive_states": [d.state.name.lower() for d in target.drives],
+               "tx_sent": tx.sent if tx else 0, "tx_failed": tx.failed if tx else 0,
+               "tx_queue_full": tx.queue_full if tx else 0}
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    print(f"hil sim: stopped after {summary['syncs']} SYNCs, {summary['plant_time_s']:.3f} s of plant time; "
+          f"{summary['rejected_frames']} frames rejected, {summary['tx_failed']} sends failed",
+          file=sys.stderr, flush=True)
+    return EXIT_OK
+
+
+def _cmd(args) -> int:
+    return run_sim(args)
+
+
+def register(subparsers) -> None:
+    """Add ``sim`` to ``hil``'s sub-parsers."""
+    p = subparsers.add_parser("sim", help="the simulated drives and F/T sensor, serving a CAN bus",
+                              description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    p.set_defaults(func=_cmd)
+
+
+def main(argv=None) -> int:
+    from hil.errors import HilError
+
+    p = argparse.ArgumentParser(prog="hil sim", description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run_sim(args)
+    except (HilError, ValueError) as exc:
+        print(f"hil sim: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

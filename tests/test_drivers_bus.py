@@ -1,0 +1,148 @@
+"""The bus factory, bus state from error frames, and sending that never raises into the loop."""
+import errno
+import uuid
+
+import can
+import pytest
+
+from drivers.bus import (
+    CAN_ERR_BUSOFF,
+    CAN_ERR_CNT,
+    CAN_ERR_CRTL,
+    CAN_ERR_CRTL_ACTIVE,
+    CAN_ERR_CRTL_RX_WARNING,
+    CAN_ERR_CRTL_TX_PASSIVE,
+    CAN_ERR_ACK,
+    CAN_ERR_RESTARTED,
+    BusHealth,
+    BusSpec,
+    BusState,
+    SafeSender,
+    open_bus,
+)
+from hil.errors import BusError
+
+
+class FakeBus(can.BusABC):
+    """A bus whose send raises what it is told to (the kernel's ENOBUFS, python-can's errors)."""
+
+    def __init__(self, raises=None):
+        super().__init__(channel="fake")
+        self.raises = list(raises or [])
+        self.sent = []
+
+    def send(self, msg, timeout=None):
+        if self.raises:
+            exc = self.raises.pop(0)
+            if exc is not None:
+                raise exc
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+def test_enobufs_is_counted_never_raised():
+    bus = FakeBus([OSError(errno.ENOBUFS, "No buffer space available")] * 3)
+    s = SafeSender(bus, trip_after=3)
+    assert s.send_frame(0x201, b"\x00" * 4) is False
+    assert s.send_frame(0x202, b"\x00" * 4) is False
+    assert not s.tripped
+    assert s.send_frame(0x203, b"\x00" * 4) is False
+    assert s.tripped and s.stats().queue_full == 3 and s.stats().consecutive_failures == 3
+    assert s.send_frame(0x201, b"\x00" * 4) is True  # the queue drained: the run of failures ends
+    st = s.stats()
+    assert st.sent == 1 and st.failed == 3 and not s.tripped and "No buffer space" in st.last_error
+    assert len(bus.sent) == 1
+
+
+def test_python_can_errors_are_classified():
+    bus = FakeBus([
+        can.CanOperationError("Failed to transmit: No buffer space available", errno.ENOBUFS),
+        can.CanOperationError("Transmit buffer full"),
+        can.CanOperationError("Failed to transmit: Network is down", errno.ENETDOWN),
+        can.CanOperationError("something else"),
+        ValueError("bad message"),
+    ])
+    s = SafeSender(bus)
+    for _ in range(5):
+        assert s.send_frame(0x80, b"\x00\x00") is False
+    st = s.stats()
+    assert (st.queue_full, st.bus_down, st.other, st.sent) == (2, 1, 2, 0)
+
+
+def test_send_frames_sends_every_frame_and_marks_fd():
+    bus = FakeBus([None, OSError(errno.ENOBUFS, "full"), None])
+    s = SafeSender(bus)
+    n = s.send_frames([(0x080, b"\x00\x00"), (0x201, b"\x00" * 4), (0x208, b"\x00" * 32)])
+    assert n == 2 and s.queue_full == 1
+    assert [m.is_fd for m in bus.sent] == [False, True] and bus.sent[1].bitrate_switch
+
+
+def error_frame(cls, data=b"\x00" * 8):
+    return can.Message(arbitration_id=cls, data=data, is_error_frame=True, is_extended_id=False)
+
+
+def test_bus_state_is_derived_from_error_frames():
+    h = BusHealth()
+    assert h.observe(can.Message(arbitration_id=0x181, data=b"\x00" * 8)) is False
+    assert h.state is BusState.ERROR_ACTIVE
+    h.observe(error_frame(CAN_ERR_CRTL, bytes([0, CAN_ERR_CRTL_RX_WARNING, 0, 0, 0, 0, 0, 0])))
+    assert h.state is BusState.ERROR_ACTIVE and h.warning
+    h.observe(error_frame(CAN_ERR_CRTL | CAN_ERR_ACK, bytes([0, CAN_ERR_CRTL_TX_PASSIVE, 0, 0, 0, 0, 0, 0])))
+    assert h.state is BusState.ERROR_PASSIVE and h.by_class["no_ack"] == 1
+    h.observe(error_frame(CAN_ERR_BUSOFF))
+    assert h.state is BusState.BUS_OFF
+    h.observe(error_frame(CAN_ERR_RESTARTED))
+    assert h.state is BusState.ERROR_ACTIVE and not h.warning
+    h.observe(error_frame(CAN_ERR_CRTL | CAN_ERR_CNT, bytes([0, 0, 0, 0, 0, 0, 130, 5])))
+    assert h.state is BusState.ERROR_PASSIVE and h.tx_error_counter == 130
+    h.observe(error_frame(CAN_ERR_CRTL | CAN_ERR_CNT, bytes([0, CAN_ERR_CRTL_ACTIVE, 0, 0, 0, 0, 20, 0])))
+    assert h.state is BusState.ERROR_ACTIVE and not h.warning
+    assert h.error_frames == 6 and h.transitions == 5
+
+
+def test_short_error_frame_does_not_crash():
+    h = BusHealth()
+    assert h.observe(error_frame(CAN_ERR_CRTL, b"\x00")) is True
+    assert h.state is BusState.ERROR_ACTIVE
+
+
+@pytest.mark.parametrize("interface", ["virtual", "inproc"])
+def test_in_process_buses_filter_to_the_receive_ids(interface):
+    ch = f"t-{uuid.uuid4().hex[:8]}"
+    rx = open_bus(BusSpec(interface, ch, receive_ids=(0x181, 0x190)))
+    tx = open_bus(BusSpec(interface, ch))
+    try:
+        for fid in (0x181, 0x1FF, 0x190, 0x001):
+            tx.send(can.Message(arbitration_id=fid, data=b"\x01", is_extended_id=False))
+        got = []
+        while (m := rx.recv(timeout=0.2)) is not None:
+            got.append(m.arbitration_id)
+        assert got == [0x181, 0x190]
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+
+
+def test_virtual_fd_bus_carries_64_byte_frames():
+    ch = f"t-{uuid.uuid4().hex[:8]}"
+    a, b = open_bus(BusSpec("virtual", ch, fd=True)), open_bus(BusSpec("virtual", ch, fd=True))
+    try:
+        SafeSender(a).send_frame(0x188, bytes(range(64)))
+        m = b.recv(timeout=1.0)
+        assert m.is_fd and bytes(m.data) == bytes(range(64))
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_unsupported_interfaces_are_refused():
+    with pytest.raises(BusError, match="udp_multicast.*not supported"):
+        open_bus(BusSpec("udp_multicast", "239.0.0.1"))
+
+
+def test_socketcan_that_cannot_open_is_a_bus_error():
+    # This machine's kernel has no CAN (or no such interface): either way a typed BusError.
+    with pytest.raises(BusError, match="cannot open socketcan bus 'hil-no-such-can'"):
+        open_bus(BusSpec("socketcan", "hil-no-such-can", fd=True, receive_ids=(0x181,)))

@@ -1,0 +1,266 @@
+"""The per-cycle codec and reply collector, the same cases on classic CAN and CAN FD."""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.cycle_codec import CycleCodec, Heartbeat, TxCounters, check_protocol_versions
+from drivers.e2e import E2EStatus
+from drivers.protocol import (
+    ID_FT_FD,
+    ID_FT_FORCE,
+    ID_FT_TORQUE,
+    ID_HEARTBEAT,
+    ID_JOINT_STATE,
+    ID_STATE_FD,
+    ID_SYNC,
+    ID_TORQUE,
+    ID_TORQUE_FD,
+    DriveState,
+    FtStatus,
+    NmtCommand,
+    Protocol,
+    TorqueMode,
+)
+from hil.errors import EncodeRangeError, StartupError
+
+OK, REPEATED, WRONG, BAD, MISSING = (E2EStatus.OK, E2EStatus.REPEATED, E2EStatus.WRONG_SEQUENCE,
+                                     E2EStatus.BAD_CRC, E2EStatus.MISSING)
+N = 3
+
+
+class Drives:
+    """The far side, reduced to encoding replies for a SYNC counter."""
+
+    def __init__(self, proto: Protocol, fd: bool):
+        self.p, self.fd = proto, fd
+
+    def replies(self, k, q=(0.1, 0.2, 0.3), dq=(1.0, 2.0, 3.0), f=(1.0, 2.0, 3.0), t=(0.1, 0.2, 0.3),
+                states=(DriveState.ENABLED,) * N, ft_counter=None, ft_status=FtStatus.OK):
+        p = self.p
+        c_ft = k if ft_counter is None else ft_counter
+        if self.fd:
+            return [(ID_STATE_FD, p.encode_state_fd(k, q, dq, states)),
+                    (ID_FT_FD, p.encode_ft_fd(c_ft, f, t, ft_status))]
+        out = [(ID_JOINT_STATE + j + 1, p.encode_joint_state(j, k, q[j], dq[j], states[j])) for j in range(N)]
+        ff, tt = p.encode_ft(c_ft, f, t, ft_status)
+        return out + [(ID_FT_FORCE, ff), (ID_FT_TORQUE, tt)]
+
+
+@pytest.fixture(params=[False, True], ids=["classic", "fd"])
+def rig(request):
+    proto = Protocol(N)
+    codec = CycleCodec(proto, fd=request.param)
+    return codec, codec.collector(), Drives(proto, request.param), proto
+
+
+def run_cycle(col, k, frames):
+    col.start_cycle(k)
+    verdicts = [col.feed(fid, data) for fid, data in frames]
+    return col.finish(), verdicts
+
+
+def test_same_interface_and_ids(rig):
+    codec, col, drives, proto = rig
+    if codec.fd:
+        assert codec.expected_reply_ids() == {ID_STATE_FD, ID_FT_FD}
+    else:
+        assert codec.expected_reply_ids() == {0x181, 0x182, 0x183, ID_FT_FORCE, ID_FT_TORQUE}
+    assert set(codec.read_ids()) == set(codec.expected_reply_ids()) | {0x701, 0x702, 0x703}
+    tx = TxCounters()
+    fid, data = codec.sync_frame(tx)
+    assert fid == ID_SYNC and tx[ID_SYNC] == 0 and proto.decode(fid, data).counter == 0
+
+
+def test_a_good_cycle_applies_everything(rig):
+    codec, col, drives, _ = rig
+    r, verdicts = run_cycle(col, 4, drives.replies(4))
+    assert all(v is OK for v in verdicts) and col.complete
+    np.testing.assert_allclose(r.q, [0.1, 0.2, 0.3], atol=1e-6)
+    np.testing.assert_allclose(r.dq, [1.0, 2.0, 3.0], atol=1e-5)
+    np.testing.assert_allclose(r.f_int, [1, 2, 3, 0.1, 0.2, 0.3], atol=1e-3)
+    assert r.all_fresh and r.joint_status == (OK,) * N and r.ft_status is OK
+    assert r.drive_state == (DriveState.ENABLED,) * N and r.rejected == r.missing == r.foreign == 0
+
+
+def test_command_frames_round_trip(rig):
+    codec, _, _, proto = rig
+    tx = TxCounters()
+    frames = codec.command_frames(np.array([1.5, -2.25, 300.0]), TorqueMode.TORQUE, tx)
+    frames2 = codec.command_frames([0.0, 0.0, 0.0], [TorqueMode.OFF, TorqueMode.TORQUE, TorqueMode.OFF], tx)
+    if codec.fd:
+        assert [f for f, _ in frames] == [ID_TORQUE_FD] and len(frames[0][1]) == 32
+        s = proto.decode(ID_TORQUE_FD, frames[0][1]).signals
+        assert (s["J1_Torque"], s["J2_Torque"], s["J3_Torque"]) == pytest.approx((1.5, -2.25, 300.0))
+        assert s["J1_Mode"] == s["J3_Mode"] == 1 and s["J4_Mode"] == 0 and s["J4_Torque"] == 0
+        s2 = proto.decode(ID_TORQUE_FD, frames2[0][1]).signals
+        assert (s2["J1_Mode"], s2["J2_Mode"], s2["J3_Mode"]) == (0, 1, 0) and s2["Counter"] == 1
+    else:
+        assert [f for f, _ in frames] == [ID_TORQUE + 1, ID_TORQUE + 2, ID_TORQUE + 3]
+        dec = [proto.decode(f, d) for f, d in frames]
+        assert [d.signals["Torque"] for d in dec] == pytest.approx([1.5, -2.25, 300.0])
+        assert all(d.signals["Mode"] == 1 and d.counter == 0 for d in dec)
+        assert [proto.decode(f, d).signals["Mode"] for f, d in frames2] == [0, 1, 0]
+    assert all(codec.to_message(f, d).is_fd == codec.fd for f, d in frames)
+    with pytest.raises(EncodeRangeError):
+        codec.command_frames([float("nan"), 0.0, 0.0], TorqueMode.TORQUE, tx)
+
+
+def test_classic_torque_frames_match_protocol_golden_encoder():
+    proto = Protocol(2)
+    frames = CycleCodec(proto, fd=False).command_frames([-12.34, 0.0], TorqueMode.TORQUE, {ID_TORQUE + 1: 6})
+    assert frames[0][1].hex() == "e5172efb"  # the golden J1 torque of test_drivers_protocol
+
+
+def test_bad_crc_rejects_the_frame_whole_nothing_partially_applied(rig):
+    codec, col, drives, _ = rig
+    run_cycle(col, 0, drives.replies(0))
+    before = (col.q.copy(), col.dq.copy(), col.f_int.copy(), list(col.drive_state))
+    frames = drives.replies(1, q=(5.0, 5.0, 5.0), dq=(9.0, 9.0, 9.0), f=(50.0, 50.0, 50.0),
+                            states=(DriveState.FAULT,) * N)
+    corrupt = []
+    for fid, data in frames:
+        bad = bytearray(data)
+        bad[-1] ^= 0x40  # a flipped bit in the last payload byte: the CRC no longer matches
+        corrupt.append((fid, bytes(bad)))
+    r, verdicts = run_cycle(col, 1, corrupt)
+    assert all(v is BAD for v in verdicts)
+    np.testing.assert_array_equal(col.q, before[0])
+    np.testing.assert_array_equal(col.dq, before[1])
+    np.testing.assert_array_equal(col.f_int, before[2])
+    assert list(col.drive_state) == before[3]
+    assert r.joint_status == (BAD,) * N and r.ft_status is BAD and not any(r.joint_fresh)
+    assert r.missing == len(codec.expected_reply_ids()) and r.rejected == len(frames)
+
+
+def test_wrong_length_counts_as_bad_crc(rig):
+    codec, col, drives, _ = rig
+    fid, data = drives.replies(0)[0]
+    r, verdicts = run_cycle(col, 0, [(fid, data[:-1])])
+    assert verdicts == [BAD] and r.joint_status[0] is BAD
+
+
+def test_duplicate_is_repeated_and_stale_is_wrong_sequence(rig):
+    codec, col, drives, _ = rig
+    run_cycle(col, 0, drives.replies(0))
+    frames = drives.replies(1)
+    r, verdicts = run_cycle(col, 1, frames + frames[:1])
+    assert verdicts[-1] is REPEATED and r.joint_status[0] is OK  # the first copy was applied
+    # A frame from cycle 1 arriving in cycle 3 (late), before cycle 3's own frame:
+    old = drives.replies(2)[:1]
+    r, verdicts = run_cycle(col, 3, old + drives.replies(3))
+    assert verdicts[0] is WRONG and r.joint_status[0] is OK and r.joint_fresh[0]
+    # Only a stale one: rejected, the joint is not fresh and says why.
+    r, verdicts = run_cycle(col, 4, drives.replies(2)[:1])
+    assert verdicts == [WRONG] and r.joint_status[0] is WRONG and not r.joint_fresh[0]
+    if not codec.fd:
+        assert col.joint_counts[0][WRONG] == 2 and col.joint_counts[0][REPEATED] == 1
+
+
+def test_frozen_counter_is_repeated_every_cycle(rig):
+    codec, col, drives, _ = rig
+    run_cycle(col, 0, drives.replies(0))
+    for k in range(1, 20):
+        r, _ = run_cycle(col, k, drives.replies(1))  # the counter stuck at 1
+        if k > 1:
+            assert r.joint_status == (REPEATED,) * N and not any(r.joint_fresh)
+    assert col.joint_counts[1][REPEATED] == 18
+
+
+def test_missing_frames_are_counted_per_joint(rig):
+    codec, col, drives, _ = rig
+    frames = drives.replies(0)
+    r, _ = run_cycle(col, 0, frames[1:])  # the first frame never came
+    if codec.fd:
+        assert r.joint_status == (MISSING,) * N and r.ft_status is OK
+    else:
+        assert r.joint_status == (MISSING, OK, OK) and r.missing == 1
+    assert col.joint_counts[0][MISSING] == 1 and not col.complete
+
+
+def test_ft_halves_matched_by_sample_counter_never_mixed():
+    proto = Protocol(N)
+    codec = CycleCodec(proto, fd=False)
+    col = codec.collector()
+    drives = Drives(proto, False)
+    run_cycle(col, 0, drives.replies(0, f=(1.0, 1.0, 1.0), t=(0.1, 0.1, 0.1)))
+    # Without the SYNC counter (sequence rule only) a force half of sample 1 and a torque half
+    # of sample 2 are both in sequence, but they are not one sample: nothing is applied.
+    f1, _ = proto.encode_ft(1, (7.0, 7.0, 7.0), (0.7, 0.7, 0.7))
+    _, t2 = proto.encode_ft(2, (8.0, 8.0, 8.0), (0.8, 0.8, 0.8))
+    col.start_cycle(None)
+    assert col.feed(ID_FT_FORCE, f1) is OK and col.feed(ID_FT_TORQUE, t2) is OK
+    r = col.finish()
+    assert not r.ft_fresh and r.ft_status is MISSING
+    np.testing.assert_allclose(r.f_int, [1, 1, 1, 0.1, 0.1, 0.1], atol=1e-3)
+    # The halves in the other order, same sample: applied.
+    f3, t3 = proto.encode_ft(3, (9.0, 9.0, 9.0), (0.9, 0.9, 0.9))
+    col.start_cycle(3)
+    assert col.feed(ID_FT_TORQUE, t3) is OK and col.feed(ID_FT_FORCE, f3) is OK
+    r = col.finish()
+    assert r.ft_fresh
+    np.testing.assert_allclose(r.f_int, [9, 9, 9, 0.9, 0.9, 0.9], atol=1e-3)
+
+
+def test_ft_sensor_fault_is_not_applied_and_saturation_is_flagged(rig):
+    codec, col, drives, _ = rig
+    run_cycle(col, 0, drives.replies(0, f=(1.0, 2.0, 3.0)))
+    r, _ = run_cycle(col, 1, drives.replies(1, f=(0.0, 0.0, 0.0), ft_status=FtStatus.FAULT))
+    assert r.ft_sensor is FtStatus.FAULT and not r.ft_fresh and r.ft_status is OK
+    np.testing.assert_allclose(r.f_int[:3], [1, 2, 3], atol=1e-3)
+    # At the end of the range: saturated, even if the sensor claims OK.
+    r, _ = run_cycle(col, 2, drives.replies(2, f=(327.67, 0.0, 0.0)))
+    assert r.ft_sensor is FtStatus.SATURATED and r.ft_fresh
+    r, _ = run_cycle(col, 3, drives.replies(3, ft_status=FtStatus.SATURATED))
+    assert r.ft_sensor is FtStatus.SATURATED
+    assert col.ft_sensor_counts[FtStatus.FAULT] == 1 and col.ft_sensor_counts[FtStatus.SATURATED] == 2
+
+
+def test_foreign_frames_are_counted_not_applied(rig):
+    codec, col, drives, _ = rig
+    r, verdicts = run_cycle(col, 0, [(0x001, bytes(8))] * 5 + drives.replies(0))
+    assert verdicts[:5] == [None] * 5 and r.foreign == 5 and col.foreign_frames == 5 and r.all_fresh
+
+
+def test_heartbeats_and_the_protocol_version_check(rig):
+    codec, col, _, proto = rig
+    col.start_cycle(0)
+    for j in range(N):
+        assert col.feed(ID_HEARTBEAT + j + 1, proto.encode_heartbeat(j, 0, DriveState.DISABLED, 0)) is OK
+    assert col.feed(ID_HEARTBEAT + 1, proto.encode_heartbeat(0, 0, DriveState.DISABLED, 0)) is REPEATED
+    r = col.finish()
+    assert [h.joint for h in r.heartbeats] == [0, 1, 2]
+    check_protocol_versions(r.heartbeats, N)
+    col.start_cycle(1)
+    col.feed(ID_HEARTBEAT + 2, proto.encode_heartbeat(1, 1, DriveState.FAULT, 1, version=2))
+    r = col.finish()
+    assert col.protocol_version == [1, 2, 1] and col.fault_code[1] == 1
+    assert col.drive_state[1] is DriveState.FAULT
+    with pytest.raises(StartupError, match=r"joint 2: protocol version 2.*speaks protocol version 1"):
+        check_protocol_versions(r.heartbeats, N)
+    with pytest.raises(StartupError, match="joint 3: no heartbeat"):
+        check_protocol_versions([Heartbeat(0, DriveState.DISABLED, 0, 1), Heartbeat(1, DriveState.DISABLED, 0, 1)], N)
+
+
+def test_nmt_frame(rig):
+    codec, _, _, proto = rig
+    fid, data = codec.nmt_frame(NmtCommand.RESET_FAULT, 2, TxCounters())
+    s = proto.decode(fid, data).signals
+    assert fid == 0 and s["Command"] == 3 and s["Node"] == 2
+
+
+@settings(max_examples=200, deadline=None)
+@given(fd=st.booleans(), frames=st.lists(st.tuples(
+    st.sampled_from([0x181, 0x182, 0x183, 0x190, 0x191, 0x188, 0x192, 0x701, 0x702, 0x7FF, 0x001]),
+    st.binary(min_size=0, max_size=64)), max_size=12))
+def test_random_frames_never_raise_and_never_apply(fd, frames):
+    proto = Protocol(N)
+    col = CycleCodec(proto, fd=fd).collector()
+    col.start_cycle(5)
+    for fid, data in frames:
+        v = col.feed(fid, data)
+        assert v is None or isinstance(v, E2EStatus)
+    r = col.finish()
+    # Random bytes pass a CRC 1 time in 256 (CRC-8) at most; anything applied passed it.
+    applied = sum(n for (fid, s), n in col.counts.items() if s is OK)
+    assert applied <= len(frames) and r.rejected + applied + r.foreign == len(frames)
