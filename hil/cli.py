@@ -13,29 +13,13 @@ EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 def _cmd_demo(args) -> int:
     from hil.demo import format_report, run_demo
 
-    report = run_demo(args.duration, args.out, make_plot=not args.no_plot)
+    report = run_demo(args.duration, args.out, make_plot=not args.no_plot, scenario=args.scenario,
+                      law=args.law)
     if args.json:
         print(json.dumps(report))
     else:
         print(format_report(report))
     return EXIT_OK
-
-
-def _cmd_replay(args) -> int:
-    from logs.replay import verify
-
-    if not args.verify:
-        print("hil replay: give --verify (other replay modes are not built yet)", file=sys.stderr)
-        return EXIT_USAGE
-    result = verify(args.log, args.tolerance)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(f"{result['cycles']} cycles replayed; max |torque difference| "
-              f"{result['max_abs_torque_diff']:.3g} N m (law), {result['max_abs_limited_torque_diff']:.3g} N m "
-              f"(after safety); " + ("bit-exact" if result["bit_exact"] else
-                                     f"first differing cycle {result['first_differing_cycle']}"))
-    return EXIT_OK if result["ok"] else EXIT_FAIL
 
 
 def _cmd_run(args) -> int:
@@ -117,14 +101,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default=None, help="output folder [default runs/demo-<time>]")
     d.add_argument("--json", action="store_true", help="print one JSON object")
     d.add_argument("--no-plot", action="store_true", help="skip the PNG plot")
+    d.add_argument("--scenario", default="wall", help="wall (press into a wall, change K) or "
+                   "perturbation (known force pulses in free space, then hil identify)")
+    d.add_argument("--law", default="stiffness", help="stiffness (eq. 4, 7) or inertia (eq. 15)")
     d.set_defaults(func=_cmd_demo)
 
-    r = sub.add_parser("replay", help="replay a run's MCAP file")
-    r.add_argument("log", help="the run's .mcap file")
-    r.add_argument("--verify", action="store_true", help="recompute torques and compare")
-    r.add_argument("--tolerance", type=float, default=0.0, help="allowed |difference| [N m]")
-    r.add_argument("--json", action="store_true")
-    r.set_defaults(func=_cmd_replay)
+    from hil.logs_cli import register as register_logs
+    from sim_target.cli import register as register_sim
+
+    register_logs(sub)  # replay, logs info|recover, identify
+    register_sim(sub)  # sim
 
     rn = sub.add_parser("run", help="the daemon (systemd Type=notify)")
     rn.add_argument("--config", required=True, help="the TOML config file")
@@ -153,10 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
             sp.add_argument("name", choices=[c for c in COMMANDS if c != "setpoint"])
 
     from hil.analyze_cli import register
+    from hil.bus_load_cli import register as register_bus_load
 
-    a = sub.add_parser("analyze", help="the paper's analyses: mobility, stiffness")
+    a = sub.add_parser("analyze", help="the paper's analyses (mobility, stiffness) and the bus budget")
     asub = a.add_subparsers(dest="analysis", required=True)
     register(asub)
+    register_bus_load(asub)
     return p
 
 

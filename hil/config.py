@@ -71,6 +71,7 @@ class BusConfig:
     channel: str
     fd: bool
     bitrate: int
+    data_bitrate: int = 5_000_000  # CAN FD data phase [bit/s]
 
 
 @dataclass(frozen=True)
@@ -133,6 +134,8 @@ class SimConfig:
     wall_stiffness_n_m: float
     wall_damping_n_s_m: float
     watchdog_ms: float
+    pulses: tuple[tuple[float, float, float, float, float], ...] = ()  # (start s, duration s, fx, fy, fz N)
+    payload_kg: float = 0.0  # a rigid body held at the end-point (Hogan eq. 12-13)
 
 
 @dataclass(frozen=True)
@@ -220,6 +223,18 @@ def _cpu(section: str, key: str, value: Any) -> str | int:
     if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
         return value
     raise ConfigError(f"[{section}] {key} = {value!r}: allowed are \"auto\", \"off\" or a CPU number >= 0")
+
+
+def _pulses(section: str, key: str, value: Any) -> tuple:
+    if not isinstance(value, list):
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be a list of [start_s, duration_s, fx, fy, fz]")
+    out = []
+    for i, p in enumerate(value):
+        v = _vec(section, f"{key}[{i}]", p, 5)
+        if v[0] < 0 or v[1] <= 0:
+            raise ConfigError(f"[{section}] {key}[{i}] = {list(p)}: start_s must be >= 0 and duration_s > 0")
+        out.append(v)
+    return tuple(out)
 
 
 def _security_file(section: str, key: str, value: Any) -> str | None:
@@ -321,6 +336,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         channel=_str("bus", "channel", _req(t, "bus", "channel", "hil0")),
         fd=_bool("bus", "fd", _req(t, "bus", "fd", False)),
         bitrate=int(_num("bus", "bitrate", _req(t, "bus", "bitrate", 1_000_000), 10_000, 1_000_000)),
+        data_bitrate=int(_num("bus", "data_bitrate", _req(t, "bus", "data_bitrate", 5_000_000), 1_000_000, 8_000_000)),
     )
 
     t = _table(raw, "zenoh")
@@ -405,6 +421,8 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         wall_stiffness_n_m=_num("sim", "wall_stiffness_n_m", _req(t, "sim", "wall_stiffness_n_m", 5000.0), 0),
         wall_damping_n_s_m=_num("sim", "wall_damping_n_s_m", _req(t, "sim", "wall_damping_n_s_m", 20.0), 0),
         watchdog_ms=_num("sim", "watchdog_ms", _req(t, "sim", "watchdog_ms", 20.0), 1.0, 1000.0),
+        pulses=_pulses("sim", "pulses", _req(t, "sim", "pulses", [])),
+        payload_kg=_num("sim", "payload_kg", _req(t, "sim", "payload_kg", 0.0), 0.0, 100.0),
     )
     if sim.embedded and bus.interface not in ("inproc", "virtual"):
         raise ConfigError(f"[sim] embedded = true needs [bus] interface = 'inproc' or 'virtual' "

@@ -41,6 +41,19 @@ def script(cfg: Config, duration_s: float) -> list[tuple[float, dict, str]]:
 
 
 PHASES = (("K = 300 N/m", 0.42, 0.55), ("K = 600 N/m", 0.85, 1.0))
+SCENARIOS = ("wall", "perturbation")
+PUSH_N = 8.0  # the perturbation scenario's pulses [N]
+
+
+def perturbation_setup(cfg: Config, duration_s: float, law: str):
+    """Free space (no wall); known force pulses along x then y, in the sim's (lockstep) time."""
+    d = duration_s
+    pulses = ((0.25 * d, 0.1 * d, PUSH_N, 0.0, 0.0), (0.55 * d, 0.1 * d, 0.0, PUSH_N, 0.0),
+              (0.8 * d, 0.08 * d, -PUSH_N, -PUSH_N, 0.0))
+    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, wall_x_m=None, pulses=pulses))
+    steps = [(0.0, {"x0": [0.45, 0.40], "K": 300.0, "B": 25.0, "M": 1.5, "law": law},
+              f"hold X0 in free space, K = 300 N/m, B = 25 N s/m, law {law}")]
+    return cfg, steps
 
 
 def _off_loop_cpu() -> None:
@@ -98,6 +111,16 @@ def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
             "series": (t, x, x0, f, K[:, 0, 0], tau)}
 
 
+def _series(mcap_path: Path):
+    recs = list(iter_cycles(mcap_path))
+    t_ns = np.array([r["t_mono_ns"] for r in recs])
+    t = (t_ns - t_ns[0]) / 1e9
+    x = np.array([r["x"] for r in recs])
+    x0 = np.array([r["x0"] for r in recs])
+    f = -np.array([r["f_int"][0] for r in recs])
+    return t, x, x0, f, np.array([r["K"] for r in recs])[:, 0, 0], np.array([r["tau_limited"] for r in recs])
+
+
 def plot(series, cfg: Config, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -107,7 +130,8 @@ def plot(series, cfg: Config, path: Path) -> None:
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     ax[0].plot(t, x[:, 0], label="X (end-point x)")
     ax[0].plot(t, x0[:, 0], "--", label="X0 (virtual position x)")
-    ax[0].axhline(cfg.sim.wall_x_m, color="k", lw=0.8, label="wall")
+    if cfg.sim.wall_x_m is not None:
+        ax[0].axhline(cfg.sim.wall_x_m, color="k", lw=0.8, label="wall")
     ax[0].set_ylabel("x [m]")
     ax[0].legend(loc="lower right")
     ax[1].plot(t, f, label="contact force (F/T)")
@@ -125,9 +149,14 @@ def plot(series, cfg: Config, path: Path) -> None:
     plt.close(fig)
 
 
-def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bool = True) -> dict:
+def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bool = True,
+             scenario: str = "wall", law: str = "stiffness") -> dict:
     if not duration_s > 0:
         raise ValueError(f"--duration must be a positive number of seconds, got {duration_s}")
+    if scenario not in SCENARIOS:
+        raise ValueError(f"--scenario {scenario!r}: allowed are {list(SCENARIOS)}")
+    if law not in ("stiffness", "inertia"):
+        raise ValueError(f"--law {law!r}: allowed are ['stiffness', 'inertia']")
     base = embedded_default()
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -139,7 +168,12 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
     out = Path(out_dir) if out_dir is not None else Path("runs") / datetime.now().strftime("demo-%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     mcap_path = out / "run.mcap"
-    steps = script(cfg, duration_s)
+    if scenario == "perturbation":
+        cfg, steps = perturbation_setup(cfg, duration_s, law)
+    else:
+        steps = script(cfg, duration_s)
+        if law != "stiffness":
+            steps[0][1]["law"] = law
     service = Service(cfg, mcap_path)
     publisher = None
     try:
@@ -160,7 +194,14 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
                 publisher.wait()
         service.close()
     counts = service.writer_counts or {}
-    result = analyse(mcap_path, cfg, duration_s)
+    identification = None
+    if scenario == "perturbation":
+        from logs.identify import identify
+
+        identification = identify(mcap_path, force_source="perturbation")
+        result = {"phases": [], "max_contact_force_n": 0.0, "series": _series(mcap_path)}
+    else:
+        result = analyse(mcap_path, cfg, duration_s)
     series = result.pop("series")
     files = {"mcap": str(mcap_path)}
     if make_plot:
@@ -184,6 +225,10 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         "setpoints_rejected": summary.setpoints_rejected,
         "max_contact_force_n": result["max_contact_force_n"],
         "phases": result["phases"],
+        "scenario": scenario,
+        "law": law,
+        "identification": None if identification is None else {
+            "axes": identification["axes"], "force_source": identification["force_source"]},
         "script": [{"t_s": t, "setpoint": sp, "what": what} for t, sp, what in steps],
         "mcap": str(mcap_path),
         "files": files,
@@ -194,21 +239,36 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
 
 
 def format_report(r: dict) -> str:
+    title = ("hil demo: planar 2-link arm, wall at x = 0.6 m" if r.get("scenario", "wall") == "wall"
+             else "hil demo: planar 2-link arm, known force pulses in free space")
     lines = [
-        "hil demo: planar 2-link arm, Hogan stiffness law, wall at x = 0.6 m",
+        f"{title}, law {r.get('law', 'stiffness')}",
         f"  loop      {r['cycles']} cycles at {r['rate_hz']:.1f} Hz, {r['deadline_misses']} deadline misses "
         f"(worst {r['overrun_max_us']:.0f} us over), {r['skipped_periods']} periods skipped, "
         f"wake p99 {r['wake_late_p99_us']:.0f} us, compute p50/p99 {r['compute_p50_us']:.0f}/{r['compute_p99_us']:.0f} us",
         f"  log       {r['records']} cycle records, {r['dropped_records']} dropped, {r['can_frames_logged']} CAN frames",
-        f"  setpoints {r['setpoints_accepted']} accepted, {r['setpoints_rejected']} refused (one invalid K on purpose)",
+        f"  setpoints {r['setpoints_accepted']} accepted, {r['setpoints_rejected']} refused"
+        + (" (one invalid K on purpose)" if r.get("scenario", "wall") == "wall" else ""),
         "",
-        f"  {'phase':<13}{'K cmd':>9}{'F contact':>11}{'K(X0-X)':>10}{'predicted':>11}{'K rendered':>12}{'error':>8}",
-        f"  {'':<13}{'[N/m]':>9}{'[N]':>11}{'[N]':>10}{'[N]':>11}{'[N/m]':>12}{'[%]':>8}",
     ]
+    if r["phases"]:
+        lines += [
+            f"  {'phase':<13}{'K cmd':>9}{'F contact':>11}{'K(X0-X)':>10}{'predicted':>11}{'K rendered':>12}{'error':>8}",
+            f"  {'':<13}{'[N/m]':>9}{'[N]':>11}{'[N]':>10}{'[N]':>11}{'[N/m]':>12}{'[%]':>8}",
+        ]
     for p in r["phases"]:
         lines.append(f"  {p['phase']:<13}{p['k_cmd_n_m']:9.1f}{p['contact_force_n']:11.3f}"
                      f"{p['k_times_displacement_n']:10.3f}{p['predicted_force_n']:11.3f}"
                      f"{p['rendered_stiffness_n_m']:12.1f}{p['force_error_percent']:8.2f}")
+    ident = r.get("identification")
+    if ident:
+        lines.append("  identified from the pulses (hil identify), against what was commanded:")
+        lines.append(f"  {'axis':<6}{'K cmd':>9}{'K est':>9}{'B cmd':>9}{'B est':>9}{'M cmd':>9}{'M est':>9}")
+        for a in ident["axes"]:
+            def f(v):
+                return f"{v:9.2f}" if isinstance(v, (int, float)) else f"{'-':>9}"
+            lines.append(f"  {a['axis']:<6}{f(a.get('k_cmd'))}{f(a.get('k_est'))}{f(a.get('b_cmd'))}"
+                         f"{f(a.get('b_est'))}{f(a.get('m_cmd'))}{f(a.get('m_est'))}")
     lines.append("")
     lines.append("  files:")
     for k, v in r["files"].items():

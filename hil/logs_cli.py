@@ -124,7 +124,7 @@ def _cmd_identify(args) -> int:
     from logs.identify import format_identify, identify
 
     r = identify(args.log, force_source=args.force, start_s=args.start, end_s=args.end,
-                 cutoff_hz=args.cutoff_hz, max_lag=args.max_lag)
+                 cutoff_hz=args.cutoff_hz, max_lag=args.max_lag, timebase=args.timebase)
     _emit(args, r, format_identify(r))
     return EXIT_OK
 
@@ -181,6 +181,9 @@ def register(sub) -> None:
     d.add_argument("--end", type=float, default=None, help="window end, from the first cycle [s]")
     d.add_argument("--cutoff-hz", type=float, default=20.0, help="low-pass on every signal [Hz, default 20]")
     d.add_argument("--max-lag", type=int, default=2, help="search force timing offsets up to N cycles")
+    d.add_argument("--timebase", choices=("auto", "cycles", "clock"), default="auto",
+                   help="cycles: cycle k at k periods (lockstep sim); clock: recorded start times "
+                        "[default: cycles for an embedded sim]")
     d.add_argument("--json", action="store_true", help='print {"axes": [{"axis", "k_cmd", "k_est", ...}]}')
     d.set_defaults(func=_guard("identify", _cmd_identify))
 

@@ -23,22 +23,14 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.e2e import E2EChecker, E2EStatus
-from drivers.protocol import (
-    ID_FT_FORCE,
-    ID_FT_TORQUE,
-    ID_SYNC,
-    PROTOCOL_VERSION,
-    DriveState,
-    FrameKind,
-    NmtCommand,
-    Protocol,
-    TorqueMode,
-)
+from drivers.bus import BusHealth, BusState, SafeSender
+from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
+from drivers.e2e import E2EStatus
+from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
 from hil import rt
 from hil.config import Config
 from hil.controller import LAWS, Controller, CycleOutput
-from hil.errors import ProtocolError, StartupError
+from hil.errors import StartupError
 from hil.commands import parse_command, reply_error, reply_ok
 from hil.errors import CommandError
 from hil.safety import FAULT_NAMES, Fault, Health
@@ -48,6 +40,7 @@ from logs.schema import (
     COMMAND_DISABLE,
     COMMAND_ENABLE,
     COMMAND_RESET,
+    FRAME_FD,
     FRAME_REJECTED,
     FRAME_TX,
     HEALTH_BUS_ERROR,
@@ -98,15 +91,22 @@ class ControlLoop:
         self.layout = CycleLayout(n, m)
         self._vals = np.zeros(self.layout.size)
         self._sl = {k: v[0] for k, v in self.layout.slices.items()}
-        self.e2e = E2EChecker()
+        # The per-cycle codec is the one place that knows the frames (classic or CAN FD packed);
+        # the collector decodes, supervises end to end and applies only valid frames.
+        self.codec = CycleCodec(protocol, fd=cfg.bus.fd)
+        self.collector = self.codec.collector()
+        self.tx = TxCounters()
+        self.sender = SafeSender(bus)
+        self.bus_health = BusHealth()
         self.q = np.zeros(n)
         self.dq = np.zeros(n)
         self.f_int = np.zeros(6)
-        self.drive_state = [DriveState.BOOT] * n
-        self.drive_fault_code = [0] * n
-        self._state_ids = protocol.joint_state_ids()
-        self._expected = frozenset(self._state_ids + [ID_FT_FORCE, ID_FT_TORQUE])
-        self._tx_counter: dict[int, int] = {}
+        self.drive_state: tuple = (DriveState.BOOT,) * n
+        self.replies = None  # the last cycle's CycleReplies
+        self._pulses = None
+        if embedded is not None and getattr(embedded[0].plant, "pulses", ()):
+            self._pulses = embedded[0].plant.pulses
+        self._last_pulse = None
         self.smoother: Smoother | None = None
         self.period_ns = cfg.loop.period_ns
         self.dt_s = self.period_ns / 1e9
@@ -141,94 +141,85 @@ class ControlLoop:
         self._frames: list[bytes] = []
 
     # --- bus helpers ---------------------------------------------------------------------------
-    def _counter(self, frame_id: int) -> int:
-        c = (self._tx_counter.get(frame_id, -1) + 1) % 16
-        self._tx_counter[frame_id] = c
-        return c
-
-    def _send(self, frame_id: int, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+    def _send(self, frame_id: int, data: bytes) -> bool:
+        ok = self.sender.send(self.codec.to_message(frame_id, data))
         if self.recorder is not None:
             t = time.monotonic_ns() + self.wall_offset_ns
-            self._frames.append(Recorder.pack_frame(t, frame_id, FRAME_TX, data))
+            flags = FRAME_TX | (FRAME_FD if len(data) > 8 else 0) | (0 if ok else FRAME_REJECTED)
+            self._frames.append(Recorder.pack_frame(t, frame_id, flags, data))
+        return ok
+
+    def _nmt(self, command: NmtCommand) -> None:
+        self._send(*self.codec.nmt_frame(command, 0, self.tx))
 
     def _serve_embedded(self) -> None:
         if self.embedded is not None:
             target, target_bus = self.embedded
             target.serve(target_bus)
 
-    def _receive(self, deadline_ns: int) -> tuple[set[int], dict]:
-        """Read replies until every expected frame is in or the deadline passes."""
-        got: set[int] = set()
-        ft: dict = {}
+    def _receive(self, deadline_ns: int) -> None:
+        """Feed replies to the collector until all are in (or, on a real bus, the deadline)."""
+        col, bus, health = self.collector, self.bus, self.bus_health
+        record = self.recorder is not None
         embedded = self.embedded is not None
         while True:
             if embedded:
-                msg = self.bus.recv(timeout=0.0)
+                msg = bus.recv(timeout=0.0)
             else:
                 remaining = deadline_ns - time.monotonic_ns()
-                if remaining <= 0 or got >= self._expected:
+                if remaining <= 0 or col.complete:
                     break
-                msg = self.bus.recv(timeout=remaining / 1e9)
+                msg = bus.recv(timeout=remaining / 1e9)
             if msg is None:
                 break
-            self._on_frame(msg, got, ft)
-        return got, ft
+            if health.observe(msg):  # an error frame: bus state, not data
+                continue
+            status = col.feed(msg.arbitration_id, msg.data)
+            if record:
+                t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
+                flags = (FRAME_FD if msg.is_fd else 0) | (
+                    FRAME_REJECTED if status is not None and status is not E2EStatus.OK else 0)
+                self._frames.append(Recorder.pack_frame(t, msg.arbitration_id, flags, msg.data))
 
-    def _on_frame(self, msg: can.Message, got: set[int], ft: dict) -> None:
-        fid, data = msg.arbitration_id, msg.data
-        flags = 0
-        try:
-            dec = self.protocol.decode(fid, data)
-            status = self.e2e.check(fid, dec.counter)
-        except ProtocolError:
-            self.e2e.count(fid, E2EStatus.BAD_CRC)
-            dec, status = None, E2EStatus.BAD_CRC
-        if status is not E2EStatus.OK:
-            self.rejected_frames += 1
-            flags = FRAME_REJECTED
-        else:
-            kind, s = dec.kind, dec.signals
-            if kind is FrameKind.JOINT_STATE:
-                j = dec.joint
-                if j < len(self.q):
-                    self.q[j], self.dq[j] = s["Position"], s["Velocity"]
-                    self.drive_state[j] = DriveState(s["State"])
-                    got.add(fid)
-            elif kind is FrameKind.FT_FORCE or kind is FrameKind.FT_TORQUE:
-                ft[fid] = dec
-                got.add(fid)
-            elif kind is FrameKind.HEARTBEAT and dec.joint < len(self.q):
-                self._on_heartbeat(dec.joint, s)
-        if self.recorder is not None:
-            t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
-            self._frames.append(Recorder.pack_frame(t, fid, flags, data))
-
-    def _on_heartbeat(self, j: int, s: dict) -> None:
-        if s["ProtocolVersion"] != PROTOCOL_VERSION:
-            raise StartupError(f"joint {j + 1} drive speaks protocol version {s['ProtocolVersion']}; "
-                               f"this controller speaks version {PROTOCOL_VERSION}")
-        self.drive_state[j] = DriveState(s["State"])
-        self.drive_fault_code[j] = s["FaultCode"]
+    def _exchange(self, timeout_ns: int):
+        """SYNC, the embedded target's turn, the replies: one cycle's input. Returns CycleReplies."""
+        fid, data = self.codec.sync_frame(self.tx)
+        self._send(fid, data)
+        self.collector.start_cycle(self.tx[fid])
+        t_sync = time.monotonic_ns()
+        self._serve_embedded()
+        t_served = time.monotonic_ns()
+        self._receive(t_sync + timeout_ns)
+        r = self.collector.finish()
+        self.replies = r
+        self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
+        for hb in r.heartbeats:
+            if hb.protocol_version != PROTOCOL_VERSION:
+                raise StartupError(f"joint {hb.joint + 1} drive speaks protocol version "
+                                   f"{hb.protocol_version}; this controller speaks {PROTOCOL_VERSION}")
+        return r, t_sync, t_served
 
     # --- start-up and shut-down ----------------------------------------------------------------
     def startup(self, timeout_s: float = 1.0) -> None:
-        """Read the arm's position with drives disabled, then enable every drive."""
-        self._send(ID_SYNC, self.protocol.encode_sync(self._counter(ID_SYNC)))
-        self._serve_embedded()
-        got, _ = self._receive(time.monotonic_ns() + int(timeout_s * 1e9))
-        missing = [i for i in self._state_ids if i not in got]
-        if missing:
-            raise StartupError("no joint state from drive(s) " + ", ".join(f"0x{i:03X}" for i in missing)
-                               + f" within {timeout_s} s of SYNC")
+        """Read the arm's position with the drives disabled, check every drive's protocol
+        version in its heartbeat, then enable the drives."""
+        r, _, _ = self._exchange(int(timeout_s * 1e9))
+        if not all(r.joint_fresh):
+            bad = [f"joint {j + 1}: {st.value}" for j, st in enumerate(r.joint_status) if st is not E2EStatus.OK]
+            raise StartupError(f"no valid joint state within {timeout_s} s of SYNC ({'; '.join(bad)})")
         self.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q))
-        self._send(0, self.protocol.encode_nmt(self._counter(0), NmtCommand.ENABLE, 0))
-        self._serve_embedded()
+        self._nmt(NmtCommand.ENABLE)
+        heartbeats = list(r.heartbeats)
         deadline = time.monotonic_ns() + int(timeout_s * 1e9)
         while time.monotonic_ns() < deadline:
-            self._receive(time.monotonic_ns() + 1_000_000)
-            if all(s is DriveState.ENABLED for s in self.drive_state):
+            self._serve_embedded()
+            self.collector.start_cycle(None)
+            self._receive(time.monotonic_ns() + 2_000_000)
+            heartbeats += self.collector.finish().heartbeats
+            if all(s is DriveState.ENABLED for s in self.collector.drive_state):
                 break
+        check_protocol_versions(heartbeats, self.protocol.n_joints)
+        self.drive_state = tuple(self.collector.drive_state)
         not_enabled = [f"joint {j + 1}: {s.name.lower()}" for j, s in enumerate(self.drive_state)
                        if s is not DriveState.ENABLED]
         if not_enabled:
@@ -238,12 +229,14 @@ class ControlLoop:
 
     def shutdown(self) -> None:
         """Torque off, drives disabled."""
-        for j in range(self.protocol.n_joints):
-            fid = self.protocol.torque_ids()[j]
-            self._send(fid, self.protocol.encode_torque(j, self._counter(fid), 0.0, TorqueMode.OFF))
-        self._send(0, self.protocol.encode_nmt(self._counter(0), NmtCommand.DISABLE, 0))
+        n = self.protocol.n_joints
+        for fid, data in self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx):
+            self._send(fid, data)
+        self._nmt(NmtCommand.DISABLE)
         self._serve_embedded()
+        self.collector.start_cycle(None)
         self._receive(time.monotonic_ns() + 2_000_000)
+        self.collector.finish()
         self.enabled = False
 
     # --- the cycle -----------------------------------------------------------------------------
@@ -288,9 +281,6 @@ class ControlLoop:
             "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
                                                  "M": sp.M.tolist(), "law": self.smoother.law},
         }
-
-    def _nmt(self, command: NmtCommand) -> None:
-        self._send(0, self.protocol.encode_nmt(self._counter(0), command, 0))
 
     def _handle_commands(self) -> None:
         poll = getattr(self.setpoints, "poll_commands", None)
@@ -366,25 +356,13 @@ class ControlLoop:
         t_wake = time.monotonic_ns()
         self._drain_setpoints()
         cmd_bits = self._safety_commands()
-        self._send(ID_SYNC, self.protocol.encode_sync(self._counter(ID_SYNC)))
-        t_sync = time.monotonic_ns()
-        self._serve_embedded()
-        t_served = time.monotonic_ns()
-        rejected_before = self.rejected_frames
-        got, ft = self._receive(t_wake + self.reply_timeout_ns)
-        rejected = self.rejected_frames - rejected_before
-        missing = len(self._expected - got)
-        if missing:
-            self.missing_frames += missing
-            for fid in self._expected - got:
-                self.e2e.count(fid, E2EStatus.MISSING)
-        state_fresh = all(i in got for i in self._state_ids)
-        f, t = ft.get(ID_FT_FORCE), ft.get(ID_FT_TORQUE)
-        ft_fresh = f is not None and t is not None and f.counter == t.counter
-        if ft_fresh:
-            fs, ts = f.signals, t.signals
-            self.f_int[:] = (fs["Fx"], fs["Fy"], fs["Fz"], ts["Tx"], ts["Ty"], ts["Tz"])
-        health = Health(state_fresh, ft_fresh, any(s is DriveState.FAULT for s in self.drive_state), False)
+        r, t_sync, t_served = self._exchange(self.reply_timeout_ns)
+        rejected, missing = r.rejected, r.missing
+        self.rejected_frames += rejected
+        self.missing_frames += missing
+        bus_error = self.sender.tripped or self.bus_health.state is not BusState.ERROR_ACTIVE
+        health = Health(all(r.joint_fresh), r.ft_fresh,
+                        any(st is DriveState.FAULT for st in r.drive_state), bus_error)
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
         t_decoded = time.monotonic_ns()
@@ -399,8 +377,8 @@ class ControlLoop:
         for fault, reason in res.new_faults:
             self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}")
         mode = TorqueMode.TORQUE if res.torque_on else TorqueMode.OFF
-        for j, fid in enumerate(self.protocol.torque_ids()):
-            self._send(fid, self.protocol.encode_torque(j, self._counter(fid), float(res.tau[j]), mode))
+        for fid, data in self.codec.command_frames(res.tau, mode, self.tx):
+            self._send(fid, data)
         if res.disable:
             self._nmt(NmtCommand.DISABLE)
         if np.all(np.isfinite(out.terms.x)):
@@ -457,6 +435,8 @@ class ControlLoop:
             self.recorder.cycle(header, v, self._frames)
             self._frames = []
             self.record_ns.append(time.monotonic_ns() - t_end)
+        if self._pulses is not None:
+            self._record_perturbation(k, t_start_ns)
         if k % STATE_DECIMATION == 0:
             publish = getattr(self.setpoints, "publish_state", None)
             if publish is not None:
@@ -464,6 +444,18 @@ class ControlLoop:
                          "dq": self.dq.tolist(), "x": out.terms.x.tolist(), "x0": sp.x0.tolist(),
                          "f_int": self.f_int.tolist(), "tau": res.tau.tolist(),
                          "stop_category": res.category, "fault_flags": int(flags)})
+
+    def _record_perturbation(self, k: int, t_start_ns: int) -> None:
+        """The embedded sim's scripted push, recorded when it changes (``/hil/perturbation``):
+        the force that acts from this cycle's state sample on (the plant's time is that sample's)."""
+        plant = self.embedded[0].plant
+        f = plant.pulse_force(plant.t)
+        if self._last_pulse is None or np.any(f != self._last_pulse):
+            self._last_pulse = f.copy()
+            m = self.model.task_dim
+            task = [f[0], f[1]] if m == 2 else [f[0], f[1], 0.0] if m == 3 else list(f[:3]) + [0.0] * 3
+            if self.recorder is not None:
+                self.recorder.perturbation(t_start_ns + self.wall_offset_ns, task, cycle=k)
 
     def run(self, duration_s: float | None = None, stop=None, hook=None, hook_every: int = 50) -> LoopSummary:
         """Run cycles for ``duration_s`` (or until ``stop`` is set, or ``hook(self)`` returns

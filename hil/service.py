@@ -18,14 +18,25 @@ from hil.controller import Controller, build_model
 from hil.loop import ControlLoop, LoopSummary
 from hil.zenoh_io import SetpointServer
 from logs.recorder import Recorder
-from sim_target.plant import WallSpec
+from sim_target.plant import ForcePulse, WallSpec
 from sim_target.target import SimSpec, SimTarget
 
 
 def sim_spec(cfg: Config) -> SimSpec:
     s = cfg.sim
+    pulses = tuple(ForcePulse(p[0], p[1], (p[2], p[3], p[4])) for p in s.pulses)
     return SimSpec(wall=WallSpec(s.wall_x_m, s.wall_stiffness_n_m, s.wall_damping_n_s_m),
-                   substeps=s.substeps, watchdog_s=s.watchdog_ms / 1e3)
+                   substeps=s.substeps, watchdog_s=s.watchdog_ms / 1e3, fd=cfg.bus.fd,
+                   pulses=pulses, payload_kg=s.payload_kg)
+
+
+def check_bus_budget(cfg: Config) -> None:
+    """Refuse a real bus above 70 % worst-case load (the in-process buses have no wire)."""
+    if cfg.bus.interface == "socketcan":
+        from drivers.bus_load import check_bus_load
+        from hil.bus_load_cli import load_for_config
+
+        check_bus_load(load_for_config(cfg))
 
 
 def run_meta(cfg: Config, model) -> dict:
@@ -59,6 +70,7 @@ class Service:
         self.mcap_path = mcap_path
         self.writer_counts: dict | None = None
         try:
+            check_bus_budget(cfg)
             spec = BusSpec(cfg.bus.interface, cfg.bus.channel, cfg.bus.fd, cfg.bus.bitrate)
             self.bus = open_bus(spec)
             self._closers.append(self.bus.shutdown)

@@ -1,50 +1,226 @@
-"""Reading a run's MCAP file: its config, its cycle records, its setpoints and frames."""
+"""Reading a run's MCAP file: its config, its cycle records, its setpoints and frames.
+
+Every read goes through :class:`LogFile`, one streaming pass in file order with mcap's
+:class:`~mcap.stream_reader.StreamReader`. It never needs the summary at the end of the file,
+so the same code reads a complete file and one whose writer was killed (no footer, a torn last
+chunk): before reading, the file's top-level records are walked by their length fields and the
+stream is cut after the last complete one. Whatever follows (the chunk that was being written)
+is reported as lost (``LogFile.truncated``, ``lost_bytes``), never half-decoded.
+
+Errors are :class:`~hil.errors.LogError` and name the file and what was expected.
+"""
 from __future__ import annotations
 
+import io
 import json
+import struct
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterable, Iterator
 
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
 
 from hil.errors import LogError
 from logs.schema import TOPIC_CYCLE
 
+try:
+    from zstandard import ZstdError
+except ImportError:  # pragma: no cover - mcap's zstd support needs it
+    ZstdError = McapError
 
-def _open(path: str | Path):
+_DECODE_ERRORS = (McapError, ValueError, struct.error, EOFError, ZstdError)
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+OP_FOOTER = 0x02
+_RECORD_PREFIX = struct.Struct("<BQ")
+
+
+class _Limited(io.RawIOBase):
+    """A read-only view of the first ``limit`` bytes of a file, counting what was read."""
+
+    def __init__(self, f, limit: int, on_read: Callable[[int], None] | None = None):
+        self.f, self.remaining, self.on_read = f, limit, on_read
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        n = min(len(b), self.remaining)
+        if n <= 0:
+            return 0
+        data = self.f.read(n)
+        b[:len(data)] = data
+        self.remaining -= len(data)
+        if self.on_read is not None:
+            self.on_read(len(data))
+        return len(data)
+
+
+def complete_prefix(f, size: int) -> tuple[int, bool]:
+    """(end of the last complete top-level record, whether a footer was reached)."""
+    f.seek(len(MCAP_MAGIC))
+    off = len(MCAP_MAGIC)
+    while off + _RECORD_PREFIX.size <= size:
+        f.seek(off)
+        opcode, length = _RECORD_PREFIX.unpack(f.read(_RECORD_PREFIX.size))
+        end = off + _RECORD_PREFIX.size + length
+        if end > size:
+            break
+        off = end
+        if opcode == OP_FOOTER:
+            if size - off >= len(MCAP_MAGIC):
+                f.seek(off)
+                if f.read(len(MCAP_MAGIC)) == MCAP_MAGIC:
+                    return off + len(MCAP_MAGIC), True
+            break
+    return off, False
+
+
+def check_file(path: str | Path) -> Path:
+    """The path, if it is a readable file that starts with the MCAP magic."""
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise LogError(f"{p}: no such file")
-    return p.open("rb")
+    if not p.is_file():
+        raise LogError(f"{p}: not a file (expected an .mcap log written by hil)")
+    try:
+        with p.open("rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise LogError(f"{p}: cannot read ({exc.strerror})") from exc
+    if head != MCAP_MAGIC:
+        raise LogError(f"{p}: not an MCAP file (expected the MCAP magic bytes at the start, "
+                       f"found {head[:8]!r})")
+    return p
+
+
+class LogFile:
+    """One streaming pass over an MCAP file; ``messages()`` may be called once per instance.
+
+    After (or during) the pass: ``schemas``, ``channels`` (id → record), ``metadata``
+    (name → dict; a name recorded twice keeps the first, all are in ``metadata_records``),
+    ``truncated`` (no footer: the writer did not finish), ``lost_bytes`` (after the last
+    complete record), ``size``.
+    """
+
+    def __init__(self, path: str | Path, validate_crcs: bool = True):
+        self.path = check_file(path)
+        self.size = self.path.stat().st_size
+        self.validate_crcs = validate_crcs
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.metadata: dict[str, dict] = {}
+        self.metadata_records: list[tuple[str, dict]] = []
+        self.truncated = False
+        self.lost_bytes = 0
+        self.complete_bytes = 0
+        self._spent = False
+
+    def messages(self, topics: Iterable[str] | None = None,
+                 progress: Callable[[int], None] | None = None) -> Iterator[tuple[Channel, Message]]:
+        """(channel, message) in file order; ``topics`` filters; ``progress(bytes)`` as it reads."""
+        if self._spent:
+            raise LogError(f"{self.path}: a LogFile reads once; open it again")
+        self._spent = True
+        wanted = None if topics is None else set(topics)
+        with self.path.open("rb") as f:
+            end, footer = complete_prefix(f, self.size)
+            self.complete_bytes, self.truncated = end, not footer
+            self.lost_bytes = self.size - end
+            f.seek(0)
+            reader = StreamReader(_Limited(f, end, progress), validate_crcs=self.validate_crcs)
+            try:
+                for record in self._records(reader, footer):
+                    if isinstance(record, Message):
+                        ch = self.channels.get(record.channel_id)
+                        if ch is None:
+                            raise LogError(f"{self.path}: message on unknown channel id "
+                                           f"{record.channel_id} (corrupt file)")
+                        if wanted is None or ch.topic in wanted:
+                            yield ch, record
+                    elif isinstance(record, Channel):
+                        self.channels.setdefault(record.id, record)
+                    elif isinstance(record, Schema):
+                        self.schemas.setdefault(record.id, record)
+                    elif isinstance(record, Metadata):
+                        data = dict(record.metadata)
+                        self.metadata_records.append((record.name, data))
+                        self.metadata.setdefault(record.name, data)
+            except LogError:
+                raise
+            except _DECODE_ERRORS as exc:
+                raise LogError(f"{self.path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
+
+    def read_metadata(self) -> dict[str, dict]:
+        """Only the metadata records (top-level; chunks are skipped, not decompressed)."""
+        with self.path.open("rb") as f:
+            end, footer = complete_prefix(f, self.size)
+            f.seek(0)
+            reader = StreamReader(_Limited(f, end), emit_chunks=True)
+            try:
+                for record in self._records(reader, footer):
+                    if isinstance(record, Metadata):
+                        data = dict(record.metadata)
+                        self.metadata_records.append((record.name, data))
+                        self.metadata.setdefault(record.name, data)
+            except _DECODE_ERRORS as exc:
+                raise LogError(f"{self.path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
+        return self.metadata
+
+    def _records(self, reader: StreamReader, footer: bool):
+        it = reader.records
+        while True:
+            try:
+                record = next(it)
+            except StopIteration:
+                return
+            except EndOfFile:
+                # Without a footer the stream ends exactly after the last complete record:
+                # running out of bytes there is the expected end.
+                if not footer:
+                    return
+                raise
+            yield record
+
+    def topics(self) -> dict[str, Channel]:
+        return {c.topic: c for c in self.channels.values()}
+
+
+def open_log(path: str | Path) -> LogFile:
+    return LogFile(path)
+
+
+def require_cycles(log: LogFile, seen_cycle: bool) -> None:
+    """Raise the standard error when a file has no /hil/cycle channel."""
+    if not seen_cycle and TOPIC_CYCLE not in log.topics():
+        found = sorted(log.topics()) or ["none"]
+        raise LogError(f"{log.path}: no {TOPIC_CYCLE} channel (expected a run log written by hil; "
+                       f"channels found: {', '.join(found)})")
 
 
 def read_metadata(path: str | Path) -> dict[str, dict]:
-    with _open(path) as f:
-        try:
-            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-        except (McapError, ValueError, EOFError) as exc:
-            raise LogError(f"{path}: not a readable MCAP file ({exc})") from exc
+    return LogFile(path).read_metadata()
 
 
 def config_text(path: str | Path) -> str:
     meta = read_metadata(path)
     if "config" not in meta or "toml" not in meta["config"]:
-        raise LogError(f"{path}: no 'config' metadata; was it written by hil?")
+        raise LogError(f"{path}: no 'config' metadata (expected a run log written by hil)")
     return meta["config"]["toml"]
 
 
 def iter_messages(path: str | Path, topic: str) -> Iterator[tuple[int, dict]]:
-    """(log_time ns, decoded JSON) for each message on ``topic``, in log-time order."""
-    with _open(path) as f:
-        try:
-            reader = make_reader(f)
-            for _schema, _channel, message in reader.iter_messages(topics=[topic]):
-                yield message.log_time, json.loads(message.data)
-        except (McapError, ValueError, EOFError) as exc:
-            raise LogError(f"{path}: cannot read {topic} ({exc})") from exc
+    """(log_time ns, decoded JSON) for each message on ``topic``, in file (= recording) order."""
+    log = LogFile(path)
+    for _ch, msg in log.messages(topics=[topic]):
+        yield msg.log_time, json.loads(msg.data)
 
 
-def iter_cycles(path: str | Path) -> Iterator[dict]:
-    for _t, rec in iter_messages(path, TOPIC_CYCLE):
-        yield rec
+def iter_cycles(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterator[dict]:
+    """Every /hil/cycle record; LogError if the file has none of that channel."""
+    log = LogFile(path)
+    seen = False
+    for _ch, msg in log.messages(topics=[TOPIC_CYCLE], progress=progress):
+        seen = True
+        yield json.loads(msg.data)
+    require_cycles(log, seen)

@@ -3,7 +3,13 @@
 Records go down a pipe to ``python -m logs.writer``. The pipe is non-blocking and enlarged to
 1 MiB; if it is full, records wait in a local backlog (in order) and go out on the next call.
 Only if the backlog outgrows ``max_backlog_bytes`` (the writer is dead or far behind) are new
-records dropped, and each dropped record is counted in ``dropped``: never silently.
+records dropped, and each dropped record is counted in ``dropped``: never silently. The counts
+also go to the writer (as soon as the pipe takes them, and at close), which records a warning
+on ``/hil/log`` and the final counts as ``recorder`` metadata, so ``hil logs info`` shows them.
+
+Rotation (``rotate_mib``, ``rotate_s``) and the chunk-close interval (``flush_s``) are the writer
+process's options (see :mod:`logs.writer`); the defaults are one file and a chunk closed at least
+every 0.5 s.
 
 Single-threaded by design: only the loop thread calls it.
 """
@@ -29,21 +35,40 @@ from logs.schema import (
     KIND_EVENT,
     KIND_FRAMES,
     KIND_META,
+    KIND_PERTURBATION,
     KIND_SETPOINT,
+    KIND_STATS,
     RECORD_HEADER,
 )
+from logs.writer import FLUSH_S, Policy
 
 F_SETPIPE_SZ = 1031
 PIPE_BYTES = 1 << 20
 
 
 class Recorder:
-    def __init__(self, path: str | Path, meta: dict, max_backlog_bytes: int = 256 << 20):
+    def __init__(self, path: str | Path, meta: dict, max_backlog_bytes: int = 256 << 20, *,
+                 rotate_mib: float | None = None, rotate_s: float | None = None,
+                 flush_s: float | None = FLUSH_S):
+        """path: the .mcap file (with rotation, files ``<stem>-0001.mcap``... beside it).
+        rotate_mib / rotate_s: start a new file every N MiB / N s of recorded time (None: off).
+        flush_s: the writer closes a chunk at least this often [s] (None: only when full)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
+            Policy(rotate_mib, rotate_s, flush_s)
+        except ValueError as exc:
+            raise LogError(f"recorder for {self.path}: {exc}") from exc
+        args = [sys.executable, "-m", "logs.writer", str(self.path),
+                "--flush-s", str(flush_s or 0)]
+        if rotate_mib is not None:
+            args += ["--rotate-mib", repr(float(rotate_mib))]
+        if rotate_s is not None:
+            args += ["--rotate-s", repr(float(rotate_s))]
+        self.rotate_mib, self.rotate_s, self.flush_s = rotate_mib, rotate_s, flush_s
+        try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "logs.writer", str(self.path)],
+                args,
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
             )
         except OSError as exc:
@@ -63,6 +88,7 @@ class Recorder:
         self.max_backlog_bytes = max_backlog_bytes
         self.handed = 0  # records accepted (written or queued)
         self.dropped = 0  # records lost because the backlog was full
+        self._stats_sent_dropped = 0  # the dropped count the writer was last told
         self.closed = False
         self._put(KIND_META, json.dumps(meta).encode())
 
@@ -93,6 +119,16 @@ class Recorder:
         rec = {"t_ns": t_ns, "level": level, "name": name, "message": message, "file": "", "line": 0}
         self._put(KIND_EVENT, json.dumps(rec).encode())
 
+    def perturbation(self, t_ns: int, force, cycle: int | None = None, source: str = "sim") -> None:
+        """A known external force on the end-point, held from ``cycle`` (or ``t_ns``) until the
+        next call (``/hil/perturbation``, see logs.schema.PERTURBATION_SCHEMA)."""
+        rec = {"t_ns": int(t_ns), "cycle": cycle, "force": [float(f) for f in force], "source": source}
+        self._put(KIND_PERTURBATION, json.dumps(rec).encode())
+
+    def _stats_payload(self) -> bytes:
+        body = json.dumps({"t_ns": time.time_ns(), "handed": self.handed, "dropped": self.dropped}).encode()
+        return RECORD_HEADER.pack(KIND_STATS, len(body)) + body
+
     def _put(self, kind: int, payload: bytes) -> None:
         self._write(RECORD_HEADER.pack(kind, len(payload)) + payload, 1)
 
@@ -117,6 +153,10 @@ class Recorder:
             raise LogError("recorder is closed")
         if self._backlog:
             self._flush_backlog()
+        if self.dropped != self._stats_sent_dropped and not self._backlog:
+            # Tell the writer about drops once the pipe takes records again (rare path).
+            self._stats_sent_dropped = self.dropped
+            data = self._stats_payload() + data
         if not self._backlog:
             try:
                 n = os.write(self._fd, data)
@@ -145,6 +185,10 @@ class Recorder:
         if self.closed:
             return self._result
         deadline = time.monotonic() + timeout_s
+        if self.proc.poll() is None:
+            final = self._stats_payload()
+            self._backlog.append(memoryview(final))
+            self._backlog_bytes += len(final)
         while self._backlog and time.monotonic() < deadline and self.proc.poll() is None:
             self._flush_backlog()
             if self._backlog:
@@ -161,7 +205,10 @@ class Recorder:
             self.proc.kill()
             raise LogError(f"MCAP writer did not finish {self.path} within {timeout_s} s") from exc
         if self.proc.returncode != 0:
-            raise LogError(f"MCAP writer exited with status {self.proc.returncode} for {self.path}")
+            how = (f"was killed by signal {-self.proc.returncode}" if self.proc.returncode < 0
+                   else f"exited with status {self.proc.returncode}")
+            raise LogError(f"MCAP writer {how} for {self.path}; records in flight were lost "
+                           f"({self.dropped} dropped here); `hil logs recover` reads what it wrote")
         self._result = json.loads(out.decode().strip().splitlines()[-1])
         self._result["dropped"] = self.dropped
         return self._result

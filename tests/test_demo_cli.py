@@ -66,3 +66,26 @@ def test_replay_of_a_missing_file_is_a_clear_error(tmp_path):
 def test_demo_refuses_a_bad_duration():
     proc = subprocess.run(HIL + ["demo", "--duration", "-1"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--duration must be a positive number" in proc.stderr
+
+
+@pytest.mark.parametrize("law", ["inertia", "stiffness"])
+def test_perturbation_scenario_identifies_the_rendered_impedance(tmp_path, law):
+    """Known pulses on the lockstep sim; hil identify recovers K within 2 %, B and M within 5 %
+    (M commanded with inertia shaping; with the stiffness law, the arm's own end-point inertia)."""
+    proc = subprocess.run(HIL + ["demo", "--scenario", "perturbation", "--law", law, "--json",
+                                 "--no-plot", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    axes = report["identification"]["axes"]
+    assert [a["axis"] for a in axes] == ["x", "y"]
+    for a in axes:
+        assert a["k_est"] == pytest.approx(a["k_cmd"], rel=0.02), a
+        assert a["b_est"] == pytest.approx(a["b_cmd"], rel=0.05), a
+        assert a["m_est"] == pytest.approx(a["m_cmd"], rel=0.05), a
+    if law == "inertia":
+        assert all(a["m_cmd"] == pytest.approx(1.5) for a in axes)
+    ident = subprocess.run(HIL + ["identify", report["mcap"], "--json"], capture_output=True,
+                           text=True, timeout=120)
+    assert ident.returncode == 0, ident.stderr
+    assert json.loads(ident.stdout)["axes"][0]["k_cmd"] == pytest.approx(300.0)

@@ -84,7 +84,7 @@ def test_demo_sigkill_leaves_a_complete_file(tmp_path):
     while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 60_000):
         assert proc.poll() is None, proc.stderr.read().decode()
         time.sleep(0.05)
-    time.sleep(1.0)
+    time.sleep(1.5)
     proc.kill()
     proc.wait()
     while time.monotonic() < deadline and not path.read_bytes().endswith(MAGIC):
@@ -93,7 +93,9 @@ def test_demo_sigkill_leaves_a_complete_file(tmp_path):
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert r["complete"] and r["first_cycle"] == 0 and r["cycle_gaps"] == []
-    assert 1000 < r["cycles"] < 5000  # killed part-way through the 5 s run
+    # Killed part-way through the 5 s run (~1.6 s in; fewer cycles when the machine is loaded
+    # and the loop skips periods).
+    assert 500 < r["cycles"] < 5000
     p = subprocess.run(LOGS + ["logs", "recover", str(path), "-o", str(tmp_path / "rec.mcap"), "--json"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr

@@ -1,0 +1,112 @@
+"""Logging figures, measured against a reference in the same run (``python -m logs.bench``).
+
+- writer: the writer process's work (hand-off bytes → JSON → MCAP, ZSTD chunks, 0.5 s chunk
+  closes) in messages/s, against the raw mcap ``Writer`` adding the very same JSON bytes
+  (already encoded) with the same chunk size and compression: the ratio is the cost of our
+  decoding and JSON encoding;
+- JSON: the cost of encoding one cycle record (what protobuf could save), per record [us];
+- hand-off: ``Recorder.cycle`` on the loop's side, with a live writer process, at 1 kHz [us].
+"""
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from logs.recorder import Recorder
+from logs.schema import CYCLE_HEADER, KIND_CYCLE, KIND_FRAMES, KIND_META, RECORD_HEADER
+from logs.synthetic import SyntheticSpec, run_meta, synthetic_cycles
+from logs.writer import CHUNK_SIZE, McapSink, Policy, parse_records
+
+
+def _handoff_bytes(spec: SyntheticSpec) -> tuple[bytes, int]:
+    parts = []
+    meta = json.dumps(run_meta(spec), default=str).encode()
+    parts.append(RECORD_HEADER.pack(KIND_META, len(meta)) + meta)
+    n_msgs = 0
+    for c in synthetic_cycles(spec, t0_wall_ns=1_700_000_000_000_000_000):
+        body = CYCLE_HEADER.pack(*c.header) + c.values.astype("<f8").tobytes()
+        fb = b"".join(c.frames)
+        parts += [RECORD_HEADER.pack(KIND_CYCLE, len(body)), body, RECORD_HEADER.pack(KIND_FRAMES, len(fb)), fb]
+        n_msgs += 1 + len(c.frames)
+    return b"".join(parts), n_msgs
+
+
+def bench_writer(cycles: int = 5000, tmp: Path | None = None) -> dict:
+    spec = SyntheticSpec(duration_s=cycles / 1000.0, pulses=())
+    data, n_msgs = _handoff_bytes(spec)
+    with tempfile.TemporaryDirectory(dir=tmp) as d:
+        ours = Path(d) / "ours.mcap"
+        t = time.perf_counter()
+        sink = McapSink(ours, Policy())
+        buf = bytearray(data)
+        consumed = parse_records(buf, sink)
+        sink.finish()
+        t_ours = time.perf_counter() - t
+        if consumed != len(data) or sink.counts["cycles"] != cycles:
+            raise RuntimeError("bench: the writer did not take every record")
+        # The same JSON bytes, through the raw mcap Writer.
+        from logs.reader import LogFile
+
+        msgs = [(ch.topic, m.log_time, m.data) for ch, m in LogFile(ours).messages()]
+        raw = Path(d) / "raw.mcap"
+        t = time.perf_counter()
+        with open(raw, "wb") as f:
+            w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+            w.start()
+            ids = {}
+            for topic in ("/hil/cycle", "/hil/can"):
+                sid = w.register_schema(topic, "jsonschema", b"{}")
+                ids[topic] = w.register_channel(topic, "json", sid)
+            for topic, t_ns, payload in msgs:
+                w.add_message(ids[topic], t_ns, payload, t_ns)
+            w.finish()
+        t_raw = time.perf_counter() - t
+        recs = [json.loads(p) for topic, _t, p in msgs if topic == "/hil/cycle"][:2000]
+        t = time.perf_counter()
+        for r in recs:
+            json.dumps(r).encode()
+        json_us = (time.perf_counter() - t) / len(recs) * 1e6
+        size = ours.stat().st_size
+    return {"cycles": cycles, "messages": len(msgs), "writer_msgs_per_s": len(msgs) / t_ours,
+            "writer_cycles_per_s": cycles / t_ours, "raw_mcap_msgs_per_s": len(msgs) / t_raw,
+            "ratio_writer_vs_raw": t_raw / t_ours, "json_encode_us_per_cycle": json_us,
+            "bytes_per_cycle": size / cycles, "cpu_share_at_1khz": 1000.0 / (cycles / t_ours)}
+
+
+def bench_handoff(seconds: float = 1.0, tmp: Path | None = None) -> dict:
+    spec = SyntheticSpec(duration_s=seconds, pulses=())
+    with tempfile.TemporaryDirectory(dir=tmp) as d:
+        rec = Recorder(Path(d) / "handoff.mcap", run_meta(spec))
+        costs = []
+        t_start = time.monotonic()
+        try:
+            for i, c in enumerate(synthetic_cycles(spec)):
+                t = time.perf_counter_ns()
+                rec.cycle(c.header, c.values, c.frames)
+                costs.append(time.perf_counter_ns() - t)
+                delay = t_start + (i + 1) / spec.rate_hz - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+        finally:
+            counts = rec.close()
+    us = np.array(costs) / 1e3
+    return {"handoff_cycles": len(costs), "handoff_p50_us": float(np.percentile(us, 50)),
+            "handoff_p99_us": float(np.percentile(us, 99)), "handoff_max_us": float(us.max()),
+            "dropped": counts["dropped"], "recorded_cycles": counts["cycles"]}
+
+
+def main() -> int:
+    r = bench_writer(int(sys.argv[1]) if len(sys.argv) > 1 else 5000)
+    r.update(bench_handoff())
+    print(json.dumps(r, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

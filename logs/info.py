@@ -1,0 +1,206 @@
+"""``hil logs info FILE``: what a run's file holds, and what is missing from it.
+
+Channels with message counts and time spans, the run's duration, cycle gaps (missing cycle
+indices, as ranges), duplicated or out-of-order cycles, overruns, cycles with fault flags, and
+the records the recorder dropped (its counts, recorded at close, and its warnings on /hil/log).
+Works on a truncated file (a killed writer) too, and says so.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from hil.errors import LogError
+from logs.progress import Progress
+from logs.reader import LogFile, require_cycles
+from logs.schema import META_RECORDER, META_SEGMENT, TOPIC_CYCLE, TOPIC_LOG
+
+
+class CycleTracker:
+    """Gaps, duplicates and order of cycle indices seen one by one."""
+
+    def __init__(self):
+        self.count = 0
+        self.first = self.last = None
+        self.max_seen = None
+        self.gaps: list[list[int]] = []  # [first missing, last missing], inclusive
+        self.duplicates = 0
+        self.out_of_order = 0
+        self._seen_below: set[int] | None = None
+
+    def add(self, k: int) -> None:
+        self.count += 1
+        if self.first is None:
+            self.first = self.max_seen = k
+        elif k == self.max_seen + 1:
+            self.max_seen = k
+        elif k > self.max_seen + 1:
+            self.gaps.append([self.max_seen + 1, k - 1])
+            self.max_seen = k
+        elif k == self.max_seen:
+            self.duplicates += 1
+        else:
+            # Behind the newest: fills a gap (out of order) or repeats an old one.
+            self.out_of_order += 1
+            for g in self.gaps:
+                if g[0] <= k <= g[1]:
+                    self._fill(g, k)
+                    break
+            else:
+                self.duplicates += 1
+        self.last = k
+
+    def _fill(self, g: list[int], k: int) -> None:
+        i = self.gaps.index(g)
+        parts = ([[g[0], k - 1]] if k > g[0] else []) + ([[k + 1, g[1]]] if k < g[1] else [])
+        self.gaps[i:i + 1] = parts
+
+    @property
+    def missing(self) -> int:
+        return sum(b - a + 1 for a, b in self.gaps)
+
+
+def _flag(data: bytes, key: bytes) -> bool | None:
+    """Fast path for the writer's own formatting; None when the record is formatted otherwise."""
+    if key + b": true" in data:
+        return True
+    if key + b": false" in data:
+        return False
+    return None
+
+
+def info(path, progress: bool | None = None) -> dict:
+    log = LogFile(path)
+    per_topic: dict[int, dict] = {}
+    cycles = CycleTracker()
+    overruns = fault_cycles = 0
+    recorder_warnings = []
+    cycle_times: list[int] = []
+    t_first = t_last = None
+    bar = Progress(log.size, f"info {log.path.name}", progress)
+    try:
+        for ch, msg in log.messages(progress=bar.update):
+            c = per_topic.get(ch.id)
+            if c is None:
+                c = per_topic[ch.id] = {"count": 0, "first_ns": msg.log_time, "last_ns": msg.log_time}
+            c["count"] += 1
+            c["first_ns"] = min(c["first_ns"], msg.log_time)
+            c["last_ns"] = max(c["last_ns"], msg.log_time)
+            t_first = msg.log_time if t_first is None else min(t_first, msg.log_time)
+            t_last = msg.log_time if t_last is None else max(t_last, msg.log_time)
+            if ch.topic == TOPIC_CYCLE:
+                cycle_times.append(msg.log_time)
+                over = _flag(msg.data, b'"overrun"')
+                clean = b'"fault_flags": 0,' in msg.data
+                if over is None:
+                    rec = json.loads(msg.data)
+                    over, clean = bool(rec.get("overrun")), not rec.get("fault_flags")
+                    k = int(rec["cycle"])
+                else:
+                    k = msg.sequence
+                cycles.add(k)
+                overruns += bool(over)
+                fault_cycles += not clean
+            elif ch.topic == TOPIC_LOG:
+                rec = json.loads(msg.data)
+                if rec.get("name") == "recorder":
+                    recorder_warnings.append(rec.get("message", ""))
+    finally:
+        bar.close()
+    require_cycles(log, cycles.count > 0)
+    channels = []
+    for cid, ch in sorted(log.channels.items()):
+        c = per_topic.get(cid, {"count": 0, "first_ns": None, "last_ns": None})
+        schema = log.schemas.get(ch.schema_id)
+        channels.append({"topic": ch.topic, "id": cid, "schema": schema.name if schema else None,
+                         "encoding": ch.message_encoding, "messages": c["count"],
+                         "first_ns": c["first_ns"], "last_ns": c["last_ns"]})
+    period_ns, slips, skipped = _schedule(cycle_times)
+    rec_meta = log.metadata.get(META_RECORDER)
+    dropped = None if rec_meta is None else int(rec_meta.get("dropped", 0))
+    duration = 0.0 if t_first is None else (t_last - t_first) / 1e9
+    result = {
+        "path": str(log.path),
+        "size_bytes": log.size,
+        "complete": not log.truncated,
+        "truncated": log.truncated,
+        "lost_bytes": log.lost_bytes,
+        "duration_s": duration,
+        "start_ns": t_first,
+        "end_ns": t_last,
+        "channels": channels,
+        "messages": sum(c["messages"] for c in channels),
+        "cycles": cycles.count,
+        "first_cycle": cycles.first,
+        "last_cycle": cycles.max_seen,
+        "cycle_rate_hz": (cycles.count - 1) / duration if duration > 0 and cycles.count > 1 else None,
+        "cycle_gaps": cycles.gaps,
+        "missing_cycles": cycles.missing,
+        "duplicate_cycles": cycles.duplicates,
+        "out_of_order_cycles": cycles.out_of_order,
+        "overruns": overruns,
+        "period_ns": period_ns,
+        "schedule_slips": slips,
+        "skipped_periods": skipped,
+        "fault_cycles": fault_cycles,
+        "dropped_records": dropped,
+        "handed_records": None if rec_meta is None else int(rec_meta.get("handed", 0)),
+        "recorder_warnings": recorder_warnings,
+        "metadata": sorted({name for name, _ in log.metadata_records}),
+        "segment": log.metadata.get(META_SEGMENT),
+        "run": log.metadata.get("run"),
+    }
+    return result
+
+
+def _schedule(times: list[int]) -> tuple[int | None, int, int]:
+    """(median cycle period [ns], places where the schedule jumped, periods skipped in all)."""
+    if len(times) < 2:
+        return None, 0, 0
+    d = np.diff(np.asarray(times, dtype=np.int64))
+    period = int(np.median(d))
+    if period <= 0:
+        return period, 0, 0
+    jumps = d[d > 1.5 * period]
+    return period, int(len(jumps)), int(np.round(jumps / period).sum() - len(jumps))
+
+
+def format_info(r: dict) -> str:
+    state = "complete" if r["complete"] else (f"TRUNCATED: the writer did not finish; {r['lost_bytes']} "
+                                              "bytes after the last complete chunk are lost; "
+                                              "`hil logs recover` writes a complete copy")
+    lines = [f"{r['path']}: {r['size_bytes'] / 1e6:.2f} MB, {state}",
+             f"  duration  {r['duration_s']:.3f} s, {r['messages']} messages"]
+    gaps = r["cycle_gaps"]
+    gap_text = "none" if not gaps else ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in gaps[:10]) + \
+        (f" (+{len(gaps) - 10} more)" if len(gaps) > 10 else "")
+    rate = f"{r['cycle_rate_hz']:.1f} Hz" if r["cycle_rate_hz"] else "-"
+    lines += [
+        f"  cycles    {r['cycles']} ({r['first_cycle']}..{r['last_cycle']}), {rate}",
+        f"  gaps      {gap_text} ({r['missing_cycles']} missing), {r['duplicate_cycles']} duplicated, "
+        f"{r['out_of_order_cycles']} out of order",
+        f"  overruns  {r['overruns']}; cycles with fault flags {r['fault_cycles']}; schedule slipped "
+        f"{r['schedule_slips']} times ({r['skipped_periods']} periods skipped)",
+        "  dropped   " + ("not recorded (the run did not close its recorder)" if r["dropped_records"] is None
+                          else f"{r['dropped_records']} of {r['handed_records'] + r['dropped_records']} records"),
+    ]
+    for w in r["recorder_warnings"][:5]:
+        lines.append(f"            {w}")
+    if r["segment"]:
+        s = r["segment"]
+        lines.append(f"  segment   {s.get('index')} (previous: {s.get('previous') or '-'})")
+    lines.append(f"  {'channel':<20}{'schema':<22}{'messages':>10}")
+    for c in r["channels"]:
+        lines.append(f"  {c['topic']:<20}{str(c['schema']):<22}{c['messages']:>10}")
+    lines.append("  metadata  " + ", ".join(r["metadata"]))
+    return "\n".join(lines)
+
+
+def check_hil_log(path) -> None:
+    """Raise LogError unless ``path`` is an MCAP file with a /hil/cycle channel (cheap check)."""
+    log = LogFile(path)
+    for ch, _msg in log.messages(topics=[TOPIC_CYCLE]):
+        return
+    require_cycles(log, False)
+    raise LogError(f"{log.path}: the {TOPIC_CYCLE} channel has no messages")

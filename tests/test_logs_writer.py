@@ -1,0 +1,74 @@
+"""The writer closes a chunk at least every flush_s, so a killed writer loses at most that."""
+import json
+import time
+
+import pytest
+
+from logs.bench import bench_writer
+from logs.reader import LogFile
+from logs.recorder import Recorder
+from logs.schema import CYCLE_HEADER, KIND_CYCLE, KIND_META, RECORD_HEADER
+from logs.synthetic import SyntheticSpec, run_meta, synthetic_cycles
+from logs.writer import McapSink, Policy, close_chunk, parse_records
+
+
+def cycles_on_disk(path):
+    lf = LogFile(path)
+    return lf, [json.loads(m.data)["cycle"] for _ch, m in lf.messages(topics=["/hil/cycle"])]
+
+
+def handoff(spec):
+    meta = json.dumps(run_meta(spec), default=str).encode()
+    out = bytearray(RECORD_HEADER.pack(KIND_META, len(meta)) + meta)
+    for c in synthetic_cycles(spec):
+        body = CYCLE_HEADER.pack(*c.header) + c.values.astype("<f8").tobytes()
+        out += RECORD_HEADER.pack(KIND_CYCLE, len(body)) + body
+    return out
+
+
+def test_close_chunk_puts_every_message_on_disk(tmp_path):
+    """The one wrapper around mcap's Writer.flush: after it, a streaming reader sees it all."""
+    spec = SyntheticSpec(duration_s=0.2, pulses=())
+    sink = McapSink(tmp_path / "w.mcap", Policy(flush_s=None))
+    buf = handoff(spec)
+    assert parse_records(buf, sink) == len(buf)
+    assert cycles_on_disk(tmp_path / "w.mcap")[1] == []  # still in the chunk being built
+    close_chunk(sink.seg.w)
+    lf, cycles = cycles_on_disk(tmp_path / "w.mcap")
+    assert lf.truncated and cycles == list(range(200))
+    sink.finish()
+    lf, cycles = cycles_on_disk(tmp_path / "w.mcap")
+    assert not lf.truncated and cycles == list(range(200))
+
+
+def test_policy_flushes_once_the_oldest_message_is_flush_s_old(tmp_path):
+    spec = SyntheticSpec(duration_s=0.05, pulses=())
+    sink = McapSink(tmp_path / "p.mcap", Policy(flush_s=0.5))
+    parse_records(handoff(spec), sink)
+    t_first = sink._last_flush
+    sink.maybe_flush(now=t_first + 0.49)
+    assert sink.counts["chunk_flushes"] == 0 and 0 < sink.flush_timeout() <= 0.5
+    sink.maybe_flush(now=t_first + 0.5)
+    assert sink.counts["chunk_flushes"] == 1 and sink.flush_timeout() is None
+    sink.finish()
+
+
+def test_running_writer_has_everything_on_disk_within_flush_s(tmp_path):
+    spec = SyntheticSpec(duration_s=0.3, pulses=())
+    rec = Recorder(tmp_path / "live.mcap", run_meta(spec), flush_s=0.5)
+    try:
+        for c in synthetic_cycles(spec):
+            rec.cycle(c.header, c.values, c.frames)
+        time.sleep(0.5 + 0.3)  # flush interval + batching and scheduling slack
+        lf, cycles = cycles_on_disk(tmp_path / "live.mcap")
+        assert rec.proc.poll() is None and lf.truncated  # the writer is still running
+        assert cycles == list(range(300))
+    finally:
+        rec.close()
+
+
+def test_bench_measures_against_the_raw_writer(tmp_path):
+    r = bench_writer(300, tmp=tmp_path)
+    assert r["cycles"] == 300 and r["messages"] == 300 * 6
+    assert r["writer_msgs_per_s"] > 0 and r["raw_mcap_msgs_per_s"] > 0
+    assert r["ratio_writer_vs_raw"] == pytest.approx(r["writer_msgs_per_s"] / r["raw_mcap_msgs_per_s"])
