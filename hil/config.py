@@ -107,6 +107,7 @@ class LimitsConfig:
     inertia_max_kg: float
     wrench_max_n: float
     posture_gain_max: float
+    max_x0_step_m: float
     workspace_min_m: tuple[float, ...]
     workspace_max_m: tuple[float, ...]
 
@@ -357,6 +358,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         inertia_max_kg=_num("limits", "inertia_max_kg", _req(t, "limits", "inertia_max_kg", 50.0), 0, lo_open=True),
         wrench_max_n=_num("limits", "wrench_max_n", _req(t, "limits", "wrench_max_n", 50.0), 0),
         posture_gain_max=_num("limits", "posture_gain_max", _req(t, "limits", "posture_gain_max", 100.0), 0),
+        max_x0_step_m=_num("limits", "max_x0_step_m", _req(t, "limits", "max_x0_step_m", 0.3), 0, lo_open=True),
         workspace_min_m=_vec("limits", "workspace_min_m", _req(t, "limits", "workspace_min_m", [-2.0] * pd), pd),
         workspace_max_m=_vec("limits", "workspace_max_m", _req(t, "limits", "workspace_max_m", [2.0] * pd), pd),
     )

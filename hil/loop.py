@@ -338,6 +338,10 @@ class ControlLoop:
 
     def _take_setpoint(self, m) -> None:
         if m.request is not None:
+            why = self.smoother.step_error(m.request, self.cfg.limits.max_x0_step_m)
+            if why is not None:
+                m = m._replace(request=None, error=why)
+        if m.request is not None:
             self.smoother.apply(m.request)
             self.setpoints_accepted += 1
         else:

@@ -236,6 +236,17 @@ class Smoother:
         a = self.active
         self.active = Setpoint(np.array(x_now, dtype=float), np.zeros_like(a.v0), a.K, a.B, a.M)
 
+    def step_error(self, req: SetpointRequest, max_step_m: float) -> str | None:
+        """Why ``req`` moves the target X0 too far at once (position part), or None."""
+        if req.x0 is None:
+            return None
+        npos = 3 if len(req.x0) == 6 else 2
+        step = float(np.linalg.norm(req.x0[:npos] - self.target.x0[:npos]))
+        if step > max_step_m:
+            return (f"x0 = {req.x0.tolist()}: a step of {step:.4g} m from the current target "
+                    f"{self.target.x0.tolist()}; at most {max_step_m:g} m is allowed in one setpoint")
+        return None
+
     def hold(self) -> None:
         """Stop where the active X0 is now: target X0 = active X0, V0 = 0 (a stale stream)."""
         a, t = self.active, self.target

@@ -236,3 +236,47 @@ def test_null_space_posture_moves_joints_without_moving_the_end_point(embedded_c
     np.testing.assert_allclose(recs[-1]["x"], x_start, atol=3e-3)
     assert max(abs(v) for v in recs[-1]["tau_posture"]) > 0
     assert verify(path)["bit_exact"]
+
+
+def test_state_events_schema_and_liveliness_over_zenoh(embedded_cfg, tmp_path):
+    import json as _json
+
+    import zenoh
+
+    from hil.client import HilClient
+    from hil.zenoh_io import session_config
+
+    cfg = embedded_cfg
+    service = Service(cfg, None)
+    watcher = zenoh.open(session_config(connect=cfg.zenoh.listen))
+    states, events = [], []
+    subs = [watcher.declare_subscriber(f"hil/{cfg.robot.name}/state", lambda s: states.append(s.payload.to_bytes())),
+            watcher.declare_subscriber(f"hil/{cfg.robot.name}/events", lambda s: events.append(s.payload.to_bytes()))]
+    client = HilClient(cfg.robot.name, cfg.zenoh.listen)
+    try:
+        assert client.wait_for_robot(5.0)
+        alive = list(watcher.liveliness().get(f"hil/{cfg.robot.name}/alive", timeout=2.0))
+        assert any(r.ok is not None for r in alive), "no liveliness token hil/<robot>/alive"
+        import threading
+
+        service.loop.startup()
+        client.stream({"K": [[300.0, 5.0], [0.0, 300.0]]})  # refused: goes to the events topic
+        got = {}
+        asker = threading.Thread(target=lambda: got.update(schema=client.schema()))
+        asker.start()  # answered by the running loop
+        service.loop.run(0.7)
+        asker.join(3.0)
+        service.loop.shutdown()
+        schema = got["schema"]
+    finally:
+        client.close()
+        for s in subs:
+            s.undeclare()
+        watcher.close()
+        service.close()
+    assert len(states) >= 10  # decimated telemetry, ~50 Hz
+    st = _json.loads(states[-1])
+    assert {"q", "x", "x0", "f_int", "tau", "stop_category"} <= set(st)
+    refused = [_json.loads(e) for e in events if b"setpoint_refused" in e]
+    assert refused and "must be symmetric" in refused[0]["message"]
+    assert schema["title"] == "hil setpoint" and "K" in schema["properties"]

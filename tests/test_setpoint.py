@@ -124,3 +124,14 @@ def test_planar_angle_takes_the_short_way_round():
     sm = Smoother(c, np.array([0.5, 0.4, -np.pi + 0.05]))
     phis = [sm.step(1e-3).x0[2] for _ in range(200)]
     assert all(abs(abs(p) - np.pi) < 0.06 for p in phis)  # stays near ±π, the short way
+
+
+def test_a_too_large_x0_step_is_refused_and_the_target_stays():
+    sm = Smoother(CFG.controller, np.array([0.4, 0.4]))
+    before = sm.target
+    far = parse({"x0": [-0.4, 0.4]})
+    why = sm.step_error(far, CFG.limits.max_x0_step_m)
+    assert why is not None and "at most 0.3 m is allowed in one setpoint" in why
+    assert sm.target is before
+    assert sm.step_error(parse({"x0": [0.5, 0.5]}), CFG.limits.max_x0_step_m) is None
+    assert sm.step_error(parse({"K": 100}), CFG.limits.max_x0_step_m) is None

@@ -1,0 +1,74 @@
+#!/bin/sh
+# PID 1 of the User-Mode Linux guest that tests/vcan/run.py boots (DESIGN.md §7).
+#
+# The guest's root is the host's root (hostfs), so the repo, the venv and the host's /tmp are
+# all here, and every write lands on the host. run.py passes, in the environment:
+#   HIL_VCAN_DIR     the run's temporary directory on the host (status file, HOME, TMPDIR)
+#   HIL_VCAN_REPO    the repo root
+#   HIL_VCAN_PYTHON  the project's venv python
+#   HIL_VCAN_ARGS    pytest's arguments, shell-quoted
+#   HIL_VCAN_COLOR   "yes" or "no": whether pytest may colour its output
+# It mounts what the tests need, loads the CAN modules, creates vcan0 (mtu 72: CAN FD), runs
+# pytest, writes pytest's exit status to $HIL_VCAN_DIR/status (the guest's own exit status does
+# not reach the host) and powers off. If PID 1 exits, the kernel panics, so this script never
+# exits: every path ends in `poweroff -f`. A setup failure is written as "setup-failed: ..."
+# instead of a number, and run.py fails on anything but a number.
+
+export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
+STATUS="$HIL_VCAN_DIR/status"
+
+finish() {
+    echo "$1" > "$STATUS.tmp" && mv "$STATUS.tmp" "$STATUS"
+    sync
+    poweroff -f
+    sleep 60 # poweroff -f does not return; never let PID 1 exit
+}
+
+step() { # step DESCRIPTION COMMAND...: run it, or finish with setup-failed
+    what="$1"
+    shift
+    if ! "$@"; then
+        echo "hil-vcan: setup failed: $what" >&2
+        finish "setup-failed: $what"
+    fi
+}
+
+echo "hil-vcan: guest init started ($(uname -r))"
+step "mount /proc" mount -t proc proc /proc
+step "mount /sys" mount -t sysfs sysfs /sys
+step "mkdir /dev/shm" mkdir -p /dev/shm
+step "mount tmpfs on /dev/shm (Zenoh needs it)" mount -t tmpfs -o mode=1777 tmpfs /dev/shm
+step "ip link set lo up" ip link set lo up
+
+MODULES="/usr/lib/uml/modules/$(uname -r)/kernel"
+if [ ! -d "$MODULES" ]; then
+    echo "hil-vcan: no UML modules for $(uname -r) under /usr/lib/uml/modules" >&2
+    finish "setup-failed: no modules directory $MODULES"
+fi
+for m in net/can/can.ko net/can/can-raw.ko drivers/net/can/dev/can-dev.ko drivers/net/can/vcan.ko; do
+    step "insmod $m" insmod "$MODULES/$m"
+done
+step "ip link add dev vcan0 type vcan" ip link add dev vcan0 type vcan
+step "ip link set vcan0 mtu 72 (CAN FD)" ip link set vcan0 mtu 72
+step "ip link set up vcan0" ip link set up vcan0
+
+VENV="$(dirname "$(dirname "$HIL_VCAN_PYTHON")")"
+export HOME="$HIL_VCAN_DIR/home"
+export TMPDIR="$HIL_VCAN_DIR/tmp"
+export VIRTUAL_ENV="$VENV"
+export PATH="$VENV/bin:$PATH"
+export LANG=C.UTF-8
+export PYTHONUNBUFFERED=1
+export MPLBACKEND=Agg
+export OPENBLAS_NUM_THREADS=1  # one CPU in here
+export HIL_VCAN_RUNNER=uml
+export TERM=dumb
+export COLUMNS="${HIL_VCAN_COLUMNS:-100}"
+if [ "$HIL_VCAN_COLOR" = yes ]; then export PY_COLORS=1; else export PY_COLORS=0; fi
+step "mkdir HOME and TMPDIR" mkdir -p "$HOME" "$TMPDIR"
+step "cd $HIL_VCAN_REPO" cd "$HIL_VCAN_REPO"
+
+echo "hil-vcan: vcan0 is up in the guest; running pytest"
+eval "set -- $HIL_VCAN_ARGS"
+"$HIL_VCAN_PYTHON" -m pytest "$@"
+finish "$?"

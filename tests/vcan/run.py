@@ -1,0 +1,352 @@
+#!/usr/bin/env python3
+"""Run the tests marked ``vcan`` on a real SocketCAN ``vcan0`` (DESIGN.md §7, layer 3).
+
+    python tests/vcan/run.py [--mode auto|host|uml] [--timeout S] [-- PYTEST_ARGS...]
+
+- host: when this kernel can make vcan0 (``modprobe vcan``; ``ip link add dev vcan0 type vcan``),
+  pytest runs here, and the vcan0 it created is deleted afterwards. An existing vcan0 is used as
+  it is and left alone.
+- uml: otherwise (this project's machines: CONFIG_CAN is not set), it boots User-Mode Linux
+  with the host's root as the guest's root, and ``guest_init.sh`` loads the CAN modules, creates
+  vcan0 and runs pytest inside; pytest's exit status comes back through a file.
+
+``auto`` (the default) tries host, then uml. Missing Debian packages (user-mode-linux, kmod,
+iproute2, and gcc for ``xstate_shim.c``) are installed with apt-get when the runner is root.
+The tests' output streams as they run; the exit status is pytest's. It fails, never passes,
+when the guest reports no status, and when the time limit (``--timeout``, default 600 s, or
+``$HIL_VCAN_TIMEOUT``) expires: then the whole UML process group is killed. Nothing is left
+behind: the temporary directory, the UML processes (UML leaves children: the runner is their
+subreaper and kills and reaps the group), vcan0 if it made it.
+
+Exit status: pytest's; 3 when the guest reported none or setup failed; 4 on the time limit;
+2 on a usage or installation error.
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import glob
+import os
+import select
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent.parent
+UML = "/usr/bin/linux.uml"
+# The exact boot line of DESIGN.md §7; init= is added per run.
+UML_ARGS = ["mem=1G", "root=/dev/root", "rootfstype=hostfs", "rootflags=/", "rw"]
+UML_CONSOLE = ["con=null", "con0=fd:0,fd:1"]
+GUEST_MARK = b"hil-vcan: guest init started"
+EXIT_USAGE, EXIT_NO_STATUS, EXIT_TIMEOUT = 2, 3, 4
+DEFAULT_PYTEST_ARGS = ["-m", "vcan", "tests/vcan"]
+PR_SET_CHILD_SUBREAPER = 36
+
+
+def say(msg: str) -> None:
+    print(f"[vcan] {msg}", file=sys.stderr, flush=True)
+
+
+class RunnerError(Exception):
+    def __init__(self, msg: str, code: int = EXIT_USAGE):
+        super().__init__(msg)
+        self.code = code
+
+
+# --- packages ----------------------------------------------------------------------------------
+def _have(path_or_cmd: str) -> bool:
+    if path_or_cmd.startswith("/"):
+        return os.path.exists(path_or_cmd)
+    return shutil.which(path_or_cmd, path="/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin") is not None
+
+
+def ensure_packages(needs: dict[str, str]) -> None:
+    """needs: file or command -> Debian package. Installs the packages of those missing."""
+    missing = sorted({pkg for what, pkg in needs.items() if not _have(what)})
+    if not missing:
+        return
+    if os.geteuid() != 0:
+        raise RunnerError(f"missing Debian packages {missing}; install them as root: "
+                          f"apt-get install -y {' '.join(missing)}")
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    cmd = ["apt-get", "install", "-y", "--no-install-recommends", *missing]
+    say(f"installing {' '.join(missing)} (apt-get)")
+    if subprocess.run(cmd, env=env, stdout=sys.stderr).returncode != 0:
+        say("apt-get install failed; running apt-get update once and retrying")
+        subprocess.run(["apt-get", "update"], env=env, stdout=sys.stderr, check=False)
+        if subprocess.run(cmd, env=env, stdout=sys.stderr).returncode != 0:
+            raise RunnerError(f"apt-get install {' '.join(missing)} failed")
+    still = sorted(what for what in needs if not _have(what))
+    if still:
+        raise RunnerError(f"still missing after apt-get install: {still}")
+
+
+# --- processes ---------------------------------------------------------------------------------
+def become_subreaper() -> None:
+    """Orphans of our children (UML leaves some) are re-parented to us, so we can reap them."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def kill_group(pgid: int) -> None:
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
+def reap_all(timeout_s: float = 5.0) -> None:
+    """Wait for every child and adopted orphan (best effort, bounded)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            pid, _ = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            time.sleep(0.02)
+
+
+def group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+
+
+# --- host mode ---------------------------------------------------------------------------------
+def vcan0_exists() -> bool:
+    return os.path.exists("/sys/class/net/vcan0")
+
+
+def try_host_vcan0() -> tuple[bool, bool]:
+    """(usable, created_by_us)."""
+    if vcan0_exists():
+        return True, False
+    if os.geteuid() != 0 or not (_have("ip") and _have("modprobe")):
+        return False, False
+    subprocess.run(["modprobe", "vcan"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    r = subprocess.run(["ip", "link", "add", "dev", "vcan0", "type", "vcan"],
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if r.returncode != 0:
+        return False, False
+    ok = (subprocess.run(["ip", "link", "set", "vcan0", "mtu", "72"]).returncode == 0
+          and subprocess.run(["ip", "link", "set", "up", "vcan0"]).returncode == 0)
+    if not ok:
+        delete_vcan0()
+        return False, False
+    return True, True
+
+
+def delete_vcan0() -> None:
+    subprocess.run(["ip", "link", "delete", "vcan0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def run_host(python: str, pytest_args: list[str], timeout_s: float, tmp: Path) -> int:
+    env = dict(os.environ, HIL_VCAN_RUNNER="host", TMPDIR=str(tmp / "tmp"), PYTHONUNBUFFERED="1")
+    (tmp / "tmp").mkdir()
+    cmd = [python, "-m", "pytest", *pytest_args]
+    say(f"vcan0 is up on this host; running {shlex.join(cmd)}")
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, start_new_session=True)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        say(f"FAILED: time limit of {timeout_s:g} s reached; killing the tests")
+        return EXIT_TIMEOUT
+    finally:
+        kill_group(proc.pid)
+        proc.wait()
+
+
+# --- UML mode ----------------------------------------------------------------------------------
+def build_shim(tmp: Path) -> Path:
+    so = tmp / "xstate_shim.so"
+    r = subprocess.run(["gcc", "-O2", "-Wall", "-shared", "-fPIC", "-o", str(so),
+                        str(HERE / "xstate_shim.c"), "-ldl"], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RunnerError(f"cannot build {HERE / 'xstate_shim.c'}:\n{r.stderr}")
+    return so
+
+
+def write_init(tmp: Path, python: str, pytest_args: list[str]) -> Path:
+    """A per-run init that sets the guest's parameters and runs guest_init.sh (kept in the repo)."""
+    color = "yes" if sys.stdout.isatty() else "no"
+    columns = shutil.get_terminal_size((100, 24)).columns
+    init = tmp / "init"
+    init.write_text(
+        "#!/bin/sh\n"
+        f"export HIL_VCAN_DIR={shlex.quote(str(tmp))}\n"
+        f"export HIL_VCAN_REPO={shlex.quote(str(REPO))}\n"
+        f"export HIL_VCAN_PYTHON={shlex.quote(python)}\n"
+        f"export HIL_VCAN_ARGS={shlex.quote(shlex.join(pytest_args))}\n"
+        f"export HIL_VCAN_COLOR={color}\n"
+        f"export HIL_VCAN_COLUMNS={columns}\n"
+        f"exec /bin/sh {shlex.quote(str(HERE / 'guest_init.sh'))}\n")
+    init.chmod(0o755)
+    return init
+
+
+def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path) -> int:
+    modules = glob.glob("/usr/lib/uml/modules/*/kernel/drivers/net/can/vcan.ko")
+    if not modules:
+        raise RunnerError("user-mode-linux is installed but has no vcan.ko under /usr/lib/uml/modules")
+    shim = build_shim(tmp)
+    init = write_init(tmp, python, pytest_args)
+    (tmp / "uml-home").mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("TMPDIR", "LD_PRELOAD")}
+    env.update(HOME=str(tmp / "uml-home"),  # UML's ~/.uml/<umid>/ (mconsole) goes here
+               LD_PRELOAD=str(shim))
+    cmd = [UML, *UML_ARGS, f"init={init}", *UML_CONSOLE]
+    say(f"this kernel cannot create vcan0; booting User-Mode Linux: {shlex.join(cmd)}")
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env=env, start_new_session=True)
+    boot_log = bytearray()
+    streaming = False
+    timed_out = False
+    out = sys.stdout.buffer
+    fd = proc.stdout.fileno()
+    try:
+        deadline = t0 + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                timed_out = True
+                break
+            ready, _, _ = select.select([fd], [], [], min(remaining, 1.0))
+            if not ready:
+                continue
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                break  # UML closed its console: it has powered off (or died)
+            chunk = chunk.replace(b"\r\n", b"\n")
+            if streaming:
+                out.write(chunk)
+                out.flush()
+                continue
+            boot_log += chunk
+            i = boot_log.find(GUEST_MARK)
+            if i >= 0:
+                streaming = True
+                say(f"guest booted in {time.monotonic() - t0:.1f} s")
+                out.write(bytes(boot_log[i:]))
+                out.flush()
+    finally:
+        kill_group(proc.pid)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            pass
+        proc.stdin.close()
+        proc.stdout.close()
+        reap_all()
+    if group_alive(proc.pid):
+        say(f"WARNING: UML processes of group {proc.pid} survived SIGKILL")
+    if timed_out:
+        if not streaming:
+            sys.stderr.buffer.write(bytes(boot_log[-4000:]))
+        say(f"FAILED: time limit of {timeout_s:g} s reached; killed User-Mode Linux "
+            f"(process group {proc.pid}). Raise it with --timeout or HIL_VCAN_TIMEOUT.")
+        return EXIT_TIMEOUT
+    status_file = tmp / "status"
+    text = status_file.read_text().strip() if status_file.exists() else None
+    say(f"User-Mode Linux ran {time.monotonic() - t0:.1f} s")
+    if text is None or not text.isdigit():
+        if not streaming:
+            sys.stderr.buffer.write(bytes(boot_log[-6000:]))
+        why = "no status file" if text is None else repr(text)
+        say(f"FAILED: the guest reported no pytest exit status ({why}); see its console above")
+        return EXIT_NO_STATUS
+    return int(text)
+
+
+# --- main --------------------------------------------------------------------------------------
+def default_python() -> str:
+    venv = REPO / ".venv" / "bin" / "python"
+    return str(venv) if venv.exists() else sys.executable
+
+
+def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
+    if "--" in argv:
+        i = argv.index("--")
+        argv, extra = argv[:i], argv[i + 1:]
+    else:
+        extra = []
+    p = argparse.ArgumentParser(prog="tests/vcan/run.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--mode", choices=("auto", "host", "uml"), default=os.environ.get("HIL_VCAN_MODE", "auto"),
+                   help="auto: vcan0 on this host if it can make one, else User-Mode Linux")
+    p.add_argument("--timeout", type=float, default=float(os.environ.get("HIL_VCAN_TIMEOUT", "600")),
+                   help="overall time limit [s] (default 600)")
+    p.add_argument("--keep", action="store_true", help="keep the run's temporary directory (pytest's tmp_path)")
+    p.add_argument("--python", default=default_python(), help="the project's python (default .venv/bin/python)")
+    args = p.parse_args(argv)
+    pytest_args = [*DEFAULT_PYTEST_ARGS, *extra]
+    return args, pytest_args
+
+
+def _interrupt(signum, _frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, pytest_args = parse_args(sys.argv[1:] if argv is None else argv)
+    python = os.path.abspath(args.python)
+    if not os.access(python, os.X_OK):
+        say(f"{python} is not an executable python; run `make install` first")
+        return EXIT_USAGE
+    become_subreaper()
+    t0 = time.monotonic()
+    tmp = Path(tempfile.mkdtemp(prefix="hil-vcan-"))
+    created = False
+    # SIGTERM/SIGHUP (CI cancelling, a closed terminal) clean up like Ctrl-C.
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _interrupt)
+    try:
+        mode = args.mode
+        if mode in ("auto", "host"):
+            if mode == "host" or os.geteuid() == 0:
+                ensure_packages({"ip": "iproute2", "modprobe": "kmod"})
+            usable, created = try_host_vcan0()
+            if usable:
+                mode = "host"
+            elif mode == "host":
+                raise RunnerError("--mode host: this kernel cannot create vcan0 (no CAN support, or not root)")
+            else:
+                mode = "uml"
+        if mode == "host":
+            rc = run_host(python, pytest_args, args.timeout, tmp)
+        else:
+            ensure_packages({UML: "user-mode-linux", "insmod": "kmod", "ip": "iproute2",
+                             "gcc": "gcc", "/usr/include/stdio.h": "libc6-dev"})
+            rc = run_uml(python, pytest_args, args.timeout - (time.monotonic() - t0), tmp)
+    except RunnerError as exc:
+        say(f"error: {exc}")
+        rc = exc.code
+    except KeyboardInterrupt:
+        say("interrupted")
+        rc = 130
+    finally:
+        if created:
+            delete_vcan0()
+        if args.keep:
+            say(f"kept {tmp}")
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+    say(f"exit status {rc}; {time.monotonic() - t0:.1f} s in all")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

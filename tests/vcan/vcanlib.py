@@ -1,0 +1,180 @@
+"""Helpers of the vcan layer: is vcan0 there, separate processes and their readiness, sd_notify.
+
+Each process is started in its own process group and its stderr is collected by a thread, so a
+test can wait for a line (``hil sim: ready``) or for READY=1 on a notify socket rather than
+sleep, and show what a process said when it fails. :class:`Procs` kills every group it started.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+VCAN = "vcan0"
+REPO = Path(__file__).resolve().parents[2]
+
+
+def vcan0_problem(channel: str = VCAN) -> str | None:
+    """None when a raw CAN socket can bind ``channel``; else what is wrong."""
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no AF_CAN sockets"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return f"this kernel has no SocketCAN (CAN_RAW socket: {exc.strerror})"
+    try:
+        s.bind((channel,))
+    except OSError as exc:
+        return f"{channel} does not exist ({exc.strerror})"
+    finally:
+        s.close()
+    return None
+
+
+def vcan_mtu(channel: str = VCAN) -> int:
+    return int(Path(f"/sys/class/net/{channel}/mtu").read_text())
+
+
+class Proc:
+    """A child process in its own process group; stderr lines collected as they come."""
+
+    def __init__(self, name: str, argv: list[str], env: dict | None = None, stdout=subprocess.PIPE):
+        self.name = name
+        self.argv = argv
+        self.lines: list[str] = []
+        self._cond = threading.Condition()
+        self.t_start = time.monotonic()
+        self.popen = subprocess.Popen(argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL, stdout=stdout,
+                                      stderr=subprocess.PIPE, text=True, start_new_session=True)
+        self._reader = threading.Thread(target=self._read, name=f"stderr-{name}", daemon=True)
+        self._reader.start()
+        self.stdout_text: str | None = None
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def _read(self) -> None:
+        for line in self.popen.stderr:
+            with self._cond:
+                self.lines.append(line.rstrip("\n"))
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.notify_all()
+
+    def stderr(self) -> str:
+        with self._cond:
+            return "\n".join(self.lines)
+
+    def wait_line(self, needle: str, timeout_s: float) -> str:
+        """The first stderr line containing ``needle``; AssertionError on timeout or exit."""
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        with self._cond:
+            while True:
+                for line in self.lines[seen:]:
+                    if needle in line:
+                        return line
+                seen = len(self.lines)
+                if self.popen.poll() is not None and not self._reader.is_alive():
+                    raise AssertionError(f"{self.name} exited with {self.popen.returncode} before "
+                                         f"printing {needle!r}:\n{self.stderr_unlocked()}")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"{self.name} printed no {needle!r} within {timeout_s} s:\n"
+                                         f"{self.stderr_unlocked()}")
+                self._cond.wait(min(left, 0.2))
+
+    def stderr_unlocked(self) -> str:
+        return "\n".join(self.lines[-60:])
+
+    def signal(self, sig: int) -> None:
+        os.kill(self.pid, sig)
+
+    def stop(self, timeout_s: float = 20.0) -> int:
+        """SIGTERM, wait; returns the exit status. Collects stdout."""
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+        try:
+            out, _ = self.popen.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{self.name} did not exit within {timeout_s} s of SIGTERM:\n"
+                                 f"{self.stderr()}") from None
+        self._reader.join(5.0)
+        self.stdout_text = out
+        return self.popen.returncode
+
+    def wait(self, timeout_s: float) -> int:
+        out, _ = self.popen.communicate(timeout=timeout_s)
+        self._reader.join(5.0)
+        self.stdout_text = out
+        return self.popen.returncode
+
+    def kill_group(self) -> None:
+        try:
+            os.killpg(self.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            self.popen.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+class Procs:
+    """Every process a test starts; ``close()`` kills their groups (children included)."""
+
+    def __init__(self) -> None:
+        self.procs: list[Proc] = []
+
+    def start(self, name: str, argv: list[str], env: dict | None = None) -> Proc:
+        p = Proc(name, argv, env)
+        self.procs.append(p)
+        return p
+
+    def report(self) -> str:
+        return "\n".join(f"--- {p.name} (exit {p.popen.poll()}):\n{p.stderr()}" for p in self.procs)
+
+    def close(self) -> None:
+        for p in self.procs:
+            p.kill_group()
+
+
+class NotifySocket:
+    """A fake systemd notify socket: the daemon's READY=1, STATUS=..., STOPPING=1."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.settimeout(0.2)
+        self.messages: list[str] = []
+
+    def wait_for(self, field: str, timeout_s: float, proc: Proc | None = None) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                msg = self.sock.recv(4096).decode()
+            except socket.timeout:
+                if proc is not None and proc.popen.poll() is not None:
+                    raise AssertionError(f"{proc.name} exited with {proc.popen.returncode} before "
+                                         f"{field}:\n{proc.stderr()}")
+                continue
+            self.messages.append(msg)
+            if field in msg.splitlines():
+                return msg
+        raise AssertionError(f"no {field} within {timeout_s} s; got {self.messages}"
+                             + (f"\n{proc.stderr()}" if proc is not None else ""))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def hil(*args: str) -> list[str]:
+    """argv of the ``hil`` command line in this interpreter."""
+    return [sys.executable, "-m", "hil.cli", *args]
