@@ -1,0 +1,39 @@
+"""Real-time settings are applied where permitted and reported either way, never assumed."""
+import os
+
+from hil import rt
+
+
+def test_every_setting_is_reported_as_applied_or_refused():
+    report = rt.apply(cpu=None, fifo_priority=0, lock_memory=False, writer_pid=None, cpu_latency_us=0)
+    try:
+        text = " | ".join(report.applied + report.refused)
+        assert "gc.freeze" in report.applied
+        assert "cpu_dma_latency 0 us" in text  # applied as root, refused with a reason otherwise
+        assert "CPU affinity" in text or "pinned" in text
+    finally:
+        rt.restore()
+
+
+def test_pinning_moves_other_threads_off_the_loop_cpu():
+    import threading
+
+    cpus = sorted(os.sched_getaffinity(0))
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait)
+    other.start()
+    before = os.sched_getaffinity(0)
+    try:
+        if len(cpus) < 2:
+            report = rt.apply(rt.loop_cpu(None), 0, False, None)
+            assert any("CPU affinity" in r for r in report.refused)
+            return
+        report = rt.apply(rt.loop_cpu(None), 0, False, None)
+        assert os.sched_getaffinity(0) == {cpus[-1]}
+        assert os.sched_getaffinity(other.native_id) == set(cpus[:-1])
+        assert any("other thread(s) moved" in a for a in report.applied)
+    finally:
+        rt.restore()
+        os.sched_setaffinity(0, before)
+        stop.set()
+        other.join()
