@@ -50,13 +50,7 @@ def reload_config(service: Service, path: Path) -> tuple[bool, str]:
     if fixed:
         return False, f"reload refused, old config stays: [{', '.join(fixed)}] cannot change while running; restart"
     loop = service.loop
-    stage = loop.safety
-    spec = safety_spec(new)
-    stage.spec = spec
-    stage.limit = np.array(spec.torque_limit_nm, dtype=float)
-    stage.rate = np.array(spec.torque_rate_nm_s, dtype=float) * stage.dt
-    stage.qmin, stage.qmax = np.array(spec.joint_min_rad), np.array(spec.joint_max_rad)
-    stage.D = np.array(spec.hold_damping_nm_s)
+    loop.safety.set_limits(safety_spec(new))
     service.zenoh.cfg = new  # setpoint validation uses the new limits
     loop.smoother.cfg = new.controller
     t = loop.smoother.target

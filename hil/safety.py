@@ -43,6 +43,7 @@ class Fault(enum.IntFlag):
     BUS_ERROR = 128  # the bus is error-passive / bus-off, or transmit failed
 
 
+TORQUE_LIMITED, RATE_LIMITED = int(Fault.TORQUE_LIMITED), int(Fault.RATE_LIMITED)
 LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
             Fault.JOINT_LIMIT, Fault.BUS_ERROR)
 FAULT_NAMES = {f: f.name.lower() for f in LATCHING}
@@ -87,11 +88,7 @@ class SafetyResult(NamedTuple):
 class SafetyStage:
     def __init__(self, spec: SafetySpec, dt_s: float):
         self.spec, self.dt = spec, dt_s
-        self.limit = np.array(spec.torque_limit_nm, dtype=float)
-        self.rate = np.array(spec.torque_rate_nm_s, dtype=float) * dt_s
-        self.qmin = np.array(spec.joint_min_rad)
-        self.qmax = np.array(spec.joint_max_rad)
-        self.D = np.array(spec.hold_damping_nm_s)
+        self.set_limits(spec)
         self.latched: dict[Fault, str] = {}
         self.enabled = True  # the operator's wish: enable / disable commands
         self._bad_state = 0
@@ -101,6 +98,18 @@ class SafetyStage:
         self._ramp_t = 0.0
         self._disabled_sent = False
         self._cause_present: set[Fault] = set()
+
+    def set_limits(self, spec: SafetySpec) -> None:
+        """(Re)load the limits (at start, and on SIGHUP)."""
+        self.spec = spec
+        self.limit = np.array(spec.torque_limit_nm, dtype=float)
+        self._neg_limit = -self.limit
+        self.rate = np.array(spec.torque_rate_nm_s, dtype=float) * self.dt
+        self._neg_rate = -self.rate
+        self.qmin = np.array(spec.joint_min_rad)
+        self.qmax = np.array(spec.joint_max_rad)
+        self.D = np.array(spec.hold_damping_nm_s)
+        self._zeros = np.zeros_like(self.limit)
 
     # --- commands ------------------------------------------------------------------------------
     @property
@@ -157,7 +166,9 @@ class SafetyStage:
 
     def step(self, tau_law: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_gravity: np.ndarray,
              health: Health) -> SafetyResult:
-        spec, new, flags = self.spec, [], Fault.NONE
+        # Plain ints and whole-array tests on the good path: this runs every cycle (~a dozen
+        # small numpy calls; IntFlag arithmetic alone costs ~1 us an operation).
+        spec, new, flags = self.spec, [], 0
         present: set[Fault] = set()
         self._bad_state = 0 if health.state_fresh else self._bad_state + 1
         self._bad_ft = 0 if health.ft_fresh else self._bad_ft + 1
@@ -173,24 +184,24 @@ class SafetyStage:
         if health.bus_error:
             present.add(Fault.BUS_ERROR)
             self._latch(Fault.BUS_ERROR, "bus error state or failed transmit", new)
-        out = np.nonzero((q < self.qmin) | (q > self.qmax))[0]
-        if out.size:
+        outside = (q < self.qmin) | (q > self.qmax)
+        if outside.any():
             present.add(Fault.JOINT_LIMIT)
-            j = int(out[0])
+            j = int(np.argmax(outside))
             self._latch(Fault.JOINT_LIMIT, f"joint {j + 1} at {np.degrees(q[j]):.1f} deg is outside "
                         f"[{np.degrees(self.qmin[j]):.1f}, {np.degrees(self.qmax[j]):.1f}] deg", new)
-        if not np.all(np.isfinite(tau_law)):
+        if not np.isfinite(tau_law).all():
             present.add(Fault.NON_FINITE)
             self._latch(Fault.NON_FINITE, "the law produced a non-finite torque", new)
         self._cause_present = present
         for f in present:
-            flags |= f
+            flags |= int(f)
 
-        category = self.category
+        category = self.category if self.latched else -1
         disable = False
         torque_on = self.enabled
         if category == StopCategory.TORQUE_OFF:
-            tau, torque_on = np.zeros_like(self.limit), False
+            tau, torque_on = self._zeros, False
         elif category == StopCategory.RAMP_DOWN:
             if self._ramp_from is None:
                 self._ramp_from, self._ramp_t = self._tau_prev.copy(), 0.0
@@ -199,27 +210,29 @@ class SafetyStage:
             tau = self._ramp_from * frac
             torque_on = frac > 0.0
         elif category == StopCategory.HOLD:
-            g = tau_gravity if np.all(np.isfinite(tau_gravity)) else np.zeros_like(self.limit)
-            v = dq if np.all(np.isfinite(dq)) else np.zeros_like(self.limit)
+            g = tau_gravity if np.isfinite(tau_gravity).all() else self._zeros
+            v = dq if np.isfinite(dq).all() else self._zeros
             tau = g - self.D * v
         elif not self.enabled:
-            tau, torque_on = np.zeros_like(self.limit), False
+            tau, torque_on = self._zeros, False
         else:
             tau = tau_law
         if not torque_on:
-            tau = np.zeros_like(self.limit)
+            tau = self._zeros.copy()
             if not self._disabled_sent:
                 disable, self._disabled_sent = True, True
         else:
             self._disabled_sent = False
-            clamped = np.clip(tau, -self.limit, self.limit)
-            if np.any(clamped != tau):
-                flags |= Fault.TORQUE_LIMITED
-            step = np.clip(clamped - self._tau_prev, -self.rate, self.rate)
-            if category != StopCategory.RAMP_DOWN and np.any(step != clamped - self._tau_prev):
-                flags |= Fault.RATE_LIMITED
+            lim = self.limit
+            clamped = np.minimum(np.maximum(tau, self._neg_limit), lim)
+            if (clamped != tau).any():
+                flags |= TORQUE_LIMITED
+            delta = clamped - self._tau_prev
+            step = np.minimum(np.maximum(delta, self._neg_rate), self.rate)
+            if category != StopCategory.RAMP_DOWN and (step != delta).any():
+                flags |= RATE_LIMITED
                 tau = self._tau_prev + step
             else:
                 tau = clamped
         self._tau_prev = tau
-        return SafetyResult(tau, torque_on, disable, flags, new, category)
+        return SafetyResult(tau, torque_on, disable, Fault(flags), new, category)

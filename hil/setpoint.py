@@ -188,10 +188,15 @@ def request_to_json(req: SetpointRequest) -> dict:
 
 
 def _toward(active: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
+    """Along the segment active → target, at most ``max_step`` in any element. Once there it
+    returns ``target`` itself, so a settled gain costs one identity test a cycle (the arrays
+    are never modified in place)."""
+    if active is target:
+        return target
     delta = target - active
     size = float(np.abs(delta).max()) if delta.size else 0.0
     if size <= max_step:
-        return target.copy()
+        return target
     return active + (max_step / size) * delta
 
 
@@ -283,13 +288,18 @@ class Smoother:
         dx = t.x0[:npos] - a.x0[:npos]
         dist = math.sqrt(float(dx @ dx))
         max_dx = c.max_x0_speed_m_s * dt_s
-        x0 = t.x0.copy()
+        if dist == 0.0 and (m == npos or a.x0 is t.x0):
+            x0 = t.x0
+        else:
+            x0 = t.x0.copy()
         if dist > max_dx:
             x0[:npos] = a.x0[:npos] + (max_dx / dist) * dx
-        if m > npos:
+        if m > npos and x0 is not t.x0:
             x0[npos:] = _toward_orientation(a.x0[npos:], t.x0[npos:], c.max_rotation_speed_rad_s * dt_s)
+            if np.array_equal(x0, t.x0):
+                x0 = t.x0
         self.active = Setpoint(
-            x0, t.v0.copy(),
+            x0, t.v0,
             _toward(a.K, t.K, c.max_stiffness_rate_n_m_s * dt_s),
             _toward(a.B, t.B, c.max_damping_rate_n_s_m_s * dt_s),
             _toward(a.M, t.M, c.max_inertia_rate_kg_s * dt_s),

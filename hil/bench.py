@@ -1,0 +1,1005 @@
+"""``hil bench``: performance figures, each against a reference measured side by side in the same run.
+
+This machine is shared and noisy, so no figure stands alone: wake-up lateness is compared with
+``cyclictest`` (Debian ``rt-tests``) and two bare Python probes, the writer with the raw mcap
+``Writer``, setpoint latency with raw Zenoh publish → subscriber, and the law with the bare
+Pinocchio calls it makes (``control.bench``). Everything runs in-process on loopback.
+
+What is measured (``--quick``: a few seconds a case, under a minute in all; full: ~4 min):
+
+- the loop at 1 kHz (in-process bus, lockstep embedded sim, F/T) for the 2-link, 3-link and 7-DOF
+  models, with and without the recorder, and on CAN FD (fewer, packed frames);
+- ``deadline_miss_fraction``: (overruns + skipped slots) / (cycles + skipped slots): the share of
+  the schedule's slots whose torque frames did not leave within their period;
+- ``compute_p99_us``: the controller's own compute per cycle, i.e. the loop's compute (wake-up to
+  the last torque frame) minus the embedded sim's turn (the ``sim`` phase), which a real arm does
+  not cost; the sim phase and the whole cycle (``cycle_p99_us``) are given separately;
+- wake-up lateness p50/p99/max; the references run at the same period, for as many periods, on
+  the CPU the loop is pinned to, with the same scheduling policy and ``cpu_dma_latency`` request;
+- the record hand-off (the ``record`` phase, after the torques are out); the loop's cost per cycle
+  (compute without sim + hand-off) with the recorder and without;
+- setpoint latency: a second process with its own Zenoh session publishes X0 steps at random
+  times; a bus analyser (one more in-process bus on the loop's channel) stamps the first torque
+  frame of the first cycle whose setpoint target took the step; against the same publisher's raw
+  publish → subscriber latency on loopback, in the same run;
+- scaling: compute against DOF and frames per cycle; the highest rate of a short sweep that keeps
+  ``deadline_miss_fraction`` <= 0.1 %;
+- where the time goes: the per-phase split and a cProfile top-10 of the 7-DOF cycle.
+
+Every figure is a finite number, or ``null`` with an entry in ``errors`` saying why (for example
+cyclictest not installed). ``hil bench`` exits 1 when any figure is missing, 0 otherwise; a
+missed target is a result (``targets[].pass`` false), not an error.
+
+Output: the markdown report on stdout (``--json``: the JSON instead); ``--out FILE.md`` writes
+the markdown to FILE.md and the JSON beside it (FILE.json); ``--out FILE.json`` writes the JSON
+only. ``docs/bench.md`` and ``docs/bench.json`` are made with ``hil bench --out docs/bench.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hil.errors import HilError
+
+SCHEMA = "hil-bench/1"
+MODELS = ("2-link", "3-link", "7-DOF")
+TARGET_MODEL = "7-DOF"
+SWEEP_RATES_HZ = (500, 1000, 1500, 2000, 3000, 4000)
+MISS_LIMIT = 0.001  # deadline misses <= 0.1 % of slots
+STALL_US = 200.0  # a wake-up later than this counts as a stall
+HIST_MAX_US = 100_000  # cyclictest histogram range [us]; beyond is an overflow
+X0_STEP_M = 0.001  # the setpoint-latency probe steps X0 by this much along x
+TARGETS = {  # id: (text, limit)
+    "rate_7dof": ("1 kHz with <= 0.1 % deadline misses for the 7-DOF model", MISS_LIMIT),
+    "wake_p99": ("wake p99 <= 2 x cyclictest p99", 2.0),
+    "compute_7dof": ("cycle compute p99 <= 200 us for the 7-DOF model", 200.0),
+    "record_handoff": ("record hand-off p99 <= 10 us", 10.0),
+    "setpoint_latency": ("setpoint latency p99 <= raw Zenoh p99 + one period", None),
+}
+
+
+class BenchUnavailable(HilError):
+    """A reference cannot be measured here. Example: ``cyclictest`` is not installed
+    (``apt-get install rt-tests``); a helper process could not connect to Zenoh."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How long each part runs."""
+
+    mode: str  # "quick" or "full"
+    seconds: float  # each 1 kHz loop case, cyclictest, each Python probe
+    sweep_seconds: float  # each rate of the sweep
+    sweep_models: tuple[str, ...]
+    fd_models: tuple[str, ...]
+    latency_samples: int  # setpoints published (and raw Zenoh samples)
+    writer_cycles: int  # logs.bench.bench_writer
+    handoff_seconds: float  # logs.bench.bench_handoff (synthetic records, live writer)
+    law_repeats: int  # control.bench.bench_laws
+    profile_cycles: int  # cycles under cProfile
+
+
+def make_plan(quick: bool, seconds: float | None = None) -> Plan:
+    s = (3.0 if quick else 10.0) if seconds is None else float(seconds)
+    if not s > 0:
+        raise HilError(f"--seconds must be > 0, got {seconds}")
+    return Plan(
+        mode="quick" if quick else "full", seconds=s,
+        sweep_seconds=max(0.2, s / 3.0) if quick else max(0.2, 0.3 * s),
+        sweep_models=(TARGET_MODEL,) if quick else MODELS,
+        fd_models=(TARGET_MODEL,) if quick else MODELS,
+        latency_samples=max(20, int(round(50 * s))),
+        writer_cycles=max(1000, int(1000 * s if quick else 2000 * s)),
+        handoff_seconds=min(1.0, s),
+        law_repeats=1000 if quick else 5000,
+        profile_cycles=max(50, int(100 * s)),
+    )
+
+
+# --- figures and their reasons ----------------------------------------------------------------
+def _stats(a, prefix: str = "") -> dict:
+    a = np.asarray(a, dtype=float)
+    if a.size == 0:
+        raise HilError(f"no samples for {prefix or 'a figure'}")
+    return {f"{prefix}p50_us": float(np.percentile(a, 50)), f"{prefix}p99_us": float(np.percentile(a, 99)),
+            f"{prefix}max_us": float(a.max())}
+
+
+class Report(dict):
+    """The JSON report; ``missing(path, reason)`` sets a figure to null and says why."""
+
+    def __init__(self):
+        super().__init__(errors=[])
+
+    def missing(self, path: str, reason: str) -> None:
+        self["errors"].append({"figure": path, "reason": reason})
+
+
+def unexplained(report: dict) -> list[str]:
+    """Paths of figures that are neither finite numbers nor nulls with a reason in ``errors``."""
+    reasons = [e["figure"] for e in report.get("errors", [])]
+
+    def explained(path: str) -> bool:
+        return any(path == r or path.startswith(r + ".") or path.startswith(r + "[") for r in reasons)
+
+    bad = []
+
+    def walk(v, path: str) -> None:
+        if isinstance(v, dict):
+            for k, x in v.items():
+                if path == "" and k == "errors":
+                    continue
+                walk(x, f"{path}.{k}" if path else str(k))
+        elif isinstance(v, (list, tuple)):
+            for i, x in enumerate(v):
+                walk(x, f"{path}[{i}]")
+        elif v is None:
+            if not explained(path):
+                bad.append(f"{path}: null without a reason")
+        elif isinstance(v, float) and not math.isfinite(v):
+            bad.append(f"{path}: {v}")
+
+    walk(report, "")
+    return bad
+
+
+# --- the machine ------------------------------------------------------------------------------
+def _read(path: str) -> str | None:
+    try:
+        return Path(path).read_text().strip()
+    except OSError:
+        return None
+
+
+def machine() -> dict:
+    import pinocchio
+    import zenoh
+
+    cpuinfo = _read("/proc/cpuinfo") or ""
+    model = next((ln.split(":", 1)[1].strip() for ln in cpuinfo.splitlines() if ln.startswith("model name")),
+                 platform.processor() or "unknown")
+    flags = next((ln for ln in cpuinfo.splitlines() if ln.startswith("flags")), "")
+    u = platform.uname()
+    return {
+        "cpu_model": model, "cores": os.cpu_count(), "cores_allowed": len(os.sched_getaffinity(0)),
+        "virtualized": " hypervisor" in flags,
+        "kernel": f"{u.system} {u.release} {u.version}", "machine": u.machine,
+        "clocksource": _read("/sys/devices/system/clocksource/clocksource0/current_clocksource") or "unknown",
+        "cpuidle_driver": _read("/sys/devices/system/cpu/cpuidle/current_driver") or "unknown",
+        "python": platform.python_version(), "numpy": np.__version__, "pinocchio": pinocchio.__version__,
+        "zenoh": getattr(zenoh, "__version__", "unknown"),
+        "load_average_start": list(os.getloadavg()),
+    }
+
+
+# --- configs ----------------------------------------------------------------------------------
+_THREE_LINK = [
+    ("links_m = [0.5, 0.4]", "links_m = [0.4, 0.3, 0.25]"),
+    ("masses_kg = [2.0, 1.5]", "masses_kg = [2.0, 1.5, 1.0]"),
+    ("q_init_deg = [10.0, 80.0]", "q_init_deg = [10.0, 60.0, 40.0]"),
+    ("torque_nm = [60.0, 30.0]", "torque_nm = [60.0, 30.0, 20.0]"),
+    ("torque_rate_nm_s = [2000.0, 2000.0]", "torque_rate_nm_s = [2000.0, 2000.0, 2000.0]"),
+    ("joint_min_deg = [-170.0, -170.0]", "joint_min_deg = [-170.0, -170.0, -170.0]"),
+    ("joint_max_deg = [170.0, 170.0]", "joint_max_deg = [170.0, 170.0, 170.0]"),
+    ("hold_damping_nm_s = [2.0, 1.0]", "hold_damping_nm_s = [2.0, 1.0, 0.5]"),
+]
+_SOURCES = {"2-link": ("embedded-sim.toml", []), "3-link": ("embedded-sim.toml", _THREE_LINK),
+            "7-DOF": ("panda-embedded.toml", [])}
+
+
+def _replace(text: str, old: str, new: str) -> str:
+    if old not in text:
+        raise HilError(f"bench: the shipped config no longer contains {old!r}")
+    return text.replace(old, new)
+
+
+def model_config(model: str, rate_hz: float = 1000.0, fd: bool = False):
+    """The shipped embedded config for ``model`` on a free loopback port and a private channel."""
+    from importlib import resources
+
+    from hil.config import parse_config
+    from hil.zenoh_io import free_tcp_port
+
+    if model not in _SOURCES:
+        raise HilError(f"unknown model {model!r}; one of {', '.join(MODELS)}")
+    name, edits = _SOURCES[model]
+    text = resources.files("hil").joinpath("configs", name).read_text()
+    port = free_tcp_port()
+    edits = edits + [('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]'),
+                     ("rate_hz = 1000", f"rate_hz = {rate_hz:g}"), ("fd = false", f"fd = {str(fd).lower()}")]
+    for old, new in edits:
+        text = _replace(text, old, new)
+    for ch in ('channel = "hil-demo"', 'channel = "hil-panda"'):
+        if ch in text:
+            text = text.replace(ch, f'channel = "bench-{port}"')
+    return parse_config(text, f"hil/configs/{name} ({model}, {rate_hz:g} Hz{', CAN FD' if fd else ''}, bench)")
+
+
+def _loop_cpu(cfg) -> int | None:
+    """The CPU the loop will pin itself to (call with this thread's affinity unrestricted)."""
+    from hil import rt
+
+    a = cfg.loop.cpu_affinity
+    if a == "off":
+        return None
+    return rt.loop_cpu(None) if a == "auto" else int(a)
+
+
+# --- the loop ---------------------------------------------------------------------------------
+def _frames_per_cycle(loop) -> int:
+    from drivers.cycle_codec import TxCounters
+    from drivers.protocol import TorqueMode
+
+    tx = 1 + len(loop.codec.command_frames(np.zeros(loop.protocol.n_joints), TorqueMode.TORQUE, TxCounters()))
+    return tx + len(loop.codec.expected_reply_ids())
+
+
+def loop_figures(model: str, cfg, loop, summary, record: bool, writer_counts: dict | None) -> dict:
+    """One run's figures from the loop's own per-cycle arrays."""
+    n = loop.cycles
+    if n < 10:
+        raise HilError(f"{model}: only {n} cycles ran")
+    late = np.frombuffer(loop.late_us, dtype=float)
+    comp = np.frombuffer(loop.compute_us, dtype=float)
+    ph = np.frombuffer(loop.phase_ns, dtype=np.int64).reshape(-1, len(loop.PHASES)) / 1e3
+    sim = ph[:, loop.PHASES.index("sim")]
+    ctrl = comp - sim
+    slots = summary.cycles + summary.skipped_periods
+    fig = {
+        "model": model, "dof": loop.protocol.n_joints, "task_dim": loop.model.task_dim,
+        "bus": "CAN FD" if cfg.bus.fd else "classic", "record": record,
+        "rate_hz_target": cfg.loop.rate_hz, "rate_hz": summary.rate_hz, "duration_s": summary.duration_s,
+        "cycles": summary.cycles, "deadline_misses": summary.deadline_misses,
+        "skipped_periods": summary.skipped_periods,
+        "deadline_miss_fraction": (summary.deadline_misses + summary.skipped_periods) / slots,
+        "overrun_fraction": summary.deadline_misses / summary.cycles,
+        "overrun_max_us": summary.overrun_max_us,
+        "wake_p50_us": float(np.percentile(late, 50)), "wake_p99_us": float(np.percentile(late, 99)),
+        "wake_max_us": float(late.max()), "wake_stalls": int(np.count_nonzero(late > STALL_US)),
+        "compute_p50_us": float(np.percentile(ctrl, 50)), "compute_p99_us": float(np.percentile(ctrl, 99)),
+        "sim_p50_us": float(np.percentile(sim, 50)), "sim_p99_us": float(np.percentile(sim, 99)),
+        "cycle_p50_us": float(np.percentile(comp, 50)), "cycle_p99_us": float(np.percentile(comp, 99)),
+        "phases": {name: {"p50_us": float(np.percentile(ph[:, i], 50)), "p99_us": float(np.percentile(ph[:, i], 99))}
+                   for i, name in enumerate(loop.PHASES)},
+        "frames_per_cycle": _frames_per_cycle(loop),
+        "rt": loop.rt_report.as_dict() if loop.rt_report is not None else {"applied": [], "refused": []},
+    }
+    cost = ctrl
+    if record:
+        rec = np.frombuffer(loop.record_ns, dtype=np.int64) / 1e3
+        if len(rec) != n:
+            raise HilError(f"{model}: {len(rec)} record hand-offs for {n} cycles")
+        fig["phases"]["record"] = {"p50_us": float(np.percentile(rec, 50)), "p99_us": float(np.percentile(rec, 99))}
+        fig["record_handoff_p50_us"] = fig["phases"]["record"]["p50_us"]
+        fig["record_handoff_p99_us"] = fig["phases"]["record"]["p99_us"]
+        fig["dropped_records"] = summary.dropped_records
+        fig["frames_per_cycle_logged"] = writer_counts["frames"] / writer_counts["cycles"]
+        cost = ctrl + rec
+    fig["cost_p50_us"] = float(np.percentile(cost, 50))
+    fig["cost_p99_us"] = float(np.percentile(cost, 99))
+    return fig
+
+
+def run_loop_case(model: str, seconds: float, tmp: Path, rate_hz: float = 1000.0, fd: bool = False,
+                  record: bool = True) -> dict:
+    from hil.service import Service
+
+    cfg = model_config(model, rate_hz, fd)
+    path = tmp / f"{model}-{rate_hz:g}-{'fd' if fd else 'classic'}.mcap" if record else None
+    cpus = os.sched_getaffinity(0)
+    service = Service(cfg, path)
+    try:
+        service.loop.startup()
+        summary = service.loop.run(seconds)
+        service.loop.shutdown()
+    finally:
+        os.sched_setaffinity(0, cpus)  # the loop pinned this thread; rt.restore() leaves that
+        service.close()
+    if path is not None:
+        for f in service.writer_counts.get("files", [path]):
+            Path(f).unlink(missing_ok=True)
+    return loop_figures(model, cfg, service.loop, summary, record, service.writer_counts)
+
+
+# --- wake-up references -----------------------------------------------------------------------
+def cyclictest(seconds: float, period_us: int, cpu: int | None, fifo_priority: int,
+               dma_latency_us: int, tmp: Path) -> dict:
+    """cyclictest for as many periods as the loop runs, one thread, the loop's policy and CPU."""
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        raise BenchUnavailable("cyclictest not found on PATH: install Debian's rt-tests (apt-get install rt-tests)")
+    loops = max(1, int(round(seconds * 1e6 / period_us)))
+    out = tmp / "cyclictest.json"
+    cmd = [exe, "-t1", f"-i{period_us}", f"-l{loops}", "-q", "-h", str(HIST_MAX_US), f"--json={out}"]
+    cmd += ["-p", str(fifo_priority), "--policy=fifo"] if fifo_priority > 0 else ["-p0", "--policy=other"]
+    cmd += ["--default-system"] if dma_latency_us < 0 else [f"--latency={dma_latency_us}"]
+    if cpu is not None:
+        cmd += ["-a", str(cpu)]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=2 * seconds + 15)
+    except subprocess.TimeoutExpired as exc:
+        raise BenchUnavailable(f"{' '.join(cmd)}: no result within {exc.timeout:.0f} s") from exc
+    if p.returncode != 0 or not out.exists():
+        raise BenchUnavailable(f"{' '.join(cmd)} exited {p.returncode}: {(p.stderr or p.stdout).strip()[-300:]}")
+    res = json.loads(out.read_text())["thread"]["0"]
+    hist = sorted((int(k), int(v)) for k, v in res["histogram"].items())
+    overflows = sum(int(ln.split(":")[1]) for ln in p.stdout.splitlines() if ln.startswith("# Histogram Overflows"))
+    total = sum(c for _, c in hist) + overflows
+    if total == 0:
+        raise BenchUnavailable(f"{' '.join(cmd)}: no samples")
+
+    def pct(q: float) -> float:
+        need, acc = q / 100.0 * total, 0
+        for us, c in hist:
+            acc += c
+            if acc >= need:
+                return float(us)
+        raise BenchUnavailable(f"cyclictest: the {q}th percentile is beyond the histogram ({HIST_MAX_US} us)")
+
+    return {"p50_us": pct(50), "p99_us": pct(99), "max_us": float(res["max"]), "avg_us": float(res["avg"]),
+            "cycles": total, "stalls": sum(c for us, c in hist if us > STALL_US) + overflows,
+            "policy": f"SCHED_FIFO {fifo_priority}" if fifo_priority > 0 else "SCHED_OTHER",
+            "cpu": cpu, "command": " ".join(cmd[1:])}
+
+
+def python_probe(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, dma_latency_us: int) -> dict:
+    """A bare Python loop with the loop's wait (sleep to ``spin_ns`` before the deadline, then spin;
+    ``spin_ns = 0``: sleep only, like cyclictest) and the loop's skip rule, doing no work."""
+    from hil import rt
+
+    cpus = os.sched_getaffinity(0)
+    n = max(1, int(round(seconds * 1e9 / period_ns)))
+    late = np.empty(n)
+    clock, sleep = time.monotonic_ns, time.sleep
+    rt.apply(cpu, 0, False, None, dma_latency_us)
+    try:
+        t_next = clock() + period_ns
+        for k in range(n):
+            rem = t_next - clock() - spin_ns
+            if rem > 0:
+                sleep(rem / 1e9)
+            while clock() < t_next:
+                pass
+            late[k] = clock() - t_next
+            t_next += period_ns
+            behind = clock() - t_next
+            if behind > period_ns // 2:
+                t_next += (behind // period_ns + 1) * period_ns
+    finally:
+        rt.restore()
+        os.sched_setaffinity(0, cpus)
+    late /= 1e3
+    return {**_stats(late), "cycles": n, "stalls": int(np.count_nonzero(late > STALL_US)),
+            "spin_us": spin_ns / 1e3}
+
+
+# --- Zenoh: a publisher in its own process ----------------------------------------------------
+class Publisher:
+    """``python -m hil.bench _publish MODE ENDPOINT NAME`` with a script of [t_s, payload]:
+    MODE ``setpoint`` puts each payload as a setpoint for robot NAME; ``raw`` puts it on key NAME.
+    The child prints ``ready`` once matched, publishes after ``go`` and prints the publish times."""
+
+    def __init__(self, mode: str, endpoint: str, name: str, script: list, off_cpus: set[int] | None):
+        pre = (lambda: os.sched_setaffinity(0, off_cpus)) if off_cpus else None
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil.bench", "_publish", mode, endpoint, name],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, preexec_fn=pre)
+        self.proc.stdin.write(json.dumps(script) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline().strip()
+        if line != "ready":
+            self.proc.kill()
+            _, err = self.proc.communicate()
+            raise BenchUnavailable(f"the {mode} publisher did not match a subscriber on {endpoint}: {err.strip()[-300:]}")
+
+    def go(self) -> None:
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.flush()
+
+    def times_ns(self, timeout_s: float) -> list[int]:
+        try:
+            out, err = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired as exc:
+            self.proc.kill()
+            self.proc.communicate()
+            raise BenchUnavailable(f"the publisher did not finish within {timeout_s:.0f} s") from exc
+        if self.proc.returncode != 0:
+            raise BenchUnavailable(f"the publisher exited {self.proc.returncode}: {err.strip()[-300:]}")
+        return json.loads(out.strip().splitlines()[-1])["t_pub_ns"]
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.communicate()
+
+
+def _publish_main(mode: str, endpoint: str, name: str) -> int:
+    import zenoh
+
+    from hil.zenoh_io import SetpointPublisher, session_config, wait_for_subscriber
+
+    script = json.loads(sys.stdin.readline())
+    if mode == "setpoint":
+        sp = SetpointPublisher(name, (endpoint,))
+        pub, session = sp.pub, sp.session
+    else:
+        session = zenoh.open(session_config(connect=(endpoint,)))
+        pub = session.declare_publisher(name)
+    try:
+        if not wait_for_subscriber(pub, 5.0):
+            print(f"no subscriber for {name} on {endpoint}", file=sys.stderr)
+            return 1
+        print("ready", flush=True)
+        if sys.stdin.readline().strip() != "go":
+            return 1
+        times = []
+        t0 = time.monotonic()
+        for t_rel, payload in script:
+            delay = t0 + t_rel - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            data = json.dumps(payload).encode()
+            times.append(time.time_ns())
+            pub.put(data)
+        time.sleep(0.05)  # let the last sample leave before the session closes
+        print(json.dumps({"t_pub_ns": times}), flush=True)
+        return 0
+    finally:
+        pub.undeclare()
+        session.close()
+
+
+def _script(samples: int, start_s: float, seed: int, make) -> list:
+    """Publish times: ``start_s``, then gaps uniform in [10, 20] ms (random phase to the loop)."""
+    rng = np.random.default_rng(seed)
+    t = start_s + np.concatenate([[0.0], np.cumsum(rng.uniform(0.010, 0.020, samples - 1))])
+    return [[float(ti), make(i)] for i, ti in enumerate(t)]
+
+
+def zenoh_raw(samples: int, cpu: int | None, dma_latency_us: int) -> dict:
+    """Raw Zenoh: publish (another process, its own session) → a subscriber session here that
+    polls its FIFO in a spin on the loop's CPU; same payload size and timing as the setpoints."""
+    import zenoh
+
+    from hil import rt
+    from hil.zenoh_io import free_tcp_port, session_config
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    key = f"hil/bench-{os.getpid()}/raw"
+    script = _script(samples, 0.3, 2, lambda i: {"seq": i, "x0": [0.451, 0.55]})
+    cpus = os.sched_getaffinity(0)
+    session = zenoh.open(session_config(listen=(endpoint,)))
+    pub = None
+    try:
+        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(1024))
+        pub = Publisher("raw", endpoint, key, script, rt.other_cpus(cpu, cpus) if cpu is not None else None)
+        got: dict[int, int] = {}
+        rt.apply(cpu, 0, False, None, dma_latency_us)
+        try:
+            pub.go()
+            deadline = time.monotonic() + script[-1][0] + 3.0
+            while len(got) < samples and time.monotonic() < deadline:
+                s = sub.try_recv()
+                if s is not None:
+                    t = time.time_ns()
+                    got[json.loads(s.payload.to_bytes())["seq"]] = t
+        finally:
+            rt.restore()
+            os.sched_setaffinity(0, cpus)
+        t_pub = pub.times_ns(10.0)
+        sub.undeclare()
+    finally:
+        if pub is not None:
+            pub.kill()
+        session.close()
+    if len(got) != samples:
+        raise BenchUnavailable(f"raw Zenoh: {len(got)} of {samples} samples arrived")
+    lat = np.array([(got[i] - t_pub[i]) / 1e3 for i in range(samples)])
+    return {**_stats(lat), "samples": samples, "endpoint": endpoint}
+
+
+def setpoint_latency(samples: int, tmp: Path) -> dict:
+    """Publish → first torque frame of the first cycle that takes the setpoint (2-link, 1 kHz,
+    recorder on). A bus analyser on the loop's in-process channel stamps the frames; the loop's
+    hook (every cycle, after the torques are out) notes the cycle whose setpoint target changed."""
+    from drivers.inproc import InProcessBus
+    from drivers.protocol import ID_SYNC
+    from hil import rt
+    from hil.service import Service
+
+    cfg = model_config("2-link")
+    a = [float(v) for v in cfg.controller.x0_m]
+    b = [a[0] + X0_STEP_M] + a[1:]
+    script = _script(samples, 0.6, 1, lambda i: {"x0": b if i % 2 == 0 else a})
+    cpus = os.sched_getaffinity(0)
+    cpu = _loop_cpu(cfg)
+    service = Service(cfg, tmp / "latency.mcap")
+    tap = InProcessBus(channel=cfg.bus.channel)
+    pub = None
+    torque_ids = set(service.protocol.torque_ids())
+    hits: list[tuple] = []  # (target x0[0], t_sync_s, t_first_torque_s, torque frames of 3 cycles)
+    history: list[list] = [[], [], []]
+    prev = [a[0]]  # the target X0 at start-up: the config's
+
+    def hook(loop) -> bool:
+        t_sync = t_tq = None
+        frames = []
+        while True:
+            m = tap.recv(0.0)
+            if m is None:
+                break
+            if m.arbitration_id == ID_SYNC:
+                t_sync = m.timestamp
+            elif m.arbitration_id in torque_ids:
+                t_tq = m.timestamp if t_tq is None else t_tq
+                frames.append((m.arbitration_id, bytes(m.data)))
+        history.pop(0)
+        history.append(frames)
+        x = float(loop.smoother.target.x0[0])
+        if x != prev[0]:
+            prev[0] = x
+            hits.append((x, t_sync, t_tq, [list(h) for h in history]))
+        return len(hits) >= samples
+
+    try:
+        pub = Publisher("setpoint", cfg.zenoh.listen[0], cfg.robot.name, script,
+                        rt.other_cpus(cpu, cpus) if cpu is not None else None)
+        service.loop.startup()
+        while tap.recv(0.0) is not None:
+            pass
+        pub.go()
+        try:
+            summary = service.loop.run(script[-1][0] + 1.0, hook=hook, hook_every=1)
+        finally:
+            os.sched_setaffinity(0, cpus)
+        service.loop.shutdown()
+        t_pub = pub.times_ns(10.0)
+    finally:
+        if pub is not None:
+            pub.kill()
+        tap.shutdown()
+        service.close()
+    for f in service.writer_counts.get("files", []):
+        Path(f).unlink(missing_ok=True)
+    if summary.setpoints_rejected:
+        raise HilError(f"setpoint latency: {summary.setpoints_rejected} setpoints refused")
+    if len(hits) != samples:
+        raise BenchUnavailable(f"setpoint latency: the loop took {len(hits)} of {samples} X0 steps")
+    lat, wait, in_cycle, confirmed = [], [], [], 0
+    proto = service.protocol
+    for i, (x, t_sync, t_tq, frames) in enumerate(hits):
+        want = script[i][1]["x0"][0]
+        if x != want or t_sync is None or t_tq is None:
+            raise HilError(f"setpoint latency: sample {i}: the loop took x0 = {x}, {want} was published")
+        lat.append((round(t_tq * 1e9) - t_pub[i]) / 1e3)
+        wait.append((round(t_sync * 1e9) - t_pub[i]) / 1e3)
+        in_cycle.append((t_tq - t_sync) * 1e6)
+        tau = [np.array([proto.decode(fid, d).signals["Torque"] for fid, d in sorted(h)]) for h in frames]
+        if all(len(t) == proto.n_joints for t in tau):
+            step, before = np.abs(tau[2] - tau[1]).max(), np.abs(tau[1] - tau[0]).max()
+            confirmed += bool(step > 2.0 * before)
+    return {**_stats(lat), "samples": samples, "period_us": 1e6 / cfg.loop.rate_hz,
+            **_stats(wait, "publish_to_sync_"), **_stats(in_cycle, "sync_to_torque_"),
+            "torque_step_confirmed": confirmed,
+            "method": f"X0 steps of {X0_STEP_M * 1e3:g} mm from another process at random 10-20 ms gaps; "
+                      "latency = first torque frame of the cycle that took the step (bus analyser time) "
+                      "- publish time; torque_step_confirmed: samples whose torque changed by more than "
+                      "twice the previous cycle's change"}
+
+
+# --- profile ----------------------------------------------------------------------------------
+def profile_cycle(model: str, cycles: int, tmp: Path) -> dict:
+    """cProfile of ``cycles`` back-to-back cycles (recorder on); top 10 by own time, per cycle."""
+    import cProfile
+    import pstats
+
+    from hil.service import Service
+
+    cfg = model_config(model)
+    cpus = os.sched_getaffinity(0)
+    service = Service(cfg, tmp / "profile.mcap")
+    try:
+        loop = service.loop
+        loop.startup()
+        loop.run(0.2)
+        os.sched_setaffinity(0, cpus)
+        k0 = loop.cycles
+        prof = cProfile.Profile()
+        t0 = time.perf_counter_ns()
+        prof.enable()
+        for k in range(k0, k0 + cycles):
+            loop.cycle(k, time.monotonic_ns())
+        prof.disable()
+        per_cycle_us = (time.perf_counter_ns() - t0) / 1e3 / cycles
+        loop.shutdown()
+    finally:
+        os.sched_setaffinity(0, cpus)
+        service.close()
+    for f in service.writer_counts.get("files", []):
+        Path(f).unlink(missing_ok=True)
+    stats = pstats.Stats(prof)
+    root = str(Path(__file__).resolve().parents[1]) + "/"
+    rows = []
+    for (file, line, fn), (cc, nc, tt, ct, _callers) in sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:10]:
+        where = file.replace(root, "").split("site-packages/")[-1]
+        rows.append({"function": f"{where}:{line}({fn})", "calls_per_cycle": nc / cycles,
+                     "own_us_per_cycle": tt * 1e6 / cycles, "cumulative_us_per_cycle": ct * 1e6 / cycles})
+    return {"model": model, "cycles": cycles, "profiled_cycle_us": per_cycle_us, "top10": rows}
+
+
+# --- the whole bench --------------------------------------------------------------------------
+def _progress(msg: str) -> None:
+    print(f"hil bench: {msg}", file=sys.stderr, flush=True)
+
+
+def _section(report: Report, paths: list[str], fn, *args):
+    """Run one measurement; on failure its figures are null, with the reason."""
+    try:
+        return fn(*args)
+    except Exception as exc:  # noqa: BLE001 - reported in the JSON, exit status 1
+        reason = f"{type(exc).__name__}: {exc}"
+        for p in paths:
+            report.missing(p, reason)
+        _progress(f"{paths[0]}: {reason}")
+        return None
+
+
+def run_bench(plan: Plan) -> Report:
+    from control.bench import bench_laws
+    from logs.bench import bench_handoff, bench_writer
+
+    report = Report()
+    report.update(schema=SCHEMA, generated_unix_s=time.time(),
+                  generated=time.strftime("%Y-%m-%d %H:%M:%S %Z"), plan=asdict(plan), machine=machine())
+    cpus = os.sched_getaffinity(0)
+    ref_cfg = model_config(TARGET_MODEL)
+    cpu = _loop_cpu(ref_cfg)
+    lc = ref_cfg.loop
+    period_ns = lc.period_ns
+    with tempfile.TemporaryDirectory(prefix="hil-bench-") as d:
+        tmp = Path(d)
+        _progress(f"{plan.mode}: {plan.seconds:g} s per case; warm-up")
+        run_loop_case("2-link", min(0.5, plan.seconds), tmp)
+
+        _progress("references: cyclictest, Python sleep and sleep+spin probes")
+        ct = _section(report, ["cyclictest", "cyclictest_p99_us"], cyclictest, plan.seconds,
+                      period_ns // 1000, cpu, lc.sched_fifo_priority, lc.cpu_dma_latency_us, tmp)
+        report["cyclictest"] = ct
+        report["cyclictest_p99_us"] = ct["p99_us"] if ct else None
+        report["python_probes"] = {
+            "sleep": python_probe(plan.seconds, period_ns, 0, cpu, lc.cpu_dma_latency_us),
+            "sleep_spin": python_probe(plan.seconds, period_ns, int(lc.spin_us * 1e3), cpu, lc.cpu_dma_latency_us),
+        }
+
+        cases = []
+        for model in MODELS:
+            for record in (True, False):
+                _progress(f"loop {model} 1 kHz, recorder {'on' if record else 'off'}")
+                cases.append(run_loop_case(model, plan.seconds, tmp, record=record))
+        for model in plan.fd_models:
+            _progress(f"loop {model} 1 kHz, CAN FD, recorder on")
+            cases.append(run_loop_case(model, plan.seconds, tmp, fd=True, record=True))
+        for i, c in enumerate(cases):
+            if ct:
+                c["wake_p99_ratio"] = c["wake_p99_us"] / ct["p99_us"]
+            else:
+                c["wake_p99_ratio"] = None
+                report.missing(f"loop[{i}].wake_p99_ratio", "cyclictest_p99_us is null")
+        report["loop"] = cases
+        main = [c for c in cases if c["record"] and c["bus"] == "classic"]
+        worst_wake = max(main, key=lambda c: c["wake_p99_us"])
+        report["wake_p99_ratio"] = worst_wake["wake_p99_ratio"]
+        report["wake_p99_ratio_model"] = worst_wake["model"]
+        if not ct:
+            report.missing("wake_p99_ratio", "cyclictest_p99_us is null")
+        worst_rec = max(main, key=lambda c: c["record_handoff_p99_us"])
+        report["record_handoff_p50_us"] = worst_rec["record_handoff_p50_us"]
+        report["record_handoff_p99_us"] = worst_rec["record_handoff_p99_us"]
+        report["record_handoff_model"] = worst_rec["model"]
+
+        _progress("recording: writer against the raw mcap writer")
+        report["recording"] = {
+            "per_model": [_recording_row(cases, m) for m in MODELS],
+            "writer": bench_writer(plan.writer_cycles, tmp),
+            "handoff_synthetic": bench_handoff(plan.handoff_seconds, tmp),
+        }
+
+        _progress(f"setpoint latency ({plan.latency_samples} samples) and raw Zenoh")
+        sl = _section(report, ["setpoint_latency", "setpoint_latency_p50_us", "setpoint_latency_p99_us"],
+                      setpoint_latency, plan.latency_samples, tmp)
+        zr = _section(report, ["zenoh_raw", "zenoh_raw_p50_us", "zenoh_raw_p99_us"],
+                      zenoh_raw, plan.latency_samples, cpu, lc.cpu_dma_latency_us)
+        report["setpoint_latency"] = sl
+        report["setpoint_latency_p50_us"] = sl["p50_us"] if sl else None
+        report["setpoint_latency_p99_us"] = sl["p99_us"] if sl else None
+        report["zenoh_raw"] = zr
+        report["zenoh_raw_p50_us"] = zr["p50_us"] if zr else None
+        report["zenoh_raw_p99_us"] = zr["p99_us"] if zr else None
+
+        _progress("scaling: rate sweep")
+        report["scaling"] = {"by_dof_and_frames": [_scaling_row(c) for c in cases if c["record"]],
+                             "rate_sweep": [_sweep(report, i, m, plan.sweep_seconds, tmp)
+                                            for i, m in enumerate(plan.sweep_models)]}
+
+        _progress("law against bare Pinocchio; cProfile of the 7-DOF cycle")
+        report["law_vs_pinocchio"] = bench_laws(plan.law_repeats)
+        report["profile"] = {
+            "phase_split": {c["model"]: c["phases"] for c in main},
+            "cprofile": profile_cycle(TARGET_MODEL, plan.profile_cycles, tmp),
+        }
+    report["machine"]["load_average_end"] = list(os.getloadavg())
+    report["targets"] = targets(report)
+    bad = unexplained(report)
+    if bad:
+        raise HilError("bench: figures without a value or a reason: " + "; ".join(bad))
+    return report
+
+
+def _recording_row(cases: list, model: str) -> dict:
+    on = next(c for c in cases if c["model"] == model and c["record"] and c["bus"] == "classic")
+    off = next(c for c in cases if c["model"] == model and not c["record"])
+    return {"model": model, "cost_p50_us_with": on["cost_p50_us"], "cost_p99_us_with": on["cost_p99_us"],
+            "cost_p50_us_without": off["cost_p50_us"], "cost_p99_us_without": off["cost_p99_us"],
+            "cost_p50_us_added": on["cost_p50_us"] - off["cost_p50_us"],
+            "record_handoff_p50_us": on["record_handoff_p50_us"], "record_handoff_p99_us": on["record_handoff_p99_us"],
+            "deadline_miss_fraction_with": on["deadline_miss_fraction"],
+            "deadline_miss_fraction_without": off["deadline_miss_fraction"], "dropped_records": on["dropped_records"]}
+
+
+def _scaling_row(c: dict) -> dict:
+    io = c["phases"]["receive_decode"]["p50_us"] + c["phases"]["encode_send"]["p50_us"]
+    return {"model": c["model"], "dof": c["dof"], "bus": c["bus"], "frames_per_cycle": c["frames_per_cycle"],
+            "compute_p50_us": c["compute_p50_us"], "compute_p99_us": c["compute_p99_us"],
+            "law_p50_us": c["phases"]["law"]["p50_us"], "io_p50_us": io,
+            "io_p50_us_per_frame": io / c["frames_per_cycle"], "sim_p50_us": c["sim_p50_us"]}
+
+
+def _sweep(report: Report, index: int, model: str, seconds: float, tmp: Path) -> dict:
+    """Rates upward until two in a row miss; the highest rate that kept misses <= 0.1 %."""
+    rows, fails = [], 0
+    for rate in SWEEP_RATES_HZ:
+        _progress(f"sweep {model} {rate} Hz")
+        c = run_loop_case(model, seconds, tmp, rate_hz=rate, record=True)
+        ok = c["deadline_miss_fraction"] <= MISS_LIMIT
+        rows.append({k: c[k] for k in ("rate_hz_target", "rate_hz", "deadline_miss_fraction", "deadline_misses",
+                                        "skipped_periods", "wake_p99_us", "compute_p99_us", "cycle_p99_us")}
+                    | {"pass": ok})
+        fails = 0 if ok else fails + 1
+        if fails == 2:
+            break
+    passing = [r["rate_hz_target"] for r in rows if r["pass"]]
+    out = {"model": model, "seconds": seconds, "rates": rows, "max_rate_hz": max(passing) if passing else None}
+    if not passing:
+        report.missing(f"scaling.rate_sweep[{index}].max_rate_hz",
+                       f"no swept rate ({', '.join(str(r['rate_hz_target']) for r in rows)} Hz) kept deadline "
+                       f"misses <= {MISS_LIMIT:.1%} over {seconds:g} s")
+    return out
+
+
+def targets(report: dict) -> list[dict]:
+    """Each target of the issue with its measured value and pass/fail."""
+    t7 = next(c for c in report["loop"] if c["model"] == TARGET_MODEL and c["record"] and c["bus"] == "classic")
+    raw, sl = report.get("zenoh_raw_p99_us"), report.get("setpoint_latency_p99_us")
+    period_us = 1e6 / t7["rate_hz_target"]
+    rows = [
+        ("rate_7dof", t7["deadline_miss_fraction"], MISS_LIMIT, "fraction of slots", f"{TARGET_MODEL}, recorder on"),
+        ("wake_p99", report.get("wake_p99_ratio"), 2.0, "x cyclictest p99",
+         f"worst model ({report.get('wake_p99_ratio_model')})"),
+        ("compute_7dof", t7["compute_p99_us"], 200.0, "us", f"{TARGET_MODEL}, without the sim's share"),
+        ("record_handoff", report["record_handoff_p99_us"], 10.0, "us", f"worst model ({report['record_handoff_model']})"),
+        ("setpoint_latency", sl, None if raw is None else raw + period_us, "us",
+         "2-link; limit = raw Zenoh p99 + one period"),
+    ]
+    out = []
+    for i, (tid, measured, limit, unit, case) in enumerate(rows):
+        row = {"id": tid, "target": TARGETS[tid][0], "case": case, "measured": measured, "limit": limit,
+               "unit": unit}
+        if measured is None or limit is None:
+            row.update({"pass": None, "status": "not measured"})
+            report["errors"].append({"figure": f"targets[{i}]", "reason": "a figure it needs is null (see errors)"})
+        else:
+            ok = measured <= limit
+            row.update({"pass": ok, "status": "pass" if ok else "FAIL"})
+        out.append(row)
+    return out
+
+
+# --- markdown ---------------------------------------------------------------------------------
+def _f(v, nd: int = 1) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return str(v)
+    return f"{v:.{nd}f}"
+
+
+def _table(head: list[str], rows: list[list]) -> list[str]:
+    return ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|",
+            *("| " + " | ".join(str(c) for c in r) + " |" for r in rows), ""]
+
+
+def markdown(r: dict) -> str:
+    m, p = r["machine"], r["plan"]
+    out = ["# `hil bench`: performance against references measured in the same run", "",
+           f"Generated by `hil bench{' --quick' if p['mode'] == 'quick' else ''} --out docs/bench.md` "
+           f"(which also writes `docs/bench.json`) on {r['generated']}: {p['mode']} mode, "
+           f"{p['seconds']:g} s per 1 kHz case. One run on one shared machine: compare the figures as ratios "
+           "against the references beside them, not across machines. Definitions: `hil/bench.py`.", "",
+           "## Machine", ""]
+    out += _table(["CPU", "cores", "kernel", "clocksource / idle", "python", "load average (start → end)"],
+                  [[m["cpu_model"] + (" (virtualized)" if m["virtualized"] else ""), f"{m['cores']}",
+                    m["kernel"], f"{m['clocksource']} / {m['cpuidle_driver']}", m["python"],
+                    " ".join(f"{v:.2f}" for v in m["load_average_start"]) + " → "
+                    + " ".join(f"{v:.2f}" for v in m.get("load_average_end", []))]])
+    out += ["## Targets", ""]
+    out += _table(["target", "case", "measured", "limit", "result"],
+                  [[t["target"], t["case"], f"{_f(t['measured'], 4 if t['id'] == 'rate_7dof' else 1)} {t['unit']}",
+                    _f(t["limit"], 4 if t["id"] == "rate_7dof" else 1),
+                    "**pass**" if t["pass"] else ("**FAIL**" if t["pass"] is False else "not measured")]
+                   for t in r["targets"]])
+    out += ["## The loop at 1 kHz (in-process bus, lockstep sim, F/T)", "",
+            "Misses = (overruns + skipped slots) / slots. Compute = wake-up to the last torque frame, "
+            "without the embedded sim's turn (shown apart). Times in µs.", ""]
+    out += _table(["model", "bus", "rec", "rate Hz", "misses", "wake p50 / p99 / max", "×cyclictest",
+                   "compute p50 / p99", "sim p50 / p99", "record p50 / p99", "frames"],
+                  [[c["model"], c["bus"], _f(c["record"]), _f(c["rate_hz"]),
+                    f"{c['deadline_miss_fraction']:.2%} ({c['deadline_misses']}+{c['skipped_periods']})",
+                    f"{_f(c['wake_p50_us'])} / {_f(c['wake_p99_us'])} / {_f(c['wake_max_us'], 0)}",
+                    _f(c["wake_p99_ratio"], 2), f"{_f(c['compute_p50_us'])} / {_f(c['compute_p99_us'])}",
+                    f"{_f(c['sim_p50_us'])} / {_f(c['sim_p99_us'])}",
+                    f"{_f(c.get('record_handoff_p50_us'))} / {_f(c.get('record_handoff_p99_us'))}" if c["record"] else "-",
+                    c["frames_per_cycle"]] for c in r["loop"]])
+    out += ["## Wake-up lateness: the loop against its references", "",
+            f"Same period, as many periods, same CPU and policy. Stalls = wake-ups later than {STALL_US:g} µs.", ""]
+    ct, pp = r.get("cyclictest"), r["python_probes"]
+    refs = [["cyclictest " + (ct["policy"] if ct else ""), *(
+        [_f(ct["p50_us"]), _f(ct["p99_us"]), _f(ct["max_us"], 0), ct["stalls"], ct["cycles"]] if ct else
+        ["n/a"] * 4 + [next((e["reason"] for e in r["errors"] if e["figure"] == "cyclictest"), "")])],
+        ["Python sleep probe (no work)", _f(pp["sleep"]["p50_us"]), _f(pp["sleep"]["p99_us"]),
+         _f(pp["sleep"]["max_us"], 0), pp["sleep"]["stalls"], pp["sleep"]["cycles"]],
+        [f"Python sleep + {pp['sleep_spin']['spin_us']:g} µs spin probe (the loop's wait, no work)",
+         _f(pp["sleep_spin"]["p50_us"]), _f(pp["sleep_spin"]["p99_us"]), _f(pp["sleep_spin"]["max_us"], 0),
+         pp["sleep_spin"]["stalls"], pp["sleep_spin"]["cycles"]]]
+    refs += [[f"loop {c['model']}", _f(c["wake_p50_us"]), _f(c["wake_p99_us"]), _f(c["wake_max_us"], 0),
+              c["wake_stalls"], c["cycles"]] for c in r["loop"] if c["record"] and c["bus"] == "classic"]
+    out += _table(["", "p50 µs", "p99 µs", "max µs", "stalls", "cycles"], refs)
+    rec = r["recording"]
+    w = rec["writer"]
+    out += ["## Recording", "",
+            "Loop cost per cycle = compute (without sim) + record hand-off, with the recorder and without "
+            "(separate runs of the same model in this run).", ""]
+    out += _table(["model", "with p50 / p99 µs", "without p50 / p99 µs", "added p50 µs", "hand-off p50 / p99 µs",
+                   "dropped"],
+                  [[x["model"], f"{_f(x['cost_p50_us_with'])} / {_f(x['cost_p99_us_with'])}",
+                    f"{_f(x['cost_p50_us_without'])} / {_f(x['cost_p99_us_without'])}", _f(x["cost_p50_us_added"]),
+                    f"{_f(x['record_handoff_p50_us'])} / {_f(x['record_handoff_p99_us'])}", x["dropped_records"]]
+                   for x in rec["per_model"]])
+    hs = rec["handoff_synthetic"]
+    out += [f"Writer (`logs.bench`, {w['cycles']} synthetic cycles): {w['writer_msgs_per_s']:,.0f} msg/s "
+            f"({w['writer_cycles_per_s']:,.0f} cycles/s, {w['cpu_share_at_1khz']:.1%} of a CPU at 1 kHz) against "
+            f"the raw mcap writer's {w['raw_mcap_msgs_per_s']:,.0f} msg/s on the same records: ratio "
+            f"{w['ratio_writer_vs_raw']:.2f}. Synthetic hand-off at 1 kHz: p50 {hs['handoff_p50_us']:.1f} µs, "
+            f"p99 {hs['handoff_p99_us']:.1f} µs.", ""]
+    out += ["## Setpoint latency", ""]
+    sl, zr = r.get("setpoint_latency"), r.get("zenoh_raw")
+    rows = []
+    if sl:
+        rows.append(["publish → first torque frame (loop, 2-link 1 kHz)", _f(sl["p50_us"]), _f(sl["p99_us"]),
+                     _f(sl["max_us"], 0), sl["samples"]])
+        rows.append(["… of which publish → SYNC of that cycle", _f(sl["publish_to_sync_p50_us"]),
+                     _f(sl["publish_to_sync_p99_us"]), _f(sl["publish_to_sync_max_us"], 0), ""])
+        rows.append(["… of which SYNC → first torque frame", _f(sl["sync_to_torque_p50_us"]),
+                     _f(sl["sync_to_torque_p99_us"]), _f(sl["sync_to_torque_max_us"], 0), ""])
+    if zr:
+        rows.append(["raw Zenoh publish → subscriber (spin poll)", _f(zr["p50_us"]), _f(zr["p99_us"]),
+                     _f(zr["max_us"], 0), zr["samples"]])
+    out += _table(["", "p50 µs", "p99 µs", "max µs", "samples"], rows)
+    if sl:
+        out += [f"Method: {sl['method']} ({sl['torque_step_confirmed']} of {sl['samples']} confirmed).", ""]
+    for e in r["errors"]:
+        if e["figure"] in ("setpoint_latency", "zenoh_raw"):
+            out += [f"`{e['figure']}` not measured: {e['reason']}", ""]
+    sc = r["scaling"]
+    out += ["## Scaling", "", "Compute (without sim) against DOF and frames per cycle, 1 kHz, recorder on; "
+            "I/O = receive_decode + encode_send.", ""]
+    out += _table(["model", "DOF", "bus", "frames", "compute p50 / p99 µs", "law p50 µs", "I/O p50 µs",
+                   "I/O per frame µs", "sim p50 µs"],
+                  [[x["model"], x["dof"], x["bus"], x["frames_per_cycle"],
+                    f"{_f(x['compute_p50_us'])} / {_f(x['compute_p99_us'])}", _f(x["law_p50_us"]),
+                    _f(x["io_p50_us"]), _f(x["io_p50_us_per_frame"], 2), _f(x["sim_p50_us"])]
+                   for x in sc["by_dof_and_frames"]])
+    for s in sc["rate_sweep"]:
+        out += [f"Rate sweep, {s['model']}, {s['seconds']:g} s per rate, recorder on: highest rate with misses "
+                f"<= {MISS_LIMIT:.1%}: **{_f(s['max_rate_hz'], 0) + ' Hz' if s['max_rate_hz'] else 'none'}**.", ""]
+        out += _table(["rate Hz", "achieved Hz", "misses", "wake p99 µs", "compute p99 µs", "cycle p99 µs", "≤ 0.1 %"],
+                      [[x["rate_hz_target"], _f(x["rate_hz"]), f"{x['deadline_miss_fraction']:.2%}",
+                        _f(x["wake_p99_us"]), _f(x["compute_p99_us"]), _f(x["cycle_p99_us"]), _f(x["pass"])]
+                       for x in s["rates"]])
+    out += ["## The law against bare Pinocchio (`control.bench`)", ""]
+    out += _table(["model", "law", "median / p99 µs", "Pinocchio median µs", "ratio"],
+                  [[mdl, law, f"{_f(v['median_us'])} / {_f(v['p99_us'])}", _f(v["pinocchio_median_us"], 2),
+                    _f(v["ratio"], 1)] for mdl, rows_ in r["law_vs_pinocchio"].items() for law, v in rows_.items()])
+    failed = [t for t in r["targets"] if t["pass"] is False]
+    if failed:
+        out += ["## Where the time goes (targets missed: " + ", ".join(t["id"] for t in failed) + ")", "",
+                "Phase split of the 1 kHz cycle, recorder on, p50 / p99 µs:", ""]
+        split = r["profile"]["phase_split"]
+        names = list(next(iter(split.values())).keys())
+        out += _table(["phase", *split.keys()],
+                      [[n, *(f"{_f(split[mdl][n]['p50_us'])} / {_f(split[mdl][n]['p99_us'])}" for mdl in split)]
+                       for n in names])
+        cp = r["profile"]["cprofile"]
+        out += [f"cProfile of {cp['cycles']} back-to-back {cp['model']} cycles (recorder on; {cp['profiled_cycle_us']:.0f} "
+                "µs a cycle under the profiler, which inflates small calls), top 10 by own time:", ""]
+        out += _table(["function", "calls / cycle", "own µs / cycle", "cumulative µs / cycle"],
+                      [[f"`{x['function']}`", _f(x["calls_per_cycle"], 1), _f(x["own_us_per_cycle"]),
+                        _f(x["cumulative_us_per_cycle"])] for x in cp["top10"]])
+    if r["errors"]:
+        out += ["## Figures not measured", ""]
+        out += _table(["figure", "reason"], [[f"`{e['figure']}`", e["reason"]] for e in r["errors"]])
+    return "\n".join(out)
+
+
+# --- command line -----------------------------------------------------------------------------
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="a few seconds a case (under a minute in all)")
+    p.add_argument("--json", action="store_true", help="print the JSON instead of the markdown report")
+    p.add_argument("--out", metavar="FILE", help="FILE.md: write the markdown and FILE.json beside it; "
+                   "FILE.json: the JSON only (docs: hil bench --out docs/bench.md)")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="seconds per 1 kHz case (default 3 with --quick, 10 otherwise); scales the rest")
+
+
+def _cmd(args) -> int:
+    out = Path(args.out) if args.out else None
+    if out is not None and out.suffix not in (".md", ".json"):
+        raise HilError(f"--out {args.out}: give a .md file (markdown + JSON beside it) or a .json file")
+    report = run_bench(make_plan(args.quick, args.seconds))
+    text = json.dumps(report, indent=2, allow_nan=False) + "\n"
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".json").write_text(text)
+        if out.suffix == ".md":
+            out.write_text(markdown(report) + "\n")
+    print(text if args.json else markdown(report))
+    return 1 if report["errors"] else 0
+
+
+def register(subparsers) -> None:
+    """Add ``bench`` to ``hil``'s sub-parsers."""
+    p = subparsers.add_parser("bench", help="performance figures against references measured in the same run",
+                              description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    p.set_defaults(func=_cmd)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["_publish"]:
+        return _publish_main(*argv[1:4])
+    p = argparse.ArgumentParser(prog="hil bench", description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return _cmd(args)
+    except HilError as exc:
+        print(f"hil bench: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
