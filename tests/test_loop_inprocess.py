@@ -1,5 +1,6 @@
 """The loop with the sim target in-process: lockstep, every cycle recorded, bit-exact replay."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,23 +12,33 @@ from logs.replay import verify
 from logs.schema import TOPIC_CAN, TOPIC_SETPOINT
 
 
-@pytest.fixture
-def ran(embedded_cfg, tmp_path):
-    """1.5 s at 1 kHz, with setpoints published from a second Zenoh session."""
-    cfg = embedded_cfg
-    path = tmp_path / "run.mcap"
+def run_with(cfg, path, setpoints, duration_s):
+    """Start the service, publish ``setpoints`` from a second Zenoh session, run, stop. Returns
+    the loop's summary and the service (closed)."""
     service = Service(cfg, path)
     pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
     try:
         assert pub.wait_for_subscriber(5.0), "publisher never matched the loop's subscriber"
         service.loop.startup()
-        pub.put({"x0": [0.5, 0.35], "K": 400.0, "B": 40.0})
-        pub.put({"K": [[400.0, 1.0], [0.0, 400.0]]})  # refused: not symmetric
-        summary = service.loop.run(1.5)
+        for sp in setpoints:
+            pub.put(sp)
+        summary = service.loop.run(duration_s)
         service.loop.shutdown()
     finally:
         pub.close()
         service.close()
+    return summary, service
+
+
+@pytest.fixture
+def ran(embedded_cfg, tmp_path):
+    """1.5 s at 1 kHz, with setpoints published from a second Zenoh session."""
+    cfg = embedded_cfg
+    path = tmp_path / "run.mcap"
+    summary, service = run_with(cfg, path, [
+        {"x0": [0.5, 0.35], "K": 400.0, "B": 40.0},
+        {"K": [[400.0, 1.0], [0.0, 400.0]]},  # refused: not symmetric
+    ], 1.5)
     return cfg, path, summary, service.writer_counts
 
 
@@ -113,17 +124,9 @@ def test_replay_reports_the_first_differing_cycle(ran, tmp_path):
 def test_inertia_shaping_law_in_the_loop_tracks_and_replays(embedded_cfg, tmp_path):
     cfg = embedded_cfg
     path = tmp_path / "inertia.mcap"
-    service = Service(cfg, path)
-    pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
-    try:
-        assert pub.wait_for_subscriber(5.0)
-        service.loop.startup()
-        pub.put({"law": "inertia", "M": 1.5, "x0": [0.5, 0.35], "K": 300.0, "B": 40.0})
-        service.loop.run(1.5)
-        service.loop.shutdown()
-    finally:
-        pub.close()
-        service.close()
+    _summary, service = run_with(cfg, path, [
+        {"law": "inertia", "M": 1.5, "x0": [0.5, 0.35], "K": 300.0, "B": 40.0},
+    ], 1.5)
     recs = list(iter_cycles(path))
     laws = [r["law"] for r in recs]
     assert set(laws) <= {0, 1} and laws[-1] == 1  # the setpoint switched the law to inertia shaping
@@ -138,17 +141,9 @@ def test_inertia_shaping_law_in_the_loop_tracks_and_replays(embedded_cfg, tmp_pa
 def test_a_stale_moving_stream_holds_the_last_pose(embedded_cfg, tmp_path):
     cfg = embedded_cfg
     path = tmp_path / "stale.mcap"
-    service = Service(cfg, path)
-    pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
-    try:
-        assert pub.wait_for_subscriber(5.0)
-        service.loop.startup()
-        pub.put({"x0": [0.5, 0.4], "v0": [0.05, 0.0]})  # then silence
-        service.loop.run(1.0)
-        service.loop.shutdown()
-    finally:
-        pub.close()
-        service.close()
+    _summary, service = run_with(cfg, path, [
+        {"x0": [0.5, 0.4], "v0": [0.05, 0.0]},  # then silence
+    ], 1.0)
     from logs.schema import TOPIC_LOG
 
     events = [m for _t, m in iter_messages(path, TOPIC_LOG) if m["name"] == "setpoint_stale"]
@@ -163,17 +158,9 @@ def test_feed_forward_wrench_shifts_the_equilibrium_by_k_inverse_f(embedded_cfg,
     """At rest in free space with gravity compensated, K (X0 - X) + F_ff = 0: X = X0 + F_ff / K."""
     cfg = embedded_cfg
     path = tmp_path / f"wrench-{law}.mcap"
-    service = Service(cfg, path)
-    pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
-    try:
-        assert pub.wait_for_subscriber(5.0)
-        service.loop.startup()
-        pub.put({"x0": [0.5, 0.35], "K": 400.0, "B": 40.0, "M": 1.5, "law": law, "wrench": [8.0, -4.0]})
-        service.loop.run(2.0)
-        service.loop.shutdown()
-    finally:
-        pub.close()
-        service.close()
+    _summary, service = run_with(cfg, path, [
+        {"x0": [0.5, 0.35], "K": 400.0, "B": 40.0, "M": 1.5, "law": law, "wrench": [8.0, -4.0]},
+    ], 2.0)
     last = list(iter_cycles(path))[-1]
     np.testing.assert_allclose(last["wrench"], [8.0, -4.0])
     np.testing.assert_allclose(last["x"], [0.5 + 8.0 / 400.0, 0.35 - 4.0 / 400.0], atol=1.5e-3)
@@ -181,44 +168,26 @@ def test_feed_forward_wrench_shifts_the_equilibrium_by_k_inverse_f(embedded_cfg,
 
 
 def three_link_cfg(embedded_cfg):
-    """The embedded default with a redundant planar 3-link arm (XY task: one null-space DOF)."""
-    from hil.config import parse_config
+    """The shipped redundant planar 3-link config on this test's port and channel."""
+    import dataclasses
 
-    text = embedded_cfg.source
-    for old, new in [
-        ("links_m = [0.5, 0.4]", "links_m = [0.4, 0.3, 0.25]"),
-        ("masses_kg = [2.0, 1.5]", "masses_kg = [2.0, 1.5, 1.0]"),
-        ("q_init_deg = [10.0, 80.0]", "q_init_deg = [10.0, 60.0, 40.0]"),
-        ("torque_nm = [60.0, 30.0]", "torque_nm = [60.0, 30.0, 20.0]"),
-        ("torque_rate_nm_s = [2000.0, 2000.0]", "torque_rate_nm_s = [2000.0, 2000.0, 2000.0]"),
-        ("joint_min_deg = [-170.0, -170.0]", "joint_min_deg = [-170.0, -170.0, -170.0]"),
-        ("joint_max_deg = [170.0, 170.0]", "joint_max_deg = [170.0, 170.0, 170.0]"),
-        ("hold_damping_nm_s = [2.0, 1.0]", "hold_damping_nm_s = [2.0, 1.0, 0.5]"),
-        ('channel = "hil-demo"', f'channel = "{embedded_cfg.bus.channel}-3"'),
-    ]:
-        assert old in text, old
-        text = text.replace(old, new)
-    text = text.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["{embedded_cfg.zenoh.listen[0]}"]')
-    text = text.replace('cpu_affinity = "auto"', 'cpu_affinity = "off"')
-    return parse_config(text)
+    from hil.config import load_config
+
+    cfg = load_config(Path(__file__).parent.parent / "hil" / "configs" / "planar3-embedded.toml")
+    return dataclasses.replace(cfg, zenoh=embedded_cfg.zenoh, loop=embedded_cfg.loop,
+                               bus=dataclasses.replace(cfg.bus, channel=embedded_cfg.bus.channel + "-3"))
 
 
 def test_null_space_posture_moves_joints_without_moving_the_end_point(embedded_cfg, tmp_path):
     cfg = three_link_cfg(embedded_cfg)
     path = tmp_path / "posture.mcap"
-    service = Service(cfg, path)
-    pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
-    x_start = service.model.endpoint(np.array(cfg.robot.q_init_rad))
-    try:
-        assert pub.wait_for_subscriber(5.0)
-        service.loop.startup()
-        pub.put({"x0": x_start.tolist(), "K": 800.0, "B": 60.0, "posture": [0.6, 0.6, 0.6],
-                 "posture_stiffness": 4.0, "posture_damping": 0.8})
-        service.loop.run(2.0)
-        service.loop.shutdown()
-    finally:
-        pub.close()
-        service.close()
+    from hil.controller import build_model
+
+    x_start = build_model(cfg).endpoint(np.array(cfg.robot.q_init_rad))
+    _summary, service = run_with(cfg, path, [
+        {"x0": x_start.tolist(), "K": 800.0, "B": 60.0, "posture": [0.6, 0.6, 0.6],
+         "posture_stiffness": 4.0, "posture_damping": 0.8},
+    ], 2.0)
     recs = list(iter_cycles(path))
     q0, q1 = np.array(recs[0]["q"]), np.array(recs[-1]["q"])
     target = np.array([0.6, 0.6, 0.6])
