@@ -5,7 +5,7 @@ This machine is shared and noisy, so no figure stands alone: wake-up lateness is
 ``Writer``, setpoint latency with raw Zenoh publish → subscriber, and the law with the bare
 Pinocchio calls it makes (``control.bench``). Everything runs in-process on loopback.
 
-What is measured (``--quick``: a few seconds a case, under a minute in all; full: ~4 min):
+What is measured (``--quick``: 3 s a case, under a minute in all; full: 10 s a case, ~3.5 min):
 
 - the loop at 1 kHz (in-process bus, lockstep embedded sim, F/T) for the 2-link, 3-link and 7-DOF
   models, with and without the recorder, and on CAN FD (fewer, packed frames);
@@ -26,9 +26,10 @@ What is measured (``--quick``: a few seconds a case, under a minute in all; full
   ``deadline_miss_fraction`` <= 0.1 %;
 - where the time goes: the per-phase split and a cProfile top-10 of the 7-DOF cycle.
 
-Every figure is a finite number, or ``null`` with an entry in ``errors`` saying why (for example
-cyclictest not installed). ``hil bench`` exits 1 when any figure is missing, 0 otherwise; a
-missed target is a result (``targets[].pass`` false), not an error.
+Every figure is a finite number, or ``null`` with an entry in ``errors`` saying why: kind
+``not measured`` (a reference or a measurement failed, e.g. cyclictest not installed) or ``none
+met the limit`` (e.g. no swept rate kept misses <= 0.1 %). ``hil bench`` exits 1 when a figure
+could not be measured, 0 otherwise; a missed target is a result (``targets[].pass`` false).
 
 Output: the markdown report on stdout (``--json``: the JSON instead); ``--out FILE.md`` writes
 the markdown to FILE.md and the JSON beside it (FILE.json); ``--out FILE.json`` writes the JSON
@@ -41,6 +42,7 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -51,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.errors import HilError
+from hil.errors import BenchUnavailable, HilError
 
 SCHEMA = "hil-bench/1"
 MODELS = ("2-link", "3-link", "7-DOF")
@@ -61,18 +63,13 @@ MISS_LIMIT = 0.001  # deadline misses <= 0.1 % of slots
 STALL_US = 200.0  # a wake-up later than this counts as a stall
 HIST_MAX_US = 100_000  # cyclictest histogram range [us]; beyond is an overflow
 X0_STEP_M = 0.001  # the setpoint-latency probe steps X0 by this much along x
-TARGETS = {  # id: (text, limit)
+TARGETS = {  # id: (text, limit; the setpoint latency's is raw Zenoh p99 + one period, measured)
     "rate_7dof": ("1 kHz with <= 0.1 % deadline misses for the 7-DOF model", MISS_LIMIT),
     "wake_p99": ("wake p99 <= 2 x cyclictest p99", 2.0),
     "compute_7dof": ("cycle compute p99 <= 200 us for the 7-DOF model", 200.0),
     "record_handoff": ("record hand-off p99 <= 10 us", 10.0),
     "setpoint_latency": ("setpoint latency p99 <= raw Zenoh p99 + one period", None),
 }
-
-
-class BenchUnavailable(HilError):
-    """A reference cannot be measured here. Example: ``cyclictest`` is not installed
-    (``apt-get install rt-tests``); a helper process could not connect to Zenoh."""
 
 
 @dataclass(frozen=True)
@@ -117,14 +114,21 @@ def _stats(a, prefix: str = "") -> dict:
             f"{prefix}max_us": float(a.max())}
 
 
+NOT_MEASURED = "not measured"  # a measurement or a reference failed: ``hil bench`` exits 1
+NONE_MET = "none met the limit"  # measured, and no value qualified (e.g. no swept rate)
+
+
 class Report(dict):
-    """The JSON report; ``missing(path, reason)`` sets a figure to null and says why."""
+    """The JSON report. ``missing(path, reason)``: the figure at ``path`` is null, and why."""
 
     def __init__(self):
         super().__init__(errors=[])
 
-    def missing(self, path: str, reason: str) -> None:
-        self["errors"].append({"figure": path, "reason": reason})
+    def missing(self, path: str, reason: str, kind: str = NOT_MEASURED) -> None:
+        self["errors"].append({"figure": path, "kind": kind, "reason": reason})
+
+    def not_measured(self) -> list[dict]:
+        return [e for e in self["errors"] if e["kind"] == NOT_MEASURED]
 
 
 def unexplained(report: dict) -> list[str]:
@@ -185,18 +189,7 @@ def machine() -> dict:
 
 
 # --- configs ----------------------------------------------------------------------------------
-_THREE_LINK = [
-    ("links_m = [0.5, 0.4]", "links_m = [0.4, 0.3, 0.25]"),
-    ("masses_kg = [2.0, 1.5]", "masses_kg = [2.0, 1.5, 1.0]"),
-    ("q_init_deg = [10.0, 80.0]", "q_init_deg = [10.0, 60.0, 40.0]"),
-    ("torque_nm = [60.0, 30.0]", "torque_nm = [60.0, 30.0, 20.0]"),
-    ("torque_rate_nm_s = [2000.0, 2000.0]", "torque_rate_nm_s = [2000.0, 2000.0, 2000.0]"),
-    ("joint_min_deg = [-170.0, -170.0]", "joint_min_deg = [-170.0, -170.0, -170.0]"),
-    ("joint_max_deg = [170.0, 170.0]", "joint_max_deg = [170.0, 170.0, 170.0]"),
-    ("hold_damping_nm_s = [2.0, 1.0]", "hold_damping_nm_s = [2.0, 1.0, 0.5]"),
-]
-_SOURCES = {"2-link": ("embedded-sim.toml", []), "3-link": ("embedded-sim.toml", _THREE_LINK),
-            "7-DOF": ("panda-embedded.toml", [])}
+_SOURCES = {"2-link": "embedded-sim.toml", "3-link": "planar3-embedded.toml", "7-DOF": "panda-embedded.toml"}
 
 
 def _replace(text: str, old: str, new: str) -> str:
@@ -214,16 +207,18 @@ def model_config(model: str, rate_hz: float = 1000.0, fd: bool = False):
 
     if model not in _SOURCES:
         raise HilError(f"unknown model {model!r}; one of {', '.join(MODELS)}")
-    name, edits = _SOURCES[model]
+    name = _SOURCES[model]
     text = resources.files("hil").joinpath("configs", name).read_text()
     port = free_tcp_port()
-    edits = edits + [('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]'),
-                     ("rate_hz = 1000", f"rate_hz = {rate_hz:g}"), ("fd = false", f"fd = {str(fd).lower()}")]
+    edits = [('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]'),
+             ("rate_hz = 1000", f"rate_hz = {rate_hz:g}"), ("fd = false", f"fd = {str(fd).lower()}")]
+    if rate_hz > 1000.0:  # the reply timeout must fit the period (in-process replies come within the cycle)
+        edits.append(("reply_timeout_us = 500", f"reply_timeout_us = {0.5e6 / rate_hz:g}"))
     for old, new in edits:
         text = _replace(text, old, new)
-    for ch in ('channel = "hil-demo"', 'channel = "hil-panda"'):
-        if ch in text:
-            text = text.replace(ch, f'channel = "bench-{port}"')
+    text, n = re.subn(r'^channel = "[^"]*"', f'channel = "bench-{port}"', text, flags=re.MULTILINE)
+    if n != 1:
+        raise HilError(f"bench: hil/configs/{name} has {n} [bus] channel lines, expected 1")
     return parse_config(text, f"hil/configs/{name} ({model}, {rate_hz:g} Hz{', CAN FD' if fd else ''}, bench)")
 
 
@@ -244,6 +239,17 @@ def _frames_per_cycle(loop) -> int:
 
     tx = 1 + len(loop.codec.command_frames(np.zeros(loop.protocol.n_joints), TorqueMode.TORQUE, TxCounters()))
     return tx + len(loop.codec.expected_reply_ids())
+
+
+def _overrun_causes(late, comp, ph, phases, period_us: float) -> dict:
+    """Each overrun (wake lateness + compute > period) put on its largest part: a late wake-up,
+    or the phase of the cycle that took longest."""
+    over = np.flatnonzero(late + comp > period_us)
+    causes = {"late_wake": 0, **{p: 0 for p in phases}}
+    for i in over:
+        j = int(np.argmax(ph[i]))
+        causes["late_wake" if late[i] >= ph[i, j] else phases[j]] += 1
+    return causes
 
 
 def loop_figures(model: str, cfg, loop, summary, record: bool, writer_counts: dict | None) -> dict:
@@ -273,6 +279,7 @@ def loop_figures(model: str, cfg, loop, summary, record: bool, writer_counts: di
         "cycle_p50_us": float(np.percentile(comp, 50)), "cycle_p99_us": float(np.percentile(comp, 99)),
         "phases": {name: {"p50_us": float(np.percentile(ph[:, i], 50)), "p99_us": float(np.percentile(ph[:, i], 99))}
                    for i, name in enumerate(loop.PHASES)},
+        "overrun_causes": _overrun_causes(late, comp, ph, loop.PHASES, 1e6 / cfg.loop.rate_hz),
         "frames_per_cycle": _frames_per_cycle(loop),
         "rt": loop.rt_report.as_dict() if loop.rt_report is not None else {"applied": [], "refused": []},
     }
@@ -387,7 +394,7 @@ def python_probe(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, 
 
 # --- Zenoh: a publisher in its own process ----------------------------------------------------
 class Publisher:
-    """``python -m hil.bench _publish MODE ENDPOINT NAME`` with a script of [t_s, payload]:
+    """``python -m hil.bench _publish MODE ENDPOINT NAME`` with a script of [gap_s, payload]:
     MODE ``setpoint`` puts each payload as a setpoint for robot NAME; ``raw`` puts it on key NAME.
     The child prints ``ready`` once matched, publishes after ``go`` and prints the publish times."""
 
@@ -445,11 +452,9 @@ def _publish_main(mode: str, endpoint: str, name: str) -> int:
         if sys.stdin.readline().strip() != "go":
             return 1
         times = []
-        t0 = time.monotonic()
-        for t_rel, payload in script:
-            delay = t0 + t_rel - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+        for gap_s, payload in script:
+            # Relative gaps: a publisher that was itself held up does not catch up in a burst.
+            time.sleep(gap_s)
             data = json.dumps(payload).encode()
             times.append(time.time_ns())
             pub.put(data)
@@ -462,10 +467,10 @@ def _publish_main(mode: str, endpoint: str, name: str) -> int:
 
 
 def _script(samples: int, start_s: float, seed: int, make) -> list:
-    """Publish times: ``start_s``, then gaps uniform in [10, 20] ms (random phase to the loop)."""
-    rng = np.random.default_rng(seed)
-    t = start_s + np.concatenate([[0.0], np.cumsum(rng.uniform(0.010, 0.020, samples - 1))])
-    return [[float(ti), make(i)] for i, ti in enumerate(t)]
+    """[gap before it [s], payload]: ``start_s``, then gaps uniform in [10, 20] ms (a random
+    phase to the loop's period)."""
+    gaps = np.concatenate([[start_s], np.random.default_rng(seed).uniform(0.010, 0.020, samples - 1)])
+    return [[float(g), make(i)] for i, g in enumerate(gaps)]
 
 
 def zenoh_raw(samples: int, cpu: int | None, dma_latency_us: int) -> dict:
@@ -489,7 +494,7 @@ def zenoh_raw(samples: int, cpu: int | None, dma_latency_us: int) -> dict:
         rt.apply(cpu, 0, False, None, dma_latency_us)
         try:
             pub.go()
-            deadline = time.monotonic() + script[-1][0] + 3.0
+            deadline = time.monotonic() + 2.0 * sum(g for g, _ in script) + 3.0
             while len(got) < samples and time.monotonic() < deadline:
                 s = sub.try_recv()
                 if s is not None:
@@ -512,8 +517,9 @@ def zenoh_raw(samples: int, cpu: int | None, dma_latency_us: int) -> dict:
 
 def setpoint_latency(samples: int, tmp: Path) -> dict:
     """Publish → first torque frame of the first cycle that takes the setpoint (2-link, 1 kHz,
-    recorder on). A bus analyser on the loop's in-process channel stamps the frames; the loop's
-    hook (every cycle, after the torques are out) notes the cycle whose setpoint target changed."""
+    recorder on). A bus analyser (one more bus on the loop's in-process channel) stamps the frames;
+    the loop's hook, every cycle after its torques are out, notes the cycle whose setpoint count
+    went up: that cycle's torques are the first computed with the new target."""
     from drivers.inproc import InProcessBus
     from drivers.protocol import ID_SYNC
     from hil import rt
@@ -529,9 +535,9 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
     tap = InProcessBus(channel=cfg.bus.channel)
     pub = None
     torque_ids = set(service.protocol.torque_ids())
-    hits: list[tuple] = []  # (target x0[0], t_sync_s, t_first_torque_s, torque frames of 3 cycles)
+    hits: list[tuple] = []  # (setpoints taken, target x0[0], t_sync_s, t_first_torque_s, frames of 3 cycles)
     history: list[list] = [[], [], []]
-    prev = [a[0]]  # the target X0 at start-up: the config's
+    taken = [0]
 
     def hook(loop) -> bool:
         t_sync = t_tq = None
@@ -547,11 +553,11 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
                 frames.append((m.arbitration_id, bytes(m.data)))
         history.pop(0)
         history.append(frames)
-        x = float(loop.smoother.target.x0[0])
-        if x != prev[0]:
-            prev[0] = x
-            hits.append((x, t_sync, t_tq, [list(h) for h in history]))
-        return len(hits) >= samples
+        n = loop.setpoints_accepted + loop.setpoints_rejected
+        if n != taken[0]:
+            hits.append((n - taken[0], float(loop.smoother.target.x0[0]), t_sync, t_tq, [list(h) for h in history]))
+            taken[0] = n
+        return n >= samples
 
     try:
         pub = Publisher("setpoint", cfg.zenoh.listen[0], cfg.robot.name, script,
@@ -561,7 +567,7 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
             pass
         pub.go()
         try:
-            summary = service.loop.run(script[-1][0] + 1.0, hook=hook, hook_every=1)
+            summary = service.loop.run(2.0 * sum(g for g, _ in script) + 1.0, hook=hook, hook_every=1)
         finally:
             os.sched_setaffinity(0, cpus)
         service.loop.shutdown()
@@ -575,11 +581,14 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
         Path(f).unlink(missing_ok=True)
     if summary.setpoints_rejected:
         raise HilError(f"setpoint latency: {summary.setpoints_rejected} setpoints refused")
-    if len(hits) != samples:
-        raise BenchUnavailable(f"setpoint latency: the loop took {len(hits)} of {samples} X0 steps")
-    lat, wait, in_cycle, confirmed = [], [], [], 0
+    if sum(h[0] for h in hits) != samples:
+        raise BenchUnavailable(f"setpoint latency: the loop took {sum(h[0] for h in hits)} of {samples} setpoints")
+    lat, wait, in_cycle, confirmed, superseded, i = [], [], [], 0, 0, -1
     proto = service.protocol
-    for i, (x, t_sync, t_tq, frames) in enumerate(hits):
+    for n, x, t_sync, t_tq, frames in hits:
+        # n > 1: setpoints that arrived in one poll; the earlier ones never reach a torque frame.
+        i += n
+        superseded += n - 1
         want = script[i][1]["x0"][0]
         if x != want or t_sync is None or t_tq is None:
             raise HilError(f"setpoint latency: sample {i}: the loop took x0 = {x}, {want} was published")
@@ -590,18 +599,22 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
         if all(len(t) == proto.n_joints for t in tau):
             step, before = np.abs(tau[2] - tau[1]).max(), np.abs(tau[1] - tau[0]).max()
             confirmed += bool(step > 2.0 * before)
-    return {**_stats(lat), "samples": samples, "period_us": 1e6 / cfg.loop.rate_hz,
+    return {**_stats(lat), "samples": len(lat), "published": samples, "superseded": superseded,
+            "period_us": 1e6 / cfg.loop.rate_hz,
             **_stats(wait, "publish_to_sync_"), **_stats(in_cycle, "sync_to_torque_"),
             "torque_step_confirmed": confirmed,
             "method": f"X0 steps of {X0_STEP_M * 1e3:g} mm from another process at random 10-20 ms gaps; "
                       "latency = first torque frame of the cycle that took the step (bus analyser time) "
-                      "- publish time; torque_step_confirmed: samples whose torque changed by more than "
-                      "twice the previous cycle's change"}
+                      "- publish time; superseded: steps overtaken by the next one in the same poll (never in a "
+                      "torque frame, left out); torque_step_confirmed: samples whose torque changed by more "
+                      "than twice the previous cycle's change"}
 
 
 # --- profile ----------------------------------------------------------------------------------
 def profile_cycle(model: str, cycles: int, tmp: Path) -> dict:
-    """cProfile of ``cycles`` back-to-back cycles (recorder on); top 10 by own time, per cycle."""
+    """Where a cycle's time goes (recorder on): first ``cycles`` paced cycles with
+    ``Recorder.cycle`` timed from outside (the record phase = filling the record in the loop +
+    that hand-off), then cProfile of as many back-to-back cycles; top 10 by own time, per cycle."""
     import cProfile
     import pstats
 
@@ -610,11 +623,25 @@ def profile_cycle(model: str, cycles: int, tmp: Path) -> dict:
     cfg = model_config(model)
     cpus = os.sched_getaffinity(0)
     service = Service(cfg, tmp / "profile.mcap")
+    handoff: list[int] = []
     try:
         loop = service.loop
         loop.startup()
-        loop.run(0.2)
-        os.sched_setaffinity(0, cpus)
+        rec, clock = service.recorder, time.perf_counter_ns
+        hand_off = rec.cycle
+
+        def timed(header, values, frames):
+            t = clock()
+            hand_off(header, values, frames)
+            handoff.append(clock() - t)
+
+        rec.cycle = timed  # this instance only, for this measurement
+        try:
+            loop.run(cycles / cfg.loop.rate_hz)
+        finally:
+            del rec.cycle
+            os.sched_setaffinity(0, cpus)
+        record_phase = np.frombuffer(loop.record_ns, dtype=np.int64) / 1e3
         k0 = loop.cycles
         prof = cProfile.Profile()
         t0 = time.perf_counter_ns()
@@ -632,16 +659,32 @@ def profile_cycle(model: str, cycles: int, tmp: Path) -> dict:
     stats = pstats.Stats(prof)
     root = str(Path(__file__).resolve().parents[1]) + "/"
     rows = []
-    for (file, line, fn), (cc, nc, tt, ct, _callers) in sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:10]:
-        where = file.replace(root, "").split("site-packages/")[-1]
-        rows.append({"function": f"{where}:{line}({fn})", "calls_per_cycle": nc / cycles,
-                     "own_us_per_cycle": tt * 1e6 / cycles, "cumulative_us_per_cycle": ct * 1e6 / cycles})
-    return {"model": model, "cycles": cycles, "profiled_cycle_us": per_cycle_us, "top10": rows}
+
+    def name(file: str, line: int, fn: str) -> str:
+        return f"{file.replace(root, '').split('site-packages/')[-1]}:{line}({fn})"
+
+    for func, (_cc, nc, tt, ct, callers) in sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:10]:
+        top = sorted(callers.items(), key=lambda kv: -kv[1][1])
+        rows.append({"function": name(*func), "calls_per_cycle": nc / cycles,
+                     "own_us_per_cycle": tt * 1e6 / cycles, "cumulative_us_per_cycle": ct * 1e6 / cycles,
+                     "called_from": ", ".join(f"{name(*c)} x{v[1] / cycles:g}" for c, v in top[:3])})
+    h = np.array(handoff) / 1e3
+    return {"model": model, "cycles": cycles, "profiled_cycle_us": per_cycle_us, "top10": rows,
+            "record_phase": {"p50_us": float(np.percentile(record_phase, 50)),
+                             "p99_us": float(np.percentile(record_phase, 99)),
+                             "recorder_cycle_p50_us": float(np.percentile(h, 50)),
+                             "recorder_cycle_p99_us": float(np.percentile(h, 99)),
+                             "filling_p50_us": float(np.percentile(record_phase, 50) - np.percentile(h, 50))}}
 
 
 # --- the whole bench --------------------------------------------------------------------------
 def _progress(msg: str) -> None:
     print(f"hil bench: {msg}", file=sys.stderr, flush=True)
+
+
+def _main_cases(r: dict) -> list[dict]:
+    """The production cases: 1 kHz, classic frames, recorder on (one per model)."""
+    return [c for c in r["loop"] if c["record"] and c["bus"] == "classic" and c["rate_hz_target"] == 1000.0]
 
 
 def _section(report: Report, paths: list[str], fn, *args):
@@ -656,14 +699,14 @@ def _section(report: Report, paths: list[str], fn, *args):
         return None
 
 
-def run_bench(plan: Plan) -> Report:
+def run_bench(plan: Plan, command: str = "hil bench") -> Report:
+    """Every measurement, in order; ``command``: how it was started, for the report."""
     from control.bench import bench_laws
     from logs.bench import bench_handoff, bench_writer
 
     report = Report()
-    report.update(schema=SCHEMA, generated_unix_s=time.time(),
+    report.update(schema=SCHEMA, command=command, generated_unix_s=time.time(),
                   generated=time.strftime("%Y-%m-%d %H:%M:%S %Z"), plan=asdict(plan), machine=machine())
-    cpus = os.sched_getaffinity(0)
     ref_cfg = model_config(TARGET_MODEL)
     cpu = _loop_cpu(ref_cfg)
     lc = ref_cfg.loop
@@ -698,13 +741,13 @@ def run_bench(plan: Plan) -> Report:
                 c["wake_p99_ratio"] = None
                 report.missing(f"loop[{i}].wake_p99_ratio", "cyclictest_p99_us is null")
         report["loop"] = cases
-        main = [c for c in cases if c["record"] and c["bus"] == "classic"]
-        worst_wake = max(main, key=lambda c: c["wake_p99_us"])
+        production = _main_cases(report)  # 1 kHz, classic frames, recorder on
+        worst_wake = max(production, key=lambda c: c["wake_p99_us"])
         report["wake_p99_ratio"] = worst_wake["wake_p99_ratio"]
         report["wake_p99_ratio_model"] = worst_wake["model"]
         if not ct:
             report.missing("wake_p99_ratio", "cyclictest_p99_us is null")
-        worst_rec = max(main, key=lambda c: c["record_handoff_p99_us"])
+        worst_rec = max(production, key=lambda c: c["record_handoff_p99_us"])
         report["record_handoff_p50_us"] = worst_rec["record_handoff_p50_us"]
         report["record_handoff_p99_us"] = worst_rec["record_handoff_p99_us"]
         report["record_handoff_model"] = worst_rec["model"]
@@ -736,7 +779,7 @@ def run_bench(plan: Plan) -> Report:
         _progress("law against bare Pinocchio; cProfile of the 7-DOF cycle")
         report["law_vs_pinocchio"] = bench_laws(plan.law_repeats)
         report["profile"] = {
-            "phase_split": {c["model"]: c["phases"] for c in main},
+            "phase_split": {c["model"]: c["phases"] for c in production},
             "cprofile": profile_cycle(TARGET_MODEL, plan.profile_cycles, tmp),
         }
     report["machine"]["load_average_end"] = list(os.getloadavg())
@@ -767,8 +810,9 @@ def _scaling_row(c: dict) -> dict:
 
 
 def _sweep(report: Report, index: int, model: str, seconds: float, tmp: Path) -> dict:
-    """Rates upward until two in a row miss; the highest rate that kept misses <= 0.1 %."""
-    rows, fails = [], 0
+    """Rates upward until the loop saturates (more than half the slots missed); the highest rate
+    that kept misses <= 0.1 %."""
+    rows = []
     for rate in SWEEP_RATES_HZ:
         _progress(f"sweep {model} {rate} Hz")
         c = run_loop_case(model, seconds, tmp, rate_hz=rate, record=True)
@@ -776,15 +820,14 @@ def _sweep(report: Report, index: int, model: str, seconds: float, tmp: Path) ->
         rows.append({k: c[k] for k in ("rate_hz_target", "rate_hz", "deadline_miss_fraction", "deadline_misses",
                                         "skipped_periods", "wake_p99_us", "compute_p99_us", "cycle_p99_us")}
                     | {"pass": ok})
-        fails = 0 if ok else fails + 1
-        if fails == 2:
+        if c["deadline_miss_fraction"] > 0.5:
             break
     passing = [r["rate_hz_target"] for r in rows if r["pass"]]
     out = {"model": model, "seconds": seconds, "rates": rows, "max_rate_hz": max(passing) if passing else None}
     if not passing:
         report.missing(f"scaling.rate_sweep[{index}].max_rate_hz",
                        f"no swept rate ({', '.join(str(r['rate_hz_target']) for r in rows)} Hz) kept deadline "
-                       f"misses <= {MISS_LIMIT:.1%} over {seconds:g} s")
+                       f"misses <= {MISS_LIMIT:.1%} over {seconds:g} s", NONE_MET)
     return out
 
 
@@ -794,21 +837,21 @@ def targets(report: dict) -> list[dict]:
     raw, sl = report.get("zenoh_raw_p99_us"), report.get("setpoint_latency_p99_us")
     period_us = 1e6 / t7["rate_hz_target"]
     rows = [
-        ("rate_7dof", t7["deadline_miss_fraction"], MISS_LIMIT, "fraction of slots", f"{TARGET_MODEL}, recorder on"),
-        ("wake_p99", report.get("wake_p99_ratio"), 2.0, "x cyclictest p99",
-         f"worst model ({report.get('wake_p99_ratio_model')})"),
-        ("compute_7dof", t7["compute_p99_us"], 200.0, "us", f"{TARGET_MODEL}, without the sim's share"),
-        ("record_handoff", report["record_handoff_p99_us"], 10.0, "us", f"worst model ({report['record_handoff_model']})"),
-        ("setpoint_latency", sl, None if raw is None else raw + period_us, "us",
-         "2-link; limit = raw Zenoh p99 + one period"),
+        ("rate_7dof", t7["deadline_miss_fraction"], "fraction of slots", f"{TARGET_MODEL}, recorder on"),
+        ("wake_p99", report.get("wake_p99_ratio"), "x cyclictest p99", f"worst model ({report['wake_p99_ratio_model']})"),
+        ("compute_7dof", t7["compute_p99_us"], "us", f"{TARGET_MODEL}, without the sim's share"),
+        ("record_handoff", report["record_handoff_p99_us"], "us", f"worst model ({report['record_handoff_model']})"),
+        ("setpoint_latency", sl, "us", "2-link; limit = raw Zenoh p99 + one period"),
     ]
     out = []
-    for i, (tid, measured, limit, unit, case) in enumerate(rows):
+    for i, (tid, measured, unit, case) in enumerate(rows):
+        limit = TARGETS[tid][1] if tid != "setpoint_latency" else (None if raw is None else raw + period_us)
         row = {"id": tid, "target": TARGETS[tid][0], "case": case, "measured": measured, "limit": limit,
                "unit": unit}
         if measured is None or limit is None:
             row.update({"pass": None, "status": "not measured"})
-            report["errors"].append({"figure": f"targets[{i}]", "reason": "a figure it needs is null (see errors)"})
+            report["errors"].append({"figure": f"targets[{i}]", "kind": NOT_MEASURED,
+                                     "reason": "a figure it needs is null (see errors)"})
         else:
             ok = measured <= limit
             row.update({"pass": ok, "status": "pass" if ok else "FAIL"})
@@ -827,130 +870,186 @@ def _f(v, nd: int = 1) -> str:
     return f"{v:.{nd}f}"
 
 
+def _pp(d: dict, prefix: str = "", nd: int = 1) -> str:
+    """'p50 / p99' of a figure dict."""
+    return f"{_f(d.get(prefix + 'p50_us'), nd)} / {_f(d.get(prefix + 'p99_us'), nd)}"
+
+
 def _table(head: list[str], rows: list[list]) -> list[str]:
     return ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|",
-            *("| " + " | ".join(str(c) for c in r) + " |" for r in rows), ""]
+            *("| " + " | ".join(str(c) for c in row) + " |" for row in rows), ""]
 
 
-def markdown(r: dict) -> str:
+def _md_head(r: dict) -> list[str]:
     m, p = r["machine"], r["plan"]
+    load = lambda v: " ".join(f"{x:.2f}" for x in v)  # noqa: E731
     out = ["# `hil bench`: performance against references measured in the same run", "",
-           f"Generated by `hil bench{' --quick' if p['mode'] == 'quick' else ''} --out docs/bench.md` "
-           f"(which also writes `docs/bench.json`) on {r['generated']}: {p['mode']} mode, "
-           f"{p['seconds']:g} s per 1 kHz case. One run on one shared machine: compare the figures as ratios "
-           "against the references beside them, not across machines. Definitions: `hil/bench.py`.", "",
-           "## Machine", ""]
-    out += _table(["CPU", "cores", "kernel", "clocksource / idle", "python", "load average (start → end)"],
-                  [[m["cpu_model"] + (" (virtualized)" if m["virtualized"] else ""), f"{m['cores']}",
-                    m["kernel"], f"{m['clocksource']} / {m['cpuidle_driver']}", m["python"],
-                    " ".join(f"{v:.2f}" for v in m["load_average_start"]) + " → "
-                    + " ".join(f"{v:.2f}" for v in m.get("load_average_end", []))]])
+           f"Generated by `{r['command']}` on {r['generated']}: {p['mode']} mode, {p['seconds']:g} s per 1 kHz "
+           "case (`--out FILE.md` writes this table and the JSON beside it, FILE.json). "
+           "One run on one shared machine: read each figure against the reference measured beside it, not "
+           "across machines. Definitions are in `hil/bench.py`.", "", "## Machine", ""]
+    out += _table(["CPU", "cores", "kernel", "clocksource / idle driver", "python", "load average: start → end"],
+                  [[m["cpu_model"] + (" (virtual machine)" if m["virtualized"] else ""), m["cores"], m["kernel"],
+                    f"{m['clocksource']} / {m['cpuidle_driver']}", m["python"],
+                    f"{load(m['load_average_start'])} → {load(m.get('load_average_end', []))}"]])
     out += ["## Targets", ""]
     out += _table(["target", "case", "measured", "limit", "result"],
                   [[t["target"], t["case"], f"{_f(t['measured'], 4 if t['id'] == 'rate_7dof' else 1)} {t['unit']}",
                     _f(t["limit"], 4 if t["id"] == "rate_7dof" else 1),
-                    "**pass**" if t["pass"] else ("**FAIL**" if t["pass"] is False else "not measured")]
-                   for t in r["targets"]])
-    out += ["## The loop at 1 kHz (in-process bus, lockstep sim, F/T)", "",
-            "Misses = (overruns + skipped slots) / slots. Compute = wake-up to the last torque frame, "
-            "without the embedded sim's turn (shown apart). Times in µs.", ""]
-    out += _table(["model", "bus", "rec", "rate Hz", "misses", "wake p50 / p99 / max", "×cyclictest",
-                   "compute p50 / p99", "sim p50 / p99", "record p50 / p99", "frames"],
+                    {True: "pass", False: "**FAIL**"}.get(t["pass"], "not measured")] for t in r["targets"]])
+    return out
+
+
+def _md_loop(r: dict) -> list[str]:
+    out = ["## The loop at 1 kHz (in-process bus, lockstep sim, F/T)", "",
+           "Misses = (overruns + skipped slots) / slots. Compute = wake-up to the last torque frame without the "
+           "embedded sim's turn, which is shown apart. Times in µs.", ""]
+    out += _table(["model", "bus", "recorder", "rate Hz", "misses (overruns + skipped)", "wake p50 / p99 / max",
+                   "wake p99 / cyclictest p99", "compute p50 / p99", "sim p50 / p99", "record p50 / p99",
+                   "frames / cycle"],
                   [[c["model"], c["bus"], _f(c["record"]), _f(c["rate_hz"]),
-                    f"{c['deadline_miss_fraction']:.2%} ({c['deadline_misses']}+{c['skipped_periods']})",
-                    f"{_f(c['wake_p50_us'])} / {_f(c['wake_p99_us'])} / {_f(c['wake_max_us'], 0)}",
-                    _f(c["wake_p99_ratio"], 2), f"{_f(c['compute_p50_us'])} / {_f(c['compute_p99_us'])}",
-                    f"{_f(c['sim_p50_us'])} / {_f(c['sim_p99_us'])}",
-                    f"{_f(c.get('record_handoff_p50_us'))} / {_f(c.get('record_handoff_p99_us'))}" if c["record"] else "-",
+                    f"{c['deadline_miss_fraction']:.2%} ({c['deadline_misses']} + {c['skipped_periods']})",
+                    f"{_pp(c, 'wake_')} / {_f(c['wake_max_us'], 0)}", _f(c["wake_p99_ratio"], 2),
+                    _pp(c, "compute_"), _pp(c, "sim_"), _pp(c, "record_handoff_") if c["record"] else "-",
                     c["frames_per_cycle"]] for c in r["loop"]])
-    out += ["## Wake-up lateness: the loop against its references", "",
-            f"Same period, as many periods, same CPU and policy. Stalls = wake-ups later than {STALL_US:g} µs.", ""]
     ct, pp = r.get("cyclictest"), r["python_probes"]
-    refs = [["cyclictest " + (ct["policy"] if ct else ""), *(
-        [_f(ct["p50_us"]), _f(ct["p99_us"]), _f(ct["max_us"], 0), ct["stalls"], ct["cycles"]] if ct else
-        ["n/a"] * 4 + [next((e["reason"] for e in r["errors"] if e["figure"] == "cyclictest"), "")])],
-        ["Python sleep probe (no work)", _f(pp["sleep"]["p50_us"]), _f(pp["sleep"]["p99_us"]),
-         _f(pp["sleep"]["max_us"], 0), pp["sleep"]["stalls"], pp["sleep"]["cycles"]],
-        [f"Python sleep + {pp['sleep_spin']['spin_us']:g} µs spin probe (the loop's wait, no work)",
-         _f(pp["sleep_spin"]["p50_us"]), _f(pp["sleep_spin"]["p99_us"]), _f(pp["sleep_spin"]["max_us"], 0),
-         pp["sleep_spin"]["stalls"], pp["sleep_spin"]["cycles"]]]
-    refs += [[f"loop {c['model']}", _f(c["wake_p50_us"]), _f(c["wake_p99_us"]), _f(c["wake_max_us"], 0),
-              c["wake_stalls"], c["cycles"]] for c in r["loop"] if c["record"] and c["bus"] == "classic"]
-    out += _table(["", "p50 µs", "p99 µs", "max µs", "stalls", "cycles"], refs)
+    out += ["## Wake-up lateness: the loop against its references", "",
+            f"Same period, as many periods, the loop's CPU and scheduling policy. Stalls: wake-ups later than "
+            f"{STALL_US:g} µs.", ""]
+    rows = [["cyclictest " + ct["policy"], *([_f(ct[k]) for k in ("p50_us", "p99_us")]), _f(ct["max_us"], 0),
+             ct["stalls"], ct["cycles"]] if ct else
+            ["cyclictest", "n/a", "n/a", "n/a", "n/a",
+             next((e["reason"] for e in r["errors"] if e["figure"] == "cyclictest"), "")]]
+    for name, probe in (("Python sleep probe (no work)", pp["sleep"]),
+                        (f"Python sleep + {pp['sleep_spin']['spin_us']:g} µs spin probe (the loop's wait, no work)",
+                         pp["sleep_spin"])):
+        rows.append([name, _f(probe["p50_us"]), _f(probe["p99_us"]), _f(probe["max_us"], 0), probe["stalls"],
+                     probe["cycles"]])
+    rows += [[f"loop, {c['model']}", _f(c["wake_p50_us"]), _f(c["wake_p99_us"]), _f(c["wake_max_us"], 0),
+              c["wake_stalls"], c["cycles"]] for c in _main_cases(r)]
+    return out + _table(["", "p50 µs", "p99 µs", "max µs", "stalls", "cycles"], rows)
+
+
+def _md_recording(r: dict) -> list[str]:
     rec = r["recording"]
-    w = rec["writer"]
-    out += ["## Recording", "",
-            "Loop cost per cycle = compute (without sim) + record hand-off, with the recorder and without "
-            "(separate runs of the same model in this run).", ""]
-    out += _table(["model", "with p50 / p99 µs", "without p50 / p99 µs", "added p50 µs", "hand-off p50 / p99 µs",
-                   "dropped"],
+    w, hs = rec["writer"], rec["handoff_synthetic"]
+    out = ["## Recording", "", "Loop cost per cycle = compute (without sim) + record hand-off; with the recorder "
+           "and without, separate runs of the same model in this run.", ""]
+    out += _table(["model", "with: p50 / p99 µs", "without: p50 / p99 µs", "added at p50 µs",
+                   "hand-off p50 / p99 µs", "dropped records"],
                   [[x["model"], f"{_f(x['cost_p50_us_with'])} / {_f(x['cost_p99_us_with'])}",
                     f"{_f(x['cost_p50_us_without'])} / {_f(x['cost_p99_us_without'])}", _f(x["cost_p50_us_added"]),
-                    f"{_f(x['record_handoff_p50_us'])} / {_f(x['record_handoff_p99_us'])}", x["dropped_records"]]
-                   for x in rec["per_model"]])
-    hs = rec["handoff_synthetic"]
-    out += [f"Writer (`logs.bench`, {w['cycles']} synthetic cycles): {w['writer_msgs_per_s']:,.0f} msg/s "
-            f"({w['writer_cycles_per_s']:,.0f} cycles/s, {w['cpu_share_at_1khz']:.1%} of a CPU at 1 kHz) against "
-            f"the raw mcap writer's {w['raw_mcap_msgs_per_s']:,.0f} msg/s on the same records: ratio "
-            f"{w['ratio_writer_vs_raw']:.2f}. Synthetic hand-off at 1 kHz: p50 {hs['handoff_p50_us']:.1f} µs, "
-            f"p99 {hs['handoff_p99_us']:.1f} µs.", ""]
-    out += ["## Setpoint latency", ""]
+                    _pp(x, "record_handoff_"), x["dropped_records"]] for x in rec["per_model"]])
+    return out + [
+        f"Writer (`logs.bench`, {w['cycles']} synthetic cycles): {w['writer_msgs_per_s']:,.0f} messages/s "
+        f"({w['writer_cycles_per_s']:,.0f} cycles/s: {w['cpu_share_at_1khz']:.1%} of a CPU at 1 kHz) against the raw "
+        f"mcap writer's {w['raw_mcap_msgs_per_s']:,.0f} messages/s on the same records: ratio "
+        f"{w['ratio_writer_vs_raw']:.2f}. `Recorder.cycle` alone on synthetic records at 1 kHz: p50 "
+        f"{hs['handoff_p50_us']:.1f} µs, p99 {hs['handoff_p99_us']:.1f} µs.", ""]
+
+
+def _md_latency(r: dict) -> list[str]:
     sl, zr = r.get("setpoint_latency"), r.get("zenoh_raw")
-    rows = []
+    out, rows = ["## Setpoint latency", ""], []
     if sl:
-        rows.append(["publish → first torque frame (loop, 2-link 1 kHz)", _f(sl["p50_us"]), _f(sl["p99_us"]),
-                     _f(sl["max_us"], 0), sl["samples"]])
-        rows.append(["… of which publish → SYNC of that cycle", _f(sl["publish_to_sync_p50_us"]),
-                     _f(sl["publish_to_sync_p99_us"]), _f(sl["publish_to_sync_max_us"], 0), ""])
-        rows.append(["… of which SYNC → first torque frame", _f(sl["sync_to_torque_p50_us"]),
-                     _f(sl["sync_to_torque_p99_us"]), _f(sl["sync_to_torque_max_us"], 0), ""])
+        rows += [["publish → first torque frame (the loop, 2-link, 1 kHz)", _f(sl["p50_us"]), _f(sl["p99_us"]),
+                  _f(sl["max_us"], 0), sl["samples"]],
+                 ["… publish → SYNC of the cycle that takes it", _f(sl["publish_to_sync_p50_us"]),
+                  _f(sl["publish_to_sync_p99_us"]), _f(sl["publish_to_sync_max_us"], 0), ""],
+                 ["… that SYNC → its first torque frame", _f(sl["sync_to_torque_p50_us"]),
+                  _f(sl["sync_to_torque_p99_us"]), _f(sl["sync_to_torque_max_us"], 0), ""]]
     if zr:
         rows.append(["raw Zenoh publish → subscriber (spin poll)", _f(zr["p50_us"]), _f(zr["p99_us"]),
                      _f(zr["max_us"], 0), zr["samples"]])
-    out += _table(["", "p50 µs", "p99 µs", "max µs", "samples"], rows)
+    out += _table(["", "p50 µs", "p99 µs", "max µs", "samples"], rows) if rows else []
     if sl:
-        out += [f"Method: {sl['method']} ({sl['torque_step_confirmed']} of {sl['samples']} confirmed).", ""]
-    for e in r["errors"]:
-        if e["figure"] in ("setpoint_latency", "zenoh_raw"):
-            out += [f"`{e['figure']}` not measured: {e['reason']}", ""]
+        out += [f"Method: {sl['method']}; {sl['torque_step_confirmed']} of {sl['samples']} confirmed.", ""]
+    out += [f"`{e['figure']}` not measured: {e['reason']}" for e in r["errors"]
+            if e["figure"] in ("setpoint_latency", "zenoh_raw")]
+    return out
+
+
+def _md_scaling(r: dict) -> list[str]:
     sc = r["scaling"]
-    out += ["## Scaling", "", "Compute (without sim) against DOF and frames per cycle, 1 kHz, recorder on; "
-            "I/O = receive_decode + encode_send.", ""]
-    out += _table(["model", "DOF", "bus", "frames", "compute p50 / p99 µs", "law p50 µs", "I/O p50 µs",
+    out = ["## Scaling", "", "Compute (without sim) against DOF and frames per cycle, 1 kHz, recorder on; "
+           "I/O = receive_decode + encode_send phases.", ""]
+    out += _table(["model", "DOF", "bus", "frames / cycle", "compute p50 / p99 µs", "law p50 µs", "I/O p50 µs",
                    "I/O per frame µs", "sim p50 µs"],
-                  [[x["model"], x["dof"], x["bus"], x["frames_per_cycle"],
-                    f"{_f(x['compute_p50_us'])} / {_f(x['compute_p99_us'])}", _f(x["law_p50_us"]),
+                  [[x["model"], x["dof"], x["bus"], x["frames_per_cycle"], _pp(x, "compute_"), _f(x["law_p50_us"]),
                     _f(x["io_p50_us"]), _f(x["io_p50_us_per_frame"], 2), _f(x["sim_p50_us"])]
                    for x in sc["by_dof_and_frames"]])
     for s in sc["rate_sweep"]:
-        out += [f"Rate sweep, {s['model']}, {s['seconds']:g} s per rate, recorder on: highest rate with misses "
-                f"<= {MISS_LIMIT:.1%}: **{_f(s['max_rate_hz'], 0) + ' Hz' if s['max_rate_hz'] else 'none'}**.", ""]
-        out += _table(["rate Hz", "achieved Hz", "misses", "wake p99 µs", "compute p99 µs", "cycle p99 µs", "≤ 0.1 %"],
-                      [[x["rate_hz_target"], _f(x["rate_hz"]), f"{x['deadline_miss_fraction']:.2%}",
+        best = f"{s['max_rate_hz']:g} Hz" if s["max_rate_hz"] is not None else "none of the rates swept"
+        out += [f"Rate sweep, {s['model']}, recorder on, {s['seconds']:g} s a rate, upward until more than half "
+                f"the slots miss. Highest rate with misses <= {MISS_LIMIT:.1%}: **{best}**.", ""]
+        out += _table(["rate Hz", "achieved Hz", "misses", "wake p99 µs", "compute p99 µs", "cycle p99 µs (with sim)",
+                       f"<= {MISS_LIMIT:.1%}"],
+                      [[f"{x['rate_hz_target']:g}", _f(x["rate_hz"]), f"{x['deadline_miss_fraction']:.2%}",
                         _f(x["wake_p99_us"]), _f(x["compute_p99_us"]), _f(x["cycle_p99_us"]), _f(x["pass"])]
                        for x in s["rates"]])
     out += ["## The law against bare Pinocchio (`control.bench`)", ""]
-    out += _table(["model", "law", "median / p99 µs", "Pinocchio median µs", "ratio"],
-                  [[mdl, law, f"{_f(v['median_us'])} / {_f(v['p99_us'])}", _f(v["pinocchio_median_us"], 2),
-                    _f(v["ratio"], 1)] for mdl, rows_ in r["law_vs_pinocchio"].items() for law, v in rows_.items()])
-    failed = [t for t in r["targets"] if t["pass"] is False]
-    if failed:
-        out += ["## Where the time goes (targets missed: " + ", ".join(t["id"] for t in failed) + ")", "",
-                "Phase split of the 1 kHz cycle, recorder on, p50 / p99 µs:", ""]
-        split = r["profile"]["phase_split"]
-        names = list(next(iter(split.values())).keys())
-        out += _table(["phase", *split.keys()],
-                      [[n, *(f"{_f(split[mdl][n]['p50_us'])} / {_f(split[mdl][n]['p99_us'])}" for mdl in split)]
-                       for n in names])
-        cp = r["profile"]["cprofile"]
-        out += [f"cProfile of {cp['cycles']} back-to-back {cp['model']} cycles (recorder on; {cp['profiled_cycle_us']:.0f} "
-                "µs a cycle under the profiler, which inflates small calls), top 10 by own time:", ""]
-        out += _table(["function", "calls / cycle", "own µs / cycle", "cumulative µs / cycle"],
+    return out + _table(["model", "law", "median / p99 µs", "Pinocchio median µs", "ratio"],
+                        [[mdl, law, f"{_f(v['median_us'])} / {_f(v['p99_us'])}", _f(v["pinocchio_median_us"], 2),
+                          _f(v["ratio"], 1)] for mdl, laws in r["law_vs_pinocchio"].items()
+                         for law, v in laws.items()])
+
+
+def _md_where(r: dict) -> list[str]:
+    """For each missed target, where its time goes."""
+    failed = {t["id"] for t in r["targets"] if t["pass"] is False}
+    if not failed:
+        return []
+    t7 = next(c for c in _main_cases(r) if c["model"] == TARGET_MODEL)
+    prof = r["profile"]
+    out = ["## Where the time goes (missed: " + ", ".join(sorted(failed)) + ")", ""]
+    if failed & {"rate_7dof", "wake_p99"}:
+        ct, probe = r.get("cyclictest"), r["python_probes"]["sleep_spin"]
+        causes = ", ".join(f"{k} {v}" for k, v in t7["overrun_causes"].items() if v)
+        out += [f"**Deadline misses, {TARGET_MODEL}**: {t7['deadline_misses']} overruns (largest "
+                f"{t7['overrun_max_us']:.0f} µs) and {t7['skipped_periods']} slots skipped after them in "
+                f"{t7['cycles']} cycles. Each overrun put on its largest part: {causes or 'none'}. "
+                f"Wake-up stalls over {STALL_US:g} µs in the same duration: loop {t7['wake_stalls']}, the bare "
+                f"sleep + spin probe {probe['stalls']}, cyclictest {ct['stalls'] if ct else 'n/a'}. The cycle "
+                f"(with the sim) takes {_pp(t7, 'cycle_')} µs at p50 / p99 of the {1e6 / t7['rate_hz_target']:.0f} µs "
+                "period.", ""]
+    if failed & {"compute_7dof", "rate_7dof", "record_handoff"}:
+        split = prof["phase_split"]
+        out += ["**Phase split of the 1 kHz cycle**, recorder on, p50 / p99 µs (the controller's compute is every "
+                "phase but `sim`; `record` comes after the torques are out):", ""]
+        out += _table(["phase", *split], [[n, *(_pp(split[m][n]) for m in split)] for n in next(iter(split.values()))])
+    if "record_handoff" in failed:
+        rp = prof["cprofile"]["record_phase"]
+        out += [f"**Record hand-off, {prof['cprofile']['model']}**: the `record` phase, {_pp(rp)} µs at p50 / p99, is "
+                f"`Recorder.cycle` (pack + one pipe write), {_pp(rp, 'recorder_cycle_')} µs, plus about "
+                f"{rp['filling_p50_us']:.1f} µs at p50 of filling the cycle's record (the values vector) in "
+                "`ControlLoop.cycle` before it.", ""]
+    if "setpoint_latency" in failed and r.get("setpoint_latency"):
+        sl, c2 = r["setpoint_latency"], next(c for c in _main_cases(r) if c["model"] == "2-link")
+        zr = r.get("zenoh_raw") or {}
+        out += [f"**Setpoint latency** ({_pp(sl)} µs at p50 / p99; raw Zenoh {_pp(zr)} µs): publish → SYNC of the "
+                f"cycle that takes it {_pp(sl, 'publish_to_sync_')} µs (Zenoh, then waiting for the next cycle's "
+                "poll: half a period on average, a whole one at worst, more after a stall of the loop or of "
+                f"Zenoh's threads), then SYNC → first torque frame {_pp(sl, 'sync_to_torque_')} µs, of which the "
+                f"embedded sim's turn is {_pp(c2, 'sim_')} µs."
+                + (f" {sl['superseded']} of {sl['published']} steps arrived together with the next one (a stall "
+                   "longer than 10 ms) and never reached a torque frame." if sl["superseded"] else ""), ""]
+    if failed & {"compute_7dof", "rate_7dof"}:
+        cp = prof["cprofile"]
+        out += [f"**cProfile** of {cp['cycles']} back-to-back {cp['model']} cycles, recorder on (sim included; "
+                f"{cp['profiled_cycle_us']:.0f} µs a cycle under the profiler, which inflates small calls), top 10 "
+                "by own time:", ""]
+        out += _table(["function", "calls / cycle", "own µs / cycle", "cumulative µs / cycle",
+                       "called from (calls / cycle)"],
                       [[f"`{x['function']}`", _f(x["calls_per_cycle"], 1), _f(x["own_us_per_cycle"]),
-                        _f(x["cumulative_us_per_cycle"])] for x in cp["top10"]])
+                        _f(x["cumulative_us_per_cycle"]), x["called_from"]] for x in cp["top10"]])
+    return out
+
+
+def markdown(r: dict) -> str:
+    out = _md_head(r) + _md_loop(r) + _md_recording(r) + _md_latency(r) + _md_scaling(r) + _md_where(r)
     if r["errors"]:
-        out += ["## Figures not measured", ""]
-        out += _table(["figure", "reason"], [[f"`{e['figure']}`", e["reason"]] for e in r["errors"]])
+        out += ["## Figures without a value", ""]
+        out += _table(["figure", "kind", "reason"], [[f"`{e['figure']}`", e["kind"], e["reason"]] for e in r["errors"]])
     return "\n".join(out)
 
 
@@ -968,7 +1067,10 @@ def _cmd(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.suffix not in (".md", ".json"):
         raise HilError(f"--out {args.out}: give a .md file (markdown + JSON beside it) or a .json file")
-    report = run_bench(make_plan(args.quick, args.seconds))
+    command = " ".join(["hil bench"] + (["--quick"] if args.quick else [])
+                       + ([f"--seconds {args.seconds:g}"] if args.seconds is not None else [])
+                       + ([f"--out {args.out}"] if args.out else []))
+    report = run_bench(make_plan(args.quick, args.seconds), command)
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -976,7 +1078,7 @@ def _cmd(args) -> int:
         if out.suffix == ".md":
             out.write_text(markdown(report) + "\n")
     print(text if args.json else markdown(report))
-    return 1 if report["errors"] else 0
+    return 1 if report.not_measured() else 0
 
 
 def register(subparsers) -> None:

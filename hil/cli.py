@@ -109,8 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
     from hil.logs_cli import register as register_logs
     from sim_target.cli import register as register_sim
 
+    from hil.bench import register as register_bench
+
     register_logs(sub)  # replay, logs info|recover, identify
     register_sim(sub)  # sim
+    register_bench(sub)  # bench
 
     rn = sub.add_parser("run", help="the daemon (systemd Type=notify)")
     rn.add_argument("--config", required=True, help="the TOML config file")

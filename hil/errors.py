@@ -12,7 +12,8 @@ HilError
 ├── BusError           the CAN bus cannot be opened or used
 │   └── BusLoadError        the configured cycle needs more than the allowed bus load (70 %)
 ├── StartupError       drives or sensor did not come up (wrong protocol version, no answer)
-└── LogError           an MCAP log cannot be written, read or replayed
+├── LogError           an MCAP log cannot be written, read or replayed
+└── BenchUnavailable   a benchmark reference cannot be measured here (e.g. no cyclictest)
 """
 
 
@@ -67,3 +68,7 @@ class LogError(HilError):
 class BusLoadError(BusError):
     """Example: 7 joints and F/T at 1 kHz need ~200 % of a classic 1 Mbit/s bus; refused at start."""
 
+
+class BenchUnavailable(HilError):
+    """A reference cannot be measured here. Example: ``cyclictest`` is not installed
+    (``apt-get install rt-tests``); a helper process could not connect to Zenoh."""

@@ -33,7 +33,7 @@ from hil.controller import LAWS, Controller, CycleOutput
 from hil.errors import StartupError
 from hil.commands import parse_command, reply_error, reply_ok
 from hil.errors import CommandError
-from hil.safety import FAULT_NAMES, Fault, Health
+from hil.safety import FAULT_NAMES, Health
 from hil.setpoint import Smoother
 from logs.recorder import Recorder
 from logs.schema import (

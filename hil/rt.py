@@ -82,9 +82,11 @@ def hold_cpu_latency(max_us: int, report: RtReport) -> None:
 def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, writer_pid: int | None,
           cpu_latency_us: int = -1) -> RtReport:
     """Apply the settings to the calling thread (the loop); returns what took effect."""
+    global _saved_affinity
     report = RtReport()
     hold_cpu_latency(cpu_latency_us, report)
     if cpu is not None:
+        _saved_affinity = _affinities()
         rest = other_cpus(cpu, os.sched_getaffinity(0))
         try:
             os.sched_setaffinity(0, {cpu})
@@ -115,9 +117,32 @@ def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, writer_pid: in
     return report
 
 
+def _affinities() -> dict[int, set[int]]:
+    """CPU affinity of every thread of this process now, by thread id."""
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            out[int(tid)] = os.sched_getaffinity(int(tid))
+        except OSError:
+            pass
+    return out
+
+
+_saved_affinity: dict[int, set[int]] | None = None
+
+
 def restore() -> None:
-    global _qos_fd
+    """Undo what :func:`apply` changed: gc.freeze, the PM QoS request, and the CPU pinning of
+    this thread and the others (so a second run in the same process can pin again)."""
+    global _qos_fd, _saved_affinity
     gc.unfreeze()
+    if _saved_affinity is not None:
+        for tid, cpus in _saved_affinity.items():
+            try:
+                os.sched_setaffinity(tid, cpus)
+            except OSError:
+                pass  # the thread has ended
+        _saved_affinity = None
     if _qos_fd is not None:
         os.close(_qos_fd)  # closing the file ends the request
         _qos_fd = None

@@ -4,7 +4,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 from hil.client import HilClient
 from hil.service import Service

@@ -4,7 +4,6 @@ import os
 import signal
 import struct
 
-import numpy as np
 import pytest
 
 from logs.info import info

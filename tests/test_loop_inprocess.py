@@ -1,5 +1,4 @@
 """The loop with the sim target in-process: lockstep, every cycle recorded, bit-exact replay."""
-import json
 from pathlib import Path
 
 import numpy as np

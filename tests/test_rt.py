@@ -32,6 +32,9 @@ def test_pinning_moves_other_threads_off_the_loop_cpu():
         assert os.sched_getaffinity(0) == {cpus[-1]}
         assert os.sched_getaffinity(other.native_id) == set(cpus[:-1])
         assert any("other thread(s) moved" in a for a in report.applied)
+        rt.restore()
+        assert os.sched_getaffinity(0) == before  # a second run can pin again
+        assert os.sched_getaffinity(other.native_id) == before
     finally:
         rt.restore()
         os.sched_setaffinity(0, before)

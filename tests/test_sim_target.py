@@ -227,7 +227,6 @@ def test_fd_target_replies_with_packed_frames_and_takes_packed_torques():
 
 def test_reply_counters_are_the_sync_counter():
     target = horizontal_target()
-    m = CodecMaster(target, False)
     for k in range(20):
         replies = target.handle(frame(ID_SYNC, target.protocol.encode_sync(k % 16)))
         assert {target.protocol.decode(r.arbitration_id, r.data).counter

@@ -1,0 +1,142 @@
+"""``hil bench``: the report's structure, and every figure a finite number or a null with a reason.
+
+No timing is asserted (the machine is shared and noisy; the bench compares figures as ratios
+against references measured in the same run). One short run (``--quick --seconds 0.3``) in a
+subprocess serves the structural tests.
+"""
+import argparse
+import json
+import math
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from hil import bench
+
+LOOP_KEYS = {"model", "rate_hz", "deadline_miss_fraction", "wake_p50_us", "wake_p99_us", "wake_max_us",
+             "compute_p50_us", "compute_p99_us", "sim_p50_us", "sim_p99_us", "phases", "frames_per_cycle"}
+TOP_FIGURES = ("cyclictest_p99_us", "wake_p99_ratio", "record_handoff_p99_us", "setpoint_latency_p99_us",
+               "zenoh_raw_p99_us")
+
+
+def _walk(v, path=""):
+    """(path, value) of every leaf."""
+    if isinstance(v, dict):
+        for k, x in v.items():
+            yield from _walk(x, f"{path}.{k}" if path else k)
+    elif isinstance(v, list):
+        for i, x in enumerate(v):
+            yield from _walk(x, f"{path}[{i}]")
+    else:
+        yield path, v
+
+
+def _explained(path, errors):
+    return any(path == e["figure"] or path.startswith(e["figure"] + ".") or path.startswith(e["figure"] + "[")
+               for e in errors)
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "bench.md"
+    p = subprocess.run([sys.executable, "-m", "hil.bench", "--quick", "--seconds", "0.3", "--out", str(out)],
+                       capture_output=True, text=True, timeout=180)
+    assert out.exists() and out.with_suffix(".json").exists(), p.stderr[-2000:]
+    return p, json.loads(out.with_suffix(".json").read_text()), out.read_text()
+
+
+def test_report_has_the_issue_figures(ran):
+    _, r, _ = ran
+    assert r["schema"] == bench.SCHEMA and r["plan"]["mode"] == "quick"
+    for key in TOP_FIGURES:
+        assert key in r
+    models = {c["model"] for c in r["loop"]}
+    assert models == set(bench.MODELS)
+    for c in r["loop"]:
+        assert LOOP_KEYS <= set(c), LOOP_KEYS - set(c)
+        assert set(c["phases"]) >= set(("setpoints_sync", "sim", "receive_decode", "law", "safety", "encode_send"))
+        if c["record"]:
+            assert "record" in c["phases"] and "record_handoff_p99_us" in c
+    for key in ("cpu_model", "cores", "kernel", "python", "load_average_start", "load_average_end"):
+        assert key in r["machine"]
+    assert [t["id"] for t in r["targets"]] == list(bench.TARGETS)
+    for t in r["targets"]:
+        assert {"target", "measured", "limit", "pass", "status"} <= set(t)
+        assert t["pass"] in (True, False, None)
+        assert t["status"] == {True: "pass", False: "FAIL", None: "not measured"}[t["pass"]]
+        if t["pass"] is not None:
+            assert t["pass"] == (t["measured"] <= t["limit"])
+    assert {"per_model", "writer", "handoff_synthetic"} <= set(r["recording"])
+    assert {"by_dof_and_frames", "rate_sweep"} <= set(r["scaling"])
+    assert r["profile"]["cprofile"]["top10"]
+
+
+def test_every_figure_is_finite_or_null_with_a_reason(ran):
+    p, r, _ = ran
+    errors = r["errors"]
+    for e in errors:
+        assert e["reason"] and e["kind"] in (bench.NOT_MEASURED, bench.NONE_MET)
+    for path, v in _walk(r):
+        if path.startswith("errors"):
+            continue
+        if v is None:
+            assert _explained(path, errors), f"{path} is null without a reason"
+        elif isinstance(v, float):
+            assert math.isfinite(v), f"{path} = {v}"
+    assert bench.unexplained(r) == []
+    # The exit status says whether anything could not be measured (a missed target is a result).
+    assert p.returncode == (1 if any(e["kind"] == bench.NOT_MEASURED for e in errors) else 0), p.stderr[-2000:]
+
+
+def test_loop_figures_never_depend_on_an_outside_tool(ran):
+    """The loop's own figures are always measured; only references may be missing."""
+    _, r, _ = ran
+    for c in r["loop"]:
+        for k in LOOP_KEYS - {"model", "phases"}:
+            assert isinstance(c[k], (int, float)) and not isinstance(c[k], bool), (c["model"], k)
+    assert isinstance(r["record_handoff_p99_us"], float)
+
+
+def test_cyclictest_is_measured_when_installed_else_null_with_the_reason(ran):
+    _, r, _ = ran
+    if shutil.which("cyclictest"):
+        assert isinstance(r["cyclictest_p99_us"], float) and r["cyclictest"]["cycles"] > 0
+        assert math.isclose(r["wake_p99_ratio"],
+                            max(c["wake_p99_us"] for c in r["loop"] if c["record"] and c["bus"] == "classic")
+                            / r["cyclictest_p99_us"])
+    else:
+        assert r["cyclictest_p99_us"] is None and r["wake_p99_ratio"] is None
+        assert any(e["figure"] == "cyclictest" and "rt-tests" in e["reason"] for e in r["errors"])
+
+
+def test_markdown_names_the_machine_and_every_target(ran):
+    _, r, md = ran
+    assert r["machine"]["cpu_model"] in md
+    for t in r["targets"]:
+        assert t["target"] in md
+    if any(t["pass"] is False for t in r["targets"]):
+        assert "## Where the time goes" in md
+
+
+def test_missing_cyclictest_is_an_error_that_names_the_package(monkeypatch, tmp_path):
+    monkeypatch.setattr(bench.shutil, "which", lambda name: None)
+    with pytest.raises(bench.BenchUnavailable, match="rt-tests"):
+        bench.cyclictest(0.01, 1000, None, 0, -1, tmp_path)
+
+
+def test_unexplained_flags_non_finite_and_unexplained_nulls():
+    r = bench.Report()
+    r.update(a=1.0, b=float("nan"), c=None, d={"e": None}, f=[None])
+    r.missing("d", "no reason needed below")
+    assert sorted(bench.unexplained(r)) == ["b: nan", "c: null without a reason", "f[0]: null without a reason"]
+
+
+def test_register_wires_the_sub_command():
+    p = argparse.ArgumentParser()
+    bench.register(p.add_subparsers(dest="command"))
+    args = p.parse_args(["bench", "--quick", "--json", "--out", "x.md", "--seconds", "1"])
+    assert args.func is bench._cmd and args.quick and args.json and args.seconds == 1.0
+    with pytest.raises(Exception, match="seconds"):
+        bench.make_plan(True, 0.0)
