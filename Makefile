@@ -5,9 +5,20 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: install demo test test-unit clean
+.PHONY: install demo test test-unit debian-deps clean
 
-install: $(STAMP)
+install: $(STAMP) debian-deps
+
+# Debian packages the project uses, installed when missing: rt-tests (cyclictest, the wake-up
+# reference of `hil bench`). The vcan runner installs user-mode-linux, kmod, iproute2 itself.
+debian-deps:
+	@command -v cyclictest >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    (apt-get install -y -q rt-tests >/dev/null 2>&1 || \
+	     (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q rt-tests >/dev/null 2>&1)) \
+	    && echo "installed rt-tests (cyclictest)" \
+	    || { echo "make: could not install Debian package rt-tests (cyclictest)" >&2; exit 1; }; \
+	  else echo "make: cyclictest missing and not root: run 'sudo apt-get install rt-tests'" >&2; exit 1; fi; }
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
