@@ -123,6 +123,7 @@ class ControlLoop:
         self._last_x = np.zeros(self.model.task_dim)
         self.events: list[dict] = []  # faults and command results, newest last (bounded)
         self.rt_report: rt.RtReport | None = None
+        self._prepared = False
         # statistics
         self.late_us = array.array("d")
         self.compute_us = array.array("d")
@@ -203,6 +204,7 @@ class ControlLoop:
     def startup(self, timeout_s: float = 1.0) -> None:
         """Read the arm's position with the drives disabled, check every drive's protocol
         version in its heartbeat, then enable the drives."""
+        self.prepare()
         r, _, _ = self._exchange(int(timeout_s * 1e9))
         if not all(r.joint_fresh):
             bad = [f"joint {j + 1}: {st.value}" for j, st in enumerate(r.joint_status) if st is not E2EStatus.OK]
@@ -210,8 +212,12 @@ class ControlLoop:
         self.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q))
         self._nmt(NmtCommand.ENABLE)
         heartbeats = list(r.heartbeats)
+        n = self.protocol.n_joints
         deadline = time.monotonic_ns() + int(timeout_s * 1e9)
         while time.monotonic_ns() < deadline:
+            # Zero-torque commands keep the drives' watchdog fed until the first cycle.
+            for fid, data in self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx):
+                self._send(fid, data)
             self._serve_embedded()
             self.collector.start_cycle(None)
             self._receive(time.monotonic_ns() + 2_000_000)
@@ -461,16 +467,31 @@ class ControlLoop:
             if self.recorder is not None:
                 self.recorder.perturbation(t_start_ns + self.wall_offset_ns, task, cycle=k)
 
-    def run(self, duration_s: float | None = None, stop=None, hook=None, hook_every: int = 50) -> LoopSummary:
-        """Run cycles for ``duration_s`` (or until ``stop`` is set, or ``hook(self)`` returns
-        True; the hook runs on this thread every ``hook_every`` cycles). Returns statistics."""
-        old_switch = sys.getswitchinterval()
+    def prepare(self) -> None:
+        """Real-time settings and a frozen heap, before the drives are enabled (slow steps such
+        as gc.collect must not fall between enabling and the first torque command, or the
+        drives' watchdog trips). Idempotent; undone by :meth:`unprepare`."""
+        if self._prepared:
+            return
+        self._old_switch = sys.getswitchinterval()
         sys.setswitchinterval(0.0005)
         lc = self.cfg.loop
         cpu = None if lc.cpu_affinity == "off" else rt.loop_cpu(None if lc.cpu_affinity == "auto" else lc.cpu_affinity)
         writer_pid = None if self.recorder is None else self.recorder.proc.pid
         self.rt_report = rt.apply(cpu, lc.sched_fifo_priority, lc.lock_memory, writer_pid,
                                   lc.cpu_dma_latency_us)
+        self._prepared = True
+
+    def unprepare(self) -> None:
+        if self._prepared:
+            sys.setswitchinterval(self._old_switch)
+            rt.restore()
+            self._prepared = False
+
+    def run(self, duration_s: float | None = None, stop=None, hook=None, hook_every: int = 50) -> LoopSummary:
+        """Run cycles for ``duration_s`` (or until ``stop`` is set, or ``hook(self)`` returns
+        True; the hook runs on this thread every ``hook_every`` cycles). Returns statistics."""
+        self.prepare()
         period, spin = self.period_ns, self.spin_ns
         t_first = time.monotonic_ns() + period
         t_end = None if duration_s is None else t_first + int(round(duration_s * 1e9))
@@ -497,8 +518,7 @@ class ControlLoop:
                     self.skipped_periods += n
                     self.skip_events += 1
         finally:
-            sys.setswitchinterval(old_switch)
-            rt.restore()
+            self.unprepare()
         elapsed = (time.monotonic_ns() - t_first) / 1e9
         return self.summary(elapsed)
 

@@ -80,7 +80,8 @@ class SimSpec:
     the packed CAN FD frames. mode: ``lockstep`` or ``realtime`` (module doc). friction,
     payload_kg (a body of mass Me held at the end-point), pulses (external force pulses),
     integrator: see :mod:`sim_target.plant`. sensors: :mod:`sim_target.sensors`. wire: emulate
-    frame durations (None: frames take no time). faults: a fault script.
+    frame durations (None: frames take no time). faults: a fault script. brakes: a joint whose
+    drive is not enabled is locked by its holding brake (False: it moves freely).
     """
 
     wall: WallSpec = field(default_factory=WallSpec)
@@ -98,6 +99,7 @@ class SimSpec:
     sensors: SensorSpec = field(default_factory=SensorSpec)
     wire: WireSpec | None = None
     faults: tuple[FaultSpec, ...] = ()
+    brakes: bool = True  # joints of drives that are not enabled are held (holding brakes)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -250,7 +252,23 @@ class SimTarget:
     def _step_period(self) -> None:
         self._watchdog()
         tau = np.array([d.applied_torque(lim) for d, lim in zip(self.drives, self.torque_limits)])
+        if not self.spec.brakes:
+            self.plant.step(tau, self.period_s)
+            return
+        # Holding brakes: a joint whose drive is not enabled (boot, disabled, fault) is locked,
+        # as on a real arm, so a disabled arm does not fall before the controller takes it.
+        braked = np.array([d.state is not DriveState.ENABLED for d in self.drives])
+        if braked.all():
+            q, dq = self.plant.q.copy(), np.zeros_like(self.plant.dq)
+            self.plant.dq = dq
+            self.plant.step(tau * 0.0, self.period_s)
+            self.plant.q, self.plant.dq = q, dq
+            return
+        q_before = self.plant.q.copy()
         self.plant.step(tau, self.period_s)
+        if braked.any():
+            self.plant.q = np.where(braked, q_before, self.plant.q)
+            self.plant.dq = np.where(braked, 0.0, self.plant.dq)
 
     def _wall_t(self) -> float:
         now = self.clock()

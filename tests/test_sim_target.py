@@ -243,7 +243,7 @@ def test_realtime_mode_follows_the_clock_and_the_watchdog_trips_without_syncs():
     clock["t"] += 0.0105
     m.sync()
     assert target.plant.t == pytest.approx(0.010)  # whole periods up to the wall clock
-    assert target.plant.dq[0] < 0  # and the arm fell meanwhile
+    assert np.all(target.plant.dq == 0.0) and np.all(target.plant.q == 0.0)  # held by its brakes
     m.nmt(NmtCommand.ENABLE)
     m.torque(0, 1.0)
     clock["t"] += 0.1
@@ -289,3 +289,24 @@ def test_payload_weight_reaches_the_controller_through_the_ft_frames():
     m = CodecMaster(target, False)
     r = m.cycle()
     assert r.ft_fresh and r.f_int[1] < 0 and E2EStatus.OK is r.ft_status
+
+
+def test_disabled_drives_hold_their_joints_with_brakes_unless_brakes_are_off():
+    model = planar_chain([0.5, 0.4], [2.0, 1.5], gravity=(0, -9.81, 0))
+    held = SimTarget(model, Protocol(2), PERIOD, [0.0, 0.0], SimSpec())
+    free = SimTarget(planar_chain([0.5, 0.4], [2.0, 1.5], gravity=(0, -9.81, 0)), Protocol(2), PERIOD,
+                     [0.0, 0.0], SimSpec(brakes=False))
+    for target in (held, free):
+        m = Master(target, target.protocol)
+        for _ in range(20):
+            m.sync()
+    assert np.all(held.plant.q == 0.0) and np.all(held.plant.dq == 0.0)
+    assert free.plant.dq[0] < 0  # without brakes the disabled arm falls
+    # One enabled drive, one faulted: the faulted joint stays locked, the other moves.
+    m = Master(held, held.protocol)
+    m.nmt(NmtCommand.ENABLE)
+    held.drives[1].trip(1)
+    for _ in range(10):
+        m.torque(0, 0.0)
+        m.sync()
+    assert held.plant.dq[1] == 0.0 and held.plant.q[1] == 0.0 and held.plant.dq[0] < 0

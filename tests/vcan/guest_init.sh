@@ -70,5 +70,7 @@ step "cd $HIL_VCAN_REPO" cd "$HIL_VCAN_REPO"
 
 echo "hil-vcan: vcan0 is up in the guest; running pytest"
 eval "set -- $HIL_VCAN_ARGS"
-"$HIL_VCAN_PYTHON" -m pytest "$@"
+# The harness runs nicer than the processes under test (tests/vcan/vcanlib.py: system_under_test).
+export HIL_VCAN_HARNESS_NICE=10
+nice -n "$HIL_VCAN_HARNESS_NICE" "$HIL_VCAN_PYTHON" -m pytest "$@"
 finish "$?"

@@ -47,6 +47,7 @@ GUEST_MARK = b"hil-vcan: guest init started"
 EXIT_USAGE, EXIT_NO_STATUS, EXIT_TIMEOUT = 2, 3, 4
 DEFAULT_PYTEST_ARGS = ["-m", "vcan", "tests/vcan"]
 PR_SET_CHILD_SUBREAPER = 36
+HARNESS_NICE = 10  # pytest runs this much nicer than hil sim / hil run (vcanlib.system_under_test)
 
 
 def say(msg: str) -> None:
@@ -155,9 +156,11 @@ def delete_vcan0() -> None:
 
 
 def run_host(python: str, pytest_args: list[str], timeout_s: float, tmp: Path) -> int:
-    env = dict(os.environ, HIL_VCAN_RUNNER="host", TMPDIR=str(tmp / "tmp"), PYTHONUNBUFFERED="1")
+    env = dict(os.environ, HIL_VCAN_RUNNER="host", TMPDIR=str(tmp / "tmp"), PYTHONUNBUFFERED="1",
+               HIL_VCAN_HARNESS_NICE=str(HARNESS_NICE))
     (tmp / "tmp").mkdir()
-    cmd = [python, "-m", "pytest", *pytest_args]
+    # The harness runs nicer than the processes under test (tests/vcan/vcanlib.py).
+    cmd = ["nice", "-n", str(HARNESS_NICE), python, "-m", "pytest", *pytest_args]
     say(f"vcan0 is up on this host; running {shlex.join(cmd)}")
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, start_new_session=True)
     try:
@@ -180,10 +183,18 @@ def build_shim(tmp: Path) -> Path:
     return so
 
 
+_RUNNER_VARS = {"HIL_VCAN_DIR", "HIL_VCAN_REPO", "HIL_VCAN_PYTHON", "HIL_VCAN_ARGS", "HIL_VCAN_COLOR",
+                "HIL_VCAN_COLUMNS", "HIL_VCAN_RUNNER", "HIL_VCAN_HARNESS_NICE", "HIL_VCAN_MODE",
+                "HIL_VCAN_TIMEOUT"}
+
+
 def write_init(tmp: Path, python: str, pytest_args: list[str]) -> Path:
     """A per-run init that sets the guest's parameters and runs guest_init.sh (kept in the repo)."""
     color = "yes" if sys.stdout.isatty() else "no"
     columns = shutil.get_terminal_size((100, 24)).columns
+    # Test knobs (HIL_VCAN_RATE_HZ...) reach the guest; the init has no environment of its own.
+    knobs = "".join(f"export {k}={shlex.quote(v)}\n" for k, v in sorted(os.environ.items())
+                    if k.startswith("HIL_VCAN_") and k not in _RUNNER_VARS)
     init = tmp / "init"
     init.write_text(
         "#!/bin/sh\n"
@@ -193,12 +204,15 @@ def write_init(tmp: Path, python: str, pytest_args: list[str]) -> Path:
         f"export HIL_VCAN_ARGS={shlex.quote(shlex.join(pytest_args))}\n"
         f"export HIL_VCAN_COLOR={color}\n"
         f"export HIL_VCAN_COLUMNS={columns}\n"
-        f"exec /bin/sh {shlex.quote(str(HERE / 'guest_init.sh'))}\n")
+        + knobs
+        + f"exec /bin/sh {shlex.quote(str(HERE / 'guest_init.sh'))}\n")
     init.chmod(0o755)
     return init
 
 
-def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path) -> int:
+def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path, limit_s: float) -> int:
+    """Boot UML, stream its console, return pytest's status. timeout_s: what is left of the
+    overall limit limit_s."""
     modules = glob.glob("/usr/lib/uml/modules/*/kernel/drivers/net/can/vcan.ko")
     if not modules:
         raise RunnerError("user-mode-linux is installed but has no vcan.ko under /usr/lib/uml/modules")
@@ -257,7 +271,7 @@ def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path) ->
     if timed_out:
         if not streaming:
             sys.stderr.buffer.write(bytes(boot_log[-4000:]))
-        say(f"FAILED: time limit of {timeout_s:g} s reached; killed User-Mode Linux "
+        say(f"FAILED: time limit of {limit_s:g} s reached; killed User-Mode Linux "
             f"(process group {proc.pid}). Raise it with --timeout or HIL_VCAN_TIMEOUT.")
         return EXIT_TIMEOUT
     status_file = tmp / "status"
@@ -330,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             ensure_packages({UML: "user-mode-linux", "insmod": "kmod", "ip": "iproute2",
                              "gcc": "gcc", "/usr/include/stdio.h": "libc6-dev"})
-            rc = run_uml(python, pytest_args, args.timeout - (time.monotonic() - t0), tmp)
+            rc = run_uml(python, pytest_args, args.timeout - (time.monotonic() - t0), tmp, args.timeout)
     except RunnerError as exc:
         say(f"error: {exc}")
         rc = exc.code

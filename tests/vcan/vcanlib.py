@@ -53,6 +53,12 @@ class Proc:
                                       stderr=subprocess.PIPE, text=True, start_new_session=True)
         self._reader = threading.Thread(target=self._read, name=f"stderr-{name}", daemon=True)
         self._reader.start()
+        self._out: list[str] = []
+        self._out_reader = None
+        if self.popen.stdout is not None:
+            self._out_reader = threading.Thread(target=lambda: self._out.append(self.popen.stdout.read()),
+                                                name=f"stdout-{name}", daemon=True)
+            self._out_reader.start()
         self.stdout_text: str | None = None
 
     @property
@@ -97,22 +103,22 @@ class Proc:
         os.kill(self.pid, sig)
 
     def stop(self, timeout_s: float = 20.0) -> int:
-        """SIGTERM, wait; returns the exit status. Collects stdout."""
+        """SIGTERM, wait; returns the exit status (``stdout_text`` holds what it printed)."""
         if self.popen.poll() is None:
             self.popen.send_signal(signal.SIGTERM)
-        try:
-            out, _ = self.popen.communicate(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(f"{self.name} did not exit within {timeout_s} s of SIGTERM:\n"
-                                 f"{self.stderr()}") from None
-        self._reader.join(5.0)
-        self.stdout_text = out
-        return self.popen.returncode
+        return self.wait(timeout_s, "of SIGTERM")
 
-    def wait(self, timeout_s: float) -> int:
-        out, _ = self.popen.communicate(timeout=timeout_s)
-        self._reader.join(5.0)
-        self.stdout_text = out
+    def wait(self, timeout_s: float, what: str = "") -> int:
+        """Wait for the exit; returns the exit status (``stdout_text`` holds what it printed)."""
+        try:
+            self.popen.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{self.name} did not exit within {timeout_s} s {what}:\n"
+                                 f"{self.stderr()}") from None
+        self._reader.join(10.0)
+        if self._out_reader is not None:
+            self._out_reader.join(10.0)
+            self.stdout_text = "".join(self._out)
         return self.popen.returncode
 
     def kill_group(self) -> None:
@@ -178,3 +184,18 @@ class NotifySocket:
 def hil(*args: str) -> list[str]:
     """argv of the ``hil`` command line in this interpreter."""
     return [sys.executable, "-m", "hil.cli", *args]
+
+
+def system_under_test(argv: list[str]) -> list[str]:
+    """``argv`` at the runner's own priority, above the test harness.
+
+    The runner starts pytest ``HIL_VCAN_HARNESS_NICE`` (10) steps nicer than itself, so that on
+    User-Mode Linux's single CPU the harness (this process, its Zenoh session, an injector
+    starting up) cannot starve ``hil sim`` and ``hil run`` of the CPU for three cycles in a row
+    (a stale-data fault at 250 Hz). The processes under test get the runner's priority back
+    (``nice -n -10``; root only). Without root, or outside the runner, argv is unchanged.
+    """
+    steps = int(os.environ.get("HIL_VCAN_HARNESS_NICE", "0"))
+    if steps > 0 and os.geteuid() == 0:
+        return ["nice", "-n", str(-steps), *argv]
+    return argv

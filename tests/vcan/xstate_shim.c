@@ -16,11 +16,15 @@
  * expanding "%s", insmod fails with "Invalid parameters", Python segfaults) - seen here.
  *
  * So this shim keeps UML on the XSTATE path and fixes only the size: a SETREGSET of a size the
- * host refuses becomes GETREGSET of the host's whole area, UML's bytes copied over its start, and
- * SETREGSET of the whole area. Everything UML knows about (all of x87, SSE, AVX, AVX-512) is
- * saved and restored exactly; state beyond UML's buffer (AMX tiles) is left as the host process
- * has it. GETREGSET needs nothing: the kernel truncates it to the caller's buffer. Every other
- * ptrace request goes straight to glibc's. When the sizes match, it changes nothing.
+ * host refuses becomes a SETREGSET of the host's size, UML's bytes first and zeros after them.
+ * Everything UML knows about (x87, SSE, AVX, AVX-512, and the XSAVE header that says which
+ * components are in use) is restored exactly. Components past UML's buffer are AMX tile data,
+ * which no guest process can use (it needs a permission UML does not grant), so the header marks
+ * them unused and the kernel puts them in their initial state whatever the zeros say. GETREGSET
+ * needs nothing: the kernel truncates it to the caller's buffer. The host's size is learnt once,
+ * from one GETREGSET with a large buffer. Every other ptrace request goes straight to glibc's;
+ * when the sizes match, nothing changes. (Reading the whole area before each write instead
+ * doubled the cost of every guest system call here: 7 us -> 17 us.)
  */
 #define _GNU_SOURCE
 #include <dlfcn.h>
@@ -37,6 +41,7 @@ typedef long (*ptrace_fn)(int, pid_t, void *, void *);
 
 static ptrace_fn real_ptrace;
 /* UML's tracer runs on one host thread (one UML CPU), so one static buffer suffices. */
+static size_t host_size;
 static unsigned char whole[64 * 1024] __attribute__((aligned(64)));
 
 long ptrace(int request, ...)
@@ -52,12 +57,17 @@ long ptrace(int request, ...)
         real_ptrace = (ptrace_fn)dlsym(RTLD_NEXT, "ptrace");
     if (request == PTRACE_SETREGSET && (long)addr == NT_X86_XSTATE && data != NULL) {
         struct iovec *theirs = data;
-        struct iovec mine = { whole, sizeof whole };
-        long r = real_ptrace(PTRACE_GETREGSET, pid, addr, &mine);
-        if (r < 0)
-            return r;
-        if (theirs->iov_len != mine.iov_len) {
-            size_t n = theirs->iov_len < mine.iov_len ? theirs->iov_len : mine.iov_len;
+        if (!host_size) {
+            struct iovec probe = { whole, sizeof whole };
+            long r = real_ptrace(PTRACE_GETREGSET, pid, addr, &probe);
+            if (r < 0)
+                return r;
+            host_size = probe.iov_len;
+            memset(whole, 0, sizeof whole);
+        }
+        if (theirs->iov_len != host_size) {
+            size_t n = theirs->iov_len < host_size ? theirs->iov_len : host_size;
+            struct iovec mine = { whole, host_size };
             memcpy(whole, theirs->iov_base, n);
             return real_ptrace(PTRACE_SETREGSET, pid, addr, &mine);
         }
