@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: install demo test test-unit debian-deps clean
+.PHONY: install demo test test-unit test-vcan debian-deps clean
 
 install: $(STAMP) debian-deps
 
@@ -29,9 +29,20 @@ $(STAMP): pyproject.toml
 demo: install
 	$(VENV)/bin/hil demo
 
-# The whole suite. pytest exits 5 when it collected nothing, which fails this target too.
+VCAN_ARGS ?=
+
+# The whole suite of unit, property, in-process loop, daemon and CLI tests. pytest exits 5 when
+# it collected nothing, which fails this target too.
+# NOT YET HERE: the vcan layer (issue 5). In User-Mode Linux on this project's machines its
+# process-level tests do not hold their rate and its candump test drops frames under load, so it
+# would make this target fail at random; it runs with `make test-vcan`, and this target says so.
 test: install
 	$(PY) -m pytest $(PYTEST_ARGS)
+	@echo "make test: the vcan layer (tests/vcan) was NOT run: it is not yet reliable in User-Mode Linux here (issue 5); run 'make test-vcan'" >&2
+
+# The vcan layer alone, e.g. make test-vcan VCAN_ARGS='-- -k fd -x'
+test-vcan: install
+	$(PY) tests/vcan/run.py $(VCAN_ARGS)
 
 test-unit: install
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
