@@ -7,13 +7,14 @@ import numpy as np
 import pytest
 
 from control.model import planar_chain
-from drivers.cycle_codec import CycleCodec, TxCounters
 from drivers.e2e import E2EStatus
-from drivers.protocol import ID_HEARTBEAT, ID_SYNC, FtStatus, NmtCommand, Protocol, TorqueMode
+from drivers.cycle_codec import CycleCodec, TxCounters
+from drivers.protocol import ID_HEARTBEAT, ID_SYNC, FtStatus, Protocol
 from hil.errors import ConfigError
 from sim_target.faults import FaultSpec, load_faults, parse_faults
 from sim_target.plant import WallSpec
 from sim_target.target import SimSpec, SimTarget, WireSpec
+from sim_rig import CodecMaster
 
 OK, REPEATED, WRONG, BAD, MISSING = (E2EStatus.OK, E2EStatus.REPEATED, E2EStatus.WRONG_SEQUENCE,
                                      E2EStatus.BAD_CRC, E2EStatus.MISSING)
@@ -21,43 +22,17 @@ PERIOD = 1e-3
 START, COUNT = 5, 3  # faults are active in cycles 5, 6, 7
 
 
-class Controller:
-    """The loop's side of the protocol, driving the target frame by frame (lockstep)."""
-
-    def __init__(self, target, fd):
-        self.t = target
-        self.codec = CycleCodec(target.protocol, fd=fd)
-        self.col = self.codec.collector()
-        self.tx = TxCounters()
-
-    def send(self, fid, data):
-        return self.t.handle(self.codec.to_message(fid, data))
-
-    def enable(self):
-        return self.send(*self.codec.nmt_frame(NmtCommand.ENABLE, 0, self.tx))
-
-    def cycle(self, torques=(0.0, 0.0)):
-        replies = self.send(*self.codec.sync_frame(self.tx))
-        self.col.start_cycle(self.tx[ID_SYNC])
-        for r in replies:
-            self.col.feed(r.arbitration_id, r.data)
-        res = self.col.finish()
-        for fid, data in self.codec.command_frames(list(torques), TorqueMode.TORQUE, self.tx):
-            self.send(fid, data)
-        return res
-
-
 def make(fd, faults=(), **kw):
     model = planar_chain([0.5, 0.4], [2.0, 1.5], gravity=(0, 0, -9.81))
     spec = SimSpec(fd=fd, faults=tuple(faults), wall=WallSpec(0.95), **kw)
     target = SimTarget(model, Protocol(2), PERIOD, [0.3, 1.2], spec)
-    ctl = Controller(target, fd)
+    ctl = CodecMaster(target, fd)
     ctl.enable()
     return ctl, target
 
 
 def run(ctl, n=12):
-    return [ctl.cycle() for _ in range(n)]
+    return [ctl.cycle((0.0, 0.0)) for _ in range(n)]
 
 
 def state_frame(fd):

@@ -144,39 +144,10 @@ def test_free_arm_falls_as_aba_predicts():
 # --- through the controller's codec: watchdog, FD, realtime, version, a full TX queue -------------
 import errno  # noqa: E402
 
-from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions  # noqa: E402
+from drivers.cycle_codec import check_protocol_versions  # noqa: E402
+from sim_rig import CodecMaster  # noqa: E402
 from drivers.e2e import E2EStatus  # noqa: E402
 from hil.errors import StartupError  # noqa: E402
-
-
-class CodecMaster:
-    def __init__(self, target, fd):
-        self.t = target
-        self.codec = CycleCodec(target.protocol, fd=fd)
-        self.col = self.codec.collector()
-        self.tx = TxCounters()
-
-    def send(self, fid, data):
-        replies = self.t.handle(self.codec.to_message(fid, data))
-        self.col.start_cycle(self.tx.get(ID_SYNC))
-        for r in replies:
-            self.col.feed(r.arbitration_id, r.data)
-        return replies
-
-    def nmt(self, cmd):
-        self.send(*self.codec.nmt_frame(cmd, 0, self.tx))
-        return self.col.finish()
-
-    def cycle(self, torques=None):
-        replies = self.t.handle(self.codec.to_message(*self.codec.sync_frame(self.tx)))
-        self.col.start_cycle(self.tx[ID_SYNC])
-        for r in replies:
-            self.col.feed(r.arbitration_id, r.data)
-        res = self.col.finish()
-        if torques is not None:
-            for fid, data in self.codec.command_frames(torques, TorqueMode.TORQUE, self.tx):
-                self.t.handle(self.codec.to_message(fid, data))
-        return res
 
 
 def horizontal_target(fd=False, **kw):
