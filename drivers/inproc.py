@@ -45,6 +45,20 @@ class InProcessBus(can.BusABC):
                 if peer._waiting:  # Event.set takes a lock (~4 us): only when someone waits
                     peer._event.set()
 
+    def recv_nowait(self) -> can.Message | None:
+        """The next waiting frame or None, without python-can's ``recv`` machinery (~1.6 us a
+        call, measured; the loop polls ~19 times a cycle for a 7-DOF arm). Filters still apply."""
+        if not self._open:
+            raise can.CanOperationError("cannot receive on a closed in-process bus")
+        q = self._queue
+        if self._filters is None:
+            return q.popleft() if q else None
+        while q:
+            msg = q.popleft()
+            if self._matches_filters(msg):
+                return msg
+        return None
+
     def _recv_internal(self, timeout: float | None):
         if not self._open:
             raise can.CanOperationError("cannot receive on a closed in-process bus")

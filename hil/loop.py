@@ -163,9 +163,10 @@ class ControlLoop:
         col, bus, health = self.collector, self.bus, self.bus_health
         record = self.recorder is not None
         embedded = self.embedded is not None
+        poll = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
         while True:
             if embedded:
-                msg = bus.recv(timeout=0.0)
+                msg = poll()
             else:
                 remaining = deadline_ns - time.monotonic_ns()
                 if remaining <= 0 or col.complete:

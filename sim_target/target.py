@@ -363,8 +363,9 @@ class SimTarget:
         them; call again (or :meth:`flush`) to release later ones.
         """
         n = 0
+        poll = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
         while True:
-            msg = bus.recv(timeout=0.0)
+            msg = poll()
             if msg is None:
                 break
             n += 1

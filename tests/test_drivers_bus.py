@@ -146,3 +146,27 @@ def test_socketcan_that_cannot_open_is_a_bus_error():
     # This machine's kernel has no CAN (or no such interface): either way a typed BusError.
     with pytest.raises(BusError, match="cannot open socketcan bus 'hil-no-such-can'"):
         open_bus(BusSpec("socketcan", "hil-no-such-can", fd=True, receive_ids=(0x181,)))
+
+
+def test_inproc_recv_nowait_matches_recv_with_and_without_filters():
+    import can
+
+    from drivers.inproc import InProcessBus
+
+    a = InProcessBus("nowait-test")
+    b = InProcessBus("nowait-test")
+    c = InProcessBus("nowait-test", can_filters=[{"can_id": 0x181, "can_mask": 0x7FF}])
+    try:
+        assert b.recv_nowait() is None
+        for fid in (0x080, 0x181, 0x182):
+            a.send(can.Message(arbitration_id=fid, data=b"\x01", is_extended_id=False))
+        assert [b.recv_nowait().arbitration_id for _ in range(3)] == [0x080, 0x181, 0x182]
+        assert b.recv_nowait() is None
+        assert c.recv_nowait().arbitration_id == 0x181 and c.recv_nowait() is None
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+    import pytest
+
+    with pytest.raises(can.CanOperationError):
+        b.recv_nowait()
