@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import array
 import json
+import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol,
 from hil import rt
 from hil.config import Config
 from hil.controller import LAWS, Controller, CycleOutput
-from hil.errors import StartupError
+from hil.errors import LogError, StartupError
 from hil.commands import parse_command, reply_error, reply_ok
 from hil.errors import CommandError
 from hil.safety import FAULT_NAMES, Health
@@ -51,7 +52,8 @@ from logs.schema import (
 )
 
 STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
-RESET_TIMEOUT_CYCLES = 200  # a reset_fault waits this long for the drives to leave FAULT
+RESET_TIMEOUT_CYCLES = 200
+_ONE_F8, _TWO_F8 = struct.Struct("<d"), struct.Struct("<dd")  # a reset_fault waits this long for the drives to leave FAULT
 
 
 @dataclass
@@ -89,8 +91,10 @@ class ControlLoop:
         self.model = controller.model
         n, m = protocol.n_joints, self.model.task_dim
         self.layout = CycleLayout(n, m)
-        self._vals = np.zeros(self.layout.size)
-        self._sl = {k: v[0] for k, v in self.layout.slices.items()}
+        self._record_bytes = 8 * self.layout.size
+        self._static_cache: dict[str, tuple] = {}
+        if sys.byteorder != "little":
+            raise LogError("the cycle record is packed little-endian; this host is big-endian")
         # The per-cycle codec is the one place that knows the frames (classic or CAN FD packed);
         # the collector decodes, supervises end to end and applies only valid frames.
         self.codec = CycleCodec(protocol, fd=cfg.bus.fd)
@@ -413,37 +417,12 @@ class ControlLoop:
         ph.append(t_safety - t_law)
         ph.append(t_end - t_safety)
         if self.recorder is not None:
-            v, sl, terms = self._vals, self._sl, out.terms
-            v[sl["wake_late_us"]] = late_us
-            v[sl["compute_us"]] = compute_us
-            v[sl["q"]] = self.q
-            v[sl["dq"]] = self.dq
-            v[sl["f_int"]] = self.f_int
-            v[sl["x"]] = terms.x
-            v[sl["v"]] = terms.v
-            v[sl["x0"]] = sp.x0
-            v[sl["v0"]] = sp.v0
-            v[sl["K"]] = sp.K.ravel()
-            v[sl["B"]] = sp.B.ravel()
-            v[sl["f_elastic"]] = terms.f_elastic
-            v[sl["f_viscous"]] = terms.f_viscous
-            v[sl["tau_impedance"]] = terms.tau_impedance
-            v[sl["tau_gravity"]] = terms.tau_gravity
-            v[sl["tau_cmd"]] = terms.tau
-            v[sl["tau_limited"]] = res.tau
-            v[sl["law"]] = law
-            v[sl["M"]] = sp.M.ravel()
-            v[sl["tau_force"]] = terms.tau_force
-            v[sl["tau_dynamics"]] = terms.tau_dynamics
-            v[sl["wrench"]] = wrench
-            v[sl["posture"]] = posture[0]
-            v[sl["posture_gains"]] = (posture[1], posture[2])
-            v[sl["tau_posture"]] = terms.tau_posture
+            values = self._pack_values(late_us, compute_us, out.terms, sp, res.tau, law, wrench, posture)
             hbits = ((HEALTH_STATE_FRESH if health.state_fresh else 0) | (HEALTH_FT_FRESH if health.ft_fresh else 0)
                      | (HEALTH_DRIVE_FAULT if health.drive_fault else 0) | (HEALTH_BUS_ERROR if health.bus_error else 0))
             header = (k, t_start_ns, t_start_ns + self.wall_offset_ns, int(flags),
                       min(rejected, 65535), min(missing, 65535), int(overrun), hbits, cmd_bits, res.category)
-            self.recorder.cycle(header, v, self._frames)
+            self.recorder.cycle(header, values, self._frames)
             self._frames = []
             self.record_ns.append(time.monotonic_ns() - t_end)
         if self._pulses is not None:
@@ -522,6 +501,33 @@ class ControlLoop:
             self.unprepare()
         elapsed = (time.monotonic_ns() - t_first) / 1e9
         return self.summary(elapsed)
+
+    def _static(self, key: str, arr) -> bytes:
+        """The bytes of a value that rarely changes (gains, X0 when settled...): packed again
+        only when the smoother hands over a new array object."""
+        hit = self._static_cache.get(key)
+        if hit is not None and hit[0] is arr:
+            return hit[1]
+        b = np.asarray(arr, dtype="<f8").tobytes()
+        self._static_cache[key] = (arr, b)
+        return b
+
+    def _pack_values(self, late_us, compute_us, terms, sp, tau_limited, law, wrench, posture) -> bytes:
+        """The cycle record's float64 payload, in the order of logs.schema.cycle_fields, packed
+        straight to bytes (about half the cost of filling an array field by field)."""
+        st = self._static
+        b = b"".join((
+            _TWO_F8.pack(late_us, compute_us), self.q.tobytes(), self.dq.tobytes(), self.f_int.tobytes(),
+            terms.x.tobytes(), terms.v.tobytes(), st("x0", sp.x0), st("v0", sp.v0), st("K", sp.K),
+            st("B", sp.B), terms.f_elastic.tobytes(), terms.f_viscous.tobytes(),
+            terms.tau_impedance.tobytes(), terms.tau_gravity.tobytes(), terms.tau.tobytes(),
+            tau_limited.tobytes(), _ONE_F8.pack(law), st("M", sp.M), terms.tau_force.tobytes(),
+            terms.tau_dynamics.tobytes(), st("wrench", wrench), st("posture", posture[0]),
+            _TWO_F8.pack(posture[1], posture[2]), terms.tau_posture.tobytes(),
+        ))
+        if len(b) != self._record_bytes:
+            raise LogError(f"cycle record has {len(b)} bytes, the layout says {self._record_bytes}")
+        return b
 
     PHASES = ("setpoints_sync", "sim", "receive_decode", "law", "safety", "encode_send")
 

@@ -49,10 +49,17 @@ PIPE_BYTES = 1 << 20
 class Recorder:
     def __init__(self, path: str | Path, meta: dict, max_backlog_bytes: int = 256 << 20, *,
                  rotate_mib: float | None = None, rotate_s: float | None = None,
-                 flush_s: float | None = FLUSH_S):
+                 flush_s: float | None = FLUSH_S, batch_records: int = 16, batch_s: float = 0.02):
         """path: the .mcap file (with rotation, files ``<stem>-0001.mcap``... beside it).
         rotate_mib / rotate_s: start a new file every N MiB / N s of recorded time (None: off).
-        flush_s: the writer closes a chunk at least this often [s] (None: only when full)."""
+        flush_s: the writer closes a chunk at least this often [s] (None: only when full).
+        batch_records / batch_s: records are written down the pipe in batches of this many, or
+        at least this often [s]; a process killed outright loses at most that batch."""
+        self.batch_records = max(1, int(batch_records))
+        self.batch_s = float(batch_s)
+        self._pending: list[bytes] = []
+        self._pending_n = 0
+        self._pending_t0 = 0.0
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -103,9 +110,11 @@ class Recorder:
     def pack_frame(t_ns: int, frame_id: int, flags: int, data: bytes) -> bytes:
         return FRAME_HEADER.pack(t_ns, frame_id, flags, len(data)) + bytes(data)
 
-    def cycle(self, header: tuple, values: np.ndarray, frames: list[bytes]) -> None:
-        """One cycle record, and the CAN frames it sent and received, in one write."""
-        body = CYCLE_HEADER.pack(*header) + values.astype("<f8", copy=False).tobytes()
+    def cycle(self, header: tuple, values: np.ndarray | bytes, frames: list[bytes]) -> None:
+        """One cycle record, and the CAN frames it sent and received. ``values``: the float64
+        array of the layout, or its bytes already packed little-endian."""
+        raw = values if isinstance(values, bytes) else values.astype("<f8", copy=False).tobytes()
+        body = CYCLE_HEADER.pack(*header) + raw
         parts = [RECORD_HEADER.pack(KIND_CYCLE, len(body)), body]
         if frames:
             fb = b"".join(frames)
@@ -149,8 +158,28 @@ class Recorder:
             self._backlog.popleft()
 
     def _write(self, data: bytes, n_records: int) -> None:
+        """Queue a record; the queue goes down the pipe in one write per ``batch_records``
+        records or ``batch_s`` seconds, whichever comes first. One pipe write per cycle cost
+        ~3-5 us and woke the writer; batching takes that off most cycles (and off the p99)."""
         if self.closed:
             raise LogError("recorder is closed")
+        pending = self._pending
+        if not pending:
+            self._pending_t0 = time.monotonic()
+        pending.append(data)
+        self._pending_n += n_records
+        if len(pending) >= self.batch_records or time.monotonic() - self._pending_t0 >= self.batch_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the queued records now (also done by close())."""
+        if self._pending:
+            data, n = b"".join(self._pending), self._pending_n
+            self._pending.clear()
+            self._pending_n = 0
+            self._emit(data, n)
+
+    def _emit(self, data: bytes, n_records: int) -> None:
         if self._backlog:
             self._flush_backlog()
         if self.dropped != self._stats_sent_dropped and not self._backlog:
@@ -185,6 +214,7 @@ class Recorder:
         if self.closed:
             return self._result
         deadline = time.monotonic() + timeout_s
+        self.flush()
         if self.proc.poll() is None:
             final = self._stats_payload()
             self._backlog.append(memoryview(final))
