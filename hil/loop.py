@@ -492,9 +492,12 @@ class ControlLoop:
                 late = time.monotonic_ns() - t_next
                 if late > period // 2:
                     # Too late to start this slot usefully: skip to the next period boundary
-                    # instead of running cycles back to back. Counted, never absorbed.
+                    # instead of running cycles back to back. Counted, never absorbed (slots
+                    # past the end of a timed run are not counted).
                     n = late // period + 1
-                    t_next += n * period
+                    if t_end is not None:
+                        n = min(n, max(0, -(-(t_end - t_next) // period)))
+                    t_next += (late // period + 1) * period
                     self.skipped_periods += n
                     self.skip_events += 1
         finally:
