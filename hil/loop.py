@@ -15,7 +15,6 @@ Python callback thread competes for the GIL), records leave through the non-bloc
 from __future__ import annotations
 
 import array
-import json
 import struct
 import sys
 import time
@@ -32,15 +31,11 @@ from hil import rt
 from hil.config import Config
 from hil.controller import LAWS, Controller, CycleOutput
 from hil.errors import LogError, StartupError
-from hil.commands import parse_command, reply_error, reply_ok
-from hil.errors import CommandError
+from hil.operator import OperatorMixin
 from hil.safety import FAULT_NAMES, Health
 from hil.setpoint import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
-    COMMAND_DISABLE,
-    COMMAND_ENABLE,
-    COMMAND_RESET,
     FRAME_FD,
     FRAME_REJECTED,
     FRAME_TX,
@@ -52,8 +47,7 @@ from logs.schema import (
 )
 
 STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
-RESET_TIMEOUT_CYCLES = 200
-_ONE_F8, _TWO_F8 = struct.Struct("<d"), struct.Struct("<dd")  # a reset_fault waits this long for the drives to leave FAULT
+_ONE_F8, _TWO_F8 = struct.Struct("<d"), struct.Struct("<dd")
 
 
 @dataclass
@@ -81,7 +75,7 @@ def _pct(a: array.array, p: float) -> float:
     return float(np.percentile(np.frombuffer(a, dtype=float), p)) if len(a) else 0.0
 
 
-class ControlLoop:
+class ControlLoop(OperatorMixin):
     def __init__(self, cfg: Config, controller: Controller, protocol: Protocol, bus: can.BusABC,
                  recorder: Recorder | None, setpoints, embedded=None):
         """setpoints: has ``poll() -> list[SetpointMessage]`` (a SetpointServer, or a fake).
@@ -251,122 +245,6 @@ class ControlLoop:
         self.enabled = False
 
     # --- the cycle -----------------------------------------------------------------------------
-    def _drain_setpoints(self) -> None:
-        got = False
-        for m in self.setpoints.poll():
-            self._take_setpoint(m)
-            got = got or m.request is not None
-        now = self.cycles
-        if got:
-            self._last_setpoint_cycle = now
-        elif (np.any(self.smoother.target.v0 != 0.0)
-              and now - self._last_setpoint_cycle > self._stale_cycles):
-            # A moving stream went silent: stop following V0, hold the pose where X0 is now.
-            self.smoother.hold()
-            self._event(3, "setpoint_stale", f"no setpoint for {self.cfg.controller.setpoint_timeout_s} s "
-                        "while V0 != 0: holding the last pose")
-        self._handle_commands()
-
-    # --- commands and events ------------------------------------------------------------------
-    def _event(self, level: int, name: str, message: str) -> None:
-        t = time.time_ns()
-        ev = {"t_ns": t, "level": level, "name": name, "message": message, "cycle": self.cycles}
-        self.events.append(ev)
-        del self.events[:-100]
-        if self.recorder is not None:
-            self.recorder.event(t, level, name, message)
-        publish = getattr(self.setpoints, "publish_event", None)
-        if publish is not None:
-            publish(ev)
-
-    def status(self) -> dict:
-        sp = self.smoother.active if self.smoother is not None else None
-        return {
-            "robot": self.cfg.robot.name, "cycles": self.cycles, "rate_hz": self.cfg.loop.rate_hz,
-            "deadline_misses": self.deadline_misses, "enabled": self.safety.enabled and not self.safety.latched,
-            "stop_category": self.safety.category,
-            "latched_faults": {FAULT_NAMES[f]: r for f, r in self.safety.latched.items()},
-            "drives": [s.name.lower() for s in self.drive_state],
-            "rejected_frames": self.rejected_frames, "missing_frames": self.missing_frames,
-            "x": self._last_x.tolist(),
-            "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
-                                                 "M": sp.M.tolist(), "law": self.smoother.law},
-        }
-
-    def _handle_commands(self) -> None:
-        poll = getattr(self.setpoints, "poll_commands", None)
-        if poll is None:
-            return
-        for query in poll():
-            reply = self._command(query)
-            if reply is not None:
-                self.setpoints.reply(query, reply)
-
-    def _command(self, query) -> bytes | None:
-        """Run one command; returns the reply, or None when it is answered later."""
-        raw = query.payload.to_bytes() if query.payload is not None else b""
-        try:
-            cmd = parse_command(raw)
-        except CommandError as exc:
-            return reply_error(str(exc))
-        if cmd.name == "status":
-            return reply_ok(**self.status())
-        if cmd.name == "setpoint":
-            msg = self.setpoints.verdict("cmd", json.dumps(cmd.args["setpoint"]).encode())
-            self._take_setpoint(msg)
-            return reply_ok(accepted=True) if msg.request is not None else reply_error(msg.error)
-        if cmd.name == "reset_fault" and not self._pending["reset_fault"]:
-            self._nmt(NmtCommand.RESET_FAULT)  # the drives first; our latches once they are clear
-            self._reset_deadline = self.cycles + RESET_TIMEOUT_CYCLES
-        self._pending[cmd.name].append(query)
-        return None
-
-    def _safety_commands(self) -> int:
-        """Apply pending enable / disable / reset_fault to the safety stage; returns the bits."""
-        p = self._pending
-        bits = (COMMAND_DISABLE if p["disable"] else 0) | (COMMAND_ENABLE if p["enable"] else 0)
-        if p["reset_fault"]:
-            if not self._last_health.drive_fault:
-                bits |= COMMAND_RESET
-            elif self.cycles >= self._reset_deadline:
-                for q in p["reset_fault"]:
-                    self.setpoints.reply(q, reply_error("reset_fault: the drives still report FAULT "
-                                                        f"after {RESET_TIMEOUT_CYCLES} cycles"))
-                p["reset_fault"] = []
-        if not bits:
-            return 0
-        for name, (ok, why) in self.safety.apply_commands(bits).items():
-            if name == "enable" and ok:
-                self.smoother.rebase(self._last_x)
-                if any(s is not DriveState.ENABLED for s in self.drive_state):
-                    self._nmt(NmtCommand.ENABLE)
-            self._event(2 if ok else 3, "command", f"{name}: {why}")
-            reply = reply_ok(message=why) if ok else reply_error(f"{name} refused: {why}")
-            for q in p[name]:
-                self.setpoints.reply(q, reply)
-            p[name] = []
-        return bits
-
-    def _take_setpoint(self, m) -> None:
-        if m.request is not None:
-            why = self.smoother.step_error(m.request, self.cfg.limits.max_x0_step_m)
-            if why is not None:
-                m = m._replace(request=None, error=why)
-        if m.request is not None:
-            self.smoother.apply(m.request)
-            self.setpoints_accepted += 1
-        else:
-            self.setpoints_rejected += 1
-            self._event(3, "setpoint_refused", m.error)
-        if self.recorder is not None:
-            try:
-                sp = json.loads(m.raw)
-                sp = sp if isinstance(sp, dict) else {"raw": m.raw}
-            except json.JSONDecodeError:
-                sp = {"raw": m.raw}
-            self.recorder.setpoint(m.t_ns, {"accepted": m.request is not None, "error": m.error,
-                                            "source": m.source, "setpoint": sp})
-
     def cycle(self, k: int, t_start_ns: int) -> None:
         t_wake = time.monotonic_ns()
         self._drain_setpoints()

@@ -1,0 +1,147 @@
+"""The operator's side of the loop: setpoints, commands, events and status over Zenoh.
+
+A mixin of :class:`hil.loop.ControlLoop`, run on the loop's thread at the start of each cycle:
+streamed setpoints are validated and handed to the smoother (or refused with a reason, which is
+recorded and published on ``hil/<robot>/events``); command queries on ``hil/<robot>/cmd`` are
+answered; enable / disable / reset_fault go to the safety stage through
+:meth:`~hil.safety.SafetyStage.apply_commands` in one fixed order, with the bits recorded so that
+replay re-runs them.
+"""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from drivers.protocol import DriveState, NmtCommand
+from hil.commands import parse_command, reply_error, reply_ok
+from hil.errors import CommandError
+from hil.safety import FAULT_NAMES
+from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET
+
+RESET_TIMEOUT_CYCLES = 200  # a reset_fault waits this long for the drives to leave FAULT
+
+
+class OperatorMixin:
+    """Needs from the loop: cfg, setpoints, smoother, safety, recorder, drive_state, cycles,
+    counters (setpoints_accepted / _rejected, deadline_misses, rejected / missing frames),
+    _pending, _reset_deadline, _last_health, _last_x, _last_setpoint_cycle, _stale_cycles,
+    events, and _nmt()."""
+
+    def _drain_setpoints(self) -> None:
+        got = False
+        for m in self.setpoints.poll():
+            self._take_setpoint(m)
+            got = got or m.request is not None
+        now = self.cycles
+        if got:
+            self._last_setpoint_cycle = now
+        elif (np.any(self.smoother.target.v0 != 0.0)
+              and now - self._last_setpoint_cycle > self._stale_cycles):
+            # A moving stream went silent: stop following V0, hold the pose where X0 is now.
+            self.smoother.hold()
+            self._event(3, "setpoint_stale", f"no setpoint for {self.cfg.controller.setpoint_timeout_s} s "
+                        "while V0 != 0: holding the last pose")
+        self._handle_commands()
+
+    # --- commands and events ------------------------------------------------------------------
+    def _event(self, level: int, name: str, message: str) -> None:
+        t = time.time_ns()
+        ev = {"t_ns": t, "level": level, "name": name, "message": message, "cycle": self.cycles}
+        self.events.append(ev)
+        del self.events[:-100]
+        if self.recorder is not None:
+            self.recorder.event(t, level, name, message)
+        publish = getattr(self.setpoints, "publish_event", None)
+        if publish is not None:
+            publish(ev)
+
+    def status(self) -> dict:
+        sp = self.smoother.active if self.smoother is not None else None
+        return {
+            "robot": self.cfg.robot.name, "cycles": self.cycles, "rate_hz": self.cfg.loop.rate_hz,
+            "deadline_misses": self.deadline_misses, "enabled": self.safety.enabled and not self.safety.latched,
+            "stop_category": self.safety.category,
+            "latched_faults": {FAULT_NAMES[f]: r for f, r in self.safety.latched.items()},
+            "drives": [s.name.lower() for s in self.drive_state],
+            "rejected_frames": self.rejected_frames, "missing_frames": self.missing_frames,
+            "x": self._last_x.tolist(),
+            "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
+                                                 "M": sp.M.tolist(), "law": self.smoother.law},
+        }
+
+    def _handle_commands(self) -> None:
+        poll = getattr(self.setpoints, "poll_commands", None)
+        if poll is None:
+            return
+        for query in poll():
+            reply = self._command(query)
+            if reply is not None:
+                self.setpoints.reply(query, reply)
+
+    def _command(self, query) -> bytes | None:
+        """Run one command; returns the reply, or None when it is answered later."""
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            cmd = parse_command(raw)
+        except CommandError as exc:
+            return reply_error(str(exc))
+        if cmd.name == "status":
+            return reply_ok(**self.status())
+        if cmd.name == "setpoint":
+            msg = self.setpoints.verdict("cmd", json.dumps(cmd.args["setpoint"]).encode())
+            self._take_setpoint(msg)
+            return reply_ok(accepted=True) if msg.request is not None else reply_error(msg.error)
+        if cmd.name == "reset_fault" and not self._pending["reset_fault"]:
+            self._nmt(NmtCommand.RESET_FAULT)  # the drives first; our latches once they are clear
+            self._reset_deadline = self.cycles + RESET_TIMEOUT_CYCLES
+        self._pending[cmd.name].append(query)
+        return None
+
+    def _safety_commands(self) -> int:
+        """Apply pending enable / disable / reset_fault to the safety stage; returns the bits."""
+        p = self._pending
+        bits = (COMMAND_DISABLE if p["disable"] else 0) | (COMMAND_ENABLE if p["enable"] else 0)
+        if p["reset_fault"]:
+            if not self._last_health.drive_fault:
+                bits |= COMMAND_RESET
+            elif self.cycles >= self._reset_deadline:
+                for q in p["reset_fault"]:
+                    self.setpoints.reply(q, reply_error("reset_fault: the drives still report FAULT "
+                                                        f"after {RESET_TIMEOUT_CYCLES} cycles"))
+                p["reset_fault"] = []
+        if not bits:
+            return 0
+        for name, (ok, why) in self.safety.apply_commands(bits).items():
+            if name == "enable" and ok:
+                self.smoother.rebase(self._last_x)
+                if any(s is not DriveState.ENABLED for s in self.drive_state):
+                    self._nmt(NmtCommand.ENABLE)
+            self._event(2 if ok else 3, "command", f"{name}: {why}")
+            reply = reply_ok(message=why) if ok else reply_error(f"{name} refused: {why}")
+            for q in p[name]:
+                self.setpoints.reply(q, reply)
+            p[name] = []
+        return bits
+
+    def _take_setpoint(self, m) -> None:
+        if m.request is not None:
+            why = self.smoother.step_error(m.request, self.cfg.limits.max_x0_step_m)
+            if why is not None:
+                m = m._replace(request=None, error=why)
+        if m.request is not None:
+            self.smoother.apply(m.request)
+            self.setpoints_accepted += 1
+        else:
+            self.setpoints_rejected += 1
+            self._event(3, "setpoint_refused", m.error)
+        if self.recorder is not None:
+            try:
+                sp = json.loads(m.raw)
+                sp = sp if isinstance(sp, dict) else {"raw": m.raw}
+            except json.JSONDecodeError:
+                sp = {"raw": m.raw}
+            self.recorder.setpoint(m.t_ns, {"accepted": m.request is not None, "error": m.error,
+                                            "source": m.source, "setpoint": sp})
+
