@@ -78,25 +78,33 @@ def start_publisher(endpoint: str, robot: str, steps) -> subprocess.Popen:
     return proc
 
 
-def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
-    """Read the log back: contact force against commanded stiffness in each phase."""
+def _series(mcap_path: Path):
+    """(t [s of wall time: skipped periods leave gaps], X, X0, contact force along -x [N],
+    K_xx [N/m], torques sent [N m]) for every recorded cycle."""
     recs = list(iter_cycles(mcap_path))
     t_ns = np.array([r["t_mono_ns"] for r in recs])
-    t = (t_ns - t_ns[0]) / 1e9 if len(t_ns) else t_ns  # wall time: skipped periods leave gaps
+    t = (t_ns - t_ns[0]) / 1e9 if len(t_ns) else t_ns
     x = np.array([r["x"] for r in recs])
     x0 = np.array([r["x0"] for r in recs])
-    K = np.array([r["K"] for r in recs])
     f = -np.array([r["f_int"][0] for r in recs])  # the wall pushes along -x
+    kxx = np.array([r["K"][0][0] for r in recs])
     tau = np.array([r["tau_limited"] for r in recs])
+    return t, x, x0, f, kxx, tau
+
+
+def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
+    """Read the log back: contact force against commanded stiffness in each phase."""
+    series = _series(mcap_path)
+    t, x, x0, f, kxx, _tau = series
     wall, kw = cfg.sim.wall_x_m, cfg.sim.wall_stiffness_n_m
     phases = []
     for name, a, b in PHASES:
         sel = (t >= a * duration_s) & (t < b * duration_s)
         if not np.any(sel):
             continue
-        k_cmd = float(np.mean(K[sel, 0, 0]))
+        k_cmd = float(np.mean(kxx[sel]))
         f_meas = float(np.mean(f[sel]))
-        spring = float(np.mean(K[sel, 0, 0] * (x0[sel, 0] - x[sel, 0])))
+        spring = float(np.mean(kxx[sel] * (x0[sel, 0] - x[sel, 0])))
         d = float(np.mean(x0[sel, 0])) - wall
         predicted = k_cmd * kw * d / (k_cmd + kw)  # springs K and K_wall in series
         disp = float(np.mean(x0[sel, 0] - x[sel, 0]))
@@ -108,17 +116,7 @@ def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
             "force_error_percent": 100.0 * (f_meas - spring) / spring if spring else float("nan"),
         })
     return {"phases": phases, "max_contact_force_n": float(f.max()) if len(f) else 0.0,
-            "series": (t, x, x0, f, K[:, 0, 0], tau)}
-
-
-def _series(mcap_path: Path):
-    recs = list(iter_cycles(mcap_path))
-    t_ns = np.array([r["t_mono_ns"] for r in recs])
-    t = (t_ns - t_ns[0]) / 1e9
-    x = np.array([r["x"] for r in recs])
-    x0 = np.array([r["x0"] for r in recs])
-    f = -np.array([r["f_int"][0] for r in recs])
-    return t, x, x0, f, np.array([r["K"] for r in recs])[:, 0, 0], np.array([r["tau_limited"] for r in recs])
+            "series": series}
 
 
 def plot(series, cfg: Config, path: Path) -> None:

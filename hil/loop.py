@@ -47,6 +47,8 @@ from logs.schema import (
 )
 
 STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
+STATS_WINDOW_S = 60.0  # timing percentiles cover the last minute: a daemon's memory stays flat
+STATS_TRIM_EVERY = 1024
 _ONE_F8, _TWO_F8 = struct.Struct("<d"), struct.Struct("<dd")
 
 
@@ -100,7 +102,6 @@ class ControlLoop(OperatorMixin):
         self.dq = np.zeros(n)
         self.f_int = np.zeros(6)
         self.drive_state: tuple = (DriveState.BOOT,) * n
-        self.replies = None  # the last cycle's CycleReplies
         self._pulses = None
         if embedded is not None and getattr(embedded[0].plant, "pulses", ()):
             self._pulses = embedded[0].plant.pulses
@@ -111,11 +112,11 @@ class ControlLoop(OperatorMixin):
         self.spin_ns = int(cfg.loop.spin_us * 1e3)
         self.reply_timeout_ns = int(cfg.loop.reply_timeout_us * 1e3)
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
-        self.enabled = False
         self.safety = controller.safety
         self._pending: dict[str, list] = {"enable": [], "disable": [], "reset_fault": []}
         self._reset_deadline = 0
         self._last_health = Health(True, True, False, False)
+        self._foreign_version = False  # a heartbeat with another protocol version was seen
         self._last_setpoint_cycle = 0
         self._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
         self._last_x = np.zeros(self.model.task_dim)
@@ -126,12 +127,13 @@ class ControlLoop(OperatorMixin):
         self.late_us = array.array("d")
         self.compute_us = array.array("d")
         self.deadline_misses = 0
-        self.overrun_us = array.array("d")  # size of each overrun past the deadline
+        self.overrun_max_us = 0.0  # the largest overrun past a deadline
+        self.wake_late_max_us = 0.0
         self.skipped_periods = 0  # schedule slots dropped after a late cycle
         # Per cycle, ns: setpoints+SYNC, embedded sim, receive+decode, law, safety, encode+send
         self.phase_ns = array.array("q")
         self.record_ns = array.array("q")  # the recorder hand-off, after the torques are out
-        self.skip_events = 0
+        self._stats_cap = int(STATS_WINDOW_S * cfg.loop.rate_hz)
         self.cycles = 0
         self.rejected_frames = 0
         self.missing_frames = 0
@@ -191,12 +193,14 @@ class ControlLoop(OperatorMixin):
         t_served = time.monotonic_ns()
         self._receive(t_sync + timeout_ns)
         r = self.collector.finish()
-        self.replies = r
         self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
         for hb in r.heartbeats:
-            if hb.protocol_version != PROTOCOL_VERSION:
-                raise StartupError(f"joint {hb.joint + 1} drive speaks protocol version "
-                                   f"{hb.protocol_version}; this controller speaks {PROTOCOL_VERSION}")
+            # At start-up check_protocol_versions refuses such drives; a drive swapped while
+            # running is a drive fault for the safety stage (latched), not an exception.
+            if hb.protocol_version != PROTOCOL_VERSION and not self._foreign_version:
+                self._foreign_version = True
+                self._event(4, "drive_fault", f"joint {hb.joint + 1} drive now speaks protocol version "
+                            f"{hb.protocol_version}; this controller speaks {PROTOCOL_VERSION}")
         return r, t_sync, t_served
 
     # --- start-up and shut-down ----------------------------------------------------------------
@@ -229,7 +233,6 @@ class ControlLoop(OperatorMixin):
                        if s is not DriveState.ENABLED]
         if not_enabled:
             raise StartupError("drives did not enable: " + "; ".join(not_enabled))
-        self.enabled = True
         self._frames.clear()
 
     def shutdown(self) -> None:
@@ -242,7 +245,6 @@ class ControlLoop(OperatorMixin):
         self.collector.start_cycle(None)
         self._receive(time.monotonic_ns() + 2_000_000)
         self.collector.finish()
-        self.enabled = False
 
     # --- the cycle -----------------------------------------------------------------------------
     def cycle(self, k: int, t_start_ns: int) -> None:
@@ -254,8 +256,8 @@ class ControlLoop(OperatorMixin):
         self.rejected_frames += rejected
         self.missing_frames += missing
         bus_error = self.sender.tripped or self.bus_health.state is not BusState.ERROR_ACTIVE
-        health = Health(all(r.joint_fresh), r.ft_fresh,
-                        any(st is DriveState.FAULT for st in r.drive_state), bus_error)
+        drive_fault = self._foreign_version or any(st is DriveState.FAULT for st in r.drive_state)
+        health = Health(all(r.joint_fresh), r.ft_fresh, drive_fault, bus_error)
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
         t_decoded = time.monotonic_ns()
@@ -281,12 +283,16 @@ class ControlLoop(OperatorMixin):
         overrun = t_end > t_start_ns + self.period_ns
         if overrun:
             self.deadline_misses += 1
-            self.overrun_us.append((t_end - t_start_ns - self.period_ns) / 1e3)
+            self.overrun_max_us = max(self.overrun_max_us, (t_end - t_start_ns - self.period_ns) / 1e3)
         late_us = (t_wake - t_start_ns) / 1e3
         compute_us = (t_end - t_wake) / 1e3
         self.late_us.append(late_us)
+        if late_us > self.wake_late_max_us:
+            self.wake_late_max_us = late_us
         self.compute_us.append(compute_us)
         self.cycles += 1
+        if k % STATS_TRIM_EVERY == 0:
+            self._trim_stats()
         ph = self.phase_ns
         ph.append(t_sync - t_wake)
         ph.append(t_served - t_sync)
@@ -377,7 +383,6 @@ class ControlLoop(OperatorMixin):
                         n = min(n, max(0, -(-(t_end - t_next) // period)))
                     t_next += (late // period + 1) * period
                     self.skipped_periods += n
-                    self.skip_events += 1
         finally:
             self.unprepare()
         elapsed = (time.monotonic_ns() - t_first) / 1e9
@@ -410,6 +415,16 @@ class ControlLoop(OperatorMixin):
             raise LogError(f"cycle record has {len(b)} bytes, the layout says {self._record_bytes}")
         return b
 
+    def _trim_stats(self) -> None:
+        """Keep the per-cycle timing arrays to the last STATS_WINDOW_S (they would grow ~80 bytes
+        a cycle, ~290 MB an hour at 1 kHz). Counters and maxima (misses, skips, worst overrun,
+        worst wake-up) stay totals over the run."""
+        cap = self._stats_cap
+        for a, width in ((self.late_us, 1), (self.compute_us, 1), (self.record_ns, 1),
+                         (self.phase_ns, len(self.PHASES))):
+            if len(a) > 2 * cap * width:
+                del a[:len(a) - cap * width]
+
     PHASES = ("setpoints_sync", "sim", "receive_decode", "law", "safety", "encode_send")
 
     def phase_percentiles(self, pct=(50, 99)) -> dict:
@@ -430,10 +445,10 @@ class ControlLoop(OperatorMixin):
             cycles=self.cycles, duration_s=elapsed_s,
             rate_hz=self.cycles / elapsed_s if elapsed_s > 0 else 0.0,
             deadline_misses=self.deadline_misses,
-            overrun_max_us=max(self.overrun_us) if self.overrun_us else 0.0,
+            overrun_max_us=self.overrun_max_us,
             skipped_periods=self.skipped_periods,
             wake_late_p50_us=_pct(self.late_us, 50), wake_late_p99_us=_pct(self.late_us, 99),
-            wake_late_max_us=max(self.late_us) if self.late_us else 0.0,
+            wake_late_max_us=self.wake_late_max_us,
             compute_p50_us=_pct(self.compute_us, 50), compute_p99_us=_pct(self.compute_us, 99),
             records=0 if rec is None else rec.handed, dropped_records=0 if rec is None else rec.dropped,
             rejected_frames=self.rejected_frames, missing_frames=self.missing_frames,

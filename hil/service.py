@@ -15,7 +15,7 @@ from drivers.protocol import Protocol
 from hil import __version__
 from hil.config import Config
 from hil.controller import Controller, build_model
-from hil.loop import ControlLoop, LoopSummary
+from hil.loop import ControlLoop
 from hil.zenoh_io import SetpointServer
 from logs.recorder import Recorder
 from sim_target.plant import ForcePulse, WallSpec
@@ -92,13 +92,6 @@ class Service:
         except BaseException:
             self.close()
             raise
-
-    def run(self, duration_s: float | None = None, stop=None) -> LoopSummary:
-        self.loop.startup()
-        try:
-            return self.loop.run(duration_s, stop)
-        finally:
-            self.loop.shutdown()
 
     def close(self) -> None:
         """Close Zenoh and the buses even if finishing the log fails; then re-raise that."""

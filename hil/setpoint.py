@@ -179,14 +179,6 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
     return SetpointRequest(x0, v0, K, B, M, law, wrench, posture, pk, pd)
 
 
-def request_to_json(req: SetpointRequest) -> dict:
-    out = {k: getattr(req, k).tolist() for k in ("x0", "v0", "K", "B", "M", "wrench")
-           if getattr(req, k) is not None}
-    if req.law is not None:
-        out["law"] = req.law
-    return out
-
-
 def _toward(active: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
     """Along the segment active → target, at most ``max_step`` in any element. Once there it
     returns ``target`` itself, so a settled gain costs one identity test a cycle (the arrays

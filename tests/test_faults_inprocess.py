@@ -70,3 +70,68 @@ def test_silent_target_ramps_down_disables_and_recovers_on_command(embedded_cfg,
     # The stateful safety stage replays bit-exactly over the recorded health and commands.
     result = verify(path)
     assert result["bit_exact"], result
+
+
+def _service_with_target_version(embedded_cfg, version_at_start):
+    import dataclasses
+
+    service = Service(embedded_cfg, None)
+    target, _bus = service.embedded
+    target.spec = dataclasses.replace(target.spec, protocol_version=version_at_start)
+    return service, target
+
+
+def test_a_drive_of_another_protocol_version_is_refused_at_startup(embedded_cfg):
+    import pytest
+
+    from hil.errors import StartupError
+
+    service, _target = _service_with_target_version(embedded_cfg, 2)
+    try:
+        with pytest.raises(StartupError, match="joint 1: protocol version 2.*speaks protocol version 1"):
+            service.loop.startup()
+    finally:
+        service.loop.unprepare()
+        service.close()
+
+
+def test_a_drive_swapped_while_running_is_a_latched_drive_fault_not_a_crash(embedded_cfg):
+    import dataclasses
+
+    from hil.safety import Fault
+
+    service, target = _service_with_target_version(embedded_cfg, 1)
+    try:
+        service.loop.startup()
+        service.loop.run(0.2)
+        target.spec = dataclasses.replace(target.spec, protocol_version=2)  # the next heartbeat says 2
+        summary = service.loop.run(0.3)
+        service.loop.shutdown()
+    finally:
+        service.close()
+    assert summary.cycles > 0
+    assert Fault.DRIVE_FAULT in service.loop.safety.latched
+    assert any("now speaks protocol version 2" in e["message"] for e in service.loop.events)
+
+
+def test_timing_statistics_stay_bounded_in_a_long_run(embedded_cfg):
+    import time
+
+    from hil.loop import STATS_TRIM_EVERY
+
+    service = Service(embedded_cfg, None)
+    loop = service.loop
+    try:
+        loop.startup()
+        loop._stats_cap = 100
+        for k in range(3 * STATS_TRIM_EVERY + 1):
+            loop.cycle(k, time.monotonic_ns())
+        loop.shutdown()
+    finally:
+        loop.unprepare()
+        service.close()
+    bound = 2 * loop._stats_cap + STATS_TRIM_EVERY
+    assert loop.cycles == 3 * STATS_TRIM_EVERY + 1
+    assert len(loop.late_us) <= bound and len(loop.compute_us) <= bound
+    assert len(loop.phase_ns) <= bound * len(loop.PHASES)
+    assert loop.summary(1.0).wake_late_max_us >= max(loop.late_us)  # the maximum is over the run
