@@ -192,15 +192,25 @@ def _vec(section: str, key: str, value: Any, n: int | None = None, lo=None, lo_o
     return tuple(_num(section, f"{key}[{i}]", v, lo=lo, lo_open=lo_open) for i, v in enumerate(value))
 
 
+def psd_problem(a: np.ndarray) -> tuple[str | None, np.ndarray]:
+    """Why the square matrix ``a`` is not a valid gain (symmetric positive semi-definite, to a
+    tolerance relative to its size), or None; with its eigenvalues. Used by config and setpoints."""
+    tol = 1e-9 * max(1.0, float(np.abs(a).max()))
+    if not np.allclose(a, a.T, rtol=0, atol=tol):
+        return "must be symmetric", np.array([])
+    eig = np.linalg.eigvalsh(0.5 * (a + a.T))
+    if eig.min() < -tol:
+        return f"must be positive semi-definite (smallest eigenvalue {eig.min():.6g})", eig
+    return None, eig
+
+
 def _mat(section: str, key: str, value: Any, n: int) -> tuple:
     if not isinstance(value, list) or len(value) != n:
         raise ConfigError(f"[{section}] {key} = {value!r}: must be a {n}x{n} list of lists")
     rows = tuple(_vec(section, f"{key}[{i}]", row, n) for i, row in enumerate(value))
-    a = np.array(rows)
-    if not np.allclose(a, a.T, atol=1e-9):
-        raise ConfigError(f"[{section}] {key} = {value!r}: must be symmetric")
-    if np.linalg.eigvalsh(a).min() < -1e-9:
-        raise ConfigError(f"[{section}] {key} = {value!r}: must be positive semi-definite")
+    problem, _ = psd_problem(np.array(rows))
+    if problem:
+        raise ConfigError(f"[{section}] {key} = {value!r}: {problem}")
     return rows
 
 

@@ -29,7 +29,7 @@ from drivers.e2e import E2EStatus
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
 from hil import rt
 from hil.config import Config
-from hil.controller import LAWS, Controller, CycleOutput
+from hil.controller import LAWS, Controller
 from hil.errors import LogError, StartupError
 from hil.operator import OperatorMixin
 from hil.safety import FAULT_NAMES, Health
@@ -263,11 +263,12 @@ class ControlLoop(OperatorMixin):
         t_decoded = time.monotonic_ns()
         wrench = self.smoother.wrench
         posture = self.smoother.posture_args(self.q)
+        # Controller.compute is these two steps; the loop times them apart (replay uses compute,
+        # and its bit-exact tests hold the two paths together).
         terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench, posture)
         t_law = time.monotonic_ns()
         res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health)
         t_safety = time.monotonic_ns()
-        out = CycleOutput(terms, res)
         flags = res.flags
         for fault, reason in res.new_faults:
             self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}")
@@ -276,8 +277,8 @@ class ControlLoop(OperatorMixin):
             self._send(fid, data)
         if res.disable:
             self._nmt(NmtCommand.DISABLE)
-        if np.all(np.isfinite(out.terms.x)):
-            self._last_x = out.terms.x
+        if np.all(np.isfinite(terms.x)):
+            self._last_x = terms.x
         self._last_health = health
         t_end = time.monotonic_ns()
         overrun = t_end > t_start_ns + self.period_ns
@@ -301,7 +302,7 @@ class ControlLoop(OperatorMixin):
         ph.append(t_safety - t_law)
         ph.append(t_end - t_safety)
         if self.recorder is not None:
-            values = self._pack_values(late_us, compute_us, out.terms, sp, res.tau, law, wrench, posture)
+            values = self._pack_values(late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
             hbits = ((HEALTH_STATE_FRESH if health.state_fresh else 0) | (HEALTH_FT_FRESH if health.ft_fresh else 0)
                      | (HEALTH_DRIVE_FAULT if health.drive_fault else 0) | (HEALTH_BUS_ERROR if health.bus_error else 0))
             header = (k, t_start_ns, t_start_ns + self.wall_offset_ns, int(flags),
@@ -315,7 +316,7 @@ class ControlLoop(OperatorMixin):
             publish = getattr(self.setpoints, "publish_state", None)
             if publish is not None:
                 publish({"cycle": k, "t_ns": t_start_ns + self.wall_offset_ns, "q": self.q.tolist(),
-                         "dq": self.dq.tolist(), "x": out.terms.x.tolist(), "x0": sp.x0.tolist(),
+                         "dq": self.dq.tolist(), "x": terms.x.tolist(), "x0": sp.x0.tolist(),
                          "f_int": self.f_int.tolist(), "tau": res.tau.tolist(),
                          "stop_category": res.category, "fault_flags": int(flags)})
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control.laws import Setpoint
-from hil.config import ControllerConfig, LimitsConfig
+from hil.config import ControllerConfig, LimitsConfig, psd_problem
 from hil.errors import SetpointError
 
 SETPOINT_KEYS = ("x0", "v0", "K", "B", "M", "wrench", "posture", "posture_stiffness",
@@ -100,13 +100,10 @@ def _gain(key: str, value, m: int, max_value: float, unit: str) -> np.ndarray:
     elif a.shape != (m, m):
         raise SetpointError(f"{key}: shape {a.shape} not allowed; give a number, {m} numbers or "
                             f"an {m}x{m} matrix")
-    if not np.allclose(a, a.T, rtol=0, atol=1e-9 * max(1.0, np.abs(a).max())):
-        raise SetpointError(f"{key} = {a.tolist()}: must be symmetric")
+    problem, eig = psd_problem(a)
+    if problem:
+        raise SetpointError(f"{key} = {a.tolist()}: {problem}")
     a = 0.5 * (a + a.T)
-    eig = np.linalg.eigvalsh(a)
-    if eig.min() < -1e-9 * max(1.0, np.abs(a).max()):
-        raise SetpointError(f"{key} = {a.tolist()}: must be positive semi-definite "
-                            f"(smallest eigenvalue {eig.min():.6g})")
     if eig.max() > max_value:
         raise SetpointError(f"{key}: largest eigenvalue {eig.max():.6g} {unit} exceeds the limit "
                             f"{max_value:g} {unit}")
