@@ -15,11 +15,14 @@ from __future__ import annotations
 
 import enum
 import errno
+import select
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Iterable, NamedTuple
 
 import can
+from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame, capture_message
 
 from hil.errors import BusError
 
@@ -65,17 +68,94 @@ def open_bus(spec: BusSpec) -> can.BusABC:
         from drivers.inproc import InProcessBus
 
         return InProcessBus(channel=spec.channel, can_filters=filters)
-    kwargs: dict = {"interface": spec.interface, "channel": spec.channel, "can_filters": filters}
-    if spec.interface == "socketcan":
-        kwargs["fd"] = spec.fd
-        kwargs["ignore_rx_error_frames"] = not spec.receive_error_frames
-    else:
-        kwargs["receive_own_messages"] = False
-        kwargs["protocol"] = can.CanProtocol.CAN_FD if spec.fd else can.CanProtocol.CAN_20
     try:
-        return can.Bus(**kwargs)
+        if spec.interface == "socketcan":
+            return LeanSocketcanBus(channel=spec.channel, can_filters=filters, fd=spec.fd,
+                                    ignore_rx_error_frames=not spec.receive_error_frames)
+        return can.Bus(interface=spec.interface, channel=spec.channel, can_filters=filters,
+                       receive_own_messages=False,
+                       protocol=can.CanProtocol.CAN_FD if spec.fd else can.CanProtocol.CAN_20)
     except (OSError, can.CanError, ValueError) as exc:
         raise BusError(f"cannot open {spec.interface} bus {spec.channel!r}: {exc}") from exc
+
+
+_AGAIN = {errno.EAGAIN, errno.EWOULDBLOCK}
+
+
+class LeanSocketcanBus(SocketcanBus):
+    """python-can's SocketCAN bus with one system call per frame, and ``recv_nowait``.
+
+    python-can's ``recv`` costs per frame a ``select``, a ``recvmsg`` and two clock reads,
+    and its ``send`` a clock read, a ``select`` and the ``send``. On a normal kernel each is
+    well under a microsecond, but in User-Mode Linux (where the vcan tests run on this
+    project's machines) every system call, clock reads included, costs 10-35 us: four a
+    frame was most of the controller's cycle there. This bus makes the socket non-blocking
+    and reads or writes straight away: a frame that is waiting costs one ``recvmsg``, a sent
+    one one ``send``; ``select`` is used only to wait. Frames, timestamps (the kernel's
+    SO_TIMESTAMPNS), filters and errors are python-can's own (``capture_message``,
+    ``build_can_frame``); a full TX queue raises ``CanOperationError`` with ENOBUFS, as
+    :class:`SafeSender` expects.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.socket.setblocking(False)
+        self._get_channel = self.channel == ""
+
+    def recv_nowait(self) -> can.Message | None:
+        """The next waiting frame that passes the filters, or None: never waits."""
+        sock = self.socket
+        while True:
+            try:
+                msg = capture_message(sock, self._get_channel)
+            except can.CanOperationError as exc:
+                if exc.error_code in _AGAIN:
+                    return None
+                raise
+            if msg is None:
+                return None
+            if not msg.channel and self.channel:
+                msg.channel = self.channel
+            if self._is_filtered or self._matches_filters(msg):
+                return msg
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self.recv_nowait()
+        if msg is not None or timeout is not None and timeout <= 0:
+            return msg
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                return None
+            try:
+                ready = select.select([self.socket], [], [], remaining)[0]
+            except OSError as exc:
+                raise can.CanOperationError(f"Failed to receive: {exc.strerror}", exc.errno) from exc
+            if not ready:
+                return None
+            msg = self.recv_nowait()
+            if msg is not None:
+                return msg
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        data = build_can_frame(msg)
+        try:
+            if self.channel == "" and msg.channel:
+                sent = self.socket.sendto(data, (str(msg.channel),))
+            else:
+                sent = self.socket.send(data)
+        except OSError as exc:
+            code = exc.errno
+            if code in _AGAIN or code == errno.ENOBUFS:
+                if timeout:
+                    # Wait for room as python-can does (the loop never asks for that).
+                    if select.select([], [self.socket], [], timeout)[1]:
+                        return self.send(msg, None)
+                raise can.CanOperationError("Transmit buffer full", errno.ENOBUFS) from exc
+            raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", code) from exc
+        if sent != len(data):
+            raise can.CanOperationError(f"short write: {sent} of {len(data)} bytes", errno.EIO)
 
 
 # --- bus health from error frames ---------------------------------------------------------------

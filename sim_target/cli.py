@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import select
 import signal
 import sys
 import threading
@@ -79,6 +81,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-bitrate", type=int, default=5_000_000)
     p.add_argument("--protocol-version", type=int, default=None,
                    help="the version the drives announce (to test the controller's refusal)")
+    p.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
+                   help="run under SCHED_FIFO at this priority (1-99; needs root or CAP_SYS_NICE; 0: normal)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="print the final summary as JSON on stdout")
 
@@ -118,6 +122,19 @@ def build_target(args):
     return SimTarget(model, protocol, 1.0 / args.rate, np.radians(q0), spec), protocol
 
 
+def _sched_fifo(priority: int) -> None:
+    """SCHED_FIFO for this process, so that replies leave as soon as SYNC arrives; a refusal
+    (no permission) is said on stderr and the sim runs at normal priority."""
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= priority <= hi:
+        raise ValueError(f"--sched-fifo {priority}: must be in {lo}..{hi} (or 0 for normal scheduling)")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        print(f"hil sim: SCHED_FIFO {priority} refused ({exc.strerror}); running at normal priority",
+              file=sys.stderr, flush=True)
+
+
 def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | None = None) -> int:
     """Serve the bus until ``stop`` is set (or SIGTERM/SIGINT in the main thread)."""
     from drivers.bus import BusSpec, open_bus
@@ -126,6 +143,8 @@ def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | 
     if not args.rate > 0:
         raise ValueError(f"--rate {args.rate}: must be > 0")
     target, protocol = build_target(args)
+    if args.sched_fifo:
+        _sched_fifo(args.sched_fifo)
     handlers = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
@@ -140,6 +159,12 @@ def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | 
         if ready is not None:
             ready.set()
         period = target.period_s
+        # On a socket, wait with select and let serve() read everything waiting: one system
+        # call per frame plus one per wake-up (in User-Mode Linux each costs 10-35 us).
+        try:
+            fileno = bus.fileno()
+        except NotImplementedError:
+            fileno = None
         while not stop.is_set():
             if args.duration is not None and time.monotonic() - t_start >= args.duration:
                 break
@@ -147,9 +172,12 @@ def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | 
             nxt = target.next_release_s()
             if nxt is not None:
                 timeout = max(0.0, min(timeout, nxt - target.clock()))
-            msg = bus.recv(timeout=timeout)
-            if msg is not None:
-                target.process(msg, bus)
+            if fileno is not None:
+                select.select([fileno], [], [], timeout)
+            else:
+                msg = bus.recv(timeout=timeout)
+                if msg is not None:
+                    target.process(msg, bus)
             target.serve(bus)  # drain the rest, tick (realtime), release due wire frames
     finally:
         bus.shutdown()

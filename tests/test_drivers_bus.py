@@ -170,3 +170,61 @@ def test_inproc_recv_nowait_matches_recv_with_and_without_filters():
 
     with pytest.raises(can.CanOperationError):
         b.recv_nowait()
+
+
+class _FakeCanSocket:
+    """What LeanSocketcanBus needs of a CAN_RAW socket: recvmsg / send results or OSErrors."""
+
+    def __init__(self, rx=(), tx_errors=()):
+        self.rx, self.tx_errors, self.sent = list(rx), list(tx_errors), []
+
+    def recvmsg(self, bufsize, ancbufsize):
+        if not self.rx:
+            raise BlockingIOError(errno.EAGAIN, "Resource temporarily unavailable")
+        return self.rx.pop(0)
+
+    def send(self, data):
+        if self.tx_errors:
+            raise self.tx_errors.pop(0)
+        self.sent.append(data)
+        return len(data)
+
+
+def _lean_bus(sock):
+    """A LeanSocketcanBus around a fake socket (this kernel has no SocketCAN to open one)."""
+    from drivers.bus import LeanSocketcanBus
+
+    bus = LeanSocketcanBus.__new__(LeanSocketcanBus)
+    bus.socket, bus.channel, bus._get_channel = sock, "vcan0", False
+    bus._is_filtered, bus._filters = True, None
+    return bus
+
+
+def _raw_rx(can_id: int, data: bytes, t_s: int, t_ns: int):
+    import socket
+    import struct
+
+    frame = struct.pack("=IB3x8s", can_id, len(data), data.ljust(8, b"\0"))
+    anc = [(socket.SOL_SOCKET, 35, struct.pack("@ll", t_s, t_ns))]  # SO_TIMESTAMPNS
+    return frame, anc, 0, ("vcan0",)
+
+
+def test_lean_socketcan_bus_reads_one_frame_a_call_and_none_when_empty():
+    bus = _lean_bus(_FakeCanSocket(rx=[_raw_rx(0x191, b"\x01\x02", 1_700_000_000, 250_000_000)]))
+    msg = bus.recv_nowait()
+    assert (msg.arbitration_id, bytes(msg.data), msg.dlc, msg.channel) == (0x191, b"\x01\x02", 2, "vcan0")
+    assert msg.timestamp == pytest.approx(1_700_000_000.25)
+    assert bus.recv_nowait() is None  # EAGAIN: nothing waiting, no exception
+    assert bus.recv(timeout=0.0) is None
+
+
+def test_lean_socketcan_bus_full_tx_queue_is_counted_by_the_safe_sender():
+    sock = _FakeCanSocket(tx_errors=[OSError(errno.ENOBUFS, "No buffer space available"),
+                                     BlockingIOError(errno.EAGAIN, "again"),
+                                     OSError(errno.ENETDOWN, "Network is down")])
+    sender = SafeSender(_lean_bus(sock))
+    msg = can.Message(arbitration_id=0x80, data=b"\x00\x01", is_extended_id=False)
+    assert [sender.send(msg) for _ in range(4)] == [False, False, False, True]
+    st = sender.stats()
+    assert (st.queue_full, st.bus_down, st.other, st.sent) == (2, 1, 0, 1)
+    assert len(sock.sent) == 1 and sock.sent[0][:4] == (0x80).to_bytes(4, "little")

@@ -235,3 +235,33 @@ def test_bad_crc_from_a_third_process_is_rejected_whole(protocol, buses):
     # Frame 2 was rejected whole; frame 3 (a counter step of 2 from frame 1) is accepted.
     assert applied == [(1, pytest.approx(0.1)), (3, pytest.approx(0.3))]
     assert e2e.rejected() == 1
+
+
+def test_lean_socketcan_bus_reads_without_waiting_and_keeps_kernel_timestamps():
+    """drivers.bus.LeanSocketcanBus: recv_nowait never waits, recv waits at most its timeout,
+    and frames keep the kernel's receive timestamp and python-can's fields (the error paths are
+    unit-tested on a fake socket in tests/test_drivers_bus.py)."""
+    import time
+
+    from drivers.bus import LeanSocketcanBus
+
+    a = open_bus(BusSpec("socketcan", VCAN))
+    b = open_bus(BusSpec("socketcan", VCAN, receive_ids=(0x123,)))
+    try:
+        assert isinstance(a, LeanSocketcanBus) and isinstance(b, LeanSocketcanBus)
+        assert b.recv_nowait() is None
+        t0 = time.monotonic()
+        assert b.recv(timeout=0.05) is None
+        waited = time.monotonic() - t0
+        assert 0.045 <= waited < 1.0, f"recv(timeout=0.05) returned after {waited:.3f} s"
+        before = time.time()
+        a.send(frame(0x124, b"\x01"))  # filtered out by b's kernel filter
+        a.send(frame(0x123, b"\x01\x02\x03"))
+        got = recv(b, "0x123")
+        assert (got.arbitration_id, bytes(got.data), got.is_fd) == (0x123, b"\x01\x02\x03", False)
+        assert got.channel == VCAN
+        assert before - 0.01 <= got.timestamp <= time.time() + 0.01, "not the kernel's receive time"
+        assert b.recv_nowait() is None, "the filtered frame 0x124 was delivered"
+    finally:
+        a.shutdown()
+        b.shutdown()

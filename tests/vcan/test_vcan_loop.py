@@ -55,7 +55,16 @@ READY_S = 90.0  # bounds a failed start-up only: imports take ~6 s a process in 
 N = 2
 
 
+# hil sim and hil run's loop thread run under SCHED_FIFO at the same priority (root only; the
+# config's [loop] sched_fifo_priority for hil run): on User-Mode Linux's single CPU the harness,
+# Zenoh's threads and the MCAP writer then run only while both wait, and, at equal priority,
+# neither preempts the other mid-cycle (each SYNC and each torque batch is one wake-up).
+FIFO_PRIORITY = 40
+
+
 def sim_argv(mode: str, *extra: str) -> list[str]:
+    if os.geteuid() == 0:
+        extra = ("--sched-fifo", str(FIFO_PRIORITY), *extra)
     return hil("sim", "--channel", VCAN, "--model", "planar2", "--mode", mode, "--rate", f"{RATE_HZ:g}",
                "--interface", "socketcan", "--wall", str(WALL_X), "--wall-stiffness", str(WALL_K),
                "--wall-damping", "20", "--watchdog-ms", f"{WATCHDOG_MS:g}", "--json", *extra)
