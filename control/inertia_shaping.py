@@ -128,6 +128,7 @@ class InertiaShapingTerms(NamedTuple):
     mode: InverseMode
     damping: float  # λ² used in J⁺
     sigma_min: float  # smallest singular value of J
+    J: np.ndarray | None = None  # J(θ) (m, n) the law used, for terms that need it too (posture)
 
 
 def damped_inverse(J: np.ndarray, policy: InversePolicy = DEFAULT_POLICY):
@@ -184,24 +185,24 @@ def inertia_shaping(
         )
     K, B = sp.K, sp.B
     e = model.task_error(sp.x0, kin.x)
-    f_el = apply_relation(K, e) if callable(K) else K @ e
+    f_el = apply_relation(K, e)
     de = sp.v0 - kin.v
-    f_vi = apply_relation(B, de) if callable(B) else B @ de
+    f_vi = apply_relation(B, de)
     F = np.zeros(m_dim) if f_int is None else np.asarray(f_int, dtype=float)
     zeros = np.zeros(nv)
     tau_g = dyn.gravity.copy() if gravity_compensation else zeros
     tau_fr = zeros if friction is None else np.asarray(friction(dq), dtype=float)
     Jt = J.T
-    JJt = J @ Jt
+    JJt = J.dot(Jt)  # ndarray.dot throughout: the same bits as @, half the call overhead
     with quiet():  # a singular M or a NaN state gives NaN below, reported by the final check
         lam2, smin, mode = policy.schedule(JJt, nv)
         if mode is InverseMode.STIFFNESS:  # near a singularity: the stiffness law, no inverse
-            tau_el, tau_vi = Jt @ f_el, Jt @ f_vi
+            tau_el, tau_vi = Jt.dot(f_el), Jt.dot(f_vi)
             tau = tau_el + tau_vi + tau_g + tau_fr
             finite_or_raise(tau, q, dq, "inertia_shaping")
             return InertiaShapingTerms(
                 kin.x, kin.v, kin.dJ_dq, f_el, f_vi, F, tau_el, tau_vi, zeros, zeros, zeros,
-                tau_g, tau_fr, zeros, tau, mode, lam2, smin,
+                tau_g, tau_fr, zeros, tau, mode, lam2, smin, J,
             )
         if lam2 > 0.0:
             JJt.flat[:: m_dim + 1] += lam2
@@ -209,14 +210,14 @@ def inertia_shaping(
         # one LU solve for all five right-hand sides instead of forming J⁺ and M⁻¹ separately.
         # J J' + λ²1 is well conditioned by construction: only a singular M can fail here.
         X = solve(M @ JJt, np.array((f_el, f_vi, F, M @ kin.dJ_dq, M @ kin.v)).T)
-    T = dyn.mass @ (Jt @ X)  # columns: I J⁺ M⁻¹ (Fk, Fb, Fint), I J⁺ G, I J⁺ V
+    T = dyn.mass.dot(Jt.dot(X))  # columns: I J⁺ M⁻¹ (Fk, Fb, Fint), I J⁺ G, I J⁺ V
     tau_el = T[:, 0]
     tau_vi = T[:, 1]
-    tau_fi = T[:, 2] if f_int is None else T[:, 2] - Jt @ F
+    tau_fi = T[:, 2] if f_int is None else T[:, 2] - Jt.dot(F)
     tau_dr = -T[:, 3]
     tau_c = dyn.nle - dyn.gravity
     if (nv > m_dim or lam2 > 0.0) and policy.null_damping > 0.0:
-        tau_null = -policy.null_damping * (dyn.mass @ dq - T[:, 4])  # −k I (1 − J⁺J) ω
+        tau_null = -policy.null_damping * (dyn.mass.dot(dq) - T[:, 4])  # −k I (1 − J⁺J) ω
     else:
         tau_null = zeros
     tau = tau_el + tau_vi + tau_fi + tau_dr + tau_c + tau_g
@@ -224,10 +225,10 @@ def inertia_shaping(
         tau = tau + tau_fr
     if tau_null is not zeros:
         tau = tau + tau_null
-    if not math.isfinite(tau @ tau):  # cheap screen; an overflow of |τ|² alone passes below
+    if not math.isfinite(tau.dot(tau)):  # cheap screen; an overflow of |τ|² alone passes below
         _check_inertia(M)
         finite_or_raise(tau, q, dq, "inertia_shaping")
     return InertiaShapingTerms(
         kin.x, kin.v, kin.dJ_dq, f_el, f_vi, F, tau_el, tau_vi, tau_fi, tau_dr, tau_c,
-        tau_g, tau_fr, tau_null, tau, mode, lam2, smin,
+        tau_g, tau_fr, tau_null, tau, mode, lam2, smin, J,
     )

@@ -45,6 +45,7 @@ class StiffnessTerms(NamedTuple):
     tau_gravity: np.ndarray  # S(θ) [N m], zeros when compensation is off
     tau: np.ndarray  # total actuator torque T_act [N m]
     tau_friction: Optional[np.ndarray] = None  # V(ω) [N m], zeros when compensation is off
+    J: Optional[np.ndarray] = None  # J(θ) (m, n) the law used, for terms that need it too (posture)
 
 
 FrictionModel = Callable[[np.ndarray], np.ndarray]
@@ -63,10 +64,13 @@ def stiffness_damping(
     friction: V(ω) → (n,) joint friction torques to compensate, or None. Raises
     :class:`control.errors.NonFiniteTorque` rather than return a NaN.
     """
-    kin = model.kinematics(q, dq)
-    f_el = apply_relation(sp.K, model.task_error(sp.x0, kin.x))
-    f_vi = apply_relation(sp.B, sp.v0 - kin.v)
-    tau_imp = kin.J.T @ (f_el + f_vi)
+    kin = model.kinematics(q, dq, drift=False)  # the law needs no J̇ω
+    K, B = sp.K, sp.B
+    e = model.task_error(sp.x0, kin.x, kin.R)
+    f_el = K.dot(e) if type(K) is np.ndarray else apply_relation(K, e)  # (apply_relation, inline)
+    de = sp.v0 - kin.v
+    f_vi = B.dot(de) if type(B) is np.ndarray else apply_relation(B, de)
+    tau_imp = kin.J.T.dot(f_el + f_vi)  # ndarray.dot: the same bits as @, half the call overhead
     tau_g = model.gravity(q) if gravity_compensation else np.zeros(model.nv)
     tau = tau_imp + tau_g
     if friction is None:
@@ -75,4 +79,4 @@ def stiffness_damping(
         tau_f = np.asarray(friction(dq), dtype=float)
         tau = tau + tau_f
     finite_or_raise(tau, q, dq, "stiffness_damping")
-    return StiffnessTerms(kin.x, kin.v, f_el, f_vi, tau_imp, tau_g, tau, tau_f)
+    return StiffnessTerms(kin.x, kin.v, f_el, f_vi, tau_imp, tau_g, tau, tau_f, kin.J)

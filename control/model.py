@@ -46,13 +46,15 @@ class Kinematics(NamedTuple):
     """End-point kinematics at one joint state.
 
     x: (m,) end-point coordinates L(θ); J: (m, n) Jacobian; v: (m,) end-point velocity J ω;
-    dJ_dq: (m,) drift term J̇ ω.
+    dJ_dq: (m,) drift term J̇ ω (None from ``kinematics(..., drift=False)``); R: (3, 3) the
+    end-point rotation whose log3 is x[3:] (SPATIAL; None otherwise), for :meth:`RobotModel.task_error`.
     """
 
     x: np.ndarray
     J: np.ndarray
     v: np.ndarray
     dJ_dq: np.ndarray
+    R: np.ndarray | None = None
 
 
 class Dynamics(NamedTuple):
@@ -118,8 +120,11 @@ class RobotModel:
             return np.array([p[0], p[1], math.atan2(R[1, 0], R[0, 0])])
         return np.concatenate((p, pin.log3(R)))
 
-    def task_error(self, x0: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """X0 − X in the task space, shape (m,): orientation parts on S¹ or SO(3), see module doc."""
+    def task_error(self, x0: np.ndarray, x: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+        """X0 − X in the task space, shape (m,): orientation parts on S¹ or SO(3), see module doc.
+
+        R: for SPATIAL, the rotation that x[3:] is the log3 of, when at hand (``Kinematics.R``):
+        the error is then log3(R0 Rᵀ) from R itself, one exp3 fewer (the same error to rounding)."""
         d = x0 - x
         if self.task_space is TaskSpace.XYPHI:
             phi = d[2]
@@ -128,7 +133,8 @@ class RobotModel:
                 if d[2] <= -math.pi:
                     d[2] += _TWO_PI
         elif self.task_space is TaskSpace.SPATIAL:
-            d[3:] = pin.log3(pin.exp3(x0[3:]) @ pin.exp3(-x[3:]))  # exp3(−r) = exp3(r)ᵀ
+            Rt = pin.exp3(-x[3:]) if R is None else R.T  # exp3(−r) = exp3(r)ᵀ
+            d[3:] = pin.log3(pin.exp3(x0[3:]).dot(Rt))
         return d
 
     def endpoint(self, q: np.ndarray) -> np.ndarray:
@@ -136,14 +142,36 @@ class RobotModel:
         pin.framesForwardKinematics(self.pin_model, self.data, q)
         return self._pose()
 
-    def kinematics(self, q: np.ndarray, dq: np.ndarray) -> Kinematics:
-        """L(θ), J(θ), V = J ω and J̇ ω in one pass."""
+    def tip_position(self, q: np.ndarray) -> np.ndarray:
+        """The end-point's position [m] in world axes, (3,), from one placement pass (no
+        velocities, no Jacobian): the same numbers as ``kinematics(q, ·)`` gives (a copy)."""
+        m, d = self.pin_model, self.data
+        pin.forwardKinematics(m, d, q)
+        return pin.updateFramePlacement(m, d, self.tip_id).translation.copy()
+
+    def kinematics(self, q: np.ndarray, dq: np.ndarray, drift: bool = True) -> Kinematics:
+        """L(θ), J(θ), V = J ω and J̇ ω in one pass.
+
+        drift=False: without J̇ ω (``dJ_dq`` is None), from one ``computeJointJacobians`` pass
+        (placements and joint Jacobians, no velocities or accelerations): all the stiffness law
+        needs, ~1.5 us less for the 7-DOF arm. x is the same either way; J and v agree to
+        rounding (~1e-16: Pinocchio forms the frame Jacobian by another route)."""
         m, d, fid = self.pin_model, self.data, self.tip_id
+        if not drift:
+            pin.computeJointJacobians(m, d, q)
+            pin.updateFramePlacement(m, d, fid)
+            J = pin.getFrameJacobian(m, d, fid, _LWA)
+            if self._all_rows:  # SPATIAL, inline (_select_rows, _pose): the 7-DOF cycle's case
+                oMf = self._oMf
+                R = oMf.rotation.copy()  # (a live view into Data otherwise)
+                return Kinematics(np.concatenate((oMf.translation, pin.log3(R))), J, J.dot(dq), None, R)
+            J = self._select_rows(J)
+            return Kinematics(self._pose(), J, J.dot(dq), None)
         pin.forwardKinematics(m, d, q, dq, self._zero_v)
         pin.updateFramePlacement(m, d, fid)
         J = self._select_rows(pin.computeFrameJacobian(m, d, q, fid, _LWA))
         drift = self._drift()
-        return Kinematics(self._pose(), J, J @ dq, drift)
+        return Kinematics(self._pose(), J, J.dot(dq), drift)
 
     def _select_rows(self, J6: np.ndarray) -> np.ndarray:
         """The task rows of a fresh 6×n frame Jacobian (``take``: 3× cheaper than fancy indexing)."""
@@ -172,7 +200,7 @@ class RobotModel:
         pin.computeAllTerms(m, d, q, dq)  # fills oMi, J, a (at zero dω/dt), M (symmetric), nle, g
         pin.updateFramePlacement(m, d, fid)
         J = self._select_rows(pin.getFrameJacobian(m, d, fid, _LWA))
-        return Dynamics(Kinematics(self._pose(), J, J @ dq, self._drift()), self._M, self._nle, self._g)
+        return Dynamics(Kinematics(self._pose(), J, J.dot(dq), self._drift()), self._M, self._nle, self._g)
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """S(θ): joint torques that hold the arm against gravity, shape (n,)."""

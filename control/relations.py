@@ -23,7 +23,9 @@ Relation = Union[np.ndarray, Callable[[np.ndarray], np.ndarray]]
 
 
 def apply_relation(relation: Relation, e: np.ndarray) -> np.ndarray:
-    """relation[e]: ``relation @ e`` for a matrix, ``relation(e)`` for a callable, shape (m,)."""
+    """relation[e]: ``relation @ e`` for a matrix, ``relation(e)`` for a callable, shape (m,).
+
+    (For a plain ndarray ``relation.dot(e)``: the same bits as ``@``, at half the call cost.)"""
     if callable(relation):
         f = np.asarray(relation(e), dtype=float)
         if f.shape != e.shape:
@@ -32,7 +34,7 @@ def apply_relation(relation: Relation, e: np.ndarray) -> np.ndarray:
                 f"{relation!r} returned shape {f.shape}"
             )
         return f
-    return relation @ e
+    return relation.dot(e) if type(relation) is np.ndarray else relation @ e
 
 
 def _square(name: str, value, dim: int | None = None) -> np.ndarray:

@@ -55,6 +55,7 @@ OK, REPEATED, WRONG_SEQUENCE, BAD_CRC, MISSING = (E2EStatus.OK, E2EStatus.REPEAT
                                                   E2EStatus.WRONG_SEQUENCE, E2EStatus.BAD_CRC,
                                                   E2EStatus.MISSING)
 _DRIVE_STATES = tuple(DriveState(i) for i in range(4))
+_FT_STATUSES = tuple(FtStatus(i) for i in range(3))  # a tuple index, not an Enum call (~0.5 us)
 _STATE, _STATE_FD, _FT, _HEARTBEAT = "state", "state_fd", "ft", "heartbeat"  # kinds of frame read
 
 
@@ -142,7 +143,7 @@ class CycleCodec:
                 names = c.payload_names
                 if sorted(names) != ["Mode", "Torque"]:
                     raise ProtocolError(f"{c.name}: expected signals Mode and Torque, has {list(names)}")
-                self._tq.append((fid, c, names.index("Mode") == 0))
+                self._tq.append((fid, c.encode_seq, names.index("Mode") == 0))
             expected = protocol.joint_state_ids() + ([ID_FT_FORCE, ID_FT_TORQUE] if ft else [])
         self._expected = frozenset(expected)
         self._read = tuple(sorted(self._expected | set(protocol.heartbeat_ids())))
@@ -175,8 +176,10 @@ class CycleCodec:
                 values[self._tq_fd_torque_idx[j]] = tau[j]
             return [(ID_TORQUE_FD, self._tq_fd.encode_seq(_next(counters, ID_TORQUE_FD), values))]
         out = []
-        for (fid, c, mode_first), t, m in zip(self._tq, tau, modes):
-            out.append((fid, c.encode_seq(_next(counters, fid), (m, t) if mode_first else (t, m))))
+        last = counters.get
+        for (fid, encode, mode_first), t, m in zip(self._tq, tau, modes):
+            c = counters[fid] = (last(fid, -1) + 1) % COUNTER_MODULO  # _next, inlined
+            out.append((fid, encode(c, (m, t) if mode_first else (t, m))))
         return out
 
     def nmt_frame(self, command: NmtCommand, node: int, counters: MutableMapping[int, int]) -> tuple[int, bytes]:
@@ -209,6 +212,8 @@ class ReplyCollector:
 
     counts: {(frame_id, E2EStatus): n} since creation; joint_counts[j]: {E2EStatus: n} per joint;
     ft_counts: {E2EStatus: n} for the F/T sample; foreign_frames: frames of IDs not read.
+    (Accepted frames are counted per ID in a plain dict on the hot path and folded into
+    ``counts`` and ``joint_counts`` when those are read.)
     """
 
     def __init__(self, codec: CycleCodec, max_delta: int = 2):
@@ -224,8 +229,8 @@ class ReplyCollector:
         self.drive_state = [DriveState.BOOT] * n
         self.fault_code = [0] * n
         self.protocol_version: list[int | None] = [None] * n
-        self.counts: Counter = Counter()
-        self.joint_counts = [Counter() for _ in range(n)]
+        self._counts: Counter = Counter()
+        self._joint_counts = [Counter() for _ in range(n)]
         self.ft_counts: Counter = Counter()
         self.ft_sensor_counts: Counter = Counter()
         self.foreign_frames = 0
@@ -253,7 +258,39 @@ class ReplyCollector:
             c = p.codec(fid)
             self._handlers[fid] = (self._on_heartbeat, c, (j, c.index["State"], c.index["FaultCode"],
                                                           c.index["ProtocolVersion"]), _HEARTBEAT)
+        self._ok = dict.fromkeys(self._handlers, 0)  # accepted frames per ID, not yet in counts
+        self._fresh, self._status, self._got = [False] * n, [MISSING] * n, set()  # reset in place
+        # Classic joint-state frames: one generated function each, the decode inline (the
+        # steps of feed() below, ~40 % less time than decode_values + those steps).
+        self._fast: dict = {}
+        if not codec.fd:
+            for j, fid in enumerate(p.joint_state_ids()):
+                self._fast[fid] = self._compile_state_feed(fid, j, p.codec(fid))
+        # which joints' counts an accepted frame of an ID adds to
+        self._ok_joints = {fid: ((layout[0],) if kind is _STATE else tuple(range(n)))
+                           for fid, (_h, _c, layout, kind) in self._handlers.items()
+                           if kind is _STATE or kind is _STATE_FD}
         self.start_cycle(None)
+
+    # --- counts ----------------------------------------------------------------------------------
+    def _fold(self) -> None:
+        ok = self._ok
+        for fid, k in ok.items():
+            if k:
+                self._counts[(fid, OK)] += k
+                for j in self._ok_joints.get(fid, ()):
+                    self._joint_counts[j][OK] += k
+                ok[fid] = 0
+
+    @property
+    def counts(self) -> Counter:
+        self._fold()
+        return self._counts
+
+    @property
+    def joint_counts(self) -> list[Counter]:
+        self._fold()
+        return self._joint_counts
 
     @staticmethod
     def _ft_layout(c, axes: str) -> tuple:
@@ -268,9 +305,9 @@ class ReplyCollector:
         """Begin a cycle whose replies must carry ``sync_counter`` (None: sequence rule only)."""
         self._expect = None if sync_counter is None else sync_counter % COUNTER_MODULO
         n = self.n
-        self._fresh = [False] * n
-        self._status = [MISSING] * n
-        self._got: set[int] = set()
+        self._fresh[:] = [False] * n  # in place: the generated feeds hold these objects
+        self._status[:] = [MISSING] * n
+        self._got.clear()
         self._ft_halves: list = [None, None]  # (counter, values, status) per accepted half
         self._ft_fresh = False
         self._ft_status = MISSING
@@ -297,6 +334,9 @@ class ReplyCollector:
     def feed(self, frame_id: int, data: bytes | bytearray) -> E2EStatus | None:
         """Handle one received frame. Returns its verdict, or None for an ID this codec does not
         read (counted in ``foreign_frames``). Never raises for bad frame content."""
+        fast = self._fast.get(frame_id)
+        if fast is not None:
+            return fast(data)
         h = self._handlers.get(frame_id)
         if h is None:
             self.foreign_frames += 1
@@ -309,26 +349,82 @@ class ReplyCollector:
             self._reject(frame_id, BAD_CRC, kind)
             return BAD_CRC
         counter = values[codec.counter_index]
-        status = self._classify(frame_id, counter, kind is not _HEARTBEAT)
+        # _classify, inlined (this runs for every frame of every cycle)
+        last = self._last.get(frame_id)
+        if counter == last:
+            status = REPEATED
+        elif kind is not _HEARTBEAT and self._expect is not None:
+            status = OK if counter == self._expect else WRONG_SEQUENCE
+        elif last is None or (counter - last) % COUNTER_MODULO <= self.max_delta:
+            status = OK
+        else:
+            status = WRONG_SEQUENCE
         if status is not OK:
             self._reject(frame_id, status, kind)
             return status
         self._last[frame_id] = counter
-        self.counts[(frame_id, OK)] += 1
-        handler(frame_id, values, layout, counter)
+        self._ok[frame_id] += 1
+        if kind is _STATE:  # the common frame: _on_state, inlined
+            j, i_state, i_pos, i_vel = layout
+            self.q[j] = values[i_pos]
+            self.dq[j] = values[i_vel]
+            self.drive_state[j] = _DRIVE_STATES[values[i_state] & 3]
+            self._fresh[j] = True
+            self._status[j] = OK
+            self._got.add(frame_id)
+        else:
+            handler(frame_id, values, layout, counter)
         return OK
 
+    def _compile_state_feed(self, fid: int, j: int, codec):
+        """feed() for one classic joint-state frame as one function: decode (the codec's own
+        generated source), classify, apply. The same verdicts and effects as the general path
+        (tests compare the two on random frame streams)."""
+        body, ns, values = codec.decoder_source(f"return _reject({fid}, BAD_CRC, _STATE) or BAD_CRC", "_c")
+        ns.update(_reject=self._reject, BAD_CRC=BAD_CRC, REPEATED=REPEATED, WRONG_SEQUENCE=WRONG_SEQUENCE,
+                  OK=OK, _STATE=_STATE, _DS=_DRIVE_STATES, col=self, _last=self._last, _ok=self._ok,
+                  q=self.q, dq=self.dq, ds=self.drive_state, fresh=self._fresh, status=self._status,
+                  got=self._got, M=COUNTER_MODULO)
+        i_counter, i_state = codec.counter_index, codec.index["State"]
+        i_pos, i_vel = codec.index["Position"], codec.index["Velocity"]
+        body += [
+            f"    counter = {values[i_counter]}",
+            f"    last = _last.get({fid})",
+            "    if counter == last:",
+            f"        return _reject({fid}, REPEATED, _STATE) or REPEATED",
+            "    expect = col._expect",
+            "    if expect is not None:",
+            "        if counter != expect:",
+            f"            return _reject({fid}, WRONG_SEQUENCE, _STATE) or WRONG_SEQUENCE",
+            "    elif last is not None and (counter - last) % M > col.max_delta:",
+            f"        return _reject({fid}, WRONG_SEQUENCE, _STATE) or WRONG_SEQUENCE",
+            f"    _last[{fid}] = counter",
+            f"    _ok[{fid}] += 1",
+            f"    q[{j}] = {values[i_pos]}",
+            f"    dq[{j}] = {values[i_vel]}",
+            f"    ds[{j}] = _DS[({values[i_state]}) & 3]",
+            f"    fresh[{j}] = True",
+            f"    status[{j}] = OK",
+            f"    got.add({fid})",
+            "    return OK",
+        ]
+        src = "def feed(data):\n" + "\n".join(body) + "\n"
+        exec(compile(src, f"<feed {codec.name}>", "exec"), ns)
+        fn = ns["feed"]
+        fn.__source__ = src
+        return fn
+
     def _reject(self, frame_id: int, status: E2EStatus, kind: str) -> None:
-        self.counts[(frame_id, status)] += 1
+        self._counts[(frame_id, status)] += 1
         self._rejected += 1
         if kind is _STATE:
             j = frame_id - ID_JOINT_STATE - 1
-            self.joint_counts[j][status] += 1
+            self._joint_counts[j][status] += 1
             if not self._fresh[j]:
                 self._status[j] = status
         elif kind is _STATE_FD:
             for j in range(self.n):
-                self.joint_counts[j][status] += 1
+                self._joint_counts[j][status] += 1
                 if not self._fresh[j]:
                     self._status[j] = status
         elif kind is _FT:
@@ -338,30 +434,28 @@ class ReplyCollector:
 
     # --- handlers: called with fully decoded, accepted frames only ------------------------------
     def _on_state(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
-        j, i_state, i_pos, i_vel = layout
+        j, i_state, i_pos, i_vel = layout  # (feed inlines this; counts are folded from _ok)
         self.q[j] = v[i_pos]
         self.dq[j] = v[i_vel]
         self.drive_state[j] = _DRIVE_STATES[v[i_state] & 3]
         self._fresh[j] = True
         self._status[j] = OK
-        self.joint_counts[j][OK] += 1
         self._got.add(frame_id)
 
     def _on_state_fd(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
-        q, dq, ds, cnt = self.q, self.dq, self.drive_state, self.joint_counts
+        q, dq, ds = self.q, self.dq, self.drive_state
         for j, (i_state, i_pos, i_vel) in enumerate(layout):
             q[j] = v[i_pos]
             dq[j] = v[i_vel]
             ds[j] = _DRIVE_STATES[v[i_state] & 3]
             self._fresh[j] = True
             self._status[j] = OK
-            cnt[j][OK] += 1
         self._got.add(frame_id)
 
     @staticmethod
     def _sensor_status(v: list, i_status: int, idx: tuple, limits: tuple) -> FtStatus:
         s = v[i_status]
-        status = FtStatus(s) if s in (0, 1, 2) else FtStatus.FAULT
+        status = _FT_STATUSES[s] if 0 <= s <= 2 else FtStatus.FAULT
         if status is FtStatus.OK:
             for i, (lo, hi) in zip(idx, limits):
                 if v[i] <= lo or v[i] >= hi:  # at the end of the range: saturated, whatever it says
@@ -406,12 +500,13 @@ class ReplyCollector:
     def finish(self) -> CycleReplies:
         """Close the cycle: count every expected frame without a valid copy as MISSING."""
         missing = 0
-        for fid in self._expected_ids - self._got:
-            self.counts[(fid, MISSING)] += 1
-            missing += 1
-        for j in range(self.n):
-            if not self._fresh[j]:
-                self.joint_counts[j][MISSING] += 1
+        if len(self._got) != len(self._expected_ids):  # (_got only ever holds expected IDs)
+            for fid in self._expected_ids - self._got:
+                self._counts[(fid, MISSING)] += 1
+                missing += 1
+            for j in range(self.n):
+                if not self._fresh[j]:
+                    self._joint_counts[j][MISSING] += 1
         if self.codec.ft and self._ft_status is not OK:
             self.ft_counts[MISSING] += 1
         return CycleReplies(

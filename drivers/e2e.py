@@ -86,6 +86,10 @@ class E2EStatus(enum.Enum):
     BAD_CRC = "bad_crc"
     MISSING = "missing"  # expected this cycle, not received before the reply deadline
 
+    # Members are singletons compared by identity: hash them by identity too, in C. Enum's own
+    # __hash__ is Python code (hash of the name), ~0.12 us a count update on every frame.
+    __hash__ = object.__hash__
+
 
 COUNTER_MODULO = 16
 

@@ -59,6 +59,20 @@ class InProcessBus(can.BusABC):
                 return msg
         return None
 
+    def drain(self) -> list[can.Message]:
+        """Every waiting frame at once, oldest first (filters apply): what ``recv_nowait`` would
+        return call by call until None, for one call (the embedded loop reads a cycle's replies
+        after the target's turn, when they are all in)."""
+        if not self._open:
+            raise can.CanOperationError("cannot receive on a closed in-process bus")
+        q = self._queue
+        out = []
+        while q:
+            out.append(q.popleft())
+        if self._filters is not None:
+            out = [m for m in out if self._matches_filters(m)]
+        return out
+
     def _recv_internal(self, timeout: float | None):
         if not self._open:
             raise can.CanOperationError("cannot receive on a closed in-process bus")

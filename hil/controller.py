@@ -9,6 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from control._linalg import quiet, solve
 from control.errors import ControlError
 from control.inertia_shaping import inertia_shaping
 from control.laws import Setpoint, stiffness_damping
@@ -68,14 +69,19 @@ def posture_torque(J: np.ndarray, q: np.ndarray, dq: np.ndarray, posture: np.nda
                    k: float, d: float) -> np.ndarray:
     """N' (k (q_d − q) − d ω) with N = 1 − J⁺J, J⁺ = J'(J J')⁻¹: joint torque in the null space of
     J', which changes no end-point force at rest (J'⁺ N' = 0), so a redundant arm can hold a
-    posture while the end-point keeps its impedance. Zero for a square J (no null space)."""
+    posture while the end-point keeps its impedance. Zero for a square J (no null space).
+
+    Formed as y − J' (J J' + ε1)⁻¹ J y with y = k (q_d − q) − d ω (N' = 1 − J'(J J' + ε1)⁻¹ J,
+    ε = 1e-9): one solve of a vector, no explicit inverse or n×n projector. Non-finite inputs
+    give a non-finite torque (no exception): the safety stage latches it."""
     m, n = J.shape
     if n <= m:
         return np.zeros(n)
-    JJt = J @ J.T
-    Jpinv = J.T @ np.linalg.solve(JJt + 1e-9 * np.eye(m), np.eye(m))
-    N = np.eye(n) - Jpinv @ J
-    return N.T @ (k * (posture - q) - d * dq)
+    y = k * (posture - q) - d * dq
+    JJt = J.dot(J.T)
+    JJt.flat[:: m + 1] += 1e-9
+    with quiet():
+        return y - J.T.dot(solve(JJt, J.dot(y)[:, None])[:, 0])
 
 def task_force(f_int: np.ndarray, task_dim: int) -> np.ndarray:
     """The F/T sample (fx, fy, fz, tx, ty, tz, world frame, on the end-point) in task coordinates."""
@@ -103,6 +109,8 @@ class Controller:
         self.model = model if model is not None else build_model(cfg)
         self.safety = SafetyStage(safety_spec(cfg), 1.0 / cfg.loop.rate_hz)
         self.gravity_compensation = cfg.controller.gravity_compensation
+        self._nv = self.model.nv
+        self._redundant = self.model.nv > self.model.task_dim  # a null space for the posture
 
     def law(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
             law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None,
@@ -110,17 +118,19 @@ class Controller:
         """Every term of the chosen law, plus the null-space posture torque when ``posture`` is
         (q_d, k, d) with k or d > 0; NaN-filled terms when no finite torque results (the safety
         stage then latches NON_FINITE)."""
-        terms = self._law(q, dq, f_int, sp, law, wrench)
-        n = self.model.nv
-        if posture is None or (posture[1] == 0.0 and posture[2] == 0.0) or n <= self.model.task_dim:
-            return terms._replace(tau_posture=np.zeros(n))
-        J = self.model.kinematics(q, dq).J
+        terms, J = self._law(q, dq, f_int, sp, law, wrench)
+        if posture is None or (posture[1] == 0.0 and posture[2] == 0.0) or not self._redundant:
+            return terms  # tau_posture: zeros
+        if J is None:  # the law failed (NaN terms); the posture torque is still logged
+            J = self.model.kinematics(q, dq).J
+        # The law's own J(θ): one kinematics pass a cycle, shared by both terms.
         tp = posture_torque(J, q, dq, posture[0], posture[1], posture[2])
         return terms._replace(tau=terms.tau + tp, tau_posture=tp)
 
-    def _law(self, q, dq, f_int, sp, law, wrench) -> LawTerms:
-        n = self.model.nv
-        if wrench is not None and np.any(wrench != 0.0):
+    def _law(self, q, dq, f_int, sp, law, wrench) -> tuple[LawTerms, np.ndarray | None]:
+        """(terms with zero tau_posture, the J(θ) the law used or None when it failed)."""
+        n = self._nv
+        if wrench is not None and (wrench.any() if isinstance(wrench, np.ndarray) else np.any(np.asarray(wrench) != 0.0)):
             # The feed-forward force joins the spring: K[e] + F_ff, inside either law, so with
             # inertia shaping it too goes through I J⁻¹ M⁻¹ (not a bare J' F_ff).
             K, f_ff = sp.K, wrench
@@ -130,15 +140,17 @@ class Controller:
                 t = inertia_shaping(self.model, q, dq, sp, task_force(f_int, self.model.task_dim),
                                     gravity_compensation=self.gravity_compensation)
                 return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_elastic + t.tau_viscous,
-                                t.tau_force, t.tau_drift + t.tau_coriolis + t.tau_null, t.tau_gravity, t.tau)
+                                t.tau_force, t.tau_drift + t.tau_coriolis + t.tau_null, t.tau_gravity, t.tau,
+                                np.zeros(n)), t.J
             t = stiffness_damping(self.model, q, dq, sp, self.gravity_compensation)
             zero = np.zeros(n)
             return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_impedance, zero, zero,
-                            t.tau_gravity, t.tau)
+                            t.tau_gravity, t.tau, np.zeros(n)), t.J
         except ControlError:
             m = self.model.task_dim
             nan_m, nan_n = np.full(m, np.nan), np.full(n, np.nan)
-            return LawTerms(law, nan_m, nan_m, nan_m, nan_m, nan_n, nan_n, nan_n, nan_n, nan_n)
+            return LawTerms(law, nan_m, nan_m, nan_m, nan_m, nan_n, nan_n, nan_n, nan_n, nan_n,
+                            np.zeros(n)), None
 
     def compute(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
                 health: Health, law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None,

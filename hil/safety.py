@@ -21,6 +21,7 @@ The stage is deterministic given its inputs, so log replay re-runs it over the r
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -47,6 +48,14 @@ TORQUE_LIMITED, RATE_LIMITED = int(Fault.TORQUE_LIMITED), int(Fault.RATE_LIMITED
 LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
             Fault.JOINT_LIMIT, Fault.BUS_ERROR)
 FAULT_NAMES = {f: f.name.lower() for f in LATCHING}
+_FLAGS: dict[int, Fault] = {}  # Fault(bits), built once per combination (an IntFlag call is ~0.4 us)
+
+
+def _fault(bits: int) -> Fault:
+    f = _FLAGS.get(bits)
+    if f is None:
+        f = _FLAGS[bits] = Fault(bits)
+    return f
 
 
 class StopCategory(enum.IntEnum):
@@ -110,6 +119,8 @@ class SafetyStage:
         self.qmax = np.array(spec.joint_max_rad)
         self.D = np.array(spec.hold_damping_nm_s)
         self._zeros = np.zeros_like(self.limit)
+        self._limit_rate = tuple((lim, -lim, r, -r) for lim, r in zip(self.limit.tolist(), self.rate.tolist()))
+        self._joint_range = tuple(zip(self.qmin.tolist(), self.qmax.tolist()))
 
     # --- commands ------------------------------------------------------------------------------
     @property
@@ -184,13 +195,18 @@ class SafetyStage:
         if health.bus_error:
             present.add(Fault.BUS_ERROR)
             self._latch(Fault.BUS_ERROR, "bus error state or failed transmit", new)
-        outside = (q < self.qmin) | (q > self.qmax)
-        if outside.any():
+        j = -1  # the first joint outside its range (NaN is never outside, as with q < qmin)
+        for i, (v, (lo, hi)) in enumerate(zip(q.tolist(), self._joint_range)):
+            if v < lo or v > hi:
+                j = i
+                break
+        if j >= 0:
             present.add(Fault.JOINT_LIMIT)
-            j = int(np.argmax(outside))
             self._latch(Fault.JOINT_LIMIT, f"joint {j + 1} at {np.degrees(q[j]):.1f} deg is outside "
                         f"[{np.degrees(self.qmin[j]):.1f}, {np.degrees(self.qmax[j]):.1f}] deg", new)
-        if not np.isfinite(tau_law).all():
+        # A finite τ·τ means every τ is finite (~0.4 us less than isfinite().all()); only NaN,
+        # inf or an overflow of the sum takes the element-wise test.
+        if not (math.isfinite(tau_law.dot(tau_law)) or np.isfinite(tau_law).all()):
             present.add(Fault.NON_FINITE)
             self._latch(Fault.NON_FINITE, "the law produced a non-finite torque", new)
         self._cause_present = present
@@ -223,16 +239,38 @@ class SafetyStage:
                 disable, self._disabled_sent = True, True
         else:
             self._disabled_sent = False
-            lim = self.limit
-            clamped = np.minimum(np.maximum(tau, self._neg_limit), lim)
-            if (clamped != tau).any():
+            # Clamp to the limit, then the change to the rate limit: per joint, on floats,
+            # what np.minimum(np.maximum(x, -lim), lim) does to each element (limits are > 0;
+            # NaN passes through and counts as limited, as NaN != NaN there), the same bits as
+            # the dozen ufunc calls on (n,) arrays it replaces, in half the time.
+            limited = rated = False
+            clamped, stepped = [], []
+            for t, p, (lim, neg_lim, r, neg_r) in zip(tau.tolist(), self._tau_prev.tolist(), self._limit_rate):
+                if t > lim:
+                    c, limited = lim, True
+                elif t < neg_lim:
+                    c, limited = neg_lim, True
+                else:
+                    c = t
+                    if t != t:
+                        limited = True
+                d = c - p
+                if d > r:
+                    s, rated = r, True
+                elif d < neg_r:
+                    s, rated = neg_r, True
+                else:
+                    s = d
+                    if d != d:
+                        rated = True
+                clamped.append(c)
+                stepped.append(p + s)
+            if limited:
                 flags |= TORQUE_LIMITED
-            delta = clamped - self._tau_prev
-            step = np.minimum(np.maximum(delta, self._neg_rate), self.rate)
-            if category != StopCategory.RAMP_DOWN and (step != delta).any():
+            if rated and category != StopCategory.RAMP_DOWN:
                 flags |= RATE_LIMITED
-                tau = self._tau_prev + step
+                tau = np.array(stepped)
             else:
-                tau = clamped
+                tau = np.array(clamped)
         self._tau_prev = tau
-        return SafetyResult(tau, torque_on, disable, Fault(flags), new, category)
+        return SafetyResult(tau, torque_on, disable, _fault(flags), new, category)

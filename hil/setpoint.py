@@ -201,11 +201,11 @@ def _toward_orientation(ra: np.ndarray, rt: np.ndarray, max_angle: float) -> np.
     import pinocchio as pin
 
     Ra = pin.exp3(ra)
-    dr = pin.log3(pin.exp3(rt) @ Ra.T)
+    dr = pin.log3(pin.exp3(rt).dot(Ra.T))
     angle = float(np.linalg.norm(dr))
     if angle <= max_angle:
         return rt.copy()
-    return pin.log3(pin.exp3(dr * (max_angle / angle)) @ Ra)
+    return pin.log3(pin.exp3(dr * (max_angle / angle)).dot(Ra))
 
 
 class Smoother:
@@ -272,10 +272,13 @@ class Smoother:
 
     def step(self, dt_s: float) -> Setpoint:
         a, t, c = self.active, self.target, self.cfg
+        if (a.x0 is t.x0 and a.v0 is t.v0 and a.K is t.K and a.B is t.B and a.M is t.M
+                and self.wrench is self.wrench_target):
+            return a  # settled: the steps below would rebuild this very setpoint
         m = len(t.x0)
         npos = 3 if m == 6 else 2
         dx = t.x0[:npos] - a.x0[:npos]
-        dist = math.sqrt(float(dx @ dx))
+        dist = math.sqrt(float(dx.dot(dx)))
         max_dx = c.max_x0_speed_m_s * dt_s
         if dist == 0.0 and (m == npos or a.x0 is t.x0):
             x0 = t.x0

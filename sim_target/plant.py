@@ -136,11 +136,23 @@ class Plant:
     def _env_active(self, t: float) -> bool:
         return self.wall.x_m is not None or any(p.active(t) for p in self.pulses)
 
+    def _env_force_possible(self, q: np.ndarray, t: float) -> bool:
+        """Whether the environment can push at (q, t): a pulse is on, or the end-point is past
+        the wall. False means the force is exactly zero (the wall never pulls), so the
+        kinematics and J' F, which would add zeros, are skipped: a free arm near a wall costs
+        one placement pass (~1 us) a sub-step instead of full kinematics (~9 us)."""
+        if any(p.active(t) for p in self.pulses):
+            return True
+        x_m = self.wall.x_m
+        if x_m is None:
+            return False
+        return self.model.tip_position(q)[0] - x_m > 0.0  # the pen > 0 of contact_force
+
     def _ddq(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, t: float) -> np.ndarray:
         tau_total = tau
         if self.friction.active:
             tau_total = tau_total + self.friction.torque(dq)
-        if self._env_active(t):
+        if self._env_force_possible(q, t):
             kin = self.model.kinematics(q, dq)
             f = self.contact_force(kin.x, kin.v) + self.pulse_force(t)
             tau_total = tau_total + kin.J[:2].T @ f[:2]
@@ -176,7 +188,7 @@ class Plant:
     def _sense(self, tau: np.ndarray) -> None:
         """The interface force at the end of the step, for the F/T sensor."""
         f = np.zeros(3)
-        if self._env_active(self.t) or self.payload_kg > 0:
+        if self.payload_kg > 0 or self._env_force_possible(self.q, self.t):
             kin = self.model.kinematics(self.q, self.dq)
             f = self.contact_force(kin.x, kin.v) + self.pulse_force(self.t)
             if self.payload_kg > 0:

@@ -87,10 +87,30 @@ class FtSensor:
         self._bias = np.array(spec.ft_bias_force_n + spec.ft_bias_torque_nm, dtype=float)
         self._sigma = np.array([spec.ft_noise_force_n] * 3 + [spec.ft_noise_torque_nm] * 3)
         self._range = np.array([FORCE_RANGE_N] * 3 + [TORQUE_RANGE_NM] * 3)
+        self._noisy = bool(self._sigma.any())
+        self._bias_list = self._bias.tolist()
+        self._range_list = self._range.tolist()
+
+    def _measure_quiet(self, force_n, torque_nm) -> tuple[np.ndarray, FtStatus]:
+        """:meth:`measure` without noise or an injected fault, on six floats instead of a dozen
+        numpy calls on (6,) arrays: the same operations in the same order, the same bits."""
+        true = np.concatenate((force_n, torque_nm)).tolist()
+        reading = [(v + b) + 0.0 for v, b in zip(true, self._bias_list)]  # true + bias + noise (0.0)
+        clipped = []
+        saturated = False
+        for v, r in zip(reading, self._range_list):
+            if not math.isfinite(v):
+                return np.zeros(6), FtStatus.FAULT
+            if abs(v) >= r:
+                saturated = True
+            clipped.append(min(max(v, -r), r))
+        return np.array(clipped), FtStatus.SATURATED if saturated else FtStatus.OK
 
     def measure(self, force_n: np.ndarray, torque_nm: np.ndarray, fault: str | None = None
                 ) -> tuple[np.ndarray, FtStatus]:
         """(reading (6,) [N, N m], status). fault: None, ``"nan"`` or ``"saturate"`` (injected)."""
+        if fault is None and not self._noisy:
+            return self._measure_quiet(force_n, torque_nm)
         true = np.concatenate((force_n, torque_nm))
         noise = self.rng.standard_normal(6) * self._sigma if self._sigma.any() else 0.0
         reading = true + self._bias + noise

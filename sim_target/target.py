@@ -21,6 +21,7 @@ emulated bus has carried them: an overloaded bus shows up as late frames.
 from __future__ import annotations
 
 import collections
+import operator
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -38,7 +39,6 @@ from drivers.protocol import (
     ID_FT_FORCE,
     ID_FT_TORQUE,
     ID_HEARTBEAT,
-    ID_JOINT_STATE,
     ID_NMT,
     ID_STATE_FD,
     ID_SYNC,
@@ -62,6 +62,8 @@ FAULT_POSITION_LIMIT = int(FaultCode.POSITION_LIMIT)
 MODES = ("lockstep", "realtime")
 POSITION_RANGE_RAD = 8.388607
 VELOCITY_RANGE_RAD_S = 83.88607
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -120,7 +122,7 @@ class Drive:
 
     def applied_torque(self, limit: float) -> float:
         if self.state is DriveState.ENABLED and self.mode is TorqueMode.TORQUE:
-            return float(np.clip(self.torque_cmd, -limit, limit))
+            return float(min(max(self.torque_cmd, -limit), limit))  # np.clip of a float, ~10x cheaper
         return 0.0
 
     def trip(self, code: int) -> None:
@@ -167,6 +169,28 @@ class SimTarget:
         self._state_fd_idx = tuple((names.index(f"J{j + 1}_State"), names.index(f"J{j + 1}_Position"),
                                     names.index(f"J{j + 1}_Velocity")) for j in range(n))
         self.last_ft_reading = np.zeros(6)
+        # The hot paths of a cycle, from the DBC once: classic replies encoded positionally
+        # (the compiled encode_seq; ``order`` puts our values in the DBC's payload order) and
+        # torque commands and SYNC decoded without building a dict of signals.
+        self._state_enc = tuple((fid, protocol.codec(fid).encode_seq,
+                                 self._order(protocol.codec(fid), ("State", "Position", "Velocity")))
+                                for fid in protocol.joint_state_ids())
+        self._ft_enc = tuple((fid, protocol.codec(fid).encode_seq,
+                              self._order(protocol.codec(fid), ("Status",) + axes))
+                             for fid, axes in ((ID_FT_FORCE, ("Fx", "Fy", "Fz")), (ID_FT_TORQUE, ("Tx", "Ty", "Tz"))))
+        self._torque_rx = {}
+        for j, fid in enumerate(protocol.torque_ids()):
+            c = protocol.codec(fid)
+            self._torque_rx[fid] = (j, c.decode_values, c.index["Torque"], c.index["Mode"], c.counter_index)
+        self._sync_rx = protocol.codec(ID_SYNC)
+
+    @staticmethod
+    def _order(codec, ours: tuple[str, ...]):
+        """values in ``ours`` order -> the same values in the codec's payload order."""
+        if sorted(codec.payload_names) != sorted(ours):
+            raise ProtocolError(f"{codec.name}: expected signals {sorted(ours)}, has {list(codec.payload_names)}")
+        idx = [ours.index(name) for name in codec.payload_names]
+        return operator.itemgetter(*idx) if len(idx) > 1 else (lambda v, i=idx[0]: (v[i],))
 
     # --- frame handling (pure reaction: returns the frames to send) ----------------------------
     @staticmethod
@@ -179,6 +203,27 @@ class SimTarget:
         """React to one frame from the controller; returns the replies (after fault injection)."""
         if msg.is_error_frame or msg.is_remote_frame:
             return []
+        fid = msg.arbitration_id
+        rx = self._torque_rx.get(fid)
+        if rx is not None:  # a classic torque command: the path below, without a dict of signals
+            j, decode, i_torque, i_mode, i_counter = rx
+            try:
+                v = decode(msg.data)
+            except ProtocolError:
+                self.rejected_frames += 1
+                return []
+            if self.e2e.check(fid, v[i_counter]) is not E2EStatus.OK:
+                self.rejected_frames += 1
+                return []
+            self._command(j, v[i_torque], v[i_mode])
+            return []
+        if fid == ID_SYNC:
+            try:
+                v = self._sync_rx.decode_values(msg.data)
+            except ProtocolError:
+                self.rejected_frames += 1
+                return []
+            return self._on_sync(v[self._sync_rx.counter_index])
         try:
             dec = self.protocol.decode(msg.arbitration_id, msg.data)
         except ProtocolError:
@@ -238,9 +283,12 @@ class SimTarget:
     def _send_list(self, frames: list[tuple[int, bytes]], cycle_start: bool,
                    cycle: int | None = None) -> list[can.Message]:
         """Frames through the fault injector. cycle: the SYNC they answer (default: the last)."""
-        cycle = max(self.syncs - 1, 0) if cycle is None else cycle
-        frames = self.faults.transform(cycle, self.plant.t, frames, cycle_start)
-        return [self._frame(fid, data) for fid, data in frames]
+        if self.faults.faults:  # without a script the injector lets every frame out as it is
+            cycle = max(self.syncs - 1, 0) if cycle is None else cycle
+            frames = self.faults.transform(cycle, self.plant.t, frames, cycle_start)
+        message = can.Message
+        return [message(arbitration_id=fid, data=data, is_extended_id=False, is_fd=len(data) > 8,
+                        bitrate_switch=len(data) > 8) for fid, data in frames]
 
     # --- the plant -----------------------------------------------------------------------------
     def _watchdog(self) -> None:
@@ -257,13 +305,17 @@ class SimTarget:
             return
         # Holding brakes: a joint whose drive is not enabled (boot, disabled, fault) is locked,
         # as on a real arm, so a disabled arm does not fall before the controller takes it.
-        braked = np.array([d.state is not DriveState.ENABLED for d in self.drives])
-        if braked.all():
+        braked = [d.state is not DriveState.ENABLED for d in self.drives]
+        if all(braked):
             q, dq = self.plant.q.copy(), np.zeros_like(self.plant.dq)
             self.plant.dq = dq
             self.plant.step(tau * 0.0, self.period_s)
             self.plant.q, self.plant.dq = q, dq
             return
+        if not any(braked):
+            self.plant.step(tau, self.period_s)
+            return
+        braked = np.array(braked)
         q_before = self.plant.q.copy()
         self.plant.step(tau, self.period_s)
         if braked.any():
@@ -311,14 +363,17 @@ class SimTarget:
         """Measure and encode this cycle's replies, each with the SYNC's counter."""
         p, inj = self.protocol, self.faults
         q, dq = self.joint_sensors.measure(self.plant.q, self.plant.dq, self.period_s)
+        q, dq = q.tolist(), dq.tolist()
         for j, d in enumerate(self.drives):
             if abs(q[j]) > POSITION_RANGE_RAD and d.state is not DriveState.FAULT:
                 d.trip(FAULT_POSITION_LIMIT)
-        q = np.clip(q, -POSITION_RANGE_RAD, POSITION_RANGE_RAD).tolist()
-        dq = np.clip(dq, -VELOCITY_RANGE_RAD_S, VELOCITY_RANGE_RAD_S).tolist()
+        # np.clip, on floats (NaN stays NaN, as there)
+        q = [min(max(v, -POSITION_RANGE_RAD), POSITION_RANGE_RAD) for v in q]
+        dq = [min(max(v, -VELOCITY_RANGE_RAD_S), VELOCITY_RANGE_RAD_S) for v in dq]
         states = [int(d.state) for d in self.drives]
+        scripted = bool(inj.faults)  # without a script: no sensor fault, every counter the SYNC's
         f = self.plant.last_contact_force
-        reading, ft_status = self.ft_sensor.measure(f, np.zeros(3), inj.ft_fault(cycle, t))
+        reading, ft_status = self.ft_sensor.measure(f, _ZERO3, inj.ft_fault(cycle, t) if scripted else None)
         self.last_ft_reading = reading
         out = []
         if self.spec.fd:
@@ -329,16 +384,14 @@ class SimTarget:
             out.append((ID_FT_FD, p.encode_ft_fd(inj.counter(ID_FT_FD, counter, cycle, t), reading[:3],
                                                  reading[3:], ft_status)))
             return out
-        for j in range(len(self.drives)):
-            fid = ID_JOINT_STATE + j + 1
-            out.append((fid, p.codec(fid).encode(inj.counter(fid, counter, cycle, t),
-                                                 {"State": states[j], "Position": q[j], "Velocity": dq[j]})))
+        for (fid, encode, order), s, pos, vel in zip(self._state_enc, states, q, dq):
+            c = inj.counter(fid, counter, cycle, t) if scripted else counter
+            out.append((fid, encode(c, order((s, pos, vel)))))
         fx, fy, fz, tx, ty, tz = reading.tolist()
         s = int(ft_status)
-        out.append((ID_FT_FORCE, p.codec(ID_FT_FORCE).encode(
-            inj.counter(ID_FT_FORCE, counter, cycle, t), {"Status": s, "Fx": fx, "Fy": fy, "Fz": fz})))
-        out.append((ID_FT_TORQUE, p.codec(ID_FT_TORQUE).encode(
-            inj.counter(ID_FT_TORQUE, counter, cycle, t), {"Status": s, "Tx": tx, "Ty": ty, "Tz": tz})))
+        for (fid, encode, order), values in zip(self._ft_enc, ((s, fx, fy, fz), (s, tx, ty, tz))):
+            c = inj.counter(fid, counter, cycle, t) if scripted else counter
+            out.append((fid, encode(c, order(values))))
         return out
 
     # --- the bus -------------------------------------------------------------------------------
@@ -381,7 +434,8 @@ class SimTarget:
         if self.spec.wire is not None:
             now = self.clock()
             self._bus_free_t = max(self._bus_free_t, now) + self._frame_time(msg)
-        self._emit(replies, bus)
+        if replies or self.sender is None:  # (a torque command has no reply: nothing to emit)
+            self._emit(replies, bus)
 
     def _emit(self, msgs: list[can.Message], bus: can.BusABC) -> None:
         if self.sender is None or self.sender.bus is not bus:

@@ -234,3 +234,51 @@ def test_public_numpy_fallback_of_the_fast_linear_algebra_gives_the_same_law(mon
         inertia_shaping(model, q, dq, sp._replace(M=np.zeros((6, 6))))
     with pytest.raises(NonFiniteTorque):
         inertia_shaping(model, np.full(7, np.nan), dq, sp)
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_first_order_kinematics_and_the_shared_jacobian(name):
+    """kinematics(drift=False), what the stiffness law uses, is kinematics() without J̇ω (to
+    rounding); the law hands back the J it used, for the posture term."""
+    make, q0 = CASES[name]
+    model = make()
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        q, dq = q0 + rng.uniform(-0.3, 0.3, model.nv), rng.uniform(-1, 1, model.nv)
+        full, first = model.kinematics(q, dq), model.kinematics(q, dq, drift=False)
+        assert first.dJ_dq is None
+        np.testing.assert_array_equal(first.x, full.x)
+        np.testing.assert_allclose(first.J, full.J, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(first.v, full.v, rtol=0, atol=1e-13)
+        sp = _setpoint(model, q, rng)
+        np.testing.assert_allclose(stiffness_damping(model, q, dq, sp).J, full.J, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(inertia_shaping(model, q, dq, sp).J, full.J, rtol=0, atol=1e-14)
+
+
+def test_finite_screen_does_not_mistake_large_torques_for_non_finite():
+    from control.errors import finite_or_raise
+
+    with np.errstate(over="ignore"):  # τ·τ overflows (and would warn): τ is still finite
+        finite_or_raise(np.array([1e200, -1e200, 3.0]), None, None, "test")
+    for bad in (np.nan, np.inf, -np.inf):
+        with pytest.raises(NonFiniteTorque):
+            finite_or_raise(np.array([1.0, bad]), np.zeros(2), np.zeros(2), "test")
+    with pytest.raises(NonFiniteTorque):
+        finite_or_raise([1.0, np.nan], np.zeros(2), np.zeros(2), "test")
+
+
+def test_spatial_task_error_from_the_rotation_itself():
+    """kinematics(drift=False) hands the end-point rotation R (a copy, not a view into Pinocchio's
+    Data); task_error from R is task_error from x[3:] = log3(R), to rounding."""
+    model = panda(task_space=TaskSpace.SPATIAL)
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        q = PANDA_READY + rng.uniform(-0.5, 0.5, 7)
+        kin = model.kinematics(q, np.zeros(7), drift=False)
+        R = kin.R.copy()
+        model.kinematics(q + 0.3, np.zeros(7), drift=False)
+        np.testing.assert_array_equal(kin.R, R)  # not overwritten by the next call
+        np.testing.assert_allclose(pin.log3(R), kin.x[3:], atol=1e-12)
+        x0 = kin.x + rng.uniform(-0.3, 0.3, 6)
+        np.testing.assert_allclose(model.task_error(x0, kin.x, kin.R), model.task_error(x0, kin.x),
+                                   rtol=0, atol=1e-9)  # (log3 near |r| = π magnifies rounding)

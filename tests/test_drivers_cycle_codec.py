@@ -264,3 +264,95 @@ def test_random_frames_never_raise_and_never_apply(fd, frames):
     # Random bytes pass a CRC 1 time in 256 (CRC-8) at most; anything applied passed it.
     applied = sum(n for (fid, s), n in col.counts.items() if s is OK)
     assert applied <= len(frames) and r.rejected + applied + r.foreign == len(frames)
+
+
+def test_ok_counts_are_folded_into_counts_and_joint_counts():
+    """Accepted frames are counted in a plain dict on the hot path; reading ``counts`` or
+    ``joint_counts`` folds them in, in any order and any number of times."""
+    proto = Protocol(N)
+    for fd in (False, True):
+        codec = CycleCodec(proto, fd=fd)
+        col, drives = codec.collector(), Drives(proto, fd)
+        for k in range(5):
+            col.start_cycle(k)
+            for fid, data in drives.replies(k):
+                assert col.feed(fid, data) is OK
+            col.finish()
+            if k == 2:  # a read in the middle
+                assert col.joint_counts[0][OK] == 3
+        state_ids = [ID_STATE_FD] if fd else [ID_JOINT_STATE + j + 1 for j in range(N)]
+        for _ in range(2):
+            assert all(col.counts[(fid, OK)] == 5 for fid in state_ids)
+            assert all(col.joint_counts[j][OK] == 5 for j in range(N))
+            assert col.ft_counts[OK] == 5 and col.rejected_total() == 0
+
+
+def test_inproc_drain_is_recv_nowait_until_none():
+    import can
+
+    from drivers.inproc import InProcessBus
+
+    a = InProcessBus("test-drain")
+    b = InProcessBus("test-drain", can_filters=[{"can_id": 0x181, "can_mask": 0x7F0}])
+    c = InProcessBus("test-drain")
+    try:
+        ids = [0x181, 0x080, 0x18F, 0x701, 0x185]
+        for i in ids:
+            a.send(can.Message(arbitration_id=i, data=b"\x00", is_extended_id=False))
+        assert [m.arbitration_id for m in b.drain()] == [0x181, 0x18F, 0x185]
+        assert b.drain() == [] and b.recv_nowait() is None
+        got = []
+        while (m := c.recv_nowait()) is not None:
+            got.append(m.arbitration_id)
+        assert got == ids
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_generated_state_feed_is_the_general_feed(seed):
+    """The generated per-frame feed of classic joint-state frames against the general path (the
+    same collector with it switched off), on a random stream: good frames, flipped bits, wrong
+    lengths, repeats, stale and foreign counters, cycles with and without a SYNC counter, a
+    counter reset. Every verdict, sample, status and count is the same."""
+    rng = np.random.default_rng(seed)
+    proto = Protocol(N)
+    codec = CycleCodec(proto, fd=False)
+    fast, general = codec.collector(), codec.collector()
+    general._fast = {}
+    drives = Drives(proto, False)
+    for k in range(40):
+        sync = None if rng.random() < 0.2 else k % 16
+        for col in (fast, general):
+            col.start_cycle(sync)
+        if rng.random() < 0.05:
+            fid = ID_JOINT_STATE + 1 + int(rng.integers(N))
+            for col in (fast, general):
+                col.reset(fid)
+        frames = drives.replies(int(rng.integers(0, 16)) if rng.random() < 0.2 else k,
+                                q=tuple(rng.uniform(-8, 8, N)), dq=tuple(rng.uniform(-80, 80, N)),
+                                states=tuple(DriveState(int(s)) for s in rng.integers(0, 4, N)))
+        out = []
+        for fid, data in frames:
+            r = rng.random()
+            if r < 0.1:
+                b = bytearray(data)
+                b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+                data = bytes(b)
+            elif r < 0.15:
+                data = data[:-1]
+            out.append((fid, data))
+            if rng.random() < 0.1:
+                out.append((fid, data))  # a duplicate
+        for fid, data in out:
+            assert fast.feed(fid, data) is general.feed(fid, data)
+        a, b = fast.finish(), general.finish()
+        for x, y in zip(a, b):
+            if isinstance(x, np.ndarray):
+                assert x.tobytes() == y.tobytes()
+            else:
+                assert x == y
+    assert fast.counts == general.counts and fast.joint_counts == general.joint_counts
+    assert fast.ft_counts == general.ft_counts

@@ -346,3 +346,59 @@ def test_cantools_dump_of_the_dbc_works():
     assert out.returncode == 0, out.stderr
     for name in ("STATE_FD", "TORQUE_FD", "FT_FD", "J7_STATE", "J7_HEARTBEAT"):
         assert f"Name:           {name}" in out.stdout
+
+
+# --- the compiled hot paths against the loop-based reference ---------------------------------------
+def _outcome(fn, *args):
+    try:
+        return ("ok", fn(*args))
+    except Exception as exc:  # the same type and message, or the same value
+        return (type(exc), str(exc))
+
+
+@settings(max_examples=300, deadline=None)
+@given(frame_id=st.sampled_from(sorted(ALL7.codecs)), data=st.data())
+def test_compiled_decoder_is_the_reference_decoder(frame_id, data):
+    """Random payloads (right length, a valid CRC half the time, or any length): the generated
+    ``decode_values`` gives the reference's values bit for bit, or raises its error."""
+    codec = ALL7.codecs[frame_id]
+    kind = data.draw(st.sampled_from(["valid", "random", "any_length"]))
+    if kind == "any_length":
+        payload = data.draw(st.binary(min_size=0, max_size=66))
+    else:
+        payload = bytearray(data.draw(st.binary(min_size=codec.length, max_size=codec.length)))
+        if kind == "valid":
+            c = codec.crc(payload)
+            payload[0] = c & 0xFF
+            if codec.crc_bytes == 2:
+                payload[1] = c >> 8
+        payload = bytes(payload)
+    for p in (payload, bytearray(payload)):
+        got, want = _outcome(codec.decode_values, p), _outcome(codec._decode_checked, p)
+        assert got[0] == want[0]
+        if got[0] == "ok":
+            assert [repr(v) for v in got[1]] == [repr(v) for v in want[1]]  # bits, -0.0 included
+        else:
+            assert got[1] == want[1]
+
+
+_ODD_VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6),
+                        st.just("x"), st.none())
+
+
+@settings(max_examples=300, deadline=None)
+@given(frame_id=st.sampled_from(sorted(ALL7.codecs)), counter=st.integers(0, 40), data=st.data())
+def test_compiled_encoder_is_the_reference_encoder(frame_id, counter, data):
+    """In range, out of range, NaN, inf, not numbers, the wrong count: the generated
+    ``encode_seq`` gives the reference's bytes, or raises its error with its message."""
+    codec = ALL7.codecs[frame_id]
+    n = len(codec.payload_names)
+    kind = data.draw(st.sampled_from(["in_range", "odd", "wrong_count"]))
+    if kind == "in_range":
+        values = list(data.draw(_ranges_strategy(codec)))
+    elif kind == "odd":
+        values = data.draw(st.lists(_ODD_VALUES, min_size=n, max_size=n))
+    else:
+        values = data.draw(st.lists(st.floats(-1, 1), min_size=0, max_size=n + 2).filter(lambda v: len(v) != n))
+    for vs in (values, tuple(values)):
+        assert _outcome(codec.encode_seq, counter, vs) == _outcome(codec._encode_checked, counter, vs)

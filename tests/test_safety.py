@@ -118,3 +118,64 @@ def test_non_finite_law_output_never_reaches_the_drives():
     s = stage(non_finite=0)
     r = s.step(np.array([np.nan, 1.0]), Q, DQ, G, OK)
     assert np.all(np.isfinite(r.tau)) and np.all(r.tau == 0.0) and r.flags & Fault.NON_FINITE
+
+
+def test_large_finite_torques_are_not_non_finite_and_flags_are_faults():
+    s = stage()
+    with np.errstate(over="ignore"):  # τ·τ overflows (and would warn); τ itself is finite
+        r = s.step(np.array([1e200, 0.0]), Q, DQ, G, OK)
+    assert not r.flags & Fault.NON_FINITE and isinstance(r.flags, Fault)
+    assert r.flags == Fault.TORQUE_LIMITED | Fault.RATE_LIMITED
+    r = s.step(np.array([np.nan, 0.0]), Q, DQ, G, OK)
+    assert r.flags & Fault.NON_FINITE and isinstance(r.flags, Fault)
+
+
+def _reference(tau, prev, limit, rate, qmin, qmax, q, ramp=False):
+    """The stage's clamp and joint-limit test as whole-array numpy operations (what the
+    per-joint float loops stand in for)."""
+    flags = 0
+    outside = (q < qmin) | (q > qmax)
+    if outside.any():
+        flags |= int(Fault.JOINT_LIMIT)
+    clamped = np.minimum(np.maximum(tau, -limit), limit)
+    if (clamped != tau).any():
+        flags |= int(Fault.TORQUE_LIMITED)
+    delta = clamped - prev
+    step = np.minimum(np.maximum(delta, -rate), rate)
+    if not ramp and (step != delta).any():
+        return prev + step, flags | int(Fault.RATE_LIMITED), outside
+    return clamped, flags, outside
+
+
+def test_per_joint_clamp_is_the_array_clamp_bit_for_bit():
+    """Random torques around the limits (exactly at them, beyond, ±0.0; NaN goes to the
+    non-finite fault) and joints around their range: the same torque bits and flags as the
+    array form, cycle after cycle."""
+    rng = np.random.default_rng(11)
+    s = stage(joint_limit=2)
+    lim, rate = s.limit, s.rate
+    specials = [0.0, -0.0, 1.0, -1.0]
+    for k in range(4000):
+        base = rng.choice([0.01, 1.0, 100.0])
+        tau = rng.normal(0, base * lim)
+        for j in range(tau.size):
+            r = rng.random()
+            if r < 0.1:
+                tau[j] = rng.choice([lim[j], -lim[j], np.nextafter(lim[j], np.inf), -np.nextafter(lim[j], np.inf)])
+            elif r < 0.2:
+                tau[j] = rng.choice(specials) * lim[j]
+            elif r < 0.3:
+                tau[j] = s._tau_prev[j] + rng.choice([rate[j], -rate[j], 0.0])
+        q = rng.normal(0, 1.2, tau.size)
+        if rng.random() < 0.1:
+            q[rng.integers(q.size)] = rng.choice([s.qmin[0], s.qmax[0]])
+        prev = s._tau_prev.copy()
+        want, flags, outside = _reference(tau, prev, lim, rate, s.qmin, s.qmax, q)
+        r = s.step(tau, q, DQ, G, OK)
+        if s.latched:  # a joint left its range: category 2 holds (its own torque); start again
+            assert outside.any() and Fault.JOINT_LIMIT in s.latched
+            s = stage(joint_limit=2)
+            continue
+        assert not outside.any()
+        assert r.tau.tobytes() == want.tobytes()
+        assert int(r.flags) == flags

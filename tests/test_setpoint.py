@@ -135,3 +135,25 @@ def test_a_too_large_x0_step_is_refused_and_the_target_stays():
     assert sm.target is before
     assert sm.step_error(parse({"x0": [0.5, 0.5]}), CFG.limits.max_x0_step_m) is None
     assert sm.step_error(parse({"K": 100}), CFG.limits.max_x0_step_m) is None
+
+
+def test_a_settled_smoother_returns_what_the_full_step_would():
+    """Once X0, V0 and the gains have reached their targets, step() returns the active setpoint
+    itself: the same values the full step rebuilds, for every task space."""
+    from dataclasses import replace
+
+    for m, x_start in ((2, [0.3, 0.2]), (3, [0.3, 0.2, 0.4]), (6, [0.4, 0.0, 0.5, 2.9, -1.2, 0.0])):
+        cfg = replace(CFG.controller, x0_m=tuple(x_start), stiffness_n_m=tuple(map(tuple, 300.0 * np.eye(m))),
+                      damping_n_s_m=tuple(map(tuple, 20.0 * np.eye(m))),
+                      inertia_kg=tuple(map(tuple, np.eye(m))))
+        sm = Smoother(cfg, np.array(x_start) + 0.01)
+        for _ in range(200):
+            sp = sm.step(1e-3)
+        assert sm.step(1e-3) is sp  # settled
+        t = sm.target
+        sm.wrench_target = sm.wrench + 0.0  # a new target array: the full step runs again
+        full = sm.step(1e-3)
+        assert full is not sp
+        for a, b in zip(full, sp):
+            np.testing.assert_array_equal(a, b)
+        assert full.x0 is t.x0 and full.K is t.K

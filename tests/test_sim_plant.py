@@ -137,3 +137,61 @@ def test_ft_noise_and_bias_are_seeded_and_saturation_is_flagged():
     assert status is FtStatus.SATURATED and big[0] == pytest.approx(327.67)
     nan, status = FtSensor(SensorSpec()).measure(np.array([np.nan, 0.0, 0.0]), np.zeros(3))
     assert status is FtStatus.FAULT and np.all(nan == 0.0)
+
+
+def test_quiet_ft_path_is_the_numpy_path_bit_for_bit():
+    """Without noise or an injected fault the sensor reads six floats in Python; the numpy path
+    it stands in for gives the same bits and status (NaN, inf, saturation, -0.0, a bias)."""
+    rng = np.random.default_rng(3)
+    for spec in (SensorSpec(), SensorSpec(ft_bias_force_n=(0.3, -1.0, 2.0), ft_bias_torque_nm=(0.01, 0.0, -0.2))):
+        s = FtSensor(spec)
+        for _ in range(3000):
+            f, t = rng.normal(0, 200, 3), rng.normal(0, 25, 3)
+            if rng.random() < 0.05:
+                f[rng.integers(3)] = np.nan
+            if rng.random() < 0.05:
+                t[rng.integers(3)] = -np.inf
+            if rng.random() < 0.05:
+                f[:] = -0.0
+            quiet = s.measure(f, t)
+            s._noisy = True  # force the general path (sigma is 0: the noise adds zeros)
+            general = s.measure(f, t)
+            s._noisy = False
+            assert quiet[1] == general[1] and quiet[0].tobytes() == general[0].tobytes()
+
+
+@pytest.mark.parametrize("x_wall", [None, 0.3, 0.55, 10.0])
+def test_free_space_skips_kinematics_without_changing_a_bit(x_wall, monkeypatch):
+    """Away from the wall (and without pulses) the plant skips the kinematics and J' F, which
+    would add exact zeros: the trajectory is the same, bit for bit, as with them; in contact
+    (x_wall 0.3, 0.55: the arm swings through it) it takes the full path as before."""
+    from control.model import TaskSpace
+
+    arm = planar_chain([0.5, 0.4], [2.0, 1.5], task_space=TaskSpace.XY)
+
+    def run(force_full):
+        plant = Plant(arm, [0.3, 1.2], WallSpec(x_wall), substeps=4)
+        plant.dq[:] = [2.0, -3.0]
+        if force_full:
+            plant._env_force_possible = lambda q, t: plant._env_active(t)
+        xs, contacts = [], 0
+        for _ in range(400):
+            plant.step(np.array([0.5, -0.2]), DT)
+            contacts += bool(plant.last_contact_force.any())
+            xs.append(plant.q.tobytes() + plant.dq.tobytes() + plant.last_contact_force.tobytes())
+        return xs, contacts
+
+    (fast, contacts), (full, _) = run(False), run(True)
+    assert fast == full
+    assert (contacts > 0) == (x_wall in (0.3, 0.55))
+
+
+def test_tip_position_is_the_kinematics_position():
+    from control.urdf import panda
+
+    rng = np.random.default_rng(4)
+    for model in (panda(), planar_chain([0.5, 0.4, 0.3])):
+        for _ in range(200):
+            q, dq = rng.uniform(-2, 2, model.nv), rng.uniform(-2, 2, model.nv)
+            npos = 3 if model.task_dim == 6 else 2
+            assert (model.tip_position(q)[:npos] == model.kinematics(q, dq).x[:npos]).all()
