@@ -1015,14 +1015,15 @@ def _md_where(r: dict) -> list[str]:
     if failed & {"compute_7dof", "rate_7dof", "record_handoff"}:
         split = prof["phase_split"]
         out += ["**Phase split of the 1 kHz cycle**, recorder on, p50 / p99 µs (the controller's compute is every "
-                "phase but `sim`; `record` comes after the torques are out):", ""]
+                "phase but `sim`; `record`, the hand-off alone, comes after the torques are out):", ""]
         out += _table(["phase", *split], [[n, *(_pp(split[m][n]) for m in split)] for n in next(iter(split.values()))])
     if "record_handoff" in failed:
         rp = prof["cprofile"]["record_phase"]
         out += [f"**Record hand-off, {prof['cprofile']['model']}**: the `record` phase, {_pp(rp)} µs at p50 / p99, is "
-                f"`Recorder.cycle` (pack + one pipe write), {_pp(rp, 'recorder_cycle_')} µs, plus about "
-                f"{rp['filling_p50_us']:.1f} µs at p50 of filling the cycle's record (the values vector) in "
-                "`ControlLoop.cycle` before it.", ""]
+                f"`Recorder.cycle` (headers packed and the record and its frames copied into the shared-memory ring "
+                f"the writer process reads; no system call), {_pp(rp, 'recorder_cycle_')} µs, plus about "
+                f"{rp['filling_p50_us']:.1f} µs at p50 of packing the cycle's values (`ControlLoop._pack_values`) "
+                "before it.", ""]
     if "setpoint_latency" in failed and r.get("setpoint_latency"):
         sl, c2 = r["setpoint_latency"], next(c for c in _main_cases(r) if c["model"] == "2-link")
         zr = r.get("zenoh_raw") or {}

@@ -59,6 +59,7 @@ class LoopConfig:
     sched_fifo_priority: int  # 0 = normal scheduling
     lock_memory: bool  # mlockall
     cpu_dma_latency_us: int  # PM QoS request while running; -1 = none
+    phase_timing: bool = True  # time each phase of the cycle (four more clock reads a cycle)
 
     @property
     def period_ns(self) -> int:
@@ -269,11 +270,41 @@ def _endpoints(section: str, key: str, value: Any) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _table(raw: dict, name: str) -> dict:
+class _Table(dict):
+    """A config section that remembers which keys were looked up: the others are refused."""
+
+    def __init__(self, name: str, items: dict):
+        super().__init__(items)
+        self.name = name
+        self.asked: set[str] = set()
+
+    def __contains__(self, key) -> bool:
+        self.asked.add(key)
+        return super().__contains__(key)
+
+    def __getitem__(self, key):
+        self.asked.add(key)
+        return super().__getitem__(key)
+
+    def get(self, key, default=None):
+        self.asked.add(key)
+        return super().get(key, default)
+
+    def check_unknown(self) -> None:
+        unknown = sorted(set(self) - self.asked)
+        if unknown:
+            raise ConfigError(f"[{self.name}] unknown key(s) {unknown} (a typo, or not used with this "
+                              f"[robot] model); allowed are {sorted(self.asked)}")
+
+
+def _table(raw: dict, name: str, tables: list | None = None) -> _Table:
     t = raw.get(name, {})
     if not isinstance(t, dict):
         raise ConfigError(f"[{name}]: must be a table, got {t!r}")
-    return t
+    table = _Table(name, t)
+    if tables is not None:
+        tables.append(table)
+    return table
 
 
 SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "safety", "sim", "record")
@@ -288,8 +319,9 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
     unknown = sorted(set(raw) - set(SECTIONS))
     if unknown:
         raise ConfigError(f"{origin}: unknown section(s) {unknown}; allowed are {list(SECTIONS)}")
+    tables: list[_Table] = []
 
-    t = _table(raw, "robot")
+    t = _table(raw, "robot", tables)
     kind = _str("robot", "model", _req(t, "robot", "model", "planar"), ROBOT_MODELS)
     urdf = tip = None
     links: tuple = ()
@@ -327,7 +359,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         raise ConfigError(f"[robot] name = {robot.name!r}: use letters, digits, '-' and '_' only "
                           "(it is part of Zenoh key expressions)")
 
-    t = _table(raw, "loop")
+    t = _table(raw, "loop", tables)
     loop = LoopConfig(
         rate_hz=_num("loop", "rate_hz", _req(t, "loop", "rate_hz", 1000.0), 10.0, 4000.0),
         spin_us=_num("loop", "spin_us", _req(t, "loop", "spin_us", 300.0), 0.0, 5000.0),
@@ -336,12 +368,13 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         sched_fifo_priority=int(_num("loop", "sched_fifo_priority", _req(t, "loop", "sched_fifo_priority", 0), 0, 99)),
         lock_memory=_bool("loop", "lock_memory", _req(t, "loop", "lock_memory", False)),
         cpu_dma_latency_us=int(_num("loop", "cpu_dma_latency_us", _req(t, "loop", "cpu_dma_latency_us", -1), -1, 10000)),
+        phase_timing=_bool("loop", "phase_timing", _req(t, "loop", "phase_timing", True)),
     )
     if loop.reply_timeout_us * 1e3 >= loop.period_ns:
         raise ConfigError(f"[loop] reply_timeout_us = {loop.reply_timeout_us}: must be shorter than "
                           f"the period {loop.period_ns / 1e3:.0f} us")
 
-    t = _table(raw, "bus")
+    t = _table(raw, "bus", tables)
     bus = BusConfig(
         interface=_str("bus", "interface", _req(t, "bus", "interface", "inproc"), ("inproc", "virtual", "socketcan")),
         channel=_str("bus", "channel", _req(t, "bus", "channel", "hil0")),
@@ -350,14 +383,14 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         data_bitrate=int(_num("bus", "data_bitrate", _req(t, "bus", "data_bitrate", 5_000_000), 1_000_000, 8_000_000)),
     )
 
-    t = _table(raw, "zenoh")
+    t = _table(raw, "zenoh", tables)
     zenoh = ZenohConfig(
         listen=_endpoints("zenoh", "listen", _req(t, "zenoh", "listen", ["tcp/127.0.0.1:7447"])),
         connect=_endpoints("zenoh", "connect", _req(t, "zenoh", "connect", [])),
         config_file=_security_file("zenoh", "config_file", _req(t, "zenoh", "config_file", None)),
     )
 
-    t = _table(raw, "limits")
+    t = _table(raw, "limits", tables)
     m = robot.task_dim
     pd = robot.position_dim
     limits = LimitsConfig(
@@ -376,7 +409,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         raise ConfigError(f"[limits] workspace_min_m = {list(limits.workspace_min_m)} must be below "
                           f"workspace_max_m = {list(limits.workspace_max_m)} on every axis")
 
-    t = _table(raw, "controller")
+    t = _table(raw, "controller", tables)
     controller = ControllerConfig(
         law=_str("controller", "law", _req(t, "controller", "law", "stiffness"), ("stiffness", "inertia")),
         gravity_compensation=_bool("controller", "gravity_compensation", _req(t, "controller", "gravity_compensation", True)),
@@ -396,7 +429,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         raise ConfigError(f"[controller] inertia_kg = {[list(r) for r in controller.inertia_kg]}: must be "
                           f"positive definite with eigenvalues >= [limits] inertia_min_kg = {limits.inertia_min_kg}")
 
-    t = _table(raw, "safety")
+    t = _table(raw, "safety", tables)
     r = t.get("reactions", {})
     if not isinstance(r, dict):
         raise ConfigError(f"[safety.reactions]: must be a table of fault = category, got {r!r}")
@@ -424,7 +457,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
     if any(not lo <= q <= hi for lo, q, hi in zip(safety.joint_min_rad, robot.q_init_rad, safety.joint_max_rad)):
         raise ConfigError("[robot] q_init_deg must lie inside [safety] joint_min_deg .. joint_max_deg")
 
-    t = _table(raw, "sim")
+    t = _table(raw, "sim", tables)
     wall = _req(t, "sim", "wall_x_m", None)
     sim = SimConfig(
         embedded=_bool("sim", "embedded", _req(t, "sim", "embedded", False)),
@@ -440,8 +473,10 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         raise ConfigError(f"[sim] embedded = true needs [bus] interface = 'inproc' or 'virtual' "
                           f"(in-process), got {bus.interface!r}")
 
-    t = _table(raw, "record")
+    t = _table(raw, "record", tables)
     record = RecordConfig(dir=_str("record", "dir", _req(t, "record", "dir", "runs")))
+    for table in tables:
+        table.check_unknown()
     return Config(robot, loop, bus, zenoh, controller, limits, safety, sim, record, source=text)
 
 

@@ -15,6 +15,7 @@ Python callback thread competes for the GIL), records leave through the non-bloc
 from __future__ import annotations
 
 import array
+import math
 import struct
 import sys
 import time
@@ -37,6 +38,7 @@ from hil.setpoint import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
     FRAME_FD,
+    FRAME_HEADER,
     FRAME_REJECTED,
     FRAME_TX,
     HEALTH_BUS_ERROR,
@@ -50,6 +52,22 @@ STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 
 STATS_WINDOW_S = 60.0  # timing percentiles cover the last minute: a daemon's memory stays flat
 STATS_TRIM_EVERY = 1024
 _ONE_F8, _TWO_F8 = struct.Struct("<d"), struct.Struct("<dd")
+
+
+def _frame_packers() -> dict:
+    """One struct per payload length for a logged CAN frame: header and data in one pack, the
+    bytes of ``Recorder.pack_frame`` (checked here; if its format ever differs, it is used)."""
+    out = {}
+    for n in range(65):
+        s = struct.Struct(FRAME_HEADER.format + f"{n}s")
+        data = bytes(range(n))
+        if s.pack(123456789, 0x181, 3, n, data) != Recorder.pack_frame(123456789, 0x181, 3, data):
+            return {}
+        out[n] = s.pack
+    return out
+
+
+_FRAME_PACK = _frame_packers()
 
 
 @dataclass
@@ -88,7 +106,7 @@ class ControlLoop(OperatorMixin):
         n, m = protocol.n_joints, self.model.task_dim
         self.layout = CycleLayout(n, m)
         self._record_bytes = 8 * self.layout.size
-        self._static_cache: dict[str, tuple] = {}
+        self._static_cache: tuple = (None,) * 22  # see _static
         if sys.byteorder != "little":
             raise LogError("the cycle record is packed little-endian; this host is big-endian")
         # The per-cycle codec is the one place that knows the frames (classic or CAN FD packed);
@@ -108,6 +126,8 @@ class ControlLoop(OperatorMixin):
         self._last_pulse = None
         self.smoother: Smoother | None = None
         self.period_ns = cfg.loop.period_ns
+        self.phase_timing = cfg.loop.phase_timing
+        self._t_end = 0
         self.dt_s = self.period_ns / 1e9
         self.spin_ns = int(cfg.loop.spin_us * 1e3)
         self.reply_timeout_ns = int(cfg.loop.reply_timeout_us * 1e3)
@@ -142,55 +162,90 @@ class ControlLoop(OperatorMixin):
         self._frames: list[bytes] = []
 
     # --- bus helpers ---------------------------------------------------------------------------
-    def _send(self, frame_id: int, data: bytes) -> bool:
-        ok = self.sender.send(self.codec.to_message(frame_id, data))
-        if self.recorder is not None:
-            t = time.monotonic_ns() + self.wall_offset_ns
-            flags = FRAME_TX | (FRAME_FD if len(data) > 8 else 0) | (0 if ok else FRAME_REJECTED)
-            self._frames.append(Recorder.pack_frame(t, frame_id, flags, data))
-        return ok
+    def _send_all(self, frames) -> int:
+        """Send ``(frame_id, data)`` frames; returns the clock after the last one [ns], which is
+        also the time the recorder gets for them (one clock read per batch: in User-Mode Linux,
+        where the vcan tests run, every clock read is a system call of 10-35 us)."""
+        sender, to_message = self.sender, self.codec.to_message
+        if self.recorder is None:
+            for fid, data in frames:
+                sender.send(to_message(fid, data))
+            return time.monotonic_ns()
+        sent = [(fid, data, sender.send(to_message(fid, data))) for fid, data in frames]
+        t_ns = time.monotonic_ns()
+        t = t_ns + self.wall_offset_ns
+        out, packers = self._frames, _FRAME_PACK
+        for fid, data, ok in sent:
+            n = len(data)
+            flags = FRAME_TX | (FRAME_FD if n > 8 else 0) | (0 if ok else FRAME_REJECTED)
+            pack = packers.get(n)
+            out.append(pack(t, fid, flags, n, data) if pack is not None
+                       else Recorder.pack_frame(t, fid, flags, data))
+        return t_ns
 
     def _nmt(self, command: NmtCommand) -> None:
-        self._send(*self.codec.nmt_frame(command, 0, self.tx))
+        self._send_all((self.codec.nmt_frame(command, 0, self.tx),))
 
     def _serve_embedded(self) -> None:
         if self.embedded is not None:
             target, target_bus = self.embedded
             target.serve(target_bus)
 
+    def _take(self, msg) -> None:
+        """One received frame: an error frame updates the bus state; a data frame goes to the
+        collector (decoded, checked end to end, applied if valid) and to the record."""
+        if msg.is_error_frame and self.bus_health.observe(msg):
+            return
+        fid, data = msg.arbitration_id, msg.data
+        status = self.collector.feed(fid, data)
+        if self.recorder is not None:
+            t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
+            flags = (FRAME_FD if msg.is_fd else 0) | (
+                FRAME_REJECTED if status is not None and status is not E2EStatus.OK else 0)
+            n = len(data)
+            pack = _FRAME_PACK.get(n)
+            self._frames.append(pack(t, fid, flags, n, data) if pack is not None
+                                else Recorder.pack_frame(t, fid, flags, data))
+
     def _receive(self, deadline_ns: int) -> None:
-        """Feed replies to the collector until all are in (or, on a real bus, the deadline)."""
-        col, bus, health = self.collector, self.bus, self.bus_health
-        record = self.recorder is not None
-        embedded = self.embedded is not None
-        poll = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
-        while True:
-            if embedded:
-                msg = poll()
-            else:
-                remaining = deadline_ns - time.monotonic_ns()
-                if remaining <= 0 or col.complete:
-                    break
-                msg = bus.recv(timeout=remaining / 1e9)
+        """Feed replies to the collector: with the embedded target, what it sent in its turn;
+        on a real bus, until every reply is in or ``deadline_ns``."""
+        bus, take = self.bus, self._take
+        nowait = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
+        if self.embedded is not None:
+            drain = getattr(bus, "drain", None)
+            if drain is not None:  # the in-process bus: every waiting frame in one call
+                for msg in drain():
+                    take(msg)
+                return
+            while (msg := nowait()) is not None:
+                take(msg)
+            return
+        col = self.collector
+        while not col.complete:
+            # What has arrived costs one read a frame; the clock is read only to wait.
+            msg = nowait()
             if msg is None:
-                break
-            if health.observe(msg):  # an error frame: bus state, not data
-                continue
-            status = col.feed(msg.arbitration_id, msg.data)
-            if record:
-                t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
-                flags = (FRAME_FD if msg.is_fd else 0) | (
-                    FRAME_REJECTED if status is not None and status is not E2EStatus.OK else 0)
-                self._frames.append(Recorder.pack_frame(t, msg.arbitration_id, flags, msg.data))
+                remaining = deadline_ns - time.monotonic_ns()
+                if remaining <= 0:
+                    return
+                msg = bus.recv(timeout=remaining / 1e9)
+                if msg is None:
+                    return
+            take(msg)
 
     def _exchange(self, timeout_ns: int):
-        """SYNC, the embedded target's turn, the replies: one cycle's input. Returns CycleReplies."""
-        fid, data = self.codec.sync_frame(self.tx)
-        self._send(fid, data)
-        self.collector.start_cycle(self.tx[fid])
-        t_sync = time.monotonic_ns()
-        self._serve_embedded()
-        t_served = time.monotonic_ns()
+        """SYNC, the embedded target's turn, the replies: one cycle's input. Returns
+        (CycleReplies, t_sync, t_served): the clock after SYNC left and after the embedded
+        target's turn (t_sync without one, or when ``phase_timing`` is off)."""
+        sync = self.codec.sync_frame(self.tx)
+        t_sync = self._send_all((sync,))
+        self.collector.start_cycle(self.tx[sync[0]])
+        if self.embedded is not None:
+            self._serve_embedded()
+            t_served = time.monotonic_ns() if self.phase_timing else t_sync
+        else:
+            t_served = t_sync
         self._receive(t_sync + timeout_ns)
         r = self.collector.finish()
         self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
@@ -219,8 +274,7 @@ class ControlLoop(OperatorMixin):
         deadline = time.monotonic_ns() + int(timeout_s * 1e9)
         while time.monotonic_ns() < deadline:
             # Zero-torque commands keep the drives' watchdog fed until the first cycle.
-            for fid, data in self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx):
-                self._send(fid, data)
+            self._send_all(self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx))
             self._serve_embedded()
             self.collector.start_cycle(None)
             self._receive(time.monotonic_ns() + 2_000_000)
@@ -238,9 +292,8 @@ class ControlLoop(OperatorMixin):
     def shutdown(self) -> None:
         """Torque off, drives disabled."""
         n = self.protocol.n_joints
-        for fid, data in self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx):
-            self._send(fid, data)
-        self._nmt(NmtCommand.DISABLE)
+        self._send_all([*self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx),
+                        self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
         self._serve_embedded()
         self.collector.start_cycle(None)
         self._receive(time.monotonic_ns() + 2_000_000)
@@ -249,38 +302,44 @@ class ControlLoop(OperatorMixin):
     # --- the cycle -----------------------------------------------------------------------------
     def cycle(self, k: int, t_start_ns: int) -> None:
         t_wake = time.monotonic_ns()
-        self._drain_setpoints()
+        self._handle_commands()
         cmd_bits = self._safety_commands()
         r, t_sync, t_served = self._exchange(self.reply_timeout_ns)
+        timed = self.phase_timing
+        t_decoded = time.monotonic_ns() if timed else 0
+        # Setpoints are taken as late as they can be: one that arrived during SYNC, the target's
+        # turn or the replies is in this cycle's torques.
+        self._drain_setpoints()
         rejected, missing = r.rejected, r.missing
         self.rejected_frames += rejected
         self.missing_frames += missing
         bus_error = self.sender.tripped or self.bus_health.state is not BusState.ERROR_ACTIVE
-        drive_fault = self._foreign_version or any(st is DriveState.FAULT for st in r.drive_state)
+        drive_fault = self._foreign_version or DriveState.FAULT in r.drive_state
         health = Health(all(r.joint_fresh), r.ft_fresh, drive_fault, bus_error)
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
-        t_decoded = time.monotonic_ns()
+        t_setpoints = time.monotonic_ns() if timed else 0
         wrench = self.smoother.wrench
         posture = self.smoother.posture_args(self.q)
         # Controller.compute is these two steps; the loop times them apart (replay uses compute,
         # and its bit-exact tests hold the two paths together).
         terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench, posture)
-        t_law = time.monotonic_ns()
+        t_law = time.monotonic_ns() if timed else 0
         res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health)
-        t_safety = time.monotonic_ns()
+        t_safety = time.monotonic_ns() if timed else 0
         flags = res.flags
         for fault, reason in res.new_faults:
             self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}")
         mode = TorqueMode.TORQUE if res.torque_on else TorqueMode.OFF
-        for fid, data in self.codec.command_frames(res.tau, mode, self.tx):
-            self._send(fid, data)
+        out = self.codec.command_frames(res.tau, mode, self.tx)
         if res.disable:
-            self._nmt(NmtCommand.DISABLE)
-        if np.all(np.isfinite(terms.x)):
-            self._last_x = terms.x
+            out = [*out, self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)]
+        t_end = self._send_all(out)
+        self._t_end = t_end
+        x = terms.x
+        if math.isfinite(x.dot(x)) or np.isfinite(x).all():  # x·x finite: every x is (cheap test first)
+            self._last_x = x
         self._last_health = health
-        t_end = time.monotonic_ns()
         overrun = t_end > t_start_ns + self.period_ns
         if overrun:
             self.deadline_misses += 1
@@ -294,22 +353,28 @@ class ControlLoop(OperatorMixin):
         self.cycles += 1
         if k % STATS_TRIM_EVERY == 0:
             self._trim_stats()
-        ph = self.phase_ns
-        ph.append(t_sync - t_wake)
-        ph.append(t_served - t_sync)
-        ph.append(t_decoded - t_served)
-        ph.append(t_law - t_decoded)
-        ph.append(t_safety - t_law)
-        ph.append(t_end - t_safety)
+        if timed:
+            ph = self.phase_ns
+            ph.append(t_sync - t_wake)
+            ph.append(t_served - t_sync)
+            ph.append(t_decoded - t_served)
+            ph.append(t_setpoints - t_decoded)
+            ph.append(t_law - t_setpoints)
+            ph.append(t_safety - t_law)
+            ph.append(t_end - t_safety)
         if self.recorder is not None:
+            t_record = time.monotonic_ns() if timed else 0
             values = self._pack_values(late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
             hbits = ((HEALTH_STATE_FRESH if health.state_fresh else 0) | (HEALTH_FT_FRESH if health.ft_fresh else 0)
                      | (HEALTH_DRIVE_FAULT if health.drive_fault else 0) | (HEALTH_BUS_ERROR if health.bus_error else 0))
-            header = (k, t_start_ns, t_start_ns + self.wall_offset_ns, int(flags),
-                      min(rejected, 65535), min(missing, 65535), int(overrun), hbits, cmd_bits, res.category)
-            self.recorder.cycle(header, values, self._frames)
-            self._frames = []
-            self.record_ns.append(time.monotonic_ns() - t_end)
+            # The recorder copies the record and the frames into its ring at once (no system
+            # call, nothing kept): the array and the list are refilled next cycle.
+            self.recorder.cycle((k, t_start_ns, t_start_ns + self.wall_offset_ns, flags,
+                                 rejected if rejected < 65535 else 65535, missing if missing < 65535 else 65535,
+                                 1 if overrun else 0, hbits, cmd_bits, res.category), values, self._frames)
+            self._frames.clear()
+            if timed:  # the hand-off alone: packing the record, copying it and the frames out
+                self.record_ns.append(time.monotonic_ns() - t_record)
         if self._pulses is not None:
             self._record_perturbation(k, t_start_ns)
         if k % STATE_DECIMATION == 0:
@@ -366,15 +431,16 @@ class ControlLoop(OperatorMixin):
             while (t_end is None or t_next < t_end) and not (stop is not None and stop.is_set()):
                 rem = t_next - time.monotonic_ns() - spin
                 if rem > 0:
-                    time.sleep(rem / 1e9)
-                while time.monotonic_ns() < t_next:
-                    pass
+                    time.sleep(rem / 1e9)  # clock_nanosleep to an absolute time: never early
+                if spin:
+                    while time.monotonic_ns() < t_next:
+                        pass
                 self.cycle(k, t_next)
                 k += 1
                 if hook is not None and k % hook_every == 0 and hook(self):
                     break
                 t_next += period
-                late = time.monotonic_ns() - t_next
+                late = self._t_end - t_next  # the torques' time: no clock read
                 if late > period // 2:
                     # Too late to start this slot usefully: skip to the next period boundary
                     # instead of running cycles back to back. Counted, never absorbed (slots
@@ -389,31 +455,59 @@ class ControlLoop(OperatorMixin):
         elapsed = (time.monotonic_ns() - t_first) / 1e9
         return self.summary(elapsed)
 
-    def _static(self, key: str, arr) -> bytes:
-        """The bytes of a value that rarely changes (gains, X0 when settled...): packed again
-        only when the smoother hands over a new array object."""
-        hit = self._static_cache.get(key)
-        if hit is not None and hit[0] is arr:
-            return hit[1]
-        b = np.asarray(arr, dtype="<f8").tobytes()
-        self._static_cache[key] = (arr, b)
-        return b
+    def _static(self, sp, law, wrench, posture) -> None:
+        """The values that rarely change, as _pack_values joins them: X0, V0, K, B, M, the wrench
+        and the posture target as float64 C-contiguous arrays (the smoother's own arrays when
+        they are: converted once per new object, never copied per cycle), law and posture gains
+        packed. Called only when the smoother hands over a new setpoint, wrench or posture, or a
+        scalar changes. _static_cache = (setpoint, law, wrench, posture, gain, gain, the 7
+        arrays, law bytes, gains bytes, the 7 objects they came from)."""
+        c, conv = self._static_cache, np.ascontiguousarray
+        p = posture[0]
+        self._static_cache = (
+            sp, law, wrench, p, posture[1], posture[2],
+            c[6] if sp.x0 is c[15] else conv(sp.x0, dtype="<f8"),
+            c[7] if sp.v0 is c[16] else conv(sp.v0, dtype="<f8"),
+            c[8] if sp.K is c[17] else conv(sp.K, dtype="<f8"),
+            c[9] if sp.B is c[18] else conv(sp.B, dtype="<f8"),
+            c[10] if sp.M is c[19] else conv(sp.M, dtype="<f8"),
+            c[11] if wrench is c[20] else conv(wrench, dtype="<f8"),
+            c[12] if p is c[21] else conv(p, dtype="<f8"),
+            c[13] if law == c[1] else _ONE_F8.pack(law),
+            c[14] if posture[1] == c[4] and posture[2] == c[5] else _TWO_F8.pack(posture[1], posture[2]),
+            sp.x0, sp.v0, sp.K, sp.B, sp.M, wrench, p)
 
     def _pack_values(self, late_us, compute_us, terms, sp, tau_limited, law, wrench, posture) -> bytes:
-        """The cycle record's float64 payload, in the order of logs.schema.cycle_fields, packed
-        straight to bytes (about half the cost of filling an array field by field)."""
-        st = self._static
-        b = b"".join((
-            _TWO_F8.pack(late_us, compute_us), self.q.tobytes(), self.dq.tobytes(), self.f_int.tobytes(),
-            terms.x.tobytes(), terms.v.tobytes(), st("x0", sp.x0), st("v0", sp.v0), st("K", sp.K),
-            st("B", sp.B), terms.f_elastic.tobytes(), terms.f_viscous.tobytes(),
-            terms.tau_impedance.tobytes(), terms.tau_gravity.tobytes(), terms.tau.tobytes(),
-            tau_limited.tobytes(), _ONE_F8.pack(law), st("M", sp.M), terms.tau_force.tobytes(),
-            terms.tau_dynamics.tobytes(), st("wrench", wrench), st("posture", posture[0]),
-            _TWO_F8.pack(posture[1], posture[2]), terms.tau_posture.tobytes(),
-        ))
+        """The cycle record's float64 payload, in the order of logs.schema.cycle_fields: one
+        ``bytes.join`` of the arrays' own buffers (no ``tobytes()`` each; the setpoint's arrays
+        are checked once per new object, see _static) and of the packed scalars."""
+        c = self._static_cache
+        if (sp is not c[0] or law != c[1] or wrench is not c[2] or posture[0] is not c[3] or posture[1] != c[4]
+                or posture[2] != c[5]):
+            self._static(sp, law, wrench, posture)
+            c = self._static_cache
+        try:
+            b = b"".join((_TWO_F8.pack(late_us, compute_us), self.q, self.dq, self.f_int, terms.x, terms.v,
+                          c[6], c[7], c[8], c[9], terms.f_elastic, terms.f_viscous, terms.tau_impedance,
+                          terms.tau_gravity, terms.tau, tau_limited, c[13], c[10], terms.tau_force,
+                          terms.tau_dynamics, c[11], c[12], c[14], terms.tau_posture))
+        except TypeError:  # a non-contiguous array (no plain buffer): convert each
+            f = [np.ascontiguousarray(a, dtype="<f8") for a in (
+                self.q, self.dq, self.f_int, terms.x, terms.v, terms.f_elastic, terms.f_viscous, terms.tau_impedance,
+                terms.tau_gravity, terms.tau, tau_limited, terms.tau_force, terms.tau_dynamics, terms.tau_posture)]
+            b = b"".join((_TWO_F8.pack(late_us, compute_us), *f[:5], c[6], c[7], c[8], c[9], *f[5:11], c[13],
+                          c[10], *f[11:13], c[11], c[12], c[14], f[13]))
         if len(b) != self._record_bytes:
-            raise LogError(f"cycle record has {len(b)} bytes, the layout says {self._record_bytes}")
+            sizes = {name: np.size(a) for name, a in (("x0", c[6]), ("v0", c[7]), ("K", c[8]), ("B", c[9]), ("M", c[10]),
+                     ("wrench", c[11]), ("posture", c[12]), ("q", self.q), ("dq", self.dq), ("f_int", self.f_int),
+                     ("x", terms.x), ("v", terms.v), ("f_elastic", terms.f_elastic), ("f_viscous", terms.f_viscous),
+                     ("tau_impedance", terms.tau_impedance), ("tau_gravity", terms.tau_gravity), ("tau_cmd", terms.tau),
+                     ("tau_limited", tau_limited), ("tau_force", terms.tau_force), ("tau_dynamics", terms.tau_dynamics),
+                     ("tau_posture", terms.tau_posture))}
+            bad = [f"{k} has {n} values, the layout {self.layout.slices[k][0].stop - self.layout.slices[k][0].start}"
+                   for k, n in sizes.items() if n != self.layout.slices[k][0].stop - self.layout.slices[k][0].start]
+            raise LogError(f"cycle record has {len(b)} bytes, the layout says {self._record_bytes}"
+                           + (f" ({'; '.join(bad)})" if bad else ""))
         return b
 
     def _trim_stats(self) -> None:
@@ -426,7 +520,10 @@ class ControlLoop(OperatorMixin):
             if len(a) > 2 * cap * width:
                 del a[:len(a) - cap * width]
 
-    PHASES = ("setpoints_sync", "sim", "receive_decode", "law", "safety", "encode_send")
+    # Phases of a cycle, timed when [loop] phase_timing is on: operator commands + SYNC out, the
+    # embedded target's turn, receive + decode the replies, setpoints + smoothing, the law, the
+    # safety stage, encode + send the torques. ``record`` (the hand-off) is timed apart.
+    PHASES = ("commands_sync", "sim", "receive_decode", "setpoints", "law", "safety", "encode_send")
 
     def phase_percentiles(self, pct=(50, 99)) -> dict:
         """Per phase of the cycle, the given percentiles [us]; ``record`` is the hand-off."""

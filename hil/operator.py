@@ -43,7 +43,6 @@ class OperatorMixin:
             self.smoother.hold()
             self._event(3, "setpoint_stale", f"no setpoint for {self.cfg.controller.setpoint_timeout_s} s "
                         "while V0 != 0: holding the last pose")
-        self._handle_commands()
 
     # --- commands and events ------------------------------------------------------------------
     def _event(self, level: int, name: str, message: str) -> None:

@@ -94,7 +94,12 @@ class Service:
             raise
 
     def close(self) -> None:
-        """Close Zenoh and the buses even if finishing the log fails; then re-raise that."""
+        """Undo the loop's real-time settings (a start-up that failed, or one never followed by
+        run(), leaves them on), close Zenoh and the buses even if finishing the log fails; then
+        re-raise that."""
+        loop = getattr(self, "loop", None)
+        if loop is not None:
+            loop.unprepare()
         try:
             if self.recorder is not None and not self.recorder.closed:
                 self.writer_counts = self.recorder.close()

@@ -1,15 +1,17 @@
 """Logging figures, measured against a reference in the same run (``python -m logs.bench``).
 
-- writer: the writer process's work (hand-off bytes → JSON → MCAP, ZSTD chunks, 0.5 s chunk
-  closes) in messages/s, against the raw mcap ``Writer`` adding the very same JSON bytes
-  (already encoded) with the same chunk size and compression: the ratio is the cost of our
-  decoding and JSON encoding;
+- writer: the writer process's work (hand-off records taken from a ring laid out as the
+  recorder writes it → JSON → MCAP, ZSTD chunks, 0.5 s chunk closes) in messages/s, against the
+  raw mcap ``Writer`` adding the very same JSON bytes (already encoded) with the same chunk size
+  and compression: the ratio is the cost of our decoding and JSON encoding;
 - JSON: the cost of encoding one cycle record (what protobuf could save), per record [us];
 - hand-off: ``Recorder.cycle`` on the loop's side, with a live writer process, at 1 kHz [us].
 """
 from __future__ import annotations
 
 import json
+import mmap
+import os
 import sys
 import tempfile
 import time
@@ -18,23 +20,49 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from logs.recorder import Recorder
-from logs.schema import CYCLE_HEADER, KIND_CYCLE, KIND_FRAMES, KIND_META, RECORD_HEADER
+from logs.recorder import Recorder, _ring_fd
+from logs.schema import (
+    CYCLE_FRAMES_HEADER,
+    KIND_CYCLE_FRAMES,
+    KIND_META,
+    RECORD_HEADER,
+    RING_CONTROL_BYTES,
+    RING_MAGIC,
+    RING_W_CAPACITY,
+    RING_W_MAGIC,
+    RING_W_WRITE,
+)
 from logs.synthetic import SyntheticSpec, run_meta, synthetic_cycles
-from logs.writer import CHUNK_SIZE, McapSink, Policy, parse_records
+from logs.writer import CHUNK_SIZE, McapSink, Policy, RingReader
 
 
 def _handoff_bytes(spec: SyntheticSpec) -> tuple[bytes, int]:
+    """The records of a synthetic run as the recorder puts them in the ring (one record a cycle
+    with its frames), back to back; and the number of messages they make."""
     parts = []
     meta = json.dumps(run_meta(spec), default=str).encode()
     parts.append(RECORD_HEADER.pack(KIND_META, len(meta)) + meta)
     n_msgs = 0
     for c in synthetic_cycles(spec, t0_wall_ns=1_700_000_000_000_000_000):
-        body = CYCLE_HEADER.pack(*c.header) + c.values.astype("<f8").tobytes()
+        values = c.values.astype("<f8").tobytes()
         fb = b"".join(c.frames)
-        parts += [RECORD_HEADER.pack(KIND_CYCLE, len(body)), body, RECORD_HEADER.pack(KIND_FRAMES, len(fb)), fb]
+        length = CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size + len(values) + len(fb)
+        parts += [CYCLE_FRAMES_HEADER.pack(KIND_CYCLE_FRAMES, length, len(fb), *c.header), values, fb]
         n_msgs += 1 + len(c.frames)
     return b"".join(parts), n_msgs
+
+
+def _ring_holding(data: bytes) -> int:
+    """A hand-off ring (file descriptor) that holds ``data`` (whole records), published."""
+    size = RING_CONTROL_BYTES + len(data)
+    fd = _ring_fd(size)
+    with mmap.mmap(fd, size) as mm:
+        ctl = memoryview(mm)[:RING_CONTROL_BYTES].cast("Q")
+        ctl[RING_W_CAPACITY], ctl[RING_W_MAGIC] = len(data), RING_MAGIC
+        mm[RING_CONTROL_BYTES:] = data
+        ctl[RING_W_WRITE] = len(data)
+        ctl.release()
+    return fd
 
 
 def bench_writer(cycles: int = 5000, tmp: Path | None = None) -> dict:
@@ -42,13 +70,18 @@ def bench_writer(cycles: int = 5000, tmp: Path | None = None) -> dict:
     data, n_msgs = _handoff_bytes(spec)
     with tempfile.TemporaryDirectory(dir=tmp) as d:
         ours = Path(d) / "ours.mcap"
+        fd = _ring_holding(data)
+        try:
+            ring = RingReader(fd)
+        finally:
+            os.close(fd)
         t = time.perf_counter()
         sink = McapSink(ours, Policy())
-        buf = bytearray(data)
-        consumed = parse_records(buf, sink)
+        ring.drain(sink, final=True)
         sink.finish()
         t_ours = time.perf_counter() - t
-        if consumed != len(data) or sink.counts["cycles"] != cycles:
+        ring.close()
+        if ring.r != len(data) or sink.counts["cycles"] != cycles:
             raise RuntimeError("bench: the writer did not take every record")
         # The same JSON bytes, through the raw mcap Writer.
         from logs.reader import LogFile

@@ -26,6 +26,9 @@ KIND_META, KIND_CYCLE, KIND_FRAMES, KIND_SETPOINT, KIND_EVENT = 1, 2, 3, 4, 5
 # close; a known external force applied to the end-point (PERTURBATION_SCHEMA below).
 KIND_STATS, KIND_PERTURBATION = 6, 7
 RECORD_HEADER = struct.Struct("<BI")
+# In the shared-memory ring (below) only: a single byte KIND_WRAP at the write position means
+# "the next record starts at the beginning of the ring" (records never straddle its end).
+KIND_WRAP = 0
 # Cycle header: cycle index, monotonic ns, wall ns, fault flags, rejected frames this cycle,
 # missing frames this cycle, overrun (0/1), health bits (HEALTH_*: the safety stage's inputs),
 # command bits (COMMAND_*: commands applied to the safety stage before this cycle's step),
@@ -36,6 +39,23 @@ COMMAND_ENABLE, COMMAND_DISABLE, COMMAND_RESET = 1, 2, 4
 # One CAN frame: wall ns, arbitration id, flags (bit0 tx, bit1 fd, bit2 rejected), dlc; then data.
 FRAME_HEADER = struct.Struct("<qIBB")
 FRAME_TX, FRAME_FD, FRAME_REJECTED = 1, 2, 4
+# In the ring, a cycle and its CAN frames travel as one record (one header to pack, two copies):
+# payload = u32 frame bytes, the cycle header, the float64 values, the frames (as KIND_FRAMES).
+# The writer handles it as the KIND_CYCLE record followed by the KIND_FRAMES record.
+KIND_CYCLE_FRAMES = 8
+CYCLE_FRAMES_HEADER = struct.Struct("<BII" + CYCLE_HEADER.format[1:])  # record header + u32 + cycle header
+
+# The loop → writer hand-off ring: one shared file (a memfd, or an unlinked file in /dev/shm),
+# mapped by both processes. A control page of u64 words, then RING data bytes holding the records
+# above back to back (u8 kind, u32 length, payload), each one contiguous; KIND_WRAP pads the end.
+# Positions are byte counts since the start of the run (they only grow); the offset in the data
+# is the position modulo the capacity. Single producer (the loop thread), single consumer (the
+# writer process): each side writes only its own word.
+RING_MAGIC = int.from_bytes(b"HILRING1", "little")
+RING_CONTROL_BYTES = 4096  # the data starts one page in
+RING_W_MAGIC, RING_W_CAPACITY = 0, 1  # word indices (u64): set once by the loop
+RING_W_WRITE = 8  # loop: position after the last complete record (published after the bytes)
+RING_W_READ = 16  # writer: position up to which it has taken records (space the loop may reuse)
 
 
 class Field(NamedTuple):

@@ -1,10 +1,14 @@
-"""The MCAP writer process: ``python -m logs.writer OUT.mcap [options]``, fed records on stdin.
+"""The MCAP writer process: ``python -m logs.writer OUT.mcap [options]``.
 
 It runs apart from the control loop, so JSON encoding, compression and chunk flushes (which stall
-for milliseconds) never touch the loop's thread or its GIL. When its stdin closes — the loop
-finished, or the loop's process was killed — it writes the remaining records and the summary and
-exits, so even a SIGKILLed run leaves a complete, indexed file. It ignores SIGINT: a Ctrl-C in
-the terminal stops the loop, which then closes the pipe.
+for milliseconds) never touch the loop's thread or its GIL. Records come from a shared-memory
+ring (``--ring-fd N``, the file descriptor of the ring the loop writes into, see
+:mod:`logs.recorder` and the layout in :mod:`logs.schema`), polled every ``POLL_S``, or, without
+a ring, on stdin. With a ring, stdin is only the loop's lifeline: nothing is written to it, and
+it reads EOF when the loop closes it or when the loop's process dies (killed or not). Then, or
+when this process finds it has a new parent, it takes every record left in the ring, writes the
+summary and exits, so even a SIGKILLed run leaves a complete, indexed file. It ignores SIGINT: a
+Ctrl-C in the terminal stops the loop, which then closes the pipe.
 
 Crash safety of the writer itself: the chunk in progress is closed and handed to the OS at least
 every ``--flush-s`` seconds (default 0.5 s), so if this process is SIGKILLed, everything but the
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import mmap
 import os
 import select
 import signal
@@ -42,16 +47,24 @@ from logs.schema import (
     FRAME_REJECTED,
     FRAME_TX,
     KIND_CYCLE,
+    KIND_CYCLE_FRAMES,
     KIND_EVENT,
     KIND_FRAMES,
     KIND_META,
     KIND_PERTURBATION,
     KIND_SETPOINT,
     KIND_STATS,
+    KIND_WRAP,
     META_RECORDER,
     META_SEGMENT,
     PERTURBATION_SCHEMA,
     RECORD_HEADER,
+    RING_CONTROL_BYTES,
+    RING_MAGIC,
+    RING_W_CAPACITY,
+    RING_W_MAGIC,
+    RING_W_READ,
+    RING_W_WRITE,
     SETPOINT_SCHEMA,
     TOPIC_CAN,
     TOPIC_CYCLE,
@@ -70,6 +83,8 @@ FLUSH_S = 0.5
 # cost ~200 deadline misses in 3 s (measured, 2-link at 1 kHz).
 BATCH_SLEEP_S = 0.010
 READ_BYTES = 1 << 20
+# The ring is polled this often (the loop never wakes this process: it only writes memory).
+POLL_S = 0.010
 LOG_WARNING, LOG_ERROR = 3, 4
 
 
@@ -270,6 +285,16 @@ class McapSink:
             self._add(TOPIC_CAN, t, rec)
             self._count("frames")
 
+    def on_cycle_frames(self, payload) -> None:
+        """The ring's combined record: the cycle, then its frames (see logs.schema)."""
+        mv = memoryview(payload)
+        (nf,) = struct.unpack_from("<I", mv)
+        if not 4 + CYCLE_HEADER.size + nf <= len(mv):
+            raise ValueError(f"cycle record of {len(mv)} bytes cannot hold {nf} frame bytes")
+        self.on_cycle(mv[4:len(mv) - nf])
+        if nf:
+            self.on_frames(mv[len(mv) - nf:])
+
     def _count(self, key: str) -> None:
         self.seg.counts[key] += 1
         self.counts[key] += 1
@@ -321,7 +346,13 @@ class McapSink:
                                            "message": f"malformed hand-off record (kind {kind}): {exc}",
                                            "file": "", "line": 0})
 
-    _handlers = {KIND_META: on_meta, KIND_CYCLE: on_cycle, KIND_FRAMES: on_frames,
+    def ring_error(self, message: str) -> None:
+        self.counts["bad_records"] += 1
+        if self.meta is not None:
+            self._log(time.time_ns(), {"level": LOG_ERROR, "name": "writer", "message": message,
+                                       "file": "", "line": 0})
+
+    _handlers = {KIND_META: on_meta, KIND_CYCLE: on_cycle, KIND_FRAMES: on_frames, KIND_CYCLE_FRAMES: on_cycle_frames,
                  KIND_SETPOINT: on_setpoint, KIND_EVENT: on_event,
                  KIND_PERTURBATION: on_perturbation, KIND_STATS: on_stats}
 
@@ -355,29 +386,110 @@ def parse_records(buf: bytearray, sink: McapSink) -> int:
     return off
 
 
-def run(path: str, inp: int = 0, policy: Policy | None = None, announce=None) -> dict:
-    """Read records from file descriptor ``inp`` until EOF; returns the counts."""
+class RingReader:
+    """The writer's side of the hand-off ring (layout in :mod:`logs.schema`).
+
+    ``drain`` takes the records the loop has published, hands them to the sink in order, and
+    publishes how far it got (the loop reuses that space). It takes records only up to the write
+    position it saw at its *previous* poll (>= POLL_S earlier): the loop stores its bytes before
+    the position, and this one-poll lag means no record is read whose bytes might not yet be
+    visible on a weakly ordered CPU. The final drain (the loop closed its end, or died) takes all.
+    """
+
+    def __init__(self, fd: int):
+        size = os.fstat(fd).st_size
+        if size <= RING_CONTROL_BYTES:
+            raise ValueError(f"ring file descriptor {fd}: {size} bytes, too small for a ring")
+        self.mm = mmap.mmap(fd, size)
+        self.ctl = memoryview(self.mm)[:RING_CONTROL_BYTES].cast("Q")
+        if self.ctl[RING_W_MAGIC] != RING_MAGIC:
+            raise ValueError(f"ring file descriptor {fd}: not a hand-off ring (bad magic)")
+        self.cap = int(self.ctl[RING_W_CAPACITY])
+        if RING_CONTROL_BYTES + self.cap > size:
+            raise ValueError(f"ring file descriptor {fd}: capacity {self.cap} past the end of the file")
+        self.r = int(self.ctl[RING_W_READ])
+        self._w_prev = self.r
+        self.records = 0
+        self.bad = 0
+
+    def drain(self, sink: "McapSink", final: bool = False) -> int:
+        """Hand the published records to ``sink``; returns how many."""
+        w_now = int(self.ctl[RING_W_WRITE])
+        target = w_now if final else self._w_prev
+        self._w_prev = w_now
+        r, cap, mm, base = self.r, self.cap, self.mm, RING_CONTROL_BYTES
+        if not r <= target <= r + cap:  # a torn or foreign value: try again at the next poll
+            return 0
+        hsize = RECORD_HEADER.size
+        n = 0
+        while r < target:
+            off = r % cap
+            if mm[base + off] == KIND_WRAP:
+                r += cap - off
+                continue
+            kind, length = RECORD_HEADER.unpack_from(mm, base + off)
+            end = off + hsize + length
+            if end > cap or r + hsize + length > target:
+                # Cannot happen with a well-behaved loop: report it, resynchronise at the target.
+                self.bad += 1
+                sink.ring_error(f"hand-off ring: record of kind {kind}, {length} bytes at "
+                                f"position {r} runs past the published data; skipped to {target}")
+                r = target
+                break
+            payload = mm[base + off + hsize:base + end]
+            r += hsize + length
+            sink.handle(kind, payload)
+            n += 1
+            if n % 256 == 0:
+                self.ctl[RING_W_READ] = r  # give the loop its space back during a long drain
+        self.r = r
+        self.ctl[RING_W_READ] = r
+        self.records += n
+        return n
+
+    def close(self) -> None:
+        self.ctl.release()
+        self.mm.close()
+
+
+def run(path: str, inp: int = 0, policy: Policy | None = None, announce=None,
+        ring: RingReader | None = None) -> dict:
+    """Read records until EOF on ``inp`` (from ``ring`` if given, else from ``inp``); returns
+    the counts."""
     buf = bytearray()
     sink = McapSink(path, policy)
     if announce is not None:
         announce()
+    parent = os.getppid()
     while True:
         timeout = sink.flush_timeout()
+        if ring is not None:
+            timeout = POLL_S if timeout is None else min(timeout, POLL_S)
         readable, _, _ = select.select([inp], [], [], timeout)
+        eof = False
+        chunk = b""
         if readable:
             chunk = os.read(inp, READ_BYTES)
-            if not chunk:
-                break
-            buf += chunk
-            consumed = parse_records(buf, sink)
-            del buf[:consumed]
-            sink.maybe_flush()
-            if len(chunk) < READ_BYTES:
-                time.sleep(BATCH_SLEEP_S)
-        else:
-            sink.maybe_flush()
+            if chunk:
+                buf += chunk
+                consumed = parse_records(buf, sink)
+                del buf[:consumed]
+            else:
+                eof = True
+        if ring is not None:
+            # A new parent: the loop's process is gone even if something else holds the pipe.
+            eof = eof or os.getppid() != parent
+            ring.drain(sink, final=eof)
+        if eof:
+            break
+        sink.maybe_flush()
+        if ring is None and readable and len(chunk) < READ_BYTES:
+            time.sleep(BATCH_SLEEP_S)
     sink.finish()
-    return dict(sink.result(), truncated_bytes=len(buf))
+    out = dict(sink.result(), truncated_bytes=len(buf))
+    if ring is not None:
+        out["ring_records"] = ring.records
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -388,6 +500,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rotate-s", type=float, default=None, help="new file every N s of recorded time")
     p.add_argument("--flush-s", type=float, default=FLUSH_S,
                    help=f"close a chunk at least this often [s, default {FLUSH_S}]; 0 = never")
+    p.add_argument("--ring-fd", type=int, default=None,
+                   help="read records from the hand-off ring in this inherited file descriptor "
+                        "(stdin then only signals the loop's end by EOF)")
     return p
 
 
@@ -399,12 +514,20 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"logs.writer: {exc}", file=sys.stderr)
         return 2
+    ring = None
+    if args.ring_fd is not None:
+        try:
+            ring = RingReader(args.ring_fd)
+            os.close(args.ring_fd)  # the mapping stays
+        except (OSError, ValueError) as exc:
+            print(f"logs.writer: --ring-fd {args.ring_fd}: {exc}", file=sys.stderr)
+            return 2
 
     def announce() -> None:
         sys.stdout.write("ready\n")
         sys.stdout.flush()
 
-    counts = run(args.out, 0, policy, announce)
+    counts = run(args.out, 0, policy, announce, ring)
     try:
         sys.stdout.write(json.dumps(counts) + "\n")
         sys.stdout.flush()

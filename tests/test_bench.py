@@ -56,7 +56,7 @@ def test_report_has_the_issue_figures(ran):
     assert models == set(bench.MODELS)
     for c in r["loop"]:
         assert LOOP_KEYS <= set(c), LOOP_KEYS - set(c)
-        assert set(c["phases"]) >= set(("setpoints_sync", "sim", "receive_decode", "law", "safety", "encode_send"))
+        assert set(c["phases"]) >= set(("commands_sync", "sim", "receive_decode", "setpoints", "law", "safety", "encode_send"))
         if c["record"]:
             assert "record" in c["phases"] and "record_handoff_p99_us" in c
     for key in ("cpu_model", "cores", "kernel", "python", "load_average_start", "load_average_end"):

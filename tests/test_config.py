@@ -34,6 +34,8 @@ BAD = [
     ('cpu_affinity = "auto"', 'cpu_affinity = "fast"', 'allowed are "auto", "off" or a CPU number'),
     ("embedded = true", "embedded = 1", r"\[sim\] embedded = 1: must be true or false"),
     ("[record]", "[recording]", r"unknown section\(s\) \['recording'\]"),
+    ("rate_hz = 1000", "rate_hz = 1000\nspin_usec = 5", r"\[loop\] unknown key\(s\) \['spin_usec'\] .*allowed are \[.*'spin_us'"),
+    ("rate_hz = 1000", "rate_hz = 1000\nphase_timing = 0", r"\[loop\] phase_timing = 0: must be true or false"),
 ]
 
 

@@ -27,9 +27,15 @@ def test_writer_sigkill_loses_at_most_the_last_second(tmp_path):
     fed = feed(rec, spec, pace=True, stop_after=2500)  # 2.5 s at 1 kHz, as the loop would
     os.kill(rec.proc.pid, signal.SIGKILL)
     rec.proc.wait()
+    # Records go on into the ring (never raised); once the recorder looks at the writer (ring
+    # full, flush, close) they, and all later ones, are counted as dropped.
+    for c in list(synthetic_cycles(SyntheticSpec(duration_s=0.2)))[:200]:
+        rec.cycle(c.header, c.values, c.frames)
+    rec.flush()
+    assert rec.writer_dead and rec.dropped >= 2 * 200
     for c in list(synthetic_cycles(SyntheticSpec(duration_s=0.05)))[:20]:
-        rec.cycle(c.header, c.values, c.frames)  # the pipe is broken: counted, not raised
-    assert rec.dropped >= 20
+        rec.cycle(c.header, c.values, c.frames)
+    assert rec.dropped >= 2 * 220
     with pytest.raises(LogError, match="killed by signal 9"):
         rec.close()
 

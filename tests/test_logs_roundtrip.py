@@ -3,6 +3,7 @@ import json
 import os
 import signal
 import struct
+import time
 
 import pytest
 
@@ -92,18 +93,24 @@ def test_info_reports_gaps_and_out_of_order_cycles(tmp_path):
 
 
 def test_dropped_records_are_counted_and_recorded(tmp_path):
-    """Stop the writer so the pipe fills: the recorder drops (counts) rather than block."""
+    """Stop the writer so the ring and the backlog fill: the recorder drops (counts) rather
+    than block."""
     spec = SyntheticSpec(duration_s=3.0, pulses=())
-    rec = Recorder(tmp_path / "drop.mcap", run_meta(spec), max_backlog_bytes=64 << 10)
+    rec = Recorder(tmp_path / "drop.mcap", run_meta(spec), max_backlog_bytes=64 << 10, ring_bytes=256 << 10)
     os.kill(rec.proc.pid, signal.SIGSTOP)
     try:
         for c in synthetic_cycles(spec):
             rec.cycle(c.header, c.values, c.frames)
     finally:
         os.kill(rec.proc.pid, signal.SIGCONT)
-    assert rec.dropped > 0
+    assert rec.dropped > 0 and rec.backlog_bytes > 0
+    deadline = time.monotonic() + 10
+    while rec.backlog_bytes and time.monotonic() < deadline:  # the writer reads again
+        rec.flush()
+        time.sleep(0.01)
+    assert rec.backlog_bytes == 0
     for c in list(synthetic_cycles(SyntheticSpec(duration_s=0.01, pulses=())))[:1]:
-        rec.cycle((3000,) + c.header[1:], c.values, [])  # goes out once the writer reads again
+        rec.cycle((3000,) + c.header[1:], c.values, [])  # goes into the ring again
     counts = rec.close()
     r = info(tmp_path / "drop.mcap")
     assert r["dropped_records"] == counts["dropped"] == rec.dropped

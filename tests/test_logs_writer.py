@@ -59,11 +59,9 @@ def test_running_writer_has_everything_on_disk_within_flush_s(tmp_path):
     try:
         for c in synthetic_cycles(spec):
             rec.cycle(c.header, c.values, c.frames)
-        # Records leave the loop in batches (<= 16 records or 20 ms); the producer stopped
-        # mid-batch here, so hand the last one over as the next cycle would.
-        assert 0 < len(rec._pending) < rec.batch_records
-        rec.flush()
-        time.sleep(0.5 + 0.3)  # flush interval + batching and scheduling slack
+        # Every record is in the ring as soon as it is handed over; the writer polls it.
+        assert rec.backlog_bytes == 0
+        time.sleep(0.5 + 0.3)  # flush interval + polling and scheduling slack
         lf, cycles = cycles_on_disk(tmp_path / "live.mcap")
         assert rec.proc.poll() is None and lf.truncated  # the writer is still running
         assert cycles == list(range(300))

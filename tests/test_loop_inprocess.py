@@ -248,3 +248,61 @@ def test_state_events_schema_and_liveliness_over_zenoh(embedded_cfg, tmp_path):
     refused = [_json.loads(e) for e in events if b"setpoint_refused" in e]
     assert refused and "must be symmetric" in refused[0]["message"]
     assert schema["title"] == "hil setpoint" and "K" in schema["properties"]
+
+
+def test_without_phase_timing_every_cycle_is_still_timed_recorded_and_replays(embedded_cfg, tmp_path):
+    """[loop] phase_timing = false (the vcan config: in User-Mode Linux each clock read is a
+    system call): no per-phase figures, but wake-up, compute, overruns, the record and the frames'
+    times are all still there."""
+    import dataclasses
+
+    cfg = dataclasses.replace(embedded_cfg, loop=dataclasses.replace(embedded_cfg.loop, phase_timing=False))
+    path = tmp_path / "untimed.mcap"
+    summary, service = run_with(cfg, path, [{"x0": [0.5, 0.35]}], 0.5)
+    assert len(service.loop.phase_ns) == 0
+    assert "law" not in service.loop.phase_percentiles()
+    recs = list(iter_cycles(path))
+    assert len(recs) == summary.cycles > 400 and summary.compute_p50_us > 0
+    assert all(r["compute_us"] > 0 for r in recs)
+    tx = [m for _t, m in iter_messages(path, TOPIC_CAN) if m["dir"] == "tx"]
+    t_mono = {r["cycle"]: r["t_mono_ns"] for r in recs}
+    assert len(tx) >= 3 * len(recs) and all(m["t_ns"] > 0 for m in tx)
+    assert verify(path)["bit_exact"]
+    assert all(t > 0 for t in t_mono.values())  # cycles carry their schedule times
+
+
+def test_a_setpoint_that_arrives_after_sync_is_in_that_cycles_torques(embedded_cfg, tmp_path):
+    """Setpoints are polled after the replies are in, just before the law: one that arrives
+    while SYNC is out (here: during the embedded target's turn) is taken in the same cycle."""
+    import time
+
+    from hil.setpoint import parse_setpoint
+    from hil.zenoh_io import SetpointMessage
+
+    service = Service(embedded_cfg, tmp_path / "late.mcap")
+    loop = service.loop
+    try:
+        loop.startup()
+        target = loop.embedded[0]
+        serve, poll = target.serve, loop.setpoints.poll
+        req = parse_setpoint(b'{"x0": [0.5, 0.35]}', embedded_cfg.limits, 2, embedded_cfg.robot.n_joints)
+        waiting = []
+
+        def serve_then_publish(bus):  # the setpoint "arrives" during the target's turn
+            n = serve(bus)
+            waiting.append(SetpointMessage(time.time_ns(), "test", req, None, "{}"))
+            return n
+
+        def poll_arrived():
+            out = poll() + waiting
+            waiting.clear()
+            return out
+
+        target.serve, loop.setpoints.poll = serve_then_publish, poll_arrived
+        loop.cycle(0, time.monotonic_ns())
+        assert loop.setpoints_accepted == 1, "the setpoint was not taken in the cycle it arrived in"
+        np.testing.assert_array_equal(loop.smoother.target.x0, [0.5, 0.35])
+        target.serve, loop.setpoints.poll = serve, poll
+        loop.shutdown()
+    finally:
+        service.close()
