@@ -22,7 +22,15 @@ from dataclasses import dataclass, field
 from typing import Iterable, NamedTuple
 
 import can
-from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame, capture_message
+from can.interfaces.socketcan.constants import (
+    CAN_EFF_FLAG,
+    CAN_ERR_FLAG,
+    CAN_RTR_FLAG,
+    CANFD_BRS,
+    CANFD_ESI,
+    CANFD_MTU,
+)
+from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame, capture_message, dissect_can_frame
 
 from hil.errors import BusError
 
@@ -39,6 +47,9 @@ class BusSpec:
     what the bus budget is computed for (:mod:`drivers.bus_load`); the kernel's bit timing is
     set with ``ip link``, not here. receive_ids: the frames to receive (kernel filters);
     empty: all. receive_error_frames: ask socketcan for error frames (for :class:`BusHealth`).
+    receive_timestamps: socketcan stamps each received frame with the kernel's receive time;
+    without, frames come with timestamp 0.0 and one system call fewer each (the sim target,
+    which never looks at them).
     """
 
     interface: str = "virtual"
@@ -48,6 +59,7 @@ class BusSpec:
     data_bitrate: int = 5_000_000
     receive_ids: tuple[int, ...] = field(default=())
     receive_error_frames: bool = True
+    receive_timestamps: bool = True
 
 
 def _filters(ids: Iterable[int]) -> list[dict] | None:
@@ -71,7 +83,8 @@ def open_bus(spec: BusSpec) -> can.BusABC:
     try:
         if spec.interface == "socketcan":
             return LeanSocketcanBus(channel=spec.channel, can_filters=filters, fd=spec.fd,
-                                    ignore_rx_error_frames=not spec.receive_error_frames)
+                                    ignore_rx_error_frames=not spec.receive_error_frames,
+                                    receive_timestamps=spec.receive_timestamps)
         return can.Bus(interface=spec.interface, channel=spec.channel, can_filters=filters,
                        receive_own_messages=False,
                        protocol=can.CanProtocol.CAN_FD if spec.fd else can.CanProtocol.CAN_20)
@@ -97,17 +110,35 @@ class LeanSocketcanBus(SocketcanBus):
     :class:`SafeSender` expects.
     """
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, receive_timestamps: bool = True, **kwargs):
         super().__init__(*args, **kwargs)
         self.socket.setblocking(False)
         self._get_channel = self.channel == ""
+        # recvmsg (for the SO_TIMESTAMPNS receive time) makes Python look up the interface name
+        # of the sender's address: an ioctl a frame. recv has neither.
+        self._capture = capture_message if receive_timestamps or self._get_channel else self._capture_plain
+
+    @staticmethod
+    def _capture_plain(sock, _get_channel: bool) -> can.Message:
+        """A frame without its receive time (timestamp 0.0): one ``recv``, no address."""
+        try:
+            cf = sock.recv(CANFD_MTU)
+        except OSError as exc:
+            raise can.CanOperationError(f"Error receiving: {exc.strerror}", exc.errno) from exc
+        can_id, can_dlc, flags, data = dissect_can_frame(cf)
+        fd = len(cf) == CANFD_MTU
+        return can.Message(
+            timestamp=0.0, arbitration_id=can_id & (0x1FFFFFFF if can_id & CAN_EFF_FLAG else 0x7FF),
+            is_extended_id=bool(can_id & CAN_EFF_FLAG), is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+            is_error_frame=bool(can_id & CAN_ERR_FLAG), is_fd=fd, bitrate_switch=bool(flags & CANFD_BRS),
+            error_state_indicator=bool(flags & CANFD_ESI), dlc=can_dlc, data=data)
 
     def recv_nowait(self) -> can.Message | None:
         """The next waiting frame that passes the filters, or None: never waits."""
-        sock = self.socket
+        sock, capture = self.socket, self._capture
         while True:
             try:
-                msg = capture_message(sock, self._get_channel)
+                msg = capture(sock, self._get_channel)
             except can.CanOperationError as exc:
                 if exc.error_code in _AGAIN:
                     return None

@@ -15,6 +15,7 @@ Python callback thread competes for the GIL), records leave through the non-bloc
 from __future__ import annotations
 
 import array
+import copy
 import math
 import struct
 import sys
@@ -51,6 +52,7 @@ from logs.schema import (
 STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
 STATS_WINDOW_S = 60.0  # timing percentiles cover the last minute: a daemon's memory stays flat
 STATS_TRIM_EVERY = 1024
+WARM_UP_ROUNDS = 50  # computations of a cycle run before the drives are enabled (_warm_up)
 _ONE_F8, _TWO_F8 = struct.Struct("<d"), struct.Struct("<dd")
 
 
@@ -268,6 +270,7 @@ class ControlLoop(OperatorMixin):
             bad = [f"joint {j + 1}: {st.value}" for j, st in enumerate(r.joint_status) if st is not E2EStatus.OK]
             raise StartupError(f"no valid joint state within {timeout_s} s of SYNC ({'; '.join(bad)})")
         self.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q))
+        self._warm_up()
         self._nmt(NmtCommand.ENABLE)
         heartbeats = list(r.heartbeats)
         n = self.protocol.n_joints
@@ -288,6 +291,27 @@ class ControlLoop(OperatorMixin):
         if not_enabled:
             raise StartupError("drives did not enable: " + "; ".join(not_enabled))
         self._frames.clear()
+
+    def _warm_up(self, rounds: int = WARM_UP_ROUNDS) -> None:
+        """Run the cycle's computations on the state just read, nothing sent and nothing kept,
+        before the drives are enabled. The first runs of a code path are slow (its pages faulted
+        in, the interpreter's caches filled, numpy's and Pinocchio's first calls): in User-Mode
+        Linux the first cycles took 3-16 ms, and with the drives' 20 ms watchdog running from
+        ENABLE the first torque command came too late. Every law is run (a setpoint may switch)."""
+        smoother, safety = copy.deepcopy(self.smoother), copy.deepcopy(self.safety)
+        scratch_tx = TxCounters()
+        health = Health(True, True, False, False)
+        q, dq, f_int = self.q, self.dq, self.f_int
+        for i in range(rounds):
+            sp = smoother.step(self.dt_s)
+            law = tuple(LAWS.values())[i % len(LAWS)]
+            wrench, posture = smoother.wrench, smoother.posture_args(q)
+            terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture)
+            res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
+            for fid, data in self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx):
+                self.codec.to_message(fid, data)
+            if self.recorder is not None:
+                self._pack_values(0.0, 0.0, terms, sp, res.tau, law, wrench, posture)
 
     def shutdown(self) -> None:
         """Torque off, drives disabled."""
@@ -423,7 +447,7 @@ class ControlLoop(OperatorMixin):
         True; the hook runs on this thread every ``hook_every`` cycles). Returns statistics."""
         self.prepare()
         period, spin = self.period_ns, self.spin_ns
-        t_first = time.monotonic_ns() + period
+        t_first = time.monotonic_ns()  # at once: the drives were just enabled, their watchdog runs
         t_end = None if duration_s is None else t_first + int(round(duration_s * 1e9))
         t_next = t_first
         k = 0

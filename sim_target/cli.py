@@ -14,6 +14,7 @@ process (tests run :func:`run_sim` in a thread); between processes use socketcan
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -150,7 +151,13 @@ def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | 
         for sig in (signal.SIGTERM, signal.SIGINT):
             handlers[sig] = signal.signal(sig, lambda *_: stop.set())
     bus = open_bus(BusSpec(args.interface, args.channel, args.fd, args.bitrate, args.data_bitrate,
-                           receive_ids=target.read_ids()))
+                           receive_ids=target.read_ids(), receive_timestamps=False))
+    if handlers:  # its own process (not a test's thread): everything built so far lives as
+        # long as the process; out of the garbage collector's reach, a full collection no longer
+        # walks it (in User-Mode Linux one took ~10 ms, three periods at 250 Hz without replies:
+        # the controller's stale-state fault).
+        gc.collect()
+        gc.freeze()
     t_start = time.monotonic()
     try:
         print(f"hil sim: ready: {args.model} ({protocol.n_joints} joints) on {args.interface} "

@@ -328,14 +328,18 @@ class SimTarget:
             self._t0_wall = now - self.plant.t
         return now - self._t0_wall
 
+    def _catch_up(self) -> None:
+        """Realtime: step whole periods until the plant is at the wall clock (watchdog included)."""
+        target = self._wall_t()
+        while self.plant.t + self.period_s <= target + 1e-9:
+            self._step_period()
+
     def tick(self) -> list[can.Message]:
         """Realtime mode: advance the plant to the wall clock without a SYNC (watchdog included),
         and return the heartbeats that fell due. Lockstep: nothing happens."""
         if self.spec.mode != "realtime":
             return []
-        target = self._wall_t()
-        while self.plant.t + self.period_s <= target + 1e-9:
-            self._step_period()
+        self._catch_up()
         return self._due_heartbeats()
 
     def _due_heartbeats(self) -> list[can.Message]:
@@ -348,9 +352,7 @@ class SimTarget:
 
     def _on_sync(self, counter: int) -> list[can.Message]:
         if self.spec.mode == "realtime":
-            target = self._wall_t()
-            while self.plant.t + self.period_s <= target + 1e-9:
-                self._step_period()
+            self._catch_up()
         else:
             self._step_period()
         cycle, t = self.syncs, self.plant.t
@@ -429,7 +431,14 @@ class SimTarget:
         return n
 
     def process(self, msg: can.Message, bus: can.BusABC) -> None:
-        """Handle one received frame and send (or, with wire emulation, queue) its replies."""
+        """Handle one received frame and send (or, with wire emulation, queue) its replies.
+
+        Realtime: the plant is first brought up to the wall clock, so that a command is applied
+        (and the watchdog fed) at the time it is read, not at the plant time of the last tick
+        (a sim kept off the CPU for 50 ms stamped NMT ENABLE 50 ms in the past, and its
+        watchdog tripped on the next step)."""
+        if self.spec.mode == "realtime":
+            self._catch_up()
         replies = self.handle(msg)
         if self.spec.wire is not None:
             now = self.clock()

@@ -183,6 +183,10 @@ class _FakeCanSocket:
             raise BlockingIOError(errno.EAGAIN, "Resource temporarily unavailable")
         return self.rx.pop(0)
 
+    def recv(self, bufsize):
+        frame, _anc, _flags, _addr = self.recvmsg(bufsize, 0)
+        return frame
+
     def send(self, data):
         if self.tx_errors:
             raise self.tx_errors.pop(0)
@@ -190,13 +194,16 @@ class _FakeCanSocket:
         return len(data)
 
 
-def _lean_bus(sock):
+def _lean_bus(sock, timestamps: bool = True):
     """A LeanSocketcanBus around a fake socket (this kernel has no SocketCAN to open one)."""
+    from can.interfaces.socketcan.socketcan import capture_message
+
     from drivers.bus import LeanSocketcanBus
 
     bus = LeanSocketcanBus.__new__(LeanSocketcanBus)
     bus.socket, bus.channel, bus._get_channel = sock, "vcan0", False
     bus._is_filtered, bus._filters = True, None
+    bus._capture = capture_message if timestamps else LeanSocketcanBus._capture_plain
     return bus
 
 
@@ -228,3 +235,12 @@ def test_lean_socketcan_bus_full_tx_queue_is_counted_by_the_safe_sender():
     st = sender.stats()
     assert (st.queue_full, st.bus_down, st.other, st.sent) == (2, 1, 0, 1)
     assert len(sock.sent) == 1 and sock.sent[0][:4] == (0x80).to_bytes(4, "little")
+
+
+def test_lean_socketcan_bus_without_timestamps_reads_the_same_frame_with_plain_recv():
+    rx = [_raw_rx(0x80000123, b"\x05\x06\x07", 1, 0), _raw_rx(0x191, b"\x01", 1, 0)]
+    bus = _lean_bus(_FakeCanSocket(rx=rx), timestamps=False)
+    ext, std = bus.recv_nowait(), bus.recv_nowait()
+    assert (ext.arbitration_id, ext.is_extended_id, bytes(ext.data), ext.timestamp) == (0x123, True, b"\x05\x06\x07", 0.0)
+    assert (std.arbitration_id, std.is_extended_id, std.dlc, std.is_fd) == (0x191, False, 1, False)
+    assert bus.recv_nowait() is None

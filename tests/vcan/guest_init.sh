@@ -51,6 +51,16 @@ done
 step "ip link add dev vcan0 type vcan" ip link add dev vcan0 type vcan
 step "ip link set vcan0 mtu 72 (CAN FD)" ip link set vcan0 mtu 72
 step "ip link set up vcan0" ip link set up vcan0
+# vcan delivers a frame in the NET_RX softirq. When softirqs pile up the kernel defers them to
+# ksoftirqd, a normal-priority thread: behind the harness and Zenoh's threads on this one CPU,
+# frames then arrived tens of ms late and in bursts (three SYNCs without replies: a stale-state
+# fault). Above the processes under test (SCHED_FIFO 40), as real-time kernels run their
+# interrupt threads, frames are delivered at once.
+for d in /proc/[0-9]*; do
+    case "$(cat "$d/comm" 2>/dev/null)" in
+        ksoftirqd/*) step "SCHED_FIFO 50 for $(cat "$d/comm")" chrt -f -p 50 "${d#/proc/}" ;;
+    esac
+done
 
 VENV="$(dirname "$(dirname "$HIL_VCAN_PYTHON")")"
 export HOME="$HIL_VCAN_DIR/home"

@@ -174,8 +174,11 @@ def test_candump_log_of_the_bus_decodes_with_cantools(protocol, buses, tmp_path)
         reader = can.BufferedReader()
         notifier.add_listener(reader)
         send(ctrl, ID_NMT, p.encode_nmt(1, NmtCommand.DISABLE))
+        # The last frame itself (the first one is an NMT too, and the listener's thread may not
+        # have dispatched any frame yet when the reader joined).
+        final = sent[-1]
         last = reader.get_message(RECV_S)
-        while last is not None and last.arbitration_id != ID_NMT:
+        while last is not None and (last.arbitration_id, bytes(last.data)) != final:
             last = reader.get_message(RECV_S)
         assert last is not None, "the listener did not see the last frame"
     finally:

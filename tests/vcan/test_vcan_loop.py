@@ -38,7 +38,7 @@ from hil.client import HilClient
 from hil.zenoh_io import free_tcp_port
 from logs.reader import iter_cycles, iter_messages
 from logs.schema import HEALTH_STATE_FRESH, TOPIC_CAN, TOPIC_SETPOINT
-from vcanlib import REPO, VCAN, NotifySocket, Procs, hil, system_under_test
+from vcanlib import REPO, VCAN, NotifySocket, Procs, hil, measuring_priority, system_under_test
 
 pytestmark = pytest.mark.vcan
 
@@ -316,35 +316,37 @@ def test_killed_controller_torque_off_within_the_watchdog_time(rig):
     probe = open_bus(BusSpec("socketcan", VCAN))
     try:
         time.sleep(0.05)  # let the sniffer see the loop's last torque commands
-        os.kill(rig.ctl.pid, signal.SIGKILL)
-        t_kill = time.time()
-        last_torque = None
-        first_fault = None
-        watchdog_hb = None
-        counter = 0
-        deadline = time.monotonic() + 2.0
-        next_sync = time.monotonic()
-        while time.monotonic() < deadline and (first_fault is None or watchdog_hb is None):
-            now = time.monotonic()
-            if now >= next_sync and last_torque is not None:
-                # Act as a bare master: SYNC every 2 ms so the drives report their state.
-                probe.send(_frame(ID_SYNC, p.encode_sync(counter)))
-                counter = (counter + 1) % 16
-                next_sync = now + 0.002
-            msg = sniff.recv(timeout=0.0005)
-            if msg is None:
-                continue
-            fid = msg.arbitration_id
-            if ID_TORQUE < fid <= ID_TORQUE + N:
-                if p.decode(fid, msg.data).signals["Mode"] == TorqueMode.TORQUE:
-                    last_torque = msg.timestamp
-            elif fid in joint_ids and first_fault is None:
-                if p.decode(fid, msg.data).signals["State"] == DriveState.FAULT:
-                    first_fault = msg.timestamp
-            elif ID_HEARTBEAT < fid <= ID_HEARTBEAT + N:
-                s = p.decode(fid, msg.data).signals
-                if s["State"] == DriveState.FAULT:
-                    watchdog_hb = s
+        # Timed from this process: above the dying controller's writer, below hil sim.
+        with measuring_priority(FIFO_PRIORITY - 10):
+            os.kill(rig.ctl.pid, signal.SIGKILL)
+            t_kill = time.time()
+            last_torque = None
+            first_fault = None
+            watchdog_hb = None
+            counter = 0
+            deadline = time.monotonic() + 2.0
+            next_sync = time.monotonic()
+            while time.monotonic() < deadline and (first_fault is None or watchdog_hb is None):
+                now = time.monotonic()
+                if now >= next_sync and last_torque is not None:
+                    # Act as a bare master: SYNC every 2 ms so the drives report their state.
+                    probe.send(_frame(ID_SYNC, p.encode_sync(counter)))
+                    counter = (counter + 1) % 16
+                    next_sync = now + 0.002
+                msg = sniff.recv(timeout=0.0005)
+                if msg is None:
+                    continue
+                fid = msg.arbitration_id
+                if ID_TORQUE < fid <= ID_TORQUE + N:
+                    if p.decode(fid, msg.data).signals["Mode"] == TorqueMode.TORQUE:
+                        last_torque = msg.timestamp
+                elif fid in joint_ids and first_fault is None:
+                    if p.decode(fid, msg.data).signals["State"] == DriveState.FAULT:
+                        first_fault = msg.timestamp
+                elif ID_HEARTBEAT < fid <= ID_HEARTBEAT + N:
+                    s = p.decode(fid, msg.data).signals
+                    if s["State"] == DriveState.FAULT:
+                        watchdog_hb = s
     finally:
         sniff.shutdown()
         probe.shutdown()
@@ -417,8 +419,12 @@ def test_injected_bad_crc_and_repeated_counter_frames_are_rejected_and_counted(r
     path = rig.mcap()
     rx = [(bytes(f["data"]).hex(), f["rejected"]) for f in frames(path)
           if f["dir"] == "rx" and f["id"] == ID_JOINT_STATE + 1]
-    for h in sent["bad_crc"]:  # a corrupted payload is unique: recorded once, rejected
-        assert [rej for d, rej in rx if d == h] == [True], f"bad-CRC frame {h} not recorded as rejected"
+    # A corrupted payload never passes its CRC: recorded, and rejected each time. (With the arm
+    # at rest the target's frames repeat every 16 cycles, so two corrupted copies can be equal.)
+    bad = Counter(sent["bad_crc"])
+    for h, n in bad.items():
+        seen = [rej for d, rej in rx if d == h]
+        assert len(seen) >= n and all(seen), f"bad-CRC frame {h} (sent {n}x) recorded as {seen}"
     # A repeated frame is an exact copy of the target's frame (valid CRC, the same counter again):
     # each must be recorded as rejected. (A genuine frame with the same bytes, 16 cycles later
     # with the arm at rest, is accepted: it does not count here.)
