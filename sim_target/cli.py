@@ -144,6 +144,7 @@ def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | 
     if not args.rate > 0:
         raise ValueError(f"--rate {args.rate}: must be > 0")
     target, protocol = build_target(args)
+    target.warm_up()
     if args.sched_fifo:
         _sched_fifo(args.sched_fifo)
     handlers = {}

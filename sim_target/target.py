@@ -328,6 +328,21 @@ class SimTarget:
             self._t0_wall = now - self.plant.t
         return now - self._t0_wall
 
+    def warm_up(self, periods: int = 50) -> None:
+        """Step the plant ``periods`` times and encode replies, then put the plant back exactly
+        as it was: the first runs of these paths are slow (pages faulted in, caches filled; in
+        User-Mode Linux the first lockstep replies came 1-3 ms late). Run it before serving."""
+        plant = self.plant
+        saved = (plant.q.copy(), plant.dq.copy(), plant.t, plant.last_contact_force.copy())
+        tau = np.zeros(len(self.drives))
+        try:
+            for _ in range(periods):
+                plant.step(tau, self.period_s)
+                for fid, encode, order in self._state_enc:
+                    encode(0, order((int(DriveState.DISABLED), 0.0, 0.0)))
+        finally:
+            plant.q, plant.dq, plant.t, plant.last_contact_force = saved
+
     def _catch_up(self) -> None:
         """Realtime: step whole periods until the plant is at the wall clock (watchdog included)."""
         target = self._wall_t()

@@ -281,3 +281,18 @@ def test_disabled_drives_hold_their_joints_with_brakes_unless_brakes_are_off():
         m.torque(0, 0.0)
         m.sync()
     assert held.plant.dq[1] == 0.0 and held.plant.q[1] == 0.0 and held.plant.dq[0] < 0
+
+
+def test_warm_up_leaves_the_plant_exactly_as_it_was():
+    from drivers.protocol import Protocol
+    from sim_target.models import build_sim_model
+    from sim_target.target import SimSpec, SimTarget
+
+    model = build_sim_model("planar2", "vertical", None, None)
+    t = SimTarget(model, Protocol(2), 0.004, np.radians([10.0, 80.0]), SimSpec())
+    t.plant.dq = np.array([0.3, -0.2])
+    before = (t.plant.q.copy(), t.plant.dq.copy(), t.plant.t)
+    t.warm_up(20)
+    np.testing.assert_array_equal(t.plant.q, before[0])
+    np.testing.assert_array_equal(t.plant.dq, before[1])
+    assert t.plant.t == before[2] and t.syncs == 0

@@ -354,9 +354,10 @@ def test_killed_controller_torque_off_within_the_watchdog_time(rig):
     assert first_fault is not None, "the drives never reported FAULT after the controller died"
     assert watchdog_hb is not None and watchdog_hb["FaultCode"] == FaultCode.WATCHDOG, watchdog_hb
     dt_ms = (first_fault - last_torque) * 1e3
-    # The drives check their watchdog once per period (4 ms) and we ask for their state every
-    # 2 ms: torque is off between the watchdog time and that plus a period and a probe.
-    assert WATCHDOG_MS <= dt_ms <= WATCHDOG_MS + PERIOD_S * 1e3 + 2.0 + 2.0, (
+    # The drives check their watchdog once per period (4 ms); we see it in their reply to a SYNC
+    # we send every 2 ms, which takes up to a period more to come back on User-Mode Linux's one
+    # CPU: torque is off between the watchdog time and that plus two periods and a probe.
+    assert WATCHDOG_MS <= dt_ms <= WATCHDOG_MS + 2 * PERIOD_S * 1e3 + 2.0, (
         f"torque off {dt_ms:.1f} ms after the last command (watchdog {WATCHDOG_MS} ms)")
     summary = rig.stop_sim()
     assert summary["drive_states"] == ["fault", "fault"], summary
