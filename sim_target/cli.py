@@ -196,7 +196,9 @@ def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | 
                "rejected_frames": target.rejected_frames, "faults_injected": dict(target.faults.counts),
                "drive_states": [d.state.name.lower() for d in target.drives],
                "tx_sent": tx.sent if tx else 0, "tx_failed": tx.failed if tx else 0,
-               "tx_queue_full": tx.queue_full if tx else 0}
+               "tx_queue_full": tx.queue_full if tx else 0,
+               "watchdog_trips": [{"joint": j + 1, "last_command_s": round(t_cmd, 6), "tripped_s": round(t_trip, 6)}
+                                  for j, t_cmd, t_trip in target.watchdog_trips]}
     if args.json:
         print(json.dumps(summary), flush=True)
     print(f"hil sim: stopped after {summary['syncs']} SYNCs, {summary['plant_time_s']:.3f} s of plant time; "

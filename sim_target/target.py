@@ -164,6 +164,8 @@ class SimTarget:
         self._outbox: collections.deque[tuple[float, can.Message]] = collections.deque()
         self._bus_free_t = 0.0
         self.sender: SafeSender | None = None
+        # (joint, plant time of its last command [s], plant time the watchdog tripped [s])
+        self.watchdog_trips: list[tuple[int, float, float]] = []
         self._state_fd = protocol.codec(ID_STATE_FD)
         names = self._state_fd.payload_names
         self._state_fd_idx = tuple((names.index(f"J{j + 1}_State"), names.index(f"J{j + 1}_Position"),
@@ -296,6 +298,8 @@ class SimTarget:
         for d in self.drives:
             if d.state is DriveState.ENABLED and t - d.last_cmd_t > wd + 1e-12:
                 d.trip(FAULT_WATCHDOG)
+                self.watchdog_trips.append((self.drives.index(d), d.last_cmd_t, t))
+                del self.watchdog_trips[:-100]
 
     def _step_period(self) -> None:
         self._watchdog()

@@ -171,6 +171,10 @@ def test_watchdog_zero_torque_within_watchdog_plus_one_cycle_and_until_reset(fd)
         torque_on_at.append((t_step, on, r.drive_state))
     off_t = next(t for t, on, _ in torque_on_at if not on)
     assert off_t - t_last <= 0.020 + PERIOD + 1e-9
+    # The drives' own account of it (what `hil sim --json` reports as watchdog_trips).
+    assert sorted(j for j, _c, _t in target.watchdog_trips) == [0, 1]
+    for _j, t_cmd, t_trip in target.watchdog_trips:
+        assert t_cmd == pytest.approx(t_last) and 0.020 < t_trip - t_cmd <= 0.020 + PERIOD + 1e-9
     assert all(not on for t, on, _ in torque_on_at if t >= off_t)  # and it stays off
     # The controller sees the fault in the drive state of the very replies.
     assert torque_on_at[-1][2] == (DriveState.FAULT, DriveState.FAULT)

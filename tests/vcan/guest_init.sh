@@ -65,7 +65,11 @@ done
 
 VENV="$(dirname "$(dirname "$HIL_VCAN_PYTHON")")"
 export HOME="$HIL_VCAN_DIR/home"
-export TMPDIR="$HIL_VCAN_DIR/tmp"
+# TMPDIR (pytest's tmp_path: the runs' MCAP files) is a tmpfs in the guest's memory: writing to
+# the host's /tmp goes through hostfs, whose host system calls UML's kernel makes without being
+# preemptible, stalling the processes under test. It is copied to $HIL_VCAN_DIR/tmp at the end
+# (the runner's --keep keeps that).
+export TMPDIR="/run/hil-vcan-tmp"
 export VIRTUAL_ENV="$VENV"
 export PATH="$VENV/bin:$PATH"
 export LANG=C.UTF-8
@@ -76,7 +80,8 @@ export HIL_VCAN_RUNNER=uml
 export TERM=dumb
 export COLUMNS="${HIL_VCAN_COLUMNS:-100}"
 if [ "$HIL_VCAN_COLOR" = yes ]; then export PY_COLORS=1; else export PY_COLORS=0; fi
-step "mkdir HOME and TMPDIR" mkdir -p "$HOME" "$TMPDIR"
+step "mkdir HOME and TMPDIR" mkdir -p "$HOME" "$TMPDIR" "$HIL_VCAN_DIR/tmp"
+step "tmpfs on TMPDIR" mount -t tmpfs -o mode=1777,size=768m tmpfs "$TMPDIR"
 step "cd $HIL_VCAN_REPO" cd "$HIL_VCAN_REPO"
 
 echo "hil-vcan: vcan0 is up in the guest; running pytest"
@@ -84,4 +89,6 @@ eval "set -- $HIL_VCAN_ARGS"
 # The harness runs nicer than the processes under test (tests/vcan/vcanlib.py: system_under_test).
 export HIL_VCAN_HARNESS_NICE=10
 nice -n "$HIL_VCAN_HARNESS_NICE" "$HIL_VCAN_PYTHON" -m pytest "$@"
-finish "$?"
+rc=$?
+cp -a "$TMPDIR/." "$HIL_VCAN_DIR/tmp/" || echo "hil-vcan: could not copy $TMPDIR back to the host" >&2
+finish "$rc"

@@ -264,11 +264,12 @@ def test_setpoints_over_zenoh_drive_the_loop_on_vcan(rig):
                                           f"missed their {PERIOD_S * 1e3:g} ms deadline; at most 1 % may")
 
 
-def heartbeats_after(path: Path, t0_ns: int, protocol: Protocol) -> list:
+def heartbeats_after(path: Path, t0_ns: int, protocol: Protocol) -> list[tuple[int, dict]]:
+    """(receive time [ns], signals) of every heartbeat recorded from ``t0_ns`` on."""
     out = []
     for f in frames(path):
         if f["dir"] == "rx" and f["t_ns"] >= t0_ns and ID_HEARTBEAT < f["id"] <= ID_HEARTBEAT + N:
-            out.append(protocol.decode(f["id"], bytes(f["data"])).signals)
+            out.append((f["t_ns"], protocol.decode(f["id"], bytes(f["data"])).signals))
     return out
 
 
@@ -295,7 +296,13 @@ def test_frozen_controller_trips_the_drive_watchdog_and_stays_off(rig):
     p = Protocol(N)
     path = rig.mcap()
     hb = heartbeats_after(path, t_stop_ns, p)
-    assert hb and all(s["State"] == DriveState.FAULT and s["FaultCode"] == FaultCode.WATCHDOG for s in hb), hb
+    # Heartbeats sent while the watchdog was still running (within its time of the freeze, plus
+    # a period for its check) may say ENABLED; every one after the first FAULT says FAULT/WATCHDOG.
+    k = next((i for i, (_t, s) in enumerate(hb) if s["State"] == DriveState.FAULT), None)
+    assert k is not None, f"no FAULT heartbeat after the freeze: {hb}"
+    assert all(s["State"] == DriveState.ENABLED and t - t_stop_ns <= (WATCHDOG_MS + 2 * PERIOD_S * 1e3) * 1e6
+               for t, s in hb[:k]), hb[:k]
+    assert all(s["State"] == DriveState.FAULT and s["FaultCode"] == FaultCode.WATCHDOG for _t, s in hb[k:]), hb[k:]
     tx_after = [f for f in frames(path) if f["dir"] == "tx" and f["t_ns"] >= t_stop_ns]
     nmt = [p.decode(ID_NMT, bytes(f["data"])).signals["Command"] for f in tx_after if f["id"] == ID_NMT]
     assert NmtCommand.ENABLE not in nmt and NmtCommand.RESET_FAULT not in nmt, nmt
@@ -304,7 +311,7 @@ def test_frozen_controller_trips_the_drive_watchdog_and_stays_off(rig):
     k_fault = next(i for i, r in enumerate(recs) if r["stop_category"] != -1)
     assert all(r["stop_category"] == 0 for r in recs[k_fault:])  # torque off, for good
     assert all(r["tau_limited"] == [0.0, 0.0] for r in recs[k_fault:])
-    print(f"frozen {frozen_s * 1e3:.1f} ms; fault taken at cycle {k_fault}; {len(hb)} FAULT heartbeats")
+    print(f"frozen {frozen_s * 1e3:.1f} ms; fault taken at cycle {k_fault}; {len(hb) - k} FAULT heartbeats")
 
 
 def test_killed_controller_torque_off_within_the_watchdog_time(rig):
@@ -354,13 +361,21 @@ def test_killed_controller_torque_off_within_the_watchdog_time(rig):
     assert first_fault is not None, "the drives never reported FAULT after the controller died"
     assert watchdog_hb is not None and watchdog_hb["FaultCode"] == FaultCode.WATCHDOG, watchdog_hb
     dt_ms = (first_fault - last_torque) * 1e3
-    # The drives check their watchdog once per period (4 ms); we see it in their reply to a SYNC
-    # we send every 2 ms, which takes up to a period more to come back on User-Mode Linux's one
-    # CPU: torque is off between the watchdog time and that plus two periods and a probe.
-    assert WATCHDOG_MS <= dt_ms <= WATCHDOG_MS + 2 * PERIOD_S * 1e3 + 2.0, (
-        f"torque off {dt_ms:.1f} ms after the last command (watchdog {WATCHDOG_MS} ms)")
     summary = rig.stop_sim()
     assert summary["drive_states"] == ["fault", "fault"], summary
+    # The drives' own account (plant time): each cut its torque within the watchdog time of its
+    # last command, at its once-a-period check.
+    trips = summary["watchdog_trips"]
+    assert sorted(t["joint"] for t in trips) == list(range(1, N + 1)), trips
+    for t in trips:
+        late_ms = (t["tripped_s"] - t["last_command_s"]) * 1e3
+        assert WATCHDOG_MS < late_ms <= WATCHDOG_MS + PERIOD_S * 1e3 + 1e-6, (
+            f"joint {t['joint']}: torque off {late_ms:.1f} ms after its last command (watchdog {WATCHDOG_MS} ms)")
+    # Seen on the bus: never before the watchdog time; later by the 2 ms probe, the reply's way
+    # back and, on User-Mode Linux's one CPU, the guest kernel tearing the killed process down
+    # (measured 24-38 ms there).
+    assert WATCHDOG_MS <= dt_ms <= 2 * WATCHDOG_MS + 2 * PERIOD_S * 1e3, (
+        f"torque off seen on the bus {dt_ms:.1f} ms after the last command (watchdog {WATCHDOG_MS} ms)")
     print(f"last torque command -> drives in FAULT (torque off): {dt_ms:.1f} ms")
 
 
