@@ -112,6 +112,11 @@ class Rig:
         controller could enable it). So realtime runs use a horizontal (SCARA-like) arm.
         """
         self.sim_mode = sim_mode
+        # The test's Zenoh session first (peer mode: it connects as soon as hil run listens). Its
+        # start-up (a runtime's threads, their memory) is kernel work that User-Mode Linux cannot
+        # preempt: opened at READY, it stalled the controller's first cycles for tens of ms (the
+        # drives' 20 ms watchdog tripped at start); now it happens before anything runs.
+        self.client = HilClient(ROBOT, (f"tcp/127.0.0.1:{self.port}",))
         horizontal = sim_mode == "realtime"
         self.config = controller_config(self.tmp, self.port, horizontal)
         extra = ("--gravity", "horizontal") if horizontal else ()
@@ -128,7 +133,6 @@ class Rig:
                 f"{exc}\n(With a realtime target the drives' {WATCHDOG_MS:g} ms watchdog runs from NMT "
                 "ENABLE in hil run's start-up: the controller must send its first torque command "
                 "within that time, or the drives latch a WATCHDOG fault.)") from None
-        self.client = HilClient(ROBOT, (f"tcp/127.0.0.1:{self.port}",))
         assert self.client.wait_for_robot(30.0), "the controller's Zenoh subscriber is not reachable"
 
     def expect_running(self, n_cycles: int) -> dict:
