@@ -63,9 +63,7 @@ class TxCounters(dict):
     """The last E2E counter sent, per frame ID (a plain dict: ``{frame_id: 0..15}``)."""
 
     def next(self, frame_id: int) -> int:
-        c = (self.get(frame_id, -1) + 1) % COUNTER_MODULO
-        self[frame_id] = c
-        return c
+        return _next(self, frame_id)
 
 
 def _next(counters: MutableMapping[int, int], frame_id: int) -> int:
