@@ -193,35 +193,36 @@ class ControlLoop(OperatorMixin):
             target, target_bus = self.embedded
             target.serve(target_bus)
 
-    def _take(self, msg) -> None:
-        """One received frame: an error frame updates the bus state; a data frame goes to the
+    def _take_all(self, msgs) -> None:
+        """Received frames: an error frame updates the bus state; a data frame goes to the
         collector (decoded, checked end to end, applied if valid) and to the record."""
-        if msg.is_error_frame and self.bus_health.observe(msg):
+        feed, observe = self.collector.feed, self.bus_health.observe
+        if self.recorder is None:
+            for msg in msgs:
+                if not (msg.is_error_frame and observe(msg)):
+                    feed(msg.arbitration_id, msg.data)
             return
-        fid, data = msg.arbitration_id, msg.data
-        status = self.collector.feed(fid, data)
-        if self.recorder is not None:
+        out, packers, ok = self._frames, _FRAME_PACK, E2EStatus.OK
+        for msg in msgs:
+            if msg.is_error_frame and observe(msg):
+                continue
+            fid, data = msg.arbitration_id, msg.data
+            status = feed(fid, data)
             t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
-            flags = (FRAME_FD if msg.is_fd else 0) | (
-                FRAME_REJECTED if status is not None and status is not E2EStatus.OK else 0)
+            flags = (FRAME_FD if msg.is_fd else 0) | (FRAME_REJECTED if status is not None and status is not ok else 0)
             n = len(data)
-            pack = _FRAME_PACK.get(n)
-            self._frames.append(pack(t, fid, flags, n, data) if pack is not None
-                                else Recorder.pack_frame(t, fid, flags, data))
+            pack = packers.get(n)
+            out.append(pack(t, fid, flags, n, data) if pack is not None else Recorder.pack_frame(t, fid, flags, data))
 
     def _receive(self, deadline_ns: int) -> None:
         """Feed replies to the collector: with the embedded target, what it sent in its turn;
         on a real bus, until every reply is in or ``deadline_ns``."""
-        bus, take = self.bus, self._take
+        bus, take_all = self.bus, self._take_all
         nowait = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
         if self.embedded is not None:
             drain = getattr(bus, "drain", None)
-            if drain is not None:  # the in-process bus: every waiting frame in one call
-                for msg in drain():
-                    take(msg)
-                return
-            while (msg := nowait()) is not None:
-                take(msg)
+            # the in-process bus: every waiting frame in one call; else one at a time
+            take_all(drain() if drain is not None else iter(nowait, None))
             return
         col = self.collector
         while not col.complete:
@@ -234,7 +235,7 @@ class ControlLoop(OperatorMixin):
                 msg = bus.recv(timeout=remaining / 1e9)
                 if msg is None:
                     return
-            take(msg)
+            take_all((msg,))
 
     def _exchange(self, timeout_ns: int):
         """SYNC, the embedded target's turn, the replies: one cycle's input. Returns
