@@ -151,14 +151,13 @@ class LeanSocketcanBus(SocketcanBus):
                 return msg
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        msg = self.recv_nowait()
-        if msg is not None or timeout is not None and timeout <= 0:
-            return msg
-        deadline = None if timeout is None else time.monotonic() + timeout
+        """Wait (select) up to ``timeout`` for a frame, then read it. Callers that expect one
+        to be waiting already call :meth:`recv_nowait` first (the loop does): no read twice."""
+        if timeout is not None and timeout <= 0:
+            return self.recv_nowait()
+        t0 = None if timeout is None else time.monotonic()
+        remaining = timeout
         while True:
-            remaining = None if deadline is None else deadline - time.monotonic()
-            if remaining is not None and remaining <= 0:
-                return None
             try:
                 ready = select.select([self.socket], [], [], remaining)[0]
             except OSError as exc:
@@ -168,6 +167,10 @@ class LeanSocketcanBus(SocketcanBus):
             msg = self.recv_nowait()
             if msg is not None:
                 return msg
+            if t0 is not None:  # woken by frames the filters dropped: wait out the rest
+                remaining = timeout - (time.monotonic() - t0)
+                if remaining <= 0:
+                    return None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         data = build_can_frame(msg)

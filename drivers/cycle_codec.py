@@ -347,31 +347,13 @@ class ReplyCollector:
             self._reject(frame_id, BAD_CRC, kind)
             return BAD_CRC
         counter = values[codec.counter_index]
-        # _classify, inlined (this runs for every frame of every cycle)
-        last = self._last.get(frame_id)
-        if counter == last:
-            status = REPEATED
-        elif kind is not _HEARTBEAT and self._expect is not None:
-            status = OK if counter == self._expect else WRONG_SEQUENCE
-        elif last is None or (counter - last) % COUNTER_MODULO <= self.max_delta:
-            status = OK
-        else:
-            status = WRONG_SEQUENCE
+        status = self._classify(frame_id, counter, kind is not _HEARTBEAT)
         if status is not OK:
             self._reject(frame_id, status, kind)
             return status
         self._last[frame_id] = counter
         self._ok[frame_id] += 1
-        if kind is _STATE:  # the common frame: _on_state, inlined
-            j, i_state, i_pos, i_vel = layout
-            self.q[j] = values[i_pos]
-            self.dq[j] = values[i_vel]
-            self.drive_state[j] = _DRIVE_STATES[values[i_state] & 3]
-            self._fresh[j] = True
-            self._status[j] = OK
-            self._got.add(frame_id)
-        else:
-            handler(frame_id, values, layout, counter)
+        handler(frame_id, values, layout, counter)
         return OK
 
     def _compile_state_feed(self, fid: int, j: int, codec):
@@ -432,7 +414,7 @@ class ReplyCollector:
 
     # --- handlers: called with fully decoded, accepted frames only ------------------------------
     def _on_state(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
-        j, i_state, i_pos, i_vel = layout  # (feed inlines this; counts are folded from _ok)
+        j, i_state, i_pos, i_vel = layout  # (counts are folded from _ok)
         self.q[j] = v[i_pos]
         self.dq[j] = v[i_vel]
         self.drive_state[j] = _DRIVE_STATES[v[i_state] & 3]

@@ -6,6 +6,7 @@ sleep, and show what a process said when it fails. :class:`Procs` kills every gr
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -201,23 +202,18 @@ def system_under_test(argv: list[str]) -> list[str]:
     return argv
 
 
-class measuring_priority:
+@contextlib.contextmanager
+def measuring_priority(priority: int):
     """``with measuring_priority(p):`` this thread under SCHED_FIFO ``p`` (root only), then
     back to what it was: a test that times the system under test (probing it every 2 ms) must not
     wait behind the harness's other work or a dying process's clean-up (the MCAP writer finishing
     its file) on User-Mode Linux's single CPU. Keep ``p`` below the system under test's."""
-
-    def __init__(self, priority: int):
-        self.priority = priority
-        self.saved = None
-
-    def __enter__(self):
-        if os.geteuid() == 0:
-            self.saved = (os.sched_getscheduler(0), os.sched_getparam(0))
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
-        return self
-
-    def __exit__(self, *exc):
-        if self.saved is not None:
-            os.sched_setscheduler(0, self.saved[0], self.saved[1])
-        return False
+    if os.geteuid() != 0:
+        yield
+        return
+    saved = (os.sched_getscheduler(0), os.sched_getparam(0))
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, *saved)
