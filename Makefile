@@ -31,14 +31,17 @@ demo: install
 
 VCAN_ARGS ?=
 
-# The whole suite of unit, property, in-process loop, daemon and CLI tests. pytest exits 5 when
-# it collected nothing, which fails this target too.
-# NOT YET HERE: the vcan layer (issue 5). In User-Mode Linux on this project's machines its
-# process-level tests do not hold their rate and its candump test drops frames under load, so it
-# would make this target fail at random; it runs with `make test-vcan`, and this target says so.
+# The whole suite: unit, property, in-process loop, daemon and CLI tests, then the vcan layer
+# (separate processes on a real SocketCAN vcan0; in User-Mode Linux where the kernel has no CAN,
+# tests/vcan/run.py). Both always run; the target fails if either fails. pytest exits 5 when it
+# collected nothing, which fails it too.
 test: install
-	$(PY) -m pytest $(PYTEST_ARGS)
-	@echo "make test: the vcan layer (tests/vcan) was NOT run: it is not yet reliable in User-Mode Linux here (issue 5); run 'make test-vcan'" >&2
+	@rc=0; \
+	$(PY) -m pytest $(PYTEST_ARGS) || rc=$$?; \
+	echo "make test: the vcan layer (tests/vcan/run.py)"; \
+	$(PY) tests/vcan/run.py $(VCAN_ARGS) || { s=$$?; [ $$rc -ne 0 ] || rc=$$s; }; \
+	if [ $$rc -ne 0 ]; then echo "make test: FAILED (exit status $$rc)" >&2; fi; \
+	exit $$rc
 
 # The vcan layer alone, e.g. make test-vcan VCAN_ARGS='-- -k fd -x'
 test-vcan: install

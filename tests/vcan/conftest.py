@@ -53,8 +53,9 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
     n = config.stash.get(_DESELECTED, 0)
     if n:
         terminalreporter.write_line(
-            f"vcan: {n} tests on a real SocketCAN vcan0 were deselected; they run with "
-            "`make test-vcan` (tests/vcan/run.sh), in User-Mode Linux where this kernel has no CAN")
+            f"vcan: {n} tests on a real SocketCAN vcan0 were deselected here; they run through "
+            "tests/vcan/run.py (`make test` runs it next; alone: `make test-vcan`), in User-Mode Linux "
+            "where this kernel has no CAN")
 
 
 @pytest.fixture(scope="session", autouse=True)

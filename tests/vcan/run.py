@@ -1,14 +1,19 @@
 #!/usr/bin/env python3
 """Run the tests marked ``vcan`` on a real SocketCAN ``vcan0`` (DESIGN.md §7, layer 3).
 
-    python tests/vcan/run.py [--mode auto|host|uml] [--timeout S] [-- PYTEST_ARGS...]
+    python tests/vcan/run.py [--mode auto|host|uml] [--timeout S] [--host-priority N] [--keep]
+                             [-- PYTEST_ARGS...]
 
 - host: when this kernel can make vcan0 (``modprobe vcan``; ``ip link add dev vcan0 type vcan``),
   pytest runs here, and the vcan0 it created is deleted afterwards. An existing vcan0 is used as
   it is and left alone.
 - uml: otherwise (this project's machines: CONFIG_CAN is not set), it boots User-Mode Linux
   with the host's root as the guest's root, and ``guest_init.sh`` loads the CAN modules, creates
-  vcan0 and runs pytest inside; pytest's exit status comes back through a file.
+  vcan0 and runs pytest inside; pytest's exit status comes back through a file. On the host,
+  UML (its kernel and every guest process are host processes) runs at SCHED_FIFO
+  ``--host-priority`` (default 10, 0 = off; root) with the host's PM QoS at 0 µs: at normal
+  priority the vCPU it ran on was shared with the host's other work, and the Zenoh test missed
+  2-14 % of its 250 Hz deadlines against 0.2-1 % with it (measured alternately, 3 runs each).
 
 ``auto`` (the default) tries host, then uml. Missing Debian packages (user-mode-linux, kmod,
 iproute2, and gcc for ``xstate_shim.c``) are installed with apt-get when the runner is root.
@@ -47,6 +52,7 @@ GUEST_MARK = b"hil-vcan: guest init started"
 EXIT_USAGE, EXIT_NO_STATUS, EXIT_TIMEOUT = 2, 3, 4
 DEFAULT_PYTEST_ARGS = ["-m", "vcan", "tests/vcan"]
 PR_SET_CHILD_SUBREAPER = 36
+DEFAULT_HOST_PRIORITY = 10  # SCHED_FIFO of UML on the host (host_realtime)
 HARNESS_NICE = 10  # pytest runs this much nicer than hil sim / hil run (vcanlib.system_under_test)
 
 
@@ -185,7 +191,7 @@ def build_shim(tmp: Path) -> Path:
 
 _RUNNER_VARS = {"HIL_VCAN_DIR", "HIL_VCAN_REPO", "HIL_VCAN_PYTHON", "HIL_VCAN_ARGS", "HIL_VCAN_COLOR",
                 "HIL_VCAN_COLUMNS", "HIL_VCAN_RUNNER", "HIL_VCAN_HARNESS_NICE", "HIL_VCAN_MODE",
-                "HIL_VCAN_TIMEOUT"}
+                "HIL_VCAN_TIMEOUT", "HIL_VCAN_HOST_PRIORITY"}
 
 
 def write_init(tmp: Path, python: str, pytest_args: list[str]) -> Path:
@@ -210,7 +216,54 @@ def write_init(tmp: Path, python: str, pytest_args: list[str]) -> Path:
     return init
 
 
-def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path, limit_s: float) -> int:
+def host_realtime(priority: int):
+    """What the host does for the guest while it runs: (preexec function for UML's process, the
+    open /dev/cpu_dma_latency file or None, a line saying what was applied or refused).
+
+    UML's kernel and every guest process are host processes (children of the one started here),
+    so SCHED_FIFO set before exec reaches them all: on the host they then preempt everything
+    else, as the processes under test do inside the guest. A 0 held in /dev/cpu_dma_latency keeps
+    the host's CPUs out of deep idle states while the guest sleeps between cycles (as the loop
+    itself asks on a normal machine, [loop] cpu_dma_latency_us)."""
+    said = []
+    preexec = None
+    if priority > 0:
+        try:
+            os.sched_param(priority)
+            lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+        except (OSError, AttributeError) as exc:
+            lo = hi = None
+            said.append(f"SCHED_FIFO unavailable ({exc})")
+        if lo is not None:
+            if not lo <= priority <= hi:
+                raise RunnerError(f"--host-priority {priority}: allowed are 0 (off) or {lo}..{hi}")
+            try:  # check now, in the runner, rather than fail silently in the child
+                old = os.sched_getscheduler(0), os.sched_getparam(0)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+                os.sched_setscheduler(0, old[0], old[1])
+
+                def preexec():
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+                said.append(f"UML at SCHED_FIFO {priority} on the host")
+            except PermissionError:
+                said.append(f"SCHED_FIFO {priority} refused (not root): UML runs at normal priority")
+    pm_qos = None
+    if priority <= 0:
+        return None, None, "host real-time settings off (--host-priority 0)"
+    try:
+        pm_qos = open("/dev/cpu_dma_latency", "wb", buffering=0)
+        pm_qos.write((0).to_bytes(4, "little"))
+        said.append("host PM QoS cpu_dma_latency 0")
+    except OSError as exc:
+        if pm_qos is not None:
+            pm_qos.close()
+            pm_qos = None
+        said.append(f"host PM QoS not held ({exc.strerror})")
+    return preexec, pm_qos, "; ".join(said) if said else "host real-time settings off"
+
+
+def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path, limit_s: float,
+            host_priority: int = 0) -> int:
     """Boot UML, stream its console, return pytest's status. timeout_s: what is left of the
     overall limit limit_s."""
     modules = glob.glob("/usr/lib/uml/modules/*/kernel/drivers/net/can/vcan.ko")
@@ -224,9 +277,16 @@ def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path, li
                LD_PRELOAD=str(shim))
     cmd = [UML, *UML_ARGS, f"init={init}", *UML_CONSOLE]
     say(f"this kernel cannot create vcan0; booting User-Mode Linux: {shlex.join(cmd)}")
+    preexec, pm_qos, said = host_realtime(host_priority)
+    say(said)
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            env=env, start_new_session=True)
+    try:
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                env=env, start_new_session=True, preexec_fn=preexec)
+    except BaseException:
+        if pm_qos is not None:
+            pm_qos.close()
+        raise
     boot_log = bytearray()
     streaming = False
     timed_out = False
@@ -266,6 +326,8 @@ def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path, li
         proc.stdin.close()
         proc.stdout.close()
         reap_all()
+        if pm_qos is not None:
+            pm_qos.close()
     if group_alive(proc.pid):
         say(f"WARNING: UML processes of group {proc.pid} survived SIGKILL")
     if timed_out:
@@ -303,9 +365,15 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
                    help="auto: vcan0 on this host if it can make one, else User-Mode Linux")
     p.add_argument("--timeout", type=float, default=float(os.environ.get("HIL_VCAN_TIMEOUT", "600")),
                    help="overall time limit [s] (default 600)")
+    p.add_argument("--host-priority", type=int, default=int(os.environ.get("HIL_VCAN_HOST_PRIORITY", DEFAULT_HOST_PRIORITY)),
+                   help=f"UML mode: SCHED_FIFO priority of User-Mode Linux on the host, 0 = normal "
+                        f"(default {DEFAULT_HOST_PRIORITY}; needs root)")
     p.add_argument("--keep", action="store_true", help="keep the run's temporary directory (pytest's tmp_path)")
     p.add_argument("--python", default=default_python(), help="the project's python (default .venv/bin/python)")
     args = p.parse_args(argv)
+    top = os.sched_get_priority_max(os.SCHED_FIFO)
+    if not 0 <= args.host_priority <= top:
+        p.error(f"--host-priority {args.host_priority}: allowed are 0 (off) or 1..{top} (SCHED_FIFO)")
     pytest_args = [*DEFAULT_PYTEST_ARGS, *extra]
     return args, pytest_args
 
@@ -344,7 +412,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             ensure_packages({UML: "user-mode-linux", "insmod": "kmod", "ip": "iproute2",
                              "gcc": "gcc", "/usr/include/stdio.h": "libc6-dev"})
-            rc = run_uml(python, pytest_args, args.timeout - (time.monotonic() - t0), tmp, args.timeout)
+            rc = run_uml(python, pytest_args, args.timeout - (time.monotonic() - t0), tmp, args.timeout,
+                         args.host_priority)
     except RunnerError as exc:
         say(f"error: {exc}")
         rc = exc.code
