@@ -58,12 +58,22 @@ def stiffness_damping(
     sp: Setpoint,
     gravity_compensation: bool = True,
     friction: FrictionModel | None = None,
+    out: StiffnessTerms | None = None,
 ) -> StiffnessTerms:
     """Joint torques that make the end-point behave like spring K and damper B about X0, V0.
 
     friction: V(ω) → (n,) joint friction torques to compensate, or None. Raises
     :class:`control.errors.NonFiniteTorque` rather than return a NaN.
+
+    out: optional arrays to compute into, a StiffnessTerms whose first seven fields (x, v,
+    f_elastic, f_viscous, tau_impedance, tau_gravity, tau) are float64 C-contiguous arrays of
+    their shapes (the rest is ignored): every term is then written there (the same bits as
+    without), and the terms returned are those arrays, overwritten by the next call with the
+    same ``out`` (the loop passes views into its cycle record, so the record needs no packing).
+    After an exception their contents are undefined.
     """
+    if out is not None:
+        return _stiffness_damping_into(model, q, dq, sp, gravity_compensation, friction, out)
     kin = model.kinematics(q, dq, drift=False)  # the law needs no J̇ω
     K, B = sp.K, sp.B
     e = model.task_error(sp.x0, kin.x, kin.R)
@@ -80,3 +90,33 @@ def stiffness_damping(
         tau = tau + tau_f
     finite_or_raise(tau, q, dq, "stiffness_damping")
     return StiffnessTerms(kin.x, kin.v, f_el, f_vi, tau_imp, tau_g, tau, tau_f, kin.J)
+
+
+def _stiffness_damping_into(model, q, dq, sp, gravity_compensation, friction, out) -> StiffnessTerms:
+    """stiffness_damping, each term written into ``out`` (the same operations, in place)."""
+    x, v, f_el, f_vi, tau_imp, tau_g, tau = out[:7]
+    kin = model.kinematics(q, dq, drift=False, out=(x, v))
+    K, B = sp.K, sp.B
+    e = model.task_error(sp.x0, x, kin.R)
+    if type(K) is np.ndarray:
+        K.dot(e, out=f_el)
+    else:
+        f_el[...] = apply_relation(K, e)
+    de = sp.v0 - v
+    if type(B) is np.ndarray:
+        B.dot(de, out=f_vi)
+    else:
+        f_vi[...] = apply_relation(B, de)
+    kin.J.T.dot(f_el + f_vi, out=tau_imp)
+    if gravity_compensation:
+        model.gravity(q, out=tau_g)
+    else:
+        tau_g.fill(0.0)
+    np.add(tau_imp, tau_g, out=tau)
+    if friction is None:
+        tau_f = np.zeros(model.nv)
+    else:
+        tau_f = np.asarray(friction(dq), dtype=float)
+        np.add(tau, tau_f, out=tau)
+    finite_or_raise(tau, q, dq, "stiffness_damping")
+    return StiffnessTerms(x, v, f_el, f_vi, tau_imp, tau_g, tau, tau_f, kin.J)

@@ -149,13 +149,17 @@ class RobotModel:
         pin.forwardKinematics(m, d, q)
         return pin.updateFramePlacement(m, d, self.tip_id).translation.copy()
 
-    def kinematics(self, q: np.ndarray, dq: np.ndarray, drift: bool = True) -> Kinematics:
+    def kinematics(self, q: np.ndarray, dq: np.ndarray, drift: bool = True,
+                   out: tuple[np.ndarray, np.ndarray] | None = None) -> Kinematics:
         """L(θ), J(θ), V = J ω and J̇ ω in one pass.
 
         drift=False: without J̇ ω (``dJ_dq`` is None), from one ``computeJointJacobians`` pass
         (placements and joint Jacobians, no velocities or accelerations): all the stiffness law
         needs, ~1.5 us less for the 7-DOF arm. x is the same either way; J and v agree to
-        rounding (~1e-16: Pinocchio forms the frame Jacobian by another route)."""
+        rounding (~1e-16: Pinocchio forms the frame Jacobian by another route).
+
+        out: with drift=False, (x, v) float64 C-contiguous arrays of shape (m,) to write L(θ) and
+        J ω into (the same bits as without; the returned x and v are those arrays)."""
         m, d, fid = self.pin_model, self.data, self.tip_id
         if not drift:
             pin.computeJointJacobians(m, d, q)
@@ -164,9 +168,19 @@ class RobotModel:
             if self._all_rows:  # SPATIAL, inline (_select_rows, _pose): the 7-DOF cycle's case
                 oMf = self._oMf
                 R = oMf.rotation.copy()  # (a live view into Data otherwise)
-                return Kinematics(np.concatenate((oMf.translation, pin.log3(R))), J, J.dot(dq), None, R)
+                if out is None:
+                    return Kinematics(np.concatenate((oMf.translation, pin.log3(R))), J, J.dot(dq), None, R)
+                x, v = out
+                np.concatenate((oMf.translation, pin.log3(R)), out=x)
+                return Kinematics(x, J, J.dot(dq, out=v), None, R)
             J = self._select_rows(J)
-            return Kinematics(self._pose(), J, J.dot(dq), None)
+            if out is None:
+                return Kinematics(self._pose(), J, J.dot(dq), None)
+            x, v = out
+            x[...] = self._pose()
+            return Kinematics(x, J, J.dot(dq, out=v), None)
+        if out is not None:
+            raise ValueError("kinematics: out is for drift=False")
         pin.forwardKinematics(m, d, q, dq, self._zero_v)
         pin.updateFramePlacement(m, d, fid)
         J = self._select_rows(pin.computeFrameJacobian(m, d, q, fid, _LWA))
@@ -202,9 +216,14 @@ class RobotModel:
         J = self._select_rows(pin.getFrameJacobian(m, d, fid, _LWA))
         return Dynamics(Kinematics(self._pose(), J, J.dot(dq), self._drift()), self._M, self._nle, self._g)
 
-    def gravity(self, q: np.ndarray) -> np.ndarray:
-        """S(θ): joint torques that hold the arm against gravity, shape (n,)."""
-        return pin.computeGeneralizedGravity(self.pin_model, self.data, q).copy()
+    def gravity(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """S(θ): joint torques that hold the arm against gravity, shape (n,) (written into
+        ``out`` and returned, when given)."""
+        g = pin.computeGeneralizedGravity(self.pin_model, self.data, q)
+        if out is None:
+            return g.copy()
+        out[...] = g
+        return out
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """I(θ): joint-space inertia, symmetric (n, n)."""

@@ -282,6 +282,37 @@ class BusHealth:
         return True
 
 
+# --- frames ------------------------------------------------------------------------------------
+class Frame(can.Message):
+    """A :class:`can.Message` of this project's kind (standard 11-bit ID, data frame, CAN FD with
+    bit-rate switch when ``is_fd``), built in ~0.2 us instead of ``can.Message(...)``'s ~0.7 us
+    (measured here): a control cycle of the 7-DOF arm builds 17. Every attribute of a
+    ``can.Message`` is set, so buses, python-can's tools and ``copy`` treat it as one. ``data``
+    is kept as given (the codecs' ``bytes``, which nobody can change after sending), not copied
+    into a ``bytearray``; ``dlc`` is its length."""
+
+    __slots__ = ()
+
+    def __init__(self, arbitration_id: int, data: bytes, is_fd: bool = False, timestamp: float = 0.0):
+        self.timestamp = timestamp
+        self.arbitration_id = arbitration_id
+        self.is_extended_id = False
+        self.is_remote_frame = False
+        self.is_error_frame = False
+        self.channel = None
+        self.is_fd = is_fd
+        self.is_rx = True
+        self.bitrate_switch = is_fd
+        self.error_state_indicator = False
+        self.data = data
+        self.dlc = len(data)
+
+
+def frame(frame_id: int, data: bytes) -> Frame:
+    """The message for ``(frame_id, data)``: CAN FD with bit-rate switch when longer than 8 bytes."""
+    return Frame(frame_id, data, len(data) > 8)
+
+
 # --- sending that never raises ------------------------------------------------------------------
 class TxStats(NamedTuple):
     """Counts of :class:`SafeSender`. queue_full: ENOBUFS or a full TX buffer; bus_down: the
@@ -323,6 +354,8 @@ class SafeSender:
         if trip_after < 1:
             raise ValueError(f"trip_after must be >= 1, got {trip_after}")
         self.bus = bus
+        # A bus that sends a whole batch or nothing (the in-process bus): send_many in one call.
+        self._send_many = getattr(bus, "send_many", None)
         self.trip_after = trip_after
         self.sent = 0
         self.queue_full = 0
@@ -358,11 +391,29 @@ class SafeSender:
         self.consecutive_failures = 0
         return True
 
+    def send_many(self, msgs: list) -> list[bool] | None:
+        """Send every message in order (a failure does not stop the rest). Returns None when all
+        were handed to the bus, else one bool per message. On a bus with ``send_many`` (all or
+        nothing, as :class:`~drivers.inproc.InProcessBus`) that is one call for the batch; if it
+        raises, the messages are sent one by one, so each failure is counted as with send()."""
+        many = self._send_many
+        if many is not None:
+            try:
+                many(msgs)
+            except (can.CanError, OSError, ValueError):
+                pass
+            else:
+                self.sent += len(msgs)
+                if msgs:
+                    self.consecutive_failures = 0
+                return None
+        send = self.send
+        oks = [send(m) for m in msgs]
+        return None if all(oks) else oks
+
     def send_frame(self, frame_id: int, data: bytes) -> bool:
         """Send one ``(frame_id, data)``; frames longer than 8 bytes go as CAN FD with BRS."""
-        fd = len(data) > 8
-        return self.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
-                                     is_fd=fd, bitrate_switch=fd))
+        return self.send(Frame(frame_id, data, len(data) > 8))
 
     def send_frames(self, frames: Iterable[tuple[int, bytes]]) -> int:
         """Send every frame (a failure does not stop the rest); returns how many were sent."""

@@ -26,12 +26,15 @@ The F/T sample of a cycle is applied only when both halves of the same sample co
 """
 from __future__ import annotations
 
+import binascii
 from collections import Counter
 from typing import Iterable, MutableMapping, NamedTuple, Sequence
 
 import can
 import numpy as np
 
+from drivers.bus import Frame
+from drivers.codec import _TABLE
 from drivers.e2e import COUNTER_MODULO, E2EStatus
 from drivers.protocol import (
     ID_FT_FD,
@@ -145,6 +148,54 @@ class CycleCodec:
             expected = protocol.joint_state_ids() + ([ID_FT_FORCE, ID_FT_TORQUE] if ft else [])
         self._expected = frozenset(expected)
         self._read = tuple(sorted(self._expected | set(protocol.heartbeat_ids())))
+        self._batch = None if self.fd else self._compile_command_batch(protocol)
+
+    def _compile_command_batch(self, protocol: Protocol):
+        """command_frames for classic frames and one mode, as one generated function: every
+        joint's torque frame encoded inline (each codec's own encoder, as its generated
+        ``encode_seq``: the same bytes), the counters advanced only when all encoded. Returns
+        None, changing nothing, for anything the encoders would refuse (the caller then takes
+        the frame-by-frame path, which raises for it). ~40 % less time than frame by frame."""
+        ns = {"_t": _TABLE, "_crc16": binascii.crc_hqx}
+        n = self.n_joints
+        names = ", ".join(f"t{j}" for j in range(n))
+        body = ["    get = counters.get"]
+        body += [f"    c{j} = (get({fid}, -1) + 1) % {COUNTER_MODULO}" for j, (fid, _e, _m) in enumerate(self._tq)]
+        body += ["    try:", f"        {names}, = tau"]
+        checks, raws = [], []
+        for j, (fid, _encode, _mode_first) in enumerate(self._tq):
+            c = protocol.codec(fid)
+            terms = []
+            for name, start, mask, scale, offset, identity, lo, hi in c._enc:
+                v = "mode" if name == "Mode" else f"t{j}"
+                ns[f"_lo{j}_{name}"], ns[f"_hi{j}_{name}"] = lo, hi
+                checks.append(f"_lo{j}_{name} <= {v} <= _hi{j}_{name}")  # also false for NaN
+                if identity:
+                    r = f"round({v})"
+                else:
+                    ns[f"_s{j}_{name}"], ns[f"_o{j}_{name}"] = scale, offset
+                    r = f"round(({v} - _o{j}_{name}) / _s{j}_{name})"
+                terms.append(f"(({r} & {mask}) << {start})")
+            terms.append(f"((c{j} & 15) << {c._counter_shift})")
+            raws.append(f"            r{j} = {' | '.join(terms)}")
+        body += [f"        ok = {' and '.join(checks)}", "        if ok:", *raws,
+                 "    except Exception:", "        ok = False", "    if not ok:", "        return None"]
+        out = []
+        for j, (fid, _encode, _mode_first) in enumerate(self._tq):
+            c = protocol.codec(fid)
+            L = c.length
+            body += [f"    counters[{fid}] = c{j}", f"    b = r{j}.to_bytes({L}, 'little')"]
+            if c.crc_bytes == 1:
+                body.append(f"    d{j} = (r{j} | {c._crc_source(lambda i: f'b[{i}]')}).to_bytes({L}, 'little')")
+            else:
+                body.append(f"    d{j} = (r{j} | _crc16(b[2:], {c._crc_init})).to_bytes({L}, 'little')")
+            out.append(f"({fid}, d{j})")
+        body.append(f"    return [{', '.join(out)}]")
+        src = "def command_batch(tau, mode, counters):\n" + "\n".join(body) + "\n"
+        exec(compile(src, "<command_batch>", "exec"), ns)
+        fn = ns["command_batch"]
+        fn.__source__ = src
+        return fn
 
     # --- what the loop sends -------------------------------------------------------------------
     def sync_frame(self, counters: MutableMapping[int, int]) -> tuple[int, bytes]:
@@ -164,7 +215,12 @@ class CycleCodec:
         n = self.n_joints
         if len(tau) != n:
             raise ProtocolError(f"command_frames: {len(tau)} torques for {n} joints")
-        modes = [int(mode)] * n if isinstance(mode, (int, TorqueMode)) else [int(m) for m in mode]
+        one_mode = isinstance(mode, (int, TorqueMode))
+        if one_mode and self._batch is not None:
+            out = self._batch(tau, int(mode), counters)
+            if out is not None:
+                return out  # (else a value the encoders refuse: the path below raises for it)
+        modes = [int(mode)] * n if one_mode else [int(m) for m in mode]
         if len(modes) != n:
             raise ProtocolError(f"command_frames: {len(modes)} modes for {n} joints")
         if self.fd:
@@ -187,10 +243,9 @@ class CycleCodec:
 
     def to_message(self, frame_id: int, data: bytes) -> can.Message:
         """A python-can message for ``(frame_id, data)``: CAN FD with bit-rate switch where the
-        DBC says the frame is FD. Constructing a message is not I/O; sending it is the bus's."""
-        fd = len(data) > 8
-        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=fd,
-                           bitrate_switch=fd)
+        DBC says the frame is FD (a :class:`~drivers.bus.Frame`, a ``can.Message`` built in a
+        third of the time). Constructing a message is not I/O; sending it is the bus's."""
+        return Frame(frame_id, data, len(data) > 8)
 
     # --- what the loop reads -------------------------------------------------------------------
     def expected_reply_ids(self) -> frozenset[int]:
@@ -201,8 +256,8 @@ class CycleCodec:
         """Every ID the controller reads (replies and heartbeats): the bus's kernel filters."""
         return self._read
 
-    def collector(self, max_delta: int = 2) -> "ReplyCollector":
-        return ReplyCollector(self, max_delta)
+    def collector(self, max_delta: int = 2, out: tuple | None = None) -> "ReplyCollector":
+        return ReplyCollector(self, max_delta, out)
 
 
 class ReplyCollector:
@@ -214,16 +269,24 @@ class ReplyCollector:
     ``counts`` and ``joint_counts`` when those are read.)
     """
 
-    def __init__(self, codec: CycleCodec, max_delta: int = 2):
+    def __init__(self, codec: CycleCodec, max_delta: int = 2, out: tuple | None = None):
+        """out: optional (q, dq, f_int) float64 arrays of shapes (n,), (n,), (6,) to hold the
+        latest accepted sample (``self.q``...) in place of arrays of its own: the loop passes
+        views into its cycle record, which then holds the sample that finish() returned (a
+        copy) until the next frame is fed. Their contents at the call are the held sample."""
         if not 1 <= max_delta < COUNTER_MODULO:
             raise ValueError(f"max_delta must be in 1..{COUNTER_MODULO - 1}, got {max_delta}")
         self.codec = codec
         self.max_delta = max_delta
         p = codec.protocol
         n = self.n = codec.n_joints
-        self.q = np.zeros(n)
-        self.dq = np.zeros(n)
-        self.f_int = np.zeros(6)
+        if out is None:
+            self.q, self.dq, self.f_int = np.zeros(n), np.zeros(n), np.zeros(6)
+        else:
+            self.q, self.dq, self.f_int = out
+            for name, a, size in (("q", self.q, n), ("dq", self.dq, n), ("f_int", self.f_int, 6)):
+                if not (isinstance(a, np.ndarray) and a.shape == (size,) and a.dtype == np.float64):
+                    raise ValueError(f"collector out: {name} must be a float64 array of shape ({size},)")
         self.drive_state = [DriveState.BOOT] * n
         self.fault_code = [0] * n
         self.protocol_version: list[int | None] = [None] * n
@@ -264,6 +327,9 @@ class ReplyCollector:
         if not codec.fd:
             for j, fid in enumerate(p.joint_state_ids()):
                 self._fast[fid] = self._compile_state_feed(fid, j, p.codec(fid))
+            if codec.ft:  # and both F/T halves (~60 % less time than the general path, measured)
+                for fid in (ID_FT_FORCE, ID_FT_TORQUE):
+                    self._fast[fid] = self._compile_ft_feed(fid, self._handlers[fid][2], p.codec(fid))
         # which joints' counts an accepted frame of an ID adds to
         self._ok_joints = {fid: ((layout[0],) if kind is _STATE else tuple(range(n)))
                            for fid, (_h, _c, layout, kind) in self._handlers.items()
@@ -386,6 +452,56 @@ class ReplyCollector:
             f"    fresh[{j}] = True",
             f"    status[{j}] = OK",
             f"    got.add({fid})",
+            "    return OK",
+        ]
+        src = "def feed(data):\n" + "\n".join(body) + "\n"
+        exec(compile(src, f"<feed {codec.name}>", "exec"), ns)
+        fn = ns["feed"]
+        fn.__source__ = src
+        return fn
+
+    def _compile_ft_feed(self, fid: int, layout: tuple, codec):
+        """feed() for one classic F/T half as one function: decode, classify (a sample frame),
+        the sensor's status, the half kept and the sample applied once both halves of one
+        counter are in (_on_ft_half, _sensor_status inline). The same verdicts and effects as
+        the general path (tests compare the two on random frame streams)."""
+        half, i_status, idx, limits = layout
+        body, ns, values = codec.decoder_source(f"return _reject({fid}, BAD_CRC, _FT) or BAD_CRC", "_c")
+        ns.update(_reject=self._reject, BAD_CRC=BAD_CRC, REPEATED=REPEATED, WRONG_SEQUENCE=WRONG_SEQUENCE,
+                  OK=OK, _FT=_FT, col=self, _last=self._last, _ok=self._ok, got=self._got, M=COUNTER_MODULO,
+                  _ST=_FT_STATUSES, FAULT=FtStatus.FAULT, SAT=FtStatus.SATURATED, FT_OK=FtStatus.OK)
+        body += [
+            f"    counter = {values[codec.counter_index]}",
+            f"    last = _last.get({fid})",
+            "    if counter == last:",
+            f"        return _reject({fid}, REPEATED, _FT) or REPEATED",
+            "    expect = col._expect",
+            "    if expect is not None:",
+            "        if counter != expect:",
+            f"            return _reject({fid}, WRONG_SEQUENCE, _FT) or WRONG_SEQUENCE",
+            "    elif last is not None and (counter - last) % M > col.max_delta:",
+            f"        return _reject({fid}, WRONG_SEQUENCE, _FT) or WRONG_SEQUENCE",
+            f"    _last[{fid}] = counter",
+            f"    _ok[{fid}] += 1",
+            f"    got.add({fid})",
+            f"    s = {values[i_status]}",
+        ]
+        names = []
+        for k, i in enumerate(idx):
+            ns[f"_lo{k}"], ns[f"_hi{k}"] = limits[k]
+            body.append(f"    a{k} = {values[i]}")
+            names.append(f"a{k}")
+        sat = " or ".join(f"a{k} <= _lo{k} or a{k} >= _hi{k}" for k in range(len(idx)))
+        body += [
+            "    st = _ST[s] if 0 <= s <= 2 else FAULT",
+            f"    if st is FT_OK and ({sat}):",
+            "        st = SAT",
+            "    halves = col._ft_halves",
+            f"    halves[{half}] = h = (counter, [{', '.join(names)}], st)",
+            f"    o = halves[{1 - half}]",
+            "    if o is not None and o[0] == counter:  # both halves of one sample",
+            f"        col._apply_ft({'h[1] + o[1]' if half == 0 else 'o[1] + h[1]'}, max(h[2], o[2]))",
+            "        col._ft_halves = [None, None]",
             "    return OK",
         ]
         src = "def feed(data):\n" + "\n".join(body) + "\n"

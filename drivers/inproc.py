@@ -45,6 +45,21 @@ class InProcessBus(can.BusABC):
                 if peer._waiting:  # Event.set takes a lock (~4 us): only when someone waits
                     peer._event.set()
 
+    def send_many(self, msgs) -> None:
+        """Send a batch: every message, in order, stamped with one clock read, or (on a closed
+        bus) none. What ``send`` does message by message, in one call (the loop sends its
+        torque commands, the embedded target its replies, as one batch each)."""
+        if not self._open:
+            raise can.CanOperationError("cannot send on a closed in-process bus")
+        t = time.time()
+        for msg in msgs:
+            msg.timestamp = t
+        for peer in self._peers:
+            if peer is not self:
+                peer._queue.extend(msgs)
+                if peer._waiting:
+                    peer._event.set()
+
     def recv_nowait(self) -> can.Message | None:
         """The next waiting frame or None, without python-can's ``recv`` machinery (~1.6 us a
         call, measured; the loop polls ~19 times a cycle for a 7-DOF arm). Filters still apply."""

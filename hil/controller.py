@@ -12,12 +12,13 @@ import numpy as np
 from control._linalg import quiet, solve
 from control.errors import ControlError
 from control.inertia_shaping import inertia_shaping
-from control.laws import Setpoint, stiffness_damping
+from control.laws import Setpoint, StiffnessTerms, stiffness_damping
 from control.model import RobotModel, TaskSpace, planar_chain
 from control.urdf import load_urdf, panda
 from hil.errors import ConfigError
 from hil.config import Config
 from hil.safety import Fault, Health, SafetyResult, SafetySpec, SafetyStage, StopCategory
+from logs.schema import CycleBuffer
 
 
 def build_model(cfg: Config) -> RobotModel:
@@ -111,23 +112,47 @@ class Controller:
         self.gravity_compensation = cfg.controller.gravity_compensation
         self._nv = self.model.nv
         self._redundant = self.model.nv > self.model.task_dim  # a null space for the posture
+        self._out: tuple | None = None  # (CycleBuffer, its StiffnessTerms views), see _into
 
     def law(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
             law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None,
-            posture: tuple | None = None) -> LawTerms:
+            posture: tuple | None = None, out: CycleBuffer | None = None) -> LawTerms:
         """Every term of the chosen law, plus the null-space posture torque when ``posture`` is
         (q_d, k, d) with k or d > 0; NaN-filled terms when no finite torque results (the safety
-        stage then latches NON_FINITE)."""
-        terms, J = self._law(q, dq, f_int, sp, law, wrench)
+        stage then latches NON_FINITE).
+
+        out: the loop's cycle record (:class:`logs.schema.CycleBuffer` of this model's layout).
+        The stiffness law then writes its terms straight into it (x, v, f_elastic, f_viscous,
+        tau_impedance, tau_gravity, tau_cmd, zeros in tau_force and tau_dynamics, the posture
+        torque or zeros in tau_posture: the same bits as without) and the terms returned are its
+        views, overwritten by the next call: ``terms.tau is out.tau_cmd`` says the record holds
+        them. Other laws, and a law that fails, return arrays of their own and leave ``out``'s
+        terms undefined."""
+        terms, J = self._law(q, dq, f_int, sp, law, wrench, out)
         if posture is None or (posture[1] == 0.0 and posture[2] == 0.0) or not self._redundant:
+            if out is not None and not out.posture_zero and terms.tau is out.tau_cmd:
+                out.tau_posture.fill(0.0)
+                out.posture_zero = True
             return terms  # tau_posture: zeros
         if J is None:  # the law failed (NaN terms); the posture torque is still logged
             J = self.model.kinematics(q, dq).J
         # The law's own J(θ): one kinematics pass a cycle, shared by both terms.
         tp = posture_torque(J, q, dq, posture[0], posture[1], posture[2])
+        if out is not None and terms.tau is out.tau_cmd:
+            np.add(terms.tau, tp, out=out.tau_cmd)  # the same bits as terms.tau + tp
+            out.tau_posture[...] = tp
+            out.posture_zero = False
+            return terms._replace(tau_posture=out.tau_posture)
         return terms._replace(tau=terms.tau + tp, tau_posture=tp)
 
-    def _law(self, q, dq, f_int, sp, law, wrench) -> tuple[LawTerms, np.ndarray | None]:
+    def _into(self, out: CycleBuffer) -> StiffnessTerms:
+        """The views of ``out`` the stiffness law writes into (built once per buffer)."""
+        if self._out is None or self._out[0] is not out:
+            self._out = (out, StiffnessTerms(out.x, out.v, out.f_elastic, out.f_viscous, out.tau_impedance,
+                                             out.tau_gravity, out.tau_cmd))
+        return self._out[1]
+
+    def _law(self, q, dq, f_int, sp, law, wrench, out=None) -> tuple[LawTerms, np.ndarray | None]:
         """(terms with zero tau_posture, the J(θ) the law used or None when it failed)."""
         n = self._nv
         if wrench is not None and (wrench.any() if isinstance(wrench, np.ndarray) else np.any(np.asarray(wrench) != 0.0)):
@@ -142,6 +167,10 @@ class Controller:
                 return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_elastic + t.tau_viscous,
                                 t.tau_force, t.tau_drift + t.tau_coriolis + t.tau_null, t.tau_gravity, t.tau,
                                 np.zeros(n)), t.J
+            if out is not None:  # tau_force, tau_dynamics: zeros in the record (nothing else writes them)
+                t = stiffness_damping(self.model, q, dq, sp, self.gravity_compensation, out=self._into(out))
+                return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_impedance, out.tau_force,
+                                out.tau_dynamics, t.tau_gravity, t.tau, out.tau_posture), t.J
             t = stiffness_damping(self.model, q, dq, sp, self.gravity_compensation)
             zero = np.zeros(n)
             return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_impedance, zero, zero,

@@ -11,6 +11,14 @@ spin loop — and each such stall is one overrun and a few skipped slots.)
 Nothing on this thread blocks except the bus: setpoints are polled from Zenoh's own FIFO (no
 Python callback thread competes for the GIL), records leave through the non-blocking
 :class:`~logs.recorder.Recorder`.
+
+The cycle record is built where its parts are made, in one staged ring record (``_stage``):
+the reply collector writes q, dq and F_int into its values, the stiffness law its terms, the
+safety stage the limited torque, and every frame sent or received is packed after them as it
+goes; the hand-off after the torques packs the header and the timing and hands the whole
+record over, one copy into the ring. Another law (inertia shaping), a failed law, or a cycle
+with more frames than the stage holds goes as parts (values joined, frames joined): the same
+bytes (tests/test_recorder_pack.py).
 """
 from __future__ import annotations
 
@@ -25,7 +33,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.bus import BusHealth, BusState, SafeSender
+from drivers.bus import BusHealth, BusState, Frame, SafeSender
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
@@ -39,6 +47,7 @@ from hil.setpoint import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
     FRAME_FD,
+    CYCLE_FRAMES_HEADER,
     FRAME_HEADER,
     FRAME_REJECTED,
     FRAME_TX,
@@ -46,6 +55,12 @@ from logs.schema import (
     HEALTH_DRIVE_FAULT,
     HEALTH_FT_FRESH,
     HEALTH_STATE_FRESH,
+    KIND_CYCLE_FRAMES,
+    RECORD_HEADER,
+    STAGE_HEAD,
+    STAGE_HEADER_AT,
+    STAGE_VALUES_AT,
+    CycleBuffer,
     CycleLayout,
 )
 
@@ -53,23 +68,38 @@ STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 
 STATS_WINDOW_S = 60.0  # timing percentiles cover the last minute: a daemon's memory stays flat
 STATS_TRIM_EVERY = 1024
 WARM_UP_ROUNDS = 50  # computations of a cycle run before the drives are enabled (_warm_up)
-_ONE_F8, _TWO_F8 = struct.Struct("<d"), struct.Struct("<dd")
+_TWO_F8 = struct.Struct("<dd")
 
 
-def _frame_packers() -> dict:
-    """One struct per payload length for a logged CAN frame: header and data in one pack, the
-    bytes of ``Recorder.pack_frame`` (checked here; if its format ever differs, it is used)."""
-    out = {}
-    for n in range(65):
+FRAMES_BYTES = 64 << 10  # room for a cycle's logged frames in the stage (~2900 classic; more spill)
+_FRAME_MAX = 64  # longest payload of a CAN (FD) frame
+_FRAME_ROOM = FRAME_HEADER.size + _FRAME_MAX  # the most one logged frame takes
+
+
+def _frame_packers() -> tuple:
+    """One ``pack_into`` per payload length 0..64 for a logged CAN frame: header and data in one
+    call, the bytes of ``Recorder.pack_frame`` (checked here)."""
+    out = []
+    for n in range(_FRAME_MAX + 1):
         s = struct.Struct(FRAME_HEADER.format + f"{n}s")
         data = bytes(range(n))
-        if s.pack(123456789, 0x181, 3, n, data) != Recorder.pack_frame(123456789, 0x181, 3, data):
-            return {}
-        out[n] = s.pack
-    return out
+        buf = bytearray(s.size)
+        s.pack_into(buf, 0, 123456789, 0x181, 3, n, data)
+        if bytes(buf) != Recorder.pack_frame(123456789, 0x181, 3, data):
+            raise LogError("hil.loop's frame packing differs from Recorder.pack_frame")
+        out.append(s.pack_into)
+    return tuple(out)
 
 
-_FRAME_PACK = _frame_packers()
+_FRAME_PACK_INTO = _frame_packers()
+_TX_FLAGS = tuple(FRAME_TX | (FRAME_FD if n > 8 else 0) for n in range(_FRAME_MAX + 1))
+_HS = FRAME_HEADER.size
+if (HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR) != (1, 2, 4, 8):
+    raise LogError("hil.loop packs the health bits as 1, 2, 4, 8 (logs.schema changed them)")
+# The fields _static writes (the setpoint's, the wrench, the posture target), in its order.
+_STATIC = ("x0", "v0", "K", "B", "M", "wrench", "posture")
+_UNSET = object()  # in _static_cache: nothing written yet (None is a value a setpoint may hold)
+NO_STATIC = (_UNSET,) * 13
 
 
 @dataclass
@@ -108,13 +138,28 @@ class ControlLoop(OperatorMixin):
         n, m = protocol.n_joints, self.model.task_dim
         self.layout = CycleLayout(n, m)
         self._record_bytes = 8 * self.layout.size
-        self._static_cache: tuple = (None,) * 22  # see _static
+        self._static_cache: tuple = NO_STATIC  # see _static
         if sys.byteorder != "little":
             raise LogError("the cycle record is packed little-endian; this host is big-endian")
+        # The cycle's ring record, staged where its parts are made (logs.schema STAGE_*): the
+        # header, then the values (a CycleBuffer: the collector writes q, dq and F_int there,
+        # the stiffness law its terms, _static the setpoint's values when they change), then
+        # the logged frames (FRAME_HEADER + data each, packed as they are sent and received, up
+        # to _foff; past the stage's room into _spill). The hand-off packs the header and the
+        # timing, copies the limited torque and hands the whole record over: one copy.
+        self._stage = bytearray(STAGE_VALUES_AT + self._record_bytes + FRAMES_BYTES)
+        self._stagev = memoryview(self._stage)
+        self._buf = CycleBuffer(self.layout, self._stage, STAGE_VALUES_AT)
+        self._fbase = self._foff = STAGE_VALUES_AT + self._record_bytes
+        self._fend = len(self._stage)
+        self._spill: list[bytes] = []
+        # the record's length field without the frames (logs.schema CYCLE_FRAMES_HEADER)
+        self._len0 = CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size + self._record_bytes
+        self._static_views = tuple(self._buf.flat[k] for k in (*_STATIC, "law", "posture_gains"))
         # The per-cycle codec is the one place that knows the frames (classic or CAN FD packed);
         # the collector decodes, supervises end to end and applies only valid frames.
         self.codec = CycleCodec(protocol, fd=cfg.bus.fd)
-        self.collector = self.codec.collector()
+        self.collector = self.codec.collector(out=(self._buf.q, self._buf.dq, self._buf.f_int))
         self.tx = TxCounters()
         self.sender = SafeSender(bus)
         self.bus_health = BusHealth()
@@ -161,29 +206,47 @@ class ControlLoop(OperatorMixin):
         self.missing_frames = 0
         self.setpoints_accepted = 0
         self.setpoints_rejected = 0
-        self._frames: list[bytes] = []
+        self._setpoints_to_log: list = []  # taken, not yet recorded (OperatorMixin._log_setpoints)
 
     # --- bus helpers ---------------------------------------------------------------------------
     def _send_all(self, frames) -> int:
-        """Send ``(frame_id, data)`` frames; returns the clock after the last one [ns], which is
-        also the time the recorder gets for them (one clock read per batch: in User-Mode Linux,
-        where the vcan tests run, every clock read is a system call of 10-35 us)."""
-        sender, to_message = self.sender, self.codec.to_message
-        if self.recorder is None:
-            for fid, data in frames:
-                sender.send(to_message(fid, data))
-            return time.monotonic_ns()
-        sent = [(fid, data, sender.send(to_message(fid, data))) for fid, data in frames]
+        """Send ``(frame_id, data)`` frames (CAN FD with bit-rate switch when longer than 8
+        bytes, as ``CycleCodec.to_message``), as one batch; returns the clock after the last one
+        [ns], which is also the time the recorder gets for them (one clock read per batch: in
+        User-Mode Linux, where the vcan tests run, every clock read is a system call of 10-35 us)."""
+        oks = self.sender.send_many([Frame(fid, data, len(data) > 8) for fid, data in frames])
         t_ns = time.monotonic_ns()
+        if self.recorder is None:
+            return t_ns
         t = t_ns + self.wall_offset_ns
-        out, packers = self._frames, _FRAME_PACK
-        for fid, data, ok in sent:
-            n = len(data)
-            flags = FRAME_TX | (FRAME_FD if n > 8 else 0) | (0 if ok else FRAME_REJECTED)
-            pack = packers.get(n)
-            out.append(pack(t, fid, flags, n, data) if pack is not None
-                       else Recorder.pack_frame(t, fid, flags, data))
+        off = self._foff
+        if oks is None and off + _FRAME_ROOM * len(frames) <= self._fend and not self._spill:
+            # Every frame handed to the bus, room in the stage: each packed in place.
+            st, pack, tx = self._stage, _FRAME_PACK_INTO, _TX_FLAGS
+            try:
+                for fid, data in frames:
+                    n = len(data)
+                    pack[n](st, off, t, fid, tx[n], n, data)
+                    off += _HS + n
+            except IndexError:  # a payload longer than 64 bytes (not CAN): the general packing
+                pass
+            else:
+                self._foff = off
+                return t_ns
+        for (fid, data), ok in zip(frames, oks or (True,) * len(frames)):
+            self._log_frame(Recorder.pack_frame(t, fid, FRAME_TX | (FRAME_FD if len(data) > 8 else 0)
+                                                | (0 if ok else FRAME_REJECTED), data))
         return t_ns
+
+    def _log_frame(self, rec: bytes) -> None:
+        """One packed frame into the cycle's record: into the stage while it has room, then
+        (a cycle of thousands of frames, a babbling node) after it in ``_spill``."""
+        off = self._foff
+        if not self._spill and off + len(rec) <= self._fend:
+            self._stage[off:off + len(rec)] = rec
+            self._foff = off + len(rec)
+        else:
+            self._spill.append(rec)
 
     def _nmt(self, command: NmtCommand) -> None:
         self._send_all((self.codec.nmt_frame(command, 0, self.tx),))
@@ -202,17 +265,40 @@ class ControlLoop(OperatorMixin):
                 if not (msg.is_error_frame and observe(msg)):
                     feed(msg.arbitration_id, msg.data)
             return
-        out, packers, ok = self._frames, _FRAME_PACK, E2EStatus.OK
+        ok, off = E2EStatus.OK, self._foff
+        if off + _FRAME_ROOM * len(msgs) > self._fend or self._spill:
+            for msg in msgs:  # the stage may fill up: frame by frame
+                if msg.is_error_frame and observe(msg):
+                    continue
+                status = feed(msg.arbitration_id, msg.data)
+                self._log_frame(Recorder.pack_frame(
+                    int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns(), msg.arbitration_id,
+                    (FRAME_FD if msg.is_fd else 0) | (FRAME_REJECTED if status is not ok and status is not None else 0),
+                    msg.data))
+            return
+        st, pack = self._stage, _FRAME_PACK_INTO
+        last_ts = t = None
         for msg in msgs:
             if msg.is_error_frame and observe(msg):
                 continue
             fid, data = msg.arbitration_id, msg.data
             status = feed(fid, data)
-            t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
-            flags = (FRAME_FD if msg.is_fd else 0) | (FRAME_REJECTED if status is not None and status is not ok else 0)
+            ts = msg.timestamp
+            if ts is not last_ts:  # (a batch sent at once shares its timestamp object)
+                last_ts, t = ts, int(ts * 1e9) if ts else time.time_ns()
             n = len(data)
-            pack = packers.get(n)
-            out.append(pack(t, fid, flags, n, data) if pack is not None else Recorder.pack_frame(t, fid, flags, data))
+            flags = (FRAME_FD if msg.is_fd else 0) | (FRAME_REJECTED if status is not ok and status is not None else 0)
+            if n <= _FRAME_MAX:
+                pack[n](st, off, t, fid, flags, n, data)
+                off += _HS + n
+            else:  # not a CAN frame's length: the general packing (room was counted for 64)
+                rec = Recorder.pack_frame(int(ts * 1e9) if ts else time.time_ns(), fid, flags, data)
+                self._foff = off
+                self._log_frame(rec)
+                off = self._foff
+                if self._spill:  # (the rest of the batch, frame by frame)
+                    return self._take_all(msgs[msgs.index(msg) + 1:])
+        self._foff = off
 
     def _receive(self, deadline_ns: int) -> None:
         """Feed replies to the collector: with the embedded target, what it sent in its turn;
@@ -222,7 +308,7 @@ class ControlLoop(OperatorMixin):
         if self.embedded is not None:
             drain = getattr(bus, "drain", None)
             # the in-process bus: every waiting frame in one call; else one at a time
-            take_all(drain() if drain is not None else iter(nowait, None))
+            take_all(drain() if drain is not None else list(iter(nowait, None)))
             return
         col = self.collector
         while not col.complete:
@@ -291,7 +377,8 @@ class ControlLoop(OperatorMixin):
                        if s is not DriveState.ENABLED]
         if not_enabled:
             raise StartupError("drives did not enable: " + "; ".join(not_enabled))
-        self._frames.clear()
+        self._foff = self._fbase  # the start-up's frames are not part of any cycle record
+        self._spill.clear()
 
     def _warm_up(self, rounds: int = WARM_UP_ROUNDS) -> None:
         """Run the cycle's computations on the state just read, nothing sent and nothing kept,
@@ -307,15 +394,19 @@ class ControlLoop(OperatorMixin):
             sp = smoother.step(self.dt_s)
             law = tuple(LAWS.values())[i % len(LAWS)]
             wrench, posture = smoother.wrench, smoother.posture_args(q)
-            terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture)
+            terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
             for fid, data in self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx):
-                self.codec.to_message(fid, data)
+                Frame(fid, data, len(data) > 8)
             if self.recorder is not None:
+                if self._staged(terms, sp, res.tau, law, wrench, posture):
+                    STAGE_HEAD.pack_into(self._stage, STAGE_HEADER_AT, KIND_CYCLE_FRAMES, self._len0, 0,
+                                         i, 0, 0, res.flags, 0, 0, False, 0, 0, res.category, 0.0, 0.0)
                 self._pack_values(0.0, 0.0, terms, sp, res.tau, law, wrench, posture)
 
     def shutdown(self) -> None:
         """Torque off, drives disabled."""
+        self._log_setpoints()
         n = self.protocol.n_joints
         self._send_all([*self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx),
                         self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
@@ -348,9 +439,9 @@ class ControlLoop(OperatorMixin):
         posture = self.smoother.posture_args(self.q)
         # Controller.compute is these two steps; the loop times them apart (replay uses compute,
         # and its bit-exact tests hold the two paths together).
-        terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench, posture)
+        terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench, posture, out=self._buf)
         t_law = time.monotonic_ns() if timed else 0
-        res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health)
+        res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health, out=self._buf.tau_limited)
         t_safety = time.monotonic_ns() if timed else 0
         flags = res.flags
         for fault, reason in res.new_faults:
@@ -360,10 +451,12 @@ class ControlLoop(OperatorMixin):
         if res.disable:
             out = [*out, self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)]
         t_end = self._send_all(out)
+        if self._setpoints_to_log:
+            self._log_setpoints()
         self._t_end = t_end
         x = terms.x
         if math.isfinite(x.dot(x)) or np.isfinite(x).all():  # x·x finite: every x is (cheap test first)
-            self._last_x = x
+            self._last_x = x.copy()  # (x may be the record's, rewritten next cycle)
         self._last_health = health
         overrun = t_end > t_start_ns + self.period_ns
         if overrun:
@@ -389,16 +482,33 @@ class ControlLoop(OperatorMixin):
             ph.append(t_end - t_safety)
         if self.recorder is not None:
             t_record = time.monotonic_ns() if timed else 0
-            values = self._pack_values(late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
-            hbits = ((HEALTH_STATE_FRESH if health.state_fresh else 0) | (HEALTH_FT_FRESH if health.ft_fresh else 0)
-                     | (HEALTH_DRIVE_FAULT if health.drive_fault else 0) | (HEALTH_BUS_ERROR if health.bus_error else 0))
-            # The recorder copies the record and the frames into its ring at once (no system
-            # call, nothing kept): the array and the list are refilled next cycle.
-            self.recorder.cycle((k, t_start_ns, t_start_ns + self.wall_offset_ns, flags,
-                                 rejected if rejected < 65535 else 65535, missing if missing < 65535 else 65535,
-                                 1 if overrun else 0, hbits, cmd_bits, res.category), values, self._frames)
-            self._frames.clear()
-            if timed:  # the hand-off alone: packing the record, copying it and the frames out
+            s_f, f_f, d_f, b_f = health  # the HEALTH_* bits 1, 2, 4, 8 (checked at import)
+            if rejected > 65535:
+                rejected = 65535
+            if missing > 65535:
+                missing = 65535
+            # The recorder copies the record into its ring at once (no system call, nothing
+            # kept): the stage is refilled next cycle. (_staged, inline: the common case.)
+            b = self._buf
+            if terms.tau is b.tau_cmd and not self._spill:
+                c = self._static_cache
+                if (sp is not c[0] or law != c[1] or wrench is not c[2] or posture[0] is not c[3]
+                        or posture[1] != c[4] or posture[2] != c[5]):
+                    self._static(sp, law, wrench, posture)
+                if res.tau is not b.tau_limited:
+                    b.tau_limited[...] = res.tau
+                nf = self._foff - self._fbase
+                STAGE_HEAD.pack_into(self._stage, STAGE_HEADER_AT, KIND_CYCLE_FRAMES, self._len0 + nf, nf,
+                                     k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing,
+                                     overrun, s_f | f_f << 1 | d_f << 2 | b_f << 3, cmd_bits, res.category,
+                                     late_us, compute_us)
+                self.recorder.cycle(None, self._stagev[STAGE_HEADER_AT:self._foff], nf)
+            else:
+                self._hand_off_parts((k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing,
+                                      overrun, s_f | f_f << 1 | d_f << 2 | b_f << 3, cmd_bits, res.category),
+                                     late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
+            self._foff = self._fbase
+            if timed:  # the hand-off alone: completing the record, copying it out
                 self.record_ns.append(time.monotonic_ns() - t_record)
         if self._pulses is not None:
             self._record_perturbation(k, t_start_ns)
@@ -481,50 +591,83 @@ class ControlLoop(OperatorMixin):
         return self.summary(elapsed)
 
     def _static(self, sp, law, wrench, posture) -> None:
-        """The values that rarely change, as _pack_values joins them: X0, V0, K, B, M, the wrench
-        and the posture target as float64 C-contiguous arrays (the smoother's own arrays when
-        they are: converted once per new object, never copied per cycle), law and posture gains
-        packed. Called only when the smoother hands over a new setpoint, wrench or posture, or a
-        scalar changes. _static_cache = (setpoint, law, wrench, posture, gain, gain, the 7
-        arrays, law bytes, gains bytes, the 7 objects they came from)."""
-        c, conv = self._static_cache, np.ascontiguousarray
+        """Write the values that rarely change into the record buffer: X0, V0, K, B, M, the
+        wrench and the posture target (each only when the smoother hands over a new object: it
+        never changes an array in place), the law and the posture gains. Called only when the
+        setpoint, wrench or posture object or a scalar changes. _static_cache = (setpoint, law,
+        wrench, posture target, gain, gain, the 7 objects last written, in _STATIC's order)."""
+        c = self._static_cache
         p = posture[0]
-        self._static_cache = (
-            sp, law, wrench, p, posture[1], posture[2],
-            c[6] if sp.x0 is c[15] else conv(sp.x0, dtype="<f8"),
-            c[7] if sp.v0 is c[16] else conv(sp.v0, dtype="<f8"),
-            c[8] if sp.K is c[17] else conv(sp.K, dtype="<f8"),
-            c[9] if sp.B is c[18] else conv(sp.B, dtype="<f8"),
-            c[10] if sp.M is c[19] else conv(sp.M, dtype="<f8"),
-            c[11] if wrench is c[20] else conv(wrench, dtype="<f8"),
-            c[12] if p is c[21] else conv(p, dtype="<f8"),
-            c[13] if law == c[1] else _ONE_F8.pack(law),
-            c[14] if posture[1] == c[4] and posture[2] == c[5] else _TWO_F8.pack(posture[1], posture[2]),
-            sp.x0, sp.v0, sp.K, sp.B, sp.M, wrench, p)
+        new = (sp.x0, sp.v0, sp.K, sp.B, sp.M, wrench, p)
+        views = self._static_views
+        for i, a in enumerate(new):
+            if a is not c[6 + i]:
+                view = views[i]
+                try:
+                    if np.size(a) != view.size:
+                        raise ValueError
+                    view[:] = np.ravel(a)
+                except (ValueError, TypeError):
+                    self._static_cache = NO_STATIC  # nothing half-written is trusted later
+                    raise LogError(f"cycle record: {_STATIC[i]} has {np.size(a)} values, the layout "
+                                   f"{view.size}") from None
+        views[7][0] = law
+        views[8][0], views[8][1] = posture[1], posture[2]
+        self._static_cache = (sp, law, wrench, p, posture[1], posture[2], *new)
 
-    def _pack_values(self, late_us, compute_us, terms, sp, tau_limited, law, wrench, posture) -> bytes:
-        """The cycle record's float64 payload, in the order of logs.schema.cycle_fields: one
-        ``bytes.join`` of the arrays' own buffers (no ``tobytes()`` each; the setpoint's arrays
-        are checked once per new object, see _static) and of the packed scalars."""
+    def _staged(self, terms, sp, tau_limited, law, wrench, posture) -> bool:
+        """Complete the staged record's values but the timing; False when they cannot be staged
+        (the cycle's hand-off does the same inline).
+        When the law wrote its terms into the record buffer (``terms.tau is _buf.tau_cmd``; q,
+        dq and F_int are there from the collector) only the setpoint's values (when they
+        changed: _static) and the limited torque are missing. Otherwise (another law, a failed
+        one) or when frames spilled past the stage, the record goes as parts: _hand_off_parts."""
+        b = self._buf
+        if terms.tau is not b.tau_cmd or self._spill:
+            return False
         c = self._static_cache
         if (sp is not c[0] or law != c[1] or wrench is not c[2] or posture[0] is not c[3] or posture[1] != c[4]
                 or posture[2] != c[5]):
             self._static(sp, law, wrench, posture)
-            c = self._static_cache
+        if tau_limited is not b.tau_limited:  # (the safety stage writes it there when torque is on)
+            b.tau_limited[...] = tau_limited
+        return True
+
+    def _hand_off_parts(self, header: tuple, late_us, compute_us, terms, sp, tau_limited, law, wrench,
+                        posture) -> None:
+        """The hand-off of a record that is not staged whole: its values joined (_pack_values),
+        its frames those in the stage and in _spill."""
+        values = self._pack_values(late_us, compute_us, terms, sp, tau_limited, law, wrench, posture)
+        frames = self._stagev[self._fbase:self._foff]
+        if self._spill:
+            frames = b"".join((frames, *self._spill))
+            self._spill.clear()
+        self.recorder.cycle(header, values, frames)
+
+    def _pack_values(self, late_us, compute_us, terms, sp, tau_limited, law, wrench, posture) -> bytes:
+        """The cycle record's float64 payload, in the order of logs.schema.cycle_fields, as one
+        ``bytes.join`` of the arrays' own buffers (no ``tobytes()`` each) and of the packed
+        timing; the setpoint's values, the law and the posture gains from the record buffer
+        (written by _static when they change). For terms the law did not write into the record."""
+        c = self._static_cache
+        if (sp is not c[0] or law != c[1] or wrench is not c[2] or posture[0] is not c[3] or posture[1] != c[4]
+                or posture[2] != c[5]):
+            self._static(sp, law, wrench, posture)
+        x0, v0, K, B, M, w, p, lw, pg = self._static_views
         try:
             b = b"".join((_TWO_F8.pack(late_us, compute_us), self.q, self.dq, self.f_int, terms.x, terms.v,
-                          c[6], c[7], c[8], c[9], terms.f_elastic, terms.f_viscous, terms.tau_impedance,
-                          terms.tau_gravity, terms.tau, tau_limited, c[13], c[10], terms.tau_force,
-                          terms.tau_dynamics, c[11], c[12], c[14], terms.tau_posture))
+                          x0, v0, K, B, terms.f_elastic, terms.f_viscous, terms.tau_impedance,
+                          terms.tau_gravity, terms.tau, tau_limited, lw, M, terms.tau_force,
+                          terms.tau_dynamics, w, p, pg, terms.tau_posture))
         except TypeError:  # a non-contiguous array (no plain buffer): convert each
             f = [np.ascontiguousarray(a, dtype="<f8") for a in (
                 self.q, self.dq, self.f_int, terms.x, terms.v, terms.f_elastic, terms.f_viscous, terms.tau_impedance,
                 terms.tau_gravity, terms.tau, tau_limited, terms.tau_force, terms.tau_dynamics, terms.tau_posture)]
-            b = b"".join((_TWO_F8.pack(late_us, compute_us), *f[:5], c[6], c[7], c[8], c[9], *f[5:11], c[13],
-                          c[10], *f[11:13], c[11], c[12], c[14], f[13]))
+            b = b"".join((_TWO_F8.pack(late_us, compute_us), *f[:5], x0, v0, K, B, *f[5:11], lw,
+                          M, *f[11:13], w, p, pg, f[13]))
         if len(b) != self._record_bytes:
-            sizes = {name: np.size(a) for name, a in (("x0", c[6]), ("v0", c[7]), ("K", c[8]), ("B", c[9]), ("M", c[10]),
-                     ("wrench", c[11]), ("posture", c[12]), ("q", self.q), ("dq", self.dq), ("f_int", self.f_int),
+            sizes = {name: np.size(a) for name, a in (
+                     ("q", self.q), ("dq", self.dq), ("f_int", self.f_int),
                      ("x", terms.x), ("v", terms.v), ("f_elastic", terms.f_elastic), ("f_viscous", terms.f_viscous),
                      ("tau_impedance", terms.tau_impedance), ("tau_gravity", terms.tau_gravity), ("tau_cmd", terms.tau),
                      ("tau_limited", tau_limited), ("tau_force", terms.tau_force), ("tau_dynamics", terms.tau_dynamics),

@@ -25,6 +25,7 @@ class OperatorMixin:
     """Needs from the loop: cfg, setpoints, smoother, safety, recorder, drive_state, cycles,
     counters (setpoints_accepted / _rejected, deadline_misses, rejected / missing frames),
     _pending, _reset_deadline, _last_health, _last_x, _last_setpoint_cycle, _stale_cycles,
+    _setpoints_to_log (a list; the loop calls _log_setpoints() once its torques are out),
     events, and _nmt()."""
 
     def _drain_setpoints(self) -> None:
@@ -132,13 +133,22 @@ class OperatorMixin:
             self.setpoints_accepted += 1
         else:
             self.setpoints_rejected += 1
-            self._event(3, "setpoint_refused", m.error)
-        if self.recorder is not None:
-            try:
-                sp = json.loads(m.raw)
-                sp = sp if isinstance(sp, dict) else {"raw": m.raw}
-            except json.JSONDecodeError:
-                sp = {"raw": m.raw}
-            self.recorder.setpoint(m.t_ns, {"accepted": m.request is not None, "error": m.error,
-                                            "source": m.source, "setpoint": sp})
+        # Its record and, for a refusal, its event are made once the cycle's torques are out
+        # (_log_setpoints): their JSON work (~20-40 us cold) is not between the poll and the torques.
+        self._setpoints_to_log.append(m)
+
+    def _log_setpoints(self) -> None:
+        """The records (and refusal events) of the setpoints taken since the last call."""
+        for m in self._setpoints_to_log:
+            if m.request is None:
+                self._event(3, "setpoint_refused", m.error)
+            if self.recorder is not None:
+                try:
+                    sp = json.loads(m.raw)
+                    sp = sp if isinstance(sp, dict) else {"raw": m.raw}
+                except json.JSONDecodeError:
+                    sp = {"raw": m.raw}
+                self.recorder.setpoint(m.t_ns, {"accepted": m.request is not None, "error": m.error,
+                                                "source": m.source, "setpoint": sp})
+        self._setpoints_to_log.clear()
 

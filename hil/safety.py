@@ -176,7 +176,13 @@ class SafetyStage:
             new.append((fault, reason))
 
     def step(self, tau_law: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_gravity: np.ndarray,
-             health: Health) -> SafetyResult:
+             health: Health, out: np.ndarray | None = None) -> SafetyResult:
+        """The torque to send and the stage's verdict for this cycle (module doc).
+
+        out: an (n,) float64 array for the limited torque (the loop's cycle record): written, and
+        returned as ``tau``, whenever torque is on (with it off, ``tau`` is an array of zeros of
+        its own). The stage keeps the torque it returned for the next cycle's rate limit, so
+        ``out`` must not be changed by anyone else until the next call."""
         # Plain ints and whole-array tests on the good path: this runs every cycle (~a dozen
         # small numpy calls; IntFlag arithmetic alone costs ~1 us an operation).
         spec, new, flags = self.spec, [], 0
@@ -269,8 +275,11 @@ class SafetyStage:
                 flags |= TORQUE_LIMITED
             if rated and category != StopCategory.RAMP_DOWN:
                 flags |= RATE_LIMITED
-                tau = np.array(stepped)
-            else:
+                clamped = stepped
+            if out is None:
                 tau = np.array(clamped)
+            else:
+                out[:] = clamped  # (the same bits as np.array of the list)
+                tau = out
         self._tau_prev = tau
         return SafetyResult(tau, torque_on, disable, _fault(flags), new, category)

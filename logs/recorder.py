@@ -2,10 +2,11 @@
 
 Records go into a shared-memory ring (single producer: the loop thread; single consumer: the
 ``python -m logs.writer`` process, which polls it every POLL_S). Handing a cycle over is a struct
-pack, two copies into memory that is mapped and touched at start-up, and a store of the new write
-position: no system call, no lock, no wake-up of another process, and no allocation but the
-joined CAN frames. The ring's layout is in :mod:`logs.schema`; its records are the pipe's records
-(a cycle and its frames as one record, ``KIND_CYCLE_FRAMES``).
+pack and two copies into memory that is mapped and touched at start-up (or, for a record the
+caller staged whole, as the loop does, one copy), and a store of the new write position: no
+system call, no lock, no wake-up of another process, and no allocation but the joined CAN frames
+of a list. The ring's layout is in :mod:`logs.schema`; its records are the pipe's records (a
+cycle and its frames as one record, ``KIND_CYCLE_FRAMES``).
 
 If the ring is full (the writer is dead or far behind), records wait in a local backlog (in
 order) and go into the ring on later calls. Only if the backlog outgrows ``max_backlog_bytes``
@@ -254,15 +255,39 @@ class Recorder:
     def pack_frame(t_ns: int, frame_id: int, flags: int, data: bytes) -> bytes:
         return FRAME_HEADER.pack(t_ns, frame_id, flags, len(data)) + bytes(data)
 
-    def cycle(self, header: tuple, values: np.ndarray | bytes, frames: list[bytes]) -> None:
+    def cycle(self, header: tuple, values: np.ndarray | bytes, frames: list[bytes] | memoryview) -> None:
         """One cycle record, and the CAN frames it sent and received. ``values``: the float64
-        array of the layout (C-contiguous), or its bytes already packed little-endian. Nothing
+        array of the layout (C-contiguous), or its bytes already packed little-endian.
+        ``frames``: the packed frames (``pack_frame`` each), as a list, or already back to back
+        in one bytes-like object (a memoryview of a staging buffer, as the loop passes). Nothing
         of ``values`` or ``frames`` is kept: the caller may refill them at once.
 
         The common case (room in the ring, not at its end, nothing waiting) writes the record
-        straight into the ring: one struct pack, a copy of the values, one of the joined frames,
-        one store of the write position. No system call, no lock, nothing for the writer to wake."""
-        fb = _join(frames)
+        straight into the ring: one struct pack, a copy of the values, one of the frames, one
+        store of the write position. No system call, no lock, nothing for the writer to wake.
+
+        Staged: with ``header`` None, ``values`` is the whole ring record, built by the caller
+        (a bytes-like object of format ``B``: CYCLE_FRAMES_HEADER packed, the values, then the
+        frames; see logs.schema STAGE_*) and ``frames`` the number of frame bytes at its end:
+        handing it over is then one copy (the loop's path: its record is staged in place)."""
+        if header is None:  # a staged record: see cycle's doc
+            n = len(values)
+            off = self._off
+            end = off + n
+            if end > self._room_end:
+                self._room(self._base + end)
+                if end > self._room_end:
+                    if self.closed:
+                        raise LogError("recorder is closed")
+                    return self._write(bytes(values), _CYCLE_FRAMES_KINDS if frames else _CYCLE_KINDS)
+            p = RING_CONTROL_BYTES + off
+            self._mm[p:p + n] = values
+            self._off = end
+            self._ctl[RING_W_WRITE] = self._base + end
+            self.handed += 2 if frames else 1
+            return
+        fb = frames if frames.__class__ is memoryview else (
+            _join(frames) if isinstance(frames, (list, tuple)) else frames)
         if values.__class__ is bytes:
             nv = len(values)
         elif values is self._values:
@@ -271,7 +296,7 @@ class Recorder:
             self._values, self._values_nbytes = values, nv = values, values.nbytes
         else:
             return self._cycle_slow(header, values, fb)
-        nf = len(fb)
+        nf = fb.nbytes if fb.__class__ is memoryview else len(fb)
         off = self._off
         end = off + CYCLE_FRAMES_HEADER.size + nv + nf
         if end > self._room_end:
@@ -296,6 +321,7 @@ class Recorder:
             raise LogError("recorder is closed")
         raw = bytes(values) if isinstance(values, (bytes, bytearray, memoryview)) else (
             np.ascontiguousarray(values, dtype="<f8").tobytes())
+        fb = bytes(fb)  # (a view of the caller's buffer, refilled next cycle: copied)
         body = struct.pack("<I", len(fb)) + CYCLE_HEADER.pack(*header) + raw + fb
         self._write(RECORD_HEADER.pack(KIND_CYCLE_FRAMES, len(body)) + body,
                     _CYCLE_FRAMES_KINDS if fb else _CYCLE_KINDS)

@@ -44,6 +44,12 @@ FRAME_TX, FRAME_FD, FRAME_REJECTED = 1, 2, 4
 # The writer handles it as the KIND_CYCLE record followed by the KIND_FRAMES record.
 KIND_CYCLE_FRAMES = 8
 CYCLE_FRAMES_HEADER = struct.Struct("<BII" + CYCLE_HEADER.format[1:])  # record header + u32 + cycle header
+# A staged KIND_CYCLE_FRAMES record (built in place by the loop, copied into the ring whole): the
+# header at STAGE_HEADER_AT, so that the float64 values start 8-byte aligned at STAGE_VALUES_AT,
+# then the frames. STAGE_HEAD packs the header and the first two values (the timing) in one go.
+STAGE_VALUES_AT = -(-CYCLE_FRAMES_HEADER.size // 8) * 8
+STAGE_HEADER_AT = STAGE_VALUES_AT - CYCLE_FRAMES_HEADER.size
+STAGE_HEAD = struct.Struct(CYCLE_FRAMES_HEADER.format + "dd")
 
 # The loop → writer hand-off ring: one shared file (a memfd, or an unlinked file in /dev/shm),
 # mapped by both processes. A control page of u64 words, then RING data bytes holding the records
@@ -116,6 +122,38 @@ class CycleLayout:
             a = values[sl]
             out[name] = float(a[0]) if not shape else a.reshape(shape).tolist()
         return out
+
+
+class CycleBuffer:
+    """One cycle record held as the layout's float64 array (``values``, little-endian,
+    C-contiguous, zeros at first), with a writable view of it per field, named as the field:
+    ``buf.q`` (n,), ``buf.K`` (m, m), ``buf.law`` (1,)... and ``flat[name]`` (the field as a
+    1-D view). Code that produces a field can write it in place (the loop's reply collector
+    writes q, dq and F_int there; the law its terms, see ``hil.controller.Controller.law``), so
+    the record is complete without packing: handing it over is one copy of ``values``.
+
+    ``posture_zero``: whether ``tau_posture`` holds zeros (writers of a non-zero posture torque
+    clear it; the law zeroes the field again when the posture term is off)."""
+
+    def __init__(self, layout: CycleLayout, buffer=None, offset: int = 0):
+        """buffer: a writable bytes-like object to hold ``values`` at byte ``offset`` (aligned
+        to 8; e.g. a staged ring record, :data:`STAGE_VALUES_AT`), else an array of its own."""
+        self.layout = layout
+        if buffer is None:
+            self.values = np.zeros(layout.size, dtype="<f8")
+        else:
+            if offset % 8:
+                raise ValueError(f"CycleBuffer: offset {offset} is not a multiple of 8")
+            self.values = np.frombuffer(buffer, dtype="<f8", count=layout.size, offset=offset)
+            if not (self.values.flags.writeable and self.values.flags.aligned):
+                raise ValueError("CycleBuffer: the buffer must be writable and 8-byte aligned")
+            self.values[:] = 0.0
+        self.flat: dict[str, np.ndarray] = {}
+        for name, (sl, shape) in layout.slices.items():
+            view = self.values[sl]
+            self.flat[name] = view
+            setattr(self, name, view.reshape(shape) if len(shape) > 1 else view)
+        self.posture_zero = True
 
 
 def _array_schema(shape: tuple[int, ...], description: str) -> dict:

@@ -30,7 +30,7 @@ import can
 import numpy as np
 
 from control.model import RobotModel
-from drivers.bus import SafeSender
+from drivers.bus import Frame, SafeSender
 from drivers.bus_load import frame_time_s
 from drivers.cycle_codec import TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
@@ -197,9 +197,7 @@ class SimTarget:
     # --- frame handling (pure reaction: returns the frames to send) ----------------------------
     @staticmethod
     def _frame(frame_id: int, data: bytes) -> can.Message:
-        fd = len(data) > 8
-        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=fd,
-                           bitrate_switch=fd)
+        return Frame(frame_id, data, len(data) > 8)
 
     def handle(self, msg: can.Message) -> list[can.Message]:
         """React to one frame from the controller; returns the replies (after fault injection)."""
@@ -288,9 +286,7 @@ class SimTarget:
         if self.faults.faults:  # without a script the injector lets every frame out as it is
             cycle = max(self.syncs - 1, 0) if cycle is None else cycle
             frames = self.faults.transform(cycle, self.plant.t, frames, cycle_start)
-        message = can.Message
-        return [message(arbitration_id=fid, data=data, is_extended_id=False, is_fd=len(data) > 8,
-                        bitrate_switch=len(data) > 8) for fid, data in frames]
+        return [Frame(fid, data, len(data) > 8) for fid, data in frames]
 
     # --- the plant -----------------------------------------------------------------------------
     def _watchdog(self) -> None:
@@ -470,9 +466,8 @@ class SimTarget:
             self.sender = SafeSender(bus)
         if self.spec.wire is not None:
             self._queue(msgs, self.clock())
-        else:
-            for m in msgs:
-                self.sender.send(m)
+        elif msgs:
+            self.sender.send_many(msgs)  # one batch (one call on the in-process bus)
 
     def read_ids(self) -> tuple[int, ...]:
         """The frames the target reads (for kernel filters): NMT, SYNC, torque commands."""

@@ -282,3 +282,38 @@ def test_spatial_task_error_from_the_rotation_itself():
         x0 = kin.x + rng.uniform(-0.3, 0.3, 6)
         np.testing.assert_allclose(model.task_error(x0, kin.x, kin.R), model.task_error(x0, kin.x),
                                    rtol=0, atol=1e-9)  # (log3 near |r| = π magnifies rounding)
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_stiffness_law_into_given_arrays_is_the_same_bits(name):
+    """stiffness_damping(..., out=arrays) writes every term there, the same bits as without, and
+    returns those arrays; kinematics and gravity likewise (the loop passes its record's views)."""
+    from control.laws import StiffnessTerms
+
+    make, q0 = CASES[name]
+    model = make()
+    rng = np.random.default_rng(11)
+    m, n = model.task_dim, model.nv
+    out = StiffnessTerms(*(np.full(k, np.nan) for k in (m, m, m, m, n, n, n)))
+    friction = ViscousCoulombFriction(np.full(n, 0.3), np.full(n, 0.1))
+    nonlinear = SaturatingSpring(200.0 * np.eye(m), 5.0)
+    for i in range(30):
+        q, dq = q0 + rng.uniform(-0.3, 0.3, n), rng.uniform(-1, 1, n)
+        sp = _setpoint(model, q, rng)
+        if i % 5 == 1:
+            sp = sp._replace(K=nonlinear)
+        kw = {"gravity_compensation": i % 3 != 2, "friction": friction if i % 4 == 3 else None}
+        ref = stiffness_damping(model, q, dq, sp, **kw)
+        got = stiffness_damping(model, q, dq, sp, **kw, out=out)
+        for k in range(7):
+            assert got[k] is out[k]
+            assert got[k].tobytes() == ref[k].tobytes(), (i, StiffnessTerms._fields[k])
+        assert got.tau_friction.tobytes() == ref.tau_friction.tobytes() and got.J.tobytes() == ref.J.tobytes()
+        x, v = np.zeros(m), np.zeros(m)
+        kin = model.kinematics(q, dq, drift=False, out=(x, v))
+        kref = model.kinematics(q, dq, drift=False)
+        assert kin.x is x and kin.v is v and x.tobytes() == kref.x.tobytes() and v.tobytes() == kref.v.tobytes()
+        g = np.zeros(n)
+        assert model.gravity(q, out=g) is g and g.tobytes() == model.gravity(q).tobytes()
+    with pytest.raises(ValueError, match="drift=False"):
+        model.kinematics(q0, q0 * 0, out=(np.zeros(m), np.zeros(m)))

@@ -244,3 +244,49 @@ def test_lean_socketcan_bus_without_timestamps_reads_the_same_frame_with_plain_r
     assert (ext.arbitration_id, ext.is_extended_id, bytes(ext.data), ext.timestamp) == (0x123, True, b"\x05\x06\x07", 0.0)
     assert (std.arbitration_id, std.is_extended_id, std.dlc, std.is_fd) == (0x191, False, 1, False)
     assert bus.recv_nowait() is None
+
+
+def test_frame_is_a_full_can_message():
+    """drivers.bus.Frame: every attribute python-can's Message has, with the values that
+    can.Message(...) would give (data kept as given), and copies that are plain Messages."""
+    import copy
+
+    from drivers.bus import Frame, frame
+
+    for data, fd in ((b"\x01\x02\x03", False), (bytes(range(64)), True), (b"", False)):
+        f = Frame(0x181, data, fd, timestamp=1.5)
+        ref = can.Message(timestamp=1.5, arbitration_id=0x181, data=data, is_extended_id=False, is_fd=fd,
+                          bitrate_switch=fd)
+        for name in can.Message.__slots__:
+            if name != "__weakref__":
+                assert getattr(f, name) == getattr(ref, name), name
+        assert isinstance(f, can.Message) and f.data is data and f.dlc == len(data)
+        assert f.equals(ref) and copy.copy(f).equals(ref) and copy.deepcopy(f).equals(ref)
+        assert frame(0x181, data).is_fd == (len(data) > 8)
+
+
+def test_send_many_sends_a_batch_or_counts_each_failure():
+    from drivers.bus import Frame
+    from drivers.inproc import InProcessBus
+
+    ch = f"many-{uuid.uuid4().hex[:8]}"
+    a, b = InProcessBus(channel=ch), InProcessBus(channel=ch)
+    try:
+        s = SafeSender(a)
+        msgs = [Frame(0x100 + i, bytes([i])) for i in range(5)]
+        assert s.send_many(msgs) is None and s.sent == 5
+        got = b.drain()
+        assert got == msgs and len({m.timestamp for m in got}) == 1 and got[0].timestamp > 0
+        assert s.send_many([]) is None and s.sent == 5
+        a.shutdown()  # the batch fails: sent one by one, each failure counted
+        assert s.send_many(msgs[:3]) == [False] * 3
+        assert s.other == 3 and s.sent == 5 and s.consecutive_failures == 3
+    finally:
+        a.shutdown()
+        b.shutdown()
+    # A bus without send_many: one send each; only the failed one is False.
+    bus = FakeBus([None, OSError(errno.ENOBUFS, "full"), None])
+    s = SafeSender(bus)
+    assert s.send_many([Frame(1, b"a"), Frame(2, b"b"), Frame(3, b"c")]) == [True, False, True]
+    assert [m.arbitration_id for m in bus.sent] == [1, 3] and s.queue_full == 1
+    assert s.send_many([Frame(4, b"d")]) is None

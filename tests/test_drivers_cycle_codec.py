@@ -313,14 +313,16 @@ def test_inproc_drain_is_recv_nowait_until_none():
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_generated_state_feed_is_the_general_feed(seed):
-    """The generated per-frame feed of classic joint-state frames against the general path (the
-    same collector with it switched off), on a random stream: good frames, flipped bits, wrong
-    lengths, repeats, stale and foreign counters, cycles with and without a SYNC counter, a
-    counter reset. Every verdict, sample, status and count is the same."""
+    """The generated per-frame feeds of classic joint-state and F/T frames against the general
+    path (the same collector with them switched off), on a random stream: good frames, flipped
+    bits, wrong lengths, repeats, stale and foreign counters, F/T halves of different samples,
+    sensor faults and saturated readings, cycles with and without a SYNC counter, a counter
+    reset. Every verdict, sample, status and count is the same."""
     rng = np.random.default_rng(seed)
     proto = Protocol(N)
     codec = CycleCodec(proto, fd=False)
     fast, general = codec.collector(), codec.collector()
+    assert set(fast._fast) == {*proto.joint_state_ids(), ID_FT_FORCE, ID_FT_TORQUE}
     general._fast = {}
     drives = Drives(proto, False)
     for k in range(40):
@@ -333,7 +335,15 @@ def test_generated_state_feed_is_the_general_feed(seed):
                 col.reset(fid)
         frames = drives.replies(int(rng.integers(0, 16)) if rng.random() < 0.2 else k,
                                 q=tuple(rng.uniform(-8, 8, N)), dq=tuple(rng.uniform(-80, 80, N)),
-                                states=tuple(DriveState(int(s)) for s in rng.integers(0, 4, N)))
+                                states=tuple(DriveState(int(s)) for s in rng.integers(0, 4, N)),
+                                f=tuple(rng.choice([-327.68, 327.67, 0.0]) if rng.random() < 0.1
+                                        else rng.uniform(-300, 300) for _ in range(3)),
+                                t=tuple(rng.uniform(-30, 30, 3)),
+                                ft_status=FtStatus(int(rng.integers(0, 3))) if rng.random() < 0.3 else FtStatus.OK)
+        if rng.random() < 0.15:  # one F/T half from another sample
+            other = drives.replies(int(rng.integers(0, 16)), f=tuple(rng.uniform(-300, 300, 3)))
+            h = int(rng.integers(2))
+            frames[N + h] = other[N + h]
         out = []
         for fid, data in frames:
             r = rng.random()
@@ -346,6 +356,8 @@ def test_generated_state_feed_is_the_general_feed(seed):
             out.append((fid, data))
             if rng.random() < 0.1:
                 out.append((fid, data))  # a duplicate
+        if rng.random() < 0.2:
+            out = [out[i] for i in rng.permutation(len(out))]  # reordered (the torque half first...)
         for fid, data in out:
             assert fast.feed(fid, data) is general.feed(fid, data)
         a, b = fast.finish(), general.finish()
@@ -355,4 +367,38 @@ def test_generated_state_feed_is_the_general_feed(seed):
             else:
                 assert x == y
     assert fast.counts == general.counts and fast.joint_counts == general.joint_counts
-    assert fast.ft_counts == general.ft_counts
+    assert fast.ft_counts == general.ft_counts and fast.ft_sensor_counts == general.ft_sensor_counts
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_generated_command_batch_is_frame_by_frame(seed):
+    """The generated encoder of a cycle's classic torque frames (one mode) against the frame by
+    frame path: the same bytes and counters, torques at and past the limits, rounding edges,
+    NaN (refused by both: EncodeRangeError, counters as frame by frame leaves them)."""
+    rng = np.random.default_rng(seed)
+    proto = Protocol(7)
+    codec = CycleCodec(proto, fd=False)
+    assert codec._batch is not None
+    slow = CycleCodec(proto, fd=False)
+    slow._batch = None
+    lo, hi, scale = proto.codec(ID_TORQUE + 1).ranges["Torque"]
+    ta, tb = TxCounters(), TxCounters()
+    for k in range(60):
+        tau = rng.uniform(lo, hi, 7)
+        r = rng.random()
+        if r < 0.1:
+            tau[int(rng.integers(7))] = rng.choice([lo, hi, lo - scale, hi + scale])
+        elif r < 0.15:
+            tau[int(rng.integers(7))] = np.nan
+        elif r < 0.3:
+            tau = np.round(tau / scale) * scale + scale / 2  # exactly half a step
+        mode = TorqueMode(int(rng.integers(0, 2)))
+        try:
+            want = slow.command_frames(tau, mode, tb)
+        except EncodeRangeError:
+            with pytest.raises(EncodeRangeError):
+                codec.command_frames(tau, mode, ta)
+        else:
+            assert codec.command_frames(tau, mode, ta) == want
+        assert dict(ta) == dict(tb)

@@ -1,14 +1,35 @@
-"""The loop's packing of a cycle record (ControlLoop._pack_values / _static): bit for bit the
-layout's float64 array, whatever the arrays look like, and the rarely-changing values re-read
-whenever the smoother hands over a new object."""
+"""The loop's cycle record: packed by parts (ControlLoop._pack_values / _static: bit for bit the
+layout's float64 array, whatever the arrays look like, the rarely-changing values re-read
+whenever the smoother hands over a new object) and staged in place (the collector and the law
+writing into the record, handed over as one ring record): both give the same bytes, for every
+shipped model and task space, both laws, with and without a posture, and past the stage's room."""
+import dataclasses
+import struct
+import time
+from importlib import resources
+
 import numpy as np
 import pytest
 
 from control.laws import Setpoint
+from hil.config import parse_config
 from hil.controller import LawTerms
 from hil.errors import LogError
-from hil.loop import ControlLoop
-from logs.schema import CycleLayout
+from hil.loop import _STATIC, NO_STATIC, ControlLoop
+from hil.service import Service
+from hil.zenoh_io import free_tcp_port
+from logs.reader import iter_cycles, iter_messages
+from logs.schema import (
+    CYCLE_FRAMES_HEADER,
+    CYCLE_HEADER,
+    FRAME_HEADER,
+    KIND_CYCLE_FRAMES,
+    RECORD_HEADER,
+    STAGE_VALUES_AT,
+    TOPIC_CAN,
+    CycleBuffer,
+    CycleLayout,
+)
 
 N, M = 7, 6
 
@@ -22,7 +43,9 @@ class Stub:
     def __init__(self, rng):
         self.layout = CycleLayout(N, M)
         self._record_bytes = 8 * self.layout.size
-        self._static_cache = (None,) * 22
+        self._static_cache = NO_STATIC
+        self._buf = CycleBuffer(self.layout)
+        self._static_views = tuple(self._buf.flat[k] for k in (*_STATIC, "law", "posture_gains"))
         self.q, self.dq, self.f_int = rng.normal(size=N), rng.normal(size=N), rng.normal(size=6)
 
 
@@ -91,3 +114,145 @@ def test_odd_arrays_are_converted_and_wrong_sizes_named():
         loop._pack_values(1.0, 2.0, t._replace(tau=np.zeros(6)), sp, rng.normal(size=N), 0, np.zeros(M), posture)
     with pytest.raises(LogError, match="x0 has 5 values"):
         loop._pack_values(1.0, 2.0, t, sp._replace(x0=np.zeros(5)), rng.normal(size=N), 0, np.zeros(M), posture)
+    with pytest.raises(LogError, match="M has 1 values"):  # a setpoint without M, as at the start
+        Stub(rng)._pack_values(1.0, 2.0, t, sp._replace(M=None), rng.normal(size=N), 0, np.zeros(M), posture)
+
+
+# --- the staged record against the packed one, in the running loop -------------------------------
+def shipped(name: str):
+    """A shipped embedded config on a free loopback port and a private in-process channel."""
+    cfg = parse_config(resources.files("hil").joinpath("configs", name).read_text(), name)
+    port = free_tcp_port()
+    return dataclasses.replace(
+        cfg, zenoh=dataclasses.replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",), connect=()),
+        bus=dataclasses.replace(cfg.bus, channel=f"pack-{port}"),
+        loop=dataclasses.replace(cfg.loop, cpu_affinity="off"))
+
+
+def split_record(rec: bytes, layout: CycleLayout):
+    """(header fields, values bytes, frames bytes) of a KIND_CYCLE_FRAMES ring record."""
+    kind, length, nf, *header = CYCLE_FRAMES_HEADER.unpack_from(rec)
+    assert kind == KIND_CYCLE_FRAMES and length == len(rec) - RECORD_HEADER.size
+    nv = 8 * layout.size
+    assert len(rec) == CYCLE_FRAMES_HEADER.size + nv + nf
+    return tuple(header), rec[CYCLE_FRAMES_HEADER.size:CYCLE_FRAMES_HEADER.size + nv], rec[len(rec) - nf:]
+
+
+@pytest.mark.parametrize("config", ["embedded-sim.toml", "planar3-embedded.toml", "panda-embedded.toml"])
+def test_staged_record_is_the_packed_record(config, tmp_path):
+    """Every cycle of a run goes to the recorder staged (one ring record built in place) when the
+    stiffness law runs, as parts otherwise; each staged record is byte for byte the record the
+    parts give (the header, _pack_values of the same inputs, the frames), through stiffness,
+    the posture term on and off, inertia shaping and back, a stage without room for the frames
+    and torque off; the file holds every cycle with those values and every frame."""
+    cfg = shipped(config)
+    service = Service(cfg, tmp_path / "run.mcap")
+    loop, rec = service.loop, service.recorder
+    layout = loop.layout
+    staged, parts, expected = [], [], []
+    real_cycle, real_law, real_step = rec.cycle, loop.controller.law, loop.safety.step
+    inputs = {}
+
+    def spy_law(q, dq, f_int, sp, law, wrench, posture, out=None):
+        terms = real_law(q, dq, f_int, sp, law, wrench, posture, out=out)
+        # The reference: the same law without the record buffer (arrays of its own).
+        ref = real_law(q.copy(), dq.copy(), f_int.copy(), sp, law, wrench, posture)
+        assert ref.tau.tobytes() == terms.tau.tobytes()
+        inputs["law"] = (ref, sp, law, wrench, posture)
+        return terms
+
+    def spy_step(*args, **kw):
+        res = real_step(*args, **kw)
+        inputs["tau_limited"] = res.tau.copy()
+        return res
+
+    def spy_cycle(header, values, frames):
+        terms, sp, law, wrench, posture = inputs["law"]
+        tau_limited = inputs["tau_limited"]
+        if header is None:
+            raw = bytes(values)
+            head, vals, fb = split_record(raw, layout)
+            late, comp = struct.unpack_from("<dd", vals)
+            packed = ControlLoop._pack_values(loop, late, comp, terms, sp, tau_limited, law, wrench, posture)
+            assert vals == packed, f"cycle {head[0]}: staged values differ from the packed ones"
+            assert raw == CYCLE_FRAMES_HEADER.pack(KIND_CYCLE_FRAMES, len(raw) - RECORD_HEADER.size, len(fb),
+                                                   *head) + packed + fb
+            assert frames == len(fb)
+            staged.append(head[0])
+            expected.append((head[0], packed, fb))
+        else:
+            parts.append(header[0])
+            fb = bytes(frames) if not isinstance(frames, list) else b"".join(frames)
+            expected.append((header[0], bytes(values), fb))
+        return real_cycle(header, values, frames)
+
+    rec.cycle, loop.controller.law, loop.safety.step = spy_cycle, spy_law, spy_step
+    try:
+        loop.startup()
+        k = 0
+
+        def run(n):
+            nonlocal k
+            for _ in range(n):
+                loop.cycle(k, time.monotonic_ns())
+                k += 1
+
+        run(20)
+        loop.smoother.posture_gains[:] = (4.0, 0.3)  # the null-space posture term (redundant arms)
+        run(20)
+        loop.smoother.posture_gains[:] = (0.0, 0.0)
+        run(10)
+        loop.smoother.law = "inertia"
+        run(10)
+        loop.smoother.law = "stiffness"
+        run(10)
+        loop._fend = loop._fbase + 3 * (FRAME_HEADER.size + 8)  # room for 3 frames: the rest spill
+        run(5)
+        loop._fend = len(loop._stage)
+        run(5)
+        loop.safety.disable()  # torque off: the limited torque is zeros of the stage's own
+        run(5)
+        loop.shutdown()
+    finally:
+        del rec.cycle, loop.controller.law, loop.safety.step
+        service.close()
+    n = 85
+    assert len(staged) == n - 15 and len(parts) == 15  # inertia shaping and the spilled cycles by parts
+    assert all(c == 0.0 for c in list(iter_cycles(tmp_path / "run.mcap"))[-1]["tau_limited"])
+    cycles = list(iter_cycles(tmp_path / "run.mcap"))
+    assert [c["cycle"] for c in cycles] == list(range(n))
+    for c, (k, values, _fb) in zip(cycles, expected):
+        assert c["cycle"] == k
+        got = np.zeros(layout.size)
+        for name, (sl, _shape) in layout.slices.items():
+            got[sl] = np.ravel(c[name])
+        assert got.tobytes() == values, k
+    frames = [m for _t, m in iter_messages(tmp_path / "run.mcap", TOPIC_CAN)]
+    logged = []
+    for _k, _v, fb in expected:
+        off = 0
+        while off < len(fb):
+            t, fid, flags, dlc = FRAME_HEADER.unpack_from(fb, off)
+            logged.append((t, fid, dlc, list(fb[off + FRAME_HEADER.size:off + FRAME_HEADER.size + dlc])))
+            off += FRAME_HEADER.size + dlc
+    assert [(f["t_ns"], f["id"], f["dlc"], f["data"]) for f in frames] == logged
+    per_cycle = {len(fb) for _k, _v, fb in expected[-15:-5]}
+    assert len(per_cycle) == 1  # the spilled cycles logged as many frames as the next ones
+
+
+def test_cycle_buffer_views_are_the_layout():
+    layout = CycleLayout(3, 3)
+    buf = CycleBuffer(layout)
+    for name, (sl, shape) in layout.slices.items():
+        view = getattr(buf, name)
+        assert np.shares_memory(view, buf.values) and view.shape == (shape if len(shape) > 1 else view.shape)
+        view[...] = 7.0
+        assert (buf.values[sl] == 7.0).all()
+        assert buf.flat[name].shape == (sl.stop - sl.start,)
+    stage = bytearray(STAGE_VALUES_AT + 8 * layout.size)
+    staged = CycleBuffer(layout, stage, STAGE_VALUES_AT)
+    staged.q[:] = (1.0, 2.0, 3.0)
+    assert stage[STAGE_VALUES_AT + 16:STAGE_VALUES_AT + 40] == np.array([1.0, 2.0, 3.0]).tobytes()
+    with pytest.raises(ValueError, match="multiple of 8"):
+        CycleBuffer(layout, stage, 3)
+    assert CYCLE_HEADER.size + 9 == CYCLE_FRAMES_HEADER.size <= STAGE_VALUES_AT

@@ -264,3 +264,32 @@ def test_a_cycle_record_and_its_frames_split_in_the_writer(tmp_path):
     sink.finish()
     assert sink.counts["cycles"] == 10 and sink.counts["frames"] == 10 * len(FRAME_PLAN)
     assert sink.counts["bad_records"] == 1
+
+
+def test_a_staged_record_is_the_record_of_its_parts(tmp_path):
+    """Recorder.cycle(None, record, nf): a KIND_CYCLE_FRAMES record built by the caller goes
+    into the ring as is: the same bytes as the record cycle() builds from the header, the
+    values and the frames. Through a small ring it wraps and, when full, waits in the backlog as
+    a copy (the caller refills its stage at once); the file has every cycle and frame in order."""
+    spec = SyntheticSpec(duration_s=1.0)
+    cycles = list(synthetic_cycles(spec))
+    a = Recorder(tmp_path / "parts.mcap", run_meta(spec))
+    b = Recorder(tmp_path / "staged.mcap", run_meta(spec), ring_bytes=32 << 10)
+    stage = bytearray(1 << 16)
+    for c in cycles:
+        fb = b"".join(c.frames)
+        rec = CYCLE_FRAMES_HEADER.pack(KIND_CYCLE_FRAMES, CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size
+                                       + c.values.nbytes + len(fb), len(fb), *c.header) + c.values.tobytes() + fb
+        stage[:len(rec)] = rec
+        off = a._off
+        a.cycle(c.header, c.values, c.frames)
+        assert bytes(a._mm[RING_CONTROL_BYTES + off:RING_CONTROL_BYTES + a._off]) == rec
+        b.cycle(None, memoryview(stage)[:len(rec)], len(fb))
+        stage[:len(rec)] = bytes(len(rec))  # refilled at once: what was handed over must not change
+    assert b._backlog or b.handed == a.handed  # (the small ring filled, or the writer kept up)
+    ca, cb = a.close(), b.close()
+    assert ca["dropped"] == cb["dropped"] == 0 and ca["cycles"] == cb["cycles"] == len(cycles)
+    pa, pb = read_back(tmp_path / "parts.mcap"), read_back(tmp_path / "staged.mcap")
+    assert pa[1] == pb[1] == list(range(len(cycles))) and pa[2] == pb[2]
+    assert ([m.data for _c, m in LogFile(tmp_path / "parts.mcap").messages()]
+            == [m.data for _c, m in LogFile(tmp_path / "staged.mcap").messages()])

@@ -179,3 +179,24 @@ def test_per_joint_clamp_is_the_array_clamp_bit_for_bit():
         assert not outside.any()
         assert r.tau.tobytes() == want.tobytes()
         assert int(r.flags) == flags
+
+
+@pytest.mark.parametrize("reaction", [0, 1, 2])
+def test_writing_into_a_given_array_is_the_same_stage(reaction):
+    """step(..., out=array) (the loop's cycle record): the same torques, flags and state as
+    without, through limits, rate limits, a stale-state fault of each stop category, reset and
+    enable; the torque is the array whenever torque is on."""
+    a, b = stage(stale_state=reaction), stage(stale_state=reaction)
+    out = np.full(2, np.nan)
+    rng = np.random.default_rng(reaction)
+    for k in range(300):
+        health = NO_STATE if 100 <= k < 110 else OK
+        if k == 150:
+            assert a.apply_commands(COMMAND_RESET) == b.apply_commands(COMMAND_RESET)
+        if k == 160:
+            assert a.apply_commands(COMMAND_ENABLE) == b.apply_commands(COMMAND_ENABLE)
+        tau = rng.uniform(-1.5, 1.5, 2) * np.array(CFG.limits.torque_nm)
+        ra, rb = a.step(tau, Q, DQ, G, health), b.step(tau, Q, DQ, G, health, out=out)
+        assert ra.tau.tobytes() == rb.tau.tobytes() and ra[1:] == rb[1:], k
+        assert (rb.tau is out) == rb.torque_on
+        assert a._tau_prev.tobytes() == b._tau_prev.tobytes()
