@@ -20,8 +20,9 @@ What is measured (``--quick``: 3 s a case, under a minute in all; full: 10 s a c
   (compute without sim + hand-off) with the recorder and without;
 - setpoint latency: a second process with its own Zenoh session publishes X0 steps at random
   times; a bus analyser (one more in-process bus on the loop's channel) stamps the first torque
-  frame of the first cycle whose setpoint target took the step; against the same publisher's raw
-  publish → subscriber latency on loopback, in the same run;
+  frame of the first cycle whose setpoint target took the step; against raw Zenoh: the same
+  publisher, script, payloads and key to a session here polled in a spin on the loop's CPU (Zenoh's
+  threads off it, as with the loop), half measured just before the loop's run and half just after;
 - scaling: compute against DOF and frames per cycle; the highest rate of a short sweep that keeps
   ``deadline_miss_fraction`` <= 0.1 %;
 - where the time goes: the per-phase split and a cProfile top-10 of the 7-DOF cycle.
@@ -30,6 +31,10 @@ Every figure is a finite number, or ``null`` with an entry in ``errors`` saying 
 ``not measured`` (a reference or a measurement failed, e.g. cyclictest not installed) or ``none
 met the limit`` (e.g. no swept rate kept misses <= 0.1 %). ``hil bench`` exits 1 when a figure
 could not be measured, 0 otherwise; a missed target is a result (``targets[].pass`` false).
+
+``--only SECTION[,SECTION]`` runs a part (``SECTIONS``: wake, loop, recording, setpoint,
+scaling, law, profile; recording, scaling and profile bring the loop cases with them) and judges
+only the targets those sections measure.
 
 Output: the markdown report on stdout (``--json``: the JSON instead); ``--out FILE.md`` writes
 the markdown to FILE.md and the JSON beside it (FILE.json); ``--out FILE.json`` writes the JSON
@@ -63,6 +68,18 @@ MISS_LIMIT = 0.001  # deadline misses <= 0.1 % of slots
 STALL_US = 200.0  # a wake-up later than this counts as a stall
 HIST_MAX_US = 100_000  # cyclictest histogram range [us]; beyond is an overflow
 X0_STEP_M = 0.001  # the setpoint-latency probe steps X0 by this much along x
+# What ``--only`` selects. recording, scaling and profile are figures of the loop's cases, so
+# choosing one of them runs the loop cases too; wake_p99's ratio needs both wake and loop.
+SECTIONS = {
+    "wake": "wake-up references: cyclictest and the Python sleep / sleep+spin probes",
+    "loop": "the loop at 1 kHz, each model, recorder on and off, and CAN FD",
+    "recording": "the recorder's cost, the writer against the raw mcap writer, the hand-off",
+    "setpoint": "setpoint latency (publish -> first torque frame) and raw Zenoh publish -> subscriber",
+    "scaling": "compute against DOF and frames, and the rate sweep",
+    "law": "the law against bare Pinocchio",
+    "profile": "phase split and cProfile of the 7-DOF cycle",
+}
+NEEDS_LOOP = ("recording", "scaling", "profile")
 TARGETS = {  # id: (text, limit; the setpoint latency's is raw Zenoh p99 + one period, measured)
     "rate_7dof": ("1 kHz with <= 0.1 % deadline misses for the 7-DOF model", MISS_LIMIT),
     "wake_p99": ("wake p99 <= 2 x cyclictest p99", 2.0),
@@ -86,9 +103,24 @@ class Plan:
     handoff_seconds: float  # logs.bench.bench_handoff (synthetic records, live writer)
     law_repeats: int  # control.bench.bench_laws
     profile_cycles: int  # cycles under cProfile
+    sections: tuple[str, ...] = tuple(SECTIONS)  # what runs (--only), in the order of SECTIONS
 
 
-def make_plan(quick: bool, seconds: float | None = None) -> Plan:
+def parse_sections(only: str | None) -> tuple[str, ...]:
+    """``--only a,b``: those sections, plus ``loop`` when one of NEEDS_LOOP is asked for."""
+    if only is None:
+        return tuple(SECTIONS)
+    asked = [x.strip() for x in only.split(",") if x.strip()]
+    unknown = [x for x in asked if x not in SECTIONS]
+    if unknown or not asked:
+        raise HilError(f"--only {only!r}: unknown section{'s' if len(unknown) > 1 else ''} "
+                       f"{', '.join(repr(x) for x in unknown) or '(none given)'}; allowed are "
+                       f"{', '.join(SECTIONS)} (comma-separated)")
+    want = set(asked) | ({"loop"} if set(asked) & set(NEEDS_LOOP) else set())
+    return tuple(x for x in SECTIONS if x in want)
+
+
+def make_plan(quick: bool, seconds: float | None = None, only: str | None = None) -> Plan:
     s = (3.0 if quick else 10.0) if seconds is None else float(seconds)
     if not s > 0:
         raise HilError(f"--seconds must be > 0, got {seconds}")
@@ -102,6 +134,7 @@ def make_plan(quick: bool, seconds: float | None = None) -> Plan:
         handoff_seconds=min(1.0, s),
         law_repeats=1000 if quick else 5000,
         profile_cycles=max(50, int(100 * s)),
+        sections=parse_sections(only),
     )
 
 
@@ -473,37 +506,64 @@ def _script(samples: int, start_s: float, seed: int, make) -> list:
     return [[float(g), make(i)] for i, g in enumerate(gaps)]
 
 
-def zenoh_raw(samples: int, cpu: int | None, dma_latency_us: int) -> dict:
-    """Raw Zenoh: publish (another process, its own session) → a subscriber session here that
-    polls its FIFO in a spin on the loop's CPU; same payload size and timing as the setpoints."""
+def _step_script(cfg, samples: int) -> list:
+    """The setpoint-latency probe's script: X0 steps of X0_STEP_M along x and back."""
+    a = [float(v) for v in cfg.controller.x0_m]
+    b = [a[0] + X0_STEP_M] + a[1:]
+    return _script(samples, 0.6, 1, lambda i: {"x0": b if i % 2 == 0 else a})
+
+
+def zenoh_raw(samples: int, cpu: int | None, dma_latency_us: int, before: np.ndarray | None = None) -> dict:
+    """Raw Zenoh publish → subscriber latency [us] (``raw_latencies``), pooled with ``before`` (the
+    part measured before the setpoint latency: the reference then spans the same stretch of time
+    as the figure it is compared with, on a machine whose load comes and goes)."""
+    lat = raw_latencies(samples, cpu, dma_latency_us)
+    runs = 1
+    if before is not None:
+        lat, runs = np.concatenate([before, lat]), 2
+    return {**_stats(lat), "samples": int(lat.size), "runs": runs,
+            "method": "the setpoint probe's publisher, script and key, without the loop: a spin on the loop's "
+                      "CPU polls the FIFO; latency = receive - publish time"
+                      + ("; half measured before the setpoint latency, half after, pooled" if runs == 2 else "")}
+
+
+def raw_latencies(samples: int, cpu: int | None, dma_latency_us: int) -> np.ndarray:
+    """Raw Zenoh, the setpoint path without the loop: the same publisher (another process,
+    ``SetpointPublisher``, its own session, pinned off the loop's CPU) puts the same script (the
+    same X0 steps, payloads and gaps) on the same key hil/<robot>/setpoint to a session here with
+    the same config and FIFO as the service's; one thread pinned to the loop's CPU (Zenoh's threads
+    moved off it, as the loop does) polls the FIFO in a spin and stamps each sample as it comes.
+    One link keeps the order, so the i-th sample is the i-th put (each payload is checked)."""
     import zenoh
 
     from hil import rt
-    from hil.zenoh_io import free_tcp_port, session_config
+    from hil.zenoh_io import SETPOINT_FIFO, free_tcp_port, key, session_config
 
+    cfg = model_config("2-link")  # only for the robot name and the script: no service here
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    key = f"hil/bench-{os.getpid()}/raw"
-    script = _script(samples, 0.3, 2, lambda i: {"seq": i, "x0": [0.451, 0.55]})
+    script = _step_script(cfg, samples)
     cpus = os.sched_getaffinity(0)
     session = zenoh.open(session_config(listen=(endpoint,)))
     pub = None
     try:
-        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(1024))
-        pub = Publisher("raw", endpoint, key, script, rt.other_cpus(cpu, cpus) if cpu is not None else None)
-        got: dict[int, int] = {}
+        sub = session.declare_subscriber(key(cfg.robot.name, "setpoint"), zenoh.handlers.FifoChannel(SETPOINT_FIFO))
+        pub = Publisher("setpoint", endpoint, cfg.robot.name, script,
+                        rt.other_cpus(cpu, cpus) if cpu is not None else None)
+        got: list[tuple[int, object]] = []
         rt.apply(cpu, 0, False, None, dma_latency_us)
         try:
             pub.go()
             deadline = time.monotonic() + 2.0 * sum(g for g, _ in script) + 3.0
+            clock, try_recv, append = time.time_ns, sub.try_recv, got.append
             while len(got) < samples and time.monotonic() < deadline:
-                s = sub.try_recv()
+                s = try_recv()
                 if s is not None:
-                    t = time.time_ns()
-                    got[json.loads(s.payload.to_bytes())["seq"]] = t
+                    append((clock(), s))
         finally:
             rt.restore()
             os.sched_setaffinity(0, cpus)
         t_pub = pub.times_ns(10.0)
+        payloads = [s.payload.to_bytes() for _, s in got]
         sub.undeclare()
     finally:
         if pub is not None:
@@ -511,8 +571,10 @@ def zenoh_raw(samples: int, cpu: int | None, dma_latency_us: int) -> dict:
         session.close()
     if len(got) != samples:
         raise BenchUnavailable(f"raw Zenoh: {len(got)} of {samples} samples arrived")
-    lat = np.array([(got[i] - t_pub[i]) / 1e3 for i in range(samples)])
-    return {**_stats(lat), "samples": samples, "endpoint": endpoint}
+    for i, data in enumerate(payloads):
+        if data != json.dumps(script[i][1]).encode():
+            raise BenchUnavailable(f"raw Zenoh: sample {i} is {data!r}, {script[i][1]} was put")
+    return np.array([(t - t_pub[i]) / 1e3 for i, (t, _) in enumerate(got)])
 
 
 def setpoint_latency(samples: int, tmp: Path) -> dict:
@@ -526,18 +588,20 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
     from hil.service import Service
 
     cfg = model_config("2-link")
-    a = [float(v) for v in cfg.controller.x0_m]
-    b = [a[0] + X0_STEP_M] + a[1:]
-    script = _script(samples, 0.6, 1, lambda i: {"x0": b if i % 2 == 0 else a})
+    script = _step_script(cfg, samples)
     cpus = os.sched_getaffinity(0)
     cpu = _loop_cpu(cfg)
     service = Service(cfg, tmp / "latency.mcap")
     tap = InProcessBus(channel=cfg.bus.channel)
     pub = None
     torque_ids = set(service.protocol.torque_ids())
-    hits: list[tuple] = []  # (setpoints taken, target x0[0], t_sync_s, t_first_torque_s, frames of 3 cycles)
+    # (setpoints taken, target x0[0], t_sync_s, t_first_torque_s, frames of 3 cycles, SYNC - previous
+    # cycle's SYNC [s], that cycle's setpoints phase [ns])
+    hits: list[tuple] = []
     history: list[list] = [[], [], []]
     taken = [0]
+    last_sync = [None]
+    n_phases, i_setpoints = len(service.loop.PHASES), service.loop.PHASES.index("setpoints")
 
     def hook(loop) -> bool:
         t_sync = t_tq = None
@@ -555,8 +619,14 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
         history.append(frames)
         n = loop.setpoints_accepted + loop.setpoints_rejected
         if n != taken[0]:
-            hits.append((n - taken[0], float(loop.smoother.target.x0[0]), t_sync, t_tq, [list(h) for h in history]))
+            gap = None if t_sync is None or last_sync[0] is None else t_sync - last_sync[0]
+            ph = loop.phase_ns
+            sp_ns = ph[len(ph) - n_phases + i_setpoints] if len(ph) >= n_phases else None
+            hits.append((n - taken[0], float(loop.smoother.target.x0[0]), t_sync, t_tq, [list(h) for h in history],
+                         gap, sp_ns))
             taken[0] = n
+        if t_sync is not None:
+            last_sync[0] = t_sync
         return n >= samples
 
     try:
@@ -584,8 +654,9 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
     if sum(h[0] for h in hits) != samples:
         raise BenchUnavailable(f"setpoint latency: the loop took {sum(h[0] for h in hits)} of {samples} setpoints")
     lat, wait, in_cycle, confirmed, superseded, i = [], [], [], 0, 0, -1
+    gaps, taking = [], []
     proto = service.protocol
-    for n, x, t_sync, t_tq, frames in hits:
+    for n, x, t_sync, t_tq, frames, gap, sp_ns in hits:
         # n > 1: setpoints that arrived in one poll; the earlier ones never reach a torque frame.
         i += n
         superseded += n - 1
@@ -595,19 +666,33 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
         lat.append((round(t_tq * 1e9) - t_pub[i]) / 1e3)
         wait.append((round(t_sync * 1e9) - t_pub[i]) / 1e3)
         in_cycle.append((t_tq - t_sync) * 1e6)
+        gaps.append(math.nan if gap is None else gap * 1e6)  # None: the first cycle's (no previous SYNC)
+        if sp_ns is not None:
+            taking.append(sp_ns / 1e3)
         tau = [np.array([proto.decode(fid, d).signals["Torque"] for fid, d in sorted(h)]) for h in frames]
         if all(len(t) == proto.n_joints for t in tau):
             step, before = np.abs(tau[2] - tau[1]).max(), np.abs(tau[1] - tau[0]).max()
             confirmed += bool(step > 2.0 * before)
+    period_us = 1e6 / cfg.loop.rate_hz
+    lat_a, gaps_a = np.array(lat), np.array(gaps)
+    # A sample whose cycle came more than 1.5 periods after the one before waited through a stall
+    # or skipped slots of the loop (a slow cycle, the vCPU or another task holding the loop's CPU).
+    after = np.nan_to_num(gaps_a, nan=0.0) > 1.5 * period_us
+    tail = lat_a >= np.percentile(lat_a, 99)
     return {**_stats(lat), "samples": len(lat), "published": samples, "superseded": superseded,
-            "period_us": 1e6 / cfg.loop.rate_hz,
+            "period_us": period_us,
             **_stats(wait, "publish_to_sync_"), **_stats(in_cycle, "sync_to_torque_"),
+            **(_stats(taking, "setpoints_phase_") if taking else {}),
+            "after_stall": int(np.count_nonzero(after)),
+            "tail_after_stall": int(np.count_nonzero(tail & after)), "tail": int(np.count_nonzero(tail)),
             "torque_step_confirmed": confirmed,
             "method": f"X0 steps of {X0_STEP_M * 1e3:g} mm from another process at random 10-20 ms gaps; "
                       "latency = first torque frame of the cycle that took the step (bus analyser time) "
                       "- publish time; superseded: steps overtaken by the next one in the same poll (never in a "
                       "torque frame, left out); torque_step_confirmed: samples whose torque changed by more "
-                      "than twice the previous cycle's change"}
+                      "than twice the previous cycle's change; setpoints_phase: that cycle's setpoints phase (poll, "
+                      "validate, take, smooth); after_stall: samples whose cycle came more than 1.5 periods after "
+                      "the previous one (tail_after_stall: of the tail, latency >= p99)"}
 
 
 # --- profile ----------------------------------------------------------------------------------
@@ -716,72 +801,87 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
         _progress(f"{plan.mode}: {plan.seconds:g} s per case; warm-up")
         run_loop_case("2-link", min(0.5, plan.seconds), tmp)
 
-        _progress("references: cyclictest, Python sleep and sleep+spin probes")
-        ct = _section(report, ["cyclictest", "cyclictest_p99_us"], cyclictest, plan.seconds,
-                      period_ns // 1000, cpu, lc.sched_fifo_priority, lc.cpu_dma_latency_us, tmp)
-        report["cyclictest"] = ct
-        report["cyclictest_p99_us"] = ct["p99_us"] if ct else None
-        report["python_probes"] = {
-            "sleep": python_probe(plan.seconds, period_ns, 0, cpu, lc.cpu_dma_latency_us),
-            "sleep_spin": python_probe(plan.seconds, period_ns, int(lc.spin_us * 1e3), cpu, lc.cpu_dma_latency_us),
-        }
+        want = set(plan.sections)
+        ct = None
+        if "wake" in want:
+            _progress("references: cyclictest, Python sleep and sleep+spin probes")
+            ct = _section(report, ["cyclictest", "cyclictest_p99_us"], cyclictest, plan.seconds,
+                          period_ns // 1000, cpu, lc.sched_fifo_priority, lc.cpu_dma_latency_us, tmp)
+            report["cyclictest"] = ct
+            report["cyclictest_p99_us"] = ct["p99_us"] if ct else None
+            report["python_probes"] = {
+                "sleep": python_probe(plan.seconds, period_ns, 0, cpu, lc.cpu_dma_latency_us),
+                "sleep_spin": python_probe(plan.seconds, period_ns, int(lc.spin_us * 1e3), cpu,
+                                           lc.cpu_dma_latency_us),
+            }
 
         cases = []
-        for model in MODELS:
-            for record in (True, False):
-                _progress(f"loop {model} 1 kHz, recorder {'on' if record else 'off'}")
-                cases.append(run_loop_case(model, plan.seconds, tmp, record=record))
-        for model in plan.fd_models:
-            _progress(f"loop {model} 1 kHz, CAN FD, recorder on")
-            cases.append(run_loop_case(model, plan.seconds, tmp, fd=True, record=True))
-        for i, c in enumerate(cases):
-            if ct:
-                c["wake_p99_ratio"] = c["wake_p99_us"] / ct["p99_us"]
-            else:
-                c["wake_p99_ratio"] = None
-                report.missing(f"loop[{i}].wake_p99_ratio", "cyclictest_p99_us is null")
-        report["loop"] = cases
-        production = _main_cases(report)  # 1 kHz, classic frames, recorder on
-        worst_wake = max(production, key=lambda c: c["wake_p99_us"])
-        report["wake_p99_ratio"] = worst_wake["wake_p99_ratio"]
-        report["wake_p99_ratio_model"] = worst_wake["model"]
-        if not ct:
-            report.missing("wake_p99_ratio", "cyclictest_p99_us is null")
-        worst_rec = max(production, key=lambda c: c["record_handoff_p99_us"])
-        report["record_handoff_p50_us"] = worst_rec["record_handoff_p50_us"]
-        report["record_handoff_p99_us"] = worst_rec["record_handoff_p99_us"]
-        report["record_handoff_model"] = worst_rec["model"]
+        if "loop" in want:
+            for model in MODELS:
+                for record in (True, False):
+                    _progress(f"loop {model} 1 kHz, recorder {'on' if record else 'off'}")
+                    cases.append(run_loop_case(model, plan.seconds, tmp, record=record))
+            for model in plan.fd_models:
+                _progress(f"loop {model} 1 kHz, CAN FD, recorder on")
+                cases.append(run_loop_case(model, plan.seconds, tmp, fd=True, record=True))
+            report["loop"] = cases
+            production = _main_cases(report)  # 1 kHz, classic frames, recorder on
+            if "wake" in want:
+                for i, c in enumerate(cases):
+                    if ct:
+                        c["wake_p99_ratio"] = c["wake_p99_us"] / ct["p99_us"]
+                    else:
+                        c["wake_p99_ratio"] = None
+                        report.missing(f"loop[{i}].wake_p99_ratio", "cyclictest_p99_us is null")
+                worst_wake = max(production, key=lambda c: c["wake_p99_us"])
+                report["wake_p99_ratio"] = worst_wake["wake_p99_ratio"]
+                report["wake_p99_ratio_model"] = worst_wake["model"]
+                if not ct:
+                    report.missing("wake_p99_ratio", "cyclictest_p99_us is null")
+            worst_rec = max(production, key=lambda c: c["record_handoff_p99_us"])
+            report["record_handoff_p50_us"] = worst_rec["record_handoff_p50_us"]
+            report["record_handoff_p99_us"] = worst_rec["record_handoff_p99_us"]
+            report["record_handoff_model"] = worst_rec["model"]
 
-        _progress("recording: writer against the raw mcap writer")
-        report["recording"] = {
-            "per_model": [_recording_row(cases, m) for m in MODELS],
-            "writer": bench_writer(plan.writer_cycles, tmp),
-            "handoff_synthetic": bench_handoff(plan.handoff_seconds, tmp),
-        }
+        if "recording" in want:
+            _progress("recording: writer against the raw mcap writer")
+            report["recording"] = {
+                "per_model": [_recording_row(cases, m) for m in MODELS],
+                "writer": bench_writer(plan.writer_cycles, tmp),
+                "handoff_synthetic": bench_handoff(plan.handoff_seconds, tmp),
+            }
 
-        _progress(f"setpoint latency ({plan.latency_samples} samples) and raw Zenoh")
-        sl = _section(report, ["setpoint_latency", "setpoint_latency_p50_us", "setpoint_latency_p99_us"],
-                      setpoint_latency, plan.latency_samples, tmp)
-        zr = _section(report, ["zenoh_raw", "zenoh_raw_p50_us", "zenoh_raw_p99_us"],
-                      zenoh_raw, plan.latency_samples, cpu, lc.cpu_dma_latency_us)
-        report["setpoint_latency"] = sl
-        report["setpoint_latency_p50_us"] = sl["p50_us"] if sl else None
-        report["setpoint_latency_p99_us"] = sl["p99_us"] if sl else None
-        report["zenoh_raw"] = zr
-        report["zenoh_raw_p50_us"] = zr["p50_us"] if zr else None
-        report["zenoh_raw_p99_us"] = zr["p99_us"] if zr else None
+        if "setpoint" in want:
+            _progress(f"setpoint latency ({plan.latency_samples} samples) between two halves of raw Zenoh")
+            raw_paths = ["zenoh_raw", "zenoh_raw_p50_us", "zenoh_raw_p99_us"]
+            half = plan.latency_samples // 2
+            before = _section(report, raw_paths, raw_latencies, half, cpu, lc.cpu_dma_latency_us)
+            sl = _section(report, ["setpoint_latency", "setpoint_latency_p50_us", "setpoint_latency_p99_us"],
+                          setpoint_latency, plan.latency_samples, tmp)
+            zr = None if before is None else _section(report, raw_paths, zenoh_raw, plan.latency_samples - half,
+                                                      cpu, lc.cpu_dma_latency_us, before)
+            report["setpoint_latency"] = sl
+            report["setpoint_latency_p50_us"] = sl["p50_us"] if sl else None
+            report["setpoint_latency_p99_us"] = sl["p99_us"] if sl else None
+            report["zenoh_raw"] = zr
+            report["zenoh_raw_p50_us"] = zr["p50_us"] if zr else None
+            report["zenoh_raw_p99_us"] = zr["p99_us"] if zr else None
 
-        _progress("scaling: rate sweep")
-        report["scaling"] = {"by_dof_and_frames": [_scaling_row(c) for c in cases if c["record"]],
-                             "rate_sweep": [_sweep(report, i, m, plan.sweep_seconds, tmp)
-                                            for i, m in enumerate(plan.sweep_models)]}
+        if "scaling" in want:
+            _progress("scaling: rate sweep")
+            report["scaling"] = {"by_dof_and_frames": [_scaling_row(c) for c in cases if c["record"]],
+                                 "rate_sweep": [_sweep(report, i, m, plan.sweep_seconds, tmp)
+                                                for i, m in enumerate(plan.sweep_models)]}
 
-        _progress("law against bare Pinocchio; cProfile of the 7-DOF cycle")
-        report["law_vs_pinocchio"] = bench_laws(plan.law_repeats)
-        report["profile"] = {
-            "phase_split": {c["model"]: c["phases"] for c in production},
-            "cprofile": profile_cycle(TARGET_MODEL, plan.profile_cycles, tmp),
-        }
+        if "law" in want:
+            _progress("law against bare Pinocchio")
+            report["law_vs_pinocchio"] = bench_laws(plan.law_repeats)
+        if "profile" in want:
+            _progress("cProfile of the 7-DOF cycle")
+            report["profile"] = {
+                "phase_split": {c["model"]: c["phases"] for c in _main_cases(report)},
+                "cprofile": profile_cycle(TARGET_MODEL, plan.profile_cycles, tmp),
+            }
     report["machine"]["load_average_end"] = list(os.getloadavg())
     report["targets"] = targets(report)
     bad = unexplained(report)
@@ -832,17 +932,23 @@ def _sweep(report: Report, index: int, model: str, seconds: float, tmp: Path) ->
 
 
 def targets(report: dict) -> list[dict]:
-    """Each target of the issue with its measured value and pass/fail."""
-    t7 = next(c for c in report["loop"] if c["model"] == TARGET_MODEL and c["record"] and c["bus"] == "classic")
-    raw, sl = report.get("zenoh_raw_p99_us"), report.get("setpoint_latency_p99_us")
-    period_us = 1e6 / t7["rate_hz_target"]
-    rows = [
-        ("rate_7dof", t7["deadline_miss_fraction"], "fraction of slots", f"{TARGET_MODEL}, recorder on"),
-        ("wake_p99", report.get("wake_p99_ratio"), "x cyclictest p99", f"worst model ({report['wake_p99_ratio_model']})"),
-        ("compute_7dof", t7["compute_p99_us"], "us", f"{TARGET_MODEL}, without the sim's share"),
-        ("record_handoff", report["record_handoff_p99_us"], "us", f"worst model ({report['record_handoff_model']})"),
-        ("setpoint_latency", sl, "us", "2-link; limit = raw Zenoh p99 + one period"),
-    ]
+    """Each target of the issue whose sections ran (``--only``), with its measured value and
+    pass/fail."""
+    rows = []
+    if "loop" in report:
+        t7 = next(c for c in report["loop"] if c["model"] == TARGET_MODEL and c["record"] and c["bus"] == "classic")
+        rows.append(("rate_7dof", t7["deadline_miss_fraction"], "fraction of slots", f"{TARGET_MODEL}, recorder on"))
+        if "wake_p99_ratio" in report:
+            rows.append(("wake_p99", report["wake_p99_ratio"], "x cyclictest p99",
+                         f"worst model ({report['wake_p99_ratio_model']})"))
+        rows += [("compute_7dof", t7["compute_p99_us"], "us", f"{TARGET_MODEL}, without the sim's share"),
+                 ("record_handoff", report["record_handoff_p99_us"], "us",
+                  f"worst model ({report['record_handoff_model']})")]
+    raw = report.get("zenoh_raw_p99_us")
+    if "setpoint_latency" in report:
+        rows.append(("setpoint_latency", report["setpoint_latency_p99_us"], "us",
+                     "2-link; limit = raw Zenoh p99 + one period"))
+    period_us = (report.get("setpoint_latency") or {}).get("period_us", 1e6 / model_config("2-link").loop.rate_hz)
     out = []
     for i, (tid, measured, unit, case) in enumerate(rows):
         limit = TARGETS[tid][1] if tid != "setpoint_latency" else (None if raw is None else raw + period_us)
@@ -887,7 +993,10 @@ def _md_head(r: dict) -> list[str]:
            f"Generated by `{r['command']}` on {r['generated']}: {p['mode']} mode, {p['seconds']:g} s per 1 kHz "
            "case (`--out FILE.md` writes this table and the JSON beside it, FILE.json). "
            "One run on one shared machine: read each figure against the reference measured beside it, not "
-           "across machines. Definitions are in `hil/bench.py`.", "", "## Machine", ""]
+           "across machines. Definitions are in `hil/bench.py`."
+           + ("" if tuple(p.get("sections", SECTIONS)) == tuple(SECTIONS) else
+              f" Sections run (`--only`): {', '.join(p['sections'])}; only their targets are judged."),
+           "", "## Machine", ""]
     out += _table(["CPU", "cores", "kernel", "clocksource / idle driver", "python", "load average: start → end"],
                   [[m["cpu_model"] + (" (virtual machine)" if m["virtualized"] else ""), m["cores"], m["kernel"],
                     f"{m['clocksource']} / {m['cpuidle_driver']}", m["python"],
@@ -901,6 +1010,8 @@ def _md_head(r: dict) -> list[str]:
 
 
 def _md_loop(r: dict) -> list[str]:
+    if "loop" not in r:
+        return []
     out = ["## The loop at 1 kHz (in-process bus, lockstep sim, F/T)", "",
            "Misses = (overruns + skipped slots) / slots. Compute = wake-up to the last torque frame without the "
            "embedded sim's turn, which is shown apart. Times in µs.", ""]
@@ -909,11 +1020,17 @@ def _md_loop(r: dict) -> list[str]:
                    "frames / cycle"],
                   [[c["model"], c["bus"], _f(c["record"]), _f(c["rate_hz"]),
                     f"{c['deadline_miss_fraction']:.2%} ({c['deadline_misses']} + {c['skipped_periods']})",
-                    f"{_pp(c, 'wake_')} / {_f(c['wake_max_us'], 0)}", _f(c["wake_p99_ratio"], 2),
+                    f"{_pp(c, 'wake_')} / {_f(c['wake_max_us'], 0)}", _f(c.get("wake_p99_ratio"), 2),
                     _pp(c, "compute_"), _pp(c, "sim_"), _pp(c, "record_handoff_") if c["record"] else "-",
                     c["frames_per_cycle"]] for c in r["loop"]])
+    return out
+
+
+def _md_wake(r: dict) -> list[str]:
+    if "python_probes" not in r:
+        return []
     ct, pp = r.get("cyclictest"), r["python_probes"]
-    out += ["## Wake-up lateness: the loop against its references", "",
+    out = ["## Wake-up lateness: the loop against its references", "",
             f"Same period, as many periods, the loop's CPU and scheduling policy. Stalls: wake-ups later than "
             f"{STALL_US:g} µs.", ""]
     rows = [["cyclictest " + ct["policy"], *([_f(ct[k]) for k in ("p50_us", "p99_us")]), _f(ct["max_us"], 0),
@@ -926,11 +1043,13 @@ def _md_loop(r: dict) -> list[str]:
         rows.append([name, _f(probe["p50_us"]), _f(probe["p99_us"]), _f(probe["max_us"], 0), probe["stalls"],
                      probe["cycles"]])
     rows += [[f"loop, {c['model']}", _f(c["wake_p50_us"]), _f(c["wake_p99_us"]), _f(c["wake_max_us"], 0),
-              c["wake_stalls"], c["cycles"]] for c in _main_cases(r)]
+              c["wake_stalls"], c["cycles"]] for c in (_main_cases(r) if "loop" in r else [])]
     return out + _table(["", "p50 µs", "p99 µs", "max µs", "stalls", "cycles"], rows)
 
 
 def _md_recording(r: dict) -> list[str]:
+    if "recording" not in r:
+        return []
     rec = r["recording"]
     w, hs = rec["writer"], rec["handoff_synthetic"]
     out = ["## Recording", "", "Loop cost per cycle = compute (without sim) + record hand-off; with the recorder "
@@ -949,6 +1068,8 @@ def _md_recording(r: dict) -> list[str]:
 
 
 def _md_latency(r: dict) -> list[str]:
+    if "setpoint_latency" not in r:
+        return []
     sl, zr = r.get("setpoint_latency"), r.get("zenoh_raw")
     out, rows = ["## Setpoint latency", ""], []
     if sl:
@@ -958,8 +1079,13 @@ def _md_latency(r: dict) -> list[str]:
                   _f(sl["publish_to_sync_p99_us"]), _f(sl["publish_to_sync_max_us"], 0), ""],
                  ["… that SYNC → its first torque frame", _f(sl["sync_to_torque_p50_us"]),
                   _f(sl["sync_to_torque_p99_us"]), _f(sl["sync_to_torque_max_us"], 0), ""]]
+        if "setpoints_phase_p50_us" in sl:
+            rows.append(["… … of which that cycle's setpoints phase (poll, validate, take, smooth)",
+                         _f(sl["setpoints_phase_p50_us"]), _f(sl["setpoints_phase_p99_us"]),
+                         _f(sl["setpoints_phase_max_us"], 0), ""])
     if zr:
-        rows.append(["raw Zenoh publish → subscriber (spin poll)", _f(zr["p50_us"]), _f(zr["p99_us"]),
+        rows.append(["raw Zenoh publish → subscriber (same publisher, payloads and key; spin poll)",
+                     _f(zr["p50_us"]), _f(zr["p99_us"]),
                      _f(zr["max_us"], 0), zr["samples"]])
     out += _table(["", "p50 µs", "p99 µs", "max µs", "samples"], rows) if rows else []
     if sl:
@@ -970,6 +1096,8 @@ def _md_latency(r: dict) -> list[str]:
 
 
 def _md_scaling(r: dict) -> list[str]:
+    if "scaling" not in r:
+        return []
     sc = r["scaling"]
     out = ["## Scaling", "", "Compute (without sim) against DOF and frames per cycle, 1 kHz, recorder on; "
            "I/O = receive_decode + encode_send phases.", ""]
@@ -987,7 +1115,13 @@ def _md_scaling(r: dict) -> list[str]:
                       [[f"{x['rate_hz_target']:g}", _f(x["rate_hz"]), f"{x['deadline_miss_fraction']:.2%}",
                         _f(x["wake_p99_us"]), _f(x["compute_p99_us"]), _f(x["cycle_p99_us"]), _f(x["pass"])]
                        for x in s["rates"]])
-    out += ["## The law against bare Pinocchio (`control.bench`)", ""]
+    return out
+
+
+def _md_law(r: dict) -> list[str]:
+    if "law_vs_pinocchio" not in r:
+        return []
+    out = ["## The law against bare Pinocchio (`control.bench`)", ""]
     return out + _table(["model", "law", "median / p99 µs", "Pinocchio median µs", "ratio"],
                         [[mdl, law, f"{_f(v['median_us'])} / {_f(v['p99_us'])}", _f(v["pinocchio_median_us"], 2),
                           _f(v["ratio"], 1)] for mdl, laws in r["law_vs_pinocchio"].items()
@@ -999,11 +1133,13 @@ def _md_where(r: dict) -> list[str]:
     failed = {t["id"] for t in r["targets"] if t["pass"] is False}
     if not failed:
         return []
-    t7 = next(c for c in _main_cases(r) if c["model"] == TARGET_MODEL)
-    prof = r["profile"]
+    # (--only: the loop's targets are there only with the loop's cases; their details need the
+    # profile and wake sections, and are left out without them)
+    t7 = next((c for c in _main_cases(r) if c["model"] == TARGET_MODEL), None) if "loop" in r else None
+    prof = r.get("profile")
     out = ["## Where the time goes (missed: " + ", ".join(sorted(failed)) + ")", ""]
-    if failed & {"rate_7dof", "wake_p99"}:
-        ct, probe = r.get("cyclictest"), r["python_probes"]["sleep_spin"]
+    if failed & {"rate_7dof", "wake_p99"} and t7 is not None:
+        ct, probe = r.get("cyclictest"), r.get("python_probes", {}).get("sleep_spin", {"stalls": "n/a"})
         causes = ", ".join(f"{k} {v}" for k, v in t7["overrun_causes"].items() if v)
         out += [f"**Deadline misses, {TARGET_MODEL}**: {t7['deadline_misses']} overruns (largest "
                 f"{t7['overrun_max_us']:.0f} µs) and {t7['skipped_periods']} slots skipped after them in "
@@ -1012,12 +1148,12 @@ def _md_where(r: dict) -> list[str]:
                 f"sleep + spin probe {probe['stalls']}, cyclictest {ct['stalls'] if ct else 'n/a'}. The cycle "
                 f"(with the sim) takes {_pp(t7, 'cycle_')} µs at p50 / p99 of the {1e6 / t7['rate_hz_target']:.0f} µs "
                 "period.", ""]
-    if failed & {"compute_7dof", "rate_7dof", "record_handoff"}:
+    if failed & {"compute_7dof", "rate_7dof", "record_handoff"} and prof:
         split = prof["phase_split"]
         out += ["**Phase split of the 1 kHz cycle**, recorder on, p50 / p99 µs (the controller's compute is every "
                 "phase but `sim`; `record`, the hand-off alone, comes after the torques are out):", ""]
         out += _table(["phase", *split], [[n, *(_pp(split[m][n]) for m in split)] for n in next(iter(split.values()))])
-    if "record_handoff" in failed:
+    if "record_handoff" in failed and prof:
         rp = prof["cprofile"]["record_phase"]
         out += [f"**Record hand-off, {prof['cprofile']['model']}**: the `record` phase, {_pp(rp)} µs at p50 / p99, is "
                 f"`Recorder.cycle` (headers packed and the record and its frames copied into the shared-memory ring "
@@ -1025,16 +1161,22 @@ def _md_where(r: dict) -> list[str]:
                 f"{rp['filling_p50_us']:.1f} µs at p50 of packing the cycle's values (`ControlLoop._pack_values`) "
                 "before it.", ""]
     if "setpoint_latency" in failed and r.get("setpoint_latency"):
-        sl, c2 = r["setpoint_latency"], next(c for c in _main_cases(r) if c["model"] == "2-link")
+        sl = r["setpoint_latency"]
+        c2 = next((c for c in _main_cases(r) if c["model"] == "2-link"), None) if "loop" in r else None
         zr = r.get("zenoh_raw") or {}
         out += [f"**Setpoint latency** ({_pp(sl)} µs at p50 / p99; raw Zenoh {_pp(zr)} µs): publish → SYNC of the "
                 f"cycle that takes it {_pp(sl, 'publish_to_sync_')} µs (Zenoh, then waiting for the next cycle's "
                 "poll: half a period on average, a whole one at worst, more after a stall of the loop or of "
-                f"Zenoh's threads), then SYNC → first torque frame {_pp(sl, 'sync_to_torque_')} µs, of which the "
-                f"embedded sim's turn is {_pp(c2, 'sim_')} µs."
+                f"Zenoh's threads), then SYNC → first torque frame {_pp(sl, 'sync_to_torque_')} µs"
+                + (f", of which that cycle's setpoints phase (poll, validate, take, smooth) "
+                   f"{_pp(sl, 'setpoints_phase_')} µs" if "setpoints_phase_p50_us" in sl else "")
+                + (f" and the embedded sim's turn {_pp(c2, 'sim_')} µs" if c2 else "")
+                + f". {sl['after_stall']} of {sl['samples']} samples were taken by a cycle that came more than 1.5 "
+                f"periods after the one before (the loop stalled or skipped slots while they waited), "
+                f"{sl['tail_after_stall']} of the {sl['tail']} at or above p99."
                 + (f" {sl['superseded']} of {sl['published']} steps arrived together with the next one (a stall "
                    "longer than 10 ms) and never reached a torque frame." if sl["superseded"] else ""), ""]
-    if failed & {"compute_7dof", "rate_7dof"}:
+    if failed & {"compute_7dof", "rate_7dof"} and prof:
         cp = prof["cprofile"]
         out += [f"**cProfile** of {cp['cycles']} back-to-back {cp['model']} cycles, recorder on (sim included; "
                 f"{cp['profiled_cycle_us']:.0f} µs a cycle under the profiler, which inflates small calls), top 10 "
@@ -1047,7 +1189,8 @@ def _md_where(r: dict) -> list[str]:
 
 
 def markdown(r: dict) -> str:
-    out = _md_head(r) + _md_loop(r) + _md_recording(r) + _md_latency(r) + _md_scaling(r) + _md_where(r)
+    out = (_md_head(r) + _md_loop(r) + _md_wake(r) + _md_recording(r) + _md_latency(r) + _md_scaling(r)
+           + _md_law(r) + _md_where(r))
     if r["errors"]:
         out += ["## Figures without a value", ""]
         out += _table(["figure", "kind", "reason"], [[f"`{e['figure']}`", e["kind"], e["reason"]] for e in r["errors"]])
@@ -1062,16 +1205,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "FILE.json: the JSON only (docs: hil bench --out docs/bench.md)")
     p.add_argument("--seconds", type=float, default=None,
                    help="seconds per 1 kHz case (default 3 with --quick, 10 otherwise); scales the rest")
+    p.add_argument("--only", metavar="SECTION[,SECTION]", default=None,
+                   help="run only these sections: " + ", ".join(SECTIONS) + " (recording, scaling and "
+                   "profile run the loop cases too); only their targets are judged")
 
 
 def _cmd(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.suffix not in (".md", ".json"):
         raise HilError(f"--out {args.out}: give a .md file (markdown + JSON beside it) or a .json file")
+    plan = make_plan(args.quick, args.seconds, args.only)  # a bad --seconds or --only fails before any work
     command = " ".join(["hil bench"] + (["--quick"] if args.quick else [])
                        + ([f"--seconds {args.seconds:g}"] if args.seconds is not None else [])
+                       + ([f"--only {','.join(plan.sections)}"] if args.only is not None else [])
                        + ([f"--out {args.out}"] if args.out else []))
-    report = run_bench(make_plan(args.quick, args.seconds), command)
+    report = run_bench(plan, command)
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)

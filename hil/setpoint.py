@@ -26,6 +26,7 @@ from hil.errors import SetpointError
 
 SETPOINT_KEYS = ("x0", "v0", "K", "B", "M", "wrench", "posture", "posture_stiffness",
                  "posture_damping", "law")
+_KEY_SET = frozenset(SETPOINT_KEYS)
 LAW_NAMES = ("stiffness", "inertia")
 
 _GAIN = {"oneOf": [{"type": "number", "minimum": 0}, {"type": "array", "items": {"type": "number"}},
@@ -79,12 +80,40 @@ def _finite_array(key: str, value, shape_hint: str) -> np.ndarray:
         a = np.array(value, dtype=float)
     except (TypeError, ValueError):
         raise SetpointError(f"{key} = {value!r}: must be numbers ({shape_hint})") from None
+    except OverflowError:  # a JSON integer beyond float64's range
+        raise SetpointError(f"{key} = {value!r}: every value must be finite") from None
     if not np.all(np.isfinite(a)):
         raise SetpointError(f"{key} = {value!r}: every value must be finite")
     return a
 
 
+# The fast path. A setpoint is parsed on the loop thread between its poll and the cycle's torques,
+# so its cost is setpoint latency; and a stream's messages come 10-100 cycles apart, so the code
+# runs cold every time: the verdict of an {"x0": ...} message took 80 us at p50 there with the
+# general path (numpy on 2-element arrays) alone, 45 us with this one (measured in the loop). The plain shapes a stream sends (a list of m JSON numbers, a number or
+# m numbers for a gain, inside the limits) are checked in plain Python and give the same arrays;
+# anything else, including every refusal, takes the general path, so the reasons are unchanged.
+def _plain_floats(value, m: int) -> list[float] | None:
+    """``value`` as m finite floats when it is a list of m JSON numbers (no bools), else None."""
+    if type(value) is not list or len(value) != m:
+        return None
+    out = []
+    for v in value:
+        t = type(v)
+        if t is int:
+            if not -1e300 < v < 1e300:  # float(v) could overflow
+                return None
+            v = float(v)
+        elif t is not float or not math.isfinite(v):
+            return None
+        out.append(v)
+    return out
+
+
 def _vector(key: str, value, m: int) -> np.ndarray:
+    f = _plain_floats(value, m)
+    if f is not None:
+        return np.array(f)
     a = _finite_array(key, value, f"a list of {m} numbers")
     if a.shape != (m,):
         raise SetpointError(f"{key} = {value!r}: must be a list of {m} numbers, got shape {a.shape}")
@@ -92,6 +121,12 @@ def _vector(key: str, value, m: int) -> np.ndarray:
 
 
 def _gain(key: str, value, m: int, max_value: float, unit: str) -> np.ndarray:
+    t = type(value)
+    if (t is float or t is int) and 0 <= value <= max_value:  # isotropic (no NaN: comparisons fail)
+        return float(value) * np.eye(m)
+    f = _plain_floats(value, m)
+    if f is not None and min(f) >= 0 and max(f) <= max_value:  # diagonal
+        return np.diag(f)
     a = _finite_array(key, value, f"a number, {m} numbers or an {m}x{m} matrix")
     if a.ndim == 0:
         a = float(a) * np.eye(m)
@@ -118,12 +153,15 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
             msg = json.loads(payload)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise SetpointError(f"setpoint is not valid JSON: {exc}") from None
+        except RecursionError:
+            raise SetpointError("setpoint is not valid JSON: nested too deeply") from None
     else:
         msg = payload
     if not isinstance(msg, dict):
         raise SetpointError(f"setpoint must be a JSON object with keys {list(SETPOINT_KEYS)}")
-    unknown = sorted(set(msg) - set(SETPOINT_KEYS))
+    unknown = msg.keys() - _KEY_SET
     if unknown:
+        unknown = sorted(unknown)
         raise SetpointError(f"unknown setpoint key(s) {unknown}; allowed are {list(SETPOINT_KEYS)}")
     if not msg:
         raise SetpointError(f"empty setpoint; give at least one of {list(SETPOINT_KEYS)}")
@@ -131,11 +169,10 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
     x0 = v0 = K = B = M = law = wrench = None
     if "x0" in msg:
         x0 = _vector("x0", msg["x0"], m)
-        lo, hi = np.array(limits.workspace_min_m), np.array(limits.workspace_max_m)
-        pos = x0[:len(lo)]
-        if np.any(pos < lo) or np.any(pos > hi):
+        lo, hi = limits.workspace_min_m, limits.workspace_max_m
+        if not all(a <= v <= b for v, a, b in zip(x0.tolist(), lo, hi)):  # the position part
             raise SetpointError(f"x0 = {x0.tolist()} is outside the workspace box "
-                                f"{list(lo)} .. {list(hi)} m")
+                                f"{[float(v) for v in lo]} .. {[float(v) for v in hi]} m")
     if "v0" in msg:
         v0 = _vector("v0", msg["v0"], m)
     if "K" in msg:
@@ -165,7 +202,7 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
     for key in ("posture_stiffness", "posture_damping"):
         if key in msg:
             v = msg[key]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not -math.inf < v < math.inf or v < 0:
                 raise SetpointError(f"{key} = {v!r}: must be a finite number >= 0")
             if v > limits.posture_gain_max:
                 raise SetpointError(f"{key} = {v!r}: exceeds the limit {limits.posture_gain_max:g}")
@@ -235,7 +272,8 @@ class Smoother:
         if req.x0 is None:
             return None
         npos = 3 if len(req.x0) == 6 else 2
-        step = float(np.linalg.norm(req.x0[:npos] - self.target.x0[:npos]))
+        # math.dist on lists: a fifth of np.linalg.norm's cost, on the loop thread per setpoint
+        step = math.dist(req.x0[:npos].tolist(), self.target.x0[:npos].tolist())
         if step > max_step_m:
             return (f"x0 = {req.x0.tolist()}: a step of {step:.4g} m from the current target "
                     f"{self.target.x0.tolist()}; at most {max_step_m:g} m is allowed in one setpoint")

@@ -140,3 +140,49 @@ def test_register_wires_the_sub_command():
     assert args.func is bench._cmd and args.quick and args.json and args.seconds == 1.0
     with pytest.raises(Exception, match="seconds"):
         bench.make_plan(True, 0.0)
+
+
+# --- --only -------------------------------------------------------------------------------------
+def test_only_selects_sections_and_brings_the_loop_when_needed():
+    assert bench.parse_sections(None) == tuple(bench.SECTIONS)
+    assert bench.parse_sections("setpoint") == ("setpoint",)
+    assert bench.parse_sections("profile, wake") == ("wake", "loop", "profile")  # in SECTIONS order
+    assert bench.make_plan(True, 1.0, "law").sections == ("law",)
+
+
+@pytest.mark.parametrize("only", ["nope", "setpoint,latency", ""])
+def test_only_refuses_an_unknown_section_naming_the_allowed_ones(only):
+    with pytest.raises(bench.HilError, match="allowed are wake, loop, recording, setpoint, scaling, law, profile"):
+        bench.make_plan(True, 1.0, only)
+    p = subprocess.run([sys.executable, "-m", "hil.bench", "--only", only], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and "allowed are wake, loop" in p.stderr, p.stderr
+
+
+def test_only_setpoint_measures_and_judges_that_section_alone(tmp_path):
+    out = tmp_path / "sp.md"
+    p = subprocess.run([sys.executable, "-m", "hil.bench", "--quick", "--seconds", "0.3", "--only", "setpoint",
+                        "--out", str(out)], capture_output=True, text=True, timeout=120)
+    r = json.loads(out.with_suffix(".json").read_text())
+    assert r["plan"]["sections"] == ["setpoint"] and "--only setpoint" in r["command"]
+    assert not {"loop", "cyclictest", "recording", "scaling", "profile", "law_vs_pinocchio"} & set(r)
+    assert [t["id"] for t in r["targets"]] == ["setpoint_latency"]
+    assert bench.unexplained(r) == []
+    assert p.returncode == (1 if r["errors"] else 0), p.stderr[-2000:]
+    md = out.read_text()
+    assert "## Setpoint latency" in md and "## The loop at 1 kHz" not in md and "Sections run (`--only`): setpoint" in md
+    sl = r["setpoint_latency"]
+    if sl:  # where the time goes: the taking cycle's setpoints phase, samples that waited through a stall
+        assert {"setpoints_phase_p50_us", "setpoints_phase_p99_us", "after_stall", "tail_after_stall"} <= set(sl)
+        assert 0 <= sl["tail_after_stall"] <= min(sl["tail"], sl["after_stall"])
+    if r["zenoh_raw"]:  # the reference: the probe's own payloads, key and publisher
+        assert r["zenoh_raw"]["samples"] == r["setpoint_latency"]["published"]
+
+
+def test_targets_judge_only_what_ran():
+    r = bench.Report()
+    r.update(setpoint_latency={"period_us": 1000.0, "p99_us": 1400.0}, setpoint_latency_p99_us=1400.0,
+             zenoh_raw_p99_us=500.0)
+    (t,) = bench.targets(r)
+    assert t["id"] == "setpoint_latency" and t["limit"] == 1500.0 and t["pass"] is True
+    assert bench.targets(bench.Report()) == []

@@ -157,3 +157,67 @@ def test_a_settled_smoother_returns_what_the_full_step_would():
         for a, b in zip(full, sp):
             np.testing.assert_array_equal(a, b)
         assert full.x0 is t.x0 and full.K is t.K
+
+
+# --- the fast path: plain JSON shapes checked without numpy give what the general path gives ------
+PLAIN = [
+    {"x0": [0.5, 0.3]}, {"x0": [0, 0]}, {"v0": [0.0, -0.1]}, {"wrench": [1.5, -2]},
+    {"K": 400}, {"K": 400.5}, {"K": 0}, {"K": [400, 200.5]}, {"B": [0, 30]}, {"M": 2}, {"M": [2, 3.0]},
+    {"x0": [0.9, -0.9], "v0": [0, 0], "K": [[300, 10], [10, 300]], "B": 20},
+]
+
+
+def _general(msg):
+    """The same message with every list a tuple: only the general (numpy) path takes tuples."""
+    def tup(v):
+        return tuple(tup(x) for x in v) if isinstance(v, list) else v
+    return parse_setpoint({k: tup(v) for k, v in msg.items()}, CFG.limits, 2)
+
+
+@pytest.mark.parametrize("msg", PLAIN, ids=[json.dumps(m) for m in PLAIN])
+def test_the_fast_path_gives_the_general_paths_arrays(msg):
+    fast, general = parse(msg), _general(msg)
+    for name in ("x0", "v0", "K", "B", "M", "wrench"):
+        a, b = getattr(fast, name), getattr(general, name)
+        if b is None:
+            assert a is None
+        else:
+            assert a.dtype == np.float64 and a.shape == b.shape
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("msg,reason", [
+    ({"x0": [0.5, False]}, None),  # a bool is not a plain number: the general path (as before) takes it
+    ({"K": -1}, "positive semi-definite"), ({"K": [300, -1]}, "positive semi-definite"),
+    ({"K": 5001}, "exceeds the limit 5000 N/m"), ({"B": [1, 501]}, "exceeds the limit 500 N s/m"),
+    ({"x0": [0.95, 0.0]}, r"outside the workspace box \[-0.9, -0.9\] .. \[0.9, 0.9\] m"),
+])
+def test_what_the_fast_path_does_not_take_is_judged_as_before(msg, reason):
+    if reason is None:
+        np.testing.assert_array_equal(parse(msg).x0, [0.5, 0.0])
+    else:
+        with pytest.raises(SetpointError, match=reason):
+            parse(msg)
+
+
+@pytest.mark.parametrize("text", [
+    '{"x0": [1' + "0" * 400 + ', 0]}', '{"x0": [-1' + "0" * 400 + ', 0]}', '{"K": 1' + "0" * 400 + '}',
+    '{"K": [[1' + "0" * 400 + ', 0], [0, 1]]}', '{"posture_stiffness": 1' + "0" * 400 + '}',
+])
+def test_an_integer_beyond_float_range_is_refused_not_raised(text):
+    """A JSON integer too large for a float made numpy raise OverflowError, which is not a
+    SetpointError: it would have left the loop's poll. It is refused with a reason."""
+    with pytest.raises(SetpointError, match="finite|exceeds the limit"):
+        parse_setpoint(text, CFG.limits, 2, 2)
+
+
+def test_json_nested_too_deeply_is_refused_not_raised():
+    with pytest.raises(SetpointError, match="not valid JSON"):
+        parse('{"x0": ' + "[" * 200_000 + "]" * 200_000 + "}")
+
+
+def test_step_error_measures_the_position_step():
+    sm = Smoother(CFG.controller, np.array([0.4, 0.4]))  # target x0 = the config's (0.45, 0.55)
+    ok = SetpointRequest(x0=np.array([0.45 + 0.18, 0.55 + 0.24]))  # 0.3 m exactly
+    assert sm.step_error(ok, 0.3) is None
+    assert "a step of 0.3 m" in sm.step_error(ok, 0.2999)

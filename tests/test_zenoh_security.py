@@ -57,3 +57,61 @@ def test_unusable_config_file_is_named(tmp_path):
     broken = _write(tmp_path / "broken.json5", "{ this is not json5")
     with pytest.raises(ConfigError, match="broken.json5.*not a usable Zenoh config"):
         session_config(config_file=broken)
+
+
+def test_poll_gives_every_waiting_setpoint_its_verdict_and_its_own_key():
+    """SetpointServer.poll on loopback: nothing waiting is one empty list; then every sample, in
+    order, validated, with the key it was put on (a put on a wildcard key reaches it too)."""
+    import dataclasses
+    import time
+
+    from hil.config import embedded_default
+    from hil.zenoh_io import SetpointServer
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = embedded_default()
+    cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, listen=(endpoint,), connect=()))
+    server = SetpointServer(cfg, 2)
+    server.open()
+    other = zenoh.open(session_config(connect=(endpoint,)))
+    try:
+        assert server.poll() == []
+        robot = cfg.robot.name
+        pub = other.declare_publisher(f"hil/{robot}/setpoint")
+        deadline = time.monotonic() + 5.0
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        pub.put(b'{"x0": [0.5, 0.3]}')
+        pub.put(b'{"x0": [1e400, 0]}')
+        other.put(f"hil/{robot}/*", b'{"K": 100}')
+        got = []
+        while len(got) < 3 and time.monotonic() < deadline:
+            got += server.poll()
+            time.sleep(0.01)
+        assert [m.source for m in got] == [f"hil/{robot}/setpoint"] * 2 + [f"hil/{robot}/*"]
+        assert got[0].request is not None and list(got[0].request.x0) == [0.5, 0.3] and got[0].error is None
+        assert got[1].request is None and "finite" in got[1].error and got[1].raw == '{"x0": [1e400, 0]}'
+        assert got[2].request is not None and got[2].request.K[0, 0] == 100.0
+        pub.undeclare()
+    finally:
+        other.close()
+        server.close()
+
+
+@pytest.mark.parametrize("raw,ok", [
+    (b'{"x0": [0.5, 0.3]}', True), ('{"x0": [0.5, 0.3]}'.encode("utf-16"), True),
+    ('{"x0": [0.5, 0.3]}'.encode("utf-16-le"), True), (b'\xef\xbb\xbf{"x0": [0.5, 0.3]}', True),
+    (b'{"x0": [0.5, \xff]}', False), (b'{"law": "\xff"}', False),
+])
+def test_verdict_reads_every_encoding_json_reads(raw, ok):
+    """The verdict parses plain UTF-8 from its text (one decode), and anything else from the bytes
+    as json does (UTF-16/32, a BOM); bytes that are not text are refused, named as not JSON."""
+    from hil.config import embedded_default
+    from hil.zenoh_io import SetpointServer
+
+    m = SetpointServer(embedded_default(), 2).verdict("hil/demo-arm/setpoint", raw)
+    assert (m.request is not None) == ok and (m.error is None) == ok
+    if ok:
+        assert list(m.request.x0) == [0.5, 0.3]
+    else:
+        assert "not valid JSON" in m.error and "\ufffd" in m.raw
