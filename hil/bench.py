@@ -394,16 +394,18 @@ def cyclictest(seconds: float, period_us: int, cpu: int | None, fifo_priority: i
             "cpu": cpu, "command": " ".join(cmd[1:])}
 
 
-def python_probe(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, dma_latency_us: int) -> dict:
+def python_probe(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, dma_latency_us: int,
+                 fifo_priority: int = 0) -> dict:
     """A bare Python loop with the loop's wait (sleep to ``spin_ns`` before the deadline, then spin;
-    ``spin_ns = 0``: sleep only, like cyclictest) and the loop's skip rule, doing no work."""
+    ``spin_ns = 0``: sleep only, like cyclictest), the loop's skip rule and scheduling policy,
+    doing no work."""
     from hil import rt
 
     cpus = os.sched_getaffinity(0)
     n = max(1, int(round(seconds * 1e9 / period_ns)))
     late = np.empty(n)
     clock, sleep = time.monotonic_ns, time.sleep
-    rt.apply(cpu, 0, False, None, dma_latency_us)
+    rt.apply(cpu, fifo_priority, False, None, dma_latency_us)
     try:
         t_next = clock() + period_ns
         for k in range(n):
@@ -810,9 +812,10 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
             report["cyclictest"] = ct
             report["cyclictest_p99_us"] = ct["p99_us"] if ct else None
             report["python_probes"] = {
-                "sleep": python_probe(plan.seconds, period_ns, 0, cpu, lc.cpu_dma_latency_us),
+                "sleep": python_probe(plan.seconds, period_ns, 0, cpu, lc.cpu_dma_latency_us,
+                                      lc.sched_fifo_priority),
                 "sleep_spin": python_probe(plan.seconds, period_ns, int(lc.spin_us * 1e3), cpu,
-                                           lc.cpu_dma_latency_us),
+                                           lc.cpu_dma_latency_us, lc.sched_fifo_priority),
             }
 
         cases = []

@@ -61,6 +61,7 @@ def pin_other_threads(rest: set[int], report: RtReport) -> None:
 
 
 _qos_fd: int | None = None
+_saved_policy: tuple | None = None  # (policy, sched_param) of the loop thread before apply()
 
 
 def hold_cpu_latency(max_us: int, report: RtReport) -> None:
@@ -82,7 +83,7 @@ def hold_cpu_latency(max_us: int, report: RtReport) -> None:
 def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, writer_pid: int | None,
           cpu_latency_us: int = -1) -> RtReport:
     """Apply the settings to the calling thread (the loop); returns what took effect."""
-    global _saved_affinity
+    global _saved_affinity, _saved_policy
     report = RtReport()
     hold_cpu_latency(cpu_latency_us, report)
     if cpu is not None:
@@ -101,7 +102,9 @@ def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, writer_pid: in
         report.refused.append("CPU affinity: only one CPU available")
     if fifo_priority > 0:
         try:
+            saved = os.sched_getscheduler(0), os.sched_getparam(0)
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            _saved_policy = saved
             report.applied.append(f"SCHED_FIFO priority {fifo_priority}")
         except OSError as exc:
             report.refused.append(f"SCHED_FIFO priority {fifo_priority}: {exc.strerror}")
@@ -133,9 +136,17 @@ _saved_affinity: dict[int, set[int]] | None = None
 
 def restore() -> None:
     """Undo what :func:`apply` changed: gc.freeze, the PM QoS request, and the CPU pinning of
-    this thread and the others (so a second run in the same process can pin again)."""
-    global _qos_fd, _saved_affinity
+    this thread and the others (so a second run in the same process can pin again), and this
+    thread's scheduling policy (a process that runs a loop, then other work, does that work at
+    its own priority, not the loop's SCHED_FIFO)."""
+    global _qos_fd, _saved_affinity, _saved_policy
     gc.unfreeze()
+    if _saved_policy is not None:
+        try:
+            os.sched_setscheduler(0, _saved_policy[0], _saved_policy[1])
+        except OSError:
+            pass
+        _saved_policy = None
     if _saved_affinity is not None:
         for tid, cpus in _saved_affinity.items():
             try:

@@ -72,13 +72,17 @@ def test_a_small_ring_wraps_and_overflows_into_the_backlog_in_order(tmp_path):
 
 
 def test_a_record_that_ends_exactly_at_the_end_of_the_ring(tmp_path):
-    """Capacity = the metadata record + 7 cycle records: the 7th ends at the ring's last byte
-    and the next lap starts without a wrap marker."""
+    """Capacity = the metadata record + n cycle records (n >= 7, and enough that the metadata,
+    which carries the config's text, fits in half the ring as the recorder asks): the n-th ends
+    at the ring's last byte and the next lap starts without a wrap marker."""
     spec = SyntheticSpec(duration_s=0.2, pulses=())
     meta = run_meta(spec)
     c0 = next(iter(synthetic_cycles(spec)))
     size = CYCLE_FRAMES_HEADER.size + c0.values.nbytes + len(b"".join(c0.frames))
-    cap = RECORD_HEADER.size + len(json.dumps(meta).encode()) + 7 * size
+    meta_size = RECORD_HEADER.size + len(json.dumps(meta).encode())
+    n = max(7, -(-meta_size // size) + 1)
+    assert 200 // n > 5, "the test needs more than 5 laps in its 200 cycles"
+    cap = meta_size + n * size
     rec = Recorder(tmp_path / "exact.mcap", meta, ring_bytes=cap)
     laps, at_end = set(), 0
     for c in synthetic_cycles(spec):

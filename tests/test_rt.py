@@ -40,3 +40,16 @@ def test_pinning_moves_other_threads_off_the_loop_cpu():
         os.sched_setaffinity(0, before)
         stop.set()
         other.join()
+
+
+def test_restore_gives_the_thread_back_its_scheduling_policy():
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    report = rt.apply(cpu=None, fifo_priority=10, lock_memory=False, writer_pid=None)
+    try:
+        if "SCHED_FIFO priority 10" in report.applied:
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO
+        else:  # not root: refused, and said so
+            assert any("SCHED_FIFO priority 10" in r for r in report.refused)
+    finally:
+        rt.restore()
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
