@@ -1161,8 +1161,9 @@ def _md_where(r: dict) -> list[str]:
         out += [f"**Record hand-off, {prof['cprofile']['model']}**: the `record` phase, {_pp(rp)} µs at p50 / p99, is "
                 f"`Recorder.cycle` (headers packed and the record and its frames copied into the shared-memory ring "
                 f"the writer process reads; no system call), {_pp(rp, 'recorder_cycle_')} µs, plus about "
-                f"{rp['filling_p50_us']:.1f} µs at p50 of packing the cycle's values (`ControlLoop._pack_values`) "
-                "before it.", ""]
+                f"{rp['filling_p50_us']:.1f} µs at p50 before it: the record's header and the loop's timing "
+                "statistics (the values are written into the cycle record as the cycle runs, "
+                "`logs.schema.CycleBuffer`; `ControlLoop._pack_values` packs them only on its fallback path).", ""]
     if "setpoint_latency" in failed and r.get("setpoint_latency"):
         sl = r["setpoint_latency"]
         c2 = next((c for c in _main_cases(r) if c["model"] == "2-link"), None) if "loop" in r else None
