@@ -228,6 +228,24 @@ class FrameCodec:
         body.append(f"    return [{', '.join(out)}]")
         return self._build("decode_values", "data", body, ns)
 
+    def encoder_terms(self, value_of, tag: str, ns: dict) -> tuple[list[str], list[str]]:
+        """Source pieces of a generated encoder, one per signal: its range check (false for NaN)
+        and its raw field, ``((round(...) & mask) << start)``. ``value_of(k, name)``: the source
+        expression of signal k's value; the limits, scales and offsets go into ``ns`` as
+        ``_lo<tag><k>``, ``_hi``, ``_s``, ``_o``."""
+        checks, terms = [], []
+        for k, (name, start, mask, scale, offset, identity, lo, hi) in enumerate(self._enc):
+            v, key = value_of(k, name), f"{tag}{k}"
+            ns[f"_lo{key}"], ns[f"_hi{key}"] = lo, hi
+            checks.append(f"_lo{key} <= {v} <= _hi{key}")  # also false for NaN
+            if identity:
+                r = f"round({v})"
+            else:
+                ns[f"_s{key}"], ns[f"_o{key}"] = scale, offset
+                r = f"round(({v} - _o{key}) / _s{key})"
+            terms.append(f"(({r} & {mask}) << {start})")
+        return checks, terms
+
     def _compile_encoder(self):
         """``encode_seq`` as one generated function (module doc); anything unusual (a value out
         of range, NaN, not a number, the wrong count) goes to ``_encode_checked``, which raises."""
@@ -239,16 +257,7 @@ class FrameCodec:
             body.append("        if len(values): raise ValueError")
         else:
             body.append(f"        {', '.join(names)}, = values")
-        checks, terms = [], []
-        for k, (_name, start, mask, scale, offset, identity, lo, hi) in enumerate(self._enc):
-            ns[f"_lo{k}"], ns[f"_hi{k}"] = lo, hi
-            checks.append(f"_lo{k} <= v{k} <= _hi{k}")  # also false for NaN
-            if identity:
-                r = f"round(v{k})"
-            else:
-                ns[f"_s{k}"], ns[f"_o{k}"] = scale, offset
-                r = f"round((v{k} - _o{k}) / _s{k})"
-            terms.append(f"(({r} & {mask}) << {start})")
+        checks, terms = self.encoder_terms(lambda k, _name: f"v{k}", "", ns)
         terms.append(f"((counter & 15) << {self._counter_shift})")
         body.append(f"        ok = {' and '.join(checks) if checks else 'True'}")
         body += ["        if ok:", f"            raw = {' | '.join(terms)}",

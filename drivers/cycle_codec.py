@@ -165,17 +165,9 @@ class CycleCodec:
         checks, raws = [], []
         for j, (fid, _encode, _mode_first) in enumerate(self._tq):
             c = protocol.codec(fid)
-            terms = []
-            for name, start, mask, scale, offset, identity, lo, hi in c._enc:
-                v = "mode" if name == "Mode" else f"t{j}"
-                ns[f"_lo{j}_{name}"], ns[f"_hi{j}_{name}"] = lo, hi
-                checks.append(f"_lo{j}_{name} <= {v} <= _hi{j}_{name}")  # also false for NaN
-                if identity:
-                    r = f"round({v})"
-                else:
-                    ns[f"_s{j}_{name}"], ns[f"_o{j}_{name}"] = scale, offset
-                    r = f"round(({v} - _o{j}_{name}) / _s{j}_{name})"
-                terms.append(f"(({r} & {mask}) << {start})")
+            tau_j = f"t{j}"
+            checks_j, terms = c.encoder_terms(lambda _k, name: "mode" if name == "Mode" else tau_j, f"{j}_", ns)
+            checks += checks_j
             terms.append(f"((c{j} & 15) << {c._counter_shift})")
             raws.append(f"            r{j} = {' | '.join(terms)}")
         body += [f"        ok = {' and '.join(checks)}", "        if ok:", *raws,
