@@ -225,31 +225,24 @@ def host_realtime(priority: int):
     else, as the processes under test do inside the guest. A 0 held in /dev/cpu_dma_latency keeps
     the host's CPUs out of deep idle states while the guest sleeps between cycles (as the loop
     itself asks on a normal machine, [loop] cpu_dma_latency_us)."""
-    said = []
-    preexec = None
-    if priority > 0:
-        try:
-            os.sched_param(priority)
-            lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
-        except (OSError, AttributeError) as exc:
-            lo = hi = None
-            said.append(f"SCHED_FIFO unavailable ({exc})")
-        if lo is not None:
-            if not lo <= priority <= hi:
-                raise RunnerError(f"--host-priority {priority}: allowed are 0 (off) or {lo}..{hi}")
-            try:  # check now, in the runner, rather than fail silently in the child
-                old = os.sched_getscheduler(0), os.sched_getparam(0)
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-                os.sched_setscheduler(0, old[0], old[1])
-
-                def preexec():
-                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-                said.append(f"UML at SCHED_FIFO {priority} on the host")
-            except PermissionError:
-                said.append(f"SCHED_FIFO {priority} refused (not root): UML runs at normal priority")
-    pm_qos = None
     if priority <= 0:
         return None, None, "host real-time settings off (--host-priority 0)"
+    said = []
+    preexec = None
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= priority <= hi:
+        raise RunnerError(f"--host-priority {priority}: allowed are 0 (off) or {lo}..{hi}")
+    try:  # check now, in the runner, rather than fail silently in the child
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, old[0], old[1])
+
+        def preexec():
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        said.append(f"UML at SCHED_FIFO {priority} on the host")
+    except PermissionError:
+        said.append(f"SCHED_FIFO {priority} refused (not root): UML runs at normal priority")
+    pm_qos = None
     try:
         pm_qos = open("/dev/cpu_dma_latency", "wb", buffering=0)
         pm_qos.write((0).to_bytes(4, "little"))
@@ -259,7 +252,7 @@ def host_realtime(priority: int):
             pm_qos.close()
             pm_qos = None
         said.append(f"host PM QoS not held ({exc.strerror})")
-    return preexec, pm_qos, "; ".join(said) if said else "host real-time settings off"
+    return preexec, pm_qos, "; ".join(said)
 
 
 def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path, limit_s: float,
