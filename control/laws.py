@@ -72,33 +72,15 @@ def stiffness_damping(
     same ``out`` (the loop passes views into its cycle record, so the record needs no packing).
     After an exception their contents are undefined.
     """
-    if out is not None:
-        return _stiffness_damping_into(model, q, dq, sp, gravity_compensation, friction, out)
-    kin = model.kinematics(q, dq, drift=False)  # the law needs no J̇ω
-    K, B = sp.K, sp.B
-    e = model.task_error(sp.x0, kin.x, kin.R)
-    f_el = K.dot(e) if type(K) is np.ndarray else apply_relation(K, e)  # (apply_relation, inline)
-    de = sp.v0 - kin.v
-    f_vi = B.dot(de) if type(B) is np.ndarray else apply_relation(B, de)
-    tau_imp = kin.J.T.dot(f_el + f_vi)  # ndarray.dot: the same bits as @, half the call overhead
-    tau_g = model.gravity(q) if gravity_compensation else np.zeros(model.nv)
-    tau = tau_imp + tau_g
-    if friction is None:
-        tau_f = np.zeros(model.nv)
-    else:
-        tau_f = np.asarray(friction(dq), dtype=float)
-        tau = tau + tau_f
-    finite_or_raise(tau, q, dq, "stiffness_damping")
-    return StiffnessTerms(kin.x, kin.v, f_el, f_vi, tau_imp, tau_g, tau, tau_f, kin.J)
-
-
-def _stiffness_damping_into(model, q, dq, sp, gravity_compensation, friction, out) -> StiffnessTerms:
-    """stiffness_damping, each term written into ``out`` (the same operations, in place)."""
+    if out is None:
+        m, n = model.task_dim, model.nv
+        out = StiffnessTerms(np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(n), np.empty(n),
+                             np.empty(n))
     x, v, f_el, f_vi, tau_imp, tau_g, tau = out[:7]
-    kin = model.kinematics(q, dq, drift=False, out=(x, v))
+    kin = model.kinematics(q, dq, drift=False, out=(x, v))  # the law needs no J̇ω
     K, B = sp.K, sp.B
     e = model.task_error(sp.x0, x, kin.R)
-    if type(K) is np.ndarray:
+    if type(K) is np.ndarray:  # (apply_relation, inline)
         K.dot(e, out=f_el)
     else:
         f_el[...] = apply_relation(K, e)
@@ -107,7 +89,7 @@ def _stiffness_damping_into(model, q, dq, sp, gravity_compensation, friction, ou
         B.dot(de, out=f_vi)
     else:
         f_vi[...] = apply_relation(B, de)
-    kin.J.T.dot(f_el + f_vi, out=tau_imp)
+    kin.J.T.dot(f_el + f_vi, out=tau_imp)  # ndarray.dot: the same bits as @, half the call overhead
     if gravity_compensation:
         model.gravity(q, out=tau_g)
     else:

@@ -285,7 +285,7 @@ class BusHealth:
 # --- frames ------------------------------------------------------------------------------------
 class Frame(can.Message):
     """A :class:`can.Message` of this project's kind (standard 11-bit ID, data frame, CAN FD with
-    bit-rate switch when ``is_fd``), built in ~0.2 us instead of ``can.Message(...)``'s ~0.7 us
+    bit-rate switch when ``is_fd``; by default, when longer than 8 bytes), built in ~0.2 us instead of ``can.Message(...)``'s ~0.7 us
     (measured here): a control cycle of the 7-DOF arm builds 17. Every attribute of a
     ``can.Message`` is set, so buses, python-can's tools and ``copy`` treat it as one. ``data``
     is kept as given (the codecs' ``bytes``, which nobody can change after sending), not copied
@@ -293,7 +293,9 @@ class Frame(can.Message):
 
     __slots__ = ()
 
-    def __init__(self, arbitration_id: int, data: bytes, is_fd: bool = False, timestamp: float = 0.0):
+    def __init__(self, arbitration_id: int, data: bytes, is_fd: bool | None = None, timestamp: float = 0.0):
+        if is_fd is None:
+            is_fd = len(data) > 8
         self.timestamp = timestamp
         self.arbitration_id = arbitration_id
         self.is_extended_id = False
@@ -307,10 +309,6 @@ class Frame(can.Message):
         self.data = data
         self.dlc = len(data)
 
-
-def frame(frame_id: int, data: bytes) -> Frame:
-    """The message for ``(frame_id, data)``: CAN FD with bit-rate switch when longer than 8 bytes."""
-    return Frame(frame_id, data, len(data) > 8)
 
 
 # --- sending that never raises ------------------------------------------------------------------
@@ -413,7 +411,7 @@ class SafeSender:
 
     def send_frame(self, frame_id: int, data: bytes) -> bool:
         """Send one ``(frame_id, data)``; frames longer than 8 bytes go as CAN FD with BRS."""
-        return self.send(Frame(frame_id, data, len(data) > 8))
+        return self.send(Frame(frame_id, data))
 
     def send_frames(self, frames: Iterable[tuple[int, bytes]]) -> int:
         """Send every frame (a failure does not stop the rest); returns how many were sent."""

@@ -29,6 +29,17 @@ from drivers.e2e import _TABLE, crc8_init_for, crc16_init_for
 from hil.errors import CrcError, EncodeRangeError, FrameLengthError, ProtocolError
 
 
+
+def generate(name: str, args: str, body: list[str], ns: dict, filename: str):
+    """The function ``def name(args):`` with the source lines ``body``, compiled in the namespace
+    ``ns`` (under ``filename`` in tracebacks); its source is kept as ``__source__`` for
+    inspection and the tests. Every generated codec and feed function is made here."""
+    src = f"def {name}({args}):\n" + "\n".join(body) + "\n"
+    exec(compile(src, filename, "exec"), ns)
+    fn = ns[name]
+    fn.__source__ = src
+    return fn
+
 class FrameCodec:
     """Encode and decode one message of the DBC (see the module doc)."""
 
@@ -272,10 +283,6 @@ class FrameCodec:
         return self._build("encode_seq", "counter, values", body, ns)
 
     def _build(self, name: str, args: str, body: list[str], ns: dict):
-        src = f"def {name}({args}):\n" + "\n".join(body) + "\n"
-        code = compile(src, f"<{self.name} {name}>", "exec")
-        exec(code, ns)
-        fn = ns[name]
+        fn = generate(name, args, body, ns, f"<{self.name} {name}>")
         fn.__doc__ = getattr(FrameCodec, name).__doc__
-        fn.__source__ = src  # for inspection and the tests
         return fn

@@ -34,7 +34,7 @@ import can
 import numpy as np
 
 from drivers.bus import Frame
-from drivers.codec import _TABLE
+from drivers.codec import _TABLE, generate
 from drivers.e2e import COUNTER_MODULO, E2EStatus
 from drivers.protocol import (
     ID_FT_FD,
@@ -61,6 +61,26 @@ _DRIVE_STATES = tuple(DriveState(i) for i in range(4))
 _FT_STATUSES = tuple(FtStatus(i) for i in range(3))  # a tuple index, not an Enum call (~0.5 us)
 _STATE, _STATE_FD, _FT, _HEARTBEAT = "state", "state_fd", "ft", "heartbeat"  # kinds of frame read
 
+
+
+def _counter_check_source(fid: int, counter: str, kind: str) -> list[str]:
+    """Source lines of a generated feed: the end-to-end counter check of frame ``fid`` (the
+    general path's _classify: repeated, out of sequence against the SYNC's expectation or
+    beyond max_delta), rejecting as ``kind``; then the counter kept and the frame counted."""
+    return [
+        f"    counter = {counter}",
+        f"    last = _last.get({fid})",
+        "    if counter == last:",
+        f"        return _reject({fid}, REPEATED, {kind}) or REPEATED",
+        "    expect = col._expect",
+        "    if expect is not None:",
+        "        if counter != expect:",
+        f"            return _reject({fid}, WRONG_SEQUENCE, {kind}) or WRONG_SEQUENCE",
+        "    elif last is not None and (counter - last) % M > col.max_delta:",
+        f"        return _reject({fid}, WRONG_SEQUENCE, {kind}) or WRONG_SEQUENCE",
+        f"    _last[{fid}] = counter",
+        f"    _ok[{fid}] += 1",
+    ]
 
 class TxCounters(dict):
     """The last E2E counter sent, per frame ID (a plain dict: ``{frame_id: 0..15}``)."""
@@ -183,11 +203,7 @@ class CycleCodec:
                 body.append(f"    d{j} = (r{j} | _crc16(b[2:], {c._crc_init})).to_bytes({L}, 'little')")
             out.append(f"({fid}, d{j})")
         body.append(f"    return [{', '.join(out)}]")
-        src = "def command_batch(tau, mode, counters):\n" + "\n".join(body) + "\n"
-        exec(compile(src, "<command_batch>", "exec"), ns)
-        fn = ns["command_batch"]
-        fn.__source__ = src
-        return fn
+        return generate("command_batch", "tau, mode, counters", body, ns, "<command_batch>")
 
     # --- what the loop sends -------------------------------------------------------------------
     def sync_frame(self, counters: MutableMapping[int, int]) -> tuple[int, bytes]:
@@ -237,7 +253,7 @@ class CycleCodec:
         """A python-can message for ``(frame_id, data)``: CAN FD with bit-rate switch where the
         DBC says the frame is FD (a :class:`~drivers.bus.Frame`, a ``can.Message`` built in a
         third of the time). Constructing a message is not I/O; sending it is the bus's."""
-        return Frame(frame_id, data, len(data) > 8)
+        return Frame(frame_id, data)
 
     # --- what the loop reads -------------------------------------------------------------------
     def expected_reply_ids(self) -> frozenset[int]:
@@ -426,18 +442,7 @@ class ReplyCollector:
         i_counter, i_state = codec.counter_index, codec.index["State"]
         i_pos, i_vel = codec.index["Position"], codec.index["Velocity"]
         body += [
-            f"    counter = {values[i_counter]}",
-            f"    last = _last.get({fid})",
-            "    if counter == last:",
-            f"        return _reject({fid}, REPEATED, _STATE) or REPEATED",
-            "    expect = col._expect",
-            "    if expect is not None:",
-            "        if counter != expect:",
-            f"            return _reject({fid}, WRONG_SEQUENCE, _STATE) or WRONG_SEQUENCE",
-            "    elif last is not None and (counter - last) % M > col.max_delta:",
-            f"        return _reject({fid}, WRONG_SEQUENCE, _STATE) or WRONG_SEQUENCE",
-            f"    _last[{fid}] = counter",
-            f"    _ok[{fid}] += 1",
+            *_counter_check_source(fid, values[i_counter], "_STATE"),
             f"    q[{j}] = {values[i_pos]}",
             f"    dq[{j}] = {values[i_vel]}",
             f"    ds[{j}] = _DS[({values[i_state]}) & 3]",
@@ -446,11 +451,7 @@ class ReplyCollector:
             f"    got.add({fid})",
             "    return OK",
         ]
-        src = "def feed(data):\n" + "\n".join(body) + "\n"
-        exec(compile(src, f"<feed {codec.name}>", "exec"), ns)
-        fn = ns["feed"]
-        fn.__source__ = src
-        return fn
+        return generate("feed", "data", body, ns, f"<feed {codec.name}>")
 
     def _compile_ft_feed(self, fid: int, layout: tuple, codec):
         """feed() for one classic F/T half as one function: decode, classify (a sample frame),
@@ -463,18 +464,7 @@ class ReplyCollector:
                   OK=OK, _FT=_FT, col=self, _last=self._last, _ok=self._ok, got=self._got, M=COUNTER_MODULO,
                   _ST=_FT_STATUSES, FAULT=FtStatus.FAULT, SAT=FtStatus.SATURATED, FT_OK=FtStatus.OK)
         body += [
-            f"    counter = {values[codec.counter_index]}",
-            f"    last = _last.get({fid})",
-            "    if counter == last:",
-            f"        return _reject({fid}, REPEATED, _FT) or REPEATED",
-            "    expect = col._expect",
-            "    if expect is not None:",
-            "        if counter != expect:",
-            f"            return _reject({fid}, WRONG_SEQUENCE, _FT) or WRONG_SEQUENCE",
-            "    elif last is not None and (counter - last) % M > col.max_delta:",
-            f"        return _reject({fid}, WRONG_SEQUENCE, _FT) or WRONG_SEQUENCE",
-            f"    _last[{fid}] = counter",
-            f"    _ok[{fid}] += 1",
+            *_counter_check_source(fid, values[codec.counter_index], "_FT"),
             f"    got.add({fid})",
             f"    s = {values[i_status]}",
         ]
@@ -496,11 +486,7 @@ class ReplyCollector:
             "        col._ft_halves = [None, None]",
             "    return OK",
         ]
-        src = "def feed(data):\n" + "\n".join(body) + "\n"
-        exec(compile(src, f"<feed {codec.name}>", "exec"), ns)
-        fn = ns["feed"]
-        fn.__source__ = src
-        return fn
+        return generate("feed", "data", body, ns, f"<feed {codec.name}>")
 
     def _reject(self, frame_id: int, status: E2EStatus, kind: str) -> None:
         self._counts[(frame_id, status)] += 1

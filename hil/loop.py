@@ -214,7 +214,7 @@ class ControlLoop(OperatorMixin):
         bytes, as ``CycleCodec.to_message``), as one batch; returns the clock after the last one
         [ns], which is also the time the recorder gets for them (one clock read per batch: in
         User-Mode Linux, where the vcan tests run, every clock read is a system call of 10-35 us)."""
-        oks = self.sender.send_many([Frame(fid, data, len(data) > 8) for fid, data in frames])
+        oks = self.sender.send_many([Frame(fid, data) for fid, data in frames])
         t_ns = time.monotonic_ns()
         if self.recorder is None:
             return t_ns
@@ -397,7 +397,7 @@ class ControlLoop(OperatorMixin):
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
             for fid, data in self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx):
-                Frame(fid, data, len(data) > 8)
+                Frame(fid, data)
             if self.recorder is not None:
                 if self._staged(terms, sp, res.tau, law, wrench, posture):
                     STAGE_HEAD.pack_into(self._stage, STAGE_HEADER_AT, KIND_CYCLE_FRAMES, self._len0, 0,
@@ -488,15 +488,8 @@ class ControlLoop(OperatorMixin):
             if missing > 65535:
                 missing = 65535
             # The recorder copies the record into its ring at once (no system call, nothing
-            # kept): the stage is refilled next cycle. (_staged, inline: the common case.)
-            b = self._buf
-            if terms.tau is b.tau_cmd and not self._spill:
-                c = self._static_cache
-                if (sp is not c[0] or law != c[1] or wrench is not c[2] or posture[0] is not c[3]
-                        or posture[1] != c[4] or posture[2] != c[5]):
-                    self._static(sp, law, wrench, posture)
-                if res.tau is not b.tau_limited:
-                    b.tau_limited[...] = res.tau
+            # kept): the stage is refilled next cycle.
+            if self._staged(terms, sp, res.tau, law, wrench, posture):
                 nf = self._foff - self._fbase
                 STAGE_HEAD.pack_into(self._stage, STAGE_HEADER_AT, KIND_CYCLE_FRAMES, self._len0 + nf, nf,
                                      k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing,
@@ -616,8 +609,7 @@ class ControlLoop(OperatorMixin):
         self._static_cache = (sp, law, wrench, p, posture[1], posture[2], *new)
 
     def _staged(self, terms, sp, tau_limited, law, wrench, posture) -> bool:
-        """Complete the staged record's values but the timing; False when they cannot be staged
-        (the cycle's hand-off does the same inline).
+        """Complete the staged record's values but the timing; False when they cannot be staged.
         When the law wrote its terms into the record buffer (``terms.tau is _buf.tau_cmd``; q,
         dq and F_int are there from the collector) only the setpoint's values (when they
         changed: _static) and the limited torque are missing. Otherwise (another law, a failed

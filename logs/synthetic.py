@@ -8,6 +8,7 @@ to a bus can be checked frame by frame. Used by the tests and by ``logs.bench``.
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from typing import Iterator, NamedTuple
@@ -15,8 +16,9 @@ from typing import Iterator, NamedTuple
 import numpy as np
 
 from hil.config import embedded_default_text
+from logs.reader import LogFile
 from logs.recorder import Recorder
-from logs.schema import FRAME_TX, CycleLayout
+from logs.schema import FRAME_TX, TOPIC_CAN, TOPIC_CYCLE, TOPIC_PERTURBATION, CycleLayout
 
 # Frames per synthetic cycle: (id, direction flag, offset after the cycle start [ns])
 FRAME_PLAN = ((0x080, FRAME_TX, 5_000), (0x181, 0, 120_000), (0x182, 0, 135_000),
@@ -100,6 +102,31 @@ def integrate(spec: SyntheticSpec, force: np.ndarray) -> tuple[np.ndarray, np.nd
 def frame_data(k: int, j: int) -> bytes:
     """Known payload of frame j of cycle k: the cycle index and the frame's place."""
     return bytes([k & 0xFF, (k >> 8) & 0xFF, (k >> 16) & 0xFF, j, 0xA5, 0x5A, j * 17 & 0xFF, 0x00])
+
+
+class ReadBack(NamedTuple):
+    """What :func:`read_back` finds in a recorded synthetic run."""
+
+    log: LogFile
+    cycles: list[int]  # the cycle index of every /hil/cycle message, in file order
+    frame_cycles: list[int]  # the cycle each /hil/can frame belongs to (frame_data), in file order
+    perturbations: int  # /hil/perturbation messages
+
+
+def read_back(path) -> ReadBack:
+    """Read a recorded synthetic run back: the cycles, and the cycle each frame carries in its
+    first three bytes (:func:`frame_data`); for checks that nothing was lost or reordered."""
+    lf = LogFile(path)
+    cycles, frames, perts = [], [], 0
+    for ch, m in lf.messages():
+        if ch.topic == TOPIC_CYCLE:
+            cycles.append(json.loads(m.data)["cycle"])
+        elif ch.topic == TOPIC_CAN:
+            d = json.loads(m.data)["data"]
+            frames.append(d[0] | d[1] << 8 | d[2] << 16)
+        elif ch.topic == TOPIC_PERTURBATION:
+            perts += 1
+    return ReadBack(lf, cycles, frames, perts)
 
 
 def synthetic_cycles(spec: SyntheticSpec, t0_wall_ns: int | None = None,

@@ -197,7 +197,7 @@ class SimTarget:
     # --- frame handling (pure reaction: returns the frames to send) ----------------------------
     @staticmethod
     def _frame(frame_id: int, data: bytes) -> can.Message:
-        return Frame(frame_id, data, len(data) > 8)
+        return Frame(frame_id, data)
 
     def handle(self, msg: can.Message) -> list[can.Message]:
         """React to one frame from the controller; returns the replies (after fault injection)."""
@@ -286,7 +286,7 @@ class SimTarget:
         if self.faults.faults:  # without a script the injector lets every frame out as it is
             cycle = max(self.syncs - 1, 0) if cycle is None else cycle
             frames = self.faults.transform(cycle, self.plant.t, frames, cycle_start)
-        return [Frame(fid, data, len(data) > 8) for fid, data in frames]
+        return [Frame(fid, data) for fid, data in frames]
 
     # --- the plant -----------------------------------------------------------------------------
     def _watchdog(self) -> None:

@@ -251,7 +251,7 @@ def test_frame_is_a_full_can_message():
     can.Message(...) would give (data kept as given), and copies that are plain Messages."""
     import copy
 
-    from drivers.bus import Frame, frame
+    from drivers.bus import Frame
 
     for data, fd in ((b"\x01\x02\x03", False), (bytes(range(64)), True), (b"", False)):
         f = Frame(0x181, data, fd, timestamp=1.5)
@@ -262,7 +262,7 @@ def test_frame_is_a_full_can_message():
                 assert getattr(f, name) == getattr(ref, name), name
         assert isinstance(f, can.Message) and f.data is data and f.dlc == len(data)
         assert f.equals(ref) and copy.copy(f).equals(ref) and copy.deepcopy(f).equals(ref)
-        assert frame(0x181, data).is_fd == (len(data) > 8)
+        assert Frame(0x181, data).is_fd == Frame(0x181, data).bitrate_switch == (len(data) > 8)
 
 
 def test_send_many_sends_a_batch_or_counts_each_failure():

@@ -1,31 +1,16 @@
 """Rotation by time and by size: every cycle in exactly one file, each file self-contained."""
-import json
-
 import pytest
 
-from logs.reader import LogFile
 from logs.schema import TOPIC_CAN, TOPIC_CYCLE, TOPIC_LOG, TOPIC_PERTURBATION, TOPIC_SETPOINT, segment_path
-from logs.synthetic import FRAME_PLAN, SyntheticSpec, write_synthetic
+from logs.synthetic import FRAME_PLAN, SyntheticSpec, read_back, write_synthetic
 
 ALL_TOPICS = {TOPIC_CYCLE, TOPIC_CAN, TOPIC_SETPOINT, TOPIC_LOG, TOPIC_PERTURBATION}
-
-
-def read_segment(path):
-    lf = LogFile(path)
-    cycles, frame_cycles = [], []
-    for ch, m in lf.messages():
-        if ch.topic == TOPIC_CYCLE:
-            cycles.append(json.loads(m.data)["cycle"])
-        elif ch.topic == TOPIC_CAN:
-            d = json.loads(m.data)["data"]
-            frame_cycles.append(d[0] | d[1] << 8 | d[2] << 16)  # synthetic frames carry their cycle
-    return lf, cycles, frame_cycles
 
 
 def check_segments(files, n_cycles):
     all_cycles = []
     for i, f in enumerate(files, start=1):
-        lf, cycles, frame_cycles = read_segment(f)
+        lf, cycles, frame_cycles, _perturbations = read_back(f)
         assert not lf.truncated
         assert set(lf.topics()) == ALL_TOPICS, f  # schemas and channels in every file
         assert all(lf.schemas[c.schema_id].encoding == "jsonschema" for c in lf.channels.values())

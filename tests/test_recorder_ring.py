@@ -27,28 +27,11 @@ from logs.schema import (
     RING_W_MAGIC,
     RING_W_READ,
     RING_W_WRITE,
-    TOPIC_CAN,
-    TOPIC_CYCLE,
-    TOPIC_PERTURBATION,
 )
-from logs.synthetic import FRAME_PLAN, SyntheticSpec, feed, run_meta, synthetic_cycles
+from logs.synthetic import FRAME_PLAN, SyntheticSpec, feed, read_back, run_meta, synthetic_cycles
 from logs.writer import RingReader
 
 MAGIC = b"\x89MCAP0\r\n"
-
-
-def read_back(path):
-    lf = LogFile(path)
-    cycles, frames, perts = [], [], 0
-    for ch, m in lf.messages():
-        if ch.topic == TOPIC_CYCLE:
-            cycles.append(json.loads(m.data)["cycle"])
-        elif ch.topic == TOPIC_CAN:
-            d = json.loads(m.data)["data"]
-            frames.append(d[0] | d[1] << 8 | d[2] << 16)  # synthetic frames carry their cycle
-        elif ch.topic == TOPIC_PERTURBATION:
-            perts += 1
-    return lf, cycles, frames, perts
 
 
 def test_a_small_ring_wraps_and_overflows_into_the_backlog_in_order(tmp_path):
