@@ -10,7 +10,11 @@ What is measured (``--quick``: 3 s a case, under a minute in all; full: 10 s a c
 - the loop at 1 kHz (in-process bus, lockstep embedded sim, F/T) for the 2-link, 3-link and 7-DOF
   models, with and without the recorder, and on CAN FD (fewer, packed frames);
 - ``deadline_miss_fraction``: (overruns + skipped slots) / (cycles + skipped slots): the share of
-  the schedule's slots whose torque frames did not leave within their period;
+  the schedule's slots whose torque frames did not leave within their period; its reference,
+  ``deadline_miss_floor``: the misses of a loop with the same schedule and cycle p50 but no jitter
+  of its own, on the stalls of the loop's CPU (``cpu_stalls``: every gap in a clock-reading spin
+  at the loop's CPU and policy, measured for as long as a case runs); and each case's
+  ``steal_ms``, the time the host took the loop's virtual CPU away during it;
 - ``compute_p99_us``: the controller's own compute per cycle, i.e. the loop's compute (wake-up to
   the last torque frame) minus the embedded sim's turn (the ``sim`` phase), which a real arm does
   not cost; the sim phase and the whole cycle (``cycle_p99_us``) are given separately;
@@ -66,6 +70,8 @@ TARGET_MODEL = "7-DOF"
 SWEEP_RATES_HZ = (500, 1000, 1500, 2000, 3000, 4000)
 MISS_LIMIT = 0.001  # deadline misses <= 0.1 % of slots
 STALL_US = 200.0  # a wake-up later than this counts as a stall
+STALL_GAP_US = 20.0  # cpu_stalls records every gap in its clock reads longer than this
+STALL_SPIN_MS, STALL_REST_MS = 9.0, 1.0  # cpu_stalls watches 90 % of the time (RT throttling: 95 %)
 HIST_MAX_US = 100_000  # cyclictest histogram range [us]; beyond is an overflow
 X0_STEP_M = 0.001  # the setpoint-latency probe steps X0 by this much along x
 # What ``--only`` selects. recording, scaling and profile are figures of the loop's cases, so
@@ -339,10 +345,13 @@ def run_loop_case(model: str, seconds: float, tmp: Path, rate_hz: float = 1000.0
     cfg = model_config(model, rate_hz, fd)
     path = tmp / f"{model}-{rate_hz:g}-{'fd' if fd else 'classic'}.mcap" if record else None
     cpus = os.sched_getaffinity(0)
+    cpu = _loop_cpu(cfg)
     service = Service(cfg, path)
     try:
         service.loop.startup()
+        s0 = steal_ns(cpu)
         summary = service.loop.run(seconds)
+        s1 = steal_ns(cpu)
         service.loop.shutdown()
     finally:
         os.sched_setaffinity(0, cpus)  # the loop pinned this thread; rt.restore() leaves that
@@ -350,7 +359,9 @@ def run_loop_case(model: str, seconds: float, tmp: Path, rate_hz: float = 1000.0
     if path is not None:
         for f in service.writer_counts.get("files", [path]):
             Path(f).unlink(missing_ok=True)
-    return loop_figures(model, cfg, service.loop, summary, record, service.writer_counts)
+    fig = loop_figures(model, cfg, service.loop, summary, record, service.writer_counts)
+    fig["steal_ms"] = _steal_ms(s0, s1)  # the host's share of the loop's CPU during the run
+    return fig
 
 
 # --- wake-up references -----------------------------------------------------------------------
@@ -425,6 +436,119 @@ def python_probe(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, 
     late /= 1e3
     return {**_stats(late), "cycles": n, "stalls": int(np.count_nonzero(late > STALL_US)),
             "spin_us": spin_ns / 1e3}
+
+
+def steal_ns(cpu: int | None) -> int | None:
+    """The host's steal time of ``cpu`` so far [ns]: time the hypervisor ran something else while
+    this virtual CPU had work (``/proc/stat``, 8th field; None when unknown or no CPU given)."""
+    if cpu is None:
+        return None
+    try:
+        with open("/proc/stat") as f:
+            for line in f:
+                if line.startswith(f"cpu{cpu} "):
+                    return int(line.split()[8]) * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+    return None
+
+
+def _steal_ms(before: int | None, after: int | None) -> float | None:
+    return None if before is None or after is None else (after - before) / 1e6
+
+
+def cpu_stalls(seconds: float, cpu: int | None, fifo_priority: int, dma_latency_us: int) -> tuple[dict, np.ndarray]:
+    """When the loop's CPU is taken away: a Python thread at the loop's CPU and scheduling policy
+    reads the clock in a spin and records every gap longer than STALL_GAP_US (the host running
+    another guest's work, an interrupt, a higher-priority thread). It rests STALL_REST_MS in every
+    STALL_SPIN_MS + STALL_REST_MS, because the kernel throttles a SCHED_FIFO thread that keeps its
+    CPU more than 95 % of a second (a 50 ms gap that is the probe's, not the machine's); the gaps it
+    sees in the rest of the time are a lower bound. Returns the figures and the gaps, an (n, 2)
+    array of [start, length] ns on the monotonic clock, for :func:`ideal_loop_misses`."""
+    import array
+
+    from hil import rt
+
+    cpus = os.sched_getaffinity(0)
+    gap_ns, spin_ns, rest_s = int(STALL_GAP_US * 1e3), int(STALL_SPIN_MS * 1e6), STALL_REST_MS / 1e3
+    found = array.array("q")
+    clock, sleep, append = time.monotonic_ns, time.sleep, found.append
+    watched = 0
+    s0 = steal_ns(cpu)
+    rt.apply(cpu, fifo_priority, False, None, dma_latency_us)
+    try:
+        t0 = clock()
+        t_end = t0 + int(seconds * 1e9)
+        last = t0
+        while last < t_end:
+            seg_start = last
+            seg_end = last + spin_ns
+            while True:
+                t = clock()
+                if t - last > gap_ns:
+                    append(last)
+                    append(t - last)
+                last = t
+                if t >= seg_end:
+                    break
+            watched += last - seg_start
+            sleep(rest_s)
+            last = clock()
+    finally:
+        rt.restore()
+        os.sched_setaffinity(0, cpus)
+    s1 = steal_ns(cpu)
+    gaps = np.frombuffer(found, dtype=np.int64).reshape(-1, 2).copy()
+    lengths_us = gaps[:, 1] / 1e3
+    span_ns = last - t0
+    return ({"seconds": span_ns / 1e9, "watched_fraction": watched / span_ns, "gap_us": STALL_GAP_US,
+             "gaps": int(gaps.shape[0]), "gaps_over_200_us": int(np.count_nonzero(lengths_us > 200)),
+             "gaps_over_1000_us": int(np.count_nonzero(lengths_us > 1000)),
+             "max_us": float(lengths_us.max()) if gaps.size else 0.0,
+             "away_ms": float(gaps[:, 1].sum() / 1e6), "steal_ms": _steal_ms(s0, s1),
+             "t0_ns": t0, "t_end_ns": last,
+             "policy": f"SCHED_FIFO {fifo_priority}" if fifo_priority > 0 else "SCHED_OTHER", "cpu": cpu},
+            gaps)
+
+
+def ideal_loop_misses(gaps: np.ndarray, t0: int, t_end: int, period_ns: int, work_ns: int) -> tuple[int, int]:
+    """(missed slots, slots) of a loop on ``ControlLoop.run``'s schedule (absolute deadlines, the
+    same skip rule) that needs ``work_ns`` of CPU a cycle and has no jitter of its own, on a CPU
+    that is away for ``gaps`` ([start, length] ns, sorted, from :func:`cpu_stalls`) between ``t0``
+    and ``t_end``: the misses the machine alone causes a loop with this cycle, the floor under
+    the loop's own deadline-miss fraction."""
+    starts = gaps[:, 0].tolist()
+    ends = (gaps[:, 0] + gaps[:, 1]).tolist()
+    n, gi = len(starts), 0
+
+    def finish(t: int, work: int) -> int:  # the time ``work`` ns of CPU started at ``t`` are done
+        nonlocal gi
+        while True:
+            while gi < n and ends[gi] <= t:
+                gi += 1
+            if gi == n:
+                return t + work
+            if starts[gi] <= t:  # the CPU is away: the loop runs again when it is back
+                t = ends[gi]
+                continue
+            if t + work <= starts[gi]:
+                return t + work
+            work -= starts[gi] - t
+            t = ends[gi]
+
+    t_next, overruns, skipped, cycles = t0, 0, 0, 0
+    while t_next < t_end:
+        done = finish(t_next, work_ns)
+        cycles += 1
+        if done > t_next + period_ns:
+            overruns += 1
+        t_next += period_ns
+        late = done - t_next
+        if late > period_ns // 2:
+            k = late // period_ns + 1
+            skipped += min(k, max(0, -(-(t_end - t_next) // period_ns)))
+            t_next += k * period_ns
+    return overruns + skipped, cycles + skipped
 
 
 # --- Zenoh: a publisher in its own process ----------------------------------------------------
@@ -804,13 +928,16 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
         run_loop_case("2-link", min(0.5, plan.seconds), tmp)
 
         want = set(plan.sections)
-        ct = None
+        ct = stall_gaps = None
         if "wake" in want:
             _progress("references: cyclictest, Python sleep and sleep+spin probes")
             ct = _section(report, ["cyclictest", "cyclictest_p99_us"], cyclictest, plan.seconds,
                           period_ns // 1000, cpu, lc.sched_fifo_priority, lc.cpu_dma_latency_us, tmp)
             report["cyclictest"] = ct
             report["cyclictest_p99_us"] = ct["p99_us"] if ct else None
+            _progress("reference: the loop's CPU taken away (stall probe)")
+            stalls, stall_gaps = cpu_stalls(plan.seconds, cpu, lc.sched_fifo_priority, lc.cpu_dma_latency_us)
+            report["cpu_stalls"] = stalls
             report["python_probes"] = {
                 "sleep": python_probe(plan.seconds, period_ns, 0, cpu, lc.cpu_dma_latency_us,
                                       lc.sched_fifo_priority),
@@ -829,6 +956,14 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
                 cases.append(run_loop_case(model, plan.seconds, tmp, fd=True, record=True))
             report["loop"] = cases
             production = _main_cases(report)  # 1 kHz, classic frames, recorder on
+            if stall_gaps is not None:
+                st = report["cpu_stalls"]
+                for c in production:  # the floor under each model's misses, with its own cycle
+                    missed, slots = ideal_loop_misses(stall_gaps, st["t0_ns"], st["t_end_ns"], period_ns,
+                                                      int(c["cycle_p50_us"] * 1e3))
+                    c["deadline_miss_floor"] = missed / slots
+                t7 = next(c for c in production if c["model"] == TARGET_MODEL)
+                report["deadline_miss_floor"] = t7["deadline_miss_floor"]
             if "wake" in want:
                 for i, c in enumerate(cases):
                     if ct:
@@ -935,8 +1070,9 @@ def _sweep(report: Report, index: int, model: str, seconds: float, tmp: Path) ->
 
 
 def targets(report: dict) -> list[dict]:
-    """Each target of the issue whose sections ran (``--only``), with its measured value and
-    pass/fail."""
+    """Each target of the issue whose sections ran (``--only``), with its measured value,
+    pass/fail, and the reference measured in the same run that it is read against (``reference``,
+    a sentence)."""
     rows = []
     if "loop" in report:
         t7 = next(c for c in report["loop"] if c["model"] == TARGET_MODEL and c["record"] and c["bus"] == "classic")
@@ -953,10 +1089,18 @@ def targets(report: dict) -> list[dict]:
                      "2-link; limit = raw Zenoh p99 + one period"))
     period_us = (report.get("setpoint_latency") or {}).get("period_us", 1e6 / model_config("2-link").loop.rate_hz)
     out = []
+    floor, ct = report.get("deadline_miss_floor"), report.get("cyclictest_p99_us")
+    references = {
+        "rate_7dof": "not measured (needs the wake section)" if floor is None else
+        f"machine floor {floor:.4f}: a loop with this cycle and no jitter of its own, on this CPU's stalls "
+        "measured in this run",
+        "wake_p99": "not measured" if ct is None else f"cyclictest p99 {ct:.1f} us",
+        "setpoint_latency": "not measured" if raw is None else f"raw Zenoh p99 {raw:.1f} us",
+    }
     for i, (tid, measured, unit, case) in enumerate(rows):
         limit = TARGETS[tid][1] if tid != "setpoint_latency" else (None if raw is None else raw + period_us)
         row = {"id": tid, "target": TARGETS[tid][0], "case": case, "measured": measured, "limit": limit,
-               "unit": unit}
+               "unit": unit, "reference": references.get(tid, "none: an absolute limit")}
         if measured is None or limit is None:
             row.update({"pass": None, "status": "not measured"})
             report["errors"].append({"figure": f"targets[{i}]", "kind": NOT_MEASURED,
@@ -1005,10 +1149,11 @@ def _md_head(r: dict) -> list[str]:
                     f"{m['clocksource']} / {m['cpuidle_driver']}", m["python"],
                     f"{load(m['load_average_start'])} → {load(m.get('load_average_end', []))}"]])
     out += ["## Targets", ""]
-    out += _table(["target", "case", "measured", "limit", "result"],
+    out += _table(["target", "case", "measured", "limit", "result", "reference in the same run"],
                   [[t["target"], t["case"], f"{_f(t['measured'], 4 if t['id'] == 'rate_7dof' else 1)} {t['unit']}",
                     _f(t["limit"], 4 if t["id"] == "rate_7dof" else 1),
-                    {True: "pass", False: "**FAIL**"}.get(t["pass"], "not measured")] for t in r["targets"]])
+                    {True: "pass", False: "**FAIL**"}.get(t["pass"], "not measured"), t["reference"]]
+                   for t in r["targets"]])
     return out
 
 
@@ -1017,15 +1162,16 @@ def _md_loop(r: dict) -> list[str]:
         return []
     out = ["## The loop at 1 kHz (in-process bus, lockstep sim, F/T)", "",
            "Misses = (overruns + skipped slots) / slots. Compute = wake-up to the last torque frame without the "
-           "embedded sim's turn, which is shown apart. Times in µs.", ""]
+           "embedded sim's turn, which is shown apart. Times in µs. Steal: the time the host took the loop's "
+           "virtual CPU away during the run (`/proc/stat`, 10 ms resolution).", ""]
     out += _table(["model", "bus", "recorder", "rate Hz", "misses (overruns + skipped)", "wake p50 / p99 / max",
                    "wake p99 / cyclictest p99", "compute p50 / p99", "sim p50 / p99", "record p50 / p99",
-                   "frames / cycle"],
+                   "frames / cycle", "steal ms"],
                   [[c["model"], c["bus"], _f(c["record"]), _f(c["rate_hz"]),
                     f"{c['deadline_miss_fraction']:.2%} ({c['deadline_misses']} + {c['skipped_periods']})",
                     f"{_pp(c, 'wake_')} / {_f(c['wake_max_us'], 0)}", _f(c.get("wake_p99_ratio"), 2),
                     _pp(c, "compute_"), _pp(c, "sim_"), _pp(c, "record_handoff_") if c["record"] else "-",
-                    c["frames_per_cycle"]] for c in r["loop"]])
+                    c["frames_per_cycle"], _f(c.get("steal_ms"), 0)] for c in r["loop"]])
     return out
 
 
@@ -1047,7 +1193,20 @@ def _md_wake(r: dict) -> list[str]:
                      probe["cycles"]])
     rows += [[f"loop, {c['model']}", _f(c["wake_p50_us"]), _f(c["wake_p99_us"]), _f(c["wake_max_us"], 0),
               c["wake_stalls"], c["cycles"]] for c in (_main_cases(r) if "loop" in r else [])]
-    return out + _table(["", "p50 µs", "p99 µs", "max µs", "stalls", "cycles"], rows)
+    out += _table(["", "p50 µs", "p99 µs", "max µs", "stalls", "cycles"], rows)
+    st = r.get("cpu_stalls")
+    if st:
+        floors = [f"{c['model']} {c['deadline_miss_floor']:.2%} (the loop: {c['deadline_miss_fraction']:.2%})"
+                  for c in (_main_cases(r) if "loop" in r else []) if "deadline_miss_floor" in c]
+        out += [f"**The loop's CPU taken away** (`cpu_stalls`: a spin on the clock at the loop's CPU and "
+                f"{st['policy']}, watching {st['watched_fraction']:.0%} of {st['seconds']:.1f} s): "
+                f"{st['gaps']} gaps over {st['gap_us']:g} µs, {st['gaps_over_200_us']} over 200 µs, "
+                f"{st['gaps_over_1000_us']} over 1 ms, the longest {st['max_us']:.0f} µs; {st['away_ms']:.0f} ms "
+                f"away in all, of which the host's steal time on that CPU {_f(st['steal_ms'], 0)} ms."
+                + (" A loop that needs each model's cycle p50 (with the sim) and has no jitter of its own, on "
+                   "the loop's schedule, would miss on these stalls: " + "; ".join(floors) + "." if floors else ""),
+                ""]
+    return out
 
 
 def _md_recording(r: dict) -> list[str]:
@@ -1150,7 +1309,13 @@ def _md_where(r: dict) -> list[str]:
                 f"Wake-up stalls over {STALL_US:g} µs in the same duration: loop {t7['wake_stalls']}, the bare "
                 f"sleep + spin probe {probe['stalls']}, cyclictest {ct['stalls'] if ct else 'n/a'}. The cycle "
                 f"(with the sim) takes {_pp(t7, 'cycle_')} µs at p50 / p99 of the {1e6 / t7['rate_hz_target']:.0f} µs "
-                "period.", ""]
+                "period. The host took the loop's CPU away for "
+                f"{_f(t7.get('steal_ms'), 0)} ms of the run (steal time)."
+                + ("" if "deadline_miss_floor" not in t7 else
+                   f" On the CPU's stalls measured by `cpu_stalls` in this run, a loop with this cycle and no "
+                   f"jitter of its own would miss {t7['deadline_miss_floor']:.2%} of its slots: the target "
+                   f"({MISS_LIMIT:.1%}) is {'below' if t7['deadline_miss_floor'] > MISS_LIMIT else 'above'} "
+                   "what this machine allows any loop with this cycle."), ""]
     if failed & {"compute_7dof", "rate_7dof", "record_handoff"} and prof:
         split = prof["phase_split"]
         out += ["**Phase split of the 1 kHz cycle**, recorder on, p50 / p99 µs (the controller's compute is every "

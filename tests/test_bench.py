@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from hil import bench
@@ -186,3 +187,45 @@ def test_targets_judge_only_what_ran():
     (t,) = bench.targets(r)
     assert t["id"] == "setpoint_latency" and t["limit"] == 1500.0 and t["pass"] is True
     assert bench.targets(bench.Report()) == []
+
+
+# --- the deadline-miss floor: the loop's schedule on the CPU's measured stalls -----------------
+def _gaps(*pairs_us):
+    return np.array([[int(s * 1e3), int(g * 1e3)] for s, g in pairs_us], dtype=np.int64).reshape(-1, 2)
+
+
+def test_ideal_loop_misses_nothing_without_stalls():
+    assert bench.ideal_loop_misses(_gaps(), 0, 10_000_000, 1_000_000, 200_000) == (0, 10)
+
+
+def test_ideal_loop_overruns_only_when_work_and_stall_exceed_the_period():
+    # A stall in the middle of the work: 100 µs done, away, the other 100 µs after it.
+    assert bench.ideal_loop_misses(_gaps((100, 800)), 0, 5_000_000, 1_000_000, 200_000) == (0, 5)  # done at 1000
+    assert bench.ideal_loop_misses(_gaps((100, 801)), 0, 5_000_000, 1_000_000, 200_000) == (1, 5)  # 1 µs late
+
+
+def test_ideal_loop_skips_slots_after_a_long_stall_as_the_loop_does():
+    # Slot 3 (wake at 3000 µs) falls in a stall 2300-5800 µs: it runs at 5800, done at 6000, two
+    # periods late, so (ControlLoop.run's rule: more than half a period late) slots 4-6 are
+    # skipped and the loop goes on at 7000: 7 cycles, 1 overrun + 3 skipped of 10 slots.
+    assert bench.ideal_loop_misses(_gaps((2300, 3500)), 0, 10_000_000, 1_000_000, 200_000) == (4, 10)
+    # Two stalls in one cycle's work, and a wake-up inside a stall.
+    assert bench.ideal_loop_misses(_gaps((50, 100), (400, 500), (2000, 100)), 0, 3_000_000, 1_000_000,
+                                   200_000) == (0, 3)
+
+
+def test_cpu_stalls_reports_the_gaps_it_saw():
+    fig, gaps = bench.cpu_stalls(0.05, None, 0, -1)
+    assert gaps.ndim == 2 and gaps.shape[1] == 2 and fig["gaps"] == gaps.shape[0]
+    assert 0 < fig["watched_fraction"] <= 1 and fig["t_end_ns"] > fig["t0_ns"]
+    assert (gaps[:, 1] > bench.STALL_GAP_US * 1e3).all() and (np.diff(gaps[:, 0]) > 0).all()
+    assert fig["steal_ms"] is None  # no CPU given: whose steal time would it be
+
+
+def test_the_deadline_target_is_read_against_the_machine_floor(ran):
+    _, r, md = ran
+    assert 0.0 <= r["deadline_miss_floor"] <= 1.0 and r["cpu_stalls"]["seconds"] > 0
+    (t,) = [t for t in r["targets"] if t["id"] == "rate_7dof"]
+    assert t["reference"].startswith("machine floor") and "The loop's CPU taken away" in md
+    assert all(isinstance(x["reference"], str) for x in r["targets"])
+    assert all("steal_ms" in c for c in r["loop"])
