@@ -511,12 +511,14 @@ def cpu_stalls(seconds: float, cpu: int | None, fifo_priority: int, dma_latency_
             gaps)
 
 
-def ideal_loop_misses(gaps: np.ndarray, t0: int, t_end: int, period_ns: int, work_ns: int) -> tuple[int, int]:
-    """(missed slots, slots) of a loop on ``ControlLoop.run``'s schedule (absolute deadlines, the
-    same skip rule) that needs ``work_ns`` of CPU a cycle and has no jitter of its own, on a CPU
-    that is away for ``gaps`` ([start, length] ns, sorted, from :func:`cpu_stalls`) between ``t0``
-    and ``t_end``: the misses the machine alone causes a loop with this cycle, the floor under
-    the loop's own deadline-miss fraction."""
+def ideal_loop(gaps: np.ndarray, t0: int, t_end: int, period_ns: int, work_ns: int, poll_ns: int = 0) -> dict:
+    """The cycles of a loop on ``ControlLoop.run``'s schedule (absolute deadlines, the same skip
+    rule) that needs ``work_ns`` of CPU a cycle and has no jitter of its own, on a CPU that is
+    away for ``gaps`` ([start, length] ns, sorted, from :func:`cpu_stalls`) between ``t0`` and
+    ``t_end``: what the machine alone does to a loop with this cycle. Per cycle [ns]: ``slot``
+    (its deadline's period start), ``poll`` (``poll_ns`` of its work done: where the loop polls
+    its setpoints) and ``done`` (its torques out); ``skipped``: the slots skipped after late
+    cycles."""
     starts = gaps[:, 0].tolist()
     ends = (gaps[:, 0] + gaps[:, 1]).tolist()
     n, gi = len(starts), 0
@@ -536,19 +538,44 @@ def ideal_loop_misses(gaps: np.ndarray, t0: int, t_end: int, period_ns: int, wor
             work -= starts[gi] - t
             t = ends[gi]
 
-    t_next, overruns, skipped, cycles = t0, 0, 0, 0
+    slot, poll, done = [], [], []
+    t_next, skipped = t0, 0
     while t_next < t_end:
-        done = finish(t_next, work_ns)
-        cycles += 1
-        if done > t_next + period_ns:
-            overruns += 1
+        t_poll = finish(t_next, poll_ns)
+        t_done = finish(t_poll, work_ns - poll_ns)
+        slot.append(t_next)
+        poll.append(t_poll)
+        done.append(t_done)
         t_next += period_ns
-        late = done - t_next
+        late = t_done - t_next
         if late > period_ns // 2:
             k = late // period_ns + 1
             skipped += min(k, max(0, -(-(t_end - t_next) // period_ns)))
             t_next += k * period_ns
-    return overruns + skipped, cycles + skipped
+    return {"slot": np.array(slot, dtype=np.int64), "poll": np.array(poll, dtype=np.int64),
+            "done": np.array(done, dtype=np.int64), "skipped": skipped, "period_ns": period_ns}
+
+
+def ideal_loop_misses(gaps: np.ndarray, t0: int, t_end: int, period_ns: int, work_ns: int) -> tuple[int, int]:
+    """(missed slots, slots) of :func:`ideal_loop`: overruns plus skipped slots, as the loop
+    counts them: the floor under the loop's own deadline-miss fraction."""
+    c = ideal_loop(gaps, t0, t_end, period_ns, work_ns)
+    overruns = int(np.count_nonzero(c["done"] > c["slot"] + period_ns))
+    return overruns + c["skipped"], c["slot"].size + c["skipped"]
+
+
+def ideal_setpoint_latency(cycles: dict, delivery_us: np.ndarray, samples: int = 20000, seed: int = 2) -> np.ndarray:
+    """Setpoint latency [us] of :func:`ideal_loop`'s cycles: publishes at uniform random times,
+    each delivered after a delay drawn from ``delivery_us`` (raw Zenoh publish → subscriber,
+    measured), taken by the first cycle that polls after it arrives, out with that cycle's
+    torques: the floor under the setpoint latency on this machine's stalls and Zenoh."""
+    poll, done = cycles["poll"], cycles["done"]
+    rng = np.random.default_rng(seed)
+    t_pub = rng.uniform(poll[0], poll[-1] - 20 * cycles["period_ns"], samples)
+    arrive = t_pub + rng.choice(np.asarray(delivery_us, dtype=float), samples) * 1e3
+    k = np.searchsorted(poll, arrive)  # poll[k-1] < arrival <= poll[k]: cycle k takes it
+    ok = k < poll.size
+    return (done[k[ok]] - t_pub[ok]) / 1e3
 
 
 # --- Zenoh: a publisher in its own process ----------------------------------------------------
@@ -639,18 +666,32 @@ def _step_script(cfg, samples: int) -> list:
     return _script(samples, 0.6, 1, lambda i: {"x0": b if i % 2 == 0 else a})
 
 
-def zenoh_raw(samples: int, cpu: int | None, dma_latency_us: int, before: np.ndarray | None = None) -> dict:
-    """Raw Zenoh publish → subscriber latency [us] (``raw_latencies``), pooled with ``before`` (the
-    part measured before the setpoint latency: the reference then spans the same stretch of time
-    as the figure it is compared with, on a machine whose load comes and goes)."""
-    lat = raw_latencies(samples, cpu, dma_latency_us)
-    runs = 1
-    if before is not None:
-        lat, runs = np.concatenate([before, lat]), 2
-    return {**_stats(lat), "samples": int(lat.size), "runs": runs,
+def zenoh_raw(before: np.ndarray, after: np.ndarray) -> dict:
+    """Raw Zenoh publish → subscriber latency [us] (``raw_latencies``): the part measured before
+    the setpoint latency pooled with the part after it (the reference then spans the same stretch
+    of time as the figure it is compared with, on a machine whose load comes and goes)."""
+    lat = np.concatenate([before, after])
+    return {**_stats(lat), "samples": int(lat.size), "runs": 2,
             "method": "the setpoint probe's publisher, script and key, without the loop: a spin on the loop's "
-                      "CPU polls the FIFO; latency = receive - publish time"
-                      + ("; half measured before the setpoint latency, half after, pooled" if runs == 2 else "")}
+                      "CPU polls the FIFO; latency = receive - publish time; half measured before the setpoint "
+                      "latency, half after, pooled"}
+
+
+def setpoint_floor(case: dict, stalls: dict, gaps: np.ndarray, raw_us: np.ndarray, period_ns: int) -> dict:
+    """The setpoint latency's floor: :func:`ideal_setpoint_latency` of a loop with ``case``'s
+    cycle p50 (the setpoint probe's model, 2-link) polling where that case's setpoints phase
+    starts, on the stalls ``cpu_stalls`` measured, with raw Zenoh's measured delivery."""
+    ph = case["phases"]
+    poll_us = sum(ph[n]["p50_us"] for n in ("commands_sync", "sim", "receive_decode"))
+    cycles = ideal_loop(gaps, stalls["t0_ns"], stalls["t_end_ns"], period_ns, int(case["cycle_p50_us"] * 1e3),
+                        int(poll_us * 1e3))
+    lat = ideal_setpoint_latency(cycles, raw_us)
+    return {**_stats(lat), "samples": int(lat.size), "model": case["model"], "poll_us": poll_us,
+            "cycle_us": case["cycle_p50_us"],
+            "method": "publishes at uniform random times over the stall probe's span, each delivered after a raw "
+                      "Zenoh latency drawn from the measured ones, taken by the first cycle of a jitter-free loop "
+                      "(the 2-link case's cycle p50, polling where its setpoints phase starts) that polls after "
+                      "it arrives, on the loop CPU's stalls; latency = that cycle's end - publish time"}
 
 
 def raw_latencies(samples: int, cpu: int | None, dma_latency_us: int) -> np.ndarray:
@@ -996,8 +1037,13 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
             before = _section(report, raw_paths, raw_latencies, half, cpu, lc.cpu_dma_latency_us)
             sl = _section(report, ["setpoint_latency", "setpoint_latency_p50_us", "setpoint_latency_p99_us"],
                           setpoint_latency, plan.latency_samples, tmp)
-            zr = None if before is None else _section(report, raw_paths, zenoh_raw, plan.latency_samples - half,
-                                                      cpu, lc.cpu_dma_latency_us, before)
+            after = None if before is None else _section(report, raw_paths, raw_latencies,
+                                                         plan.latency_samples - half, cpu, lc.cpu_dma_latency_us)
+            zr = None if after is None else zenoh_raw(before, after)
+            c2 = next((c for c in cases if c["model"] == "2-link" and c["record"] and c["bus"] == "classic"), None)
+            if zr is not None and stall_gaps is not None and c2 is not None:
+                report["setpoint_latency_floor"] = setpoint_floor(c2, report["cpu_stalls"], stall_gaps,
+                                                                  np.concatenate([before, after]), period_ns)
             report["setpoint_latency"] = sl
             report["setpoint_latency_p50_us"] = sl["p50_us"] if sl else None
             report["setpoint_latency_p99_us"] = sl["p99_us"] if sl else None
@@ -1095,7 +1141,10 @@ def targets(report: dict) -> list[dict]:
         f"machine floor {floor:.4f}: a loop with this cycle and no jitter of its own, on this CPU's stalls "
         "measured in this run",
         "wake_p99": "not measured" if ct is None else f"cyclictest p99 {ct:.1f} us",
-        "setpoint_latency": "not measured" if raw is None else f"raw Zenoh p99 {raw:.1f} us",
+        "setpoint_latency": "not measured" if raw is None else f"raw Zenoh p99 {raw:.1f} us" + (
+            "" if "setpoint_latency_floor" not in report else
+            f"; machine floor p99 {report['setpoint_latency_floor']['p99_us']:.1f} us: a loop with the 2-link "
+            "cycle and no jitter of its own, on this CPU's stalls and raw Zenoh's delivery"),
     }
     for i, (tid, measured, unit, case) in enumerate(rows):
         limit = TARGETS[tid][1] if tid != "setpoint_latency" else (None if raw is None else raw + period_us)
@@ -1249,6 +1298,10 @@ def _md_latency(r: dict) -> list[str]:
         rows.append(["raw Zenoh publish → subscriber (same publisher, payloads and key; spin poll)",
                      _f(zr["p50_us"]), _f(zr["p99_us"]),
                      _f(zr["max_us"], 0), zr["samples"]])
+    fl = r.get("setpoint_latency_floor")
+    if fl:
+        rows.append(["machine floor: a jitter-free loop with this cycle, on the loop CPU's stalls and raw Zenoh's "
+                     "delivery (simulated)", _f(fl["p50_us"]), _f(fl["p99_us"]), _f(fl["max_us"], 0), fl["samples"]])
     out += _table(["", "p50 µs", "p99 µs", "max µs", "samples"], rows) if rows else []
     if sl:
         out += [f"Method: {sl['method']}; {sl['torque_step_confirmed']} of {sl['samples']} confirmed.", ""]
@@ -1344,7 +1397,12 @@ def _md_where(r: dict) -> list[str]:
                 f"periods after the one before (the loop stalled or skipped slots while they waited), "
                 f"{sl['tail_after_stall']} of the {sl['tail']} at or above p99."
                 + (f" {sl['superseded']} of {sl['published']} steps arrived together with the next one (a stall "
-                   "longer than 10 ms) and never reached a torque frame." if sl["superseded"] else ""), ""]
+                   "longer than 10 ms) and never reached a torque frame." if sl["superseded"] else "")
+                + ("" if "setpoint_latency_floor" not in r else
+                   f" A loop with the same cycle and no jitter of its own, on the stalls `cpu_stalls` measured on "
+                   f"the loop's CPU in this run and with raw Zenoh's measured delivery, would have p50 / p99 "
+                   f"{_pp(r['setpoint_latency_floor'])} µs (simulated; the limit is "
+                   f"{next(t['limit'] for t in r['targets'] if t['id'] == 'setpoint_latency'):.1f} µs)."), ""]
     if failed & {"compute_7dof", "rate_7dof"} and prof:
         cp = prof["cprofile"]
         out += [f"**cProfile** of {cp['cycles']} back-to-back {cp['model']} cycles, recorder on (sim included; "

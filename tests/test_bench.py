@@ -229,3 +229,26 @@ def test_the_deadline_target_is_read_against_the_machine_floor(ran):
     assert t["reference"].startswith("machine floor") and "The loop's CPU taken away" in md
     assert all(isinstance(x["reference"], str) for x in r["targets"])
     assert all("steal_ms" in c for c in r["loop"])
+    if r["zenoh_raw"]:  # the setpoint latency's floor needs raw Zenoh's delivery
+        assert r["setpoint_latency_floor"]["p99_us"] > 0
+        (sp,) = [t for t in r["targets"] if t["id"] == "setpoint_latency"]
+        assert "machine floor p99" in sp["reference"]
+
+
+def test_ideal_setpoint_latency_without_stalls_is_delivery_wait_and_the_rest_of_the_cycle():
+    # Delivered after 50 µs, polled 100 µs into each cycle, torques out at 300 µs: the wait for the
+    # next poll is uniform over a period, so the latency is uniform in [250, 1250) µs.
+    cycles = bench.ideal_loop(_gaps(), 0, 2_000_000_000, 1_000_000, 300_000, 100_000)
+    assert cycles["skipped"] == 0 and (cycles["poll"] - cycles["slot"] == 100_000).all()
+    lat = bench.ideal_setpoint_latency(cycles, np.array([50.0]), samples=20000)
+    assert lat.min() >= 250.0 and lat.max() < 1250.0
+    assert abs(np.mean(lat) - 750.0) < 10.0
+
+
+def test_a_stall_makes_setpoints_wait_for_the_cpu():
+    quiet = bench.ideal_loop(_gaps(), 0, 100_000_000, 1_000_000, 300_000, 100_000)
+    stalled = bench.ideal_loop(_gaps(*[(t * 1000 + 500, 5000) for t in range(0, 100, 10)]), 0, 100_000_000,
+                               1_000_000, 300_000, 100_000)
+    d = np.array([50.0])
+    assert np.percentile(bench.ideal_setpoint_latency(stalled, d), 99) > np.percentile(
+        bench.ideal_setpoint_latency(quiet, d), 99) + 2000
