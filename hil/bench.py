@@ -17,7 +17,9 @@ What is measured (``--quick``: 3 s a case, under a minute in all; full: 10 s a c
   ``steal_ms``, the time the host took the loop's virtual CPU away during it;
 - ``compute_p99_us``: the controller's own compute per cycle, i.e. the loop's compute (wake-up to
   the last torque frame) minus the embedded sim's turn (the ``sim`` phase), which a real arm does
-  not cost; the sim phase and the whole cycle (``cycle_p99_us``) are given separately;
+  not cost; the sim phase and the whole cycle (``cycle_p99_us``) are given separately; its
+  reference, ``paced_work``: fixed work of the same kind (the law, repeated to the 7-DOF compute
+  p50) run once a period with the loop's wait, CPU and policy: the machine's p99 / p50 at this rate;
 - wake-up lateness p50/p99/max; the references run at the same period, for as many periods, on
   the CPU the loop is pinned to, with the same scheduling policy and ``cpu_dma_latency`` request;
 - the record hand-off (the ``record`` phase, after the torques are out); the loop's cost per cycle
@@ -578,6 +580,57 @@ def ideal_setpoint_latency(cycles: dict, delivery_us: np.ndarray, samples: int =
     return (done[k[ok]] - t_pub[ok]) / 1e3
 
 
+def paced_work(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, fifo_priority: int,
+               dma_latency_us: int, target_us: float) -> dict:
+    """The compute target's reference: a fixed workload of the loop's kind (Hogan's stiffness law
+    on the 7-DOF model, the same state every time, repeated to take ``target_us``, the loop's
+    compute p50) run once a period with the loop's wait, CPU and policy. Its p99 / p50 is what
+    this machine does to ~``target_us`` of the same work at this rate; whatever the loop's compute
+    p99 has beyond that is the loop's own."""
+    from control.laws import Setpoint, stiffness_damping
+    from control.model import TaskSpace
+    from control.urdf import PANDA_READY, panda
+    from hil import rt
+
+    model = panda(TaskSpace.SPATIAL)
+    q, dq = np.array(PANDA_READY) + 0.1, np.linspace(-0.5, 0.5, model.nv)
+    x = model.endpoint(q)
+    sp = Setpoint(x + 0.01, np.zeros(model.task_dim), np.diag([800.0] * 3 + [40.0] * 3),
+                  np.diag([40.0] * 3 + [2.0] * 3), np.eye(model.task_dim))
+    clock, sleep = time.monotonic_ns, time.sleep
+    t0 = clock()
+    for _ in range(200):
+        stiffness_damping(model, q, dq, sp)
+    reps = max(1, round(target_us * 1e3 / ((clock() - t0) / 200)))
+    n = max(1, int(round(seconds * 1e9 / period_ns)))
+    took = np.empty(n)
+    cpus = os.sched_getaffinity(0)
+    rt.apply(cpu, fifo_priority, False, None, dma_latency_us)
+    try:
+        t_next = clock() + period_ns
+        for k in range(n):
+            rem = t_next - clock() - spin_ns
+            if rem > 0:
+                sleep(rem / 1e9)
+            while clock() < t_next:
+                pass
+            t = clock()
+            for _ in range(reps):
+                stiffness_damping(model, q, dq, sp)
+            took[k] = clock() - t
+            t_next += period_ns
+            behind = clock() - t_next
+            if behind > period_ns // 2:
+                t_next += (behind // period_ns + 1) * period_ns
+    finally:
+        rt.restore()
+        os.sched_setaffinity(0, cpus)
+    took /= 1e3
+    p50 = float(np.percentile(took, 50))
+    return {**_stats(took), "p99_over_p50": float(np.percentile(took, 99)) / p50, "law_calls": reps,
+            "target_us": target_us, "cycles": n}
+
+
 # --- Zenoh: a publisher in its own process ----------------------------------------------------
 class Publisher:
     """``python -m hil.bench _publish MODE ENDPOINT NAME`` with a script of [gap_s, payload]:
@@ -997,13 +1050,13 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
                 cases.append(run_loop_case(model, plan.seconds, tmp, fd=True, record=True))
             report["loop"] = cases
             production = _main_cases(report)  # 1 kHz, classic frames, recorder on
+            t7 = next(c for c in production if c["model"] == TARGET_MODEL)
             if stall_gaps is not None:
                 st = report["cpu_stalls"]
                 for c in production:  # the floor under each model's misses, with its own cycle
                     missed, slots = ideal_loop_misses(stall_gaps, st["t0_ns"], st["t_end_ns"], period_ns,
                                                       int(c["cycle_p50_us"] * 1e3))
                     c["deadline_miss_floor"] = missed / slots
-                t7 = next(c for c in production if c["model"] == TARGET_MODEL)
                 report["deadline_miss_floor"] = t7["deadline_miss_floor"]
             if "wake" in want:
                 for i, c in enumerate(cases):
@@ -1017,6 +1070,9 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
                 report["wake_p99_ratio_model"] = worst_wake["model"]
                 if not ct:
                     report.missing("wake_p99_ratio", "cyclictest_p99_us is null")
+            _progress("reference: fixed work of the loop's kind, paced like the loop")
+            report["paced_work"] = paced_work(plan.seconds, period_ns, int(lc.spin_us * 1e3), cpu,
+                                              lc.sched_fifo_priority, lc.cpu_dma_latency_us, t7["compute_p50_us"])
             worst_rec = max(production, key=lambda c: c["record_handoff_p99_us"])
             report["record_handoff_p50_us"] = worst_rec["record_handoff_p50_us"]
             report["record_handoff_p99_us"] = worst_rec["record_handoff_p99_us"]
@@ -1141,6 +1197,9 @@ def targets(report: dict) -> list[dict]:
         f"machine floor {floor:.4f}: a loop with this cycle and no jitter of its own, on this CPU's stalls "
         "measured in this run",
         "wake_p99": "not measured" if ct is None else f"cyclictest p99 {ct:.1f} us",
+        "compute_7dof": "not measured" if "paced_work" not in report else
+        "fixed work of the loop's kind (the stiffness law {law_calls} times, p50 {p50_us:.1f} us) paced at the "
+        "loop's rate, CPU and policy: p99 {p99_us:.1f} us".format(**report["paced_work"]),
         "setpoint_latency": "not measured" if raw is None else f"raw Zenoh p99 {raw:.1f} us" + (
             "" if "setpoint_latency_floor" not in report else
             f"; machine floor p99 {report['setpoint_latency_floor']['p99_us']:.1f} us: a loop with the 2-link "
@@ -1369,6 +1428,15 @@ def _md_where(r: dict) -> list[str]:
                    f"jitter of its own would miss {t7['deadline_miss_floor']:.2%} of its slots: the target "
                    f"({MISS_LIMIT:.1%}) is {'below' if t7['deadline_miss_floor'] > MISS_LIMIT else 'above'} "
                    "what this machine allows any loop with this cycle."), ""]
+    pw = r.get("paced_work")
+    if "compute_7dof" in failed and pw and t7 is not None:
+        out += [f"**Compute, {TARGET_MODEL}**: p50 / p99 {_pp(t7, 'compute_')} µs, p99 / p50 "
+                f"{t7['compute_p99_us'] / t7['compute_p50_us']:.2f}. The same kind of work with no variation of its "
+                f"own (the stiffness law on one state, {pw['law_calls']} calls, p50 {pw['p50_us']:.1f} µs) run once a "
+                f"period on the loop's CPU and policy took p99 {pw['p99_us']:.1f} µs, p99 / p50 "
+                f"{pw['p99_over_p50']:.2f}: the machine's share of the tail. At that ratio, p99 <= "
+                f"{TARGETS['compute_7dof'][1]:.0f} µs needs a compute p50 of about "
+                f"{TARGETS['compute_7dof'][1] / pw['p99_over_p50']:.0f} µs.", ""]
     if failed & {"compute_7dof", "rate_7dof", "record_handoff"} and prof:
         split = prof["phase_split"]
         out += ["**Phase split of the 1 kHz cycle**, recorder on, p50 / p99 µs (the controller's compute is every "

@@ -229,6 +229,10 @@ def test_the_deadline_target_is_read_against_the_machine_floor(ran):
     assert t["reference"].startswith("machine floor") and "The loop's CPU taken away" in md
     assert all(isinstance(x["reference"], str) for x in r["targets"])
     assert all("steal_ms" in c for c in r["loop"])
+    pw = r["paced_work"]  # the compute target's reference: fixed work of the loop's kind, paced like it
+    assert pw["law_calls"] >= 1 and pw["p99_us"] >= pw["p50_us"] > 0 and pw["cycles"] > 0
+    (cp,) = [t for t in r["targets"] if t["id"] == "compute_7dof"]
+    assert cp["reference"].startswith("fixed work of the loop's kind")
     if r["zenoh_raw"]:  # the setpoint latency's floor needs raw Zenoh's delivery
         assert r["setpoint_latency_floor"]["p99_us"] > 0
         (sp,) = [t for t in r["targets"] if t["id"] == "setpoint_latency"]
