@@ -5,7 +5,9 @@ Every error names the key, the value found and what is allowed, and is a
 """
 from __future__ import annotations
 
+import ipaddress
 import math
+import os
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -14,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.errors import ConfigError
+from hil.errors import ConfigError, SetpointError
 
 EMBEDDED_DEFAULT = "embedded-sim.toml"
 
@@ -232,9 +234,11 @@ def _bool(section: str, key: str, value: Any) -> bool:
 def _cpu(section: str, key: str, value: Any) -> str | int:
     if value in ("auto", "off"):
         return value
-    if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
+    allowed = sorted(os.sched_getaffinity(0))
+    if isinstance(value, int) and not isinstance(value, bool) and value in allowed:
         return value
-    raise ConfigError(f"[{section}] {key} = {value!r}: allowed are \"auto\", \"off\" or a CPU number >= 0")
+    raise ConfigError(f"[{section}] {key} = {value!r}: allowed are \"auto\", \"off\" or a CPU this process "
+                      f"may run on: {', '.join(map(str, allowed))}")
 
 
 def _pulses(section: str, key: str, value: Any) -> tuple:
@@ -262,12 +266,29 @@ def _endpoints(section: str, key: str, value: Any) -> tuple[str, ...]:
     if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
         raise ConfigError(f"[{section}] {key} = {value!r}: must be a list of endpoint strings")
     for v in value:
-        proto, _, rest = v.partition("/")
-        if proto not in ("tcp", "tls", "quic", "udp") or not rest:
-            raise ConfigError(
-                f"[{section}] {key}: endpoint {v!r} must look like 'tcp/127.0.0.1:7447'"
-            )
+        problem = endpoint_problem(v)
+        if problem:
+            raise ConfigError(f"[{section}] {key}: {problem}")
     return tuple(value)
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """What is wrong with a Zenoh endpoint, or None: PROTO/HOST:PORT with PROTO tcp, tls, quic or
+    udp, a port 1-65535, and never a multicast address (it would send beyond this machine; Zenoh
+    refuses it anyway, later and less clearly)."""
+    proto, _, rest = endpoint.partition("/")
+    host, sep, port = rest.rpartition(":")
+    if proto not in ("tcp", "tls", "quic", "udp") or not sep or not host or not port.isdigit() \
+            or not 1 <= int(port) <= 65535:
+        return (f"endpoint {endpoint!r} must look like 'tcp/127.0.0.1:7447' (tcp, tls, quic or udp, "
+                "a host, a port 1-65535)")
+    try:
+        addr = ipaddress.ip_address(host.strip("[]"))
+    except ValueError:
+        return None  # a host name
+    if addr.is_multicast:
+        return f"endpoint {endpoint!r} is a multicast address: only unicast endpoints are allowed"
+    return None
 
 
 class _Table(dict):
@@ -308,6 +329,22 @@ def _table(raw: dict, name: str, tables: list | None = None) -> _Table:
 
 
 SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "safety", "sim", "record")
+
+
+def _initial_setpoint_within_limits(controller: ControllerConfig, limits: LimitsConfig, task_dim: int,
+                                    n_joints: int) -> None:
+    """The configured X0, K, B and M are the loop's first setpoint, and a reload (SIGHUP) makes them
+    live at once: they must meet the limits every setpoint message meets (the same validation,
+    hil.setpoint.parse_setpoint), each refusal naming its [controller] key."""
+    from hil.setpoint import parse_setpoint  # (hil.setpoint imports this module)
+
+    for key, name in (("x0", "x0_m"), ("K", "stiffness_n_m"), ("B", "damping_n_s_m"), ("M", "inertia_kg")):
+        value = np.array(getattr(controller, name), dtype=float).tolist()
+        try:
+            parse_setpoint({key: value}, limits, task_dim, n_joints)
+        except SetpointError as exc:
+            raise ConfigError(f"[controller] {name}: {exc} (the first setpoint must meet the [limits] every "
+                              "setpoint meets)") from None
 
 
 def parse_config(text: str, origin: str = "<string>") -> Config:
@@ -425,9 +462,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         max_rotation_speed_rad_s=_num("controller", "max_rotation_speed_rad_s", _req(t, "controller", "max_rotation_speed_rad_s", 1.0), 0, lo_open=True),
         max_wrench_rate_n_s=_num("controller", "max_wrench_rate_n_s", _req(t, "controller", "max_wrench_rate_n_s", 200.0), 0, lo_open=True),
     )
-    if np.linalg.eigvalsh(np.array(controller.inertia_kg)).min() < limits.inertia_min_kg:
-        raise ConfigError(f"[controller] inertia_kg = {[list(r) for r in controller.inertia_kg]}: must be "
-                          f"positive definite with eigenvalues >= [limits] inertia_min_kg = {limits.inertia_min_kg}")
+    _initial_setpoint_within_limits(controller, limits, m, n)
 
     t = _table(raw, "safety", tables)
     r = t.get("reactions", {})
@@ -475,6 +510,8 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
 
     t = _table(raw, "record", tables)
     record = RecordConfig(dir=_str("record", "dir", _req(t, "record", "dir", "runs")))
+    if Path(record.dir).exists() and not Path(record.dir).is_dir():
+        raise ConfigError(f"[record] dir = {record.dir!r} is a file: must be a directory (made when missing)")
     for table in tables:
         table.check_unknown()
     return Config(robot, loop, bus, zenoh, controller, limits, safety, sim, record, source=text)

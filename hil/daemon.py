@@ -24,9 +24,9 @@ import numpy as np
 
 from hil.config import Config, load_config
 from hil.controller import safety_spec
-from hil.errors import ConfigError
+from hil.errors import BusLoadError, ConfigError
 from hil.sdnotify import Notifier
-from hil.service import Service
+from hil.service import Service, check_bus_budget
 
 log = logging.getLogger("hil")
 HOOK_EVERY = 50  # the daemon's per-cycle hook runs every 50th cycle (20 Hz at 1 kHz)
@@ -127,10 +127,14 @@ class Daemon:
 
 
 def main(config: str, check: bool) -> int:
+    """``hil run``; ``check``: validate the config as ``hil run`` would start it (parsing, limits,
+    the bus's worst-case load), print OK and exit, without opening anything."""
     setup_logging()
     try:
         daemon = Daemon(Path(config))
-    except ConfigError as exc:
+        if check:
+            check_bus_budget(daemon.cfg)
+    except (ConfigError, BusLoadError) as exc:
         log.error("%s", exc)
         return 2
     if check:

@@ -3,6 +3,7 @@ recorder, loop. ``hil demo`` and ``hil run`` both start here.
 """
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import platform
 import time
@@ -39,11 +40,17 @@ def check_bus_budget(cfg: Config) -> None:
         check_bus_load(load_for_config(cfg))
 
 
+def _version(distribution: str) -> str:
+    """An installed distribution's version (modules like zenoh's do not all carry __version__)."""
+    try:
+        return importlib.metadata.version(distribution)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
+
+
 def run_meta(cfg: Config, model) -> dict:
     import can
-    import mcap
     import pinocchio
-    import zenoh
     return {
         "n_joints": model.nv,
         "task_dim": model.task_dim,
@@ -51,7 +58,7 @@ def run_meta(cfg: Config, model) -> dict:
         "run": {
             "hil": __version__, "python": platform.python_version(), "numpy": np.__version__,
             "pinocchio": pinocchio.__version__, "python-can": can.__version__,
-            "mcap": getattr(mcap, "__version__", "?"), "zenoh": getattr(zenoh, "__version__", "1.x"),
+            "mcap": _version("mcap"), "zenoh": _version("eclipse-zenoh"),
             "host": platform.node(), "started_unix_ns": time.time_ns(),
         },
     }

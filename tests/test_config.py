@@ -31,7 +31,19 @@ BAD = [
     ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["127.0.0.1:7447"]', "must look like 'tcp/127.0.0.1:7447'"),
     ('name = "demo-arm"', 'name = "demo arm/1"', "letters, digits"),
     ("reply_timeout_us = 500", "reply_timeout_us = 2000", "must be shorter than the period 1000 us"),
-    ('cpu_affinity = "auto"', 'cpu_affinity = "fast"', 'allowed are "auto", "off" or a CPU number'),
+    ('cpu_affinity = "auto"', 'cpu_affinity = "fast"', 'allowed are "auto", "off" or a CPU this process may run on'),
+    ('cpu_affinity = "auto"', 'cpu_affinity = 4096', r"cpu_affinity = 4096: .* a CPU this process may run on: 0"),
+    ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["udp/224.0.0.224:7446"]', "is a multicast address"),
+    ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["tcp/127.0.0.1"]', "a port 1-65535"),
+    ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["tcp/127.0.0.1:70000"]', "a port 1-65535"),
+    # The configured X0, K, B, M are the first setpoint: they meet the limits every setpoint meets.
+    ("stiffness_n_m = [[300.0, 0.0], [0.0, 300.0]]", "stiffness_n_m = [[1e5, 0.0], [0.0, 300.0]]",
+     r"\[controller\] stiffness_n_m: K: largest eigenvalue 100000 N/m exceeds the limit 5000 N/m"),
+    ("damping_n_s_m = [[30.0, 0.0], [0.0, 30.0]]", "damping_n_s_m = [[9000.0, 0.0], [0.0, 30.0]]",
+     r"\[controller\] damping_n_s_m: B: largest eigenvalue 9000 N s/m exceeds the limit 500"),
+    ("x0_m = [0.45, 0.55]", "x0_m = [5.0, 0.55]", r"\[controller\] x0_m: x0 = \[5.0, 0.55\] is outside the workspace box"),
+    ("inertia_kg = [[2.0, 0.0], [0.0, 2.0]]", "inertia_kg = [[0.1, 0.0], [0.0, 2.0]]",
+     r"\[controller\] inertia_kg: M: smallest eigenvalue 0.1 kg is below the limit 0.2 kg"),
     ("embedded = true", "embedded = 1", r"\[sim\] embedded = 1: must be true or false"),
     ("[record]", "[recording]", r"unknown section\(s\) \['recording'\]"),
     ("rate_hz = 1000", "rate_hz = 1000\nspin_usec = 5", r"\[loop\] unknown key\(s\) \['spin_usec'\] .*allowed are \[.*'spin_us'"),
@@ -78,3 +90,33 @@ def test_every_shipped_config_is_valid(path):
 def test_zenoh_config_file_must_exist(tmp_path):
     with pytest.raises(ConfigError, match=r"\[zenoh\] config_file = .*existing Zenoh"):
         parse_config(_with("connect = []", f'connect = []\nconfig_file = "{tmp_path}/none.json5"'))
+
+
+def test_record_dir_must_not_be_a_file(tmp_path):
+    f = tmp_path / "a-file"
+    f.write_text("")
+    with pytest.raises(ConfigError, match=r"\[record\] dir = .*a-file' is a file: must be a directory"):
+        parse_config(_with('dir = "runs"', f'dir = "{f}"'))
+
+
+def test_the_shipped_setpoint_schema_file_is_the_one_the_service_publishes():
+    import json
+
+    from hil.setpoint import SETPOINT_JSON_SCHEMA
+
+    path = Path(__file__).parent.parent / "hil" / "schemas" / "setpoint.schema.json"
+    assert json.loads(path.read_text()) == SETPOINT_JSON_SCHEMA, (
+        "hil/schemas/setpoint.schema.json is stale: regenerate it from hil.setpoint.SETPOINT_JSON_SCHEMA")
+
+
+def test_check_refuses_a_socketcan_config_above_the_bus_load_limit():
+    import subprocess
+    import sys
+
+    root = Path(__file__).parent.parent / "examples" / "bus-load"
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(root / "arm7-classic.toml"),
+                        "--check"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "above the 70 % limit" in r.stderr and "OK" not in r.stdout, r.stderr
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(root / "arm7-fd.toml"),
+                        "--check"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip().endswith(": OK"), r.stderr
