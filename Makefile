@@ -7,10 +7,11 @@ PYTEST_ARGS ?=
 
 .PHONY: install demo test test-unit test-vcan debian-deps clean
 
-install: $(STAMP) debian-deps
+install: $(STAMP)
 
-# Debian packages the project uses, installed when missing: rt-tests (cyclictest, the wake-up
-# reference of `hil bench`). The vcan runner installs user-mode-linux, kmod, iproute2 itself.
+# Debian packages the tests and `hil bench` use, installed when missing: rt-tests (cyclictest,
+# the wake-up reference of `hil bench`; the demo does not need it). The vcan runner installs
+# user-mode-linux, kmod, iproute2 itself.
 debian-deps:
 	@command -v cyclictest >/dev/null 2>&1 || { \
 	  if [ "$$(id -u)" = 0 ]; then \
@@ -20,7 +21,15 @@ debian-deps:
 	    || { echo "make: could not install Debian package rt-tests (cyclictest)" >&2; exit 1; }; \
 	  else echo "make: cyclictest missing and not root: run 'sudo apt-get install rt-tests'" >&2; exit 1; fi; }
 
+# Debian's own python3 makes venvs only with python3-venv (ensurepip): installed when missing.
 $(STAMP): pyproject.toml
+	@$(PYTHON) -c "import ensurepip, venv" 2>/dev/null || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    (apt-get install -y -q python3-venv >/dev/null 2>&1 || \
+	     (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q python3-venv >/dev/null 2>&1)) \
+	    && echo "installed python3-venv" \
+	    || { echo "make: $(PYTHON) cannot make a venv and python3-venv could not be installed" >&2; exit 1; }; \
+	  else echo "make: $(PYTHON) cannot make a venv: run 'sudo apt-get install python3-venv'" >&2; exit 1; fi; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
@@ -35,7 +44,7 @@ VCAN_ARGS ?=
 # (separate processes on a real SocketCAN vcan0; in User-Mode Linux where the kernel has no CAN,
 # tests/vcan/run.py). Both always run; the target fails if either fails. pytest exits 5 when it
 # collected nothing, which fails it too.
-test: install
+test: install debian-deps
 	@rc=0; \
 	$(PY) -m pytest $(PYTEST_ARGS) || rc=$$?; \
 	echo "make test: the vcan layer (tests/vcan/run.py)"; \
@@ -47,7 +56,7 @@ test: install
 test-vcan: install
 	$(PY) tests/vcan/run.py $(VCAN_ARGS)
 
-test-unit: install
+test-unit: install debian-deps
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 clean:
