@@ -1,13 +1,16 @@
 """``hil logs info FILE``: what a run's file holds, and what is missing from it.
 
 Channels with message counts and time spans, the run's duration, cycle gaps (missing cycle
-indices, as ranges), duplicated or out-of-order cycles, overruns, cycles with fault flags, and
+indices, as ranges), duplicated or out-of-order cycles, overruns, the cycles with each flag of
+``fault_flags`` (latching faults apart from the torque and rate limiting the safety stage does
+as a matter of course), and
 the records the recorder dropped (its counts, recorded at close, and its warnings on /hil/log).
 Works on a truncated file (a killed writer) too, and says so.
 """
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 
@@ -15,6 +18,8 @@ from hil.errors import LogError
 from logs.progress import Progress
 from logs.reader import LogFile, require_cycles
 from logs.schema import META_RECORDER, META_SEGMENT, TOPIC_CYCLE, TOPIC_LOG
+
+_FAULT_FLAGS = re.compile(rb'"fault_flags": (\d+)')
 
 
 class CycleTracker:
@@ -74,7 +79,10 @@ def info(path, progress: bool | None = None) -> dict:
     log = LogFile(path)
     per_topic: dict[int, dict] = {}
     cycles = CycleTracker()
-    overruns = fault_cycles = 0
+    from hil.safety import LATCHING, Fault
+
+    overruns = 0
+    flag_bits: dict[int, int] = {}  # fault_flags value -> cycles with it
     recorder_warnings = []
     cycle_times: list[int] = []
     t_first = t_last = None
@@ -92,16 +100,20 @@ def info(path, progress: bool | None = None) -> dict:
             if ch.topic == TOPIC_CYCLE:
                 cycle_times.append(msg.log_time)
                 over = _flag(msg.data, b'"overrun"')
-                clean = b'"fault_flags": 0,' in msg.data
+                flags = 0 if b'"fault_flags": 0,' in msg.data else None
                 if over is None:
                     rec = json.loads(msg.data)
-                    over, clean = bool(rec.get("overrun")), not rec.get("fault_flags")
+                    over, flags = bool(rec.get("overrun")), int(rec.get("fault_flags") or 0)
                     k = int(rec["cycle"])
                 else:
                     k = msg.sequence
+                    if flags is None:
+                        m = _FAULT_FLAGS.search(msg.data)
+                        flags = int(m.group(1)) if m else int(json.loads(msg.data).get("fault_flags") or 0)
                 cycles.add(k)
                 overruns += bool(over)
-                fault_cycles += not clean
+                if flags:
+                    flag_bits[flags] = flag_bits.get(flags, 0) + 1
             elif ch.topic == TOPIC_LOG:
                 rec = json.loads(msg.data)
                 if rec.get("name") == "recorder":
@@ -143,7 +155,10 @@ def info(path, progress: bool | None = None) -> dict:
         "period_ns": period_ns,
         "schedule_slips": slips,
         "skipped_periods": skipped,
-        "fault_cycles": fault_cycles,
+        # cycles with a latching fault's bit; per flag, the cycles with it (limiting included)
+        "fault_cycles": sum(n for v, n in flag_bits.items() if any(v & f for f in LATCHING)),
+        "flag_cycles": {f.name.lower(): sum(n for v, n in flag_bits.items() if v & f)
+                        for f in Fault if f and any(v & f for v in flag_bits)},
         "dropped_records": dropped,
         "handed_records": None if rec_meta is None else int(rec_meta.get("handed", 0)),
         "recorder_warnings": recorder_warnings,
@@ -177,11 +192,14 @@ def format_info(r: dict) -> str:
         (f" (+{len(gaps) - 10} more)" if len(gaps) > 10 else "")
     rate = f"{r['cycle_rate_hz']:.1f} Hz" if r["cycle_rate_hz"] else "-"
     lines += [
-        f"  cycles    {r['cycles']} ({r['first_cycle']}..{r['last_cycle']}), {rate}",
+        f"  cycles    {r['cycles']}" + (f" ({r['first_cycle']}..{r['last_cycle']}), {rate}" if r["cycles"] else
+                                        ": none recorded"),
         f"  gaps      {gap_text} ({r['missing_cycles']} missing), {r['duplicate_cycles']} duplicated, "
         f"{r['out_of_order_cycles']} out of order",
-        f"  overruns  {r['overruns']}; cycles with fault flags {r['fault_cycles']}; schedule slipped "
-        f"{r['schedule_slips']} times ({r['skipped_periods']} periods skipped)",
+        f"  overruns  {r['overruns']}; schedule slipped {r['schedule_slips']} times ({r['skipped_periods']} "
+        "periods skipped)",
+        f"  faults    {r['fault_cycles']} cycles with a latching fault; flags: "
+        + (", ".join(f"{k} {v}" for k, v in r["flag_cycles"].items()) or "none"),
         "  dropped   " + ("not recorded (the run did not close its recorder)" if r["dropped_records"] is None
                           else f"{r['dropped_records']} of {r['handed_records'] + r['dropped_records']} records"),
     ]
