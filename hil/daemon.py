@@ -135,7 +135,10 @@ def main(config: str, check: bool) -> int:
         if check:
             check_bus_budget(daemon.cfg)
     except (ConfigError, BusLoadError) as exc:
-        log.error("%s", exc)
+        if check:  # a command-line check: the CLI's form, as every other subcommand's errors
+            print(f"hil run: error: {exc}", file=sys.stderr)
+        else:
+            log.error("%s", exc)
         return 2
     if check:
         print(f"{config}: OK")
