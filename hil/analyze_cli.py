@@ -196,7 +196,8 @@ def register(subparsers) -> None:
         description="End-point mobility (Hogan 1985, Appendix II) of a planar arm of uniform rods: "
                     "W, its eigenvalues, apparent masses along x and y, ellipse of gyration.")
     p.add_argument("--links", required=True, metavar="L1,L2,...",
-                   type=_numbers("--links", "positive link lengths in m", "0.5,0.4", positive=True))
+                   type=_numbers("--links", "positive link lengths in m", "0.5,0.4", positive=True),
+                   help="link lengths [m], one per link, e.g. 0.5,0.4")
     p.add_argument("--density", default=1.0, metavar="RHO",
                    type=_positive("--density", "a positive linear density in kg/m, e.g. 1.0"),
                    help="linear density of the rods [kg/m] (default 1)")
@@ -214,7 +215,8 @@ def register(subparsers) -> None:
                     "stiffnesses that give it, or the closest non-negative ones.")
     s.add_argument("--links", required=True, metavar="L1,L2",
                    type=_numbers("--links", "two positive link lengths in m", "0.5,0.4", count=2,
-                                 positive=True))
+                                 positive=True),
+                   help="the two link lengths [m], e.g. 0.5,0.4")
     s.add_argument("--q", required=True, metavar="Q1,Q2",
                    type=_numbers("--q", "two relative joint angles in degrees", "30,90", count=2),
                    help="relative joint angles [deg]: shoulder from +x, elbow from link 1")

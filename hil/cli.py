@@ -48,6 +48,19 @@ def _client(args):
     return HilClient(robot, connect, zenoh_file)
 
 
+def _timeout(text: str) -> float:
+    """argparse type of ``--timeout``: seconds in (0, 3600]."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number; give seconds in (0, 3600]") from None
+    if not (math.isfinite(v) and 0 < v <= 3600):
+        raise argparse.ArgumentTypeError(f"{text!r}: give seconds in (0, 3600]")
+    return v
+
+
 def _floats(text: str, what: str) -> list[float]:
     try:
         return [float(v) for v in text.split(",")]
@@ -96,14 +109,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hil", description="HIL CAN impedance controller (Hogan 1985).")
     sub = p.add_subparsers(dest="command", required=True)
 
+    from hil.demo import DURATION_RANGE_S, LAWS, SCENARIOS
+
+    ranges = ", ".join(f"{lo:g}..{hi:g} s for {name}" for name, (lo, hi) in DURATION_RANGE_S.items())
     d = sub.add_parser("demo", help="run the whole loop on the embedded default: push against a wall")
-    d.add_argument("--duration", type=float, default=3.0, help="seconds of control [default 3]")
-    d.add_argument("--out", default=None, help="output folder [default runs/demo-<time>]")
+    d.add_argument("--duration", type=float, default=3.0, metavar="S",
+                   help=f"seconds of control [default 3; {ranges}]")
+    d.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder, new or without a run in it [default runs/demo-<time>]")
     d.add_argument("--json", action="store_true", help="print one JSON object")
     d.add_argument("--no-plot", action="store_true", help="skip the PNG plot")
-    d.add_argument("--scenario", default="wall", help="wall (press into a wall, change K) or "
-                   "perturbation (known force pulses in free space, then hil identify)")
-    d.add_argument("--law", default="stiffness", help="stiffness (eq. 4, 7) or inertia (eq. 15)")
+    d.add_argument("--scenario", default="wall", choices=SCENARIOS,
+                   help="wall (press into a wall, change K) or perturbation (known force pulses in free "
+                        "space, then hil identify) [default wall]")
+    d.add_argument("--law", default="stiffness", choices=LAWS,
+                   help="stiffness (eq. 4, 7) or inertia (eq. 15) [default stiffness]")
     d.set_defaults(func=_cmd_demo)
 
     from hil.logs_cli import register as register_logs
@@ -123,13 +143,16 @@ def build_parser() -> argparse.ArgumentParser:
     se = sub.add_parser("send", help="send a setpoint or a command to a running controller")
     se_sub = se.add_subparsers(dest="what", required=True)
     for name in ("setpoint", "cmd"):
-        sp = se_sub.add_parser(name)
+        sp = se_sub.add_parser(name, help={"setpoint": "send a setpoint (x0, v0, K, B) and wait for the verdict",
+                                           "cmd": "send a command (status, enable, ...) and wait for the reply"}[name])
         sp.add_argument("--config", help="find robot and endpoints in this config")
-        sp.add_argument("--connect", action="append", help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+        sp.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help="Zenoh endpoint PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447 (repeat for more)")
         sp.add_argument("--robot", help="robot name (the <robot> in hil/<robot>/...)")
         sp.add_argument("--zenoh-config", help="Zenoh JSON5 file with TLS / user-password settings")
-        sp.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the reply")
-        sp.add_argument("--json", action="store_true")
+        sp.add_argument("--timeout", type=_timeout, default=3.0, metavar="S",
+                        help="seconds to wait for the reply, in (0, 3600] [default 3]")
+        sp.add_argument("--json", action="store_true", help="print the reply as one JSON object")
         sp.set_defaults(func=_cmd_send)
         if name == "setpoint":
             sp.add_argument("--x0", help="virtual position [m], e.g. 0.55,0.40")
@@ -139,7 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             from hil.commands import COMMANDS
 
-            sp.add_argument("name", choices=[c for c in COMMANDS if c != "setpoint"])
+            names = [c for c in COMMANDS if c != "setpoint"]
+            sp.add_argument("name", choices=names, help="the command: " + ", ".join(names))
 
     from hil.analyze_cli import register
     from hil.bus_load_cli import register as register_bus_load

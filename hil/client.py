@@ -19,14 +19,44 @@ from hil.errors import HilError
 from hil.zenoh_io import key, session_config, wait_for_subscriber
 
 
+def zenoh_message(exc: Exception) -> str:
+    """A zenoh error's text without the Rust source location (`` at /root/.cargo/...rs:891.``)."""
+    text = str(exc)
+    cut = text.find(" at /")
+    return (text[:cut] if cut > 0 else text).rstrip(". ")
+
+
+def check_connect(endpoint: str) -> str:
+    """An endpoint to connect to, checked as the config's are (:func:`hil.config.endpoint_problem`:
+    PROTO/HOST:PORT, never a multicast address)."""
+    from hil.config import endpoint_problem
+
+    problem = endpoint_problem(endpoint)
+    if problem:
+        raise HilError(f"--connect: {problem}")
+    return endpoint
+
+
 class HilClient:
     def __init__(self, robot: str, connect: tuple[str, ...], config_file: str | None = None):
         """config_file: a Zenoh JSON5 config for TLS / user-password (see docs/zenoh-security.md)."""
         if not connect:
             raise HilError("give at least one endpoint to connect to, e.g. tcp/127.0.0.1:7447")
+        if not robot or not all(c.isalnum() or c in "-_" for c in robot):
+            # the rule of a config's [robot] name (hil.config): one Zenoh key chunk
+            raise HilError(f"--robot {robot!r}: use letters, digits, '-' and '_' only, e.g. demo-arm")
+        for endpoint in connect:
+            check_connect(endpoint)
         self.robot = robot
-        self.session = zenoh.open(session_config(connect=connect, config_file=config_file))
-        self._pub = self.session.declare_publisher(key(robot, "setpoint"))
+        self.session = None
+        try:
+            self.session = zenoh.open(session_config(connect=connect, config_file=config_file))
+            self._pub = self.session.declare_publisher(key(robot, "setpoint"))
+        except zenoh.ZError as exc:
+            if self.session is not None:
+                self.session.close()
+                self.session = None
+            raise HilError(f"cannot open a Zenoh session to {', '.join(connect)}: {zenoh_message(exc)}") from None
 
     def __enter__(self) -> "HilClient":
         return self
@@ -42,11 +72,19 @@ class HilClient:
         self._pub.put(json.dumps(setpoint).encode())
 
     def _query(self, leaf: str, payload: bytes | None, timeout_s: float) -> dict:
-        replies = self.session.get(key(self.robot, leaf), payload=payload, timeout=timeout_s)
-        for reply in replies:
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-            raise HilError(f"hil/{self.robot}/{leaf}: error reply {reply.err.payload.to_bytes()!r}")
+        if not (isinstance(timeout_s, (int, float)) and 0 < timeout_s <= 3600):
+            raise HilError(f"timeout {timeout_s!r} s: must be a number of seconds in (0, 3600]")
+        try:
+            replies = self.session.get(key(self.robot, leaf), payload=payload, timeout=timeout_s)
+            for reply in replies:
+                if reply.ok is not None:
+                    try:
+                        return json.loads(reply.ok.payload.to_bytes())
+                    except ValueError as exc:
+                        raise HilError(f"hil/{self.robot}/{leaf}: the reply is not JSON ({exc})") from None
+                raise HilError(f"hil/{self.robot}/{leaf}: error reply {reply.err.payload.to_bytes()!r}")
+        except zenoh.ZError as exc:
+            raise HilError(f"hil/{self.robot}/{leaf}: {zenoh_message(exc)}") from None
         raise HilError(f"no reply on hil/{self.robot}/{leaf} within {timeout_s} s "
                        "(is the controller running, and are the endpoints right?)")
 

@@ -5,11 +5,23 @@ the scripted task: approach the wall in free space, press X0 5 cm into it with K
 double the stiffness part-way, and send one invalid setpoint that must be refused. Every cycle
 goes to MCAP; afterwards the file is read back to measure the rendered stiffness: at rest in
 contact, the wall's force on the end-point must balance K (X0 − X).
+
+Durations (``DURATION_RANGE_S``): the script's times scale with the duration, the arm's motion
+does not. X0 moves at most ``max_x0_speed_m_s`` (0.5 m/s), so the arm first touches the wall
+about 0.2 d + 0.33 s after the start (measured: 0.61 s at d = 1.5 s, 0.72 s at d = 2 s), and the
+K = 300 N/m phase is measured from 0.42 d: from d = 2 s on the arm has rested in contact for
+0.1 s when the window opens (force error 0.1 %; at d = 1.5 s it has only just arrived, 3 %; at
+d = 1 s it has not, and there is nothing to measure). The perturbation scenario's pulses last
+0.1 d; from d = 1 s the estimates are within ~2 % (at 0.3 s, ~15 %). At most 600 s: the run is
+read back whole afterwards (a cycle record is ~6 kB decoded), which is a demo, not a soak test;
+for long runs use ``hil run`` with a config. A phase whose window the arm did not spend in
+contact is reported as such (``contact``: false), never as a measured stiffness.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -20,6 +32,7 @@ import numpy as np
 
 from hil import rt
 from hil.config import Config, embedded_default
+from hil.errors import HilError, LogError
 from hil.service import Service, write_json
 from hil.zenoh_io import free_tcp_port
 from logs.reader import iter_cycles
@@ -42,7 +55,73 @@ def script(cfg: Config, duration_s: float) -> list[tuple[float, dict, str]]:
 
 PHASES = (("K = 300 N/m", 0.42, 0.55), ("K = 600 N/m", 0.85, 1.0))
 SCENARIOS = ("wall", "perturbation")
+LAWS = ("stiffness", "inertia")
 PUSH_N = 8.0  # the perturbation scenario's pulses [N]
+# Allowed --duration per scenario [s] (why: the module docstring).
+DURATION_RANGE_S = {"wall": (2.0, 600.0), "perturbation": (1.0, 600.0)}
+# A phase counts as in contact when the arm was past the wall in at least this share of its window.
+CONTACT_SHARE = 0.99
+# The loop kept the designed schedule unless it ran slower than this share of the configured rate,
+# or skipped more than this share of its period slots.
+MIN_RATE_SHARE = 0.9
+MAX_SKIPPED_SHARE = 0.01
+
+
+def check_duration(duration_s, scenario: str = "wall") -> float:
+    """The duration, if finite and within ``DURATION_RANGE_S[scenario]``; else a ValueError naming
+    the range (inf, nan, 0, negative, too short for the scenario to reach its phases, too long)."""
+    lo, hi = DURATION_RANGE_S[scenario]
+    try:
+        d = float(duration_s)
+    except (TypeError, ValueError):
+        d = math.nan
+    if not (math.isfinite(d) and lo <= d <= hi):
+        why = ("the arm reaches the wall and rests there in both stiffness phases" if scenario == "wall"
+               else "the pulses are long enough to identify K, B, M within a few %")
+        raise ValueError(f"--duration {duration_s}: must be a finite number of seconds in {lo:g}..{hi:g} "
+                         f"for the {scenario} scenario (from {lo:g} s {why}; at most {hi:g} s, a demo: "
+                         "use `hil run` for long runs)")
+    return d
+
+
+def timing_warning(rate_hz: float, configured_hz: float, cycles: int, skipped: int) -> str | None:
+    """A sentence when the loop did not keep its schedule (an overloaded machine), else None."""
+    slots = cycles + skipped
+    why = []
+    if configured_hz > 0 and rate_hz < MIN_RATE_SHARE * configured_hz:
+        why.append(f"the loop ran at {rate_hz:.1f} Hz where {configured_hz:g} Hz is configured")
+    if slots > 0 and skipped > MAX_SKIPPED_SHARE * slots:
+        why.append(f"{skipped} of {slots} period slots were skipped ({100.0 * skipped / slots:.1f} %, "
+                   f"more than {100 * MAX_SKIPPED_SHARE:g} %)")
+    if not why:
+        return None
+    return ("; ".join(why) + ": the machine did not keep the loop's schedule (overloaded?), so the results "
+            "are not those of the designed experiment; run it again on an idle machine")
+
+
+def prepare_out(out_dir) -> Path:
+    """The output folder, created; refused (HilError) when it is a file, cannot be created or
+    written, or already holds a run (nothing recorded is ever overwritten)."""
+    if out_dir is None:
+        base = Path("runs") / datetime.now().strftime("demo-%Y%m%d-%H%M%S")
+        out, i = base, 2
+        while out.exists():  # two demos in the same second
+            out, i = base.with_name(f"{base.name}-{i}"), i + 1
+    else:
+        out = Path(out_dir)
+        if out.exists() and not out.is_dir():
+            raise HilError(f"--out {out}: exists and is not a folder; give a folder (new, or one "
+                           "without a run.mcap in it)")
+        if (out / "run.mcap").exists():
+            raise HilError(f"--out {out}: already holds a run ({out / 'run.mcap'}); give a new folder "
+                           "or move that run away (nothing was overwritten)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HilError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise HilError(f"--out {out}: the folder is not writable")
+    return out
 
 
 def perturbation_setup(cfg: Config, duration_s: float, law: str):
@@ -73,23 +152,31 @@ def start_publisher(endpoint: str, robot: str, steps) -> subprocess.Popen:
     line = proc.stdout.readline().strip()
     if line != "ready":
         proc.kill()
-        raise RuntimeError(f"the demo's setpoint publisher did not connect to {endpoint} "
+        raise HilError(f"the demo's setpoint publisher did not connect to {endpoint} "
                            f"(exit {proc.wait()})")
     return proc
 
 
 def _series(mcap_path: Path):
-    """(t [s of wall time: skipped periods leave gaps], X, X0, contact force along -x [N],
-    K_xx [N/m], torques sent [N m]) for every recorded cycle."""
-    recs = list(iter_cycles(mcap_path))
-    t_ns = np.array([r["t_mono_ns"] for r in recs])
-    t = (t_ns - t_ns[0]) / 1e9 if len(t_ns) else t_ns
-    x = np.array([r["x"] for r in recs])
-    x0 = np.array([r["x0"] for r in recs])
-    f = -np.array([r["f_int"][0] for r in recs])  # the wall pushes along -x
-    kxx = np.array([r["K"][0][0] for r in recs])
-    tau = np.array([r["tau_limited"] for r in recs])
-    return t, x, x0, f, kxx, tau
+    """(t [s of wall time: skipped periods leave gaps], X, X0, -F_int x: the arm's push on the
+    environment along +x [N] (the wall pushes the end-point along -x), K_xx [N/m], torques sent
+    [N m]) for every recorded cycle. Streamed: only these columns are kept."""
+    t_ns, x, x0, f, kxx, tau = [], [], [], [], [], []
+    for r in iter_cycles(mcap_path):
+        t_ns.append(r["t_mono_ns"])
+        x.append(r["x"])
+        x0.append(r["x0"])
+        f.append(-r["f_int"][0])
+        kxx.append(r["K"][0][0])
+        tau.append(r["tau_limited"])
+    t_ns = np.array(t_ns, dtype=np.int64)
+    t = (t_ns - t_ns[0]) / 1e9 if len(t_ns) else t_ns.astype(float)
+    return t, np.array(x, dtype=float), np.array(x0, dtype=float), np.array(f, dtype=float), \
+        np.array(kxx, dtype=float), np.array(tau, dtype=float)
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None
 
 
 def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
@@ -101,7 +188,14 @@ def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
     for name, a, b in PHASES:
         sel = (t >= a * duration_s) & (t < b * duration_s)
         if not np.any(sel):
+            phases.append({"phase": name, "window_s": [a * duration_s, b * duration_s], "cycles": 0,
+                           "contact": False, "contact_share": 0.0, "k_cmd_n_m": None,
+                           "contact_force_n": None, "k_times_displacement_n": None,
+                           "predicted_force_n": None, "rendered_stiffness_n_m": None,
+                           "penetration_mm": None, "force_error_percent": None})
             continue
+        share = float(np.mean(x[sel, 0] > wall))
+        contact = share >= CONTACT_SHARE
         k_cmd = float(np.mean(kxx[sel]))
         f_meas = float(np.mean(f[sel]))
         spring = float(np.mean(kxx[sel] * (x0[sel, 0] - x[sel, 0])))
@@ -109,11 +203,14 @@ def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
         predicted = k_cmd * kw * d / (k_cmd + kw)  # springs K and K_wall in series
         disp = float(np.mean(x0[sel, 0] - x[sel, 0]))
         phases.append({
-            "phase": name, "k_cmd_n_m": k_cmd, "contact_force_n": f_meas,
+            "phase": name, "window_s": [a * duration_s, b * duration_s], "cycles": int(np.sum(sel)),
+            "contact": contact, "contact_share": share,
+            "k_cmd_n_m": k_cmd, "contact_force_n": f_meas,
             "k_times_displacement_n": spring, "predicted_force_n": predicted,
-            "rendered_stiffness_n_m": f_meas / disp if disp > 0 else float("nan"),
+            # Only a phase spent in contact measures the rendered stiffness.
+            "rendered_stiffness_n_m": _finite(f_meas / disp) if contact and disp > 0 else None,
             "penetration_mm": float(np.mean(x[sel, 0]) - wall) * 1e3,
-            "force_error_percent": 100.0 * (f_meas - spring) / spring if spring else float("nan"),
+            "force_error_percent": _finite(100.0 * (f_meas - spring) / spring) if contact and spring else None,
         })
     return {"phases": phases, "max_contact_force_n": float(f.max()) if len(f) else 0.0,
             "series": series}
@@ -132,9 +229,9 @@ def plot(series, cfg: Config, path: Path) -> None:
         ax[0].axhline(cfg.sim.wall_x_m, color="k", lw=0.8, label="wall")
     ax[0].set_ylabel("x [m]")
     ax[0].legend(loc="lower right")
-    ax[1].plot(t, f, label="contact force (F/T)")
-    ax[1].plot(t, kxx * (x0[:, 0] - x[:, 0]), "--", label="K (X0 - X)")
-    ax[1].set_ylabel("force [N]")
+    ax[1].plot(t, f, label="-F/T x (sign flipped: the arm's push on the environment)")
+    ax[1].plot(t, kxx * (x0[:, 0] - x[:, 0]), "--", label="K (X0 - X), x")
+    ax[1].set_ylabel("force along +x [N]")
     ax[1].legend(loc="upper left")
     for j in range(tau.shape[1]):
         ax[2].plot(t, tau[:, j], label=f"joint {j + 1}")
@@ -149,12 +246,11 @@ def plot(series, cfg: Config, path: Path) -> None:
 
 def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bool = True,
              scenario: str = "wall", law: str = "stiffness") -> dict:
-    if not duration_s > 0:
-        raise ValueError(f"--duration must be a positive number of seconds, got {duration_s}")
     if scenario not in SCENARIOS:
         raise ValueError(f"--scenario {scenario!r}: allowed are {list(SCENARIOS)}")
-    if law not in ("stiffness", "inertia"):
-        raise ValueError(f"--law {law!r}: allowed are ['stiffness', 'inertia']")
+    if law not in LAWS:
+        raise ValueError(f"--law {law!r}: allowed are {list(LAWS)}")
+    duration_s = check_duration(duration_s, scenario)
     base = embedded_default()
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -163,8 +259,7 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         zenoh=dataclasses.replace(base.zenoh, listen=(endpoint,), connect=()),
         bus=dataclasses.replace(base.bus, channel=f"hil-demo-{port}"),
     )
-    out = Path(out_dir) if out_dir is not None else Path("runs") / datetime.now().strftime("demo-%Y%m%d-%H%M%S")
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_out(out_dir)
     mcap_path = out / "run.mcap"
     if scenario == "perturbation":
         cfg, steps = perturbation_setup(cfg, duration_s, law)
@@ -192,11 +287,14 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
                 publisher.wait()
         service.close()
     counts = service.writer_counts or {}
-    identification = None
+    identification = identification_error = None
     if scenario == "perturbation":
         from logs.identify import identify
 
-        identification = identify(mcap_path, force_source="perturbation")
+        try:
+            identification = identify(mcap_path, force_source="perturbation")
+        except LogError as exc:  # the run is recorded; say why there is no estimate
+            identification_error = str(exc)
         result = {"phases": [], "max_contact_force_n": 0.0, "series": _series(mcap_path)}
     else:
         result = analyse(mcap_path, cfg, duration_s)
@@ -205,9 +303,14 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
     if make_plot:
         plot(series, cfg, out / "demo.png")
         files["plot"] = str(out / "demo.png")
+    warning = timing_warning(summary.rate_hz, cfg.loop.rate_hz, summary.cycles, summary.skipped_periods)
     report = {
         "cycles": summary.cycles,
         "rate_hz": summary.rate_hz,
+        "configured_rate_hz": cfg.loop.rate_hz,
+        "duration_s": duration_s,
+        "timing_ok": warning is None,
+        "timing_warning": warning,
         "deadline_misses": summary.deadline_misses,
         "overrun_max_us": summary.overrun_max_us,
         "skipped_periods": summary.skipped_periods,
@@ -226,7 +329,9 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         "scenario": scenario,
         "law": law,
         "identification": None if identification is None else {
-            "axes": identification["axes"], "force_source": identification["force_source"]},
+            "axes": identification["axes"], "force_source": identification["force_source"],
+            "warnings": identification.get("warnings", [])},
+        "identification_error": identification_error,
         "script": [{"t_s": t, "setpoint": sp, "what": what} for t, sp, what in steps],
         "mcap": str(mcap_path),
         "files": files,
@@ -244,6 +349,10 @@ def format_report(r: dict) -> str:
         f"  loop      {r['cycles']} cycles at {r['rate_hz']:.1f} Hz, {r['deadline_misses']} deadline misses "
         f"(worst {r['overrun_max_us']:.0f} us over), {r['skipped_periods']} periods skipped, "
         f"wake p99 {r['wake_late_p99_us']:.0f} us, compute p50/p99 {r['compute_p50_us']:.0f}/{r['compute_p99_us']:.0f} us",
+    ]
+    if r.get("timing_warning"):
+        lines.append(f"  WARNING   {r['timing_warning']}")
+    lines += [
         f"  log       {r['records']} cycle records, {r['dropped_records']} dropped, {r['can_frames_logged']} CAN frames",
         f"  setpoints {r['setpoints_accepted']} accepted, {r['setpoints_rejected']} refused"
         + (" (one invalid K on purpose)" if r.get("scenario", "wall") == "wall" else ""),
@@ -255,9 +364,20 @@ def format_report(r: dict) -> str:
             f"  {'':<13}{'[N/m]':>9}{'[N]':>11}{'[N]':>10}{'[N]':>11}{'[N/m]':>12}{'[%]':>8}",
         ]
     for p in r["phases"]:
-        lines.append(f"  {p['phase']:<13}{p['k_cmd_n_m']:9.1f}{p['contact_force_n']:11.3f}"
-                     f"{p['k_times_displacement_n']:10.3f}{p['predicted_force_n']:11.3f}"
-                     f"{p['rendered_stiffness_n_m']:12.1f}{p['force_error_percent']:8.2f}")
+        if p.get("contact", True):
+            def num(key, width, digits):
+                v = p.get(key)
+                return f"{'-':>{width}}" if v is None else f"{v:{width}.{digits}f}"
+            lines.append(f"  {p['phase']:<13}{num('k_cmd_n_m', 9, 1)}{num('contact_force_n', 11, 3)}"
+                         f"{num('k_times_displacement_n', 10, 3)}{num('predicted_force_n', 11, 3)}"
+                         f"{num('rendered_stiffness_n_m', 12, 1)}{num('force_error_percent', 8, 2)}")
+        else:
+            a, b = p.get("window_s", (None, None))
+            where = f" in t = {a:.2f}..{b:.2f} s" if a is not None else ""
+            share = p.get("contact_share") or 0.0
+            how = ("no cycle recorded" if p.get("cycles") == 0 else "no contact" if share == 0 else
+                   f"no steady contact (past the wall in {100 * share:.0f} % of the window)")
+            lines.append(f"  {p['phase']:<13}{how}{where}: nothing to measure")
     ident = r.get("identification")
     if ident:
         lines.append("  identified from the pulses (hil identify), against what was commanded:")
@@ -267,6 +387,11 @@ def format_report(r: dict) -> str:
                 return f"{v:9.2f}" if isinstance(v, (int, float)) else f"{'-':>9}"
             lines.append(f"  {a['axis']:<6}{f(a.get('k_cmd'))}{f(a.get('k_est'))}{f(a.get('b_cmd'))}"
                          f"{f(a.get('b_est'))}{f(a.get('m_cmd'))}{f(a.get('m_est'))}")
+    if ident:
+        for w in ident.get("warnings", []):
+            lines.append(f"  warning: {w}")
+    if r.get("identification_error"):
+        lines.append(f"  no identification: {r['identification_error']}")
     lines.append("")
     lines.append("  files:")
     for k, v in r["files"].items():

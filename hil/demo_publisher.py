@@ -4,12 +4,27 @@
 list of [t_s, setpoint] — connects, prints ``ready`` once the controller's subscriber matches,
 then waits for a ``go`` line and publishes each setpoint at its time after ``go``. Running it as
 its own process keeps its wake-ups off the control loop's GIL, as a real client would be.
+When its stdin closes (the demo finished, or was killed), it stops at once instead of sleeping
+out the rest of the script as an orphan.
 """
 from __future__ import annotations
 
 import json
+import select
 import sys
 import time
+
+
+def wait_until(deadline: float, stream=None) -> bool:
+    """Sleep until ``deadline`` (monotonic); False as soon as ``stream`` (stdin) reaches EOF."""
+    stream = sys.stdin if stream is None else stream
+    while True:
+        delay = deadline - time.monotonic()
+        if delay <= 0:
+            return True
+        ready, _, _ = select.select([stream], [], [], delay)
+        if ready and stream.readline() == "":
+            return False
 
 from hil.zenoh_io import SetpointPublisher
 
@@ -30,12 +45,13 @@ def main() -> int:
         if sys.stdin.readline().strip() != "go":
             return 1
         t0 = time.monotonic()
+        published = 0
         for t_rel, setpoint in steps:
-            delay = t0 + t_rel - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            if not wait_until(t0 + t_rel):
+                break  # the demo is over (or gone): publish nothing more
             pub.put(setpoint)
-        print(json.dumps({"published": len(steps)}), flush=True)
+            published += 1
+        print(json.dumps({"published": published}), flush=True)
         return 0
     finally:
         pub.close()

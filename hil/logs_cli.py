@@ -50,10 +50,18 @@ def _cmd_replay(args) -> int:
     if args.to_zenoh and not args.connect:
         print("hil replay: --to-zenoh needs --connect ENDPOINT (e.g. tcp/127.0.0.1:7447)", file=sys.stderr)
         return EXIT_USAGE
+    if not args.tolerance >= 0:  # also NaN
+        raise HilError(f"--tolerance {args.tolerance}: must be a number >= 0 [N m] (0: bit-exact)")
+    if args.to_zenoh:
+        from hil.client import check_connect
+
+        check_connect(args.connect)
     from logs.info import check_hil_log
+    from logs.replay import check_one_run
 
     for path in args.log:
         check_hil_log(path)
+    check_one_run(args.log)  # one run: one file, or the segments of one rotated run, in order
     result: dict = {}
     lines: list[str] = []
     code = EXIT_OK
@@ -69,7 +77,7 @@ def _cmd_replay(args) -> int:
     if args.csv:
         from logs.export import to_csv
 
-        r = to_csv(args.log, args.csv, progress=prog)
+        r = to_csv(args.log, args.csv, progress=prog, units=args.csv_units)
         result["csv"] = r
         lines.append(f"csv: {r['rows']} rows x {r['columns']} columns -> {r['csv']}")
     if args.plot:
@@ -89,8 +97,15 @@ def _cmd_replay(args) -> int:
     if args.to_zenoh:
         from logs.player import to_zenoh
 
-        r = to_zenoh(args.log, args.connect, args.robot, args.speed, args.state_every,
-                     not args.no_setpoints, args.accepted_only, progress=prog)
+        import zenoh
+
+        from hil.client import zenoh_message
+
+        try:
+            r = to_zenoh(args.log, args.connect, args.robot, args.speed, args.state_every,
+                         not args.no_setpoints, args.accepted_only, progress=prog)
+        except zenoh.ZError as exc:
+            raise HilError(f"--to-zenoh --connect {args.connect}: {zenoh_message(exc)}") from None
         result["to_zenoh"] = r
         lines.append(f"to-zenoh: {r['state']} states to {r['state_key']}, {r['setpoints']} setpoints to "
                      f"{r['setpoint_key']} in {r['elapsed_s']:.3f} s"
@@ -114,7 +129,7 @@ def _cmd_info(args) -> int:
 def _cmd_recover(args) -> int:
     from logs.recover import format_recover, recover
 
-    r = recover(args.input, args.output, progress=_progress(args))
+    r = recover(args.input, args.output, progress=_progress(args), overwrite=args.force)
     _emit(args, r, format_recover(r))
     return EXIT_OK
 
@@ -123,6 +138,9 @@ def _cmd_recover(args) -> int:
 def _cmd_identify(args) -> int:
     from logs.identify import format_identify, identify
 
+    if args.max_lag < 0:
+        raise HilError(f"--max-lag {args.max_lag}: max-lag must be >= 0 (cycles of force timing offset "
+                       "to search either way)")
     r = identify(args.log, force_source=args.force, start_s=args.start, end_s=args.end,
                  cutoff_hz=args.cutoff_hz, max_lag=args.max_lag, timebase=args.timebase)
     _emit(args, r, format_identify(r))
@@ -133,10 +151,12 @@ def register(sub) -> None:
     """Add ``replay``, ``logs`` (info, recover) and ``identify`` to ``hil``'s subparsers."""
     r = sub.add_parser("replay", help="replay a run's MCAP file: verify, to a CAN bus, to Zenoh, CSV, plot",
                        description="Replay one run (several files of a rotated run, in order).")
-    r.add_argument("log", nargs="+", help="the run's .mcap file(s)")
+    r.add_argument("log", nargs="+", help="the run's .mcap file, or the files of one rotated run in order "
+                   "(run-0001.mcap run-0002.mcap ...); files of different runs are refused")
     r.add_argument("--verify", action="store_true", help="re-run the controller over the recorded inputs "
                    "and compare torques; exit 1 and name the first differing cycle if not equal")
-    r.add_argument("--tolerance", type=float, default=0.0, help="allowed |difference| for --verify [N m]")
+    r.add_argument("--tolerance", type=float, default=0.0, metavar="NM",
+                   help="allowed |difference| for --verify, >= 0 [N m, default 0: bit-exact]")
     r.add_argument("--to-can", metavar="CHANNEL", help="re-send the recorded CAN frames with their timing")
     r.add_argument("--interface", choices=("socketcan", "virtual", "inproc"), default="socketcan",
                    help="bus interface for --to-can [default socketcan]")
@@ -153,6 +173,8 @@ def register(sub) -> None:
     r.add_argument("--accepted-only", action="store_true", help="--to-zenoh: leave out refused setpoints")
     r.add_argument("--speed", type=float, default=1.0, help="playback speed for --to-can/--to-zenoh [default 1]")
     r.add_argument("--csv", metavar="FILE", help="write one row per cycle, fields flattened (q_0, K_0_1...)")
+    r.add_argument("--csv-units", action="store_true",
+                   help="--csv: put each column's unit in the header, e.g. 'q_0 [rad]' (default: plain names)")
     r.add_argument("--plot", metavar="FILE", help="write a PNG: tracking, force, torques, timing")
     r.add_argument("--progress", action="store_true", help="progress bar on stderr even when not a terminal")
     r.add_argument("--json", action="store_true", help="print one JSON object")
@@ -162,13 +184,14 @@ def register(sub) -> None:
     lsub = lg.add_subparsers(dest="logs_command", required=True)
     i = lsub.add_parser("info", help="channels, counts, duration, cycle gaps, overruns, dropped records")
     i.add_argument("file", nargs="+", help=".mcap file(s)")
-    i.add_argument("--progress", action="store_true")
+    i.add_argument("--progress", action="store_true", help="progress bar on stderr even when not a terminal")
     i.add_argument("--json", action="store_true", help="print JSON (one object per file)")
     i.set_defaults(func=_guard("logs info", _cmd_info))
     rc = lsub.add_parser("recover", help="a complete copy of what a killed run left in its file")
     rc.add_argument("input", help="the (truncated) .mcap file")
     rc.add_argument("-o", "--output", required=True, help="the complete .mcap file to write")
-    rc.add_argument("--progress", action="store_true")
+    rc.add_argument("--force", action="store_true", help="replace the output file if it exists")
+    rc.add_argument("--progress", action="store_true", help="progress bar on stderr even when not a terminal")
     rc.add_argument("--json", action="store_true", help="print JSON: recovered_cycles, first_cycle, last_cycle...")
     rc.set_defaults(func=_guard("logs recover", _cmd_recover))
 
@@ -180,7 +203,8 @@ def register(sub) -> None:
     d.add_argument("--start", type=float, default=None, help="window start, from the first cycle [s]")
     d.add_argument("--end", type=float, default=None, help="window end, from the first cycle [s]")
     d.add_argument("--cutoff-hz", type=float, default=20.0, help="low-pass on every signal [Hz, default 20]")
-    d.add_argument("--max-lag", type=int, default=2, help="search force timing offsets up to N cycles")
+    d.add_argument("--max-lag", type=int, default=2, metavar="N",
+                   help="search force timing offsets of -N..N cycles, N >= 0 [default 2]")
     d.add_argument("--timebase", choices=("auto", "cycles", "clock"), default="auto",
                    help="cycles: cycle k at k periods (lockstep sim); clock: recorded start times "
                         "[default: cycles for an embedded sim]")

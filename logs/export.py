@@ -2,16 +2,22 @@
 
 CSV: one row per cycle, in recording order; every field of the cycle record flattened
 (``q_0``, ``K_0_1``...) after ``cycle`` and ``t_s`` (seconds from the first cycle). Floats are
-written with ``repr``, so they read back as the same float64.
+written with ``repr``, so they read back as the same float64. The header holds the plain names
+(readers look columns up by them); with ``units=True`` (``--csv-units``) each name that has a
+unit carries it, ``q_0 [rad]``, taken from the recorded schema's descriptions. Task-space fields
+of a task space with rotation axes (3 or 6 axes) mix units per entry and are left without.
 
-PNG: tracking (X against X0 per axis), force (F/T against the law's K (X0 − X) + B (V0 − V)),
-torques (the law's and the limited one sent), timing (compute time, wake-up lateness, overruns).
+PNG: tracking (X against X0 per axis), force (−F/T, the F/T sample with its sign flipped: the
+arm's push on the environment, against the law's K (X0 − X) + B (V0 − V); at rest in contact the
+two are equal, the convention of ``hil demo``'s plot), torques (the law's and the limited one
+sent), timing (compute time, wake-up lateness, overruns).
 matplotlib's object API on the Agg canvas: no pyplot state, no display needed.
 """
 from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -46,46 +52,87 @@ def flatten(rec: dict) -> list[tuple[str, object]]:
     return out
 
 
-def _cycle_messages(paths, progress, label):
+def _cycle_messages(paths, progress, label, with_schema: bool = False):
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     for p in paths:
         log = LogFile(p)
         bar = Progress(log.size, f"{label} {log.path.name}", progress)
         seen = False
         try:
-            for _ch, msg in log.messages(topics=[TOPIC_CYCLE], progress=bar.update):
+            for ch, msg in log.messages(topics=[TOPIC_CYCLE], progress=bar.update):
                 seen = True
-                yield msg.log_time, json.loads(msg.data)
+                if with_schema:
+                    yield msg.log_time, json.loads(msg.data), log.schemas.get(ch.schema_id)
+                else:
+                    yield msg.log_time, json.loads(msg.data)
         finally:
             bar.close()
         require_cycles(log, seen)
 
 
-def to_csv(paths, out, progress: bool | None = None) -> dict:
+# Fields over the task axes: with rotation axes (3 or 6 of them) their entries mix units.
+TASK_FIELDS = {"x", "v", "x0", "v0", "K", "B", "f_elastic", "f_viscous", "M", "wrench"}
+_UNIT = re.compile(r"\[([^\]]+)\]")
+
+
+def field_units(schema_data: bytes | None) -> dict[str, list[str]]:
+    """field → the units named in its recorded description, in order (``[N] then torque [N m]``)."""
+    try:
+        props = json.loads(schema_data or b"{}").get("properties", {})
+    except ValueError:
+        return {}
+    out = {}
+    for name, spec in props.items():
+        desc = spec.get("description") or spec.get("items", {}).get("description") or ""
+        units = _UNIT.findall(desc)
+        if units:
+            out[name] = units
+    return out
+
+
+def column_units(rec: dict, units: dict[str, list[str]]) -> dict[str, str]:
+    """column → unit for one record's flattened columns. A field naming k units over n entries
+    gives entry i the unit i·k//n (f_int: N for the forces, N m for the torques)."""
+    task_dim = len(rec.get("x") or ())
+    out = {"t_s": "s"}
+    for key, value in rec.items():
+        if key not in units or (key in TASK_FIELDS and task_dim > 2):
+            continue
+        cols = [c for c, _ in flatten({key: value})]
+        u = units[key]
+        for i, c in enumerate(cols):
+            out[c] = u[i * len(u) // len(cols)] if len(u) > 1 else u[0]
+    return out
+
+
+def to_csv(paths, out, progress: bool | None = None, units: bool = False) -> dict:
     out = Path(out)
     rows = 0
     t_first = None
     columns: list[str] | None = None
+    col_units: dict[str, str] = {}
     try:
         f = out.open("w", newline="")
     except OSError as exc:
         raise LogError(f"{out}: cannot write the CSV ({exc.strerror})") from exc
     with f:
         w = csv.writer(f)
-        for t, rec in _cycle_messages(paths, progress, "csv"):
+        for t, rec, schema in _cycle_messages(paths, progress, "csv", with_schema=True):
             if t_first is None:
                 t_first = t
             cells = [("cycle", rec.get("cycle")), ("t_s", repr((t - t_first) / 1e9))]
             cells += [c for c in flatten(rec) if c[0] != "cycle"]
             if columns is None:
                 columns = [c[0] for c in cells]
-                w.writerow(columns)
+                col_units = column_units(rec, field_units(schema.data if schema else None))
+                w.writerow([f"{c} [{col_units[c]}]" if units and c in col_units else c for c in columns])
             elif [c[0] for c in cells] != columns:
                 by_name = dict(cells)
                 cells = [(c, by_name.get(c, "")) for c in columns]
             w.writerow([c[1] for c in cells])
             rows += 1
-    return {"csv": str(out), "rows": rows, "columns": len(columns or [])}
+    return {"csv": str(out), "rows": rows, "columns": len(columns or []), "units_in_header": units,
+            "units": {c: col_units[c] for c in columns or [] if c in col_units}}
 
 
 def _series(paths, progress):
@@ -113,7 +160,10 @@ def plot(paths, out, progress: bool | None = None, title: str | None = None) -> 
     stride = max(1, n // MAX_PLOT_POINTS)
     sl = slice(None, None, stride)
     m = s["x"].shape[1]
-    axis_names = ("x", "y", "z", "rx", "ry", "rz")[:m] if m <= 6 else [str(i) for i in range(m)]
+    from logs.identify import AXIS_NAMES, FT_COMPONENTS
+
+    axis_names = AXIS_NAMES.get(m, tuple(str(i) for i in range(m)))
+    ft = FT_COMPONENTS.get(m, tuple(range(min(m, 6))))  # the F/T component of each task axis
     fig = Figure(figsize=(10, 11))
     FigureCanvasAgg(fig)
     ax = fig.subplots(4, 1, sharex=True)
@@ -125,11 +175,14 @@ def plot(paths, out, progress: bool | None = None, title: str | None = None) -> 
     ax[0].legend(loc="best", fontsize="small", ncol=2)
     f_law = s["f_elastic"] + s["f_viscous"]
     for i in range(min(m, 3)):
-        line, = ax[1].plot(t[sl], s["f_int"][sl, i], label=f"F/T {axis_names[i]}")
+        # The F/T sample is the force ON the end-point; its negative, the arm's push on the
+        # environment, is what the law's spring and damper balance at rest (as in hil demo's plot).
+        line, = ax[1].plot(t[sl], -s["f_int"][sl, ft[i]], label=f"-F/T {axis_names[i]} (sign flipped)")
         ax[1].plot(t[sl], f_law[sl, i], "--", color=line.get_color(),
                    label=f"K(X0-X)+B(V0-V) {axis_names[i]}")
     ax[1].set_ylabel("force [N]")
-    ax[1].set_title("force: measured interface force and the commanded impedance force")
+    ax[1].set_title("force: -F/T (the F/T sample, sign flipped: the arm's push on the environment) "
+                    "against the impedance force; equal at rest", fontsize="medium")
     ax[1].legend(loc="best", fontsize="small", ncol=2)
     for j in range(s["tau_cmd"].shape[1]):
         line, = ax[2].plot(t[sl], s["tau_limited"][sl, j], label=f"joint {j + 1} sent")

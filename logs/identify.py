@@ -40,6 +40,15 @@ AXIS_NAMES = {1: ("x",), 2: ("x", "y"), 3: ("x", "y", "phi"), 6: ("x", "y", "z",
 # F/T components matching each task-space layout: planar (x, y[, phi]) uses Fx, Fy[, Tz].
 FT_COMPONENTS = {1: (0,), 2: (0, 1), 3: (0, 1, 5), 6: (0, 1, 2, 3, 4, 5)}
 LAW_INERTIA = 1  # the cycle record's ``law`` field: 0 stiffness + damping, 1 inertia shaping
+# Below this R² on a pushed axis the model does not describe the force well: the estimates are
+# reported with a warning (known pulses on the embedded sim give R² > 0.99).
+POOR_FIT_R2 = 0.95
+
+
+def check_max_lag(max_lag) -> int:
+    if isinstance(max_lag, bool) or not isinstance(max_lag, (int, np.integer)) or max_lag < 0:
+        raise LogError(f"identify: max-lag {max_lag!r}: max-lag must be >= 0 (a whole number of cycles)")
+    return int(max_lag)
 
 
 def gaussian_kernel(cutoff_hz: float, dt: float) -> np.ndarray:
@@ -105,6 +114,7 @@ def identify_arrays(x, v, x0, v0, force, dt: float, *, hold: bool = True, cutoff
                     max_lag: int = 2, segments=None, excite_ratio: float = 0.05) -> dict:
     """Estimate K, B, M (m, m) from arrays (n, m). ``segments``: list of (start, stop) index
     ranges that are contiguous in time (default: all). Returns matrices over the pushed axes."""
+    max_lag = check_max_lag(max_lag)
     x, v, x0, v0, force = (np.asarray(a, dtype=float) for a in (x, v, x0, v0, force))
     n, m = x.shape
     if not cutoff_hz > 0 or not cutoff_hz < 0.5 / dt:
@@ -226,6 +236,7 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
         raise LogError(f"force source {force_source!r}: use auto, perturbation or f_int")
     if timebase not in ("auto", "cycles", "clock"):
         raise LogError(f"timebase {timebase!r}: use auto, cycles or clock")
+    max_lag = check_max_lag(max_lag)
     log = LogFile(path)
     recs, perts = [], []
     for ch, msg in log.messages(topics=[TOPIC_CYCLE, TOPIC_PERTURBATION]):
@@ -307,6 +318,19 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
             cmd, e = a[f"{key}_cmd"], a[f"{key}_est"]
             a[f"{key}_err_percent"] = (100.0 * (e - cmd) / cmd) if (cmd and e is not None) else None
     sub = np.ix_(est["excited"], est["excited"])
+    warnings = []
+    if not perts:
+        warnings.append(f"the file has no recorded perturbation pulses ({TOPIC_PERTURBATION}): the force is the "
+                        "F/T sample f_int, and without a known excitation the estimates may not be the rendered "
+                        "impedance (a run made for it: `hil demo --scenario perturbation`)")
+    if max_lag > 0 and abs(est["lag"]) == max_lag:
+        warnings.append(f"the force timing offset found, {est['lag']} cycles, is at the edge of the search range "
+                        f"-{max_lag}..{max_lag}: the true offset may lie outside it, or the model does not fit "
+                        "(try a larger --max-lag)")
+    poor = [f"{a['axis']} (R2 {a['r2']:.3f})" for a in axes if a["r2"] is not None and a["r2"] < POOR_FIT_R2]
+    if poor:
+        warnings.append(f"poor fit on axis {', '.join(poor)}, below {POOR_FIT_R2}: the model "
+                        "M dV/dt = K(X0-X) + B(V0-V) + F explains the force badly, so the estimates are unreliable")
     return {
         "path": str(log.path),
         "axes": axes,
@@ -321,6 +345,8 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
         "commanded_constant": bool(np.ptp(Kc, axis=0).max() < 1e-9 and np.ptp(Bc, axis=0).max() < 1e-9),
         "m_source": m_source,
         "condition": est["condition"],
+        "perturbations": len(perts),
+        "warnings": warnings,
         "matrices": {"axes": [names[i] for i in est["excited"]],
                      "K_est": est["K"][sub].tolist(), "B_est": est["B"][sub].tolist(),
                      "M_est": est["M"][sub].tolist()},
@@ -339,4 +365,6 @@ def format_identify(r: dict) -> str:
                      f"{f(a['m_cmd'])}{f(a['m_est'])}{f(a['r2'], '{:10.4f}')}")
     if not r["commanded_constant"]:
         lines.append("  note: the commanded K or B changed inside the window; k_cmd/b_cmd are means")
+    for w in r.get("warnings", []):
+        lines.append(f"  warning: {w}")
     return "\n".join(lines)

@@ -192,8 +192,8 @@ def format_info(r: dict) -> str:
         (f" (+{len(gaps) - 10} more)" if len(gaps) > 10 else "")
     rate = f"{r['cycle_rate_hz']:.1f} Hz" if r["cycle_rate_hz"] else "-"
     lines += [
-        f"  cycles    {r['cycles']}" + (f" ({r['first_cycle']}..{r['last_cycle']}), {rate}" if r["cycles"] else
-                                        ": none recorded"),
+        f"  cycles    {r['cycles']} ({r['first_cycle']}..{r['last_cycle']}), {rate}" if r["cycles"] else
+        "  cycles    none recorded (the /hil/cycle channel has no messages)",
         f"  gaps      {gap_text} ({r['missing_cycles']} missing), {r['duplicate_cycles']} duplicated, "
         f"{r['out_of_order_cycles']} out of order",
         f"  overruns  {r['overruns']}; schedule slipped {r['schedule_slips']} times ({r['skipped_periods']} "

@@ -116,10 +116,12 @@ def to_can(paths, channel: str, interface: str = "socketcan", speed: float = 1.0
 
 
 def check_endpoint(endpoint: str) -> str:
-    proto, _, rest = endpoint.partition("/")
-    host, _, port = rest.rpartition(":")
-    if proto not in ("tcp", "tls", "quic", "udp") or not host or not port.isdigit():
-        raise LogError(f"--connect {endpoint!r}: expected an explicit endpoint like tcp/127.0.0.1:7447")
+    """``--connect``'s endpoint, checked as the config's are (hil.config.endpoint_problem)."""
+    from hil.config import endpoint_problem
+
+    problem = endpoint_problem(endpoint)
+    if problem:
+        raise LogError(f"--connect: {problem}")
     return endpoint
 
 

@@ -21,11 +21,32 @@ from logs.schema import META_RECOVERY, TOPIC_CYCLE
 from logs.writer import CHUNK_SIZE
 
 
-def recover(src, dst, progress: bool | None = None) -> dict:
+def check_output(dst: Path, src: Path, overwrite: bool = False) -> None:
+    """Refuse an output that cannot be written, or whose writing would lose a recorded file."""
+    if dst.exists():
+        if dst.resolve() == src.resolve():
+            raise LogError(f"{dst}: the output must not be the input file")
+        if dst.is_dir():
+            raise LogError(f"{dst}: is a folder; give the path of the .mcap file to write, e.g. "
+                           f"{dst / (src.stem + '-recovered.mcap')}")
+        if not overwrite:
+            raise LogError(f"{dst}: already exists (nothing was written); give a new path, or --force "
+                           "to replace it")
+    parent = dst.parent
+    if not parent.exists():
+        raise LogError(f"{dst}: cannot write the output: the folder {parent} does not exist")
+    if not parent.is_dir():
+        raise LogError(f"{dst}: cannot write the output: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise LogError(f"{dst}: cannot write the output: the folder {parent} is not writable")
+
+
+def recover(src, dst, progress: bool | None = None, overwrite: bool = False) -> dict:
+    """Copy what ``src`` holds to ``dst`` (written as ``dst.part``, renamed when complete).
+    An existing ``dst`` is refused unless ``overwrite``; the input is never the output."""
     src, dst = Path(src), Path(dst)
     log = LogFile(src)
-    if dst.exists() and dst.resolve() == log.path.resolve():
-        raise LogError(f"{dst}: the output must not be the input file")
+    check_output(dst, log.path, overwrite)
     tmp = dst.with_name(dst.name + ".part")
     cycles = CycleTracker()
     counts: dict[str, int] = {}
@@ -95,6 +116,11 @@ def recover(src, dst, progress: bool | None = None) -> dict:
                 "recovered_cycles", "first_cycle", "last_cycle", "missing_cycles")})
             w.finish()
         os.replace(tmp, dst)
+    except OSError as exc:  # e.g. the disk filled up: the input is untouched
+        tmp.unlink(missing_ok=True)
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise LogError(f"{dst}: cannot write the output: {exc.strerror or exc}{where}; the input "
+                       f"{src} is untouched") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -66,7 +66,7 @@ def test_replay_needs_a_mode_and_to_zenoh_an_endpoint(files):
     p = run("replay", files / "good.mcap", "--to-zenoh")
     assert p.returncode == 2 and "--to-zenoh needs --connect" in p.stderr
     p = run("replay", files / "good.mcap", "--to-zenoh", "--connect", "127.0.0.1")
-    assert p.returncode == 2 and "expected an explicit endpoint like tcp/127.0.0.1:7447" in p.stderr
+    assert p.returncode == 2 and "must look like 'tcp/127.0.0.1:7447'" in p.stderr
     p = run("replay", files / "good.mcap", "--to-can", "x", "--interface", "inproc", "--speed", "0")
     assert p.returncode == 2 and "--speed 0.0: must be a positive number" in p.stderr
 

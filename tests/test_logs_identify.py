@@ -117,3 +117,45 @@ def test_too_few_contiguous_samples_is_refused_not_fitted():
         identify_arrays(x, v, x0, v0, f, 1e-3, segments=short)
     est = identify_arrays(x, v, x0, v0, f, 1e-3, segments=[(0, 1200), (1300, 2500)])  # one gap
     check(est, spec)
+
+
+def _write(path, spec, shift=0, pulses=True):
+    """A synthetic run; the pulses recorded ``shift`` cycles late, or not at all."""
+    from logs.recorder import Recorder
+    from logs.synthetic import run_meta, synthetic_cycles
+
+    rec = Recorder(path, run_meta(spec))
+    cs = list(synthetic_cycles(spec))
+    for i, c in enumerate(cs):
+        if pulses and i >= shift and cs[i - shift].perturbation is not None:
+            rec.perturbation(c.header[2], cs[i - shift].perturbation[1], cycle=c.header[0])
+        rec.cycle(c.header, c.values, c.frames)
+    rec.close()
+    return path
+
+
+def test_warns_without_recorded_pulses_and_on_a_poor_fit(tmp_path):
+    r = identify(_write(tmp_path / "np.mcap", SyntheticSpec(duration_s=2.0), pulses=False))
+    assert r["force_source"] == "f_int" and r["perturbations"] == 0
+    assert any("no recorded perturbation pulses" in w for w in r["warnings"])
+    noisy = identify(_write(tmp_path / "noisy.mcap", SyntheticSpec(duration_s=2.0, noise_f_n=3.0), pulses=False))
+    assert any(w.startswith("poor fit on axis") for w in noisy["warnings"]), noisy["warnings"]
+    good = identify(_write(tmp_path / "good.mcap", SyntheticSpec(duration_s=2.0)))
+    assert good["warnings"] == []
+
+
+def test_warns_when_the_lag_is_at_the_edge_of_the_search_range(tmp_path):
+    path = _write(tmp_path / "late.mcap", SyntheticSpec(duration_s=2.0), shift=3)
+    r = identify(path, max_lag=2)
+    assert abs(r["force_lag_cycles"]) == 2
+    assert any("at the edge of the search range -2..2" in w for w in r["warnings"]), r["warnings"]
+    r = identify(path, max_lag=4)
+    assert abs(r["force_lag_cycles"]) == 3 and r["warnings"] == []
+    p = subprocess.run(LOGS + ["identify", str(path)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and "warning: the force timing offset found" in p.stdout, p.stderr
+
+
+def test_a_negative_max_lag_is_refused_by_the_library():
+    x = np.zeros((500, 2))
+    with pytest.raises(LogError, match="max-lag must be >= 0"):
+        identify_arrays(x, x, x, x, np.ones((500, 2)), 1e-3, max_lag=-1)

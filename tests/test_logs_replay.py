@@ -157,3 +157,41 @@ def test_progress_bar_only_when_asked_or_on_a_tty(log, tmp_path):
     with Progress(1000, "x", stream=s) as bar:
         bar.update(500)
     assert "50.0%" in s.getvalue() and s.getvalue().endswith("\n")
+
+
+def test_csv_units_in_the_header_on_request(log, tmp_path):
+    plain, with_units = tmp_path / "plain.csv", tmp_path / "units.csv"
+    p = subprocess.run(LOGS + ["replay", str(log), "--csv", str(with_units), "--csv-units", "--json"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    units = json.loads(p.stdout)["csv"]["units"]
+    assert units["q_0"] == "rad" and units["f_int_0"] == "N" and units["f_int_5"] == "N m"
+    assert units["K_0_1"] == "N/m" and units["t_s"] == "s" and "cycle" not in units
+    header = with_units.read_text().splitlines()[0].split(",")
+    assert header[:3] == ["cycle", "t_s [s]", "t_mono_ns [ns]"] and "q_0 [rad]" in header
+    assert "posture_gains_0 [N m/rad]" in header and "posture_gains_1 [N m s/rad]" in header
+    p = subprocess.run(LOGS + ["replay", str(log), "--csv", str(plain)], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "q_0" in plain.read_text().splitlines()[0].split(",")  # the default header is unchanged
+
+
+def test_plot_draws_the_ft_force_with_the_sign_of_the_spring(log, tmp_path, monkeypatch):
+    """Both curves of the force panel are the arm's push: -F/T against K(X0-X)+B(V0-V), as in hil demo."""
+    from matplotlib.axes import Axes
+
+    from logs.export import plot
+
+    drawn = {}
+    real = Axes.plot
+
+    def spy(self, *args, **kw):
+        drawn[kw.get("label")] = np.asarray(args[1])
+        return real(self, *args, **kw)
+
+    monkeypatch.setattr(Axes, "plot", spy)
+    plot(log, tmp_path / "p.png")
+    recs = list(iter_cycles(log))
+    f_int = np.array([r["f_int"][0] for r in recs])
+    assert np.array_equal(drawn["-F/T x (sign flipped)"], -f_int)
+    assert "K(X0-X)+B(V0-V) x" in drawn
