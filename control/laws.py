@@ -9,6 +9,7 @@ compensation and V(ω) an optional friction-compensation callable.
 """
 from __future__ import annotations
 
+import math
 from typing import Callable, NamedTuple, Optional
 
 import numpy as np
@@ -100,5 +101,6 @@ def stiffness_damping(
     else:
         tau_f = np.asarray(friction(dq), dtype=float)
         np.add(tau, tau_f, out=tau)
-    finite_or_raise(tau, q, dq, "stiffness_damping")
+    if not math.isfinite(tau.dot(tau)):  # (finite_or_raise's own first test, without its call)
+        finite_or_raise(tau, q, dq, "stiffness_damping")
     return StiffnessTerms(x, v, f_el, f_vi, tau_imp, tau_g, tau, tau_f, kin.J)

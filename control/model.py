@@ -70,6 +70,7 @@ class Dynamics(NamedTuple):
 
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_F8 = np.dtype(np.float64)
 _TWO_PI = 2.0 * math.pi
 
 
@@ -92,10 +93,13 @@ class RobotModel:
         self._rows = np.array(_ROWS[task_space])
         self._all_rows = task_space is TaskSpace.SPATIAL
         self._zero_v = np.zeros(model.nv)
-        # Live views into ``data`` (Pinocchio updates them in place): no per-call lookups.
+        self._x0_key, self._R0 = None, None  # _rotation_of's last x0 and its rotation
+        # Live views into ``data`` (Pinocchio updates them in place): no per-call lookups (each
+        # ``SE3.translation`` / ``.rotation`` makes a new view, ~0.2 us).
         self._oMf = self.data.oMf[self.tip_id]
+        self._p, self._R = self._oMf.translation, self._oMf.rotation
         self._M, self._nle, self._g = self.data.M, self.data.nle, self.data.g
-        for view in (self._M, self._nle, self._g):
+        for view in (self._p, self._R, self._M, self._nle, self._g):
             view.setflags(write=False)
 
     @property
@@ -111,11 +115,10 @@ class RobotModel:
         return self.task_space.dim
 
     def _pose(self) -> np.ndarray:
-        oMf = self._oMf
-        p = oMf.translation
+        p = self._p
         if self.task_space is TaskSpace.XY:
             return p[:2].copy()  # p is a live view into Data: copy
-        R = oMf.rotation
+        R = self._R
         if self.task_space is TaskSpace.XYPHI:
             return np.array([p[0], p[1], math.atan2(R[1, 0], R[0, 0])])
         return np.concatenate((p, pin.log3(R)))
@@ -134,8 +137,20 @@ class RobotModel:
                     d[2] += _TWO_PI
         elif self.task_space is TaskSpace.SPATIAL:
             Rt = pin.exp3(-x[3:]) if R is None else R.T  # exp3(−r) = exp3(r)ᵀ
-            d[3:] = pin.log3(pin.exp3(x0[3:]).dot(Rt))
+            d[3:] = pin.log3(self._rotation_of(x0).dot(Rt))
         return d
+
+    def _rotation_of(self, x0: np.ndarray) -> np.ndarray:
+        """exp3(x0[3:]), kept for the last x0 seen (compared by value: a settled setpoint is the
+        same x0 cycle after cycle, so the law makes one Pinocchio call fewer; the same bits)."""
+        if x0.dtype is not _F8:  # (bytes compare values only within one dtype)
+            return pin.exp3(x0[3:])
+        key = x0.tobytes()
+        if key != self._x0_key:
+            R0 = pin.exp3(x0[3:])
+            R0.setflags(write=False)  # (handed out again: nobody may change it)
+            self._x0_key, self._R0 = key, R0
+        return self._R0
 
     def endpoint(self, q: np.ndarray) -> np.ndarray:
         """L(θ): end-point coordinates, shape (m,)."""
@@ -166,12 +181,11 @@ class RobotModel:
             pin.updateFramePlacement(m, d, fid)
             J = pin.getFrameJacobian(m, d, fid, _LWA)
             if self._all_rows:  # SPATIAL, inline (_select_rows, _pose): the 7-DOF cycle's case
-                oMf = self._oMf
-                R = oMf.rotation.copy()  # (a live view into Data otherwise)
+                R = self._R.copy()  # (a live view into Data otherwise)
                 if out is None:
-                    return Kinematics(np.concatenate((oMf.translation, pin.log3(R))), J, J.dot(dq), None, R)
+                    return Kinematics(np.concatenate((self._p, pin.log3(R))), J, J.dot(dq), None, R)
                 x, v = out
-                np.concatenate((oMf.translation, pin.log3(R)), out=x)
+                np.concatenate((self._p, pin.log3(R)), out=x)
                 return Kinematics(x, J, J.dot(dq, out=v), None, R)
             J = self._select_rows(J)
             if out is None:

@@ -182,19 +182,28 @@ class CycleCodec:
         body = ["    get = counters.get"]
         body += [f"    c{j} = (get({fid}, -1) + 1) % {COUNTER_MODULO}" for j, (fid, _e, _m) in enumerate(self._tq)]
         body += ["    try:", f"        {names}, = tau"]
+        # The one mode is checked and its field formed once when every frame's Mode signal is
+        # the same (start, length, scaling, range: this project's DBC), else in each frame.
+        codecs = [protocol.codec(fid) for fid, _e, _m in self._tq]
+        mode_at = [c.payload_names.index("Mode") for c in codecs]
+        shared = len({c._enc[k][1:] for c, k in zip(codecs, mode_at)}) == 1
         checks, raws = [], []
-        for j, (fid, _encode, _mode_first) in enumerate(self._tq):
-            c = protocol.codec(fid)
+        for j, c in enumerate(codecs):
             tau_j = f"t{j}"
             checks_j, terms = c.encoder_terms(lambda _k, name: "mode" if name == "Mode" else tau_j, f"{j}_", ns)
+            if shared:
+                if j == 0:
+                    raws.append(f"            rm = {terms[mode_at[0]]}")
+                else:
+                    del checks_j[mode_at[j]]
+                terms[mode_at[j]] = "rm"
             checks += checks_j
             terms.append(f"((c{j} & 15) << {c._counter_shift})")
             raws.append(f"            r{j} = {' | '.join(terms)}")
         body += [f"        ok = {' and '.join(checks)}", "        if ok:", *raws,
                  "    except Exception:", "        ok = False", "    if not ok:", "        return None"]
         out = []
-        for j, (fid, _encode, _mode_first) in enumerate(self._tq):
-            c = protocol.codec(fid)
+        for j, ((fid, _encode, _mode_first), c) in enumerate(zip(self._tq, codecs)):
             L = c.length
             body += [f"    counters[{fid}] = c{j}", f"    b = r{j}.to_bytes({L}, 'little')"]
             if c.crc_bytes == 1:

@@ -155,7 +155,7 @@ class Controller:
     def _law(self, q, dq, f_int, sp, law, wrench, out=None) -> tuple[LawTerms, np.ndarray | None]:
         """(terms with zero tau_posture, the J(θ) the law used or None when it failed)."""
         n = self._nv
-        if wrench is not None and (wrench.any() if isinstance(wrench, np.ndarray) else np.any(np.asarray(wrench) != 0.0)):
+        if wrench is not None and np.count_nonzero(wrench):  # (a third of ndarray.any()'s time on (m,))
             # The feed-forward force joins the spring: K[e] + F_ff, inside either law, so with
             # inertia shaping it too goes through I J⁻¹ M⁻¹ (not a bare J' F_ff).
             K, f_ff = sp.K, wrench

@@ -37,7 +37,7 @@ class OperatorMixin:
         if got:
             self._last_setpoint_cycle = now
         elif (now - self._last_setpoint_cycle > self._stale_cycles
-              and self.smoother.target.v0.any()):  # (cheapest test first: ~2 us a cycle saved)
+              and any(self.smoother.target.v0.tolist())):  # (cheapest test first; any() of the list: 0.6 us less than ndarray.any())
             # A moving stream went silent: stop following V0, hold the pose where X0 is now.
             self.smoother.hold()
             self._event(3, "setpoint_stale", f"no setpoint for {self.cfg.controller.setpoint_timeout_s} s "

@@ -48,6 +48,7 @@ TORQUE_LIMITED, RATE_LIMITED = int(Fault.TORQUE_LIMITED), int(Fault.RATE_LIMITED
 LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
             Fault.JOINT_LIMIT, Fault.BUS_ERROR)
 FAULT_NAMES = {f: f.name.lower() for f in LATCHING}
+_NO_CAUSE: frozenset = frozenset()  # SafetyStage._cause_present on the good path
 _FLAGS: dict[int, Fault] = {}  # Fault(bits), built once per combination (an IntFlag call is ~0.4 us)
 
 
@@ -120,7 +121,7 @@ class SafetyStage:
         self.D = np.array(spec.hold_damping_nm_s)
         self._zeros = np.zeros_like(self.limit)
         self._limit_rate = tuple((lim, -lim, r, -r) for lim, r in zip(self.limit.tolist(), self.rate.tolist()))
-        self._joint_range = tuple(zip(self.qmin.tolist(), self.qmax.tolist()))
+        self._joint_range = tuple((j, lo, hi) for j, (lo, hi) in enumerate(zip(self.qmin.tolist(), self.qmax.tolist())))
 
     # --- commands ------------------------------------------------------------------------------
     @property
@@ -175,20 +176,11 @@ class SafetyStage:
             self.latched[fault] = reason
             new.append((fault, reason))
 
-    def step(self, tau_law: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_gravity: np.ndarray,
-             health: Health, out: np.ndarray | None = None) -> SafetyResult:
-        """The torque to send and the stage's verdict for this cycle (module doc).
-
-        out: an (n,) float64 array for the limited torque (the loop's cycle record): written, and
-        returned as ``tau``, whenever torque is on (with it off, ``tau`` is an array of zeros of
-        its own). The stage keeps the torque it returned for the next cycle's rate limit, so
-        ``out`` must not be changed by anyone else until the next call."""
-        # Plain ints and whole-array tests on the good path: this runs every cycle (~a dozen
-        # small numpy calls; IntFlag arithmetic alone costs ~1 us an operation).
-        spec, new, flags = self.spec, [], 0
-        present: set[Fault] = set()
-        self._bad_state = 0 if health.state_fresh else self._bad_state + 1
-        self._bad_ft = 0 if health.ft_fresh else self._bad_ft + 1
+    def _causes(self, health: Health, q: np.ndarray, joint: int, finite: bool) -> tuple[set, list, int]:
+        """The fault causes present this cycle, those newly latched and their flag bits: off the
+        good path (stale data, a drive or bus fault, joint ``joint`` (>= 0) out of range, a
+        non-finite torque), so ``step`` calls it only when one of them is there."""
+        spec, new, present = self.spec, [], set()
         if self._bad_state >= spec.stale_cycles:
             present.add(Fault.STALE_STATE)
             self._latch(Fault.STALE_STATE, f"no valid joint state for {self._bad_state} cycles", new)
@@ -201,28 +193,54 @@ class SafetyStage:
         if health.bus_error:
             present.add(Fault.BUS_ERROR)
             self._latch(Fault.BUS_ERROR, "bus error state or failed transmit", new)
-        j = -1  # the first joint outside its range (NaN is never outside, as with q < qmin)
-        for i, (v, (lo, hi)) in enumerate(zip(q.tolist(), self._joint_range)):
-            if v < lo or v > hi:
-                j = i
-                break
-        if j >= 0:
+        if joint >= 0:
             present.add(Fault.JOINT_LIMIT)
-            self._latch(Fault.JOINT_LIMIT, f"joint {j + 1} at {np.degrees(q[j]):.1f} deg is outside "
-                        f"[{np.degrees(self.qmin[j]):.1f}, {np.degrees(self.qmax[j]):.1f}] deg", new)
-        # A finite τ·τ means every τ is finite (~0.4 us less than isfinite().all()); only NaN,
-        # inf or an overflow of the sum takes the element-wise test.
-        if not (math.isfinite(tau_law.dot(tau_law)) or np.isfinite(tau_law).all()):
+            self._latch(Fault.JOINT_LIMIT, f"joint {joint + 1} at {np.degrees(q[joint]):.1f} deg is outside "
+                        f"[{np.degrees(self.qmin[joint]):.1f}, {np.degrees(self.qmax[joint]):.1f}] deg", new)
+        if not finite:
             present.add(Fault.NON_FINITE)
             self._latch(Fault.NON_FINITE, "the law produced a non-finite torque", new)
-        self._cause_present = present
+        flags = 0
         for f in present:
             flags |= int(f)
+        return present, new, flags
+
+    def step(self, tau_law: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_gravity: np.ndarray,
+             health: Health, out: np.ndarray | None = None) -> SafetyResult:
+        """The torque to send and the stage's verdict for this cycle (module doc).
+
+        out: an (n,) float64 array for the limited torque (the loop's cycle record): written, and
+        returned as ``tau``, whenever torque is on (with it off, ``tau`` is an array of zeros of
+        its own). The stage keeps the torque it returned for the next cycle's rate limit, so
+        ``out`` must not be changed by anyone else until the next call."""
+        # Plain ints and whole-array tests on the good path: this runs every cycle (~a dozen
+        # small numpy calls; IntFlag arithmetic alone costs ~1 us an operation). The fault causes
+        # are tested here cheaply; only when one is there does _causes name and latch them.
+        spec = self.spec
+        state_fresh, ft_fresh, drive_fault, bus_error = health
+        bad_state = self._bad_state = 0 if state_fresh else self._bad_state + 1
+        bad_ft = self._bad_ft = 0 if ft_fresh else self._bad_ft + 1
+        joint = -1  # the first joint outside its range (NaN is never outside, as with q < qmin)
+        for v, (j, lo, hi) in zip(q.tolist(), self._joint_range):
+            if v < lo or v > hi:
+                joint = j
+                break
+        # A finite τ·τ means every τ is finite (~0.4 us less than isfinite().all()); only NaN,
+        # inf or an overflow of the sum takes the element-wise test.
+        finite = math.isfinite(tau_law.dot(tau_law)) or bool(np.isfinite(tau_law).all())
+        stale = spec.stale_cycles
+        if bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or joint >= 0 or not finite:
+            present, new, flags = self._causes(health, q, joint, finite)
+        else:
+            present, new, flags = _NO_CAUSE, [], 0
+        self._cause_present = present
 
         category = self.category if self.latched else -1
         disable = False
         torque_on = self.enabled
-        if category == StopCategory.TORQUE_OFF:
+        if category < 0:  # no latched fault (nearly every cycle)
+            tau = tau_law if torque_on else self._zeros
+        elif category == StopCategory.TORQUE_OFF:
             tau, torque_on = self._zeros, False
         elif category == StopCategory.RAMP_DOWN:
             if self._ramp_from is None:
@@ -231,14 +249,10 @@ class SafetyStage:
             frac = max(0.0, 1.0 - self._ramp_t / spec.ramp_time_s)
             tau = self._ramp_from * frac
             torque_on = frac > 0.0
-        elif category == StopCategory.HOLD:
+        else:  # StopCategory.HOLD
             g = tau_gravity if np.isfinite(tau_gravity).all() else self._zeros
             v = dq if np.isfinite(dq).all() else self._zeros
             tau = g - self.D * v
-        elif not self.enabled:
-            tau, torque_on = self._zeros, False
-        else:
-            tau = tau_law
         if not torque_on:
             tau = self._zeros.copy()
             if not self._disabled_sent:
