@@ -91,8 +91,12 @@ def _cmd_send(args) -> int:
                 sp["K"] = _gain(args.k, "--k")
             if args.b:
                 sp["B"] = _gain(args.b, "--b")
+            if args.m:
+                sp["M"] = _gain(args.m, "--m")
+            if args.law:
+                sp["law"] = args.law
             if not sp:
-                raise HilError("hil send setpoint: give at least one of --x0, --v0, --k, --b")
+                raise HilError("hil send setpoint: give at least one of --x0, --v0, --k, --b, --m, --law")
             reply = client.command("setpoint", timeout_s=args.timeout, setpoint=sp)
         else:
             reply = client.command(args.name, timeout_s=args.timeout)
@@ -159,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
             sp.add_argument("--v0", help="virtual velocity [m/s]")
             sp.add_argument("--k", help="stiffness [N/m]: one number, a diagonal, or a matrix row-major")
             sp.add_argument("--b", help="damping [N s/m]: same forms as --k")
+            sp.add_argument("--m", help="apparent inertia M [kg] for the inertia-shaping law: same forms as --k")
+            sp.add_argument("--law", choices=LAWS, help="the law to switch to")
         else:
             from hil.commands import COMMANDS
 

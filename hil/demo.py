@@ -34,6 +34,7 @@ from hil import rt
 from hil.config import Config, embedded_default
 from hil.errors import HilError, LogError
 from hil.service import Service, write_json
+from hil.setpoint import LAW_NAMES
 from hil.zenoh_io import free_tcp_port
 from logs.reader import iter_cycles
 
@@ -55,7 +56,7 @@ def script(cfg: Config, duration_s: float) -> list[tuple[float, dict, str]]:
 
 PHASES = (("K = 300 N/m", 0.42, 0.55), ("K = 600 N/m", 0.85, 1.0))
 SCENARIOS = ("wall", "perturbation")
-LAWS = ("stiffness", "inertia")
+LAWS = LAW_NAMES  # the laws a setpoint may choose
 PUSH_N = 8.0  # the perturbation scenario's pulses [N]
 # Allowed --duration per scenario [s] (why: the module docstring).
 DURATION_RANGE_S = {"wall": (2.0, 600.0), "perturbation": (1.0, 600.0)}

@@ -85,7 +85,12 @@ def to_can(paths, channel: str, interface: str = "socketcan", speed: float = 1.0
     clock = Clock(speed)
     own = bus is None
     if own:
-        bus = open_bus(BusSpec(interface=interface, channel=channel, fd=fd))
+        try:
+            bus = open_bus(BusSpec(interface=interface, channel=channel, fd=fd))
+        except BusError as exc:  # e.g. [Errno 97] on a kernel without CAN, [Errno 19] no such device
+            raise LogError(f"--to-can {channel}: {exc}; on a "
+                           "kernel without CAN (or without that interface) re-send in-process with "
+                           "--interface virtual, or create it (see docs/testing.md for vcan)") from None
     sent = skipped = 0
     t_first = t_last = None
     wall0 = time.perf_counter()

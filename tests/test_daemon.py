@@ -115,6 +115,9 @@ def test_send_prints_reply_and_exits_1_when_refused(daemon):
     r = subprocess.run(base + ["setpoint", "--config", str(cfg), "--x0", "0.5,0.3", "--k", "400", "--json"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and json.loads(r.stdout) == {"ok": True, "accepted": True}
+    r = subprocess.run(base + ["setpoint", "--config", str(cfg), "--m", "1.5", "--law", "inertia", "--json"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and json.loads(r.stdout) == {"ok": True, "accepted": True}, r.stdout + r.stderr
     r = subprocess.run(base + ["setpoint", "--config", str(cfg), "--k", "400,1,0,400"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "must be symmetric" in r.stdout

@@ -195,3 +195,14 @@ def test_plot_draws_the_ft_force_with_the_sign_of_the_spring(log, tmp_path, monk
     f_int = np.array([r["f_int"][0] for r in recs])
     assert np.array_equal(drawn["-F/T x (sign flipped)"], -f_int)
     assert "K(X0-X)+B(V0-V) x" in drawn
+
+
+def test_to_can_on_a_channel_that_cannot_be_opened_says_what_to_do(tmp_path):
+    from hil.errors import LogError
+    from logs.player import to_can
+    from logs.synthetic import SyntheticSpec, write_synthetic
+
+    path = tmp_path / "run.mcap"
+    write_synthetic(path, SyntheticSpec(duration_s=0.05, pulses=()))
+    with pytest.raises(LogError, match=r"--to-can hil-no-such0: cannot open socketcan bus .*--interface virtual"):
+        to_can([path], "hil-no-such0", interface="socketcan")
