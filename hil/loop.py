@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import array
 import copy
+import itertools
 import math
 import struct
 import sys
@@ -58,7 +59,10 @@ from logs.schema import (
     KIND_CYCLE_FRAMES,
     RECORD_HEADER,
     STAGE_HEAD,
+    STAGE_HEAD_AT,
     STAGE_HEADER_AT,
+    STAGE_SIZES,
+    STAGE_SIZES_AT,
     STAGE_VALUES_AT,
     CycleBuffer,
     CycleLayout,
@@ -94,8 +98,13 @@ def _frame_packers() -> tuple:
 _FRAME_PACK_INTO = _frame_packers()
 _TX_FLAGS = tuple(FRAME_TX | (FRAME_FD if n > 8 else 0) for n in range(_FRAME_MAX + 1))
 _HS = FRAME_HEADER.size
-if (HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR) != (1, 2, 4, 8):
-    raise LogError("hil.loop packs the health bits as 1, 2, 4, 8 (logs.schema changed them)")
+# Bound once: a method of an imported object is looked up as an attribute (not as a method) at
+# each call, which makes a new bound method each time.
+_pack_stage_head = STAGE_HEAD.pack_into
+# The record's health bits (logs.schema HEALTH_*) of each of the 16 Health values: one look-up
+# a cycle instead of unpacking the named tuple and combining its four flags.
+_HEALTH_BITS = {Health(*h): HEALTH_STATE_FRESH * h[0] | HEALTH_FT_FRESH * h[1] | HEALTH_DRIVE_FAULT * h[2]
+                | HEALTH_BUS_ERROR * h[3] for h in itertools.product((False, True), repeat=4)}
 # The fields _static writes (the setpoint's, the wrench, the posture target), in its order.
 _STATIC = ("x0", "v0", "K", "B", "M", "wrench", "posture")
 _UNSET = object()  # in _static_cache: nothing written yet (None is a value a setpoint may hold)
@@ -145,9 +154,12 @@ class ControlLoop(OperatorMixin):
         # header, then the values (a CycleBuffer: the collector writes q, dq and F_int there,
         # the stiffness law its terms, _static the setpoint's values when they change), then
         # the logged frames (FRAME_HEADER + data each, packed as they are sent and received, up
-        # to _foff; past the stage's room into _spill). The hand-off packs the header and the
-        # timing, copies the limited torque and hands the whole record over: one copy.
+        # to _foff; past the stage's room into _spill). The hand-off packs the cycle header and
+        # the timing (the kind byte is written here, the record's sizes when the frames' length
+        # changes: _stage_sizes), copies the limited torque and hands the whole record over: one
+        # copy.
         self._stage = bytearray(STAGE_VALUES_AT + self._record_bytes + FRAMES_BYTES)
+        self._stage[STAGE_HEADER_AT] = KIND_CYCLE_FRAMES
         self._stagev = memoryview(self._stage)
         self._buf = CycleBuffer(self.layout, self._stage, STAGE_VALUES_AT)
         self._fbase = self._foff = STAGE_VALUES_AT + self._record_bytes
@@ -155,6 +167,7 @@ class ControlLoop(OperatorMixin):
         self._spill: list[bytes] = []
         # the record's length field without the frames (logs.schema CYCLE_FRAMES_HEADER)
         self._len0 = CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size + self._record_bytes
+        self._stage_sizes(self._fbase)  # (the record as handed over: _record, see _stage_sizes)
         self._static_views = tuple(self._buf.flat[k] for k in (*_STATIC, "law", "posture_gains"))
         # The per-cycle codec is the one place that knows the frames (classic or CAN FD packed);
         # the collector decodes, supervises end to end and applies only valid frames.
@@ -400,8 +413,8 @@ class ControlLoop(OperatorMixin):
                 Frame(fid, data)
             if self.recorder is not None:
                 if self._staged(terms, sp, res.tau, law, wrench, posture):
-                    STAGE_HEAD.pack_into(self._stage, STAGE_HEADER_AT, KIND_CYCLE_FRAMES, self._len0, 0,
-                                         i, 0, 0, res.flags, 0, 0, False, 0, 0, res.category, 0.0, 0.0)
+                    _pack_stage_head(self._stage, STAGE_HEAD_AT, i, 0, 0, res.flags, 0, 0, False, 0, 0,
+                                     res.category, 0.0, 0.0)
                 self._pack_values(0.0, 0.0, terms, sp, res.tau, law, wrench, posture)
 
     def shutdown(self) -> None:
@@ -482,7 +495,6 @@ class ControlLoop(OperatorMixin):
             ph.append(t_end - t_safety)
         if self.recorder is not None:
             t_record = time.monotonic_ns() if timed else 0
-            s_f, f_f, d_f, b_f = health  # the HEALTH_* bits 1, 2, 4, 8 (checked at import)
             if rejected > 65535:
                 rejected = 65535
             if missing > 65535:
@@ -490,15 +502,15 @@ class ControlLoop(OperatorMixin):
             # The recorder copies the record into its ring at once (no system call, nothing
             # kept): the stage is refilled next cycle.
             if self._staged(terms, sp, res.tau, law, wrench, posture):
-                nf = self._foff - self._fbase
-                STAGE_HEAD.pack_into(self._stage, STAGE_HEADER_AT, KIND_CYCLE_FRAMES, self._len0 + nf, nf,
-                                     k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing,
-                                     overrun, s_f | f_f << 1 | d_f << 2 | b_f << 3, cmd_bits, res.category,
-                                     late_us, compute_us)
-                self.recorder.cycle(None, self._stagev[STAGE_HEADER_AT:self._foff], nf)
+                if self._foff != self._record_end:  # (most cycles log frames of the same lengths)
+                    self._stage_sizes(self._foff)
+                _pack_stage_head(self._stage, STAGE_HEAD_AT, k, t_start_ns, t_start_ns + self.wall_offset_ns,
+                                 flags, rejected, missing, overrun, _HEALTH_BITS[health], cmd_bits, res.category,
+                                 late_us, compute_us)
+                self.recorder.cycle(None, self._record, self._record_nf)
             else:
                 self._hand_off_parts((k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing,
-                                      overrun, s_f | f_f << 1 | d_f << 2 | b_f << 3, cmd_bits, res.category),
+                                      overrun, _HEALTH_BITS[health], cmd_bits, res.category),
                                      late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
             self._foff = self._fbase
             if timed:  # the hand-off alone: completing the record, copying it out
@@ -624,6 +636,14 @@ class ControlLoop(OperatorMixin):
         if tau_limited is not b.tau_limited:  # (the safety stage writes it there when torque is on)
             b.tau_limited[...] = tau_limited
         return True
+
+    def _stage_sizes(self, end: int) -> None:
+        """The staged record now ends at ``end`` (its frames' length changed): its length and
+        frame bytes into the header, and ``_record``, the view of it that is handed over (kept
+        while the length stays: no new view a cycle), ``_record_nf``, its frame bytes."""
+        nf = end - self._fbase
+        STAGE_SIZES.pack_into(self._stage, STAGE_SIZES_AT, self._len0 + nf, nf)
+        self._record, self._record_nf, self._record_end = self._stagev[STAGE_HEADER_AT:end], nf, end
 
     def _hand_off_parts(self, header: tuple, late_us, compute_us, terms, sp, tau_limited, law, wrench,
                         posture) -> None:

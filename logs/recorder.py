@@ -181,6 +181,9 @@ class Recorder:
             n = min(len(zeros), size - off)
             self._mm[off:off + n] = zeros[:n]
         self._ctl = memoryview(self._mm)[:RING_CONTROL_BYTES].cast("Q")
+        # The data, as a memoryview: cycle() copies a record into a slice of it (no offset of
+        # the control page to add, no new int objects for the slice bounds).
+        self._data = memoryview(self._mm)[RING_CONTROL_BYTES:]
         self._ctl[RING_W_CAPACITY] = capacity
         self._ctl[RING_W_MAGIC] = RING_MAGIC
         # The write position (published in ctl[RING_W_WRITE]) is _base + _off: _base, where the
@@ -194,6 +197,7 @@ class Recorder:
 
     def _close_ring(self) -> None:
         self._ctl.release()
+        self._data.release()
         self._mm.close()
 
     def _room(self, w_new: int) -> bool:
@@ -271,17 +275,15 @@ class Recorder:
         frames; see logs.schema STAGE_*) and ``frames`` the number of frame bytes at its end:
         handing it over is then one copy (the loop's path: its record is staged in place)."""
         if header is None:  # a staged record: see cycle's doc
-            n = len(values)
             off = self._off
-            end = off + n
+            end = off + len(values)
             if end > self._room_end:
                 self._room(self._base + end)
                 if end > self._room_end:
                     if self.closed:
                         raise LogError("recorder is closed")
                     return self._write(bytes(values), _CYCLE_FRAMES_KINDS if frames else _CYCLE_KINDS)
-            p = RING_CONTROL_BYTES + off
-            self._mm[p:p + n] = values
+            self._data[off:end] = values
             self._off = end
             self._ctl[RING_W_WRITE] = self._base + end
             self.handed += 2 if frames else 1

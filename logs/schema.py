@@ -46,10 +46,16 @@ KIND_CYCLE_FRAMES = 8
 CYCLE_FRAMES_HEADER = struct.Struct("<BII" + CYCLE_HEADER.format[1:])  # record header + u32 + cycle header
 # A staged KIND_CYCLE_FRAMES record (built in place by the loop, copied into the ring whole): the
 # header at STAGE_HEADER_AT, so that the float64 values start 8-byte aligned at STAGE_VALUES_AT,
-# then the frames. STAGE_HEAD packs the header and the first two values (the timing) in one go.
+# then the frames. Each part of the header is written when it changes: the kind byte once, the
+# record's length and its frame bytes (STAGE_SIZES, at STAGE_SIZES_AT) when the frames' length
+# changes, and every cycle the cycle header and the first two values, the timing (STAGE_HEAD,
+# at STAGE_HEAD_AT): together, CYCLE_FRAMES_HEADER's fields.
 STAGE_VALUES_AT = -(-CYCLE_FRAMES_HEADER.size // 8) * 8
 STAGE_HEADER_AT = STAGE_VALUES_AT - CYCLE_FRAMES_HEADER.size
-STAGE_HEAD = struct.Struct(CYCLE_FRAMES_HEADER.format + "dd")
+STAGE_SIZES = struct.Struct("<II")
+STAGE_SIZES_AT = STAGE_HEADER_AT + 1
+STAGE_HEAD = struct.Struct(CYCLE_HEADER.format + "dd")
+STAGE_HEAD_AT = STAGE_SIZES_AT + STAGE_SIZES.size
 
 # The loop → writer hand-off ring: one shared file (a memfd, or an unlinked file in /dev/shm),
 # mapped by both processes. A control page of u64 words, then RING data bytes holding the records
