@@ -7,6 +7,8 @@ code and config the torques are bit-exact: JSON keeps every float64 exactly.
 """
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 
 import numpy as np
@@ -109,6 +111,23 @@ def check_one_run(paths) -> list[Path]:
     return paths
 
 
+def _floats(values) -> np.ndarray:
+    """A recorded array as float64: null (a value that was not finite) becomes NaN."""
+    return np.array(values, dtype=float)
+
+
+def _torque_diff(replayed: np.ndarray, recorded: np.ndarray) -> float:
+    """The largest |difference|; a joint non-finite on both sides (a failed law's NaN, recorded as
+    null) agrees, non-finite on one side only is an infinite difference."""
+    bad_a, bad_b = ~np.isfinite(replayed), ~np.isfinite(recorded)
+    if not (bad_a.any() or bad_b.any()):
+        return float(np.max(np.abs(replayed - recorded)))
+    if (bad_a != bad_b).any():
+        return math.inf
+    ok = ~bad_a
+    return float(np.max(np.abs(replayed[ok] - recorded[ok]))) if ok.any() else 0.0
+
+
 def verify(path, tolerance: float = 0.0, progress: bool | None = None) -> dict:
     """Replay ``path`` (one file, or the files of a rotated run in order) through the controller.
 
@@ -131,15 +150,15 @@ def verify(path, tolerance: float = 0.0, progress: bool | None = None) -> dict:
         bar = Progress(p.stat().st_size if p.is_file() else 0, f"verify {p.name}", progress)
         try:
             for rec in iter_cycles(p, progress=bar.update):
-                sp = Setpoint(np.array(rec["x0"]), np.array(rec["v0"]), np.array(rec["K"]), np.array(rec["B"]),
-                      np.array(rec["M"]))
+                sp = Setpoint(_floats(rec["x0"]), _floats(rec["v0"]), _floats(rec["K"]), _floats(rec["B"]),
+                      _floats(rec["M"]))
                 ctrl.safety.apply_commands(rec["commands"])
-                out = ctrl.compute(np.array(rec["q"]), np.array(rec["dq"]), np.array(rec["f_int"]), sp,
-                                   health_of(rec["health"]), int(rec["law"]), np.array(rec["wrench"]),
-                                   (np.array(rec["posture"]), rec["posture_gains"][0], rec["posture_gains"][1]))
-                tau_cmd, tau_lim = np.array(rec["tau_cmd"]), np.array(rec["tau_limited"])
-                d_cmd = float(np.max(np.abs(out.terms.tau - tau_cmd)))
-                d_lim = float(np.max(np.abs(out.tau_limited - tau_lim)))
+                out = ctrl.compute(_floats(rec["q"]), _floats(rec["dq"]), _floats(rec["f_int"]), sp,
+                                   health_of(rec["health"]), int(rec["law"]), _floats(rec["wrench"]),
+                                   (_floats(rec["posture"]), rec["posture_gains"][0], rec["posture_gains"][1]))
+                tau_cmd, tau_lim = _floats(rec["tau_cmd"]), _floats(rec["tau_limited"])
+                d_cmd = _torque_diff(out.terms.tau, tau_cmd)
+                d_lim = _torque_diff(out.tau_limited, tau_lim)
                 if first_diff is None and max(d_cmd, d_lim) > tolerance:
                     first_diff = rec["cycle"]
                     detail = {"cycle": rec["cycle"], "file": str(p),

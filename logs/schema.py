@@ -162,21 +162,32 @@ class CycleBuffer:
         self.posture_zero = True
 
 
+# A cycle's float: a number, or null where it was not finite (a failed law's NaN terms: JSON has
+# no NaN or infinity, and a standard parser, Foxglove's among them, refuses those tokens).
+_FLOAT = ["number", "null"]
+
+
 def _array_schema(shape: tuple[int, ...], description: str) -> dict:
     if not shape:
-        return {"type": "number", "description": description}
-    inner: dict = {"type": "number"}
+        return {"type": _FLOAT, "description": description}
+    inner: dict = {"type": _FLOAT}
     for dim in reversed(shape):
         inner = {"type": "array", "items": inner, "minItems": dim, "maxItems": dim}
     inner["description"] = description
     return inner
 
 
+# hil.safety.Fault's bits (that module imports this one; tests/test_logs_writer.py checks the two agree)
+FAULT_FLAGS_DESCRIPTION = ("what the safety stage saw or did this cycle, a bit set: 1 torque limited, 2 stale "
+                           "state, 4 stale F/T, 8 non-finite torque, 16 drive fault, 32 joint limit, 64 rate "
+                           "limited, 128 bus error (1 and 64 are limiting, the others latching faults)")
+
+
 def cycle_json_schema(layout: CycleLayout) -> dict:
     props = {
         "cycle": {"type": "integer", "description": "cycle index from 0"},
         "t_mono_ns": {"type": "integer", "description": "cycle start, CLOCK_MONOTONIC [ns]"},
-        "fault_flags": {"type": "integer", "description": "bit set of active safety faults"},
+        "fault_flags": {"type": "integer", "description": FAULT_FLAGS_DESCRIPTION},
         "rejected_frames": {"type": "integer", "description": "frames rejected by E2E this cycle"},
         "missing_frames": {"type": "integer", "description": "replies missing at the deadline"},
         "overrun": {"type": "boolean", "description": "the cycle ended after its deadline"},

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import mmap
 import os
 import select
@@ -100,6 +101,17 @@ def close_chunk(writer: Writer) -> None:
 
 if not hasattr(Writer, "flush"):  # pragma: no cover - depends on the installed mcap
     raise ImportError("logs.writer needs mcap >= 1.6 (Writer.flush closes a chunk on demand)")
+
+
+def _finite_or_null(v):
+    """``v`` with every non-finite float replaced by None (JSON null), through lists and dicts."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, list):
+        return [_finite_or_null(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _finite_or_null(x) for k, x in v.items()}
+    return v
 
 
 class Policy:
@@ -236,8 +248,12 @@ class McapSink:
         return max(0.0, self._last_flush + self.policy.flush_s - time.monotonic())
 
     def _add(self, topic: str, t_ns: int, rec: dict, sequence: int = 0) -> None:
+        try:
+            data = json.dumps(rec, allow_nan=False)
+        except ValueError:  # NaN or infinity (a failed law's terms): null, as standard JSON has it
+            data = json.dumps(_finite_or_null(rec))
         self.seg.w.add_message(self.seg.ch[topic], log_time=t_ns, publish_time=t_ns,
-                               sequence=sequence, data=json.dumps(rec).encode())
+                               sequence=sequence, data=data.encode())
         if not self._pending:
             self._last_flush = time.monotonic()  # the age of the oldest unflushed message
         self._pending += 1

@@ -206,3 +206,18 @@ def test_to_can_on_a_channel_that_cannot_be_opened_says_what_to_do(tmp_path):
     write_synthetic(path, SyntheticSpec(duration_s=0.05, pulses=()))
     with pytest.raises(LogError, match=r"--to-can hil-no-such0: cannot open socketcan bus .*--interface virtual"):
         to_can([path], "hil-no-such0", interface="socketcan")
+
+
+def test_torque_difference_treats_a_failed_laws_nan_on_both_sides_as_agreeing():
+    import math
+
+    import numpy as np
+
+    from logs.replay import _floats, _torque_diff
+
+    nan = np.nan
+    assert _torque_diff(np.array([1.0, 2.0]), np.array([1.0, 2.5])) == 0.5
+    assert _torque_diff(np.array([nan, nan]), _floats([None, None])) == 0.0  # recorded as null
+    assert _torque_diff(np.array([nan, 2.0]), _floats([None, 2.25])) == 0.25
+    assert _torque_diff(np.array([nan, 2.0]), np.array([1.0, 2.0])) == math.inf
+    assert _torque_diff(np.array([1.0, 2.0]), _floats([None, 2.0])) == math.inf

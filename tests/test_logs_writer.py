@@ -74,3 +74,49 @@ def test_bench_measures_against_the_raw_writer(tmp_path):
     assert r["cycles"] == 300 and r["messages"] == 300 * 6
     assert r["writer_msgs_per_s"] > 0 and r["raw_mcap_msgs_per_s"] > 0
     assert r["ratio_writer_vs_raw"] == pytest.approx(r["writer_msgs_per_s"] / r["raw_mcap_msgs_per_s"])
+
+
+def _strict(text: str):
+    """json.loads that refuses NaN / Infinity, as standard parsers (and Foxglove's) do."""
+    def refuse(token):
+        raise ValueError(f"non-standard JSON constant {token}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_a_failed_laws_nan_is_recorded_as_null_in_standard_json(tmp_path):
+    import numpy as np
+
+    from logs.reader import iter_cycles
+    from logs.schema import CycleLayout, cycle_json_schema
+
+    spec = SyntheticSpec(duration_s=0.03, pulses=())
+    layout = CycleLayout(spec.n_joints, len(spec.x0))
+    sl = layout.slices["tau_cmd"][0]
+    path = tmp_path / "nan.mcap"
+    rec = Recorder(path, run_meta(spec))
+    try:
+        for c in synthetic_cycles(spec):
+            v = c.values.copy()
+            if c.header[0] == 10:  # what Controller.law hands on when the law failed: NaN terms
+                v[sl] = [np.nan, np.inf][:v[sl].size]
+            rec.cycle(c.header, v, c.frames)
+    finally:
+        rec.close()
+    log = LogFile(path)
+    texts = [m.data.decode() for _, m in log.messages(topics=["/hil/cycle"])]
+    records = [_strict(t) for t in texts]  # every message is standard JSON
+    assert records[10]["tau_cmd"] == [None, None] and None not in records[9]["tau_cmd"]
+    assert cycle_json_schema(layout)["properties"]["tau_cmd"]["items"]["type"] == ["number", "null"]
+    assert [r["cycle"] for r in iter_cycles(path)] == list(range(len(records)))
+
+
+def test_the_recorded_fault_flag_bits_are_the_safety_stages():
+    import re
+
+    from hil.safety import LATCHING, Fault
+    from logs.schema import FAULT_FLAGS_DESCRIPTION
+
+    described = {int(v): name for v, name in re.findall(r"(\d+) ([a-zA-Z/ -]+?)(?:,|\s\()", FAULT_FLAGS_DESCRIPTION)}
+    assert set(described) == {int(f) for f in Fault if f}
+    limiting = {int(f) for f in Fault if f and f not in LATCHING}
+    assert "(" + " and ".join(str(b) for b in sorted(limiting)) + " are limiting" in FAULT_FLAGS_DESCRIPTION
