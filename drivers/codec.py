@@ -3,8 +3,8 @@
 cantools stays the reference (``cantools dump``/``decode``, and the tests compare every frame
 with it), but its per-call work — building dicts, choices, strict checks — costs 3-6 us a frame
 here, too much for a 1 kHz loop in Python. At load, each message's signals are turned into
-``(start bit, mask, sign bit, scale, offset)`` tuples; a frame is one ``int.from_bytes`` and a
-shift and a mask per signal. Only what the project's DBC uses is supported — little-endian
+``(start bit, mask, sign bit, scale, offset)`` tuples; the reference decoder takes a frame as one
+``int.from_bytes`` and a shift and a mask per signal. Only what the project's DBC uses is supported — little-endian
 integer signals, no multiplexing, a ``CRC`` signal of 8 or 16 bits at bit 0 and a 4-bit
 ``Counter`` — and anything else is refused when the DBC is loaded, not mis-decoded later.
 
@@ -15,7 +15,9 @@ CRC before anything else, so a bad frame is rejected whole.
 Hot path. ``decode_values`` and ``encode_seq`` are, per message, small functions generated at
 load from the same tuples (the CRC-8 table look-ups unrolled over the frame's bytes, one
 expression per signal, no loop): measured here 1.2 -> 0.6 us to decode a joint-state frame and
-1.5 -> 0.6 us to encode a torque frame. Anything off the good path (wrong length or CRC, a
+1.5 -> 0.6 us to encode a torque frame. The decoder reads signals from the frame's bytes, by
+table (``FrameCodec.decoder_source``): a third fewer instructions again than shifting and
+masking the payload as one integer. Anything off the good path (wrong length or CRC, a
 value out of range or not a number, the wrong number of values) goes to the loop-based methods
 ``_decode_checked`` / ``_encode_checked``, which raise the typed error; the tests hold both
 against cantools.
@@ -39,6 +41,29 @@ def generate(name: str, args: str, body: list[str], ns: dict, filename: str):
     fn = ns[name]
     fn.__source__ = src
     return fn
+
+
+def _physical(dec: tuple, raw: int):
+    """The value of the signal ``dec`` (a ``FrameCodec._dec`` tuple) in the payload ``raw`` (one
+    little-endian integer), in physical units: the reference decoding of one signal."""
+    start, mask, sign, scale, offset, identity = dec
+    v = (raw >> start) & mask
+    if sign and v & sign:
+        v -= sign << 1
+    return v if identity else v * scale + offset
+
+
+_BYTE_TABLES: dict[tuple[int, bool], tuple[int, ...]] = {}
+
+
+def _byte_table(shift: int, signed: bool) -> tuple[int, ...]:
+    """``b << shift`` for every byte value b; ``signed``: b read as two's complement (the top
+    byte of a signed signal). Shared by every generated decoder."""
+    key = (shift, signed)
+    if key not in _BYTE_TABLES:
+        _BYTE_TABLES[key] = tuple((b - 256 if signed and b & 128 else b) << shift for b in range(256))
+    return _BYTE_TABLES[key]
+
 
 class FrameCodec:
     """Encode and decode one message of the DBC (see the module doc)."""
@@ -127,14 +152,7 @@ class FrameCodec:
     def _decode_checked(self, data: bytes | bytearray) -> list:
         """The reference decoder: check, then one loop over the signals."""
         raw = self.check(data)
-        out = []
-        append = out.append
-        for start, mask, sign, scale, offset, identity in self._dec:
-            v = (raw >> start) & mask
-            if sign and v & sign:
-                v -= sign << 1
-            append(v if identity else v * scale + offset)
-        return out
+        return [_physical(dec, raw) for dec in self._dec]
 
     def decode(self, data: bytes | bytearray) -> dict:
         """All signals by name, as ``cantools``' ``decode(scaling=True, decode_choices=False)``."""
@@ -208,29 +226,64 @@ class FrameCodec:
     def decoder_source(self, fail: str, prefix: str = "_") -> tuple[list[str], dict, list[str]]:
         """The good path of ``decode_values`` as source, for generated code that decodes inline
         (this module's decoder; the per-frame feed of :class:`~drivers.cycle_codec.ReplyCollector`):
-        (body lines at one indent, reading ``data`` and setting ``raw``, with ``fail`` as the
-        statement for a wrong length or CRC; the names they use; one expression per signal in
-        DBC order). Constants are named ``prefix`` + ..., so two codecs' sources can share a
-        namespace."""
+        (body lines at one indent, reading ``data``, with ``fail`` as the statement for a wrong
+        length or CRC; the names they use; one expression per signal in DBC order). Constants
+        are named ``prefix`` + ..., so two codecs' sources can share a namespace.
+
+        Signals are read from the frame's bytes: one within a byte is one look-up in the table
+        of its 256 decoded values, one of whole bytes the sum of its bytes' values in shift
+        tables (:func:`_byte_table`); only any other takes its bits from the payload as one
+        integer (``raw``), whose shifts and masks each make a new int (~3x the cost). A frame of
+        up to 8 bytes (CRC-8) is first unpacked into one local a byte (``b0``, ``b1``...), which
+        the CRC is computed from; a longer one (CRC-16) is indexed."""
         p = prefix
         ns = {"_t": _TABLE, "_fb": int.from_bytes, "_crc16": binascii.crc_hqx}
-        body = [f"    if len(data) != {self.length}:", f"        {fail}", "    raw = _fb(data, 'little')"]
-        if self.crc_bytes == 1:
-            body.append(f"    if raw & 255 != {self._crc_source(lambda i: f'data[{i}]')}:")
+        L = self.length
+        if self.crc_bytes == 1:  # (unpacking checks the length: a try costs nothing until it raises)
+            byte = "b{}".format
+            body = ["    try:", f"        {', '.join(byte(i) for i in range(L))}{',' if L == 1 else ''} = data",
+                    f"    except ValueError:  # not {L} bytes", f"        {fail}",
+                    f"    if b0 != {self._crc_source(byte)}:"]
         else:
-            body.append(f"    if raw & 65535 != _crc16(data[2:], {self._crc_init}):")
+            byte = "data[{}]".format
+            ns["_u8"] = _byte_table(8, False)
+            body = [f"    if len(data) != {L}:", f"        {fail}",
+                    f"    if data[0] + _u8[data[1]] != _crc16(data[2:], {self._crc_init}):"]
         body.append(f"        {fail}")
-        out = []
-        for k, (start, mask, sign, scale, offset, identity) in enumerate(self._dec):
-            v = f"(raw >> {start}) & {mask}" if start else f"raw & {mask}"
-            if sign:
-                body += [f"    {p}v{k} = {v}", f"    if {p}v{k} & {sign}:", f"        {p}v{k} -= {sign << 1}"]
-                v = f"{p}v{k}"
+        lines, out = [], []
+        for k, dec in enumerate(self._dec):
+            start, mask, sign, scale, offset, identity = dec
+            first, last = start // 8, (start + mask.bit_length() - 1) // 8
+            if first == last and start % 8 == 0 and mask == 255 and not sign and identity:
+                out.append(byte(first))  # the byte itself
+                continue
+            if first == last:  # the table holds the value, scaled: nothing else to do
+                ns[f"{p}v{k}"] = tuple(_physical(dec, b << 8 * first) for b in range(256))
+                out.append(f"{p}v{k}[{byte(first)}]")
+                continue
+            if start % 8 == 0 and mask.bit_length() % 8 == 0:
+                v = byte(first)
+                for i in range(first + 1, last + 1):
+                    signed = bool(sign) and i == last
+                    name = f"_{'i' if signed else 'u'}{8 * (i - first)}"
+                    ns[name] = _byte_table(8 * (i - first), signed)
+                    v += f" + {name}[{byte(i)}]"
+            else:
+                if not lines:
+                    lines.append("    raw = _fb(data, 'little')")
+                v = f"(raw >> {start}) & {mask}" if start else f"raw & {mask}"
+                if sign:
+                    lines += [f"    {p}v{k} = {v}", f"    if {p}v{k} & {sign}:", f"        {p}v{k} -= {sign << 1}"]
+                    v = f"{p}v{k}"
             if not identity:
-                ns[f"{p}s{k}"], ns[f"{p}o{k}"] = scale, offset
-                v = f"({v}) * {p}s{k} + {p}o{k}"
+                ns[f"{p}s{k}"] = scale
+                if offset == 0 and isinstance(scale, float) and scale > 0:
+                    v = f"({v}) * {p}s{k}"  # + 0 changes no bit: an int times a scale > 0 is never -0.0
+                else:
+                    ns[f"{p}o{k}"] = offset
+                    v = f"({v}) * {p}s{k} + {p}o{k}"
             out.append(v)
-        return body, ns, out
+        return body + lines, ns, out
 
     def _compile_decoder(self):
         """``decode_values`` as one generated function (module doc); the good path only."""

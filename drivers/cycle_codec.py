@@ -60,26 +60,24 @@ OK, REPEATED, WRONG_SEQUENCE, BAD_CRC, MISSING = (E2EStatus.OK, E2EStatus.REPEAT
 _DRIVE_STATES = tuple(DriveState(i) for i in range(4))
 _FT_STATUSES = tuple(FtStatus(i) for i in range(3))  # a tuple index, not an Enum call (~0.5 us)
 _STATE, _STATE_FD, _FT, _HEARTBEAT = "state", "state_fd", "ft", "heartbeat"  # kinds of frame read
+_new_tuple = tuple.__new__
 
 
 
-def _counter_check_source(fid: int, counter: str, kind: str) -> list[str]:
-    """Source lines of a generated feed: the end-to-end counter check of frame ``fid`` (the
-    general path's _classify: repeated, out of sequence against the SYNC's expectation or
-    beyond max_delta), rejecting as ``kind``; then the counter kept and the frame counted."""
+def _counter_check_source(fid: int, slot: int, counter: str, kind: str) -> list[str]:
+    """Source lines of a generated feed: the end-to-end counter check of frame ``fid`` (whose
+    counter and count are at ``slot``), rejecting as ``kind``; then the counter kept and the
+    frame counted. The first copy with this cycle's SYNC counter is accepted at once; any other
+    frame (a repeat, another counter, a cycle without a SYNC counter) gets the general path's
+    verdict (_classify)."""
     return [
         f"    counter = {counter}",
-        f"    last = _last.get({fid})",
-        "    if counter == last:",
-        f"        return _reject({fid}, REPEATED, {kind}) or REPEATED",
-        "    expect = col._expect",
-        "    if expect is not None:",
-        "        if counter != expect:",
-        f"            return _reject({fid}, WRONG_SEQUENCE, {kind}) or WRONG_SEQUENCE",
-        "    elif last is not None and (counter - last) % M > col.max_delta:",
-        f"        return _reject({fid}, WRONG_SEQUENCE, {kind}) or WRONG_SEQUENCE",
-        f"    _last[{fid}] = counter",
-        f"    _ok[{fid}] += 1",
+        f"    if counter != col._expect or counter == _last[{slot}]:",
+        f"        verdict = _classify({slot}, counter, True)",
+        "        if verdict is not OK:",
+        f"            return _reject({fid}, verdict, {kind}) or verdict",
+        f"    _last[{slot}] = counter",
+        f"    _ok[{slot}] += 1",
     ]
 
 class TxCounters(dict):
@@ -282,7 +280,7 @@ class ReplyCollector:
 
     counts: {(frame_id, E2EStatus): n} since creation; joint_counts[j]: {E2EStatus: n} per joint;
     ft_counts: {E2EStatus: n} for the F/T sample; foreign_frames: frames of IDs not read.
-    (Accepted frames are counted per ID in a plain dict on the hot path and folded into
+    (Accepted frames are counted per ID in a plain list on the hot path and folded into
     ``counts`` and ``joint_counts`` when those are read.)
     """
 
@@ -290,7 +288,9 @@ class ReplyCollector:
         """out: optional (q, dq, f_int) float64 arrays of shapes (n,), (n,), (6,) to hold the
         latest accepted sample (``self.q``...) in place of arrays of its own: the loop passes
         views into its cycle record, which then holds the sample that finish() returned (a
-        copy) until the next frame is fed. Their contents at the call are the held sample."""
+        copy) until the next frame is fed. Their contents at the call are the held sample.
+        Accepted values are stored through memoryviews of them (``_qv``...): a float stored
+        into a memoryview costs half what numpy's item assignment does."""
         if not 1 <= max_delta < COUNTER_MODULO:
             raise ValueError(f"max_delta must be in 1..{COUNTER_MODULO - 1}, got {max_delta}")
         self.codec = codec
@@ -304,6 +304,7 @@ class ReplyCollector:
             for name, a, size in (("q", self.q, n), ("dq", self.dq, n), ("f_int", self.f_int, 6)):
                 if not (isinstance(a, np.ndarray) and a.shape == (size,) and a.dtype == np.float64):
                     raise ValueError(f"collector out: {name} must be a float64 array of shape ({size},)")
+        self._qv, self._dqv, self._fv = memoryview(self.q), memoryview(self.dq), memoryview(self.f_int)
         self.drive_state = [DriveState.BOOT] * n
         self.fault_code = [0] * n
         self.protocol_version: list[int | None] = [None] * n
@@ -312,7 +313,6 @@ class ReplyCollector:
         self.ft_counts: Counter = Counter()
         self.ft_sensor_counts: Counter = Counter()
         self.foreign_frames = 0
-        self._last: dict[int, int] = {}
         self._expected_ids = codec.expected_reply_ids()
         self._handlers: dict = {}
         if codec.fd:
@@ -336,8 +336,14 @@ class ReplyCollector:
             c = p.codec(fid)
             self._handlers[fid] = (self._on_heartbeat, c, (j, c.index["State"], c.index["FaultCode"],
                                                           c.index["ProtocolVersion"]), _HEARTBEAT)
-        self._ok = dict.fromkeys(self._handlers, 0)  # accepted frames per ID, not yet in counts
+        # Per ID read, a slot (the last item of its handler): its last accepted counter (None:
+        # none yet) and its accepted frames not yet in counts, in lists (the generated feeds
+        # index them by constant, at a fraction of a dict look-up's cost).
+        self._handlers = {fid: (*h, slot) for slot, (fid, h) in enumerate(self._handlers.items())}
+        self._last: list[int | None] = [None] * len(self._handlers)
+        self._ok = [0] * len(self._handlers)
         self._fresh, self._status, self._got = [False] * n, [MISSING] * n, set()  # reset in place
+        self._ft_halves: list = [None, None]  # (counter, values, status) per accepted half; in place
         # Classic joint-state frames: one generated function each, the decode inline (the
         # steps of feed() below, ~40 % less time than decode_values + those steps).
         self._fast: dict = {}
@@ -347,21 +353,21 @@ class ReplyCollector:
             if codec.ft:  # and both F/T halves (~60 % less time than the general path, measured)
                 for fid in (ID_FT_FORCE, ID_FT_TORQUE):
                     self._fast[fid] = self._compile_ft_feed(fid, self._handlers[fid][2], p.codec(fid))
-        # which joints' counts an accepted frame of an ID adds to
-        self._ok_joints = {fid: ((layout[0],) if kind is _STATE else tuple(range(n)))
-                           for fid, (_h, _c, layout, kind) in self._handlers.items()
-                           if kind is _STATE or kind is _STATE_FD}
+        # per slot: the ID and the joints whose counts an accepted frame adds to
+        self._ok_ids = tuple((fid, (layout[0],) if kind is _STATE else tuple(range(n)) if kind is _STATE_FD else ())
+                             for fid, (_h, _c, layout, kind, _slot) in self._handlers.items())
         self.start_cycle(None)
 
     # --- counts ----------------------------------------------------------------------------------
     def _fold(self) -> None:
         ok = self._ok
-        for fid, k in ok.items():
+        for slot, (fid, joints) in enumerate(self._ok_ids):
+            k = ok[slot]
             if k:
                 self._counts[(fid, OK)] += k
-                for j in self._ok_joints.get(fid, ()):
+                for j in joints:
                     self._joint_counts[j][OK] += k
-                ok[fid] = 0
+                ok[slot] = 0
 
     @property
     def counts(self) -> Counter:
@@ -389,7 +395,7 @@ class ReplyCollector:
         self._fresh[:] = [False] * n  # in place: the generated feeds hold these objects
         self._status[:] = [MISSING] * n
         self._got.clear()
-        self._ft_halves: list = [None, None]  # (counter, values, status) per accepted half
+        self._ft_halves[:] = (None, None)
         self._ft_fresh = False
         self._ft_status = MISSING
         self._ft_sensor = FtStatus.OK
@@ -402,8 +408,8 @@ class ReplyCollector:
         """Every expected reply of this cycle is in (valid)."""
         return self._got >= self._expected_ids
 
-    def _classify(self, frame_id: int, counter: int, sample: bool) -> E2EStatus:
-        last = self._last.get(frame_id)
+    def _classify(self, slot: int, counter: int, sample: bool) -> E2EStatus:
+        last = self._last[slot]
         if counter == last:
             return REPEATED
         if sample and self._expect is not None:
@@ -411,6 +417,13 @@ class ReplyCollector:
         if last is None:
             return OK
         return OK if (counter - last) % COUNTER_MODULO <= self.max_delta else WRONG_SEQUENCE
+
+    @property
+    def feeds(self) -> dict:
+        """{frame_id: its generated feed}: ``feeds[frame_id](data)`` is ``feed(frame_id, data)``
+        for these IDs without feed()'s dispatch (a caller that feeds many frames looks them up
+        itself, ~0.1 us a frame less; any other ID goes to feed())."""
+        return self._fast
 
     def feed(self, frame_id: int, data: bytes | bytearray) -> E2EStatus | None:
         """Handle one received frame. Returns its verdict, or None for an ID this codec does not
@@ -423,19 +436,19 @@ class ReplyCollector:
             self.foreign_frames += 1
             self._foreign += 1
             return None
-        handler, codec, layout, kind = h
+        handler, codec, layout, kind, slot = h
         try:
             values = codec.decode_values(data)
         except ProtocolError:
             self._reject(frame_id, BAD_CRC, kind)
             return BAD_CRC
         counter = values[codec.counter_index]
-        status = self._classify(frame_id, counter, kind is not _HEARTBEAT)
+        status = self._classify(slot, counter, kind is not _HEARTBEAT)
         if status is not OK:
             self._reject(frame_id, status, kind)
             return status
-        self._last[frame_id] = counter
-        self._ok[frame_id] += 1
+        self._last[slot] = counter
+        self._ok[slot] += 1
         handler(frame_id, values, layout, counter)
         return OK
 
@@ -444,16 +457,15 @@ class ReplyCollector:
         generated source), classify, apply. The same verdicts and effects as the general path
         (tests compare the two on random frame streams)."""
         body, ns, values = codec.decoder_source(f"return _reject({fid}, BAD_CRC, _STATE) or BAD_CRC", "_c")
-        ns.update(_reject=self._reject, BAD_CRC=BAD_CRC, REPEATED=REPEATED, WRONG_SEQUENCE=WRONG_SEQUENCE,
-                  OK=OK, _STATE=_STATE, _DS=_DRIVE_STATES, col=self, _last=self._last, _ok=self._ok,
-                  q=self.q, dq=self.dq, ds=self.drive_state, fresh=self._fresh, status=self._status,
-                  got=self._got, M=COUNTER_MODULO)
+        ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _STATE=_STATE,
+                  _DS=_DRIVE_STATES, col=self, _last=self._last, _ok=self._ok, qv=self._qv, dqv=self._dqv,
+                  ds=self.drive_state, fresh=self._fresh, status=self._status, got=self._got)
         i_counter, i_state = codec.counter_index, codec.index["State"]
         i_pos, i_vel = codec.index["Position"], codec.index["Velocity"]
         body += [
-            *_counter_check_source(fid, values[i_counter], "_STATE"),
-            f"    q[{j}] = {values[i_pos]}",
-            f"    dq[{j}] = {values[i_vel]}",
+            *_counter_check_source(fid, self._handlers[fid][4], values[i_counter], "_STATE"),
+            f"    qv[{j}] = {values[i_pos]}",
+            f"    dqv[{j}] = {values[i_vel]}",
             f"    ds[{j}] = _DS[({values[i_state]}) & 3]",
             f"    fresh[{j}] = True",
             f"    status[{j}] = OK",
@@ -469,11 +481,11 @@ class ReplyCollector:
         the general path (tests compare the two on random frame streams)."""
         half, i_status, idx, limits = layout
         body, ns, values = codec.decoder_source(f"return _reject({fid}, BAD_CRC, _FT) or BAD_CRC", "_c")
-        ns.update(_reject=self._reject, BAD_CRC=BAD_CRC, REPEATED=REPEATED, WRONG_SEQUENCE=WRONG_SEQUENCE,
-                  OK=OK, _FT=_FT, col=self, _last=self._last, _ok=self._ok, got=self._got, M=COUNTER_MODULO,
-                  _ST=_FT_STATUSES, FAULT=FtStatus.FAULT, SAT=FtStatus.SATURATED, FT_OK=FtStatus.OK)
+        ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _FT=_FT, col=self,
+                  _last=self._last, _ok=self._ok, got=self._got, halves=self._ft_halves, _ST=_FT_STATUSES,
+                  FAULT=FtStatus.FAULT, SAT=FtStatus.SATURATED, FT_OK=FtStatus.OK)
         body += [
-            *_counter_check_source(fid, values[codec.counter_index], "_FT"),
+            *_counter_check_source(fid, self._handlers[fid][4], values[codec.counter_index], "_FT"),
             f"    got.add({fid})",
             f"    s = {values[i_status]}",
         ]
@@ -487,12 +499,11 @@ class ReplyCollector:
             "    st = _ST[s] if 0 <= s <= 2 else FAULT",
             f"    if st is FT_OK and ({sat}):",
             "        st = SAT",
-            "    halves = col._ft_halves",
-            f"    halves[{half}] = h = (counter, [{', '.join(names)}], st)",
+            f"    halves[{half}] = h = (counter, ({', '.join(names)},), st)",
             f"    o = halves[{1 - half}]",
             "    if o is not None and o[0] == counter:  # both halves of one sample",
             f"        col._apply_ft({'h[1] + o[1]' if half == 0 else 'o[1] + h[1]'}, max(h[2], o[2]))",
-            "        col._ft_halves = [None, None]",
+            "        halves[0] = halves[1] = None",
             "    return OK",
         ]
         return generate("feed", "data", body, ns, f"<feed {codec.name}>")
@@ -518,15 +529,15 @@ class ReplyCollector:
     # --- handlers: called with fully decoded, accepted frames only ------------------------------
     def _on_state(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
         j, i_state, i_pos, i_vel = layout  # (counts are folded from _ok)
-        self.q[j] = v[i_pos]
-        self.dq[j] = v[i_vel]
+        self._qv[j] = v[i_pos]
+        self._dqv[j] = v[i_vel]
         self.drive_state[j] = _DRIVE_STATES[v[i_state] & 3]
         self._fresh[j] = True
         self._status[j] = OK
         self._got.add(frame_id)
 
     def _on_state_fd(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
-        q, dq, ds = self.q, self.dq, self.drive_state
+        q, dq, ds = self._qv, self._dqv, self.drive_state
         for j, (i_state, i_pos, i_vel) in enumerate(layout):
             q[j] = v[i_pos]
             dq[j] = v[i_vel]
@@ -552,7 +563,8 @@ class ReplyCollector:
         self.ft_counts[OK] += 1
         self.ft_sensor_counts[sensor] += 1
         if sensor is not FtStatus.FAULT:
-            self.f_int[:] = values
+            fv = self._fv  # (Fx, Fy, Fz, Tx, Ty, Tz): through the memoryview, at half numpy's cost
+            fv[0], fv[1], fv[2], fv[3], fv[4], fv[5] = values
             self._ft_fresh = True
 
     def _on_ft_fd(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
@@ -563,11 +575,11 @@ class ReplyCollector:
     def _on_ft_half(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
         half, i_status, idx, limits = layout
         self._got.add(frame_id)
-        self._ft_halves[half] = (counter, [v[i] for i in idx], self._sensor_status(v, i_status, idx, limits))
+        self._ft_halves[half] = (counter, tuple(v[i] for i in idx), self._sensor_status(v, i_status, idx, limits))
         a, b = self._ft_halves
         if a is not None and b is not None and a[0] == b[0]:  # both halves of one sample
             self._apply_ft(a[1] + b[1], max(a[2], b[2]))
-            self._ft_halves = [None, None]
+            self._ft_halves[:] = (None, None)
 
     def _on_heartbeat(self, frame_id: int, v: list, layout: tuple, counter: int) -> None:
         j, i_state, i_fault, i_version = layout
@@ -592,18 +604,19 @@ class ReplyCollector:
                     self._joint_counts[j][MISSING] += 1
         if self.codec.ft and self._ft_status is not OK:
             self.ft_counts[MISSING] += 1
-        return CycleReplies(
+        # (made as a tuple is: a named tuple's own __new__ is Python code, ~1 us for 13 fields)
+        return _new_tuple(CycleReplies, (
             self.q.copy(), self.dq.copy(), tuple(self.drive_state), tuple(self._fresh),
             tuple(self._status), self.f_int.copy(), self._ft_fresh,
             self._ft_status if self.codec.ft else OK, self._ft_sensor, tuple(self._heartbeats),
-            self._rejected, missing, self._foreign)
+            self._rejected, missing, self._foreign))
 
     def reset(self, frame_id: int | None = None) -> None:
         """Forget the counter reference (after a drive reset), for one ID or all."""
         if frame_id is None:
-            self._last.clear()
-        else:
-            self._last.pop(frame_id, None)
+            self._last[:] = [None] * len(self._last)  # in place: the generated feeds hold the list
+        elif frame_id in self._handlers:
+            self._last[self._handlers[frame_id][4]] = None
 
     def rejected_total(self) -> int:
         return sum(n for (_, s), n in self.counts.items() if s is not OK and s is not MISSING)

@@ -271,12 +271,19 @@ class ControlLoop(OperatorMixin):
 
     def _take_all(self, msgs) -> None:
         """Received frames: an error frame updates the bus state; a data frame goes to the
-        collector (decoded, checked end to end, applied if valid) and to the record."""
-        feed, observe = self.collector.feed, self.bus_health.observe
+        collector (decoded, checked end to end, applied if valid) and to the record. A frame
+        with a generated feed (the collector's ``feeds``: every reply of a classic bus) is
+        handed to it directly, any other to ``feed``."""
+        feed, fast, observe = self.collector.feed, self.collector.feeds.get, self.bus_health.observe
         if self.recorder is None:
             for msg in msgs:
                 if not (msg.is_error_frame and observe(msg)):
-                    feed(msg.arbitration_id, msg.data)
+                    fid = msg.arbitration_id
+                    f = fast(fid)
+                    if f is not None:
+                        f(msg.data)
+                    else:
+                        feed(fid, msg.data)
             return
         ok, off = E2EStatus.OK, self._foff
         if off + _FRAME_ROOM * len(msgs) > self._fend or self._spill:
@@ -295,7 +302,8 @@ class ControlLoop(OperatorMixin):
             if msg.is_error_frame and observe(msg):
                 continue
             fid, data = msg.arbitration_id, msg.data
-            status = feed(fid, data)
+            f = fast(fid)
+            status = f(data) if f is not None else feed(fid, data)
             ts = msg.timestamp
             if ts is not last_ts:  # (a batch sent at once shares its timestamp object)
                 last_ts, t = ts, int(ts * 1e9) if ts else time.time_ns()

@@ -382,6 +382,49 @@ def test_compiled_decoder_is_the_reference_decoder(frame_id, data):
             assert got[1] == want[1]
 
 
+# Signals the project's DBC does not have: not byte-aligned (the decoders take those from the
+# payload as one integer), signed within a byte, scaled by a negative factor (0 * -0.25 is -0.0).
+_ODD_DBC = """VERSION ""
+BS_:
+BU_: A B
+BO_ 100 ODD8: 8 A
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" B
+ SG_ Counter : 8|4@1+ (1,0) [0|15] "" B
+ SG_ Nib : 12|3@1- (-0.25,0) [-1|1] "" B
+ SG_ Twelve : 15|12@1- (0.5,-3) [-1030|1030] "" B
+ SG_ Word : 32|16@1- (-0.25,0) [-8192|8192] "" B
+ SG_ Rest : 48|13@1+ (1,0) [0|8191] "" B
+BO_ 101 ODD16: 16 A
+ SG_ CRC : 0|16@1+ (1,0) [0|65535] "" B
+ SG_ Counter : 16|4@1+ (1,0) [0|15] "" B
+ SG_ Wide : 20|40@1- (1e-9,0) [-600|600] "" B
+ SG_ Byte : 64|8@1- (2,1) [-255|255] "" B
+ SG_ Long : 72|32@1+ (1,0) [0|4294967295] "" B
+"""
+
+
+@settings(max_examples=200, deadline=None)
+@given(which=st.sampled_from([100, 101]), data=st.data())
+def test_compiled_decoder_of_unaligned_and_odd_signals_is_the_reference(which, data):
+    """The generated decoder's other ways (bits from the whole payload, signed nibbles, negative
+    scales) against the reference decoder and cantools, on frames with a valid CRC."""
+    import cantools
+
+    from drivers.codec import FrameCodec
+
+    msg = cantools.database.load_string(_ODD_DBC, database_format="dbc").get_message_by_frame_id(which)
+    codec = FrameCodec(msg)
+    payload = bytearray(data.draw(st.binary(min_size=codec.length, max_size=codec.length)))
+    c = codec.crc(payload)
+    payload[0] = c & 0xFF
+    if codec.crc_bytes == 2:
+        payload[1] = c >> 8
+    got, want = codec.decode_values(bytes(payload)), codec._decode_checked(bytes(payload))
+    assert [repr(v) for v in got] == [repr(v) for v in want]  # bits, -0.0 included
+    ref = msg.decode(bytes(payload), decode_choices=False, scaling=True)
+    assert [ref[n] for n in codec.names] == want
+
+
 _ODD_VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6),
                         st.just("x"), st.none())
 
