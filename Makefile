@@ -9,27 +9,27 @@ PYTEST_ARGS ?=
 
 install: $(STAMP)
 
+# $(call deb_package,TEST,PACKAGE,WHAT): when the shell command TEST fails, install the Debian
+# PACKAGE (as root, with apt-get; an update first if the install alone fails), else stop naming it.
+define deb_package
+	@$(1) >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    (apt-get install -y -q $(2) >/dev/null 2>&1 || \
+	     (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q $(2) >/dev/null 2>&1)) \
+	    && echo "installed $(2) ($(3))" \
+	    || { echo "make: could not install Debian package $(2) ($(3))" >&2; exit 1; }; \
+	  else echo "make: $(3) missing and not root: run 'sudo apt-get install $(2)'" >&2; exit 1; fi; }
+endef
+
 # Debian packages the tests and `hil bench` use, installed when missing: rt-tests (cyclictest,
 # the wake-up reference of `hil bench`; the demo does not need it). The vcan runner installs
 # user-mode-linux, kmod, iproute2 itself.
 debian-deps:
-	@command -v cyclictest >/dev/null 2>&1 || { \
-	  if [ "$$(id -u)" = 0 ]; then \
-	    (apt-get install -y -q rt-tests >/dev/null 2>&1 || \
-	     (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q rt-tests >/dev/null 2>&1)) \
-	    && echo "installed rt-tests (cyclictest)" \
-	    || { echo "make: could not install Debian package rt-tests (cyclictest)" >&2; exit 1; }; \
-	  else echo "make: cyclictest missing and not root: run 'sudo apt-get install rt-tests'" >&2; exit 1; fi; }
+	$(call deb_package,command -v cyclictest,rt-tests,cyclictest)
 
 # Debian's own python3 makes venvs only with python3-venv (ensurepip): installed when missing.
 $(STAMP): pyproject.toml
-	@$(PYTHON) -c "import ensurepip, venv" 2>/dev/null || { \
-	  if [ "$$(id -u)" = 0 ]; then \
-	    (apt-get install -y -q python3-venv >/dev/null 2>&1 || \
-	     (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q python3-venv >/dev/null 2>&1)) \
-	    && echo "installed python3-venv" \
-	    || { echo "make: $(PYTHON) cannot make a venv and python3-venv could not be installed" >&2; exit 1; }; \
-	  else echo "make: $(PYTHON) cannot make a venv: run 'sudo apt-get install python3-venv'" >&2; exit 1; fi; }
+	$(call deb_package,$(PYTHON) -c 'import ensurepip; import venv',python3-venv,venv for $(PYTHON))
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'

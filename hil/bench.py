@@ -407,16 +407,17 @@ def cyclictest(seconds: float, period_us: int, cpu: int | None, fifo_priority: i
             "cpu": cpu, "command": " ".join(cmd[1:])}
 
 
-def python_probe(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, dma_latency_us: int,
-                 fifo_priority: int = 0) -> dict:
-    """A bare Python loop with the loop's wait (sleep to ``spin_ns`` before the deadline, then spin;
-    ``spin_ns = 0``: sleep only, like cyclictest), the loop's skip rule and scheduling policy,
-    doing no work."""
+def paced(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, fifo_priority: int,
+          dma_latency_us: int, sample) -> np.ndarray:
+    """``sample(t_deadline_ns)`` once a period, as the loop runs its cycles: absolute deadlines,
+    its wait (sleep to ``spin_ns`` before the deadline, then spin; ``spin_ns = 0``: sleep only, like
+    cyclictest), its skip rule, CPU and scheduling policy; the samples, as many as the periods of
+    ``seconds``. The references that run like the loop (python_probe, paced_work) share it."""
     from hil import rt
 
     cpus = os.sched_getaffinity(0)
     n = max(1, int(round(seconds * 1e9 / period_ns)))
-    late = np.empty(n)
+    out = np.empty(n)
     clock, sleep = time.monotonic_ns, time.sleep
     rt.apply(cpu, fifo_priority, False, None, dma_latency_us)
     try:
@@ -427,7 +428,7 @@ def python_probe(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, 
                 sleep(rem / 1e9)
             while clock() < t_next:
                 pass
-            late[k] = clock() - t_next
+            out[k] = sample(t_next)
             t_next += period_ns
             behind = clock() - t_next
             if behind > period_ns // 2:
@@ -435,8 +436,16 @@ def python_probe(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, 
     finally:
         rt.restore()
         os.sched_setaffinity(0, cpus)
-    late /= 1e3
-    return {**_stats(late), "cycles": n, "stalls": int(np.count_nonzero(late > STALL_US)),
+    return out
+
+
+def python_probe(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, dma_latency_us: int,
+                 fifo_priority: int = 0) -> dict:
+    """A bare Python loop with the loop's wait, skip rule and scheduling policy (:func:`paced`),
+    doing no work: its wake-up lateness [us]."""
+    clock = time.monotonic_ns
+    late = paced(seconds, period_ns, spin_ns, cpu, fifo_priority, dma_latency_us, lambda t: clock() - t) / 1e3
+    return {**_stats(late), "cycles": int(late.size), "stalls": int(np.count_nonzero(late > STALL_US)),
             "spin_us": spin_ns / 1e3}
 
 
@@ -590,45 +599,28 @@ def paced_work(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, fi
     from control.laws import Setpoint, stiffness_damping
     from control.model import TaskSpace
     from control.urdf import PANDA_READY, panda
-    from hil import rt
 
     model = panda(TaskSpace.SPATIAL)
     q, dq = np.array(PANDA_READY) + 0.1, np.linspace(-0.5, 0.5, model.nv)
     x = model.endpoint(q)
     sp = Setpoint(x + 0.01, np.zeros(model.task_dim), np.diag([800.0] * 3 + [40.0] * 3),
                   np.diag([40.0] * 3 + [2.0] * 3), np.eye(model.task_dim))
-    clock, sleep = time.monotonic_ns, time.sleep
+    clock = time.monotonic_ns
     t0 = clock()
     for _ in range(200):
         stiffness_damping(model, q, dq, sp)
-    reps = max(1, round(target_us * 1e3 / ((clock() - t0) / 200)))
-    n = max(1, int(round(seconds * 1e9 / period_ns)))
-    took = np.empty(n)
-    cpus = os.sched_getaffinity(0)
-    rt.apply(cpu, fifo_priority, False, None, dma_latency_us)
-    try:
-        t_next = clock() + period_ns
-        for k in range(n):
-            rem = t_next - clock() - spin_ns
-            if rem > 0:
-                sleep(rem / 1e9)
-            while clock() < t_next:
-                pass
-            t = clock()
-            for _ in range(reps):
-                stiffness_damping(model, q, dq, sp)
-            took[k] = clock() - t
-            t_next += period_ns
-            behind = clock() - t_next
-            if behind > period_ns // 2:
-                t_next += (behind // period_ns + 1) * period_ns
-    finally:
-        rt.restore()
-        os.sched_setaffinity(0, cpus)
-    took /= 1e3
+    reps = range(max(1, round(target_us * 1e3 / ((clock() - t0) / 200))))
+
+    def work(_t_deadline: int) -> int:
+        t = clock()
+        for _ in reps:
+            stiffness_damping(model, q, dq, sp)
+        return clock() - t
+
+    took = paced(seconds, period_ns, spin_ns, cpu, fifo_priority, dma_latency_us, work) / 1e3
     p50 = float(np.percentile(took, 50))
-    return {**_stats(took), "p99_over_p50": float(np.percentile(took, 99)) / p50, "law_calls": reps,
-            "target_us": target_us, "cycles": n}
+    return {**_stats(took), "p99_over_p50": float(np.percentile(took, 99)) / p50, "law_calls": len(reps),
+            "target_us": target_us, "cycles": int(took.size)}
 
 
 # --- Zenoh: a publisher in its own process ----------------------------------------------------

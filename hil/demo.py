@@ -180,6 +180,11 @@ def _finite(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
 
+# A phase's measured figures (None where its window holds no cycle, or no contact for the last two).
+_MEASURED = ("k_cmd_n_m", "contact_force_n", "k_times_displacement_n", "predicted_force_n",
+             "rendered_stiffness_n_m", "penetration_mm", "force_error_percent")
+
+
 def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
     """Read the log back: contact force against commanded stiffness in each phase."""
     series = _series(mcap_path)
@@ -188,26 +193,23 @@ def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
     phases = []
     for name, a, b in PHASES:
         sel = (t >= a * duration_s) & (t < b * duration_s)
-        if not np.any(sel):
-            phases.append({"phase": name, "window_s": [a * duration_s, b * duration_s], "cycles": 0,
-                           "contact": False, "contact_share": 0.0, "k_cmd_n_m": None,
-                           "contact_force_n": None, "k_times_displacement_n": None,
-                           "predicted_force_n": None, "rendered_stiffness_n_m": None,
-                           "penetration_mm": None, "force_error_percent": None})
-            continue
+        row = {"phase": name, "window_s": [a * duration_s, b * duration_s], "cycles": int(np.sum(sel)),
+               "contact": False, "contact_share": 0.0, **dict.fromkeys(_MEASURED)}
+        phases.append(row)
+        if not row["cycles"]:
+            continue  # no cycle recorded in the window: nothing measured
         share = float(np.mean(x[sel, 0] > wall))
         contact = share >= CONTACT_SHARE
         k_cmd = float(np.mean(kxx[sel]))
         f_meas = float(np.mean(f[sel]))
         spring = float(np.mean(kxx[sel] * (x0[sel, 0] - x[sel, 0])))
         d = float(np.mean(x0[sel, 0])) - wall
-        predicted = k_cmd * kw * d / (k_cmd + kw)  # springs K and K_wall in series
         disp = float(np.mean(x0[sel, 0] - x[sel, 0]))
-        phases.append({
-            "phase": name, "window_s": [a * duration_s, b * duration_s], "cycles": int(np.sum(sel)),
+        row.update({
             "contact": contact, "contact_share": share,
             "k_cmd_n_m": k_cmd, "contact_force_n": f_meas,
-            "k_times_displacement_n": spring, "predicted_force_n": predicted,
+            "k_times_displacement_n": spring,
+            "predicted_force_n": k_cmd * kw * d / (k_cmd + kw),  # springs K and K_wall in series
             # Only a phase spent in contact measures the rendered stiffness.
             "rendered_stiffness_n_m": _finite(f_meas / disp) if contact and disp > 0 else None,
             "penetration_mm": float(np.mean(x[sel, 0]) - wall) * 1e3,
