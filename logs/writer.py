@@ -77,7 +77,9 @@ from logs.schema import (
     segment_path,
 )
 
-CHUNK_SIZE = 256 * 1024
+# A chunk is compressed in one call when it fills: 64 KiB of these records takes ~80 us of zstd
+# here, 256 KiB ~300 us (up to a few ms on a slow moment), which is time the CPU's other tasks wait.
+CHUNK_SIZE = 64 * 1024
 FLUSH_S = 0.5
 # Read in batches: sleeping between reads means the loop's pipe writes find no reader blocked in
 # read() and wake nobody. Woken per write, this process took the loop's core often enough to
@@ -86,6 +88,13 @@ BATCH_SLEEP_S = 0.010
 READ_BYTES = 1 << 20
 # The ring is polled this often (the loop never wakes this process: it only writes memory).
 POLL_S = 0.010
+# Work comes in slices of at most SLICE_S, SLICE_REST_S apart, until the ring is drained. This
+# kernel does not preempt a busy task promptly for one it wakes, whatever the policy (a SCHED_IDLE
+# burner's bursts delayed Zenoh's delivery on the same CPU by the burst's length), so a 10 ms poll's
+# batch done in one go (~1 ms of JSON and MCAP work at 1 kHz) was ~1 ms added to the setpoint
+# latency's tail. Measured with hil.bench.setpoint_latency: see docs/bench.md.
+SLICE_S = 0.000100
+SLICE_REST_S = 0.000100
 LOG_WARNING, LOG_ERROR = 3, 4
 
 
@@ -407,7 +416,7 @@ class RingReader:
 
     ``drain`` takes the records the loop has published, hands them to the sink in order, and
     publishes how far it got (the loop reuses that space). It takes records only up to the write
-    position it saw at its *previous* poll (>= POLL_S earlier): the loop stores its bytes before
+    position it saw at its *previous* poll (>= SLICE_REST_S earlier): the loop stores its bytes before
     the position, and this one-poll lag means no record is read whose bytes might not yet be
     visible on a weakly ordered CPU. The final drain (the loop closed its end, or died) takes all.
     """
@@ -425,19 +434,25 @@ class RingReader:
             raise ValueError(f"ring file descriptor {fd}: capacity {self.cap} past the end of the file")
         self.r = int(self.ctl[RING_W_READ])
         self._w_prev = self.r
+        self.behind = False  # the last drain stopped at its budget with records left
         self.records = 0
         self.bad = 0
 
-    def drain(self, sink: "McapSink", final: bool = False) -> int:
-        """Hand the published records to ``sink``; returns how many."""
+    def drain(self, sink: "McapSink", final: bool = False, budget_s: float | None = None) -> int:
+        """Hand the published records to ``sink``; returns how many. With ``budget_s``, stop
+        after the first record that ends past that much time (at least one record is taken;
+        ``behind`` then says records are left); the next call goes on from there."""
         w_now = int(self.ctl[RING_W_WRITE])
         target = w_now if final else self._w_prev
         self._w_prev = w_now
+        self.behind = False
         r, cap, mm, base = self.r, self.cap, self.mm, RING_CONTROL_BYTES
         if not r <= target <= r + cap:  # a torn or foreign value: try again at the next poll
             return 0
         hsize = RECORD_HEADER.size
         n = 0
+        clock = time.perf_counter
+        deadline = None if budget_s is None else clock() + budget_s
         while r < target:
             off = r % cap
             if mm[base + off] == KIND_WRAP:
@@ -458,6 +473,9 @@ class RingReader:
             n += 1
             if n % 256 == 0:
                 self.ctl[RING_W_READ] = r  # give the loop its space back during a long drain
+            if deadline is not None and r < target and clock() >= deadline:
+                self.behind = True  # at least one record a call: always progress
+                break
         self.r = r
         self.ctl[RING_W_READ] = r
         self.records += n
@@ -480,7 +498,8 @@ def run(path: str, inp: int = 0, policy: Policy | None = None, announce=None,
     while True:
         timeout = sink.flush_timeout()
         if ring is not None:
-            timeout = POLL_S if timeout is None else min(timeout, POLL_S)
+            poll = SLICE_REST_S if ring.behind else POLL_S
+            timeout = poll if timeout is None else min(timeout, poll)
         readable, _, _ = select.select([inp], [], [], timeout)
         eof = False
         chunk = b""
@@ -495,7 +514,7 @@ def run(path: str, inp: int = 0, policy: Policy | None = None, announce=None,
         if ring is not None:
             # A new parent: the loop's process is gone even if something else holds the pipe.
             eof = eof or os.getppid() != parent
-            ring.drain(sink, final=eof)
+            ring.drain(sink, final=eof, budget_s=None if eof else SLICE_S)
         if eof:
             break
         sink.maybe_flush()

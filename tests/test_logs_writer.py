@@ -32,7 +32,9 @@ def test_close_chunk_puts_every_message_on_disk(tmp_path):
     sink = McapSink(tmp_path / "w.mcap", Policy(flush_s=None))
     buf = handoff(spec)
     assert parse_records(buf, sink) == len(buf)
-    assert cycles_on_disk(tmp_path / "w.mcap")[1] == []  # still in the chunk being built
+    before = cycles_on_disk(tmp_path / "w.mcap")[1]
+    # Full chunks are on disk already; the last ones are still in the chunk being built.
+    assert len(before) < 200 and before == list(range(len(before)))
     close_chunk(sink.seg.w)
     lf, cycles = cycles_on_disk(tmp_path / "w.mcap")
     assert lf.truncated and cycles == list(range(200))

@@ -206,6 +206,31 @@ def test_the_writer_takes_records_one_poll_late_and_wraps():
         ring.close()
 
 
+def test_the_writer_works_in_slices_and_goes_on_where_it_stopped():
+    """A budget of no time takes one record a call (never none: it always progresses), says it
+    is behind while records are left, and the records come out whole and in order."""
+    ring = Ring(4000)
+    reader = RingReader(ring.fd)
+    sink = Sink()
+    try:
+        for i in range(20):
+            ring.put(KIND_EVENT, b"%02d" % i + b"y" * 30)
+        assert reader.drain(sink, budget_s=0.0) == 0 and not reader.behind  # one poll late
+        taken = [reader.drain(sink, budget_s=0.0)]
+        while reader.behind:
+            taken.append(reader.drain(sink, budget_s=0.0))
+        assert taken == [1] * 20 and ring.ctl[RING_W_READ] == reader.r == ring.w
+        assert reader.drain(sink, budget_s=1.0) == 0 and not reader.behind
+        for i in range(20, 30):
+            ring.put(KIND_EVENT, b"%02d" % i + b"y" * 30)
+        reader.drain(sink, budget_s=1.0)
+        assert reader.drain(sink, budget_s=1.0) == 10 and not reader.behind  # a large budget: all
+        assert [p[:2] for _k, p in sink.got] == [b"%02d" % i for i in range(30)] and not sink.errors
+    finally:
+        reader.close()
+        ring.close()
+
+
 def test_the_writer_reports_a_record_that_runs_past_the_published_data():
     ring = Ring(1000)
     reader = RingReader(ring.fd)
