@@ -33,7 +33,7 @@ from logs.schema import (
     RING_W_WRITE,
 )
 from logs.synthetic import SyntheticSpec, run_meta, synthetic_cycles
-from logs.writer import CHUNK_SIZE, McapSink, Policy, RingReader
+from logs.writer import CHUNK_SIZE, McapSink, Policy, RingReader, json_bytes
 
 
 def _handoff_bytes(spec: SyntheticSpec) -> tuple[bytes, int]:
@@ -103,7 +103,7 @@ def bench_writer(cycles: int = 5000, tmp: Path | None = None) -> dict:
         recs = [json.loads(p) for topic, _t, p in msgs if topic == "/hil/cycle"][:2000]
         t = time.perf_counter()
         for r in recs:
-            json.dumps(r).encode()
+            json_bytes(r)  # the writer's encoder
         json_us = (time.perf_counter() - t) / len(recs) * 1e6
         size = ours.stat().st_size
     return {"cycles": cycles, "messages": len(msgs), "writer_msgs_per_s": len(msgs) / t_ours,

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import mmap
 import os
 import select
@@ -37,6 +36,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import orjson
 from mcap.writer import CompressionType, Writer
 
 from logs.schema import (
@@ -112,15 +112,9 @@ if not hasattr(Writer, "flush"):  # pragma: no cover - depends on the installed 
     raise ImportError("logs.writer needs mcap >= 1.6 (Writer.flush closes a chunk on demand)")
 
 
-def _finite_or_null(v):
-    """``v`` with every non-finite float replaced by None (JSON null), through lists and dicts."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, list):
-        return [_finite_or_null(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _finite_or_null(x) for k, x in v.items()}
-    return v
+# JSON bytes of one message: orjson (compact, the shortest repr that round-trips each float, like
+# Python's json; NaN and infinity as null) at about a third of the json module's cost here.
+json_bytes = orjson.dumps
 
 
 class Policy:
@@ -257,12 +251,9 @@ class McapSink:
         return max(0.0, self._last_flush + self.policy.flush_s - time.monotonic())
 
     def _add(self, topic: str, t_ns: int, rec: dict, sequence: int = 0) -> None:
-        try:
-            data = json.dumps(rec, allow_nan=False)
-        except ValueError:  # NaN or infinity (a failed law's terms): null, as standard JSON has it
-            data = json.dumps(_finite_or_null(rec))
+        # orjson writes NaN and infinity (a failed law's terms) as null, as standard JSON has it.
         self.seg.w.add_message(self.seg.ch[topic], log_time=t_ns, publish_time=t_ns,
-                               sequence=sequence, data=data.encode())
+                               sequence=sequence, data=json_bytes(rec))
         if not self._pending:
             self._last_flush = time.monotonic()  # the age of the oldest unflushed message
         self._pending += 1
