@@ -137,7 +137,8 @@ def make_plan(quick: bool, seconds: float | None = None, only: str | None = None
         sweep_seconds=max(0.2, s / 3.0) if quick else max(0.2, 0.3 * s),
         sweep_models=(TARGET_MODEL,) if quick else MODELS,
         fd_models=(TARGET_MODEL,) if quick else MODELS,
-        latency_samples=max(20, int(round(50 * s))),
+        # full: 1500 setpoints (~22 s), so the p99 is the 15th-largest sample, not the 5th
+        latency_samples=max(20, int(round((50 if quick else 150) * s))),
         writer_cycles=max(1000, int(1000 * s if quick else 2000 * s)),
         handoff_seconds=min(1.0, s),
         law_repeats=1000 if quick else 5000,
