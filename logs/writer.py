@@ -88,11 +88,11 @@ BATCH_SLEEP_S = 0.010
 READ_BYTES = 1 << 20
 # The ring is polled this often (the loop never wakes this process: it only writes memory).
 POLL_S = 0.010
-# Work comes in slices of at most SLICE_S, SLICE_REST_S apart, until the ring is drained. This
-# kernel does not preempt a busy task promptly for one it wakes, whatever the policy (a SCHED_IDLE
-# burner's bursts delayed Zenoh's delivery on the same CPU by the burst's length), so a 10 ms poll's
-# batch done in one go (~1 ms of JSON and MCAP work at 1 kHz) was ~1 ms added to the setpoint
-# latency's tail. Measured with hil.bench.setpoint_latency: see docs/bench.md.
+# Work comes in slices of at most SLICE_S, SLICE_REST_S apart, until the ring is drained. On this
+# VM a burst of work on a CPU delays Zenoh's delivery there by about the burst's length, whatever
+# its policy (a SCHED_IDLE burner's too), so a 10 ms poll's batch done in one go (~1 ms of JSON
+# and MCAP work at 1 kHz) was ~1 ms added to the setpoint latency's tail. Measured with
+# hil.bench.setpoint_latency: see docs/logs.md, "The hand-off ring".
 SLICE_S = 0.000100
 SLICE_REST_S = 0.000100
 LOG_WARNING, LOG_ERROR = 3, 4
