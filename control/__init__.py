@@ -8,7 +8,7 @@ shipped Panda), ``laws`` (stiffness + damping), ``inertia_shaping`` (eq. 15), ``
 (nonlinear K[·], B[·], friction V(ω)), ``mobility`` and ``redundancy`` (Appendix II),
 ``stiffness_analysis`` (Appendix III), ``plotting`` (figures), ``errors``, ``bench``.
 """
-from control.errors import ControlError, NonFiniteTorque, SetpointError
+from control.errors import ControlError, NonFiniteTorque, UnusableSetpoint
 from control.inertia_shaping import (
     DEFAULT_POLICY,
     Fallback,
@@ -30,7 +30,7 @@ from control.urdf import PANDA_READY, load_urdf, panda, panda_urdf_path
 __all__ = [
     "ControlError",
     "NonFiniteTorque",
-    "SetpointError",
+    "UnusableSetpoint",
     "DEFAULT_POLICY",
     "Fallback",
     "InertiaShapingTerms",

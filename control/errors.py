@@ -1,27 +1,23 @@
-"""Errors raised by ``control``. All derive from :class:`ControlError`, itself a ``ValueError``.
+"""Errors raised by ``control``: the control branch of the project's one exception tree.
 
-ControlError
-├── SetpointError      a setpoint the law cannot use: inertia shaping without M, M singular,
+ControlError           (a HilError, and a ValueError)
+├── UnusableSetpoint   a setpoint the law cannot use: inertia shaping without M, M singular,
 │                      K/B/M of the wrong shape
 └── NonFiniteTorque    the law produced NaN or inf (e.g. NaN joint positions from a faulty
                        encoder, or a nonlinear relation that returned inf): nothing is returned,
                        so a NaN can never reach the drives silently
+
+The classes are defined in :mod:`hil_errors`, which imports nothing (``control`` stays free of
+the service and of I/O), so ``except HilError`` catches them with every other error of the
+project.
 """
 import math
 
 import numpy as np
 
+from hil_errors import ControlError, NonFiniteTorque, UnusableSetpoint
 
-class ControlError(ValueError):
-    """Root of the errors raised by the control laws and analyses."""
-
-
-class SetpointError(ControlError):
-    """The setpoint cannot be used by this law (wrong shape, missing or singular M)."""
-
-
-class NonFiniteTorque(ControlError):
-    """The computed joint torque is not finite; the message names the offending inputs."""
+__all__ = ["ControlError", "NonFiniteTorque", "UnusableSetpoint", "finite_or_raise"]
 
 
 def finite_or_raise(tau, q, dq, law: str) -> None:

@@ -40,7 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from control._linalg import quiet, smallest_eigenvalue_sym, solve
-from control.errors import SetpointError, finite_or_raise
+from control.errors import UnusableSetpoint, finite_or_raise
 from control.laws import FrictionModel, Setpoint
 from control.model import RobotModel
 from control.relations import apply_relation
@@ -148,13 +148,13 @@ def damped_inverse(J: np.ndarray, policy: InversePolicy = DEFAULT_POLICY):
 
 
 def _check_inertia(M: np.ndarray) -> None:
-    """Raise SetpointError when M is not a finite positive-definite matrix (error path only)."""
+    """Raise UnusableSetpoint when M is not a finite positive-definite matrix (error path only)."""
     M = np.asarray(M, dtype=float)
     ok = bool(np.isfinite(M).all()) and np.allclose(M, M.T)
     if ok:
         ok = float(np.linalg.eigvalsh(M)[0]) > 0.0
     if not ok:
-        raise SetpointError(f"Setpoint.M must be a finite positive-definite matrix, got {M.tolist()}")
+        raise UnusableSetpoint(f"Setpoint.M must be a finite positive-definite matrix, got {M.tolist()}")
 
 
 def inertia_shaping(
@@ -171,7 +171,7 @@ def inertia_shaping(
     """Joint torques that give the end-point the apparent inertia ``sp.M`` with K and B (eq. 15).
 
     f_int: (m,) force on the end-point from the environment, or None for zero. Raises
-    :class:`SetpointError` without a usable M, :class:`NonFiniteTorque` rather than return NaN.
+    :class:`UnusableSetpoint` without a usable M, :class:`NonFiniteTorque` rather than return NaN.
     """
     M = sp.M
     dyn = model.dynamics_views(q, dq)
@@ -179,7 +179,7 @@ def inertia_shaping(
     J = kin.J
     m_dim, nv = J.shape
     if getattr(M, "shape", None) != (m_dim, m_dim):
-        raise SetpointError(
+        raise UnusableSetpoint(
             f"inertia shaping needs Setpoint.M, a positive-definite {m_dim}x{m_dim} array for task "
             f"space {model.task_space.value!r}; got {None if M is None else np.shape(M)}"
         )

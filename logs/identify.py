@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from hil.errors import LogError
+from hil_errors import LogError
 from logs.reader import LogFile, require_cycles
 from logs.schema import TOPIC_CYCLE, TOPIC_PERTURBATION
 

@@ -14,7 +14,7 @@ import re
 
 import numpy as np
 
-from hil.errors import LogError
+from hil_errors import LogError
 from logs.progress import Progress
 from logs.reader import LogFile, require_cycles
 from logs.schema import META_RECORDER, META_SEGMENT, TOPIC_CYCLE, TOPIC_LOG

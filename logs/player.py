@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.errors import BusError, LogError
+from hil_errors import BusError, LogError
 from logs.progress import Progress
 from logs.reader import LogFile
 from logs.schema import TOPIC_CAN, TOPIC_CYCLE, TOPIC_SETPOINT

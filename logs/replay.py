@@ -16,7 +16,7 @@ import numpy as np
 from control.laws import Setpoint
 from hil.config import parse_config
 from hil.controller import Controller
-from hil.errors import LogError
+from hil_errors import LogError
 from hil.safety import Health
 from logs.progress import Progress
 from logs.reader import LogFile, config_text, iter_cycles

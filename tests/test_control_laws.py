@@ -8,7 +8,7 @@ import pytest
 
 from control import (
     PANDA_READY, DirectionalStiffness, Fallback, InverseMode, InversePolicy, NonFiniteTorque,
-    SaturatingSpring, Setpoint, SetpointError, TaskSpace, ViscousCoulombFriction,
+    SaturatingSpring, Setpoint, TaskSpace, UnusableSetpoint, ViscousCoulombFriction,
     inertia_shaping, panda, planar_chain, stiffness_damping,
 )
 from control.inertia_shaping import damped_inverse
@@ -177,11 +177,11 @@ def test_bad_setpoints_and_states_raise_typed_errors_not_nan():
     arm = planar_chain([0.5, 0.4])
     q, dq = np.array([0.3, 1.1]), np.zeros(2)
     sp = Setpoint(arm.endpoint(q), np.zeros(2), np.eye(2), np.eye(2))
-    with pytest.raises(SetpointError, match="Setpoint.M"):
+    with pytest.raises(UnusableSetpoint, match="Setpoint.M"):
         inertia_shaping(arm, q, dq, sp)  # no M
-    with pytest.raises(SetpointError, match="2x2"):
+    with pytest.raises(UnusableSetpoint, match="2x2"):
         inertia_shaping(arm, q, dq, sp._replace(M=np.eye(3)))
-    with pytest.raises(SetpointError, match="positive-definite"):
+    with pytest.raises(UnusableSetpoint, match="positive-definite"):
         inertia_shaping(arm, q, dq, sp._replace(M=np.zeros((2, 2))))
     for bad_q in (np.array([np.nan, 0.0]), np.array([0.0, np.inf])):
         with pytest.raises(NonFiniteTorque, match="non-finite"):
@@ -230,7 +230,7 @@ def test_public_numpy_fallback_of_the_fast_linear_algebra_gives_the_same_law(mon
     assert slow.mode is fast.mode and math.isclose(slow.sigma_min, fast.sigma_min, rel_tol=1e-12)
     slow_near = inertia_shaping(model, stretched, dq, sp, policy=damped)
     np.testing.assert_allclose(slow_near.tau, near.tau, rtol=1e-12, atol=1e-12)
-    with pytest.raises(SetpointError):
+    with pytest.raises(UnusableSetpoint):
         inertia_shaping(model, q, dq, sp._replace(M=np.zeros((6, 6))))
     with pytest.raises(NonFiniteTorque):
         inertia_shaping(model, np.full(7, np.nan), dq, sp)
