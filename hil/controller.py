@@ -16,7 +16,7 @@ from control.laws import Setpoint, StiffnessTerms, stiffness_damping
 from control.model import RobotModel, TaskSpace, planar_chain
 from control.urdf import load_urdf, panda
 from hil.errors import ConfigError
-from hil.config import Config
+from hil.config import Config, parse_config
 from hil.safety import Fault, Health, SafetyResult, SafetySpec, SafetyStage, StopCategory
 from logs.schema import CycleBuffer
 
@@ -33,6 +33,12 @@ def build_model(cfg: Config) -> RobotModel:
     if model.nv != r.n_joints:
         raise ConfigError(f"[robot] urdf = {r.urdf!r} has {model.nv} joints; q_init_deg has {r.n_joints}")
     return model
+
+
+def recorded_model(config_toml: str) -> RobotModel:
+    """The robot model of a recorded config (a log's ``config`` metadata): what
+    ``logs.identify.identify(..., arm_model=...)`` takes to know the arm's own inertia."""
+    return build_model(parse_config(config_toml, "recorded config"))
 
 
 def safety_spec(cfg: Config) -> SafetySpec:

@@ -292,10 +292,11 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
     counts = service.writer_counts or {}
     identification = identification_error = None
     if scenario == "perturbation":
+        from hil.controller import recorded_model
         from logs.identify import identify
 
         try:
-            identification = identify(mcap_path, force_source="perturbation")
+            identification = identify(mcap_path, force_source="perturbation", arm_model=recorded_model)
         except LogError as exc:  # the run is recorded; say why there is no estimate
             identification_error = str(exc)
         result = {"phases": [], "max_contact_force_n": 0.0, "series": _series(mcap_path)}

@@ -67,7 +67,7 @@ def _cmd_replay(args) -> int:
     code = EXIT_OK
     prog = _progress(args)
     if args.verify:
-        from logs.replay import format_verify, verify
+        from hil.replay import format_verify, verify
 
         r = verify(args.log, args.tolerance, progress=prog)
         result.update(r)  # top-level keys kept as before (cycles, max_abs_torque_diff, ok...)
@@ -95,11 +95,10 @@ def _cmd_replay(args) -> int:
         lines.append(f"to-can: {r['frames_sent']} frames to {r['to_can']} in {r['elapsed_s']:.3f} s "
                      f"(recorded {r['recorded_s']:.3f} s at speed {r['speed']:g}); late p99 {r['late_p99_us']:.0f} us")
     if args.to_zenoh:
-        from logs.player import to_zenoh
-
         import zenoh
 
         from hil.client import zenoh_message
+        from hil.replay import to_zenoh
 
         try:
             r = to_zenoh(args.log, args.connect, args.robot, args.speed, args.state_every,
@@ -136,13 +135,15 @@ def _cmd_recover(args) -> int:
 
 # --- identify ----------------------------------------------------------------------------------
 def _cmd_identify(args) -> int:
+    from hil.controller import recorded_model
     from logs.identify import format_identify, identify
 
     if args.max_lag < 0:
         raise HilError(f"--max-lag {args.max_lag}: max-lag must be >= 0 (cycles of force timing offset "
                        "to search either way)")
     r = identify(args.log, force_source=args.force, start_s=args.start, end_s=args.end,
-                 cutoff_hz=args.cutoff_hz, max_lag=args.max_lag, timebase=args.timebase)
+                 cutoff_hz=args.cutoff_hz, max_lag=args.max_lag, timebase=args.timebase,
+                 arm_model=recorded_model)
     _emit(args, r, format_identify(r))
     return EXIT_OK
 

@@ -27,26 +27,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET
-
-
-class Fault(enum.IntFlag):
-    """Bits of the per-cycle ``fault_flags`` field: what the stage saw or did this cycle."""
-
-    NONE = 0
-    TORQUE_LIMITED = 1  # the law asked for more than the per-joint limit; clamped
-    STALE_STATE = 2  # joint-state replies missing or rejected for too many cycles
-    STALE_FT = 4  # F/T samples missing, rejected or mismatched for too many cycles
-    NON_FINITE = 8  # the law produced NaN or inf
-    DRIVE_FAULT = 16  # a drive reports FAULT (latched in the drive, e.g. its watchdog)
-    JOINT_LIMIT = 32  # a joint is outside its configured range
-    RATE_LIMITED = 64  # the torque change was clamped to the rate limit
-    BUS_ERROR = 128  # the bus is error-passive / bus-off, or transmit failed
-
+# Fault (the bits of the cycle record's fault_flags) and LATCHING are defined with the record.
+from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET, LATCHING, Fault
 
 TORQUE_LIMITED, RATE_LIMITED = int(Fault.TORQUE_LIMITED), int(Fault.RATE_LIMITED)
-LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
-            Fault.JOINT_LIMIT, Fault.BUS_ERROR)
 FAULT_NAMES = {f: f.name.lower() for f in LATCHING}
 _NO_CAUSE: frozenset = frozenset()  # SafetyStage._cause_present on the good path
 _FLAGS: dict[int, Fault] = {}  # Fault(bits), built once per combination (an IntFlag call is ~0.4 us)

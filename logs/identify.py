@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Callable
 
 import numpy as np
 
@@ -182,15 +183,15 @@ def _perturbation_series(msgs: list[dict], cycles: np.ndarray, times: np.ndarray
     return f
 
 
-def _arm_inertia(cfg_text: str | None, q: np.ndarray) -> tuple[np.ndarray | None, str]:
+def _arm_inertia(cfg_text: str | None, q: np.ndarray, arm_model) -> tuple[np.ndarray | None, str]:
     if cfg_text is None:
         return None, "unknown (no config metadata)"
+    if arm_model is None:
+        return None, "unknown (no arm model given: identify(..., arm_model=...), as `hil identify` does)"
     try:
         from control.mobility import endpoint_mobility
-        from hil.config import parse_config
-        from hil.controller import build_model
 
-        model = build_model(parse_config(cfg_text, "recorded config"))
+        model = arm_model(cfg_text)
         Ms = []
         for qk in q[:: max(1, len(q) // 200)]:
             W = endpoint_mobility(model, qk)
@@ -227,11 +228,15 @@ def _timebase(cfg_text: str | None, timebase: str) -> tuple[str, float | None]:
 
 def identify(path, *, force_source: str = "auto", start_s: float | None = None,
              end_s: float | None = None, cutoff_hz: float = 20.0, max_lag: int = 2,
-             timebase: str = "auto") -> dict:
+             timebase: str = "auto", arm_model: Callable[[str], object] | None = None) -> dict:
     """Estimate the rendered impedance from a log. force_source: auto | perturbation | f_int.
     start_s / end_s: window from the first cycle [s]; default: around the pushes.
     timebase: cycles (lockstep sim: cycle k is at k periods), clock (recorded cycle start
-    times; schedule slips split segments), auto (cycles for an embedded sim)."""
+    times; schedule slips split segments), auto (cycles for an embedded sim).
+    arm_model: the robot model (``control.RobotModel``) of the recorded config's TOML text, for
+    the commanded M of a window that ran the stiffness law (the arm's own end-point inertia);
+    the service passes :func:`hil.controller.recorded_model` (logs never imports the service).
+    Without it, that M is reported unknown."""
     if force_source not in ("auto", "perturbation", "f_int"):
         raise LogError(f"force source {force_source!r}: use auto, perturbation or f_int")
     if timebase not in ("auto", "cycles", "clock"):
@@ -296,7 +301,7 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     if "M" in recs[0] and all(int(recs[i].get("law", 0)) == LAW_INERTIA for i in sel):
         Mc, m_source = take("M").mean(axis=0), "recorded M (inertia-shaping law: commanded apparent inertia)"
     else:
-        Mc, m_source = _arm_inertia(log.metadata.get("config", {}).get("toml"), take("q"))
+        Mc, m_source = _arm_inertia(log.metadata.get("config", {}).get("toml"), take("q"), arm_model)
     names = AXIS_NAMES.get(m, tuple(str(i) for i in range(m)))
     axes = []
     for i in range(m):

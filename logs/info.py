@@ -17,7 +17,7 @@ import numpy as np
 from hil_errors import LogError
 from logs.progress import Progress
 from logs.reader import LogFile, require_cycles
-from logs.schema import META_RECORDER, META_SEGMENT, TOPIC_CYCLE, TOPIC_LOG
+from logs.schema import LATCHING, META_RECORDER, META_SEGMENT, TOPIC_CYCLE, TOPIC_LOG, Fault
 
 _FAULT_FLAGS = re.compile(rb'"fault_flags": (\d+)')
 
@@ -79,8 +79,6 @@ def info(path, progress: bool | None = None) -> dict:
     log = LogFile(path)
     per_topic: dict[int, dict] = {}
     cycles = CycleTracker()
-    from hil.safety import LATCHING, Fault
-
     overruns = 0
     flag_bits: dict[int, int] = {}  # fault_flags value -> cycles with it
     recorder_warnings = []

@@ -1,36 +1,29 @@
-"""``hil replay --to-can`` and ``--to-zenoh``: play a log back onto a bus, at its own pace.
+"""``hil replay --to-can``: play a log's CAN frames back onto a bus, at their own pace.
 
-Both keep the recorded order (file order, which is the order the loop saw things) and the
+It keeps the recorded order (file order, which is the order the loop saw things) and the
 recorded spacing, divided by ``speed``: each item waits for its recorded offset from the first
 one (absolute targets, so waits do not add up), sleeping until ~1 ms before and then spinning.
 Like python-can's ``can.player``, a frame that is late goes out at once; lateness is reported.
 
-CAN: every /hil/can frame (``direction`` rx, tx or both), on a bus opened by the project's one
-bus factory (socketcan, virtual or inproc; never a network interface).
-Zenoh: /hil/cycle state to ``hil/<robot>/state`` (the loop's telemetry fields, every
-``state_every``-th cycle, marked ``"replayed": true``) and the received setpoints, as they were
-received, to ``hil/<robot>/setpoint``. The session has multicast scouting and gossip off and
-connects only to the endpoints given.
+Every /hil/can frame (``direction`` rx, tx or both) goes to a bus opened by the project's one
+bus factory (socketcan, virtual or inproc; never a network interface). :class:`Clock` and
+:func:`recorded_messages` also pace ``--to-zenoh`` (:mod:`hil.replay`), which publishes on the
+service's Zenoh keys.
 """
 from __future__ import annotations
 
 import json
 import time
-import tomllib
-from pathlib import Path
 
 import numpy as np
 
 from hil_errors import BusError, LogError
 from logs.progress import Progress
 from logs.reader import LogFile
-from logs.schema import TOPIC_CAN, TOPIC_CYCLE, TOPIC_SETPOINT
+from logs.replay import as_paths
+from logs.schema import TOPIC_CAN
 
 SPIN_S = 0.001
-
-
-def _paths(paths) -> list[Path]:
-    return [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
 
 
 class Clock:
@@ -62,8 +55,9 @@ class Clock:
                 "late_max_us": float(late.max())}
 
 
-def _messages(paths, topics, progress, label):
-    for p in _paths(paths):
+def recorded_messages(paths, topics, progress, label):
+    """(channel, message, file) of ``topics`` in file order, file after file, with a progress bar."""
+    for p in as_paths(paths):
         log = LogFile(p)
         bar = Progress(log.size, f"{label} {log.path.name}", progress)
         try:
@@ -95,7 +89,7 @@ def to_can(paths, channel: str, interface: str = "socketcan", speed: float = 1.0
     t_first = t_last = None
     wall0 = time.perf_counter()
     try:
-        for _ch, msg, _log in _messages(paths, [TOPIC_CAN], progress, "to-can"):
+        for _ch, msg, _log in recorded_messages(paths, [TOPIC_CAN], progress, "to-can"):
             rec = json.loads(msg.data)
             if (direction != "both" and rec["dir"] != direction) or (skip_rejected and rec.get("rejected")):
                 skipped += 1
@@ -114,87 +108,7 @@ def to_can(paths, channel: str, interface: str = "socketcan", speed: float = 1.0
         if own:
             bus.shutdown()
     if sent == 0 and skipped == 0:
-        raise LogError(f"{', '.join(map(str, _paths(paths)))}: no {TOPIC_CAN} frames to re-send")
+        raise LogError(f"{', '.join(map(str, as_paths(paths)))}: no {TOPIC_CAN} frames to re-send")
     return {"to_can": f"{interface}:{channel}", "frames_sent": sent, "frames_skipped": skipped,
             "recorded_s": 0.0 if t_first is None else (t_last - t_first) / 1e9,
             "elapsed_s": time.perf_counter() - wall0, "speed": speed, **clock.stats()}
-
-
-def check_endpoint(endpoint: str) -> str:
-    """``--connect``'s endpoint, checked as the config's are (hil.config.endpoint_problem)."""
-    from hil.config import endpoint_problem
-
-    problem = endpoint_problem(endpoint)
-    if problem:
-        raise LogError(f"--connect: {problem}")
-    return endpoint
-
-
-def robot_name(path) -> str:
-    from logs.reader import config_text
-
-    try:
-        return tomllib.loads(config_text(path))["robot"]["name"]
-    except (KeyError, tomllib.TOMLDecodeError) as exc:
-        raise LogError(f"{path}: the recorded config names no [robot] name; give --robot") from exc
-
-
-def state_of(rec: dict) -> dict:
-    """The loop's hil/<robot>/state telemetry fields, from a cycle record."""
-    return {"cycle": rec["cycle"], "t_ns": rec.get("t_ns"), "q": rec["q"], "dq": rec["dq"], "x": rec["x"],
-            "x0": rec["x0"], "f_int": rec["f_int"], "tau": rec["tau_limited"],
-            "stop_category": rec.get("stop_category", -1), "fault_flags": rec.get("fault_flags", 0),
-            "replayed": True}
-
-
-def to_zenoh(paths, connect: str, robot: str | None = None, speed: float = 1.0, state_every: int = 1,
-             setpoints: bool = True, accepted_only: bool = False, wait_s: float = 5.0,
-             progress: bool | None = None) -> dict:
-    import zenoh
-
-    from hil.zenoh_io import key, session_config, wait_for_subscriber
-
-    check_endpoint(connect)
-    if state_every < 1:
-        raise LogError(f"--state-every {state_every}: must be 1 or more")
-    first = _paths(paths)[0]
-    robot = robot or robot_name(first)
-    clock = Clock(speed)
-    session = zenoh.open(session_config(connect=(connect,)))
-    counts = {"state": 0, "setpoints": 0, "setpoints_skipped": 0}
-    wall0 = None
-    seen_cycle = False
-    try:
-        pub_state = session.declare_publisher(key(robot, "state"))
-        pub_sp = session.declare_publisher(key(robot, "setpoint"))
-        matched = wait_for_subscriber(pub_state, wait_s / 2) or wait_for_subscriber(pub_sp, wait_s / 2)
-        wall0 = time.perf_counter()
-        topics = [TOPIC_CYCLE] + ([TOPIC_SETPOINT] if setpoints else [])
-        for ch, msg, log in _messages(paths, topics, progress, "to-zenoh"):
-            rec = json.loads(msg.data)
-            if ch.topic == TOPIC_CYCLE:
-                seen_cycle = True
-                if rec["cycle"] % state_every:
-                    continue
-                clock.wait(msg.log_time)
-                pub_state.put(json.dumps(state_of(rec | {"t_ns": msg.log_time})).encode())
-                counts["state"] += 1
-            else:
-                sp, source = rec.get("setpoint"), rec.get("source") or "/setpoint"
-                if sp is None or not source.endswith("setpoint") or (accepted_only and not rec.get("accepted")):
-                    counts["setpoints_skipped"] += 1
-                    continue
-                payload = sp["raw"] if set(sp) == {"raw"} else json.dumps(sp)
-                clock.wait(msg.log_time)
-                pub_sp.put(payload.encode() if isinstance(payload, str) else payload)
-                counts["setpoints"] += 1
-        pub_state.undeclare()
-        pub_sp.undeclare()
-    finally:
-        session.close()
-    if not seen_cycle:
-        raise LogError(f"{first}: no {TOPIC_CYCLE} messages to re-publish")
-    return {"to_zenoh": connect, "robot": robot, "state_key": key(robot, "state"),
-            "setpoint_key": key(robot, "setpoint"), "matched_subscriber": matched, **counts,
-            "elapsed_s": time.perf_counter() - wall0, "speed": speed, "state_every": state_every,
-            **clock.stats()}

@@ -1,38 +1,22 @@
-"""``hil replay --verify``: re-run the controller over a log's recorded inputs, compare torques.
+"""``hil replay``'s input: the files of one run, checked before any replay mode reads them.
 
-The law and the safety stage are the same code the loop ran (:class:`hil.controller.Controller`),
-fed with the recorded joint state, F/T sample and active setpoint of each cycle; the stateful
-safety stage is re-run in order over the recorded health bits and commands. For the same
-code and config the torques are bit-exact: JSON keeps every float64 exactly.
+A run is one file, or the segments of one rotated run in order (:func:`check_one_run`). The
+replay modes themselves: ``--csv`` and ``--plot`` in :mod:`logs.export`, ``--to-can`` in
+:mod:`logs.player`; ``--verify`` and ``--to-zenoh`` run the service's own code (its controller,
+its Zenoh keys), so they live with the service, in :mod:`hil.replay`.
 """
 from __future__ import annotations
 
-import math
-
 from pathlib import Path
 
-import numpy as np
-
-from control.laws import Setpoint
-from hil.config import parse_config
-from hil.controller import Controller
 from hil_errors import LogError
-from hil.safety import Health
-from logs.progress import Progress
-from logs.reader import LogFile, config_text, iter_cycles
-from logs.schema import (
-    HEALTH_BUS_ERROR,
-    HEALTH_DRIVE_FAULT,
-    HEALTH_FT_FRESH,
-    HEALTH_STATE_FRESH,
-    META_SEGMENT,
-)
+from logs.reader import LogFile
+from logs.schema import META_SEGMENT
 
 
-def health_of(bits: int) -> Health:
-    return Health(bool(bits & HEALTH_STATE_FRESH), bool(bits & HEALTH_FT_FRESH),
-                  bool(bits & HEALTH_DRIVE_FAULT), bool(bits & HEALTH_BUS_ERROR))
-
+def as_paths(paths) -> list[Path]:
+    """The file(s) given, one path or several, as a list of Paths."""
+    return [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
 
 
 def _run_label(run: dict | None) -> str:
@@ -63,7 +47,7 @@ def check_one_run(paths) -> list[Path]:
     whole (unrotated) files of one run, segments out of order or with segments missing between.
     A run may start at a later segment (verify then starts mid-run, see :func:`verify`).
     """
-    paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
+    paths = as_paths(paths)
     if len(paths) <= 1:
         return paths
     seen: dict[Path, Path] = {}
@@ -109,82 +93,3 @@ def check_one_run(paths) -> list[Path]:
                            f"{paths[i - 1]} (segment {a}) and {paths[i]} (segment {b}); "
                            "give every segment, in order")
     return paths
-
-
-def _floats(values) -> np.ndarray:
-    """A recorded array as float64: null (a value that was not finite) becomes NaN."""
-    return np.array(values, dtype=float)
-
-
-def _torque_diff(replayed: np.ndarray, recorded: np.ndarray) -> float:
-    """The largest |difference|; a joint non-finite on both sides (a failed law's NaN, recorded as
-    null) agrees, non-finite on one side only is an infinite difference."""
-    bad_a, bad_b = ~np.isfinite(replayed), ~np.isfinite(recorded)
-    if not (bad_a.any() or bad_b.any()):
-        return float(np.max(np.abs(replayed - recorded)))
-    if (bad_a != bad_b).any():
-        return math.inf
-    ok = ~bad_a
-    return float(np.max(np.abs(replayed[ok] - recorded[ok]))) if ok.any() else 0.0
-
-
-def verify(path, tolerance: float = 0.0, progress: bool | None = None) -> dict:
-    """Replay ``path`` (one file, or the files of a rotated run in order) through the controller.
-
-    The stateful safety stage starts from its initial state, so a rotated run is verified from
-    its first file on; a later file alone starts mid-run and may differ in its first cycles.
-    """
-    paths = [Path(path)] if isinstance(path, (str, Path)) else [Path(p) for p in path]
-    if not paths:
-        raise LogError("replay --verify: no log file given")
-    if not (isinstance(tolerance, (int, float)) and tolerance >= 0):  # also refuses NaN
-        raise LogError(f"replay --verify: tolerance {tolerance!r} must be a number >= 0 [N m]")
-    check_one_run(paths)
-    cfg = parse_config(config_text(paths[0]), f"{paths[0]} (recorded config)")
-    ctrl = Controller(cfg)
-    n = 0
-    max_cmd = max_lim = 0.0
-    first_diff = None
-    detail = None
-    for p in paths:
-        bar = Progress(p.stat().st_size if p.is_file() else 0, f"verify {p.name}", progress)
-        try:
-            for rec in iter_cycles(p, progress=bar.update):
-                sp = Setpoint(_floats(rec["x0"]), _floats(rec["v0"]), _floats(rec["K"]), _floats(rec["B"]),
-                      _floats(rec["M"]))
-                ctrl.safety.apply_commands(rec["commands"])
-                out = ctrl.compute(_floats(rec["q"]), _floats(rec["dq"]), _floats(rec["f_int"]), sp,
-                                   health_of(rec["health"]), int(rec["law"]), _floats(rec["wrench"]),
-                                   (_floats(rec["posture"]), rec["posture_gains"][0], rec["posture_gains"][1]))
-                tau_cmd, tau_lim = _floats(rec["tau_cmd"]), _floats(rec["tau_limited"])
-                d_cmd = _torque_diff(out.terms.tau, tau_cmd)
-                d_lim = _torque_diff(out.tau_limited, tau_lim)
-                if first_diff is None and max(d_cmd, d_lim) > tolerance:
-                    first_diff = rec["cycle"]
-                    detail = {"cycle": rec["cycle"], "file": str(p),
-                              "tau_cmd_recorded": tau_cmd.tolist(), "tau_cmd_replayed": out.terms.tau.tolist(),
-                              "tau_limited_recorded": tau_lim.tolist(),
-                              "tau_limited_replayed": out.tau_limited.tolist()}
-                max_cmd, max_lim = max(max_cmd, d_cmd), max(max_lim, d_lim)
-                n += 1
-        finally:
-            bar.close()
-    if n == 0:
-        raise LogError(f"{paths[0]}: no cycle records to replay")
-    return {
-        "cycles": n,
-        "max_abs_torque_diff": max_cmd,
-        "max_abs_limited_torque_diff": max_lim,
-        "first_differing_cycle": first_diff,
-        "first_difference": detail,
-        "bit_exact": max_cmd == 0.0 and max_lim == 0.0,
-        "tolerance": tolerance,
-        "ok": first_diff is None,
-    }
-
-
-def format_verify(r: dict) -> str:
-    return (f"{r['cycles']} cycles replayed; max |torque difference| {r['max_abs_torque_diff']:.3g} N m (law), "
-            f"{r['max_abs_limited_torque_diff']:.3g} N m (after safety); "
-            + ("bit-exact" if r["bit_exact"] else
-               ("within tolerance" if r["ok"] else f"first differing cycle {r['first_differing_cycle']}")))

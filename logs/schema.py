@@ -9,6 +9,7 @@ the writer process, off the loop.
 """
 from __future__ import annotations
 
+import enum
 import struct
 from typing import NamedTuple
 
@@ -36,6 +37,28 @@ KIND_WRAP = 0
 CYCLE_HEADER = struct.Struct("<qqqIHHBBBb")
 HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR = 1, 2, 4, 8
 COMMAND_ENABLE, COMMAND_DISABLE, COMMAND_RESET = 1, 2, 4
+
+
+class Fault(enum.IntFlag):
+    """Bits of the per-cycle ``fault_flags`` field: what the safety stage saw or did this cycle.
+
+    Defined with the record they are stored in, so that the readers (``hil logs info``) need not
+    import the service; the safety stage (:mod:`hil.safety`) uses this enum as its own."""
+
+    NONE = 0
+    TORQUE_LIMITED = 1  # the law asked for more than the per-joint limit; clamped
+    STALE_STATE = 2  # joint-state replies missing or rejected for too many cycles
+    STALE_FT = 4  # F/T samples missing, rejected or mismatched for too many cycles
+    NON_FINITE = 8  # the law produced NaN or inf
+    DRIVE_FAULT = 16  # a drive reports FAULT (latched in the drive, e.g. its watchdog)
+    JOINT_LIMIT = 32  # a joint is outside its configured range
+    RATE_LIMITED = 64  # the torque change was clamped to the rate limit
+    BUS_ERROR = 128  # the bus is error-passive / bus-off, or transmit failed
+
+
+# The faults that latch (the others, torque and rate limiting, the stage does as a matter of course).
+LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
+            Fault.JOINT_LIMIT, Fault.BUS_ERROR)
 # One CAN frame: wall ns, arbitration id, flags (bit0 tx, bit1 fd, bit2 rejected), dlc; then data.
 FRAME_HEADER = struct.Struct("<qIBB")
 FRAME_TX, FRAME_FD, FRAME_REJECTED = 1, 2, 4
@@ -177,7 +200,7 @@ def _array_schema(shape: tuple[int, ...], description: str) -> dict:
     return inner
 
 
-# hil.safety.Fault's bits (that module imports this one; tests/test_logs_writer.py checks the two agree)
+# Fault's bits, in words (tests/test_logs_writer.py checks that the two agree)
 FAULT_FLAGS_DESCRIPTION = ("what the safety stage saw or did this cycle, a bit set: 1 torque limited, 2 stale "
                            "state, 4 stale F/T, 8 non-finite torque, 16 drive fault, 32 joint limit, 64 rate "
                            "limited, 128 bus error (1 and 64 are limiting, the others latching faults)")

@@ -15,7 +15,6 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 
-from hil.config import embedded_default_text
 from logs.reader import LogFile
 from logs.recorder import Recorder
 from logs.schema import FRAME_TX, TOPIC_CAN, TOPIC_CYCLE, TOPIC_PERTURBATION, CycleLayout
@@ -175,6 +174,13 @@ def synthetic_cycles(spec: SyntheticSpec, t0_wall_ns: int | None = None,
 
 
 def run_meta(spec: SyntheticSpec) -> dict:
+    """The run's metadata, as the service hands it to the recorder. Its config is the service's
+    embedded default (a 2-link planar arm in the embedded sim at 1 kHz), so replay, identify and
+    --to-zenoh read a synthetic run as they read a real one. That is why this function, alone in
+    ``logs``, imports from ``hil``: inside the function, for this fixture of the tests and of
+    ``logs.bench``, never on the recording or reading path."""
+    from hil.config import embedded_default_text
+
     return {"n_joints": spec.n_joints, "task_dim": len(spec.x0), "config_toml": embedded_default_text(),
             "run": {"synthetic": "logs.synthetic", "K": spec.K, "B": spec.B, "M": spec.M,
                     "started_unix_ns": time.time_ns()}}

@@ -6,9 +6,9 @@ import time
 import numpy as np
 
 from hil.client import HilClient
+from hil.replay import verify
 from hil.service import Service
 from logs.reader import iter_cycles, iter_messages
-from logs.replay import verify
 from logs.schema import TOPIC_LOG
 
 

@@ -111,8 +111,8 @@ def test_to_can_scaled_speed_and_direction(log):
 def test_to_zenoh_republishes_state_and_setpoints(log):
     import zenoh
 
+    from hil.replay import to_zenoh
     from hil.zenoh_io import free_tcp_port, session_config
-    from logs.player import to_zenoh
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     sub_session = zenoh.open(session_config(listen=(endpoint,)))
@@ -213,7 +213,7 @@ def test_torque_difference_treats_a_failed_laws_nan_on_both_sides_as_agreeing():
 
     import numpy as np
 
-    from logs.replay import _floats, _torque_diff
+    from hil.replay import _floats, _torque_diff
 
     nan = np.nan
     assert _torque_diff(np.array([1.0, 2.0]), np.array([1.0, 2.5])) == 0.5

@@ -113,9 +113,13 @@ def test_a_failed_laws_nan_is_recorded_as_null_in_standard_json(tmp_path):
 def test_the_recorded_fault_flag_bits_are_the_safety_stages():
     import re
 
+    import hil.safety
+    import logs.schema
     from hil.safety import LATCHING, Fault
     from logs.schema import FAULT_FLAGS_DESCRIPTION
 
+    # One definition: the stage sets the very bits the record defines (logs never imports hil).
+    assert (hil.safety.Fault, hil.safety.LATCHING) == (logs.schema.Fault, logs.schema.LATCHING)
     described = {int(v): name for v, name in re.findall(r"(\d+) ([a-zA-Z/ -]+?)(?:,|\s\()", FAULT_FLAGS_DESCRIPTION)}
     assert set(described) == {int(f) for f in Fault if f}
     limiting = {int(f) for f in Fault if f and f not in LATCHING}

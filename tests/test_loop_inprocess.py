@@ -4,10 +4,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.replay import verify
 from hil.service import Service
 from hil.zenoh_io import SetpointPublisher
 from logs.reader import iter_cycles, iter_messages
-from logs.replay import verify
 from logs.schema import TOPIC_CAN, TOPIC_SETPOINT
 
 
