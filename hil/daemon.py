@@ -92,7 +92,7 @@ class Daemon:
             self.notifier.reloading()
             ok, message = reload_config(self.service, self.path)
             (log.info if ok else log.error)("SIGHUP: %s", message)
-            loop._event(2 if ok else 4, "reload", message)
+            loop._event(2 if ok else 4, "reload", message, "hil.daemon")
             self.notifier.ready(self.status_line(loop))
         return self.stop_requested
 

@@ -16,9 +16,13 @@ from drivers.protocol import DriveState, NmtCommand
 from hil.commands import parse_command, reply_error, reply_ok
 from hil.errors import CommandError
 from hil.safety import FAULT_NAMES
-from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET
+from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET, log_message
 
 RESET_TIMEOUT_CYCLES = 200  # a reset_fault waits this long for the drives to leave FAULT
+# An event's source: the ``name`` of its /hil/log record (Foxglove: the component that produced
+# it). A fault's kind is its name (stale_state, drive_fault...): the safety stage's, which latches it.
+SOURCE_LOOP, SOURCE_SAFETY, SOURCE_OPERATOR = "hil.loop", "hil.safety", "hil.operator"
+_FAULT_KINDS = frozenset(FAULT_NAMES.values())
 
 
 class OperatorMixin:
@@ -41,12 +45,19 @@ class OperatorMixin:
             # A moving stream went silent: stop following V0, hold the pose where X0 is now.
             self.smoother.hold()
             self._event(3, "setpoint_stale", f"no setpoint for {self.cfg.controller.setpoint_timeout_s} s "
-                        "while V0 != 0: holding the last pose")
+                        "while V0 != 0: holding the last pose", SOURCE_OPERATOR)
 
     # --- commands and events ------------------------------------------------------------------
-    def _event(self, level: int, name: str, message: str) -> None:
+    def _event(self, level: int, kind: str, text: str, source: str | None = None) -> None:
+        """Record (/hil/log), keep (``events``) and publish (``hil/<robot>/events``) an event.
+
+        level: foxglove.Log's (2 INFO, 3 WARNING, 4 ERROR); kind: a word for machines, the
+        message's prefix ("stale_state: ..."); source: the component, the record's ``name``
+        (default: hil.safety for a fault's kind, hil.loop otherwise)."""
         t = time.time_ns()
-        ev = {"t_ns": t, "level": level, "name": name, "message": message, "cycle": self.cycles}
+        name = source or (SOURCE_SAFETY if kind in _FAULT_KINDS else SOURCE_LOOP)
+        message = log_message(kind, text)
+        ev = {"t_ns": t, "level": level, "name": name, "kind": kind, "message": message, "cycle": self.cycles}
         self.events.append(ev)
         del self.events[:-100]
         if self.recorder is not None:
@@ -116,7 +127,7 @@ class OperatorMixin:
                 self.smoother.rebase(self._last_x)
                 if any(s is not DriveState.ENABLED for s in self.drive_state):
                     self._nmt(NmtCommand.ENABLE)
-            self._event(2 if ok else 3, "command", f"{name}: {why}")
+            self._event(2 if ok else 3, name, why, SOURCE_OPERATOR)  # kind: the command
             reply = reply_ok(message=why) if ok else reply_error(f"{name} refused: {why}")
             for q in p[name]:
                 self.setpoints.reply(q, reply)
@@ -141,7 +152,7 @@ class OperatorMixin:
         """The records (and refusal events) of the setpoints taken since the last call."""
         for m in self._setpoints_to_log:
             if m.request is None:
-                self._event(3, "setpoint_refused", m.error)
+                self._event(3, "setpoint_refused", m.error, SOURCE_OPERATOR)
             if self.recorder is not None:
                 try:
                     sp = json.loads(m.raw)

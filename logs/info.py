@@ -17,7 +17,16 @@ import numpy as np
 from hil_errors import LogError
 from logs.progress import Progress
 from logs.reader import LogFile, require_cycles
-from logs.schema import LATCHING, META_RECORDER, META_SEGMENT, TOPIC_CYCLE, TOPIC_LOG, Fault
+from logs.schema import (
+    EVENT_RECORDS_DROPPED,
+    LATCHING,
+    META_RECORDER,
+    META_SEGMENT,
+    TOPIC_CYCLE,
+    TOPIC_LOG,
+    Fault,
+    event_kind,
+)
 
 _FAULT_FLAGS = re.compile(rb'"fault_flags": (\d+)')
 
@@ -114,7 +123,7 @@ def info(path, progress: bool | None = None) -> dict:
                     flag_bits[flags] = flag_bits.get(flags, 0) + 1
             elif ch.topic == TOPIC_LOG:
                 rec = json.loads(msg.data)
-                if rec.get("name") == "recorder":
+                if event_kind(rec) == EVENT_RECORDS_DROPPED:
                     recorder_warnings.append(rec.get("message", ""))
     finally:
         bar.close()

@@ -10,6 +10,7 @@ the writer process, off the loop.
 from __future__ import annotations
 
 import enum
+import re
 import struct
 from typing import NamedTuple
 
@@ -253,7 +254,12 @@ SETPOINT_SCHEMA = {
     "required": ["accepted", "setpoint"],
 }
 
-# Foxglove's Log schema, so the Log panel shows faults and events.
+# Foxglove's Log schema, so the Log panel shows faults and events. ``name`` is, as Foxglove defines
+# it, the component (node, logger) that produced the record: the module that decided the event,
+# e.g. hil.safety (a latched fault), hil.operator (a refused setpoint, a command's result),
+# hil.daemon (SIGHUP), logs.recorder / logs.writer (the writer process's own warnings).
+# ``message`` starts with the event's kind, a word for machines: "<kind>: <text>" (log_message;
+# event_kind reads it back).
 FOXGLOVE_LOG_SCHEMA = {
     "title": "foxglove.Log",
     "type": "object",
@@ -267,6 +273,36 @@ FOXGLOVE_LOG_SCHEMA = {
         "line": {"type": "integer"},
     },
 }
+
+
+# The kinds of the /hil/log records the writer process makes itself (name logs.recorder, logs.writer).
+EVENT_RECORDS_DROPPED, EVENT_BAD_RECORD = "records_dropped", "bad_record"
+_EVENT_KIND = re.compile(r"[a-z][a-z0-9_]*")
+_MESSAGE_KIND = re.compile(r"([a-z][a-z0-9_]*): ")
+# Files recorded before the kind moved into the message carry it as ``name`` (a bare word, where a
+# component's name has a dot); the writer's own records were named after their component then.
+_LEGACY_KINDS = {"recorder": EVENT_RECORDS_DROPPED, "writer": EVENT_BAD_RECORD}
+
+
+def log_message(kind: str, text: str) -> str:
+    """The ``message`` of a /hil/log record: ``"<kind>: <text>"``; a text that already starts
+    with ``"<kind>: "`` is not prefixed twice. ``kind``: lower-case letters, digits and ``_``."""
+    if not (isinstance(kind, str) and _EVENT_KIND.fullmatch(kind)):
+        raise ValueError(f"event kind {kind!r}: use lower-case letters, digits and '_', e.g. 'stale_state'")
+    return text if text.startswith(kind + ": ") else f"{kind}: {text}"
+
+
+def event_kind(rec: dict) -> str | None:
+    """The kind of a /hil/log record (its JSON, as read): the word before ``": "`` that starts
+    its message, or None when the message starts with none. For a file recorded before the
+    kind moved into the message (``name`` a bare word such as ``stale_state``, not a component
+    such as ``hil.safety``), the kind is ``name``, with the writer's old names ``recorder`` and
+    ``writer`` read as ``records_dropped`` and ``bad_record``."""
+    name = rec.get("name")
+    if isinstance(name, str) and _EVENT_KIND.fullmatch(name):
+        return _LEGACY_KINDS.get(name, name)
+    m = _MESSAGE_KIND.match(rec.get("message") or "")
+    return m.group(1) if m else None
 
 
 # A known external force applied to the end-point (the sim's scripted pulses, or a test rig),

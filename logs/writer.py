@@ -42,6 +42,8 @@ from mcap.writer import CompressionType, Writer
 from logs.schema import (
     CAN_FRAME_SCHEMA,
     CYCLE_HEADER,
+    EVENT_BAD_RECORD,
+    EVENT_RECORDS_DROPPED,
     FOXGLOVE_LOG_SCHEMA,
     FRAME_FD,
     FRAME_HEADER,
@@ -74,6 +76,7 @@ from logs.schema import (
     TOPIC_SETPOINT,
     CycleLayout,
     cycle_json_schema,
+    log_message,
     segment_path,
 )
 
@@ -330,6 +333,11 @@ class McapSink:
         self._add(TOPIC_LOG, t, rec)
         self._count("events")
 
+    def _own_log(self, t: int, level: int, name: str, kind: str, text: str) -> None:
+        """A /hil/log record of this process's own: ``name`` logs.recorder (the recorder's
+        drops, reported in its counts) or logs.writer; the message ``"<kind>: <text>"``."""
+        self._log(t, {"level": level, "name": name, "message": log_message(kind, text), "file": "", "line": 0})
+
     def on_perturbation(self, payload: bytes) -> None:
         rec = json.loads(payload)
         self._add(TOPIC_PERTURBATION, int(rec["t_ns"]), rec)
@@ -341,11 +349,9 @@ class McapSink:
         self.recorder_stats = stats
         dropped = int(stats.get("dropped", 0))
         if dropped > before and self.meta is not None:
-            self._log(int(stats.get("t_ns", time.time_ns())),
-                      {"level": LOG_WARNING, "name": "recorder",
-                       "message": f"recorder dropped {dropped - before} record(s) "
-                                  f"({dropped} in all): the writer fell behind",
-                       "file": "", "line": 0})
+            self._own_log(int(stats.get("t_ns", time.time_ns())), LOG_WARNING, "logs.recorder",
+                          EVENT_RECORDS_DROPPED, f"recorder dropped {dropped - before} record(s) "
+                                                 f"({dropped} in all): the writer fell behind")
 
     def handle(self, kind: int, payload: bytes) -> None:
         handler = self._handlers.get(kind)
@@ -358,15 +364,13 @@ class McapSink:
             # A malformed record is counted and reported, never the end of the log.
             self.counts["bad_records"] += 1
             if self.counts["bad_records"] == 1 and self.meta is not None:
-                self._log(time.time_ns(), {"level": LOG_ERROR, "name": "writer",
-                                           "message": f"malformed hand-off record (kind {kind}): {exc}",
-                                           "file": "", "line": 0})
+                self._own_log(time.time_ns(), LOG_ERROR, "logs.writer", EVENT_BAD_RECORD,
+                              f"malformed hand-off record (kind {kind}): {exc}")
 
     def ring_error(self, message: str) -> None:
         self.counts["bad_records"] += 1
         if self.meta is not None:
-            self._log(time.time_ns(), {"level": LOG_ERROR, "name": "writer", "message": message,
-                                       "file": "", "line": 0})
+            self._own_log(time.time_ns(), LOG_ERROR, "logs.writer", EVENT_BAD_RECORD, message)
 
     _handlers = {KIND_META: on_meta, KIND_CYCLE: on_cycle, KIND_FRAMES: on_frames, KIND_CYCLE_FRAMES: on_cycle_frames,
                  KIND_SETPOINT: on_setpoint, KIND_EVENT: on_event,

@@ -9,7 +9,7 @@ from hil.client import HilClient
 from hil.replay import verify
 from hil.service import Service
 from logs.reader import iter_cycles, iter_messages
-from logs.schema import TOPIC_LOG
+from logs.schema import TOPIC_LOG, event_kind
 
 
 def test_silent_target_ramps_down_disables_and_recovers_on_command(embedded_cfg, tmp_path):
@@ -64,9 +64,13 @@ def test_silent_target_ramps_down_disables_and_recovers_on_command(embedded_cfg,
     ramp = np.array([r["tau_limited"] for r in recs[first:first + 250]])
     assert np.all(ramp[-1] == 0.0)
     assert cats[-1] == -1 and np.any(np.array(recs[-1]["tau_limited"]) != 0.0)  # running again
-    events = [m["message"] for _t, m in iter_messages(path, TOPIC_LOG)]
-    assert any("no valid joint state" in e for e in events)
-    assert any(e.startswith("reset_fault: cleared stale_state") for e in events)
+    logged = [m for _t, m in iter_messages(path, TOPIC_LOG)]
+    faults = [m for m in logged if event_kind(m) == "stale_state"]
+    assert faults and faults[0]["name"] == "hil.safety" and faults[0]["level"] == 4
+    assert faults[0]["message"].startswith("stale_state: no valid joint state")
+    resets = [m for m in logged if event_kind(m) == "reset_fault"]
+    assert resets and resets[0]["name"] == "hil.operator"
+    assert resets[0]["message"].startswith("reset_fault: cleared stale_state")  # not doubled
     # The stateful safety stage replays bit-exactly over the recorded health and commands.
     result = verify(path)
     assert result["bit_exact"], result

@@ -143,10 +143,12 @@ def test_a_stale_moving_stream_holds_the_last_pose(embedded_cfg, tmp_path):
     _summary, service = run_with(cfg, path, [
         {"x0": [0.5, 0.4], "v0": [0.05, 0.0]},  # then silence
     ], 1.0)
-    from logs.schema import TOPIC_LOG
+    from logs.schema import TOPIC_LOG, event_kind
 
-    events = [m for _t, m in iter_messages(path, TOPIC_LOG) if m["name"] == "setpoint_stale"]
-    assert len(events) == 1 and "holding the last pose" in events[0]["message"]
+    events = [m for _t, m in iter_messages(path, TOPIC_LOG) if event_kind(m) == "setpoint_stale"]
+    assert len(events) == 1 and events[0]["name"] == "hil.operator"
+    assert events[0]["message"].startswith("setpoint_stale: no setpoint for ")
+    assert "holding the last pose" in events[0]["message"]
     recs = list(iter_cycles(path))
     assert recs[-1]["v0"] == [0.0, 0.0]
     np.testing.assert_allclose(recs[-1]["x0"], recs[-100]["x0"])  # X0 no longer moves
@@ -245,8 +247,10 @@ def test_state_events_schema_and_liveliness_over_zenoh(embedded_cfg, tmp_path):
     assert len(states) >= 10  # decimated telemetry, ~50 Hz
     st = _json.loads(states[-1])
     assert {"q", "x", "x0", "f_int", "tau", "stop_category"} <= set(st)
-    refused = [_json.loads(e) for e in events if b"setpoint_refused" in e]
+    refused = [ev for ev in map(_json.loads, events) if ev["kind"] == "setpoint_refused"]
     assert refused and "must be symmetric" in refused[0]["message"]
+    # The same record as on /hil/log (name: the component, message: "<kind>: <text>").
+    assert refused[0]["name"] == "hil.operator" and refused[0]["message"].startswith("setpoint_refused: ")
     assert schema["title"] == "hil setpoint" and "K" in schema["properties"]
 
 
