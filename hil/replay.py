@@ -22,6 +22,7 @@ import time
 import tomllib
 
 import numpy as np
+import zenoh
 
 from control.laws import Setpoint
 from hil.config import endpoint_problem, parse_config
@@ -155,8 +156,6 @@ def state_of(rec: dict) -> dict:
 def to_zenoh(paths, connect: str, robot: str | None = None, speed: float = 1.0, state_every: int = 1,
              setpoints: bool = True, accepted_only: bool = False, wait_s: float = 5.0,
              progress: bool | None = None) -> dict:
-    import zenoh
-
     check_endpoint(connect)
     if state_every < 1:
         raise LogError(f"--state-every {state_every}: must be 1 or more")
