@@ -163,7 +163,16 @@ def test_perturbation_scenario_identifies_the_rendered_impedance(tmp_path, law):
     ident = subprocess.run(HIL + ["identify", report["mcap"], "--json"], capture_output=True,
                            text=True, timeout=120)
     assert ident.returncode == 0, ident.stderr
-    assert json.loads(ident.stdout)["axes"][0]["k_cmd"] == pytest.approx(300.0)
+    r = json.loads(ident.stdout)
+    assert r["axes"][0]["k_cmd"] == pytest.approx(300.0)
+    if law == "stiffness":
+        # The arm's own inertia comes from the recorded config's model, which the service gives
+        # logs.identify (logs does not import hil); without it that M is unknown, not guessed.
+        assert r["m_source"].startswith("arm model") and r["axes"][0]["m_cmd"] == pytest.approx(axes[0]["m_cmd"])
+        from logs.identify import identify
+
+        bare = identify(report["mcap"])
+        assert bare["m_source"].startswith("unknown (no arm model given") and bare["axes"][0]["m_cmd"] is None
 
 
 def test_the_setpoint_publisher_stops_when_its_stdin_closes():
