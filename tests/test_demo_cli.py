@@ -152,6 +152,7 @@ def test_perturbation_scenario_identifies_the_rendered_impedance(tmp_path, law):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
+    assert report["identification"] is not None, (report["identification_error"], report["timing_warning"])
     axes = report["identification"]["axes"]
     assert [a["axis"] for a in axes] == ["x", "y"]
     for a in axes:
