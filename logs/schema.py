@@ -9,6 +9,8 @@ the writer process, off the loop.
 """
 from __future__ import annotations
 
+import enum
+import re
 import struct
 from typing import NamedTuple
 
@@ -36,6 +38,28 @@ KIND_WRAP = 0
 CYCLE_HEADER = struct.Struct("<qqqIHHBBBb")
 HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR = 1, 2, 4, 8
 COMMAND_ENABLE, COMMAND_DISABLE, COMMAND_RESET = 1, 2, 4
+
+
+class Fault(enum.IntFlag):
+    """Bits of the per-cycle ``fault_flags`` field: what the safety stage saw or did this cycle.
+
+    Defined with the record they are stored in, so that the readers (``hil logs info``) need not
+    import the service; the safety stage (:mod:`hil.safety`) uses this enum as its own."""
+
+    NONE = 0
+    TORQUE_LIMITED = 1  # the law asked for more than the per-joint limit; clamped
+    STALE_STATE = 2  # joint-state replies missing or rejected for too many cycles
+    STALE_FT = 4  # F/T samples missing, rejected or mismatched for too many cycles
+    NON_FINITE = 8  # the law produced NaN or inf
+    DRIVE_FAULT = 16  # a drive reports FAULT (latched in the drive, e.g. its watchdog)
+    JOINT_LIMIT = 32  # a joint is outside its configured range
+    RATE_LIMITED = 64  # the torque change was clamped to the rate limit
+    BUS_ERROR = 128  # the bus is error-passive / bus-off, or transmit failed
+
+
+# The faults that latch (the others, torque and rate limiting, the stage does as a matter of course).
+LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
+            Fault.JOINT_LIMIT, Fault.BUS_ERROR)
 # One CAN frame: wall ns, arbitration id, flags (bit0 tx, bit1 fd, bit2 rejected), dlc; then data.
 FRAME_HEADER = struct.Struct("<qIBB")
 FRAME_TX, FRAME_FD, FRAME_REJECTED = 1, 2, 4
@@ -177,7 +201,7 @@ def _array_schema(shape: tuple[int, ...], description: str) -> dict:
     return inner
 
 
-# hil.safety.Fault's bits (that module imports this one; tests/test_logs_writer.py checks the two agree)
+# Fault's bits, in words (tests/test_logs_writer.py checks that the two agree)
 FAULT_FLAGS_DESCRIPTION = ("what the safety stage saw or did this cycle, a bit set: 1 torque limited, 2 stale "
                            "state, 4 stale F/T, 8 non-finite torque, 16 drive fault, 32 joint limit, 64 rate "
                            "limited, 128 bus error (1 and 64 are limiting, the others latching faults)")
@@ -230,7 +254,12 @@ SETPOINT_SCHEMA = {
     "required": ["accepted", "setpoint"],
 }
 
-# Foxglove's Log schema, so the Log panel shows faults and events.
+# Foxglove's Log schema, so the Log panel shows faults and events. ``name`` is, as Foxglove defines
+# it, the component (node, logger) that produced the record: the module that decided the event,
+# e.g. hil.safety (a latched fault), hil.operator (a refused setpoint, a command's result),
+# hil.daemon (SIGHUP), logs.recorder / logs.writer (the writer process's own warnings).
+# ``message`` starts with the event's kind, a word for machines: "<kind>: <text>" (log_message;
+# event_kind reads it back).
 FOXGLOVE_LOG_SCHEMA = {
     "title": "foxglove.Log",
     "type": "object",
@@ -244,6 +273,36 @@ FOXGLOVE_LOG_SCHEMA = {
         "line": {"type": "integer"},
     },
 }
+
+
+# The kinds of the /hil/log records the writer process makes itself (name logs.recorder, logs.writer).
+EVENT_RECORDS_DROPPED, EVENT_BAD_RECORD = "records_dropped", "bad_record"
+_EVENT_KIND = re.compile(r"[a-z][a-z0-9_]*")
+_MESSAGE_KIND = re.compile(r"([a-z][a-z0-9_]*): ")
+# Files recorded before the kind moved into the message carry it as ``name`` (a bare word, where a
+# component's name has a dot); the writer's own records were named after their component then.
+_LEGACY_KINDS = {"recorder": EVENT_RECORDS_DROPPED, "writer": EVENT_BAD_RECORD}
+
+
+def log_message(kind: str, text: str) -> str:
+    """The ``message`` of a /hil/log record: ``"<kind>: <text>"``; a text that already starts
+    with ``"<kind>: "`` is not prefixed twice. ``kind``: lower-case letters, digits and ``_``."""
+    if not (isinstance(kind, str) and _EVENT_KIND.fullmatch(kind)):
+        raise ValueError(f"event kind {kind!r}: use lower-case letters, digits and '_', e.g. 'stale_state'")
+    return text if text.startswith(kind + ": ") else f"{kind}: {text}"
+
+
+def event_kind(rec: dict) -> str | None:
+    """The kind of a /hil/log record (its JSON, as read): the word before ``": "`` that starts
+    its message, or None when the message starts with none. For a file recorded before the
+    kind moved into the message (``name`` a bare word such as ``stale_state``, not a component
+    such as ``hil.safety``), the kind is ``name``, with the writer's old names ``recorder`` and
+    ``writer`` read as ``records_dropped`` and ``bad_record``."""
+    name = rec.get("name")
+    if isinstance(name, str) and _EVENT_KIND.fullmatch(name):
+        return _LEGACY_KINDS.get(name, name)
+    m = _MESSAGE_KIND.match(rec.get("message") or "")
+    return m.group(1) if m else None
 
 
 # A known external force applied to the end-point (the sim's scripted pulses, or a test rig),
