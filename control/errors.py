@@ -7,15 +7,15 @@ ControlError           (a HilError, and a ValueError)
                        encoder, or a nonlinear relation that returned inf): nothing is returned,
                        so a NaN can never reach the drives silently
 
-The classes are defined in :mod:`hil_errors`, which imports nothing (``control`` stays free of
-the service and of I/O), so ``except HilError`` catches them with every other error of the
-project.
+The classes are defined in :mod:`hil.errors`, the project's one exception tree, which imports
+nothing (``control`` stays free of the service and of I/O: that module is the only one of
+``hil`` it imports), so ``except HilError`` catches them with every other error of the project.
 """
 import math
 
 import numpy as np
 
-from hil_errors import ControlError, NonFiniteTorque, UnusableSetpoint
+from hil.errors import ControlError, NonFiniteTorque, UnusableSetpoint
 
 __all__ = ["ControlError", "NonFiniteTorque", "UnusableSetpoint", "finite_or_raise"]
 

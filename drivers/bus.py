@@ -32,7 +32,7 @@ from can.interfaces.socketcan.constants import (
 )
 from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame, capture_message, dissect_can_frame
 
-from hil_errors import BusError
+from hil.errors import BusError
 
 SUPPORTED_INTERFACES = ("inproc", "virtual", "socketcan")
 

@@ -27,7 +27,7 @@ from typing import NamedTuple
 
 from drivers.cycle_codec import CycleCodec
 from drivers.protocol import ID_SYNC, Protocol
-from hil_errors import BusLoadError
+from hil.errors import BusLoadError
 
 DEFAULT_LIMIT_PERCENT = 70.0
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)

@@ -28,7 +28,7 @@ import binascii
 from typing import Mapping, Sequence
 
 from drivers.e2e import _TABLE, crc8_init_for, crc16_init_for
-from hil_errors import CrcError, EncodeRangeError, FrameLengthError, ProtocolError
+from hil.errors import CrcError, EncodeRangeError, FrameLengthError, ProtocolError
 
 
 

@@ -52,7 +52,7 @@ from drivers.protocol import (
     Protocol,
     TorqueMode,
 )
-from hil_errors import ProtocolError, StartupError
+from hil.errors import ProtocolError, StartupError
 
 OK, REPEATED, WRONG_SEQUENCE, BAD_CRC, MISSING = (E2EStatus.OK, E2EStatus.REPEATED,
                                                   E2EStatus.WRONG_SEQUENCE, E2EStatus.BAD_CRC,

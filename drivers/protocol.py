@@ -21,7 +21,7 @@ from typing import NamedTuple, Sequence
 import cantools
 
 from drivers.codec import FrameCodec
-from hil_errors import EncodeRangeError, ProtocolError, UnknownFrameError
+from hil.errors import EncodeRangeError, ProtocolError, UnknownFrameError
 
 DEFAULT_DBC = Path(__file__).with_name("hil_arm.dbc")
 PROTOCOL_VERSION = 1

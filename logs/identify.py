@@ -33,7 +33,7 @@ from typing import Callable
 
 import numpy as np
 
-from hil_errors import LogError
+from hil.errors import LogError
 from logs.reader import LogFile, require_cycles
 from logs.schema import TOPIC_CYCLE, TOPIC_PERTURBATION
 

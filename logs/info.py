@@ -14,7 +14,7 @@ import re
 
 import numpy as np
 
-from hil_errors import LogError
+from hil.errors import LogError
 from logs.progress import Progress
 from logs.reader import LogFile, require_cycles
 from logs.schema import (

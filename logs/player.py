@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from hil_errors import BusError, LogError
+from hil.errors import BusError, LogError
 from logs.progress import Progress
 from logs.reader import LogFile
 from logs.replay import as_paths

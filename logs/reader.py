@@ -21,7 +21,7 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from hil_errors import LogError
+from hil.errors import LogError
 from logs.schema import TOPIC_CYCLE
 
 try:

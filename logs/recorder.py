@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_errors import LogError
+from hil.errors import LogError
 from logs.schema import (
     CYCLE_HEADER,
     CYCLE_FRAMES_HEADER,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from hil_errors import LogError
+from hil.errors import LogError
 from logs.info import CycleTracker
 from logs.progress import Progress
 from logs.reader import LogFile, require_cycles

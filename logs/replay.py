@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hil_errors import LogError
+from hil.errors import LogError
 from logs.reader import LogFile
 from logs.schema import META_SEGMENT
 

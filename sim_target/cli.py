@@ -220,7 +220,7 @@ def register(subparsers) -> None:
 
 
 def main(argv=None) -> int:
-    from hil_errors import HilError
+    from hil.errors import HilError
 
     p = argparse.ArgumentParser(prog="hil sim", description=__doc__.split("\n\n")[0])
     add_arguments(p)

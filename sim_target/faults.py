@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from drivers.protocol import Protocol
-from hil_errors import ConfigError
+from hil.errors import ConfigError
 
 KINDS = ("drop", "delay", "duplicate", "reorder", "freeze_counter", "bad_crc", "babble", "silent",
          "ft_nan", "ft_saturate")

@@ -51,7 +51,7 @@ from drivers.protocol import (
     Protocol,
     TorqueMode,
 )
-from hil_errors import ProtocolError
+from hil.errors import ProtocolError
 from sim_target.faults import FaultInjector, FaultSpec
 from sim_target.plant import ForcePulse, FrictionSpec, Plant, WallSpec
 from sim_target.sensors import JointSensors, FtSensor, SensorSpec

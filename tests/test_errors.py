@@ -9,10 +9,9 @@ import pytest
 import control
 import control.errors
 import hil.errors
-import hil_errors
-from hil_errors import HilError
+from hil.errors import HilError
 
-MODULES = [hil_errors, hil.errors, control.errors, control]
+MODULES = [hil.errors, control.errors, control]
 
 
 def _exception_classes(module) -> dict[str, type]:
@@ -25,7 +24,7 @@ def test_every_exported_exception_derives_from_the_one_root(module):
     classes = _exception_classes(module)
     assert classes, f"{module.__name__} exports no exception class"
     for name, cls in classes.items():
-        assert issubclass(cls, HilError), f"{module.__name__}.{name} does not derive from hil_errors.HilError"
+        assert issubclass(cls, HilError), f"{module.__name__}.{name} does not derive from hil.errors.HilError"
 
 
 def test_each_name_is_one_class_everywhere():
@@ -34,14 +33,14 @@ def test_each_name_is_one_class_everywhere():
         for name, cls in _exception_classes(module).items():
             by_name.setdefault(name, set()).add(cls)
     assert {n: c for n, c in by_name.items() if len(c) > 1} == {}
-    # The service and the package below it export the same tree, not copies of it.
-    assert _exception_classes(hil.errors) == _exception_classes(hil_errors)
+    # control.errors re-exports its branch of the one tree, not copies of it.
+    assert all(hil.errors.__dict__[n] is c for n, c in _exception_classes(control.errors).items())
 
 
 def test_the_tree_in_the_docstring_names_every_class():
-    doc = hil_errors.__doc__
-    for name in _exception_classes(hil_errors):
-        assert name in doc, f"{name} is missing from the tree in hil_errors' docstring"
+    doc = hil.errors.__doc__
+    for name in _exception_classes(hil.errors):
+        assert name in doc, f"{name} is missing from the tree in hil.errors' docstring"
 
 
 def test_control_errors_are_caught_as_product_errors_and_stay_value_errors():
@@ -60,8 +59,9 @@ def test_control_errors_are_caught_as_product_errors_and_stay_value_errors():
 
 
 def test_the_error_tree_imports_nothing():
-    """hil_errors is importable by every layer because it imports no other module of the project."""
-    code = ("import sys; before = set(sys.modules); import hil_errors; "
-            "new = sorted(set(sys.modules) - before - {'hil_errors'}); print(new)")
+    """hil.errors is importable by every layer because it imports no other module (hil/__init__
+    only names the version)."""
+    code = ("import sys; before = set(sys.modules); import hil.errors; "
+            "new = sorted(set(sys.modules) - before - {'hil', 'hil.errors'}); print(new)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]", out.stdout

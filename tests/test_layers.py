@@ -1,10 +1,10 @@
-"""Which package may import which: the service (hil) uses the others; none of them imports hil.
+"""Which package may import which: the service (hil) uses the others; none of them imports hil
+but for its exception tree, hil.errors, which imports nothing.
 
-    hil_errors  the exception tree; imports nothing
-    control     → hil_errors (pure: no bus, clock, Zenoh or MCAP)
-    drivers     → hil_errors
-    sim_target  → drivers, control, hil_errors
-    logs        → drivers, control, hil_errors
+    control     → hil.errors (pure: no bus, clock, Zenoh or MCAP)
+    drivers     → hil.errors
+    sim_target  → drivers, control, hil.errors
+    logs        → drivers, control, hil.errors
     hil         → all of them
 
 One documented exception: ``logs.synthetic.run_meta`` (a fixture of the tests and of
@@ -22,6 +22,10 @@ ROOT = Path(__file__).resolve().parents[1]
 BELOW_THE_SERVICE = ("control", "drivers", "sim_target", "logs")
 # (file, module imported) pairs allowed against the rules above: inside a function only.
 EXCEPTIONS = {("logs/synthetic.py", "hil.config")}
+# What of the service every package may import: its exception tree (which imports nothing).
+ALLOWED = {"hil", "hil.errors"}
+SERVICE_LOADED = ("print(' '.join(sorted(m for m in sys.modules if (m == 'hil' or m.startswith('hil.')) "
+                  f"and m not in {sorted(ALLOWED)!r})))")
 
 
 def _modules(package: str) -> list[str]:
@@ -46,8 +50,7 @@ def _is(module: str, package: str) -> bool:
 
 
 def _imported_in_fresh_interpreter(module: str) -> list[str]:
-    code = (f"import sys, {module}; "
-            "print(' '.join(sorted(m for m in sys.modules if m == 'hil' or m.startswith('hil.'))))")
+    code = f"import sys, {module}; " + SERVICE_LOADED
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     return p.stdout.split()
@@ -60,8 +63,7 @@ def test_importing_a_logs_module_imports_nothing_of_the_service(module):
 
 @pytest.mark.parametrize("package", ["control", "drivers", "sim_target"])
 def test_importing_the_lower_packages_imports_nothing_of_the_service(package):
-    code = (f"import sys; [__import__(m) for m in {_modules(package)!r}]; "
-            "print(' '.join(sorted(m for m in sys.modules if m == 'hil' or m.startswith('hil.'))))")
+    code = f"import sys; [__import__(m) for m in {_modules(package)!r}]; " + SERVICE_LOADED
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     assert p.stdout.split() == [], f"importing {package} imports the service"
@@ -72,7 +74,7 @@ def test_no_module_below_the_service_imports_it_even_inside_a_function():
     for package in BELOW_THE_SERVICE:
         for path in sorted((ROOT / package).glob("*.py")):
             for module, top_level in _imports(path):
-                if _is(module, "hil"):
+                if _is(module, "hil") and module not in ALLOWED:
                     rel = str(path.relative_to(ROOT))
                     found.add((rel, module))
                     assert not top_level, f"{rel} imports {module} at module level"
@@ -82,7 +84,8 @@ def test_no_module_below_the_service_imports_it_even_inside_a_function():
 def test_control_stays_pure():
     """control imports none of the project's I/O packages (bus, recorder, sim, service)."""
     for path in sorted((ROOT / "control").glob("*.py")):
-        bad = [m for m, _top in _imports(path) if any(_is(m, p) for p in ("hil", "drivers", "logs", "sim_target"))]
+        bad = [m for m, _top in _imports(path) if m not in ALLOWED
+               and any(_is(m, p) for p in ("hil", "drivers", "logs", "sim_target"))]
         assert bad == [], f"{path.name} imports {bad}"
 
 
