@@ -48,7 +48,7 @@ def _handoff_bytes(spec: SyntheticSpec) -> tuple[bytes, int]:
         fb = b"".join(c.frames)
         length = CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size + len(values) + len(fb)
         parts += [CYCLE_FRAMES_HEADER.pack(KIND_CYCLE_FRAMES, length, len(fb), *c.header), values, fb]
-        n_msgs += 1 + len(c.frames)
+        n_msgs += 1 + bool(c.frames)  # the cycle, its frames (one /hil/can message)
     return b"".join(parts), n_msgs
 
 

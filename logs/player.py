@@ -21,7 +21,7 @@ from hil.errors import BusError, LogError
 from logs.progress import Progress
 from logs.reader import LogFile
 from logs.replay import as_paths
-from logs.schema import TOPIC_CAN
+from logs.schema import TOPIC_CAN, frames_of
 
 SPIN_S = 0.001
 
@@ -90,20 +90,20 @@ def to_can(paths, channel: str, interface: str = "socketcan", speed: float = 1.0
     wall0 = time.perf_counter()
     try:
         for _ch, msg, _log in recorded_messages(paths, [TOPIC_CAN], progress, "to-can"):
-            rec = json.loads(msg.data)
-            if (direction != "both" and rec["dir"] != direction) or (skip_rejected and rec.get("rejected")):
-                skipped += 1
-                continue
-            frame = can.Message(arbitration_id=int(rec["id"]), data=bytes(rec["data"]),
-                                is_extended_id=int(rec["id"]) > 0x7FF, is_fd=bool(rec.get("fd")))
-            clock.wait(int(rec["t_ns"]))
-            try:
-                bus.send(frame)
-            except can.CanError as exc:
-                raise BusError(f"{interface} {channel}: sending frame 0x{rec['id']:X} failed: {exc}") from exc
-            sent += 1
-            t_first = rec["t_ns"] if t_first is None else t_first
-            t_last = rec["t_ns"]
+            for rec in frames_of(json.loads(msg.data)):
+                if (direction != "both" and rec["dir"] != direction) or (skip_rejected and rec.get("rejected")):
+                    skipped += 1
+                    continue
+                frame = can.Message(arbitration_id=int(rec["id"]), data=bytes(rec["data"]),
+                                    is_extended_id=int(rec["id"]) > 0x7FF, is_fd=bool(rec.get("fd")))
+                clock.wait(int(rec["t_ns"]))
+                try:
+                    bus.send(frame)
+                except can.CanError as exc:
+                    raise BusError(f"{interface} {channel}: sending frame 0x{rec['id']:X} failed: {exc}") from exc
+                sent += 1
+                t_first = rec["t_ns"] if t_first is None else t_first
+                t_last = rec["t_ns"]
     finally:
         if own:
             bus.shutdown()

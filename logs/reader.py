@@ -22,7 +22,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from hil.errors import LogError
-from logs.schema import TOPIC_CYCLE
+from logs.schema import TOPIC_CAN, TOPIC_CYCLE, frames_of
 
 try:
     from zstandard import ZstdError
@@ -214,6 +214,14 @@ def iter_messages(path: str | Path, topic: str) -> Iterator[tuple[int, dict]]:
     log = LogFile(path)
     for _ch, msg in log.messages(topics=[topic]):
         yield msg.log_time, json.loads(msg.data)
+
+
+def iter_frames(path: str | Path) -> Iterator[tuple[int, dict]]:
+    """(t_ns, frame) for every CAN frame on /hil/can, in recording order (the frames of a cycle
+    are one message; see logs.schema.frames_of)."""
+    for _t, rec in iter_messages(path, TOPIC_CAN):
+        for f in frames_of(rec):
+            yield f["t_ns"], f
 
 
 def iter_cycles(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterator[dict]:

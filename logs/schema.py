@@ -242,6 +242,25 @@ CAN_FRAME_SCHEMA = {
     "required": ["t_ns", "id", "dir", "dlc", "data"],
 }
 
+# /hil/can: one message a cycle with the frames of that cycle, received and sent, in bus order.
+# (One MCAP message per frame cost the writer ~3/4 of its time at 7-DOF, 17 frames a cycle: the
+# mcap Writer's per-message work.) In Foxglove: /hil/can.frames[:]{id==0x181}.data[0].
+CAN_FRAMES_SCHEMA = {
+    "title": "hil.CanFrames",
+    "type": "object",
+    "properties": {
+        "cycle": {"type": ["integer", "null"], "description": "the cycle these frames were received and sent in"},
+        "frames": {"type": "array", "items": CAN_FRAME_SCHEMA},
+    },
+    "required": ["cycle", "frames"],
+}
+
+
+def frames_of(message: dict) -> list[dict]:
+    """The frames of one /hil/can message: its ``frames``; a file recorded before frames were
+    grouped a cycle a message has one frame a message, the message itself."""
+    return message["frames"] if "frames" in message else [message]
+
 SETPOINT_SCHEMA = {
     "title": "hil.SetpointVerdict",
     "type": "object",

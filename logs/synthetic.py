@@ -17,7 +17,7 @@ import numpy as np
 
 from logs.reader import LogFile
 from logs.recorder import Recorder
-from logs.schema import FRAME_TX, TOPIC_CAN, TOPIC_CYCLE, TOPIC_PERTURBATION, CycleLayout
+from logs.schema import FRAME_TX, TOPIC_CAN, TOPIC_CYCLE, TOPIC_PERTURBATION, CycleLayout, frames_of
 
 # Frames per synthetic cycle: (id, direction flag, offset after the cycle start [ns])
 FRAME_PLAN = ((0x080, FRAME_TX, 5_000), (0x181, 0, 120_000), (0x182, 0, 135_000),
@@ -121,8 +121,9 @@ def read_back(path) -> ReadBack:
         if ch.topic == TOPIC_CYCLE:
             cycles.append(json.loads(m.data)["cycle"])
         elif ch.topic == TOPIC_CAN:
-            d = json.loads(m.data)["data"]
-            frames.append(d[0] | d[1] << 8 | d[2] << 16)
+            for f in frames_of(json.loads(m.data)):
+                d = f["data"]
+                frames.append(d[0] | d[1] << 8 | d[2] << 16)
         elif ch.topic == TOPIC_PERTURBATION:
             perts += 1
     return ReadBack(lf, cycles, frames, perts)

@@ -40,7 +40,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from logs.schema import (
-    CAN_FRAME_SCHEMA,
+    CAN_FRAMES_SCHEMA,
     CYCLE_HEADER,
     EVENT_BAD_RECORD,
     EVENT_RECORDS_DROPPED,
@@ -159,7 +159,7 @@ class Segment:
 
     def open_channels(self, layout: CycleLayout, meta: dict, segment: dict | None) -> None:
         self._channel(TOPIC_CYCLE, cycle_json_schema(layout))
-        self._channel(TOPIC_CAN, CAN_FRAME_SCHEMA)
+        self._channel(TOPIC_CAN, CAN_FRAMES_SCHEMA)
         self._channel(TOPIC_SETPOINT, SETPOINT_SCHEMA)
         self._channel(TOPIC_LOG, FOXGLOVE_LOG_SCHEMA)
         self._channel(TOPIC_PERTURBATION, PERTURBATION_SCHEMA)
@@ -292,17 +292,22 @@ class McapSink:
         self.last_cycle = cycle
 
     def on_frames(self, payload: bytes) -> None:
+        """The frames of the cycle recorded last (they follow its record): one /hil/can message,
+        at the first frame's time."""
         off, n = 0, len(payload)
+        frames = []
         while off < n:
             t, fid, flags, dlc = FRAME_HEADER.unpack_from(payload, off)
             off += FRAME_HEADER.size
             data = list(payload[off:off + dlc])
             off += dlc
-            rec = {"t_ns": t, "id": fid, "dir": "tx" if flags & FRAME_TX else "rx",
-                   "fd": bool(flags & FRAME_FD), "rejected": bool(flags & FRAME_REJECTED),
-                   "dlc": dlc, "data": data}
-            self._add(TOPIC_CAN, t, rec)
-            self._count("frames")
+            frames.append({"t_ns": t, "id": fid, "dir": "tx" if flags & FRAME_TX else "rx",
+                           "fd": bool(flags & FRAME_FD), "rejected": bool(flags & FRAME_REJECTED),
+                           "dlc": dlc, "data": data})
+        if frames:
+            self._add(TOPIC_CAN, frames[0]["t_ns"], {"cycle": self.last_cycle, "frames": frames})
+            self.seg.counts["frames"] += len(frames)
+            self.counts["frames"] += len(frames)
 
     def on_cycle_frames(self, payload) -> None:
         """The ring's combined record: the cycle, then its frames (see logs.schema)."""

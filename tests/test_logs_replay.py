@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from logs.reader import iter_cycles, iter_messages
+from logs.reader import iter_cycles, iter_frames
 from logs.recorder import Recorder
 from logs.synthetic import FRAME_PLAN, SyntheticSpec, feed, run_meta
 
@@ -78,7 +78,7 @@ def test_to_can_keeps_order_and_timing(log):
             got.append(m)
     finally:
         rx.shutdown()
-    frames = [f for _t, f in iter_messages(log, "/hil/can")]
+    frames = [f for _t, f in iter_frames(log)]
     assert r["frames_sent"] == len(frames) == len(got) == 400 * len(FRAME_PLAN)
     assert [(m.arbitration_id, list(m.data)) for m in got] == [(f["id"], f["data"]) for f in frames]
     rec_t = (np.array([f["t_ns"] for f in frames]) - frames[0]["t_ns"]) / 1e9

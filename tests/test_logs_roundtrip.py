@@ -8,9 +8,9 @@ import time
 import pytest
 
 from logs.info import info
-from logs.reader import LogFile, iter_cycles, iter_messages, read_metadata
+from logs.reader import LogFile, iter_cycles, iter_frames, iter_messages, read_metadata
 from logs.recorder import Recorder
-from logs.schema import TOPIC_CAN, TOPIC_LOG, TOPIC_PERTURBATION, TOPIC_SETPOINT, CycleLayout
+from logs.schema import TOPIC_LOG, TOPIC_PERTURBATION, TOPIC_SETPOINT, CycleLayout
 from logs.synthetic import FRAME_PLAN, SyntheticSpec, feed, frame_data, run_meta, synthetic_cycles
 
 SPEC = SyntheticSpec(duration_s=1.0, overrun_every=100)
@@ -45,7 +45,7 @@ def test_every_cycle_value_round_trips_bit_exactly(log):
 
 def test_frames_setpoints_events_perturbations_and_metadata(log):
     path, n, counts = log
-    frames = [m for _t, m in iter_messages(path, TOPIC_CAN)]
+    frames = [m for _t, m in iter_frames(path)]
     assert len(frames) == n * len(FRAME_PLAN) == counts["frames"]
     for i, f in enumerate(frames[:50]):
         k, j = divmod(i, len(FRAME_PLAN))
@@ -73,7 +73,8 @@ def test_info_counts_channels_overruns_and_no_gaps(log):
     assert r["overruns"] == n // SPEC.overrun_every
     assert r["dropped_records"] == 0
     by_topic = {c["topic"]: c["messages"] for c in r["channels"]}
-    assert by_topic == {"/hil/cycle": n, "/hil/can": counts["frames"], "/hil/setpoint": 1,
+    # /hil/can: one message a cycle with frames (every synthetic cycle has some)
+    assert by_topic == {"/hil/cycle": n, "/hil/can": n, "/hil/setpoint": 1,
                         "/hil/log": 1, "/hil/perturbation": counts["perturbations"]}
     assert r["duration_s"] == pytest.approx((n - 1) / 1000 + 310e-6, abs=2e-3)
 

@@ -73,7 +73,7 @@ def test_running_writer_has_everything_on_disk_within_flush_s(tmp_path):
 
 def test_bench_measures_against_the_raw_writer(tmp_path):
     r = bench_writer(300, tmp=tmp_path)
-    assert r["cycles"] == 300 and r["messages"] == 300 * 6
+    assert r["cycles"] == 300 and r["messages"] == 300 * 2  # /hil/cycle and /hil/can a cycle
     assert r["writer_msgs_per_s"] > 0 and r["raw_mcap_msgs_per_s"] > 0
     assert r["ratio_writer_vs_raw"] == pytest.approx(r["writer_msgs_per_s"] / r["raw_mcap_msgs_per_s"])
 

@@ -7,8 +7,8 @@ import pytest
 from hil.replay import verify
 from hil.service import Service
 from hil.zenoh_io import SetpointPublisher
-from logs.reader import iter_cycles, iter_messages
-from logs.schema import TOPIC_CAN, TOPIC_SETPOINT
+from logs.reader import iter_cycles, iter_frames, iter_messages
+from logs.schema import TOPIC_SETPOINT
 
 
 def run_with(cfg, path, setpoints, duration_s):
@@ -75,7 +75,7 @@ def test_can_frames_are_logged_both_ways_and_decode(ran):
 
     cfg, path, summary, counts = ran
     proto = Protocol(2)
-    frames = [m for _t, m in iter_messages(path, TOPIC_CAN)]
+    frames = [m for _t, m in iter_frames(path)]
     assert counts["frames"] == len(frames)
     tx = [f for f in frames if f["dir"] == "tx"]
     rx = [f for f in frames if f["dir"] == "rx"]
@@ -268,7 +268,7 @@ def test_without_phase_timing_every_cycle_is_still_timed_recorded_and_replays(em
     recs = list(iter_cycles(path))
     assert len(recs) == summary.cycles > 400 and summary.compute_p50_us > 0
     assert all(r["compute_us"] > 0 for r in recs)
-    tx = [m for _t, m in iter_messages(path, TOPIC_CAN) if m["dir"] == "tx"]
+    tx = [m for _t, m in iter_frames(path) if m["dir"] == "tx"]
     t_mono = {r["cycle"]: r["t_mono_ns"] for r in recs}
     assert len(tx) >= 3 * len(recs) and all(m["t_ns"] > 0 for m in tx)
     assert verify(path)["bit_exact"]

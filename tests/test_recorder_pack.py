@@ -18,7 +18,7 @@ from hil.errors import LogError
 from hil.loop import _STATIC, NO_STATIC, ControlLoop
 from hil.service import Service
 from hil.zenoh_io import free_tcp_port
-from logs.reader import iter_cycles, iter_messages
+from logs.reader import iter_cycles, iter_frames
 from logs.schema import (
     CYCLE_FRAMES_HEADER,
     CYCLE_HEADER,
@@ -26,7 +26,6 @@ from logs.schema import (
     KIND_CYCLE_FRAMES,
     RECORD_HEADER,
     STAGE_VALUES_AT,
-    TOPIC_CAN,
     CycleBuffer,
     CycleLayout,
 )
@@ -227,7 +226,7 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
         for name, (sl, _shape) in layout.slices.items():
             got[sl] = np.ravel(c[name])
         assert got.tobytes() == values, k
-    frames = [m for _t, m in iter_messages(tmp_path / "run.mcap", TOPIC_CAN)]
+    frames = [m for _t, m in iter_frames(tmp_path / "run.mcap")]
     logged = []
     for _k, _v, fb in expected:
         off = 0

@@ -36,8 +36,8 @@ from drivers.protocol import (
 )
 from hil.client import HilClient
 from hil.zenoh_io import free_tcp_port
-from logs.reader import iter_cycles, iter_messages
-from logs.schema import HEALTH_STATE_FRESH, TOPIC_CAN, TOPIC_SETPOINT
+from logs.reader import iter_cycles, iter_frames, iter_messages
+from logs.schema import HEALTH_STATE_FRESH, TOPIC_SETPOINT
 from vcanlib import REPO, VCAN, NotifySocket, Procs, hil, measuring_priority, system_under_test
 
 pytestmark = pytest.mark.vcan
@@ -215,7 +215,7 @@ def rig(tmp_path):
 
 
 def frames(path: Path) -> list[dict]:
-    return [m for _t, m in iter_messages(path, TOPIC_CAN)]
+    return [m for _t, m in iter_frames(path)]
 
 
 def check_every_cycle_recorded(rig: Rig, recs: list[dict]) -> None:
