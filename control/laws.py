@@ -50,6 +50,7 @@ class StiffnessTerms(NamedTuple):
 
 
 FrictionModel = Callable[[np.ndarray], np.ndarray]
+_new_tuple = tuple.__new__  # a named tuple made as a tuple is (its own __new__ is Python code)
 
 
 def stiffness_damping(
@@ -101,6 +102,8 @@ def stiffness_damping(
     else:
         tau_f = np.asarray(friction(dq), dtype=float)
         np.add(tau, tau_f, out=tau)
-    if not math.isfinite(tau.dot(tau)):  # (finite_or_raise's own first test, without its call)
+    # A finite sum means every τ is finite (finite_or_raise's own first test, without its call):
+    # the sum of the list, ~2.5k instructions less than math.isfinite(tau.dot(tau)) for 7 joints.
+    if not math.isfinite(sum(tau.tolist())):
         finite_or_raise(tau, q, dq, "stiffness_damping")
-    return StiffnessTerms(x, v, f_el, f_vi, tau_imp, tau_g, tau, tau_f, kin.J)
+    return _new_tuple(StiffnessTerms, (x, v, f_el, f_vi, tau_imp, tau_g, tau, tau_f, kin.J))

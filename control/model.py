@@ -72,6 +72,10 @@ class Dynamics(NamedTuple):
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _F8 = np.dtype(np.float64)
 _TWO_PI = 2.0 * math.pi
+# Enum members as module constants: ``TaskSpace.XY`` looked up on the class costs ~850
+# instructions a time (an Enum class attribute is not a cached look-up), a module constant ~50.
+_XY, _XYPHI, _SPATIAL = TaskSpace.XY, TaskSpace.XYPHI, TaskSpace.SPATIAL
+_new_tuple = tuple.__new__  # a named tuple made as a tuple is (its own __new__ is Python code)
 
 
 class RobotModel:
@@ -116,10 +120,10 @@ class RobotModel:
 
     def _pose(self) -> np.ndarray:
         p = self._p
-        if self.task_space is TaskSpace.XY:
+        if self.task_space is _XY:
             return p[:2].copy()  # p is a live view into Data: copy
         R = self._R
-        if self.task_space is TaskSpace.XYPHI:
+        if self.task_space is _XYPHI:
             return np.array([p[0], p[1], math.atan2(R[1, 0], R[0, 0])])
         return np.concatenate((p, pin.log3(R)))
 
@@ -129,13 +133,13 @@ class RobotModel:
         R: for SPATIAL, the rotation that x[3:] is the log3 of, when at hand (``Kinematics.R``):
         the error is then log3(R0 Rᵀ) from R itself, one exp3 fewer (the same error to rounding)."""
         d = x0 - x
-        if self.task_space is TaskSpace.XYPHI:
+        if self.task_space is _XYPHI:
             phi = d[2]
             if phi > math.pi or phi <= -math.pi:  # only out-of-range values are touched
                 d[2] = phi - _TWO_PI * math.floor((phi + math.pi) / _TWO_PI)
                 if d[2] <= -math.pi:
                     d[2] += _TWO_PI
-        elif self.task_space is TaskSpace.SPATIAL:
+        elif self.task_space is _SPATIAL:
             Rt = pin.exp3(-x[3:]) if R is None else R.T  # exp3(−r) = exp3(r)ᵀ
             d[3:] = pin.log3(self._rotation_of(x0).dot(Rt))
         return d
@@ -186,7 +190,7 @@ class RobotModel:
                     return Kinematics(np.concatenate((self._p, pin.log3(R))), J, J.dot(dq), None, R)
                 x, v = out
                 np.concatenate((self._p, pin.log3(R)), out=x)
-                return Kinematics(x, J, J.dot(dq, out=v), None, R)
+                return _new_tuple(Kinematics, (x, J, J.dot(dq, out=v), None, R))  # (~1.5k instructions less)
             J = self._select_rows(J)
             if out is None:
                 return Kinematics(self._pose(), J, J.dot(dq), None)
@@ -205,7 +209,7 @@ class RobotModel:
         """The task rows of a fresh 6×n frame Jacobian (``take``: 3× cheaper than fancy indexing)."""
         if self._all_rows:
             return J6
-        if self.task_space is TaskSpace.XY:
+        if self.task_space is _XY:
             return J6[:2]
         return J6.take(self._rows, axis=0)
 

@@ -46,6 +46,7 @@ def safety_spec(cfg: Config) -> SafetySpec:
     )
 
 
+_new_tuple = tuple.__new__
 LAW_STIFFNESS, LAW_INERTIA = 0, 1
 LAWS = {"stiffness": LAW_STIFFNESS, "inertia": LAW_INERTIA}
 
@@ -155,7 +156,9 @@ class Controller:
     def _law(self, q, dq, f_int, sp, law, wrench, out=None) -> tuple[LawTerms, np.ndarray | None]:
         """(terms with zero tau_posture, the J(θ) the law used or None when it failed)."""
         n = self._nv
-        if wrench is not None and np.count_nonzero(wrench):  # (a third of ndarray.any()'s time on (m,))
+        # any() of the list: ~2k instructions less than np.count_nonzero on (m,) (NaN counts as
+        # non-zero in both)
+        if wrench is not None and any(wrench.tolist()):
             # The feed-forward force joins the spring: K[e] + F_ff, inside either law, so with
             # inertia shaping it too goes through I J⁻¹ M⁻¹ (not a bare J' F_ff).
             K, f_ff = sp.K, wrench
@@ -169,8 +172,10 @@ class Controller:
                                 np.zeros(n)), t.J
             if out is not None:  # tau_force, tau_dynamics: zeros in the record (nothing else writes them)
                 t = stiffness_damping(self.model, q, dq, sp, self.gravity_compensation, out=self._into(out))
-                return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_impedance, out.tau_force,
-                                out.tau_dynamics, t.tau_gravity, t.tau, out.tau_posture), t.J
+                # (made as a tuple is: LawTerms(...) runs the named tuple's Python __new__, ~1.5k
+                # instructions more)
+                return _new_tuple(LawTerms, (law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_impedance, out.tau_force,
+                                             out.tau_dynamics, t.tau_gravity, t.tau, out.tau_posture)), t.J
             t = stiffness_damping(self.model, q, dq, sp, self.gravity_compensation)
             zero = np.zeros(n)
             return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_impedance, zero, zero,

@@ -49,6 +49,7 @@ LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAU
             Fault.JOINT_LIMIT, Fault.BUS_ERROR)
 FAULT_NAMES = {f: f.name.lower() for f in LATCHING}
 _NO_CAUSE: frozenset = frozenset()  # SafetyStage._cause_present on the good path
+_new_tuple = tuple.__new__
 _FLAGS: dict[int, Fault] = {}  # Fault(bits), built once per combination (an IntFlag call is ~0.4 us)
 
 
@@ -104,6 +105,7 @@ class SafetyStage:
         self._bad_state = 0
         self._bad_ft = 0
         self._tau_prev = np.zeros_like(self.limit)
+        self._tau_prev_list = self._tau_prev.tolist()  # its values as floats, for the rate limit
         self._ramp_from: np.ndarray | None = None
         self._ramp_t = 0.0
         self._disabled_sent = False
@@ -225,9 +227,11 @@ class SafetyStage:
             if v < lo or v > hi:
                 joint = j
                 break
-        # A finite τ·τ means every τ is finite (~0.4 us less than isfinite().all()); only NaN,
-        # inf or an overflow of the sum takes the element-wise test.
-        finite = math.isfinite(tau_law.dot(tau_law)) or bool(np.isfinite(tau_law).all())
+        # A finite sum means every τ is finite; only NaN, inf or an overflow of the sum takes the
+        # element-wise test. The list is the one the limits below go through when the law's torque
+        # is sent (~3k instructions less for 7 joints than math.isfinite(tau_law.dot(tau_law))).
+        tau_list = tau_law.tolist()
+        finite = math.isfinite(sum(tau_list)) or bool(np.isfinite(tau_law).all())
         stale = spec.stale_cycles
         if bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or joint >= 0 or not finite:
             present, new, flags = self._causes(health, q, joint, finite)
@@ -247,14 +251,15 @@ class SafetyStage:
                 self._ramp_from, self._ramp_t = self._tau_prev.copy(), 0.0
             self._ramp_t += self.dt
             frac = max(0.0, 1.0 - self._ramp_t / spec.ramp_time_s)
-            tau = self._ramp_from * frac
+            tau, tau_list = self._ramp_from * frac, None
             torque_on = frac > 0.0
         else:  # StopCategory.HOLD
             g = tau_gravity if np.isfinite(tau_gravity).all() else self._zeros
             v = dq if np.isfinite(dq).all() else self._zeros
-            tau = g - self.D * v
+            tau, tau_list = g - self.D * v, None
         if not torque_on:
             tau = self._zeros.copy()
+            prev_list = [0.0] * len(tau)
             if not self._disabled_sent:
                 disable, self._disabled_sent = True, True
         else:
@@ -265,7 +270,9 @@ class SafetyStage:
             # the dozen ufunc calls on (n,) arrays it replaces, in half the time.
             limited = rated = False
             clamped, stepped = [], []
-            for t, p, (lim, neg_lim, r, neg_r) in zip(tau.tolist(), self._tau_prev.tolist(), self._limit_rate):
+            if tau_list is None:  # (a stop category's torque, not the law's)
+                tau_list = tau.tolist()
+            for t, p, (lim, neg_lim, r, neg_r) in zip(tau_list, self._tau_prev_list, self._limit_rate):
                 if t > lim:
                     c, limited = lim, True
                 elif t < neg_lim:
@@ -295,5 +302,7 @@ class SafetyStage:
             else:
                 out[:] = clamped  # (the same bits as np.array of the list)
                 tau = out
-        self._tau_prev = tau
-        return SafetyResult(tau, torque_on, disable, _fault(flags), new, category)
+            prev_list = clamped
+        self._tau_prev, self._tau_prev_list = tau, prev_list
+        # (made as a tuple is: SafetyResult(...) runs the named tuple's Python __new__)
+        return _new_tuple(SafetyResult, (tau, torque_on, disable, _fault(flags), new, category))
