@@ -105,6 +105,11 @@ _pack_stage_head = STAGE_HEAD.pack_into
 # a cycle instead of unpacking the named tuple and combining its four flags.
 _HEALTH_BITS = {Health(*h): HEALTH_STATE_FRESH * h[0] | HEALTH_FT_FRESH * h[1] | HEALTH_DRIVE_FAULT * h[2]
                 | HEALTH_BUS_ERROR * h[3] for h in itertools.product((False, True), repeat=4)}
+# Enum members the cycle tests, as module constants: a member looked up on its Enum class
+# (``TorqueMode.TORQUE``) costs ~850 instructions a time, a module constant ~50.
+_ERROR_ACTIVE, _DRIVE_FAULT = BusState.ERROR_ACTIVE, DriveState.FAULT
+_TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
+_new_tuple = tuple.__new__  # a named tuple made as a tuple is (its own __new__ is Python code)
 # The fields _static writes (the setpoint's, the wrench, the posture target), in its order.
 _STATIC = ("x0", "v0", "K", "B", "M", "wrench", "posture")
 _UNSET = object()  # in _static_cache: nothing written yet (None is a value a setpoint may hold)
@@ -199,7 +204,7 @@ class ControlLoop(OperatorMixin):
         self._foreign_version = False  # a heartbeat with another protocol version was seen
         self._last_setpoint_cycle = 0
         self._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
-        self._last_x = np.zeros(self.model.task_dim)
+        self._last_x: list[float] = [0.0] * self.model.task_dim  # the last finite x (a list: see cycle)
         self.events: list[dict] = []  # faults and command results, newest last (bounded)
         self.rt_report: rt.RtReport | None = None
         self._prepared = False
@@ -450,9 +455,10 @@ class ControlLoop(OperatorMixin):
         rejected, missing = r.rejected, r.missing
         self.rejected_frames += rejected
         self.missing_frames += missing
-        bus_error = self.sender.tripped or self.bus_health.state is not BusState.ERROR_ACTIVE
-        drive_fault = self._foreign_version or DriveState.FAULT in r.drive_state
-        health = Health(all(r.joint_fresh), r.ft_fresh, drive_fault, bus_error)
+        bus_error = self.sender.tripped or self.bus_health.state is not _ERROR_ACTIVE
+        drive_fault = self._foreign_version or _DRIVE_FAULT in r.drive_state
+        # (made as a tuple is: Health(...) runs the named tuple's Python __new__, ~1.5k instructions more)
+        health = _new_tuple(Health, (all(r.joint_fresh), r.ft_fresh, drive_fault, bus_error))
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
         t_setpoints = time.monotonic_ns() if timed else 0
@@ -467,7 +473,7 @@ class ControlLoop(OperatorMixin):
         flags = res.flags
         for fault, reason in res.new_faults:
             self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}")
-        mode = TorqueMode.TORQUE if res.torque_on else TorqueMode.OFF
+        mode = _TORQUE if res.torque_on else _TORQUE_OFF
         out = self.codec.command_frames(res.tau, mode, self.tx)
         if res.disable:
             out = [*out, self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)]
@@ -475,9 +481,11 @@ class ControlLoop(OperatorMixin):
         if self._setpoints_to_log:
             self._log_setpoints()
         self._t_end = t_end
-        x = terms.x
-        if math.isfinite(x.dot(x)) or np.isfinite(x).all():  # x·x finite: every x is (cheap test first)
-            self._last_x = x.copy()  # (x may be the record's, rewritten next cycle)
+        # The last finite end-point, as floats (x may be the record's, rewritten next cycle): one
+        # tolist serves the test and the copy (~4k instructions less than x.dot(x) and x.copy()).
+        x = terms.x.tolist()
+        if math.isfinite(sum(x)) or all(map(math.isfinite, x)):  # a finite sum: every x is (cheap test first)
+            self._last_x = x
         self._last_health = health
         overrun = t_end > t_start_ns + self.period_ns
         if overrun:
@@ -529,7 +537,7 @@ class ControlLoop(OperatorMixin):
             publish = getattr(self.setpoints, "publish_state", None)
             if publish is not None:
                 publish({"cycle": k, "t_ns": t_start_ns + self.wall_offset_ns, "q": self.q.tolist(),
-                         "dq": self.dq.tolist(), "x": terms.x.tolist(), "x0": sp.x0.tolist(),
+                         "dq": self.dq.tolist(), "x": x, "x0": sp.x0.tolist(),
                          "f_int": self.f_int.tolist(), "tau": res.tau.tolist(),
                          "stop_category": res.category, "fault_flags": int(flags)})
 

@@ -64,7 +64,7 @@ class OperatorMixin:
             "latched_faults": {FAULT_NAMES[f]: r for f, r in self.safety.latched.items()},
             "drives": [s.name.lower() for s in self.drive_state],
             "rejected_frames": self.rejected_frames, "missing_frames": self.missing_frames,
-            "x": self._last_x.tolist(),
+            "x": list(self._last_x),
             "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
                                                  "M": sp.M.tolist(), "law": self.smoother.law},
         }
