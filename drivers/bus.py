@@ -310,6 +310,35 @@ class Frame(can.Message):
         self.dlc = len(data)
 
 
+_new_object = object.__new__
+
+
+def frames_of(pairs: Iterable[tuple[int, bytes]]) -> list[Frame]:
+    """``[Frame(frame_id, data) for frame_id, data in pairs]`` (the same attributes, tests compare
+    them) without a call of ``Frame.__init__`` a frame: each is allocated and its slots set here,
+    ~0.8k instructions less a frame (of ~3.5k, most of the rest the allocation). The loop sends
+    its frames through here."""
+    out = []
+    for frame_id, data in pairs:
+        m = _new_object(Frame)
+        n = len(data)
+        is_fd = n > 8
+        m.timestamp = 0.0
+        m.arbitration_id = frame_id
+        m.is_extended_id = False
+        m.is_remote_frame = False
+        m.is_error_frame = False
+        m.channel = None
+        m.is_fd = is_fd
+        m.is_rx = True
+        m.bitrate_switch = is_fd
+        m.error_state_indicator = False
+        m.data = data
+        m.dlc = n
+        out.append(m)
+    return out
+
+
 
 # --- sending that never raises ------------------------------------------------------------------
 class TxStats(NamedTuple):

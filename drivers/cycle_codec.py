@@ -61,6 +61,7 @@ _DRIVE_STATES = tuple(DriveState(i) for i in range(4))
 _FT_STATUSES = tuple(FtStatus(i) for i in range(3))  # a tuple index, not an Enum call (~0.5 us)
 _STATE, _STATE_FD, _FT, _HEARTBEAT = "state", "state_fd", "ft", "heartbeat"  # kinds of frame read
 _new_tuple = tuple.__new__
+_FT_OK = FtStatus.OK  # (an Enum member looked up on its class costs ~850 instructions a time)
 
 
 
@@ -103,7 +104,8 @@ class Heartbeat(NamedTuple):
 
 
 class CycleReplies(NamedTuple):
-    """What one cycle's replies gave. Arrays are copies; shapes (n,) or (6,).
+    """What one cycle's replies gave. Arrays are copies (the collector's own with
+    ``finish(views=True)``); shapes (n,) or (6,).
 
     q [rad], dq [rad/s]: the latest accepted joint sample (held from an earlier cycle where
     ``joint_fresh`` is False). joint_status: the cycle's verdict per joint — OK if a valid sample
@@ -356,6 +358,7 @@ class ReplyCollector:
         # per slot: the ID and the joints whose counts an accepted frame adds to
         self._ok_ids = tuple((fid, (layout[0],) if kind is _STATE else tuple(range(n)) if kind is _STATE_FD else ())
                              for fid, (_h, _c, layout, kind, _slot) in self._handlers.items())
+        self._none_fresh, self._all_missing = (False,) * n, (MISSING,) * n  # what start_cycle resets to
         self.start_cycle(None)
 
     # --- counts ----------------------------------------------------------------------------------
@@ -391,14 +394,13 @@ class ReplyCollector:
     def start_cycle(self, sync_counter: int | None) -> None:
         """Begin a cycle whose replies must carry ``sync_counter`` (None: sequence rule only)."""
         self._expect = None if sync_counter is None else sync_counter % COUNTER_MODULO
-        n = self.n
-        self._fresh[:] = [False] * n  # in place: the generated feeds hold these objects
-        self._status[:] = [MISSING] * n
+        self._fresh[:] = self._none_fresh  # in place: the generated feeds hold these objects
+        self._status[:] = self._all_missing
         self._got.clear()
         self._ft_halves[:] = (None, None)
         self._ft_fresh = False
         self._ft_status = MISSING
-        self._ft_sensor = FtStatus.OK
+        self._ft_sensor = _FT_OK
         self._heartbeats: list[Heartbeat] = []
         self._rejected = 0
         self._foreign = 0
@@ -592,8 +594,12 @@ class ReplyCollector:
         self._heartbeats.append(Heartbeat(j, state, v[i_fault], v[i_version]))
 
     # --- end of cycle ----------------------------------------------------------------------------
-    def finish(self) -> CycleReplies:
-        """Close the cycle: count every expected frame without a valid copy as MISSING."""
+    def finish(self, views: bool = False) -> CycleReplies:
+        """Close the cycle: count every expected frame without a valid copy as MISSING.
+
+        views: q, dq and f_int are the collector's own arrays (``self.q``...: the ``out`` given
+        at creation, which the next frames fed rewrite), not copies: for a caller that is done
+        with them before it feeds the next cycle (the loop: three copies, ~6k instructions, less)."""
         missing = 0
         if len(self._got) != len(self._expected_ids):  # (_got only ever holds expected IDs)
             for fid in self._expected_ids - self._got:
@@ -605,9 +611,10 @@ class ReplyCollector:
         if self.codec.ft and self._ft_status is not OK:
             self.ft_counts[MISSING] += 1
         # (made as a tuple is: a named tuple's own __new__ is Python code, ~1 us for 13 fields)
+        q, dq, f_int = (self.q, self.dq, self.f_int) if views else (self.q.copy(), self.dq.copy(), self.f_int.copy())
         return _new_tuple(CycleReplies, (
-            self.q.copy(), self.dq.copy(), tuple(self.drive_state), tuple(self._fresh),
-            tuple(self._status), self.f_int.copy(), self._ft_fresh,
+            q, dq, tuple(self.drive_state), tuple(self._fresh),
+            tuple(self._status), f_int, self._ft_fresh,
             self._ft_status if self.codec.ft else OK, self._ft_sensor, tuple(self._heartbeats),
             self._rejected, missing, self._foreign))
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.bus import BusHealth, BusState, Frame, SafeSender
+from drivers.bus import BusHealth, BusState, SafeSender, frames_of
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
@@ -180,6 +180,10 @@ class ControlLoop(OperatorMixin):
         self.collector = self.codec.collector(out=(self._buf.q, self._buf.dq, self._buf.f_int))
         self.tx = TxCounters()
         self.sender = SafeSender(bus)
+        # The bus's ways to read what is waiting, looked up once (_receive): the in-process bus's
+        # drain (every waiting frame in one call) and recv_nowait, or recv without a wait.
+        self._drain = getattr(bus, "drain", None)
+        self._recv_nowait = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
         self.bus_health = BusHealth()
         self.q = np.zeros(n)
         self.dq = np.zeros(n)
@@ -232,7 +236,7 @@ class ControlLoop(OperatorMixin):
         bytes, as ``CycleCodec.to_message``), as one batch; returns the clock after the last one
         [ns], which is also the time the recorder gets for them (one clock read per batch: in
         User-Mode Linux, where the vcan tests run, every clock read is a system call of 10-35 us)."""
-        oks = self.sender.send_many([Frame(fid, data) for fid, data in frames])
+        oks = self.sender.send_many(frames_of(frames))
         t_ns = time.monotonic_ns()
         if self.recorder is None:
             return t_ns
@@ -329,12 +333,13 @@ class ControlLoop(OperatorMixin):
     def _receive(self, deadline_ns: int) -> None:
         """Feed replies to the collector: with the embedded target, what it sent in its turn;
         on a real bus, until every reply is in or ``deadline_ns``."""
-        bus, take_all = self.bus, self._take_all
-        nowait = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
-        if self.embedded is not None:
-            drain = getattr(bus, "drain", None)
-            # the in-process bus: every waiting frame in one call; else one at a time
-            take_all(drain() if drain is not None else list(iter(nowait, None)))
+        bus, take_all, drain = self.bus, self._take_all, self._drain
+        if self.embedded is not None and drain is not None:
+            take_all(drain())  # the in-process bus: every waiting frame in one call
+            return
+        nowait = self._recv_nowait
+        if self.embedded is not None:  # one at a time
+            take_all(list(iter(nowait, None)))
             return
         col = self.collector
         while not col.complete:
@@ -362,7 +367,9 @@ class ControlLoop(OperatorMixin):
         else:
             t_served = t_sync
         self._receive(t_sync + timeout_ns)
-        r = self.collector.finish()
+        # q, dq and F_int as the collector's arrays (the record's, see __init__): the cycle is done
+        # with them before the next one feeds the collector
+        r = self.collector.finish(views=True)
         self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
         for hb in r.heartbeats:
             # At start-up check_protocol_versions refuses such drives; a drive swapped while
@@ -422,8 +429,7 @@ class ControlLoop(OperatorMixin):
             wrench, posture = smoother.wrench, smoother.posture_args(q)
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
-            for fid, data in self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx):
-                Frame(fid, data)
+            frames_of(self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx))
             if self.recorder is not None:
                 if self._staged(terms, sp, res.tau, law, wrench, posture):
                     _pack_stage_head(self._stage, STAGE_HEAD_AT, i, 0, 0, res.flags, 0, 0, False, 0, 0,

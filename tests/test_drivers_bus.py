@@ -265,6 +265,22 @@ def test_frame_is_a_full_can_message():
         assert Frame(0x181, data).is_fd == Frame(0x181, data).bitrate_switch == (len(data) > 8)
 
 
+def test_frames_of_makes_the_frames_that_frame_makes():
+    """drivers.bus.frames_of sets every slot as Frame(frame_id, data) does (classic and FD)."""
+    from drivers.bus import Frame, frames_of
+
+    pairs = [(0x080, b""), (0x201, b"\x01\x02\x03\x04"), (0x300, bytes(range(64)))]
+    got = frames_of(iter(pairs))
+    assert len(got) == len(pairs)
+    for f, (fid, data) in zip(got, pairs):
+        ref = Frame(fid, data)
+        assert type(f) is Frame and f.data is data
+        for name in can.Message.__slots__:
+            if name != "__weakref__":
+                assert getattr(f, name) == getattr(ref, name), name
+    assert frames_of([]) == []
+
+
 def test_send_many_sends_a_batch_or_counts_each_failure():
     from drivers.bus import Frame
     from drivers.inproc import InProcessBus

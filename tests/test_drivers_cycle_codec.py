@@ -83,6 +83,19 @@ def test_a_good_cycle_applies_everything(rig):
     assert r.drive_state == (DriveState.ENABLED,) * N and r.rejected == r.missing == r.foreign == 0
 
 
+def test_finish_with_views_gives_the_collectors_arrays_and_the_same_replies(rig):
+    codec, col, drives, _ = rig
+    col.start_cycle(4)
+    for fid, data in drives.replies(4):
+        col.feed(fid, data)
+    v = col.finish(views=True)
+    assert v.q is col.q and v.dq is col.dq and v.f_int is col.f_int
+    c = col.finish()
+    assert c.q is not col.q and c.dq is not col.dq and c.f_int is not col.f_int
+    for a, b in zip(v, c):
+        assert (a.tobytes() == b.tobytes()) if isinstance(a, np.ndarray) else a == b
+
+
 def test_command_frames_round_trip(rig):
     codec, _, _, proto = rig
     tx = TxCounters()
