@@ -27,6 +27,8 @@ from __future__ import annotations
 import binascii
 from typing import Mapping, Sequence
 
+import numpy as np
+
 from drivers.e2e import _TABLE, crc8_init_for, crc16_init_for
 from hil.errors import CrcError, EncodeRangeError, FrameLengthError, ProtocolError
 
@@ -54,6 +56,28 @@ def _physical(dec: tuple, raw: int):
 
 
 _BYTE_TABLES: dict[tuple[int, bool], tuple[int, ...]] = {}
+_CRC8_TERMS: dict[tuple[int, int], tuple[int, ...]] = {}
+
+
+def _crc8_terms(after: int, width: int) -> tuple[int, ...]:
+    """The share of ``width`` (1 or 2) consecutive payload bytes in a frame's CRC-8, for every
+    value of them (little-endian), when ``after`` bytes follow the last of them. The CRC of
+    drivers.e2e is linear in its input (its table has T[a ^ b] = T[a] ^ T[b]), so a frame's CRC
+    is the XOR of such shares and its data ID's (``FrameCodec._crc8_of_raw``). Shared by every
+    generated codec of frames of one length."""
+    key = (after, width)
+    table = _CRC8_TERMS.get(key)
+    if table is None:
+        powers = [tuple(range(256))]  # T applied k times, k = 0, 1, ...
+        for _ in range(after + width):
+            powers.append(tuple(_TABLE[v] for v in powers[-1]))
+        last, first = powers[after + 1], powers[after + width]  # the last byte's, the first's
+        if width == 1:
+            table = last
+        else:  # x = lo | hi << 8: first[lo] ^ last[hi], built with numpy (a Python loop: ~30 ms)
+            table = tuple((np.array(last)[:, None] ^ np.array(first)[None, :]).ravel().tolist())
+        _CRC8_TERMS[key] = table
+    return table
 
 
 def _byte_table(shift: int, signed: bool) -> tuple[int, ...]:
@@ -214,6 +238,27 @@ class FrameCodec:
         return self._finish(raw, counter)
 
     # --- the compiled hot paths ------------------------------------------------------------------
+    def _crc8_of_raw(self, raw: str, ns: dict) -> str:
+        """Source of this frame's CRC-8 from ``raw``, the source of its payload as one
+        little-endian integer with a zero CRC byte: the XOR of the data ID's share (a constant)
+        and one table look-up per two payload bytes (_crc8_terms; tables into ``ns``). What
+        ``_crc_source`` gives, with half the look-ups and no bytes of the payload made
+        (~0.6k instructions less a 4-byte frame: the torque frames of a cycle)."""
+        if self.crc_bytes != 1:
+            raise AssertionError("CRC-16 frames use crc_hqx")
+        L = self.length
+        c = self._crc_init
+        for _ in range(L - 1):  # the data ID's share: the init through every payload byte
+            c = _TABLE[c]
+        terms = [str(c ^ 0xFF)]
+        for i in range(1, L, 2):
+            width = min(2, L - i)
+            name = f"_crc8_{L - i - width}_{width}"
+            ns[name] = _crc8_terms(L - i - width, width)
+            mask = f" & {(1 << 8 * width) - 1}" if i + width < L else ""  # (the top bytes need no mask)
+            terms.append(f"{name}[({raw} >> {8 * i}){mask}]")
+        return f"({' ^ '.join(terms)})"
+
     def _crc_source(self, byte: str) -> str:
         """Source of this frame's CRC, with ``byte(i)`` the source of payload byte i."""
         if self.crc_bytes == 2:
@@ -235,7 +280,9 @@ class FrameCodec:
         tables (:func:`_byte_table`); only any other takes its bits from the payload as one
         integer (``raw``), whose shifts and masks each make a new int (~3x the cost). A frame of
         up to 8 bytes (CRC-8) is first unpacked into one local a byte (``b0``, ``b1``...), which
-        the CRC is computed from; a longer one (CRC-16) is indexed."""
+        the CRC is computed from; a longer one (CRC-16) is indexed. (The CRC from the payload as
+        one integer, as the encoders have it (_crc8_of_raw), costs ~1.8k instructions more a
+        joint-state frame here: unpacking it and shifting a 64-bit integer.)"""
         p = prefix
         ns = {"_t": _TABLE, "_fb": int.from_bytes, "_crc16": binascii.crc_hqx}
         L = self.length
@@ -328,10 +375,10 @@ class FrameCodec:
                  "    except Exception:", "        ok = False",
                  "    if not ok:", "        return _slow(counter, values)"]
         L = self.length
-        body.append(f"    b = raw.to_bytes({L}, 'little')")
         if self.crc_bytes == 1:
-            body.append(f"    return (raw | {self._crc_source(lambda i: f'b[{i}]')}).to_bytes({L}, 'little')")
+            body.append(f"    return (raw | {self._crc8_of_raw('raw', ns)}).to_bytes({L}, 'little')")
         else:
+            body.append(f"    b = raw.to_bytes({L}, 'little')")
             body.append(f"    return (raw | _crc16(b[2:], {self._crc_init})).to_bytes({L}, 'little')")
         return self._build("encode_seq", "counter, values", body, ns)
 

@@ -205,11 +205,12 @@ class CycleCodec:
         out = []
         for j, ((fid, _encode, _mode_first), c) in enumerate(zip(self._tq, codecs)):
             L = c.length
-            body += [f"    counters[{fid}] = c{j}", f"    b = r{j}.to_bytes({L}, 'little')"]
+            body.append(f"    counters[{fid}] = c{j}")
             if c.crc_bytes == 1:
-                body.append(f"    d{j} = (r{j} | {c._crc_source(lambda i: f'b[{i}]')}).to_bytes({L}, 'little')")
+                body.append(f"    d{j} = (r{j} | {c._crc8_of_raw(f'r{j}', ns)}).to_bytes({L}, 'little')")
             else:
-                body.append(f"    d{j} = (r{j} | _crc16(b[2:], {c._crc_init})).to_bytes({L}, 'little')")
+                body += [f"    b = r{j}.to_bytes({L}, 'little')",
+                         f"    d{j} = (r{j} | _crc16(b[2:], {c._crc_init})).to_bytes({L}, 'little')"]
             out.append(f"({fid}, d{j})")
         body.append(f"    return [{', '.join(out)}]")
         return generate("command_batch", "tau, mode, counters", body, ns, "<command_batch>")

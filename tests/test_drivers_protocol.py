@@ -445,3 +445,19 @@ def test_compiled_encoder_is_the_reference_encoder(frame_id, counter, data):
         values = data.draw(st.lists(st.floats(-1, 1), min_size=0, max_size=n + 2).filter(lambda v: len(v) != n))
     for vs in (values, tuple(values)):
         assert _outcome(codec.encode_seq, counter, vs) == _outcome(codec._encode_checked, counter, vs)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from([2, 3, 4, 5, 6, 7, 8]), st.integers(0, 0x7FF), st.binary(min_size=8, max_size=8))
+def test_crc8_from_the_payload_as_one_integer_is_the_frames_crc(length, frame_id, payload):
+    """FrameCodec._crc8_of_raw (the encoders' CRC: the XOR of two-byte shares, the CRC being
+    linear) gives drivers.e2e.frame_crc for every length of a classic frame."""
+    from drivers.codec import FrameCodec
+    from drivers.e2e import crc8_init_for
+
+    codec = FrameCodec.__new__(FrameCodec)  # only what _crc8_of_raw reads
+    codec.crc_bytes, codec.length, codec._crc_init = 1, length, crc8_init_for(frame_id)
+    ns: dict = {}
+    expr = codec._crc8_of_raw("raw", ns)
+    data = b"\x00" + payload[:length - 1]
+    assert eval(expr, ns, {"raw": int.from_bytes(data, "little")}) == frame_crc(frame_id, data)
