@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.bus import BusHealth, BusState, Frame, SafeSender
+from drivers.bus import BusHealth, BusState, SafeSender, frames_of
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
@@ -105,6 +105,11 @@ _pack_stage_head = STAGE_HEAD.pack_into
 # a cycle instead of unpacking the named tuple and combining its four flags.
 _HEALTH_BITS = {Health(*h): HEALTH_STATE_FRESH * h[0] | HEALTH_FT_FRESH * h[1] | HEALTH_DRIVE_FAULT * h[2]
                 | HEALTH_BUS_ERROR * h[3] for h in itertools.product((False, True), repeat=4)}
+# Enum members the cycle tests, as module constants: a member looked up on its Enum class
+# (``TorqueMode.TORQUE``) costs ~850 instructions a time, a module constant ~50.
+_ERROR_ACTIVE, _DRIVE_FAULT = BusState.ERROR_ACTIVE, DriveState.FAULT
+_TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
+_new_tuple = tuple.__new__  # a named tuple made as a tuple is (its own __new__ is Python code)
 # The fields _static writes (the setpoint's, the wrench, the posture target), in its order.
 _STATIC = ("x0", "v0", "K", "B", "M", "wrench", "posture")
 _UNSET = object()  # in _static_cache: nothing written yet (None is a value a setpoint may hold)
@@ -175,6 +180,10 @@ class ControlLoop(OperatorMixin):
         self.collector = self.codec.collector(out=(self._buf.q, self._buf.dq, self._buf.f_int))
         self.tx = TxCounters()
         self.sender = SafeSender(bus)
+        # The bus's ways to read what is waiting, looked up once (_receive): the in-process bus's
+        # drain (every waiting frame in one call) and recv_nowait, or recv without a wait.
+        self._drain = getattr(bus, "drain", None)
+        self._recv_nowait = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
         self.bus_health = BusHealth()
         self.q = np.zeros(n)
         self.dq = np.zeros(n)
@@ -199,7 +208,7 @@ class ControlLoop(OperatorMixin):
         self._foreign_version = False  # a heartbeat with another protocol version was seen
         self._last_setpoint_cycle = 0
         self._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
-        self._last_x = np.zeros(self.model.task_dim)
+        self._last_x: list[float] = [0.0] * self.model.task_dim  # the last finite x (a list: see cycle)
         self.events: list[dict] = []  # faults and command results, newest last (bounded)
         self.rt_report: rt.RtReport | None = None
         self._prepared = False
@@ -227,7 +236,7 @@ class ControlLoop(OperatorMixin):
         bytes, as ``CycleCodec.to_message``), as one batch; returns the clock after the last one
         [ns], which is also the time the recorder gets for them (one clock read per batch: in
         User-Mode Linux, where the vcan tests run, every clock read is a system call of 10-35 us)."""
-        oks = self.sender.send_many([Frame(fid, data) for fid, data in frames])
+        oks = self.sender.send_many(frames_of(frames))
         t_ns = time.monotonic_ns()
         if self.recorder is None:
             return t_ns
@@ -324,12 +333,13 @@ class ControlLoop(OperatorMixin):
     def _receive(self, deadline_ns: int) -> None:
         """Feed replies to the collector: with the embedded target, what it sent in its turn;
         on a real bus, until every reply is in or ``deadline_ns``."""
-        bus, take_all = self.bus, self._take_all
-        nowait = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
-        if self.embedded is not None:
-            drain = getattr(bus, "drain", None)
-            # the in-process bus: every waiting frame in one call; else one at a time
-            take_all(drain() if drain is not None else list(iter(nowait, None)))
+        bus, take_all, drain = self.bus, self._take_all, self._drain
+        if self.embedded is not None and drain is not None:
+            take_all(drain())  # the in-process bus: every waiting frame in one call
+            return
+        nowait = self._recv_nowait
+        if self.embedded is not None:  # one at a time
+            take_all(list(iter(nowait, None)))
             return
         col = self.collector
         while not col.complete:
@@ -357,7 +367,9 @@ class ControlLoop(OperatorMixin):
         else:
             t_served = t_sync
         self._receive(t_sync + timeout_ns)
-        r = self.collector.finish()
+        # q, dq and F_int as the collector's arrays (the record's, see __init__): the cycle is done
+        # with them before the next one feeds the collector
+        r = self.collector.finish(views=True)
         self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
         for hb in r.heartbeats:
             # At start-up check_protocol_versions refuses such drives; a drive swapped while
@@ -417,8 +429,7 @@ class ControlLoop(OperatorMixin):
             wrench, posture = smoother.wrench, smoother.posture_args(q)
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
-            for fid, data in self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx):
-                Frame(fid, data)
+            frames_of(self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx))
             if self.recorder is not None:
                 if self._staged(terms, sp, res.tau, law, wrench, posture):
                     _pack_stage_head(self._stage, STAGE_HEAD_AT, i, 0, 0, res.flags, 0, 0, False, 0, 0,
@@ -450,9 +461,10 @@ class ControlLoop(OperatorMixin):
         rejected, missing = r.rejected, r.missing
         self.rejected_frames += rejected
         self.missing_frames += missing
-        bus_error = self.sender.tripped or self.bus_health.state is not BusState.ERROR_ACTIVE
-        drive_fault = self._foreign_version or DriveState.FAULT in r.drive_state
-        health = Health(all(r.joint_fresh), r.ft_fresh, drive_fault, bus_error)
+        bus_error = self.sender.tripped or self.bus_health.state is not _ERROR_ACTIVE
+        drive_fault = self._foreign_version or _DRIVE_FAULT in r.drive_state
+        # (made as a tuple is: Health(...) runs the named tuple's Python __new__, ~1.5k instructions more)
+        health = _new_tuple(Health, (all(r.joint_fresh), r.ft_fresh, drive_fault, bus_error))
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
         t_setpoints = time.monotonic_ns() if timed else 0
@@ -467,7 +479,7 @@ class ControlLoop(OperatorMixin):
         flags = res.flags
         for fault, reason in res.new_faults:
             self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}")
-        mode = TorqueMode.TORQUE if res.torque_on else TorqueMode.OFF
+        mode = _TORQUE if res.torque_on else _TORQUE_OFF
         out = self.codec.command_frames(res.tau, mode, self.tx)
         if res.disable:
             out = [*out, self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)]
@@ -475,9 +487,11 @@ class ControlLoop(OperatorMixin):
         if self._setpoints_to_log:
             self._log_setpoints()
         self._t_end = t_end
-        x = terms.x
-        if math.isfinite(x.dot(x)) or np.isfinite(x).all():  # x·x finite: every x is (cheap test first)
-            self._last_x = x.copy()  # (x may be the record's, rewritten next cycle)
+        # The last finite end-point, as floats (x may be the record's, rewritten next cycle): one
+        # tolist serves the test and the copy (~4k instructions less than x.dot(x) and x.copy()).
+        x = terms.x.tolist()
+        if math.isfinite(sum(x)) or all(map(math.isfinite, x)):  # a finite sum: every x is (cheap test first)
+            self._last_x = x
         self._last_health = health
         overrun = t_end > t_start_ns + self.period_ns
         if overrun:
@@ -529,7 +543,7 @@ class ControlLoop(OperatorMixin):
             publish = getattr(self.setpoints, "publish_state", None)
             if publish is not None:
                 publish({"cycle": k, "t_ns": t_start_ns + self.wall_offset_ns, "q": self.q.tolist(),
-                         "dq": self.dq.tolist(), "x": terms.x.tolist(), "x0": sp.x0.tolist(),
+                         "dq": self.dq.tolist(), "x": x, "x0": sp.x0.tolist(),
                          "f_int": self.f_int.tolist(), "tau": res.tau.tolist(),
                          "stop_category": res.category, "fault_flags": int(flags)})
 
