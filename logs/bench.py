@@ -65,8 +65,9 @@ def _ring_holding(data: bytes) -> int:
     return fd
 
 
-def bench_writer(cycles: int = 5000, tmp: Path | None = None) -> dict:
-    spec = SyntheticSpec(duration_s=cycles / 1000.0, pulses=())
+def bench_writer(cycles: int = 5000, tmp: Path | None = None, n_joints: int = 2) -> dict:
+    """Our writer against the raw mcap Writer on the same records (synthetic, ``n_joints``)."""
+    spec = SyntheticSpec(duration_s=cycles / 1000.0, pulses=(), n_joints=n_joints)
     data, n_msgs = _handoff_bytes(spec)
     with tempfile.TemporaryDirectory(dir=tmp) as d:
         ours = Path(d) / "ours.mcap"
