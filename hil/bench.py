@@ -790,6 +790,21 @@ def raw_latencies(samples: int, cpu: int | None, dma_latency_us: int) -> np.ndar
     return np.array([(t - t_pub[i]) / 1e3 for i, (t, _) in enumerate(got)])
 
 
+SUPERSEDED_MAX = 0.10  # of the setpoints published; more: the loop did not poll every period
+
+
+def check_superseded(superseded: int, published: int) -> None:
+    """Setpoints 10-20 ms apart are overtaken by the next one in the same poll only when the loop
+    stopped polling for that long. Past SUPERSEDED_MAX of them, the loop was not running as a
+    loop (stalled, or starved by another real-time thread on its CPU: once, all but one of 600
+    came in one poll and the "p99" was one 77 s sample), so there is no latency figure."""
+    if superseded > SUPERSEDED_MAX * published:
+        raise BenchUnavailable(
+            f"setpoint latency: {superseded} of {published} setpoints were overtaken by the next one "
+            f"in the same poll (more than {SUPERSEDED_MAX:.0%}): the loop did not poll every period "
+            "(stalled, or another real-time thread held its CPU); no latency figure from this run")
+
+
 def setpoint_latency(samples: int, tmp: Path) -> dict:
     """Publish → first torque frame of the first cycle that takes the setpoint (2-link, 1 kHz,
     recorder on). A bus analyser (one more bus on the loop's in-process channel) stamps the frames;
@@ -886,6 +901,7 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
         if all(len(t) == proto.n_joints for t in tau):
             step, before = np.abs(tau[2] - tau[1]).max(), np.abs(tau[1] - tau[0]).max()
             confirmed += bool(step > 2.0 * before)
+    check_superseded(superseded, samples)
     period_us = 1e6 / cfg.loop.rate_hz
     lat_a, gaps_a = np.array(lat), np.array(gaps)
     # A sample whose cycle came more than 1.5 periods after the one before waited through a stall

@@ -256,3 +256,10 @@ def test_a_stall_makes_setpoints_wait_for_the_cpu():
     d = np.array([50.0])
     assert np.percentile(bench.ideal_setpoint_latency(stalled, d), 99) > np.percentile(
         bench.ideal_setpoint_latency(quiet, d), 99) + 2000
+
+
+def test_setpoint_latency_refuses_a_run_whose_loop_did_not_poll():
+    """A starved loop takes most setpoints in one poll: no figure, a reason instead."""
+    bench.check_superseded(10, 1500)  # a few stalls: the figure stands
+    with pytest.raises(bench.BenchUnavailable, match="599 of 600 setpoints were overtaken"):
+        bench.check_superseded(599, 600)
