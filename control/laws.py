@@ -51,6 +51,17 @@ class StiffnessTerms(NamedTuple):
 
 FrictionModel = Callable[[np.ndarray], np.ndarray]
 _new_tuple = tuple.__new__  # a named tuple made as a tuple is (its own __new__ is Python code)
+_ZEROS: dict[int, np.ndarray] = {}
+
+
+def _zeros(n: int) -> np.ndarray:
+    """A read-only (n,) array of zeros, one per n, shared by every call: tau_friction without a
+    friction model (~1.9k instructions a cycle less than np.zeros)."""
+    z = _ZEROS.get(n)
+    if z is None:
+        z = _ZEROS[n] = np.zeros(n)
+        z.setflags(write=False)
+    return z
 
 
 def stiffness_damping(
@@ -98,7 +109,7 @@ def stiffness_damping(
         tau_g.fill(0.0)
     np.add(tau_imp, tau_g, out=tau)
     if friction is None:
-        tau_f = np.zeros(model.nv)
+        tau_f = _zeros(model.nv)
     else:
         tau_f = np.asarray(friction(dq), dtype=float)
         np.add(tau, tau_f, out=tau)

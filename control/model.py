@@ -178,18 +178,22 @@ class RobotModel:
         rounding (~1e-16: Pinocchio forms the frame Jacobian by another route).
 
         out: with drift=False, (x, v) float64 C-contiguous arrays of shape (m,) to write L(θ) and
-        J ω into (the same bits as without; the returned x and v are those arrays)."""
+        J ω into (the same bits as without; the returned x and v are those arrays, and R is then
+        a read-only live view into Data, rewritten by the next kinematics pass, not a copy)."""
         m, d, fid = self.pin_model, self.data, self.tip_id
         if not drift:
             pin.computeJointJacobians(m, d, q)
             pin.updateFramePlacement(m, d, fid)
             J = pin.getFrameJacobian(m, d, fid, _LWA)
             if self._all_rows:  # SPATIAL, inline (_select_rows, _pose): the 7-DOF cycle's case
-                R = self._R.copy()  # (a live view into Data otherwise)
+                R = self._R
                 if out is None:
+                    R = R.copy()  # (a live view into Data otherwise)
                     return Kinematics(np.concatenate((self._p, pin.log3(R))), J, J.dot(dq), None, R)
                 x, v = out
                 np.concatenate((self._p, pin.log3(R)), out=x)
+                # R: the read-only live view, valid until the next Pinocchio pass on this model
+                # (the law uses it at once; ~2.7k instructions less than a copy)
                 return _new_tuple(Kinematics, (x, J, J.dot(dq, out=v), None, R))  # (~1.5k instructions less)
             J = self._select_rows(J)
             if out is None:
