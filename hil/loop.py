@@ -507,14 +507,10 @@ class ControlLoop(OperatorMixin):
         if k % STATS_TRIM_EVERY == 0:
             self._trim_stats()
         if timed:
-            ph = self.phase_ns
-            ph.append(t_sync - t_wake)
-            ph.append(t_served - t_sync)
-            ph.append(t_decoded - t_served)
-            ph.append(t_setpoints - t_decoded)
-            ph.append(t_law - t_setpoints)
-            ph.append(t_safety - t_law)
-            ph.append(t_end - t_safety)
+            # One extend of a tuple, in PHASES order (~4k instructions less than 7 appends)
+            self.phase_ns.extend((t_sync - t_wake, t_served - t_sync, t_decoded - t_served,
+                                  t_setpoints - t_decoded, t_law - t_setpoints, t_safety - t_law,
+                                  t_end - t_safety))
         if self.recorder is not None:
             t_record = time.monotonic_ns() if timed else 0
             if rejected > 65535:
