@@ -80,6 +80,44 @@ class SafetyResult(NamedTuple):
     category: int  # active stop category, -1 when none
 
 
+def _range_and_limits(q: list, tau: list, tau_prev: list, bounds: tuple) -> tuple:
+    """(joint, (limited, rated, clamped, stepped)): the first joint whose q is outside its range
+    (-1 for none; NaN is never outside, as with q < qmin); ``tau`` clamped to the limit, and the
+    clamped torque with its change from ``tau_prev`` held to the rate limit. bounds: per joint
+    (j, qmin, qmax, limit, -limit, rate, -rate). Per joint, on floats, what
+    np.minimum(np.maximum(x, -lim), lim) does to each element (limits are > 0; NaN passes through
+    and counts as limited, as NaN != NaN there), the same bits as the dozen ufunc calls on (n,)
+    arrays it replaces, in half the time."""
+    joint = -1
+    limited = rated = False
+    clamped, stepped = [], []
+    # (The clamp and the rate limit are the same test written twice on purpose: a helper for
+    # them would be two calls a joint, 14 a cycle for 7 joints, in the cycle's hottest loop.)
+    for v, t, p, (j, lo, hi, lim, neg_lim, r, neg_r) in zip(q, tau, tau_prev, bounds):
+        if (v < lo or v > hi) and joint < 0:
+            joint = j
+        if t > lim:
+            c, limited = lim, True
+        elif t < neg_lim:
+            c, limited = neg_lim, True
+        else:
+            c = t
+            if t != t:
+                limited = True
+        d = c - p
+        if d > r:
+            s, rated = r, True
+        elif d < neg_r:
+            s, rated = neg_r, True
+        else:
+            s = d
+            if d != d:
+                rated = True
+        clamped.append(c)
+        stepped.append(p + s)
+    return joint, (limited, rated, clamped, stepped)
+
+
 class SafetyStage:
     def __init__(self, spec: SafetySpec, dt_s: float):
         self.spec, self.dt = spec, dt_s
@@ -106,8 +144,9 @@ class SafetyStage:
         self.qmax = np.array(spec.joint_max_rad)
         self.D = np.array(spec.hold_damping_nm_s)
         self._zeros = np.zeros_like(self.limit)
-        self._limit_rate = tuple((lim, -lim, r, -r) for lim, r in zip(self.limit.tolist(), self.rate.tolist()))
-        self._joint_range = tuple((j, lo, hi) for j, (lo, hi) in enumerate(zip(self.qmin.tolist(), self.qmax.tolist())))
+        # per joint: (j, qmin, qmax, limit, -limit, rate, -rate), for _range_and_limits
+        self._joint_bounds = tuple((j, lo, hi, lim, -lim, r, -r) for j, (lo, hi, lim, r) in enumerate(
+            zip(self.qmin.tolist(), self.qmax.tolist(), self.limit.tolist(), self.rate.tolist())))
 
     # --- commands ------------------------------------------------------------------------------
     @property
@@ -206,15 +245,14 @@ class SafetyStage:
         state_fresh, ft_fresh, drive_fault, bus_error = health
         bad_state = self._bad_state = 0 if state_fresh else self._bad_state + 1
         bad_ft = self._bad_ft = 0 if ft_fresh else self._bad_ft + 1
-        joint = -1  # the first joint outside its range (NaN is never outside, as with q < qmin)
-        for v, (j, lo, hi) in zip(q.tolist(), self._joint_range):
-            if v < lo or v > hi:
-                joint = j
-                break
-        # A finite sum means every τ is finite; only NaN, inf or an overflow of the sum takes the
-        # element-wise test. The list is the one the limits below go through when the law's torque
-        # is sent (~3k instructions less for 7 joints than math.isfinite(tau_law.dot(tau_law))).
+        # One pass over the joints: the first one outside its range, and the law's torque through
+        # the limits, used below when it is the torque sent (nearly every cycle; a stop category's
+        # torque takes a pass of its own). ~2k instructions less than a loop for each.
         tau_list = tau_law.tolist()
+        q_list = q.tolist()
+        joint, law_limits = _range_and_limits(q_list, tau_list, self._tau_prev_list, self._joint_bounds)
+        # A finite sum means every τ is finite; only NaN, inf or an overflow of the sum takes the
+        # element-wise test (~3k instructions less for 7 joints than math.isfinite(tau_law.dot(tau_law))).
         finite = math.isfinite(sum(tau_list)) or bool(np.isfinite(tau_law).all())
         stale = spec.stale_cycles
         if bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or joint >= 0 or not finite:
@@ -228,6 +266,7 @@ class SafetyStage:
         torque_on = self.enabled
         if category < 0:  # no latched fault (nearly every cycle)
             tau = tau_law if torque_on else self._zeros
+            limits = law_limits
         elif category == StopCategory.TORQUE_OFF:
             tau, torque_on = self._zeros, False
         elif category == StopCategory.RAMP_DOWN:
@@ -235,12 +274,12 @@ class SafetyStage:
                 self._ramp_from, self._ramp_t = self._tau_prev.copy(), 0.0
             self._ramp_t += self.dt
             frac = max(0.0, 1.0 - self._ramp_t / spec.ramp_time_s)
-            tau, tau_list = self._ramp_from * frac, None
+            tau, limits = self._ramp_from * frac, None
             torque_on = frac > 0.0
         else:  # StopCategory.HOLD
             g = tau_gravity if np.isfinite(tau_gravity).all() else self._zeros
             v = dq if np.isfinite(dq).all() else self._zeros
-            tau, tau_list = g - self.D * v, None
+            tau, limits = g - self.D * v, None
         if not torque_on:
             tau = self._zeros.copy()
             prev_list = [0.0] * len(tau)
@@ -248,34 +287,9 @@ class SafetyStage:
                 disable, self._disabled_sent = True, True
         else:
             self._disabled_sent = False
-            # Clamp to the limit, then the change to the rate limit: per joint, on floats,
-            # what np.minimum(np.maximum(x, -lim), lim) does to each element (limits are > 0;
-            # NaN passes through and counts as limited, as NaN != NaN there), the same bits as
-            # the dozen ufunc calls on (n,) arrays it replaces, in half the time.
-            limited = rated = False
-            clamped, stepped = [], []
-            if tau_list is None:  # (a stop category's torque, not the law's)
-                tau_list = tau.tolist()
-            for t, p, (lim, neg_lim, r, neg_r) in zip(tau_list, self._tau_prev_list, self._limit_rate):
-                if t > lim:
-                    c, limited = lim, True
-                elif t < neg_lim:
-                    c, limited = neg_lim, True
-                else:
-                    c = t
-                    if t != t:
-                        limited = True
-                d = c - p
-                if d > r:
-                    s, rated = r, True
-                elif d < neg_r:
-                    s, rated = neg_r, True
-                else:
-                    s = d
-                    if d != d:
-                        rated = True
-                clamped.append(c)
-                stepped.append(p + s)
+            if limits is None:  # (a stop category's torque, not the law's)
+                limits = _range_and_limits(q_list, tau.tolist(), self._tau_prev_list, self._joint_bounds)[1]
+            limited, rated, clamped, stepped = limits
             if limited:
                 flags |= TORQUE_LIMITED
             if rated and category != StopCategory.RAMP_DOWN:
