@@ -25,6 +25,7 @@ import numpy as np
 from hil.config import Config, load_config
 from hil.controller import safety_spec
 from hil.errors import BusLoadError, ConfigError
+from hil.operator import SOURCE_DAEMON
 from hil.sdnotify import Notifier
 from hil.service import Service, check_bus_budget
 
@@ -92,7 +93,7 @@ class Daemon:
             self.notifier.reloading()
             ok, message = reload_config(self.service, self.path)
             (log.info if ok else log.error)("SIGHUP: %s", message)
-            loop._event(2 if ok else 4, "reload", message, "hil.daemon")
+            loop._event(2 if ok else 4, "reload", message, SOURCE_DAEMON)
             self.notifier.ready(self.status_line(loop))
         return self.stop_requested
 

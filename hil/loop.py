@@ -42,7 +42,7 @@ from hil import rt
 from hil.config import Config
 from hil.controller import LAWS, Controller
 from hil.errors import LogError, StartupError
-from hil.operator import OperatorMixin
+from hil.operator import SOURCE_SAFETY, OperatorMixin
 from hil.safety import FAULT_NAMES, Health
 from hil.setpoint import Smoother
 from logs.recorder import Recorder
@@ -377,7 +377,7 @@ class ControlLoop(OperatorMixin):
             if hb.protocol_version != PROTOCOL_VERSION and not self._foreign_version:
                 self._foreign_version = True
                 self._event(4, "drive_fault", f"joint {hb.joint + 1} drive now speaks protocol version "
-                            f"{hb.protocol_version}; this controller speaks {PROTOCOL_VERSION}")
+                            f"{hb.protocol_version}; this controller speaks {PROTOCOL_VERSION}", SOURCE_SAFETY)
         return r, t_sync, t_served
 
     # --- start-up and shut-down ----------------------------------------------------------------
@@ -478,7 +478,8 @@ class ControlLoop(OperatorMixin):
         t_safety = time.monotonic_ns() if timed else 0
         flags = res.flags
         for fault, reason in res.new_faults:
-            self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}")
+            self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}",
+                        SOURCE_SAFETY)
         mode = _TORQUE if res.torque_on else _TORQUE_OFF
         out = self.codec.command_frames(res.tau, mode, self.tx)
         if res.disable:

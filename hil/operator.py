@@ -20,9 +20,8 @@ from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET, log_mess
 
 RESET_TIMEOUT_CYCLES = 200  # a reset_fault waits this long for the drives to leave FAULT
 # An event's source: the ``name`` of its /hil/log record (Foxglove: the component that produced
-# it). A fault's kind is its name (stale_state, drive_fault...): the safety stage's, which latches it.
-SOURCE_LOOP, SOURCE_SAFETY, SOURCE_OPERATOR = "hil.loop", "hil.safety", "hil.operator"
-_FAULT_KINDS = frozenset(FAULT_NAMES.values())
+# it). A latched fault (stale_state, drive_fault...) is the safety stage's.
+SOURCE_SAFETY, SOURCE_OPERATOR, SOURCE_DAEMON = "hil.safety", "hil.operator", "hil.daemon"
 
 
 class OperatorMixin:
@@ -48,20 +47,19 @@ class OperatorMixin:
                         "while V0 != 0: holding the last pose", SOURCE_OPERATOR)
 
     # --- commands and events ------------------------------------------------------------------
-    def _event(self, level: int, kind: str, text: str, source: str | None = None) -> None:
+    def _event(self, level: int, kind: str, text: str, source: str) -> None:
         """Record (/hil/log), keep (``events``) and publish (``hil/<robot>/events``) an event.
 
         level: foxglove.Log's (2 INFO, 3 WARNING, 4 ERROR); kind: a word for machines, the
         message's prefix ("stale_state: ..."); source: the component, the record's ``name``
-        (default: hil.safety for a fault's kind, hil.loop otherwise)."""
+        (SOURCE_SAFETY, SOURCE_OPERATOR, SOURCE_DAEMON)."""
         t = time.time_ns()
-        name = source or (SOURCE_SAFETY if kind in _FAULT_KINDS else SOURCE_LOOP)
         message = log_message(kind, text)
-        ev = {"t_ns": t, "level": level, "name": name, "kind": kind, "message": message, "cycle": self.cycles}
+        ev = {"t_ns": t, "level": level, "name": source, "kind": kind, "message": message, "cycle": self.cycles}
         self.events.append(ev)
         del self.events[:-100]
         if self.recorder is not None:
-            self.recorder.event(t, level, name, message)
+            self.recorder.event(t, level, source, message)
         publish = getattr(self.setpoints, "publish_event", None)
         if publish is not None:
             publish(ev)

@@ -306,8 +306,7 @@ class McapSink:
                            "dlc": dlc, "data": data})
         if frames:
             self._add(TOPIC_CAN, frames[0]["t_ns"], {"cycle": self.last_cycle, "frames": frames})
-            self.seg.counts["frames"] += len(frames)
-            self.counts["frames"] += len(frames)
+            self._count("frames", len(frames))
 
     def on_cycle_frames(self, payload) -> None:
         """The ring's combined record: the cycle, then its frames (see logs.schema)."""
@@ -319,9 +318,9 @@ class McapSink:
         if nf:
             self.on_frames(mv[len(mv) - nf:])
 
-    def _count(self, key: str) -> None:
-        self.seg.counts[key] += 1
-        self.counts[key] += 1
+    def _count(self, key: str, n: int = 1) -> None:
+        self.seg.counts[key] += n
+        self.counts[key] += n
 
     def on_setpoint(self, payload: bytes) -> None:
         rec = json.loads(payload)

@@ -63,10 +63,10 @@ class _Loop(OperatorMixin):
 
 def test_an_event_names_its_component_and_carries_its_kind():
     loop = _Loop()
-    loop._event(4, "stale_state", "no valid joint state for 5 cycles; stop category 1")  # the safety stage's
+    loop._event(4, "stale_state", "no valid joint state for 5 cycles; stop category 1", "hil.safety")
     loop._event(3, "setpoint_refused", "K must be symmetric", "hil.operator")
     loop._event(2, "enable", "drives enabled", "hil.operator")
-    loop._event(3, "overrun_burst", "10 overruns in a row")  # any other kind: the loop's own
+    loop._event(3, "overrun_burst", "10 overruns in a row", "hil.loop")
     assert loop.recorder.events == [
         (4, "hil.safety", "stale_state: no valid joint state for 5 cycles; stop category 1"),
         (3, "hil.operator", "setpoint_refused: K must be symmetric"),
