@@ -14,11 +14,12 @@ Python callback thread competes for the GIL), records leave through the non-bloc
 
 The cycle record is built where its parts are made, in one staged ring record (``_stage``):
 the reply collector writes q, dq and F_int into its values, the stiffness law its terms, the
-safety stage the limited torque, and every frame sent or received is packed after them as it
-goes; the hand-off after the torques packs the header and the timing and hands the whole
-record over, one copy into the ring. Another law (inertia shaping), a failed law, or a cycle
-with more frames than the stage holds goes as parts (values joined, frames joined): the same
-bytes (tests/test_recorder_pack.py).
+safety stage the limited torque, and every batch of frames sent or received is packed after
+them as it goes (one frame group a batch, by a function generated for the batch's ids, lengths
+and flags: ``_frame_logger``); the hand-off after the torques packs the header and the timing
+and hands the whole record over, one copy into the ring. Another law (inertia shaping), a
+failed law, or a cycle with more frames than the stage holds goes as parts (values joined,
+frames joined): the same bytes (tests/test_recorder_pack.py).
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ import can
 import numpy as np
 
 from drivers.bus import BusHealth, BusState, SafeSender, frames_of
+from drivers.codec import generate
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
@@ -49,7 +51,6 @@ from logs.recorder import Recorder
 from logs.schema import (
     FRAME_FD,
     CYCLE_FRAMES_HEADER,
-    FRAME_HEADER,
     FRAME_REJECTED,
     FRAME_TX,
     HEALTH_BUS_ERROR,
@@ -66,6 +67,8 @@ from logs.schema import (
     STAGE_VALUES_AT,
     CycleBuffer,
     CycleLayout,
+    frame_table,
+    pack_frames,
 )
 
 STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
@@ -76,28 +79,50 @@ _TWO_F8 = struct.Struct("<dd")
 
 
 FRAMES_BYTES = 64 << 10  # room for a cycle's logged frames in the stage (~2900 classic; more spill)
-_FRAME_MAX = 64  # longest payload of a CAN (FD) frame
-_FRAME_ROOM = FRAME_HEADER.size + _FRAME_MAX  # the most one logged frame takes
+# Frame loggers (_frame_logger) compiled in a run at most: a cycle's batches are a few shapes (SYNC,
+# the replies with or without a heartbeat, the torques), while a node sending frames of ever new
+# ids or lengths would otherwise have one compiled (~0.2 ms) a batch; past this, new shapes take
+# the general packing. And a batch of more frames than this is not compiled (one argument a frame).
+LOGGERS_COMPILED = 32
+LOGGER_FRAMES_MAX = 64
 
 
-def _frame_packers() -> tuple:
-    """One ``pack_into`` per payload length 0..64 for a logged CAN frame: header and data in one
-    call, the bytes of ``Recorder.pack_frame`` (checked here)."""
-    out = []
-    for n in range(_FRAME_MAX + 1):
-        s = struct.Struct(FRAME_HEADER.format + f"{n}s")
-        data = bytes(range(n))
-        buf = bytearray(s.size)
-        s.pack_into(buf, 0, 123456789, 0x181, 3, n, data)
-        if bytes(buf) != Recorder.pack_frame(123456789, 0x181, 3, data):
-            raise LogError("hil.loop's frame packing differs from Recorder.pack_frame")
-        out.append(s.pack_into)
-    return tuple(out)
+def _frame_logger(received: bool, ids: tuple, flags: tuple, lengths: tuple):
+    """A generated function that logs a batch of frames of these ids, flags and payload lengths
+    as one frame group (logs.schema FRAME_GROUP) into a staged record: the checks that the batch
+    is of this shape (one comparison a field, on locals and constants) and one ``pack_into`` of
+    the time, the group's table (packed here, once) and the payloads. Per frame that is a
+    fraction of packing each frame's header (~1.4k instructions a ``pack_into``): a batch repeats
+    its shape every cycle.
+
+    ``received``: ``log(stage, off, fend, msgs)`` for received messages of one timestamp object
+    (what ``_log_received`` sees: one batch as the in-process bus stamps it, one frame on a real
+    bus), the time from it; else ``log(stage, off, fend, t, frames)`` for sent ``(id, data)``
+    pairs at wall time ``t``. Returns the offset after the group, or 0 (nothing written) when
+    the batch is not of this shape or does not fit before ``fend``."""
+    n = len(ids)
+    table = frame_table(ids, flags, lengths)
+    packer = struct.Struct(f"<q{len(table)}s" + "".join(f"{k}s" for k in lengths))
+    if received:
+        unpack, args = ", ".join(f"m{j}" for j in range(n)), "stage, off, fend, msgs"
+        t = "int(ts * 1e9) if ts else time_ns()"
+        checks = [f"m{j}.arbitration_id != {fid}" for j, fid in enumerate(ids)]
+        checks += [f"{'not ' if fl & FRAME_FD else ''}m{j}.is_fd" for j, fl in enumerate(flags)]
+        checks += [f"m{j}.timestamp is not ts" for j in range(1, n)]
+        checks += [f"len(d{j} := m{j}.data) != {k}" for j, k in enumerate(lengths)]
+        body = ["    try:", f"        {unpack}, = msgs", "    except ValueError:", "        return 0",
+                "    ts = m0.timestamp"]
+    else:
+        unpack, args, t = ", ".join(f"(i{j}, d{j})" for j in range(n)), "stage, off, fend, t, frames", "t"
+        checks = [f"i{j} != {fid}" for j, fid in enumerate(ids)] + [f"len(d{j}) != {k}" for j, k in enumerate(lengths)]
+        body = ["    try:", f"        {unpack}, = frames", "    except ValueError:", "        return 0"]
+    body += [f"    if {' or '.join(checks)}:", "        return 0",
+             f"    end = off + {packer.size}", "    if end > fend:", "        return 0",
+             f"    pack(stage, off, {t}, table, {', '.join(f'd{j}' for j in range(n))})", "    return end"]
+    ns = {"pack": packer.pack_into, "table": table, "time_ns": time.time_ns}
+    return generate("log_frames", args, body, ns, f"<frame logger {'rx' if received else 'tx'} {n}>")
 
 
-_FRAME_PACK_INTO = _frame_packers()
-_TX_FLAGS = tuple(FRAME_TX | (FRAME_FD if n > 8 else 0) for n in range(_FRAME_MAX + 1))
-_HS = FRAME_HEADER.size
 # Bound once: a method of an imported object is looked up as an attribute (not as a method) at
 # each call, which makes a new bound method each time.
 _pack_stage_head = STAGE_HEAD.pack_into
@@ -158,8 +183,9 @@ class ControlLoop(OperatorMixin):
         # The cycle's ring record, staged where its parts are made (logs.schema STAGE_*): the
         # header, then the values (a CycleBuffer: the collector writes q, dq and F_int there,
         # the stiffness law its terms, _static the setpoint's values when they change), then
-        # the logged frames (FRAME_HEADER + data each, packed as they are sent and received, up
-        # to _foff; past the stage's room into _spill). The hand-off packs the cycle header and
+        # the logged frames (a frame group a batch sent or received, logs.schema FRAME_GROUP,
+        # packed as it goes by a logger generated for the batch's shape, _frame_logger; up to
+        # _foff, past the stage's room into _spill). The hand-off packs the cycle header and
         # the timing (the kind byte is written here, the record's sizes when the frames' length
         # changes: _stage_sizes), copies the limited torque and hands the whole record over: one
         # copy.
@@ -170,6 +196,12 @@ class ControlLoop(OperatorMixin):
         self._fbase = self._foff = STAGE_VALUES_AT + self._record_bytes
         self._fend = len(self._stage)
         self._spill: list[bytes] = []
+        # The frame loggers (_frame_logger) in use, sent and received, by a batch's first id (the
+        # shape a batch starting with it had last: the cycle's batches each start with their
+        # own), and every one compiled, by shape (_learn).
+        self._tx_loggers: dict[int, object] = {}
+        self._rx_loggers: dict[int, object] = {}
+        self._loggers: dict[tuple, object] = {}
         # the record's length field without the frames (logs.schema CYCLE_FRAMES_HEADER)
         self._len0 = CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size + self._record_bytes
         self._stage_sizes(self._fbase)  # (the record as handed over: _record, see _stage_sizes)
@@ -238,37 +270,46 @@ class ControlLoop(OperatorMixin):
         User-Mode Linux, where the vcan tests run, every clock read is a system call of 10-35 us)."""
         oks = self.sender.send_many(frames_of(frames))
         t_ns = time.monotonic_ns()
-        if self.recorder is None:
+        if self.recorder is None or not frames:
             return t_ns
         t = t_ns + self.wall_offset_ns
-        off = self._foff
-        if oks is None and off + _FRAME_ROOM * len(frames) <= self._fend and not self._spill:
-            # Every frame handed to the bus, room in the stage: each packed in place.
-            st, pack, tx = self._stage, _FRAME_PACK_INTO, _TX_FLAGS
-            try:
-                for fid, data in frames:
-                    n = len(data)
-                    pack[n](st, off, t, fid, tx[n], n, data)
-                    off += _HS + n
-            except IndexError:  # a payload longer than 64 bytes (not CAN): the general packing
-                pass
-            else:
-                self._foff = off
-                return t_ns
-        for (fid, data), ok in zip(frames, oks or (True,) * len(frames)):
-            self._log_frame(Recorder.pack_frame(t, fid, FRAME_TX | (FRAME_FD if len(data) > 8 else 0)
-                                                | (0 if ok else FRAME_REJECTED), data))
+        if oks is None and not self._spill:  # every frame handed to the bus: its logger, if it has one
+            log = self._tx_loggers.get(frames[0][0])
+            if log is not None:
+                end = log(self._stage, self._foff, self._fend, t, frames)
+                if end:
+                    self._foff = end
+                    return t_ns
+        ids = tuple(fid for fid, _data in frames)
+        payloads = [data for _fid, data in frames]
+        flags = tuple(FRAME_TX | (FRAME_FD if len(data) > 8 else 0) | (0 if ok else FRAME_REJECTED)
+                      for data, ok in zip(payloads, oks or (True,) * len(frames)))
+        self._log_bytes(pack_frames(t, ids, flags, payloads))
+        if oks is None:
+            self._learn(self._tx_loggers, False, ids, flags, tuple(map(len, payloads)))
         return t_ns
 
-    def _log_frame(self, rec: bytes) -> None:
-        """One packed frame into the cycle's record: into the stage while it has room, then
+    def _learn(self, loggers: dict, received: bool, ids: tuple, flags: tuple, lengths: tuple) -> None:
+        """A batch of this shape was logged the general way: the logger of its shape (compiled
+        now unless it was before, within LOGGERS_COMPILED) for the next batch that starts with
+        its first id."""
+        key = (received, ids, flags, lengths)
+        log = self._loggers.get(key)
+        if log is None:
+            if len(self._loggers) >= LOGGERS_COMPILED or len(ids) > LOGGER_FRAMES_MAX:
+                return
+            log = self._loggers[key] = _frame_logger(received, ids, flags, lengths)
+        loggers[ids[0]] = log
+
+    def _log_bytes(self, group: bytes) -> None:
+        """A packed frame group into the cycle's record: into the stage while it has room, then
         (a cycle of thousands of frames, a babbling node) after it in ``_spill``."""
         off = self._foff
-        if not self._spill and off + len(rec) <= self._fend:
-            self._stage[off:off + len(rec)] = rec
-            self._foff = off + len(rec)
+        if not self._spill and off + len(group) <= self._fend:
+            self._stage[off:off + len(group)] = group
+            self._foff = off + len(group)
         else:
-            self._spill.append(rec)
+            self._spill.append(group)
 
     def _nmt(self, command: NmtCommand) -> None:
         self._send_all((self.codec.nmt_frame(command, 0, self.tx),))
@@ -294,41 +335,67 @@ class ControlLoop(OperatorMixin):
                     else:
                         feed(fid, msg.data)
             return
-        ok, off = E2EStatus.OK, self._foff
-        if off + _FRAME_ROOM * len(msgs) > self._fend or self._spill:
-            for msg in msgs:  # the stage may fill up: frame by frame
-                if msg.is_error_frame and observe(msg):
-                    continue
-                status = feed(msg.arbitration_id, msg.data)
-                self._log_frame(Recorder.pack_frame(
-                    int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns(), msg.arbitration_id,
-                    (FRAME_FD if msg.is_fd else 0) | (FRAME_REJECTED if status is not ok and status is not None else 0),
-                    msg.data))
-            return
-        st, pack = self._stage, _FRAME_PACK_INTO
-        last_ts = t = None
-        for msg in msgs:
+        # The batch is logged as a whole when every frame was a data frame the end-to-end check
+        # did not refuse (the loop stops at the first that is not); else frame by frame.
+        ok = E2EStatus.OK
+        it = iter(msgs)
+        for msg in it:
             if msg.is_error_frame and observe(msg):
-                continue
+                break
             fid, data = msg.arbitration_id, msg.data
             f = fast(fid)
             status = f(data) if f is not None else feed(fid, data)
-            ts = msg.timestamp
-            if ts is not last_ts:  # (a batch sent at once shares its timestamp object)
-                last_ts, t = ts, int(ts * 1e9) if ts else time.time_ns()
-            n = len(data)
-            flags = (FRAME_FD if msg.is_fd else 0) | (FRAME_REJECTED if status is not ok and status is not None else 0)
-            if n <= _FRAME_MAX:
-                pack[n](st, off, t, fid, flags, n, data)
-                off += _HS + n
-            else:  # not a CAN frame's length: the general packing (room was counted for 64)
-                rec = Recorder.pack_frame(int(ts * 1e9) if ts else time.time_ns(), fid, flags, data)
-                self._foff = off
-                self._log_frame(rec)
-                off = self._foff
-                if self._spill:  # (the rest of the batch, frame by frame)
-                    return self._take_all(msgs[msgs.index(msg) + 1:])
-        self._foff = off
+            if status is not ok and status is not None:
+                break
+        else:
+            # By the logger of the shape a batch starting with the same id had last (here, not
+            # in _log_received: on a real bus this runs for every frame, one at a time)
+            if msgs and not self._spill:
+                log = self._rx_loggers.get(msgs[0].arbitration_id)
+                if log is not None:
+                    end = log(self._stage, self._foff, self._fend, msgs)
+                    if end:
+                        self._foff = end
+                        return
+            if msgs:
+                self._log_received(msgs)
+            return
+        # The frames before this one as they were; this one refused, or an error frame (not
+        # logged); the rest frame by frame.
+        rest = list(it)
+        rows = [(m.timestamp, m.arbitration_id, FRAME_FD if m.is_fd else 0, m.data)
+                for m in msgs[:len(msgs) - len(rest) - 1]]
+        if not msg.is_error_frame:
+            rows.append((msg.timestamp, fid, (FRAME_FD if msg.is_fd else 0) | FRAME_REJECTED, data))
+        for msg in rest:
+            if msg.is_error_frame and observe(msg):
+                continue
+            status = feed(msg.arbitration_id, msg.data)
+            rows.append((msg.timestamp, msg.arbitration_id, (FRAME_FD if msg.is_fd else 0)
+                         | (FRAME_REJECTED if status is not ok and status is not None else 0), msg.data))
+        self._log_rows(rows)
+
+    def _log_received(self, msgs) -> None:
+        """Received data frames, none refused, that their logger (if any) did not take: the
+        general way, and the logger of their shape learnt when they share one timestamp (a batch
+        of the in-process bus, a frame of a real one)."""
+        rows = [(m.timestamp, m.arbitration_id, FRAME_FD if m.is_fd else 0, m.data) for m in msgs]
+        self._log_rows(rows)
+        ts = rows[0][0]
+        if all(r[0] is ts for r in rows):
+            ids, flags, payloads = zip(*((fid, fl, data) for _ts, fid, fl, data in rows))
+            self._learn(self._rx_loggers, True, ids, flags, tuple(map(len, payloads)))
+
+    def _log_rows(self, rows: list) -> None:
+        """Received frames ``(timestamp, id, flags, payload)``, the general way: a frame group
+        for each run of one timestamp object, at its time (the clock now without one)."""
+        start = 0
+        for i in range(1, len(rows) + 1):
+            if i == len(rows) or rows[i][0] is not rows[start][0]:
+                ts, part = rows[start][0], rows[start:i]
+                self._log_bytes(pack_frames(int(ts * 1e9) if ts else time.time_ns(), [r[1] for r in part],
+                                            [r[2] for r in part], [r[3] for r in part]))
+                start = i
 
     def _receive(self, deadline_ns: int) -> None:
         """Feed replies to the collector: with the embedded target, what it sent in its turn;

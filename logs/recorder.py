@@ -48,7 +48,6 @@ from hil.errors import LogError
 from logs.schema import (
     CYCLE_HEADER,
     CYCLE_FRAMES_HEADER,
-    FRAME_HEADER,
     KIND_CYCLE,
     KIND_CYCLE_FRAMES,
     KIND_EVENT,
@@ -65,6 +64,7 @@ from logs.schema import (
     RING_W_MAGIC,
     RING_W_READ,
     RING_W_WRITE,
+    pack_frames,
 )
 from logs.writer import FLUSH_S, Policy
 
@@ -257,7 +257,8 @@ class Recorder:
     # --- packing -------------------------------------------------------------------------------
     @staticmethod
     def pack_frame(t_ns: int, frame_id: int, flags: int, data: bytes) -> bytes:
-        return FRAME_HEADER.pack(t_ns, frame_id, flags, len(data)) + bytes(data)
+        """One frame, packed as a frame group of its own (logs.schema.pack_frames)."""
+        return pack_frames(t_ns, (frame_id,), (flags,), (data,))
 
     def cycle(self, header: tuple, values: np.ndarray | bytes, frames: list[bytes] | memoryview) -> None:
         """One cycle record, and the CAN frames it sent and received. ``values``: the float64

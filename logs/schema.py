@@ -60,11 +60,52 @@ class Fault(enum.IntFlag):
 # The faults that latch (the others, torque and rate limiting, the stage does as a matter of course).
 LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
             Fault.JOINT_LIMIT, Fault.BUS_ERROR)
-# One CAN frame: wall ns, arbitration id, flags (bit0 tx, bit1 fd, bit2 rejected), dlc; then data.
-FRAME_HEADER = struct.Struct("<qIBB")
+# CAN frames, in groups of frames that share one time (a batch sent or received at once): the
+# group's wall ns and frame count n (FRAME_GROUP), then its table, n arbitration ids (u32), n flags
+# (u8: FRAME_*), n payload lengths (u8), then the n payloads back to back. A group and not a header
+# a frame: a cycle's batches (SYNC, replies, torques) repeat their ids, lengths and flags, so the
+# loop packs a batch as its time, a table made once and the payloads, in one call (hil.loop's
+# _frame_logger), where a header a frame cost a pack of its own.
+FRAME_GROUP = struct.Struct("<qI")
 FRAME_TX, FRAME_FD, FRAME_REJECTED = 1, 2, 4
+
+
+def frame_table(ids, flags, lengths) -> bytes:
+    """The frame count, ids, flags and payload lengths of a frame group (FRAME_GROUP's n and
+    table: the group's bytes after its time)."""
+    n = len(ids)
+    return struct.pack(f"<I{n}I{n}B{n}B", n, *ids, *flags, *lengths)
+
+
+def pack_frames(t_ns: int, ids, flags, payloads) -> bytes:
+    """One frame group: the frames ``ids[i]``, ``flags[i]``, ``payloads[i]`` at ``t_ns``."""
+    return struct.pack("<q", t_ns) + frame_table(ids, flags, [len(p) for p in payloads]) + b"".join(
+        bytes(p) for p in payloads)
+
+
+def unpack_frames(buf) -> list[tuple[int, int, int, bytes]]:
+    """(t_ns, id, flags, payload) of every frame in ``buf``, frame groups back to back (a
+    KIND_FRAMES payload); ValueError (or struct.error) for bytes that are not whole groups."""
+    mv = memoryview(buf).cast("B")
+    off, end = 0, len(mv)
+    out = []
+    while off < end:
+        start = off
+        t, n = FRAME_GROUP.unpack_from(mv, off)
+        off += FRAME_GROUP.size
+        ids = struct.unpack_from(f"<{n}I", mv, off)
+        off += 4 * n
+        flags, lengths = mv[off:off + n], mv[off + n:off + 2 * n]
+        off += 2 * n
+        for fid, fl, length in zip(ids, flags, lengths):
+            out.append((t, fid, fl, bytes(mv[off:off + length])))
+            off += length
+        if off > end:
+            raise ValueError(f"frame group at byte {start} runs past the {end} frame bytes")
+    return out
 # In the ring, a cycle and its CAN frames travel as one record (one header to pack, two copies):
-# payload = u32 frame bytes, the cycle header, the float64 values, the frames (as KIND_FRAMES).
+# payload = u32 frame bytes, the cycle header, the float64 values, the frames (as KIND_FRAMES:
+# frame groups).
 # The writer handles it as the KIND_CYCLE record followed by the KIND_FRAMES record.
 KIND_CYCLE_FRAMES = 8
 CYCLE_FRAMES_HEADER = struct.Struct("<BII" + CYCLE_HEADER.format[1:])  # record header + u32 + cycle header

@@ -46,7 +46,6 @@ from logs.schema import (
     EVENT_RECORDS_DROPPED,
     FOXGLOVE_LOG_SCHEMA,
     FRAME_FD,
-    FRAME_HEADER,
     FRAME_REJECTED,
     FRAME_TX,
     KIND_CYCLE,
@@ -78,6 +77,7 @@ from logs.schema import (
     cycle_json_schema,
     log_message,
     segment_path,
+    unpack_frames,
 )
 
 # A chunk is compressed in one call when it fills: 64 KiB of these records takes ~80 us of zstd
@@ -292,18 +292,12 @@ class McapSink:
         self.last_cycle = cycle
 
     def on_frames(self, payload: bytes) -> None:
-        """The frames of the cycle recorded last (they follow its record): one /hil/can message,
-        at the first frame's time."""
-        off, n = 0, len(payload)
-        frames = []
-        while off < n:
-            t, fid, flags, dlc = FRAME_HEADER.unpack_from(payload, off)
-            off += FRAME_HEADER.size
-            data = list(payload[off:off + dlc])
-            off += dlc
-            frames.append({"t_ns": t, "id": fid, "dir": "tx" if flags & FRAME_TX else "rx",
-                           "fd": bool(flags & FRAME_FD), "rejected": bool(flags & FRAME_REJECTED),
-                           "dlc": dlc, "data": data})
+        """The frames of the cycle recorded last (they follow its record; frame groups, see
+        logs.schema): one /hil/can message, at the first frame's time."""
+        frames = [{"t_ns": t, "id": fid, "dir": "tx" if flags & FRAME_TX else "rx",
+                   "fd": bool(flags & FRAME_FD), "rejected": bool(flags & FRAME_REJECTED),
+                   "dlc": len(data), "data": list(data)}
+                  for t, fid, flags, data in unpack_frames(payload)]
         if frames:
             self._add(TOPIC_CAN, frames[0]["t_ns"], {"cycle": self.last_cycle, "frames": frames})
             self._count("frames", len(frames))

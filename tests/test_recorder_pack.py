@@ -22,12 +22,14 @@ from logs.reader import iter_cycles, iter_frames
 from logs.schema import (
     CYCLE_FRAMES_HEADER,
     CYCLE_HEADER,
-    FRAME_HEADER,
+    FRAME_GROUP,
     KIND_CYCLE_FRAMES,
     RECORD_HEADER,
     STAGE_VALUES_AT,
     CycleBuffer,
     CycleLayout,
+    frame_table,
+    unpack_frames,
 )
 
 N, M = 7, 6
@@ -205,7 +207,8 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
         run(10)
         loop.smoother.law = "stiffness"
         run(10)
-        loop._fend = loop._fbase + 3 * (FRAME_HEADER.size + 8)  # room for 3 frames: the rest spill
+        # Room for the SYNC group (one 2-byte frame), not for the replies: they and the torques spill
+        loop._fend = loop._fbase + FRAME_GROUP.size + len(frame_table((0,), (0,), (2,))) + 2
         run(5)
         loop._fend = len(loop._stage)
         run(5)
@@ -229,11 +232,7 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
     frames = [m for _t, m in iter_frames(tmp_path / "run.mcap")]
     logged = []
     for _k, _v, fb in expected:
-        off = 0
-        while off < len(fb):
-            t, fid, flags, dlc = FRAME_HEADER.unpack_from(fb, off)
-            logged.append((t, fid, dlc, list(fb[off + FRAME_HEADER.size:off + FRAME_HEADER.size + dlc])))
-            off += FRAME_HEADER.size + dlc
+        logged += [(t, fid, len(data), list(data)) for t, fid, _flags, data in unpack_frames(fb)]
     assert [(f["t_ns"], f["id"], f["dlc"], f["data"]) for f in frames] == logged
     per_cycle = {len(fb) for _k, _v, fb in expected[-15:-5]}
     assert len(per_cycle) == 1  # the spilled cycles logged as many frames as the next ones
