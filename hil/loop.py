@@ -198,10 +198,11 @@ class ControlLoop(OperatorMixin):
         self._spill: list[bytes] = []
         # The frame loggers (_frame_logger) in use, sent and received, by a batch's first id (the
         # shape a batch starting with it had last: the cycle's batches each start with their
-        # own), and every one compiled, by shape (_learn).
+        # own), every one compiled, by shape, and the shapes to compile (_learn, _compile_loggers).
         self._tx_loggers: dict[int, object] = {}
         self._rx_loggers: dict[int, object] = {}
         self._loggers: dict[tuple, object] = {}
+        self._to_compile: list[tuple] = []
         # the record's length field without the frames (logs.schema CYCLE_FRAMES_HEADER)
         self._len0 = CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size + self._record_bytes
         self._stage_sizes(self._fbase)  # (the record as handed over: _record, see _stage_sizes)
@@ -290,16 +291,27 @@ class ControlLoop(OperatorMixin):
         return t_ns
 
     def _learn(self, loggers: dict, received: bool, ids: tuple, flags: tuple, lengths: tuple) -> None:
-        """A batch of this shape was logged the general way: the logger of its shape (compiled
-        now unless it was before, within LOGGERS_COMPILED) for the next batch that starts with
-        its first id."""
+        """A batch of this shape was logged the general way: the logger of its shape for the
+        next batch that starts with its first id, at once if it was compiled before, else once
+        compiled (_compile_loggers, within LOGGERS_COMPILED)."""
         key = (received, ids, flags, lengths)
         log = self._loggers.get(key)
-        if log is None:
-            if len(self._loggers) >= LOGGERS_COMPILED or len(ids) > LOGGER_FRAMES_MAX:
-                return
-            log = self._loggers[key] = _frame_logger(received, ids, flags, lengths)
-        loggers[ids[0]] = log
+        if log is not None:
+            loggers[ids[0]] = log
+        elif len(ids) <= LOGGER_FRAMES_MAX:
+            self._to_compile.append((loggers, key))
+
+    def _compile_loggers(self) -> None:
+        """Compile the loggers of the shapes _learn saw (~0.2 ms for the replies of a 7-DOF arm):
+        called where the cycle's torques are out, so a new shape never delays them."""
+        for loggers, key in self._to_compile:
+            log = self._loggers.get(key)
+            if log is None:
+                if len(self._loggers) >= LOGGERS_COMPILED:
+                    break
+                log = self._loggers[key] = _frame_logger(*key)
+            loggers[key[1][0]] = log
+        self._to_compile.clear()
 
     def _log_bytes(self, group: bytes) -> None:
         """A packed frame group into the cycle's record: into the stage while it has room, then
@@ -458,6 +470,7 @@ class ControlLoop(OperatorMixin):
             raise StartupError(f"no valid joint state within {timeout_s} s of SYNC ({'; '.join(bad)})")
         self.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q))
         self._warm_up()
+        self._compile_loggers()  # (of the SYNC and the replies: compiling waits for nobody yet)
         self._nmt(NmtCommand.ENABLE)
         heartbeats = list(r.heartbeats)
         n = self.protocol.n_joints
@@ -479,6 +492,7 @@ class ControlLoop(OperatorMixin):
             raise StartupError("drives did not enable: " + "; ".join(not_enabled))
         self._foff = self._fbase  # the start-up's frames are not part of any cycle record
         self._spill.clear()
+        self._compile_loggers()  # (of the commands sent while enabling)
 
     def _warm_up(self, rounds: int = WARM_UP_ROUNDS) -> None:
         """Run the cycle's computations on the state just read, nothing sent and nothing kept,
@@ -610,6 +624,8 @@ class ControlLoop(OperatorMixin):
                          "dq": self.dq.tolist(), "x": x, "x0": sp.x0.tolist(),
                          "f_int": self.f_int.tolist(), "tau": res.tau.tolist(),
                          "stop_category": res.category, "fault_flags": int(flags)})
+        if self._to_compile:  # frame loggers for shapes seen this cycle, now that its torques are out
+            self._compile_loggers()
 
     def _record_perturbation(self, k: int, t_start_ns: int) -> None:
         """The embedded sim's scripted push, recorded when it changes (``/hil/perturbation``):

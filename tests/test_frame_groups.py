@@ -213,8 +213,8 @@ def test_the_loop_logs_every_frame_as_it_came_and_went(embedded_cfg, tmp_path):
 
 
 def test_new_shapes_past_the_compiled_bound_take_the_general_packing(embedded_cfg, tmp_path, monkeypatch):
-    """A node sending frames of ever new lengths: loggers compiled up to LOGGERS_COMPILED, then
-    the general packing; every frame logged either way."""
+    """A node sending frames of ever new lengths: loggers compiled (where a cycle's torques are
+    out) up to LOGGERS_COMPILED, then the general packing; every frame logged either way."""
     monkeypatch.setattr(loop_module, "LOGGERS_COMPILED", 5)
     service = Service(embedded_cfg, tmp_path / "run.mcap")
     loop = service.loop
@@ -225,6 +225,8 @@ def test_new_shapes_past_the_compiled_bound_take_the_general_packing(embedded_cf
             m = Frame(0x7B0, bytes(range(n)), timestamp=1.0 + n)
             sent.append(m)
             loop._take_all([m])
+            assert len(loop._loggers) == min(n, 5)  # nothing compiled while frames are taken
+            loop._compile_loggers()  # (as the cycle does at its end)
             loop._take_all([Frame(0x7B0, bytes(range(n)), timestamp=1.0 + n)])  # its logger, when compiled
         logged = unpack_frames(loop._stagev[loop._fbase:loop._foff])
         assert len(loop._loggers) == 5  # lengths 0..4; the last of them still the one in use
