@@ -37,6 +37,7 @@ import numpy as np
 from drivers.bus import BusHealth, BusState, SafeSender, frames_of
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
+from control.laws import Setpoint
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
 from hil import rt
 from hil.config import Config
@@ -109,9 +110,12 @@ _HEALTH_BITS = {Health(*h): HEALTH_STATE_FRESH * h[0] | HEALTH_FT_FRESH * h[1] |
 # (``TorqueMode.TORQUE``) costs ~850 instructions a time, a module constant ~50.
 _ERROR_ACTIVE, _DRIVE_FAULT = BusState.ERROR_ACTIVE, DriveState.FAULT
 _TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
+_NDARRAY = np.ndarray
 _new_tuple = tuple.__new__  # a named tuple made as a tuple is (its own __new__ is Python code)
 # The fields _static writes (the setpoint's, the wrench, the posture target), in its order.
 _STATIC = ("x0", "v0", "K", "B", "M", "wrench", "posture")
+if Setpoint._fields != _STATIC[:5]:  # _static unpacks a Setpoint in _STATIC's order
+    raise ImportError(f"hil.loop: Setpoint fields {Setpoint._fields} are not {_STATIC[:5]}")
 _UNSET = object()  # in _static_cache: nothing written yet (None is a value a setpoint may hold)
 NO_STATIC = (_UNSET,) * 13
 
@@ -430,10 +434,10 @@ class ControlLoop(OperatorMixin):
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
             frames_of(self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx))
-            if self.recorder is not None:
-                if self._staged(terms, sp, res.tau, law, wrench, posture):
-                    _pack_stage_head(self._stage, STAGE_HEAD_AT, i, 0, 0, res.flags, 0, 0, False, 0, 0,
-                                     res.category, 0.0, 0.0)
+            if self.recorder is not None:  # the hand-off's steps (cycle), nothing handed over
+                self._static(sp, law, wrench, posture)
+                _pack_stage_head(self._stage, STAGE_HEAD_AT, i, 0, 0, res.flags, 0, 0, False, 0, 0,
+                                 res.category, 0.0, 0.0)
                 self._pack_values(0.0, 0.0, terms, sp, res.tau, law, wrench, posture)
 
     def shutdown(self) -> None:
@@ -518,9 +522,20 @@ class ControlLoop(OperatorMixin):
                 rejected = 65535
             if missing > 65535:
                 missing = 65535
-            # The recorder copies the record into its ring at once (no system call, nothing
-            # kept): the stage is refilled next cycle.
-            if self._staged(terms, sp, res.tau, law, wrench, posture):
+            # The record is staged whole when the law wrote its terms into the record buffer (q,
+            # dq and F_int are there from the collector) and no frame spilled past the stage: then
+            # only the setpoint's values, when they changed (_static), the limited torque (the
+            # safety stage writes it there when torque is on) and the header are missing. Else
+            # (another law, a failed one, a spill) the record goes as parts: _hand_off_parts. The
+            # recorder copies the record into its ring at once (no system call, nothing kept):
+            # the stage is refilled next cycle. (Written out here, not in a method: a call with
+            # these arguments costs ~0.5k instructions a cycle.)
+            b, c = self._buf, self._static_cache
+            if terms.tau is b.tau_cmd and not self._spill:
+                if sp is not c[0] or law != c[1] or wrench is not c[2] or posture is not c[3]:
+                    self._static(sp, law, wrench, posture)
+                if res.tau is not b.tau_limited:
+                    b.tau_limited[...] = res.tau
                 if self._foff != self._record_end:  # (most cycles log frames of the same lengths)
                     self._stage_sizes(self._foff)
                 _pack_stage_head(self._stage, STAGE_HEAD_AT, k, t_start_ns, t_start_ns + self.wall_offset_ns,
@@ -617,44 +632,56 @@ class ControlLoop(OperatorMixin):
     def _static(self, sp, law, wrench, posture) -> None:
         """Write the values that rarely change into the record buffer: X0, V0, K, B, M, the
         wrench and the posture target (each only when the smoother hands over a new object: it
-        never changes an array in place), the law and the posture gains. Called only when the
-        setpoint, wrench or posture object or a scalar changes. _static_cache = (setpoint, law,
-        wrench, posture target, gain, gain, the 7 objects last written, in _STATIC's order)."""
+        never changes an array in place), the law and the posture gains (when they changed).
+        Called only when the setpoint, wrench or posture object or the law changes; a moving
+        setpoint brings a new one (a new x0) every cycle, so this is on the hand-off's path then:
+        the seven tests are written out (a loop over them cost ~2k instructions more).
+        _static_cache = (setpoint, law, wrench, posture tuple (the smoother hands out the same
+        one while its target and gains stay), the 7 objects last written in _STATIC's order, the
+        two gains)."""
         c = self._static_cache
-        p = posture[0]
-        new = (sp.x0, sp.v0, sp.K, sp.B, sp.M, wrench, p)
+        x0, v0, K, B, M = sp  # (a Setpoint's fields are _STATIC's first five: checked on import)
+        p, gain_k, gain_d = posture
+        if x0 is not c[4]:
+            self._write_static(0, x0)
+        if v0 is not c[5]:
+            self._write_static(1, v0)
+        if K is not c[6]:
+            self._write_static(2, K)
+        if B is not c[7]:
+            self._write_static(3, B)
+        if M is not c[8]:
+            self._write_static(4, M)
+        if wrench is not c[9]:
+            self._write_static(5, wrench)
+        if p is not c[10]:
+            self._write_static(6, p)
         views = self._static_views
-        for i, a in enumerate(new):
-            if a is not c[6 + i]:
-                view = views[i]
-                try:
-                    if np.size(a) != view.size:
-                        raise ValueError
-                    view[:] = np.ravel(a)
-                except (ValueError, TypeError):
-                    self._static_cache = NO_STATIC  # nothing half-written is trusted later
-                    raise LogError(f"cycle record: {_STATIC[i]} has {np.size(a)} values, the layout "
-                                   f"{view.size}") from None
-        views[7][0] = law
-        views[8][0], views[8][1] = posture[1], posture[2]
-        self._static_cache = (sp, law, wrench, p, posture[1], posture[2], *new)
+        if law != c[1]:
+            views[7][0] = law
+        if gain_k != c[11] or gain_d != c[12]:
+            pg = views[8]
+            pg[0] = gain_k
+            pg[1] = gain_d
+        self._static_cache = (sp, law, wrench, posture, x0, v0, K, B, M, wrench, p, gain_k, gain_d)
 
-    def _staged(self, terms, sp, tau_limited, law, wrench, posture) -> bool:
-        """Complete the staged record's values but the timing; False when they cannot be staged.
-        When the law wrote its terms into the record buffer (``terms.tau is _buf.tau_cmd``; q,
-        dq and F_int are there from the collector) only the setpoint's values (when they
-        changed: _static) and the limited torque are missing. Otherwise (another law, a failed
-        one) or when frames spilled past the stage, the record goes as parts: _hand_off_parts."""
-        b = self._buf
-        if terms.tau is not b.tau_cmd or self._spill:
-            return False
-        c = self._static_cache
-        if (sp is not c[0] or law != c[1] or wrench is not c[2] or posture[0] is not c[3] or posture[1] != c[4]
-                or posture[2] != c[5]):
-            self._static(sp, law, wrench, posture)
-        if tau_limited is not b.tau_limited:  # (the safety stage writes it there when torque is on)
-            b.tau_limited[...] = tau_limited
-        return True
+    def _write_static(self, i: int, a) -> None:
+        """The values of ``a`` into the record's field ``_STATIC[i]`` (LogError naming it when
+        the sizes differ: nothing half-written is trusted later)."""
+        view = self._static_views[i]
+        # An array of the field's size: copied with ndarray methods and [...] (np.size and
+        # np.ravel are Python functions, ~1 us each; [:] costs a slice object more).
+        if a.__class__ is _NDARRAY and a.size == view.size:
+            view[...] = a.ravel()
+            return
+        try:
+            if np.size(a) != view.size:
+                raise ValueError
+            view[...] = np.ravel(a)
+        except (ValueError, TypeError):
+            self._static_cache = NO_STATIC
+            raise LogError(f"cycle record: {_STATIC[i]} has {np.size(a)} values, the layout "
+                           f"{view.size}") from None
 
     def _stage_sizes(self, end: int) -> None:
         """The staged record now ends at ``end`` (its frames' length changed): its length and
@@ -681,8 +708,7 @@ class ControlLoop(OperatorMixin):
         timing; the setpoint's values, the law and the posture gains from the record buffer
         (written by _static when they change). For terms the law did not write into the record."""
         c = self._static_cache
-        if (sp is not c[0] or law != c[1] or wrench is not c[2] or posture[0] is not c[3] or posture[1] != c[4]
-                or posture[2] != c[5]):
+        if sp is not c[0] or law != c[1] or wrench is not c[2] or posture is not c[3]:
             self._static(sp, law, wrench, posture)
         x0, v0, K, B, M, w, p, lw, pg = self._static_views
         try:

@@ -213,6 +213,12 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
     return SetpointRequest(x0, v0, K, B, M, law, wrench, posture, pk, pd)
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """``a``, made read-only (a value that is replaced, never changed in place)."""
+    a.flags.writeable = False
+    return a
+
+
 def _toward(active: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
     """Along the segment active → target, at most ``max_step`` in any element. Once there it
     returns ``target`` itself, so a settled gain costs one identity test a cycle (the arrays
@@ -259,7 +265,10 @@ class Smoother:
         self.wrench_target = np.zeros(m)
         self.wrench = np.zeros(m)  # active feed-forward force, rate-limited like the gains
         self.posture: np.ndarray | None = None  # null-space posture target (q_d)
-        self.posture_gains = np.zeros(2)  # k [N m/rad], d [N m s/rad]
+        # k [N m/rad], d [N m s/rad]: read-only, replaced by a new array when a gain changes (like
+        # every value here), so posture_args can hand out the same tuple while nothing changed
+        self.posture_gains = _frozen(np.zeros(2))
+        self._posture_args: tuple = (None, None)  # (the gains array it was made of, the tuple)
         self.cfg = cfg
 
     def rebase(self, x_now: np.ndarray) -> None:
@@ -297,17 +306,25 @@ class Smoother:
             self.wrench_target = req.wrench
         if req.posture is not None:
             self.posture = req.posture
-        if req.posture_stiffness is not None:
-            self.posture_gains[0] = req.posture_stiffness
-        if req.posture_damping is not None:
-            self.posture_gains[1] = req.posture_damping
+        if req.posture_stiffness is not None or req.posture_damping is not None:
+            k, d = self.posture_gains.tolist()
+            self.posture_gains = _frozen(np.array([
+                k if req.posture_stiffness is None else req.posture_stiffness,
+                d if req.posture_damping is None else req.posture_damping]))
 
     def posture_args(self, q_now: np.ndarray) -> tuple:
-        """(q_d, k, d) for the law; without a posture target the current q is held softly."""
+        """(q_d, k, d) for the law; without a posture target the current q is held softly. The
+        same tuple while the target and the gains are the same objects (a new one when either
+        is replaced): the loop's recorder tests it by identity, and it saves the gains'
+        conversion to floats a cycle."""
         if self.posture is None:
             self.posture = np.array(q_now, dtype=float)
-        k, d = self.posture_gains.tolist()  # (one call: ~1.3k instructions less than two float(item))
-        return self.posture, k, d
+        gains, args = self._posture_args
+        if gains is not self.posture_gains or args[0] is not self.posture:
+            gains = self.posture_gains
+            args = (self.posture, *gains.tolist())
+            self._posture_args = (gains, args)
+        return args
 
     def step(self, dt_s: float) -> Setpoint:
         a, t, c = self.active, self.target, self.cfg

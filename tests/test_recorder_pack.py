@@ -17,6 +17,7 @@ from hil.controller import LawTerms
 from hil.errors import LogError
 from hil.loop import _STATIC, NO_STATIC, ControlLoop
 from hil.service import Service
+from hil.setpoint import SetpointRequest
 from hil.zenoh_io import free_tcp_port
 from logs.reader import iter_cycles, iter_frames
 from logs.schema import (
@@ -38,6 +39,7 @@ class Stub:
 
     _pack_values = ControlLoop._pack_values
     _static = ControlLoop._static
+    _write_static = ControlLoop._write_static
 
     def __init__(self, rng):
         self.layout = CycleLayout(N, M)
@@ -197,9 +199,9 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
                 k += 1
 
         run(20)
-        loop.smoother.posture_gains[:] = (4.0, 0.3)  # the null-space posture term (redundant arms)
+        loop.smoother.apply(SetpointRequest(posture_stiffness=4.0, posture_damping=0.3))  # the null-space posture term
         run(20)
-        loop.smoother.posture_gains[:] = (0.0, 0.0)
+        loop.smoother.apply(SetpointRequest(posture_stiffness=0.0, posture_damping=0.0))
         run(10)
         loop.smoother.law = "inertia"
         run(10)
