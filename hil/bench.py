@@ -926,13 +926,15 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
 
 # --- profile ----------------------------------------------------------------------------------
 def profile_cycle(model: str, cycles: int, tmp: Path) -> dict:
-    """Where a cycle's time goes (recorder on): first ``cycles`` paced cycles with
-    ``Recorder.cycle`` timed from outside (the record phase = filling the record in the loop +
-    that hand-off), then cProfile of as many back-to-back cycles; top 10 by own time, per cycle."""
+    """Where a cycle's time goes (recorder on): first ``cycles`` paced cycles with the staged
+    put (``Recorder.staged_put``: header, copy into the ring) timed from outside (the record
+    phase = completing the record in the loop + that put), then cProfile of as many back-to-back
+    cycles; top 10 by own time, per cycle."""
     import cProfile
     import pstats
 
     from hil.service import Service
+    from logs.recorder import HANDOFF_COMPILED
 
     cfg = model_config(model)
     cpus = os.sched_getaffinity(0)
@@ -941,19 +943,19 @@ def profile_cycle(model: str, cycles: int, tmp: Path) -> dict:
     try:
         loop = service.loop
         loop.startup()
-        rec, clock = service.recorder, time.perf_counter_ns
-        hand_off = rec.cycle
+        clock, put = time.perf_counter_ns, loop._put
 
-        def timed(header, values, frames):
+        def timed(*args):
             t = clock()
-            hand_off(header, values, frames)
+            ok = put(*args)
             handoff.append(clock() - t)
+            return ok
 
-        rec.cycle = timed  # this instance only, for this measurement
+        loop._put = timed  # this loop only, for this measurement
         try:
             loop.run(cycles / cfg.loop.rate_hz)
         finally:
-            del rec.cycle
+            loop._put = put
             os.sched_setaffinity(0, cpus)
         record_phase = np.frombuffer(loop.record_ns, dtype=np.int64) / 1e3
         k0 = loop.cycles
@@ -986,8 +988,8 @@ def profile_cycle(model: str, cycles: int, tmp: Path) -> dict:
     return {"model": model, "cycles": cycles, "profiled_cycle_us": per_cycle_us, "top10": rows,
             "record_phase": {"p50_us": float(np.percentile(record_phase, 50)),
                              "p99_us": float(np.percentile(record_phase, 99)),
-                             "recorder_cycle_p50_us": float(np.percentile(h, 50)),
-                             "recorder_cycle_p99_us": float(np.percentile(h, 99)),
+                             "staged_put_p50_us": float(np.percentile(h, 50)),
+                             "staged_put_p99_us": float(np.percentile(h, 99)), "compiled": HANDOFF_COMPILED,
                              "filling_p50_us": float(np.percentile(record_phase, 50) - np.percentile(h, 50))}}
 
 
@@ -1017,6 +1019,7 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
     """Every measurement, in order; ``command``: how it was started, for the report."""
     from control.bench import bench_laws
     from logs.bench import bench_handoff, bench_writer
+    from logs.recorder import HANDOFF_COMPILED
 
     report = Report()
     report.update(schema=SCHEMA, command=command, generated_unix_s=time.time(),
@@ -1086,6 +1089,7 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
             report["record_handoff_p50_us"] = worst_rec["record_handoff_p50_us"]
             report["record_handoff_p99_us"] = worst_rec["record_handoff_p99_us"]
             report["record_handoff_model"] = worst_rec["model"]
+            report["record_handoff_compiled"] = HANDOFF_COMPILED  # logs/_handoff.c built, or its Python twin
 
         if "recording" in want:
             _progress("recording: writer against the raw mcap writer")
@@ -1193,7 +1197,8 @@ def targets(report: dict) -> list[dict]:
                          f"worst model ({report['wake_p99_ratio_model']})"))
         rows += [("compute_7dof", t7["compute_p99_us"], "us", f"{TARGET_MODEL}, without the sim's share"),
                  ("record_handoff", report["record_handoff_p99_us"], "us",
-                  f"worst model ({report['record_handoff_model']})")]
+                  f"worst model ({report['record_handoff_model']}); "
+                  f"{'compiled' if report.get('record_handoff_compiled') else 'Python (logs._handoff not built)'}")]
     raw = report.get("zenoh_raw_p99_us")
     if "setpoint_latency" in report:
         rows.append(("setpoint_latency", report["setpoint_latency_p99_us"], "us",
@@ -1454,11 +1459,13 @@ def _md_where(r: dict) -> list[str]:
     if "record_handoff" in failed and prof:
         rp = prof["cprofile"]["record_phase"]
         out += [f"**Record hand-off, {prof['cprofile']['model']}**: the `record` phase, {_pp(rp)} µs at p50 / p99, is "
-                f"`Recorder.cycle` (headers packed and the record and its frames copied into the shared-memory ring "
-                f"the writer process reads; no system call), {_pp(rp, 'recorder_cycle_')} µs, plus about "
-                f"{rp['filling_p50_us']:.1f} µs at p50 before it: the record's header and the loop's timing "
-                "statistics (the values are written into the cycle record as the cycle runs, "
-                "`logs.schema.CycleBuffer`; `ControlLoop._pack_values` packs them only on its fallback path).", ""]
+                f"the staged put (`Recorder.staged_put`, {'compiled' if rp.get('compiled') else 'Python'}: the "
+                f"header packed and the record with its frames copied into the shared-memory ring the writer process "
+                f"reads; no system call), {_pp(rp, 'staged_put_')} µs, plus about {rp['filling_p50_us']:.1f} µs at "
+                "p50 around it: completing the record (the setpoint's values when they change, the limited "
+                "torque) and the put's arguments (the values are written into the cycle record as the cycle "
+                "runs, `logs.schema.CycleBuffer`; `ControlLoop._pack_values` packs them only on its fallback "
+                "path).", ""]
     if "setpoint_latency" in failed and r.get("setpoint_latency"):
         sl = r["setpoint_latency"]
         c2 = next((c for c in _main_cases(r) if c["model"] == "2-link"), None) if "loop" in r else None

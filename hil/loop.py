@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import array
 import copy
-import itertools
 import math
 import struct
 import sys
@@ -102,16 +101,16 @@ _HS = FRAME_HEADER.size
 # Bound once: a method of an imported object is looked up as an attribute (not as a method) at
 # each call, which makes a new bound method each time.
 _pack_stage_head = STAGE_HEAD.pack_into
-# The record's health bits (logs.schema HEALTH_*) of each of the 16 Health values: one look-up
-# a cycle instead of unpacking the named tuple and combining its four flags.
-_HEALTH_BITS = {Health(*h): HEALTH_STATE_FRESH * h[0] | HEALTH_FT_FRESH * h[1] | HEALTH_DRIVE_FAULT * h[2]
-                | HEALTH_BUS_ERROR * h[3] for h in itertools.product((False, True), repeat=4)}
+# The 16 Health values, by their record's health bits (logs.schema HEALTH_*, which are Health's
+# four flags as the bits 1, 2, 4, 8 in its order): the cycle makes the bits, then takes the Health.
+if (HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR) != (1, 2, 4, 8):
+    raise ImportError("hil.loop: the health bits (logs.schema HEALTH_*) are no longer 1, 2, 4, 8 in Health's order")
+_HEALTHS = tuple(Health(*(bool(bits & (1 << i)) for i in range(4))) for bits in range(16))
 # Enum members the cycle tests, as module constants: a member looked up on its Enum class
 # (``TorqueMode.TORQUE``) costs ~850 instructions a time, a module constant ~50.
 _ERROR_ACTIVE, _DRIVE_FAULT = BusState.ERROR_ACTIVE, DriveState.FAULT
 _TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
 _NDARRAY = np.ndarray
-_new_tuple = tuple.__new__  # a named tuple made as a tuple is (its own __new__ is Python code)
 # The fields _static writes (the setpoint's, the wrench, the posture target), in its order.
 _STATIC = ("x0", "v0", "K", "B", "M", "wrench", "posture")
 if Setpoint._fields != _STATIC[:5]:  # _static unpacks a Setpoint in _STATIC's order
@@ -177,6 +176,7 @@ class ControlLoop(OperatorMixin):
         # the record's length field without the frames (logs.schema CYCLE_FRAMES_HEADER)
         self._len0 = CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size + self._record_bytes
         self._stage_sizes(self._fbase)  # (the record as handed over: _record, see _stage_sizes)
+        self._put = None if recorder is None else recorder.staged_put(self._stage, STAGE_HEADER_AT, STAGE_HEAD_AT)
         self._static_views = tuple(self._buf.flat[k] for k in (*_STATIC, "law", "posture_gains"))
         # The per-cycle codec is the one place that knows the frames (classic or CAN FD packed);
         # the collector decodes, supervises end to end and applies only valid frames.
@@ -467,8 +467,11 @@ class ControlLoop(OperatorMixin):
         self.missing_frames += missing
         bus_error = self.sender.tripped or self.bus_health.state is not _ERROR_ACTIVE
         drive_fault = self._foreign_version or _DRIVE_FAULT in r.drive_state
-        # (made as a tuple is: Health(...) runs the named tuple's Python __new__, ~1.5k instructions more)
-        health = _new_tuple(Health, (all(r.joint_fresh), r.ft_fresh, drive_fault, bus_error))
+        # The record's health bits (logs.schema HEALTH_*: 1, 2, 4, 8 in Health's order, checked on
+        # import), and the Health of those bits from a table (no named tuple made, no look-up of
+        # its bits: ~1k instructions less than either)
+        health_bits = all(r.joint_fresh) + 2 * r.ft_fresh + 4 * drive_fault + 8 * bus_error
+        health = _HEALTHS[health_bits]
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
         t_setpoints = time.monotonic_ns() if timed else 0
@@ -538,13 +541,15 @@ class ControlLoop(OperatorMixin):
                     b.tau_limited[...] = res.tau
                 if self._foff != self._record_end:  # (most cycles log frames of the same lengths)
                     self._stage_sizes(self._foff)
-                _pack_stage_head(self._stage, STAGE_HEAD_AT, k, t_start_ns, t_start_ns + self.wall_offset_ns,
-                                 flags, rejected, missing, overrun, _HEALTH_BITS[health], cmd_bits, res.category,
-                                 late_us, compute_us)
-                self.recorder.cycle(None, self._record, self._record_nf)
+                # The header packed and the record copied into the ring in one call (compiled:
+                # Recorder.staged_put); False: no room known, the recorder's Python paths take it.
+                if not self._put(self._record_n, self._record_nf, k, t_start_ns, t_start_ns + self.wall_offset_ns,
+                                 flags, rejected, missing, overrun, health_bits, cmd_bits, res.category,
+                                 late_us, compute_us):
+                    self.recorder.cycle(None, self._record, self._record_nf)
             else:
                 self._hand_off_parts((k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing,
-                                      overrun, _HEALTH_BITS[health], cmd_bits, res.category),
+                                      overrun, health_bits, cmd_bits, res.category),
                                      late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
             self._foff = self._fbase
             if timed:  # the hand-off alone: completing the record, copying it out
@@ -690,6 +695,7 @@ class ControlLoop(OperatorMixin):
         nf = end - self._fbase
         STAGE_SIZES.pack_into(self._stage, STAGE_SIZES_AT, self._len0 + nf, nf)
         self._record, self._record_nf, self._record_end = self._stagev[STAGE_HEADER_AT:end], nf, end
+        self._record_n = end - STAGE_HEADER_AT
 
     def _hand_off_parts(self, header: tuple, late_us, compute_us, terms, sp, tau_limited, law, wrench,
                         posture) -> None:

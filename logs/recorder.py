@@ -65,6 +65,7 @@ from logs.schema import (
     RING_W_MAGIC,
     RING_W_READ,
     RING_W_WRITE,
+    STAGE_HEAD,
 )
 from logs.writer import FLUSH_S, Policy
 
@@ -74,6 +75,67 @@ _CYCLE_KINDS, _CYCLE_FRAMES_KINDS = [KIND_CYCLE], [KIND_CYCLE, KIND_FRAMES]
 _F8 = np.dtype("<f8")
 _NDARRAY = np.ndarray
 _join = b"".join
+
+
+class PyRingCursor:
+    """The ring's write position and the loop's staged put, in Python: the reference for the
+    compiled ``logs._handoff.RingCursor`` (the same attributes and results, byte for byte:
+    tests/test_recorder_ring.py), and what runs where that module was not built (reported:
+    HANDOFF_COMPILED). See logs/_handoff.c for what each part is."""
+
+    __slots__ = ("off", "base", "room_end", "handed", "_ring", "_ctl", "_write_word", "_stage",
+                 "_record_at", "_head_at")
+
+    def __init__(self, ring: memoryview, ctl: memoryview, write_word: int):
+        self._ring, self._ctl, self._write_word = ring, ctl, write_word
+        self.off = self.base = self.handed = 0
+        self.room_end = len(ring)
+        self._stage = None
+
+    def bind_stage(self, stage, record_at: int, head_at: int) -> None:
+        if not (0 <= head_at and head_at + STAGE_HEAD.size <= len(stage) and 0 <= record_at <= len(stage)):
+            raise ValueError(f"RingCursor.bind_stage: record_at {record_at} / head_at {head_at} outside "
+                             f"the {len(stage)}-byte stage")
+        self._stage, self._record_at, self._head_at = memoryview(stage), record_at, head_at
+
+    def put(self, n: int, nf: int, cycle: int, t_mono_ns: int, t_wall_ns: int, flags: int, rejected: int,
+            missing: int, overrun: int, health: int, commands: int, category: int, wake_late_us: float,
+            compute_us: float) -> bool:
+        if self._stage is None:
+            raise ValueError("RingCursor.put: no stage bound (bind_stage)")
+        a = self._record_at
+        if n < 0 or a + n > len(self._stage):
+            raise ValueError(f"RingCursor.put: a {n}-byte record does not fit the {len(self._stage)}-byte "
+                             f"stage from {a}")
+        try:
+            STAGE_HEAD.pack_into(self._stage, self._head_at, cycle, t_mono_ns, t_wall_ns, flags, rejected, missing,
+                                 overrun, health, commands, category, wake_late_us, compute_us)
+        except struct.error as exc:  # (as the compiled cursor: a wrong type, or out of range)
+            raise (TypeError if "not an" in str(exc) else OverflowError)(f"RingCursor.put: {exc}") from None
+        off = self.off
+        end = off + n
+        if end > self.room_end or end > len(self._ring):
+            return False
+        self._ring[off:end] = self._stage[a:a + n]
+        self._ctl[self._write_word] = self.base + end  # after the bytes
+        self.off = end
+        self.handed += 2 if nf else 1
+        return True
+
+    def release(self) -> None:
+        self._ring = self._ctl = self._stage = None
+        self.room_end = -1
+
+
+try:
+    from logs._handoff import HEAD_SIZE as _C_HEAD_SIZE, RingCursor
+except ImportError:  # not built (a source tree on sys.path without the extension): reported
+    RingCursor, HANDOFF_COMPILED = PyRingCursor, False
+else:
+    HANDOFF_COMPILED = True
+    if STAGE_HEAD.format != "<qqqIHHBBBbdd" or _C_HEAD_SIZE != STAGE_HEAD.size:  # (what the C packs)
+        raise LogError(f"logs._handoff packs the stage header as <qqqIHHBBBbdd ({_C_HEAD_SIZE} bytes); "
+                       f"logs.schema.STAGE_HEAD is now {STAGE_HEAD.format}: change and rebuild the extension")
 
 
 def _ring_fd(size: int) -> int:
@@ -148,7 +210,6 @@ class Recorder:
         self._backlog: collections.deque[tuple[bytes, list[int]]] = collections.deque()
         self._backlog_bytes = 0
         self.max_backlog_bytes = max_backlog_bytes
-        self.handed = 0  # records accepted (in the ring, or queued behind it)
         self.dropped = 0  # records lost: backlog full, writer dead
         self._stats_sent_dropped = 0  # the dropped count the writer was last told
         self.writer_dead = False
@@ -157,6 +218,23 @@ class Recorder:
         self._values = None  # the values array cycle() saw last (the loop passes the same one)
         self._values_nbytes = 0
         self._put(KIND_META, meta_bytes)
+
+    @property
+    def handed(self) -> int:
+        """Records accepted (in the ring, or queued behind it)."""
+        return self._pos.handed
+
+    def staged_put(self, stage, record_at: int, head_at: int):
+        """The loop's hand-off of a record it stages whole in ``stage`` (from ``record_at``; the
+        per-cycle header, logs.schema STAGE_HEAD, goes at ``head_at``): returns
+        ``put(n, nf, cycle, t_mono_ns, t_wall_ns, flags, rejected, missing, overrun, health,
+        commands, category, wake_late_us, compute_us) -> bool``, which packs the header, copies
+        the record's ``n`` bytes (``nf`` of them frames) into the ring and publishes it, or
+        returns False having written nothing (no room known, the ring's end, a backlog, a dead
+        writer, closed): the caller then packs the header and calls ``cycle(None, ...)``, the
+        Python paths. The compiled cursor when built (HANDOFF_COMPILED)."""
+        self._pos.bind_stage(stage, record_at, head_at)
+        return self._pos.put
 
     def _wait_ready(self, timeout_s: float) -> str:
         r, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
@@ -186,16 +264,18 @@ class Recorder:
         self._data = memoryview(self._mm)[RING_CONTROL_BYTES:]
         self._ctl[RING_W_CAPACITY] = capacity
         self._ctl[RING_W_MAGIC] = RING_MAGIC
-        # The write position (published in ctl[RING_W_WRITE]) is _base + _off: _base, where the
-        # ring's current lap started; _off, the offset in the data. _limit: the writer's position
-        # + capacity, as last read (the position may grow up to it). _room_end: the offset up to
-        # which cycle() may write without looking further (-1 while it must not write at all).
-        self._base = self._off = 0
+        # The write position (published in ctl[RING_W_WRITE]) is base + off, kept by the cursor
+        # (RingCursor: the compiled one, or PyRingCursor): base, where the ring's current lap
+        # started; off, the offset in the data; room_end, the offset up to which cycle() and the
+        # loop's staged put may write without looking further (-1 while nothing may be written);
+        # handed, the records accepted. _limit: the writer's position + capacity, as last read
+        # (the position may grow up to it).
+        self._pos = RingCursor(self._data, self._ctl, RING_W_WRITE)
         self._limit = capacity
-        self._room_end = capacity
         return fd
 
     def _close_ring(self) -> None:
+        self._pos.release()  # (its hold on the buffers first: they cannot be released under it)
         self._ctl.release()
         self._data.release()
         self._mm.close()
@@ -212,33 +292,33 @@ class Recorder:
         """cycle() writes straight into the ring while there is no backlog, the writer is not
         known dead, drops are reported and the recorder is open; up to _room_end."""
         fast = not (self._backlog or self.writer_dead or self.closed or self.dropped != self._stats_sent_dropped)
-        self._room_end = min(self._cap, self._limit - self._base) if fast else -1
+        self._pos.room_end = min(self._cap, self._limit - self._pos.base) if fast else -1
 
     def _ring_put(self, data) -> bool:
         """Copy whole records (``data``) in, contiguous, after a wrap marker if they would
         straddle the end; False when there is no room (nothing written)."""
-        n, off, cap = len(data), self._off, self._cap
+        n, off, cap = len(data), self._pos.off, self._cap
         if n > cap:
             return False
         skip = cap - off if off + n > cap else 0  # to the start of the next lap
-        if not self._room(self._base + off + skip + n):
+        if not self._room(self._pos.base + off + skip + n):
             return False
         if skip:
             self._mm[RING_CONTROL_BYTES + off] = KIND_WRAP
         if off + n > cap:  # (at off == cap exactly the next lap starts without a marker)
-            self._base += cap
+            self._pos.base += cap
             off = 0
         p = RING_CONTROL_BYTES + off
         self._mm[p:p + n] = data
-        self._off = off = off + n
-        self._ctl[RING_W_WRITE] = self._base + off
+        self._pos.off = off = off + n
+        self._ctl[RING_W_WRITE] = self._pos.base + off
         self._update_room()
         return True
 
     def _ring_unread(self) -> list[int]:
         """The kinds of the records handed over but not (yet) taken by the writer, in order (a
         cycle with frames counts as its two records)."""
-        r, w, cap, mm = int(self._ctl[RING_W_READ]), self._base + self._off, self._cap, self._mm
+        r, w, cap, mm = int(self._ctl[RING_W_READ]), self._pos.base + self._pos.off, self._cap, self._mm
         kinds = []
         while r < w:
             off = r % cap
@@ -275,18 +355,18 @@ class Recorder:
         frames; see logs.schema STAGE_*) and ``frames`` the number of frame bytes at its end:
         handing it over is then one copy (the loop's path: its record is staged in place)."""
         if header is None:  # a staged record: see cycle's doc
-            off = self._off
+            off = self._pos.off
             end = off + len(values)
-            if end > self._room_end:
-                self._room(self._base + end)
-                if end > self._room_end:
+            if end > self._pos.room_end:
+                self._room(self._pos.base + end)
+                if end > self._pos.room_end:
                     if self.closed:
                         raise LogError("recorder is closed")
                     return self._write(bytes(values), _CYCLE_FRAMES_KINDS if frames else _CYCLE_KINDS)
             self._data[off:end] = values
-            self._off = end
-            self._ctl[RING_W_WRITE] = self._base + end
-            self.handed += 2 if frames else 1
+            self._pos.off = end
+            self._ctl[RING_W_WRITE] = self._pos.base + end
+            self._pos.handed += 2 if frames else 1
             return
         fb = frames if frames.__class__ is memoryview else (
             _join(frames) if isinstance(frames, (list, tuple)) else frames)
@@ -299,11 +379,11 @@ class Recorder:
         else:
             return self._cycle_slow(header, values, fb)
         nf = fb.nbytes if fb.__class__ is memoryview else len(fb)
-        off = self._off
+        off = self._pos.off
         end = off + CYCLE_FRAMES_HEADER.size + nv + nf
-        if end > self._room_end:
-            self._room(self._base + end)  # read the writer's position again
-            if end > self._room_end:  # ring full or at its end, backlog, writer dead, closed...
+        if end > self._pos.room_end:
+            self._room(self._pos.base + end)  # read the writer's position again
+            if end > self._pos.room_end:  # ring full or at its end, backlog, writer dead, closed...
                 return self._cycle_slow(header, values, fb)
         mm = self._mm
         p = RING_CONTROL_BYTES + off
@@ -314,9 +394,9 @@ class Recorder:
         mm[p:p + nv] = values
         p += nv
         mm[p:p + nf] = fb
-        self._off = end
-        self._ctl[RING_W_WRITE] = self._base + end
-        self.handed += 2 if nf else 1
+        self._pos.off = end
+        self._ctl[RING_W_WRITE] = self._pos.base + end
+        self._pos.handed += 2 if nf else 1
 
     def _cycle_slow(self, header: tuple, values, fb: bytes) -> None:
         if self.closed:
@@ -342,7 +422,7 @@ class Recorder:
         self._put(KIND_PERTURBATION, json.dumps(rec).encode())
 
     def _stats_payload(self) -> bytes:
-        body = json.dumps({"t_ns": time.time_ns(), "handed": self.handed, "dropped": self.dropped}).encode()
+        body = json.dumps({"t_ns": time.time_ns(), "handed": self._pos.handed, "dropped": self.dropped}).encode()
         return RECORD_HEADER.pack(KIND_STATS, len(body)) + body
 
     def _put(self, kind: int, payload: bytes) -> None:
@@ -360,7 +440,7 @@ class Recorder:
         self._drain_backlog()
         if not self._backlog:
             if self._ring_put(data):
-                self.handed += n
+                self._pos.handed += n
                 self._update_room()
                 return
             self._check_writer()  # the ring is full: is the writer still there?
@@ -377,7 +457,7 @@ class Recorder:
         else:
             self._backlog.append((data, kinds))
             self._backlog_bytes += len(data)
-            self.handed += n
+            self._pos.handed += n
         self._update_room()
 
     def _drain_backlog(self) -> None:
@@ -403,17 +483,17 @@ class Recorder:
     def _writer_died(self) -> None:
         """Everything not yet taken by the writer is lost: count it as dropped, stop queueing."""
         self.writer_dead = True
-        self._room_end = -1
+        self._pos.room_end = -1
         self._lose_backlog()
         lost = sum(kind != KIND_STATS for kind in self._ring_unread())
-        self.handed -= lost
+        self._pos.handed -= lost
         self.dropped += lost
 
     def _lose_backlog(self) -> None:
         lost = sum(len(k) for _d, k in self._backlog)
         self._backlog.clear()
         self._backlog_bytes = 0
-        self.handed -= lost
+        self._pos.handed -= lost
         self.dropped += lost
 
     # --- public helpers ---------------------------------------------------------------------------
@@ -450,7 +530,7 @@ class Recorder:
                 break
             time.sleep(0.001)
         self.closed = True
-        self._room_end = -1
+        self._pos.room_end = -1
         try:
             self.proc.stdin.close()
         except BrokenPipeError:

@@ -167,27 +167,36 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
         inputs["tau_limited"] = res.tau.copy()
         return res
 
-    def spy_cycle(header, values, frames):
+    def check_staged(raw: bytes, nf: int) -> None:
         terms, sp, law, wrench, posture = inputs["law"]
-        tau_limited = inputs["tau_limited"]
+        head, vals, fb = split_record(raw, layout)
+        late, comp = struct.unpack_from("<dd", vals)
+        packed = ControlLoop._pack_values(loop, late, comp, terms, sp, inputs["tau_limited"], law, wrench, posture)
+        assert vals == packed, f"cycle {head[0]}: staged values differ from the packed ones"
+        assert raw == CYCLE_FRAMES_HEADER.pack(KIND_CYCLE_FRAMES, len(raw) - RECORD_HEADER.size, len(fb),
+                                               *head) + packed + fb
+        assert nf == len(fb)
+        staged.append(head[0])
+        expected.append((head[0], packed, fb))
+
+    def spy_put(n, nf, *header):  # the staged hand-off (Recorder.staged_put)
+        ok = real_put(n, nf, *header)
+        if ok:  # (else the record goes on to cycle(None, ...))
+            assert len(loop._record) == n
+            check_staged(bytes(loop._record), nf)
+        return ok
+
+    def spy_cycle(header, values, frames):
         if header is None:
-            raw = bytes(values)
-            head, vals, fb = split_record(raw, layout)
-            late, comp = struct.unpack_from("<dd", vals)
-            packed = ControlLoop._pack_values(loop, late, comp, terms, sp, tau_limited, law, wrench, posture)
-            assert vals == packed, f"cycle {head[0]}: staged values differ from the packed ones"
-            assert raw == CYCLE_FRAMES_HEADER.pack(KIND_CYCLE_FRAMES, len(raw) - RECORD_HEADER.size, len(fb),
-                                                   *head) + packed + fb
-            assert frames == len(fb)
-            staged.append(head[0])
-            expected.append((head[0], packed, fb))
+            check_staged(bytes(values), frames)
         else:
             parts.append(header[0])
             fb = bytes(frames) if not isinstance(frames, list) else b"".join(frames)
             expected.append((header[0], bytes(values), fb))
         return real_cycle(header, values, frames)
 
-    rec.cycle, loop.controller.law, loop.safety.step = spy_cycle, spy_law, spy_step
+    real_put = loop._put
+    rec.cycle, loop.controller.law, loop.safety.step, loop._put = spy_cycle, spy_law, spy_step, spy_put
     try:
         loop.startup()
         k = 0
@@ -216,6 +225,7 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
         loop.shutdown()
     finally:
         del rec.cycle, loop.controller.law, loop.safety.step
+        loop._put = real_put
         service.close()
     n = 85
     assert len(staged) == n - 15 and len(parts) == 15  # inertia shaping and the spilled cycles by parts

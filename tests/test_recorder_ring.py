@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from logs.reader import LogFile
-from logs.recorder import Recorder, _ring_fd
+from logs.recorder import HANDOFF_COMPILED, PyRingCursor, Recorder, RingCursor, _ring_fd
 from logs.schema import (
     CYCLE_FRAMES_HEADER,
     KIND_CYCLE_FRAMES,
@@ -27,6 +27,12 @@ from logs.schema import (
     RING_W_MAGIC,
     RING_W_READ,
     RING_W_WRITE,
+    STAGE_HEAD,
+    STAGE_HEAD_AT,
+    STAGE_HEADER_AT,
+    STAGE_SIZES,
+    STAGE_SIZES_AT,
+    STAGE_VALUES_AT,
 )
 from logs.synthetic import FRAME_PLAN, SyntheticSpec, feed, read_back, run_meta, synthetic_cycles
 from logs.writer import RingReader
@@ -70,8 +76,8 @@ def test_a_record_that_ends_exactly_at_the_end_of_the_ring(tmp_path):
     laps, at_end = set(), 0
     for c in synthetic_cycles(spec):
         rec.cycle(c.header, c.values, c.frames)
-        laps.add(rec._base // cap)
-        at_end += rec._off == cap
+        laps.add(rec._pos.base // cap)
+        at_end += rec._pos.off == cap
         if rec.backlog_bytes:
             time.sleep(0.005)  # let the writer catch up now and then
             rec.flush()
@@ -293,9 +299,9 @@ def test_a_staged_record_is_the_record_of_its_parts(tmp_path):
         rec = CYCLE_FRAMES_HEADER.pack(KIND_CYCLE_FRAMES, CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size
                                        + c.values.nbytes + len(fb), len(fb), *c.header) + c.values.tobytes() + fb
         stage[:len(rec)] = rec
-        off = a._off
+        off = a._pos.off
         a.cycle(c.header, c.values, c.frames)
-        assert bytes(a._mm[RING_CONTROL_BYTES + off:RING_CONTROL_BYTES + a._off]) == rec
+        assert bytes(a._mm[RING_CONTROL_BYTES + off:RING_CONTROL_BYTES + a._pos.off]) == rec
         b.cycle(None, memoryview(stage)[:len(rec)], len(fb))
         stage[:len(rec)] = bytes(len(rec))  # refilled at once: what was handed over must not change
     assert b._backlog or b.handed == a.handed  # (the small ring filled, or the writer kept up)
@@ -305,3 +311,120 @@ def test_a_staged_record_is_the_record_of_its_parts(tmp_path):
     assert pa[1] == pb[1] == list(range(len(cycles))) and pa[2] == pb[2]
     assert ([m.data for _c, m in LogFile(tmp_path / "parts.mcap").messages()]
             == [m.data for _c, m in LogFile(tmp_path / "staged.mcap").messages()])
+
+
+# --- the staged put: compiled (logs/_handoff.c) and its Python twin ------------------------------
+def test_the_hand_off_is_compiled():
+    """The loop's staged put is the compiled one here (pyproject builds logs/_handoff.c at
+    install); a tree where it was not built runs the Python twin, slower: said loudly here."""
+    assert HANDOFF_COMPILED, ("logs._handoff is not built: the record hand-off runs in Python "
+                              "(`make install`, or `pip install -e .`, compiles it)")
+
+
+def _cursor_pair(ring_bytes: int, stage: bytearray):
+    """A compiled and a Python cursor on rings of their own, bound to the same stage."""
+    out = []
+    for cls in (RingCursor, PyRingCursor):
+        ring, ctl = bytearray(ring_bytes), memoryview(bytearray(RING_CONTROL_BYTES)).cast("Q")
+        cur = cls(memoryview(ring), ctl, RING_W_WRITE)
+        cur.bind_stage(stage, STAGE_HEADER_AT, STAGE_HEAD_AT)
+        out.append((cur, ring, ctl))
+    return out
+
+
+def test_compiled_and_python_cursors_write_the_same_bytes():
+    """put packs the stage's header and copies the record into the ring, publishing its end;
+    below room_end only (else it packs the header alone and returns False, the ring untouched):
+    both cursors give the same stage, ring, control words, offsets and counts, byte for byte."""
+    rng = np.random.default_rng(7)
+    stage = bytearray(4096)
+    (c, ring_c, ctl_c), (p, ring_p, ctl_p) = _cursor_pair(1 << 14, stage)
+    for cur in (c, p):
+        cur.base = 3 << 14  # a later lap
+    for k in range(400):
+        n = int(rng.integers(64, 600))
+        body_at = STAGE_HEAD_AT + STAGE_HEAD.size  # (the record: kind, sizes, the header, the body)
+        stage[body_at:STAGE_HEADER_AT + n] = rng.bytes(STAGE_HEADER_AT + n - body_at)
+        if k % 50 == 49:
+            for cur in (c, p):
+                cur.room_end = cur.off + n - 1  # one byte short: not written
+        if c.off + n > len(ring_c):
+            for cur in (c, p):  # (the recorder's wrap, done in Python)
+                cur.off, cur.base, cur.room_end = 0, cur.base + len(ring_c), len(ring_c)
+        args = (n, k % 3, k, int(rng.integers(-2**63, 2**63)), 10**18 + k, int(rng.integers(0, 2**32)),
+                int(rng.integers(0, 65536)), int(rng.integers(0, 65536)), bool(k % 2), int(rng.integers(0, 256)),
+                int(rng.integers(0, 256)), int(rng.integers(-128, 128)), float(rng.normal()), k * 0.5)
+        before = bytes(ring_c)
+        got_c = c.put(*args)
+        head_c = bytes(stage)
+        got_p = p.put(*args)
+        assert got_c == got_p == (k % 50 != 49), k
+        assert bytes(stage) == head_c  # the same header
+        assert head_c[STAGE_HEAD_AT:STAGE_HEAD_AT + STAGE_HEAD.size] == STAGE_HEAD.pack(*args[2:])
+        if not got_c:
+            assert bytes(ring_c) == before
+            for cur in (c, p):
+                cur.room_end = len(ring_c)
+        assert bytes(ring_c) == bytes(ring_p) and list(ctl_c) == list(ctl_p), k
+        assert (c.off, c.base, c.handed) == (p.off, p.base, p.handed), k
+    assert c.handed > 0 and ctl_c[RING_W_WRITE] == c.base + c.off
+    for cur in (c, p):
+        cur.release()  # (the recorder's close: the ring's buffers let go of)
+        assert cur.room_end == -1
+        with pytest.raises(ValueError, match="no stage bound"):
+            cur.put(64, 0, *([0] * 10), 0.0, 0.0)
+
+
+def test_put_refuses_a_bad_field_naming_it_and_writes_nothing():
+    """A header field out of its range (as struct.pack refuses it), a record larger than the
+    stage, or a cursor without a stage: an error that says which, the ring untouched."""
+    stage = bytearray(256)
+    good = [100, 0, 1, 2, 3, 4, 5, 6, True, 7, 8, -1, 1.5, 2.5]
+    for cur, ring, _ctl in _cursor_pair(1 << 12, stage):
+        for i, bad, match in ((6, 70000, "rejected"), (11, 200, "category"), (5, -1, "flags"),
+                              (2, 2**63, "cycle")):
+            args = list(good)
+            args[i] = bad
+            with pytest.raises(OverflowError, match=match if cur.__class__ is RingCursor else None):
+                cur.put(*args)
+        with pytest.raises(TypeError):
+            cur.put(*good[:2], 1.5, *good[3:])  # a float cycle number
+        with pytest.raises(ValueError, match="does not fit"):
+            cur.put(300, *good[1:])
+        assert bytes(ring) == bytes(len(ring)) and cur.off == 0 and cur.handed == 0
+        assert cur.put(*good) is True and cur.off == 100
+    cls = RingCursor(memoryview(bytearray(64)), memoryview(bytearray(RING_CONTROL_BYTES)).cast("Q"), RING_W_WRITE)
+    with pytest.raises(ValueError, match="no stage bound"):
+        cls.put(*good)
+
+
+def test_staged_put_hands_every_cycle_over_through_a_small_ring(tmp_path):
+    """The loop's path (Recorder.staged_put, then cycle(None, ...) when put finds no room: the
+    ring's end, a full ring, the backlog) through a ring of ~10 cycles: the file has every cycle,
+    in order, with the bytes of the parts."""
+    spec = SyntheticSpec(duration_s=1.0)
+    cycles = list(synthetic_cycles(spec))
+    a = Recorder(tmp_path / "parts.mcap", run_meta(spec))
+    b = Recorder(tmp_path / "put.mcap", run_meta(spec), ring_bytes=16 << 10)
+    stage = bytearray(1 << 16)
+    put = b.staged_put(stage, STAGE_HEADER_AT, STAGE_HEAD_AT)
+    fallbacks = 0
+    for c in cycles:
+        fb = b"".join(c.frames)
+        body = c.values.tobytes() + fb
+        n = CYCLE_FRAMES_HEADER.size + len(body)
+        STAGE_SIZES.pack_into(stage, STAGE_SIZES_AT, n - RECORD_HEADER.size, len(fb))
+        stage[STAGE_HEADER_AT] = KIND_CYCLE_FRAMES
+        stage[STAGE_VALUES_AT:STAGE_VALUES_AT + len(body)] = body
+        h = list(c.header)
+        late, comp = c.values[:2]
+        if not put(n, len(fb), *h, float(late), float(comp)):
+            b.cycle(None, memoryview(stage)[STAGE_HEADER_AT:STAGE_HEADER_AT + n], len(fb))
+            fallbacks += 1
+        a.cycle(c.header, c.values, c.frames)
+        stage[STAGE_VALUES_AT:STAGE_VALUES_AT + len(body)] = bytes(len(body))  # refilled at once
+    assert fallbacks > 0  # (the ring's end, at least)
+    ca, cb = a.close(), b.close()
+    assert ca["dropped"] == cb["dropped"] == 0 and ca["cycles"] == cb["cycles"] == len(cycles)
+    assert ([m.data for _c, m in LogFile(tmp_path / "parts.mcap").messages()]
+            == [m.data for _c, m in LogFile(tmp_path / "put.mcap").messages()])
