@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import array
 import copy
-import itertools
 import math
 import struct
 import sys
@@ -39,6 +38,7 @@ from drivers.bus import BusHealth, BusState, SafeSender, frames_of
 from drivers.codec import generate
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
+from control.laws import Setpoint
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
 from hil import rt
 from hil.config import Config
@@ -126,17 +126,20 @@ def _frame_logger(received: bool, ids: tuple, flags: tuple, lengths: tuple):
 # Bound once: a method of an imported object is looked up as an attribute (not as a method) at
 # each call, which makes a new bound method each time.
 _pack_stage_head = STAGE_HEAD.pack_into
-# The record's health bits (logs.schema HEALTH_*) of each of the 16 Health values: one look-up
-# a cycle instead of unpacking the named tuple and combining its four flags.
-_HEALTH_BITS = {Health(*h): HEALTH_STATE_FRESH * h[0] | HEALTH_FT_FRESH * h[1] | HEALTH_DRIVE_FAULT * h[2]
-                | HEALTH_BUS_ERROR * h[3] for h in itertools.product((False, True), repeat=4)}
+# The 16 Health values, by their record's health bits (logs.schema HEALTH_*, which are Health's
+# four flags as the bits 1, 2, 4, 8 in its order): the cycle makes the bits, then takes the Health.
+if (HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR) != (1, 2, 4, 8):
+    raise ImportError("hil.loop: the health bits (logs.schema HEALTH_*) are no longer 1, 2, 4, 8 in Health's order")
+_HEALTHS = tuple(Health(*(bool(bits & (1 << i)) for i in range(4))) for bits in range(16))
 # Enum members the cycle tests, as module constants: a member looked up on its Enum class
 # (``TorqueMode.TORQUE``) costs ~850 instructions a time, a module constant ~50.
 _ERROR_ACTIVE, _DRIVE_FAULT = BusState.ERROR_ACTIVE, DriveState.FAULT
 _TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
-_new_tuple = tuple.__new__  # a named tuple made as a tuple is (its own __new__ is Python code)
+_NDARRAY = np.ndarray
 # The fields _static writes (the setpoint's, the wrench, the posture target), in its order.
 _STATIC = ("x0", "v0", "K", "B", "M", "wrench", "posture")
+if Setpoint._fields != _STATIC[:5]:  # _static unpacks a Setpoint in _STATIC's order
+    raise ImportError(f"hil.loop: Setpoint fields {Setpoint._fields} are not {_STATIC[:5]}")
 _UNSET = object()  # in _static_cache: nothing written yet (None is a value a setpoint may hold)
 NO_STATIC = (_UNSET,) * 13
 
@@ -206,6 +209,7 @@ class ControlLoop(OperatorMixin):
         # the record's length field without the frames (logs.schema CYCLE_FRAMES_HEADER)
         self._len0 = CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size + self._record_bytes
         self._stage_sizes(self._fbase)  # (the record as handed over: _record, see _stage_sizes)
+        self._put = None if recorder is None else recorder.staged_put(self._stage, STAGE_HEADER_AT, STAGE_HEAD_AT)
         self._static_views = tuple(self._buf.flat[k] for k in (*_STATIC, "law", "posture_gains"))
         # The per-cycle codec is the one place that knows the frames (classic or CAN FD packed);
         # the collector decodes, supervises end to end and applies only valid frames.
@@ -511,10 +515,10 @@ class ControlLoop(OperatorMixin):
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
             frames_of(self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx))
-            if self.recorder is not None:
-                if self._staged(terms, sp, res.tau, law, wrench, posture):
-                    _pack_stage_head(self._stage, STAGE_HEAD_AT, i, 0, 0, res.flags, 0, 0, False, 0, 0,
-                                     res.category, 0.0, 0.0)
+            if self.recorder is not None:  # the hand-off's steps (cycle), nothing handed over
+                self._static(sp, law, wrench, posture)
+                _pack_stage_head(self._stage, STAGE_HEAD_AT, i, 0, 0, res.flags, 0, 0, False, 0, 0,
+                                 res.category, 0.0, 0.0)
                 self._pack_values(0.0, 0.0, terms, sp, res.tau, law, wrench, posture)
 
     def shutdown(self) -> None:
@@ -544,8 +548,11 @@ class ControlLoop(OperatorMixin):
         self.missing_frames += missing
         bus_error = self.sender.tripped or self.bus_health.state is not _ERROR_ACTIVE
         drive_fault = self._foreign_version or _DRIVE_FAULT in r.drive_state
-        # (made as a tuple is: Health(...) runs the named tuple's Python __new__, ~1.5k instructions more)
-        health = _new_tuple(Health, (all(r.joint_fresh), r.ft_fresh, drive_fault, bus_error))
+        # The record's health bits (logs.schema HEALTH_*: 1, 2, 4, 8 in Health's order, checked on
+        # import), and the Health of those bits from a table (no named tuple made, no look-up of
+        # its bits: ~1k instructions less than either)
+        health_bits = all(r.joint_fresh) + 2 * r.ft_fresh + 4 * drive_fault + 8 * bus_error
+        health = _HEALTHS[health_bits]
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
         t_setpoints = time.monotonic_ns() if timed else 0
@@ -599,18 +606,31 @@ class ControlLoop(OperatorMixin):
                 rejected = 65535
             if missing > 65535:
                 missing = 65535
-            # The recorder copies the record into its ring at once (no system call, nothing
-            # kept): the stage is refilled next cycle.
-            if self._staged(terms, sp, res.tau, law, wrench, posture):
+            # The record is staged whole when the law wrote its terms into the record buffer (q,
+            # dq and F_int are there from the collector) and no frame spilled past the stage: then
+            # only the setpoint's values, when they changed (_static), the limited torque (the
+            # safety stage writes it there when torque is on) and the header are missing. Else
+            # (another law, a failed one, a spill) the record goes as parts: _hand_off_parts. The
+            # recorder copies the record into its ring at once (no system call, nothing kept):
+            # the stage is refilled next cycle. (Written out here, not in a method: a call with
+            # these arguments costs ~0.5k instructions a cycle.)
+            b, c = self._buf, self._static_cache
+            if terms.tau is b.tau_cmd and not self._spill:
+                if sp is not c[0] or law != c[1] or wrench is not c[2] or posture is not c[3]:
+                    self._static(sp, law, wrench, posture)
+                if res.tau is not b.tau_limited:
+                    b.tau_limited[...] = res.tau
                 if self._foff != self._record_end:  # (most cycles log frames of the same lengths)
                     self._stage_sizes(self._foff)
-                _pack_stage_head(self._stage, STAGE_HEAD_AT, k, t_start_ns, t_start_ns + self.wall_offset_ns,
-                                 flags, rejected, missing, overrun, _HEALTH_BITS[health], cmd_bits, res.category,
-                                 late_us, compute_us)
-                self.recorder.cycle(None, self._record, self._record_nf)
+                # The header packed and the record copied into the ring in one call (compiled:
+                # Recorder.staged_put); False: no room known, the recorder's Python paths take it.
+                if not self._put(self._record_n, self._record_nf, k, t_start_ns, t_start_ns + self.wall_offset_ns,
+                                 flags, rejected, missing, overrun, health_bits, cmd_bits, res.category,
+                                 late_us, compute_us):
+                    self.recorder.cycle(None, self._record, self._record_nf)
             else:
                 self._hand_off_parts((k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing,
-                                      overrun, _HEALTH_BITS[health], cmd_bits, res.category),
+                                      overrun, health_bits, cmd_bits, res.category),
                                      late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
             self._foff = self._fbase
             if timed:  # the hand-off alone: completing the record, copying it out
@@ -700,44 +720,56 @@ class ControlLoop(OperatorMixin):
     def _static(self, sp, law, wrench, posture) -> None:
         """Write the values that rarely change into the record buffer: X0, V0, K, B, M, the
         wrench and the posture target (each only when the smoother hands over a new object: it
-        never changes an array in place), the law and the posture gains. Called only when the
-        setpoint, wrench or posture object or a scalar changes. _static_cache = (setpoint, law,
-        wrench, posture target, gain, gain, the 7 objects last written, in _STATIC's order)."""
+        never changes an array in place), the law and the posture gains (when they changed).
+        Called only when the setpoint, wrench or posture object or the law changes; a moving
+        setpoint brings a new one (a new x0) every cycle, so this is on the hand-off's path then:
+        the seven tests are written out (a loop over them cost ~2k instructions more).
+        _static_cache = (setpoint, law, wrench, posture tuple (the smoother hands out the same
+        one while its target and gains stay), the 7 objects last written in _STATIC's order, the
+        two gains)."""
         c = self._static_cache
-        p = posture[0]
-        new = (sp.x0, sp.v0, sp.K, sp.B, sp.M, wrench, p)
+        x0, v0, K, B, M = sp  # (a Setpoint's fields are _STATIC's first five: checked on import)
+        p, gain_k, gain_d = posture
+        if x0 is not c[4]:
+            self._write_static(0, x0)
+        if v0 is not c[5]:
+            self._write_static(1, v0)
+        if K is not c[6]:
+            self._write_static(2, K)
+        if B is not c[7]:
+            self._write_static(3, B)
+        if M is not c[8]:
+            self._write_static(4, M)
+        if wrench is not c[9]:
+            self._write_static(5, wrench)
+        if p is not c[10]:
+            self._write_static(6, p)
         views = self._static_views
-        for i, a in enumerate(new):
-            if a is not c[6 + i]:
-                view = views[i]
-                try:
-                    if np.size(a) != view.size:
-                        raise ValueError
-                    view[:] = np.ravel(a)
-                except (ValueError, TypeError):
-                    self._static_cache = NO_STATIC  # nothing half-written is trusted later
-                    raise LogError(f"cycle record: {_STATIC[i]} has {np.size(a)} values, the layout "
-                                   f"{view.size}") from None
-        views[7][0] = law
-        views[8][0], views[8][1] = posture[1], posture[2]
-        self._static_cache = (sp, law, wrench, p, posture[1], posture[2], *new)
+        if law != c[1]:
+            views[7][0] = law
+        if gain_k != c[11] or gain_d != c[12]:
+            pg = views[8]
+            pg[0] = gain_k
+            pg[1] = gain_d
+        self._static_cache = (sp, law, wrench, posture, x0, v0, K, B, M, wrench, p, gain_k, gain_d)
 
-    def _staged(self, terms, sp, tau_limited, law, wrench, posture) -> bool:
-        """Complete the staged record's values but the timing; False when they cannot be staged.
-        When the law wrote its terms into the record buffer (``terms.tau is _buf.tau_cmd``; q,
-        dq and F_int are there from the collector) only the setpoint's values (when they
-        changed: _static) and the limited torque are missing. Otherwise (another law, a failed
-        one) or when frames spilled past the stage, the record goes as parts: _hand_off_parts."""
-        b = self._buf
-        if terms.tau is not b.tau_cmd or self._spill:
-            return False
-        c = self._static_cache
-        if (sp is not c[0] or law != c[1] or wrench is not c[2] or posture[0] is not c[3] or posture[1] != c[4]
-                or posture[2] != c[5]):
-            self._static(sp, law, wrench, posture)
-        if tau_limited is not b.tau_limited:  # (the safety stage writes it there when torque is on)
-            b.tau_limited[...] = tau_limited
-        return True
+    def _write_static(self, i: int, a) -> None:
+        """The values of ``a`` into the record's field ``_STATIC[i]`` (LogError naming it when
+        the sizes differ: nothing half-written is trusted later)."""
+        view = self._static_views[i]
+        # An array of the field's size: copied with ndarray methods and [...] (np.size and
+        # np.ravel are Python functions, ~1 us each; [:] costs a slice object more).
+        if a.__class__ is _NDARRAY and a.size == view.size:
+            view[...] = a.ravel()
+            return
+        try:
+            if np.size(a) != view.size:
+                raise ValueError
+            view[...] = np.ravel(a)
+        except (ValueError, TypeError):
+            self._static_cache = NO_STATIC
+            raise LogError(f"cycle record: {_STATIC[i]} has {np.size(a)} values, the layout "
+                           f"{view.size}") from None
 
     def _stage_sizes(self, end: int) -> None:
         """The staged record now ends at ``end`` (its frames' length changed): its length and
@@ -746,6 +778,7 @@ class ControlLoop(OperatorMixin):
         nf = end - self._fbase
         STAGE_SIZES.pack_into(self._stage, STAGE_SIZES_AT, self._len0 + nf, nf)
         self._record, self._record_nf, self._record_end = self._stagev[STAGE_HEADER_AT:end], nf, end
+        self._record_n = end - STAGE_HEADER_AT
 
     def _hand_off_parts(self, header: tuple, late_us, compute_us, terms, sp, tau_limited, law, wrench,
                         posture) -> None:
@@ -764,8 +797,7 @@ class ControlLoop(OperatorMixin):
         timing; the setpoint's values, the law and the posture gains from the record buffer
         (written by _static when they change). For terms the law did not write into the record."""
         c = self._static_cache
-        if (sp is not c[0] or law != c[1] or wrench is not c[2] or posture[0] is not c[3] or posture[1] != c[4]
-                or posture[2] != c[5]):
+        if sp is not c[0] or law != c[1] or wrench is not c[2] or posture is not c[3]:
             self._static(sp, law, wrench, posture)
         x0, v0, K, B, M, w, p, lw, pg = self._static_views
         try:
