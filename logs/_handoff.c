@@ -172,6 +172,8 @@ Cursor_put(Cursor *self, PyObject *const *args, Py_ssize_t nargs)
     if (n == -1 && PyErr_Occurred())
         return NULL;
     if (!self->has_stage) {
+        if (self->room_end < 0)
+            Py_RETURN_FALSE; /* released (the recorder closed): its Python paths say so */
         PyErr_SetString(PyExc_ValueError, "RingCursor.put: no stage bound (bind_stage)");
         return NULL;
     }

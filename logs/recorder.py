@@ -102,6 +102,8 @@ class PyRingCursor:
             missing: int, overrun: int, health: int, commands: int, category: int, wake_late_us: float,
             compute_us: float) -> bool:
         if self._stage is None:
+            if self.room_end < 0:
+                return False  # released (the recorder closed): its Python paths say so
             raise ValueError("RingCursor.put: no stage bound (bind_stage)")
         a = self._record_at
         if n < 0 or a + n > len(self._stage):

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+from hil.errors import LogError
 from logs.reader import LogFile
 from logs.recorder import HANDOFF_COMPILED, PyRingCursor, Recorder, RingCursor, _ring_fd
 from logs.schema import (
@@ -371,8 +372,7 @@ def test_compiled_and_python_cursors_write_the_same_bytes():
     for cur in (c, p):
         cur.release()  # (the recorder's close: the ring's buffers let go of)
         assert cur.room_end == -1
-        with pytest.raises(ValueError, match="no stage bound"):
-            cur.put(64, 0, *([0] * 10), 0.0, 0.0)
+        assert cur.put(64, 0, *([0] * 10), 0.0, 0.0) is False  # (the recorder's paths then refuse)
 
 
 def test_put_refuses_a_bad_field_naming_it_and_writes_nothing():
@@ -425,6 +425,10 @@ def test_staged_put_hands_every_cycle_over_through_a_small_ring(tmp_path):
         stage[STAGE_VALUES_AT:STAGE_VALUES_AT + len(body)] = bytes(len(body))  # refilled at once
     assert fallbacks > 0  # (the ring's end, at least)
     ca, cb = a.close(), b.close()
+    # After close: nothing goes into the ring, and the record's way on says the recorder is closed.
+    assert put(64, 0, *([0] * 10), 0.0, 0.0) is False
+    with pytest.raises(LogError, match="recorder is closed"):
+        b.cycle(None, memoryview(stage)[STAGE_HEADER_AT:STAGE_HEADER_AT + 64], 0)
     assert ca["dropped"] == cb["dropped"] == 0 and ca["cycles"] == cb["cycles"] == len(cycles)
     assert ([m.data for _c, m in LogFile(tmp_path / "parts.mcap").messages()]
             == [m.data for _c, m in LogFile(tmp_path / "put.mcap").messages()])
