@@ -59,7 +59,6 @@ from logs.schema import (
     HEALTH_STATE_FRESH,
     KIND_CYCLE_FRAMES,
     RECORD_HEADER,
-    STAGE_HEAD,
     STAGE_HEAD_AT,
     STAGE_HEADER_AT,
     STAGE_SIZES,
@@ -123,9 +122,6 @@ def _frame_logger(received: bool, ids: tuple, flags: tuple, lengths: tuple):
     return generate("log_frames", args, body, ns, f"<frame logger {'rx' if received else 'tx'} {n}>")
 
 
-# Bound once: a method of an imported object is looked up as an attribute (not as a method) at
-# each call, which makes a new bound method each time.
-_pack_stage_head = STAGE_HEAD.pack_into
 # The 16 Health values, by their record's health bits (logs.schema HEALTH_*, which are Health's
 # four flags as the bits 1, 2, 4, 8 in its order): the cycle makes the bits, then takes the Health.
 if (HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR) != (1, 2, 4, 8):
@@ -515,10 +511,8 @@ class ControlLoop(OperatorMixin):
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
             frames_of(self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx))
-            if self.recorder is not None:  # the hand-off's steps (cycle), nothing handed over
+            if self.recorder is not None:  # the hand-off's Python steps (cycle), nothing handed over
                 self._static(sp, law, wrench, posture)
-                _pack_stage_head(self._stage, STAGE_HEAD_AT, i, 0, 0, res.flags, 0, 0, False, 0, 0,
-                                 res.category, 0.0, 0.0)
                 self._pack_values(0.0, 0.0, terms, sp, res.tau, law, wrench, posture)
 
     def shutdown(self) -> None:
