@@ -356,6 +356,10 @@ class ReplyCollector:
             if codec.ft:  # and both F/T halves (~60 % less time than the general path, measured)
                 for fid in (ID_FT_FORCE, ID_FT_TORQUE):
                     self._fast[fid] = self._compile_ft_feed(fid, self._handlers[fid][2], p.codec(fid))
+        # and the heartbeats (every drive's, every 100 ms: 7 in one cycle of a 7-DOF arm, ~4 us a
+        # frame less than the general path)
+        for fid in p.heartbeat_ids():
+            self._fast[fid] = self._compile_heartbeat_feed(fid, self._handlers[fid][2], p.codec(fid))
         # per slot: the ID and the joints whose counts an accepted frame adds to
         self._ok_ids = tuple((fid, (layout[0],) if kind is _STATE else tuple(range(n)) if kind is _STATE_FD else ())
                              for fid, (_h, _c, layout, kind, _slot) in self._handlers.items())
@@ -509,6 +513,35 @@ class ReplyCollector:
             "        halves[0] = halves[1] = None",
             "    return OK",
         ]
+        return generate("feed", "data", body, ns, f"<feed {codec.name}>")
+
+    def _compile_heartbeat_feed(self, fid: int, layout: tuple, codec):
+        """feed() for one heartbeat frame as one function: decode, classify (by the sequence
+        rule alone: a heartbeat's counter is its own, never the SYNC's), the drive's state,
+        fault code and protocol version kept and the heartbeat listed (_on_heartbeat inline).
+        The same verdicts and effects as the general path (tests compare the two)."""
+        j, i_state, i_fault, i_version = layout
+        slot = self._handlers[fid][4]
+        body, ns, values = codec.decoder_source(f"return _reject({fid}, BAD_CRC, _HEARTBEAT) or BAD_CRC", "_c")
+        ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _HEARTBEAT=_HEARTBEAT,
+                  _DS=_DRIVE_STATES, col=self, _last=self._last, _ok=self._ok, ds=self.drive_state,
+                  fc=self.fault_code, pv=self.protocol_version, Heartbeat=Heartbeat)
+        body += [
+            f"    counter = {values[codec.counter_index]}",
+            f"    verdict = _classify({slot}, counter, False)",
+            "    if verdict is not OK:",
+            f"        return _reject({fid}, verdict, _HEARTBEAT) or verdict",
+            f"    _last[{slot}] = counter",
+            f"    _ok[{slot}] += 1",
+        ]
+        if j < self.n:  # (a heartbeat of a joint past this arm's is checked and counted only)
+            body += [
+                f"    ds[{j}] = state = _DS[({values[i_state]}) & 3]",
+                f"    fc[{j}] = fault = {values[i_fault]}",
+                f"    pv[{j}] = version = {values[i_version]}",
+                f"    col._heartbeats.append(Heartbeat({j}, state, fault, version))",
+            ]
+        body.append("    return OK")
         return generate("feed", "data", body, ns, f"<feed {codec.name}>")
 
     def _reject(self, frame_id: int, status: E2EStatus, kind: str) -> None:

@@ -195,11 +195,14 @@ class ControlLoop(OperatorMixin):
         self._fbase = self._foff = STAGE_VALUES_AT + self._record_bytes
         self._fend = len(self._stage)
         self._spill: list[bytes] = []
-        # The frame loggers (_frame_logger) in use, sent and received, by a batch's first id (the
-        # shape a batch starting with it had last: the cycle's batches each start with their
-        # own), every one compiled, by shape, and the shapes to compile (_learn, _compile_loggers).
-        self._tx_loggers: dict[int, object] = {}
-        self._rx_loggers: dict[int, object] = {}
+        # The frame loggers (_frame_logger) in use, sent and received, by a batch's first id and
+        # number of frames (the shape such a batch had last: the cycle's batches each start with
+        # their own id, and the replies with the drives' heartbeats, every 100 ms, are longer
+        # than without: keyed by the id alone, each would evict the other's logger and both be
+        # packed the general way, ~70 us on a 7-DOF heartbeat cycle and ~20 us on the next),
+        # every one compiled, by shape, and the shapes to compile (_learn, _compile_loggers).
+        self._tx_loggers: dict[tuple[int, int], object] = {}
+        self._rx_loggers: dict[tuple[int, int], object] = {}
         self._loggers: dict[tuple, object] = {}
         self._to_compile: list[tuple] = []
         # the record's length field without the frames (logs.schema CYCLE_FRAMES_HEADER)
@@ -275,7 +278,7 @@ class ControlLoop(OperatorMixin):
             return t_ns
         t = t_ns + self.wall_offset_ns
         if oks is None and not self._spill:  # every frame handed to the bus: its logger, if it has one
-            log = self._tx_loggers.get(frames[0][0])
+            log = self._tx_loggers.get((frames[0][0], len(frames)))
             if log is not None:
                 end = log(self._stage, self._foff, self._fend, t, frames)
                 if end:
@@ -292,12 +295,12 @@ class ControlLoop(OperatorMixin):
 
     def _learn(self, loggers: dict, received: bool, ids: tuple, flags: tuple, lengths: tuple) -> None:
         """A batch of this shape was logged the general way: the logger of its shape for the
-        next batch that starts with its first id, at once if it was compiled before, else once
-        compiled (_compile_loggers, within LOGGERS_COMPILED)."""
+        next batch that starts with its first id and has as many frames, at once if it was
+        compiled before, else once compiled (_compile_loggers, within LOGGERS_COMPILED)."""
         key = (received, ids, flags, lengths)
         log = self._loggers.get(key)
         if log is not None:
-            loggers[ids[0]] = log
+            loggers[ids[0], len(ids)] = log
         elif len(ids) <= LOGGER_FRAMES_MAX:
             self._to_compile.append((loggers, key))
 
@@ -310,7 +313,7 @@ class ControlLoop(OperatorMixin):
                 if len(self._loggers) >= LOGGERS_COMPILED:
                     break
                 log = self._loggers[key] = _frame_logger(*key)
-            loggers[key[1][0]] = log
+            loggers[key[1][0], len(key[1])] = log
         self._to_compile.clear()
 
     def _log_bytes(self, group: bytes) -> None:
@@ -363,7 +366,7 @@ class ControlLoop(OperatorMixin):
             # By the logger of the shape a batch starting with the same id had last (here, not
             # in _log_received: on a real bus this runs for every frame, one at a time)
             if msgs and not self._spill:
-                log = self._rx_loggers.get(msgs[0].arbitration_id)
+                log = self._rx_loggers.get((msgs[0].arbitration_id, len(msgs)))
                 if log is not None:
                     end = log(self._stage, self._foff, self._fend, msgs)
                     if end:

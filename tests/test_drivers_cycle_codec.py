@@ -326,18 +326,20 @@ def test_inproc_drain_is_recv_nowait_until_none():
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_generated_state_feed_is_the_general_feed(seed):
-    """The generated per-frame feeds of classic joint-state and F/T frames against the general
-    path (the same collector with them switched off), on a random stream: good frames, flipped
-    bits, wrong lengths, repeats, stale and foreign counters, F/T halves of different samples,
-    sensor faults and saturated readings, cycles with and without a SYNC counter, a counter
-    reset. Every verdict, sample, status and count is the same."""
+    """The generated per-frame feeds of classic joint-state, F/T and heartbeat frames against
+    the general path (the same collector with them switched off), on a random stream: good
+    frames, flipped bits, wrong lengths, repeats, stale and foreign counters, F/T halves of
+    different samples, sensor faults and saturated readings, heartbeats with their own counters
+    (steps and jumps), any drive state, fault code and version, cycles with and without a SYNC
+    counter, a counter reset. Every verdict, sample, status, heartbeat and count is the same."""
     rng = np.random.default_rng(seed)
     proto = Protocol(N)
     codec = CycleCodec(proto, fd=False)
     fast, general = codec.collector(), codec.collector()
-    assert set(fast._fast) == {*proto.joint_state_ids(), ID_FT_FORCE, ID_FT_TORQUE}
+    assert set(fast._fast) == {*proto.joint_state_ids(), ID_FT_FORCE, ID_FT_TORQUE, *proto.heartbeat_ids()}
     general._fast = {}
     drives = Drives(proto, False)
+    hb_counters, heartbeats = [0] * N, 0
     for k in range(40):
         sync = None if rng.random() < 0.2 else k % 16
         for col in (fast, general):
@@ -357,6 +359,13 @@ def test_generated_state_feed_is_the_general_feed(seed):
             other = drives.replies(int(rng.integers(0, 16)), f=tuple(rng.uniform(-300, 300, 3)))
             h = int(rng.integers(2))
             frames[N + h] = other[N + h]
+        for j in range(N):  # heartbeats among the replies
+            if rng.random() < 0.4:
+                step = 1 if rng.random() < 0.8 else int(rng.integers(0, 16))
+                hb_counters[j] = (hb_counters[j] + step) % 16
+                hb = proto.encode_heartbeat(j, hb_counters[j], DriveState(int(rng.integers(0, 4))),
+                                            int(rng.integers(0, 16)), int(rng.integers(1, 4)))
+                frames.insert(int(rng.integers(len(frames) + 1)), (ID_HEARTBEAT + j + 1, hb))
         out = []
         for fid, data in frames:
             r = rng.random()
@@ -379,6 +388,9 @@ def test_generated_state_feed_is_the_general_feed(seed):
                 assert x.tobytes() == y.tobytes()
             else:
                 assert x == y
+        assert (fast.fault_code, fast.protocol_version) == (general.fault_code, general.protocol_version)
+        heartbeats += len(a.heartbeats)  # (compared with the rest of CycleReplies above)
+    assert heartbeats > 0
     assert fast.counts == general.counts and fast.joint_counts == general.joint_counts
     assert fast.ft_counts == general.ft_counts and fast.ft_sensor_counts == general.ft_sensor_counts
 

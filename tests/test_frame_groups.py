@@ -230,9 +230,38 @@ def test_new_shapes_past_the_compiled_bound_take_the_general_packing(embedded_cf
             loop._take_all([Frame(0x7B0, bytes(range(n)), timestamp=1.0 + n)])  # its logger, when compiled
         logged = unpack_frames(loop._stagev[loop._fbase:loop._foff])
         assert len(loop._loggers) == 5  # lengths 0..4; the last of them still the one in use
-        assert loop._rx_loggers[0x7B0] is loop._loggers[(True, (0x7B0,), (0,), (4,))]
+        assert loop._rx_loggers[0x7B0, 1] is loop._loggers[(True, (0x7B0,), (0,), (4,))]
         assert logged == [(int(m.timestamp * 1e9), 0x7B0, FRAME_FD if m.is_fd else 0, m.data)
                           for m in sent for _twice in (0, 1)]
+        loop._foff = loop._fbase
+    finally:
+        service.close()
+
+
+def test_batches_of_one_first_id_and_other_lengths_keep_their_own_loggers(embedded_cfg, tmp_path, monkeypatch):
+    """The replies with the drives' heartbeats (every 100 ms) start with the same id as the
+    replies without: each shape keeps its compiled logger (by first id and number of frames),
+    so after both were seen once neither is packed the general way again."""
+    service = Service(embedded_cfg, tmp_path / "run.mcap")
+    loop = service.loop
+    general = []
+    log_received = loop._log_received
+    monkeypatch.setattr(loop, "_log_received", lambda msgs: (general.append(len(msgs)), log_received(msgs)))
+    try:
+        loop._foff = loop._fbase
+        sent = []
+        for k in range(8):
+            n = 5 if k % 3 == 2 else 3  # a longer batch now and then, the same first id
+            ts = 2.0 + k  # one timestamp object for the batch, as the in-process bus stamps it
+            batch = [Frame(0x7C0 + i, bytes([k, i]), timestamp=ts) for i in range(n)]
+            loop._take_all(batch)
+            loop._compile_loggers()  # (as the cycle does at its end)
+            sent += batch
+        assert general == [3, 5]  # each shape the general way once, when first seen
+        assert loop._rx_loggers[0x7C0, 3] is loop._loggers[(True, (0x7C0, 0x7C1, 0x7C2), (0,) * 3, (2,) * 3)]
+        assert loop._rx_loggers[0x7C0, 5] is loop._loggers[(True, tuple(range(0x7C0, 0x7C5)), (0,) * 5, (2,) * 5)]
+        logged = unpack_frames(loop._stagev[loop._fbase:loop._foff])
+        assert logged == [(int(m.timestamp * 1e9), m.arbitration_id, 0, m.data) for m in sent]
         loop._foff = loop._fbase
     finally:
         service.close()
