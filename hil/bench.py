@@ -111,6 +111,8 @@ class Plan:
     handoff_seconds: float  # logs.bench.bench_handoff (synthetic records, live writer)
     law_repeats: int  # control.bench.bench_laws
     profile_cycles: int  # cycles under cProfile
+    compute_rounds: int  # the compute target's rounds (compute_rounds): the 7-DOF loop and its reference
+    compute_round_seconds: float  # each half of a round
     sections: tuple[str, ...] = tuple(SECTIONS)  # what runs (--only), in the order of SECTIONS
 
 
@@ -143,6 +145,8 @@ def make_plan(quick: bool, seconds: float | None = None, only: str | None = None
         handoff_seconds=min(1.0, s),
         law_repeats=1000 if quick else 5000,
         profile_cycles=max(50, int(100 * s)),
+        compute_rounds=3 if quick else 5,
+        compute_round_seconds=max(0.2, s / 3.0) if quick else max(0.2, 0.4 * s),
         sections=parse_sections(only),
     )
 
@@ -624,6 +628,28 @@ def paced_work(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, fi
             "target_us": target_us, "cycles": int(took.size)}
 
 
+def compute_rounds(rounds: int, seconds: float, tmp: Path, period_ns: int, spin_ns: int, cpu: int | None,
+                   fifo_priority: int, dma_latency_us: int) -> dict:
+    """The compute target, judged on rounds: the 7-DOF loop at 1 kHz (recorder on) for
+    ``seconds``, then its reference (:func:`paced_work` at that round's compute p50) as long,
+    ``rounds`` times. This machine's slow spells come and go over seconds (the host's steal time
+    differs between runs of the same case by a factor of three): a p99 over one run says whether
+    a spell fell in it as much as what the cycle costs. A spell now lands in one or two rounds;
+    the verdict is the median of the rounds' p99, with every round (and its reference beside it)
+    in the report."""
+    out = []
+    for _ in range(rounds):
+        c = run_loop_case(TARGET_MODEL, seconds, tmp, record=True)
+        ref = paced_work(seconds, period_ns, spin_ns, cpu, fifo_priority, dma_latency_us, c["compute_p50_us"])
+        out.append({"compute_p50_us": c["compute_p50_us"], "compute_p99_us": c["compute_p99_us"],
+                    "deadline_miss_fraction": c["deadline_miss_fraction"], "steal_ms": c["steal_ms"],
+                    "reference_p50_us": ref["p50_us"], "reference_p99_us": ref["p99_us"]})
+    return {"model": TARGET_MODEL, "seconds": seconds, "rounds": out,
+            "compute_p99_us": float(np.median([x["compute_p99_us"] for x in out])),
+            "compute_p50_us": float(np.median([x["compute_p50_us"] for x in out])),
+            "reference_p99_us": float(np.median([x["reference_p99_us"] for x in out]))}
+
+
 # --- Zenoh: a publisher in its own process ----------------------------------------------------
 class Publisher:
     """``python -m hil.bench _publish MODE ENDPOINT NAME`` with a script of [gap_s, payload]:
@@ -1085,6 +1111,10 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
             _progress("reference: fixed work of the loop's kind, paced like the loop")
             report["paced_work"] = paced_work(plan.seconds, period_ns, int(lc.spin_us * 1e3), cpu,
                                               lc.sched_fifo_priority, lc.cpu_dma_latency_us, t7["compute_p50_us"])
+            _progress(f"compute target: {plan.compute_rounds} rounds of the {TARGET_MODEL} loop and its reference")
+            report["compute_rounds"] = compute_rounds(plan.compute_rounds, plan.compute_round_seconds, tmp, period_ns,
+                                                      int(lc.spin_us * 1e3), cpu, lc.sched_fifo_priority,
+                                                      lc.cpu_dma_latency_us)
             worst_rec = max(production, key=lambda c: c["record_handoff_p99_us"])
             report["record_handoff_p50_us"] = worst_rec["record_handoff_p50_us"]
             report["record_handoff_p99_us"] = worst_rec["record_handoff_p99_us"]
@@ -1195,10 +1225,18 @@ def targets(report: dict) -> list[dict]:
         if "wake_p99_ratio" in report:
             rows.append(("wake_p99", report["wake_p99_ratio"], "x cyclictest p99",
                          f"worst model ({report['wake_p99_ratio_model']})"))
-        rows += [("compute_7dof", t7["compute_p99_us"], "us", f"{TARGET_MODEL}, without the sim's share"),
-                 ("record_handoff", report["record_handoff_p99_us"], "us",
-                  f"worst model ({report['record_handoff_model']}); "
-                  f"{'compiled' if report.get('record_handoff_compiled') else 'Python (logs._handoff not built)'}")]
+        cr = report.get("compute_rounds")
+        if cr:  # judged on the rounds (compute_rounds), the single long case shown beside them
+            each = ", ".join(f"{x['compute_p99_us']:.1f}" for x in cr["rounds"])
+            rows.append(("compute_7dof", cr["compute_p99_us"], "us",
+                         f"{TARGET_MODEL}, without the sim's share, recorder on: median of {len(cr['rounds'])} "
+                         f"rounds' p99 ({cr['seconds']:g} s each: {each}; one {report['plan']['seconds']:g} s run: "
+                         f"{t7['compute_p99_us']:.1f})"))
+        else:
+            rows.append(("compute_7dof", t7["compute_p99_us"], "us", f"{TARGET_MODEL}, without the sim's share"))
+        rows.append(("record_handoff", report["record_handoff_p99_us"], "us",
+                     f"worst model ({report['record_handoff_model']}); "
+                     f"{'compiled' if report.get('record_handoff_compiled') else 'Python (logs._handoff not built)'}"))
     raw = report.get("zenoh_raw_p99_us")
     if "setpoint_latency" in report:
         rows.append(("setpoint_latency", report["setpoint_latency_p99_us"], "us",
@@ -1213,7 +1251,9 @@ def targets(report: dict) -> list[dict]:
         "wake_p99": "not measured" if ct is None else f"cyclictest p99 {ct:.1f} us",
         "compute_7dof": "not measured" if "paced_work" not in report else
         "fixed work of the loop's kind (the stiffness law {law_calls} times, p50 {p50_us:.1f} us) paced at the "
-        "loop's rate, CPU and policy: p99 {p99_us:.1f} us".format(**report["paced_work"]),
+        "loop's rate, CPU and policy: p99 {p99_us:.1f} us".format(**report["paced_work"]) + (
+            "" if not report.get("compute_rounds") else
+            "; in each round, after the loop: median p99 {reference_p99_us:.1f} us".format(**report["compute_rounds"])),
         "setpoint_latency": "not measured" if raw is None else f"raw Zenoh p99 {raw:.1f} us" + (
             "" if "setpoint_latency_floor" not in report else
             f"; machine floor p99 {report['setpoint_latency_floor']['p99_us']:.1f} us: a loop with the 2-link "
@@ -1294,6 +1334,16 @@ def _md_loop(r: dict) -> list[str]:
                     f"{_pp(c, 'wake_')} / {_f(c['wake_max_us'], 0)}", _f(c.get("wake_p99_ratio"), 2),
                     _pp(c, "compute_"), _pp(c, "sim_"), _pp(c, "record_handoff_") if c["record"] else "-",
                     c["frames_per_cycle"], _f(c.get("steal_ms"), 0)] for c in r["loop"]])
+    cr = r.get("compute_rounds")
+    if cr:
+        out += [f"**The compute target in rounds** (`compute_rounds`): the {cr['model']} loop, recorder on, "
+                f"{cr['seconds']:g} s, then its reference (the stiffness law paced like the loop, as long as that "
+                "round's compute p50) as long; judged on the median of the rounds' p99, so that one of the "
+                "machine's slow spells (see the steal column) decides one round, not the verdict.", ""]
+        out += _table(["round", "compute p50 / p99 µs", "misses", "steal ms", "reference p50 / p99 µs"],
+                      [[i + 1, _pp(x, "compute_"), f"{x['deadline_miss_fraction']:.2%}", _f(x["steal_ms"], 0),
+                        _pp(x, "reference_")] for i, x in enumerate(cr["rounds"])]
+                      + [["median", _pp(cr, "compute_"), "", "", f"- / {_f(cr['reference_p99_us'])}"]])
     return out
 
 

@@ -239,6 +239,19 @@ def test_the_deadline_target_is_read_against_the_machine_floor(ran):
         assert "machine floor p99" in sp["reference"]
 
 
+def test_the_compute_target_is_judged_on_the_median_of_rounds_beside_their_reference(ran):
+    _, r, md = ran
+    cr = r["compute_rounds"]
+    assert cr["model"] == bench.TARGET_MODEL and len(cr["rounds"]) == r["plan"]["compute_rounds"] == 3
+    for x in cr["rounds"]:
+        assert x["compute_p99_us"] >= x["compute_p50_us"] > 0 and x["reference_p99_us"] >= x["reference_p50_us"] > 0
+    assert cr["compute_p99_us"] == float(np.median([x["compute_p99_us"] for x in cr["rounds"]]))
+    (cp,) = [t for t in r["targets"] if t["id"] == "compute_7dof"]
+    assert cp["measured"] == cr["compute_p99_us"] and "median of 3 rounds' p99" in cp["case"]
+    assert "in each round, after the loop: median p99" in cp["reference"]
+    assert "The compute target in rounds" in md
+
+
 def test_ideal_setpoint_latency_without_stalls_is_delivery_wait_and_the_rest_of_the_cycle():
     # Delivered after 50 µs, polled 100 µs into each cycle, torques out at 300 µs: the wait for the
     # next poll is uniform over a period, so the latency is uniform in [250, 1250) µs.
