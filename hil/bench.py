@@ -113,6 +113,7 @@ class Plan:
     profile_cycles: int  # cycles under cProfile
     compute_rounds: int  # the compute target's rounds (compute_rounds): the 7-DOF loop and its reference
     compute_round_seconds: float  # each half of a round
+    setpoint_rounds: int  # the setpoint latency's rounds (setpoint_rounds), latency_samples shared out
     sections: tuple[str, ...] = tuple(SECTIONS)  # what runs (--only), in the order of SECTIONS
 
 
@@ -147,6 +148,7 @@ def make_plan(quick: bool, seconds: float | None = None, only: str | None = None
         profile_cycles=max(50, int(100 * s)),
         compute_rounds=3 if quick else 5,
         compute_round_seconds=max(0.2, s / 3.0) if quick else max(0.2, 0.4 * s),
+        setpoint_rounds=2 if quick else 3,
         sections=parse_sections(only),
     )
 
@@ -738,15 +740,15 @@ def _step_script(cfg, samples: int) -> list:
     return _script(samples, 0.6, 1, lambda i: {"x0": b if i % 2 == 0 else a})
 
 
-def zenoh_raw(before: np.ndarray, after: np.ndarray) -> dict:
-    """Raw Zenoh publish → subscriber latency [us] (``raw_latencies``): the part measured before
-    the setpoint latency pooled with the part after it (the reference then spans the same stretch
-    of time as the figure it is compared with, on a machine whose load comes and goes)."""
-    lat = np.concatenate([before, after])
-    return {**_stats(lat), "samples": int(lat.size), "runs": 2,
+def zenoh_raw(parts: list[np.ndarray]) -> dict:
+    """Raw Zenoh publish → subscriber latency [us] (``raw_latencies``): the parts measured before
+    and after each round of the setpoint latency, pooled (the reference then spans the same
+    stretch of time as the figure it is compared with, on a machine whose load comes and goes)."""
+    lat = np.concatenate(parts)
+    return {**_stats(lat), "samples": int(lat.size), "runs": len(parts),
             "method": "the setpoint probe's publisher, script and key, without the loop: a spin on the loop's "
-                      "CPU polls the FIFO; latency = receive - publish time; half measured before the setpoint "
-                      "latency, half after, pooled"}
+                      "CPU polls the FIFO; latency = receive - publish time; half of each round's share measured "
+                      "before that round's setpoint latency, half after, all pooled"}
 
 
 def setpoint_floor(case: dict, stalls: dict, gaps: np.ndarray, raw_us: np.ndarray, period_ns: int) -> dict:
@@ -833,9 +835,17 @@ def check_superseded(superseded: int, published: int) -> None:
 
 def setpoint_latency(samples: int, tmp: Path) -> dict:
     """Publish → first torque frame of the first cycle that takes the setpoint (2-link, 1 kHz,
-    recorder on). A bus analyser (one more bus on the loop's in-process channel) stamps the frames;
-    the loop's hook, every cycle after its torques are out, notes the cycle whose setpoint count
-    went up: that cycle's torques are the first computed with the new target."""
+    recorder on): the figures (:func:`setpoint_figures`) of one run (:func:`setpoint_run`)."""
+    return setpoint_figures([setpoint_run(samples, tmp)])
+
+
+def setpoint_run(samples: int, tmp: Path) -> dict:
+    """One run of the setpoint-latency probe: ``samples`` X0 steps published from another process,
+    each one's latency to the first torque frame of the first cycle that takes it (2-link, 1 kHz,
+    recorder on), as arrays (``setpoint_figures`` makes the figures). A bus analyser (one more bus
+    on the loop's in-process channel) stamps the frames; the loop's hook, every cycle after its
+    torques are out, notes the cycle whose setpoint count went up: that cycle's torques are the
+    first computed with the new target."""
     from drivers.inproc import InProcessBus
     from drivers.protocol import ID_SYNC
     from hil import rt
@@ -928,19 +938,27 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
             step, before = np.abs(tau[2] - tau[1]).max(), np.abs(tau[1] - tau[0]).max()
             confirmed += bool(step > 2.0 * before)
     check_superseded(superseded, samples)
-    period_us = 1e6 / cfg.loop.rate_hz
-    lat_a, gaps_a = np.array(lat), np.array(gaps)
+    return {"lat": np.array(lat), "wait": np.array(wait), "in_cycle": np.array(in_cycle), "gaps": np.array(gaps),
+            "taking": np.array(taking), "published": samples, "superseded": superseded,
+            "confirmed": confirmed, "period_us": 1e6 / cfg.loop.rate_hz}
+
+
+def setpoint_figures(runs: list[dict]) -> dict:
+    """The setpoint latency's figures over one or more runs of :func:`setpoint_run`, their samples
+    pooled."""
+    cat = {k: np.concatenate([r[k] for r in runs]) for k in ("lat", "wait", "in_cycle", "gaps", "taking")}
+    lat_a, period_us = cat["lat"], runs[0]["period_us"]
     # A sample whose cycle came more than 1.5 periods after the one before waited through a stall
     # or skipped slots of the loop (a slow cycle, the vCPU or another task holding the loop's CPU).
-    after = np.nan_to_num(gaps_a, nan=0.0) > 1.5 * period_us
+    after = np.nan_to_num(cat["gaps"], nan=0.0) > 1.5 * period_us
     tail = lat_a >= np.percentile(lat_a, 99)
-    return {**_stats(lat), "samples": len(lat), "published": samples, "superseded": superseded,
-            "period_us": period_us,
-            **_stats(wait, "publish_to_sync_"), **_stats(in_cycle, "sync_to_torque_"),
-            **(_stats(taking, "setpoints_phase_") if taking else {}),
+    return {**_stats(lat_a), "samples": int(lat_a.size), "published": sum(r["published"] for r in runs),
+            "superseded": sum(r["superseded"] for r in runs), "period_us": period_us, "runs": len(runs),
+            **_stats(cat["wait"], "publish_to_sync_"), **_stats(cat["in_cycle"], "sync_to_torque_"),
+            **(_stats(cat["taking"], "setpoints_phase_") if cat["taking"].size else {}),
             "after_stall": int(np.count_nonzero(after)),
             "tail_after_stall": int(np.count_nonzero(tail & after)), "tail": int(np.count_nonzero(tail)),
-            "torque_step_confirmed": confirmed,
+            "torque_step_confirmed": sum(r["confirmed"] for r in runs),
             "method": f"X0 steps of {X0_STEP_M * 1e3:g} mm from another process at random 10-20 ms gaps; "
                       "latency = first torque frame of the cycle that took the step (bus analyser time) "
                       "- publish time; superseded: steps overtaken by the next one in the same poll (never in a "
@@ -948,6 +966,32 @@ def setpoint_latency(samples: int, tmp: Path) -> dict:
                       "than twice the previous cycle's change; setpoints_phase: that cycle's setpoints phase (poll, "
                       "validate, take, smooth); after_stall: samples whose cycle came more than 1.5 periods after "
                       "the previous one (tail_after_stall: of the tail, latency >= p99)"}
+
+
+def setpoint_rounds(rounds: int, samples: int, tmp: Path, cpu: int | None, dma_latency_us: int) -> tuple:
+    """The setpoint-latency target in ``rounds`` rounds of ``samples / rounds`` setpoints, each
+    between two halves of as many raw Zenoh samples (:func:`raw_latencies`), so that each round
+    has its own reference measured around it. Like the compute target's rounds: one of this
+    machine's slow spells decides one round, not the verdict, which is the median of the rounds'
+    p99 against the median of their limits (raw Zenoh p99 + one period). Returns (the pooled
+    figures, pooled raw Zenoh, the rounds, every raw Zenoh sample)."""
+    runs, raw_parts, out = [], [], []
+    for r in range(rounds):
+        n = samples // rounds + (1 if r < samples % rounds else 0)
+        before = raw_latencies(n // 2, cpu, dma_latency_us)
+        run = setpoint_run(n, tmp)
+        after = raw_latencies(n - n // 2, cpu, dma_latency_us)
+        runs.append(run)
+        raw_parts += [before, after]
+        raw = np.concatenate([before, after])
+        p99, raw_p99 = float(np.percentile(run["lat"], 99)), float(np.percentile(raw, 99))
+        out.append({"samples": int(run["lat"].size), "p50_us": float(np.percentile(run["lat"], 50)), "p99_us": p99,
+                    "raw_p50_us": float(np.percentile(raw, 50)), "raw_p99_us": raw_p99,
+                    "limit_us": raw_p99 + run["period_us"]})
+    rounds_fig = {"rounds": out, "p99_us": float(np.median([x["p99_us"] for x in out])),
+                  "limit_us": float(np.median([x["limit_us"] for x in out])),
+                  "raw_p99_us": float(np.median([x["raw_p99_us"] for x in out]))}
+    return setpoint_figures(runs), zenoh_raw(raw_parts), rounds_fig, np.concatenate(raw_parts)
 
 
 # --- profile ----------------------------------------------------------------------------------
@@ -1130,22 +1174,21 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
             }
 
         if "setpoint" in want:
-            _progress(f"setpoint latency ({plan.latency_samples} samples) between two halves of raw Zenoh")
-            raw_paths = ["zenoh_raw", "zenoh_raw_p50_us", "zenoh_raw_p99_us"]
-            half = plan.latency_samples // 2
-            before = _section(report, raw_paths, raw_latencies, half, cpu, lc.cpu_dma_latency_us)
-            sl = _section(report, ["setpoint_latency", "setpoint_latency_p50_us", "setpoint_latency_p99_us"],
-                          setpoint_latency, plan.latency_samples, tmp)
-            after = None if before is None else _section(report, raw_paths, raw_latencies,
-                                                         plan.latency_samples - half, cpu, lc.cpu_dma_latency_us)
-            zr = None if after is None else zenoh_raw(before, after)
+            _progress(f"setpoint latency ({plan.latency_samples} samples) in {plan.setpoint_rounds} rounds, each "
+                      "between two parts of raw Zenoh")
+            got = _section(report, ["setpoint_latency", "setpoint_latency_p50_us", "setpoint_latency_p99_us",
+                                    "setpoint_rounds", "zenoh_raw", "zenoh_raw_p50_us", "zenoh_raw_p99_us"],
+                           setpoint_rounds, plan.setpoint_rounds, plan.latency_samples, tmp, cpu,
+                           lc.cpu_dma_latency_us)
+            sl, zr, rounds, raw_us = got if got is not None else (None, None, None, None)
             c2 = next((c for c in cases if c["model"] == "2-link" and c["record"] and c["bus"] == "classic"), None)
             if zr is not None and stall_gaps is not None and c2 is not None:
-                report["setpoint_latency_floor"] = setpoint_floor(c2, report["cpu_stalls"], stall_gaps,
-                                                                  np.concatenate([before, after]), period_ns)
+                report["setpoint_latency_floor"] = setpoint_floor(c2, report["cpu_stalls"], stall_gaps, raw_us,
+                                                                  period_ns)
             report["setpoint_latency"] = sl
             report["setpoint_latency_p50_us"] = sl["p50_us"] if sl else None
             report["setpoint_latency_p99_us"] = sl["p99_us"] if sl else None
+            report["setpoint_rounds"] = rounds
             report["zenoh_raw"] = zr
             report["zenoh_raw_p50_us"] = zr["p50_us"] if zr else None
             report["zenoh_raw_p99_us"] = zr["p99_us"] if zr else None
@@ -1238,9 +1281,17 @@ def targets(report: dict) -> list[dict]:
                      f"worst model ({report['record_handoff_model']}); "
                      f"{'compiled' if report.get('record_handoff_compiled') else 'Python (logs._handoff not built)'}"))
     raw = report.get("zenoh_raw_p99_us")
+    spr = report.get("setpoint_rounds")
     if "setpoint_latency" in report:
-        rows.append(("setpoint_latency", report["setpoint_latency_p99_us"], "us",
-                     "2-link; limit = raw Zenoh p99 + one period"))
+        if spr:  # judged on the rounds (setpoint_rounds), the pooled figure shown beside them
+            each = ", ".join(f"{x['p99_us']:.1f} / {x['limit_us']:.1f}" for x in spr["rounds"])
+            rows.append(("setpoint_latency", spr["p99_us"], "us",
+                         f"2-link: median of {len(spr['rounds'])} rounds' p99 against the median of their limits "
+                         f"(raw Zenoh p99 + one period, measured around each round; p99 / limit: {each}; "
+                         f"pooled: {report['setpoint_latency_p99_us']:.1f} / {raw + report['setpoint_latency']['period_us']:.1f})"))
+        else:
+            rows.append(("setpoint_latency", report["setpoint_latency_p99_us"], "us",
+                         "2-link; limit = raw Zenoh p99 + one period"))
     period_us = (report.get("setpoint_latency") or {}).get("period_us", 1e6 / model_config("2-link").loop.rate_hz)
     out = []
     floor, ct = report.get("deadline_miss_floor"), report.get("cyclictest_p99_us")
@@ -1254,13 +1305,16 @@ def targets(report: dict) -> list[dict]:
         "loop's rate, CPU and policy: p99 {p99_us:.1f} us".format(**report["paced_work"]) + (
             "" if not report.get("compute_rounds") else
             "; in each round, after the loop: median p99 {reference_p99_us:.1f} us".format(**report["compute_rounds"])),
-        "setpoint_latency": "not measured" if raw is None else f"raw Zenoh p99 {raw:.1f} us" + (
+        "setpoint_latency": "not measured" if raw is None else (
+            f"raw Zenoh p99 {spr['raw_p99_us']:.1f} us (median of the rounds'; pooled {raw:.1f} us)" if spr else
+            f"raw Zenoh p99 {raw:.1f} us") + (
             "" if "setpoint_latency_floor" not in report else
             f"; machine floor p99 {report['setpoint_latency_floor']['p99_us']:.1f} us: a loop with the 2-link "
             "cycle and no jitter of its own, on this CPU's stalls and raw Zenoh's delivery"),
     }
     for i, (tid, measured, unit, case) in enumerate(rows):
-        limit = TARGETS[tid][1] if tid != "setpoint_latency" else (None if raw is None else raw + period_us)
+        limit = TARGETS[tid][1] if tid != "setpoint_latency" else (
+            spr["limit_us"] if spr else None if raw is None else raw + period_us)
         row = {"id": tid, "target": TARGETS[tid][0], "case": case, "measured": measured, "limit": limit,
                "unit": unit, "reference": references.get(tid, "none: an absolute limit")}
         if measured is None or limit is None:
@@ -1426,6 +1480,16 @@ def _md_latency(r: dict) -> list[str]:
         rows.append(["machine floor: a jitter-free loop with this cycle, on the loop CPU's stalls and raw Zenoh's "
                      "delivery (simulated)", _f(fl["p50_us"]), _f(fl["p99_us"]), _f(fl["max_us"], 0), fl["samples"]])
     out += _table(["", "p50 µs", "p99 µs", "max µs", "samples"], rows) if rows else []
+    spr = r.get("setpoint_rounds")
+    if spr:
+        out += [f"**The target in rounds** (`setpoint_rounds`): {len(spr['rounds'])} rounds, each between two halves "
+                "of as many raw Zenoh samples; the figures above pool them; the target is judged on the median of "
+                "the rounds' p99 against the median of their limits.", ""]
+        out += _table(["round", "samples", "latency p50 / p99 µs", "raw Zenoh p50 / p99 µs", "limit µs"],
+                      [[i + 1, x["samples"], _pp(x), _pp(x, "raw_"), _f(x["limit_us"])]
+                       for i, x in enumerate(spr["rounds"])]
+                      + [["median", "", f"- / {_f(spr['p99_us'])}", f"- / {_f(spr['raw_p99_us'])}",
+                          _f(spr["limit_us"])]])
     if sl:
         out += [f"Method: {sl['method']}; {sl['torque_step_confirmed']} of {sl['samples']} confirmed.", ""]
     out += [f"`{e['figure']}` not measured: {e['reason']}" for e in r["errors"]

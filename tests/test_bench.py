@@ -178,6 +178,15 @@ def test_only_setpoint_measures_and_judges_that_section_alone(tmp_path):
         assert 0 <= sl["tail_after_stall"] <= min(sl["tail"], sl["after_stall"])
     if r["zenoh_raw"]:  # the reference: the probe's own payloads, key and publisher
         assert r["zenoh_raw"]["samples"] == r["setpoint_latency"]["published"]
+        spr = r["setpoint_rounds"]  # judged on rounds, each with its own reference around it
+        assert len(spr["rounds"]) == r["plan"]["setpoint_rounds"] == r["setpoint_latency"]["runs"] == 2
+        assert sum(x["samples"] for x in spr["rounds"]) == sl["samples"]
+        for x in spr["rounds"]:
+            assert x["limit_us"] == x["raw_p99_us"] + sl["period_us"] and x["p99_us"] >= x["p50_us"] > 0
+        (t,) = r["targets"]
+        assert t["measured"] == spr["p99_us"] == float(np.median([x["p99_us"] for x in spr["rounds"]]))
+        assert t["limit"] == spr["limit_us"] and "median of 2 rounds' p99" in t["case"]
+        assert "The target in rounds" in md
 
 
 def test_targets_judge_only_what_ran():
