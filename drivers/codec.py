@@ -21,6 +21,14 @@ masking the payload as one integer. Anything off the good path (wrong length or 
 value out of range or not a number, the wrong number of values) goes to the loop-based methods
 ``_decode_checked`` / ``_encode_checked``, which raise the typed error; the tests hold both
 against cantools.
+
+Compiled: when drivers/_frames.c is built (the install does it; ``FRAMES_COMPILED``), each
+message's ``decode_values`` and ``encode_seq`` are its C decoder and encoder, made from the same
+tuples and CRC tables (no second definition of any frame), with the same fallbacks; the
+generated Python stays as ``py_decode_values`` / ``py_encode_seq`` and the tests hold all three
+(C, generated, loop-based) to each other. Measured here: a joint-state frame decoded in 0.12 us
+(generated Python 0.37), the seven torque frames of a 7-DOF cycle encoded in 0.6 us (4.7); per
+7-DOF cycle (callgrind, recorder on) the controller's instructions went from 430k to 368k.
 """
 from __future__ import annotations
 
@@ -32,6 +40,14 @@ import numpy as np
 from drivers.e2e import _TABLE, crc8_init_for, crc16_init_for
 from hil.errors import CrcError, EncodeRangeError, FrameLengthError, ProtocolError
 
+try:  # drivers/_frames.c, built by the install; without it, the generated Python (the same results)
+    from drivers import _frames
+except ImportError:  # pragma: no cover - the tests require it built (test_the_frame_codecs_are_compiled)
+    _frames = None
+FRAMES_COMPILED = _frames is not None
+# The CRC tables the compiled codecs take (drivers.e2e's, and crc_hqx's as little-endian u16).
+_CRC8_TABLE = bytes(_TABLE)
+_CRC16_TABLE = b"".join(binascii.crc_hqx(bytes((b,)), 0).to_bytes(2, "little") for b in range(256))
 
 
 def generate(name: str, args: str, body: list[str], ns: dict, filename: str):
@@ -43,6 +59,11 @@ def generate(name: str, args: str, body: list[str], ns: dict, filename: str):
     fn = ns[name]
     fn.__source__ = src
     return fn
+
+
+def _none(_data) -> None:
+    """A compiled decoder's ``fail`` for the feeds: None for a frame of the wrong length or CRC."""
+    return None
 
 
 def _physical(dec: tuple, raw: int):
@@ -124,9 +145,23 @@ class FrameCodec:
         self._enc = tuple(self._encoder(by_name[n]) for n in self.payload_names)
         self._enc_by_name = dict(zip(self.payload_names, self._enc))
         self._crc_mask = (1 << crc.length) - 1
-        # The compiled hot paths (module doc), as instance attributes over the methods below.
-        self.decode_values = self._compile_decoder()
-        self.encode_seq = self._compile_encoder()
+        # The hot paths (module doc), as instance attributes over the methods below: the generated
+        # Python (kept as py_decode_values / py_encode_seq, which the tests hold the compiled ones
+        # to), or drivers/_frames.c's decoder and encoder of the same tuples when it is built.
+        self.decode_values = self.py_decode_values = self._compile_decoder()
+        self.encode_seq = self.py_encode_seq = self._compile_encoder()
+        self.c_decoder = self.c_encoder = None
+        if FRAMES_COMPILED:
+            tables = (_CRC8_TABLE, _CRC16_TABLE)
+            try:
+                self.c_decoder = _frames.Decoder(self.length, self.crc_bytes, self._crc_init, *tables, self._dec,
+                                                 self._decode_checked)
+                self.c_encoder = _frames.Encoder(self.length, self.crc_bytes, self._crc_init, *tables,
+                                                 self._counter_shift, self._enc, self._encode_checked)
+            except ValueError:  # a layout past the compiled codec's limits (drivers/_frames.c): Python
+                self.c_decoder = self.c_encoder = None
+            else:
+                self.decode_values, self.encode_seq = self.c_decoder.decode, self.c_encoder.encode
 
     @staticmethod
     def _decoder(s) -> tuple:
@@ -331,6 +366,18 @@ class FrameCodec:
                     v = f"({v}) * {p}s{k} + {p}o{k}"
             out.append(v)
         return body + lines, ns, out
+
+    def feed_decoder_source(self, fail: str, prefix: str = "_") -> tuple[list[str], dict, list[str]]:
+        """What :meth:`decoder_source` gives (body lines, names, one expression per signal), for the
+        collector's generated feeds: one call of this message's compiled decoder when it is built
+        (``v = decode(data)``, None for a wrong length or CRC, then ``v[k]``), else the generated
+        Python decode inline."""
+        if self.c_decoder is None:
+            return self.decoder_source(fail, prefix)
+        tables = (_CRC8_TABLE, _CRC16_TABLE)
+        decode = _frames.Decoder(self.length, self.crc_bytes, self._crc_init, *tables, self._dec, _none).decode
+        body = [f"    v = {prefix}decode(data)", "    if v is None:  # not its length, or a bad CRC", f"        {fail}"]
+        return body, {f"{prefix}decode": decode}, [f"v[{k}]" for k in range(len(self._dec))]
 
     def _compile_decoder(self):
         """``decode_values`` as one generated function (module doc); the good path only."""

@@ -34,7 +34,7 @@ import can
 import numpy as np
 
 from drivers.bus import Frame
-from drivers.codec import _TABLE, generate
+from drivers.codec import _TABLE, FRAMES_COMPILED, _frames, generate
 from drivers.e2e import COUNTER_MODULO, E2EStatus
 from drivers.protocol import (
     ID_FT_FD,
@@ -168,7 +168,17 @@ class CycleCodec:
             expected = protocol.joint_state_ids() + ([ID_FT_FORCE, ID_FT_TORQUE] if ft else [])
         self._expected = frozenset(expected)
         self._read = tuple(sorted(self._expected | set(protocol.heartbeat_ids())))
-        self._batch = None if self.fd else self._compile_command_batch(protocol)
+        # command_frames' fast path for one mode: compiled (drivers/_frames.c) when built, else the
+        # generated Python (kept as _py_batch; the tests hold the two to each other)
+        self._batch = self._py_batch = None if self.fd else self._compile_command_batch(protocol)
+        if self._batch is not None and FRAMES_COMPILED:
+            encoders = [protocol.codec(fid).c_encoder for fid, _e, _m in self._tq]
+            if all(e is not None for e in encoders):
+                try:
+                    self._batch = _frames.Batch(tuple(
+                        (fid, e, mode_first) for (fid, _e, mode_first), e in zip(self._tq, encoders))).encode
+                except ValueError:  # past the compiled batch's limits: the generated Python
+                    pass
 
     def _compile_command_batch(self, protocol: Protocol):
         """command_frames for classic frames and one mode, as one generated function: every
@@ -463,7 +473,7 @@ class ReplyCollector:
         """feed() for one classic joint-state frame as one function: decode (the codec's own
         generated source), classify, apply. The same verdicts and effects as the general path
         (tests compare the two on random frame streams)."""
-        body, ns, values = codec.decoder_source(f"return _reject({fid}, BAD_CRC, _STATE) or BAD_CRC", "_c")
+        body, ns, values = codec.feed_decoder_source(f"return _reject({fid}, BAD_CRC, _STATE) or BAD_CRC", "_c")
         ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _STATE=_STATE,
                   _DS=_DRIVE_STATES, col=self, _last=self._last, _ok=self._ok, qv=self._qv, dqv=self._dqv,
                   ds=self.drive_state, fresh=self._fresh, status=self._status, got=self._got)
@@ -487,7 +497,7 @@ class ReplyCollector:
         counter are in (_on_ft_half, _sensor_status inline). The same verdicts and effects as
         the general path (tests compare the two on random frame streams)."""
         half, i_status, idx, limits = layout
-        body, ns, values = codec.decoder_source(f"return _reject({fid}, BAD_CRC, _FT) or BAD_CRC", "_c")
+        body, ns, values = codec.feed_decoder_source(f"return _reject({fid}, BAD_CRC, _FT) or BAD_CRC", "_c")
         ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _FT=_FT, col=self,
                   _last=self._last, _ok=self._ok, got=self._got, halves=self._ft_halves, _ST=_FT_STATUSES,
                   FAULT=FtStatus.FAULT, SAT=FtStatus.SATURATED, FT_OK=FtStatus.OK)
@@ -522,7 +532,7 @@ class ReplyCollector:
         The same verdicts and effects as the general path (tests compare the two)."""
         j, i_state, i_fault, i_version = layout
         slot = self._handlers[fid][4]
-        body, ns, values = codec.decoder_source(f"return _reject({fid}, BAD_CRC, _HEARTBEAT) or BAD_CRC", "_c")
+        body, ns, values = codec.feed_decoder_source(f"return _reject({fid}, BAD_CRC, _HEARTBEAT) or BAD_CRC", "_c")
         ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _HEARTBEAT=_HEARTBEAT,
                   _DS=_DRIVE_STATES, col=self, _last=self._last, _ok=self._ok, ds=self.drive_state,
                   fc=self.fault_code, pv=self.protocol_version, Heartbeat=Heartbeat)

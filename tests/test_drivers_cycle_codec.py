@@ -398,16 +398,24 @@ def test_generated_state_feed_is_the_general_feed(seed):
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_generated_command_batch_is_frame_by_frame(seed):
-    """The generated encoder of a cycle's classic torque frames (one mode) against the frame by
-    frame path: the same bytes and counters, torques at and past the limits, rounding edges,
-    NaN (refused by both: EncodeRangeError, counters as frame by frame leaves them)."""
+    """The encoders of a cycle's classic torque frames (one mode), compiled (drivers/_frames.c)
+    and generated Python, against the frame by frame path on the reference encoder: the same
+    bytes and counters, torques at and past the limits, rounding edges, NaN (refused by all:
+    EncodeRangeError, counters as frame by frame leaves them)."""
     rng = np.random.default_rng(seed)
     proto = Protocol(7)
-    codec = CycleCodec(proto, fd=False)
-    assert codec._batch is not None
+    compiled, generated = CycleCodec(proto, fd=False), CycleCodec(proto, fd=False)
+    assert compiled._batch is not None and generated._py_batch is not None
+    generated._batch = generated._py_batch
     slow = CycleCodec(proto, fd=False)
     slow._batch = None
+    slow._tq = [(fid, proto.codec(fid)._encode_checked, mode_first) for fid, _e, mode_first in slow._tq]
     lo, hi, scale = proto.codec(ID_TORQUE + 1).ranges["Torque"]
+    for codec in (compiled, generated):
+        check_batch_against_frame_by_frame(np.random.default_rng(rng.integers(2**32)), codec, slow, lo, hi, scale)
+
+
+def check_batch_against_frame_by_frame(rng, codec, slow, lo, hi, scale):
     ta, tb = TxCounters(), TxCounters()
     for k in range(60):
         tau = rng.uniform(lo, hi, 7)

@@ -1,6 +1,7 @@
 """The DBC codecs: golden bytes, round trips, E2E rejection, and nothing but typed errors."""
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -219,7 +220,7 @@ def _ranges_strategy(codec):
     strategies = []
     for name in codec.payload_names:
         lo, hi, scale = codec.ranges[name]
-        raw_lo, raw_hi = round(lo / scale), round(hi / scale)
+        raw_lo, raw_hi = sorted((round(lo / scale), round(hi / scale)))  # (a negative scale swaps them)
         strategies.append(st.integers(raw_lo, raw_hi).map(lambda r, s=scale: r * s))
     return st.tuples(*strategies)
 
@@ -349,6 +350,30 @@ def test_cantools_dump_of_the_dbc_works():
 
 
 # --- the compiled hot paths against the loop-based reference ---------------------------------------
+def test_the_frame_codecs_are_compiled():
+    """drivers/_frames.c is built by the install (make): every message of the DBC decodes and
+    encodes through it, and the torque frames of a cycle go as one compiled batch. (Without it
+    the generated Python does the same, slower: this test says so rather than pass quietly.)"""
+    from drivers.codec import FRAMES_COMPILED
+    from drivers.cycle_codec import CycleCodec
+
+    assert FRAMES_COMPILED, "drivers._frames is not built: run make install (or pip install -e .)"
+    for codec in ALL7.codecs.values():
+        assert codec.decode_values == codec.c_decoder.decode and codec.encode_seq == codec.c_encoder.encode
+        assert codec.py_decode_values is not codec.decode_values and codec.py_encode_seq is not codec.encode_seq
+    cc = CycleCodec(ALL7, fd=False)
+    assert cc._batch is not cc._py_batch and type(cc._batch.__self__).__name__ == "Batch"
+
+
+def _decoders(codec):
+    """The compiled decoder and the generated Python one (each held to the reference)."""
+    return (codec.decode_values, codec.py_decode_values)
+
+
+def _encoders(codec):
+    return (codec.encode_seq, codec.py_encode_seq)
+
+
 def _outcome(fn, *args):
     try:
         return ("ok", fn(*args))
@@ -373,8 +398,8 @@ def test_compiled_decoder_is_the_reference_decoder(frame_id, data):
             if codec.crc_bytes == 2:
                 payload[1] = c >> 8
         payload = bytes(payload)
-    for p in (payload, bytearray(payload)):
-        got, want = _outcome(codec.decode_values, p), _outcome(codec._decode_checked, p)
+    for p, decode in ((p, d) for p in (payload, bytearray(payload), memoryview(payload)) for d in _decoders(codec)):
+        got, want = _outcome(decode, p), _outcome(codec._decode_checked, p)
         assert got[0] == want[0]
         if got[0] == "ok":
             assert [repr(v) for v in got[1]] == [repr(v) for v in want[1]]  # bits, -0.0 included
@@ -419,8 +444,10 @@ def test_compiled_decoder_of_unaligned_and_odd_signals_is_the_reference(which, d
     payload[0] = c & 0xFF
     if codec.crc_bytes == 2:
         payload[1] = c >> 8
-    got, want = codec.decode_values(bytes(payload)), codec._decode_checked(bytes(payload))
-    assert [repr(v) for v in got] == [repr(v) for v in want]  # bits, -0.0 included
+    assert codec.c_decoder is not None  # (the compiled codec takes these layouts too)
+    want = codec._decode_checked(bytes(payload))
+    for decode in _decoders(codec):
+        assert [repr(v) for v in decode(bytes(payload))] == [repr(v) for v in want]  # bits, -0.0 included
     ref = msg.decode(bytes(payload), decode_choices=False, scaling=True)
     assert [ref[n] for n in codec.names] == want
 
@@ -444,7 +471,32 @@ def test_compiled_encoder_is_the_reference_encoder(frame_id, counter, data):
     else:
         values = data.draw(st.lists(st.floats(-1, 1), min_size=0, max_size=n + 2).filter(lambda v: len(v) != n))
     for vs in (values, tuple(values)):
-        assert _outcome(codec.encode_seq, counter, vs) == _outcome(codec._encode_checked, counter, vs)
+        for encode in _encoders(codec):
+            assert _outcome(encode, counter, vs) == _outcome(codec._encode_checked, counter, vs)
+
+
+@settings(max_examples=200, deadline=None)
+@given(which=st.sampled_from([100, 101]), counter=st.integers(-3, 40), data=st.data())
+def test_compiled_encoder_of_unaligned_and_odd_signals_is_the_reference(which, counter, data):
+    """Both encoders on the odd layouts (unaligned, signed nibbles, negative and integer scales,
+    a 40-bit signal, CRC-16) against the reference: in range, odd values (NaN, inf, ints far
+    out, not numbers), numpy scalars (the compiled one hands those to the reference)."""
+    import cantools
+
+    from drivers.codec import FrameCodec
+
+    codec = FrameCodec(cantools.database.load_string(_ODD_DBC, database_format="dbc").get_message_by_frame_id(which))
+    assert codec.c_encoder is not None
+    n = len(codec.payload_names)
+    kind = data.draw(st.sampled_from(["in_range", "odd", "numpy"]))
+    if kind == "odd":
+        values = data.draw(st.lists(_ODD_VALUES, min_size=n, max_size=n))
+    else:
+        values = list(data.draw(_ranges_strategy(codec)))
+        if kind == "numpy":
+            values = [np.float64(v) if i % 2 else np.int64(round(v)) for i, v in enumerate(values)]
+    for encode in _encoders(codec):
+        assert _outcome(encode, counter, values) == _outcome(codec._encode_checked, counter, values)
 
 
 @settings(max_examples=300, deadline=None)
