@@ -22,6 +22,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <structmember.h>
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
@@ -603,6 +604,158 @@ static PyTypeObject BatchType = {
     .tp_methods = Batch_methods,
 };
 
+/* --- FrameMaker: drivers.bus.Frame objects for (frame_id, data) pairs ------------------------- */
+/* The attributes of a can.Message, in the order FrameMaker takes their member descriptors. */
+enum { A_TIMESTAMP, A_ID, A_EXTENDED, A_REMOTE, A_ERROR, A_CHANNEL, A_FD, A_RX, A_BRS, A_ESI, A_DATA, A_DLC,
+       N_ATTRS };
+
+typedef struct {
+    PyObject_HEAD
+    PyTypeObject *cls;
+    Py_ssize_t off[N_ATTRS];
+    PyObject *zero; /* 0.0, the timestamp of a frame not yet sent */
+} FrameMaker;
+
+static void
+FrameMaker_dealloc(FrameMaker *self)
+{
+    Py_XDECREF(self->cls);
+    Py_XDECREF(self->zero);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* FrameMaker(cls, descriptors): cls drivers.bus.Frame (every attribute a slot), descriptors the
+ * member descriptors of timestamp, arbitration_id, is_extended_id, is_remote_frame,
+ * is_error_frame, channel, is_fd, is_rx, bitrate_switch, error_state_indicator, data, dlc. */
+static int
+FrameMaker_init(FrameMaker *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *cls, *descr;
+    if (self->cls != NULL) {
+        PyErr_SetString(PyExc_ValueError, "FrameMaker: initialised once");
+        return -1;
+    }
+    if (!PyArg_ParseTuple(args, "O!O!:FrameMaker", &PyType_Type, &cls, &PyTuple_Type, &descr))
+        return -1;
+    PyTypeObject *t = (PyTypeObject *)cls;
+    if (PyTuple_GET_SIZE(descr) != N_ATTRS || t->tp_dictoffset != 0 || t->tp_itemsize != 0) {
+        PyErr_SetString(PyExc_ValueError, "FrameMaker: a class whose attributes are all slots, and 12 descriptors");
+        return -1;
+    }
+    for (int i = 0; i < N_ATTRS; i++) {
+        PyObject *d = PyTuple_GET_ITEM(descr, i);
+        if (!PyObject_TypeCheck(d, &PyMemberDescr_Type)) {
+            PyErr_SetString(PyExc_ValueError, "FrameMaker: each attribute must be a slot (member descriptor)");
+            return -1;
+        }
+        PyMemberDescrObject *m = (PyMemberDescrObject *)d;
+        if (m->d_member->type != T_OBJECT_EX || (m->d_member->flags & READONLY) ||
+            !PyType_IsSubtype(t, PyDescr_TYPE(m)) || m->d_member->offset < (Py_ssize_t)sizeof(PyObject) ||
+            m->d_member->offset + (Py_ssize_t)sizeof(PyObject *) > t->tp_basicsize) {
+            PyErr_SetString(PyExc_ValueError, "FrameMaker: a slot of the class, writable, holding an object");
+            return -1;
+        }
+        self->off[i] = m->d_member->offset;
+    }
+    self->zero = PyFloat_FromDouble(0.0);
+    if (self->zero == NULL)
+        return -1;
+    Py_INCREF(cls);
+    self->cls = t;
+    return 0;
+}
+
+static inline void
+set_slot(PyObject *obj, Py_ssize_t off, PyObject *v)
+{
+    Py_INCREF(v);
+    *(PyObject **)((char *)obj + off) = v; /* a fresh object: the slot was empty */
+}
+
+/* frames(pairs): [Frame(frame_id, data) for frame_id, data in pairs], as drivers.bus.frames_of. */
+static PyObject *
+FrameMaker_frames(FrameMaker *self, PyObject *pairs)
+{
+    if (self->cls == NULL) {
+        PyErr_SetString(PyExc_ValueError, "FrameMaker: not initialised");
+        return NULL;
+    }
+    PyObject *seq = PySequence_Fast(pairs, "frames_of: a sequence of (frame_id, data) pairs");
+    if (seq == NULL)
+        return NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+    PyObject *out = PyList_New(n);
+    if (out == NULL) {
+        Py_DECREF(seq);
+        return NULL;
+    }
+    PyObject *const *items = PySequence_Fast_ITEMS(seq);
+    for (Py_ssize_t j = 0; j < n; j++) {
+        PyObject *pair = items[j], *fid, *data;
+        if (PyTuple_Check(pair) && PyTuple_GET_SIZE(pair) == 2) {
+            fid = PyTuple_GET_ITEM(pair, 0);
+            data = PyTuple_GET_ITEM(pair, 1);
+        } else if (PyList_Check(pair) && PyList_GET_SIZE(pair) == 2) {
+            fid = PyList_GET_ITEM(pair, 0);
+            data = PyList_GET_ITEM(pair, 1);
+        } else {
+            PyErr_SetString(PyExc_TypeError, "frames_of: each frame is a (frame_id, data) pair");
+            goto fail;
+        }
+        Py_ssize_t len = PyObject_Size(data);
+        if (len < 0)
+            goto fail;
+        PyObject *dlc = PyLong_FromSsize_t(len);
+        if (dlc == NULL)
+            goto fail;
+        PyObject *m = self->cls->tp_alloc(self->cls, 0);
+        if (m == NULL) {
+            Py_DECREF(dlc);
+            goto fail;
+        }
+        PyObject *fd = len > 8 ? Py_True : Py_False;
+        const Py_ssize_t *o = self->off;
+        set_slot(m, o[A_TIMESTAMP], self->zero);
+        set_slot(m, o[A_ID], fid);
+        set_slot(m, o[A_EXTENDED], Py_False);
+        set_slot(m, o[A_REMOTE], Py_False);
+        set_slot(m, o[A_ERROR], Py_False);
+        set_slot(m, o[A_CHANNEL], Py_None);
+        set_slot(m, o[A_FD], fd);
+        set_slot(m, o[A_RX], Py_True);
+        set_slot(m, o[A_BRS], fd);
+        set_slot(m, o[A_ESI], Py_False);
+        set_slot(m, o[A_DATA], data);
+        *(PyObject **)((char *)m + o[A_DLC]) = dlc; /* (the new reference) */
+        PyList_SET_ITEM(out, j, m);
+    }
+    Py_DECREF(seq);
+    return out;
+fail:
+    Py_DECREF(seq);
+    Py_DECREF(out); /* (the unset items are NULL: list dealloc skips them) */
+    return NULL;
+}
+
+static PyMethodDef FrameMaker_methods[] = {
+    {"frames", (PyCFunction)FrameMaker_frames, METH_O,
+     "frames(pairs): [Frame(frame_id, data) for frame_id, data in pairs] (drivers.bus.frames_of)."},
+    {NULL},
+};
+
+static PyTypeObject FrameMakerType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "drivers._frames.FrameMaker",
+    .tp_doc = PyDoc_STR("FrameMaker(cls, descriptors): drivers.bus.Frame objects made with their slots set "
+                        "directly (drivers.bus.frames_of)."),
+    .tp_basicsize = sizeof(FrameMaker),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)FrameMaker_init,
+    .tp_dealloc = (destructor)FrameMaker_dealloc,
+    .tp_methods = FrameMaker_methods,
+};
+
 /* --- module ------------------------------------------------------------------------------- */
 static struct PyModuleDef frames_module = {
     PyModuleDef_HEAD_INIT, "drivers._frames",
@@ -613,14 +766,15 @@ static struct PyModuleDef frames_module = {
 PyMODINIT_FUNC
 PyInit__frames(void)
 {
-    if (PyType_Ready(&DecoderType) < 0 || PyType_Ready(&EncoderType) < 0 || PyType_Ready(&BatchType) < 0)
+    if (PyType_Ready(&DecoderType) < 0 || PyType_Ready(&EncoderType) < 0 || PyType_Ready(&BatchType) < 0 ||
+        PyType_Ready(&FrameMakerType) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&frames_module);
     if (m == NULL)
         return NULL;
-    PyTypeObject *types[] = {&DecoderType, &EncoderType, &BatchType};
-    const char *names[] = {"Decoder", "Encoder", "Batch"};
-    for (int i = 0; i < 3; i++) {
+    PyTypeObject *types[] = {&DecoderType, &EncoderType, &BatchType, &FrameMakerType};
+    const char *names[] = {"Decoder", "Encoder", "Batch", "FrameMaker"};
+    for (int i = 0; i < 4; i++) {
         Py_INCREF(types[i]);
         if (PyModule_AddObject(m, names[i], (PyObject *)types[i]) < 0) {
             Py_DECREF(types[i]);

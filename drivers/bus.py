@@ -313,11 +313,11 @@ class Frame(can.Message):
 _new_object = object.__new__
 
 
-def frames_of(pairs: Iterable[tuple[int, bytes]]) -> list[Frame]:
+def py_frames_of(pairs: Iterable[tuple[int, bytes]]) -> list[Frame]:
     """``[Frame(frame_id, data) for frame_id, data in pairs]`` (the same attributes, tests compare
     them) without a call of ``Frame.__init__`` a frame: each is allocated and its slots set here,
-    ~0.8k instructions less a frame (of ~3.5k, most of the rest the allocation). The loop sends
-    its frames through here."""
+    ~0.8k instructions less a frame (of ~3.5k, most of the rest the allocation). ``frames_of``
+    when drivers/_frames.c is not built."""
     out = []
     for frame_id, data in pairs:
         m = _new_object(Frame)
@@ -337,6 +337,23 @@ def frames_of(pairs: Iterable[tuple[int, bytes]]) -> list[Frame]:
         m.dlc = n
         out.append(m)
     return out
+
+
+# The slots of a Frame, in the order drivers/_frames.c's FrameMaker takes them.
+_FRAME_SLOTS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
+                "is_fd", "is_rx", "bitrate_switch", "error_state_indicator", "data", "dlc")
+try:
+    from drivers import _frames
+except ImportError:  # pragma: no cover - the tests require it built
+    _frames = None
+frames_of = py_frames_of
+if _frames is not None:
+    if set(_FRAME_SLOTS) != set(can.Message.__slots__) - {"__weakref__"}:
+        raise ImportError(f"drivers.bus: can.Message's slots {can.Message.__slots__} are not the {_FRAME_SLOTS} "
+                          "drivers/_frames.c sets")
+    # frames_of compiled: every slot set directly, ~0.3k instructions a frame (py_frames_of ~2.8k). The
+    # loop sends its frames through here, and the embedded target its replies.
+    frames_of = _frames.FrameMaker(Frame, tuple(getattr(can.Message, a) for a in _FRAME_SLOTS)).frames
 
 
 

@@ -30,7 +30,7 @@ import can
 import numpy as np
 
 from control.model import RobotModel
-from drivers.bus import Frame, SafeSender
+from drivers.bus import Frame, SafeSender, frames_of
 from drivers.bus_load import frame_time_s
 from drivers.cycle_codec import TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
@@ -286,7 +286,7 @@ class SimTarget:
         if self.faults.faults:  # without a script the injector lets every frame out as it is
             cycle = max(self.syncs - 1, 0) if cycle is None else cycle
             frames = self.faults.transform(cycle, self.plant.t, frames, cycle_start)
-        return [Frame(fid, data) for fid, data in frames]
+        return frames_of(frames)  # [Frame(fid, data) ...], compiled when drivers/_frames.c is built
 
     # --- the plant -----------------------------------------------------------------------------
     def _watchdog(self) -> None:

@@ -265,20 +265,43 @@ def test_frame_is_a_full_can_message():
         assert Frame(0x181, data).is_fd == Frame(0x181, data).bitrate_switch == (len(data) > 8)
 
 
-def test_frames_of_makes_the_frames_that_frame_makes():
-    """drivers.bus.frames_of sets every slot as Frame(frame_id, data) does (classic and FD)."""
-    from drivers.bus import Frame, frames_of
+@pytest.mark.parametrize("which", ["compiled", "python"])
+def test_frames_of_makes_the_frames_that_frame_makes(which):
+    """drivers.bus.frames_of (compiled: drivers/_frames.c's FrameMaker; and its Python twin) sets
+    every slot as Frame(frame_id, data) does (classic and FD), from any sequence or iterable of
+    pairs; the frames are ordinary, garbage-collected objects that hold their data and nothing
+    more (no reference leaked); a pair that is not one is refused."""
+    import copy
+    import gc
+    import sys
 
-    pairs = [(0x080, b""), (0x201, b"\x01\x02\x03\x04"), (0x300, bytes(range(64)))]
-    got = frames_of(iter(pairs))
-    assert len(got) == len(pairs)
-    for f, (fid, data) in zip(got, pairs):
-        ref = Frame(fid, data)
-        assert type(f) is Frame and f.data is data
-        for name in can.Message.__slots__:
-            if name != "__weakref__":
-                assert getattr(f, name) == getattr(ref, name), name
+    from drivers import bus
+    from drivers.bus import Frame
+
+    frames_of = bus.frames_of if which == "compiled" else bus.py_frames_of
+    if which == "compiled":
+        assert bus._frames is not None and frames_of is not bus.py_frames_of, "drivers._frames is not built"
+    pairs = [(0x080, b""), (0x201, b"\x01\x02\x03\x04"), (0x300, bytes(range(64))), [0x7FF, bytearray(9)]]
+    for given in (pairs, tuple(pairs), iter(pairs)):
+        got = frames_of(given)
+        assert len(got) == len(pairs)
+        for f, (fid, data) in zip(got, pairs):
+            ref = Frame(fid, data)
+            assert type(f) is Frame and f.data is data and f.arbitration_id is fid and gc.is_tracked(f)
+            for name in can.Message.__slots__:
+                if name != "__weakref__":
+                    assert getattr(f, name) == getattr(ref, name), name
+            assert f.equals(ref) and copy.copy(f).equals(ref) and copy.deepcopy(f).equals(ref)
+            f.timestamp = 2.5  # (slots stay writable)
+            assert f.timestamp == 2.5
     assert frames_of([]) == []
+    data = bytes(range(8))
+    before = sys.getrefcount(data)
+    for _ in range(200):
+        frames_of([(0x181, data)] * 8)
+    assert sys.getrefcount(data) == before
+    with pytest.raises((TypeError, ValueError)):
+        frames_of([(0x181,)])
 
 
 def test_send_many_sends_a_batch_or_counts_each_failure():
