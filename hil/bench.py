@@ -1089,11 +1089,13 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
     """Every measurement, in order; ``command``: how it was started, for the report."""
     from control.bench import bench_laws
     from logs.bench import bench_handoff, bench_writer
+    from drivers.codec import FRAMES_COMPILED
     from logs.recorder import HANDOFF_COMPILED
 
     report = Report()
     report.update(schema=SCHEMA, command=command, generated_unix_s=time.time(),
-                  generated=time.strftime("%Y-%m-%d %H:%M:%S %Z"), plan=asdict(plan), machine=machine())
+                  generated=time.strftime("%Y-%m-%d %H:%M:%S %Z"), plan=asdict(plan), machine=machine(),
+                  compiled={"record_handoff": HANDOFF_COMPILED, "frame_codecs": FRAMES_COMPILED})
     ref_cfg = model_config(TARGET_MODEL)
     cpu = _loop_cpu(ref_cfg)
     lc = ref_cfg.loop
@@ -1357,6 +1359,9 @@ def _md_head(r: dict) -> list[str]:
            "case (`--out FILE.md` writes this table and the JSON beside it, FILE.json). "
            "One run on one shared machine: read each figure against the reference measured beside it, not "
            "across machines. Definitions are in `hil/bench.py`."
+           + ("" if "compiled" not in r else " Compiled parts: the record hand-off (`logs/_handoff.c`) "
+              f"{'built' if r['compiled']['record_handoff'] else '**not built** (its Python twin ran)'}, the frame "
+              f"codecs (`drivers/_frames.c`) {'built' if r['compiled']['frame_codecs'] else '**not built** (generated Python ran)'}.")
            + ("" if tuple(p.get("sections", SECTIONS)) == tuple(SECTIONS) else
               f" Sections run (`--only`): {', '.join(p['sections'])}; only their targets are judged."),
            "", "## Machine", ""]

@@ -62,6 +62,7 @@ def test_report_has_the_issue_figures(ran):
             assert "record" in c["phases"] and "record_handoff_p99_us" in c
     for key in ("cpu_model", "cores", "kernel", "python", "load_average_start", "load_average_end"):
         assert key in r["machine"]
+    assert r["compiled"] == {"record_handoff": True, "frame_codecs": True}  # (the install builds both)
     assert [t["id"] for t in r["targets"]] == list(bench.TARGETS)
     for t in r["targets"]:
         assert {"target", "measured", "limit", "pass", "status"} <= set(t)
