@@ -9,7 +9,8 @@ this project's VMs the vCPU itself stalls for 1-7 ms a few times a second — me
 spin loop — and each such stall is one overrun and a few skipped slots.)
 
 Nothing on this thread blocks except the bus: setpoints are polled from Zenoh's own FIFO (no
-Python callback thread competes for the GIL), records leave through the non-blocking
+Python callback thread competes for the GIL) in the wait's spin and once in the cycle, after
+its replies (``_spin_polling``); records leave through the non-blocking
 :class:`~logs.recorder.Recorder`.
 
 The cycle record is built where its parts are made, in one staged ring record (``_stage``):
@@ -84,6 +85,11 @@ FRAMES_BYTES = 64 << 10  # room for a cycle's logged frames in the stage (~2900 
 # the general packing. And a batch of more frames than this is not compiled (one argument a frame).
 LOGGERS_COMPILED = 32
 LOGGER_FRAMES_MAX = 64
+# Setpoints are polled in the wait's spin every EARLY_POLL_EVERY_NS until this long before the
+# deadline (ControlLoop._spin_polling), and once more in the cycle after its replies.
+EARLY_POLL_GUARD_US = 60
+EARLY_POLL_GUARD_NS = EARLY_POLL_GUARD_US * 1000
+EARLY_POLL_EVERY_NS = 20_000
 
 
 def _frame_logger(received: bool, ids: tuple, flags: tuple, lengths: tuple):
@@ -235,6 +241,9 @@ class ControlLoop(OperatorMixin):
         self._t_end = 0
         self.dt_s = self.period_ns / 1e9
         self.spin_ns = int(cfg.loop.spin_us * 1e3)
+        # Setpoints taken in the wait's spin, up to EARLY_POLL_GUARD_US before the deadline (none
+        # when the spin is shorter than that): see _spin_polling.
+        self.early_poll_ns = EARLY_POLL_GUARD_NS if self.spin_ns > EARLY_POLL_GUARD_NS else 0
         self.reply_timeout_ns = int(cfg.loop.reply_timeout_us * 1e3)
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self.safety = controller.safety
@@ -692,8 +701,11 @@ class ControlLoop(OperatorMixin):
                 if rem > 0:
                     time.sleep(rem / 1e9)  # clock_nanosleep to an absolute time: never early
                 if spin:
-                    while time.monotonic_ns() < t_next:
-                        pass
+                    if self.early_poll_ns:
+                        self._spin_polling(t_next)
+                    else:
+                        while time.monotonic_ns() < t_next:
+                            pass
                 self.cycle(k, t_next)
                 k += 1
                 if hook is not None and k % hook_every == 0 and hook(self):
@@ -713,6 +725,24 @@ class ControlLoop(OperatorMixin):
             self.unprepare()
         elapsed = (time.monotonic_ns() - t_first) / 1e9
         return self.summary(elapsed)
+
+    def _spin_polling(self, t_next: int) -> None:
+        """The wait's spin, taking setpoints as it goes (every EARLY_POLL_EVERY_NS, until
+        ``early_poll_ns`` before the deadline): one that arrived while the loop slept is then
+        validated and taken before the cycle starts, not inside it (the cycle still polls after
+        its replies, for one that arrives later). Validating a setpoint in the cycle, where its
+        code runs cold, took ~55 us at p50 between the replies and the law; in the spin the
+        cycle's setpoints phase is ~13 us, and publish -> first torque frame 40-70 us less at
+        p50 (hil.bench.setpoint_rounds, alternating runs). The guard keeps a verdict (~40 us,
+        ~100 at p99) from delaying the wake-up."""
+        clock, stop, poll, every = time.monotonic_ns, t_next - self.early_poll_ns, self._drain_setpoints, EARLY_POLL_EVERY_NS
+        t = clock()
+        t_poll = t
+        while t < t_next:
+            if t < stop and t >= t_poll:
+                poll()
+                t_poll = clock() + every
+            t = clock()
 
     def _static(self, sp, law, wrench, posture) -> None:
         """Write the values that rarely change into the record buffer: X0, V0, K, B, M, the

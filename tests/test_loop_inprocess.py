@@ -310,3 +310,49 @@ def test_a_setpoint_that_arrives_after_sync_is_in_that_cycles_torques(embedded_c
         loop.shutdown()
     finally:
         service.close()
+
+
+
+def test_a_setpoint_that_arrives_while_the_loop_waits_is_taken_before_the_cycle(embedded_cfg, tmp_path, monkeypatch):
+    """Setpoints are also polled in the wait's spin, every EARLY_POLL_EVERY_NS until
+    EARLY_POLL_GUARD_US before the deadline (so a verdict never delays the wake-up): one that
+    arrived while the loop slept is validated and taken before the cycle starts. (On a clock
+    that advances 7 us a read: the spin's decisions, not this machine's timing.)"""
+    import time
+
+    from hil import loop as loop_module
+    from hil.setpoint import parse_setpoint
+    from hil.zenoh_io import SetpointMessage
+
+    service = Service(embedded_cfg, tmp_path / "early.mcap")
+    loop = service.loop
+    assert loop.spin_ns > loop_module.EARLY_POLL_GUARD_NS and loop.early_poll_ns == loop_module.EARLY_POLL_GUARD_NS
+    try:
+        loop.startup()
+        req = parse_setpoint(b'{"x0": [0.5, 0.35]}', embedded_cfg.limits, 2, embedded_cfg.robot.n_joints)
+        now = [10**12]
+
+        def clock():
+            now[0] += 7_000
+            return now[0]
+
+        polls = []
+
+        def poll():
+            polls.append(now[0])
+            return [SetpointMessage(time.time_ns(), "test", req, None, "{}")] if len(polls) == 1 else []
+
+        monkeypatch.setattr(loop.setpoints, "poll", poll)
+        monkeypatch.setattr(loop_module.time, "monotonic_ns", clock)
+        t_next = now[0] + loop.spin_ns
+        loop._spin_polling(t_next)
+        monkeypatch.undo()
+        assert now[0] >= t_next  # the spin ends at the deadline
+        stop = t_next - loop_module.EARLY_POLL_GUARD_NS
+        assert len(polls) >= 3 and all(t < stop for t in polls) and polls[-1] >= stop - loop_module.EARLY_POLL_EVERY_NS - 14_000
+        assert all(b - a >= loop_module.EARLY_POLL_EVERY_NS for a, b in zip(polls, polls[1:]))
+        assert loop.setpoints_accepted == 1  # taken in the wait, before the cycle
+        np.testing.assert_array_equal(loop.smoother.target.x0, [0.5, 0.35])
+        loop.shutdown()
+    finally:
+        service.close()
