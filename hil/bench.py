@@ -1290,7 +1290,8 @@ def targets(report: dict) -> list[dict]:
             rows.append(("setpoint_latency", spr["p99_us"], "us",
                          f"2-link: median of {len(spr['rounds'])} rounds' p99 against the median of their limits "
                          f"(raw Zenoh p99 + one period, measured around each round; p99 / limit: {each}; "
-                         f"pooled: {report['setpoint_latency_p99_us']:.1f} / {raw + report['setpoint_latency']['period_us']:.1f})"))
+                         f"pooled: {report['setpoint_latency_p99_us']:.1f} / "
+                         f"{raw + report['setpoint_latency']['period_us']:.1f})"))
         else:
             rows.append(("setpoint_latency", report["setpoint_latency_p99_us"], "us",
                          "2-link; limit = raw Zenoh p99 + one period"))
@@ -1361,7 +1362,8 @@ def _md_head(r: dict) -> list[str]:
            "across machines. Definitions are in `hil/bench.py`."
            + ("" if "compiled" not in r else " Compiled parts: the record hand-off (`logs/_handoff.c`) "
               f"{'built' if r['compiled']['record_handoff'] else '**not built** (its Python twin ran)'}, the frame "
-              f"codecs (`drivers/_frames.c`) {'built' if r['compiled']['frame_codecs'] else '**not built** (generated Python ran)'}.")
+              "codecs (`drivers/_frames.c`) "
+              f"{'built' if r['compiled']['frame_codecs'] else '**not built** (generated Python ran)'}.")
            + ("" if tuple(p.get("sections", SECTIONS)) == tuple(SECTIONS) else
               f" Sections run (`--only`): {', '.join(p['sections'])}; only their targets are judged."),
            "", "## Machine", ""]

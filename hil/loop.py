@@ -735,7 +735,8 @@ class ControlLoop(OperatorMixin):
         cycle's setpoints phase is ~13 us, and publish -> first torque frame 40-70 us less at
         p50 (hil.bench.setpoint_rounds, alternating runs). The guard keeps a verdict (~40 us,
         ~100 at p99) from delaying the wake-up."""
-        clock, stop, poll, every = time.monotonic_ns, t_next - self.early_poll_ns, self._drain_setpoints, EARLY_POLL_EVERY_NS
+        clock, poll, every = time.monotonic_ns, self._drain_setpoints, EARLY_POLL_EVERY_NS
+        stop = t_next - self.early_poll_ns
         t = clock()
         t_poll = t
         while t < t_next:

@@ -349,7 +349,8 @@ def test_a_setpoint_that_arrives_while_the_loop_waits_is_taken_before_the_cycle(
         monkeypatch.undo()
         assert now[0] >= t_next  # the spin ends at the deadline
         stop = t_next - loop_module.EARLY_POLL_GUARD_NS
-        assert len(polls) >= 3 and all(t < stop for t in polls) and polls[-1] >= stop - loop_module.EARLY_POLL_EVERY_NS - 14_000
+        assert len(polls) >= 3 and all(t < stop for t in polls)
+        assert polls[-1] >= stop - loop_module.EARLY_POLL_EVERY_NS - 14_000  # (two clock reads a poll)
         assert all(b - a >= loop_module.EARLY_POLL_EVERY_NS for a, b in zip(polls, polls[1:]))
         assert loop.setpoints_accepted == 1  # taken in the wait, before the cycle
         np.testing.assert_array_equal(loop.smoother.target.x0, [0.5, 0.35])
