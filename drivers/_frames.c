@@ -262,8 +262,10 @@ Decoder_call(Decoder *self, PyObject *data)
     if (PyBytes_CheckExact(data))
         return decode_bytes(self, data, (const uint8_t *)PyBytes_AS_STRING(data), PyBytes_GET_SIZE(data));
     Py_buffer view;
-    if (PyObject_GetBuffer(data, &view, PyBUF_SIMPLE) < 0)
-        return NULL;
+    if (PyObject_GetBuffer(data, &view, PyBUF_SIMPLE) < 0) { /* not bytes-like (a list of ints...): fail's */
+        PyErr_Clear();
+        return PyObject_CallOneArg(self->fail, data);
+    }
     PyObject *r = decode_bytes(self, data, (const uint8_t *)view.buf, view.len);
     PyBuffer_Release(&view);
     return r;

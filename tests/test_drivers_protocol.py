@@ -398,7 +398,8 @@ def test_compiled_decoder_is_the_reference_decoder(frame_id, data):
             if codec.crc_bytes == 2:
                 payload[1] = c >> 8
         payload = bytes(payload)
-    for p, decode in ((p, d) for p in (payload, bytearray(payload), memoryview(payload)) for d in _decoders(codec)):
+    given = (payload, bytearray(payload), memoryview(payload), list(payload))  # (a list: the reference's way)
+    for p, decode in ((p, d) for p in given for d in _decoders(codec)):
         got, want = _outcome(decode, p), _outcome(codec._decode_checked, p)
         assert got[0] == want[0]
         if got[0] == "ok":
