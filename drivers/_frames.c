@@ -259,6 +259,10 @@ decode_bytes(Decoder *self, PyObject *data, const uint8_t *b, Py_ssize_t len)
 static PyObject *
 Decoder_call(Decoder *self, PyObject *data)
 {
+    if (self->fail == NULL) { /* made with __new__ alone */
+        PyErr_SetString(PyExc_ValueError, "Decoder: not initialised");
+        return NULL;
+    }
     if (PyBytes_CheckExact(data))
         return decode_bytes(self, data, (const uint8_t *)PyBytes_AS_STRING(data), PyBytes_GET_SIZE(data));
     Py_buffer view;
@@ -430,6 +434,10 @@ Encoder_encode(Encoder *self, PyObject *const *args, Py_ssize_t nargs)
         PyErr_SetString(PyExc_TypeError, "encode(counter, values)");
         return NULL;
     }
+    if (self->slow == NULL) { /* made with __new__ alone */
+        PyErr_SetString(PyExc_ValueError, "Encoder: not initialised");
+        return NULL;
+    }
     uint8_t b[MAX_LEN];
     int ok = 0;
     long long counter = PyLong_Check(args[0]) ? PyLong_AsLongLong(args[0]) : (PyErr_SetNone(PyExc_TypeError), -1);
@@ -533,6 +541,10 @@ Batch_call(Batch *self, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     }
     PyObject *mode = args[1], *counters = args[2];
+    if (self->n == 0) { /* made with __new__ alone */
+        PyErr_SetString(PyExc_ValueError, "Batch: not initialised");
+        return NULL;
+    }
     if (!PyDict_Check(counters))
         Py_RETURN_NONE;
     PyObject *seq = PySequence_Fast(args[0], "tau");

@@ -365,6 +365,31 @@ def test_the_frame_codecs_are_compiled():
     assert cc._batch is not cc._py_batch and type(cc._batch.__self__).__name__ == "Batch"
 
 
+def test_the_compiled_codecs_refuse_what_they_cannot_take():
+    """A layout past drivers/_frames.c's limits is refused when built (FrameCodec then keeps the
+    generated Python), and an object made without its __init__ refuses to work; neither crashes."""
+    from drivers import _frames
+    from drivers.codec import _CRC8_TABLE, _CRC16_TABLE
+
+    tables = (_CRC8_TABLE, _CRC16_TABLE)
+    ok = (0, 255, 0, 1.0, 0, True)
+    for length, crc_bytes, signals, what in ((65, 1, (ok,), "1-64 bytes"), (8, 3, (ok,), "1-64 bytes"),
+                                             (8, 1, ((60, 255, 0, 1.0, 0, True),), "inside the frame"),
+                                             (8, 1, ((0, 254, 0, 1.0, 0, True),), "mask"),
+                                             (8, 1, ((0, 255, 4, 1.0, 0, True),), "sign bit"),
+                                             (8, 1, ((0, 255, 0, "x", 0, False),), "scale")):
+        with pytest.raises(ValueError, match=what):
+            _frames.Decoder(length, crc_bytes, 0, *tables, signals, lambda d: None)
+    with pytest.raises(ValueError, match="scale other than 0"):
+        _frames.Encoder(8, 1, 0, *tables, 8, (("S", 16, 255, 0.0, 0, False, -1.0, 1.0),), lambda c, v: None)
+    with pytest.raises(ValueError, match="two payload signals"):
+        _frames.Batch(((0x201, ALL7.codecs[0x080].c_encoder, True),))
+    for make, use in ((_frames.Decoder, lambda o: o.decode(b"\x00")), (_frames.Encoder, lambda o: o.encode(0, ())),
+                      (_frames.Batch, lambda o: o.encode([], 0, {})), (_frames.FrameMaker, lambda o: o.frames([]))):
+        with pytest.raises(ValueError, match="not initialised"):
+            use(make.__new__(make))
+
+
 def _decoders(codec):
     """The compiled decoder and the generated Python one (each held to the reference)."""
     return (codec.decode_values, codec.py_decode_values)
