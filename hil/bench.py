@@ -1475,7 +1475,8 @@ def _md_latency(r: dict) -> list[str]:
                  ["… that SYNC → its first torque frame", _f(sl["sync_to_torque_p50_us"]),
                   _f(sl["sync_to_torque_p99_us"]), _f(sl["sync_to_torque_max_us"], 0), ""]]
         if "setpoints_phase_p50_us" in sl:
-            rows.append(["… … of which that cycle's setpoints phase (poll, validate, take, smooth)",
+            rows.append(["… … of which that cycle's setpoints phase (poll, validate, take, smooth; one that came "
+                         "while the loop slept was validated and taken in the wait before the cycle)",
                          _f(sl["setpoints_phase_p50_us"]), _f(sl["setpoints_phase_p99_us"]),
                          _f(sl["setpoints_phase_max_us"], 0), ""])
     if zr:
@@ -1592,9 +1593,9 @@ def _md_where(r: dict) -> list[str]:
         c2 = next((c for c in _main_cases(r) if c["model"] == "2-link"), None) if "loop" in r else None
         zr = r.get("zenoh_raw") or {}
         out += [f"**Setpoint latency** ({_pp(sl)} µs at p50 / p99; raw Zenoh {_pp(zr)} µs): publish → SYNC of the "
-                f"cycle that takes it {_pp(sl, 'publish_to_sync_')} µs (Zenoh, then waiting for the next cycle's "
-                "poll: half a period on average, a whole one at worst, more after a stall of the loop or of "
-                f"Zenoh's threads), then SYNC → first torque frame {_pp(sl, 'sync_to_torque_')} µs"
+                f"cycle that takes it {_pp(sl, 'publish_to_sync_')} µs (Zenoh, then waiting for the next poll, in "
+                "the wait's spin before a cycle or in the cycle after its replies, and for that cycle: half a "
+                "period on average, a whole one at worst, more after a stall of the loop or of Zenoh's threads), then SYNC → first torque frame {_pp(sl, 'sync_to_torque_')} µs"
                 + (f", of which that cycle's setpoints phase (poll, validate, take, smooth) "
                    f"{_pp(sl, 'setpoints_phase_')} µs" if "setpoints_phase_p50_us" in sl else "")
                 + (f" and the embedded sim's turn {_pp(c2, 'sim_')} µs" if c2 else "")
