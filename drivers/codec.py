@@ -152,12 +152,10 @@ class FrameCodec:
         self.encode_seq = self.py_encode_seq = self._compile_encoder()
         self.c_decoder = self.c_encoder = None
         if FRAMES_COMPILED:
-            tables = (_CRC8_TABLE, _CRC16_TABLE)
             try:
-                self.c_decoder = _frames.Decoder(self.length, self.crc_bytes, self._crc_init, *tables, self._dec,
-                                                 self._decode_checked)
-                self.c_encoder = _frames.Encoder(self.length, self.crc_bytes, self._crc_init, *tables,
-                                                 self._counter_shift, self._enc, self._encode_checked)
+                self.c_decoder = self._compiled_decoder(self._decode_checked)
+                self.c_encoder = _frames.Encoder(self.length, self.crc_bytes, self._crc_init, _CRC8_TABLE,
+                                                 _CRC16_TABLE, self._counter_shift, self._enc, self._encode_checked)
             except ValueError:  # a layout past the compiled codec's limits (drivers/_frames.c): Python
                 self.c_decoder = self.c_encoder = None
             else:
@@ -367,6 +365,12 @@ class FrameCodec:
             out.append(v)
         return body + lines, ns, out
 
+    def _compiled_decoder(self, fail):
+        """drivers/_frames.c's decoder of this message (its _dec tuples and the E2E CRC tables);
+        ``fail(data)`` answers a frame of the wrong length or CRC. ValueError: a layout past its limits."""
+        return _frames.Decoder(self.length, self.crc_bytes, self._crc_init, _CRC8_TABLE, _CRC16_TABLE, self._dec,
+                               fail)
+
     def feed_decoder_source(self, fail: str, prefix: str = "_") -> tuple[list[str], dict, list[str]]:
         """What :meth:`decoder_source` gives (body lines, names, one expression per signal), for the
         collector's generated feeds: one call of this message's compiled decoder when it is built
@@ -374,8 +378,7 @@ class FrameCodec:
         Python decode inline."""
         if self.c_decoder is None:
             return self.decoder_source(fail, prefix)
-        tables = (_CRC8_TABLE, _CRC16_TABLE)
-        decode = _frames.Decoder(self.length, self.crc_bytes, self._crc_init, *tables, self._dec, _none).decode
+        decode = self._compiled_decoder(_none).decode
         body = [f"    v = {prefix}decode(data)", "    if v is None:  # not its length, or a bad CRC", f"        {fail}"]
         return body, {f"{prefix}decode": decode}, [f"v[{k}]" for k in range(len(self._dec))]
 

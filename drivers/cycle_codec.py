@@ -65,21 +65,23 @@ _FT_OK = FtStatus.OK  # (an Enum member looked up on its class costs ~850 instru
 
 
 
-def _counter_check_source(fid: int, slot: int, counter: str, kind: str) -> list[str]:
+def _counter_check_source(fid: int, slot: int, counter: str, kind: str, sample: bool = True) -> list[str]:
     """Source lines of a generated feed: the end-to-end counter check of frame ``fid`` (whose
     counter and count are at ``slot``), rejecting as ``kind``; then the counter kept and the
-    frame counted. The first copy with this cycle's SYNC counter is accepted at once; any other
-    frame (a repeat, another counter, a cycle without a SYNC counter) gets the general path's
-    verdict (_classify)."""
-    return [
-        f"    counter = {counter}",
-        f"    if counter != col._expect or counter == _last[{slot}]:",
-        f"        verdict = _classify({slot}, counter, True)",
-        "        if verdict is not OK:",
-        f"            return _reject({fid}, verdict, {kind}) or verdict",
-        f"    _last[{slot}] = counter",
-        f"    _ok[{slot}] += 1",
-    ]
+    frame counted. A sample frame's first copy with this cycle's SYNC counter is accepted at
+    once; any other frame (a repeat, another counter, a cycle without a SYNC counter) gets the
+    general path's verdict (_classify). ``sample`` False (a heartbeat, whose counter is its own,
+    never the SYNC's): always _classify's sequence rule."""
+    if sample:
+        check = [f"    if counter != col._expect or counter == _last[{slot}]:",
+                 f"        verdict = _classify({slot}, counter, True)",
+                 "        if verdict is not OK:",
+                 f"            return _reject({fid}, verdict, {kind}) or verdict"]
+    else:
+        check = [f"    verdict = _classify({slot}, counter, False)",
+                 "    if verdict is not OK:",
+                 f"        return _reject({fid}, verdict, {kind}) or verdict"]
+    return [f"    counter = {counter}", *check, f"    _last[{slot}] = counter", f"    _ok[{slot}] += 1"]
 
 class TxCounters(dict):
     """The last E2E counter sent, per frame ID (a plain dict: ``{frame_id: 0..15}``)."""
@@ -536,14 +538,7 @@ class ReplyCollector:
         ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _HEARTBEAT=_HEARTBEAT,
                   _DS=_DRIVE_STATES, col=self, _last=self._last, _ok=self._ok, ds=self.drive_state,
                   fc=self.fault_code, pv=self.protocol_version, Heartbeat=Heartbeat)
-        body += [
-            f"    counter = {values[codec.counter_index]}",
-            f"    verdict = _classify({slot}, counter, False)",
-            "    if verdict is not OK:",
-            f"        return _reject({fid}, verdict, _HEARTBEAT) or verdict",
-            f"    _last[{slot}] = counter",
-            f"    _ok[{slot}] += 1",
-        ]
+        body += _counter_check_source(fid, slot, values[codec.counter_index], "_HEARTBEAT", sample=False)
         if j < self.n:  # (a heartbeat of a joint past this arm's is checked and counted only)
             body += [
                 f"    ds[{j}] = state = _DS[({values[i_state]}) & 3]",

@@ -647,9 +647,12 @@ def compute_rounds(rounds: int, seconds: float, tmp: Path, period_ns: int, spin_
                     "deadline_miss_fraction": c["deadline_miss_fraction"], "steal_ms": c["steal_ms"],
                     "reference_p50_us": ref["p50_us"], "reference_p99_us": ref["p99_us"]})
     return {"model": TARGET_MODEL, "seconds": seconds, "rounds": out,
-            "compute_p99_us": float(np.median([x["compute_p99_us"] for x in out])),
-            "compute_p50_us": float(np.median([x["compute_p50_us"] for x in out])),
-            "reference_p99_us": float(np.median([x["reference_p99_us"] for x in out]))}
+            **_medians(out, ("compute_p99_us", "compute_p50_us", "reference_p99_us"))}
+
+
+def _medians(rounds: list[dict], keys: tuple[str, ...]) -> dict:
+    """{key: the median of the rounds' values of key}: a target's verdict over its rounds."""
+    return {k: float(np.median([x[k] for x in rounds])) for k in keys}
 
 
 # --- Zenoh: a publisher in its own process ----------------------------------------------------
@@ -988,9 +991,7 @@ def setpoint_rounds(rounds: int, samples: int, tmp: Path, cpu: int | None, dma_l
         out.append({"samples": int(run["lat"].size), "p50_us": float(np.percentile(run["lat"], 50)), "p99_us": p99,
                     "raw_p50_us": float(np.percentile(raw, 50)), "raw_p99_us": raw_p99,
                     "limit_us": raw_p99 + run["period_us"]})
-    rounds_fig = {"rounds": out, "p99_us": float(np.median([x["p99_us"] for x in out])),
-                  "limit_us": float(np.median([x["limit_us"] for x in out])),
-                  "raw_p99_us": float(np.median([x["raw_p99_us"] for x in out]))}
+    rounds_fig = {"rounds": out, **_medians(out, ("p99_us", "limit_us", "raw_p99_us"))}
     return setpoint_figures(runs), zenoh_raw(raw_parts), rounds_fig, np.concatenate(raw_parts)
 
 
