@@ -69,7 +69,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--payload", type=float, default=0.0, metavar="KG", help="rigid body held at the end-point")
     p.add_argument("--pulse", type=_floats("--pulse", (4, 5)), action="append", default=[],
                    metavar="T,DUR,FX,FY[,FZ]", help="external force pulse [s, s, N...] (repeatable)")
-    p.add_argument("--watchdog-ms", type=float, default=20.0)
+    p.add_argument("--watchdog-ms", type=float, default=20.0, metavar="MS",
+                   help="a drive latches WATCHDOG when no torque command came for this long; it arms on "
+                        "the first torque-applying command after ENABLE")
     p.add_argument("--torque-limit", type=float, default=100.0, metavar="NM")
     p.add_argument("--encoder-cpr", type=int, metavar="N", help="encoder counts per revolution (default exact)")
     p.add_argument("--velocity-filter-hz", type=float, metavar="HZ")

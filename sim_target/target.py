@@ -12,6 +12,12 @@ watchdog that latches a fault (code WATCHDOG) and removes torque when no valid t
 came for ``watchdog_s`` [s] of plant time, until RESET_FAULT; heartbeats with state, fault code
 and protocol version every ``heartbeat_period_s`` and after every NMT command.
 
+The watchdog arms on a drive's first command that applies torque after ENABLE (mode TORQUE), as
+moteus's does (its timeout runs only in a mode a command selected; stopped has none), and from
+then on every valid command feeds it. An enabled drive that has applied no torque yet has none to
+remove, so a controller slow between ENABLE and its first cycle (imports finishing, a Zenoh
+session starting, a slow machine) does not trip it; DISABLE, a fault and RESET_FAULT disarm it.
+
 Frames from the controller are checked end to end (CRC, counter sequence) and rejected whole.
 Replies pass through the scripted :class:`~sim_target.faults.FaultInjector`. With ``wire`` set,
 every frame — received or sent — occupies the bus for its worst-case duration at the
@@ -119,6 +125,7 @@ class Drive:
         self.torque_cmd = 0.0
         self.mode = TorqueMode.OFF
         self.last_cmd_t = 0.0
+        self.armed = False  # the watchdog runs: a torque-applying command came since ENABLE
 
     def applied_torque(self, limit: float) -> float:
         if self.state is DriveState.ENABLED and self.mode is TorqueMode.TORQUE:
@@ -128,6 +135,7 @@ class Drive:
     def trip(self, code: int) -> None:
         """Latch a fault: torque off until RESET_FAULT."""
         self.state, self.fault_code, self.torque_cmd, self.mode = DriveState.FAULT, code, 0.0, TorqueMode.OFF
+        self.armed = False
 
 
 class SimTarget:
@@ -253,6 +261,8 @@ class SimTarget:
         d.torque_cmd = torque
         d.mode = TorqueMode.TORQUE if mode == 1 else TorqueMode.OFF
         d.last_cmd_t = self.plant.t
+        if mode == 1 and d.state is DriveState.ENABLED:
+            d.armed = True
 
     def _on_nmt(self, command: NmtCommand | None, node: int) -> list[can.Message]:
         if command is None:
@@ -264,11 +274,12 @@ class SimTarget:
                 continue
             d = self.drives[j]
             if command is NmtCommand.ENABLE and d.state is DriveState.DISABLED:
-                d.state, d.last_cmd_t, d.torque_cmd = DriveState.ENABLED, self.plant.t, 0.0
+                d.state, d.last_cmd_t, d.torque_cmd, d.armed = DriveState.ENABLED, self.plant.t, 0.0, False
+                d.mode = TorqueMode.OFF  # a command sent while disabled does not apply at ENABLE
             elif command is NmtCommand.DISABLE and d.state is not DriveState.FAULT:
-                d.state, d.mode, d.torque_cmd = DriveState.DISABLED, TorqueMode.OFF, 0.0
+                d.state, d.mode, d.torque_cmd, d.armed = DriveState.DISABLED, TorqueMode.OFF, 0.0, False
             elif command is NmtCommand.RESET_FAULT and d.state is DriveState.FAULT:
-                d.state, d.fault_code = DriveState.DISABLED, FAULT_NONE
+                d.state, d.fault_code, d.armed = DriveState.DISABLED, FAULT_NONE, False
         return self._send_list(self._heartbeats(), cycle_start=False)
 
     def _heartbeats(self) -> list[tuple[int, bytes]]:
@@ -292,7 +303,7 @@ class SimTarget:
     def _watchdog(self) -> None:
         t, wd = self.plant.t, self.spec.watchdog_s
         for d in self.drives:
-            if d.state is DriveState.ENABLED and t - d.last_cmd_t > wd + 1e-12:
+            if d.armed and d.state is DriveState.ENABLED and t - d.last_cmd_t > wd + 1e-12:
                 d.trip(FAULT_WATCHDOG)
                 self.watchdog_trips.append((self.drives.index(d), d.last_cmd_t, t))
                 del self.watchdog_trips[:-100]

@@ -300,3 +300,38 @@ def test_warm_up_leaves_the_plant_exactly_as_it_was():
     np.testing.assert_array_equal(t.plant.q, before[0])
     np.testing.assert_array_equal(t.plant.dq, before[1])
     assert t.plant.t == before[2] and t.syncs == 0
+
+
+def test_watchdog_arms_on_the_first_torque_command_after_enable(rig):
+    """An enabled drive that has applied no torque has none to remove: a controller slow between
+    ENABLE and its first cycle does not trip it. The first torque-applying command arms it; from
+    then on any valid command feeds it, and DISABLE and RESET_FAULT disarm it."""
+    m, target, _ = rig
+    m.nmt(NmtCommand.ENABLE)
+    for _ in range(50):  # 0.05 s with the drives enabled and no command: no trip
+        m.sync()
+    assert all(d.state is DriveState.ENABLED and not d.armed for d in target.drives)
+    fid = ID_TORQUE + 1
+    target.handle(frame(fid, m.p.encode_torque(0, m.c(fid), 0.0, TorqueMode.OFF)))
+    for _ in range(30):  # a zero-torque (mode OFF) command applies nothing: still not armed
+        m.sync()
+    assert target.drives[0].state is DriveState.ENABLED and not target.drives[0].armed
+    m.torque(0, 1.0)  # the first torque command: armed, and the watchdog time runs from it
+    t_cmd = target.plant.t
+    assert target.drives[0].armed and not target.drives[1].armed
+    while target.drives[0].state is DriveState.ENABLED:
+        m.sync()
+        assert target.plant.t - t_cmd <= 0.020 + 2 * PERIOD + 1e-9
+    assert target.drives[0].fault_code == FAULT_WATCHDOG and not target.drives[0].armed
+    assert target.drives[1].state is DriveState.ENABLED  # never commanded: never armed, never tripped
+    m.nmt(NmtCommand.RESET_FAULT)
+    m.nmt(NmtCommand.ENABLE)
+    for _ in range(50):  # re-enabled: disarmed again until its next torque command
+        m.sync()
+    assert target.drives[0].state is DriveState.ENABLED and not target.drives[0].armed
+    m.torque(1, 1.0)
+    m.nmt(NmtCommand.DISABLE)
+    m.nmt(NmtCommand.ENABLE)
+    for _ in range(50):
+        m.sync()
+    assert all(d.state is DriveState.ENABLED and not d.armed for d in target.drives)
