@@ -57,9 +57,11 @@ test: install debian-deps
 	if [ $$rc -ne 0 ]; then echo "make test: FAILED (exit status $$rc)" >&2; fi; \
 	exit $$rc
 
-# The vcan layer alone, e.g. make test-vcan VCAN_ARGS='-- -k fd -x'
+# The vcan layer alone, e.g. make test-vcan VCAN_ARGS='-- -k fd -x'; REPEAT=N runs it N times,
+# each in a new guest, and prints a line a run (docs/testing.md).
+REPEAT ?= 1
 test-vcan: install
-	$(PY) tests/vcan/run.py $(VCAN_ARGS)
+	$(PY) tests/vcan/run.py --repeat $(REPEAT) $(VCAN_ARGS)
 
 test-unit: install debian-deps
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)

@@ -39,8 +39,9 @@ met the limit`` (e.g. no swept rate kept misses <= 0.1 %). ``hil bench`` exits 1
 could not be measured, 0 otherwise; a missed target is a result (``targets[].pass`` false).
 
 ``--only SECTION[,SECTION]`` runs a part (``SECTIONS``: wake, loop, recording, setpoint,
-scaling, law, profile; recording, scaling and profile bring the loop cases with them) and judges
-only the targets those sections measure.
+scaling, law, profile, vcan; recording, scaling and profile bring the loop cases with them) and
+judges only the targets those sections measure. ``vcan`` (:mod:`hil.bench_vcan`) measures the
+loop on a real SocketCAN vcan0 where one exists, and says so where none does; it has no target.
 
 Output: the markdown report on stdout (``--json``: the JSON instead); ``--out FILE.md`` writes
 the markdown to FILE.md and the JSON beside it (FILE.json); ``--out FILE.json`` writes the JSON
@@ -86,6 +87,8 @@ SECTIONS = {
     "scaling": "compute against DOF and frames, and the rate sweep",
     "law": "the law against bare Pinocchio",
     "profile": "phase split and cProfile of the 7-DOF cycle",
+    "vcan": "the loop on a real SocketCAN vcan0 against hil sim in another process, and the bus's round trip "
+            "(where vcan0 exists; reported, no target)",
 }
 NEEDS_LOOP = ("recording", "scaling", "profile")
 TARGETS = {  # id: (text, limit; the setpoint latency's is raw Zenoh p99 + one period, measured)
@@ -316,7 +319,7 @@ def loop_figures(model: str, cfg, loop, summary, record: bool, writer_counts: di
         "bus": "CAN FD" if cfg.bus.fd else "classic", "record": record,
         "rate_hz_target": cfg.loop.rate_hz, "rate_hz": summary.rate_hz, "duration_s": summary.duration_s,
         "cycles": summary.cycles, "deadline_misses": summary.deadline_misses,
-        "skipped_periods": summary.skipped_periods,
+        "skipped_periods": summary.skipped_periods, "missing_frames": summary.missing_frames,
         "deadline_miss_fraction": (summary.deadline_misses + summary.skipped_periods) / slots,
         "overrun_fraction": summary.deadline_misses / summary.cycles,
         "overrun_max_us": summary.overrun_max_us,
@@ -349,17 +352,26 @@ def loop_figures(model: str, cfg, loop, summary, record: bool, writer_counts: di
 
 def run_loop_case(model: str, seconds: float, tmp: Path, rate_hz: float = 1000.0, fd: bool = False,
                   record: bool = True) -> dict:
+    return run_case(model, model_config(model, rate_hz, fd), seconds, tmp, record)
+
+
+def run_case(model: str, cfg, seconds: float, tmp: Path, record: bool = True, around_run=None) -> dict:
+    """The loop of ``cfg`` for ``seconds`` after its start-up: its figures (loop_figures).
+    ``around_run("start")`` and ``around_run("end")`` are called right around the run."""
     from hil.service import Service
 
-    cfg = model_config(model, rate_hz, fd)
-    path = tmp / f"{model}-{rate_hz:g}-{'fd' if fd else 'classic'}.mcap" if record else None
+    path = tmp / f"{model}-{cfg.loop.rate_hz:g}-{'fd' if cfg.bus.fd else 'classic'}.mcap" if record else None
     cpus = os.sched_getaffinity(0)
     cpu = _loop_cpu(cfg)
     service = Service(cfg, path)
     try:
         service.loop.startup()
         s0 = steal_ns(cpu)
+        if around_run is not None:
+            around_run("start")
         summary = service.loop.run(seconds)
+        if around_run is not None:
+            around_run("end")
         s1 = steal_ns(cpu)
         service.loop.shutdown()
     finally:
@@ -1211,6 +1223,11 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
                 "phase_split": {c["model"]: c["phases"] for c in _main_cases(report)},
                 "cprofile": profile_cycle(TARGET_MODEL, plan.profile_cycles, tmp),
             }
+        if "vcan" in want:
+            from hil.bench_vcan import vcan_section
+
+            report["vcan"] = _section(report, ["vcan"], vcan_section, plan.seconds,
+                                      max(200, int(100 * plan.seconds)), _progress)
     report["machine"]["load_average_end"] = list(os.getloadavg())
     report["targets"] = targets(report)
     bad = unexplained(report)
@@ -1539,6 +1556,14 @@ def _md_law(r: dict) -> list[str]:
                          for law, v in laws.items()])
 
 
+def _md_vcan(r: dict) -> list[str]:
+    if "vcan" not in r:
+        return []
+    from hil.bench_vcan import markdown as vcan_markdown
+
+    return vcan_markdown(r["vcan"])
+
+
 def _md_where(r: dict) -> list[str]:
     """For each missed target, where its time goes."""
     failed = {t["id"] for t in r["targets"] if t["pass"] is False}
@@ -1624,7 +1649,7 @@ def _md_where(r: dict) -> list[str]:
 
 def markdown(r: dict) -> str:
     out = (_md_head(r) + _md_loop(r) + _md_wake(r) + _md_recording(r) + _md_latency(r) + _md_scaling(r)
-           + _md_law(r) + _md_where(r))
+           + _md_law(r) + _md_vcan(r) + _md_where(r))
     if r["errors"]:
         out += ["## Figures without a value", ""]
         out += _table(["figure", "kind", "reason"], [[f"`{e['figure']}`", e["kind"], e["reason"]] for e in r["errors"]])

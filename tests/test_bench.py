@@ -154,7 +154,7 @@ def test_only_selects_sections_and_brings_the_loop_when_needed():
 
 @pytest.mark.parametrize("only", ["nope", "setpoint,latency", ""])
 def test_only_refuses_an_unknown_section_naming_the_allowed_ones(only):
-    with pytest.raises(bench.HilError, match="allowed are wake, loop, recording, setpoint, scaling, law, profile"):
+    with pytest.raises(bench.HilError, match="allowed are wake, loop, recording, setpoint, scaling, law, profile, vcan"):
         bench.make_plan(True, 1.0, only)
     p = subprocess.run([sys.executable, "-m", "hil.bench", "--only", only], capture_output=True, text=True,
                        timeout=60)
@@ -286,3 +286,32 @@ def test_setpoint_latency_refuses_a_run_whose_loop_did_not_poll():
     bench.check_superseded(10, 1500)  # a few stalls: the figure stands
     with pytest.raises(bench.BenchUnavailable, match="599 of 600 setpoints were overtaken"):
         bench.check_superseded(599, 600)
+
+
+# --- the vcan section (hil/bench_vcan.py) -------------------------------------------------------
+def test_vcan_section_says_why_it_measured_nothing_where_there_is_no_vcan0(monkeypatch):
+    from hil import bench_vcan
+
+    monkeypatch.setattr(bench_vcan, "socketcan_problem", lambda channel: f"{channel} does not exist (No such device)")
+    v = bench_vcan.vcan_section(1.0, 10)
+    assert v == {"available": False, "reason": "vcan0 does not exist (No such device); where the kernel has no "
+                                                "CAN, `tests/vcan/run.py --bench` runs this section inside "
+                                                "User-Mode Linux"}
+    md = "\n".join(bench_vcan.markdown(v))
+    assert "**Not measured here**: vcan0 does not exist" in md and "reported, no target" in md
+
+
+def test_vcan_section_cases_are_configs_the_loop_accepts(tmp_path):
+    """Each case's config parses and its bus load is allowed: the layer's rate on classic frames,
+    1 kHz on CAN FD (classic CAN at 1 kHz is refused by the loop's bus-load check)."""
+    from drivers.bus_load import check_bus_load
+    from hil import bench_vcan
+    from hil.bus_load_cli import load_for_config
+
+    for rate, fd in bench_vcan.CASES:
+        cfg = bench_vcan.vcan_config(rate, fd, tmp_path)
+        assert cfg.loop.rate_hz == rate and cfg.bus.fd is fd and cfg.bus.interface == "socketcan"
+        check_bus_load(load_for_config(cfg))  # raises (BusLoadError) where the loop would refuse it
+        assert cfg.loop.reply_timeout_us < 1e6 / rate and cfg.loop.phase_timing is True
+        argv = bench_vcan.sim_argv(rate, fd)
+        assert ("--fd" in argv) is fd and argv[argv.index("--rate") + 1] == f"{rate:g}"

@@ -6,7 +6,9 @@
 #   HIL_VCAN_DIR     the run's temporary directory on the host (status file, HOME, TMPDIR)
 #   HIL_VCAN_REPO    the repo root
 #   HIL_VCAN_PYTHON  the project's venv python
-#   HIL_VCAN_ARGS    pytest's arguments, shell-quoted
+#   HIL_VCAN_MODULE  what to run: "pytest" (the tests), or "hil.cli" (run.py --bench: hil bench)
+#   HIL_VCAN_ARGS    its arguments, shell-quoted
+#   HIL_VCAN_HARNESS_NICE  how much nicer than the processes under test it runs (0 for the bench)
 #   HIL_VCAN_COLOR   "yes" or "no": whether pytest may colour its output
 # It mounts what the tests need, loads the CAN modules, creates vcan0 (mtu 72: CAN FD), runs
 # pytest, writes pytest's exit status to $HIL_VCAN_DIR/status (the guest's own exit status does
@@ -84,11 +86,10 @@ step "mkdir HOME and TMPDIR" mkdir -p "$HOME" "$TMPDIR" "$HIL_VCAN_DIR/tmp"
 step "tmpfs on TMPDIR" mount -t tmpfs -o mode=1777,size=768m tmpfs "$TMPDIR"
 step "cd $HIL_VCAN_REPO" cd "$HIL_VCAN_REPO"
 
-echo "hil-vcan: vcan0 is up in the guest; running pytest"
+echo "hil-vcan: vcan0 is up in the guest; running $HIL_VCAN_MODULE"
 eval "set -- $HIL_VCAN_ARGS"
 # The harness runs nicer than the processes under test (tests/vcan/vcanlib.py: system_under_test).
-export HIL_VCAN_HARNESS_NICE=10
-nice -n "$HIL_VCAN_HARNESS_NICE" "$HIL_VCAN_PYTHON" -m pytest "$@"
+nice -n "$HIL_VCAN_HARNESS_NICE" "$HIL_VCAN_PYTHON" -m "$HIL_VCAN_MODULE" "$@"
 rc=$?
 cp -a "$TMPDIR/." "$HIL_VCAN_DIR/tmp/" || echo "hil-vcan: could not copy $TMPDIR back to the host" >&2
 finish "$rc"

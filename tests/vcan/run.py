@@ -2,7 +2,7 @@
 """Run the tests marked ``vcan`` on a real SocketCAN ``vcan0`` (DESIGN.md §7, layer 3).
 
     python tests/vcan/run.py [--mode auto|host|uml] [--timeout S] [--host-priority N] [--keep]
-                             [-- PYTEST_ARGS...]
+                             [--repeat N] [-- PYTEST_ARGS...]
 
 - host: when this kernel can make vcan0 (``modprobe vcan``; ``ip link add dev vcan0 type vcan``),
   pytest runs here, and the vcan0 it created is deleted afterwards. An existing vcan0 is used as
@@ -23,8 +23,16 @@ when the guest reports no status, and when the time limit (``--timeout``, defaul
 behind: the temporary directory, the UML processes (UML leaves children: the runner is their
 subreaper and kills and reaps the group), vcan0 if it made it.
 
-Exit status: pytest's; 3 when the guest reported none or setup failed; 4 on the time limit;
-2 on a usage or installation error.
+``--bench`` runs ``hil bench --only vcan`` (hil/bench_vcan.py: the loop's timing on vcan0, which
+the tests never assert) on the same vcan0 instead of the tests; arguments after ``--`` go to it.
+
+``--repeat N`` (``make test-vcan REPEAT=N``) runs the layer N times, each in a new guest (or
+pytest process) with its own temporary directory, and prints a line a run (its outcome, its time,
+the tests that failed, from pytest's JUnit XML) as it ends and all of them at the end: for anyone
+checking a change for flakiness. Every run runs, whatever the earlier ones did.
+
+Exit status: pytest's (with ``--repeat``, the first failed run's); 3 when the guest reported
+none or setup failed; 4 on the time limit (per run); 2 on a usage or installation error.
 """
 from __future__ import annotations
 
@@ -40,7 +48,9 @@ import subprocess
 import sys
 import tempfile
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import NamedTuple
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
@@ -51,9 +61,19 @@ UML_CONSOLE = ["con=null", "con0=fd:0,fd:1"]
 GUEST_MARK = b"hil-vcan: guest init started"
 EXIT_USAGE, EXIT_NO_STATUS, EXIT_TIMEOUT = 2, 3, 4
 DEFAULT_PYTEST_ARGS = ["-m", "vcan", "tests/vcan"]
+BENCH_ARGS = ["bench", "--only", "vcan"]  # python -m hil.cli ... (--bench)
 PR_SET_CHILD_SUBREAPER = 36
 DEFAULT_HOST_PRIORITY = 10  # SCHED_FIFO of UML on the host (host_realtime)
 HARNESS_NICE = 10  # pytest runs this much nicer than hil sim / hil run (vcanlib.system_under_test)
+
+
+class Job(NamedTuple):
+    """What runs on vcan0: ``python -m MODULE ARGS...``, ``nice`` steps nicer than the processes
+    under test (the tests' harness; 0 for the bench, whose loop is the process under test)."""
+
+    module: str
+    args: list[str]
+    nice: int
 
 
 def say(msg: str) -> None:
@@ -161,12 +181,12 @@ def delete_vcan0() -> None:
     subprocess.run(["ip", "link", "delete", "vcan0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def run_host(python: str, pytest_args: list[str], timeout_s: float, tmp: Path) -> int:
+def run_host(python: str, job: Job, timeout_s: float, tmp: Path) -> int:
     env = dict(os.environ, HIL_VCAN_RUNNER="host", TMPDIR=str(tmp / "tmp"), PYTHONUNBUFFERED="1",
-               HIL_VCAN_HARNESS_NICE=str(HARNESS_NICE))
+               HIL_VCAN_HARNESS_NICE=str(job.nice))
     (tmp / "tmp").mkdir()
     # The harness runs nicer than the processes under test (tests/vcan/vcanlib.py).
-    cmd = ["nice", "-n", str(HARNESS_NICE), python, "-m", "pytest", *pytest_args]
+    cmd = ["nice", "-n", str(job.nice), python, "-m", job.module, *job.args]
     say(f"vcan0 is up on this host; running {shlex.join(cmd)}")
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, start_new_session=True)
     try:
@@ -190,11 +210,12 @@ def build_shim(tmp: Path) -> Path:
 
 
 _RUNNER_VARS = {"HIL_VCAN_DIR", "HIL_VCAN_REPO", "HIL_VCAN_PYTHON", "HIL_VCAN_ARGS", "HIL_VCAN_COLOR",
+                "HIL_VCAN_MODULE", "HIL_VCAN_REPEAT",
                 "HIL_VCAN_COLUMNS", "HIL_VCAN_RUNNER", "HIL_VCAN_HARNESS_NICE", "HIL_VCAN_MODE",
                 "HIL_VCAN_TIMEOUT", "HIL_VCAN_HOST_PRIORITY"}
 
 
-def write_init(tmp: Path, python: str, pytest_args: list[str]) -> Path:
+def write_init(tmp: Path, python: str, job: Job) -> Path:
     """A per-run init that sets the guest's parameters and runs guest_init.sh (kept in the repo)."""
     color = "yes" if sys.stdout.isatty() else "no"
     columns = shutil.get_terminal_size((100, 24)).columns
@@ -207,7 +228,9 @@ def write_init(tmp: Path, python: str, pytest_args: list[str]) -> Path:
         f"export HIL_VCAN_DIR={shlex.quote(str(tmp))}\n"
         f"export HIL_VCAN_REPO={shlex.quote(str(REPO))}\n"
         f"export HIL_VCAN_PYTHON={shlex.quote(python)}\n"
-        f"export HIL_VCAN_ARGS={shlex.quote(shlex.join(pytest_args))}\n"
+        f"export HIL_VCAN_MODULE={shlex.quote(job.module)}\n"
+        f"export HIL_VCAN_ARGS={shlex.quote(shlex.join(job.args))}\n"
+        f"export HIL_VCAN_HARNESS_NICE={job.nice}\n"
         f"export HIL_VCAN_COLOR={color}\n"
         f"export HIL_VCAN_COLUMNS={columns}\n"
         + knobs
@@ -255,15 +278,15 @@ def host_realtime(priority: int):
     return preexec, pm_qos, "; ".join(said)
 
 
-def run_uml(python: str, pytest_args: list[str], timeout_s: float, tmp: Path, limit_s: float,
+def run_uml(python: str, job: Job, timeout_s: float, tmp: Path, limit_s: float,
             host_priority: int = 0) -> int:
-    """Boot UML, stream its console, return pytest's status. timeout_s: what is left of the
-    overall limit limit_s."""
+    """Boot UML, stream its console, return the job's exit status. timeout_s: what is left of
+    the overall limit limit_s."""
     modules = glob.glob("/usr/lib/uml/modules/*/kernel/drivers/net/can/vcan.ko")
     if not modules:
         raise RunnerError("user-mode-linux is installed but has no vcan.ko under /usr/lib/uml/modules")
     shim = build_shim(tmp)
-    init = write_init(tmp, python, pytest_args)
+    init = write_init(tmp, python, job)
     (tmp / "uml-home").mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("TMPDIR", "LD_PRELOAD")}
     env.update(HOME=str(tmp / "uml-home"),  # UML's ~/.uml/<umid>/ (mconsole) goes here
@@ -363,31 +386,56 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
                         f"(default {DEFAULT_HOST_PRIORITY}; needs root)")
     p.add_argument("--keep", action="store_true", help="keep the run's temporary directory (pytest's tmp_path)")
     p.add_argument("--python", default=default_python(), help="the project's python (default .venv/bin/python)")
+    p.add_argument("--bench", action="store_true",
+                   help="run `hil bench --only vcan` on vcan0 instead of the tests (arguments after -- go "
+                        "to hil bench, e.g. -- --quick --out docs/bench-vcan.md)")
+    p.add_argument("--repeat", type=int, default=int(os.environ.get("HIL_VCAN_REPEAT", "1")), metavar="N",
+                   help="run the layer N times, each in a new guest, a line a run (default 1)")
     args = p.parse_args(argv)
+    if args.repeat < 1:
+        p.error(f"--repeat {args.repeat}: allowed are 1 or more runs")
     top = os.sched_get_priority_max(os.SCHED_FIFO)
     if not 0 <= args.host_priority <= top:
         p.error(f"--host-priority {args.host_priority}: allowed are 0 (off) or 1..{top} (SCHED_FIFO)")
-    pytest_args = [*DEFAULT_PYTEST_ARGS, *extra]
-    return args, pytest_args
+    if args.bench:
+        return args, [*BENCH_ARGS, *extra]
+    return args, [*DEFAULT_PYTEST_ARGS, *extra]
 
 
 def _interrupt(signum, _frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    args, pytest_args = parse_args(sys.argv[1:] if argv is None else argv)
-    python = os.path.abspath(args.python)
-    if not os.access(python, os.X_OK):
-        say(f"{python} is not an executable python; run `make install` first")
-        return EXIT_USAGE
-    become_subreaper()
+def junit_outcome(path: Path) -> str:
+    """'N tests, F failed, E errors' and the names of those that did not pass, from pytest's
+    JUnit XML; what is missing when pytest wrote none."""
+    try:
+        root = ET.parse(path).getroot()
+    except (OSError, ET.ParseError) as exc:
+        return f"no test report ({type(exc).__name__})"
+    suites = [root] if root.tag == "testsuite" else list(root.iter("testsuite"))
+    tests = sum(int(s.get("tests", 0)) for s in suites)
+    bad = []
+    for case in root.iter("testcase"):
+        for kind in ("failure", "error"):
+            if case.find(kind) is not None:
+                bad.append(f"{case.get('name')} ({kind})")
+    skipped = sum(int(s.get("skipped", 0)) for s in suites)
+    line = f"{tests} tests, {len(bad)} not passed" + (f", {skipped} skipped" if skipped else "")
+    return line + (": " + ", ".join(bad) if bad else "")
+
+
+def run_once(args: argparse.Namespace, job_args: list[str], python: str) -> tuple[int, str]:
+    """One run of the layer (or the bench) in its own temporary directory: (exit status, its
+    outcome)."""
     t0 = time.monotonic()
     tmp = Path(tempfile.mkdtemp(prefix="hil-vcan-"))
+    junit = tmp / "junit.xml"  # the guest sees the host's /tmp as it is (hostfs)
+    if args.bench:
+        job = Job("hil.cli", job_args, 0)
+    else:
+        job = Job("pytest", [*job_args, f"--junit-xml={junit}"], HARNESS_NICE)
     created = False
-    # SIGTERM/SIGHUP (CI cancelling, a closed terminal) clean up like Ctrl-C.
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, _interrupt)
     try:
         mode = args.mode
         if mode in ("auto", "host"):
@@ -401,18 +449,16 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 mode = "uml"
         if mode == "host":
-            rc = run_host(python, pytest_args, args.timeout, tmp)
+            rc = run_host(python, job, args.timeout, tmp)
         else:
             ensure_packages({UML: "user-mode-linux", "insmod": "kmod", "ip": "iproute2",
                              "gcc": "gcc", "/usr/include/stdio.h": "libc6-dev"})
-            rc = run_uml(python, pytest_args, args.timeout - (time.monotonic() - t0), tmp, args.timeout,
+            rc = run_uml(python, job, args.timeout - (time.monotonic() - t0), tmp, args.timeout,
                          args.host_priority)
+        outcome = "hil bench" if args.bench else junit_outcome(junit)
     except RunnerError as exc:
         say(f"error: {exc}")
-        rc = exc.code
-    except KeyboardInterrupt:
-        say("interrupted")
-        rc = 130
+        rc, outcome = exc.code, f"error: {exc}"
     finally:
         if created:
             delete_vcan0()
@@ -420,8 +466,39 @@ def main(argv: list[str] | None = None) -> int:
             say(f"kept {tmp}")
         else:
             shutil.rmtree(tmp, ignore_errors=True)
-    say(f"exit status {rc}; {time.monotonic() - t0:.1f} s in all")
-    return rc
+    verdict = "passed" if rc == 0 else f"FAILED (exit status {rc})"
+    return rc, f"{verdict} in {time.monotonic() - t0:.0f} s: {outcome}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, job_args = parse_args(sys.argv[1:] if argv is None else argv)
+    python = os.path.abspath(args.python)
+    if not os.access(python, os.X_OK):
+        say(f"{python} is not an executable python; run `make install` first")
+        return EXIT_USAGE
+    become_subreaper()
+    t0 = time.monotonic()
+    # SIGTERM/SIGHUP (CI cancelling, a closed terminal) clean up like Ctrl-C.
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _interrupt)
+    lines, first_bad, passed = [], 0, 0
+    try:
+        for i in range(args.repeat):
+            rc, line = run_once(args, job_args, python)
+            lines.append(f"run {i + 1}/{args.repeat} {time.strftime('%H:%M:%S')}: {line}")
+            say(lines[-1])
+            passed += rc == 0
+            if rc != 0 and first_bad == 0:
+                first_bad = rc
+    except KeyboardInterrupt:
+        say("interrupted")
+        first_bad = 130
+    if args.repeat > 1:
+        say(f"{passed} of {args.repeat} runs passed:")
+        for line in lines:
+            say("  " + line)
+    say(f"exit status {first_bad}; {time.monotonic() - t0:.1f} s in all")
+    return first_bad
 
 
 if __name__ == "__main__":
