@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from vcanlib import VCAN, vcan0_problem
+from vcanlib import REPORT, VCAN, vcan0_problem
 
 HERE = Path(__file__).resolve().parent
 
@@ -50,6 +50,12 @@ _DESELECTED = pytest.StashKey[int]()
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if REPORT:
+        # Reported, never asserted (DESIGN.md section 7): timing on vcan is hil bench's; the CPU
+        # share the loop tests left idle is the figure docs/testing.md quotes for the layer's rate.
+        terminalreporter.write_sep("-", "vcan: figures (reported, not asserted)")
+        for test, line in REPORT:
+            terminalreporter.write_line(f"{test}: {line}")
     n = config.stash.get(_DESELECTED, 0)
     if n:
         terminalreporter.write_line(

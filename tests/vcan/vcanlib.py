@@ -16,25 +16,15 @@ import threading
 import time
 from pathlib import Path
 
+from hil.bench_vcan import busy_share, cpu_jiffies, socketcan_problem
+
 VCAN = "vcan0"
 REPO = Path(__file__).resolve().parents[2]
 
 
 def vcan0_problem(channel: str = VCAN) -> str | None:
     """None when a raw CAN socket can bind ``channel``; else what is wrong."""
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no AF_CAN sockets"
-    try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-    except OSError as exc:
-        return f"this kernel has no SocketCAN (CAN_RAW socket: {exc.strerror})"
-    try:
-        s.bind((channel,))
-    except OSError as exc:
-        return f"{channel} does not exist ({exc.strerror})"
-    finally:
-        s.close()
-    return None
+    return socketcan_problem(channel)
 
 
 def vcan_mtu(channel: str = VCAN) -> int:
@@ -193,7 +183,7 @@ def system_under_test(argv: list[str]) -> list[str]:
     The runner starts pytest ``HIL_VCAN_HARNESS_NICE`` (10) steps nicer than itself, so that on
     User-Mode Linux's single CPU the harness (this process, its Zenoh session, an injector
     starting up) cannot starve ``hil sim`` and ``hil run`` of the CPU for three cycles in a row
-    (a stale-data fault at 250 Hz). The processes under test get the runner's priority back
+    (a stale-data fault). The processes under test get the runner's priority back
     (``nice -n -10``; root only). Without root, or outside the runner, argv is unchanged.
     """
     steps = int(os.environ.get("HIL_VCAN_HARNESS_NICE", "0"))
@@ -217,3 +207,49 @@ def measuring_priority(priority: int):
         yield
     finally:
         os.sched_setscheduler(0, *saved)
+
+
+# --- the guest's CPU -----------------------------------------------------------------------------
+class CpuShare:
+    """How busy the CPUs were while something ran, from :meth:`start` to :meth:`stop`: the
+    machine's share (/proc/stat) and what that is per controller cycle. On User-Mode Linux's one
+    CPU that is the guest's: above 95 % its SCHED_FIFO processes hit the RT throttle (``sched: RT
+    throttling activated``) and stop for 50 ms, which no loop survives, so the vcan layer's rate
+    leaves at least half of it idle (docs/testing.md). Per-process times are not used: the guest
+    samples them at its timer tick, in step with the loop's wake-ups, and they said a tenth of
+    what /proc/stat did."""
+
+    def __init__(self):
+        self._t0 = self._busy0 = self._total0 = None
+        self.result: dict | None = None
+
+    def start(self) -> None:
+        self._t0 = time.monotonic()
+        self._busy0, self._total0 = cpu_jiffies()
+
+    def stop(self, cycles: int) -> dict:
+        busy, total = cpu_jiffies()
+        wall = time.monotonic() - self._t0
+        share = busy_share((self._busy0, self._total0), (busy, total))
+        cpus = os.cpu_count() or 1
+        self.result = {"cycles": cycles, "wall_s": round(wall, 3), "cpus": cpus, "busy_share": round(share, 3),
+                       "busy_ms_per_cycle": round(1e3 * share * cpus * wall / max(1, cycles), 3)}
+        return self.result
+
+
+# (test, line) of this session's figures, reported and never asserted: printed by conftest.py at
+# the end (the guest's CPU share while a loop ran; deadline misses; times seen on the bus).
+REPORT: list[tuple[str, str]] = []
+
+
+def current_test() -> str:
+    return os.environ.get("PYTEST_CURRENT_TEST", "?").split("::")[-1].split(" ")[0]
+
+
+def report(line: str) -> None:
+    REPORT.append((current_test(), line))
+
+
+def report_cpu(what: str, r: dict) -> None:
+    report(f"[{what}] {r['cycles']} cycles in {r['wall_s']:.1f} s: CPU busy {100 * r['busy_share']:.0f} % of "
+           f"{r['cpus']} CPU(s), {r['busy_ms_per_cycle']:.2f} ms a cycle")
