@@ -1,4 +1,6 @@
-"""The bus factory, bus state from error frames, and sending that never raises into the loop."""
+"""The bus factory, bus state from error frames, and sending that never raises into the loop;
+and the back-to-back bus cases (tests/bus_cases.py) on the in-process interfaces, ``inproc`` and
+``virtual`` (the vcan layer runs the same cases on socketcan: tests/vcan/test_vcan_bus.py)."""
 import errno
 import uuid
 
@@ -17,10 +19,40 @@ from drivers.bus import (
     BusHealth,
     BusSpec,
     BusState,
+    SUPPORTED_INTERFACES,
     SafeSender,
     open_bus,
 )
 from hil.errors import BusError
+
+from bus_cases import INPROC, INTERFACES, VIRTUAL, BusCases, Interface
+
+
+class TestInprocBus(BusCases):
+    IFACE = INPROC
+
+
+class TestVirtualBus(BusCases):
+    IFACE = VIRTUAL
+
+
+def test_the_back_to_back_cases_run_on_every_interface_open_bus_supports():
+    """Each interface open_bus supports has its declared capabilities and a subclass of the cases:
+    here for the in-process ones, in the vcan layer for socketcan (found by reading that file:
+    importing it needs the vcan layer's own helpers on the path)."""
+    import ast
+    from pathlib import Path
+
+    assert sorted(i.name for i in INTERFACES) == sorted(SUPPORTED_INTERFACES)
+    assert all(isinstance(i, Interface) for i in INTERFACES)
+    here = {c.IFACE.name for c in (TestInprocBus, TestVirtualBus)}
+    vcan_file = Path(__file__).resolve().parent / "vcan" / "test_vcan_bus.py"
+    vcan = set()
+    for node in ast.walk(ast.parse(vcan_file.read_text())):
+        if isinstance(node, ast.ClassDef) and any(getattr(b, "id", "") == "BusCases" for b in node.bases):
+            vcan |= {a.value.id for a in node.body if isinstance(a, ast.Assign)
+                     and [getattr(t, "id", "") for t in a.targets] == ["IFACE"] and isinstance(a.value, ast.Name)}
+    assert here == {"inproc", "virtual"} and vcan == {"SOCKETCAN"}
 
 
 class FakeBus(can.BusABC):
@@ -108,35 +140,6 @@ def test_short_error_frame_does_not_crash():
     assert h.state is BusState.ERROR_ACTIVE
 
 
-@pytest.mark.parametrize("interface", ["virtual", "inproc"])
-def test_in_process_buses_filter_to_the_receive_ids(interface):
-    ch = f"t-{uuid.uuid4().hex[:8]}"
-    rx = open_bus(BusSpec(interface, ch, receive_ids=(0x181, 0x190)))
-    tx = open_bus(BusSpec(interface, ch))
-    try:
-        for fid in (0x181, 0x1FF, 0x190, 0x001):
-            tx.send(can.Message(arbitration_id=fid, data=b"\x01", is_extended_id=False))
-        got = []
-        while (m := rx.recv(timeout=0.2)) is not None:
-            got.append(m.arbitration_id)
-        assert got == [0x181, 0x190]
-    finally:
-        rx.shutdown()
-        tx.shutdown()
-
-
-def test_virtual_fd_bus_carries_64_byte_frames():
-    ch = f"t-{uuid.uuid4().hex[:8]}"
-    a, b = open_bus(BusSpec("virtual", ch, fd=True)), open_bus(BusSpec("virtual", ch, fd=True))
-    try:
-        SafeSender(a).send_frame(0x188, bytes(range(64)))
-        m = b.recv(timeout=1.0)
-        assert m.is_fd and bytes(m.data) == bytes(range(64))
-    finally:
-        a.shutdown()
-        b.shutdown()
-
-
 def test_unsupported_interfaces_are_refused():
     with pytest.raises(BusError, match="udp_multicast.*not supported"):
         open_bus(BusSpec("udp_multicast", "239.0.0.1"))
@@ -148,26 +151,21 @@ def test_socketcan_that_cannot_open_is_a_bus_error():
         open_bus(BusSpec("socketcan", "hil-no-such-can", fd=True, receive_ids=(0x181,)))
 
 
-def test_inproc_recv_nowait_matches_recv_with_and_without_filters():
-    import can
-
+def test_inproc_recv_nowait_without_filters_gives_every_frame_and_refuses_once_shut_down():
+    """What the back-to-back cases (tests/bus_cases.py) do not cover of InProcessBus.recv_nowait:
+    the unfiltered path (its own branch) and a closed bus."""
     from drivers.inproc import InProcessBus
 
-    a = InProcessBus("nowait-test")
-    b = InProcessBus("nowait-test")
-    c = InProcessBus("nowait-test", can_filters=[{"can_id": 0x181, "can_mask": 0x7FF}])
+    a, b = InProcessBus("nowait-test"), InProcessBus("nowait-test")
     try:
         assert b.recv_nowait() is None
         for fid in (0x080, 0x181, 0x182):
             a.send(can.Message(arbitration_id=fid, data=b"\x01", is_extended_id=False))
         assert [b.recv_nowait().arbitration_id for _ in range(3)] == [0x080, 0x181, 0x182]
         assert b.recv_nowait() is None
-        assert c.recv_nowait().arbitration_id == 0x181 and c.recv_nowait() is None
     finally:
-        for bus in (a, b, c):
-            bus.shutdown()
-    import pytest
-
+        a.shutdown()
+        b.shutdown()
     with pytest.raises(can.CanOperationError):
         b.recv_nowait()
 
