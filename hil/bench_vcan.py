@@ -59,18 +59,20 @@ def socketcan_problem(channel: str = CHANNEL) -> str | None:
     return None
 
 
-def cpu_jiffies() -> tuple[int, int]:
-    """(busy, total) jiffies of every CPU since boot, from /proc/stat (busy: not idle or iowait)."""
-    with open("/proc/stat") as f:
-        fields = [int(v) for v in f.readline().split()[1:]]
-    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
-    total = sum(fields[:8])  # user nice system idle iowait irq softirq steal (guest time is in user)
+def cpu_seconds() -> tuple[float, float]:
+    """(busy, total) CPU seconds of every CPU since boot, from /proc/uptime: its uptime times the
+    number of CPUs, and that less its idle time. Both are kept by the clock, not sampled at the
+    timer tick as /proc/stat's user and system times are (in User-Mode Linux a 100 Hz loop wakes
+    in step with the tick, and those said 4 % to 68 % for the same work)."""
+    with open("/proc/uptime") as f:
+        up, idle = (float(v) for v in f.read().split()[:2])
+    total = up * (os.cpu_count() or 1)
     return total - idle, total
 
 
-def busy_share(before: tuple[int, int], after: tuple[int, int]) -> float:
-    """The share of every CPU's time that was busy between two :func:`cpu_jiffies` readings."""
-    return (after[0] - before[0]) / max(1, after[1] - before[1])
+def busy_share(before: tuple[float, float], after: tuple[float, float]) -> float:
+    """The share of every CPU's time that was busy between two :func:`cpu_seconds` readings."""
+    return (after[0] - before[0]) / max(1e-9, after[1] - before[1])
 
 
 # --- the reference: the bus's own round trip ------------------------------------------------
@@ -183,7 +185,7 @@ def vcan_config(rate_hz: float, fd: bool, tmp: Path):
 def sim_argv(rate_hz: float, fd: bool, channel: str = CHANNEL) -> list[str]:
     argv = [sys.executable, "-m", "hil.cli", "sim", "--channel", channel, "--model", "planar2",
             "--mode", "lockstep", "--rate", f"{rate_hz:g}", "--interface", "socketcan", "--wall", "0.6",
-            "--watchdog-ms", "50", "--json"] + (["--fd"] if fd else [])
+            "--watchdog-ms", "100", "--json"] + (["--fd"] if fd else [])
     if os.geteuid() == 0:
         argv += ["--sched-fifo", str(SIM_PRIORITY)]
     return argv
@@ -201,7 +203,7 @@ def loop_case(rate_hz: float, fd: bool, seconds: float, tmp: Path) -> dict:
         _wait_line(sim, "hil sim: ready", READY_S, "hil sim")
         marks = {}
         fig = run_case(f"2-link on {cfg.bus.channel}", cfg, seconds, tmp, record=True,
-                       around_run=lambda when: marks.__setitem__(when, cpu_jiffies()))
+                       around_run=lambda when: marks.__setitem__(when, cpu_seconds()))
         sim.terminate()
         out, _err = sim.communicate(timeout=30.0)
     finally:

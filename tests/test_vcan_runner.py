@@ -111,11 +111,11 @@ def test_repeat_runs_every_run_prints_a_line_each_and_exits_with_the_first_failu
         assert f"run {i}/3" in err and word in err.split(f"run {i}/3", 1)[1].splitlines()[0]
 
 
-def test_cpu_share_of_the_machine_is_measured_from_proc_stat():
+def test_cpu_share_of_the_machine_is_measured_from_proc_uptime():
     spec = importlib.util.spec_from_file_location("hil_vcanlib", RUN_PY.parent / "vcanlib.py")
     lib = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(lib)
-    busy0, total0 = lib.cpu_jiffies()
+    busy0, total0 = lib.cpu_seconds()
     assert 0 <= busy0 <= total0
     cpu = lib.CpuShare()
     cpu.start()

@@ -64,6 +64,13 @@ for d in /proc/[0-9]*; do
         ksoftirqd/*) step "SCHED_FIFO 50 for $(cat "$d/comm")" chrt -f -p 50 "${d#/proc/}" ;;
     esac
 done
+# No RT throttle in here. It stops every SCHED_FIFO task for the rest of a second once they have
+# run 950 ms of it: both processes under test for up to 50 ms, a stale-state or watchdog fault.
+# It fired (`sched: RT throttling activated`) at 250 Hz with the guest's CPU 70-95 % busy, and at
+# 100 Hz, 26-68 % busy on average, when other real-time work ran on the host: time UML's process
+# was off the host's CPU is charged to the guest task it was running. A runaway real-time task
+# in here is still caught: the harness then never runs, and the runner's time limit kills the guest.
+step "no RT throttling (sched_rt_runtime_us = -1)" sh -c 'echo -1 > /proc/sys/kernel/sched_rt_runtime_us'
 
 VENV="$(dirname "$(dirname "$HIL_VCAN_PYTHON")")"
 export HOME="$HIL_VCAN_DIR/home"

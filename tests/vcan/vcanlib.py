@@ -16,7 +16,7 @@ import threading
 import time
 from pathlib import Path
 
-from hil.bench_vcan import busy_share, cpu_jiffies, socketcan_problem
+from hil.bench_vcan import busy_share, cpu_seconds, socketcan_problem
 
 VCAN = "vcan0"
 REPO = Path(__file__).resolve().parents[2]
@@ -212,12 +212,12 @@ def measuring_priority(priority: int):
 # --- the guest's CPU -----------------------------------------------------------------------------
 class CpuShare:
     """How busy the CPUs were while something ran, from :meth:`start` to :meth:`stop`: the
-    machine's share (/proc/stat) and what that is per controller cycle. On User-Mode Linux's one
+    machine's share (/proc/uptime) and what that is per controller cycle. On User-Mode Linux's one
     CPU that is the guest's: above 95 % its SCHED_FIFO processes hit the RT throttle (``sched: RT
-    throttling activated``) and stop for 50 ms, which no loop survives, so the vcan layer's rate
-    leaves at least half of it idle (docs/testing.md). Per-process times are not used: the guest
-    samples them at its timer tick, in step with the loop's wake-ups, and they said a tenth of
-    what /proc/stat did."""
+    throttling activated``) and stop for 50 ms, so the vcan layer's rate leaves at least half of
+    it idle (docs/testing.md). Busy is the clock's time less the idle time (/proc/uptime), not the
+    process or /proc/stat times, which the guest samples at its timer tick, in step with a 100 Hz
+    loop's wake-ups (they said 4 % to 68 % for the same work)."""
 
     def __init__(self):
         self._t0 = self._busy0 = self._total0 = None
@@ -225,10 +225,10 @@ class CpuShare:
 
     def start(self) -> None:
         self._t0 = time.monotonic()
-        self._busy0, self._total0 = cpu_jiffies()
+        self._busy0, self._total0 = cpu_seconds()
 
     def stop(self, cycles: int) -> dict:
-        busy, total = cpu_jiffies()
+        busy, total = cpu_seconds()
         wall = time.monotonic() - self._t0
         share = busy_share((self._busy0, self._total0), (busy, total))
         cpus = os.cpu_count() or 1
