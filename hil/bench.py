@@ -1664,6 +1664,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "FILE.json: the JSON only (docs: hil bench --out docs/bench.md)")
     p.add_argument("--seconds", type=float, default=None,
                    help="seconds per 1 kHz case (default 3 with --quick, 10 otherwise); scales the rest")
+    p.add_argument("--instructions", action="store_true",
+                   help="instead of times: instructions a warm cycle under valgrind's callgrind (7-DOF with "
+                        "the recorder on and off, 2-link), each the difference of two runs "
+                        "(hil/bench_instructions.py; ~6 min)")
     p.add_argument("--only", metavar="SECTION[,SECTION]", default=None,
                    help="run only these sections: " + ", ".join(SECTIONS) + " (recording, scaling and "
                    "profile run the loop cases too); only their targets are judged")
@@ -1673,6 +1677,12 @@ def _cmd(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.suffix not in (".md", ".json"):
         raise HilError(f"--out {args.out}: give a .md file (markdown + JSON beside it) or a .json file")
+    if args.instructions:
+        if args.quick or args.seconds is not None or args.only is not None:
+            raise HilError("--instructions counts instructions, not time: it takes no --quick, --seconds or --only")
+        from hil.bench_instructions import main_instructions
+
+        return main_instructions(out, args.json)
     plan = make_plan(args.quick, args.seconds, args.only)  # a bad --seconds or --only fails before any work
     command = " ".join(["hil bench"] + (["--quick"] if args.quick else [])
                        + ([f"--seconds {args.seconds:g}"] if args.seconds is not None else [])

@@ -315,3 +315,41 @@ def test_vcan_section_cases_are_configs_the_loop_accepts(tmp_path):
         assert cfg.loop.reply_timeout_us < 1e6 / rate and cfg.loop.phase_timing is True
         argv = bench_vcan.sim_argv(rate, fd)
         assert ("--fd" in argv) is fd and argv[argv.index("--rate") + 1] == f"{rate:g}"
+
+
+# --- the instruction-count harness (hil/bench_instructions.py) ----------------------------------
+def test_instructions_a_cycle_are_the_difference_of_two_runs():
+    from hil import bench_instructions as bi
+
+    assert bi.per_cycle(1_000_000, 1_300_000, 100, 300) == 1500.0
+    with pytest.raises(ValueError, match="high .* must be more cycles than low"):
+        bi.per_cycle(1, 2, 300, 100)
+    with pytest.raises(bench.HilError, match="300 cycles counted 5 instructions, not more than 100 cycles' 7"):
+        bi.per_cycle(7, 5, 100, 300)
+
+
+def test_instructions_are_read_from_callgrinds_per_thread_files(tmp_path):
+    from hil import bench_instructions as bi
+
+    (tmp_path / "cg.out-01").write_text("events: Ir\nfn=main\n1 5\nsummary: 123456\ntotals: 123456\n")
+    (tmp_path / "cg.out-02").write_text("events: Ir\ntotals: 99\n")
+    (tmp_path / "valgrind.log").write_text("==1== Collected : 123555\n")
+    assert bi._thread_totals(tmp_path) == {1: 123456, 2: 99}
+    (tmp_path / "cg.out-03").write_text("events: Ir\n")
+    with pytest.raises(bench.HilError, match="cg.out-03 has no summary line"):
+        bi._thread_totals(tmp_path)
+    with pytest.raises(bench.HilError, match="wrote no per-thread files"):
+        bi._thread_totals(tmp_path / "nothing-here")
+
+
+def test_the_measured_child_runs_its_cycles_without_valgrind():
+    """What callgrind runs: the embedded 7-DOF service, recorder on, a few cycles (exit 0)."""
+    r = subprocess.run([sys.executable, "-m", "hil.bench_instructions", "child", "7-DOF", "on", "5"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_instructions_take_no_time_options():
+    p = subprocess.run([sys.executable, "-m", "hil.bench", "--instructions", "--quick"], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and "--instructions counts instructions, not time" in p.stderr, p.stderr

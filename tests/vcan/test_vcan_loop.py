@@ -129,10 +129,11 @@ class Rig:
     def start(self, sim_mode: str, fd: bool = False) -> None:
         """hil sim, then hil run once the sim is ready; returns at the daemon's READY=1.
 
-        The realtime target's plant runs from the moment hil sim starts, and its drives have no
-        brake: a vertical arm falls and swings for the seconds the controller takes to start (in
-        User-Mode Linux joint 2 wound past the encoder range, a POSITION_LIMIT fault, before the
-        controller could enable it). So realtime runs use a horizontal (SCARA-like) arm.
+        The realtime target's plant runs by the wall clock from the moment hil sim starts. Its
+        brakes hold a joint until its drive is enabled; from ENABLE to the controller's first
+        torque command (the rest of its start-up) nothing holds it, and a vertical
+        arm falls (joint 2 once wound past the encoder range, a POSITION_LIMIT fault). So
+        realtime runs use a horizontal (SCARA-like) arm.
         """
         self.sim_mode = sim_mode
         # The test's Zenoh session first (peer mode: it connects as soon as hil run listens). Its
