@@ -9,7 +9,7 @@ but for its exception tree, hil.errors, which imports nothing.
 
 One documented exception: ``logs.synthetic.run_meta`` (a fixture of the tests and of
 ``logs.bench``) reads the service's embedded default config, importing ``hil.config`` inside
-the function. README.md ("Dependencies between the packages") says the same.
+the function. docs/architecture.md ("Dependencies between the packages") says the same.
 """
 import ast
 import subprocess
