@@ -1,4 +1,4 @@
-"""hil.controller.posture_torque: the null-space posture torque N' (k (q_d - q) - d ω), held to
+"""control.posture.posture_torque: the null-space posture torque N' (k (q_d - q) - d ω), held to
 its closed form and to the plain expression it is computed by, bit for bit."""
 import warnings
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from control._linalg import quiet, solve
-from hil.controller import posture_torque
+from control.posture import posture_torque
 
 
 def plain(J, q, dq, posture, k, d):
