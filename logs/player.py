@@ -27,27 +27,31 @@ SPIN_S = 0.001
 
 
 class Clock:
-    """Absolute replay schedule: ``wait(t_ns)`` returns when the scaled offset of t_ns is due."""
+    """Absolute replay schedule: ``wait(t_ns)`` returns when the scaled offset of t_ns is due,
+    never before; a wait that starts late returns at once. ``now`` [s] and ``sleep`` are the
+    clock it runs on (the tests give it a simulated one)."""
 
-    def __init__(self, speed: float):
+    def __init__(self, speed: float, now=time.perf_counter, sleep=time.sleep):
         if not speed > 0 or not np.isfinite(speed):
             raise LogError(f"--speed {speed}: must be a positive number (1 = recorded pace)")
         self.speed = speed
+        self.now, self.sleep = now, sleep
         self.t0_rec: int | None = None
         self.t0 = 0.0
         self.late: list[float] = []
 
     def wait(self, t_ns: int) -> None:
-        now = time.perf_counter()
+        clock = self.now
+        now = clock()
         if self.t0_rec is None:
             self.t0_rec, self.t0 = t_ns, now
         target = self.t0 + (t_ns - self.t0_rec) / 1e9 / self.speed
         rem = target - now
         if rem > SPIN_S:
-            time.sleep(rem - SPIN_S)
-        while time.perf_counter() < target:
+            self.sleep(rem - SPIN_S)
+        while clock() < target:
             pass
-        self.late.append(time.perf_counter() - target)
+        self.late.append(clock() - target)
 
     def stats(self) -> dict:
         late = np.array(self.late) * 1e6 if self.late else np.zeros(1)
@@ -68,15 +72,19 @@ def recorded_messages(paths, topics, progress, label):
 
 def to_can(paths, channel: str, interface: str = "socketcan", speed: float = 1.0,
            direction: str = "both", fd: bool = False, skip_rejected: bool = False,
-           progress: bool | None = None, bus=None) -> dict:
-    """Re-send recorded CAN frames. ``bus``: an open python-can bus to use instead of opening one."""
+           progress: bool | None = None, bus=None, clock: Clock | None = None) -> dict:
+    """Re-send recorded CAN frames. ``bus``: an open python-can bus to use instead of opening one;
+    ``clock``: the schedule to pace them by (default ``Clock(speed)`` on this machine's clock)."""
     import can
 
     from drivers.bus import BusSpec, open_bus
 
     if direction not in ("rx", "tx", "both"):
         raise LogError(f"--direction {direction!r}: use rx, tx or both")
-    clock = Clock(speed)
+    if clock is None:
+        clock = Clock(speed)
+    elif clock.speed != speed:
+        raise LogError(f"to_can: the clock's speed {clock.speed} is not --speed {speed}")
     own = bus is None
     if own:
         try:

@@ -65,30 +65,89 @@ def test_plot_writes_a_png(log, tmp_path):
     assert (w, h) == (900, 990)  # 10 x 11 in at 90 dpi: four panels
 
 
-def test_to_can_keeps_order_and_timing(log):
-    from drivers.inproc import InProcessBus
-    from logs.player import to_can
+READS_S = 5e-6  # a few of SimulatedClock's reads: the schedule's own slack on it
 
-    channel = f"replay-test-{time.monotonic_ns()}"
-    rx = InProcessBus(channel=channel)
-    try:
-        r = to_can(log, channel, interface="inproc", speed=1.0)
-        got = []
-        while (m := rx.recv(timeout=0)) is not None:
-            got.append(m)
-    finally:
-        rx.shutdown()
+
+class SimulatedClock:
+    """A clock for the player's schedule: each read advances it 1 us, a sleep advances it by what
+    was asked; ``jump_at`` (a read count) adds a stall there, as a machine that took the CPU away."""
+
+    def __init__(self, jump_at: int | None = None, jump_s: float = 0.0):
+        self.t, self.reads, self.jump_at, self.jump_s = 100.0, 0, jump_at, jump_s
+
+    def now(self) -> float:
+        self.reads += 1
+        self.t += 1e-6
+        if self.reads == self.jump_at:
+            self.t += self.jump_s
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        assert s >= 0
+        self.t += s
+
+
+class StampingBus:
+    """Takes frames and stamps each with the simulated clock at its send."""
+
+    def __init__(self, clock: SimulatedClock):
+        self.clock, self.sent = clock, []
+
+    def send(self, msg, timeout=None):
+        self.sent.append((self.clock.t, msg))
+
+
+def _replay_on(log, sim: SimulatedClock, speed: float = 1.0, **kw):
+    from logs.player import Clock, to_can
+
+    bus = StampingBus(sim)
+    r = to_can(log, "sim", interface="inproc", speed=speed, bus=bus,
+               clock=Clock(speed, now=sim.now, sleep=sim.sleep), **kw)
+    return r, bus.sent
+
+
+def test_to_can_sends_every_frame_in_order_on_its_recorded_schedule(log):
+    """Each frame leaves at its recorded offset from the first (divided by the speed), never
+    before it; on a clock that is never late, within the schedule's few reads of it."""
     frames = [f for _t, f in iter_frames(log)]
-    assert r["frames_sent"] == len(frames) == len(got) == 400 * len(FRAME_PLAN)
-    assert [(m.arbitration_id, list(m.data)) for m in got] == [(f["id"], f["data"]) for f in frames]
-    rec_t = (np.array([f["t_ns"] for f in frames]) - frames[0]["t_ns"]) / 1e9
-    got_t = np.array([m.timestamp for m in got]) - got[0].timestamp
-    err = np.abs(got_t - rec_t)
-    assert np.median(err) < 200e-6, np.median(err)  # sleep to ~1 ms before, then spin to the frame's time
-    assert got_t[-1] == pytest.approx(rec_t[-1], rel=0.03)
+    for speed in (1.0, 2.0):
+        sim = SimulatedClock()
+        r, sent = _replay_on(log, sim, speed)
+        assert r["frames_sent"] == len(frames) == len(sent) == 400 * len(FRAME_PLAN)
+        assert [(m.arbitration_id, list(m.data)) for _t, m in sent] == [(f["id"], f["data"]) for f in frames]
+        target = (np.array([f["t_ns"] for f in frames]) - frames[0]["t_ns"]) / 1e9 / speed
+        # Offsets from the first frame's send, which came a few simulated reads (1 us each) after
+        # the schedule's start: never early by more than those, and on time when nothing delays it.
+        at = np.array([t for t, _m in sent]) - sent[0][0]
+        assert np.all(at >= target - READS_S)
+        assert np.all(at - target < READS_S)
+        assert r["late_max_us"] < READS_S * 1e6
 
 
-def test_to_can_scaled_speed_and_direction(log):
+def test_to_can_sends_late_frames_at_once_and_then_keeps_the_schedule(log):
+    """A 50 ms stall: the frames due meanwhile go out at once, in order; the ones after it are on
+    their absolute schedule again (the waits do not add up the stall)."""
+    frames = [f for _t, f in iter_frames(log)]
+    target = (np.array([f["t_ns"] for f in frames]) - frames[0]["t_ns"]) / 1e9
+    sim = SimulatedClock(jump_at=2000, jump_s=0.050)
+    r, sent = _replay_on(log, sim)
+    at = np.array([t for t, _m in sent]) - sent[0][0]
+    assert [m.arbitration_id for _t, m in sent] == [f["id"] for f in frames]
+    late = at - target
+    assert np.all(late >= -READS_S)
+    i_stall = int(np.argmax(late > 1e-3))  # the first frame due during the stall
+    assert late[i_stall] == pytest.approx(0.050, abs=2e-3)
+    i_back = i_stall + int(np.argmax(late[i_stall:] < READS_S))  # the first on time again
+    assert i_back > i_stall + 1, "no frame was due during the stall"
+    assert np.all(np.diff(late[i_stall:i_back]) < 0), "frames due during the stall did not go out at once"
+    assert np.all(late[i_back:] < READS_S), "the schedule did not recover after the stall"
+    assert r["late_max_us"] == pytest.approx(late.max() * 1e6, rel=0.05)
+
+
+def test_to_can_direction_filter_and_a_real_bus(log):
+    """On a real in-process bus and this machine's clock: only the tx frames with
+    ``direction="tx"``, in order, and never sooner than their schedule (how much later is the
+    machine's, not asserted)."""
     from drivers.inproc import InProcessBus
     from logs.player import to_can
 
@@ -103,9 +162,10 @@ def test_to_can_scaled_speed_and_direction(log):
         rx.shutdown()
     n_tx = sum(1 for _id, flags, _off in FRAME_PLAN if flags)
     assert len(got) == r["frames_sent"] == 400 * n_tx and r["frames_skipped"] == 400 * (len(FRAME_PLAN) - n_tx)
-    assert {m.arbitration_id for m in got} == {fid for fid, flags, _ in FRAME_PLAN if flags}
+    tx = [f for _t, f in iter_frames(log) if f["dir"] == "tx"]
+    assert [(m.arbitration_id, list(m.data)) for m in got] == [(f["id"], f["data"]) for f in tx]
     span = got[-1].timestamp - got[0].timestamp
-    assert span == pytest.approx(r["recorded_s"] / 2.0, rel=0.05)
+    assert span >= r["recorded_s"] / 2.0 - 1e-3  # never early (1 ms: the bus stamps with another clock)
 
 
 def test_to_zenoh_republishes_state_and_setpoints(log):
@@ -137,7 +197,8 @@ def test_to_zenoh_republishes_state_and_setpoints(log):
     assert got_states[0]["x"] == first["x"] and got_states[0]["tau"] == first["tau_limited"]
     assert all(s["replayed"] for s in got_states)
     assert got_sps == SETPOINTS and r["setpoints"] == 2  # as received, the refused one too
-    assert r["elapsed_s"] == pytest.approx(0.4, abs=0.05) and elapsed < 5.0
+    # Paced, never early: the recorded 0.4 s at least (how much longer is the machine's).
+    assert r["elapsed_s"] >= 0.399 and elapsed >= r["elapsed_s"]
 
 
 def test_progress_bar_only_when_asked_or_on_a_tty(log, tmp_path):
