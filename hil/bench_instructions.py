@@ -90,7 +90,8 @@ def count(model: str, record: bool, cycles: int, tmp: Path) -> int:
            model, "on" if record else "off", str(cycles)]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
     if r.returncode != 0:
-        log = (out_dir / "valgrind.log").read_text(errors="replace")[-2000:] if (out_dir / "valgrind.log").exists() else ""
+        vlog = out_dir / "valgrind.log"
+        log = vlog.read_text(errors="replace")[-2000:] if vlog.exists() else ""
         raise HilError(f"bench --instructions: {model} (recorder {'on' if record else 'off'}, {cycles} cycles) "
                        f"exited {r.returncode}: {r.stderr[-2000:]}{log}")
     return _thread_totals(out_dir)[1]

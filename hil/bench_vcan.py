@@ -254,7 +254,8 @@ def markdown(v: dict | None) -> list[str]:
             "`hil/configs/vcan-sim.toml`, recorder on. Reference: a frame to an echo process and back, "
             f"{rt['samples']} samples: p50 {rt['p50_us']:.0f} us, p99 {rt['p99_us']:.0f} us, max "
             f"{rt['max_us']:.0f} us ({rt['lost']} lost).", "",
-            "| rate, frames | cycles | deadline misses | skipped periods | missing frames | SYNC -> replies decoded p50 / p99 "
+            "| rate, frames | cycles | deadline misses | skipped periods | missing frames "
+            "| SYNC -> replies decoded p50 / p99 "
             "| / round trip p99 | compute p50 / p99 | CPUs busy |",
             "|---|---|---|---|---|---|---|---|---|"]
     for c in v["cases"]:

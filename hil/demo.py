@@ -352,19 +352,22 @@ def format_report(r: dict) -> str:
         f"{title}, law {r.get('law', 'stiffness')}",
         f"  loop      {r['cycles']} cycles at {r['rate_hz']:.1f} Hz, {r['deadline_misses']} deadline misses "
         f"(worst {r['overrun_max_us']:.0f} us over), {r['skipped_periods']} periods skipped, "
-        f"wake p99 {r['wake_late_p99_us']:.0f} us, compute p50/p99 {r['compute_p50_us']:.0f}/{r['compute_p99_us']:.0f} us",
+        f"wake p99 {r['wake_late_p99_us']:.0f} us, "
+        f"compute p50/p99 {r['compute_p50_us']:.0f}/{r['compute_p99_us']:.0f} us",
     ]
     if r.get("timing_warning"):
         lines.append(f"  WARNING   {r['timing_warning']}")
     lines += [
-        f"  log       {r['records']} cycle records, {r['dropped_records']} dropped, {r['can_frames_logged']} CAN frames",
+        f"  log       {r['records']} cycle records, {r['dropped_records']} dropped, "
+        f"{r['can_frames_logged']} CAN frames",
         f"  setpoints {r['setpoints_accepted']} accepted, {r['setpoints_rejected']} refused"
         + (" (one invalid K on purpose)" if r.get("scenario", "wall") == "wall" else ""),
         "",
     ]
     if r["phases"]:
         lines += [
-            f"  {'phase':<13}{'K cmd':>9}{'F contact':>11}{'K(X0-X)':>10}{'predicted':>11}{'K rendered':>12}{'error':>8}",
+            f"  {'phase':<13}{'K cmd':>9}{'F contact':>11}{'K(X0-X)':>10}{'predicted':>11}"
+            f"{'K rendered':>12}{'error':>8}",
             f"  {'':<13}{'[N/m]':>9}{'[N]':>11}{'[N]':>10}{'[N]':>11}{'[N/m]':>12}{'[%]':>8}",
         ]
     for p in r["phases"]:

@@ -14,6 +14,8 @@ import select
 import sys
 import time
 
+from hil.zenoh_io import SetpointPublisher
+
 
 def wait_until(deadline: float, stream=None) -> bool:
     """Sleep until ``deadline`` (monotonic); False as soon as ``stream`` (stdin) reaches EOF."""
@@ -25,8 +27,6 @@ def wait_until(deadline: float, stream=None) -> bool:
         ready, _, _ = select.select([stream], [], [], delay)
         if ready and stream.readline() == "":
             return False
-
-from hil.zenoh_io import SetpointPublisher
 
 
 def main() -> int:

@@ -22,8 +22,9 @@ Numerics:
 - Cycle gaps split the run into contiguous segments, each filtered and differentiated alone.
 
 What was commanded: K and B as recorded in each cycle; M as recorded when every cycle of the
-window ran the inertia-shaping law (``law`` = 1, ``M`` field), otherwise the arm's own end-point inertia (J I⁻¹ J')⁻¹ at the
-recorded joint positions, which is what the stiffness law renders.
+window ran the inertia-shaping law (``law`` = 1, ``M`` field), otherwise the arm's own
+end-point inertia (J I⁻¹ J')⁻¹ at the recorded joint positions, which is what the stiffness law
+renders.
 """
 from __future__ import annotations
 

@@ -58,7 +58,8 @@ def test_frames_setpoints_events_perturbations_and_metadata(log):
     assert logs[0]["message"] == "stale_state latched" and logs[0]["timestamp"] == {"sec": T0 // 10**9, "nsec": 6}
     perts = [m for _t, m in iter_messages(path, TOPIC_PERTURBATION)]
     starts = [p for p in perts if any(p["force"])]
-    assert len(starts) == sum(p.start_s < SPEC.duration_s for p in SPEC.pulses) == 2 and starts[0]["cycle"] == 200 and starts[0]["force"] == [8.0, 0.0]
+    assert len(starts) == sum(p.start_s < SPEC.duration_s for p in SPEC.pulses) == 2
+    assert starts[0]["cycle"] == 200 and starts[0]["force"] == [8.0, 0.0]
     meta = read_metadata(path)
     assert "[robot]" in meta["config"]["toml"]
     assert meta["recorder"] == {"handed": str(counts["cycles"] * 2 + 2 + counts["perturbations"] + 1),

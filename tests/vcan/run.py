@@ -381,7 +381,8 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
                    help="auto: vcan0 on this host if it can make one, else User-Mode Linux")
     p.add_argument("--timeout", type=float, default=float(os.environ.get("HIL_VCAN_TIMEOUT", "600")),
                    help="overall time limit [s] (default 600)")
-    p.add_argument("--host-priority", type=int, default=int(os.environ.get("HIL_VCAN_HOST_PRIORITY", DEFAULT_HOST_PRIORITY)),
+    p.add_argument("--host-priority", type=int,
+                   default=int(os.environ.get("HIL_VCAN_HOST_PRIORITY", DEFAULT_HOST_PRIORITY)),
                    help=f"UML mode: SCHED_FIFO priority of User-Mode Linux on the host, 0 = normal "
                         f"(default {DEFAULT_HOST_PRIORITY}; needs root)")
     p.add_argument("--keep", action="store_true", help="keep the run's temporary directory (pytest's tmp_path)")
