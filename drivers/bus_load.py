@@ -157,3 +157,18 @@ def check_bus_load(load: BusLoad) -> None:
         f"{load.bits_per_cycle:.0f} worst-case bits a cycle) is above the {load.limit_percent:g} % "
         f"limit; {hint}, or lower the rate to at most "
         f"{load.rate_hz * load.limit_percent / load.load_percent:.0f} Hz")
+
+
+DEFAULT_DATA_BITRATE = 5_000_000  # CAN FD's data phase when a config does not say [bit/s]
+
+
+def load_for_config(cfg, data_bitrate: int | None = None, limit_percent: float | None = None) -> BusLoad:
+    """The :class:`BusLoad` of a loaded config (``hil.config.Config``: its robot's joints, loop
+    rate and bus; the F/T sensor is always on a configured arm). ``[bus] data_bitrate`` is used
+    when the config has it, else ``data_bitrate`` (default 5 Mbit/s). The service runs
+    :func:`check_bus_load` on it at start."""
+    bus = cfg.bus
+    dbr = data_bitrate or getattr(bus, "data_bitrate", None) or DEFAULT_DATA_BITRATE
+    return bus_load(cfg.robot.n_joints, cfg.loop.rate_hz, ft=True, bitrate=bus.bitrate, fd=bus.fd,
+                    data_bitrate=dbr if bus.fd else None,
+                    limit_percent=DEFAULT_LIMIT_PERCENT if limit_percent is None else limit_percent)

@@ -34,8 +34,7 @@ def sim_spec(cfg: Config) -> SimSpec:
 def check_bus_budget(cfg: Config) -> None:
     """Refuse a real bus above 70 % worst-case load (the in-process buses have no wire)."""
     if cfg.bus.interface == "socketcan":
-        from drivers.bus_load import check_bus_load
-        from hil.bus_load_cli import load_for_config
+        from drivers.bus_load import check_bus_load, load_for_config
 
         check_bus_load(load_for_config(cfg))
 

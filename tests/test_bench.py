@@ -306,7 +306,7 @@ def test_vcan_section_cases_are_configs_the_loop_accepts(tmp_path):
     1 kHz on CAN FD (classic CAN at 1 kHz is refused by the loop's bus-load check)."""
     from drivers.bus_load import check_bus_load
     from hil import bench_vcan
-    from hil.bus_load_cli import load_for_config
+    from drivers.bus_load import load_for_config
 
     for rate, fd in bench_vcan.CASES:
         cfg = bench_vcan.vcan_config(rate, fd, tmp_path)

@@ -8,7 +8,7 @@ import pytest
 
 from control import planar_chain
 from control.mobility import endpoint_mobility
-from hil.analyze_cli import register
+from hil.cli.analyze import register
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -12,7 +12,7 @@ from drivers.bus_load import (
     fd_frame_bits,
     frame_time_s,
 )
-from hil.bus_load_cli import register
+from hil.cli.bus_load import register
 from hil.errors import BusLoadError
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "bus-load"

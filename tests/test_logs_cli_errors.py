@@ -6,10 +6,10 @@ import sys
 import pytest
 from mcap.writer import Writer
 
-from hil.logs_cli import register
+from hil.cli.logs import register
 from logs.synthetic import SyntheticSpec, write_synthetic
 
-LOGS = [sys.executable, "-m", "hil.logs_cli"]
+LOGS = [sys.executable, "-m", "hil.cli.logs"]
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ from hil.errors import LogError
 from logs.identify import gaussian_kernel, identify, identify_arrays
 from logs.synthetic import Pulse, SyntheticSpec, force_series, integrate, write_synthetic
 
-LOGS = [sys.executable, "-m", "hil.logs_cli"]
+LOGS = [sys.executable, "-m", "hil.cli.logs"]
 
 
 def simulate(spec, seed=3):

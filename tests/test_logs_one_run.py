@@ -16,7 +16,7 @@ from logs.recorder import Recorder
 from logs.replay import check_one_run
 from logs.synthetic import SyntheticSpec, run_meta, write_synthetic
 
-LOGS = [sys.executable, "-m", "hil.logs_cli"]
+LOGS = [sys.executable, "-m", "hil.cli.logs"]
 
 
 def run(*args):

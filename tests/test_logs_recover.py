@@ -16,7 +16,7 @@ from logs.recover import recover
 from logs.synthetic import SyntheticSpec, feed, run_meta, synthetic_cycles
 from logs.writer import FLUSH_S
 
-LOGS = [sys.executable, "-m", "hil.logs_cli"]
+LOGS = [sys.executable, "-m", "hil.cli.logs"]
 MAGIC = b"\x89MCAP0\r\n"
 
 

@@ -12,7 +12,7 @@ from logs.reader import iter_cycles, iter_frames
 from logs.recorder import Recorder
 from logs.synthetic import FRAME_PLAN, SyntheticSpec, feed, run_meta
 
-LOGS = [sys.executable, "-m", "hil.logs_cli"]
+LOGS = [sys.executable, "-m", "hil.cli.logs"]
 SPEC = SyntheticSpec(duration_s=0.4)
 SETPOINTS = [{"x0": [0.5, 0.35], "K": 400.0}, {"K": [[1.0, 2.0], [0.0, 1.0]]}]
 

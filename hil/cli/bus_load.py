@@ -13,58 +13,16 @@ import argparse
 import json
 import sys
 
+from drivers.bus_load import DEFAULT_DATA_BITRATE, load_for_config
+from hil.cli.common import EXIT_FAIL, EXIT_OK, EXIT_USAGE, positive_float, positive_int
 from hil.errors import HilError
 
-EXIT_FITS, EXIT_DOES_NOT_FIT, EXIT_BAD_INPUT = 0, 1, 2
-DEFAULT_DATA_BITRATE = 5_000_000
-
-
-def _positive_int(option: str):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer; give a positive integer for {option}")
-        if v <= 0:
-            raise argparse.ArgumentTypeError(f"{text!r} is not > 0; give a positive integer for {option}")
-        return v
-
-    parse.__name__ = option
-    return parse
-
-
-def _positive_float(option: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number; give a positive number for {option}")
-        if not v > 0 or v == float("inf"):
-            raise argparse.ArgumentTypeError(f"{text!r} is not a positive finite number for {option}")
-        return v
-
-    parse.__name__ = option
-    return parse
+EXIT_FITS, EXIT_DOES_NOT_FIT, EXIT_BAD_INPUT = EXIT_OK, EXIT_FAIL, EXIT_USAGE
 
 
 def _fail(message: str) -> int:
     print(f"hil analyze bus-load: error: {message}", file=sys.stderr)
     return EXIT_BAD_INPUT
-
-
-def load_for_config(cfg, data_bitrate: int | None = None, limit_percent: float | None = None):
-    """The :class:`~drivers.bus_load.BusLoad` of a loaded :class:`~hil.config.Config`.
-
-    ``[bus] data_bitrate`` is used when the config has it, else ``data_bitrate`` (default 5 Mbit/s).
-    This is the check the service should run at start (``check_bus_load`` raises above 70 %).
-    """
-    from drivers.bus_load import DEFAULT_LIMIT_PERCENT, bus_load
-
-    bus = cfg.bus
-    dbr = data_bitrate or getattr(bus, "data_bitrate", None) or DEFAULT_DATA_BITRATE
-    return bus_load(cfg.robot.n_joints, cfg.loop.rate_hz, ft=True, bitrate=bus.bitrate, fd=bus.fd,
-                    data_bitrate=dbr if bus.fd else None,
-                    limit_percent=DEFAULT_LIMIT_PERCENT if limit_percent is None else limit_percent)
 
 
 def run_bus_load(args: argparse.Namespace) -> int:
@@ -127,15 +85,15 @@ def register(subparsers) -> None:
         description="Frames, worst-case bits (bit stuffing) and load of one control cycle on "
                     "classic CAN or CAN FD, from the DBC. Exit 0 if it fits the limit, 1 if not.")
     p.add_argument("--config", metavar="FILE", help="a hil TOML config (arm, loop rate, bus)")
-    p.add_argument("--joints", type=_positive_int("--joints"), metavar="N", help="number of joints (1..7)")
-    p.add_argument("--rate", type=_positive_float("--rate"), metavar="HZ", help="loop rate [Hz]")
+    p.add_argument("--joints", type=positive_int("--joints"), metavar="N", help="number of joints (1..7)")
+    p.add_argument("--rate", type=positive_float("--rate"), metavar="HZ", help="loop rate [Hz]")
     p.add_argument("--ft", action="store_true", help="a F/T sensor on the bus")
-    p.add_argument("--bitrate", type=_positive_int("--bitrate"), metavar="B",
+    p.add_argument("--bitrate", type=positive_int("--bitrate"), metavar="B",
                    help="(nominal) bit rate [bit/s], e.g. 1000000")
     p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switch and packed frames")
-    p.add_argument("--data-bitrate", type=_positive_int("--data-bitrate"), metavar="D",
+    p.add_argument("--data-bitrate", type=positive_int("--data-bitrate"), metavar="D",
                    help=f"CAN FD data-phase bit rate [bit/s] (default {DEFAULT_DATA_BITRATE})")
-    p.add_argument("--limit", type=_positive_float("--limit"), default=70.0, metavar="PERCENT",
+    p.add_argument("--limit", type=positive_float("--limit"), default=70.0, metavar="PERCENT",
                    help="the highest acceptable load [%%] (default 70)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=run_bus_load)

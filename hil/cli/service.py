@@ -1,13 +1,11 @@
-"""The ``hil`` command line: one entry point, a sub-command per job."""
+"""``hil demo``, ``hil run`` and ``hil send``: the demo, the daemon, and talking to it."""
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
+from hil.cli.common import EXIT_FAIL, EXIT_OK, HELP, seconds
 from hil.errors import HilError
-
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
 
 def _cmd_demo(args) -> int:
@@ -46,19 +44,6 @@ def _client(args):
         robot, connect = args.robot, tuple(args.connect)
     zenoh_file = args.zenoh_config or (cfg.zenoh.config_file if args.config else None)
     return HilClient(robot, connect, zenoh_file)
-
-
-def _timeout(text: str) -> float:
-    """argparse type of ``--timeout``: seconds in (0, 3600]."""
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number; give seconds in (0, 3600]") from None
-    if not (math.isfinite(v) and 0 < v <= 3600):
-        raise argparse.ArgumentTypeError(f"{text!r}: give seconds in (0, 3600]")
-    return v
 
 
 def _floats(text: str, what: str) -> list[float]:
@@ -109,14 +94,12 @@ def _cmd_send(args) -> int:
     return EXIT_OK if reply.get("ok") else EXIT_FAIL
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hil", description="HIL CAN impedance controller (Hogan 1985).")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def register(sub) -> None:
+    """Add ``demo``, ``run`` and ``send`` to ``hil``'s sub-parsers."""
     from hil.demo import DURATION_RANGE_S, LAWS, SCENARIOS
 
     ranges = ", ".join(f"{lo:g}..{hi:g} s for {name}" for name, (lo, hi) in DURATION_RANGE_S.items())
-    d = sub.add_parser("demo", help="run the whole loop on the embedded default: push against a wall")
+    d = sub.add_parser("demo", help=HELP["demo"])
     d.add_argument("--duration", type=float, default=3.0, metavar="S",
                    help=f"seconds of control [default 3; {ranges}]")
     d.add_argument("--out", default=None, metavar="DIR",
@@ -130,21 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stiffness (eq. 4, 7) or inertia (eq. 15) [default stiffness]")
     d.set_defaults(func=_cmd_demo)
 
-    from hil.logs_cli import register as register_logs
-    from sim_target.cli import register as register_sim
-
-    from hil.bench import register as register_bench
-
-    register_logs(sub)  # replay, logs info|recover, identify
-    register_sim(sub)  # sim
-    register_bench(sub)  # bench
-
-    rn = sub.add_parser("run", help="the daemon (systemd Type=notify)")
+    rn = sub.add_parser("run", help=HELP["run"])
     rn.add_argument("--config", required=True, help="the TOML config file")
     rn.add_argument("--check", action="store_true", help="validate the config and exit 0 or 2")
     rn.set_defaults(func=_cmd_run)
 
-    se = sub.add_parser("send", help="send a setpoint or a command to a running controller")
+    se = sub.add_parser("send", help=HELP["send"])
     se_sub = se.add_subparsers(dest="what", required=True)
     for name in ("setpoint", "cmd"):
         sp = se_sub.add_parser(name, help={"setpoint": "send a setpoint (x0, v0, K, B) and wait for the verdict",
@@ -154,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Zenoh endpoint PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447 (repeat for more)")
         sp.add_argument("--robot", help="robot name (the <robot> in hil/<robot>/...)")
         sp.add_argument("--zenoh-config", help="Zenoh JSON5 file with TLS / user-password settings")
-        sp.add_argument("--timeout", type=_timeout, default=3.0, metavar="S",
+        sp.add_argument("--timeout", type=seconds, default=3.0, metavar="S",
                         help="seconds to wait for the reply, in (0, 3600] [default 3]")
         sp.add_argument("--json", action="store_true", help="print the reply as one JSON object")
         sp.set_defaults(func=_cmd_send)
@@ -170,38 +144,3 @@ def build_parser() -> argparse.ArgumentParser:
 
             names = [c for c in COMMANDS if c != "setpoint"]
             sp.add_argument("name", choices=names, help="the command: " + ", ".join(names))
-
-    from hil.analyze_cli import register
-    from hil.bus_load_cli import register as register_bus_load
-
-    a = sub.add_parser("analyze", help="the paper's analyses (mobility, stiffness) and the bus budget")
-    asub = a.add_subparsers(dest="analysis", required=True)
-    register(asub)
-    register_bus_load(asub)
-    return p
-
-
-def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except HilError as exc:
-        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except ValueError as exc:
-        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return 130
-    except BrokenPipeError:
-        # `hil logs info FILE | head`: the reader left; say nothing more, like other tools.
-        import os
-
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        return 141
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -19,7 +19,9 @@ from typing import Callable
 
 import numpy as np
 
-EXIT_BAD_INPUT = 2
+from hil.cli.common import EXIT_USAGE, HELP
+
+EXIT_BAD_INPUT = EXIT_USAGE
 
 
 def _numbers(option: str, what: str, example: str, count: int | None = None,
@@ -227,3 +229,13 @@ def register(subparsers) -> None:
     s.add_argument("--map", metavar="FILE", help="plot where in the workspace Kx is reachable (PNG)")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(func=run_stiffness)
+
+
+def register_command(sub) -> None:
+    """Add ``analyze`` (mobility, stiffness, bus-load) to ``hil``'s sub-parsers."""
+    from hil.cli.bus_load import register as register_bus_load
+
+    a = sub.add_parser("analyze", help=HELP["analyze"])
+    asub = a.add_subparsers(dest="analysis", required=True)
+    register(asub)
+    register_bus_load(asub)

@@ -3,7 +3,7 @@
 ``register(subparsers)`` adds them to the ``hil`` parser; each sets ``func`` returning an exit
 code: 0 ok, 1 the check failed (replay --verify found a difference), 2 bad input (a missing
 file, not an MCAP file, no /hil/cycle channel, a bad option), with a message that names the
-file and what was expected. ``python -m hil.logs_cli ...`` runs them on their own.
+file and what was expected. ``python -m hil.cli.logs ...`` runs them on their own.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import sys
 
 from hil.errors import HilError
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+from hil.cli.common import EXIT_FAIL, EXIT_OK, EXIT_USAGE, HELP
 
 
 def _guard(name: str, fn):
@@ -150,7 +150,7 @@ def _cmd_identify(args) -> int:
 
 def register(sub) -> None:
     """Add ``replay``, ``logs`` (info, recover) and ``identify`` to ``hil``'s subparsers."""
-    r = sub.add_parser("replay", help="replay a run's MCAP file: verify, to a CAN bus, to Zenoh, CSV, plot",
+    r = sub.add_parser("replay", help=HELP["replay"],
                        description="Replay one run (several files of a rotated run, in order).")
     r.add_argument("log", nargs="+", help="the run's .mcap file, or the files of one rotated run in order "
                    "(run-0001.mcap run-0002.mcap ...); files of different runs are refused")
@@ -181,7 +181,7 @@ def register(sub) -> None:
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.set_defaults(func=_guard("replay", _cmd_replay))
 
-    lg = sub.add_parser("logs", help="inspect and repair run logs: info, recover")
+    lg = sub.add_parser("logs", help=HELP["logs"])
     lsub = lg.add_subparsers(dest="logs_command", required=True)
     i = lsub.add_parser("info", help="channels, counts, duration, cycle gaps, overruns, dropped records")
     i.add_argument("file", nargs="+", help=".mcap file(s)")
@@ -196,7 +196,7 @@ def register(sub) -> None:
     rc.add_argument("--json", action="store_true", help="print JSON: recovered_cycles, first_cycle, last_cycle...")
     rc.set_defaults(func=_guard("logs recover", _cmd_recover))
 
-    d = sub.add_parser("identify", help="estimate the rendered K, B, M per axis from a logged perturbation")
+    d = sub.add_parser("identify", help=HELP["identify"])
     d.add_argument("log", help="the run's .mcap file")
     d.add_argument("--force", choices=("auto", "perturbation", "f_int"), default="auto",
                    help="external force: the recorded pulses (/hil/perturbation) or the F/T sample "

@@ -1,0 +1,72 @@
+"""What every ``hil`` command shares: exit codes, argument types, and the one-line help of each
+command (for ``hil --help``, which imports no command's module)."""
+from __future__ import annotations
+
+import argparse
+import math
+
+# 0 done; 1 a result that is a failure (a reply ok: false, a differing torque, a bus that does not
+# fit, a figure not measured); 2 bad input: a usage, config or file error named in the message.
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+# Every command's one-line help, by the group of commands one module registers, in the order
+# `hil --help` lists them. tests/test_cli.py holds each to the help its module gives.
+GROUPS = (
+    ("hil.cli.service", ("demo", "run", "send")),
+    ("hil.cli.logs", ("replay", "logs", "identify")),
+    ("sim_target.cli", ("sim",)),
+    ("hil.bench", ("bench",)),
+    ("hil.cli.analyze", ("analyze",)),
+)
+HELP = {
+    "demo": "run the whole loop on the embedded default: push against a wall",
+    "run": "the daemon (systemd Type=notify)",
+    "send": "send a setpoint or a command to a running controller",
+    "replay": "replay a run's MCAP file: verify, to a CAN bus, to Zenoh, CSV, plot",
+    "logs": "inspect and repair run logs: info, recover",
+    "identify": "estimate the rendered K, B, M per axis from a logged perturbation",
+    "sim": "the simulated drives and F/T sensor, serving a CAN bus",
+    "bench": "performance figures against references measured in the same run",
+    "analyze": "the paper's analyses (mobility, stiffness) and the bus budget",
+}
+
+
+def positive_int(option: str):
+    """argparse type: an integer > 0 for ``option``."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer; give a positive integer for {option}")
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"{text!r} is not > 0; give a positive integer for {option}")
+        return v
+
+    parse.__name__ = option
+    return parse
+
+
+def positive_float(option: str):
+    """argparse type: a finite number > 0 for ``option``."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number; give a positive number for {option}")
+        if not v > 0 or v == float("inf"):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a positive finite number for {option}")
+        return v
+
+    parse.__name__ = option
+    return parse
+
+
+def seconds(text: str) -> float:
+    """argparse type of a ``--timeout``: seconds in (0, 3600]."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number; give seconds in (0, 3600]") from None
+    if not (math.isfinite(v) and 0 < v <= 3600):
+        raise argparse.ArgumentTypeError(f"{text!r}: give seconds in (0, 3600]")
+    return v
