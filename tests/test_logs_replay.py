@@ -197,8 +197,9 @@ def test_to_zenoh_republishes_state_and_setpoints(log):
     assert got_states[0]["x"] == first["x"] and got_states[0]["tau"] == first["tau_limited"]
     assert all(s["replayed"] for s in got_states)
     assert got_sps == SETPOINTS and r["setpoints"] == 2  # as received, the refused one too
-    # Paced, never early: the recorded 0.4 s at least (how much longer is the machine's).
-    assert r["elapsed_s"] >= 0.399 and elapsed >= r["elapsed_s"]
+    # Paced, never early: at least the last published cycle's offset (cycle 396 of 400 at 1 kHz,
+    # state_every=4) after the first; how much longer is the machine's.
+    assert r["elapsed_s"] >= 0.396 - 1e-6 and elapsed >= r["elapsed_s"]
 
 
 def test_progress_bar_only_when_asked_or_on_a_tty(log, tmp_path):
