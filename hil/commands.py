@@ -17,6 +17,7 @@ import json
 from typing import NamedTuple
 
 from hil.errors import CommandError
+from hil.payload import clip, loads
 
 COMMANDS = ("setpoint", "enable", "disable", "reset_fault", "status")
 
@@ -26,26 +27,33 @@ class Command(NamedTuple):
     args: dict
 
 
-def parse_command(payload: bytes | None) -> Command:
+def parse_command(payload: bytes | None, max_bytes: int | None = None) -> Command:
+    """``payload`` as a Command, or CommandError; refused above ``max_bytes`` before it is decoded,
+    and nested deeper than hil.payload.JSON_DEPTH_MAX before it is parsed."""
     if not payload:
         raise CommandError(f"empty command; send JSON {{\"cmd\": NAME}} with NAME one of {list(COMMANDS)}")
+    if max_bytes is not None and len(payload) > max_bytes:
+        raise CommandError(f"command is {len(payload)} bytes; at most {max_bytes} are allowed "
+                           "([zenoh] max_payload_bytes)")
     text = payload.decode("utf-8", errors="replace").strip()
     if text in COMMANDS:
         return Command(text, {})
     try:
-        msg = json.loads(text)
-    except json.JSONDecodeError:
+        msg = loads(text, "command", CommandError)
+    except CommandError as exc:
+        if "not valid JSON" not in str(exc):
+            raise
         raise CommandError(f"command {text[:60]!r} is neither JSON nor one of {list(COMMANDS)}") from None
     if not isinstance(msg, dict) or "cmd" not in msg:
         raise CommandError(f"a command is a JSON object with key 'cmd', one of {list(COMMANDS)}")
     name = msg.pop("cmd")
-    if name not in COMMANDS:
-        raise CommandError(f"unknown command {name!r}; allowed are {list(COMMANDS)}")
+    if not isinstance(name, str) or name not in COMMANDS:
+        raise CommandError(f"unknown command {clip(repr(name), 60)}; allowed are {list(COMMANDS)}")
     if name == "setpoint" and not isinstance(msg.get("setpoint"), dict):
         raise CommandError("command 'setpoint' needs {\"setpoint\": {...}} with keys x0, v0, K, B")
     extra = sorted(set(msg) - ({"setpoint"} if name == "setpoint" else set()))
     if extra:
-        raise CommandError(f"command {name!r} takes no key(s) {extra}")
+        raise CommandError(f"command {name!r} takes no key(s) {clip(repr(extra))}")
     return Command(name, msg)
 
 

@@ -82,6 +82,12 @@ class ZenohConfig:
     listen: tuple[str, ...]
     connect: tuple[str, ...]
     config_file: str | None = None  # Zenoh JSON5 with TLS / user-password / access control
+    # What one peer may make the loop do (docs/security.md): a payload longer than this is
+    # refused before it is decoded or parsed; at most this many setpoints are validated and
+    # commands run a cycle (a stream's newest wins, the older ones are counted as superseded).
+    max_payload_bytes: int = 65536
+    setpoints_per_cycle: int = 4
+    commands_per_cycle: int = 4
 
 
 @dataclass(frozen=True)
@@ -124,10 +130,11 @@ class SafetyConfig:
     ramp_time_s: float
     hold_damping_nm_s: tuple[float, ...]
     reactions: tuple[tuple[str, int], ...]  # (fault name, stop category 0/1/2)
+    max_cycle_gap_ms: float = 20.0  # longer without a torque command latches schedule_slip
 
 
 REACTION_DEFAULTS = {"stale_state": 1, "stale_ft": 2, "non_finite": 0, "drive_fault": 0,
-                     "joint_limit": 2, "bus_error": 1}
+                     "joint_limit": 2, "bus_error": 1, "schedule_slip": 0}
 
 
 @dataclass(frozen=True)
@@ -185,6 +192,12 @@ def _num(section: str, key: str, value: Any, lo: float | None = None, hi: float 
         bracket = "(" if lo_open else "["
         raise ConfigError(f"[{section}] {key} = {value!r}: allowed range is {bracket}{lo_s}, {hi_s}]")
     return float(value)
+
+
+def _int(section: str, key: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be an integer in [{lo}, {hi}]")
+    return value
 
 
 def _vec(section: str, key: str, value: Any, n: int | None = None, lo=None, lo_open=False) -> tuple:
@@ -425,6 +438,10 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         listen=_endpoints("zenoh", "listen", _req(t, "zenoh", "listen", ["tcp/127.0.0.1:7447"])),
         connect=_endpoints("zenoh", "connect", _req(t, "zenoh", "connect", [])),
         config_file=_security_file("zenoh", "config_file", _req(t, "zenoh", "config_file", None)),
+        max_payload_bytes=_int("zenoh", "max_payload_bytes", _req(t, "zenoh", "max_payload_bytes", 65536),
+                               256, 16 << 20),
+        setpoints_per_cycle=_int("zenoh", "setpoints_per_cycle", _req(t, "zenoh", "setpoints_per_cycle", 4), 1, 64),
+        commands_per_cycle=_int("zenoh", "commands_per_cycle", _req(t, "zenoh", "commands_per_cycle", 4), 1, 64),
     )
 
     t = _table(raw, "limits", tables)
@@ -486,6 +503,9 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         ramp_time_s=_num("safety", "ramp_time_s", _req(t, "safety", "ramp_time_s", 0.2), 0, 10.0, lo_open=True),
         hold_damping_nm_s=_vec("safety", "hold_damping_nm_s", _req(t, "safety", "hold_damping_nm_s", [1.0] * n), n, lo=0),
         reactions=tuple(reactions),
+        # (the drives' watchdog time, 20 ms by default here and in the sim; at least 2 periods)
+        max_cycle_gap_ms=_num("safety", "max_cycle_gap_ms", _req(t, "safety", "max_cycle_gap_ms", 20.0),
+                              2e3 / loop.rate_hz, 10_000.0),
     )
     if any(lo >= hi for lo, hi in zip(safety.joint_min_rad, safety.joint_max_rad)):
         raise ConfigError("[safety] joint_min_deg must be below joint_max_deg for every joint")
@@ -520,9 +540,11 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
 def load_config(path: str | Path) -> Config:
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"cannot read config file {p}: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {p} is not UTF-8 text (byte {exc.start}): TOML must be UTF-8") from exc
     return parse_config(text, str(p))
 
 

@@ -6,7 +6,12 @@
 - SIGTERM / SIGINT: controlled stop — torque off, drives disabled, MCAP finished, Zenoh closed,
   exit 0.
 - SIGHUP: reload gains and limits from the same file (RELOADING=1, then READY=1). An invalid
-  file, or one that changes what cannot change live, is refused and the running config stays.
+  file (unreadable, not UTF-8, not TOML, out of range), or one that changes what cannot change
+  live, is refused and the running config stays.
+- Exit codes: 0 after a controlled stop; 2 the config was refused at start (nothing opened);
+  1 start-up failed (bus, drives, Zenoh or recorder: the error is logged); 3 the loop stopped on
+  an unexpected exception: a ``loop_error`` fault, torque off and drives disabled, the event and
+  the log finished (under ``Restart=on-failure`` systemd restarts it; the journal says why).
 
 Logs go to stderr, one line per event, for journald.
 """
@@ -24,7 +29,7 @@ import numpy as np
 
 from hil.config import Config, load_config
 from hil.controller import safety_spec
-from hil.errors import BusLoadError, ConfigError
+from hil.errors import BusLoadError, ConfigError, HilError
 from hil.operator import SOURCE_DAEMON
 from hil.sdnotify import Notifier
 from hil.service import Service, check_bus_budget
@@ -32,6 +37,7 @@ from hil.service import Service, check_bus_budget
 log = logging.getLogger("hil")
 HOOK_EVERY = 50  # the daemon's per-cycle hook runs every 50th cycle (20 Hz at 1 kHz)
 LIVE = ("limits", "safety", "controller")  # what SIGHUP may change
+EXIT_START_FAILED, EXIT_CONFIG, EXIT_LOOP_ERROR = 1, 2, 3
 
 
 def setup_logging() -> None:
@@ -45,6 +51,8 @@ def reload_config(service: Service, path: Path) -> tuple[bool, str]:
         new = load_config(path)
     except ConfigError as exc:
         return False, f"reload refused, old config stays: {exc}"
+    except (UnicodeDecodeError, ValueError) as exc:  # (load_config refuses what it knows as ConfigError)
+        return False, f"reload refused, old config stays: {path}: {exc}"
     old = service.cfg
     fixed = [f.name for f in dataclasses.fields(Config)
              if f.name not in LIVE + ("source",) and getattr(new, f.name) != getattr(old, f.name)]
@@ -91,7 +99,11 @@ class Daemon:
         if self.reload_requested:
             self.reload_requested = False
             self.notifier.reloading()
-            ok, message = reload_config(self.service, self.path)
+            try:
+                ok, message = reload_config(self.service, self.path)
+            except Exception as exc:  # noqa: BLE001 - a reload file must not stop the loop
+                ok, message = False, (f"reload refused, old config stays: applying it failed "
+                                      f"({type(exc).__name__}: {exc})")
             (log.info if ok else log.error)("SIGHUP: %s", message)
             loop._event(2 if ok else 4, "reload", message, SOURCE_DAEMON)
             self.notifier.ready(self.status_line(loop))
@@ -118,13 +130,17 @@ class Daemon:
                 loop.shutdown()
             for line in (loop.rt_report.applied if loop.rt_report else []):
                 log.info("rt: %s", line)
-            log.info("stopped: %d cycles, %.1f Hz, %d deadline misses, %d records dropped",
-                     summary.cycles, summary.rate_hz, summary.deadline_misses, summary.dropped_records)
+            log.info("stopped: %d cycles, %.1f Hz, %d deadline misses, %d periods skipped (%d schedule "
+                     "slips, longest gap %.1f ms), %d records dropped", summary.cycles, summary.rate_hz,
+                     summary.deadline_misses, summary.skipped_periods, summary.schedule_slips,
+                     summary.schedule_gap_max_ms, summary.dropped_records)
+            if summary.loop_error:
+                log.error("loop_error: %s; torque off, drives disabled (exit 3)", summary.loop_error)
         finally:
             service.close()
             self.notifier.close()
         log.info("log finished: %s (%s cycles)", out, (service.writer_counts or {}).get("cycles"))
-        return 0
+        return EXIT_LOOP_ERROR if summary.loop_error else 0
 
 
 def main(config: str, check: bool) -> int:
@@ -140,8 +156,12 @@ def main(config: str, check: bool) -> int:
             print(f"hil run: error: {exc}", file=sys.stderr)
         else:
             log.error("%s", exc)
-        return 2
+        return EXIT_CONFIG
     if check:
         print(f"{config}: OK")
         return 0
-    return daemon.run()
+    try:
+        return daemon.run()
+    except HilError as exc:  # start-up: the bus, the drives, Zenoh or the recorder
+        log.error("start-up failed: %s", exc)
+        return EXIT_START_FAILED

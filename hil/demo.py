@@ -318,6 +318,8 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         "deadline_misses": summary.deadline_misses,
         "overrun_max_us": summary.overrun_max_us,
         "skipped_periods": summary.skipped_periods,
+        "schedule_slips": summary.schedule_slips,
+        "schedule_gap_max_ms": summary.schedule_gap_max_ms,
         "wake_late_p99_us": summary.wake_late_p99_us,
         "compute_p50_us": summary.compute_p50_us,
         "compute_p99_us": summary.compute_p99_us,
@@ -353,6 +355,8 @@ def format_report(r: dict) -> str:
         f"  loop      {r['cycles']} cycles at {r['rate_hz']:.1f} Hz, {r['deadline_misses']} deadline misses "
         f"(worst {r['overrun_max_us']:.0f} us over), {r['skipped_periods']} periods skipped, "
         f"wake p99 {r['wake_late_p99_us']:.0f} us, compute p50/p99 {r['compute_p50_us']:.0f}/{r['compute_p99_us']:.0f} us",
+        f"  schedule  {r['skipped_periods']} periods skipped, longest gap {r.get('schedule_gap_max_ms', 0.0):.1f} ms, "
+        f"{r.get('schedule_slips', 0)} slips past the watchdog limit (each a schedule_slip fault)",
     ]
     if r.get("timing_warning"):
         lines.append(f"  WARNING   {r['timing_warning']}")

@@ -51,12 +51,14 @@ from hil.setpoint import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
     FRAME_FD,
+    Fault,
     CYCLE_FRAMES_HEADER,
     FRAME_REJECTED,
     FRAME_TX,
     HEALTH_BUS_ERROR,
     HEALTH_DRIVE_FAULT,
     HEALTH_FT_FRESH,
+    HEALTH_SCHEDULE_SLIP,
     HEALTH_STATE_FRESH,
     KIND_CYCLE_FRAMES,
     RECORD_HEADER,
@@ -128,15 +130,18 @@ def _frame_logger(received: bool, ids: tuple, flags: tuple, lengths: tuple):
     return generate("log_frames", args, body, ns, f"<frame logger {'rx' if received else 'tx'} {n}>")
 
 
-# The 16 Health values, by their record's health bits (logs.schema HEALTH_*, which are Health's
-# four flags as the bits 1, 2, 4, 8 in its order): the cycle makes the bits, then takes the Health.
+# The 32 Health values, by their record's health bits (logs.schema HEALTH_*, which are Health's
+# five flags as the bits 1, 2, 4, 8, 16 in its order): the cycle makes the bits, then takes the Health.
 if (HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR) != (1, 2, 4, 8):
     raise ImportError("hil.loop: the health bits (logs.schema HEALTH_*) are no longer 1, 2, 4, 8 in Health's order")
-_HEALTHS = tuple(Health(*(bool(bits & (1 << i)) for i in range(4))) for bits in range(16))
+if HEALTH_SCHEDULE_SLIP != 16 or Health._fields[4] != "schedule_slip":
+    raise ImportError("hil.loop: the schedule-slip health bit is no longer 16, Health's fifth flag")
+_HEALTHS = tuple(Health(*(bool(bits & (1 << i)) for i in range(5))) for bits in range(32))
 # Enum members the cycle tests, as module constants: a member looked up on its Enum class
 # (``TorqueMode.TORQUE``) costs ~850 instructions a time, a module constant ~50.
 _ERROR_ACTIVE, _DRIVE_FAULT = BusState.ERROR_ACTIVE, DriveState.FAULT
 _TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
+_SCHEDULE_SLIP = Fault.SCHEDULE_SLIP
 _NDARRAY = np.ndarray
 # The fields _static writes (the setpoint's, the wrench, the posture target), in its order.
 _STATIC = ("x0", "v0", "K", "B", "M", "wrench", "posture")
@@ -165,6 +170,10 @@ class LoopSummary:
     missing_frames: int
     setpoints_accepted: int
     setpoints_rejected: int
+    setpoints_superseded: int = 0
+    schedule_slips: int = 0  # gaps longer than [safety] max_cycle_gap_ms (each latched schedule_slip)
+    schedule_gap_max_ms: float = 0.0
+    loop_error: str | None = None  # the exception that stopped the loop (a fault), or None
 
 
 def _pct(a: array.array, p: float) -> float:
@@ -273,6 +282,20 @@ class ControlLoop(OperatorMixin):
         self.missing_frames = 0
         self.setpoints_accepted = 0
         self.setpoints_rejected = 0
+        self.setpoints_superseded = 0  # not validated: a newer one came in the same cycle
+        self.commands_run = 0
+        self.commands_refused = 0
+        self._setpoint_budget = cfg.zenoh.setpoints_per_cycle  # verdicts left for this cycle
+        self._setpoint_bytes = cfg.zenoh.max_payload_bytes  # and their payloads' bytes
+        self._refusal_windows: dict[str, list] = {}  # kind -> [cycle of the next event, counted since]
+        self._refusal_window_cycles = max(1, int(round(cfg.loop.rate_hz)))  # one second
+        # A gap between two cycles' torque commands longer than this latches schedule_slip
+        # (the drives' watchdog would cut torque): the cycle after it knows, before its torques.
+        self.max_gap_ns = int(round(cfg.safety.max_cycle_gap_ms * 1e6))
+        self.gap_max_ns = 0  # the longest gap seen
+        self.schedule_slips = 0  # gaps longer than max_gap_ns
+        self._gap_text = ""
+        self.loop_error: str | None = None  # set when an unexpected exception stopped the loop
         self._setpoints_to_log: list = []  # taken, not yet recorded (OperatorMixin._log_setpoints)
 
     # --- bus helpers ---------------------------------------------------------------------------
@@ -528,8 +551,10 @@ class ControlLoop(OperatorMixin):
                 self._pack_values(0.0, 0.0, terms, sp, res.tau, law, wrench, posture)
 
     def shutdown(self) -> None:
-        """Torque off, drives disabled."""
+        """Torque off, drives disabled; the refusals not yet counted by an event, and the run's
+        input counts, recorded."""
         self._log_setpoints()
+        self._report_refusals()
         n = self.protocol.n_joints
         self._send_all([*self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx),
                         self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
@@ -541,6 +566,14 @@ class ControlLoop(OperatorMixin):
     # --- the cycle -----------------------------------------------------------------------------
     def cycle(self, k: int, t_start_ns: int) -> None:
         t_wake = time.monotonic_ns()
+        gap = t_wake - self._t_end if self._t_end else 0  # since the last cycle's torques
+        slip = gap > self.max_gap_ns
+        if gap > self.gap_max_ns:
+            self.gap_max_ns = gap
+        if slip:
+            self.schedule_slips += 1
+            self._gap_text = (f"{gap / 1e6:.1f} ms without a torque command (cycle {k}), longer than "
+                              f"[safety] max_cycle_gap_ms = {self.cfg.safety.max_cycle_gap_ms:g} ms")
         self._handle_commands()
         cmd_bits = self._safety_commands()
         r, t_sync, t_served = self._exchange(self.reply_timeout_ns)
@@ -557,7 +590,7 @@ class ControlLoop(OperatorMixin):
         # The record's health bits (logs.schema HEALTH_*: 1, 2, 4, 8 in Health's order, checked on
         # import), and the Health of those bits from a table (no named tuple made, no look-up of
         # its bits: ~1k instructions less than either)
-        health_bits = all(r.joint_fresh) + 2 * r.ft_fresh + 4 * drive_fault + 8 * bus_error
+        health_bits = all(r.joint_fresh) + 2 * r.ft_fresh + 4 * drive_fault + 8 * bus_error + 16 * slip
         health = _HEALTHS[health_bits]
         sp = self.smoother.step(self.dt_s)
         law = LAWS[self.smoother.law]
@@ -572,6 +605,8 @@ class ControlLoop(OperatorMixin):
         t_safety = time.monotonic_ns() if timed else 0
         flags = res.flags
         for fault, reason in res.new_faults:
+            if fault is _SCHEDULE_SLIP:
+                reason = self._gap_text
             self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}",
                         SOURCE_SAFETY)
         mode = _TORQUE if res.torque_on else _TORQUE_OFF
@@ -581,6 +616,8 @@ class ControlLoop(OperatorMixin):
         t_end = self._send_all(out)
         if self._setpoints_to_log:
             self._log_setpoints()
+        self._setpoint_budget = self.cfg.zenoh.setpoints_per_cycle  # (for the next cycle's, from its wait on)
+        self._setpoint_bytes = self.cfg.zenoh.max_payload_bytes
         self._t_end = t_end
         # The last finite end-point, as floats (x may be the record's, rewritten next cycle): one
         # tolist serves the test and the copy (~4k instructions less than x.dot(x) and x.copy()).
@@ -706,9 +743,13 @@ class ControlLoop(OperatorMixin):
                     else:
                         while time.monotonic_ns() < t_next:
                             pass
-                self.cycle(k, t_next)
-                k += 1
-                if hook is not None and k % hook_every == 0 and hook(self):
+                try:
+                    self.cycle(k, t_next)
+                    k += 1
+                    if hook is not None and k % hook_every == 0 and hook(self):
+                        break
+                except Exception as exc:  # noqa: BLE001 - an unexpected exception is a fault, not a traceback
+                    self._loop_failed(exc, k)
                     break
                 t_next += period
                 late = self._t_end - t_next  # the torques' time: no clock read
@@ -725,6 +766,26 @@ class ControlLoop(OperatorMixin):
             self.unprepare()
         elapsed = (time.monotonic_ns() - t_first) / 1e9
         return self.summary(elapsed)
+
+    def _loop_failed(self, exc: Exception, k: int) -> None:
+        """An exception no part of the cycle expected: a fault with a stop. Torque off and the
+        drives disabled at once (stop category 0: nothing about the cycle's state can be
+        trusted), an ERROR event naming the exception and where it came from, ``loop_error``
+        set (the daemon's exit code 3). The loop then ends; shutdown() follows as after any run."""
+        import traceback
+
+        where = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
+        at = f" at {where.filename.rsplit('/', 1)[-1]}:{where.lineno} ({where.name})" if where else ""
+        self.loop_error = f"cycle {k}: {type(exc).__name__}: {exc}{at}"
+        n = self.protocol.n_joints
+        try:
+            self._foff = self._fbase  # (the failed cycle's half-made record is not handed over)
+            self._spill.clear()
+            self._send_all([*self.codec.command_frames(np.zeros(n), _TORQUE_OFF, self.tx),
+                            self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
+        except Exception as send_exc:  # noqa: BLE001 - the event says so; shutdown() sends again
+            self.loop_error += f"; the stop's frames failed too ({type(send_exc).__name__}: {send_exc})"
+        self._event(4, "loop_error", f"{self.loop_error}; stop category 0, the loop stopped", SOURCE_SAFETY)
 
     def _spin_polling(self, t_next: int) -> None:
         """The wait's spin, taking setpoints as it goes (every EARLY_POLL_EVERY_NS, until
@@ -893,4 +954,7 @@ class ControlLoop(OperatorMixin):
             records=0 if rec is None else rec.handed, dropped_records=0 if rec is None else rec.dropped,
             rejected_frames=self.rejected_frames, missing_frames=self.missing_frames,
             setpoints_accepted=self.setpoints_accepted, setpoints_rejected=self.setpoints_rejected,
+            setpoints_superseded=self._input_counts()["setpoints_superseded"],
+            schedule_slips=self.schedule_slips, schedule_gap_max_ms=self.gap_max_ns / 1e6,
+            loop_error=self.loop_error,
         )

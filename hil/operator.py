@@ -15,9 +15,11 @@ import time
 from drivers.protocol import DriveState, NmtCommand
 from hil.commands import parse_command, reply_error, reply_ok
 from hil.errors import CommandError
+from hil.payload import clip
 from hil.safety import FAULT_NAMES
 from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET, log_message
 
+RECORD_RAW_MAX = 1024  # a recorded setpoint's text, at most (a refused 64 kB one is cut)
 RESET_TIMEOUT_CYCLES = 200  # a reset_fault waits this long for the drives to leave FAULT
 # An event's source: the ``name`` of its /hil/log record (Foxglove: the component that produced
 # it). A latched fault (stale_state, drive_fault...) is the safety stage's.
@@ -32,8 +34,24 @@ class OperatorMixin:
     events, and _nmt()."""
 
     def _drain_setpoints(self) -> None:
+        # At most [zenoh] setpoints_per_cycle validated a cycle (the wait's polls count for the
+        # cycle that follows): whatever a peer sends, the verdicts' cost a cycle is bounded. The
+        # server keeps a stream's newest and counts the older ones it skips as superseded.
+        # Bytes too: at most [zenoh] max_payload_bytes of them a cycle (one message of the
+        # largest size, or many small ones), since a verdict's cost grows with its payload.
+        budget, room = self._setpoint_budget, self._setpoint_bytes
+        if budget <= 0 or room <= 0:
+            return
         got = False
-        for m in self.setpoints.poll():
+        msgs = self.setpoints.poll(budget, room, budget == self.cfg.zenoh.setpoints_per_cycle)
+        if len(msgs) > budget:  # (a poll that ignores the limit: the newest are kept)
+            self.setpoints_superseded += len(msgs) - budget
+            msgs = msgs[-budget:]
+        self._setpoint_budget = budget - len(msgs)
+        for m in msgs:
+            room -= m.size
+        self._setpoint_bytes = room
+        for m in msgs:
             self._take_setpoint(m)
             got = got or m.request is not None
         now = self.cycles
@@ -45,6 +63,34 @@ class OperatorMixin:
             self.smoother.hold()
             self._event(3, "setpoint_stale", f"no setpoint for {self.cfg.controller.setpoint_timeout_s} s "
                         "while V0 != 0: holding the last pose", SOURCE_OPERATOR)
+
+    def _input_counts(self) -> dict:
+        """What the network sent and what became of it (status, the run's last event)."""
+        server = self.setpoints
+        return {"setpoints_accepted": self.setpoints_accepted, "setpoints_rejected": self.setpoints_rejected,
+                "setpoints_superseded": self.setpoints_superseded + getattr(server, "superseded", 0),
+                "commands_run": self.commands_run, "commands_refused": self.commands_refused,
+                "commands_deferred": getattr(server, "commands_deferred", 0)}
+
+    def _refused(self, kind: str, text: str) -> None:
+        """A refusal's event, at most one a second of each kind (a flood of bad input must not
+        become a flood of events): the first at once, those within the next second counted and
+        their number carried by the next one (or by the run's last events, _report_refusals)."""
+        w = self._refusal_windows.get(kind)
+        if w is not None and self.cycles < w[0]:
+            w[1] += 1
+            return
+        more = f" (and {w[1]} more refused since the last {kind} event)" if w is not None and w[1] else ""
+        self._event(3, kind, text + more, SOURCE_OPERATOR)
+        self._refusal_windows[kind] = [self.cycles + self._refusal_window_cycles, 0]
+
+    def _report_refusals(self) -> None:
+        """At the end of a run: the refusals no event has counted yet, and the input counts."""
+        for kind, w in self._refusal_windows.items():
+            if w[1]:
+                self._event(3, kind, f"{w[1]} more refused since the last {kind} event", SOURCE_OPERATOR)
+                w[1] = 0
+        self._event(2, "input_counts", json.dumps(self._input_counts()), SOURCE_OPERATOR)
 
     # --- commands and events ------------------------------------------------------------------
     def _event(self, level: int, kind: str, text: str, source: str) -> None:
@@ -72,7 +118,9 @@ class OperatorMixin:
             "stop_category": self.safety.category,
             "latched_faults": {FAULT_NAMES[f]: r for f, r in self.safety.latched.items()},
             "drives": [s.name.lower() for s in self.drive_state],
+            "skipped_periods": self.skipped_periods, "schedule_gap_max_ms": self.gap_max_ns / 1e6,
             "rejected_frames": self.rejected_frames, "missing_frames": self.missing_frames,
+            **self._input_counts(),
             "x": list(self._last_x),
             "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
                                                  "M": sp.M.tolist(), "law": self.smoother.law},
@@ -82,22 +130,41 @@ class OperatorMixin:
         poll = getattr(self.setpoints, "poll_commands", None)
         if poll is None:
             return
-        for query in poll():
-            reply = self._command(query)
+        for query in poll(self.cfg.zenoh.commands_per_cycle):
+            try:
+                reply = self._command(query)
+            except Exception as exc:  # noqa: BLE001 - a command must never stop the loop
+                # A bug a command found: that command refused (ERROR event), the loop goes on.
+                self.commands_refused += 1
+                text = f"command failed inside the controller ({type(exc).__name__}: {clip(str(exc))}); not run"
+                self._event(4, "command_failed", text, SOURCE_OPERATOR)
+                reply = reply_error(text)
             if reply is not None:
                 self.setpoints.reply(query, reply)
 
     def _command(self, query) -> bytes | None:
         """Run one command; returns the reply, or None when it is answered later."""
-        raw = query.payload.to_bytes() if query.payload is not None else b""
+        limit = self.cfg.zenoh.max_payload_bytes
+        payload = query.payload
         try:
-            cmd = parse_command(raw)
+            if payload is not None and len(payload) > limit:  # (refused before it is copied out of Zenoh)
+                raise CommandError(f"command is {len(payload)} bytes; at most {limit} are allowed "
+                                   "([zenoh] max_payload_bytes)")
+            cmd = parse_command(payload.to_bytes() if payload is not None else b"", limit)
         except CommandError as exc:
-            return reply_error(str(exc))
+            self.commands_refused += 1
+            self._refused("command_refused", clip(str(exc)))
+            return reply_error(clip(str(exc)))
+        self.commands_run += 1
         if cmd.name == "status":
             return reply_ok(**self.status())
         if cmd.name == "setpoint":
-            msg = self.setpoints.verdict("cmd", json.dumps(cmd.args["setpoint"]).encode())
+            if self._setpoint_budget <= 0:
+                self.setpoints_superseded += 1
+                return reply_error(f"setpoint not taken: already {self.cfg.zenoh.setpoints_per_cycle} this "
+                                   "cycle ([zenoh] setpoints_per_cycle); send it again")
+            self._setpoint_budget -= 1
+            msg = self.setpoints.verdict_of("cmd", cmd.args["setpoint"])
             self._take_setpoint(msg)
             return reply_ok(accepted=True) if msg.request is not None else reply_error(msg.error)
         if cmd.name == "reset_fault" and not self._pending["reset_fault"]:
@@ -147,17 +214,17 @@ class OperatorMixin:
         self._setpoints_to_log.append(m)
 
     def _log_setpoints(self) -> None:
-        """The records (and refusal events) of the setpoints taken since the last call."""
+        """The records (and refusal events) of the setpoints taken since the last call. A
+        record holds the parsed setpoint, or (not JSON, or longer than RECORD_RAW_MAX) the
+        start of its text: at most [zenoh] setpoints_per_cycle records a cycle of bounded size."""
         for m in self._setpoints_to_log:
             if m.request is None:
-                self._event(3, "setpoint_refused", m.error, SOURCE_OPERATOR)
+                self._refused("setpoint_refused", m.error)
             if self.recorder is not None:
+                sp = m.msg if m.msg is not None and len(m.raw) <= RECORD_RAW_MAX else {"raw": clip(m.raw, RECORD_RAW_MAX)}
+                rec = {"accepted": m.request is not None, "error": m.error, "source": m.source, "setpoint": sp}
                 try:
-                    sp = json.loads(m.raw)
-                    sp = sp if isinstance(sp, dict) else {"raw": m.raw}
-                except json.JSONDecodeError:
-                    sp = {"raw": m.raw}
-                self.recorder.setpoint(m.t_ns, {"accepted": m.request is not None, "error": m.error,
-                                                "source": m.source, "setpoint": sp})
+                    self.recorder.setpoint(m.t_ns, rec)
+                except (ValueError, TypeError, RecursionError):  # not writable as JSON: its text
+                    self.recorder.setpoint(m.t_ns, {**rec, "setpoint": {"raw": clip(m.raw, RECORD_RAW_MAX)}})
         self._setpoints_to_log.clear()
-

@@ -38,6 +38,7 @@ from logs.schema import (
     HEALTH_BUS_ERROR,
     HEALTH_DRIVE_FAULT,
     HEALTH_FT_FRESH,
+    HEALTH_SCHEDULE_SLIP,
     HEALTH_STATE_FRESH,
     TOPIC_CYCLE,
     TOPIC_SETPOINT,
@@ -47,7 +48,8 @@ from logs.schema import (
 # --- --verify --------------------------------------------------------------------------------
 def health_of(bits: int) -> Health:
     return Health(bool(bits & HEALTH_STATE_FRESH), bool(bits & HEALTH_FT_FRESH),
-                  bool(bits & HEALTH_DRIVE_FAULT), bool(bits & HEALTH_BUS_ERROR))
+                  bool(bits & HEALTH_DRIVE_FAULT), bool(bits & HEALTH_BUS_ERROR),
+                  bool(bits & HEALTH_SCHEDULE_SLIP))
 
 
 def _floats(values) -> np.ndarray:

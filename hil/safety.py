@@ -57,6 +57,7 @@ class Health(NamedTuple):
     ft_fresh: bool  # a complete, matched F/T sample arrived
     drive_fault: bool  # some drive reports FAULT
     bus_error: bool  # bus state degraded or a send failed
+    schedule_slip: bool = False  # this cycle came after a gap longer than [safety] max_cycle_gap_ms
 
 
 @dataclass(frozen=True)
@@ -222,6 +223,9 @@ class SafetyStage:
             present.add(Fault.JOINT_LIMIT)
             self._latch(Fault.JOINT_LIMIT, f"joint {joint + 1} at {np.degrees(q[joint]):.1f} deg is outside "
                         f"[{np.degrees(self.qmin[joint]):.1f}, {np.degrees(self.qmax[joint]):.1f}] deg", new)
+        if health.schedule_slip:
+            present.add(Fault.SCHEDULE_SLIP)
+            self._latch(Fault.SCHEDULE_SLIP, "no torque command for longer than [safety] max_cycle_gap_ms", new)
         if not finite:
             present.add(Fault.NON_FINITE)
             self._latch(Fault.NON_FINITE, "the law produced a non-finite torque", new)
@@ -242,7 +246,7 @@ class SafetyStage:
         # small numpy calls; IntFlag arithmetic alone costs ~1 us an operation). The fault causes
         # are tested here cheaply; only when one is there does _causes name and latch them.
         spec = self.spec
-        state_fresh, ft_fresh, drive_fault, bus_error = health
+        state_fresh, ft_fresh, drive_fault, bus_error, slip = health
         bad_state = self._bad_state = 0 if state_fresh else self._bad_state + 1
         bad_ft = self._bad_ft = 0 if ft_fresh else self._bad_ft + 1
         # One pass over the joints: the first one outside its range, and the law's torque through
@@ -255,7 +259,7 @@ class SafetyStage:
         # element-wise test (~3k instructions less for 7 joints than math.isfinite(tau_law.dot(tau_law))).
         finite = math.isfinite(sum(tau_list)) or bool(np.isfinite(tau_law).all())
         stale = spec.stale_cycles
-        if bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or joint >= 0 or not finite:
+        if bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or slip or joint >= 0 or not finite:
             present, new, flags = self._causes(health, q, joint, finite)
         else:
             present, new, flags = _NO_CAUSE, [], 0

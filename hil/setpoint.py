@@ -14,16 +14,16 @@ intermediate gain is valid.
 """
 from __future__ import annotations
 
-import json
 import math
+import reprlib
 from typing import NamedTuple
 
 import numpy as np
-import orjson
 
 from control.laws import Setpoint
 from hil.config import ControllerConfig, LimitsConfig, psd_problem
 from hil.errors import SetpointError
+from hil.payload import loads
 
 SETPOINT_KEYS = ("x0", "v0", "K", "B", "M", "wrench", "posture", "posture_stiffness",
                  "posture_damping", "law")
@@ -77,15 +77,41 @@ class SetpointRequest(NamedTuple):
     posture_damping: float | None = None
 
 
+# What a refusal quotes of a value: a bounded picture (reprlib), however large or deep the value
+# (a full repr of a 50 kB nested list took ms on the loop thread, and made a 50 kB reason).
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict = 3, 8, 8
+_REPR.maxstring = _REPR.maxlong = _REPR.maxother = 40
+_show = _REPR.repr
+VALUES_MAX = 64  # numbers (and lists) in one setpoint value: a 7x7 matrix is 56
+
+
+def _too_many(value, limit: int = VALUES_MAX) -> bool:
+    """True when ``value`` holds more than ``limit`` elements, counted without recursion and
+    stopping at the first past the limit: numpy never sees a large one."""
+    if type(value) is not list:
+        return False
+    n, stack = 0, [value]
+    while stack:
+        v = stack.pop()
+        n += len(v)
+        if n > limit:
+            return True
+        stack.extend(x for x in v if type(x) is list)
+    return False
+
+
 def _finite_array(key: str, value, shape_hint: str) -> np.ndarray:
+    if _too_many(value):
+        raise SetpointError(f"{key}: more than {VALUES_MAX} values; must be {shape_hint}")
     try:
         a = np.array(value, dtype=float)
     except (TypeError, ValueError):
-        raise SetpointError(f"{key} = {value!r}: must be numbers ({shape_hint})") from None
+        raise SetpointError(f"{key} = {_show(value)}: must be numbers ({shape_hint})") from None
     except OverflowError:  # a JSON integer beyond float64's range
-        raise SetpointError(f"{key} = {value!r}: every value must be finite") from None
+        raise SetpointError(f"{key} = {_show(value)}: every value must be finite") from None
     if not np.all(np.isfinite(a)):
-        raise SetpointError(f"{key} = {value!r}: every value must be finite")
+        raise SetpointError(f"{key} = {_show(value)}: every value must be finite")
     return a
 
 
@@ -118,7 +144,7 @@ def _vector(key: str, value, m: int) -> np.ndarray:
         return np.array(f)
     a = _finite_array(key, value, f"a list of {m} numbers")
     if a.shape != (m,):
-        raise SetpointError(f"{key} = {value!r}: must be a list of {m} numbers, got shape {a.shape}")
+        raise SetpointError(f"{key} = {_show(value)}: must be a list of {m} numbers, got shape {a.shape}")
     return a
 
 
@@ -150,22 +176,12 @@ def _gain(key: str, value, m: int, max_value: float, unit: str) -> np.ndarray:
 def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: int,
                    n_joints: int | None = None) -> SetpointRequest:
     """Validate a setpoint message into a :class:`SetpointRequest` or raise SetpointError."""
-    if isinstance(payload, (bytes, str)):
-        try:
-            # orjson: one C call, a fifth of json.loads's instructions (on the loop thread, cold:
-            # setpoint latency). What it refuses and json reads (NaN, 1e400, a lone surrogate) or
-            # refuses goes to json.loads: the same verdicts as before. (An integer past 64 bits
-            # it reads as the nearest float, the value json's int gives where a number is used.)
-            msg = orjson.loads(payload)
-        except orjson.JSONDecodeError:
-            try:
-                msg = json.loads(payload)
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise SetpointError(f"setpoint is not valid JSON: {exc}") from None
-            except RecursionError:
-                raise SetpointError("setpoint is not valid JSON: nested too deeply") from None
-    else:
-        msg = payload
+    msg = loads(payload, "setpoint", SetpointError) if isinstance(payload, (bytes, str)) else payload
+    return validate_setpoint(msg, limits, task_dim, n_joints)
+
+
+def validate_setpoint(msg, limits: LimitsConfig, task_dim: int, n_joints: int | None = None) -> SetpointRequest:
+    """A parsed setpoint message (any JSON value) into a :class:`SetpointRequest`, or SetpointError."""
     if not isinstance(msg, dict):
         raise SetpointError(f"setpoint must be a JSON object with keys {list(SETPOINT_KEYS)}")
     if not _KEY_SET.issuperset(msg):  # (no set made for a message of known keys)
@@ -202,7 +218,7 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
     if "law" in msg:
         law = msg["law"]
         if law not in LAW_NAMES:
-            raise SetpointError(f"law = {law!r}: allowed are {list(LAW_NAMES)}")
+            raise SetpointError(f"law = {_show(law)}: allowed are {list(LAW_NAMES)}")
     posture = pk = pd = None
     if "posture" in msg:
         if n_joints is None:
@@ -212,9 +228,9 @@ def parse_setpoint(payload: bytes | str | dict, limits: LimitsConfig, task_dim: 
         if key in msg:
             v = msg[key]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not -math.inf < v < math.inf or v < 0:
-                raise SetpointError(f"{key} = {v!r}: must be a finite number >= 0")
+                raise SetpointError(f"{key} = {_show(v)}: must be a finite number >= 0")
             if v > limits.posture_gain_max:
-                raise SetpointError(f"{key} = {v!r}: exceeds the limit {limits.posture_gain_max:g}")
+                raise SetpointError(f"{key} = {_show(v)}: exceeds the limit {limits.posture_gain_max:g}")
             if key == "posture_stiffness":
                 pk = float(v)
             else:

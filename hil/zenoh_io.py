@@ -17,7 +17,8 @@ import zenoh
 
 from hil.config import Config
 from hil.errors import ConfigError, SetpointError
-from hil.setpoint import SETPOINT_JSON_SCHEMA, SetpointRequest, parse_setpoint
+from hil.payload import ERROR_TEXT_MAX, clip, loads
+from hil.setpoint import SETPOINT_JSON_SCHEMA, SetpointRequest, validate_setpoint
 
 
 def session_config(listen=(), connect=(), config_file: str | None = None) -> zenoh.Config:
@@ -54,11 +55,21 @@ class SetpointMessage(NamedTuple):
     source: str
     request: SetpointRequest | None  # None when refused
     error: str | None
-    raw: str
+    raw: str  # the payload as text (its first bytes only when it was refused for its size)
+    msg: dict | None = None  # the parsed JSON object, when it was one (recorded as it is)
+    size: int = 0  # the payload's bytes
 
 
-SETPOINT_FIFO = 1024  # samples Zenoh holds for the loop between two polls
-COMMAND_FIFO = 64
+# Samples and queries Zenoh holds for the loop between two polls, in rings: when a peer sends
+# faster than the loop takes them, the oldest are overwritten (a stream's newest wins) on Zenoh's
+# side, without Python. (A FIFO, full, made Zenoh's receiving task wait: a flood of setpoints then
+# held back every other message, status queries too.) A poll takes at most the ring's content.
+SETPOINT_RING = 64
+# Commands are taken in order, [zenoh] commands_per_cycle a cycle (none superseded: each needs
+# its reply), so their ring is deeper: a burst of junk queries must not overwrite a status or a
+# disable before the loop gets to it (64 did, under hil.flood's ~3000 queries a second).
+COMMAND_RING = 1024
+SETPOINT_FIFO = SETPOINT_RING  # (the name hil.bench uses)
 
 
 class SetpointServer:
@@ -77,37 +88,39 @@ class SetpointServer:
     def __init__(self, cfg: Config, task_dim: int):
         self.cfg, self.task_dim = cfg, task_dim
         self.session = None
+        self.superseded = 0  # setpoints skipped by poll() for a newer one of the same poll
 
     def open(self) -> None:
         z = self.cfg.zenoh
         self.session = zenoh.open(session_config(z.listen, z.connect, z.config_file))
         robot = self.cfg.robot.name
         self._sub = self.session.declare_subscriber(key(robot, "setpoint"),
-                                                    zenoh.handlers.FifoChannel(SETPOINT_FIFO))
-        self._cmd = self.session.declare_queryable(key(robot, "cmd"),
-                                                   zenoh.handlers.FifoChannel(COMMAND_FIFO))
+                                                    zenoh.handlers.RingChannel(SETPOINT_RING))
+        self._cmd = self.session.declare_queryable(key(robot, "cmd"), zenoh.handlers.RingChannel(COMMAND_RING))
         self._schema = self.session.declare_queryable(key(robot, "schema"),
-                                                      zenoh.handlers.FifoChannel(COMMAND_FIFO))
+                                                      zenoh.handlers.RingChannel(COMMAND_RING))
         self._state = self.session.declare_publisher(key(robot, "state"),
                                                      congestion_control=zenoh.CongestionControl.DROP)
         self._events = self.session.declare_publisher(key(robot, "events"))
         self._token = self.session.liveliness().declare_token(key(robot, "alive"))
 
-    def poll_commands(self) -> list:
-        """Queries waiting on hil/<robot>/cmd; each must get ``reply()``. Schema queries are
+    def poll_commands(self, limit: int = COMMAND_RING) -> list:
+        """At most ``limit`` queries waiting on hil/<robot>/cmd, oldest first (the others wait
+        for the next poll); each must get ``reply()``. Up to ``limit`` schema queries are
         answered here."""
-        while True:
+        for _ in range(limit):
             q = self._schema.try_recv()
             if q is None:
                 break
             q.reply(q.key_expr, json.dumps(SETPOINT_JSON_SCHEMA).encode())
             q.drop()
         out = []
-        while True:
+        while len(out) < limit:
             q = self._cmd.try_recv()
             if q is None:
-                return out
+                break
             out.append(q)
+        return out
 
     @staticmethod
     def reply(query, payload: bytes) -> None:
@@ -120,23 +133,48 @@ class SetpointServer:
     def publish_event(self, event: dict) -> None:
         self._events.put(json.dumps(event).encode())
 
-    def poll(self) -> list[SetpointMessage]:
-        """Every setpoint waiting, validated. On the loop thread, between the replies and the
-        law: its cost is setpoint latency (the verdict of an {"x0": ...} message took 80 us at p50
-        in the loop, cold, before hil.setpoint's fast path, 45 us with it; measured)."""
+    def poll(self, limit: int = SETPOINT_RING, max_bytes: int | None = None,
+             first_may_exceed: bool = True) -> list[SetpointMessage]:
+        """The newest setpoints waiting, validated: at most ``limit`` of them, together at most
+        ``max_bytes`` long (the newest always when ``first_may_exceed``: a cycle's first); the
+        older ones are counted in ``superseded``, never decoded. On the loop thread, between the
+        replies and the law: its cost is setpoint latency (the verdict of an {"x0": ...} message
+        took 80 us at p50 in the loop, cold, before hil.setpoint's fast path, 45 us with it;
+        measured)."""
         sample = self._sub.try_recv()
         if sample is None:  # nearly every cycle
             return []
-        out = []
-        verdict, try_recv = self.verdict, self._sub.try_recv
-        while sample is not None:
-            # the sample's own key: a put on a wildcard key (hil/<robot>/*) arrives here too
-            out.append(verdict(str(sample.key_expr), sample.payload.to_bytes()))
+        samples = [sample]
+        try_recv = self._sub.try_recv
+        for _ in range(SETPOINT_RING):  # (at most what the ring held, and what came meanwhile)
             sample = try_recv()
-        return out
+            if sample is None:
+                break
+            samples.append(sample)
+        keep = []  # newest first
+        room = max_bytes
+        for s in reversed(samples):
+            if len(keep) == limit:
+                break
+            n = len(s.payload)
+            if room is not None and n > room and (keep or not first_may_exceed):
+                break
+            keep.append((s, n))
+            if room is not None:
+                room -= n
+        self.superseded += len(samples) - len(keep)
+        # the sample's own key: a put on a wildcard key (hil/<robot>/*) arrives here too
+        return [self.verdict(str(s.key_expr), s.payload.to_bytes()) for s, _n in reversed(keep)]
 
     def verdict(self, source: str, raw: bytes) -> SetpointMessage:
+        """``raw``'s verdict: refused for its size before it is decoded (hil.payload), then
+        parsed with its nesting bounded, then validated. Never raises for what a peer sent."""
         t = time.time_ns()
+        limit = self.cfg.zenoh.max_payload_bytes
+        if len(raw) > limit:
+            return SetpointMessage(t, source, None, f"setpoint is {len(raw)} bytes; at most {limit} are "
+                                   "allowed ([zenoh] max_payload_bytes)",
+                                   raw[:ERROR_TEXT_MAX].decode("utf-8", errors="replace"), None, len(raw))
         payload = raw
         try:
             text = raw.decode("utf-8")
@@ -147,10 +185,28 @@ class SetpointServer:
         except UnicodeDecodeError:
             text = raw.decode("utf-8", errors="replace")
         try:
-            req = parse_setpoint(payload, self.cfg.limits, self.task_dim, self.cfg.robot.n_joints)
+            msg = loads(payload, "setpoint", SetpointError)
         except SetpointError as exc:
-            return SetpointMessage(t, source, None, str(exc), text)
-        return SetpointMessage(t, source, req, None, text)
+            return SetpointMessage(t, source, None, clip(str(exc)), text, None, len(raw))
+        return self.verdict_of(source, msg, text, t)._replace(size=len(raw))
+
+    def verdict_of(self, source: str, msg, text: str | None = None, t_ns: int | None = None) -> SetpointMessage:
+        """The verdict of a parsed setpoint (any JSON value: a command's, or one from verdict())."""
+        t = time.time_ns() if t_ns is None else t_ns
+        if text is None:
+            try:
+                text = json.dumps(msg)
+            except (ValueError, TypeError, RecursionError):
+                text = clip(repr(msg))
+        as_dict = msg if type(msg) is dict else None
+        try:
+            req = validate_setpoint(msg, self.cfg.limits, self.task_dim, self.cfg.robot.n_joints)
+        except SetpointError as exc:
+            return SetpointMessage(t, source, None, clip(str(exc)), text, as_dict)
+        except Exception as exc:  # noqa: BLE001 - a bug a setpoint found refuses that setpoint, no more
+            return SetpointMessage(t, source, None, f"setpoint failed inside the controller "
+                                   f"({type(exc).__name__}: {clip(str(exc))}); refused", text, as_dict)
+        return SetpointMessage(t, source, req, None, text, as_dict)
 
     def close(self) -> None:
         if self.session is not None:

@@ -162,6 +162,7 @@ def info(path, progress: bool | None = None) -> dict:
         "period_ns": period_ns,
         "schedule_slips": slips,
         "skipped_periods": skipped,
+        "longest_gap_ms": _longest_gap_ms(cycle_times),
         # cycles with a latching fault's bit; per flag, the cycles with it (limiting included)
         "fault_cycles": sum(n for v, n in flag_bits.items() if any(v & f for f in LATCHING)),
         "flag_cycles": {f.name.lower(): sum(n for v, n in flag_bits.items() if v & f)
@@ -174,6 +175,13 @@ def info(path, progress: bool | None = None) -> dict:
         "run": log.metadata.get("run"),
     }
     return result
+
+
+def _longest_gap_ms(times: list[int]) -> float | None:
+    """The longest time between two recorded cycles' starts [ms] (None: fewer than two)."""
+    if len(times) < 2:
+        return None
+    return float(np.diff(np.asarray(times, dtype=np.int64)).max()) / 1e6
 
 
 def _schedule(times: list[int]) -> tuple[int | None, int, int]:
@@ -204,7 +212,9 @@ def format_info(r: dict) -> str:
         f"  gaps      {gap_text} ({r['missing_cycles']} missing), {r['duplicate_cycles']} duplicated, "
         f"{r['out_of_order_cycles']} out of order",
         f"  overruns  {r['overruns']}; schedule slipped {r['schedule_slips']} times ({r['skipped_periods']} "
-        "periods skipped)",
+        "periods skipped" + ("" if r.get("longest_gap_ms") is None else f", longest gap {r['longest_gap_ms']:.1f} ms")
+        + (f", {r['flag_cycles']['schedule_slip']} cycles with the schedule_slip fault"
+           if r["flag_cycles"].get("schedule_slip") else "") + ")",
         f"  faults    {r['fault_cycles']} cycles with a latching fault; flags: "
         + (", ".join(f"{k} {v}" for k, v in r["flag_cycles"].items()) or "none"),
         "  dropped   " + ("not recorded (the run did not close its recorder)" if r["dropped_records"] is None

@@ -37,6 +37,7 @@ KIND_WRAP = 0
 # stop category (-1 none, 0, 1, 2)
 CYCLE_HEADER = struct.Struct("<qqqIHHBBBb")
 HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR = 1, 2, 4, 8
+HEALTH_SCHEDULE_SLIP = 16  # this cycle came after a gap longer than [safety] max_cycle_gap_ms
 COMMAND_ENABLE, COMMAND_DISABLE, COMMAND_RESET = 1, 2, 4
 
 
@@ -55,11 +56,12 @@ class Fault(enum.IntFlag):
     JOINT_LIMIT = 32  # a joint is outside its configured range
     RATE_LIMITED = 64  # the torque change was clamped to the rate limit
     BUS_ERROR = 128  # the bus is error-passive / bus-off, or transmit failed
+    SCHEDULE_SLIP = 256  # the loop's schedule slipped: no torque command for longer than max_cycle_gap_ms
 
 
 # The faults that latch (the others, torque and rate limiting, the stage does as a matter of course).
 LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
-            Fault.JOINT_LIMIT, Fault.BUS_ERROR)
+            Fault.JOINT_LIMIT, Fault.BUS_ERROR, Fault.SCHEDULE_SLIP)
 # CAN frames, in groups of frames that share one time (a batch sent or received at once): the
 # group's wall ns and frame count n (FRAME_GROUP), then its table, n arbitration ids (u32), n flags
 # (u8: FRAME_*), n payload lengths (u8), then the n payloads back to back. A group and not a header
@@ -245,7 +247,7 @@ def _array_schema(shape: tuple[int, ...], description: str) -> dict:
 # Fault's bits, in words (tests/test_logs_writer.py checks that the two agree)
 FAULT_FLAGS_DESCRIPTION = ("what the safety stage saw or did this cycle, a bit set: 1 torque limited, 2 stale "
                            "state, 4 stale F/T, 8 non-finite torque, 16 drive fault, 32 joint limit, 64 rate "
-                           "limited, 128 bus error (1 and 64 are limiting, the others latching faults)")
+                           "limited, 128 bus error, 256 schedule slip (1 and 64 are limiting, the others latching faults)")
 
 
 def cycle_json_schema(layout: CycleLayout) -> dict:
@@ -257,7 +259,7 @@ def cycle_json_schema(layout: CycleLayout) -> dict:
         "missing_frames": {"type": "integer", "description": "replies missing at the deadline"},
         "overrun": {"type": "boolean", "description": "the cycle ended after its deadline"},
         "health": {"type": "integer", "description": "safety inputs: 1 state fresh, 2 F/T fresh, "
-                   "4 drive fault, 8 bus error"},
+                   "4 drive fault, 8 bus error, 16 schedule slipped (a gap past max_cycle_gap_ms)"},
         "commands": {"type": "integer", "description": "applied before this cycle: 1 enable, "
                      "2 disable, 4 reset_fault"},
         "stop_category": {"type": "integer", "description": "-1 none, 0 torque off, 1 ramp down, 2 hold"},

@@ -126,3 +126,76 @@ def test_send_prints_reply_and_exits_1_when_refused(daemon):
     assert r.returncode == 0 and json.loads(r.stdout)["robot"] == "demo-arm"
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=10.0) == 0
+
+
+def test_a_stopped_loop_process_latches_schedule_slip_and_names_the_gap(daemon):
+    """SIGSTOP for 100 ms, SIGCONT: the cycle after the gap latches schedule_slip (stop category
+    0), the event names the gap, status and the log's info show it; the daemon runs on and
+    answers. (The stop is at least 100 ms long, the config's limit 80 ms.)"""
+    proc, systemd, cfg, port, tmp_path = daemon
+    systemd.wait_for("READY=1", 30.0)
+    with HilClient("demo-arm", (f"tcp/127.0.0.1:{port}",)) as client:
+        assert client.command("status")["latched_faults"] == {}
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(0.1)
+        proc.send_signal(signal.SIGCONT)
+        stopped_ms = (time.monotonic() - t0) * 1e3
+        status = client.command("status", timeout_s=10.0)
+        while "schedule_slip" not in status["latched_faults"] and time.monotonic() - t0 < 10.0:
+            status = client.command("status", timeout_s=10.0)
+        assert "schedule_slip" in status["latched_faults"], status
+        assert status["stop_category"] == 0 and status["enabled"] is False
+        assert status["schedule_gap_max_ms"] >= 100.0, (status, stopped_ms)
+    proc.send_signal(signal.SIGTERM)
+    rc = proc.wait(timeout=10.0)
+    stderr = proc.stderr.read()
+    assert rc == 0, stderr
+    (log,) = (tmp_path / "runs").glob("*.mcap")
+    from logs.info import format_info, info
+    from logs.reader import iter_messages
+    from logs.schema import TOPIC_LOG, event_kind
+
+    slips = [m["message"] for _t, m in iter_messages(log, TOPIC_LOG) if event_kind(m) == "schedule_slip"]
+    assert len(slips) == 1 and "ms without a torque command (cycle" in slips[0], slips
+    assert float(slips[0].split("schedule_slip: ")[1].split(" ms")[0]) >= 100.0
+    r = info(log)
+    assert r["flag_cycles"]["schedule_slip"] >= 1 and r["longest_gap_ms"] >= 100.0
+    assert "cycles with the schedule_slip fault" in format_info(r)
+    assert "schedule slips, longest gap" in stderr
+
+
+def test_an_unexpected_exception_in_the_loop_exits_3_with_the_drives_disabled(tmp_path, monkeypatch):
+    """hil run's exit code for a loop that stopped on a bug (docs: hil/daemon.py)."""
+    from hil import controller as controller_module
+    from hil.daemon import EXIT_LOOP_ERROR, Daemon
+
+    port = free_tcp_port()
+    cfg = tmp_path / "arm.toml"
+    cfg.write_text(embedded_default_text().replace("7447", str(port)).replace(
+        'dir = "runs"', f'dir = "{tmp_path / "runs"}"').replace('channel = "hil-demo"', f'channel = "bug-{port}"'))
+    law = controller_module.Controller.law
+    calls = [0]
+
+    def failing_law(self, *a, **kw):
+        calls[0] += 1
+        if calls[0] == WARM_UP + 200:
+            raise KeyError("a bug")
+        return law(self, *a, **kw)
+
+    from hil.loop import WARM_UP_ROUNDS as WARM_UP
+
+    monkeypatch.setattr(controller_module.Controller, "law", failing_law)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}  # Daemon.run sets its own
+    daemon = Daemon(cfg)
+    try:
+        rc = daemon.run()
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    assert rc == EXIT_LOOP_ERROR == 3
+    loop = daemon.service.loop
+    assert loop.loop_error.startswith("cycle 199: KeyError: 'a bug'")
+    assert all(d.state.name == "DISABLED" for d in daemon.service.embedded[0].drives)
+    (log,) = (tmp_path / "runs").glob("*.mcap")
+    assert len(list(iter_cycles(log))) == 199

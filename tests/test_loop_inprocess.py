@@ -297,8 +297,8 @@ def test_a_setpoint_that_arrives_after_sync_is_in_that_cycles_torques(embedded_c
             waiting.append(SetpointMessage(time.time_ns(), "test", req, None, "{}"))
             return n
 
-        def poll_arrived():
-            out = poll() + waiting
+        def poll_arrived(*limits):
+            out = poll(*limits) + waiting
             waiting.clear()
             return out
 
@@ -338,7 +338,7 @@ def test_a_setpoint_that_arrives_while_the_loop_waits_is_taken_before_the_cycle(
 
         polls = []
 
-        def poll():
+        def poll(*_limits):
             polls.append(now[0])
             return [SetpointMessage(time.time_ns(), "test", req, None, "{}")] if len(polls) == 1 else []
 

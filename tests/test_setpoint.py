@@ -212,7 +212,8 @@ def test_an_integer_beyond_float_range_is_refused_not_raised(text):
 
 
 def test_json_nested_too_deeply_is_refused_not_raised():
-    with pytest.raises(SetpointError, match="not valid JSON"):
+    """Measured before parsing, without recursion (json.loads raised RecursionError)."""
+    with pytest.raises(SetpointError, match="nested 200001 levels deep; at most 32 are allowed"):
         parse('{"x0": ' + "[" * 200_000 + "]" * 200_000 + "}")
 
 
