@@ -1,6 +1,8 @@
 """Zenoh security is Zenoh's own, passed through [zenoh] config_file: user/password on loopback."""
 import json
+import time
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -115,3 +117,71 @@ def test_verdict_reads_every_encoding_json_reads(raw, ok):
         assert list(m.request.x0) == [0.5, 0.3]
     else:
         assert "not valid JSON" in m.error and "\ufffd" in m.raw
+
+
+def test_the_shipped_access_control_lets_only_operators_command(embedded_cfg, tmp_path):
+    """hil/configs/zenoh-acl.json5 on the running controller: an operator's setpoint and
+    status are taken and answered; a logged-in viewer reads state but its setpoint is dropped
+    and its command gets no reply; the loop runs on, unaffected."""
+    import dataclasses
+    import threading
+    from importlib import resources
+
+    from hil.service import Service
+
+    users = _write(tmp_path / "users.txt", "operator:op-secret\nviewer:view-secret\n")
+    shipped = resources.files("hil").joinpath("configs", "zenoh-acl.json5").read_text()
+    assert '"/etc/hil/zenoh-users.txt"' in shipped
+    acl = _write(tmp_path / "acl.json5", shipped.replace('"/etc/hil/zenoh-users.txt"', json.dumps(users)))
+    cfg = dataclasses.replace(embedded_cfg, zenoh=dataclasses.replace(embedded_cfg.zenoh, config_file=acl))
+    endpoint = cfg.zenoh.listen
+
+    def login(user, password):
+        path = _write(tmp_path / f"{user}.json5", json.dumps({"transport": {"auth": {"usrpwd": {
+            "user": user, "password": password}}}}))
+        return HilClient(cfg.robot.name, endpoint, config_file=path)
+
+    service = Service(cfg, None)
+    done = threading.Event()
+    seen = {}
+
+    def peers():
+        try:
+            with login("viewer", "view-secret") as viewer, login("operator", "op-secret") as operator:
+                states = viewer.session.declare_subscriber(f"hil/{cfg.robot.name}/state", zenoh.handlers.RingChannel(8))
+                seen["viewer_matched"] = viewer.wait_for_robot(1.0)
+                viewer.stream({"x0": [0.30, 0.35]})
+                try:
+                    viewer.command("status", timeout_s=1.0)
+                    seen["viewer_reply"] = True
+                except HilError as exc:
+                    seen["viewer_reply"] = str(exc)
+                assert operator.wait_for_robot(5.0)
+                operator.stream({"x0": [0.5, 0.35]})
+                deadline = time.monotonic() + 5.0
+                status = operator.command("status")
+                while status["setpoints_accepted"] < 1 and time.monotonic() < deadline:
+                    status = operator.command("status")
+                seen["operator_status"] = status
+                seen["viewer_state"] = states.try_recv() is not None
+                states.undeclare()
+        finally:
+            done.set()
+
+    try:
+        service.loop.startup()
+        t = threading.Thread(target=peers)
+        t.start()
+        summary = service.loop.run(None, stop=done)
+        t.join()
+        service.loop.shutdown()
+    finally:
+        service.close()
+    assert seen["viewer_matched"] is False  # the controller's subscriber is not declared to it
+    assert seen["viewer_reply"].startswith("no reply on hil/demo-arm/cmd")
+    assert seen["viewer_state"] is True
+    st = seen["operator_status"]
+    assert st["ok"] and st["setpoints_accepted"] == 1 and st["setpoints_rejected"] == 0
+    assert st["latched_faults"] == {} and summary.loop_error is None
+    assert summary.setpoints_accepted == 1
+    np.testing.assert_array_equal(service.loop.smoother.target.x0, [0.5, 0.35])
