@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 comma  := ,
 
-.PHONY: install demo test test-unit test-vcan debian-deps clean
+.PHONY: install demo test test-unit test-vcan fuzz debian-deps clean
 
 install: $(STAMP)
 
@@ -63,6 +63,13 @@ test-vcan: install
 
 test-unit: install debian-deps
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+# The fuzz layer (tests/test_fuzz.py) at length: FUZZ_EXAMPLES examples a property (the normal
+# suite runs 40), e.g. make fuzz FUZZ_EXAMPLES=20000. Random each run; a failure prints the
+# example that found it, which hypothesis keeps in .hypothesis/ and tries first next time.
+FUZZ_EXAMPLES ?= 3000
+fuzz: install
+	HIL_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(PY) -m pytest -q tests/test_fuzz.py $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

@@ -214,7 +214,7 @@ def psd_problem(a: np.ndarray) -> tuple[str | None, np.ndarray]:
     tol = 1e-9 * max(1.0, float(np.abs(a).max()))
     if not np.allclose(a, a.T, rtol=0, atol=tol):
         return "must be symmetric", np.array([])
-    eig = np.linalg.eigvalsh(0.5 * (a + a.T))
+    eig = np.linalg.eigvalsh(0.5 * a + 0.5 * a.T)  # (halves first: no overflow to inf near float max)
     if eig.min() < -tol:
         return f"must be positive semi-definite (smallest eigenvalue {eig.min():.6g})", eig
     return None, eig
@@ -266,10 +266,21 @@ def _pulses(section: str, key: str, value: Any) -> tuple:
     return tuple(out)
 
 
+def _path_kind(section: str, key: str, value: str) -> str | None:
+    """"file", "dir" or None (nothing there) for a path from the config; a path the system
+    cannot even look at (too long, a NUL in it) is the config's error, named."""
+    try:
+        p = Path(value)
+        return "file" if p.is_file() else "dir" if p.is_dir() else None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"[{section}] {key} = {value[:80]!r}{'...' if len(value) > 80 else ''}: "
+                          f"not a usable path ({exc.strerror if isinstance(exc, OSError) else exc})") from None
+
+
 def _security_file(section: str, key: str, value: Any) -> str | None:
     if value is None:
         return None
-    if not isinstance(value, str) or not Path(value).is_file():
+    if not isinstance(value, str) or _path_kind(section, key, value) != "file":
         raise ConfigError(f"[{section}] {key} = {value!r}: must be the path of an existing Zenoh "
                           "JSON5 config file")
     return value
@@ -386,7 +397,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
     else:
         if kind == "urdf":
             urdf = _str("robot", "urdf", _req(t, "robot", "urdf"))
-            if not Path(urdf).is_file():
+            if _path_kind("robot", "urdf", urdf) != "file":
                 raise ConfigError(f"[robot] urdf = {urdf!r}: no such file")
             tip = _str("robot", "tip_frame", _req(t, "robot", "tip_frame"))
         n = len(_req(t, "robot", "q_init_deg")) if isinstance(t.get("q_init_deg"), list) else PANDA_JOINTS
@@ -530,7 +541,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
 
     t = _table(raw, "record", tables)
     record = RecordConfig(dir=_str("record", "dir", _req(t, "record", "dir", "runs")))
-    if Path(record.dir).exists() and not Path(record.dir).is_dir():
+    if _path_kind("record", "dir", record.dir) == "file":
         raise ConfigError(f"[record] dir = {record.dir!r} is a file: must be a directory (made when missing)")
     for table in tables:
         table.check_unknown()

@@ -166,7 +166,7 @@ def _gain(key: str, value, m: int, max_value: float, unit: str) -> np.ndarray:
     problem, eig = psd_problem(a)
     if problem:
         raise SetpointError(f"{key} = {a.tolist()}: {problem}")
-    a = 0.5 * (a + a.T)
+    a = 0.5 * a + 0.5 * a.T  # (the same bits as 0.5 * (a + a.T), without its overflow near float max)
     if eig.max() > max_value:
         raise SetpointError(f"{key}: largest eigenvalue {eig.max():.6g} {unit} exceeds the limit "
                             f"{max_value:g} {unit}")
