@@ -31,7 +31,12 @@ What is measured (``--quick``: 3 s a case, under a minute in all; full: 10 s a c
   threads off it, as with the loop), half measured just before the loop's run and half just after;
 - scaling: compute against DOF and frames per cycle; the highest rate of a short sweep that keeps
   ``deadline_miss_fraction`` <= 0.1 %;
-- where the time goes: the per-phase split and a cProfile top-10 of the 7-DOF cycle.
+- where the time goes: the per-phase split and a cProfile top-10 of the 7-DOF cycle;
+- the operator side under a flood (``flood``): the 2-link loop as ``hil run`` runs it, once
+  quiet and once while another process (``hil.flood``) sends setpoints (every other one 60 kB)
+  and commands as fast as it can; per cycle, the time in the operator's steps (commands, the
+  setpoint polls, their records), inside the cycle and in the wait before it, and the loop's
+  misses, skipped periods and longest gap beside the quiet run's.
 
 Every figure is a finite number, or ``null`` with an entry in ``errors`` saying why: kind
 ``not measured`` (a reference or a measurement failed, e.g. cyclictest not installed) or ``none
@@ -39,7 +44,7 @@ met the limit`` (e.g. no swept rate kept misses <= 0.1 %). ``hil bench`` exits 1
 could not be measured, 0 otherwise; a missed target is a result (``targets[].pass`` false).
 
 ``--only SECTION[,SECTION]`` runs a part (``SECTIONS``: wake, loop, recording, setpoint,
-scaling, law, profile; recording, scaling and profile bring the loop cases with them) and judges
+scaling, law, profile, flood; recording, scaling and profile bring the loop cases with them) and judges
 only the targets those sections measure.
 
 Output: the markdown report on stdout (``--json``: the JSON instead); ``--out FILE.md`` writes
@@ -86,6 +91,7 @@ SECTIONS = {
     "scaling": "compute against DOF and frames, and the rate sweep",
     "law": "the law against bare Pinocchio",
     "profile": "phase split and cProfile of the 7-DOF cycle",
+    "flood": "the operator side's share of a cycle under a flood of setpoints and commands, against a quiet run",
 }
 NEEDS_LOOP = ("recording", "scaling", "profile")
 TARGETS = {  # id: (text, limit; the setpoint latency's is raw Zenoh p99 + one period, measured)
@@ -650,6 +656,100 @@ def compute_rounds(rounds: int, seconds: float, tmp: Path, period_ns: int, spin_
             **_medians(out, ("compute_p99_us", "compute_p50_us", "reference_p99_us"))}
 
 
+OPERATOR_STEPS = ("_handle_commands", "_drain_setpoints", "_log_setpoints")
+
+
+def flood_case(seconds: float, flood: bool) -> dict:
+    """The 2-link loop for ``seconds`` (recorder off), quiet or under hil.flood; per cycle the
+    time in OPERATOR_STEPS inside the cycle and in the wait before it (each step timed by a
+    wrapper around it: ~1 us of its own a call)."""
+    import subprocess
+    import sys
+    import threading
+
+    from hil.service import Service
+
+    cfg = model_config("2-link")
+    cpus = os.sched_getaffinity(0)
+    service = Service(cfg, None)
+    loop = service.loop
+    in_cycle, in_wait = {}, {}
+    where = {"cycle": False}
+    clock = time.monotonic_ns
+
+    def timed(fn):
+        def step(*a):
+            t = clock()
+            try:
+                return fn(*a)
+            finally:
+                acc = in_cycle if where["cycle"] else in_wait
+                acc[loop.cycles] = acc.get(loop.cycles, 0) + clock() - t
+        return step
+
+    for name in OPERATOR_STEPS:
+        setattr(loop, name, timed(getattr(loop, name)))
+    cycle = loop.cycle
+
+    def cycle_marked(k, t):
+        where["cycle"] = True
+        try:
+            cycle(k, t)
+        finally:
+            where["cycle"] = False
+
+    loop.cycle = cycle_marked
+    started, done, sent = threading.Event(), threading.Event(), {}
+
+    def peer():  # made before the loop takes its CPU, so it and its process run off it
+        try:
+            if not started.wait(60.0):
+                return
+            if flood:
+                p = subprocess.run([sys.executable, "-m", "hil.flood", "--connect", cfg.zenoh.listen[0],
+                                    "--robot", cfg.robot.name, "--seconds", f"{seconds:g}"],
+                                   capture_output=True, text=True, timeout=seconds + 60)
+                if p.returncode != 0:
+                    raise HilError(f"hil.flood failed: {p.stderr.strip()[-300:]}")
+                sent.update(json.loads(p.stdout))
+            else:
+                time.sleep(seconds)
+                sent.update(setpoints=0, big_setpoints=0, bytes=0, commands=0, seconds=seconds)
+        finally:
+            done.set()
+
+    t = threading.Thread(target=peer)
+    t.start()
+    try:
+        loop.startup()
+        started.set()
+        summary = loop.run(None, stop=done)
+        loop.shutdown()
+    finally:
+        started.set()
+        t.join()
+        os.sched_setaffinity(0, cpus)
+        service.close()
+    if not sent:
+        raise HilError("hil.flood reported nothing" if flood else "the quiet run did not finish")
+    per_cycle = np.array([in_cycle.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
+    per_wait = np.array([in_wait.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
+    counts = loop._input_counts()
+    return {
+        "flood": flood, "sent": sent, "cycles": summary.cycles, "duration_s": summary.duration_s,
+        "deadline_misses": summary.deadline_misses, "skipped_periods": summary.skipped_periods,
+        "schedule_gap_max_ms": summary.schedule_gap_max_ms, "schedule_slips": summary.schedule_slips,
+        "operator_in_cycle_p50_us": float(np.percentile(per_cycle, 50)),
+        "operator_in_cycle_p99_us": float(np.percentile(per_cycle, 99)),
+        "operator_in_cycle_max_us": float(per_cycle.max()),
+        "operator_in_wait_p99_us": float(np.percentile(per_wait, 99)),
+        "operator_in_wait_max_us": float(per_wait.max()),
+        **counts,
+        "latched_faults": sorted(n for n in loop.status()["latched_faults"]),
+        "rt": loop.rt_report.as_dict() if loop.rt_report is not None else {"applied": [], "refused": []},
+    }
+
+
 def _medians(rounds: list[dict], keys: tuple[str, ...]) -> dict:
     """{key: the median of the rounds' values of key}: a target's verdict over its rounds."""
     return {k: float(np.median([x[k] for x in rounds])) for k in keys}
@@ -1211,6 +1311,11 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
                 "phase_split": {c["model"]: c["phases"] for c in _main_cases(report)},
                 "cprofile": profile_cycle(TARGET_MODEL, plan.profile_cycles, tmp),
             }
+        if "flood" in want:
+            _progress(f"flood: the operator side, quiet and under hil.flood ({plan.seconds:g} s each)")
+            quiet = _section(report, ["flood.quiet"], flood_case, plan.seconds, False)
+            flooded = _section(report, ["flood.flooded"], flood_case, plan.seconds, True)
+            report["flood"] = {"quiet": quiet, "flooded": flooded}
     report["machine"]["load_average_end"] = list(os.getloadavg())
     report["targets"] = targets(report)
     bad = unexplained(report)
@@ -1622,9 +1727,39 @@ def _md_where(r: dict) -> list[str]:
     return out
 
 
+def _md_flood(r: dict) -> list[str]:
+    f = r.get("flood")
+    if not f:
+        return []
+    rows = []
+    for name, c in (("quiet", f.get("quiet")), ("under hil.flood", f.get("flooded"))):
+        if c is None:
+            rows.append([name] + ["-"] * 8)
+            continue
+        rows.append([name, str(c["cycles"]), str(c["deadline_misses"]), str(c["skipped_periods"]),
+                     _f(c["schedule_gap_max_ms"]),
+                     f"{_f(c['operator_in_cycle_p50_us'])} / {_f(c['operator_in_cycle_p99_us'])} / "
+                     f"{_f(c['operator_in_cycle_max_us'])}",
+                     f"{_f(c['operator_in_wait_p99_us'])} / {_f(c['operator_in_wait_max_us'])}",
+                     f"{c['setpoints_accepted']} / {c['setpoints_rejected']} / {c['setpoints_superseded']}",
+                     f"{c['commands_run']} / {c['commands_refused']}"])
+    out = ["## The operator side under a flood", "",
+           "The 2-link loop at 1 kHz as `hil run` runs it, quiet and while another process (`hil.flood`) sends "
+           "setpoints (every other one 60 kB, refused) and commands as fast as it can. Operator time: "
+           "commands, setpoint polls and verdicts, their records, per cycle [µs].", ""]
+    out += _table(["run", "cycles", "misses", "skipped", "longest gap [ms]", "operator in cycle p50/p99/max",
+                   "in the wait p99/max", "setpoints acc/ref/superseded", "commands run/refused"], rows)
+    fl = f.get("flooded")
+    if fl and fl.get("sent"):
+        sent = fl["sent"]
+        out += ["", f"Sent in {sent['seconds']:g} s: {sent['setpoints']} setpoints ({sent['bytes'] / 1e6:.0f} MB), "
+                f"{sent['commands']} commands."]
+    return out + [""]
+
+
 def markdown(r: dict) -> str:
     out = (_md_head(r) + _md_loop(r) + _md_wake(r) + _md_recording(r) + _md_latency(r) + _md_scaling(r)
-           + _md_law(r) + _md_where(r))
+           + _md_law(r) + _md_flood(r) + _md_where(r))
     if r["errors"]:
         out += ["## Figures without a value", ""]
         out += _table(["figure", "kind", "reason"], [[f"`{e['figure']}`", e["kind"], e["reason"]] for e in r["errors"]])

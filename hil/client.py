@@ -92,6 +92,11 @@ class HilClient:
         """Send a command; returns the reply ``{"ok": ..., ...}``."""
         return self._query("cmd", json.dumps({"cmd": name, **args}).encode(), timeout_s)
 
+    def status(self, timeout_s: float = 3.0) -> dict:
+        """The status command's reply from hil/<robot>/status: a read, answered apart from the
+        commands (a flood of commands does not delay it; access control may allow it to all)."""
+        return self._query("status", None, timeout_s)
+
     def schema(self, timeout_s: float = 3.0) -> dict:
         return self._query("schema", None, timeout_s)
 

@@ -86,8 +86,11 @@ class ZenohConfig:
     # refused before it is decoded or parsed; at most this many setpoints are validated and
     # commands run a cycle (a stream's newest wins, the older ones are counted as superseded).
     max_payload_bytes: int = 65536
-    setpoints_per_cycle: int = 4
-    commands_per_cycle: int = 4
+    # (Defaults measured under hil.flood on this 2-CPU VM: with 4 and 4 the operator's steps took
+    # 628 us of a 1 ms cycle at p50; each command's parse + reply ~55 us there, a 60 kB verdict
+    # ~50-400 us.)
+    setpoints_per_cycle: int = 2
+    commands_per_cycle: int = 1
 
 
 @dataclass(frozen=True)
@@ -451,8 +454,8 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         config_file=_security_file("zenoh", "config_file", _req(t, "zenoh", "config_file", None)),
         max_payload_bytes=_int("zenoh", "max_payload_bytes", _req(t, "zenoh", "max_payload_bytes", 65536),
                                256, 16 << 20),
-        setpoints_per_cycle=_int("zenoh", "setpoints_per_cycle", _req(t, "zenoh", "setpoints_per_cycle", 4), 1, 64),
-        commands_per_cycle=_int("zenoh", "commands_per_cycle", _req(t, "zenoh", "commands_per_cycle", 4), 1, 64),
+        setpoints_per_cycle=_int("zenoh", "setpoints_per_cycle", _req(t, "zenoh", "setpoints_per_cycle", 2), 1, 64),
+        commands_per_cycle=_int("zenoh", "commands_per_cycle", _req(t, "zenoh", "commands_per_cycle", 1), 1, 64),
     )
 
     t = _table(raw, "limits", tables)

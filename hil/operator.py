@@ -15,11 +15,10 @@ import time
 from drivers.protocol import DriveState, NmtCommand
 from hil.commands import parse_command, reply_error, reply_ok
 from hil.errors import CommandError
-from hil.payload import clip
+from hil.payload import RECORD_TEXT_MAX, clip
 from hil.safety import FAULT_NAMES
 from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET, log_message
 
-RECORD_RAW_MAX = 1024  # a recorded setpoint's text, at most (a refused 64 kB one is cut)
 RESET_TIMEOUT_CYCLES = 200  # a reset_fault waits this long for the drives to leave FAULT
 # An event's source: the ``name`` of its /hil/log record (Foxglove: the component that produced
 # it). A latched fault (stale_state, drive_fault...) is the safety stage's.
@@ -69,8 +68,7 @@ class OperatorMixin:
         server = self.setpoints
         return {"setpoints_accepted": self.setpoints_accepted, "setpoints_rejected": self.setpoints_rejected,
                 "setpoints_superseded": self.setpoints_superseded + getattr(server, "superseded", 0),
-                "commands_run": self.commands_run, "commands_refused": self.commands_refused,
-                "commands_deferred": getattr(server, "commands_deferred", 0)}
+                "commands_run": self.commands_run, "commands_refused": self.commands_refused}
 
     def _refused(self, kind: str, text: str) -> None:
         """A refusal's event, at most one a second of each kind (a flood of bad input must not
@@ -141,6 +139,10 @@ class OperatorMixin:
                 reply = reply_error(text)
             if reply is not None:
                 self.setpoints.reply(query, reply)
+        poll_status = getattr(self.setpoints, "poll_status", None)
+        if poll_status is not None:
+            for query in poll_status(1):
+                self.setpoints.reply(query, reply_ok(**self.status()))
 
     def _command(self, query) -> bytes | None:
         """Run one command; returns the reply, or None when it is answered later."""
@@ -215,16 +217,20 @@ class OperatorMixin:
 
     def _log_setpoints(self) -> None:
         """The records (and refusal events) of the setpoints taken since the last call. A
-        record holds the parsed setpoint, or (not JSON, or longer than RECORD_RAW_MAX) the
-        start of its text: at most [zenoh] setpoints_per_cycle records a cycle of bounded size."""
+        record holds the parsed setpoint, or (not JSON, or longer than RECORD_TEXT_MAX bytes)
+        the start of its text and its size: at most [zenoh] setpoints_per_cycle records a cycle,
+        each of bounded size."""
         for m in self._setpoints_to_log:
             if m.request is None:
                 self._refused("setpoint_refused", m.error)
             if self.recorder is not None:
-                sp = m.msg if m.msg is not None and len(m.raw) <= RECORD_RAW_MAX else {"raw": clip(m.raw, RECORD_RAW_MAX)}
+                if m.msg is not None and m.size <= RECORD_TEXT_MAX:
+                    sp = m.msg
+                else:
+                    sp = {"raw": m.raw} if m.size <= RECORD_TEXT_MAX else {"raw": m.raw, "bytes": m.size}
                 rec = {"accepted": m.request is not None, "error": m.error, "source": m.source, "setpoint": sp}
                 try:
                     self.recorder.setpoint(m.t_ns, rec)
                 except (ValueError, TypeError, RecursionError):  # not writable as JSON: its text
-                    self.recorder.setpoint(m.t_ns, {**rec, "setpoint": {"raw": clip(m.raw, RECORD_RAW_MAX)}})
+                    self.recorder.setpoint(m.t_ns, {**rec, "setpoint": {"raw": m.raw[:RECORD_TEXT_MAX]}})
         self._setpoints_to_log.clear()

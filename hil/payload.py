@@ -33,13 +33,15 @@ _STEP = np.zeros(256, dtype=np.int8)
 _STEP[[ord("["), ord("{")]] = 1
 _STEP[[ord("]"), ord("}")]] = -1
 ERROR_TEXT_MAX = 300  # a refusal's reason quotes at most this much of what was sent
+RECORD_TEXT_MAX = 1024  # a setpoint's text kept for its record, at most
 
 
-def json_depth(raw: bytes) -> int:
+def json_depth(raw: bytes, opened: int | None = None) -> int:
     """An upper bound of the deepest nesting of arrays and objects in ``raw``: exact above
     JSON_DEPTH_MAX, else the number of brackets (which is all a refusal needs; an upper bound
     too when ``raw`` is not valid JSON, which the parser then refuses anyway)."""
-    opened = raw.count(b"[") + raw.count(b"{")
+    if opened is None:  # (the number of brackets, when the caller has counted them)
+        opened = raw.count(b"[") + raw.count(b"{")
     if opened <= JSON_DEPTH_MAX:  # no deeper than the brackets it has: nearly every payload
         return opened
     s = raw.replace(b"\\\\", b"").replace(b'\\"', b"").translate(None, _DROP)
@@ -58,14 +60,13 @@ def loads(raw: bytes | str, what: str, error: type[Exception], max_bytes: int | 
 
     ``what``: the name used in the reason ("setpoint", "command"); ``max_bytes``: refused above
     this many bytes (of its UTF-8 form) before anything else."""
-    b = raw if isinstance(raw, (bytes, bytearray, memoryview)) else raw.encode("utf-8", "surrogatepass")
-    b = bytes(b)
+    b = bytes(raw) if isinstance(raw, (bytes, bytearray, memoryview)) else raw.encode("utf-8", "surrogatepass")
     if max_bytes is not None and len(b) > max_bytes:
         raise error(f"{what} is {len(b)} bytes; at most {max_bytes} are allowed ([zenoh] max_payload_bytes)")
-    depth = json_depth(b)
+    containers = b.count(b"[") + b.count(b"{")
+    depth = json_depth(b, containers)
     if depth > JSON_DEPTH_MAX:
         raise error(f"{what} is nested {depth} levels deep; at most {JSON_DEPTH_MAX} are allowed")
-    containers = b.count(b"[") + b.count(b"{")
     if containers > JSON_CONTAINERS_MAX:
         raise error(f"{what} has {containers} arrays and objects (counting brackets); at most "
                     f"{JSON_CONTAINERS_MAX} are allowed")

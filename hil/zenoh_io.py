@@ -17,7 +17,7 @@ import zenoh
 
 from hil.config import Config
 from hil.errors import ConfigError, SetpointError
-from hil.payload import ERROR_TEXT_MAX, clip, loads
+from hil.payload import ERROR_TEXT_MAX, RECORD_TEXT_MAX, clip, loads
 from hil.setpoint import SETPOINT_JSON_SCHEMA, SetpointRequest, validate_setpoint
 
 
@@ -55,7 +55,7 @@ class SetpointMessage(NamedTuple):
     source: str
     request: SetpointRequest | None  # None when refused
     error: str | None
-    raw: str  # the payload as text (its first bytes only when it was refused for its size)
+    raw: str  # the payload as text (its first RECORD_TEXT_MAX bytes only, of a longer one)
     msg: dict | None = None  # the parsed JSON object, when it was one (recorded as it is)
     size: int = 0  # the payload's bytes
 
@@ -69,6 +69,9 @@ SETPOINT_RING = 64
 # its reply), so their ring is deeper: a burst of junk queries must not overwrite a status or a
 # disable before the loop gets to it (64 did, under hil.flood's ~3000 queries a second).
 COMMAND_RING = 1024
+# Status has its own queryable (hil/<robot>/status, a read: access control lets every user ask),
+# answered one a cycle apart from the commands: a flood of commands cannot keep it waiting.
+STATUS_RING = 64
 SETPOINT_FIFO = SETPOINT_RING  # (the name hil.bench uses)
 
 
@@ -77,6 +80,7 @@ class SetpointServer:
 
     - subscriber ``hil/<robot>/setpoint`` (streamed setpoints), polled by ``poll()``;
     - queryable ``hil/<robot>/cmd`` (commands), polled by ``poll_commands()``;
+    - queryable ``hil/<robot>/status`` (the status command's reply, as a read), ``poll_status()``;
     - queryable ``hil/<robot>/schema``: the setpoint JSON Schema;
     - publishers ``hil/<robot>/state`` (decimated telemetry) and ``hil/<robot>/events``
       (refused setpoints, faults, command results);
@@ -97,12 +101,23 @@ class SetpointServer:
         self._sub = self.session.declare_subscriber(key(robot, "setpoint"),
                                                     zenoh.handlers.RingChannel(SETPOINT_RING))
         self._cmd = self.session.declare_queryable(key(robot, "cmd"), zenoh.handlers.RingChannel(COMMAND_RING))
+        self._status = self.session.declare_queryable(key(robot, "status"), zenoh.handlers.RingChannel(STATUS_RING))
         self._schema = self.session.declare_queryable(key(robot, "schema"),
                                                       zenoh.handlers.RingChannel(COMMAND_RING))
         self._state = self.session.declare_publisher(key(robot, "state"),
                                                      congestion_control=zenoh.CongestionControl.DROP)
         self._events = self.session.declare_publisher(key(robot, "events"))
         self._token = self.session.liveliness().declare_token(key(robot, "alive"))
+
+    def poll_status(self, limit: int = 1) -> list:
+        """At most ``limit`` queries waiting on hil/<robot>/status; each must get ``reply()``."""
+        out = []
+        while len(out) < limit:
+            q = self._status.try_recv()
+            if q is None:
+                break
+            out.append(q)
+        return out
 
     def poll_commands(self, limit: int = COMMAND_RING) -> list:
         """At most ``limit`` queries waiting on hil/<robot>/cmd, oldest first (the others wait
@@ -175,17 +190,11 @@ class SetpointServer:
             return SetpointMessage(t, source, None, f"setpoint is {len(raw)} bytes; at most {limit} are "
                                    "allowed ([zenoh] max_payload_bytes)",
                                    raw[:ERROR_TEXT_MAX].decode("utf-8", errors="replace"), None, len(raw))
-        payload = raw
+        # The text is kept for the record, which holds at most RECORD_TEXT_MAX of it: a large
+        # payload is not decoded whole (its JSON is parsed from the bytes, UTF-8 checked there).
+        text = (raw if len(raw) <= RECORD_TEXT_MAX else raw[:RECORD_TEXT_MAX]).decode("utf-8", errors="replace")
         try:
-            text = raw.decode("utf-8")
-            # JSON from bytes would detect the encoding and decode again (~5 us cold); plain
-            # UTF-8 text (no NUL: UTF-16/32; no BOM) parses the same from the text.
-            if b"\x00" not in raw and not text.startswith("\ufeff"):
-                payload = text
-        except UnicodeDecodeError:
-            text = raw.decode("utf-8", errors="replace")
-        try:
-            msg = loads(payload, "setpoint", SetpointError)
+            msg = loads(raw, "setpoint", SetpointError)
         except SetpointError as exc:
             return SetpointMessage(t, source, None, clip(str(exc)), text, None, len(raw))
         return self.verdict_of(source, msg, text, t)._replace(size=len(raw))
@@ -210,7 +219,7 @@ class SetpointServer:
 
     def close(self) -> None:
         if self.session is not None:
-            for entity in (self._token, self._sub, self._cmd, self._schema, self._state, self._events):
+            for entity in (self._token, self._sub, self._cmd, self._status, self._schema, self._state, self._events):
                 entity.undeclare()
             self.session.close()
             self.session = None

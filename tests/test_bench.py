@@ -286,3 +286,22 @@ def test_setpoint_latency_refuses_a_run_whose_loop_did_not_poll():
     bench.check_superseded(10, 1500)  # a few stalls: the figure stands
     with pytest.raises(bench.BenchUnavailable, match="599 of 600 setpoints were overtaken"):
         bench.check_superseded(599, 600)
+
+
+def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
+    out = tmp_path / "flood.md"
+    p = subprocess.run([sys.executable, "-m", "hil.bench", "--quick", "--seconds", "1", "--only", "flood",
+                        "--out", str(out)], capture_output=True, text=True, timeout=180)
+    r = json.loads(out.with_suffix(".json").read_text())
+    assert p.returncode == 0 and r["errors"] == [], p.stderr[-2000:]
+    quiet, flooded = r["flood"]["quiet"], r["flood"]["flooded"]
+    assert quiet["sent"]["setpoints"] == 0 and quiet["setpoints_accepted"] == quiet["setpoints_rejected"] == 0
+    sent = flooded["sent"]
+    assert sent["setpoints"] > 0 and sent["big_setpoints"] > 0 and sent["commands"] > 0
+    looked_at = flooded["setpoints_accepted"] + flooded["setpoints_rejected"] + flooded["setpoints_superseded"]
+    assert 0 < looked_at <= sent["setpoints"] + sent["commands"] and flooded["setpoints_rejected"] > 0
+    for c in (quiet, flooded):
+        assert c["operator_in_cycle_max_us"] >= c["operator_in_cycle_p99_us"] >= c["operator_in_cycle_p50_us"] >= 0
+        assert c["cycles"] > 0 and c["latched_faults"] == []
+    assert [t["id"] for t in r["targets"]] == [] and bench.unexplained(r) == []
+    assert "## The operator side under a flood" in out.read_text()

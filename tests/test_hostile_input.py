@@ -59,8 +59,7 @@ def test_the_nested_payload_of_the_issue_is_refused_and_the_loop_runs_on(embedde
     recorded = [m for _t, m in iter_messages(path, TOPIC_SETPOINT)]
     assert [r["accepted"] for r in recorded] == [False, True]
     assert recorded[0]["error"] == "setpoint is nested 5001 levels deep; at most 32 are allowed"
-    assert recorded[0]["setpoint"]["raw"].startswith('{"x0":[[[')  # its start, cut
-    assert len(recorded[0]["setpoint"]["raw"]) < 1200
+    assert recorded[0]["setpoint"] == {"raw": NESTED[:1024].decode(), "bytes": len(NESTED)}  # its start
     refused = _events(path, "setpoint_refused")
     assert len(refused) == 1 and "nested 5001 levels deep" in refused[0]["message"]
     np.testing.assert_array_equal(service.loop.smoother.target.x0, [0.5, 0.35])
@@ -73,7 +72,7 @@ def test_a_payload_over_the_size_limit_is_refused_before_it_is_decoded(embedded_
     m = server.verdict("test", big)
     assert m.request is None
     assert m.error == f"setpoint is {len(big)} bytes; at most 1000 are allowed ([zenoh] max_payload_bytes)"
-    assert len(m.raw) <= 300
+    assert len(m.raw) <= 300 and m.size == len(big)
     ok = server.verdict("test", b'{"x0": [0.5, 0.35]}')
     assert ok.request is not None and ok.msg == {"x0": [0.5, 0.35]}
 

@@ -122,7 +122,7 @@ def test_verdict_reads_every_encoding_json_reads(raw, ok):
 def test_the_shipped_access_control_lets_only_operators_command(embedded_cfg, tmp_path):
     """hil/configs/zenoh-acl.json5 on the running controller: an operator's setpoint and
     status are taken and answered; a logged-in viewer reads state but its setpoint is dropped
-    and its command gets no reply; the loop runs on, unaffected."""
+    and its command gets no reply, while its status read is answered; the loop runs on, unaffected."""
     import dataclasses
     import threading
     from importlib import resources
@@ -156,6 +156,7 @@ def test_the_shipped_access_control_lets_only_operators_command(embedded_cfg, tm
                     seen["viewer_reply"] = True
                 except HilError as exc:
                     seen["viewer_reply"] = str(exc)
+                seen["viewer_status"] = viewer.status(timeout_s=5.0)  # a read: allowed to every user
                 assert operator.wait_for_robot(5.0)
                 operator.stream({"x0": [0.5, 0.35]})
                 deadline = time.monotonic() + 5.0
@@ -180,6 +181,7 @@ def test_the_shipped_access_control_lets_only_operators_command(embedded_cfg, tm
     assert seen["viewer_matched"] is False  # the controller's subscriber is not declared to it
     assert seen["viewer_reply"].startswith("no reply on hil/demo-arm/cmd")
     assert seen["viewer_state"] is True
+    assert seen["viewer_status"]["ok"] and seen["viewer_status"]["robot"] == cfg.robot.name
     st = seen["operator_status"]
     assert st["ok"] and st["setpoints_accepted"] == 1 and st["setpoints_rejected"] == 0
     assert st["latched_faults"] == {} and summary.loop_error is None
