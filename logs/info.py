@@ -91,6 +91,7 @@ def info(path, progress: bool | None = None) -> dict:
     overruns = 0
     flag_bits: dict[int, int] = {}  # fault_flags value -> cycles with it
     recorder_warnings = []
+    input_counts = None  # the run's last input_counts event (hil.operator): what the network sent
     cycle_times: list[int] = []
     t_first = t_last = None
     bar = Progress(log.size, f"info {log.path.name}", progress)
@@ -123,8 +124,14 @@ def info(path, progress: bool | None = None) -> dict:
                     flag_bits[flags] = flag_bits.get(flags, 0) + 1
             elif ch.topic == TOPIC_LOG:
                 rec = json.loads(msg.data)
-                if event_kind(rec) == EVENT_RECORDS_DROPPED:
+                kind = event_kind(rec)
+                if kind == EVENT_RECORDS_DROPPED:
                     recorder_warnings.append(rec.get("message", ""))
+                elif kind == "input_counts":
+                    try:
+                        input_counts = json.loads(rec.get("message", "").split(": ", 1)[1])
+                    except (IndexError, ValueError):
+                        input_counts = None  # (a damaged record: the counts are not shown)
     finally:
         bar.close()
     require_cycles(log, cycles.count > 0)
@@ -170,6 +177,7 @@ def info(path, progress: bool | None = None) -> dict:
         "dropped_records": dropped,
         "handed_records": None if rec_meta is None else int(rec_meta.get("handed", 0)),
         "recorder_warnings": recorder_warnings,
+        "input_counts": input_counts if isinstance(input_counts, dict) else None,
         "metadata": sorted({name for name, _ in log.metadata_records}),
         "segment": log.metadata.get(META_SEGMENT),
         "run": log.metadata.get("run"),
@@ -220,6 +228,11 @@ def format_info(r: dict) -> str:
         "  dropped   " + ("not recorded (the run did not close its recorder)" if r["dropped_records"] is None
                           else f"{r['dropped_records']} of {r['handed_records'] + r['dropped_records']} records"),
     ]
+    ic = r.get("input_counts")
+    if ic:
+        lines.append("  input     setpoints " + ", ".join(f"{ic.get('setpoints_' + k, 0)} {k}" for k in
+                                                         ("accepted", "rejected", "superseded"))
+                     + f"; commands {ic.get('commands_run', 0)} run, {ic.get('commands_refused', 0)} refused")
     for w in r["recorder_warnings"][:5]:
         lines.append(f"            {w}")
     if r["segment"]:

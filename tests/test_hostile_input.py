@@ -63,6 +63,12 @@ def test_the_nested_payload_of_the_issue_is_refused_and_the_loop_runs_on(embedde
     refused = _events(path, "setpoint_refused")
     assert len(refused) == 1 and "nested 5001 levels deep" in refused[0]["message"]
     np.testing.assert_array_equal(service.loop.smoother.target.x0, [0.5, 0.35])
+    from logs.info import format_info, info
+
+    r = info(path)
+    assert r["input_counts"] == {"setpoints_accepted": 1, "setpoints_rejected": 1, "setpoints_superseded": 0,
+                                 "commands_run": 0, "commands_refused": 0}
+    assert "  input     setpoints 1 accepted, 1 rejected, 0 superseded; commands 0 run, 0 refused" in format_info(r)
 
 
 def test_a_payload_over_the_size_limit_is_refused_before_it_is_decoded(embedded_cfg):
