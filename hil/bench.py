@@ -32,9 +32,9 @@ What is measured (``--quick``: 3 s a case, under a minute in all; full: 10 s a c
 - scaling: compute against DOF and frames per cycle; the highest rate of a short sweep that keeps
   ``deadline_miss_fraction`` <= 0.1 %;
 - where the time goes: the per-phase split and a cProfile top-10 of the 7-DOF cycle;
-- the operator side under a flood (``flood``): the 2-link loop as ``hil run`` runs it, once
-  quiet and once while another process (``hil.flood``) sends setpoints (every other one 60 kB)
-  and commands as fast as it can; per cycle, the time in the operator's steps (commands, the
+- the operator side under a flood (``flood``): the 2-link loop as ``hil run`` runs it, quiet,
+  and while another process (``hil.flood``) sends setpoints (every other one 60 kB) as fast as it
+  can, alone and with commands; per cycle, the time in the operator's steps (commands, the
   setpoint polls, their records), inside the cycle and in the wait before it, and the loop's
   misses, skipped periods and longest gap beside the quiet run's.
 
@@ -659,8 +659,9 @@ def compute_rounds(rounds: int, seconds: float, tmp: Path, period_ns: int, spin_
 OPERATOR_STEPS = ("_handle_commands", "_drain_setpoints", "_log_setpoints")
 
 
-def flood_case(seconds: float, flood: bool) -> dict:
-    """The 2-link loop for ``seconds`` (recorder off), quiet or under hil.flood; per cycle the
+def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
+    """The 2-link loop for ``seconds`` (recorder off), quiet or under hil.flood (with its
+    commands, or setpoints alone as in issue 23's report); per cycle the
     time in OPERATOR_STEPS inside the cycle and in the wait before it (each step timed by a
     wrapper around it: ~1 us of its own a call)."""
     import subprocess
@@ -707,7 +708,8 @@ def flood_case(seconds: float, flood: bool) -> dict:
                 return
             if flood:
                 p = subprocess.run([sys.executable, "-m", "hil.flood", "--connect", cfg.zenoh.listen[0],
-                                    "--robot", cfg.robot.name, "--seconds", f"{seconds:g}"],
+                                    "--robot", cfg.robot.name, "--seconds", f"{seconds:g}",
+                                    *(() if commands else ("--no-commands",))],
                                    capture_output=True, text=True, timeout=seconds + 60)
                 if p.returncode != 0:
                     raise HilError(f"hil.flood failed: {p.stderr.strip()[-300:]}")
@@ -736,7 +738,7 @@ def flood_case(seconds: float, flood: bool) -> dict:
     per_wait = np.array([in_wait.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
     counts = loop._input_counts()
     return {
-        "flood": flood, "sent": sent, "cycles": summary.cycles, "duration_s": summary.duration_s,
+        "flood": flood, "commands": flood and commands, "sent": sent, "cycles": summary.cycles, "duration_s": summary.duration_s,
         "deadline_misses": summary.deadline_misses, "skipped_periods": summary.skipped_periods,
         "schedule_gap_max_ms": summary.schedule_gap_max_ms, "schedule_slips": summary.schedule_slips,
         "operator_in_cycle_p50_us": float(np.percentile(per_cycle, 50)),
@@ -1314,8 +1316,9 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
         if "flood" in want:
             _progress(f"flood: the operator side, quiet and under hil.flood ({plan.seconds:g} s each)")
             quiet = _section(report, ["flood.quiet"], flood_case, plan.seconds, False)
+            setpoints = _section(report, ["flood.setpoints_only"], flood_case, plan.seconds, True, False)
             flooded = _section(report, ["flood.flooded"], flood_case, plan.seconds, True)
-            report["flood"] = {"quiet": quiet, "flooded": flooded}
+            report["flood"] = {"quiet": quiet, "setpoints_only": setpoints, "flooded": flooded}
     report["machine"]["load_average_end"] = list(os.getloadavg())
     report["targets"] = targets(report)
     bad = unexplained(report)
@@ -1732,7 +1735,8 @@ def _md_flood(r: dict) -> list[str]:
     if not f:
         return []
     rows = []
-    for name, c in (("quiet", f.get("quiet")), ("under hil.flood", f.get("flooded"))):
+    for name, c in (("quiet", f.get("quiet")), ("hil.flood, setpoints alone", f.get("setpoints_only")),
+                    ("hil.flood, setpoints and commands", f.get("flooded"))):
         if c is None:
             rows.append([name] + ["-"] * 8)
             continue
@@ -1745,15 +1749,16 @@ def _md_flood(r: dict) -> list[str]:
                      f"{c['commands_run']} / {c['commands_refused']}"])
     out = ["## The operator side under a flood", "",
            "The 2-link loop at 1 kHz as `hil run` runs it, quiet and while another process (`hil.flood`) sends "
-           "setpoints (every other one 60 kB, refused) and commands as fast as it can. Operator time: "
-           "commands, setpoint polls and verdicts, their records, per cycle [µs].", ""]
+           "setpoints (every other one 60 kB, refused) as fast as it can, alone (issue 23's flood) and with "
+           "commands. Operator time: commands, setpoint polls and verdicts, their records, per cycle [µs].", ""]
     out += _table(["run", "cycles", "misses", "skipped", "longest gap [ms]", "operator in cycle p50/p99/max",
                    "in the wait p99/max", "setpoints acc/ref/superseded", "commands run/refused"], rows)
-    fl = f.get("flooded")
-    if fl and fl.get("sent"):
-        sent = fl["sent"]
-        out += ["", f"Sent in {sent['seconds']:g} s: {sent['setpoints']} setpoints ({sent['bytes'] / 1e6:.0f} MB), "
-                f"{sent['commands']} commands."]
+    for name, key in (("setpoints alone", "setpoints_only"), ("with commands", "flooded")):
+        fl = f.get(key)
+        if fl and fl.get("sent"):
+            sent = fl["sent"]
+            out += [f"Sent in {sent['seconds']:g} s ({name}): {sent['setpoints']} setpoints "
+                    f"({sent['bytes'] / 1e6:.0f} MB), {sent['commands']} commands.", ""]
     return out + [""]
 
 

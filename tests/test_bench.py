@@ -294,13 +294,14 @@ def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
                         "--out", str(out)], capture_output=True, text=True, timeout=180)
     r = json.loads(out.with_suffix(".json").read_text())
     assert p.returncode == 0 and r["errors"] == [], p.stderr[-2000:]
-    quiet, flooded = r["flood"]["quiet"], r["flood"]["flooded"]
+    quiet, alone, flooded = r["flood"]["quiet"], r["flood"]["setpoints_only"], r["flood"]["flooded"]
+    assert alone["sent"]["setpoints"] > 0 and alone["sent"]["commands"] == 0 and alone["commands_run"] == 0
     assert quiet["sent"]["setpoints"] == 0 and quiet["setpoints_accepted"] == quiet["setpoints_rejected"] == 0
     sent = flooded["sent"]
     assert sent["setpoints"] > 0 and sent["big_setpoints"] > 0 and sent["commands"] > 0
     looked_at = flooded["setpoints_accepted"] + flooded["setpoints_rejected"] + flooded["setpoints_superseded"]
     assert 0 < looked_at <= sent["setpoints"] + sent["commands"] and flooded["setpoints_rejected"] > 0
-    for c in (quiet, flooded):
+    for c in (quiet, alone, flooded):
         assert c["operator_in_cycle_max_us"] >= c["operator_in_cycle_p99_us"] >= c["operator_in_cycle_p50_us"] >= 0
         assert c["cycles"] > 0 and c["latched_faults"] == []
     assert [t["id"] for t in r["targets"]] == [] and bench.unexplained(r) == []
