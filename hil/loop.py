@@ -290,9 +290,11 @@ class ControlLoop(OperatorMixin):
         self._refusal_windows: dict[str, list] = {}  # kind -> [cycle of the next event, counted since]
         self._refusal_window_cycles = max(1, int(round(cfg.loop.rate_hz)))  # one second
         # A gap between two cycles' torque commands longer than this latches schedule_slip
-        # (the drives' watchdog would cut torque): the cycle after it knows, before its torques.
+        # (the drives' watchdog would cut torque): known at the wake-up after it, before that
+        # cycle's torques, or (a stall inside a cycle) once that cycle's torques are out.
         self.max_gap_ns = int(round(cfg.safety.max_cycle_gap_ms * 1e6))
         self.gap_max_ns = 0  # the longest gap seen
+        self._gap_carried = 0  # a gap found at the end of the last cycle (see cycle)
         self.schedule_slips = 0  # gaps longer than max_gap_ns
         self._gap_text = ""
         self.loop_error: str | None = None  # set when an unexpected exception stopped the loop
@@ -567,6 +569,9 @@ class ControlLoop(OperatorMixin):
     def cycle(self, k: int, t_start_ns: int) -> None:
         t_wake = time.monotonic_ns()
         gap = t_wake - self._t_end if self._t_end else 0  # since the last cycle's torques
+        if self._gap_carried > gap:  # the last cycle's own torques came that late (a stall inside it)
+            gap = self._gap_carried
+        self._gap_carried = 0
         slip = gap > self.max_gap_ns
         if gap > self.gap_max_ns:
             self.gap_max_ns = gap
@@ -618,6 +623,10 @@ class ControlLoop(OperatorMixin):
             self._log_setpoints()
         self._setpoint_budget = self.cfg.zenoh.setpoints_per_cycle  # (for the next cycle's, from its wait on)
         self._setpoint_bytes = self.cfg.zenoh.max_payload_bytes
+        if not slip and self._t_end and t_end - self._t_end > self.max_gap_ns:
+            # Stopped inside this cycle (after its wake-up, before its torques): the gap is only
+            # known now, the torques already out; the next cycle takes it as its own slip.
+            self._gap_carried = t_end - self._t_end
         self._t_end = t_end
         # The last finite end-point, as floats (x may be the record's, rewritten next cycle): one
         # tolist serves the test and the copy (~4k instructions less than x.dot(x) and x.copy()).
@@ -785,7 +794,10 @@ class ControlLoop(OperatorMixin):
                             self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
         except Exception as send_exc:  # noqa: BLE001 - the event says so; shutdown() sends again
             self.loop_error += f"; the stop's frames failed too ({type(send_exc).__name__}: {send_exc})"
-        self._event(4, "loop_error", f"{self.loop_error}; stop category 0, the loop stopped", SOURCE_SAFETY)
+        try:
+            self._event(4, "loop_error", f"{self.loop_error}; stop category 0, the loop stopped", SOURCE_SAFETY)
+        except Exception as event_exc:  # noqa: BLE001 - (a dead recorder): loop_error still says it
+            self.loop_error += f"; its event was not recorded ({type(event_exc).__name__}: {event_exc})"
 
     def _spin_polling(self, t_next: int) -> None:
         """The wait's spin, taking setpoints as it goes (every EARLY_POLL_EVERY_NS, until

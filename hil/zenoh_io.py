@@ -111,31 +111,16 @@ class SetpointServer:
 
     def poll_status(self, limit: int = 1) -> list:
         """At most ``limit`` queries waiting on hil/<robot>/status; each must get ``reply()``."""
-        out = []
-        while len(out) < limit:
-            q = self._status.try_recv()
-            if q is None:
-                break
-            out.append(q)
-        return out
+        return _take(self._status, limit)
 
     def poll_commands(self, limit: int = COMMAND_RING) -> list:
         """At most ``limit`` queries waiting on hil/<robot>/cmd, oldest first (the others wait
         for the next poll); each must get ``reply()``. Up to ``limit`` schema queries are
         answered here."""
-        for _ in range(limit):
-            q = self._schema.try_recv()
-            if q is None:
-                break
+        for q in _take(self._schema, limit):
             q.reply(q.key_expr, json.dumps(SETPOINT_JSON_SCHEMA).encode())
             q.drop()
-        out = []
-        while len(out) < limit:
-            q = self._cmd.try_recv()
-            if q is None:
-                break
-            out.append(q)
-        return out
+        return _take(self._cmd, limit)
 
     @staticmethod
     def reply(query, payload: bytes) -> None:
@@ -241,6 +226,17 @@ class SetpointPublisher:
     def close(self) -> None:
         self.pub.undeclare()
         self.session.close()
+
+
+def _take(queryable, limit: int) -> list:
+    """At most ``limit`` queries waiting on ``queryable``'s channel, oldest first."""
+    out = []
+    while len(out) < limit:
+        q = queryable.try_recv()
+        if q is None:
+            break
+        out.append(q)
+    return out
 
 
 def wait_for_subscriber(publisher, timeout_s: float = 3.0) -> bool:

@@ -199,3 +199,38 @@ def test_an_unexpected_exception_in_the_loop_exits_3_with_the_drives_disabled(tm
     assert all(d.state.name == "DISABLED" for d in daemon.service.embedded[0].drives)
     (log,) = (tmp_path / "runs").glob("*.mcap")
     assert len(list(iter_cycles(log))) == 199
+
+
+def test_hostile_payloads_leave_hil_run_running_and_answering(daemon):
+    """Issue 23's payload (it used to end hil run with a traceback) and others of its kind, on
+    the setpoint key and as commands: hil run answers status after each and stops with 0."""
+    import zenoh
+
+    from hil.zenoh_io import key, session_config
+
+    proc, systemd, cfg, port, _ = daemon
+    systemd.wait_for("READY=1", 30.0)
+    hostile = [b'{"x0":' + b"[" * 5000 + b"]" * 5000 + b"}", b"\xff" * 70_000, b'{"K": 1' + b"0" * 5000 + b"}",
+               b'{"x0": ["' + b"a" * 60_000 + b'"]}', b'{"x0": [NaN, Infinity]}', b"[" * 300 + b"]" * 300]
+    session = zenoh.open(session_config(connect=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        with HilClient("demo-arm", (f"tcp/127.0.0.1:{port}",)) as client:
+            assert client.wait_for_robot(5.0)
+            for raw in hostile:
+                session.put(key("demo-arm", "setpoint"), raw)
+                reply = client._query("cmd", raw, 5.0)
+                assert reply["ok"] is False and reply["error"], reply
+                assert client.status(timeout_s=5.0)["ok"]
+            deadline = time.monotonic() + 10.0
+            status = client.status()
+            while status["setpoints_rejected"] < len(hostile) and time.monotonic() < deadline:
+                status = client.status()
+    finally:
+        session.close()
+    assert status["setpoints_rejected"] == len(hostile) and status["setpoints_accepted"] == 0
+    assert status["commands_refused"] == len(hostile)
+    assert status["latched_faults"] == {}
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGTERM)
+    rc = proc.wait(timeout=10.0)
+    assert rc == 0, proc.stderr.read()

@@ -317,3 +317,32 @@ def test_a_config_path_the_system_cannot_look_at_is_the_configs_error():
     toml = embedded_default_text().replace('dir = "runs"', 'dir = "' + "a" * 3000 + '"')
     with pytest.raises(ConfigError, match=r"\[record\] dir = 'a+'\.\.\.: not a usable path \(File name too long\)"):
         parse_config(toml)
+
+
+def test_a_stall_inside_a_cycle_latches_schedule_slip_in_the_next(embedded_cfg, tmp_path):
+    """Stopped after its wake-up and before its torques (here: the gap injected from the law, as
+    a clock would see it), cycle 100 sends its torques 250 ms after the last ones; the gap is
+    known then, and cycle 101 latches the fault (once: one gap, one slip)."""
+    path = tmp_path / "slip-inside.mcap"
+    service = Service(embedded_cfg, path)
+    loop = service.loop
+    law = loop.controller.law
+
+    def stalling_law(*a, **kw):
+        if loop.cycles == 100:  # (the warm-up's calls come before the cycles)
+            loop._t_end -= 250_000_000
+        return law(*a, **kw)
+
+    try:
+        loop.startup()
+        loop.controller.law = stalling_law
+        loop.run(None, hook=lambda lp: lp.cycles >= 200, hook_every=100)
+        loop.shutdown()
+    finally:
+        service.close()
+    recs = list(iter_cycles(path))
+    assert [r["cycle"] for r in recs if r["health"] & HEALTH_SCHEDULE_SLIP] == [101]
+    assert loop.schedule_slips == 1 and loop.gap_max_ns >= 250_000_000
+    (ev,) = _events(path, "schedule_slip")
+    assert "ms without a torque command (cycle 101)" in ev["message"]
+    assert verify(path)["bit_exact"]
