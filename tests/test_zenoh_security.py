@@ -184,6 +184,7 @@ def test_the_shipped_access_control_lets_only_operators_command(embedded_cfg, tm
     assert seen["viewer_status"]["ok"] and seen["viewer_status"]["robot"] == cfg.robot.name
     st = seen["operator_status"]
     assert st["ok"] and st["setpoints_accepted"] == 1 and st["setpoints_rejected"] == 0
-    assert st["latched_faults"] == {} and summary.loop_error is None
+    # (schedule_slip aside: a stall of this machine past 80 ms is not the viewer's doing; see test_flood.py)
+    assert set(st["latched_faults"]) <= {"schedule_slip"} and summary.loop_error is None
     assert summary.setpoints_accepted == 1
     np.testing.assert_array_equal(service.loop.smoother.target.x0, [0.5, 0.35])
