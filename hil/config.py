@@ -82,6 +82,15 @@ class ZenohConfig:
     listen: tuple[str, ...]
     connect: tuple[str, ...]
     config_file: str | None = None  # Zenoh JSON5 with TLS / user-password / access control
+    # What one peer may make the loop do (docs/security.md): a payload longer than this is
+    # refused before it is decoded or parsed; at most this many setpoints are validated and
+    # commands run a cycle (a stream's newest wins, the older ones are counted as superseded).
+    max_payload_bytes: int = 65536
+    # (Defaults measured under hil.flood on this 2-CPU VM: with 4 and 4 the operator's steps took
+    # 628 us of a 1 ms cycle at p50; each command's parse + reply ~55 us there, a 60 kB verdict
+    # ~50-400 us.)
+    setpoints_per_cycle: int = 2
+    commands_per_cycle: int = 1
 
 
 @dataclass(frozen=True)
@@ -124,10 +133,11 @@ class SafetyConfig:
     ramp_time_s: float
     hold_damping_nm_s: tuple[float, ...]
     reactions: tuple[tuple[str, int], ...]  # (fault name, stop category 0/1/2)
+    max_cycle_gap_ms: float = 20.0  # longer without a torque command latches schedule_slip
 
 
 REACTION_DEFAULTS = {"stale_state": 1, "stale_ft": 2, "non_finite": 0, "drive_fault": 0,
-                     "joint_limit": 2, "bus_error": 1}
+                     "joint_limit": 2, "bus_error": 1, "schedule_slip": 0}
 
 
 @dataclass(frozen=True)
@@ -187,6 +197,12 @@ def _num(section: str, key: str, value: Any, lo: float | None = None, hi: float 
     return float(value)
 
 
+def _int(section: str, key: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ConfigError(f"[{section}] {key} = {value!r}: must be an integer in [{lo}, {hi}]")
+    return value
+
+
 def _vec(section: str, key: str, value: Any, n: int | None = None, lo=None, lo_open=False) -> tuple:
     if not isinstance(value, list):
         raise ConfigError(f"[{section}] {key} = {value!r}: must be a list of numbers")
@@ -201,7 +217,7 @@ def psd_problem(a: np.ndarray) -> tuple[str | None, np.ndarray]:
     tol = 1e-9 * max(1.0, float(np.abs(a).max()))
     if not np.allclose(a, a.T, rtol=0, atol=tol):
         return "must be symmetric", np.array([])
-    eig = np.linalg.eigvalsh(0.5 * (a + a.T))
+    eig = np.linalg.eigvalsh(0.5 * a + 0.5 * a.T)  # (halves first: no overflow to inf near float max)
     if eig.min() < -tol:
         return f"must be positive semi-definite (smallest eigenvalue {eig.min():.6g})", eig
     return None, eig
@@ -253,10 +269,21 @@ def _pulses(section: str, key: str, value: Any) -> tuple:
     return tuple(out)
 
 
+def _path_kind(section: str, key: str, value: str) -> str | None:
+    """"file", "dir" or None (nothing there) for a path from the config; a path the system
+    cannot even look at (too long, a NUL in it) is the config's error, named."""
+    try:
+        p = Path(value)
+        return "file" if p.is_file() else "dir" if p.is_dir() else None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"[{section}] {key} = {value[:80]!r}{'...' if len(value) > 80 else ''}: "
+                          f"not a usable path ({exc.strerror if isinstance(exc, OSError) else exc})") from None
+
+
 def _security_file(section: str, key: str, value: Any) -> str | None:
     if value is None:
         return None
-    if not isinstance(value, str) or not Path(value).is_file():
+    if not isinstance(value, str) or _path_kind(section, key, value) != "file":
         raise ConfigError(f"[{section}] {key} = {value!r}: must be the path of an existing Zenoh "
                           "JSON5 config file")
     return value
@@ -373,7 +400,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
     else:
         if kind == "urdf":
             urdf = _str("robot", "urdf", _req(t, "robot", "urdf"))
-            if not Path(urdf).is_file():
+            if _path_kind("robot", "urdf", urdf) != "file":
                 raise ConfigError(f"[robot] urdf = {urdf!r}: no such file")
             tip = _str("robot", "tip_frame", _req(t, "robot", "tip_frame"))
         n = len(_req(t, "robot", "q_init_deg")) if isinstance(t.get("q_init_deg"), list) else PANDA_JOINTS
@@ -425,6 +452,10 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         listen=_endpoints("zenoh", "listen", _req(t, "zenoh", "listen", ["tcp/127.0.0.1:7447"])),
         connect=_endpoints("zenoh", "connect", _req(t, "zenoh", "connect", [])),
         config_file=_security_file("zenoh", "config_file", _req(t, "zenoh", "config_file", None)),
+        max_payload_bytes=_int("zenoh", "max_payload_bytes", _req(t, "zenoh", "max_payload_bytes", 65536),
+                               256, 16 << 20),
+        setpoints_per_cycle=_int("zenoh", "setpoints_per_cycle", _req(t, "zenoh", "setpoints_per_cycle", 2), 1, 64),
+        commands_per_cycle=_int("zenoh", "commands_per_cycle", _req(t, "zenoh", "commands_per_cycle", 1), 1, 64),
     )
 
     t = _table(raw, "limits", tables)
@@ -486,6 +517,9 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         ramp_time_s=_num("safety", "ramp_time_s", _req(t, "safety", "ramp_time_s", 0.2), 0, 10.0, lo_open=True),
         hold_damping_nm_s=_vec("safety", "hold_damping_nm_s", _req(t, "safety", "hold_damping_nm_s", [1.0] * n), n, lo=0),
         reactions=tuple(reactions),
+        # (the drives' watchdog time, 20 ms by default here and in the sim; at least 2 periods)
+        max_cycle_gap_ms=_num("safety", "max_cycle_gap_ms", _req(t, "safety", "max_cycle_gap_ms", 20.0),
+                              2e3 / loop.rate_hz, 10_000.0),
     )
     if any(lo >= hi for lo, hi in zip(safety.joint_min_rad, safety.joint_max_rad)):
         raise ConfigError("[safety] joint_min_deg must be below joint_max_deg for every joint")
@@ -510,7 +544,7 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
 
     t = _table(raw, "record", tables)
     record = RecordConfig(dir=_str("record", "dir", _req(t, "record", "dir", "runs")))
-    if Path(record.dir).exists() and not Path(record.dir).is_dir():
+    if _path_kind("record", "dir", record.dir) == "file":
         raise ConfigError(f"[record] dir = {record.dir!r} is a file: must be a directory (made when missing)")
     for table in tables:
         table.check_unknown()
@@ -520,9 +554,11 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
 def load_config(path: str | Path) -> Config:
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"cannot read config file {p}: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {p} is not UTF-8 text (byte {exc.start}): TOML must be UTF-8") from exc
     return parse_config(text, str(p))
 
 

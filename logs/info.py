@@ -91,6 +91,7 @@ def info(path, progress: bool | None = None) -> dict:
     overruns = 0
     flag_bits: dict[int, int] = {}  # fault_flags value -> cycles with it
     recorder_warnings = []
+    input_counts = None  # the run's last input_counts event (hil.operator): what the network sent
     cycle_times: list[int] = []
     t_first = t_last = None
     bar = Progress(log.size, f"info {log.path.name}", progress)
@@ -123,8 +124,14 @@ def info(path, progress: bool | None = None) -> dict:
                     flag_bits[flags] = flag_bits.get(flags, 0) + 1
             elif ch.topic == TOPIC_LOG:
                 rec = json.loads(msg.data)
-                if event_kind(rec) == EVENT_RECORDS_DROPPED:
+                kind = event_kind(rec)
+                if kind == EVENT_RECORDS_DROPPED:
                     recorder_warnings.append(rec.get("message", ""))
+                elif kind == "input_counts":
+                    try:
+                        input_counts = json.loads(rec.get("message", "").split(": ", 1)[1])
+                    except (IndexError, ValueError):
+                        input_counts = None  # (a damaged record: the counts are not shown)
     finally:
         bar.close()
     require_cycles(log, cycles.count > 0)
@@ -162,6 +169,7 @@ def info(path, progress: bool | None = None) -> dict:
         "period_ns": period_ns,
         "schedule_slips": slips,
         "skipped_periods": skipped,
+        "longest_gap_ms": _longest_gap_ms(cycle_times),
         # cycles with a latching fault's bit; per flag, the cycles with it (limiting included)
         "fault_cycles": sum(n for v, n in flag_bits.items() if any(v & f for f in LATCHING)),
         "flag_cycles": {f.name.lower(): sum(n for v, n in flag_bits.items() if v & f)
@@ -169,11 +177,19 @@ def info(path, progress: bool | None = None) -> dict:
         "dropped_records": dropped,
         "handed_records": None if rec_meta is None else int(rec_meta.get("handed", 0)),
         "recorder_warnings": recorder_warnings,
+        "input_counts": input_counts if isinstance(input_counts, dict) else None,
         "metadata": sorted({name for name, _ in log.metadata_records}),
         "segment": log.metadata.get(META_SEGMENT),
         "run": log.metadata.get("run"),
     }
     return result
+
+
+def _longest_gap_ms(times: list[int]) -> float | None:
+    """The longest time between two recorded cycles' starts [ms] (None: fewer than two)."""
+    if len(times) < 2:
+        return None
+    return float(np.diff(np.asarray(times, dtype=np.int64)).max()) / 1e6
 
 
 def _schedule(times: list[int]) -> tuple[int | None, int, int]:
@@ -204,12 +220,19 @@ def format_info(r: dict) -> str:
         f"  gaps      {gap_text} ({r['missing_cycles']} missing), {r['duplicate_cycles']} duplicated, "
         f"{r['out_of_order_cycles']} out of order",
         f"  overruns  {r['overruns']}; schedule slipped {r['schedule_slips']} times ({r['skipped_periods']} "
-        "periods skipped)",
+        "periods skipped" + ("" if r.get("longest_gap_ms") is None else f", longest gap {r['longest_gap_ms']:.1f} ms")
+        + (f", {r['flag_cycles']['schedule_slip']} cycles with the schedule_slip fault"
+           if r["flag_cycles"].get("schedule_slip") else "") + ")",
         f"  faults    {r['fault_cycles']} cycles with a latching fault; flags: "
         + (", ".join(f"{k} {v}" for k, v in r["flag_cycles"].items()) or "none"),
         "  dropped   " + ("not recorded (the run did not close its recorder)" if r["dropped_records"] is None
                           else f"{r['dropped_records']} of {r['handed_records'] + r['dropped_records']} records"),
     ]
+    ic = r.get("input_counts")
+    if ic:
+        lines.append("  input     setpoints " + ", ".join(f"{ic.get('setpoints_' + k, 0)} {k}" for k in
+                                                         ("accepted", "rejected", "superseded"))
+                     + f"; commands {ic.get('commands_run', 0)} run, {ic.get('commands_refused', 0)} refused")
     for w in r["recorder_warnings"][:5]:
         lines.append(f"            {w}")
     if r["segment"]:

@@ -154,7 +154,7 @@ def test_only_selects_sections_and_brings_the_loop_when_needed():
 
 @pytest.mark.parametrize("only", ["nope", "setpoint,latency", ""])
 def test_only_refuses_an_unknown_section_naming_the_allowed_ones(only):
-    with pytest.raises(bench.HilError, match="allowed are wake, loop, recording, setpoint, scaling, law, profile, vcan"):
+    with pytest.raises(bench.HilError, match="allowed are wake, loop, recording, setpoint, scaling, law, profile, flood, vcan"):
         bench.make_plan(True, 1.0, only)
     p = subprocess.run([sys.executable, "-m", "hil.bench", "--only", only], capture_output=True, text=True,
                        timeout=60)
@@ -286,6 +286,26 @@ def test_setpoint_latency_refuses_a_run_whose_loop_did_not_poll():
     bench.check_superseded(10, 1500)  # a few stalls: the figure stands
     with pytest.raises(bench.BenchUnavailable, match="599 of 600 setpoints were overtaken"):
         bench.check_superseded(599, 600)
+
+
+def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
+    out = tmp_path / "flood.md"
+    p = subprocess.run([sys.executable, "-m", "hil.bench", "--quick", "--seconds", "1", "--only", "flood",
+                        "--out", str(out)], capture_output=True, text=True, timeout=180)
+    r = json.loads(out.with_suffix(".json").read_text())
+    assert p.returncode == 0 and r["errors"] == [], p.stderr[-2000:]
+    quiet, alone, flooded = r["flood"]["quiet"], r["flood"]["setpoints_only"], r["flood"]["flooded"]
+    assert alone["sent"]["setpoints"] > 0 and alone["sent"]["commands"] == 0 and alone["commands_run"] == 0
+    assert quiet["sent"]["setpoints"] == 0 and quiet["setpoints_accepted"] == quiet["setpoints_rejected"] == 0
+    sent = flooded["sent"]
+    assert sent["setpoints"] > 0 and sent["big_setpoints"] > 0 and sent["commands"] > 0
+    looked_at = flooded["setpoints_accepted"] + flooded["setpoints_rejected"] + flooded["setpoints_superseded"]
+    assert 0 < looked_at <= sent["setpoints"] + sent["commands"] and flooded["setpoints_rejected"] > 0
+    for c in (quiet, alone, flooded):
+        assert c["operator_in_cycle_max_us"] >= c["operator_in_cycle_p99_us"] >= c["operator_in_cycle_p50_us"] >= 0
+        assert c["cycles"] > 0 and set(c["latched_faults"]) <= {"schedule_slip"}  # (see tests/test_flood.py)
+    assert [t["id"] for t in r["targets"]] == [] and bench.unexplained(r) == []
+    assert "## The operator side under a flood" in out.read_text()
 
 
 # --- the vcan section (hil/bench_vcan.py) -------------------------------------------------------
