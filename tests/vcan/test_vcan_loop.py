@@ -203,10 +203,14 @@ class Rig:
         rc = self.ctl.stop()
         err = self.ctl.stderr()
         assert rc == 0, f"hil run exited {rc}:\n{err}"
-        m = re.search(r"stopped: (\d+) cycles, ([\d.]+) Hz, (\d+) deadline misses, (\d+) records dropped", err)
-        assert m, f"no 'stopped:' line from hil run:\n{err}"
-        self.ctl_stats = {"cycles": int(m[1]), "rate_hz": float(m[2]), "deadline_misses": int(m[3]),
-                          "dropped_records": int(m[4])}
+        line = next((x for x in err.splitlines() if "stopped: " in x), None)
+        assert line is not None, f"no 'stopped:' line from hil run:\n{err}"
+        fields = {"cycles": r"(\d+) cycles", "rate_hz": r"([\d.]+) Hz", "deadline_misses": r"(\d+) deadline misses",
+                  "skipped_periods": r"(\d+) periods skipped", "dropped_records": r"(\d+) records dropped"}
+        found = {k: re.search(rx, line) for k, rx in fields.items()}
+        missing = [k for k, m in found.items() if m is None]
+        assert not missing, f"hil run's stop line has no {missing}: {line}"
+        self.ctl_stats = {k: (float if k == "rate_hz" else int)(m[1]) for k, m in found.items()}
 
     def stop_sim(self) -> dict:
         rc = self.sim.stop()
