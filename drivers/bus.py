@@ -310,33 +310,10 @@ class Frame(can.Message):
         self.dlc = len(data)
 
 
-_new_object = object.__new__
-
-
-def py_frames_of(pairs: Iterable[tuple[int, bytes]]) -> list[Frame]:
-    """``[Frame(frame_id, data) for frame_id, data in pairs]`` (the same attributes, tests compare
-    them) without a call of ``Frame.__init__`` a frame: each is allocated and its slots set here,
-    ~0.8k instructions less a frame (of ~3.5k, most of the rest the allocation). ``frames_of``
-    when drivers/_frames.c is not built."""
-    out = []
-    for frame_id, data in pairs:
-        m = _new_object(Frame)
-        n = len(data)
-        is_fd = n > 8
-        m.timestamp = 0.0
-        m.arbitration_id = frame_id
-        m.is_extended_id = False
-        m.is_remote_frame = False
-        m.is_error_frame = False
-        m.channel = None
-        m.is_fd = is_fd
-        m.is_rx = True
-        m.bitrate_switch = is_fd
-        m.error_state_indicator = False
-        m.data = data
-        m.dlc = n
-        out.append(m)
-    return out
+def _frames_of_reference(pairs: Iterable[tuple[int, bytes]]) -> list[Frame]:
+    """``[Frame(frame_id, data) for frame_id, data in pairs]``: ``frames_of`` where drivers/_frames.c
+    is not built, and what the tests hold its FrameMaker to."""
+    return [Frame(frame_id, data) for frame_id, data in pairs]
 
 
 # The slots of a Frame, in the order drivers/_frames.c's FrameMaker takes them.
@@ -346,13 +323,13 @@ try:
     from drivers import _frames
 except ImportError:  # pragma: no cover - the tests require it built
     _frames = None
-frames_of = py_frames_of
+frames_of = _frames_of_reference
 if _frames is not None:
     if set(_FRAME_SLOTS) != set(can.Message.__slots__) - {"__weakref__"}:
         raise ImportError(f"drivers.bus: can.Message's slots {can.Message.__slots__} are not the {_FRAME_SLOTS} "
                           "drivers/_frames.c sets")
-    # frames_of compiled: every slot set directly, ~0.3k instructions a frame (py_frames_of ~2.8k). The
-    # loop sends its frames through here, and the embedded target its replies.
+    # frames_of compiled: every slot set directly, without a Python __init__ a frame. The loop
+    # sends its frames through here, and the embedded target its replies.
     frames_of = _frames.FrameMaker(Frame, tuple(getattr(can.Message, a) for a in _FRAME_SLOTS)).frames
 
 

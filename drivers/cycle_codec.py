@@ -26,7 +26,6 @@ The F/T sample of a cycle is applied only when both halves of the same sample co
 """
 from __future__ import annotations
 
-import binascii
 from collections import Counter
 from typing import Iterable, MutableMapping, NamedTuple, Sequence
 
@@ -34,7 +33,7 @@ import can
 import numpy as np
 
 from drivers.bus import Frame
-from drivers.codec import _TABLE, FRAMES_COMPILED, _frames, generate
+from drivers.codec import FRAMES_COMPILED, _frames, generate
 from drivers.e2e import COUNTER_MODULO, E2EStatus
 from drivers.protocol import (
     ID_FT_FD,
@@ -63,6 +62,14 @@ _STATE, _STATE_FD, _FT, _HEARTBEAT = "state", "state_fd", "ft", "heartbeat"  # k
 _new_tuple = tuple.__new__
 _FT_OK = FtStatus.OK  # (an Enum member looked up on its class costs ~850 instructions a time)
 
+
+
+def _decode_source(codec, fail: str, prefix: str) -> tuple[list[str], dict, list[str]]:
+    """Source of a generated feed's decode: (body lines, reading ``data``, with ``fail`` as the
+    statement for a frame of the wrong length or CRC; the names they use; one expression per
+    signal in DBC order). One call of the codec's :meth:`~drivers.codec.FrameCodec.decoder_or_none`."""
+    body = [f"    v = {prefix}decode(data)", "    if v is None:  # not its length, or a bad CRC", f"        {fail}"]
+    return body, {f"{prefix}decode": codec.decoder_or_none()}, [f"v[{k}]" for k in range(len(codec.names))]
 
 
 def _counter_check_source(fid: int, slot: int, counter: str, kind: str, sample: bool = True) -> list[str]:
@@ -170,62 +177,17 @@ class CycleCodec:
             expected = protocol.joint_state_ids() + ([ID_FT_FORCE, ID_FT_TORQUE] if ft else [])
         self._expected = frozenset(expected)
         self._read = tuple(sorted(self._expected | set(protocol.heartbeat_ids())))
-        # command_frames' fast path for one mode: compiled (drivers/_frames.c) when built, else the
-        # generated Python (kept as _py_batch; the tests hold the two to each other)
-        self._batch = self._py_batch = None if self.fd else self._compile_command_batch(protocol)
-        if self._batch is not None and FRAMES_COMPILED:
+        # command_frames' fast path for one mode: drivers/_frames.c's batch of the joints' compiled
+        # encoders when built; else None, and command_frames encodes frame by frame
+        self._batch = None
+        if not self.fd and FRAMES_COMPILED:
             encoders = [protocol.codec(fid).c_encoder for fid, _e, _m in self._tq]
             if all(e is not None for e in encoders):
                 try:
                     self._batch = _frames.Batch(tuple(
                         (fid, e, mode_first) for (fid, _e, mode_first), e in zip(self._tq, encoders))).encode
-                except ValueError:  # past the compiled batch's limits: the generated Python
+                except ValueError:  # past the compiled batch's limits: frame by frame
                     pass
-
-    def _compile_command_batch(self, protocol: Protocol):
-        """command_frames for classic frames and one mode, as one generated function: every
-        joint's torque frame encoded inline (each codec's own encoder, as its generated
-        ``encode_seq``: the same bytes), the counters advanced only when all encoded. Returns
-        None, changing nothing, for anything the encoders would refuse (the caller then takes
-        the frame-by-frame path, which raises for it). ~40 % less time than frame by frame."""
-        ns = {"_t": _TABLE, "_crc16": binascii.crc_hqx}
-        n = self.n_joints
-        names = ", ".join(f"t{j}" for j in range(n))
-        body = ["    get = counters.get"]
-        body += [f"    c{j} = (get({fid}, -1) + 1) % {COUNTER_MODULO}" for j, (fid, _e, _m) in enumerate(self._tq)]
-        body += ["    try:", f"        {names}, = tau"]
-        # The one mode is checked and its field formed once when every frame's Mode signal is
-        # the same (start, length, scaling, range: this project's DBC), else in each frame.
-        codecs = [protocol.codec(fid) for fid, _e, _m in self._tq]
-        mode_at = [c.payload_names.index("Mode") for c in codecs]
-        shared = len({c._enc[k][1:] for c, k in zip(codecs, mode_at)}) == 1
-        checks, raws = [], []
-        for j, c in enumerate(codecs):
-            tau_j = f"t{j}"
-            checks_j, terms = c.encoder_terms(lambda _k, name: "mode" if name == "Mode" else tau_j, f"{j}_", ns)
-            if shared:
-                if j == 0:
-                    raws.append(f"            rm = {terms[mode_at[0]]}")
-                else:
-                    del checks_j[mode_at[j]]
-                terms[mode_at[j]] = "rm"
-            checks += checks_j
-            terms.append(f"((c{j} & 15) << {c._counter_shift})")
-            raws.append(f"            r{j} = {' | '.join(terms)}")
-        body += [f"        ok = {' and '.join(checks)}", "        if ok:", *raws,
-                 "    except Exception:", "        ok = False", "    if not ok:", "        return None"]
-        out = []
-        for j, ((fid, _encode, _mode_first), c) in enumerate(zip(self._tq, codecs)):
-            L = c.length
-            body.append(f"    counters[{fid}] = c{j}")
-            if c.crc_bytes == 1:
-                body.append(f"    d{j} = (r{j} | {c._crc8_of_raw(f'r{j}', ns)}).to_bytes({L}, 'little')")
-            else:
-                body += [f"    b = r{j}.to_bytes({L}, 'little')",
-                         f"    d{j} = (r{j} | _crc16(b[2:], {c._crc_init})).to_bytes({L}, 'little')"]
-            out.append(f"({fid}, d{j})")
-        body.append(f"    return [{', '.join(out)}]")
-        return generate("command_batch", "tau, mode, counters", body, ns, "<command_batch>")
 
     # --- what the loop sends -------------------------------------------------------------------
     def sync_frame(self, counters: MutableMapping[int, int]) -> tuple[int, bytes]:
@@ -359,17 +321,16 @@ class ReplyCollector:
         self._ok = [0] * len(self._handlers)
         self._fresh, self._status, self._got = [False] * n, [MISSING] * n, set()  # reset in place
         self._ft_halves: list = [None, None]  # (counter, values, status) per accepted half; in place
-        # Classic joint-state frames: one generated function each, the decode inline (the
-        # steps of feed() below, ~40 % less time than decode_values + those steps).
+        # The frames of every cycle (classic joint states, both F/T halves, the heartbeats): one
+        # generated function each, the steps of feed() below with its dispatch and look-ups
+        # folded into constants, because they are most of the collector's time a cycle.
         self._fast: dict = {}
         if not codec.fd:
             for j, fid in enumerate(p.joint_state_ids()):
                 self._fast[fid] = self._compile_state_feed(fid, j, p.codec(fid))
-            if codec.ft:  # and both F/T halves (~60 % less time than the general path, measured)
+            if codec.ft:
                 for fid in (ID_FT_FORCE, ID_FT_TORQUE):
                     self._fast[fid] = self._compile_ft_feed(fid, self._handlers[fid][2], p.codec(fid))
-        # and the heartbeats (every drive's, every 100 ms: 7 in one cycle of a 7-DOF arm, ~4 us a
-        # frame less than the general path)
         for fid in p.heartbeat_ids():
             self._fast[fid] = self._compile_heartbeat_feed(fid, self._handlers[fid][2], p.codec(fid))
         # per slot: the ID and the joints whose counts an accepted frame adds to
@@ -472,10 +433,10 @@ class ReplyCollector:
         return OK
 
     def _compile_state_feed(self, fid: int, j: int, codec):
-        """feed() for one classic joint-state frame as one function: decode (the codec's own
-        generated source), classify, apply. The same verdicts and effects as the general path
+        """feed() for one classic joint-state frame as one function: decode (the codec's
+        decoder_or_none), classify, apply. The same verdicts and effects as the general path
         (tests compare the two on random frame streams)."""
-        body, ns, values = codec.feed_decoder_source(f"return _reject({fid}, BAD_CRC, _STATE) or BAD_CRC", "_c")
+        body, ns, values = _decode_source(codec, f"return _reject({fid}, BAD_CRC, _STATE) or BAD_CRC", "_c")
         ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _STATE=_STATE,
                   _DS=_DRIVE_STATES, col=self, _last=self._last, _ok=self._ok, qv=self._qv, dqv=self._dqv,
                   ds=self.drive_state, fresh=self._fresh, status=self._status, got=self._got)
@@ -499,7 +460,7 @@ class ReplyCollector:
         counter are in (_on_ft_half, _sensor_status inline). The same verdicts and effects as
         the general path (tests compare the two on random frame streams)."""
         half, i_status, idx, limits = layout
-        body, ns, values = codec.feed_decoder_source(f"return _reject({fid}, BAD_CRC, _FT) or BAD_CRC", "_c")
+        body, ns, values = _decode_source(codec, f"return _reject({fid}, BAD_CRC, _FT) or BAD_CRC", "_c")
         ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _FT=_FT, col=self,
                   _last=self._last, _ok=self._ok, got=self._got, halves=self._ft_halves, _ST=_FT_STATUSES,
                   FAULT=FtStatus.FAULT, SAT=FtStatus.SATURATED, FT_OK=FtStatus.OK)
@@ -534,7 +495,7 @@ class ReplyCollector:
         The same verdicts and effects as the general path (tests compare the two)."""
         j, i_state, i_fault, i_version = layout
         slot = self._handlers[fid][4]
-        body, ns, values = codec.feed_decoder_source(f"return _reject({fid}, BAD_CRC, _HEARTBEAT) or BAD_CRC", "_c")
+        body, ns, values = _decode_source(codec, f"return _reject({fid}, BAD_CRC, _HEARTBEAT) or BAD_CRC", "_c")
         ns.update(_reject=self._reject, _classify=self._classify, BAD_CRC=BAD_CRC, OK=OK, _HEARTBEAT=_HEARTBEAT,
                   _DS=_DRIVE_STATES, col=self, _last=self._last, _ok=self._ok, ds=self.drive_state,
                   fc=self.fault_code, pv=self.protocol_version, Heartbeat=Heartbeat)

@@ -263,9 +263,9 @@ def test_frame_is_a_full_can_message():
         assert Frame(0x181, data).is_fd == Frame(0x181, data).bitrate_switch == (len(data) > 8)
 
 
-@pytest.mark.parametrize("which", ["compiled", "python"])
+@pytest.mark.parametrize("which", ["compiled", "reference"])
 def test_frames_of_makes_the_frames_that_frame_makes(which):
-    """drivers.bus.frames_of (compiled: drivers/_frames.c's FrameMaker; and its Python twin) sets
+    """drivers.bus.frames_of (compiled: drivers/_frames.c's FrameMaker; and the reference) sets
     every slot as Frame(frame_id, data) does (classic and FD), from any sequence or iterable of
     pairs; the frames are ordinary, garbage-collected objects that hold their data and nothing
     more (no reference leaked); a pair that is not one is refused."""
@@ -276,9 +276,9 @@ def test_frames_of_makes_the_frames_that_frame_makes(which):
     from drivers import bus
     from drivers.bus import Frame
 
-    frames_of = bus.frames_of if which == "compiled" else bus.py_frames_of
+    frames_of = bus.frames_of if which == "compiled" else bus._frames_of_reference
     if which == "compiled":
-        assert bus._frames is not None and frames_of is not bus.py_frames_of, "drivers._frames is not built"
+        assert bus._frames is not None and frames_of is not bus._frames_of_reference, "drivers._frames is not built"
     pairs = [(0x080, b""), (0x201, b"\x01\x02\x03\x04"), (0x300, bytes(range(64))), [0x7FF, bytearray(9)]]
     for given in (pairs, tuple(pairs), iter(pairs)):
         got = frames_of(given)

@@ -323,6 +323,21 @@ def test_inproc_drain_is_recv_nowait_until_none():
             bus.shutdown()
 
 
+def _reference_protocol(n: int) -> Protocol:
+    """A Protocol on the reference codecs only: what a machine without drivers/_frames.c runs."""
+    import drivers.codec
+
+    saved = drivers.codec.FRAMES_COMPILED
+    drivers.codec.FRAMES_COMPILED = False
+    try:
+        proto = Protocol(n)
+    finally:
+        drivers.codec.FRAMES_COMPILED = saved
+    for c in proto.codecs.values():
+        assert c.c_decoder is None and c.decode_values == c._decode_checked and c.encode_seq == c._encode_checked
+    return proto
+
+
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_generated_state_feed_is_the_general_feed(seed):
@@ -331,22 +346,25 @@ def test_generated_state_feed_is_the_general_feed(seed):
     frames, flipped bits, wrong lengths, repeats, stale and foreign counters, F/T halves of
     different samples, sensor faults and saturated readings, heartbeats with their own counters
     (steps and jumps), any drive state, fault code and version, cycles with and without a SYNC
-    counter, a counter reset. Every verdict, sample, status, heartbeat and count is the same."""
+    counter, a counter reset. Every verdict, sample, status, heartbeat and count is the same, and
+    the same again with the feeds on the reference decoders (drivers/_frames.c not built)."""
     rng = np.random.default_rng(seed)
     proto = Protocol(N)
     codec = CycleCodec(proto, fd=False)
     fast, general = codec.collector(), codec.collector()
+    reference = CycleCodec(_reference_protocol(N), fd=False).collector()
     assert set(fast._fast) == {*proto.joint_state_ids(), ID_FT_FORCE, ID_FT_TORQUE, *proto.heartbeat_ids()}
+    assert set(reference._fast) == set(fast._fast)
     general._fast = {}
     drives = Drives(proto, False)
     hb_counters, heartbeats = [0] * N, 0
     for k in range(40):
         sync = None if rng.random() < 0.2 else k % 16
-        for col in (fast, general):
+        for col in (fast, general, reference):
             col.start_cycle(sync)
         if rng.random() < 0.05:
             fid = ID_JOINT_STATE + 1 + int(rng.integers(N))
-            for col in (fast, general):
+            for col in (fast, general, reference):
                 col.reset(fid)
         frames = drives.replies(int(rng.integers(0, 16)) if rng.random() < 0.2 else k,
                                 q=tuple(rng.uniform(-8, 8, N)), dq=tuple(rng.uniform(-80, 80, N)),
@@ -381,38 +399,41 @@ def test_generated_state_feed_is_the_general_feed(seed):
         if rng.random() < 0.2:
             out = [out[i] for i in rng.permutation(len(out))]  # reordered (the torque half first...)
         for fid, data in out:
-            assert fast.feed(fid, data) is general.feed(fid, data)
-        a, b = fast.finish(), general.finish()
-        for x, y in zip(a, b):
+            assert fast.feed(fid, data) is general.feed(fid, data) is reference.feed(fid, data)
+        a, b, c = fast.finish(), general.finish(), reference.finish()
+        for x, y, z in zip(a, b, c):
             if isinstance(x, np.ndarray):
-                assert x.tobytes() == y.tobytes()
+                assert x.tobytes() == y.tobytes() == z.tobytes()
             else:
-                assert x == y
+                assert x == y == z
         assert (fast.fault_code, fast.protocol_version) == (general.fault_code, general.protocol_version)
+        assert (reference.fault_code, reference.protocol_version) == (general.fault_code, general.protocol_version)
         heartbeats += len(a.heartbeats)  # (compared with the rest of CycleReplies above)
     assert heartbeats > 0
-    assert fast.counts == general.counts and fast.joint_counts == general.joint_counts
-    assert fast.ft_counts == general.ft_counts and fast.ft_sensor_counts == general.ft_sensor_counts
+    for col in (fast, reference):
+        assert col.counts == general.counts and col.joint_counts == general.joint_counts
+        assert col.ft_counts == general.ft_counts and col.ft_sensor_counts == general.ft_sensor_counts
 
 
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
-def test_generated_command_batch_is_frame_by_frame(seed):
-    """The encoders of a cycle's classic torque frames (one mode), compiled (drivers/_frames.c)
-    and generated Python, against the frame by frame path on the reference encoder: the same
-    bytes and counters, torques at and past the limits, rounding edges, NaN (refused by all:
+def test_compiled_command_batch_is_frame_by_frame(seed):
+    """The compiled encoder of a cycle's classic torque frames (one mode, drivers/_frames.c's
+    Batch) against the frame by frame path on the reference encoder: the same bytes and
+    counters, torques at and past the limits, rounding edges, NaN (refused by both:
     EncodeRangeError, counters as frame by frame leaves them)."""
     rng = np.random.default_rng(seed)
     proto = Protocol(7)
-    compiled, generated = CycleCodec(proto, fd=False), CycleCodec(proto, fd=False)
-    assert compiled._batch is not None and generated._py_batch is not None
-    generated._batch = generated._py_batch
+    compiled = CycleCodec(proto, fd=False)
+    assert compiled._batch is not None
     slow = CycleCodec(proto, fd=False)
     slow._batch = None
     slow._tq = [(fid, proto.codec(fid)._encode_checked, mode_first) for fid, _e, mode_first in slow._tq]
     lo, hi, scale = proto.codec(ID_TORQUE + 1).ranges["Torque"]
-    for codec in (compiled, generated):
-        check_batch_against_frame_by_frame(np.random.default_rng(rng.integers(2**32)), codec, slow, lo, hi, scale)
+    check_batch_against_frame_by_frame(rng, compiled, slow, lo, hi, scale)
+    reference = CycleCodec(_reference_protocol(7), fd=False)  # no batch: frame by frame on the reference
+    assert reference._batch is None
+    check_batch_against_frame_by_frame(np.random.default_rng(seed), reference, slow, lo, hi, scale)
 
 
 def check_batch_against_frame_by_frame(rng, codec, slow, lo, hi, scale):

@@ -353,21 +353,20 @@ def test_cantools_dump_of_the_dbc_works():
 def test_the_frame_codecs_are_compiled():
     """drivers/_frames.c is built by the install (make): every message of the DBC decodes and
     encodes through it, and the torque frames of a cycle go as one compiled batch. (Without it
-    the generated Python does the same, slower: this test says so rather than pass quietly.)"""
+    the reference does the same, slower: this test says so rather than pass quietly.)"""
     from drivers.codec import FRAMES_COMPILED
     from drivers.cycle_codec import CycleCodec
 
     assert FRAMES_COMPILED, "drivers._frames is not built: run make install (or pip install -e .)"
     for codec in ALL7.codecs.values():
         assert codec.decode_values == codec.c_decoder.decode and codec.encode_seq == codec.c_encoder.encode
-        assert codec.py_decode_values is not codec.decode_values and codec.py_encode_seq is not codec.encode_seq
     cc = CycleCodec(ALL7, fd=False)
-    assert cc._batch is not cc._py_batch and type(cc._batch.__self__).__name__ == "Batch"
+    assert type(cc._batch.__self__).__name__ == "Batch"
 
 
 def test_the_compiled_codecs_refuse_what_they_cannot_take():
     """A layout past drivers/_frames.c's limits is refused when built (FrameCodec then keeps the
-    generated Python), and an object made without its __init__ refuses to work; neither crashes."""
+    reference), and an object made without its __init__ refuses to work; neither crashes."""
     from drivers import _frames
     from drivers.codec import _CRC8_TABLE, _CRC16_TABLE
 
@@ -390,15 +389,6 @@ def test_the_compiled_codecs_refuse_what_they_cannot_take():
             use(make.__new__(make))
 
 
-def _decoders(codec):
-    """The compiled decoder and the generated Python one (each held to the reference)."""
-    return (codec.decode_values, codec.py_decode_values)
-
-
-def _encoders(codec):
-    return (codec.encode_seq, codec.py_encode_seq)
-
-
 def _outcome(fn, *args):
     try:
         return ("ok", fn(*args))
@@ -409,7 +399,7 @@ def _outcome(fn, *args):
 @settings(max_examples=300, deadline=None)
 @given(frame_id=st.sampled_from(sorted(ALL7.codecs)), data=st.data())
 def test_compiled_decoder_is_the_reference_decoder(frame_id, data):
-    """Random payloads (right length, a valid CRC half the time, or any length): the generated
+    """Random payloads (right length, a valid CRC half the time, or any length): the compiled
     ``decode_values`` gives the reference's values bit for bit, or raises its error."""
     codec = ALL7.codecs[frame_id]
     kind = data.draw(st.sampled_from(["valid", "random", "any_length"]))
@@ -424,8 +414,8 @@ def test_compiled_decoder_is_the_reference_decoder(frame_id, data):
                 payload[1] = c >> 8
         payload = bytes(payload)
     given = (payload, bytearray(payload), memoryview(payload), list(payload))  # (a list: the reference's way)
-    for p, decode in ((p, d) for p in given for d in _decoders(codec)):
-        got, want = _outcome(decode, p), _outcome(codec._decode_checked, p)
+    for p in given:
+        got, want = _outcome(codec.decode_values, p), _outcome(codec._decode_checked, p)
         assert got[0] == want[0]
         if got[0] == "ok":
             assert [repr(v) for v in got[1]] == [repr(v) for v in want[1]]  # bits, -0.0 included
@@ -457,8 +447,8 @@ BO_ 101 ODD16: 16 A
 @settings(max_examples=200, deadline=None)
 @given(which=st.sampled_from([100, 101]), data=st.data())
 def test_compiled_decoder_of_unaligned_and_odd_signals_is_the_reference(which, data):
-    """The generated decoder's other ways (bits from the whole payload, signed nibbles, negative
-    scales) against the reference decoder and cantools, on frames with a valid CRC."""
+    """The compiled decoder on layouts the DBC does not have (bits across bytes, signed nibbles,
+    negative scales) against the reference decoder and cantools, on frames with a valid CRC."""
     import cantools
 
     from drivers.codec import FrameCodec
@@ -472,8 +462,8 @@ def test_compiled_decoder_of_unaligned_and_odd_signals_is_the_reference(which, d
         payload[1] = c >> 8
     assert codec.c_decoder is not None  # (the compiled codec takes these layouts too)
     want = codec._decode_checked(bytes(payload))
-    for decode in _decoders(codec):
-        assert [repr(v) for v in decode(bytes(payload))] == [repr(v) for v in want]  # bits, -0.0 included
+    got = codec.decode_values(bytes(payload))
+    assert [repr(v) for v in got] == [repr(v) for v in want]  # bits, -0.0 included
     ref = msg.decode(bytes(payload), decode_choices=False, scaling=True)
     assert [ref[n] for n in codec.names] == want
 
@@ -485,7 +475,7 @@ _ODD_VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integ
 @settings(max_examples=300, deadline=None)
 @given(frame_id=st.sampled_from(sorted(ALL7.codecs)), counter=st.integers(0, 40), data=st.data())
 def test_compiled_encoder_is_the_reference_encoder(frame_id, counter, data):
-    """In range, out of range, NaN, inf, not numbers, the wrong count: the generated
+    """In range, out of range, NaN, inf, not numbers, the wrong count: the compiled
     ``encode_seq`` gives the reference's bytes, or raises its error with its message."""
     codec = ALL7.codecs[frame_id]
     n = len(codec.payload_names)
@@ -497,16 +487,16 @@ def test_compiled_encoder_is_the_reference_encoder(frame_id, counter, data):
     else:
         values = data.draw(st.lists(st.floats(-1, 1), min_size=0, max_size=n + 2).filter(lambda v: len(v) != n))
     for vs in (values, tuple(values)):
-        for encode in _encoders(codec):
-            assert _outcome(encode, counter, vs) == _outcome(codec._encode_checked, counter, vs)
+        assert _outcome(codec.encode_seq, counter, vs) == _outcome(codec._encode_checked, counter, vs)
 
 
 @settings(max_examples=200, deadline=None)
 @given(which=st.sampled_from([100, 101]), counter=st.integers(-3, 40), data=st.data())
 def test_compiled_encoder_of_unaligned_and_odd_signals_is_the_reference(which, counter, data):
-    """Both encoders on the odd layouts (unaligned, signed nibbles, negative and integer scales,
-    a 40-bit signal, CRC-16) against the reference: in range, odd values (NaN, inf, ints far
-    out, not numbers), numpy scalars (the compiled one hands those to the reference)."""
+    """The compiled encoder on the odd layouts (unaligned, signed nibbles, negative and integer
+    scales, a 40-bit signal, CRC-16) against the reference, and the reference against cantools
+    where it encodes: in range, odd values (NaN, inf, ints far out, not numbers), numpy scalars
+    (the compiled one hands those to the reference)."""
     import cantools
 
     from drivers.codec import FrameCodec
@@ -521,21 +511,19 @@ def test_compiled_encoder_of_unaligned_and_odd_signals_is_the_reference(which, c
         values = list(data.draw(_ranges_strategy(codec)))
         if kind == "numpy":
             values = [np.float64(v) if i % 2 else np.int64(round(v)) for i, v in enumerate(values)]
-    for encode in _encoders(codec):
-        assert _outcome(encode, counter, values) == _outcome(codec._encode_checked, counter, values)
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.sampled_from([2, 3, 4, 5, 6, 7, 8]), st.integers(0, 0x7FF), st.binary(min_size=8, max_size=8))
-def test_crc8_from_the_payload_as_one_integer_is_the_frames_crc(length, frame_id, payload):
-    """FrameCodec._crc8_of_raw (the encoders' CRC: the XOR of two-byte shares, the CRC being
-    linear) gives drivers.e2e.frame_crc for every length of a classic frame."""
-    from drivers.codec import FrameCodec
-    from drivers.e2e import crc8_init_for
-
-    codec = FrameCodec.__new__(FrameCodec)  # only what _crc8_of_raw reads
-    codec.crc_bytes, codec.length, codec._crc_init = 1, length, crc8_init_for(frame_id)
-    ns: dict = {}
-    expr = codec._crc8_of_raw("raw", ns)
-    data = b"\x00" + payload[:length - 1]
-    assert eval(expr, ns, {"raw": int.from_bytes(data, "little")}) == frame_crc(frame_id, data)
+    msg = cantools.database.load_string(_ODD_DBC, database_format="dbc").get_message_by_frame_id(which)
+    want = _outcome(codec._encode_checked, counter, values)
+    assert _outcome(codec.encode_seq, counter, values) == want
+    if want[0] == "ok":
+        plain = [v.item() if isinstance(v, np.generic) else v for v in values]  # (cantools takes no numpy)
+        try:
+            ref = bytearray(msg.encode({**dict(zip(codec.payload_names, plain)), "CRC": 0, "Counter": counter % 16},
+                                       scaling=True, padding=False, strict=False))
+        except OverflowError:  # Nib's DBC range is wider than its 3 bits: cantools refuses, the codec wraps
+            ref = None
+        if ref is not None:
+            crc = codec.crc(ref)
+            ref[0] = crc & 0xFF
+            if codec.crc_bytes == 2:
+                ref[1] = crc >> 8
+            assert want[1] == bytes(ref)
