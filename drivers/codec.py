@@ -25,12 +25,11 @@ hold compiled, reference and cantools to each other on the DBC's frames and on o
 """
 from __future__ import annotations
 
-import binascii
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from drivers.e2e import _TABLE, crc8_init_for, crc16_init_for
+from drivers.e2e import CRC8_TABLE, CRC16_TABLE, crc8_init_for, crc8_sae_j1850, crc16_ccitt_false, crc16_init_for
 from hil.errors import CrcError, EncodeRangeError, FrameLengthError, ProtocolError
 
 try:  # drivers/_frames.c, built by the install; without it, the reference (the same results, slower)
@@ -38,9 +37,6 @@ try:  # drivers/_frames.c, built by the install; without it, the reference (the 
 except ImportError:  # pragma: no cover - the tests require it built (test_the_frame_codecs_are_compiled)
     _frames = None
 FRAMES_COMPILED = _frames is not None
-# The CRC tables the compiled codecs take (drivers.e2e's, and crc_hqx's as little-endian u16).
-_CRC8_TABLE = bytes(_TABLE)
-_CRC16_TABLE = b"".join(binascii.crc_hqx(bytes((b,)), 0).to_bytes(2, "little") for b in range(256))
 
 
 def generate(name: str, args: str, body: list[str], ns: dict, filename: str):
@@ -117,8 +113,8 @@ class FrameCodec:
         if FRAMES_COMPILED:
             try:
                 self.c_decoder = self._compiled_decoder(self._decode_checked)
-                self.c_encoder = _frames.Encoder(self.length, self.crc_bytes, self._crc_init, _CRC8_TABLE,
-                                                 _CRC16_TABLE, self._counter_shift, self._enc, self._encode_checked)
+                self.c_encoder = _frames.Encoder(self.length, self.crc_bytes, self._crc_init, CRC8_TABLE,
+                                                 CRC16_TABLE, self._counter_shift, self._enc, self._encode_checked)
             except ValueError:  # a layout past the compiled codec's limits (drivers/_frames.c): the reference
                 self.c_decoder = self.c_encoder = None
             else:
@@ -140,14 +136,11 @@ class FrameCodec:
 
     # --- CRC -------------------------------------------------------------------------------------
     def crc(self, data: bytes | bytearray) -> int:
-        """The E2E CRC this frame's CRC field must hold (module :mod:`drivers.e2e`)."""
+        """The E2E CRC this frame's CRC field must hold (module :mod:`drivers.e2e`; the data ID's
+        share is the cached register ``_crc_init``)."""
         if self.crc_bytes == 1:
-            c = self._crc_init
-            t = _TABLE
-            for b in data[1:]:
-                c = t[c ^ b]
-            return c ^ 0xFF
-        return binascii.crc_hqx(data[2:], self._crc_init)
+            return crc8_sae_j1850(data[1:], self._crc_init)
+        return crc16_ccitt_false(data[2:], self._crc_init)
 
     # --- decode ----------------------------------------------------------------------------------
     def check(self, data: bytes | bytearray) -> int:
@@ -221,7 +214,7 @@ class FrameCodec:
     def _compiled_decoder(self, fail):
         """drivers/_frames.c's decoder of this message (its _dec tuples and the E2E CRC tables);
         ``fail(data)`` answers a frame of the wrong length or CRC. ValueError: a layout past its limits."""
-        return _frames.Decoder(self.length, self.crc_bytes, self._crc_init, _CRC8_TABLE, _CRC16_TABLE, self._dec,
+        return _frames.Decoder(self.length, self.crc_bytes, self._crc_init, CRC8_TABLE, CRC16_TABLE, self._dec,
                                fail)
 
     def decoder_or_none(self):

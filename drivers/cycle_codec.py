@@ -18,8 +18,8 @@ received frame is classified:
 
 A frame that is not OK is rejected whole: it is decoded into locals and nothing is applied. An
 expected frame with no OK copy by :meth:`ReplyCollector.finish` is ``MISSING``. Without a SYNC
-counter (``start_cycle(None)``) the sequence rule of :class:`~drivers.e2e.E2EChecker` is used
-(a step of 1..max_delta). Heartbeats have their own counters and always use that rule.
+counter (``start_cycle(None)``) the step rule alone is used (a step of 1..max_delta). Heartbeats
+have their own counters and always use that rule. The rule is :func:`drivers.e2e.classify`.
 
 The F/T sample of a cycle is applied only when both halves of the same sample counter are OK
 (never mixed across samples) and the sensor did not flag it as a fault.
@@ -34,7 +34,7 @@ import numpy as np
 
 from drivers.bus import Frame
 from drivers.codec import FRAMES_COMPILED, _frames, generate
-from drivers.e2e import COUNTER_MODULO, E2EStatus
+from drivers.e2e import COUNTER_MODULO, E2EStatus, check_max_delta, classify
 from drivers.protocol import (
     ID_FT_FD,
     ID_FT_FORCE,
@@ -76,8 +76,9 @@ def _counter_check_source(fid: int, slot: int, counter: str, kind: str, sample: 
     """Source lines of a generated feed: the end-to-end counter check of frame ``fid`` (whose
     counter and count are at ``slot``), rejecting as ``kind``; then the counter kept and the
     frame counted. A sample frame's first copy with this cycle's SYNC counter is accepted at
-    once; any other frame (a repeat, another counter, a cycle without a SYNC counter) gets the
-    general path's verdict (_classify). ``sample`` False (a heartbeat, whose counter is its own,
+    once (drivers.e2e.classify's OK for it, without the call: every reply of every cycle takes
+    this branch); any other frame (a repeat, another counter, a cycle without a SYNC counter)
+    gets classify's verdict (_classify). ``sample`` False (a heartbeat, whose counter is its own,
     never the SYNC's): always _classify's sequence rule."""
     if sample:
         check = [f"    if counter != col._expect or counter == _last[{slot}]:",
@@ -268,10 +269,8 @@ class ReplyCollector:
         copy) until the next frame is fed. Their contents at the call are the held sample.
         Accepted values are stored through memoryviews of them (``_qv``...): a float stored
         into a memoryview costs half what numpy's item assignment does."""
-        if not 1 <= max_delta < COUNTER_MODULO:
-            raise ValueError(f"max_delta must be in 1..{COUNTER_MODULO - 1}, got {max_delta}")
         self.codec = codec
-        self.max_delta = max_delta
+        self.max_delta = check_max_delta(max_delta)
         p = codec.protocol
         n = self.n = codec.n_joints
         if out is None:
@@ -389,14 +388,9 @@ class ReplyCollector:
         return self._got >= self._expected_ids
 
     def _classify(self, slot: int, counter: int, sample: bool) -> E2EStatus:
-        last = self._last[slot]
-        if counter == last:
-            return REPEATED
-        if sample and self._expect is not None:
-            return OK if counter == self._expect else WRONG_SEQUENCE
-        if last is None:
-            return OK
-        return OK if (counter - last) % COUNTER_MODULO <= self.max_delta else WRONG_SEQUENCE
+        """drivers.e2e.classify for the ID at ``slot``; a heartbeat (``sample`` False) has its own
+        counter, never the SYNC's."""
+        return classify(self._last[slot], counter, self._expect if sample else None, self.max_delta)
 
     @property
     def feeds(self) -> dict:

@@ -36,7 +36,9 @@ _TABLE = _make_table()
 
 
 def crc8_sae_j1850(data: bytes | bytearray, init: int = 0xFF) -> int:
-    """CRC-8 SAE J1850 of ``data``. Check value: crc8_sae_j1850(b"123456789") == 0x4B."""
+    """CRC-8 SAE J1850 of ``data``, from the register ``init``. Check value:
+    crc8_sae_j1850(b"123456789") == 0x4B. The one CRC-8 in Python: every other is made from it
+    (drivers/_frames.c has its own, from this module's table, and the tests hold it to this)."""
     crc = init
     table = _TABLE
     for b in data:
@@ -44,15 +46,14 @@ def crc8_sae_j1850(data: bytes | bytearray, init: int = 0xFF) -> int:
     return crc ^ 0xFF
 
 
+def crc8_init_for(data_id: int) -> int:
+    """The CRC-8 register after the data ID: a constant per frame ID, cached by the codecs."""
+    return crc8_sae_j1850((data_id & 0xFF, (data_id >> 8) & 0xFF)) ^ 0xFF
+
+
 def frame_crc(data_id: int, payload: bytes | bytearray) -> int:
     """The E2E CRC of a frame: over the data ID (2 bytes LE) and payload bytes 1..n-1."""
-    crc = 0xFF
-    table = _TABLE
-    crc = table[crc ^ (data_id & 0xFF)]
-    crc = table[crc ^ ((data_id >> 8) & 0xFF)]
-    for b in payload[1:]:
-        crc = table[crc ^ b]
-    return crc ^ 0xFF
+    return crc8_sae_j1850(payload[1:], crc8_init_for(data_id))
 
 
 def crc16_ccitt_false(data: bytes | bytearray, init: int = 0xFFFF) -> int:
@@ -62,19 +63,18 @@ def crc16_ccitt_false(data: bytes | bytearray, init: int = 0xFFFF) -> int:
 
 def frame_crc16(data_id: int, payload: bytes | bytearray) -> int:
     """The E2E CRC of a CAN FD frame: over the data ID (2 bytes LE) and payload bytes 2..n-1."""
-    crc = binascii.crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), 0xFFFF)
-    return binascii.crc_hqx(memoryview(payload)[2:], crc)
-
-
-def crc8_init_for(data_id: int) -> int:
-    """The CRC-8 register after the data ID: a constant per frame ID, cached by the codecs."""
-    crc = _TABLE[0xFF ^ (data_id & 0xFF)]
-    return _TABLE[crc ^ ((data_id >> 8) & 0xFF)]
+    return crc16_ccitt_false(memoryview(payload)[2:], crc16_init_for(data_id))
 
 
 def crc16_init_for(data_id: int) -> int:
     """The CRC-16 register after the data ID (see :func:`crc8_init_for`)."""
-    return binascii.crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), 0xFFFF)
+    return crc16_ccitt_false(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)))
+
+
+# The tables drivers/_frames.c computes both CRCs with: this module's CRC-8 table, and the
+# CRC-16/CCITT-FALSE of every byte value as little-endian u16 (crc_hqx's).
+CRC8_TABLE = bytes(_TABLE)
+CRC16_TABLE = b"".join(crc16_ccitt_false(bytes((b,)), 0).to_bytes(2, "little") for b in range(256))
 
 
 class E2EStatus(enum.Enum):
@@ -92,37 +92,49 @@ class E2EStatus(enum.Enum):
 
 
 COUNTER_MODULO = 16
+_OK, _REPEATED, _WRONG_SEQUENCE = E2EStatus.OK, E2EStatus.REPEATED, E2EStatus.WRONG_SEQUENCE
+
+
+def check_max_delta(max_delta: int) -> int:
+    """``max_delta`` if it is a usable counter step limit, else ValueError naming the range."""
+    if not 1 <= max_delta < COUNTER_MODULO:
+        raise ValueError(f"max_delta must be in 1..{COUNTER_MODULO - 1}, got {max_delta}")
+    return max_delta
+
+
+def classify(last: int | None, counter: int, expect: int | None, max_delta: int) -> E2EStatus:
+    """The sequence rule: the verdict on a frame whose CRC is good, from its counter.
+
+    last: the last accepted counter of its ID (None: none yet). expect: the counter this cycle's
+    replies must carry (the SYNC's), or None for the step rule alone. The same counter as
+    ``last`` (mod 16) is REPEATED (a duplicate, or a counter that froze); with ``expect``, any
+    other counter than it is WRONG_SEQUENCE (late, reordered, stale); without, the first frame
+    of an ID is OK and a step of 1..max_delta is OK (max_delta - 1 frames may have been lost),
+    anything else WRONG_SEQUENCE. The caller moves ``last`` only on OK, so one bad frame does not
+    make the next good one look out of sequence.
+    """
+    if last is None:
+        if expect is None:
+            return _OK
+    elif (counter - last) % COUNTER_MODULO == 0:
+        return _REPEATED
+    if expect is not None:
+        return _OK if counter == expect else _WRONG_SEQUENCE
+    return _OK if (counter - last) % COUNTER_MODULO <= max_delta else _WRONG_SEQUENCE
 
 
 class E2EChecker:
-    """Counter supervision per frame ID, and counts of every verdict per ID.
-
-    A counter step of 1..max_delta is accepted (max_delta − 1 frames may have been lost); 0 is a
-    repeat; anything else is a wrong sequence. The first frame of an ID is accepted and sets the
-    reference. A rejected frame does not move the reference, so one bad frame does not make the
-    next good one look out of sequence.
-    """
+    """Counter supervision per frame ID (:func:`classify` without a SYNC counter), and counts of
+    every verdict per ID."""
 
     def __init__(self, max_delta: int = 2):
-        if not 1 <= max_delta < COUNTER_MODULO:
-            raise ValueError(f"max_delta must be in 1..{COUNTER_MODULO - 1}, got {max_delta}")
-        self.max_delta = max_delta
+        self.max_delta = check_max_delta(max_delta)
         self._last: dict[int, int] = {}
         self.counts: Counter[tuple[int, E2EStatus]] = Counter()
 
     def check(self, frame_id: int, counter: int) -> E2EStatus:
-        last = self._last.get(frame_id)
-        if last is None:
-            status = E2EStatus.OK
-        else:
-            delta = (counter - last) % COUNTER_MODULO
-            if delta == 0:
-                status = E2EStatus.REPEATED
-            elif delta <= self.max_delta:
-                status = E2EStatus.OK
-            else:
-                status = E2EStatus.WRONG_SEQUENCE
-        if status is E2EStatus.OK:
+        status = classify(self._last.get(frame_id), counter, None, self.max_delta)
+        if status is _OK:
             self._last[frame_id] = counter
         self.counts[(frame_id, status)] += 1
         return status

@@ -149,8 +149,51 @@ def test_e2e_checker_classifies_every_case():
     assert e.counts[(fid, E2EStatus.REPEATED)] == 1
     assert e.counts[(fid, E2EStatus.WRONG_SEQUENCE)] == 1
     assert e.rejected() == 2
-    with pytest.raises(ValueError, match="max_delta"):
+    with pytest.raises(ValueError, match=r"max_delta must be in 1\.\.15, got 0"):
         E2EChecker(max_delta=0)
+
+
+def test_the_sequence_rule_in_every_case():
+    """drivers.e2e.classify (E2EChecker's and the reply collector's rule) over every last
+    counter (or none), counter, SYNC counter (or none) and max_delta, against its statement."""
+    from drivers.e2e import classify
+
+    for max_delta in range(1, 16):
+        for last in (None, *range(16)):
+            for counter in range(16):
+                for expect in (None, *range(16)):
+                    if last == counter:
+                        want = E2EStatus.REPEATED
+                    elif expect is not None:
+                        want = E2EStatus.OK if counter == expect else E2EStatus.WRONG_SEQUENCE
+                    elif last is None or 1 <= (counter - last) % 16 <= max_delta:
+                        want = E2EStatus.OK
+                    else:
+                        want = E2EStatus.WRONG_SEQUENCE
+                    assert classify(last, counter, expect, max_delta) is want, (last, counter, expect, max_delta)
+    assert classify(1, 17, None, 2) is E2EStatus.REPEATED  # a counter past 15 is taken mod 16
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 64), st.integers(0, 0x7FF), st.binary(min_size=64, max_size=64))
+def test_every_frame_crc_is_the_one_crc_over_the_data_id_and_payload(length, frame_id, payload):
+    """FrameCodec.crc, frame_crc / frame_crc16 and the codecs' cached data-ID registers are the
+    CRC-8 (frames of <= 8 bytes) or CRC-16 (longer) of the data ID (2 bytes LE) and the payload
+    after the CRC field, computed in one go."""
+    from drivers.codec import FrameCodec
+    from drivers.e2e import crc8_init_for, crc16_init_for
+
+    data = payload[:length]
+    data_id = bytes((frame_id & 0xFF, frame_id >> 8))
+    codec = FrameCodec.__new__(FrameCodec)  # only what crc reads
+    if length <= 8:
+        codec.crc_bytes, codec._crc_init = 1, crc8_init_for(frame_id)
+        want = crc8_sae_j1850(data_id + data[1:])
+        assert codec.crc(data) == frame_crc(frame_id, data) == want
+    else:
+        codec.crc_bytes, codec._crc_init = 2, crc16_init_for(frame_id)
+        want = _crc16_bitwise(data_id + data[2:])
+        assert codec.crc(data) == frame_crc16(frame_id, data) == want
 
 
 # --- CAN FD frames, the fast codec against cantools, every decoder ---------------------------------
@@ -368,9 +411,9 @@ def test_the_compiled_codecs_refuse_what_they_cannot_take():
     """A layout past drivers/_frames.c's limits is refused when built (FrameCodec then keeps the
     reference), and an object made without its __init__ refuses to work; neither crashes."""
     from drivers import _frames
-    from drivers.codec import _CRC8_TABLE, _CRC16_TABLE
+    from drivers.e2e import CRC8_TABLE, CRC16_TABLE
 
-    tables = (_CRC8_TABLE, _CRC16_TABLE)
+    tables = (CRC8_TABLE, CRC16_TABLE)
     ok = (0, 255, 0, 1.0, 0, True)
     for length, crc_bytes, signals, what in ((65, 1, (ok,), "1-64 bytes"), (8, 3, (ok,), "1-64 bytes"),
                                              (8, 1, ((60, 255, 0, 1.0, 0, True),), "inside the frame"),
