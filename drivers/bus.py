@@ -6,10 +6,15 @@
   socketcan, error frames still arrive (they have their own kernel filter).
 - :class:`BusHealth` turns error frames into a bus state. python-can's socketcan bus always
   reports ``BusState.ACTIVE``; the kernel's error frames (``linux/can/error.h``) say more.
+- :class:`FastBus` is what the loop, the sim target and :class:`SafeSender` call on a bus:
+  python-can's ``recv``/``send`` plus ``recv_nowait``, ``drain`` and ``send_many``. Every bus
+  :func:`open_bus` returns has them; :func:`fast_bus` gives any other python-can bus them.
 - :class:`SafeSender` wraps ``bus.send``: a full TX queue (``ENOBUFS``, or python-can's
   "Transmit buffer full"), a bus that went down, or any other send failure is counted and
   reported, never raised into the loop. ``tripped`` says when failures have lasted long enough
-  for the loop to treat the bus as lost.
+  for the loop to treat the bus as lost. With ``allowed_ids`` (the controller's: SYNC, its
+  torque frames, NMT) it refuses and counts any other frame, so nothing reaches the drives
+  around the safety stage (opendbc's ``safety_tx_hook``).
 """
 from __future__ import annotations
 
@@ -19,7 +24,7 @@ import select
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Iterable, NamedTuple
+from typing import Collection, Iterable, NamedTuple, Protocol, Sequence, runtime_checkable
 
 import can
 from can.interfaces.socketcan.constants import (
@@ -31,10 +36,80 @@ from can.interfaces.socketcan.constants import (
     CANFD_MTU,
 )
 from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame, capture_message, dissect_can_frame
+from can.interfaces.virtual import VirtualBus
 
 from hil.errors import BusError
 
 SUPPORTED_INTERFACES = ("inproc", "virtual", "socketcan")
+# What a send can raise on python-can's buses (a full queue, a bus that went down, a closed one).
+SEND_ERRORS = (can.CanError, OSError, ValueError)
+
+
+@runtime_checkable
+class FastBus(Protocol):
+    """The bus the loop, the sim target and :class:`SafeSender` use: python-can's ``recv`` and
+    ``send``, and the three below, which the in-process and SocketCAN buses implement with fewer
+    calls than python-can's machinery (:func:`fast_bus` for any other bus)."""
+
+    def recv(self, timeout: float | None = None) -> can.Message | None: ...
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None: ...
+
+    def recv_nowait(self) -> can.Message | None:
+        """The next waiting frame that passes the filters, or None: never waits."""
+
+    def drain(self) -> list[can.Message]:
+        """Every waiting frame, oldest first (filters apply): recv_nowait until None."""
+
+    def send_many(self, msgs: Sequence[can.Message]) -> list[BaseException | None] | None:
+        """Send every message in order, without waiting; a failure does not stop the rest.
+        None: all were handed to the bus; else, per message, the error its send raised (one of
+        ``SEND_ERRORS``) or None where it went."""
+
+
+class FastMethods:
+    """FastBus's ``recv_nowait``, ``drain`` and ``send_many`` from a python-can bus's ``recv``
+    and ``send``: mixed into the buses of :func:`open_bus` that have no faster ones."""
+
+    def recv_nowait(self) -> can.Message | None:
+        return self.recv(timeout=0.0)
+
+    def drain(self) -> list[can.Message]:
+        return list(iter(self.recv_nowait, None))
+
+    def send_many(self, msgs: Sequence[can.Message]) -> list[BaseException | None] | None:
+        errors = None
+        send = self.send
+        for i, msg in enumerate(msgs):
+            try:
+                send(msg, timeout=0.0)
+            except SEND_ERRORS as exc:
+                if errors is None:
+                    errors = [None] * len(msgs)
+                errors[i] = exc
+        return errors
+
+
+class LeanVirtualBus(FastMethods, VirtualBus):
+    """python-can's ``virtual`` bus as a :class:`FastBus`."""
+
+
+class _FastBusAdapter(FastMethods):
+    """A python-can bus that was not opened by :func:`open_bus` (a test's ``can.Bus``), with
+    FastBus's methods; everything else is the bus's own."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.recv, self.send = bus.recv, bus.send
+
+    def __getattr__(self, name: str):
+        return getattr(self.bus, name)
+
+
+def fast_bus(bus: can.BusABC) -> FastBus:
+    """``bus`` itself when it is a :class:`FastBus` (every bus :func:`open_bus` returns), else
+    ``bus`` with FastBus's methods made from its ``recv`` and ``send``."""
+    return bus if isinstance(bus, FastBus) else _FastBusAdapter(bus)
 
 
 @dataclass(frozen=True)
@@ -66,7 +141,7 @@ def _filters(ids: Iterable[int]) -> list[dict] | None:
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids] or None
 
 
-def open_bus(spec: BusSpec) -> can.BusABC:
+def open_bus(spec: BusSpec) -> FastBus:
     """Open the bus; with ``receive_ids`` set, the kernel (or python-can) filters to those IDs.
 
     ``udp_multicast`` and every other interface are refused: they may send traffic off this host.
@@ -85,9 +160,8 @@ def open_bus(spec: BusSpec) -> can.BusABC:
             return LeanSocketcanBus(channel=spec.channel, can_filters=filters, fd=spec.fd,
                                     ignore_rx_error_frames=not spec.receive_error_frames,
                                     receive_timestamps=spec.receive_timestamps)
-        return can.Bus(interface=spec.interface, channel=spec.channel, can_filters=filters,
-                       receive_own_messages=False,
-                       protocol=can.CanProtocol.CAN_FD if spec.fd else can.CanProtocol.CAN_20)
+        return LeanVirtualBus(channel=spec.channel, can_filters=filters, receive_own_messages=False,
+                              protocol=can.CanProtocol.CAN_FD if spec.fd else can.CanProtocol.CAN_20)
     except (OSError, can.CanError, ValueError) as exc:
         raise BusError(f"cannot open {spec.interface} bus {spec.channel!r}: {exc}") from exc
 
@@ -95,8 +169,9 @@ def open_bus(spec: BusSpec) -> can.BusABC:
 _AGAIN = {errno.EAGAIN, errno.EWOULDBLOCK}
 
 
-class LeanSocketcanBus(SocketcanBus):
-    """python-can's SocketCAN bus with one system call per frame, and ``recv_nowait``.
+class LeanSocketcanBus(FastMethods, SocketcanBus):
+    """python-can's SocketCAN bus with one system call per frame, and ``recv_nowait`` (a
+    :class:`FastBus`).
 
     python-can's ``recv`` costs per frame a ``select``, a ``recvmsg`` and two clock reads,
     and its ``send`` a clock read, a ``select`` and the ``send``. On a normal kernel each is
@@ -337,7 +412,8 @@ if _frames is not None:
 # --- sending that never raises ------------------------------------------------------------------
 class TxStats(NamedTuple):
     """Counts of :class:`SafeSender`. queue_full: ENOBUFS or a full TX buffer; bus_down: the
-    interface is down or gone; other: any other send failure."""
+    interface is down or gone; other: any other send failure; refused: frames outside the
+    sender's allow-list, never handed to the bus (not failures: they do not trip it)."""
 
     sent: int
     failed: int
@@ -346,6 +422,7 @@ class TxStats(NamedTuple):
     other: int
     consecutive_failures: int
     last_error: str
+    refused: int
 
 
 _DOWN = {errno.ENETDOWN, errno.ENXIO, errno.ENODEV, errno.EBADF}
@@ -369,21 +446,26 @@ class SafeSender:
 
     trip_after: this many failed sends in a row set ``tripped`` (the loop's cue to stop: a bus
     whose queue stays full carries no torque commands). A successful send clears the run.
+    allowed_ids: the only frame IDs this sender puts on the bus (None: any); a frame of another
+    ID is refused, counted in ``refused`` (its ID in ``last_refused_id``) and reported as not
+    sent, never raised.
     """
 
-    def __init__(self, bus: can.BusABC, trip_after: int = 10):
+    def __init__(self, bus: can.BusABC, trip_after: int = 10, allowed_ids: Collection[int] | None = None):
         if trip_after < 1:
             raise ValueError(f"trip_after must be >= 1, got {trip_after}")
         self.bus = bus
-        # A bus that sends a whole batch or nothing (the in-process bus): send_many in one call.
-        self._send_many = getattr(bus, "send_many", None)
+        self._send_many = fast_bus(bus).send_many
         self.trip_after = trip_after
+        self.allowed_ids = None if allowed_ids is None else frozenset(allowed_ids)
         self.sent = 0
         self.queue_full = 0
         self.bus_down = 0
         self.other = 0
         self.consecutive_failures = 0
         self.last_error = ""
+        self.refused = 0
+        self.last_refused_id: int | None = None
 
     @property
     def failed(self) -> int:
@@ -393,44 +475,68 @@ class SafeSender:
     def tripped(self) -> bool:
         return self.consecutive_failures >= self.trip_after
 
+    def _failure(self, exc: BaseException) -> bool:
+        """Count a failed send by its cause; False (not sent)."""
+        code = _errno_of(exc)
+        if code == errno.ENOBUFS or code == errno.EAGAIN or "buffer full" in str(exc).lower():
+            self.queue_full += 1
+        elif code in _DOWN:
+            self.bus_down += 1
+        else:
+            self.other += 1
+        self.consecutive_failures += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        return False
+
+    def _refuse(self, msg: can.Message) -> bool:
+        self.refused += 1
+        self.last_refused_id = msg.arbitration_id
+        return False
+
     def send(self, msg: can.Message) -> bool:
-        """Send ``msg``; True if it was handed to the bus. Never raises for a send failure."""
+        """Send ``msg``; True if it was handed to the bus. Never raises for a send failure or a
+        refused frame."""
+        if self.allowed_ids is not None and msg.arbitration_id not in self.allowed_ids:
+            return self._refuse(msg)
         try:
             self.bus.send(msg, timeout=0.0)
-        except (can.CanError, OSError, ValueError) as exc:
-            code = _errno_of(exc)
-            if code == errno.ENOBUFS or code == errno.EAGAIN or "buffer full" in str(exc).lower():
-                self.queue_full += 1
-            elif code in _DOWN:
-                self.bus_down += 1
-            else:
-                self.other += 1
-            self.consecutive_failures += 1
-            self.last_error = f"{type(exc).__name__}: {exc}"
-            return False
+        except SEND_ERRORS as exc:
+            return self._failure(exc)
         self.sent += 1
         self.consecutive_failures = 0
         return True
 
-    def send_many(self, msgs: list) -> list[bool] | None:
-        """Send every message in order (a failure does not stop the rest). Returns None when all
-        were handed to the bus, else one bool per message. On a bus with ``send_many`` (all or
-        nothing, as :class:`~drivers.inproc.InProcessBus`) that is one call for the batch; if it
-        raises, the messages are sent one by one, so each failure is counted as with send()."""
-        many = self._send_many
-        if many is not None:
-            try:
-                many(msgs)
-            except (can.CanError, OSError, ValueError):
-                pass
-            else:
-                self.sent += len(msgs)
-                if msgs:
-                    self.consecutive_failures = 0
-                return None
-        send = self.send
-        oks = [send(m) for m in msgs]
-        return None if all(oks) else oks
+    def send_many(self, msgs: Sequence[can.Message]) -> list[bool] | None:
+        """Send every message in order (a failure or a refused frame does not stop the rest), in
+        one call of the bus's ``send_many``. Returns None when all were handed to the bus, else
+        one bool per message."""
+        allowed = self.allowed_ids
+        if allowed is not None:
+            for msg in msgs:
+                if msg.arbitration_id not in allowed:
+                    return self._send_allowed(msgs)
+        errors = self._send_many(msgs)
+        if errors is None:
+            self.sent += len(msgs)
+            if msgs:
+                self.consecutive_failures = 0
+            return None
+        return [self._counted(e) for e in errors]
+
+    def _counted(self, error: BaseException | None) -> bool:
+        if error is not None:
+            return self._failure(error)
+        self.sent += 1
+        self.consecutive_failures = 0
+        return True
+
+    def _send_allowed(self, msgs: Sequence[can.Message]) -> list[bool]:
+        """send_many for a batch with frames outside the allow-list: those refused, the rest sent."""
+        allowed = self.allowed_ids
+        ok_msgs = [m for m in msgs if m.arbitration_id in allowed]
+        oks = self.send_many(ok_msgs) if ok_msgs else None
+        went = iter(oks if oks is not None else [True] * len(ok_msgs))
+        return [next(went) if m.arbitration_id in allowed else self._refuse(m) for m in msgs]
 
     def send_frame(self, frame_id: int, data: bytes) -> bool:
         """Send one ``(frame_id, data)``; frames longer than 8 bytes go as CAN FD with BRS."""
@@ -445,4 +551,4 @@ class SafeSender:
 
     def stats(self) -> TxStats:
         return TxStats(self.sent, self.failed, self.queue_full, self.bus_down, self.other,
-                       self.consecutive_failures, self.last_error)
+                       self.consecutive_failures, self.last_error, self.refused)

@@ -241,6 +241,12 @@ class CycleCodec:
         return Frame(frame_id, data)
 
     # --- what the loop reads -------------------------------------------------------------------
+    def tx_ids(self) -> frozenset[int]:
+        """Every ID the controller sends: SYNC, its torque commands (one per joint, or the packed
+        FD frame) and NMT. The controller's :class:`~drivers.bus.SafeSender` allow-list."""
+        torque = {ID_TORQUE_FD} if self.fd else {fid for fid, _e, _m in self._tq}
+        return frozenset({ID_SYNC, ID_NMT, *torque})
+
     def expected_reply_ids(self) -> frozenset[int]:
         """The frames that must arrive every cycle after SYNC."""
         return self._expected

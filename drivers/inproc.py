@@ -45,12 +45,13 @@ class InProcessBus(can.BusABC):
                 if peer._waiting:  # Event.set takes a lock (~4 us): only when someone waits
                     peer._event.set()
 
-    def send_many(self, msgs) -> None:
-        """Send a batch: every message, in order, stamped with one clock read, or (on a closed
-        bus) none. What ``send`` does message by message, in one call (the loop sends its
-        torque commands, the embedded target its replies, as one batch each)."""
+    def send_many(self, msgs) -> list[BaseException | None] | None:
+        """Send a batch (drivers.bus.FastBus): every message, in order, stamped with one clock
+        read; None. On a closed bus none is sent, and each gets the error send would raise. What
+        ``send`` does message by message, in one call (the loop sends its torque commands, the
+        embedded target its replies, as one batch each)."""
         if not self._open:
-            raise can.CanOperationError("cannot send on a closed in-process bus")
+            return [can.CanOperationError("cannot send on a closed in-process bus")] * len(msgs)
         t = time.time()
         for msg in msgs:
             msg.timestamp = t
@@ -59,6 +60,7 @@ class InProcessBus(can.BusABC):
                 peer._queue.extend(msgs)
                 if peer._waiting:
                     peer._event.set()
+        return None
 
     def recv_nowait(self) -> can.Message | None:
         """The next waiting frame or None, without python-can's ``recv`` machinery (~1.6 us a

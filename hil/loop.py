@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.bus import BusHealth, BusState, SafeSender, frames_of
+from drivers.bus import BusHealth, BusState, SafeSender, fast_bus, frames_of
 from drivers.codec import generate
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
@@ -221,11 +221,11 @@ class ControlLoop(OperatorMixin):
         self.codec = CycleCodec(protocol, fd=cfg.bus.fd)
         self.collector = self.codec.collector(out=(self._buf.q, self._buf.dq, self._buf.f_int))
         self.tx = TxCounters()
-        self.sender = SafeSender(bus)
-        # The bus's ways to read what is waiting, looked up once (_receive): the in-process bus's
-        # drain (every waiting frame in one call) and recv_nowait, or recv without a wait.
-        self._drain = getattr(bus, "drain", None)
-        self._recv_nowait = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
+        # Only the frames the codec makes for the controller go on the bus (drivers.bus.SafeSender).
+        self.sender = SafeSender(bus, allowed_ids=self.codec.tx_ids())
+        # The bus's ways to read what is waiting, looked up once (_receive).
+        fast = fast_bus(bus)
+        self._drain, self._recv_nowait = fast.drain, fast.recv_nowait
         self.bus_health = BusHealth()
         self.q = np.zeros(n)
         self.dq = np.zeros(n)
@@ -424,14 +424,11 @@ class ControlLoop(OperatorMixin):
     def _receive(self, deadline_ns: int) -> None:
         """Feed replies to the collector: with the embedded target, what it sent in its turn;
         on a real bus, until every reply is in or ``deadline_ns``."""
-        bus, take_all, drain = self.bus, self._take_all, self._drain
-        if self.embedded is not None and drain is not None:
-            take_all(drain())  # the in-process bus: every waiting frame in one call
+        bus, take_all = self.bus, self._take_all
+        if self.embedded is not None:  # the target has had its turn: every reply is in
+            take_all(self._drain())
             return
         nowait = self._recv_nowait
-        if self.embedded is not None:  # one at a time
-            take_all(list(iter(nowait, None)))
-            return
         col = self.collector
         while not col.complete:
             # What has arrived costs one read a frame; the clock is read only to wait.

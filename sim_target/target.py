@@ -36,7 +36,7 @@ import can
 import numpy as np
 
 from control.model import RobotModel
-from drivers.bus import Frame, SafeSender, frames_of
+from drivers.bus import Frame, SafeSender, fast_bus, frames_of
 from drivers.bus_load import frame_time_s
 from drivers.cycle_codec import TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
@@ -172,6 +172,8 @@ class SimTarget:
         self._outbox: collections.deque[tuple[float, can.Message]] = collections.deque()
         self._bus_free_t = 0.0
         self.sender: SafeSender | None = None
+        self._polled: can.BusABC | None = None  # the bus serve() last read, and its recv_nowait
+        self._poll = None
         # (joint, plant time of its last command [s], plant time the watchdog tripped [s])
         self.watchdog_trips: list[tuple[int, float, float]] = []
         self._state_fd = protocol.codec(ID_STATE_FD)
@@ -444,7 +446,9 @@ class SimTarget:
         them; call again (or :meth:`flush`) to release later ones.
         """
         n = 0
-        poll = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
+        if bus is not self._polled:  # (the loop serves one bus every cycle: looked up once)
+            self._polled, self._poll = bus, fast_bus(bus).recv_nowait
+        poll = self._poll
         while True:
             msg = poll()
             if msg is None:

@@ -35,7 +35,7 @@ import cantools.logreader
 import pytest
 from can.interfaces.virtual import VirtualBus
 
-from drivers.bus import BusSpec, Frame, LeanSocketcanBus, SafeSender, frames_of, open_bus
+from drivers.bus import BusSpec, FastBus, Frame, LeanSocketcanBus, SafeSender, frames_of, open_bus
 from drivers.cycle_codec import CycleCodec, ReplyCollector, TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
 from drivers.inproc import InProcessBus
@@ -73,11 +73,11 @@ class Interface:
     """What one interface does where the interfaces differ. Every case runs on every interface
     and asserts the declared behaviour, so a declaration that stops being true fails a case.
 
-    name: ``BusSpec.interface``. bus_class: what ``open_bus`` gives for it.
+    name: ``BusSpec.interface``. bus_class: what ``open_bus`` gives for it (always a
+    :class:`~drivers.bus.FastBus`, with ``recv_nowait``, ``drain`` and ``send_many``).
     classic_bus_gets_fd: a bus opened without ``fd`` still receives CAN FD frames (in process
     every bus gets every frame; a CAN_RAW socket without CAN_RAW_FD_FRAMES never sees one).
     needs_fd_mtu: CAN FD needs the interface's MTU at 72 (vcan0: ``ip link set vcan0 mtu 72``).
-    recv_nowait: the bus has ``recv_nowait`` (else the loop polls with ``recv(timeout=0.0)``).
     shares_frames: a receiver gets the sender's very ``can.Message`` object, not a copy.
     names_rx_channel: received frames carry the bus's channel name (else, being the sender's
     object, the channel the sender gave, ``None`` for the loop's frames).
@@ -90,19 +90,18 @@ class Interface:
     bus_class: type
     classic_bus_gets_fd: bool
     needs_fd_mtu: bool
-    recv_nowait: bool
     shares_frames: bool
     names_rx_channel: bool
     timestamps_optional: bool
     closed_send: str
 
 
-INPROC = Interface("inproc", InProcessBus, classic_bus_gets_fd=True, needs_fd_mtu=False, recv_nowait=True,
+INPROC = Interface("inproc", InProcessBus, classic_bus_gets_fd=True, needs_fd_mtu=False,
                    shares_frames=True, names_rx_channel=False, timestamps_optional=False, closed_send="other")
-VIRTUAL = Interface("virtual", VirtualBus, classic_bus_gets_fd=True, needs_fd_mtu=False, recv_nowait=False,
+VIRTUAL = Interface("virtual", VirtualBus, classic_bus_gets_fd=True, needs_fd_mtu=False,
                     shares_frames=False, names_rx_channel=True, timestamps_optional=False, closed_send="other")
 # A send on a closed socket fails with EBADF, which SafeSender counts as a bus that went away.
-SOCKETCAN = Interface("socketcan", LeanSocketcanBus, classic_bus_gets_fd=False, needs_fd_mtu=True, recv_nowait=True,
+SOCKETCAN = Interface("socketcan", LeanSocketcanBus, classic_bus_gets_fd=False, needs_fd_mtu=True,
                       shares_frames=False, names_rx_channel=True, timestamps_optional=True, closed_send="bus_down")
 INTERFACES = (INPROC, VIRTUAL, SOCKETCAN)
 
@@ -122,7 +121,7 @@ def recv(bus: can.BusABC, what: str) -> can.Message:
 def poll(bus: can.BusABC, what: str) -> can.Message:
     """The next frame as the loop reads a frame it expects: its non-waiting read, again until
     one comes (on vcan0 a frame reaches the socket in the kernel's softirq, after send returns)."""
-    nowait = getattr(bus, "recv_nowait", None) or (lambda: bus.recv(timeout=0.0))
+    nowait = bus.recv_nowait
     deadline = time.monotonic() + RECV_S
     while (msg := nowait()) is None:
         assert time.monotonic() < deadline, f"no frame within {RECV_S} s: expected {what}"
@@ -216,8 +215,7 @@ class BusCases:
     def test_an_empty_bus_gives_none_and_the_loops_poll_gets_only_filtered_frames(self, buses):
         tx = buses()
         rx = buses(receive_ids=(0x123,))
-        assert isinstance(rx, self.IFACE.bus_class)
-        assert hasattr(rx, "recv_nowait") == self.IFACE.recv_nowait
+        assert isinstance(rx, self.IFACE.bus_class) and isinstance(rx, FastBus)
         assert rx.recv(timeout=0.0) is None
         t0 = time.monotonic()
         assert rx.recv(timeout=0.05) is None
@@ -230,8 +228,7 @@ class BusCases:
         # Frames keep their order, so had the filter let 0x124 through it would come first.
         got = poll(rx, "0x123")
         assert (got.arbitration_id, bytes(got.data), got.is_fd) == (0x123, b"\x01\x02\x03", False)
-        nowait = getattr(rx, "recv_nowait", None) or (lambda: rx.recv(timeout=0.0))
-        assert nowait() is None
+        assert rx.recv_nowait() is None and rx.drain() == []
 
     def test_frames_go_both_ways_unchanged_and_never_back_to_their_sender(self, buses, channel):
         a, b = buses(), buses()

@@ -302,6 +302,63 @@ def test_frames_of_makes_the_frames_that_frame_makes(which):
         frames_of([(0x181,)])
 
 
+def test_a_plain_python_can_bus_gets_the_fast_bus_methods():
+    """fast_bus: a bus open_bus did not make (a test's can.Bus) gets recv_nowait, drain and
+    send_many from its recv and send; a FastBus is returned as it is."""
+    from drivers.bus import FastBus, Frame, fast_bus
+    from drivers.inproc import InProcessBus
+
+    ch = f"plain-{uuid.uuid4().hex[:8]}"
+    a = can.Bus(interface="virtual", channel=ch, receive_own_messages=False)
+    b = can.Bus(interface="virtual", channel=ch, receive_own_messages=False)
+    own = InProcessBus(channel=ch)
+    try:
+        assert fast_bus(own) is own and not isinstance(a, FastBus)
+        fa, fb = fast_bus(a), fast_bus(b)
+        assert isinstance(fa, FastBus) and fa.channel_info == a.channel_info  # the rest is the bus's
+        assert fb.recv_nowait() is None and fb.drain() == []
+        msgs = [Frame(0x100 + i, bytes([i])) for i in range(3)]
+        assert fa.send_many(msgs) is None
+        assert [(m.arbitration_id, bytes(m.data)) for m in fb.drain()] == [(0x100, b"\x00"), (0x101, b"\x01"),
+                                                                            (0x102, b"\x02")]
+    finally:
+        for bus in (a, b, own):
+            bus.shutdown()
+    bus = FakeBus([None, OSError(errno.ENOBUFS, "full"), None])
+    errors = fast_bus(bus).send_many([Frame(1, b"a"), Frame(2, b"b"), Frame(3, b"c")])
+    assert [type(e) for e in errors] == [type(None), OSError, type(None)] and len(bus.sent) == 2
+
+
+def test_an_allow_listed_sender_refuses_every_other_frame_and_raises_nothing():
+    """SafeSender(allowed_ids=...): a frame of another ID never reaches the bus, is counted as
+    refused (not a send failure: it does not trip the sender) and is reported as not sent, alone
+    or in a batch, whose allowed frames still go, in order."""
+    from drivers.bus import Frame
+    from drivers.inproc import InProcessBus
+
+    ch = f"allow-{uuid.uuid4().hex[:8]}"
+    a, b = InProcessBus(channel=ch), InProcessBus(channel=ch)
+    try:
+        s = SafeSender(a, trip_after=1, allowed_ids=(0x080, 0x201))
+        assert s.send(Frame(0x181, b"\x01")) is False
+        assert (s.refused, s.last_refused_id, s.sent, s.failed, s.tripped) == (1, 0x181, 0, 0, False)
+        assert b.drain() == []
+        batch = [Frame(0x080, b"\x00"), Frame(0x700, b""), Frame(0x201, b"\x02"), Frame(0x202, b"\x03")]
+        assert s.send_many(batch) == [True, False, True, False]
+        assert [m.arbitration_id for m in b.drain()] == [0x080, 0x201]
+        assert s.send_many([batch[1]]) == [False] and b.drain() == []
+        assert s.send_many([batch[0]]) is None and s.send(batch[2]) is True
+        st = s.stats()
+        assert (st.sent, st.failed, st.refused, st.consecutive_failures) == (4, 0, 4, 0)
+        assert s.last_refused_id == 0x700
+        a.shutdown()  # allowed frames on a closed bus fail (counted), refused ones are refused
+        assert s.send_many(batch[:2]) == [False, False]
+        assert (s.other, s.refused, s.tripped) == (1, 5, True)
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 def test_send_many_sends_a_batch_or_counts_each_failure():
     from drivers.bus import Frame
     from drivers.inproc import InProcessBus
@@ -315,13 +372,13 @@ def test_send_many_sends_a_batch_or_counts_each_failure():
         got = b.drain()
         assert got == msgs and len({m.timestamp for m in got}) == 1 and got[0].timestamp > 0
         assert s.send_many([]) is None and s.sent == 5
-        a.shutdown()  # the batch fails: sent one by one, each failure counted
+        a.shutdown()  # the batch fails: each failure counted
         assert s.send_many(msgs[:3]) == [False] * 3
         assert s.other == 3 and s.sent == 5 and s.consecutive_failures == 3
     finally:
         a.shutdown()
         b.shutdown()
-    # A bus without send_many: one send each; only the failed one is False.
+    # A bus without send_many (drivers.bus.fast_bus gives it one): one send each; only the failed one is False.
     bus = FakeBus([None, OSError(errno.ENOBUFS, "full"), None])
     s = SafeSender(bus)
     assert s.send_many([Frame(1, b"a"), Frame(2, b"b"), Frame(3, b"c")]) == [True, False, True]

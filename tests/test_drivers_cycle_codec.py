@@ -323,6 +323,24 @@ def test_inproc_drain_is_recv_nowait_until_none():
             bus.shutdown()
 
 
+@pytest.mark.parametrize("fd", [False, True])
+def test_the_controllers_tx_ids_are_sync_its_torque_frames_and_nmt(fd):
+    """CycleCodec.tx_ids, the controller sender's allow-list: every frame a cycle, a shutdown and
+    an NMT command put on the bus, and nothing else (no reply, heartbeat or other node's ID)."""
+    from drivers.protocol import ID_NMT
+
+    proto = Protocol(N)
+    codec = CycleCodec(proto, fd=fd)
+    torque = {ID_TORQUE_FD} if fd else {ID_TORQUE + j + 1 for j in range(N)}
+    assert codec.tx_ids() == {ID_SYNC, ID_NMT, *torque}
+    tx = TxCounters()
+    sent = {codec.sync_frame(tx)[0], codec.nmt_frame(NmtCommand.DISABLE, 0, tx)[0]}
+    for mode in (TorqueMode.TORQUE, [TorqueMode.OFF] * N):
+        sent |= {fid for fid, _d in codec.command_frames([0.0] * N, mode, tx)}
+    assert sent == codec.tx_ids()
+    assert not codec.tx_ids() & (set(codec.read_ids()) | set(proto.heartbeat_ids()))
+
+
 def _reference_protocol(n: int) -> Protocol:
     """A Protocol on the reference codecs only: what a machine without drivers/_frames.c runs."""
     import drivers.codec

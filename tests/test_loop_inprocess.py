@@ -4,6 +4,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.cycle_codec import CycleCodec
+from drivers.protocol import Protocol
 from hil.replay import verify
 from hil.service import Service
 from hil.zenoh_io import SetpointPublisher
@@ -38,11 +40,20 @@ def ran(embedded_cfg, tmp_path):
         {"x0": [0.5, 0.35], "K": 400.0, "B": 40.0},
         {"K": [[400.0, 1.0], [0.0, 400.0]]},  # refused: not symmetric
     ], 1.5)
-    return cfg, path, summary, service.writer_counts
+    return cfg, path, summary, service.writer_counts, service.loop.sender
+
+
+def test_the_loops_sender_puts_only_its_own_frames_on_the_bus(ran):
+    """The controller's sender is allow-listed to the codec's frames (SYNC, torque, NMT), and a
+    whole run (start-up, cycles, shutdown) sent nothing it refused."""
+    cfg, *_, sender = ran
+    codec = CycleCodec(Protocol(cfg.robot.n_joints), fd=cfg.bus.fd)
+    assert sender.allowed_ids == codec.tx_ids()
+    assert sender.refused == 0 and sender.sent > 1000
 
 
 def test_every_cycle_is_recorded_once_in_order(ran):
-    cfg, path, summary, counts = ran
+    cfg, path, summary, counts = ran[:4]
     cycles = [r["cycle"] for r in iter_cycles(path)]
     # 1.5 s of 1 ms slots: each ran a cycle or was skipped after a late one (counted).
     assert summary.cycles + summary.skipped_periods in (1500, 1501)
@@ -55,7 +66,7 @@ def test_every_cycle_is_recorded_once_in_order(ran):
 
 
 def test_setpoints_are_recorded_with_their_verdict(ran):
-    cfg, path, summary, _ = ran
+    cfg, path, summary, _ = ran[:4]
     verdicts = [m for _t, m in iter_messages(path, TOPIC_SETPOINT)]
     assert [v["accepted"] for v in verdicts] == [True, False]
     assert "symmetric" in verdicts[1]["error"]
@@ -63,7 +74,7 @@ def test_setpoints_are_recorded_with_their_verdict(ran):
 
 
 def test_end_point_tracks_x0_in_free_space(ran):
-    cfg, path, _, _ = ran
+    cfg, path, _, _ = ran[:4]
     last = list(iter_cycles(path))[-1]
     np.testing.assert_allclose(last["x0"], [0.5, 0.35])
     np.testing.assert_allclose(last["x"], last["x0"], atol=2e-3)  # gravity compensated, at rest
@@ -73,7 +84,7 @@ def test_end_point_tracks_x0_in_free_space(ran):
 def test_can_frames_are_logged_both_ways_and_decode(ran):
     from drivers.protocol import Protocol
 
-    cfg, path, summary, counts = ran
+    cfg, path, summary, counts = ran[:4]
     proto = Protocol(2)
     frames = [m for _t, m in iter_frames(path)]
     assert counts["frames"] == len(frames)
@@ -86,7 +97,7 @@ def test_can_frames_are_logged_both_ways_and_decode(ran):
 
 
 def test_replay_reproduces_torques_bit_exactly(ran):
-    cfg, path, summary, _ = ran
+    cfg, path, summary, _ = ran[:4]
     result = verify(path)
     assert result["cycles"] == summary.cycles
     assert result["max_abs_torque_diff"] == 0.0 and result["bit_exact"]
@@ -97,7 +108,7 @@ def test_replay_reports_the_first_differing_cycle(ran, tmp_path):
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
-    cfg, path, _, _ = ran
+    cfg, path, _, _ = ran[:4]
     out = tmp_path / "tampered.mcap"
     with open(path, "rb") as f_in, open(out, "wb") as f_out:
         reader = make_reader(f_in)
