@@ -1,4 +1,4 @@
-/* The DBC's frame codecs, compiled: drivers.frames_compiled (see drivers/codec.py).
+/* The DBC's frame codecs, compiled: drivers._frames (see drivers/codec.py).
  *
  * Why C: a cycle of the 7-DOF arm encodes seven torque frames and decodes nine replies, and the
  * embedded drive target the other way round. drivers.codec generates Python for each message's
@@ -7,15 +7,15 @@
  * development VMs, and 2-3x that in a running cycle. Here each is one call.
  *
  * Nothing here knows the DBC: each Decoder / Encoder is built from the tuples that
- * drivers.codec.FrameCodec derives from the DBC (cantools) at load, the same ones its generated
- * Python uses, and the CRC tables of drivers.e2e; the tests hold every result to that Python's,
- * value for value and byte for byte. Only the good path is here: a frame of the wrong length or
+ * drivers.codec.FrameCodec derives from the DBC (cantools) at load, the same ones its reference
+ * decoder and encoder use, and the CRC tables of drivers.e2e; the tests hold every result to the
+ * reference's, value for value and byte for byte. Only the good path is here: a frame of the wrong length or
  * CRC goes to the codec's ``fail`` (which raises the typed error), a value out of range, not a
  * number or NaN to its ``slow`` encoder (which raises, or encodes what the good path does not
  * take, such as a numpy integer). No I/O, no lock, no state.
  *
  * Layout limits (a layout past them is refused at construction, and drivers.codec keeps its
- * generated Python): frames of 1-64 bytes, at most 64 signals, each of 1-63 bits inside the
+ * reference): frames of 1-64 bytes, at most 64 signals, each of 1-63 bits inside the
  * frame; decoded physical values are the raw integer (scale 1, offset 0), an integer (integer
  * scale and offset) or raw * scale + offset in double precision (a float scale), exactly as the
  * Python computes them (this file is compiled without contraction of a * b + c into an FMA).
@@ -363,8 +363,9 @@ Encoder_init(Encoder *self, PyObject *args, PyObject *kwds)
     return 0;
 }
 
-/* The raw field of value v for signal s, as the generated Python has it: 1, or 0 where that
- * Python would not take v (out of the DBC range, NaN, not an int or float, too large). */
+/* The raw field of value v for signal s, as the reference encoder computes it: 1, or 0 where
+ * this good path does not take v (out of the DBC range, NaN, not an int or float, too large),
+ * which then goes to the reference (``slow``). */
 static int
 raw_value(const Signal *s, PyObject *v, long long *r)
 {
