@@ -27,8 +27,6 @@ from __future__ import annotations
 
 from typing import Mapping, Sequence
 
-import numpy as np
-
 from drivers.e2e import CRC8_TABLE, CRC16_TABLE, crc8_init_for, crc8_sae_j1850, crc16_ccitt_false, crc16_init_for
 from hil.errors import CrcError, EncodeRangeError, FrameLengthError, ProtocolError
 
