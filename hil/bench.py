@@ -1490,7 +1490,7 @@ def _md_head(r: dict) -> list[str]:
            + ("" if "compiled" not in r else " Compiled parts: the record hand-off (`logs/_handoff.c`) "
               f"{'built' if r['compiled']['record_handoff'] else '**not built** (its Python twin ran)'}, the frame "
               "codecs (`drivers/_frames.c`) "
-              f"{'built' if r['compiled']['frame_codecs'] else '**not built** (generated Python ran)'}.")
+              f"{'built' if r['compiled']['frame_codecs'] else '**not built** (the loop-based reference codec ran)'}.")
            + ("" if tuple(p.get("sections", SECTIONS)) == tuple(SECTIONS) else
               f" Sections run (`--only`): {', '.join(p['sections'])}; only their targets are judged."),
            "", "## Machine", ""]
