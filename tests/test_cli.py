@@ -33,7 +33,7 @@ def test_each_commands_own_help_is_the_one_the_listing_shows():
     """The full parser (every module registered) gives each command the help of HELP, in the
     order of GROUPS: the listing of `hil --help` cannot drift from the commands."""
     full = _subcommands(build_parser())
-    assert list(full) == [name for _module, names in GROUPS for name in names]
+    assert list(full) == [name for _module, _register, names in GROUPS for name in names]
     assert full == HELP
 
 

@@ -9,14 +9,14 @@ import math
 # fit, a figure not measured); 2 bad input: a usage, config or file error named in the message.
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
-# Every command's one-line help, by the group of commands one module registers, in the order
-# `hil --help` lists them. tests/test_cli.py holds each to the help its module gives.
+# (module, its function that registers them, the commands): the groups of commands, in the order
+# `hil --help` lists them. tests/test_cli.py holds each command's HELP to the help its module gives.
 GROUPS = (
-    ("hil.cli.service", ("demo", "run", "send")),
-    ("hil.cli.logs", ("replay", "logs", "identify")),
-    ("sim_target.cli", ("sim",)),
-    ("hil.bench", ("bench",)),
-    ("hil.cli.analyze", ("analyze",)),
+    ("hil.cli.service", "register", ("demo", "run", "send")),
+    ("hil.cli.logs", "register", ("replay", "logs", "identify")),
+    ("sim_target.cli", "register", ("sim",)),
+    ("hil.bench", "register", ("bench",)),
+    ("hil.cli.analyze", "register_command", ("analyze",)),
 )
 HELP = {
     "demo": "run the whole loop on the embedded default: push against a wall",

@@ -13,9 +13,6 @@ import sys
 from hil.cli.common import EXIT_USAGE, GROUPS, HELP
 from hil.errors import HilError
 
-REGISTER = {"hil.cli.analyze": "register_command"}  # the function each group's module registers with
-
-
 def _invoked(argv: list[str]) -> str | None:
     """The sub-command ``argv`` names: its first word that is not an option."""
     return next((a for a in argv if not a.startswith("-")), None)
@@ -27,10 +24,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hil", description="HIL CAN impedance controller (Hogan 1985).")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     command = None if argv is None else _invoked(argv)
-    for module, names in GROUPS:
+    for module, register, names in GROUPS:
         if argv is None or command in names:
-            register = getattr(importlib.import_module(module), REGISTER.get(module, "register"))
-            register(sub)
+            getattr(importlib.import_module(module), register)(sub)
         else:
             for name in names:
                 sub.add_parser(name, help=HELP[name], add_help=False)
