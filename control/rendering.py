@@ -1,0 +1,174 @@
+"""Which stiffness and damping the sampled loop can render (DESIGN.md §11; docs/safety.md).
+
+The law is continuous (Hogan's F = K[X0 − X] + B[V0 − V]), the loop is not: it samples the
+state every T = 1/rate, holds the torque for a period, and the torque of a sample reaches the arm
+up to one period later (a SYNC-driven cycle sends it within the period; an MIT motor's reply
+holds the state from before the previous command). Modelled per direction with the apparent
+mass m along it (Hogan's mobility W = J I⁻¹ J', m = 1/(u' W u)), a force held over each period
+and a delay of one full period, with k = K T²/m and b = B T/m the closed loop's characteristic
+polynomial is
+
+    z³ − 2 z² + (1 + b + k/2) z + (k/2 − b)
+
+and by Jury's test it is stable exactly when
+
+    k > 0   and   (b − k/2)² < b − 3k/2            (so 0 < b < 1, and b > 3k/2 for small gains).
+
+Damping alone: B < m/T. A spring needs damping: B > 3 K T / 2 for small gains (Colgate and
+Schenkel's B > K T / 2 without the delay). A margin g scales the loop gain: (g k, g b) must be
+stable, which covers an arm g times lighter than modelled.
+
+Which mass: the lightest the arm has anywhere in its joint range, per task axis, not the one at
+the current pose. The arm moves while a gain is in force, and a gain accepted at a heavy pose
+would chatter when the arm reached a light one; the joint-range bound needs no re-check as it
+moves. Per axis, the bound is a diagonal D with D ≽ W(q) at every sampled q (a symmetric matrix
+is at most its diagonal of absolute row sums: D − W is diagonally dominant), so along every
+direction the model is at least as light as the arm. Lighter is worse here (the stable region is
+star-shaped about 0 in (k, b)), so D stands for every pose.
+
+For matrices the check is the closed loop itself: the spectral radius of the (3m × 3m) update
+of [X, V, F] with the force of the previous sample, W = g D, for the given K and B.
+
+Pure functions on numpy: no bus, clock or I/O.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.mobility import endpoint_mobility
+from control.model import RobotModel
+
+DELAY_CYCLES = 1  # the torque computed from a sample reaches the arm one period later (module doc)
+
+
+def closed_loop_update(W: np.ndarray, K: np.ndarray, B: np.ndarray, period_s: float,
+                       delay_cycles: int = DELAY_CYCLES) -> np.ndarray:
+    """The cycle-to-cycle update of the sampled impedance loop on a free mass of mobility W.
+
+    State [x, v] (delay 0) or [x, v, F] (delay 1: F is the force being held, computed from the
+    previous sample). The force F = −K x − B v is held over the period: x+ = x + T v + T²/2 W F,
+    v+ = v + T W F."""
+    W, K, B = (np.asarray(a, dtype=float) for a in (W, K, B))
+    n = W.shape[0]
+    T = float(period_s)
+    eye, zero = np.eye(n), np.zeros((n, n))
+    Ad = np.block([[eye, T * eye], [zero, eye]])
+    Bd = np.vstack([0.5 * T * T * W, T * W])
+    C = -np.hstack([K, B])
+    if delay_cycles == 0:
+        return Ad + Bd @ C
+    if delay_cycles == 1:
+        return np.block([[Ad, Bd], [C, zero]])
+    raise ValueError(f"delay_cycles must be 0 or 1, got {delay_cycles}")
+
+
+def spectral_radius(A: np.ndarray) -> float:
+    """Largest |eigenvalue|: the loop is stable when it is below 1."""
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def scalar_stable(k: float, b: float, delay_cycles: int = DELAY_CYCLES) -> bool:
+    """Jury's test on the normalised gains k = K T²/m, b = B T/m (module doc)."""
+    if delay_cycles == 0:  # z² − (2 − k/2 − b) z + (1 − b + k/2)
+        return k > 0 and k / 2 < b < 2
+    return k > 0 and (b - k / 2) ** 2 < b - 1.5 * k
+
+
+def damping_max(mass_kg: float, period_s: float, margin: float, delay_cycles: int = DELAY_CYCLES) -> float:
+    """The largest damping [N s/m] a pure damper renders stably on ``mass_kg`` with the margin."""
+    return (1.0 if delay_cycles else 2.0) * mass_kg / (margin * period_s)
+
+
+def damping_min(stiffness: float, period_s: float, delay_cycles: int = DELAY_CYCLES) -> float:
+    """The small-gain floor on damping for a stiffness [N/m]: 3 K T / 2 (K T / 2 without delay).
+
+    The floor of the exact region, b > 3k/2 + (b − k/2)², is slightly higher; ``GainCheck``
+    decides on the exact region and quotes this figure."""
+    return (1.5 if delay_cycles else 0.5) * stiffness * period_s
+
+
+def mobility_bound(model: RobotModel, q_min: np.ndarray, q_max: np.ndarray, samples: int = 2048,
+                   seed: int = 0, poses: tuple = ()) -> tuple[np.ndarray, np.ndarray]:
+    """A diagonal D ≽ W(q) for the sampled q in the joint box (and ``poses``), and the q where
+    each axis was lightest. Deterministic for a seed. Infinite limits are taken as ±π."""
+    lo = np.where(np.isfinite(q_min), q_min, -math.pi)
+    hi = np.where(np.isfinite(q_max), q_max, math.pi)
+    rng = np.random.default_rng(seed)
+    qs = [np.asarray(p, dtype=float) for p in poses] + list(lo + (hi - lo) * rng.random((samples, lo.size)))
+    best = None
+    where = None
+    for q in qs:
+        W = endpoint_mobility(model, q)
+        d = np.sum(np.abs(W), axis=1)
+        if best is None:
+            best, where = d.copy(), np.tile(q, (d.size, 1))
+            continue
+        worse = d > best
+        best[worse] = d[worse]
+        where[worse] = q
+    return np.diag(best), where
+
+
+@dataclass(frozen=True)
+class GainCheck:
+    """What the loop at ``rate_hz`` can render on an arm whose mobility is at most ``W_bound``.
+
+    ``problem(K, B)`` is None for gains the loop renders stably with ``margin``, else a sentence
+    naming the gain, the bound and the rate."""
+
+    W_bound: np.ndarray        # diagonal (m, m) [1/kg or 1/(kg m²)]: see mobility_bound
+    rate_hz: float
+    margin: float = 2.0
+    delay_cycles: int = DELAY_CYCLES
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def lightest_kg(self) -> np.ndarray:
+        """Per task axis, the lightest apparent mass [kg, or kg m² for rotations] of the bound."""
+        d = np.diag(self.W_bound)
+        return np.where(d > 0, 1.0 / np.maximum(d, np.finfo(float).tiny), np.inf)
+
+    def damping_max(self) -> np.ndarray:
+        """Per axis, the largest damping a pure damper renders with the margin."""
+        return damping_max(self.lightest_kg, self.period_s, self.margin, self.delay_cycles)
+
+    def radius(self, K: np.ndarray, B: np.ndarray) -> float:
+        """The spectral radius of the closed loop with the margin (stable below 1)."""
+        return spectral_radius(closed_loop_update(self.margin * self.W_bound, K, B, self.period_s,
+                                                  self.delay_cycles))
+
+    def problem(self, K: np.ndarray, B: np.ndarray, what: str = "") -> str | None:
+        K, B = np.asarray(K, dtype=float), np.asarray(B, dtype=float)
+        if self.radius(K, B) < 1.0:
+            return None
+        rate = f"{self.rate_hz:g} Hz"
+        basis = (f"(the arm's lightest apparent mass {self._mass_text()}, a {self.delay_cycles}-cycle delay, "
+                 f"gain margin {self.margin:g}; docs/safety.md)")
+        where = f"{what} " if what else ""
+        b_max = self.damping_max()
+        b_diag = np.diag(B)
+        over = np.flatnonzero(b_diag >= b_max)
+        if over.size:
+            i = int(over[0])
+            return (f"{where}damping B[{i}][{i}] = {b_diag[i]:g} exceeds {b_max[i]:.4g}, the largest the loop "
+                    f"renders stably at {rate} {basis}")
+        k_diag = np.diag(K)
+        floor = damping_min(k_diag, self.period_s, self.delay_cycles)
+        under = np.flatnonzero(b_diag <= floor)
+        if under.size:
+            i = int(under[0])
+            return (f"{where}damping B[{i}][{i}] = {b_diag[i]:g} is too low for stiffness K[{i}][{i}] = {k_diag[i]:g}: "
+                    f"a sampled spring at {rate} needs B > {floor[i]:.4g} (3 K T / 2) {basis}")
+        return (f"{where}K and B together are not rendered stably at {rate}: the sampled loop's spectral radius is "
+                f"{self.radius(K, B):.4f} (stable below 1) {basis}; lower K, or bring B between "
+                f"{np.max(floor):.4g} and {np.min(b_max):.4g}")
+
+    def _mass_text(self) -> str:
+        m = self.lightest_kg
+        return "[" + ", ".join(f"{v:.3g}" for v in m) + "]" if m.size > 1 else f"{m[0]:.3g}"

@@ -1,0 +1,141 @@
+"""Gains the sampled loop can render (control/rendering.py; docs/safety.md; issue 20).
+
+The closed form against the closed loop's own eigenvalues, the mobility bound against W(q), the
+refusals' wording, and the lockstep sim: a damping just inside the bound renders without
+oscillation, and one beyond it (past the check, to show what the check prevents) chatters.
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from control.mobility import endpoint_mobility
+from control.rendering import (
+    GainCheck, closed_loop_update, damping_max, damping_min, mobility_bound, scalar_stable, spectral_radius,
+)
+from hil.config import embedded_default
+from hil.controller import build_model
+from hil.service import Service
+from logs.reader import iter_cycles
+
+
+@given(k=st.floats(1e-4, 1.0), b=st.floats(1e-4, 1.5), delay=st.sampled_from([0, 1]))
+@settings(max_examples=400, deadline=None)
+def test_the_closed_form_is_the_closed_loops_stability(k, b, delay):
+    """Jury's region (module doc) decides exactly what the eigenvalues decide, away from its edge."""
+    A = closed_loop_update(np.array([[1.0]]), np.array([[k]]), np.array([[b]]), 1.0, delay)
+    rho = spectral_radius(A)
+    if abs(rho - 1.0) > 1e-6:
+        assert scalar_stable(k, b, delay) == (rho < 1.0), (k, b, rho)
+
+
+def test_the_characteristic_polynomial_is_the_documented_one():
+    k, b = 0.03, 0.2
+    A = closed_loop_update(np.array([[1.0]]), np.array([[k]]), np.array([[b]]), 1.0, 1)
+    assert np.allclose(np.poly(A), [1.0, -2.0, 1.0 + b + k / 2, k / 2 - b])
+
+
+def test_the_closed_forms_for_a_damper_and_for_a_spring():
+    m, T = 0.5, 0.004
+    assert damping_max(m, T, margin=1.0) == pytest.approx(m / T)            # delay 1: B < m/T
+    assert damping_max(m, T, margin=1.0, delay_cycles=0) == pytest.approx(2 * m / T)
+    assert damping_max(m, T, margin=2.0) == pytest.approx(m / (2 * T))
+    assert damping_min(300.0, T) == pytest.approx(1.5 * 300.0 * T)
+    one = np.array([[1.0 / m]])
+    for B, stable in ((0.99 * m / T, True), (1.01 * m / T, False)):
+        assert (spectral_radius(closed_loop_update(one, np.array([[1.0]]), np.array([[B]]), T)) < 1) == stable  # K = 1 N/m: a damper
+
+
+def test_the_mobility_bound_dominates_W_at_every_sampled_pose(arm):
+    model, lo, hi, cfg = arm
+    D, where = mobility_bound(model, lo, hi, samples=256, seed=3, poses=(cfg.robot.q_init_rad,))
+    assert np.count_nonzero(D - np.diag(np.diag(D))) == 0
+    rng = np.random.default_rng(3)
+    for q in [np.array(cfg.robot.q_init_rad)] + list(lo + (hi - lo) * rng.random((256, lo.size))):
+        assert np.linalg.eigvalsh(D - endpoint_mobility(model, q)).min() >= -1e-12
+    for axis, q in enumerate(where):  # the pose it names is where that axis's bound came from
+        assert np.sum(np.abs(endpoint_mobility(model, q)), axis=1)[axis] == pytest.approx(D[axis, axis])
+
+
+@pytest.fixture(scope="module")
+def arm():
+    """The embedded 2-link arm: its model and joint range."""
+    cfg = embedded_default()
+    return build_model(cfg), np.array(cfg.safety.joint_min_rad), np.array(cfg.safety.joint_max_rad), cfg
+
+
+@pytest.fixture(scope="module")
+def check_250(arm):
+    model, lo, hi, cfg = arm
+    D, _ = mobility_bound(model, lo, hi, poses=(cfg.robot.q_init_rad,))
+    return GainCheck(D, 250.0)
+
+
+def test_at_250_hz_the_issues_damping_is_refused_naming_gain_bound_and_rate(check_250):
+    K = 300.0 * np.eye(2)
+    msg = check_250.problem(K, 500.0 * np.eye(2))
+    assert msg is not None and "damping B[0][0] = 500 exceeds" in msg and "250 Hz" in msg, msg
+    bound = float(msg.split("exceeds ")[1].split(",")[0])
+    assert bound == pytest.approx(check_250.damping_max()[0], rel=1e-3)
+    assert check_250.problem(K, 250.0 * np.eye(2)) is not None
+    assert check_250.problem(K, 30.0 * np.eye(2)) is None
+
+
+def test_a_spring_without_damping_is_refused_and_named(check_250):
+    msg = check_250.problem(3000.0 * np.eye(2), 0.5 * np.eye(2))
+    assert msg is not None and "too low for stiffness K[0][0] = 3000" in msg and "B > 18" in msg, msg
+
+
+@given(kd=st.lists(st.floats(1.0, 5000.0), min_size=2, max_size=2),
+       bd=st.lists(st.floats(0.1, 500.0), min_size=2, max_size=2), off=st.floats(-0.9, 0.9))
+@settings(max_examples=200, deadline=None)
+def test_accepted_gains_are_stable_at_every_sampled_pose(check_250, arm, kd, bd, off):
+    """What the check accepts on the bound is stable on the arm's own W at sampled poses (with the
+    margin), coupled gains included."""
+    K = np.diag(kd)
+    B = np.diag(bd)
+    B[0, 1] = B[1, 0] = off * min(bd)  # symmetric, positive definite
+    if check_250.problem(K, B) is not None:
+        return
+    model, lo, hi, _ = arm
+    for q in lo + (hi - lo) * np.random.default_rng(int(kd[0])).random((16, lo.size)):
+        W = check_250.margin * endpoint_mobility(model, q)
+        assert spectral_radius(closed_loop_update(W, K, B, check_250.period_s)) < 1.0, (q, K, B)
+
+
+def _run_at_250_hz(cfg, B, path):
+    cfg = dataclasses.replace(
+        cfg, loop=dataclasses.replace(cfg.loop, rate_hz=250.0),
+        controller=dataclasses.replace(cfg.controller, damping_n_s_m=((B, 0.0), (0.0, B))))
+    service = Service(cfg, path)
+    try:
+        service.loop.startup()
+        service.loop.run(2.0)
+        service.loop.shutdown()
+    finally:
+        service.close()
+    recs = list(iter_cycles(path))
+    v = np.array([r["v"] for r in recs])
+    tau = np.array([r["tau_limited"] for r in recs])
+    late = slice(len(recs) // 2, None)  # the second second: the start-up step has settled
+    moving = np.abs(v[late]) > 1e-4  # [m/s]: sign changes of a settled arm's rounding are not motion
+    signs = np.where(moving, np.sign(v[late]), 0.0)
+    reversals = int(sum(np.sum(np.diff(c[c != 0]) != 0) for c in signs.T))
+    return reversals, float(np.ptp(tau[late], axis=0).max()), len(recs)
+
+
+def test_lockstep_sim_a_damping_just_inside_renders_without_oscillation(embedded_cfg, tmp_path, check_250):
+    """The start-up step to X0 at 250 Hz with B at 95 % of the bound: the end-point settles, and its
+    velocity does not alternate; B past the bound (bypassing the check) chatters."""
+    B_in = 0.95 * float(check_250.damping_max().min())
+    assert check_250.problem(300.0 * np.eye(2), B_in * np.eye(2)) is None
+    reversals, swing, n = _run_at_250_hz(embedded_cfg, B_in, tmp_path / "inside.mcap")
+    assert n >= 400
+    print(f"B = {B_in:.1f}: {reversals} velocity reversals, torque swing {swing:.3g} N m")
+    assert reversals <= 4 and swing < 1.0, (reversals, swing)
+    reversals, swing, n = _run_at_250_hz(embedded_cfg, 250.0, tmp_path / "outside.mcap")
+    print(f"B = 250: {reversals} velocity reversals, torque swing {swing:.3g} N m")
+    assert check_250.problem(300.0 * np.eye(2), 250.0 * np.eye(2)) is not None
+    assert reversals > 50 and swing > 5.0, (reversals, swing)
