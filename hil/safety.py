@@ -16,6 +16,23 @@ The most severe latched category (the lowest number) wins. Latched faults clear 
 then the drives need an explicit ``enable``. In every state torques are clamped to the per-joint
 limit and their change per cycle to the torque-rate limit.
 
+An arm without brakes falls when its torque goes off. Unless every joint has a brake
+(``SafetySpec.brakes``), a category 0 or 1 stop holds gravity with damping (category 2's torque)
+while the joint state is valid, and drops torque only when the state itself is lost (stale for
+``stale_cycles``, or not finite); the fault's reason says which happened, and that the arm may
+fall.
+
+Beyond torque, the stage watches motion: a joint faster than its speed limit latches
+JOINT_SPEED, and a joint whose velocity reverses at least ``oscillation_reversals`` times within
+``oscillation_window_s`` (counting only reversals between speeds above
+``oscillation_min_speed_rad_s``) latches OSCILLATION: the sampled loop is vibrating, which gain
+validation cannot rule out against an environment stiffer than modelled or a wrong model.
+
+A joint-limit fault can be reset while the joint is still outside its range: the stage then
+recovers that joint, passing only torque that pushes it back toward its range, until it is back
+inside; if it goes further out than ``recovery_margin_rad`` beyond where the reset found it, the
+fault latches again.
+
 The stage is deterministic given its inputs, so log replay re-runs it over the recorded health.
 """
 from __future__ import annotations
@@ -70,6 +87,12 @@ class SafetySpec:
     ramp_time_s: float
     hold_damping_nm_s: tuple[float, ...]  # D in category 2 [N m s/rad]
     reactions: dict  # Fault -> StopCategory
+    brakes: tuple[bool, ...] = ()  # per joint: has a holding brake (missing joints: no brake)
+    joint_speed_max_rad_s: tuple[float, ...] = ()  # per joint; () for no speed limit
+    oscillation_reversals: int = 0  # velocity reversals in the window that latch OSCILLATION; 0: off
+    oscillation_window_s: float = 0.5
+    oscillation_min_speed_rad_s: float = 0.05
+    recovery_margin_rad: float = 0.0175  # ~1 deg: how much further out a recovering joint may go
 
 
 class SafetyResult(NamedTuple):
@@ -133,10 +156,25 @@ class SafetyStage:
         self._ramp_t = 0.0
         self._disabled_sent = False
         self._cause_present: set[Fault] = set()
+        self._q_last: list = [math.nan] * len(self.limit)
+        self.recovering: dict[int, float] = {}  # joint -> how far outside its range the reset found it [rad]
+        self._fell_noted = False  # the event that the arm may fall was given for this loss of state
+        self._category = -1  # the stop category the last cycle applied
 
     def set_limits(self, spec: SafetySpec) -> None:
         """(Re)load the limits (at start, and on SIGHUP)."""
         self.spec = spec
+        n = len(spec.torque_limit_nm)
+        self.braked = all(spec.brakes[j] if j < len(spec.brakes) else False for j in range(n))
+        self._unbraked = [j + 1 for j in range(n) if not (spec.brakes[j] if j < len(spec.brakes) else False)]
+        speed = spec.joint_speed_max_rad_s or (math.inf,) * n
+        self._speed_max = tuple(float(v) for v in speed)
+        self._osc_n = int(spec.oscillation_reversals)
+        self._osc_cycles = max(1, int(round(spec.oscillation_window_s / self.dt)))
+        self._osc_wmin = float(spec.oscillation_min_speed_rad_s)
+        self._sign = [0] * n  # the sign of each joint's last velocity above the minimum
+        self._reversals = [0] * n  # reversals in the current window
+        self._window_left = self._osc_cycles
         self.limit = np.array(spec.torque_limit_nm, dtype=float)
         self._neg_limit = -self.limit
         self.rate = np.array(spec.torque_rate_nm_s, dtype=float) * self.dt
@@ -152,22 +190,35 @@ class SafetyStage:
     # --- commands ------------------------------------------------------------------------------
     @property
     def category(self) -> int:
-        if not self.latched:
-            return -1
+        """The stop category in force: the latched faults' most severe, as the last cycle applied
+        it (a category 0 or 1 held as 2 on an arm without brakes); -1 for none."""
+        return self._category if self.latched else -1
+
+    def _configured_category(self) -> int:
         return min(int(self.spec.reactions[f]) for f in self.latched)
 
     def reset(self) -> tuple[bool, str]:
         """Clear latched faults whose cause is gone. Returns (ok, reason)."""
         if not self.latched:
             return True, "no latched fault"
-        still = [FAULT_NAMES[f] for f in self.latched if f in self._cause_present]
+        still = [FAULT_NAMES[f] for f in self.latched if f in self._cause_present and f is not Fault.JOINT_LIMIT]
         if still:
             return False, "cause still present: " + ", ".join(still)
+        recovery = ""
+        if Fault.JOINT_LIMIT in self.latched and Fault.JOINT_LIMIT in self._cause_present:
+            self.recovering = {j: d for j, d in enumerate(self._outside_by(self._q_last)) if d > 0.0}
+            recovery = ("; joint(s) " + ", ".join(str(j + 1) for j in sorted(self.recovering)) +
+                        " outside their range: recovering, only torque toward the range passes")
         cleared = ", ".join(FAULT_NAMES[f] for f in self.latched)
         self.latched.clear()
         self._ramp_from = None
         self.enabled = False  # after a fault the drives need an explicit enable
-        return True, f"cleared {cleared}; send 'enable' to resume"
+        return True, f"cleared {cleared}{recovery}; send 'enable' to resume"
+
+    def _outside_by(self, q: list) -> list:
+        """Per joint, how far outside its range it is [rad] (0 inside; NaN is never outside)."""
+        return [max(lo - v, v - hi, 0.0) if v == v else 0.0
+                for v, lo, hi in zip(q, self.qmin.tolist(), self.qmax.tolist())]
 
     def enable(self) -> tuple[bool, str]:
         if self.latched:
@@ -202,10 +253,12 @@ class SafetyStage:
             self.latched[fault] = reason
             new.append((fault, reason))
 
-    def _causes(self, health: Health, q: np.ndarray, joint: int, finite: bool) -> tuple[set, list, int]:
+    def _causes(self, health: Health, q: np.ndarray, joint: int, finite: bool, dq: np.ndarray = None,
+                speeding: int = -1, oscillating: int = -1) -> tuple[set, list, int]:
         """The fault causes present this cycle, those newly latched and their flag bits: off the
         good path (stale data, a drive or bus fault, joint ``joint`` (>= 0) out of range, a
-        non-finite torque), so ``step`` calls it only when one of them is there."""
+        non-finite torque, joint ``speeding`` too fast, joint ``oscillating`` vibrating), so
+        ``step`` calls it only when one of them is there."""
         spec, new, present = self.spec, [], set()
         if self._bad_state >= spec.stale_cycles:
             present.add(Fault.STALE_STATE)
@@ -229,10 +282,97 @@ class SafetyStage:
         if not finite:
             present.add(Fault.NON_FINITE)
             self._latch(Fault.NON_FINITE, "the law produced a non-finite torque", new)
+        if speeding >= 0:
+            present.add(Fault.JOINT_SPEED)
+            self._latch(Fault.JOINT_SPEED, f"joint {speeding + 1} at {dq[speeding]:.3g} rad/s is faster than its "
+                        f"limit {self._speed_max[speeding]:g} rad/s", new)
+        if oscillating >= 0:
+            present.add(Fault.OSCILLATION)
+            self._latch(Fault.OSCILLATION, f"joint {oscillating + 1} reversed its velocity {self._osc_n} times "
+                        f"within {self.spec.oscillation_window_s:g} s: the loop is vibrating", new)
         flags = 0
         for f in present:
             flags |= int(f)
         return present, new, flags
+
+    def _watch_motion(self, dq_list: list) -> tuple[int, int]:
+        """(the first joint over its speed limit, the first joint oscillating), -1 for none.
+
+        A reversal is a change of sign between two velocities above the minimum speed; the counts
+        start again every window (so a vibration is caught within two windows)."""
+        speeding = oscillating = -1
+        wmin, n_max, sign, rev = self._osc_wmin, self._osc_n, self._sign, self._reversals
+        for j, (w, top) in enumerate(zip(dq_list, self._speed_max)):
+            if (w > top or w < -top) and speeding < 0:
+                speeding = j
+            if w > wmin:
+                s = 1
+            elif w < -wmin:
+                s = -1
+            else:
+                continue
+            if s != sign[j]:
+                if sign[j]:
+                    rev[j] += 1
+                    if n_max and rev[j] >= n_max and oscillating < 0:
+                        oscillating = j
+                sign[j] = s
+        self._window_left -= 1
+        if self._window_left <= 0:
+            self._window_left = self._osc_cycles
+            for j in range(len(rev)):
+                rev[j] = 0
+        return speeding, oscillating
+
+    def _recover(self, q_list: list, tau: np.ndarray) -> tuple[np.ndarray, int]:
+        """Recovery after a joint-limit reset (module doc): the torque with each recovering joint's
+        component toward the outside removed, and the first joint out of range that is not
+        recovering (or went further out than the reset found it plus the margin), -1 for none."""
+        out_by = self._outside_by(q_list)
+        tau = np.array(tau, dtype=float)
+        joint = -1
+        for j, d in enumerate(out_by):
+            if j in self.recovering:
+                if d <= 0.0:
+                    del self.recovering[j]  # back inside: an ordinary joint again
+                    continue
+                if d > self.recovering[j] + self.spec.recovery_margin_rad:
+                    del self.recovering[j]
+                    joint = j if joint < 0 else joint
+                    continue
+                below = q_list[j] < self.qmin[j]
+                if (below and tau[j] < 0.0) or (not below and tau[j] > 0.0):
+                    tau[j] = 0.0  # only torque back toward the range passes
+            elif d > 0.0 and joint < 0:
+                joint = j
+        return tau, joint
+
+    def _state_valid(self, q: np.ndarray, dq: np.ndarray) -> bool:
+        return self._bad_state < self.spec.stale_cycles and bool(np.isfinite(q).all() and np.isfinite(dq).all())
+
+    def _without_brakes(self, category: int, q: np.ndarray, dq: np.ndarray, new: list) -> int:
+        """A category 0 or 1 stop on an arm with a joint without a brake: hold (category 2) while
+        the joint state is valid; the configured stop only once it is lost. The reason of the faults that
+        latched this cycle says which, and the event that the state was lost says the arm may fall."""
+        joints = ", ".join(map(str, self._unbraked))
+        if self._state_valid(q, dq):
+            for i, (f, why) in enumerate(new):
+                if self.spec.reactions[f] < StopCategory.HOLD:
+                    why = self.latched[f] = why + f"; holding gravity: joint(s) {joints} have no brake"
+                    new[i] = (f, why)
+            self._fell_noted = False
+            return int(StopCategory.HOLD)
+        if not self._fell_noted:
+            self._fell_noted = True
+            note = (f"joint state lost: {'torque off' if category == StopCategory.TORQUE_OFF else 'torque ramps down'}, "
+                    f"joint(s) {joints} have no brake and the arm may fall")
+            if new:
+                f, why = new[0]
+                new[0] = (f, why + "; " + note)
+            else:
+                f = next(iter(self.latched))
+                new.append((f, self.latched[f] + "; " + note))
+        return category
 
     def step(self, tau_law: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_gravity: np.ndarray,
              health: Health, out: np.ndarray | None = None) -> SafetyResult:
@@ -252,20 +392,30 @@ class SafetyStage:
         # One pass over the joints: the first one outside its range, and the law's torque through
         # the limits, used below when it is the torque sent (nearly every cycle; a stop category's
         # torque takes a pass of its own). ~2k instructions less than a loop for each.
-        tau_list = tau_law.tolist()
         q_list = q.tolist()
-        joint, law_limits = _range_and_limits(q_list, tau_list, self._tau_prev_list, self._joint_bounds)
+        if self.recovering:  # after a joint-limit reset outside the range (rare: a slow path)
+            tau_law, joint = self._recover(q_list, tau_law)
+        tau_list = tau_law.tolist()
+        joint_seen, law_limits = _range_and_limits(q_list, tau_list, self._tau_prev_list, self._joint_bounds)
+        if not self.recovering:
+            joint = joint_seen
+        self._q_last = q_list
+        speeding, oscillating = self._watch_motion(dq.tolist())
         # A finite sum means every τ is finite; only NaN, inf or an overflow of the sum takes the
         # element-wise test (~3k instructions less for 7 joints than math.isfinite(tau_law.dot(tau_law))).
         finite = math.isfinite(sum(tau_list)) or bool(np.isfinite(tau_law).all())
         stale = spec.stale_cycles
-        if bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or slip or joint >= 0 or not finite:
-            present, new, flags = self._causes(health, q, joint, finite)
+        if (bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or slip or joint >= 0 or not finite
+                or speeding >= 0 or oscillating >= 0):
+            present, new, flags = self._causes(health, q, joint, finite, dq, speeding, oscillating)
         else:
             present, new, flags = _NO_CAUSE, [], 0
         self._cause_present = present
 
-        category = self.category if self.latched else -1
+        category = self._configured_category() if self.latched else -1
+        if 0 <= category < StopCategory.HOLD and not self.braked:
+            category = self._without_brakes(category, q, dq, new)
+        self._category = category
         disable = False
         torque_on = self.enabled
         if category < 0:  # no latched fault (nearly every cycle)

@@ -130,7 +130,7 @@ def test_send_prints_reply_and_exits_1_when_refused(daemon):
 
 def test_a_stopped_loop_process_latches_schedule_slip_and_names_the_gap(daemon):
     """SIGSTOP for 100 ms, SIGCONT: the cycle after the gap latches schedule_slip (stop category
-    0), the event names the gap, status and the log's info show it; the daemon runs on and
+    0, held as 2: the embedded arm has no brakes), the event names the gap, status and the log's info show it; the daemon runs on and
     answers. (The stop is at least 100 ms long, the config's limit 80 ms.)"""
     proc, systemd, cfg, port, tmp_path = daemon
     systemd.wait_for("READY=1", 30.0)
@@ -145,7 +145,7 @@ def test_a_stopped_loop_process_latches_schedule_slip_and_names_the_gap(daemon):
         while "schedule_slip" not in status["latched_faults"] and time.monotonic() - t0 < 10.0:
             status = client.command("status", timeout_s=10.0)
         assert "schedule_slip" in status["latched_faults"], status
-        assert status["stop_category"] == 0 and status["enabled"] is False
+        assert status["stop_category"] == 2 and status["enabled"] is False
         assert status["schedule_gap_max_ms"] >= 100.0, (status, stopped_ms)
     proc.send_signal(signal.SIGTERM)
     rc = proc.wait(timeout=10.0)

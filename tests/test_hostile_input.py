@@ -298,13 +298,16 @@ def test_a_gap_longer_than_the_limit_latches_schedule_slip_and_replays(embedded_
         loop.shutdown()
     finally:
         service.close()
-    assert Fault.SCHEDULE_SLIP in loop.safety.latched and loop.safety.category == 0
-    assert st["latched_faults"].keys() == {"schedule_slip"} and st["stop_category"] == 0
+    # schedule_slip is category 0; the embedded arm has no brakes and its state stays valid, so the
+    # stage holds gravity (category 2) rather than let it fall (docs/safety.md).
+    assert Fault.SCHEDULE_SLIP in loop.safety.latched and loop.safety.category == 2
+    assert st["latched_faults"].keys() == {"schedule_slip"} and st["stop_category"] == 2
     assert st["schedule_gap_max_ms"] >= 250.0
     recs = list(iter_cycles(path))
     slipped = [r["cycle"] for r in recs if r["health"] & HEALTH_SCHEDULE_SLIP]
     assert slipped[0] == n
-    assert all(r["stop_category"] == 0 and r["tau_limited"] == [0.0, 0.0] for r in recs[n:])
+    assert all(r["stop_category"] == 2 for r in recs[n:])
+    assert "holding gravity: joint(s) 1, 2 have no brake" in loop.safety.latched[Fault.SCHEDULE_SLIP]
     ev = _events(path, "schedule_slip")
     assert len(ev) == 1 and "ms without a torque command (cycle %d)" % n in ev[0]["message"]
     assert "[safety] max_cycle_gap_ms = 80 ms; stop category 0" in ev[0]["message"]

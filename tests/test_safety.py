@@ -1,4 +1,6 @@
 """The safety stage: limits on both sides, each stop category, latching and reset."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -14,8 +16,10 @@ NO_STATE = Health(False, True, False, False)
 Q, DQ, G = np.array([0.2, 1.0]), np.array([0.5, -0.3]), np.array([10.0, 3.0])
 
 
-def stage(**reactions):
-    spec = safety_spec(CFG)
+def stage(brakes=(True, True), **reactions):
+    """The embedded config's stage; with brakes on every joint unless told, so that categories 0
+    and 1 do what they do on such an arm (without brakes they hold: the tests at the end)."""
+    spec = dataclasses.replace(safety_spec(CFG), brakes=brakes)
     spec.reactions.update({Fault[k.upper()]: StopCategory(v) for k, v in reactions.items()})
     return SafetyStage(spec, DT)
 
@@ -200,3 +204,110 @@ def test_writing_into_a_given_array_is_the_same_stage(reaction):
         assert ra.tau.tobytes() == rb.tau.tobytes() and ra[1:] == rb[1:], k
         assert (rb.tau is out) == rb.torque_on
         assert a._tau_prev.tobytes() == b._tau_prev.tobytes()
+
+
+# --- arms without brakes, limits beyond torque, joint-limit recovery (issue 20) --------------------
+
+def test_without_brakes_a_category_0_stop_holds_gravity_while_the_state_is_valid():
+    s = stage(brakes=(True, False), drive_fault=0)
+    settle(s, [5.0, 2.0])
+    first = s.step(np.array([5.0, 2.0]), Q, DQ, G, Health(True, True, True, False))
+    r = settle(s, [5.0, 2.0], n=50, health=Health(True, True, True, False))  # (the rate limit's steps)
+    assert r.torque_on and not r.disable and r.category == 2 and not first.disable
+    np.testing.assert_allclose(r.tau, G - np.array(CFG.safety.hold_damping_nm_s) * DQ)
+    (fault, why), = first.new_faults
+    assert fault is Fault.DRIVE_FAULT and "holding gravity: joint(s) 2 have no brake" in why
+
+
+def test_without_brakes_torque_drops_only_when_the_state_is_lost_and_the_event_says_the_arm_may_fall():
+    s = stage(brakes=(), bus_error=1, stale_state=0)
+    settle(s, [5.0, 2.0])
+    r = s.step(np.array([5.0, 2.0]), Q, DQ, G, Health(True, True, False, True))  # bus error: held
+    assert r.category == 2 and r.torque_on
+    for _ in range(CFG.safety.stale_cycles):
+        r = s.step(np.array([5.0, 2.0]), Q, DQ, G, Health(False, True, False, False))
+    assert r.category == 0 and not r.torque_on and r.disable and np.all(r.tau == 0.0)
+    assert any("joint(s) 1, 2 have no brake and the arm may fall" in why for _, why in r.new_faults), r.new_faults
+    r = s.step(np.array([5.0, 2.0]), Q, np.array([np.nan, 0.0]), G, OK)  # a non-finite velocity is no state
+    assert not r.torque_on and not r.new_faults  # said once
+
+
+def test_with_brakes_everywhere_category_0_is_still_torque_off():
+    s = stage(brakes=(True, True), drive_fault=0)
+    r = s.step(np.array([5.0, 2.0]), Q, DQ, G, Health(True, True, True, False))
+    assert r.category == 0 and not r.torque_on and "brake" not in r.new_faults[0][1]
+
+
+def speed_stage(**kw):
+    spec = dataclasses.replace(safety_spec(CFG), brakes=(True, True), **kw)
+    return SafetyStage(spec, DT)
+
+
+def test_a_joint_faster_than_its_limit_latches_joint_speed_with_its_reaction():
+    s = speed_stage(joint_speed_max_rad_s=(2.0, 3.0))
+    r = s.step(np.zeros(2), Q, np.array([1.99, -2.99]), G, OK)
+    assert not r.new_faults
+    r = s.step(np.zeros(2), Q, np.array([1.0, -3.01]), G, OK)
+    (fault, why), = r.new_faults
+    assert fault is Fault.JOINT_SPEED and "joint 2 at -3.01 rad/s is faster than its limit 3 rad/s" in why
+    assert r.category == CFG_REACTION("joint_speed")
+
+
+def CFG_REACTION(name):
+    return dict(CFG.safety.reactions)[name]
+
+
+def _vibrate(s, freq_hz, amp, n, start=0):
+    """Joint 1's velocity a sine at freq_hz of amplitude amp [rad/s] for n cycles; the results."""
+    out = []
+    for k in range(start, start + n):
+        w = amp * np.sin(2 * np.pi * freq_hz * k * DT)
+        out.append(s.step(np.zeros(2), Q, np.array([w, 0.0]), G, OK))
+    return out
+
+
+def test_a_vibrating_joint_latches_oscillation_and_slow_motion_does_not():
+    kw = dict(oscillation_reversals=10, oscillation_window_s=0.5, oscillation_min_speed_rad_s=0.05)
+    calm = speed_stage(**kw)
+    assert not any(r.new_faults for r in _vibrate(calm, 4.0, 1.0, 3000))  # 8 reversals a window: motion
+    tiny = speed_stage(**kw)
+    assert not any(r.new_faults for r in _vibrate(tiny, 40.0, 0.04, 3000))  # below the minimum speed
+    shaking = speed_stage(**kw)
+    res = _vibrate(shaking, 40.0, 0.5, 1000)
+    first = next(k for k, r in enumerate(res) if r.new_faults)
+    assert first < 1000 * 0.5 * 2  # within two windows
+    (fault, why), = res[first].new_faults
+    assert fault is Fault.OSCILLATION and "joint 1 reversed its velocity 10 times within 0.5 s" in why
+    off = speed_stage(oscillation_reversals=0)
+    assert not any(r.new_faults for r in _vibrate(off, 40.0, 0.5, 1000))
+
+
+def test_a_joint_limit_reset_outside_the_range_recovers_toward_it():
+    s = stage(joint_limit=2)
+    hi = CFG.safety.joint_max_rad[0]
+    q_out = np.array([hi + 0.05, 1.0])
+    r = s.step(np.array([1.0, 1.0]), q_out, DQ, G, OK)
+    assert Fault.JOINT_LIMIT in s.latched
+    ok, why = s.reset()
+    assert ok and "joint(s) 1 outside their range: recovering" in why, why
+    assert s.enable()[0]
+    for _ in range(50):  # torque outward (positive, above the upper limit) is removed; inward passes
+        r = s.step(np.array([3.0, 1.0]), q_out, DQ, G, OK)
+        assert r.tau[0] == 0.0 and r.tau[1] > 0 and not r.new_faults
+    r = settle(s, [-3.0, 1.0], n=300, q=q_out)
+    assert r.tau[0] == pytest.approx(-3.0) and r.category == -1
+    r = s.step(np.array([3.0, 1.0]), np.array([hi - 0.01, 1.0]), DQ, G, OK)  # back inside: ordinary again
+    assert not s.recovering and r.tau[0] > -3.0
+    s.step(np.array([3.0, 1.0]), q_out, DQ, G, OK)
+    assert Fault.JOINT_LIMIT in s.latched  # out again after recovering: a new fault
+
+
+def test_a_recovering_joint_that_goes_further_out_latches_again():
+    s = stage(joint_limit=2)
+    hi = CFG.safety.joint_max_rad[0]
+    s.step(np.zeros(2), np.array([hi + 0.05, 1.0]), DQ, G, OK)
+    assert s.reset()[0] and s.enable()[0]
+    r = s.step(np.zeros(2), np.array([hi + 0.06, 1.0]), DQ, G, OK)
+    assert not r.new_faults  # within the margin
+    r = s.step(np.zeros(2), np.array([hi + 0.05 + 0.02, 1.0]), DQ, G, OK)
+    assert r.new_faults and r.new_faults[0][0] is Fault.JOINT_LIMIT

@@ -394,8 +394,10 @@ def test_frozen_controller_trips_the_drive_watchdog_and_stays_off(rig):
     recs = list(iter_cycles(path))
     check_every_cycle_recorded(rig, recs)
     k_fault = next(i for i, r in enumerate(recs) if r["stop_category"] != -1)
-    assert all(r["stop_category"] == 0 for r in recs[k_fault:])  # torque off, for good
-    assert all(r["tau_limited"] == [0.0, 0.0] for r in recs[k_fault:])
+    # drive_fault and schedule_slip are category 0, but the simulated arm has no brakes and its
+    # joint state stays valid: the stage holds gravity (category 2) rather than let it fall, for
+    # good (docs/safety.md); the drives, in FAULT, apply nothing until reset and enable.
+    assert all(r["stop_category"] == 2 for r in recs[k_fault:]), "expected a hold without brakes"
     report(f"frozen {frozen_s * 1e3:.1f} ms; fault taken at cycle {k_fault}; {len(hb) - k} FAULT heartbeats")
 
 
