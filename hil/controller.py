@@ -125,8 +125,9 @@ class Controller:
             return terms  # tau_posture: zeros
         if J is None:  # the law failed (NaN terms); the posture torque is still logged
             J = self.model.kinematics(q, dq).J
-        # The law's own J(θ): one kinematics pass a cycle, shared by both terms.
-        tp = posture_torque(J, q, dq, posture[0], posture[1], posture[2])
+        # The law's own J(θ): one kinematics pass a cycle, shared by both terms; I(θ) for the
+        # dynamically consistent projector (a posture must not accelerate the end-point).
+        tp = posture_torque(J, q, dq, posture[0], posture[1], posture[2], self.model.mass_matrix(q))
         if out is not None and terms.tau is out.tau_cmd:
             np.add(terms.tau, tp, out=out.tau_cmd)  # the same bits as terms.tau + tp
             out.tau_posture[...] = tp

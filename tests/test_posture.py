@@ -52,3 +52,49 @@ def test_non_finite_inputs_give_nan_and_no_warning(where):
         warnings.simplefilter("error")
         tau = posture_torque(args["J"], args["q"], args["dq"], args["posture"], 3.0, 0.5)
     assert not np.isfinite(tau).all()
+
+
+def _planar3():
+    from hil.config import load_config
+    from hil.controller import build_model
+    from pathlib import Path
+    cfg = load_config(Path(__file__).parents[1] / "hil" / "configs" / "planar3-embedded.toml")
+    return build_model(cfg), np.array(cfg.robot.q_init_rad)
+
+
+def test_the_dynamically_consistent_posture_torque_does_not_accelerate_the_end_point():
+    """Khatib's projector: J I⁻¹ τ_p = 0 on the planar 3-link (the static one accelerates it at
+    tens of m/s²), and τ_p still steers the self-motion (J̄' τ_p = 0, τ_p ≠ 0)."""
+    model, q = _planar3()
+    n = model.nv
+    dq = np.zeros(n)
+    J = model.kinematics(q, dq).J
+    M = model.mass_matrix(q)
+    qd = q + np.array([0.3, -0.4, 0.5])
+    dc = posture_torque(J, q, dq, qd, 50.0, 5.0, M)
+    static = posture_torque(J, q, dq, qd, 50.0, 5.0)
+    acc_dc = J @ np.linalg.solve(M, dc)
+    acc_static = J @ np.linalg.solve(M, static)
+    assert np.linalg.norm(acc_static) > 5.0, acc_static  # what issue 20 found (32 m/s² for its case)
+    assert np.linalg.norm(acc_dc) < 1e-6 * np.linalg.norm(acc_static), acc_dc
+    Jbar = np.linalg.solve(M, J.T) @ np.linalg.inv(J @ np.linalg.solve(M, J.T))
+    assert np.linalg.norm(Jbar.T @ dc) < 1e-8 * np.linalg.norm(dc)
+    assert np.abs(dc).max() > 1.0
+
+
+def test_the_controller_uses_the_dynamically_consistent_projector():
+    from hil.config import load_config
+    from hil.controller import Controller
+    from pathlib import Path
+    from control import Setpoint
+    cfg = load_config(Path(__file__).parents[1] / "hil" / "configs" / "planar3-embedded.toml")
+    ctl = Controller(cfg)
+    model = ctl.model
+    q = np.array(cfg.robot.q_init_rad)
+    dq = np.zeros(model.nv)
+    x = model.kinematics(q, dq).x
+    sp = Setpoint(x, np.zeros(2), np.eye(2) * 300.0, np.eye(2) * 30.0)
+    terms = ctl.law(q, dq, np.zeros(6), sp, posture=(q + 0.3, 50.0, 5.0))
+    J = model.kinematics(q, dq).J
+    acc = J @ np.linalg.solve(model.mass_matrix(q), terms.tau_posture)
+    assert np.abs(terms.tau_posture).max() > 1.0 and np.linalg.norm(acc) < 1e-6, (terms.tau_posture, acc)
