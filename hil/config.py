@@ -137,7 +137,8 @@ class SafetyConfig:
 
 
 REACTION_DEFAULTS = {"stale_state": 1, "stale_ft": 2, "non_finite": 0, "drive_fault": 0,
-                     "joint_limit": 2, "bus_error": 1, "schedule_slip": 0, "joint_speed": 2, "oscillation": 2}
+                     "joint_limit": 2, "bus_error": 1, "schedule_slip": 0, "joint_speed": 2, "oscillation": 2,
+                     "endpoint_speed": 2, "contact_force": 2}
 
 
 @dataclass(frozen=True)

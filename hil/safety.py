@@ -22,8 +22,9 @@ while the joint state is valid, and drops torque only when the state itself is l
 ``stale_cycles``, or not finite); the fault's reason says which happened, and that the arm may
 fall.
 
-Beyond torque, the stage watches motion: a joint faster than its speed limit latches
-JOINT_SPEED, and a joint whose velocity reverses at least ``oscillation_reversals`` times within
+Beyond torque, the stage watches motion and contact: the end-point faster than its speed limit
+latches ENDPOINT_SPEED, a contact force above its limit CONTACT_FORCE, a joint faster than its
+speed limit JOINT_SPEED, and a joint whose velocity reverses at least ``oscillation_reversals`` times within
 ``oscillation_window_s`` (counting only reversals between speeds above
 ``oscillation_min_speed_rad_s``) latches OSCILLATION: the sampled loop is vibrating, which gain
 validation cannot rule out against an environment stiffer than modelled or a wrong model.
@@ -93,6 +94,9 @@ class SafetySpec:
     oscillation_window_s: float = 0.5
     oscillation_min_speed_rad_s: float = 0.05
     recovery_margin_rad: float = 0.0175  # ~1 deg: how much further out a recovering joint may go
+    endpoint_speed_max_m_s: float = math.inf  # |V| of the task's linear part
+    contact_force_max_n: float = math.inf  # |F_int| of its force part (the F/T sensor's)
+    linear_dims: int = 3  # how many of V's leading components are linear (2 for a planar arm)
 
 
 class SafetyResult(NamedTuple):
@@ -169,6 +173,10 @@ class SafetyStage:
         self._unbraked = [j + 1 for j in range(n) if not (spec.brakes[j] if j < len(spec.brakes) else False)]
         speed = spec.joint_speed_max_rad_s or (math.inf,) * n
         self._speed_max = tuple(float(v) for v in speed)
+        # squared, so the cycle compares sums of squares (no square root on the good path)
+        self._v2_max = spec.endpoint_speed_max_m_s ** 2
+        self._f2_max = spec.contact_force_max_n ** 2
+        self._lin = int(spec.linear_dims)
         self._osc_n = int(spec.oscillation_reversals)
         self._osc_cycles = max(1, int(round(spec.oscillation_window_s / self.dt)))
         self._osc_wmin = float(spec.oscillation_min_speed_rad_s)
@@ -254,7 +262,7 @@ class SafetyStage:
             new.append((fault, reason))
 
     def _causes(self, health: Health, q: np.ndarray, joint: int, finite: bool, dq: np.ndarray = None,
-                speeding: int = -1, oscillating: int = -1) -> tuple[set, list, int]:
+                speeding: int = -1, oscillating: int = -1, v2: float = 0.0, f2: float = 0.0) -> tuple[set, list, int]:
         """The fault causes present this cycle, those newly latched and their flag bits: off the
         good path (stale data, a drive or bus fault, joint ``joint`` (>= 0) out of range, a
         non-finite torque, joint ``speeding`` too fast, joint ``oscillating`` vibrating), so
@@ -286,6 +294,14 @@ class SafetyStage:
             present.add(Fault.JOINT_SPEED)
             self._latch(Fault.JOINT_SPEED, f"joint {speeding + 1} at {dq[speeding]:.3g} rad/s is faster than its "
                         f"limit {self._speed_max[speeding]:g} rad/s", new)
+        if v2 > self._v2_max:
+            present.add(Fault.ENDPOINT_SPEED)
+            self._latch(Fault.ENDPOINT_SPEED, f"the end-point at {math.sqrt(v2):.3g} m/s is faster than its limit "
+                        f"{self.spec.endpoint_speed_max_m_s:g} m/s", new)
+        if f2 > self._f2_max:
+            present.add(Fault.CONTACT_FORCE)
+            self._latch(Fault.CONTACT_FORCE, f"contact force {math.sqrt(f2):.3g} N is above its limit "
+                        f"{self.spec.contact_force_max_n:g} N", new)
         if oscillating >= 0:
             present.add(Fault.OSCILLATION)
             self._latch(Fault.OSCILLATION, f"joint {oscillating + 1} reversed its velocity {self._osc_n} times "
@@ -375,8 +391,13 @@ class SafetyStage:
         return category
 
     def step(self, tau_law: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_gravity: np.ndarray,
-             health: Health, out: np.ndarray | None = None) -> SafetyResult:
+             health: Health, out: np.ndarray | None = None, v_task: np.ndarray | None = None,
+             f_int: np.ndarray | None = None) -> SafetyResult:
         """The torque to send and the stage's verdict for this cycle (module doc).
+
+        v_task: the end-point velocity V (its first ``linear_dims`` components are checked against
+        the end-point speed limit); f_int: the F/T sample (its first three, the force, against the
+        contact-force limit). None: not checked this cycle. NaN never exceeds a limit.
 
         out: an (n,) float64 array for the limited torque (the loop's cycle record): written, and
         returned as ``tau``, whenever torque is on (with it off, ``tau`` is an array of zeros of
@@ -401,13 +422,18 @@ class SafetyStage:
             joint = joint_seen
         self._q_last = q_list
         speeding, oscillating = self._watch_motion(dq.tolist())
+        v2 = f2 = 0.0
+        if v_task is not None and self._v2_max < math.inf:
+            v2 = sum(c * c for c in v_task.tolist()[:self._lin])
+        if f_int is not None and self._f2_max < math.inf:
+            f2 = sum(c * c for c in f_int.tolist()[:3])
         # A finite sum means every τ is finite; only NaN, inf or an overflow of the sum takes the
         # element-wise test (~3k instructions less for 7 joints than math.isfinite(tau_law.dot(tau_law))).
         finite = math.isfinite(sum(tau_list)) or bool(np.isfinite(tau_law).all())
         stale = spec.stale_cycles
         if (bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or slip or joint >= 0 or not finite
-                or speeding >= 0 or oscillating >= 0):
-            present, new, flags = self._causes(health, q, joint, finite, dq, speeding, oscillating)
+                or speeding >= 0 or oscillating >= 0 or v2 > self._v2_max or f2 > self._f2_max):
+            present, new, flags = self._causes(health, q, joint, finite, dq, speeding, oscillating, v2, f2)
         else:
             present, new, flags = _NO_CAUSE, [], 0
         self._cause_present = present

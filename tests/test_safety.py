@@ -311,3 +311,24 @@ def test_a_recovering_joint_that_goes_further_out_latches_again():
     assert not r.new_faults  # within the margin
     r = s.step(np.zeros(2), np.array([hi + 0.05 + 0.02, 1.0]), DQ, G, OK)
     assert r.new_faults and r.new_faults[0][0] is Fault.JOINT_LIMIT
+
+
+def test_an_end_point_faster_than_its_limit_latches_endpoint_speed():
+    s = speed_stage(endpoint_speed_max_m_s=0.5, linear_dims=2)
+    r = s.step(np.zeros(2), Q, DQ, G, OK, v_task=np.array([0.3, 0.39]))
+    assert not r.new_faults  # 0.494 m/s
+    r = s.step(np.zeros(2), Q, DQ, G, OK, v_task=np.array([0.3, 0.41, 9.0]))  # only the linear part counts
+    (fault, why), = r.new_faults
+    assert fault is Fault.ENDPOINT_SPEED and "the end-point at 0.508 m/s is faster than its limit 0.5 m/s" in why
+    assert r.category == CFG_REACTION("endpoint_speed") == 2
+    nan = speed_stage(endpoint_speed_max_m_s=0.5, linear_dims=2)
+    assert not nan.step(np.zeros(2), Q, DQ, G, OK, v_task=np.array([np.nan, 0.0])).new_faults
+
+
+def test_a_contact_force_above_its_limit_latches_contact_force():
+    s = speed_stage(contact_force_max_n=40.0)
+    f = np.array([30.0, 20.0, 10.0, 99.0, 99.0, 99.0])  # 37.4 N; the torques do not count
+    assert not s.step(np.zeros(2), Q, DQ, G, OK, f_int=f).new_faults
+    r = s.step(np.zeros(2), Q, DQ, G, OK, f_int=f * np.array([1, 1, 2, 1, 1, 1]))
+    (fault, why), = r.new_faults
+    assert fault is Fault.CONTACT_FORCE and "contact force 41.2 N is above its limit 40 N" in why
