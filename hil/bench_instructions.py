@@ -14,7 +14,7 @@ cycle, without the interpreter's start, the imports, the start-up and the warm-u
 alike), and without Zenoh's own threads (they work by the clock, and under valgrind the clock
 runs 50x longer a cycle). The writer process is not traced: it is another process.
 
-Cycles are driven as ``hil.bench.profile_cycle`` drives them, ``loop.cycle(k, now)`` back to
+Cycles are driven as ``hil.bench.profile.profile_cycle`` drives them, ``loop.cycle(k, now)`` back to
 back, with the steady setpoint of the config (an arm holding X0) and the drives' heartbeats
 every 100 cycles (both runs' differences span whole hundreds). ``PYTHONHASHSEED=0``.
 """
@@ -41,7 +41,7 @@ VALGRIND = "valgrind"
 
 def child(model: str, record: bool, cycles: int, warm: int = WARM) -> int:
     """The measured process: start-up, ``warm`` cycles, ``cycles`` cycles, shut-down."""
-    from hil.bench import model_config
+    from hil.bench.configs import model_config
     from hil.service import Service
 
     cfg = model_config(model)

@@ -166,7 +166,7 @@ def vcan_config(rate_hz: float, fd: bool, tmp: Path):
     phases timed."""
     from importlib import resources
 
-    from hil.bench import _replace
+    from hil.bench.configs import replace_in_config
     from hil.config import parse_config
     from hil.zenoh_io import free_tcp_port
 
@@ -178,7 +178,7 @@ def vcan_config(rate_hz: float, fd: bool, tmp: Path):
                      ("phase_timing = false", "phase_timing = true"),
                      ("fd = false", f"fd = {str(fd).lower()}"),
                      ('dir = "runs"', f'dir = "{tmp}"')):
-        text = _replace(text, old, new)
+        text = replace_in_config(text, old, new)
     return parse_config(text, f"hil/configs/vcan-sim.toml ({rate_hz:g} Hz{', CAN FD' if fd else ''}, bench)")
 
 
@@ -194,7 +194,7 @@ def sim_argv(rate_hz: float, fd: bool, channel: str = CHANNEL) -> list[str]:
 def loop_case(rate_hz: float, fd: bool, seconds: float, tmp: Path) -> dict:
     """``hil sim`` in another process, the loop here, for ``seconds``: the loop's figures, the
     machine's busy share meanwhile and what ``hil sim`` counted."""
-    from hil.bench import run_case
+    from hil.bench.cases import run_case
 
     cfg = vcan_config(rate_hz, fd, tmp)
     sim = subprocess.Popen(sim_argv(rate_hz, fd, cfg.bus.channel), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 
 from hil import bench
+from hil.bench import floor, plan, references, report, setpoint_latency, targets
+from hil.errors import BenchUnavailable, HilError
 
 LOOP_KEYS = {"model", "rate_hz", "deadline_miss_fraction", "wake_p50_us", "wake_p99_us", "wake_max_us",
              "compute_p50_us", "compute_p99_us", "sim_p50_us", "sim_p99_us", "phases", "frames_per_cycle"}
@@ -50,11 +52,11 @@ def ran(tmp_path_factory):
 
 def test_report_has_the_issue_figures(ran):
     _, r, _ = ran
-    assert r["schema"] == bench.SCHEMA and r["plan"]["mode"] == "quick"
+    assert r["schema"] == report.SCHEMA and r["plan"]["mode"] == "quick"
     for key in TOP_FIGURES:
         assert key in r
     models = {c["model"] for c in r["loop"]}
-    assert models == set(bench.MODELS)
+    assert models == set(plan.MODELS)
     for c in r["loop"]:
         assert LOOP_KEYS <= set(c), LOOP_KEYS - set(c)
         assert set(c["phases"]) >= set(("commands_sync", "sim", "receive_decode", "setpoints", "law", "safety", "encode_send"))
@@ -63,7 +65,7 @@ def test_report_has_the_issue_figures(ran):
     for key in ("cpu_model", "cores", "kernel", "python", "load_average_start", "load_average_end"):
         assert key in r["machine"]
     assert r["compiled"] == {"record_handoff": True, "frame_codecs": True}  # (the install builds both)
-    assert [t["id"] for t in r["targets"]] == list(bench.TARGETS)
+    assert [t["id"] for t in r["targets"]] == list(targets.TARGETS)
     for t in r["targets"]:
         assert {"target", "measured", "limit", "pass", "status"} <= set(t)
         assert t["pass"] in (True, False, None)
@@ -79,7 +81,7 @@ def test_every_figure_is_finite_or_null_with_a_reason(ran):
     p, r, _ = ran
     errors = r["errors"]
     for e in errors:
-        assert e["reason"] and e["kind"] in (bench.NOT_MEASURED, bench.NONE_MET)
+        assert e["reason"] and e["kind"] in (report.NOT_MEASURED, report.NONE_MET)
     for path, v in _walk(r):
         if path.startswith("errors"):
             continue
@@ -87,9 +89,9 @@ def test_every_figure_is_finite_or_null_with_a_reason(ran):
             assert _explained(path, errors), f"{path} is null without a reason"
         elif isinstance(v, float):
             assert math.isfinite(v), f"{path} = {v}"
-    assert bench.unexplained(r) == []
+    assert report.unexplained(r) == []
     # The exit status says whether anything could not be measured (a missed target is a result).
-    assert p.returncode == (1 if any(e["kind"] == bench.NOT_MEASURED for e in errors) else 0), p.stderr[-2000:]
+    assert p.returncode == (1 if any(e["kind"] == report.NOT_MEASURED for e in errors) else 0), p.stderr[-2000:]
 
 
 def test_loop_figures_never_depend_on_an_outside_tool(ran):
@@ -123,16 +125,16 @@ def test_markdown_names_the_machine_and_every_target(ran):
 
 
 def test_missing_cyclictest_is_an_error_that_names_the_package(monkeypatch, tmp_path):
-    monkeypatch.setattr(bench.shutil, "which", lambda name: None)
-    with pytest.raises(bench.BenchUnavailable, match="rt-tests"):
-        bench.cyclictest(0.01, 1000, None, 0, -1, tmp_path)
+    monkeypatch.setattr(references.shutil, "which", lambda name: None)
+    with pytest.raises(BenchUnavailable, match="rt-tests"):
+        references.cyclictest(0.01, 1000, None, 0, -1, tmp_path)
 
 
 def test_unexplained_flags_non_finite_and_unexplained_nulls():
-    r = bench.Report()
+    r = report.Report()
     r.update(a=1.0, b=float("nan"), c=None, d={"e": None}, f=[None])
     r.missing("d", "no reason needed below")
-    assert sorted(bench.unexplained(r)) == ["b: nan", "c: null without a reason", "f[0]: null without a reason"]
+    assert sorted(report.unexplained(r)) == ["b: nan", "c: null without a reason", "f[0]: null without a reason"]
 
 
 def test_register_wires_the_sub_command():
@@ -141,21 +143,21 @@ def test_register_wires_the_sub_command():
     args = p.parse_args(["bench", "--quick", "--json", "--out", "x.md", "--seconds", "1"])
     assert args.func is bench._cmd and args.quick and args.json and args.seconds == 1.0
     with pytest.raises(Exception, match="seconds"):
-        bench.make_plan(True, 0.0)
+        plan.make_plan(True, 0.0)
 
 
 # --- --only -------------------------------------------------------------------------------------
 def test_only_selects_sections_and_brings_the_loop_when_needed():
-    assert bench.parse_sections(None) == tuple(bench.SECTIONS)
-    assert bench.parse_sections("setpoint") == ("setpoint",)
-    assert bench.parse_sections("profile, wake") == ("wake", "loop", "profile")  # in SECTIONS order
-    assert bench.make_plan(True, 1.0, "law").sections == ("law",)
+    assert plan.parse_sections(None) == tuple(plan.SECTIONS)
+    assert plan.parse_sections("setpoint") == ("setpoint",)
+    assert plan.parse_sections("profile, wake") == ("wake", "loop", "profile")  # in SECTIONS order
+    assert plan.make_plan(True, 1.0, "law").sections == ("law",)
 
 
 @pytest.mark.parametrize("only", ["nope", "setpoint,latency", ""])
 def test_only_refuses_an_unknown_section_naming_the_allowed_ones(only):
-    with pytest.raises(bench.HilError, match="allowed are wake, loop, recording, setpoint, scaling, law, profile, flood, vcan"):
-        bench.make_plan(True, 1.0, only)
+    with pytest.raises(HilError, match="allowed are wake, loop, recording, setpoint, scaling, law, profile, flood, vcan"):
+        plan.make_plan(True, 1.0, only)
     p = subprocess.run([sys.executable, "-m", "hil.bench", "--only", only], capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 2 and "allowed are wake, loop" in p.stderr, p.stderr
@@ -169,7 +171,7 @@ def test_only_setpoint_measures_and_judges_that_section_alone(tmp_path):
     assert r["plan"]["sections"] == ["setpoint"] and "--only setpoint" in r["command"]
     assert not {"loop", "cyclictest", "recording", "scaling", "profile", "law_vs_pinocchio"} & set(r)
     assert [t["id"] for t in r["targets"]] == ["setpoint_latency"]
-    assert bench.unexplained(r) == []
+    assert report.unexplained(r) == []
     assert p.returncode == (1 if r["errors"] else 0), p.stderr[-2000:]
     md = out.read_text()
     assert "## Setpoint latency" in md and "## The loop at 1 kHz" not in md and "Sections run (`--only`): setpoint" in md
@@ -191,12 +193,12 @@ def test_only_setpoint_measures_and_judges_that_section_alone(tmp_path):
 
 
 def test_targets_judge_only_what_ran():
-    r = bench.Report()
+    r = report.Report()
     r.update(setpoint_latency={"period_us": 1000.0, "p99_us": 1400.0}, setpoint_latency_p99_us=1400.0,
              zenoh_raw_p99_us=500.0)
-    (t,) = bench.targets(r)
+    (t,) = targets.targets(r)
     assert t["id"] == "setpoint_latency" and t["limit"] == 1500.0 and t["pass"] is True
-    assert bench.targets(bench.Report()) == []
+    assert targets.targets(report.Report()) == []
 
 
 # --- the deadline-miss floor: the loop's schedule on the CPU's measured stalls -----------------
@@ -205,30 +207,30 @@ def _gaps(*pairs_us):
 
 
 def test_ideal_loop_misses_nothing_without_stalls():
-    assert bench.ideal_loop_misses(_gaps(), 0, 10_000_000, 1_000_000, 200_000) == (0, 10)
+    assert floor.ideal_loop_misses(_gaps(), 0, 10_000_000, 1_000_000, 200_000) == (0, 10)
 
 
 def test_ideal_loop_overruns_only_when_work_and_stall_exceed_the_period():
     # A stall in the middle of the work: 100 µs done, away, the other 100 µs after it.
-    assert bench.ideal_loop_misses(_gaps((100, 800)), 0, 5_000_000, 1_000_000, 200_000) == (0, 5)  # done at 1000
-    assert bench.ideal_loop_misses(_gaps((100, 801)), 0, 5_000_000, 1_000_000, 200_000) == (1, 5)  # 1 µs late
+    assert floor.ideal_loop_misses(_gaps((100, 800)), 0, 5_000_000, 1_000_000, 200_000) == (0, 5)  # done at 1000
+    assert floor.ideal_loop_misses(_gaps((100, 801)), 0, 5_000_000, 1_000_000, 200_000) == (1, 5)  # 1 µs late
 
 
 def test_ideal_loop_skips_slots_after_a_long_stall_as_the_loop_does():
     # Slot 3 (wake at 3000 µs) falls in a stall 2300-5800 µs: it runs at 5800, done at 6000, two
     # periods late, so (ControlLoop.run's rule: more than half a period late) slots 4-6 are
     # skipped and the loop goes on at 7000: 7 cycles, 1 overrun + 3 skipped of 10 slots.
-    assert bench.ideal_loop_misses(_gaps((2300, 3500)), 0, 10_000_000, 1_000_000, 200_000) == (4, 10)
+    assert floor.ideal_loop_misses(_gaps((2300, 3500)), 0, 10_000_000, 1_000_000, 200_000) == (4, 10)
     # Two stalls in one cycle's work, and a wake-up inside a stall.
-    assert bench.ideal_loop_misses(_gaps((50, 100), (400, 500), (2000, 100)), 0, 3_000_000, 1_000_000,
+    assert floor.ideal_loop_misses(_gaps((50, 100), (400, 500), (2000, 100)), 0, 3_000_000, 1_000_000,
                                    200_000) == (0, 3)
 
 
 def test_cpu_stalls_reports_the_gaps_it_saw():
-    fig, gaps = bench.cpu_stalls(0.05, None, 0, -1)
+    fig, gaps = floor.cpu_stalls(0.05, None, 0, -1)
     assert gaps.ndim == 2 and gaps.shape[1] == 2 and fig["gaps"] == gaps.shape[0]
     assert 0 < fig["watched_fraction"] <= 1 and fig["t_end_ns"] > fig["t0_ns"]
-    assert (gaps[:, 1] > bench.STALL_GAP_US * 1e3).all() and (np.diff(gaps[:, 0]) > 0).all()
+    assert (gaps[:, 1] > floor.STALL_GAP_US * 1e3).all() and (np.diff(gaps[:, 0]) > 0).all()
     assert fig["steal_ms"] is None  # no CPU given: whose steal time would it be
 
 
@@ -252,7 +254,7 @@ def test_the_deadline_target_is_read_against_the_machine_floor(ran):
 def test_the_compute_target_is_judged_on_the_median_of_rounds_beside_their_reference(ran):
     _, r, md = ran
     cr = r["compute_rounds"]
-    assert cr["model"] == bench.TARGET_MODEL and len(cr["rounds"]) == r["plan"]["compute_rounds"] == 3
+    assert cr["model"] == plan.TARGET_MODEL and len(cr["rounds"]) == r["plan"]["compute_rounds"] == 3
     for x in cr["rounds"]:
         assert x["compute_p99_us"] >= x["compute_p50_us"] > 0 and x["reference_p99_us"] >= x["reference_p50_us"] > 0
     assert cr["compute_p99_us"] == float(np.median([x["compute_p99_us"] for x in cr["rounds"]]))
@@ -265,27 +267,27 @@ def test_the_compute_target_is_judged_on_the_median_of_rounds_beside_their_refer
 def test_ideal_setpoint_latency_without_stalls_is_delivery_wait_and_the_rest_of_the_cycle():
     # Delivered after 50 µs, polled 100 µs into each cycle, torques out at 300 µs: the wait for the
     # next poll is uniform over a period, so the latency is uniform in [250, 1250) µs.
-    cycles = bench.ideal_loop(_gaps(), 0, 2_000_000_000, 1_000_000, 300_000, 100_000)
+    cycles = floor.ideal_loop(_gaps(), 0, 2_000_000_000, 1_000_000, 300_000, 100_000)
     assert cycles["skipped"] == 0 and (cycles["poll"] - cycles["slot"] == 100_000).all()
-    lat = bench.ideal_setpoint_latency(cycles, np.array([50.0]), samples=20000)
+    lat = floor.ideal_setpoint_latency(cycles, np.array([50.0]), samples=20000)
     assert lat.min() >= 250.0 and lat.max() < 1250.0
     assert abs(np.mean(lat) - 750.0) < 10.0
 
 
 def test_a_stall_makes_setpoints_wait_for_the_cpu():
-    quiet = bench.ideal_loop(_gaps(), 0, 100_000_000, 1_000_000, 300_000, 100_000)
-    stalled = bench.ideal_loop(_gaps(*[(t * 1000 + 500, 5000) for t in range(0, 100, 10)]), 0, 100_000_000,
+    quiet = floor.ideal_loop(_gaps(), 0, 100_000_000, 1_000_000, 300_000, 100_000)
+    stalled = floor.ideal_loop(_gaps(*[(t * 1000 + 500, 5000) for t in range(0, 100, 10)]), 0, 100_000_000,
                                1_000_000, 300_000, 100_000)
     d = np.array([50.0])
-    assert np.percentile(bench.ideal_setpoint_latency(stalled, d), 99) > np.percentile(
-        bench.ideal_setpoint_latency(quiet, d), 99) + 2000
+    assert np.percentile(floor.ideal_setpoint_latency(stalled, d), 99) > np.percentile(
+        floor.ideal_setpoint_latency(quiet, d), 99) + 2000
 
 
 def test_setpoint_latency_refuses_a_run_whose_loop_did_not_poll():
     """A starved loop takes most setpoints in one poll: no figure, a reason instead."""
-    bench.check_superseded(10, 1500)  # a few stalls: the figure stands
-    with pytest.raises(bench.BenchUnavailable, match="599 of 600 setpoints were overtaken"):
-        bench.check_superseded(599, 600)
+    setpoint_latency.check_superseded(10, 1500)  # a few stalls: the figure stands
+    with pytest.raises(BenchUnavailable, match="599 of 600 setpoints were overtaken"):
+        setpoint_latency.check_superseded(599, 600)
 
 
 def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
@@ -304,7 +306,7 @@ def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
     for c in (quiet, alone, flooded):
         assert c["operator_in_cycle_max_us"] >= c["operator_in_cycle_p99_us"] >= c["operator_in_cycle_p50_us"] >= 0
         assert c["cycles"] > 0 and set(c["latched_faults"]) <= {"schedule_slip"}  # (see tests/test_flood.py)
-    assert [t["id"] for t in r["targets"]] == [] and bench.unexplained(r) == []
+    assert [t["id"] for t in r["targets"]] == [] and report.unexplained(r) == []
     assert "## The operator side under a flood" in out.read_text()
 
 
@@ -344,7 +346,7 @@ def test_instructions_a_cycle_are_the_difference_of_two_runs():
     assert bi.per_cycle(1_000_000, 1_300_000, 100, 300) == 1500.0
     with pytest.raises(ValueError, match="high .* must be more cycles than low"):
         bi.per_cycle(1, 2, 300, 100)
-    with pytest.raises(bench.HilError, match="300 cycles counted 5 instructions, not more than 100 cycles' 7"):
+    with pytest.raises(HilError, match="300 cycles counted 5 instructions, not more than 100 cycles' 7"):
         bi.per_cycle(7, 5, 100, 300)
 
 
@@ -356,9 +358,9 @@ def test_instructions_are_read_from_callgrinds_per_thread_files(tmp_path):
     (tmp_path / "valgrind.log").write_text("==1== Collected : 123555\n")
     assert bi._thread_totals(tmp_path) == {1: 123456, 2: 99}
     (tmp_path / "cg.out-03").write_text("events: Ir\n")
-    with pytest.raises(bench.HilError, match="cg.out-03 has no summary line"):
+    with pytest.raises(HilError, match="cg.out-03 has no summary line"):
         bi._thread_totals(tmp_path)
-    with pytest.raises(bench.HilError, match="wrote no per-thread files"):
+    with pytest.raises(HilError, match="wrote no per-thread files"):
         bi._thread_totals(tmp_path / "nothing-here")
 
 

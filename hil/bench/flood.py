@@ -1,0 +1,119 @@
+"""The operator side under a flood: the 2-link loop as ``hil run`` runs it, quiet or while
+``hil.flood`` in another process sends setpoints (and commands) as fast as it can; the time per
+cycle in the operator's steps, inside the cycle and in the wait before it."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from hil.bench.configs import model_config
+from hil.errors import HilError
+
+OPERATOR_STEPS = ("_handle_commands", "_drain_setpoints", "_log_setpoints")
+
+
+def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
+    """The 2-link loop for ``seconds`` (recorder off), quiet or under hil.flood (with its
+    commands, or setpoints alone as in issue 23's report); per cycle the
+    time in OPERATOR_STEPS inside the cycle and in the wait before it (each step timed by a
+    wrapper around it: ~1 us of its own a call)."""
+    import threading
+
+    from hil.service import Service
+
+    cfg = model_config("2-link")
+    cpus = os.sched_getaffinity(0)
+    service = Service(cfg, None)
+    loop = service.loop
+    in_cycle, in_wait = _time_operator_steps(loop)
+    started, done, sent = threading.Event(), threading.Event(), {}
+    # made before the loop takes its CPU, so it and its process run off it
+    t = threading.Thread(target=_peer, args=(cfg, seconds, flood, commands, started, done, sent))
+    t.start()
+    try:
+        loop.startup()
+        started.set()
+        summary = loop.run(None, stop=done)
+        loop.shutdown()
+    finally:
+        started.set()
+        t.join()
+        os.sched_setaffinity(0, cpus)
+        service.close()
+    if not sent:
+        raise HilError("hil.flood reported nothing" if flood else "the quiet run did not finish")
+    per_cycle = np.array([in_cycle.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
+    per_wait = np.array([in_wait.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
+    counts = loop._input_counts()
+    return {
+        "flood": flood, "commands": flood and commands, "sent": sent, "cycles": summary.cycles,
+        "duration_s": summary.duration_s,
+        "deadline_misses": summary.deadline_misses, "skipped_periods": summary.skipped_periods,
+        "schedule_gap_max_ms": summary.schedule_gap_max_ms, "schedule_slips": summary.schedule_slips,
+        "operator_in_cycle_p50_us": float(np.percentile(per_cycle, 50)),
+        "operator_in_cycle_p99_us": float(np.percentile(per_cycle, 99)),
+        "operator_in_cycle_max_us": float(per_cycle.max()),
+        "operator_in_wait_p99_us": float(np.percentile(per_wait, 99)),
+        "operator_in_wait_max_us": float(per_wait.max()),
+        **counts,
+        "latched_faults": sorted(n for n in loop.status()["latched_faults"]),
+        "rt": loop.rt_report.as_dict() if loop.rt_report is not None else {"applied": [], "refused": []},
+    }
+
+
+def _time_operator_steps(loop) -> tuple[dict, dict]:
+    """Wrap ``loop``'s OPERATOR_STEPS and its cycle (this loop only, for this measurement):
+    {cycle number: ns in the steps} inside the cycle, and in the wait before it."""
+    in_cycle, in_wait = {}, {}
+    where = {"cycle": False}
+    clock = time.monotonic_ns
+
+    def timed(fn):
+        def step(*a):
+            t = clock()
+            try:
+                return fn(*a)
+            finally:
+                acc = in_cycle if where["cycle"] else in_wait
+                acc[loop.cycles] = acc.get(loop.cycles, 0) + clock() - t
+        return step
+
+    for name in OPERATOR_STEPS:
+        setattr(loop, name, timed(getattr(loop, name)))
+    cycle = loop.cycle
+
+    def cycle_marked(k, t):
+        where["cycle"] = True
+        try:
+            cycle(k, t)
+        finally:
+            where["cycle"] = False
+
+    loop.cycle = cycle_marked
+    return in_cycle, in_wait
+
+
+def _peer(cfg, seconds: float, flood: bool, commands: bool, started, done, sent: dict) -> None:
+    """The other side, once ``started``: hil.flood for ``seconds`` (its report into ``sent``), or
+    quiet; ``done`` set at the end either way."""
+    try:
+        if not started.wait(60.0):
+            return
+        if flood:
+            p = subprocess.run([sys.executable, "-m", "hil.flood", "--connect", cfg.zenoh.listen[0],
+                                "--robot", cfg.robot.name, "--seconds", f"{seconds:g}",
+                                *(() if commands else ("--no-commands",))],
+                               capture_output=True, text=True, timeout=seconds + 60)
+            if p.returncode != 0:
+                raise HilError(f"hil.flood failed: {p.stderr.strip()[-300:]}")
+            sent.update(json.loads(p.stdout))
+        else:
+            time.sleep(seconds)
+            sent.update(setpoints=0, big_setpoints=0, bytes=0, commands=0, seconds=seconds)
+    finally:
+        done.set()
