@@ -310,9 +310,9 @@ def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
     assert "## The operator side under a flood" in out.read_text()
 
 
-# --- the vcan section (hil/bench_vcan.py) -------------------------------------------------------
+# --- the vcan section (hil/bench/vcan.py) -------------------------------------------------------
 def test_vcan_section_says_why_it_measured_nothing_where_there_is_no_vcan0(monkeypatch):
-    from hil import bench_vcan
+    from hil.bench import vcan as bench_vcan
 
     monkeypatch.setattr(bench_vcan, "socketcan_problem", lambda channel: f"{channel} does not exist (No such device)")
     v = bench_vcan.vcan_section(1.0, 10)
@@ -327,7 +327,7 @@ def test_vcan_section_cases_are_configs_the_loop_accepts(tmp_path):
     """Each case's config parses and its bus load is allowed: the layer's rate on classic frames,
     1 kHz on CAN FD (classic CAN at 1 kHz is refused by the loop's bus-load check)."""
     from drivers.bus_load import check_bus_load
-    from hil import bench_vcan
+    from hil.bench import vcan as bench_vcan
     from drivers.bus_load import load_for_config
 
     for rate, fd in bench_vcan.CASES:
@@ -339,9 +339,9 @@ def test_vcan_section_cases_are_configs_the_loop_accepts(tmp_path):
         assert ("--fd" in argv) is fd and argv[argv.index("--rate") + 1] == f"{rate:g}"
 
 
-# --- the instruction-count harness (hil/bench_instructions.py) ----------------------------------
+# --- the instruction-count harness (hil/bench/instructions.py) ----------------------------------
 def test_instructions_a_cycle_are_the_difference_of_two_runs():
-    from hil import bench_instructions as bi
+    from hil.bench import instructions as bi
 
     assert bi.per_cycle(1_000_000, 1_300_000, 100, 300) == 1500.0
     with pytest.raises(ValueError, match="high .* must be more cycles than low"):
@@ -351,7 +351,7 @@ def test_instructions_a_cycle_are_the_difference_of_two_runs():
 
 
 def test_instructions_are_read_from_callgrinds_per_thread_files(tmp_path):
-    from hil import bench_instructions as bi
+    from hil.bench import instructions as bi
 
     (tmp_path / "cg.out-01").write_text("events: Ir\nfn=main\n1 5\nsummary: 123456\ntotals: 123456\n")
     (tmp_path / "cg.out-02").write_text("events: Ir\ntotals: 99\n")
@@ -366,7 +366,7 @@ def test_instructions_are_read_from_callgrinds_per_thread_files(tmp_path):
 
 def test_the_measured_child_runs_its_cycles_without_valgrind():
     """What callgrind runs: the embedded 7-DOF service, recorder on, a few cycles (exit 0)."""
-    r = subprocess.run([sys.executable, "-m", "hil.bench_instructions", "child", "7-DOF", "on", "5"],
+    r = subprocess.run([sys.executable, "-m", "hil.bench.instructions", "child", "7-DOF", "on", "5"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
 

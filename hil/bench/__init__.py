@@ -45,7 +45,7 @@ could not be measured, 0 otherwise; a missed target is a result (``targets[].pas
 
 ``--only SECTION[,SECTION]`` runs a part (``SECTIONS``: wake, loop, recording, setpoint,
 scaling, law, profile, flood, vcan; recording, scaling and profile bring the loop cases with
-them) and judges only the targets those sections measure. ``vcan`` (:mod:`hil.bench_vcan`)
+them) and judges only the targets those sections measure. ``vcan`` (:mod:`hil.bench.vcan`)
 measures the loop on a real SocketCAN vcan0 where one exists, and says so where none does; it
 has no target.
 
@@ -58,7 +58,8 @@ The modules: ``plan`` (sections, ``--quick`` / ``--seconds``), ``run`` (the sect
 shipped configs, edited), ``cases`` (the loop's runs and figures), ``references`` (cyclictest,
 the Python probes, paced work, the compute rounds), ``floor`` (the CPU's stalls and a jitter-free
 loop on them), ``setpoint_latency`` and ``publisher`` (its Zenoh publisher process), ``scaling``,
-``profile``, ``flood``, ``targets``, ``markdown``. This module holds the command line only, and
+``profile``, ``flood``, ``targets``, ``markdown``; ``vcan`` (the vcan section) and
+``instructions`` (``--instructions``, callgrind). This module holds the command line only, and
 imports nothing heavy.
 """
 from __future__ import annotations
@@ -82,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--instructions", action="store_true",
                    help="instead of times: instructions a warm cycle under valgrind's callgrind (7-DOF with "
                         "the recorder on and off, 2-link), each the difference of two runs "
-                        "(hil/bench_instructions.py; ~6 min)")
+                        "(hil/bench/instructions.py; ~6 min)")
     p.add_argument("--only", metavar="SECTION[,SECTION]", default=None,
                    help="run only these sections: " + ", ".join(SECTIONS) + " (recording, scaling and "
                    "profile run the loop cases too); only their targets are judged")
@@ -95,7 +96,7 @@ def _cmd(args) -> int:
     if args.instructions:
         if args.quick or args.seconds is not None or args.only is not None:
             raise HilError("--instructions counts instructions, not time: it takes no --quick, --seconds or --only")
-        from hil.bench_instructions import main_instructions
+        from hil.bench.instructions import main_instructions
 
         return main_instructions(out, args.json)
     plan = make_plan(args.quick, args.seconds, args.only)  # a bad --seconds or --only fails before any work

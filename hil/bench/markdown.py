@@ -216,7 +216,7 @@ def _md_law(r: dict) -> list[str]:
 def _md_vcan(r: dict) -> list[str]:
     if "vcan" not in r:
         return []
-    from hil.bench_vcan import markdown as vcan_markdown
+    from hil.bench.vcan import markdown as vcan_markdown
 
     return vcan_markdown(r["vcan"])
 

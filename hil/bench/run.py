@@ -92,7 +92,7 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
         if "flood" in want:
             _flood(report, plan)
         if "vcan" in want:
-            from hil.bench_vcan import vcan_section
+            from hil.bench.vcan import vcan_section
 
             report["vcan"] = _section(report, ["vcan"], vcan_section, plan.seconds,
                                       max(200, int(100 * plan.seconds)), progress)

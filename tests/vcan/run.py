@@ -23,7 +23,7 @@ when the guest reports no status, and when the time limit (``--timeout``, defaul
 behind: the temporary directory, the UML processes (UML leaves children: the runner is their
 subreaper and kills and reaps the group), vcan0 if it made it.
 
-``--bench`` runs ``hil bench --only vcan`` (hil/bench_vcan.py: the loop's timing on vcan0, which
+``--bench`` runs ``hil bench --only vcan`` (hil/bench/vcan.py: the loop's timing on vcan0, which
 the tests never assert) on the same vcan0 instead of the tests; arguments after ``--`` go to it.
 
 ``--repeat N`` (``make test-vcan REPEAT=N``) runs the layer N times, each in a new guest (or

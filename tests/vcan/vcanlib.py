@@ -16,7 +16,7 @@ import threading
 import time
 from pathlib import Path
 
-from hil.bench_vcan import busy_share, cpu_seconds, socketcan_problem
+from hil.bench.vcan import busy_share, cpu_seconds, socketcan_problem
 
 VCAN = "vcan0"
 REPO = Path(__file__).resolve().parents[2]

@@ -117,7 +117,7 @@ def _wait_line(proc: subprocess.Popen, needle: str, timeout_s: float, what: str)
 
 def round_trip(samples: int, channel: str = CHANNEL, priority: int = SIM_PRIORITY) -> dict:
     """``samples`` frames to the echo process and back, one at a time: the bus's own latency."""
-    echo = subprocess.Popen([sys.executable, "-m", "hil.bench_vcan", "echo", channel],
+    echo = subprocess.Popen([sys.executable, "-m", "hil.bench.vcan", "echo", channel],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, preexec_fn=_fifo(priority))
     s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
@@ -271,4 +271,4 @@ def markdown(v: dict | None) -> list[str]:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "echo":
         sys.exit(_echo_main(sys.argv[2]))
-    sys.exit("usage: python -m hil.bench_vcan echo CHANNEL")
+    sys.exit("usage: python -m hil.bench.vcan echo CHANNEL")

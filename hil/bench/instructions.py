@@ -5,7 +5,7 @@ on the same inputs gives the same count to within a few hundred instructions. Th
 budget a change to the hot path is held to (issue 18: every structural move keeps the 7-DOF cycle
 within +2 %), and the figure the commit messages quote.
 
-How: a child process (``python -m hil.bench_instructions child MODEL RECORD CYCLES``) builds the
+How: a child process (``python -m hil.bench.instructions child MODEL RECORD CYCLES``) builds the
 shipped embedded config's service (the loop, the in-process bus and sim, the recorder with its
 writer process when RECORD), starts it up, runs ``WARM`` cycles back to back, then CYCLES more,
 and stops. It runs under ``valgrind --tool=callgrind --separate-threads=yes`` twice, with CYCLES
@@ -86,7 +86,7 @@ def count(model: str, record: bool, cycles: int, tmp: Path) -> int:
     out_dir = Path(tempfile.mkdtemp(prefix=f"cg-{model}-{int(record)}-{cycles}-", dir=tmp))
     env = dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1", MALLOC_ARENA_MAX="1")
     cmd = [VALGRIND, "--tool=callgrind", "--separate-threads=yes", f"--callgrind-out-file={out_dir / 'cg.out'}",
-           f"--log-file={out_dir / 'valgrind.log'}", sys.executable, "-m", "hil.bench_instructions", "child",
+           f"--log-file={out_dir / 'valgrind.log'}", sys.executable, "-m", "hil.bench.instructions", "child",
            model, "on" if record else "off", str(cycles)]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
     if r.returncode != 0:
@@ -155,4 +155,4 @@ def main_instructions(out: Path | None, as_json: bool) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "child" and sys.argv[3] in ("on", "off"):
         sys.exit(child(sys.argv[2], sys.argv[3] == "on", int(sys.argv[4])))
-    sys.exit("usage: python -m hil.bench_instructions child MODEL on|off CYCLES")
+    sys.exit("usage: python -m hil.bench.instructions child MODEL on|off CYCLES")
