@@ -1,12 +1,13 @@
 """Hogan's impedance-control laws and analyses as pure functions on numpy and Pinocchio.
 
-Nothing in this package touches a bus, a clock, Zenoh or MCAP (``control.bench`` alone reads the
-clock, to measure): the same functions run in the control loop, in log replay and in tests.
+Nothing in this package touches a bus, a clock, Zenoh or MCAP: the same functions run in the
+control loop, in log replay and in tests (timing the laws is ``hil bench``'s job:
+:mod:`hil.bench.law`).
 
 Modules: ``model`` (the Pinocchio adapter, task spaces, planar chains), ``urdf`` (any URDF, the
 shipped Panda), ``laws`` (stiffness + damping), ``inertia_shaping`` (eq. 15), ``relations``
 (nonlinear K[·], B[·], friction V(ω)), ``mobility`` and ``redundancy`` (Appendix II),
-``stiffness_analysis`` (Appendix III), ``plotting`` (figures), ``errors``, ``bench``.
+``stiffness_analysis`` (Appendix III), ``plotting`` (figures), ``errors``.
 """
 from control.errors import ControlError, NonFiniteTorque, UnusableSetpoint
 from control.inertia_shaping import (

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from control.bench import bench_laws
+from hil.bench.law import bench_laws
 
 
 def test_bench_reports_median_p99_and_ratio_for_each_law_and_model():

@@ -89,6 +89,13 @@ def test_control_stays_pure():
         assert bad == [], f"{path.name} imports {bad}"
 
 
+def test_control_reads_no_clock():
+    """control imports no clock module (the laws' timing is hil/bench/law.py's, outside control)."""
+    for path in sorted((ROOT / "control").glob("*.py")):
+        clocks = [m for m, _top in _imports(path) if m in ("time", "datetime")]
+        assert clocks == [], f"{path.name} imports {clocks}"
+
+
 def test_the_scan_sees_imports_at_both_levels(tmp_path):
     """The static check itself: module-level and function-level imports are both found."""
     f = tmp_path / "m.py"

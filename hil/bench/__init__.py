@@ -3,7 +3,7 @@
 This machine is shared and noisy, so no figure stands alone: wake-up lateness is compared with
 ``cyclictest`` (Debian ``rt-tests``) and two bare Python probes, the writer with the raw mcap
 ``Writer``, setpoint latency with raw Zenoh publish → subscriber, and the law with the bare
-Pinocchio calls it makes (``control.bench``). Everything runs in-process on loopback.
+Pinocchio calls it makes (:mod:`hil.bench.law`). Everything runs in-process on loopback.
 
 What is measured (``--quick``: 3 s a case, under a minute in all; full: 10 s a case, ~3.5 min):
 
@@ -58,9 +58,9 @@ The modules: ``plan`` (sections, ``--quick`` / ``--seconds``), ``run`` (the sect
 shipped configs, edited), ``cases`` (the loop's runs and figures), ``references`` (cyclictest,
 the Python probes, paced work, the compute rounds), ``floor`` (the CPU's stalls and a jitter-free
 loop on them), ``setpoint_latency`` and ``publisher`` (its Zenoh publisher process), ``scaling``,
-``profile``, ``flood``, ``targets``, ``markdown``; ``vcan`` (the vcan section) and
-``instructions`` (``--instructions``, callgrind). This module holds the command line only, and
-imports nothing heavy.
+``profile``, ``flood``, ``law`` (the laws against bare Pinocchio), ``targets``, ``markdown``,
+``vcan`` (the vcan section) and ``instructions`` (``--instructions``, callgrind). This module
+holds the command line only, and imports nothing heavy.
 """
 from __future__ import annotations
 

@@ -206,7 +206,7 @@ def _md_scaling(r: dict) -> list[str]:
 def _md_law(r: dict) -> list[str]:
     if "law_vs_pinocchio" not in r:
         return []
-    out = ["## The law against bare Pinocchio (`control.bench`)", ""]
+    out = ["## The law against bare Pinocchio (`hil.bench.law`)", ""]
     return out + _table(["model", "law", "median / p99 µs", "Pinocchio median µs", "ratio"],
                         [[mdl, law, f"{_f(v['median_us'])} / {_f(v['p99_us'])}", _f(v["pinocchio_median_us"], 2),
                           _f(v["ratio"], 1)] for mdl, laws in r["law_vs_pinocchio"].items()

@@ -44,7 +44,7 @@ class Plan:
     latency_samples: int  # setpoints published (and raw Zenoh samples)
     writer_cycles: int  # logs.bench.bench_writer
     handoff_seconds: float  # logs.bench.bench_handoff (synthetic records, live writer)
-    law_repeats: int  # control.bench.bench_laws
+    law_repeats: int  # hil.bench.law.bench_laws
     profile_cycles: int  # cycles under cProfile
     compute_rounds: int  # the compute target's rounds (compute_rounds): the 7-DOF loop and its reference
     compute_round_seconds: float  # each half of a round

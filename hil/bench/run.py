@@ -77,7 +77,7 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
         if "scaling" in want:
             _scaling(report, plan, cases, tmp)
         if "law" in want:
-            from control.bench import bench_laws
+            from hil.bench.law import bench_laws
 
             progress("law against bare Pinocchio")
             report["law_vs_pinocchio"] = bench_laws(plan.law_repeats)

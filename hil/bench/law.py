@@ -1,7 +1,8 @@
 """Time per call of each law, against the bare Pinocchio calls it makes.
 
-``bench_laws`` is a measurement, not a law: it reads the clock (time.perf_counter_ns) and is
-called by ``hil bench`` and by hand, never by the control loop. Figures are per call, in µs:
+``bench_laws`` is a measurement, not a law: it reads the clock (time.perf_counter_ns), so it
+lives here and not in ``control`` (which reads no clock); ``hil bench`` calls it, and so can
+anyone by hand (``python -m hil.bench.law``). Figures are per call, in µs:
 median and 99th percentile over ``repeats`` calls after a warm-up, with the garbage collector
 paused (as the loop runs with gc frozen). ``ratio`` = law median / Pinocchio median: how much the
 Python around Pinocchio costs, comparable across machines.
@@ -110,7 +111,7 @@ def bench_laws(repeats: int = 5000) -> dict:
     return out
 
 
-if __name__ == "__main__":  # python -m control.bench
+if __name__ == "__main__":  # python -m hil.bench.law
     for model_name, rows in bench_laws().items():
         print(model_name)
         for law, r in rows.items():
