@@ -4,7 +4,7 @@ The end-point is integrated as the second-order system the identification assume
 eq. 12–13): M dV/dt = K (X0 − X) + B (V0 − V) + F_ext, with known K, B, M and force pulses
 (zero-order hold per cycle, recorded on /hil/perturbation), plus sensor noise on X, V and the
 F/T sample. Each cycle also carries a few CAN frames with known ids, data and timing, so replay
-to a bus can be checked frame by frame. Used by the tests and by ``logs.bench``.
+to a bus can be checked frame by frame. Used by the tests and by ``hil.bench.recording``.
 """
 from __future__ import annotations
 
@@ -179,7 +179,7 @@ def run_meta(spec: SyntheticSpec) -> dict:
     embedded default (a 2-link planar arm in the embedded sim at 1 kHz), so replay, identify and
     --to-zenoh read a synthetic run as they read a real one. That is why this function, alone in
     ``logs``, imports from ``hil``: inside the function, for this fixture of the tests and of
-    ``logs.bench``, never on the recording or reading path."""
+    ``hil.bench.recording``, never on the recording or reading path."""
     from hil.config import embedded_default_text
 
     return {"n_joints": spec.n_joints, "task_dim": len(spec.x0), "config_toml": embedded_default_text(),

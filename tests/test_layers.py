@@ -8,8 +8,8 @@ but for its exception tree, hil.errors, which imports nothing.
     hil         → all of them
 
 One documented exception: ``logs.synthetic.run_meta`` (a fixture of the tests and of
-``logs.bench``) reads the service's embedded default config, importing ``hil.config`` inside
-the function. docs/architecture.md ("Dependencies between the packages") says the same.
+``hil.bench.recording``) reads the service's embedded default config, importing ``hil.config``
+inside the function. docs/architecture.md ("Dependencies between the packages") says the same.
 """
 import ast
 import subprocess

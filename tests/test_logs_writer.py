@@ -4,7 +4,7 @@ import time
 
 import pytest
 
-from logs.bench import bench_writer
+from hil.bench.recording import bench_writer
 from logs.reader import LogFile
 from logs.recorder import Recorder
 from logs.schema import CYCLE_HEADER, KIND_CYCLE, KIND_META, RECORD_HEADER

@@ -130,7 +130,7 @@ def _md_recording(r: dict) -> list[str]:
                     f"{_f(x['cost_p50_us_without'])} / {_f(x['cost_p99_us_without'])}", _f(x["cost_p50_us_added"]),
                     _pp(x, "record_handoff_"), x["dropped_records"]] for x in rec["per_model"]])
     return out + [
-        f"Writer (`logs.bench`, {w['cycles']} synthetic cycles): {w['writer_msgs_per_s']:,.0f} messages/s "
+        f"Writer (`hil.bench.recording`, {w['cycles']} synthetic cycles): {w['writer_msgs_per_s']:,.0f} messages/s "
         f"({w['writer_cycles_per_s']:,.0f} cycles/s: {w['cpu_share_at_1khz']:.1%} of a CPU at 1 kHz) against the raw "
         f"mcap writer's {w['raw_mcap_msgs_per_s']:,.0f} messages/s on the same records: ratio "
         f"{w['ratio_writer_vs_raw']:.2f}. `Recorder.cycle` alone on synthetic records at 1 kHz: p50 "

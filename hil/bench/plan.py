@@ -42,8 +42,8 @@ class Plan:
     sweep_models: tuple[str, ...]
     fd_models: tuple[str, ...]
     latency_samples: int  # setpoints published (and raw Zenoh samples)
-    writer_cycles: int  # logs.bench.bench_writer
-    handoff_seconds: float  # logs.bench.bench_handoff (synthetic records, live writer)
+    writer_cycles: int  # hil.bench.recording.bench_writer
+    handoff_seconds: float  # hil.bench.recording.bench_handoff (synthetic records, live writer)
     law_repeats: int  # hil.bench.law.bench_laws
     profile_cycles: int  # cycles under cProfile
     compute_rounds: int  # the compute target's rounds (compute_rounds): the 7-DOF loop and its reference

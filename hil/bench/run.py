@@ -174,7 +174,7 @@ def _loop(report: Report, plan: Plan, loop_rt: LoopRt, tmp: Path, ct, stall_gaps
 
 
 def _recording(report: Report, plan: Plan, cases: list[dict], tmp: Path) -> None:
-    from logs.bench import bench_handoff, bench_writer
+    from hil.bench.recording import bench_handoff, bench_writer, recording_row
 
     progress("recording: writer against the raw mcap writer")
     report["recording"] = {
@@ -225,14 +225,3 @@ def _flood(report: Report, plan: Plan) -> None:
     flooded = _section(report, ["flood.flooded"], flood_case, plan.seconds, True)
     report["flood"] = {"quiet": quiet, "setpoints_only": setpoints, "flooded": flooded}
 
-
-def recording_row(cases: list, model: str) -> dict:
-    on = next(c for c in cases if c["model"] == model and c["record"] and c["bus"] == "classic")
-    off = next(c for c in cases if c["model"] == model and not c["record"])
-    return {"model": model, "cost_p50_us_with": on["cost_p50_us"], "cost_p99_us_with": on["cost_p99_us"],
-            "cost_p50_us_without": off["cost_p50_us"], "cost_p99_us_without": off["cost_p99_us"],
-            "cost_p50_us_added": on["cost_p50_us"] - off["cost_p50_us"],
-            "record_handoff_p50_us": on["record_handoff_p50_us"],
-            "record_handoff_p99_us": on["record_handoff_p99_us"],
-            "deadline_miss_fraction_with": on["deadline_miss_fraction"],
-            "deadline_miss_fraction_without": off["deadline_miss_fraction"], "dropped_records": on["dropped_records"]}

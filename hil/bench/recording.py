@@ -1,11 +1,14 @@
-"""Logging figures, measured against a reference in the same run (``python -m logs.bench``).
+"""Logging figures, measured against a reference in the same run (``hil bench``'s recording
+section; ``python -m hil.bench.recording`` runs the writer and the hand-off alone).
 
 - writer: the writer process's work (hand-off records taken from a ring laid out as the
   recorder writes it → JSON → MCAP, ZSTD chunks, 0.5 s chunk closes) in messages/s, against the
   raw mcap ``Writer`` adding the very same JSON bytes (already encoded) with the same chunk size
   and compression: the ratio is the cost of our decoding and JSON encoding;
 - JSON: the cost of encoding one cycle record (what protobuf could save), per record [us];
-- hand-off: ``Recorder.cycle`` on the loop's side, with a live writer process, at 1 kHz [us].
+- hand-off: ``Recorder.cycle`` on the loop's side, with a live writer process, at 1 kHz [us];
+- per model (``recording_row``): the loop's cost per cycle with the recorder and without, from
+  the loop's cases.
 """
 from __future__ import annotations
 
@@ -133,6 +136,19 @@ def bench_handoff(seconds: float = 1.0, tmp: Path | None = None) -> dict:
     return {"handoff_cycles": len(costs), "handoff_p50_us": float(np.percentile(us, 50)),
             "handoff_p99_us": float(np.percentile(us, 99)), "handoff_max_us": float(us.max()),
             "dropped": counts["dropped"], "recorded_cycles": counts["cycles"]}
+
+
+def recording_row(cases: list, model: str) -> dict:
+    """``model``'s loop cost per cycle with the recorder (1 kHz, classic frames) and without."""
+    on = next(c for c in cases if c["model"] == model and c["record"] and c["bus"] == "classic")
+    off = next(c for c in cases if c["model"] == model and not c["record"])
+    return {"model": model, "cost_p50_us_with": on["cost_p50_us"], "cost_p99_us_with": on["cost_p99_us"],
+            "cost_p50_us_without": off["cost_p50_us"], "cost_p99_us_without": off["cost_p99_us"],
+            "cost_p50_us_added": on["cost_p50_us"] - off["cost_p50_us"],
+            "record_handoff_p50_us": on["record_handoff_p50_us"],
+            "record_handoff_p99_us": on["record_handoff_p99_us"],
+            "deadline_miss_fraction_with": on["deadline_miss_fraction"],
+            "deadline_miss_fraction_without": off["deadline_miss_fraction"], "dropped_records": on["dropped_records"]}
 
 
 def main() -> int:
