@@ -294,7 +294,7 @@ def _where_setpoint(r: dict) -> list[str]:
             f"cycle that takes it {_pp(sl, 'publish_to_sync_')} µs (Zenoh, then waiting for the next poll, in "
             "the wait's spin before a cycle or in the cycle after its replies, and for that cycle: half a "
             "period on average, a whole one at worst, more after a stall of the loop or of Zenoh's threads), "
-            "then SYNC → first torque frame {_pp(sl, 'sync_to_torque_')} µs"
+            f"then SYNC → first torque frame {_pp(sl, 'sync_to_torque_')} µs"
             + (f", of which that cycle's setpoints phase (poll, validate, take, smooth) "
                f"{_pp(sl, 'setpoints_phase_')} µs" if "setpoints_phase_p50_us" in sl else "")
             + (f" and the embedded sim's turn {_pp(c2, 'sim_')} µs" if c2 else "")
