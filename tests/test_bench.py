@@ -146,6 +146,18 @@ def test_register_wires_the_sub_command():
         plan.make_plan(True, 0.0)
 
 
+def test_the_package_imports_nothing_heavy_until_a_bench_runs():
+    """hil/bench/__init__.py is the command line only: registering ``hil bench`` and its --help
+    load no measurement module and none of numpy, Pinocchio, Zenoh, python-can or MCAP."""
+    probe = ("import sys, argparse, hil.bench\np = argparse.ArgumentParser()\n"
+             "hil.bench.register(p.add_subparsers())\n"
+             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numpy', 'pinocchio', 'zenoh', 'can', "
+             "'mcap') or (m.startswith('hil.bench.') and m != 'hil.bench.plan')))")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
+
+
 # --- --only -------------------------------------------------------------------------------------
 def test_only_selects_sections_and_brings_the_loop_when_needed():
     assert plan.parse_sections(None) == tuple(plan.SECTIONS)

@@ -25,8 +25,6 @@ SECTIONS = {
     "vcan": "the loop on a real SocketCAN vcan0 against hil sim in another process, and the bus's round trip "
             "(where vcan0 exists; reported, no target)",
 }
-
-
 NEEDS_LOOP = ("recording", "scaling", "profile")
 
 

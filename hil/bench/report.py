@@ -29,7 +29,6 @@ def medians(rounds: list[dict], keys: tuple[str, ...]) -> dict:
 
 
 NOT_MEASURED = "not measured"  # a measurement or a reference failed: ``hil bench`` exits 1
-
 NONE_MET = "none met the limit"  # measured, and no value qualified (e.g. no swept rate)
 
 
@@ -75,4 +74,5 @@ def unexplained(report: dict) -> list[str]:
 
 
 def progress(msg: str) -> None:
+    """One line on stderr saying what the bench is measuring now."""
     print(f"hil bench: {msg}", file=sys.stderr, flush=True)
