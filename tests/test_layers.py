@@ -8,8 +8,8 @@ but for its exception tree, hil.errors, which imports nothing.
     hil         → all of them
 
 One documented exception: ``logs.synthetic.run_meta`` (a fixture of the tests and of
-``logs.bench``) reads the service's embedded default config, importing ``hil.config`` inside
-the function. docs/architecture.md ("Dependencies between the packages") says the same.
+``hil.bench.recording``) reads the service's embedded default config, importing ``hil.config``
+inside the function. docs/architecture.md ("Dependencies between the packages") says the same.
 """
 import ast
 import subprocess
@@ -87,6 +87,13 @@ def test_control_stays_pure():
         bad = [m for m, _top in _imports(path) if m not in ALLOWED
                and any(_is(m, p) for p in ("hil", "drivers", "logs", "sim_target"))]
         assert bad == [], f"{path.name} imports {bad}"
+
+
+def test_control_reads_no_clock():
+    """control imports no clock module (the laws' timing is hil/bench/law.py's, outside control)."""
+    for path in sorted((ROOT / "control").glob("*.py")):
+        clocks = [m for m, _top in _imports(path) if m in ("time", "datetime")]
+        assert clocks == [], f"{path.name} imports {clocks}"
 
 
 def test_the_scan_sees_imports_at_both_levels(tmp_path):

@@ -117,7 +117,7 @@ def _wait_line(proc: subprocess.Popen, needle: str, timeout_s: float, what: str)
 
 def round_trip(samples: int, channel: str = CHANNEL, priority: int = SIM_PRIORITY) -> dict:
     """``samples`` frames to the echo process and back, one at a time: the bus's own latency."""
-    echo = subprocess.Popen([sys.executable, "-m", "hil.bench_vcan", "echo", channel],
+    echo = subprocess.Popen([sys.executable, "-m", "hil.bench.vcan", "echo", channel],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, preexec_fn=_fifo(priority))
     s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
@@ -166,7 +166,7 @@ def vcan_config(rate_hz: float, fd: bool, tmp: Path):
     phases timed."""
     from importlib import resources
 
-    from hil.bench import _replace
+    from hil.bench.configs import replace_in_config
     from hil.config import parse_config
     from hil.zenoh_io import free_tcp_port
 
@@ -178,7 +178,7 @@ def vcan_config(rate_hz: float, fd: bool, tmp: Path):
                      ("phase_timing = false", "phase_timing = true"),
                      ("fd = false", f"fd = {str(fd).lower()}"),
                      ('dir = "runs"', f'dir = "{tmp}"')):
-        text = _replace(text, old, new)
+        text = replace_in_config(text, old, new)
     return parse_config(text, f"hil/configs/vcan-sim.toml ({rate_hz:g} Hz{', CAN FD' if fd else ''}, bench)")
 
 
@@ -194,7 +194,7 @@ def sim_argv(rate_hz: float, fd: bool, channel: str = CHANNEL) -> list[str]:
 def loop_case(rate_hz: float, fd: bool, seconds: float, tmp: Path) -> dict:
     """``hil sim`` in another process, the loop here, for ``seconds``: the loop's figures, the
     machine's busy share meanwhile and what ``hil sim`` counted."""
-    from hil.bench import run_case
+    from hil.bench.cases import run_case
 
     cfg = vcan_config(rate_hz, fd, tmp)
     sim = subprocess.Popen(sim_argv(rate_hz, fd, cfg.bus.channel), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -271,4 +271,4 @@ def markdown(v: dict | None) -> list[str]:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "echo":
         sys.exit(_echo_main(sys.argv[2]))
-    sys.exit("usage: python -m hil.bench_vcan echo CHANNEL")
+    sys.exit("usage: python -m hil.bench.vcan echo CHANNEL")

@@ -5,7 +5,7 @@ on the same inputs gives the same count to within a few hundred instructions. Th
 budget a change to the hot path is held to (issue 18: every structural move keeps the 7-DOF cycle
 within +2 %), and the figure the commit messages quote.
 
-How: a child process (``python -m hil.bench_instructions child MODEL RECORD CYCLES``) builds the
+How: a child process (``python -m hil.bench.instructions child MODEL RECORD CYCLES``) builds the
 shipped embedded config's service (the loop, the in-process bus and sim, the recorder with its
 writer process when RECORD), starts it up, runs ``WARM`` cycles back to back, then CYCLES more,
 and stops. It runs under ``valgrind --tool=callgrind --separate-threads=yes`` twice, with CYCLES
@@ -14,7 +14,7 @@ cycle, without the interpreter's start, the imports, the start-up and the warm-u
 alike), and without Zenoh's own threads (they work by the clock, and under valgrind the clock
 runs 50x longer a cycle). The writer process is not traced: it is another process.
 
-Cycles are driven as ``hil.bench.profile_cycle`` drives them, ``loop.cycle(k, now)`` back to
+Cycles are driven as ``hil.bench.profile.profile_cycle`` drives them, ``loop.cycle(k, now)`` back to
 back, with the steady setpoint of the config (an arm holding X0) and the drives' heartbeats
 every 100 cycles (both runs' differences span whole hundreds). ``PYTHONHASHSEED=0``.
 """
@@ -41,7 +41,7 @@ VALGRIND = "valgrind"
 
 def child(model: str, record: bool, cycles: int, warm: int = WARM) -> int:
     """The measured process: start-up, ``warm`` cycles, ``cycles`` cycles, shut-down."""
-    from hil.bench import model_config
+    from hil.bench.configs import model_config
     from hil.service import Service
 
     cfg = model_config(model)
@@ -86,7 +86,7 @@ def count(model: str, record: bool, cycles: int, tmp: Path) -> int:
     out_dir = Path(tempfile.mkdtemp(prefix=f"cg-{model}-{int(record)}-{cycles}-", dir=tmp))
     env = dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1", MALLOC_ARENA_MAX="1")
     cmd = [VALGRIND, "--tool=callgrind", "--separate-threads=yes", f"--callgrind-out-file={out_dir / 'cg.out'}",
-           f"--log-file={out_dir / 'valgrind.log'}", sys.executable, "-m", "hil.bench_instructions", "child",
+           f"--log-file={out_dir / 'valgrind.log'}", sys.executable, "-m", "hil.bench.instructions", "child",
            model, "on" if record else "off", str(cycles)]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
     if r.returncode != 0:
@@ -155,4 +155,4 @@ def main_instructions(out: Path | None, as_json: bool) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "child" and sys.argv[3] in ("on", "off"):
         sys.exit(child(sys.argv[2], sys.argv[3] == "on", int(sys.argv[4])))
-    sys.exit("usage: python -m hil.bench_instructions child MODEL on|off CYCLES")
+    sys.exit("usage: python -m hil.bench.instructions child MODEL on|off CYCLES")
