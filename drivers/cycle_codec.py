@@ -32,9 +32,9 @@ from typing import Iterable, MutableMapping, NamedTuple, Sequence
 import can
 import numpy as np
 
-from drivers.bus import Frame
 from drivers.codec import FRAMES_COMPILED, _frames, generate
 from drivers.e2e import COUNTER_MODULO, E2EStatus, check_max_delta, classify
+from drivers.frame import Frame
 from drivers.protocol import (
     ID_FT_FD,
     ID_FT_FORCE,
@@ -236,14 +236,14 @@ class CycleCodec:
 
     def to_message(self, frame_id: int, data: bytes) -> can.Message:
         """A python-can message for ``(frame_id, data)``: CAN FD with bit-rate switch where the
-        DBC says the frame is FD (a :class:`~drivers.bus.Frame`, a ``can.Message`` built in a
+        DBC says the frame is FD (a :class:`~drivers.frame.Frame`, a ``can.Message`` built in a
         third of the time). Constructing a message is not I/O; sending it is the bus's."""
         return Frame(frame_id, data)
 
     # --- what the loop reads -------------------------------------------------------------------
     def tx_ids(self) -> frozenset[int]:
         """Every ID the controller sends: SYNC, its torque commands (one per joint, or the packed
-        FD frame) and NMT. The controller's :class:`~drivers.bus.SafeSender` allow-list."""
+        FD frame) and NMT. The controller's :class:`~drivers.sender.SafeSender` allow-list."""
         torque = {ID_TORQUE_FD} if self.fd else {fid for fid, _e, _m in self._tq}
         return frozenset({ID_SYNC, ID_NMT, *torque})
 

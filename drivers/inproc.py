@@ -46,7 +46,7 @@ class InProcessBus(can.BusABC):
                     peer._event.set()
 
     def send_many(self, msgs) -> list[BaseException | None] | None:
-        """Send a batch (drivers.bus.FastBus): every message, in order, stamped with one clock
+        """Send a batch (drivers.fast_bus.FastBus): every message, in order, stamped with one clock
         read; None. On a closed bus none is sent, and each gets the error send would raise. What
         ``send`` does message by message, in one call (the loop sends its torque commands, the
         embedded target its replies, as one batch each)."""

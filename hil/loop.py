@@ -35,12 +35,15 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.bus import BusHealth, BusState, SafeSender, fast_bus, frames_of
+from control.laws import Setpoint
+from drivers.bus_health import BusHealth, BusState
 from drivers.codec import generate
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
-from control.laws import Setpoint
+from drivers.fast_bus import fast_bus
+from drivers.frame import frames_of
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
+from drivers.sender import SafeSender
 from hil import rt
 from hil.config import Config
 from hil.controller import LAWS, Controller
@@ -50,9 +53,8 @@ from hil.safety import FAULT_NAMES, Health
 from hil.setpoint import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
-    FRAME_FD,
-    Fault,
     CYCLE_FRAMES_HEADER,
+    FRAME_FD,
     FRAME_REJECTED,
     FRAME_TX,
     HEALTH_BUS_ERROR,
@@ -69,6 +71,7 @@ from logs.schema import (
     STAGE_VALUES_AT,
     CycleBuffer,
     CycleLayout,
+    Fault,
     frame_table,
     pack_frames,
 )
@@ -230,7 +233,7 @@ class ControlLoop(OperatorMixin):
         self.codec = CycleCodec(protocol, fd=cfg.bus.fd)
         self.collector = self.codec.collector(out=(self._buf.q, self._buf.dq, self._buf.f_int))
         self.tx = TxCounters()
-        # Only the frames the codec makes for the controller go on the bus (drivers.bus.SafeSender).
+        # Only the frames the codec makes for the controller go on the bus (drivers.sender.SafeSender).
         self.sender = SafeSender(bus, allowed_ids=self.codec.tx_ids())
         # The bus's ways to read what is waiting, looked up once (_receive).
         fast = fast_bus(bus)

@@ -36,10 +36,11 @@ import can
 import numpy as np
 
 from control.model import RobotModel
-from drivers.bus import Frame, SafeSender, fast_bus, frames_of
 from drivers.bus_load import frame_time_s
 from drivers.cycle_codec import TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
+from drivers.fast_bus import fast_bus
+from drivers.frame import Frame, frames_of
 from drivers.protocol import (
     ID_FT_FD,
     ID_FT_FORCE,
@@ -57,10 +58,11 @@ from drivers.protocol import (
     Protocol,
     TorqueMode,
 )
+from drivers.sender import SafeSender
 from hil.errors import ProtocolError
 from sim_target.faults import FaultInjector, FaultSpec
 from sim_target.plant import ForcePulse, FrictionSpec, Plant, WallSpec
-from sim_target.sensors import JointSensors, FtSensor, SensorSpec
+from sim_target.sensors import FtSensor, JointSensors, SensorSpec
 
 FAULT_NONE = int(FaultCode.NONE)
 FAULT_WATCHDOG = int(FaultCode.WATCHDOG)
@@ -441,7 +443,7 @@ class SimTarget:
     def serve(self, bus: can.BusABC) -> int:
         """Handle every frame waiting on ``bus`` and send the replies. Returns frames handled.
 
-        Sends go through a :class:`~drivers.bus.SafeSender` (``self.sender``): a full TX queue
+        Sends go through a :class:`~drivers.sender.SafeSender` (``self.sender``): a full TX queue
         is counted, never raised. With wire emulation, replies leave when the wire has carried
         them; call again (or :meth:`flush`) to release later ones.
         """

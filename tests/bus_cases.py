@@ -35,9 +35,11 @@ import cantools.logreader
 import pytest
 from can.interfaces.virtual import VirtualBus
 
-from drivers.bus import BusSpec, FastBus, Frame, LeanSocketcanBus, SafeSender, frames_of, open_bus
+from drivers.bus import BusSpec, open_bus
 from drivers.cycle_codec import CycleCodec, ReplyCollector, TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
+from drivers.fast_bus import FastBus
+from drivers.frame import Frame, frames_of
 from drivers.inproc import InProcessBus
 from drivers.protocol import (
     DEFAULT_DBC,
@@ -56,6 +58,8 @@ from drivers.protocol import (
     Protocol,
     TorqueMode,
 )
+from drivers.sender import SafeSender
+from drivers.socketcan import LeanSocketcanBus
 from hil.errors import CrcError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -74,7 +78,7 @@ class Interface:
     and asserts the declared behaviour, so a declaration that stops being true fails a case.
 
     name: ``BusSpec.interface``. bus_class: what ``open_bus`` gives for it (always a
-    :class:`~drivers.bus.FastBus`, with ``recv_nowait``, ``drain`` and ``send_many``).
+    :class:`~drivers.fast_bus.FastBus`, with ``recv_nowait``, ``drain`` and ``send_many``).
     classic_bus_gets_fd: a bus opened without ``fd`` still receives CAN FD frames (in process
     every bus gets every frame; a CAN_RAW socket without CAN_RAW_FD_FRAMES never sees one).
     needs_fd_mtu: CAN FD needs the interface's MTU at 72 (vcan0: ``ip link set vcan0 mtu 72``).

@@ -6,26 +6,23 @@ import uuid
 
 import can
 import pytest
+from bus_cases import INPROC, INTERFACES, VIRTUAL, BusCases, Interface
 
-from drivers.bus import (
+from drivers.bus import SUPPORTED_INTERFACES, BusSpec, open_bus
+from drivers.bus_health import (
+    CAN_ERR_ACK,
     CAN_ERR_BUSOFF,
     CAN_ERR_CNT,
     CAN_ERR_CRTL,
     CAN_ERR_CRTL_ACTIVE,
     CAN_ERR_CRTL_RX_WARNING,
     CAN_ERR_CRTL_TX_PASSIVE,
-    CAN_ERR_ACK,
     CAN_ERR_RESTARTED,
     BusHealth,
-    BusSpec,
     BusState,
-    SUPPORTED_INTERFACES,
-    SafeSender,
-    open_bus,
 )
+from drivers.sender import SafeSender
 from hil.errors import BusError
-
-from bus_cases import INPROC, INTERFACES, VIRTUAL, BusCases, Interface
 
 
 class TestInprocBus(BusCases):
@@ -196,7 +193,7 @@ def _lean_bus(sock, timestamps: bool = True):
     """A LeanSocketcanBus around a fake socket (this kernel has no SocketCAN to open one)."""
     from can.interfaces.socketcan.socketcan import capture_message
 
-    from drivers.bus import LeanSocketcanBus
+    from drivers.socketcan import LeanSocketcanBus
 
     bus = LeanSocketcanBus.__new__(LeanSocketcanBus)
     bus.socket, bus.channel, bus._get_channel = sock, "vcan0", False
@@ -245,11 +242,11 @@ def test_lean_socketcan_bus_without_timestamps_reads_the_same_frame_with_plain_r
 
 
 def test_frame_is_a_full_can_message():
-    """drivers.bus.Frame: every attribute python-can's Message has, with the values that
+    """drivers.frame.Frame: every attribute python-can's Message has, with the values that
     can.Message(...) would give (data kept as given), and copies that are plain Messages."""
     import copy
 
-    from drivers.bus import Frame
+    from drivers.frame import Frame
 
     for data, fd in ((b"\x01\x02\x03", False), (bytes(range(64)), True), (b"", False)):
         f = Frame(0x181, data, fd, timestamp=1.5)
@@ -265,7 +262,7 @@ def test_frame_is_a_full_can_message():
 
 @pytest.mark.parametrize("which", ["compiled", "reference"])
 def test_frames_of_makes_the_frames_that_frame_makes(which):
-    """drivers.bus.frames_of (compiled: drivers/_frames.c's FrameMaker; and the reference) sets
+    """drivers.frame.frames_of (compiled: drivers/_frames.c's FrameMaker; and the reference) sets
     every slot as Frame(frame_id, data) does (classic and FD), from any sequence or iterable of
     pairs; the frames are ordinary, garbage-collected objects that hold their data and nothing
     more (no reference leaked); a pair that is not one is refused."""
@@ -273,12 +270,12 @@ def test_frames_of_makes_the_frames_that_frame_makes(which):
     import gc
     import sys
 
-    from drivers import bus
-    from drivers.bus import Frame
+    from drivers import frame
+    from drivers.frame import Frame
 
-    frames_of = bus.frames_of if which == "compiled" else bus._frames_of_reference
+    frames_of = frame.frames_of if which == "compiled" else frame._frames_of_reference
     if which == "compiled":
-        assert bus._frames is not None and frames_of is not bus._frames_of_reference, "drivers._frames is not built"
+        assert frame._frames is not None and frames_of is not frame._frames_of_reference, "drivers._frames is not built"
     pairs = [(0x080, b""), (0x201, b"\x01\x02\x03\x04"), (0x300, bytes(range(64))), [0x7FF, bytearray(9)]]
     for given in (pairs, tuple(pairs), iter(pairs)):
         got = frames_of(given)
@@ -305,7 +302,8 @@ def test_frames_of_makes_the_frames_that_frame_makes(which):
 def test_a_plain_python_can_bus_gets_the_fast_bus_methods():
     """fast_bus: a bus open_bus did not make (a test's can.Bus) gets recv_nowait, drain and
     send_many from its recv and send; a FastBus is returned as it is."""
-    from drivers.bus import FastBus, Frame, fast_bus
+    from drivers.fast_bus import FastBus, fast_bus
+    from drivers.frame import Frame
     from drivers.inproc import InProcessBus
 
     ch = f"plain-{uuid.uuid4().hex[:8]}"
@@ -333,7 +331,7 @@ def test_an_allow_listed_sender_refuses_every_other_frame_and_raises_nothing():
     """SafeSender(allowed_ids=...): a frame of another ID never reaches the bus, is counted as
     refused (not a send failure: it does not trip the sender) and is reported as not sent, alone
     or in a batch, whose allowed frames still go, in order."""
-    from drivers.bus import Frame
+    from drivers.frame import Frame
     from drivers.inproc import InProcessBus
 
     ch = f"allow-{uuid.uuid4().hex[:8]}"
@@ -360,7 +358,7 @@ def test_an_allow_listed_sender_refuses_every_other_frame_and_raises_nothing():
 
 
 def test_send_many_sends_a_batch_or_counts_each_failure():
-    from drivers.bus import Frame
+    from drivers.frame import Frame
     from drivers.inproc import InProcessBus
 
     ch = f"many-{uuid.uuid4().hex[:8]}"
@@ -378,7 +376,7 @@ def test_send_many_sends_a_batch_or_counts_each_failure():
     finally:
         a.shutdown()
         b.shutdown()
-    # A bus without send_many (drivers.bus.fast_bus gives it one): one send each; only the failed one is False.
+    # A bus without send_many (drivers.fast_bus.fast_bus gives it one): one send each; only the failed one is False.
     bus = FakeBus([None, OSError(errno.ENOBUFS, "full"), None])
     s = SafeSender(bus)
     assert s.send_many([Frame(1, b"a"), Frame(2, b"b"), Frame(3, b"c")]) == [True, False, True]

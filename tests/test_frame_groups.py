@@ -10,8 +10,8 @@ import struct
 import can
 import pytest
 
-from drivers.bus import Frame
 from drivers.e2e import E2EStatus
+from drivers.frame import Frame
 from hil import loop as loop_module
 from hil.loop import _frame_logger
 from hil.service import Service
