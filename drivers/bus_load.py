@@ -25,7 +25,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from drivers.cycle_codec import CycleCodec
+from drivers.cycle_frames import CycleCodec
 from drivers.protocol import ID_SYNC, Protocol
 from hil.errors import BusLoadError
 

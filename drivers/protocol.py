@@ -3,7 +3,7 @@
 Encoding fills the E2E counter and CRC; decoding checks length and CRC before anything else and
 raises a typed :class:`~hil.errors.ProtocolError`, so a bad frame is rejected whole. The counter
 is returned to the caller, who supervises the sequence (:class:`~drivers.e2e.E2EChecker`, or the
-per-cycle :class:`~drivers.cycle_codec.ReplyCollector`).
+per-cycle :class:`~drivers.replies.ReplyCollector`).
 
 The DBC is the single definition: frame IDs, lengths, signal layouts, scaling, ranges, which
 frames are CAN FD, and the protocol version (its ``VERSION "hil-arm protocol N"`` line, checked

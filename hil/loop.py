@@ -38,11 +38,12 @@ import numpy as np
 from control.laws import Setpoint
 from drivers.bus_health import BusHealth, BusState
 from drivers.codec import generate
-from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
+from drivers.cycle_frames import CycleCodec, TxCounters
 from drivers.e2e import E2EStatus
 from drivers.fast_bus import fast_bus
 from drivers.frame import frames_of
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
+from drivers.replies import check_protocol_versions
 from drivers.sender import SafeSender
 from hil import rt
 from hil.config import Config

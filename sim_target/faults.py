@@ -20,7 +20,7 @@ sends). TOML::
     babble_frames = 20       # per cycle
 
 or the same as JSON (``{"fault": [...]}``). What each kind does, and what the controller side
-(:class:`~drivers.cycle_codec.ReplyCollector`) sees:
+(:class:`~drivers.replies.ReplyCollector`) sees:
 
 ================  =================================================  ==========================
 kind              the target                                         the controller

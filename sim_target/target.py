@@ -37,7 +37,7 @@ import numpy as np
 
 from control.model import RobotModel
 from drivers.bus_load import frame_time_s
-from drivers.cycle_codec import TxCounters
+from drivers.cycle_frames import TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
 from drivers.fast_bus import fast_bus
 from drivers.frame import Frame, frames_of

@@ -36,7 +36,7 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 
 from drivers.bus import BusSpec, open_bus
-from drivers.cycle_codec import CycleCodec, ReplyCollector, TxCounters
+from drivers.cycle_frames import CycleCodec, TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
 from drivers.fast_bus import FastBus
 from drivers.frame import Frame, frames_of
@@ -58,6 +58,7 @@ from drivers.protocol import (
     Protocol,
     TorqueMode,
 )
+from drivers.replies import ReplyCollector
 from drivers.sender import SafeSender
 from drivers.socketcan import LeanSocketcanBus
 from hil.errors import CrcError

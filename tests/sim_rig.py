@@ -1,5 +1,5 @@
 """The controller's side of the protocol, reduced to frames, for driving a SimTarget in tests."""
-from drivers.cycle_codec import CycleCodec, TxCounters
+from drivers.cycle_frames import CycleCodec, TxCounters
 from drivers.protocol import ID_SYNC, NmtCommand, TorqueMode
 
 

@@ -1,12 +1,11 @@
 """The DBC codecs: golden bytes, round trips, E2E rejection, and nothing but typed errors."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from pathlib import Path
 
 from drivers.e2e import E2EChecker, E2EStatus, crc8_sae_j1850, frame_crc
 from drivers.protocol import (
@@ -398,7 +397,7 @@ def test_the_frame_codecs_are_compiled():
     encodes through it, and the torque frames of a cycle go as one compiled batch. (Without it
     the reference does the same, slower: this test says so rather than pass quietly.)"""
     from drivers.codec import FRAMES_COMPILED
-    from drivers.cycle_codec import CycleCodec
+    from drivers.cycle_frames import CycleCodec
 
     assert FRAMES_COMPILED, "drivers._frames is not built: run make install (or pip install -e .)"
     for codec in ALL7.codecs.values():

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.cycle_codec import CycleCodec
+from drivers.cycle_frames import CycleCodec
 from drivers.protocol import Protocol
 from hil.commands import COMMANDS, parse_command
 from hil.config import embedded_default, embedded_default_text, parse_config

@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.cycle_codec import CycleCodec
+from drivers.cycle_frames import CycleCodec
 from drivers.protocol import Protocol
 from hil.replay import verify
 from hil.service import Service

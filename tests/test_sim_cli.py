@@ -12,7 +12,7 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.cycle_codec import CycleCodec, TxCounters
+from drivers.cycle_frames import CycleCodec, TxCounters
 from drivers.e2e import E2EStatus
 from drivers.protocol import ID_SYNC, DriveState, NmtCommand, Protocol, TorqueMode
 from sim_target.cli import add_arguments, register, run_sim

@@ -5,16 +5,16 @@ import json
 import can
 import numpy as np
 import pytest
+from sim_rig import CodecMaster
 
 from control.model import planar_chain
+from drivers.cycle_frames import CycleCodec, TxCounters
 from drivers.e2e import E2EStatus
-from drivers.cycle_codec import CycleCodec, TxCounters
 from drivers.protocol import ID_HEARTBEAT, ID_SYNC, FtStatus, Protocol
 from hil.errors import ConfigError
 from sim_target.faults import FaultSpec, load_faults, parse_faults
 from sim_target.plant import WallSpec
 from sim_target.target import SimSpec, SimTarget, WireSpec
-from sim_rig import CodecMaster
 
 OK, REPEATED, WRONG, BAD, MISSING = (E2EStatus.OK, E2EStatus.REPEATED, E2EStatus.WRONG_SEQUENCE,
                                      E2EStatus.BAD_CRC, E2EStatus.MISSING)

@@ -144,9 +144,10 @@ def test_free_arm_falls_as_aba_predicts():
 # --- through the controller's codec: watchdog, FD, realtime, version, a full TX queue -------------
 import errno  # noqa: E402
 
-from drivers.cycle_codec import check_protocol_versions  # noqa: E402
 from sim_rig import CodecMaster  # noqa: E402
+
 from drivers.e2e import E2EStatus  # noqa: E402
+from drivers.replies import check_protocol_versions  # noqa: E402
 from hil.errors import StartupError  # noqa: E402
 
 

@@ -15,7 +15,7 @@ from hil.errors import HilError
 
 
 def _frames_per_cycle(loop) -> int:
-    from drivers.cycle_codec import TxCounters
+    from drivers.cycle_frames import TxCounters
     from drivers.protocol import TorqueMode
 
     tx = 1 + len(loop.codec.command_frames(np.zeros(loop.protocol.n_joints), TorqueMode.TORQUE, TxCounters()))

@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.cycle_codec import CycleCodec, Heartbeat, TxCounters, check_protocol_versions
+from drivers.cycle_frames import CycleCodec, TxCounters
 from drivers.e2e import E2EStatus
 from drivers.protocol import (
     ID_FT_FD,
@@ -22,6 +22,7 @@ from drivers.protocol import (
     Protocol,
     TorqueMode,
 )
+from drivers.replies import Heartbeat, check_protocol_versions
 from hil.errors import EncodeRangeError, StartupError
 
 OK, REPEATED, WRONG, BAD, MISSING = (E2EStatus.OK, E2EStatus.REPEATED, E2EStatus.WRONG_SEQUENCE,
