@@ -16,10 +16,15 @@ carry. Every frame's duration is its worst case with bit stuffing, for 11-bit id
   Counting the CRC delimiter at the nominal rate and the most stuff bits in arbitration makes
   this an upper bound.
 
-A cycle is SYNC, every reply the codec expects, the torque frame(s), plus each joint's
+A hil-arm cycle is SYNC, every reply the codec expects, the torque frame(s), plus each joint's
 heartbeat averaged over its period. The load is the bus time of a cycle over the period; a
 configuration fits if it is at most ``limit_percent`` (70 %, leaving room for retransmissions
 after errors and for frames nobody planned).
+
+Other drive protocols (MIT mode, ODrive; :mod:`drivers.drive_protocol`) describe their cycle
+as :class:`FrameSlot` s, the frames one cycle puts on one bus (a frame sent every n-th cycle
+counts 1/n), and :func:`slots_load` prices them the same way, per bus: an arm on several buses
+has one budget per bus.
 """
 from __future__ import annotations
 
@@ -74,8 +79,24 @@ class FrameCost(NamedTuple):
     time_us: float
 
 
+class FrameSlot(NamedTuple):
+    """One frame of a protocol's cycle on one bus: per_cycle frames of it each cycle (1: every
+    cycle; a heartbeat every 100 ms at 1 kHz: 0.01). extended: a 29-bit identifier. cyclic:
+    sent (or answered) every cycle, counted in ``frames_per_cycle``; else averaged over time
+    (heartbeats), counted in ``heartbeat_frames_per_cycle``."""
+
+    frame_id: int
+    name: str
+    length: int
+    per_cycle: float
+    extended: bool = False
+    fd: bool = False
+    cyclic: bool = True
+
+
 class BusLoad(NamedTuple):
-    """The budget of one configuration (module doc). bits_per_cycle = nominal + data-rate bits."""
+    """The budget of one configuration (module doc). bits_per_cycle = nominal + data-rate bits.
+    protocol: the drive protocol whose frames these are; n_joints: the joints on this bus."""
 
     n_joints: int
     rate_hz: float
@@ -94,6 +115,7 @@ class BusLoad(NamedTuple):
     limit_percent: float
     fits: bool
     frames: tuple[FrameCost, ...]
+    protocol: str = "hil-arm"
 
     def to_dict(self) -> dict:
         d = self._asdict()
@@ -149,14 +171,56 @@ def check_bus_load(load: BusLoad) -> None:
         return
     kind = (f"CAN FD {load.bitrate / 1e6:g}/{load.data_bitrate / 1e6:g} Mbit/s" if load.fd
             else f"classic CAN {load.bitrate / 1e6:g} Mbit/s")
-    hint = ("use CAN FD (bus fd = true, packed frames)" if not load.fd
-            else "raise the data bit rate or lower the loop rate")
+    if load.protocol != "hil-arm":
+        hint = (f"spread the {load.protocol} joints over more buses (each bus has its own "
+                f"budget; PROTOCOLS.md section 0)")
+    elif not load.fd:
+        hint = "use CAN FD (bus fd = true, packed frames)"
+    else:
+        hint = "raise the data bit rate or lower the loop rate"
     raise BusLoadError(
-        f"bus load {load.load_percent:.0f} % of {kind} at {load.rate_hz:g} Hz for {load.n_joints} "
+        f"{'' if load.protocol == 'hil-arm' else load.protocol + ' '}bus load {load.load_percent:.0f} % of {kind} at {load.rate_hz:g} Hz for {load.n_joints} "
         f"joints{' and F/T' if load.ft else ''} ({load.frames_per_cycle} frames, "
         f"{load.bits_per_cycle:.0f} worst-case bits a cycle) is above the {load.limit_percent:g} % "
         f"limit; {hint}, or lower the rate to at most "
         f"{load.rate_hz * load.limit_percent / load.load_percent:.0f} Hz")
+
+
+def slots_load(slots, n_joints: int, rate_hz: float, bitrate: int, protocol: str,
+               data_bitrate: int | None = None, limit_percent: float = DEFAULT_LIMIT_PERCENT) -> BusLoad:
+    """The worst-case load on one bus of ``bitrate`` [bit/s] of the :class:`FrameSlot` s a
+    protocol puts there each cycle at ``rate_hz`` [Hz], for its ``n_joints`` joints on that bus."""
+    if not rate_hz > 0:
+        raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+    if not bitrate > 0:
+        raise ValueError(f"bitrate must be > 0, got {bitrate}")
+    slots = tuple(slots)
+    fd = any(s.fd for s in slots)
+    dbr = int(data_bitrate or DEFAULT_DATA_BITRATE) if fd else None
+    frames = []
+    nominal_total = data_total = time_total = 0.0
+    cyclic = occasional = 0.0
+    for s in slots:
+        if s.fd:
+            if s.extended:
+                raise ValueError(f"{s.name}: extended CAN FD frames are not modelled")
+            nb, db = fd_frame_bits(s.length)
+        else:
+            nb, db = classic_frame_bits(s.length, extended=s.extended), 0
+        t_us = (nb / bitrate + (db / dbr if db else 0.0)) * 1e6
+        frames.append(FrameCost(s.frame_id, s.name, s.length, s.fd, s.per_cycle, nb, db, t_us))
+        nominal_total += s.per_cycle * nb
+        data_total += s.per_cycle * db
+        time_total += s.per_cycle * t_us
+        if s.cyclic:
+            cyclic += s.per_cycle
+        else:
+            occasional += s.per_cycle
+    period_us = 1e6 / rate_hz
+    load = 100.0 * time_total / period_us
+    return BusLoad(n_joints, float(rate_hz), False, fd, int(bitrate), dbr, round(cyclic), occasional,
+                   nominal_total, data_total, nominal_total + data_total, time_total, period_us, load,
+                   limit_percent, load <= limit_percent, tuple(frames), protocol)
 
 
 DEFAULT_DATA_BITRATE = 5_000_000  # CAN FD's data phase when a config does not say [bit/s]
