@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol as TypingProtocol, Sequence, runtime_checkable
+from typing import Callable, NamedTuple, Protocol as TypingProtocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -113,14 +113,19 @@ class Until(enum.Enum):
 @dataclass(frozen=True)
 class Step:
     """One step of a bring-up or shut-down: send ``frames``, then wait ``until`` holds, at most
-    ``timeout_s`` [s]. ``required``: a step that times out fails the sequence (else it is
-    noted and the sequence goes on, as a disable at shut-down must)."""
+    ``timeout_s`` [s]. ``frames``: the frames, or a function making them when the step is
+    played (a protocol that tracks what it sent, or numbers its frames, needs them made then).
+    ``keepalive``: while waiting, send the protocol's keep-alive frames every poll (a drive
+    whose watchdog runs from this step on, as ODrive's in closed loop). ``required``: a step
+    that times out fails the sequence (else it is noted and the sequence goes on, as a
+    disable at shut-down must)."""
 
     what: str
-    frames: tuple[tuple[int, bytes], ...]
+    frames: tuple[tuple[int, bytes], ...] | Callable[[], Sequence[tuple[int, bytes]]] = ()
     until: Until = Until.NOTHING
     timeout_s: float = 0.5
     required: bool = True
+    keepalive: bool = False
 
 
 class DriveReplies(NamedTuple):
@@ -215,16 +220,18 @@ class DriveProtocol(TypingProtocol):
 class SequenceRunner:
     """Plays a bring-up or shut-down (:class:`Step` s) without I/O.
 
-    The caller loops: send :meth:`due` (the next step's frames, once), feed every received
-    frame to the protocol, and call :meth:`poll` with the time; when :attr:`done`, the
+    The caller loops: send :meth:`due` (the next step's frames, once; then, while a
+    ``keepalive`` step waits, the protocol's keep-alives), feed every received frame to the
+    protocol, and call :meth:`poll` with the time; when :attr:`done`, the
     sequence is over, :attr:`failed` says why it did not succeed (None: it did), :attr:`notes`
     lists the optional steps that timed out. ``waiting_for(until, since_s)`` is the protocol's
     :meth:`DriveProtocol.waiting_for`: the joints a wait condition still waits for.
     """
 
-    def __init__(self, steps: Sequence[Step], waiting_for):
+    def __init__(self, steps: Sequence[Step], waiting_for, keepalive=None):
         self.steps = tuple(steps)
         self._waiting_for = waiting_for
+        self._keepalive = keepalive
         self.index = 0
         self.failed: str | None = None
         self.notes: list[str] = []
@@ -235,11 +242,17 @@ class SequenceRunner:
         return self.failed is not None or self.index >= len(self.steps)
 
     def due(self, now_s: float) -> list[tuple[int, bytes]]:
-        """The frames to send now: the current step's, the first time it is asked."""
-        if self.done or self._sent_at is not None:
+        """The frames to send now: the current step's, the first time it is asked; its
+        protocol's keep-alives after that, if the step asks for them."""
+        if self.done:
+            return []
+        step = self.steps[self.index]
+        if self._sent_at is not None:
+            if step.keepalive and self._keepalive is not None:
+                return list(self._keepalive(now_s))
             return []
         self._sent_at = now_s
-        return list(self.steps[self.index].frames)
+        return list(step.frames() if callable(step.frames) else step.frames)
 
     def poll(self, now_s: float) -> None:
         """Move on past every step whose condition holds; fail or note one that timed out."""

@@ -301,13 +301,20 @@ class MitProtocol:
         if len(tau) != self.n_joints:
             raise ProtocolError(f"command_frames: {len(tau)} torques for {self.n_joints} joints")
         out = [self.torque_frame(i, t if torque_on else 0.0) for i, t in enumerate(tau)]
-        self._awaiting = [True] * self.n_joints
+        self._new_round()
         return out
 
+    def _new_round(self) -> None:
+        """Commands went out: each joint now waits for its one reply."""
+        n = self.n_joints
+        self._awaiting = [True] * n
+        self._fresh = [False] * n
+        self._status = [FrameVerdict.MISSING] * n
+
     def _special(self, frame: bytes) -> list[tuple[int, bytes]]:
+        self._new_round()
         for i in range(self.n_joints):
             self._pending_special[i] = frame
-            self._awaiting[i] = True
         return [(j.command_id, frame) for j in self.joints]
 
     def enable_frames(self) -> list[tuple[int, bytes]]:
@@ -348,17 +355,18 @@ class MitProtocol:
         steps = []
         if any(j.variant == "damiao" for j in self.joints):
             steps.append(Step("read the DaMiao ranges and control mode (registers 10, 21-23)",
-                              tuple(self.register_reads()), Until.RANGES_READ, 0.5))
+                              self.register_reads, Until.RANGES_READ, 0.5))
         # A zero command first: it reads each motor's position with torque off and overwrites any
         # command the motor kept (else it would act at enable: a kick)
-        steps.append(Step("zero-torque command (presence, position)", tuple(self.keepalive_frames(0.0)),
+        steps.append(Step("zero-torque command (presence, position)", lambda: self.keepalive_frames(0.0),
                           Until.ANSWERED, 0.5))
-        steps.append(Step("enable (FF x7 FC)", tuple(self.enable_frames()), Until.ENABLED, 0.5))
+        steps.append(Step("enable (FF x7 FC)", self.enable_frames, Until.ENABLED, 0.5))
         return tuple(steps)
 
     def shutdown(self) -> tuple[Step, ...]:
-        return (Step("zero-torque command", tuple(self.keepalive_frames(0.0)), Until.ANSWERED, 0.1, required=False),
-                Step("disable (FF x7 FD)", tuple(self.disable_frames()), Until.DISABLED, 0.2, required=False))
+        return (Step("zero-torque command", lambda: self.keepalive_frames(0.0), Until.ANSWERED, 0.1,
+                     required=False),
+                Step("disable (FF x7 FD)", self.disable_frames, Until.DISABLED, 0.2, required=False))
 
     def waiting_for(self, until: Until, since_s: float) -> list[str]:
         names = [j.name for j in self.joints]
@@ -404,10 +412,8 @@ class MitProtocol:
 
     # --- codec: replies -------------------------------------------------------------------------
     def begin_cycle(self, now_s: float) -> list[tuple[int, bytes]]:
-        """Nothing to send: the replies of this cycle answer the last cycle's commands."""
-        self._fresh = [False] * self.n_joints
-        self._status = [FrameVerdict.MISSING] * self.n_joints
-        self._rejected = self._foreign = 0
+        """Nothing to send: the replies read this cycle answer the last cycle's commands (a
+        round opens at :meth:`command_frames`, so replies fed before this call count too)."""
         return []
 
     @property
@@ -488,16 +494,21 @@ class MitProtocol:
             self.state[i] = DriveState.DISABLED
 
     def finish(self, now_s: float) -> DriveReplies:
-        """Close the cycle: a joint whose command got no reply is MISSING."""
-        missing = 0
-        for i in range(self.n_joints):
-            if not self._fresh[i]:
-                missing += 1
-        self._awaiting = [False] * self.n_joints
-        return DriveReplies(self.q.copy(), self.dq.copy(), self.tau.copy(), self.t_motor.copy(),
-                            self.t_driver.copy(), tuple(self.state), tuple(self.fault),
-                            tuple(self.vendor_fault), tuple(self._fresh), tuple(self._status),
-                            tuple(now_s - t for t in self.last_rx_s), self._rejected, missing, self._foreign)
+        """Close the cycle: a joint whose last command got no reply is MISSING. Counts of
+        rejected and foreign frames are those since the last finish."""
+        n = self.n_joints
+        out = DriveReplies(self.q.copy(), self.dq.copy(), self.tau.copy(), self.t_motor.copy(),
+                           self.t_driver.copy(), tuple(self.state), tuple(self.fault),
+                           tuple(self.vendor_fault), tuple(self._fresh), tuple(self._status),
+                           tuple(now_s - t for t in self.last_rx_s), self._rejected,
+                           self._fresh.count(False), self._foreign)
+        # the round is judged: a reply still to come is late (UNSOLICITED), a second finish
+        # without a command in between has nothing fresh
+        self._awaiting = [False] * n
+        self._fresh = [False] * n
+        self._status = [FrameVerdict.MISSING] * n
+        self._rejected = self._foreign = 0
+        return out
 
     # --- bus load -------------------------------------------------------------------------------
     def cycle_slots(self, rate_hz: float) -> tuple[FrameSlot, ...]:

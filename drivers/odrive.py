@@ -338,15 +338,16 @@ class OdriveProtocol:
             Step("Clear_Errors", tuple(clear_errors(n, j.variant) for n, j in zip(nodes, self.joints))),
             Step("Set_Controller_Mode(TORQUE_CONTROL, PASSTHROUGH)", tuple(set_controller_mode(n) for n in nodes)),
             Step("Set_Input_Torque(0)", tuple(self.keepalive_frames(0.0))),
+            # the watchdog runs from closed loop on: zero torque keeps it fed until the heartbeat says 8
             Step("Set_Axis_State(CLOSED_LOOP_CONTROL)",
                  tuple(set_axis_state(n, AxisState.CLOSED_LOOP_CONTROL) for n in nodes), Until.ENABLED,
-                 max(1.0, 3 * self.heartbeat_period_s)),
+                 max(1.0, 3 * self.heartbeat_period_s), keepalive=True),
         )
 
     def shutdown(self) -> tuple[Step, ...]:
         return (Step("Set_Input_Torque(0)", tuple(self.keepalive_frames(0.0))),
                 Step("Set_Axis_State(IDLE)", tuple(self.disable_frames()), Until.DISABLED,
-                     max(0.3, 3 * self.heartbeat_period_s), required=False))
+                     max(0.3, 3 * self.heartbeat_period_s), required=False, keepalive=True))
 
     # --- feedback -------------------------------------------------------------------------------
     def _state(self, i: int) -> DriveState:
@@ -376,8 +377,6 @@ class OdriveProtocol:
 
     def begin_cycle(self, now_s: float) -> list[tuple[int, bytes]]:
         """Nothing to send: feedback streams in on the drives' schedule."""
-        self._rejected = self._foreign = 0
-        self._bad = [None] * self.n_joints
         return []
 
     @property
@@ -441,9 +440,12 @@ class OdriveProtocol:
             err = a.hb.axis_error if a.hb is not None else 0
             vendor.append(err)
             faults.append(fault_of(err, j.variant))
-        return DriveReplies(self.q.copy(), self.dq.copy(), self.tau.copy(), self.t_motor.copy(),
-                            self.t_driver.copy(), tuple(states), tuple(faults), tuple(vendor), tuple(fresh),
-                            tuple(status), tuple(ages), self._rejected, fresh.count(False), self._foreign)
+        out = DriveReplies(self.q.copy(), self.dq.copy(), self.tau.copy(), self.t_motor.copy(),
+                           self.t_driver.copy(), tuple(states), tuple(faults), tuple(vendor), tuple(fresh),
+                           tuple(status), tuple(ages), self._rejected, fresh.count(False), self._foreign)
+        self._rejected = self._foreign = 0  # (counts since the last finish)
+        self._bad = [None] * self.n_joints
+        return out
 
     # --- bus load -------------------------------------------------------------------------------
     def cycle_slots(self, rate_hz: float, torques_period_s: float | None = None) -> tuple[FrameSlot, ...]:
