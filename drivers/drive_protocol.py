@@ -53,6 +53,7 @@ __all__ = [
     "SequenceRunner",
     "Step",
     "Until",
+    "split_at_enable",
 ]
 
 
@@ -126,6 +127,17 @@ class Step:
     timeout_s: float = 0.5
     required: bool = True
     keepalive: bool = False
+
+
+def split_at_enable(steps: Sequence[Step]) -> tuple[tuple[Step, ...], tuple[Step, ...]]:
+    """A bring-up cut before its first step that waits for ENABLED: (the steps that find the
+    drives and read the arm with torque off, the steps that enable them). The loop plays the
+    first part, reads the arm, warms up, then plays the second (as it does today)."""
+    steps = tuple(steps)
+    for k, s in enumerate(steps):
+        if s.until is Until.ENABLED:
+            return steps[:k], steps[k:]
+    return steps, ()
 
 
 class DriveReplies(NamedTuple):

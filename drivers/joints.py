@@ -137,8 +137,9 @@ def joint_from_dict(d: Mapping[str, Any], where: str = "joint") -> JointSpec:
     where = f"{where} ({name})"
     protocol = _choice(d, "protocol", where, PROTOCOLS)
     variants = PROTOCOLS[protocol]
-    variant = _choice(d, "variant", where, variants, variants[0] if len(variants) == 1 or protocol == "odrive"
-                      else None)
+    if protocol == "mit" and "variant" not in d:
+        raise ConfigError(f"{where}.variant is required for protocol 'mit': one of {list(variants)}")
+    variant = _choice(d, "variant", where, variants, variants[0])
     if protocol == "odrive":
         command_id = _int(d, "command_id", where, 0, 0x3E)  # 0x3F: fw 0.6's "unaddressed"
     elif protocol == "hil-arm":

@@ -81,6 +81,9 @@ def f32(x: float) -> float:
     return _F32_UNPACK(_F32_PACK(x))[0]
 
 
+_f32 = f32
+
+
 def float_to_uint(x: float, x_min: float, x_max: float, bits: int) -> int:
     """The Katz firmware's conversion (module doc), in float32: truncating, not clamping, so a
     value outside [x_min, x_max] gives a result outside 0..2^bits-1."""
@@ -241,6 +244,7 @@ class MitProtocol:
         self.n_joints = n = len(joints)
         self._ranges = [j.ranges for j in joints]
         self._zero = [self._zero_fields(r) for r in self._ranges]
+        self._t_enc = [self._torque_constants(r) for r in self._ranges]
         # Replies: DaMiao by its own master id; Katz and AK share a master id, told by byte 0
         self._route: dict[int, dict[int, int] | int] = {}
         for i, j in enumerate(joints):
@@ -258,6 +262,9 @@ class MitProtocol:
                 shared[j.command_id & 0xFF] = i
         self.q, self.dq, self.tau = np.zeros(n), np.zeros(n), np.full(n, math.nan)
         self.t_motor, self.t_driver = np.full(n, math.nan), np.full(n, math.nan)
+        # (a float stored through a memoryview costs half numpy's item assignment)
+        self._qv, self._dqv, self._tauv = memoryview(self.q), memoryview(self.dq), memoryview(self.tau)
+        self._tmv, self._tdv = memoryview(self.t_motor), memoryview(self.t_driver)
         self.state = [DriveState.BOOT] * n
         self.fault = [DriveFault.NONE] * n
         self.vendor_fault = [0] * n
@@ -269,6 +276,11 @@ class MitProtocol:
         self._pending_special = [None] * n  # the special frame whose reply settles the state
         self._reading_registers = False
         self._rejected = self._foreign = 0
+
+    @staticmethod
+    def _torque_constants(r: MitRanges) -> tuple[float, float, float]:
+        """(t_max, x_min and span as C floats) of the torque field's conversion."""
+        return r.t_max, f32(-r.t_max), f32(f32(r.t_max) - f32(-r.t_max))
 
     @staticmethod
     def _zero_fields(r: MitRanges) -> tuple[int, int, int, int]:
@@ -292,9 +304,14 @@ class MitProtocol:
         at the device)."""
         if not math.isfinite(tau_nm):
             raise EncodeRangeError(f"joint {self.joints[i].name}: torque {tau_nm!r} is not finite")
-        j, r = self.joints[i], self._ranges[i]
-        p, v, kp, kd = self._zero[i]
-        return j.command_id, pack_fields(p, v, kp, kd, clamped_uint(j.torque_to_device(tau_nm), -r.t_max, r.t_max, 12))
+        j, (t_max, lo, span), (p, v, kp, kd) = self.joints[i], self._t_enc[i], self._zero[i]
+        t = j.torque_to_device(tau_nm)
+        t = -t_max if t < -t_max else t_max if t > t_max else t
+        # float_to_uint(t, -t_max, t_max, 12), its constants rounded once (tests: the same bytes)
+        u = int(_f32(_f32(_f32(_f32(t) - lo) * 4095.0) / span))
+        u = 0 if u < 0 else 4095 if u > 4095 else u
+        return j.command_id, bytes((p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF, kd >> 4,
+                                    ((kd & 0xF) << 4) | (u >> 8), u & 0xFF))
 
     def command_frames(self, torques_nm: Sequence[float], torque_on: bool) -> list[tuple[int, bytes]]:
         tau = torques_nm.tolist() if isinstance(torques_nm, np.ndarray) else list(torques_nm)
@@ -403,6 +420,7 @@ class MitProtocol:
                              f"{(r.p_max, r.v_max, r.t_max)}; using the motor's")
                 self._ranges[i] = r._replace(p_max=got[0], v_max=got[1], t_max=got[2])
                 self._zero[i] = self._zero_fields(self._ranges[i])
+                self._t_enc[i] = self._torque_constants(self._ranges[i])
         self._reading_registers = False
         return notes
 
@@ -455,10 +473,10 @@ class MitProtocol:
         if not self._awaiting[i]:
             return self._reject(i, FrameVerdict.UNSOLICITED)
         self._awaiting[i] = False
-        self.q[i] = j.position_to_joint(rep.p)
-        self.dq[i] = j.velocity_to_joint(rep.v)
-        self.tau[i] = j.torque_to_joint(rep.t)
-        self.t_motor[i], self.t_driver[i] = rep.temperature_motor, rep.temperature_driver
+        self._qv[i] = j.position_to_joint(rep.p)
+        self._dqv[i] = j.velocity_to_joint(rep.v)
+        self._tauv[i] = j.torque_to_joint(rep.t)
+        self._tmv[i], self._tdv[i] = rep.temperature_motor, rep.temperature_driver
         self.last_rx_s[i] = t_s
         self._state_from(i, j, rep)
         self._fresh[i] = True

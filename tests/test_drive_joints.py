@@ -47,6 +47,8 @@ def test_required_keys_and_ranges_without_a_model():
     for key in ("name", "channel", "protocol", "command_id"):
         with pytest.raises(ConfigError, match=rf"{key} is required"):
             joint_from_dict({k: v for k, v in DM.items() if k != key})
+    with pytest.raises(ConfigError, match=r"variant is required for protocol 'mit': one of \['katz', 'ak', 'damiao'\]"):
+        joint_from_dict({k: v for k, v in DM.items() if k != "variant"})
     with pytest.raises(ConfigError, match=r"reply_id is required for DaMiao"):
         joint_from_dict({k: v for k, v in DM.items() if k != "reply_id"})
     with pytest.raises(ConfigError, match=r"p_max: give a model"):

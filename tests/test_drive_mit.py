@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from drivers import mit
-from drivers.drive_protocol import DriveFault, DriveState, FrameVerdict, SequenceRunner, Until
+from drivers.drive_protocol import DriveFault, DriveState, FrameVerdict, SequenceRunner, Until, split_at_enable
 from drivers.joints import joint_from_dict
 from drivers.motor_models import MitRanges, motor_model
 from hil.errors import EncodeRangeError, FrameLengthError
@@ -95,6 +95,15 @@ def test_torque_round_trips_within_one_quantum(t):
     r = MitRanges(12.5, 30.0, 10.0)
     back = mit.unpack_command(r, mit.pack_command(r, 0, 0, 0, 0, t))[4]
     assert abs(back - t) <= 20.0 / 4095 * 1.0001
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-100.0, 100.0, allow_nan=False), st.sampled_from([1, -1]))
+def test_the_protocols_torque_frame_is_pack_command(t, direction):
+    j = joint_from_dict({"name": "J1", "channel": "c", "protocol": "mit", "variant": "ak", "command_id": 3,
+                         "model": "AK70-10", "direction": direction})
+    p = mit.MitProtocol([j])
+    assert p.torque_frame(0, t) == (3, mit.pack_command(j.ranges, 0, 0, 0, 0, direction * t))
 
 
 def test_nan_is_refused_not_clamped():
@@ -183,6 +192,8 @@ def test_bringup_steps_and_the_runner():
     p = mit.MitProtocol(joints("damiao"))
     steps = p.bringup()
     assert [s.until for s in steps] == [Until.RANGES_READ, Until.ANSWERED, Until.ENABLED]
+    before, enable = split_at_enable(steps)
+    assert [s.until for s in before] == [Until.RANGES_READ, Until.ANSWERED] and enable == steps[2:]
     run = SequenceRunner(steps, p.waiting_for)
     sent = run.due(0.0)
     assert {fid for fid, _ in sent} == {0x7FF} and len(sent) == 8
