@@ -115,7 +115,7 @@ class HilArmDrive:
         self.heartbeats += r.heartbeats
         for hb in r.heartbeats:
             self._heard[hb.joint] = True
-        n, nan = self.n_joints, np.full(self.n_joints, math.nan)
+        nan = np.full(self.n_joints, math.nan)
         faults = tuple(_FAULT.get(c, DriveFault.INTERNAL) for c in self.collector.fault_code)
         return DriveReplies(r.q, r.dq, nan, nan.copy(), nan.copy(), r.drive_state, faults,
                             tuple(self.collector.fault_code), r.joint_fresh,
