@@ -108,3 +108,36 @@ def test_cli_bad_input_names_the_problem(capsys):
     assert code == 2 and "add --fd" in err
     code, _, err = run_cli(["--config", "/nonexistent/cfg.toml"], capsys)
     assert code == 2 and "cannot read config file" in err
+
+
+def test_cli_drive_protocols_name_the_buses_a_7_dof_arm_needs(capsys):
+    """7 joints at 1 kHz on classic 1 Mbit/s: neither MIT nor ODrive fits one bus; ODrive fits on
+    3 (3 + 2 + 2); MIT with 8-byte replies needs 4 (3 joints on one bus are 81 %)."""
+    base = ["--joints", "7", "--rate", "1000", "--bitrate", "1000000", "--json"]
+    code, out, _ = run_cli(["--protocol", "mit", *base], capsys)
+    d = json.loads(out)
+    assert code == 1 and not d["fits"] and d["buses"] == 1 and d["buses_needed"] == 4 and d["protocol"] == "mit"
+    code, out, _ = run_cli(["--protocol", "mit", "--buses", "3", *base], capsys)
+    d = json.loads(out)
+    assert code == 1 and d["joints_per_bus"] == [3, 2, 2] and d["load_percent"] > 70
+    code, out, _ = run_cli(["--protocol", "mit", "--buses", "4", *base], capsys)
+    d = json.loads(out)
+    assert code == 0 and d["fits"] and d["joints_per_bus"] == [2, 2, 2, 1]
+    code, out, _ = run_cli(["--protocol", "odrive", "--buses", "3", *base], capsys)
+    d = json.loads(out)
+    assert code == 0 and d["fits"] and d["buses_needed"] == 3
+    code, out, _ = run_cli(["--protocol", "odrive", "--joints", "7", "--rate", "1000", "--bitrate", "1000000"], capsys)
+    assert code == 1 and "DOES NOT FIT" in out and "buses needed    3" in out
+
+
+def test_cli_drive_protocols_refuse_what_they_do_not_cost(capsys):
+    code, _, err = run_cli(["--buses", "2", "--joints", "2", "--rate", "1000", "--bitrate", "1000000"], capsys)
+    assert code == 2 and "hil-arm protocol runs on one bus" in err
+    code, _, err = run_cli(["--protocol", "mit", "--ft", "--joints", "2", "--rate", "1000", "--bitrate", "1000000"],
+                           capsys)
+    assert code == 2 and "drop --ft" in err
+    code, _, err = run_cli(["--protocol", "odrive", "--joints", "2", "--buses", "3", "--rate", "1000",
+                            "--bitrate", "1000000"], capsys)
+    assert code == 2 and "--buses 3 is more than --joints 2" in err
+    code, _, err = run_cli(["--protocol", "mit", "--joints", "2"], capsys)
+    assert code == 2 and "needs --rate, --bitrate" in err

@@ -3,8 +3,10 @@
 :func:`register` adds the subcommand to the sub-parsers of ``hil analyze``. Either a config file
 (``--config FILE``: joints from ``[robot] links_m``, rate from ``[loop] rate_hz``, bus from
 ``[bus]``; the F/T sensor is always on a configured arm) or flags (``--joints N --rate HZ
-[--ft] --bitrate B [--fd --data-bitrate D]``). Exit code 0 if the load fits the limit, 1 if not,
-2 for bad input. ``--json`` prints one object with ``frames_per_cycle``, ``bits_per_cycle``,
+[--ft] --bitrate B [--fd --data-bitrate D]``). ``--protocol mit|mit-katz|odrive`` costs a real
+drive protocol's cycle instead of hil-arm's (classic CAN; ``--buses N`` spreads the joints over N
+buses as evenly as it can, the busiest one is reported, and ``buses_needed`` says how many it
+takes to fit). Exit code 0 if the load fits the limit, 1 if not, 2 for bad input. ``--json`` prints one object with ``frames_per_cycle``, ``bits_per_cycle``,
 ``load_percent``, ``fits`` and the cost of every frame.
 """
 from __future__ import annotations
@@ -25,8 +27,44 @@ def _fail(message: str) -> int:
     return EXIT_BAD_INPUT
 
 
+PROTOCOLS = ("hil", "mit", "mit-katz", "odrive")
+
+
+def _protocol_slots(protocol: str, n: int, rate_hz: float):
+    if protocol == "odrive":
+        from drivers.odrive import odrive_slots
+
+        return odrive_slots(n, rate_hz)
+    from drivers.mit import mit_slots
+
+    return mit_slots(n, reply_bytes=6 if protocol == "mit-katz" else 8)
+
+
+def _spread(n_joints: int, buses: int) -> list[int]:
+    """Joints per bus, as even as it goes (the first buses take the extra ones)."""
+    return [n_joints // buses + (1 if k < n_joints % buses else 0) for k in range(buses)]
+
+
+def _drive_protocol_load(args: argparse.Namespace):
+    """(the busiest bus's load, joints per bus, the fewest buses that fit) for --protocol P."""
+    from drivers.bus_load import slots_load
+
+    def busiest(buses: int):
+        per_bus = _spread(args.joints, buses)
+        loads = [slots_load(_protocol_slots(args.protocol, k, args.rate), k, args.rate, args.bitrate,
+                            args.protocol, limit_percent=args.limit) for k in per_bus if k]
+        return max(loads, key=lambda b: b.load_percent), per_bus
+
+    load, per_bus = busiest(args.buses)
+    needed = next((b for b in range(1, args.joints + 1) if busiest(b)[0].fits), None)
+    return load, per_bus, needed
+
+
 def run_bus_load(args: argparse.Namespace) -> int:
     from drivers.bus_load import bus_load
+
+    if args.protocol != "hil" or args.buses != 1:
+        return _run_drive_protocol(args)
 
     if args.config is not None:
         given = [o for o, v in (("--joints", args.joints), ("--rate", args.rate), ("--bitrate", args.bitrate))
@@ -78,6 +116,39 @@ def run_bus_load(args: argparse.Namespace) -> int:
     return EXIT_FITS if load.fits else EXIT_DOES_NOT_FIT
 
 
+def _run_drive_protocol(args: argparse.Namespace) -> int:
+    if args.protocol == "hil":
+        return _fail(f"--buses {args.buses}: the hil-arm protocol runs on one bus (one SYNC, one F/T sensor); "
+                     "give --protocol mit|mit-katz|odrive for an arm on several buses")
+    wrong = [o for o, v in (("--config", args.config), ("--data-bitrate", args.data_bitrate)) if v is not None] + \
+        (["--fd"] if args.fd else []) + (["--ft"] if args.ft else [])
+    if wrong:
+        return _fail(f"--protocol {args.protocol} is costed from flags on classic CAN, without a F/T sensor "
+                     f"(a device of its own); drop {', '.join(wrong)}")
+    missing = [o for o, v in (("--joints", args.joints), ("--rate", args.rate), ("--bitrate", args.bitrate))
+               if v is None]
+    if missing:
+        return _fail(f"--protocol {args.protocol} needs {', '.join(missing)}")
+    if args.buses > args.joints:
+        return _fail(f"--buses {args.buses} is more than --joints {args.joints}")
+    load, per_bus, needed = _drive_protocol_load(args)
+    if args.json:
+        out = load.to_dict()
+        out.update(protocol=args.protocol, buses=args.buses, joints_per_bus=per_bus, buses_needed=needed,
+                   n_joints_total=args.joints)
+        print(json.dumps(out))
+    else:
+        print(f"{args.joints} joints ({args.protocol}) at {args.rate:g} Hz on {args.buses} classic "
+              f"{args.bitrate / 1e6:g} Mbit/s bus(es), joints per bus {per_bus}; the busiest bus:")
+        print(f"{'frame':20s} {'bytes':>5s} {'per cycle':>9s} {'bits':>6s} {'us':>8s}")
+        for f in load.frames:
+            print(f"{f.name:20s} {f.length:5d} {f.per_cycle:9.3g} {f.nominal_bits:6d} {f.time_us:8.1f}")
+        print(f"load            {load.load_percent:.1f} % (limit {load.limit_percent:g} %): "
+              + ("fits" if load.fits else "DOES NOT FIT"))
+        print("buses needed    " + (f"{needed}" if needed else f"more than {args.joints} (one joint alone does not fit)"))
+    return EXIT_FITS if load.fits else EXIT_DOES_NOT_FIT
+
+
 def register(subparsers) -> None:
     """Add ``bus-load`` to the sub-parsers of ``hil analyze``."""
     p = subparsers.add_parser(
@@ -95,5 +166,10 @@ def register(subparsers) -> None:
                    help=f"CAN FD data-phase bit rate [bit/s] (default {DEFAULT_DATA_BITRATE})")
     p.add_argument("--limit", type=positive_float("--limit"), default=70.0, metavar="PERCENT",
                    help="the highest acceptable load [%%] (default 70)")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="hil",
+                   help="the drives' protocol: hil (hil-arm, the DBC), mit (AK, DaMiao: 8-byte replies), "
+                        "mit-katz (6-byte replies), odrive (CANSimple) [default hil]")
+    p.add_argument("--buses", type=positive_int("--buses"), default=1, metavar="N",
+                   help="spread the joints over N buses (mit, odrive) [default 1]")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=run_bus_load)
