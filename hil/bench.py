@@ -669,7 +669,7 @@ def compute_rounds(rounds: int, seconds: float, tmp: Path, period_ns: int, spin_
             **_medians(out, ("compute_p99_us", "compute_p50_us", "reference_p99_us"))}
 
 
-OPERATOR_STEPS = ("_handle_commands", "_drain_setpoints", "_log_setpoints")
+OPERATOR_STEPS = ("handle_commands", "drain_setpoints", "end_cycle")  # (hil.operator.Operator's)
 
 
 def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
@@ -702,7 +702,7 @@ def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
         return step
 
     for name in OPERATOR_STEPS:
-        setattr(loop, name, timed(getattr(loop, name)))
+        setattr(loop.operator, name, timed(getattr(loop.operator, name)))
     cycle = loop.cycle
 
     def cycle_marked(k, t):
@@ -749,7 +749,7 @@ def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
         raise HilError("hil.flood reported nothing" if flood else "the quiet run did not finish")
     per_cycle = np.array([in_cycle.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
     per_wait = np.array([in_wait.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
-    counts = loop._input_counts()
+    counts = loop.operator.input_counts()
     return {
         "flood": flood, "commands": flood and commands, "sent": sent, "cycles": summary.cycles, "duration_s": summary.duration_s,
         "deadline_misses": summary.deadline_misses, "skipped_periods": summary.skipped_periods,
@@ -760,7 +760,7 @@ def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
         "operator_in_wait_p99_us": float(np.percentile(per_wait, 99)),
         "operator_in_wait_max_us": float(per_wait.max()),
         **counts,
-        "latched_faults": sorted(n for n in loop.status()["latched_faults"]),
+        "latched_faults": sorted(n for n in loop.operator.status()["latched_faults"]),
         "rt": loop.rt_report.as_dict() if loop.rt_report is not None else {"applied": [], "refused": []},
     }
 

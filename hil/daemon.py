@@ -30,7 +30,7 @@ import numpy as np
 from hil.config import Config, load_config
 from hil.controller import safety_spec
 from hil.errors import BusLoadError, ConfigError, HilError
-from hil.operator import SOURCE_DAEMON
+from hil.operator import SOURCE_DAEMON, EventKind, Level
 from hil.sdnotify import Notifier
 from hil.service import Service, check_bus_budget
 
@@ -65,7 +65,8 @@ def reload_config(service: Service, path: Path) -> tuple[bool, str]:
     t = loop.smoother.target
     loop.smoother.target = t._replace(K=np.array(new.controller.stiffness_n_m, dtype=float),
                                       B=np.array(new.controller.damping_n_s_m, dtype=float))
-    loop.cfg = dataclasses.replace(loop.cfg, limits=new.limits, safety=new.safety, controller=new.controller)
+    loop.cfg = loop.operator.cfg = dataclasses.replace(loop.cfg, limits=new.limits, safety=new.safety,
+                                                       controller=new.controller)
     service.cfg = loop.cfg
     return True, "reloaded gains and limits"
 
@@ -87,7 +88,7 @@ class Daemon:
 
     def status_line(self, loop) -> str:
         elapsed = max(time.monotonic() - self._t0, 1e-9)
-        faults = ", ".join(f"{k}" for k in loop.status()["latched_faults"]) or "none"
+        faults = ", ".join(f"{k}" for k in loop.operator.status()["latched_faults"]) or "none"
         return (f"{loop.cycles / elapsed:.1f} Hz, {loop.deadline_misses} deadline misses, "
                 f"faults: {faults}")
 
@@ -105,7 +106,7 @@ class Daemon:
                 ok, message = False, (f"reload refused, old config stays: applying it failed "
                                       f"({type(exc).__name__}: {exc})")
             (log.info if ok else log.error)("SIGHUP: %s", message)
-            loop._event(2 if ok else 4, "reload", message, SOURCE_DAEMON)
+            loop.operator.event(Level.INFO if ok else Level.ERROR, EventKind.RELOAD, message, SOURCE_DAEMON)
             self.notifier.ready(self.status_line(loop))
         return self.stop_requested
 

@@ -45,8 +45,8 @@ from hil import rt
 from hil.config import Config
 from hil.controller import LAWS, Controller
 from hil.errors import LogError, StartupError
-from hil.operator import SOURCE_SAFETY, OperatorMixin
-from hil.safety import FAULT_NAMES, Health
+from hil.operator import SOURCE_SAFETY, EventKind, Level, NullOperatorIO, Operator, OperatorIO, state_message
+from hil.safety import Health
 from hil.setpoint import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
@@ -180,13 +180,13 @@ def _pct(a: array.array, p: float) -> float:
     return float(np.percentile(np.frombuffer(a, dtype=float), p)) if len(a) else 0.0
 
 
-class ControlLoop(OperatorMixin):
+class ControlLoop:
     def __init__(self, cfg: Config, controller: Controller, protocol: Protocol, bus: can.BusABC,
-                 recorder: Recorder | None, setpoints, embedded=None):
-        """setpoints: has ``poll() -> list[SetpointMessage]`` (a SetpointServer, or a fake).
+                 recorder: Recorder | None, io: OperatorIO | None = None, embedded=None):
+        """io: the operator's network (a hil.zenoh_io.ZenohLink; None: no network, NullOperatorIO).
         embedded: optional (SimTarget, its bus), served from this thread right after SYNC."""
         self.cfg, self.controller, self.protocol, self.bus = cfg, controller, protocol, bus
-        self.recorder, self.setpoints, self.embedded = recorder, setpoints, embedded
+        self.recorder, self.embedded = recorder, embedded
         self.model = controller.model
         n, m = protocol.n_joints, self.model.task_dim
         self.layout = CycleLayout(n, m)
@@ -256,14 +256,9 @@ class ControlLoop(OperatorMixin):
         self.reply_timeout_ns = int(cfg.loop.reply_timeout_us * 1e3)
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self.safety = controller.safety
-        self._pending: dict[str, list] = {"enable": [], "disable": [], "reset_fault": []}
-        self._reset_deadline = 0
-        self._last_health = Health(True, True, False, False)
+        self.last_health = Health(True, True, False, False)
         self._foreign_version = False  # a heartbeat with another protocol version was seen
-        self._last_setpoint_cycle = 0
-        self._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
-        self._last_x: list[float] = [0.0] * self.model.task_dim  # the last finite x (a list: see cycle)
-        self.events: list[dict] = []  # faults and command results, newest last (bounded)
+        self.last_x: list[float] = [0.0] * self.model.task_dim  # the last finite x (a list: see cycle)
         self.rt_report: rt.RtReport | None = None
         self._prepared = False
         # statistics
@@ -280,15 +275,6 @@ class ControlLoop(OperatorMixin):
         self.cycles = 0
         self.rejected_frames = 0
         self.missing_frames = 0
-        self.setpoints_accepted = 0
-        self.setpoints_rejected = 0
-        self.setpoints_superseded = 0  # not validated: a newer one came in the same cycle
-        self.commands_run = 0
-        self.commands_refused = 0
-        self._setpoint_budget = cfg.zenoh.setpoints_per_cycle  # verdicts left for this cycle
-        self._setpoint_bytes = cfg.zenoh.max_payload_bytes  # and their payloads' bytes
-        self._refusal_windows: dict[str, list] = {}  # kind -> [cycle of the next event, counted since]
-        self._refusal_window_cycles = max(1, int(round(cfg.loop.rate_hz)))  # one second
         # A gap between two cycles' torque commands longer than this latches schedule_slip
         # (the drives' watchdog would cut torque): known at the wake-up after it, before that
         # cycle's torques, or (a stall inside a cycle) once that cycle's torques are out.
@@ -298,7 +284,21 @@ class ControlLoop(OperatorMixin):
         self.schedule_slips = 0  # gaps longer than max_gap_ns
         self._gap_text = ""
         self.loop_error: str | None = None  # set when an unexpected exception stopped the loop
-        self._setpoints_to_log: list = []  # taken, not yet recorded (OperatorMixin._log_setpoints)
+        # Setpoints, commands, events and status (the loop is its LoopCounters view)
+        self.operator = Operator(cfg, NullOperatorIO() if io is None else io, self.safety, recorder, self._nmt,
+                                 self, self.model.task_dim)
+
+    # The operator's input counts, as the summary reports them
+    @property
+    def setpoints_accepted(self) -> int:
+        return self.operator.setpoints_accepted
+
+    @property
+    def setpoints_rejected(self) -> int:
+        return self.operator.setpoints_rejected
+
+    def _input_counts(self) -> dict:
+        return self.operator.input_counts()
 
     # --- bus helpers ---------------------------------------------------------------------------
     def _send_all(self, frames) -> int:
@@ -489,8 +489,9 @@ class ControlLoop(OperatorMixin):
             # running is a drive fault for the safety stage (latched), not an exception.
             if hb.protocol_version != PROTOCOL_VERSION and not self._foreign_version:
                 self._foreign_version = True
-                self._event(4, "drive_fault", f"joint {hb.joint + 1} drive now speaks protocol version "
-                            f"{hb.protocol_version}; this controller speaks {PROTOCOL_VERSION}", SOURCE_SAFETY)
+                self.operator.event(Level.ERROR, EventKind.DRIVE_FAULT, f"joint {hb.joint + 1} drive now speaks "
+                                    f"protocol version {hb.protocol_version}; this controller speaks "
+                                    f"{PROTOCOL_VERSION}", SOURCE_SAFETY)
         return r, t_sync, t_served
 
     # --- start-up and shut-down ----------------------------------------------------------------
@@ -502,7 +503,7 @@ class ControlLoop(OperatorMixin):
         if not all(r.joint_fresh):
             bad = [f"joint {j + 1}: {st.value}" for j, st in enumerate(r.joint_status) if st is not E2EStatus.OK]
             raise StartupError(f"no valid joint state within {timeout_s} s of SYNC ({'; '.join(bad)})")
-        self.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q))
+        self.smoother = self.operator.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q))
         self._warm_up()
         self._compile_loggers()  # (of the SYNC and the replies: compiling waits for nobody yet)
         self._nmt(NmtCommand.ENABLE)
@@ -552,8 +553,7 @@ class ControlLoop(OperatorMixin):
     def shutdown(self) -> None:
         """Torque off, drives disabled; the refusals not yet counted by an event, and the run's
         input counts, recorded."""
-        self._log_setpoints()
-        self._report_refusals()
+        self.operator.finish()
         n = self.protocol.n_joints
         self._send_all([*self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx),
                         self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
@@ -576,14 +576,15 @@ class ControlLoop(OperatorMixin):
             self.schedule_slips += 1
             self._gap_text = (f"{gap / 1e6:.1f} ms without a torque command (cycle {k}), longer than "
                               f"[safety] max_cycle_gap_ms = {self.cfg.safety.max_cycle_gap_ms:g} ms")
-        self._handle_commands()
-        cmd_bits = self._safety_commands()
+        operator = self.operator
+        operator.handle_commands()
+        cmd_bits = operator.safety_commands()
         r, t_sync, t_served = self._exchange(self.reply_timeout_ns)
         timed = self.phase_timing
         t_decoded = time.monotonic_ns() if timed else 0
         # Setpoints are taken as late as they can be: one that arrived during SYNC, the target's
         # turn or the replies is in this cycle's torques.
-        self._drain_setpoints()
+        operator.drain_setpoints()
         rejected, missing = r.rejected, r.missing
         self.rejected_frames += rejected
         self.missing_frames += missing
@@ -609,17 +610,14 @@ class ControlLoop(OperatorMixin):
         for fault, reason in res.new_faults:
             if fault is _SCHEDULE_SLIP:
                 reason = self._gap_text
-            self._event(4, FAULT_NAMES[fault], f"{reason}; stop category {self.safety.spec.reactions[fault]}",
-                        SOURCE_SAFETY)
+            operator.event(Level.ERROR, EventKind.of_fault(fault),
+                           f"{reason}; stop category {self.safety.spec.reactions[fault]}", SOURCE_SAFETY)
         mode = _TORQUE if res.torque_on else _TORQUE_OFF
         out = self.codec.command_frames(res.tau, mode, self.tx)
         if res.disable:
             out = [*out, self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)]
         t_end = self._send_all(out)
-        if self._setpoints_to_log:
-            self._log_setpoints()
-        self._setpoint_budget = self.cfg.zenoh.setpoints_per_cycle  # (for the next cycle's, from its wait on)
-        self._setpoint_bytes = self.cfg.zenoh.max_payload_bytes
+        operator.end_cycle()
         if not slip and self._t_end and t_end - self._t_end > self.max_gap_ns:
             # Stopped inside this cycle (after its wake-up, before its torques): the gap is only
             # known now, the torques already out; the next cycle takes it as its own slip.
@@ -629,8 +627,8 @@ class ControlLoop(OperatorMixin):
         # tolist serves the test and the copy (~4k instructions less than x.dot(x) and x.copy()).
         x = terms.x.tolist()
         if math.isfinite(sum(x)) or all(map(math.isfinite, x)):  # a finite sum: every x is (cheap test first)
-            self._last_x = x
-        self._last_health = health
+            self.last_x = x
+        self.last_health = health
         overrun = t_end > t_start_ns + self.period_ns
         if overrun:
             self.deadline_misses += 1
@@ -687,12 +685,8 @@ class ControlLoop(OperatorMixin):
         if self._pulses is not None:
             self._record_perturbation(k, t_start_ns)
         if k % STATE_DECIMATION == 0:
-            publish = getattr(self.setpoints, "publish_state", None)
-            if publish is not None:
-                publish({"cycle": k, "t_ns": t_start_ns + self.wall_offset_ns, "q": self.q.tolist(),
-                         "dq": self.dq.tolist(), "x": x, "x0": sp.x0.tolist(),
-                         "f_int": self.f_int.tolist(), "tau": res.tau.tolist(),
-                         "stop_category": res.category, "fault_flags": int(flags)})
+            operator.publish_state(state_message(k, t_start_ns + self.wall_offset_ns, self.q, self.dq, x, sp.x0,
+                                                 self.f_int, res.tau, res.category, int(flags)))
         if self._to_compile:  # frame loggers for shapes seen this cycle, now that its torques are out
             self._compile_loggers()
 
@@ -792,7 +786,8 @@ class ControlLoop(OperatorMixin):
         except Exception as send_exc:  # noqa: BLE001 - the event says so; shutdown() sends again
             self.loop_error += f"; the stop's frames failed too ({type(send_exc).__name__}: {send_exc})"
         try:
-            self._event(4, "loop_error", f"{self.loop_error}; stop category 0, the loop stopped", SOURCE_SAFETY)
+            self.operator.event(Level.ERROR, EventKind.LOOP_ERROR, f"{self.loop_error}; stop category 0, the loop "
+                                "stopped", SOURCE_SAFETY)
         except Exception as event_exc:  # noqa: BLE001 - (a dead recorder): loop_error still says it
             self.loop_error += f"; its event was not recorded ({type(event_exc).__name__}: {event_exc})"
 
@@ -805,7 +800,7 @@ class ControlLoop(OperatorMixin):
         cycle's setpoints phase is ~13 us, and publish -> first torque frame 40-70 us less at
         p50 (hil.bench.setpoint_rounds, alternating runs). The guard keeps a verdict (~40 us,
         ~100 at p99) from delaying the wake-up."""
-        clock, poll, every = time.monotonic_ns, self._drain_setpoints, EARLY_POLL_EVERY_NS
+        clock, poll, every = time.monotonic_ns, self.operator.drain_setpoints, EARLY_POLL_EVERY_NS
         stop = t_next - self.early_poll_ns
         t = clock()
         t_poll = t

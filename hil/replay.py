@@ -28,6 +28,7 @@ from control.laws import Setpoint
 from hil.config import endpoint_problem, parse_config
 from hil.controller import Controller
 from hil.errors import LogError
+from hil.operator import state_message
 from hil.safety import Health
 from hil.zenoh_io import key, session_config, wait_for_subscriber
 from logs.player import Clock, recorded_messages
@@ -148,11 +149,9 @@ def robot_name(path) -> str:
 
 
 def state_of(rec: dict) -> dict:
-    """The loop's hil/<robot>/state telemetry fields, from a cycle record."""
-    return {"cycle": rec["cycle"], "t_ns": rec.get("t_ns"), "q": rec["q"], "dq": rec["dq"], "x": rec["x"],
-            "x0": rec["x0"], "f_int": rec["f_int"], "tau": rec["tau_limited"],
-            "stop_category": rec.get("stop_category", -1), "fault_flags": rec.get("fault_flags", 0),
-            "replayed": True}
+    """The loop's hil/<robot>/state telemetry message, from a cycle record."""
+    return state_message(rec["cycle"], rec.get("t_ns"), rec["q"], rec["dq"], rec["x"], rec["x0"], rec["f_int"],
+                         rec["tau_limited"], rec.get("stop_category", -1), rec.get("fault_flags", 0), replayed=True)
 
 
 def to_zenoh(paths, connect: str, robot: str | None = None, speed: float = 1.0, state_every: int = 1,

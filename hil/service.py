@@ -17,7 +17,7 @@ from hil import __version__
 from hil.config import Config
 from hil.controller import Controller, build_model
 from hil.loop import ControlLoop
-from hil.zenoh_io import SetpointServer
+from hil.zenoh_io import ZenohLink
 from logs.recorder import Recorder
 from sim_target.plant import ForcePulse, WallSpec
 from sim_target.target import SimSpec, SimTarget
@@ -90,7 +90,7 @@ class Service:
             self.embedded = embedded
             if mcap_path is not None:
                 self.recorder = Recorder(mcap_path, run_meta(cfg, self.model))
-            self.zenoh = SetpointServer(cfg, self.model.task_dim)
+            self.zenoh = ZenohLink(cfg, self.model.task_dim)
             self.zenoh.open()
             self._closers.append(self.zenoh.close)
             self.loop = ControlLoop(cfg, self.controller, self.protocol, self.bus, self.recorder,

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import json
 import time
-from typing import NamedTuple
 
 import zenoh
 
 from hil.config import Config
-from hil.errors import ConfigError, SetpointError
-from hil.payload import ERROR_TEXT_MAX, RECORD_TEXT_MAX, clip, loads
-from hil.setpoint import SETPOINT_JSON_SCHEMA, SetpointRequest, validate_setpoint
+from hil.errors import ConfigError
+from hil.operator import Event, SetpointMessage, verdict, verdict_of
+from hil.setpoint import SETPOINT_JSON_SCHEMA
 
 
 def session_config(listen=(), connect=(), config_file: str | None = None) -> zenoh.Config:
@@ -48,18 +47,6 @@ def key(robot: str, leaf: str) -> str:
     return f"hil/{robot}/{leaf}"
 
 
-class SetpointMessage(NamedTuple):
-    """One received setpoint and its verdict, queued for the loop."""
-
-    t_ns: int  # wall-clock receive time
-    source: str
-    request: SetpointRequest | None  # None when refused
-    error: str | None
-    raw: str  # the payload as text (its first RECORD_TEXT_MAX bytes only, of a longer one)
-    msg: dict | None = None  # the parsed JSON object, when it was one (recorded as it is)
-    size: int = 0  # the payload's bytes
-
-
 # Samples and queries Zenoh holds for the loop between two polls, in rings: when a peer sends
 # faster than the loop takes them, the oldest are overwritten (a stream's newest wins) on Zenoh's
 # side, without Python. (A FIFO, full, made Zenoh's receiving task wait: a flood of setpoints then
@@ -75,8 +62,8 @@ STATUS_RING = 64
 SETPOINT_FIFO = SETPOINT_RING  # (the name hil.bench uses)
 
 
-class SetpointServer:
-    """The robot's Zenoh face.
+class ZenohLink:
+    """The robot's Zenoh face, the loop's :class:`hil.operator.OperatorIO`.
 
     - subscriber ``hil/<robot>/setpoint`` (streamed setpoints), polled by ``poll()``;
     - queryable ``hil/<robot>/cmd`` (commands), polled by ``poll_commands()``;
@@ -130,8 +117,8 @@ class SetpointServer:
     def publish_state(self, state: dict) -> None:
         self._state.put(json.dumps(state).encode())
 
-    def publish_event(self, event: dict) -> None:
-        self._events.put(json.dumps(event).encode())
+    def publish_event(self, event: Event) -> None:
+        self._events.put(event.to_json())
 
     def poll(self, limit: int = SETPOINT_RING, max_bytes: int | None = None,
              first_may_exceed: bool = True) -> list[SetpointMessage]:
@@ -167,40 +154,12 @@ class SetpointServer:
         return [self.verdict(str(s.key_expr), s.payload.to_bytes()) for s, _n in reversed(keep)]
 
     def verdict(self, source: str, raw: bytes) -> SetpointMessage:
-        """``raw``'s verdict: refused for its size before it is decoded (hil.payload), then
-        parsed with its nesting bounded, then validated. Never raises for what a peer sent."""
-        t = time.time_ns()
-        limit = self.cfg.zenoh.max_payload_bytes
-        if len(raw) > limit:
-            return SetpointMessage(t, source, None, f"setpoint is {len(raw)} bytes; at most {limit} are "
-                                   "allowed ([zenoh] max_payload_bytes)",
-                                   raw[:ERROR_TEXT_MAX].decode("utf-8", errors="replace"), None, len(raw))
-        # The text is kept for the record, which holds at most RECORD_TEXT_MAX of it: a large
-        # payload is not decoded whole (its JSON is parsed from the bytes, UTF-8 checked there).
-        text = (raw if len(raw) <= RECORD_TEXT_MAX else raw[:RECORD_TEXT_MAX]).decode("utf-8", errors="replace")
-        try:
-            msg = loads(raw, "setpoint", SetpointError)
-        except SetpointError as exc:
-            return SetpointMessage(t, source, None, clip(str(exc)), text, None, len(raw))
-        return self.verdict_of(source, msg, text, t)._replace(size=len(raw))
+        """``raw``'s verdict with this link's config (:func:`hil.operator.verdict`)."""
+        return verdict(self.cfg, self.task_dim, source, raw)
 
-    def verdict_of(self, source: str, msg, text: str | None = None, t_ns: int | None = None) -> SetpointMessage:
-        """The verdict of a parsed setpoint (any JSON value: a command's, or one from verdict())."""
-        t = time.time_ns() if t_ns is None else t_ns
-        if text is None:
-            try:
-                text = json.dumps(msg)
-            except (ValueError, TypeError, RecursionError):
-                text = clip(repr(msg))
-        as_dict = msg if type(msg) is dict else None
-        try:
-            req = validate_setpoint(msg, self.cfg.limits, self.task_dim, self.cfg.robot.n_joints)
-        except SetpointError as exc:
-            return SetpointMessage(t, source, None, clip(str(exc)), text, as_dict)
-        except Exception as exc:  # noqa: BLE001 - a bug a setpoint found refuses that setpoint, no more
-            return SetpointMessage(t, source, None, f"setpoint failed inside the controller "
-                                   f"({type(exc).__name__}: {clip(str(exc))}); refused", text, as_dict)
-        return SetpointMessage(t, source, req, None, text, as_dict)
+    def verdict_of(self, source: str, msg) -> SetpointMessage:
+        """A parsed setpoint's verdict with this link's config (:func:`hil.operator.verdict_of`)."""
+        return verdict_of(self.cfg, self.task_dim, source, msg)
 
     def close(self) -> None:
         if self.session is not None:

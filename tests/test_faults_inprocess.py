@@ -115,7 +115,7 @@ def test_a_drive_swapped_while_running_is_a_latched_drive_fault_not_a_crash(embe
         service.close()
     assert summary.cycles > 0
     assert Fault.DRIVE_FAULT in service.loop.safety.latched
-    assert any("now speaks protocol version 2" in e["message"] for e in service.loop.events)
+    assert any("now speaks protocol version 2" in e.message for e in service.loop.operator.events)
 
 
 def test_timing_statistics_stay_bounded_in_a_long_run(embedded_cfg):

@@ -28,7 +28,7 @@ def test_a_flood_is_bounded_a_cycle_counted_and_status_answers_throughout(embedd
     service = Service(cfg, path)
     loop = service.loop
     per_cycle_setpoints, per_cycle_commands = Counter(), Counter()
-    take, command = loop._take_setpoint, loop._command
+    take, command = loop.operator._take_setpoint, loop.operator._command
 
     def counted_take(m):
         per_cycle_setpoints[loop.cycles] += 1
@@ -38,7 +38,7 @@ def test_a_flood_is_bounded_a_cycle_counted_and_status_answers_throughout(embedd
         per_cycle_commands[loop.cycles] += 1
         return command(q)
 
-    loop._take_setpoint, loop._command = counted_take, counted_command
+    loop.operator._take_setpoint, loop.operator._command = counted_take, counted_command
     done, started = threading.Event(), threading.Event()
     result = {"statuses": [], "failures": []}
 

@@ -22,7 +22,7 @@ from hil.commands import COMMANDS, parse_command
 from hil.config import embedded_default, embedded_default_text, parse_config
 from hil.errors import CommandError, ConfigError, HilError
 from hil.payload import JSON_DEPTH_MAX, json_depth
-from hil.zenoh_io import SetpointServer
+from hil.zenoh_io import ZenohLink
 
 EXAMPLES = int(os.environ.get("HIL_FUZZ_EXAMPLES", "40"))
 # The suite's bounded run draws the same examples every time (derandomize): a failure there is
@@ -31,7 +31,7 @@ FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=EXAMPLES <= 10
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.function_scoped_fixture])
 CFG = embedded_default()
-SERVER = SetpointServer(CFG, 2)
+SERVER = ZenohLink(CFG, 2)
 REASON_MAX = 700  # a reason quotes a bounded part of what was sent (hil.payload.ERROR_TEXT_MAX)
 
 numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(min_value=-(10 ** 400), max_value=10 ** 400),
@@ -181,7 +181,7 @@ def recorded(tmp_path_factory):
     try:
         service.loop.startup()
         for raw in (b'{"x0": [0.5, 0.35]}', b'{"K": -1}'):
-            service.loop._take_setpoint(service.zenoh.verdict("fuzz", raw))
+            service.loop.operator._take_setpoint(service.zenoh.verdict("fuzz", raw))
         service.loop.run(0.3)
         service.loop.shutdown()
     finally:

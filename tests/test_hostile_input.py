@@ -15,7 +15,7 @@ from hil.config import ConfigError, embedded_default_text, parse_config
 from hil.replay import verify
 from hil.service import Service
 from hil.setpoint import parse_setpoint
-from hil.zenoh_io import SetpointMessage, SetpointServer, key, session_config, wait_for_subscriber
+from hil.zenoh_io import SetpointMessage, ZenohLink, key, session_config, wait_for_subscriber
 from logs.reader import iter_cycles, iter_messages
 from logs.schema import HEALTH_SCHEDULE_SLIP, TOPIC_LOG, TOPIC_SETPOINT, Fault, event_kind
 
@@ -73,7 +73,7 @@ def test_the_nested_payload_of_the_issue_is_refused_and_the_loop_runs_on(embedde
 
 def test_a_payload_over_the_size_limit_is_refused_before_it_is_decoded(embedded_cfg):
     cfg = dataclasses.replace(embedded_cfg, zenoh=dataclasses.replace(embedded_cfg.zenoh, max_payload_bytes=1000))
-    server = SetpointServer(cfg, 2)
+    server = ZenohLink(cfg, 2)
     big = b'{"x0": [0.5, 0.35], "pad": "' + b"\xff" * 2000 + b'"}'  # not UTF-8 either: never decoded
     m = server.verdict("test", big)
     assert m.request is None
@@ -121,7 +121,7 @@ class _Ring:
 
 
 def test_a_poll_validates_only_the_newest_and_counts_the_rest_superseded(embedded_cfg):
-    server = SetpointServer(embedded_cfg, 2)
+    server = ZenohLink(embedded_cfg, 2)
     xs = [0.30 + 0.01 * i for i in range(10)]
     server._sub = _Ring(_Sample(json.dumps({"x0": [x, 0.35]}).encode()) for x in xs)
     got = server.poll(3)
@@ -133,7 +133,7 @@ def test_a_poll_validates_only_the_newest_and_counts_the_rest_superseded(embedde
 def test_a_poll_takes_at_most_the_cycles_bytes_the_newest_always_first(embedded_cfg):
     """Bytes bound a cycle's verdicts too: a cycle's first poll takes the newest whatever its
     size (up to max_payload_bytes, the verdict's own limit); later ones only what fits."""
-    server = SetpointServer(embedded_cfg, 2)
+    server = ZenohLink(embedded_cfg, 2)
     raws = [b'{"x0": [0.5, 0.35]' + b" " * pad + b"}" for pad in (10, 10, 3000, 10)]
     sizes = [len(r) for r in raws]
     server._sub = _Ring(_Sample(r) for r in raws)
@@ -163,16 +163,16 @@ def test_at_most_setpoints_per_cycle_are_taken_a_cycle(embedded_cfg, tmp_path):
 
     try:
         loop.startup()
-        loop.setpoints.poll = poll
-        loop._drain_setpoints()  # in the wait: 5 offered, 2 taken
-        loop._drain_setpoints()  # the budget is spent: not polled
+        loop.operator.io.poll = poll
+        loop.operator.drain_setpoints()  # in the wait: 5 offered, 2 taken
+        loop.operator.drain_setpoints()  # the budget is spent: not polled
         assert polls == [2]
-        assert (loop.setpoints_accepted, loop._input_counts()["setpoints_superseded"]) == (2, 3)
+        assert (loop.setpoints_accepted, loop.operator.input_counts()["setpoints_superseded"]) == (2, 3)
         np.testing.assert_allclose(loop.smoother.target.x0, [0.44, 0.35])  # the newest
         loop.cycle(0, time.monotonic_ns())  # its own poll finds the budget spent
         assert polls == [2]
         waiting.append(SetpointMessage(time.time_ns(), "test", req[0], None, "{}"))
-        loop._drain_setpoints()  # the next cycle's budget
+        loop.operator.drain_setpoints()  # the next cycle's budget
         assert polls == [2, 2] and loop.setpoints_accepted == 3
         loop.shutdown()
     finally:
@@ -184,14 +184,14 @@ def test_refusal_events_are_one_a_second_with_the_count(embedded_cfg):
     loop = service.loop
     try:
         for _ in range(100):
-            loop._refused("setpoint_refused", "x0: bad")
-        loop.cycles += loop._refusal_window_cycles
-        loop._refused("setpoint_refused", "x0: worse")
-        loop._refused("setpoint_refused", "x0: worst")
-        loop._report_refusals()
+            loop.operator._refused("setpoint_refused", "x0: bad")
+        loop.cycles += loop.operator._refusal_window_cycles
+        loop.operator._refused("setpoint_refused", "x0: worse")
+        loop.operator._refused("setpoint_refused", "x0: worst")
+        loop.operator.finish()
     finally:
         service.close()
-    msgs = [e["message"] for e in loop.events if e["kind"] in ("setpoint_refused", "input_counts")]
+    msgs = [e.message for e in loop.operator.events if e.kind in ("setpoint_refused", "input_counts")]
     assert msgs[:3] == ["setpoint_refused: x0: bad",
                         "setpoint_refused: x0: worse (and 99 more refused since the last setpoint_refused event)",
                         "setpoint_refused: 1 more refused since the last setpoint_refused event"]
@@ -294,7 +294,7 @@ def test_a_gap_longer_than_the_limit_latches_schedule_slip_and_replays(embedded_
 
         loop.run(None, hook=hook, hook_every=100)
         n = 100
-        st = loop.status()
+        st = loop.operator.status()
         loop.shutdown()
     finally:
         service.close()

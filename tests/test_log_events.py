@@ -5,11 +5,13 @@ import json
 
 import pytest
 
-from hil.operator import OperatorMixin
+from hil.config import embedded_default
+from hil.operator import EventKind, Level, NullOperatorIO, Operator
+from hil.safety import FAULT_NAMES
 from logs.info import info
 from logs.reader import iter_messages
 from logs.recorder import Recorder
-from logs.schema import EVENT_BAD_RECORD, EVENT_RECORDS_DROPPED, TOPIC_LOG, event_kind, log_message
+from logs.schema import EVENT_BAD_RECORD, EVENT_RECORDS_DROPPED, LATCHING, TOPIC_LOG, event_kind, log_message
 from logs.synthetic import SyntheticSpec, run_meta, synthetic_cycles
 
 
@@ -48,7 +50,7 @@ class _Recorder:
         self.events.append((level, name, message))
 
 
-class _Publisher:
+class _Publisher(NullOperatorIO):
     def __init__(self):
         self.published = []
 
@@ -56,29 +58,33 @@ class _Publisher:
         self.published.append(ev)
 
 
-class _Loop(OperatorMixin):
-    def __init__(self):
-        self.events, self.recorder, self.setpoints, self.cycles = [], _Recorder(), _Publisher(), 7
+class _Loop:  # the loop as the operator sees it (LoopCounters): only its cycle counter is read here
+    cycles = 7
 
 
 def test_an_event_names_its_component_and_carries_its_kind():
-    loop = _Loop()
-    loop._event(4, "stale_state", "no valid joint state for 5 cycles; stop category 1", "hil.safety")
-    loop._event(3, "setpoint_refused", "K must be symmetric", "hil.operator")
-    loop._event(2, "enable", "drives enabled", "hil.operator")
-    loop._event(3, "overrun_burst", "10 overruns in a row", "hil.loop")
-    assert loop.recorder.events == [
+    op = Operator(embedded_default(), _Publisher(), None, _Recorder(), lambda _cmd: None, _Loop(), 2)
+    op.event(Level.ERROR, EventKind.STALE_STATE, "no valid joint state for 5 cycles; stop category 1", "hil.safety")
+    op.event(Level.WARNING, EventKind.SETPOINT_REFUSED, "K must be symmetric", "hil.operator")
+    op.event(Level.INFO, EventKind.ENABLE, "drives enabled", "hil.operator")
+    op.event(Level.WARNING, "overrun_burst", "10 overruns in a row", "hil.loop")  # (a kind not of this module)
+    assert op.recorder.events == [
         (4, "hil.safety", "stale_state: no valid joint state for 5 cycles; stop category 1"),
         (3, "hil.operator", "setpoint_refused: K must be symmetric"),
         (2, "hil.operator", "enable: drives enabled"),
         (3, "hil.loop", "overrun_burst: 10 overruns in a row"),
     ]
-    # Zenoh's hil/<robot>/events and the kept events: the same record, with its kind and cycle.
-    ev = loop.setpoints.published[1]
-    assert ev == loop.events[1]
-    assert {k: ev[k] for k in ("level", "name", "kind", "message", "cycle")} == {
-        "level": 3, "name": "hil.operator", "kind": "setpoint_refused",
-        "message": "setpoint_refused: K must be symmetric", "cycle": 7}
+    # Published (hil/<robot>/events) and kept: the same event, with its kind and cycle; its JSON
+    # as the dict it was before Event (byte for byte: the IntEnum and StrEnum write their values).
+    ev = op.io.published[1]
+    assert ev == op.events[1]
+    assert ev.to_json() == json.dumps({"t_ns": ev.t_ns, "level": 3, "name": "hil.operator", "kind": "setpoint_refused",
+                                       "message": "setpoint_refused: K must be symmetric", "cycle": 7}).encode()
+    assert json.dumps([Level.ERROR, EventKind.ENABLE]) == '[4, "enable"]'
+
+
+def test_every_latched_fault_has_its_event_kind():
+    assert [EventKind.of_fault(f) for f in LATCHING] == [FAULT_NAMES[f] for f in LATCHING]
 
 
 def _run_with_events(path, events):

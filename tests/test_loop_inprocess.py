@@ -299,7 +299,7 @@ def test_a_setpoint_that_arrives_after_sync_is_in_that_cycles_torques(embedded_c
     try:
         loop.startup()
         target = loop.embedded[0]
-        serve, poll = target.serve, loop.setpoints.poll
+        serve, poll = target.serve, loop.operator.io.poll
         req = parse_setpoint(b'{"x0": [0.5, 0.35]}', embedded_cfg.limits, 2, embedded_cfg.robot.n_joints)
         waiting = []
 
@@ -313,11 +313,11 @@ def test_a_setpoint_that_arrives_after_sync_is_in_that_cycles_torques(embedded_c
             waiting.clear()
             return out
 
-        target.serve, loop.setpoints.poll = serve_then_publish, poll_arrived
+        target.serve, loop.operator.io.poll = serve_then_publish, poll_arrived
         loop.cycle(0, time.monotonic_ns())
         assert loop.setpoints_accepted == 1, "the setpoint was not taken in the cycle it arrived in"
         np.testing.assert_array_equal(loop.smoother.target.x0, [0.5, 0.35])
-        target.serve, loop.setpoints.poll = serve, poll
+        target.serve, loop.operator.io.poll = serve, poll
         loop.shutdown()
     finally:
         service.close()
@@ -353,7 +353,7 @@ def test_a_setpoint_that_arrives_while_the_loop_waits_is_taken_before_the_cycle(
             polls.append(now[0])
             return [SetpointMessage(time.time_ns(), "test", req, None, "{}")] if len(polls) == 1 else []
 
-        monkeypatch.setattr(loop.setpoints, "poll", poll)
+        monkeypatch.setattr(loop.operator.io, "poll", poll)
         monkeypatch.setattr(loop_module.time, "monotonic_ns", clock)
         t_next = now[0] + loop.spin_ns
         loop._spin_polling(t_next)

@@ -62,18 +62,18 @@ def test_unusable_config_file_is_named(tmp_path):
 
 
 def test_poll_gives_every_waiting_setpoint_its_verdict_and_its_own_key():
-    """SetpointServer.poll on loopback: nothing waiting is one empty list; then every sample, in
+    """ZenohLink.poll on loopback: nothing waiting is one empty list; then every sample, in
     order, validated, with the key it was put on (a put on a wildcard key reaches it too)."""
     import dataclasses
     import time
 
     from hil.config import embedded_default
-    from hil.zenoh_io import SetpointServer
+    from hil.zenoh_io import ZenohLink
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     cfg = embedded_default()
     cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, listen=(endpoint,), connect=()))
-    server = SetpointServer(cfg, 2)
+    server = ZenohLink(cfg, 2)
     server.open()
     other = zenoh.open(session_config(connect=(endpoint,)))
     try:
@@ -109,9 +109,9 @@ def test_verdict_reads_every_encoding_json_reads(raw, ok):
     """The verdict parses plain UTF-8 from its text (one decode), and anything else from the bytes
     as json does (UTF-16/32, a BOM); bytes that are not text are refused, named as not JSON."""
     from hil.config import embedded_default
-    from hil.zenoh_io import SetpointServer
+    from hil.zenoh_io import ZenohLink
 
-    m = SetpointServer(embedded_default(), 2).verdict("hil/demo-arm/setpoint", raw)
+    m = ZenohLink(embedded_default(), 2).verdict("hil/demo-arm/setpoint", raw)
     assert (m.request is not None) == ok and (m.error is None) == ok
     if ok:
         assert list(m.request.x0) == [0.5, 0.3]
