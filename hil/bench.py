@@ -759,10 +759,21 @@ def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
         "operator_in_cycle_max_us": float(per_cycle.max()),
         "operator_in_wait_p99_us": float(np.percentile(per_wait, 99)),
         "operator_in_wait_max_us": float(per_wait.max()),
+        "operator_work_max": loop.operator.work_max, "operator_work_bound": loop.operator.work_bound,
         **counts,
         "latched_faults": sorted(n for n in loop.operator.status()["latched_faults"]),
         "rt": loop.rt_report.as_dict() if loop.rt_report is not None else {"applied": [], "refused": []},
     }
+
+
+def skipped_over_quiet(quiet: dict | None, *flooded: dict | None) -> list[float | None]:
+    """Issue 23's criterion as a figure: each flooded run's periods skipped a cycle over the
+    quiet run's of the same bench run (this machine's own; at least one skip a run, so a quiet
+    run without any does not divide by zero); 1 or less: no period skipped beyond the machine's."""
+    if quiet is None:
+        return [None for _ in flooded]
+    floor = max(quiet["skipped_periods"], 1) / max(quiet["cycles"], 1)
+    return [None if f is None else f["skipped_periods"] / max(f["cycles"], 1) / floor for f in flooded]
 
 
 def _medians(rounds: list[dict], keys: tuple[str, ...]) -> dict:
@@ -1331,7 +1342,8 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
             quiet = _section(report, ["flood.quiet"], flood_case, plan.seconds, False)
             setpoints = _section(report, ["flood.setpoints_only"], flood_case, plan.seconds, True, False)
             flooded = _section(report, ["flood.flooded"], flood_case, plan.seconds, True)
-            report["flood"] = {"quiet": quiet, "setpoints_only": setpoints, "flooded": flooded}
+            report["flood"] = {"quiet": quiet, "setpoints_only": setpoints, "flooded": flooded,
+                               "skipped_over_quiet": skipped_over_quiet(quiet, setpoints, flooded)}
         if "vcan" in want:
             from hil.bench_vcan import vcan_section
 
@@ -1779,7 +1791,11 @@ def _md_flood(r: dict) -> list[str]:
            "commands. Operator time: commands, setpoint polls and verdicts, their records, per cycle [µs].", ""]
     out += _table(["run", "cycles", "misses", "skipped", "longest gap [ms]", "operator in cycle p50/p99/max",
                    "in the wait p99/max", "setpoints acc/ref/superseded", "commands run/refused"], rows)
-    for name, key in (("setpoints alone", "setpoints_only"), ("with commands", "flooded")):
+    ratios = f.get("skipped_over_quiet") or [None, None]
+    for (name, key), ratio in zip((("setpoints alone", "setpoints_only"), ("with commands", "flooded")), ratios):
+        if ratio is not None:
+            out += [f"Periods skipped a cycle ({name}) over the quiet run's: {ratio:.2f} (at most 1: none "
+                    "beyond the machine's own).", ""]
         fl = f.get(key)
         if fl and fl.get("sent"):
             sent = fl["sent"]

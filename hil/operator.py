@@ -244,6 +244,13 @@ class Operator:
         self._refusal_windows: dict[str, list] = {}  # kind -> [cycle of the next event, counted since]
         self._refusal_window_cycles = max(1, int(round(cfg.loop.rate_hz)))  # one second
         self._to_log: list[SetpointMessage] = []  # taken, not yet recorded (_log_setpoints)
+        # The operator's work on the loop thread, counted between two end_cycle()s (a cycle and
+        # the wait before it): queries taken (commands, status reads) and setpoint verdicts. The
+        # budgets bound it whatever the network sends: at most work_bound; work_max is the most
+        # a cycle has had.
+        self.work_bound = cfg.zenoh.setpoints_per_cycle + cfg.zenoh.commands_per_cycle + 1
+        self.work_max = 0
+        self._work = 0
 
     # --- setpoints ------------------------------------------------------------------------------
     def drain_setpoints(self) -> None:
@@ -263,6 +270,7 @@ class Operator:
             self.setpoints_superseded += len(msgs) - budget
             msgs = msgs[-budget:]
         self._setpoint_budget = budget - len(msgs)
+        self._work += len(msgs)
         for m in msgs:
             room -= m.size
         self._setpoint_bytes = room
@@ -285,6 +293,10 @@ class Operator:
         budget (from its wait on)."""
         if self._to_log:
             self._log_setpoints()
+        if self._work:
+            if self._work > self.work_max:
+                self.work_max = self._work
+            self._work = 0
         self._setpoint_budget = self.cfg.zenoh.setpoints_per_cycle
         self._setpoint_bytes = self.cfg.zenoh.max_payload_bytes
 
@@ -391,7 +403,10 @@ class Operator:
         """At the start of a cycle: at most [zenoh] commands_per_cycle commands run, one status
         read answered."""
         io = self.io
-        for query in io.poll_commands(self.cfg.zenoh.commands_per_cycle):
+        queries = io.poll_commands(self.cfg.zenoh.commands_per_cycle)
+        if queries:
+            self._work += len(queries)
+        for query in queries:
             try:
                 reply = self._command(query)
             except Exception as exc:  # noqa: BLE001 - a command must never stop the loop
@@ -403,6 +418,7 @@ class Operator:
             if reply is not None:
                 io.reply(query, reply)
         for query in io.poll_status(1):
+            self._work += 1
             io.reply(query, reply_ok(**self.status()))
 
     def _command(self, query) -> bytes | None:

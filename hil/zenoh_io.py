@@ -62,6 +62,31 @@ STATUS_RING = 64
 SETPOINT_FIFO = SETPOINT_RING  # (the name hil.bench uses)
 
 
+# A reply goes with its query's QoS (zenoh 1.x ignores the replier's): the peer's get() chooses,
+# and its default is congestion control BLOCK. The loop thread answers, so a reply to a peer
+# whose link is full (a flooding peer that does not read its replies) waited there for as long
+# as the link stayed full, hundreds of ms under hil.flood. Every query that arrives is therefore
+# taken as DROP: its reply waits at most DROP_WAIT_US for room on that link, then is dropped
+# (that peer's reply is lost, not the loop's cycle). DROP_WAIT_US is also the most the loop's
+# state and event puts wait (Zenoh's default, 1000 us, is a whole period).
+DROP_WAIT_US = 50
+_REPLIES_NEVER_BLOCK = [{"messages": ["query"], "flows": ["ingress"], "overwrite": {"congestion_control": "drop"}}]
+
+
+_SCHEMA_JSON = json.dumps(SETPOINT_JSON_SCHEMA).encode()  # hil/<robot>/schema's reply, made once
+
+
+def link_config(cfg: Config) -> zenoh.Config:
+    """The controller's session: :func:`session_config` on ``[zenoh]``'s endpoints and file, every
+    query it receives taken as congestion control DROP, and DROP_WAIT_US to wait for room."""
+    z = cfg.zenoh
+    conf = session_config(z.listen, z.connect, z.config_file)
+    # (after the file's own rules, if it has any)
+    conf.insert_json5("qos/network", json.dumps(json.loads(conf.get_json("qos/network")) + _REPLIES_NEVER_BLOCK))
+    conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(DROP_WAIT_US))
+    return conf
+
+
 class ZenohLink:
     """The robot's Zenoh face, the loop's :class:`hil.operator.OperatorIO`.
 
@@ -82,8 +107,7 @@ class ZenohLink:
         self.superseded = 0  # setpoints skipped by poll() for a newer one of the same poll
 
     def open(self) -> None:
-        z = self.cfg.zenoh
-        self.session = zenoh.open(session_config(z.listen, z.connect, z.config_file))
+        self.session = zenoh.open(link_config(self.cfg))
         robot = self.cfg.robot.name
         self._sub = self.session.declare_subscriber(key(robot, "setpoint"),
                                                     zenoh.handlers.RingChannel(SETPOINT_RING))
@@ -105,7 +129,7 @@ class ZenohLink:
         for the next poll); each must get ``reply()``. Up to ``limit`` schema queries are
         answered here."""
         for q in _take(self._schema, limit):
-            q.reply(q.key_expr, json.dumps(SETPOINT_JSON_SCHEMA).encode())
+            q.reply(q.key_expr, _SCHEMA_JSON)
             q.drop()
         return _take(self._cmd, limit)
 

@@ -288,6 +288,15 @@ def test_setpoint_latency_refuses_a_run_whose_loop_did_not_poll():
         bench.check_superseded(599, 600)
 
 
+def test_periods_skipped_under_a_flood_are_figured_against_the_quiet_runs():
+    quiet = {"skipped_periods": 3, "cycles": 5000}
+    assert bench.skipped_over_quiet(quiet, {"skipped_periods": 3, "cycles": 5000},
+                                    {"skipped_periods": 60, "cycles": 5000}, None) == [1.0, pytest.approx(20.0), None]
+    # a quiet run without a skip counts as one: no division by zero, and a flood's single skip is 1
+    assert bench.skipped_over_quiet({"skipped_periods": 0, "cycles": 1000}, {"skipped_periods": 1, "cycles": 1000}) == [1.0]
+    assert bench.skipped_over_quiet(None, {"skipped_periods": 1, "cycles": 1000}) == [None]
+
+
 def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
     out = tmp_path / "flood.md"
     p = subprocess.run([sys.executable, "-m", "hil.bench", "--quick", "--seconds", "1", "--only", "flood",
@@ -301,7 +310,9 @@ def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
     assert sent["setpoints"] > 0 and sent["big_setpoints"] > 0 and sent["commands"] > 0
     looked_at = flooded["setpoints_accepted"] + flooded["setpoints_rejected"] + flooded["setpoints_superseded"]
     assert 0 < looked_at <= sent["setpoints"] + sent["commands"] and flooded["setpoints_rejected"] > 0
+    assert len(r["flood"]["skipped_over_quiet"]) == 2 and all(x >= 0 for x in r["flood"]["skipped_over_quiet"])
     for c in (quiet, alone, flooded):
+        assert 0 <= c["operator_work_max"] <= c["operator_work_bound"]
         assert c["operator_in_cycle_max_us"] >= c["operator_in_cycle_p99_us"] >= c["operator_in_cycle_p50_us"] >= 0
         assert c["cycles"] > 0 and set(c["latched_faults"]) <= {"schedule_slip"}  # (see tests/test_flood.py)
     assert [t["id"] for t in r["targets"]] == [] and bench.unexplained(r) == []

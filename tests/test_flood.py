@@ -9,7 +9,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections import Counter
 
 from hil.client import HilClient
 from hil.errors import HilError
@@ -27,18 +26,7 @@ def test_a_flood_is_bounded_a_cycle_counted_and_status_answers_throughout(embedd
     path = tmp_path / "flood.mcap"
     service = Service(cfg, path)
     loop = service.loop
-    per_cycle_setpoints, per_cycle_commands = Counter(), Counter()
-    take, command = loop.operator._take_setpoint, loop.operator._command
-
-    def counted_take(m):
-        per_cycle_setpoints[loop.cycles] += 1
-        take(m)
-
-    def counted_command(q):
-        per_cycle_commands[loop.cycles] += 1
-        return command(q)
-
-    loop.operator._take_setpoint, loop.operator._command = counted_take, counted_command
+    operator = loop.operator
     done, started = threading.Event(), threading.Event()
     result = {"statuses": [], "failures": []}
 
@@ -81,9 +69,11 @@ def test_a_flood_is_bounded_a_cycle_counted_and_status_answers_throughout(embedd
     assert result["failures"] == [] and len(statuses) >= 5
     assert all(s["ok"] for s in statuses)
     last = statuses[-1]
-    # Bounded work a cycle: the budget, whatever arrived.
-    assert max(per_cycle_setpoints.values()) <= cfg.zenoh.setpoints_per_cycle
-    assert max(per_cycle_commands.values()) <= cfg.zenoh.commands_per_cycle
+    # Bounded work a cycle, whatever arrived: the operator's own count of what it did on the loop
+    # thread between two cycles' ends (queries taken, setpoints validated), at most its budgets'
+    # sum ([zenoh] setpoints_per_cycle + commands_per_cycle + one status read).
+    assert operator.work_bound == cfg.zenoh.setpoints_per_cycle + cfg.zenoh.commands_per_cycle + 1
+    assert 0 < operator.work_max <= operator.work_bound
     # Counted: every setpoint the loop looked at (streamed, or a command's) is accepted, refused
     # or superseded; the large ones (half of those streamed) are refused.
     taken = summary.setpoints_accepted + summary.setpoints_rejected

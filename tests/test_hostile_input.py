@@ -14,6 +14,7 @@ from hil.client import HilClient
 from hil.config import ConfigError, embedded_default_text, parse_config
 from hil.replay import verify
 from hil.service import Service
+from hil.operator import NullOperatorIO, verdict
 from hil.setpoint import parse_setpoint
 from hil.zenoh_io import SetpointMessage, ZenohLink, key, session_config, wait_for_subscriber
 from logs.reader import iter_cycles, iter_messages
@@ -346,3 +347,63 @@ def test_a_stall_inside_a_cycle_latches_schedule_slip_in_the_next(embedded_cfg, 
     (ev,) = _events(path, "schedule_slip")
     assert "ms without a torque command (cycle 101)" in ev["message"]
     assert verify(path)["bit_exact"]
+
+
+class _FloodingIO(NullOperatorIO):
+    """A network that always has more: every poll returns more setpoints, commands and status
+    reads than asked for would fit (polls of commands and status obey their limit, as
+    OperatorIO says); every reply is counted."""
+
+    def __init__(self, cfg):
+        self.cfg, self.replies, self.superseded = cfg, [], 0
+        self.sample = verdict(cfg, 2, "hil/demo-arm/setpoint", b'{"x0": [0.5, 0.35], "pad": 1}')  # refused
+
+    def poll(self, limit, max_bytes=None, first_may_exceed=True):
+        return [self.sample] * (limit + 5)
+
+    def poll_commands(self, limit):
+        return [_Query(b'{"cmd": "nonsense"}') for _ in range(limit)]
+
+    def poll_status(self, limit):
+        return [_Query(None) for _ in range(limit)]
+
+    def reply(self, query, payload):
+        self.replies.append(payload)
+
+
+class _Query:
+    def __init__(self, payload):
+        self.payload = None if payload is None else zenoh.ZBytes(payload)
+
+
+def test_the_operators_work_a_cycle_is_bounded_whatever_the_network_sends(embedded_cfg):
+    """Counted, not timed: with a network that always has more of everything, each cycle (its wait
+    and the cycle, between two end_cycle()s) takes at most setpoints_per_cycle verdicts,
+    commands_per_cycle commands and one status read, and answers each query it took; the rest
+    is counted (superseded setpoints) and the refusals' events are one a second."""
+    service = Service(embedded_cfg, None)
+    loop = service.loop
+    io = _FloodingIO(embedded_cfg)
+    op = loop.operator
+    op.io = io
+    try:
+        loop.startup()
+        z = embedded_cfg.zenoh
+        cycles = 3 * op._refusal_window_cycles
+        for _ in range(cycles):
+            for _poll in range(5):  # the wait's polls and the cycle's own
+                op.drain_setpoints()
+            op.handle_commands()
+            op.end_cycle()
+            loop.cycles += 1
+        loop.shutdown()
+    finally:
+        service.close()
+    assert op.work_bound == z.setpoints_per_cycle + z.commands_per_cycle + 1
+    assert op.work_max == op.work_bound
+    assert op.setpoints_rejected == cycles * z.setpoints_per_cycle
+    assert op.setpoints_superseded == cycles * 5  # each cycle's first poll: 5 more than the budget
+    assert op.commands_refused == cycles * z.commands_per_cycle
+    assert len(io.replies) == cycles * (z.commands_per_cycle + 1)  # every query taken answered
+    refusals = [e for e in op.events if e.kind in ("setpoint_refused", "command_refused")]
+    assert len(refusals) <= 2 * (cycles // op._refusal_window_cycles + 1) + 2

@@ -188,3 +188,115 @@ def test_the_shipped_access_control_lets_only_operators_command(embedded_cfg, tm
     assert set(st["latched_faults"]) <= {"schedule_slip"} and summary.loop_error is None
     assert summary.setpoints_accepted == 1
     np.testing.assert_array_equal(service.loop.smoother.target.x0, [0.5, 0.35])
+
+
+def _openssl(*args, cwd):
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.fail("openssl is not installed: the TLS test makes its throwaway certificates with it "
+                    "(apt-get install openssl)")
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
+
+
+def _certificates(d, name="ca"):
+    """A throwaway CA (``<name>.pem``) and, signed by it, a certificate for 127.0.0.1 (the robot)
+    and one for an operator's machine: EC P-256, valid one day."""
+    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
+    _openssl("req", "-x509", *ec, "-keyout", f"{name}-key.pem", "-out", f"{name}.pem", "-days", "1",
+             "-subj", f"/CN=hil test {name}", "-addext", "basicConstraints=critical,CA:TRUE",
+             "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=d)
+    for leaf, san in (("robot", "IP:127.0.0.1"), ("operator", "DNS:operator.hil.test")):
+        _openssl("req", "-new", *ec, "-keyout", f"{leaf}-key.pem", "-out", f"{leaf}.csr", "-subj", f"/CN={leaf}",
+                 cwd=d)
+        (d / f"{leaf}.ext").write_text(f"subjectAltName={san}\nbasicConstraints=CA:FALSE\n"
+                                       "keyUsage=digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\n")
+        _openssl("x509", "-req", "-in", f"{leaf}.csr", "-CA", f"{name}.pem", "-CAkey", f"{name}-key.pem",
+                 "-CAcreateserial", "-days", "1", "-out", f"{leaf}.pem", "-extfile", f"{leaf}.ext", cwd=d)
+
+
+def test_the_shipped_tls_file_is_the_access_control_file_with_tls():
+    """zenoh-acl-tls.json5 is zenoh-acl.json5 plus transport.link.tls: the same login and rules,
+    and keys Zenoh knows (a key it does not know would refuse the file)."""
+    from importlib import resources
+
+    configs = resources.files("hil").joinpath("configs")
+    plain = zenoh.Config.from_json5(configs.joinpath("zenoh-acl.json5").read_text())
+    tls = zenoh.Config.from_json5(configs.joinpath("zenoh-acl-tls.json5").read_text())
+    for key in ("access_control", "transport/auth"):
+        assert json.loads(tls.get_json(key)) == json.loads(plain.get_json(key)), key
+    link = json.loads(tls.get_json("transport/link/tls"))
+    assert link["enable_mtls"] is True and link["verify_name_on_connect"] is True
+    assert {k for k, v in link.items() if v is not None} == {
+        "root_ca_certificate", "listen_private_key", "listen_certificate", "enable_mtls", "verify_name_on_connect"}
+
+
+def test_the_shipped_tls_file_answers_only_peers_with_a_certificate_of_its_ca(tmp_path):
+    """On loopback with throwaway certificates: the shipped TLS file on the controller's side; an
+    operator with the CA, its own certificate and its login gets a status reply over
+    tls/127.0.0.1; a peer without a client certificate, or with one of another CA, gets none."""
+    from importlib import resources
+
+    d = tmp_path / "tls"
+    d.mkdir()
+    _certificates(d)
+    other = tmp_path / "other"
+    other.mkdir()
+    _certificates(other, "other-ca")
+    shipped = resources.files("hil").joinpath("configs", "zenoh-acl-tls.json5").read_text()
+    users = _write(tmp_path / "users.txt", "operator:op-secret\n")
+    for old, new in (("/etc/hil/tls/ca.pem", d / "ca.pem"), ("/etc/hil/tls/robot-key.pem", d / "robot-key.pem"),
+                     ("/etc/hil/tls/robot.pem", d / "robot.pem"), ("/etc/hil/zenoh-users.txt", users)):
+        assert f'"{old}"' in shipped, old
+        shipped = shipped.replace(f'"{old}"', json.dumps(str(new)))
+    port = free_tcp_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    server = zenoh.open(session_config(listen=(endpoint,), config_file=_write(tmp_path / "robot.json5", shipped)))
+    q = server.declare_queryable("hil/arm1/status", lambda query: query.reply(query.key_expr, b'{"ok": true}'))
+
+    def client(name, ca, cert_dir):
+        tls = {"root_ca_certificate": str(ca)}
+        if cert_dir is not None:
+            tls |= {"connect_private_key": str(cert_dir / "operator-key.pem"),
+                    "connect_certificate": str(cert_dir / "operator.pem"), "enable_mtls": True}
+        conf = {"transport": {"link": {"tls": tls}, "auth": {"usrpwd": {"user": "operator", "password": "op-secret"}}}}
+        return HilClient("arm1", (endpoint,), config_file=_write(tmp_path / f"{name}.json5", json.dumps(conf)))
+
+    try:
+        with client("operator", d / "ca.pem", d) as operator:
+            assert operator.status(timeout_s=5.0) == {"ok": True}
+        with client("no-certificate", d / "ca.pem", None) as anonymous:
+            with pytest.raises(HilError, match="no reply"):
+                anonymous.status(timeout_s=1.0)
+        with client("other-ca", d / "ca.pem", other) as stranger:  # its certificate is not of our CA
+            with pytest.raises(HilError, match="no reply"):
+                stranger.status(timeout_s=1.0)
+    finally:
+        q.undeclare()
+        server.close()
+
+
+def test_the_controller_takes_every_query_as_drop_so_a_reply_never_blocks_the_loop(tmp_path):
+    """A reply goes with its query's QoS, which the peer chooses (BLOCK by default): the
+    controller's session takes every query it receives as DROP, keeps a config file's own QoS
+    rules before that one, and waits at most DROP_WAIT_US for room on a full link."""
+    import dataclasses
+
+    from hil.config import embedded_default
+    from hil.zenoh_io import DROP_WAIT_US, link_config
+
+    drop_queries = {"messages": ["query"], "flows": ["ingress"], "overwrite": {"congestion_control": "drop"}}
+
+    def rules(conf):  # the rules as written: Zenoh fills in every key it knows, with null
+        return [{k: ({kk: vv for kk, vv in v.items() if vv is not None} if k == "overwrite" else v)
+                 for k, v in r.items() if v is not None} for r in json.loads(conf.get_json("qos/network"))]
+
+    cfg = embedded_default()
+    conf = link_config(cfg)
+    assert rules(conf) == [drop_queries]
+    assert json.loads(conf.get_json("transport/link/tx/queue/congestion_control/drop/wait_before_drop")) == DROP_WAIT_US
+    own = {"messages": ["put"], "flows": ["egress"], "key_exprs": ["hil/*/state"], "overwrite": {"priority": "data_low"}}
+    path = _write(tmp_path / "qos.json5", json.dumps({"qos": {"network": [own]}}))
+    conf = link_config(dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, config_file=path)))
+    assert rules(conf) == [own, drop_queries]
