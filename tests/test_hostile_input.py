@@ -14,8 +14,9 @@ from hil.client import HilClient
 from hil.config import ConfigError, embedded_default_text, parse_config
 from hil.replay import verify
 from hil.service import Service
+from hil.operator import NullOperatorIO, verdict
 from hil.setpoint import parse_setpoint
-from hil.zenoh_io import SetpointMessage, SetpointServer, key, session_config, wait_for_subscriber
+from hil.zenoh_io import SetpointMessage, ZenohLink, key, session_config, wait_for_subscriber
 from logs.reader import iter_cycles, iter_messages
 from logs.schema import HEALTH_SCHEDULE_SLIP, TOPIC_LOG, TOPIC_SETPOINT, Fault, event_kind
 
@@ -73,7 +74,7 @@ def test_the_nested_payload_of_the_issue_is_refused_and_the_loop_runs_on(embedde
 
 def test_a_payload_over_the_size_limit_is_refused_before_it_is_decoded(embedded_cfg):
     cfg = dataclasses.replace(embedded_cfg, zenoh=dataclasses.replace(embedded_cfg.zenoh, max_payload_bytes=1000))
-    server = SetpointServer(cfg, 2)
+    server = ZenohLink(cfg, 2)
     big = b'{"x0": [0.5, 0.35], "pad": "' + b"\xff" * 2000 + b'"}'  # not UTF-8 either: never decoded
     m = server.verdict("test", big)
     assert m.request is None
@@ -121,7 +122,7 @@ class _Ring:
 
 
 def test_a_poll_validates_only_the_newest_and_counts_the_rest_superseded(embedded_cfg):
-    server = SetpointServer(embedded_cfg, 2)
+    server = ZenohLink(embedded_cfg, 2)
     xs = [0.30 + 0.01 * i for i in range(10)]
     server._sub = _Ring(_Sample(json.dumps({"x0": [x, 0.35]}).encode()) for x in xs)
     got = server.poll(3)
@@ -133,7 +134,7 @@ def test_a_poll_validates_only_the_newest_and_counts_the_rest_superseded(embedde
 def test_a_poll_takes_at_most_the_cycles_bytes_the_newest_always_first(embedded_cfg):
     """Bytes bound a cycle's verdicts too: a cycle's first poll takes the newest whatever its
     size (up to max_payload_bytes, the verdict's own limit); later ones only what fits."""
-    server = SetpointServer(embedded_cfg, 2)
+    server = ZenohLink(embedded_cfg, 2)
     raws = [b'{"x0": [0.5, 0.35]' + b" " * pad + b"}" for pad in (10, 10, 3000, 10)]
     sizes = [len(r) for r in raws]
     server._sub = _Ring(_Sample(r) for r in raws)
@@ -163,16 +164,16 @@ def test_at_most_setpoints_per_cycle_are_taken_a_cycle(embedded_cfg, tmp_path):
 
     try:
         loop.startup()
-        loop.setpoints.poll = poll
-        loop._drain_setpoints()  # in the wait: 5 offered, 2 taken
-        loop._drain_setpoints()  # the budget is spent: not polled
+        loop.operator.io.poll = poll
+        loop.operator.drain_setpoints()  # in the wait: 5 offered, 2 taken
+        loop.operator.drain_setpoints()  # the budget is spent: not polled
         assert polls == [2]
-        assert (loop.setpoints_accepted, loop._input_counts()["setpoints_superseded"]) == (2, 3)
+        assert (loop.setpoints_accepted, loop.operator.input_counts()["setpoints_superseded"]) == (2, 3)
         np.testing.assert_allclose(loop.smoother.target.x0, [0.44, 0.35])  # the newest
         loop.cycle(0, time.monotonic_ns())  # its own poll finds the budget spent
         assert polls == [2]
         waiting.append(SetpointMessage(time.time_ns(), "test", req[0], None, "{}"))
-        loop._drain_setpoints()  # the next cycle's budget
+        loop.operator.drain_setpoints()  # the next cycle's budget
         assert polls == [2, 2] and loop.setpoints_accepted == 3
         loop.shutdown()
     finally:
@@ -184,14 +185,14 @@ def test_refusal_events_are_one_a_second_with_the_count(embedded_cfg):
     loop = service.loop
     try:
         for _ in range(100):
-            loop._refused("setpoint_refused", "x0: bad")
-        loop.cycles += loop._refusal_window_cycles
-        loop._refused("setpoint_refused", "x0: worse")
-        loop._refused("setpoint_refused", "x0: worst")
-        loop._report_refusals()
+            loop.operator._refused("setpoint_refused", "x0: bad")
+        loop.cycles += loop.operator._refusal_window_cycles
+        loop.operator._refused("setpoint_refused", "x0: worse")
+        loop.operator._refused("setpoint_refused", "x0: worst")
+        loop.operator.finish()
     finally:
         service.close()
-    msgs = [e["message"] for e in loop.events if e["kind"] in ("setpoint_refused", "input_counts")]
+    msgs = [e.message for e in loop.operator.events if e.kind in ("setpoint_refused", "input_counts")]
     assert msgs[:3] == ["setpoint_refused: x0: bad",
                         "setpoint_refused: x0: worse (and 99 more refused since the last setpoint_refused event)",
                         "setpoint_refused: 1 more refused since the last setpoint_refused event"]
@@ -294,7 +295,7 @@ def test_a_gap_longer_than_the_limit_latches_schedule_slip_and_replays(embedded_
 
         loop.run(None, hook=hook, hook_every=100)
         n = 100
-        st = loop.status()
+        st = loop.operator.status()
         loop.shutdown()
     finally:
         service.close()
@@ -349,3 +350,63 @@ def test_a_stall_inside_a_cycle_latches_schedule_slip_in_the_next(embedded_cfg, 
     (ev,) = _events(path, "schedule_slip")
     assert "ms without a torque command (cycle 101)" in ev["message"]
     assert verify(path)["bit_exact"]
+
+
+class _FloodingIO(NullOperatorIO):
+    """A network that always has more: every poll returns more setpoints, commands and status
+    reads than asked for would fit (polls of commands and status obey their limit, as
+    OperatorIO says); every reply is counted."""
+
+    def __init__(self, cfg):
+        self.cfg, self.replies, self.superseded = cfg, [], 0
+        self.sample = verdict(cfg, 2, "hil/demo-arm/setpoint", b'{"x0": [0.5, 0.35], "pad": 1}')  # refused
+
+    def poll(self, limit, max_bytes=None, first_may_exceed=True):
+        return [self.sample] * (limit + 5)
+
+    def poll_commands(self, limit):
+        return [_Query(b'{"cmd": "nonsense"}') for _ in range(limit)]
+
+    def poll_status(self, limit):
+        return [_Query(None) for _ in range(limit)]
+
+    def reply(self, query, payload):
+        self.replies.append(payload)
+
+
+class _Query:
+    def __init__(self, payload):
+        self.payload = None if payload is None else zenoh.ZBytes(payload)
+
+
+def test_the_operators_work_a_cycle_is_bounded_whatever_the_network_sends(embedded_cfg):
+    """Counted, not timed: with a network that always has more of everything, each cycle (its wait
+    and the cycle, between two end_cycle()s) takes at most setpoints_per_cycle verdicts,
+    commands_per_cycle commands and one status read, and answers each query it took; the rest
+    is counted (superseded setpoints) and the refusals' events are one a second."""
+    service = Service(embedded_cfg, None)
+    loop = service.loop
+    io = _FloodingIO(embedded_cfg)
+    op = loop.operator
+    op.io = io
+    try:
+        loop.startup()
+        z = embedded_cfg.zenoh
+        cycles = 3 * op._refusal_window_cycles
+        for _ in range(cycles):
+            for _poll in range(5):  # the wait's polls and the cycle's own
+                op.drain_setpoints()
+            op.handle_commands()
+            op.end_cycle()
+            loop.cycles += 1
+        loop.shutdown()
+    finally:
+        service.close()
+    assert op.work_bound == z.setpoints_per_cycle + z.commands_per_cycle + 1
+    assert op.work_max == op.work_bound
+    assert op.setpoints_rejected == cycles * z.setpoints_per_cycle
+    assert op.setpoints_superseded == cycles * 5  # each cycle's first poll: 5 more than the budget
+    assert op.commands_refused == cycles * z.commands_per_cycle
+    assert len(io.replies) == cycles * (z.commands_per_cycle + 1)  # every query taken answered
+    refusals = [e for e in op.events if e.kind in ("setpoint_refused", "command_refused")]
+    assert len(refusals) <= 2 * (cycles // op._refusal_window_cycles + 1) + 2

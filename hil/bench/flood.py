@@ -14,7 +14,7 @@ import numpy as np
 from hil.bench.configs import model_config
 from hil.errors import HilError
 
-OPERATOR_STEPS = ("_handle_commands", "_drain_setpoints", "_log_setpoints")
+OPERATOR_STEPS = ("handle_commands", "drain_setpoints", "end_cycle")  # (hil.operator.Operator's)
 
 
 def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
@@ -49,7 +49,7 @@ def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
         raise HilError("hil.flood reported nothing" if flood else "the quiet run did not finish")
     per_cycle = np.array([in_cycle.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
     per_wait = np.array([in_wait.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
-    counts = loop._input_counts()
+    counts = loop.operator.input_counts()
     return {
         "flood": flood, "commands": flood and commands, "sent": sent, "cycles": summary.cycles,
         "duration_s": summary.duration_s,
@@ -60,8 +60,9 @@ def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
         "operator_in_cycle_max_us": float(per_cycle.max()),
         "operator_in_wait_p99_us": float(np.percentile(per_wait, 99)),
         "operator_in_wait_max_us": float(per_wait.max()),
+        "operator_work_max": loop.operator.work_max, "operator_work_bound": loop.operator.work_bound,
         **counts,
-        "latched_faults": sorted(n for n in loop.status()["latched_faults"]),
+        "latched_faults": sorted(n for n in loop.operator.status()["latched_faults"]),
         "rt": loop.rt_report.as_dict() if loop.rt_report is not None else {"applied": [], "refused": []},
     }
 
@@ -84,7 +85,7 @@ def _time_operator_steps(loop) -> tuple[dict, dict]:
         return step
 
     for name in OPERATOR_STEPS:
-        setattr(loop, name, timed(getattr(loop, name)))
+        setattr(loop.operator, name, timed(getattr(loop.operator, name)))
     cycle = loop.cycle
 
     def cycle_marked(k, t):
@@ -117,3 +118,13 @@ def _peer(cfg, seconds: float, flood: bool, commands: bool, started, done, sent:
             sent.update(setpoints=0, big_setpoints=0, bytes=0, commands=0, seconds=seconds)
     finally:
         done.set()
+
+
+def skipped_over_quiet(quiet: dict | None, *flooded: dict | None) -> list[float | None]:
+    """Issue 23's criterion as a figure: each flooded run's periods skipped a cycle over the
+    quiet run's of the same bench run (this machine's own; at least one skip a run, so a quiet
+    run without any does not divide by zero); 1 or less: no period skipped beyond the machine's."""
+    if quiet is None:
+        return [None for _ in flooded]
+    floor = max(quiet["skipped_periods"], 1) / max(quiet["cycles"], 1)
+    return [None if f is None else f["skipped_periods"] / max(f["cycles"], 1) / floor for f in flooded]

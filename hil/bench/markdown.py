@@ -333,7 +333,11 @@ def _md_flood(r: dict) -> list[str]:
            "commands. Operator time: commands, setpoint polls and verdicts, their records, per cycle [µs].", ""]
     out += _table(["run", "cycles", "misses", "skipped", "longest gap [ms]", "operator in cycle p50/p99/max",
                    "in the wait p99/max", "setpoints acc/ref/superseded", "commands run/refused"], rows)
-    for name, key in (("setpoints alone", "setpoints_only"), ("with commands", "flooded")):
+    ratios = f.get("skipped_over_quiet") or [None, None]
+    for (name, key), ratio in zip((("setpoints alone", "setpoints_only"), ("with commands", "flooded")), ratios):
+        if ratio is not None:
+            out += [f"Periods skipped a cycle ({name}) over the quiet run's: {ratio:.2f} (at most 1: none "
+                    "beyond the machine's own).", ""]
         fl = f.get(key)
         if fl and fl.get("sent"):
             sent = fl["sent"]

@@ -217,11 +217,12 @@ def _scaling(report: Report, plan: Plan, cases: list[dict], tmp: Path) -> None:
 
 
 def _flood(report: Report, plan: Plan) -> None:
-    from hil.bench.flood import flood_case
+    from hil.bench.flood import flood_case, skipped_over_quiet
 
     progress(f"flood: the operator side, quiet and under hil.flood ({plan.seconds:g} s each)")
     quiet = _section(report, ["flood.quiet"], flood_case, plan.seconds, False)
     setpoints = _section(report, ["flood.setpoints_only"], flood_case, plan.seconds, True, False)
     flooded = _section(report, ["flood.flooded"], flood_case, plan.seconds, True)
-    report["flood"] = {"quiet": quiet, "setpoints_only": setpoints, "flooded": flooded}
+    report["flood"] = {"quiet": quiet, "setpoints_only": setpoints, "flooded": flooded,
+                       "skipped_over_quiet": skipped_over_quiet(quiet, setpoints, flooded)}
 
