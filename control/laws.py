@@ -9,6 +9,7 @@ compensation and V(ω) an optional friction-compensation callable.
 """
 from __future__ import annotations
 
+import enum
 import math
 from typing import Callable, NamedTuple, Optional
 
@@ -17,6 +18,31 @@ import numpy as np
 from control.errors import finite_or_raise
 from control.model import RobotModel
 from control.relations import Relation, apply_relation
+
+
+class Law(enum.IntEnum):
+    """Which law computes the torques: the cycle record keeps the number, JSON (setpoints,
+    status, config) the lower-case name."""
+
+    STIFFNESS = 0  # Jacobian-transpose stiffness and damping (eq. 4, 7), this module
+    INERTIA = 1  # inertia shaping with force feedback (eq. 15), control.inertia_shaping
+
+    @property
+    def label(self) -> str:
+        """The name JSON and the config use: "stiffness", "inertia"."""
+        return self.name.lower()
+
+    @classmethod
+    def labels(cls) -> tuple[str, ...]:
+        return tuple(law.label for law in cls)
+
+    @classmethod
+    def of(cls, label: str) -> "Law":
+        """The law named ``label``; ValueError naming the allowed names otherwise."""
+        for law in cls:
+            if law.label == label:
+                return law
+        raise ValueError(f"{label!r}: allowed are {list(cls.labels())}")
 
 
 class Setpoint(NamedTuple):

@@ -26,7 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 
-class TaskSpace(enum.Enum):
+class TaskSpace(enum.StrEnum):
     """Coordinates of the end-point in which X, V, K, B and M are expressed."""
 
     XY = "xy"  # planar position (x, y) [m]

@@ -11,7 +11,7 @@ import numpy as np
 
 from control.errors import ControlError
 from control.inertia_shaping import inertia_shaping
-from control.laws import Setpoint, StiffnessTerms, stiffness_damping
+from control.laws import Law, Setpoint, StiffnessTerms, stiffness_damping
 from control.model import RobotModel, TaskSpace, planar_chain
 from control.posture import posture_torque
 from control.urdf import load_urdf, panda
@@ -53,14 +53,13 @@ def safety_spec(cfg: Config) -> SafetySpec:
 
 
 _new_tuple = tuple.__new__
-LAW_STIFFNESS, LAW_INERTIA = 0, 1
-LAWS = {"stiffness": LAW_STIFFNESS, "inertia": LAW_INERTIA}
+_INERTIA = Law.INERTIA  # (a module global: no attribute look-up a cycle)
 
 
 class LawTerms(NamedTuple):
     """The terms of either law in one shape, for the loop, the log and replay."""
 
-    law: int  # LAW_STIFFNESS or LAW_INERTIA
+    law: int  # a Law (the record keeps its number)
     x: np.ndarray  # L(θ) (m,)
     v: np.ndarray  # J ω (m,)
     f_elastic: np.ndarray  # K (X0 − X) (m,)
@@ -104,7 +103,7 @@ class Controller:
         self._out: tuple | None = None  # (CycleBuffer, its StiffnessTerms views), see _into
 
     def law(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
-            law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None,
+            law: int = Law.STIFFNESS, wrench: np.ndarray | None = None,
             posture: tuple | None = None, out: CycleBuffer | None = None) -> LawTerms:
         """Every term of the chosen law, plus the null-space posture torque when ``posture`` is
         (q_d, k, d) with k or d > 0; NaN-filled terms when no finite torque results (the safety
@@ -152,7 +151,7 @@ class Controller:
             K, f_ff = sp.K, wrench
             sp = sp._replace(K=lambda e: (K(e) if callable(K) else K @ e) + f_ff)
         try:
-            if law == LAW_INERTIA:
+            if law == _INERTIA:
                 t = inertia_shaping(self.model, q, dq, sp, task_force(f_int, self.model.task_dim),
                                     gravity_compensation=self.gravity_compensation)
                 return LawTerms(law, t.x, t.v, t.f_elastic, t.f_viscous, t.tau_elastic + t.tau_viscous,
@@ -175,7 +174,7 @@ class Controller:
                             np.zeros(n)), None
 
     def compute(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
-                health: Health, law: int = LAW_STIFFNESS, wrench: np.ndarray | None = None,
+                health: Health, law: int = Law.STIFFNESS, wrench: np.ndarray | None = None,
                 posture: tuple | None = None) -> CycleOutput:
         terms = self.law(q, dq, f_int, sp, law, wrench, posture)
         return CycleOutput(terms, self.safety.step(terms.tau, q, dq, terms.tau_gravity, health))

@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
+from control.laws import Law
 from hil import rt
 from hil.config import Config, embedded_default
 from hil.errors import HilError, LogError
 from hil.service import Service, write_json
-from hil.setpoint import LAW_NAMES
 from hil.zenoh_io import free_tcp_port
 from logs.reader import iter_cycles
 
@@ -56,7 +56,6 @@ def script(cfg: Config, duration_s: float) -> list[tuple[float, dict, str]]:
 
 PHASES = (("K = 300 N/m", 0.42, 0.55), ("K = 600 N/m", 0.85, 1.0))
 SCENARIOS = ("wall", "perturbation")
-LAWS = LAW_NAMES  # the laws a setpoint may choose
 PUSH_N = 8.0  # the perturbation scenario's pulses [N]
 # Allowed --duration per scenario [s] (why: the module docstring).
 DURATION_RANGE_S = {"wall": (2.0, 600.0), "perturbation": (1.0, 600.0)}
@@ -251,8 +250,8 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
              scenario: str = "wall", law: str = "stiffness") -> dict:
     if scenario not in SCENARIOS:
         raise ValueError(f"--scenario {scenario!r}: allowed are {list(SCENARIOS)}")
-    if law not in LAWS:
-        raise ValueError(f"--law {law!r}: allowed are {list(LAWS)}")
+    if law not in Law.labels():
+        raise ValueError(f"--law {law!r}: allowed are {list(Law.labels())}")
     duration_s = check_duration(duration_s, scenario)
     base = embedded_default()
     port = free_tcp_port()
@@ -268,7 +267,7 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         cfg, steps = perturbation_setup(cfg, duration_s, law)
     else:
         steps = script(cfg, duration_s)
-        if law != "stiffness":
+        if law != Law.STIFFNESS.label:
             steps[0][1]["law"] = law
     service = Service(cfg, mcap_path)
     publisher = None

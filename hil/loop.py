@@ -39,15 +39,15 @@ from drivers.bus import BusHealth, BusState, SafeSender, fast_bus, frames_of
 from drivers.codec import generate
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
-from control.laws import Setpoint
+from control.laws import Law, Setpoint
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
 from hil import rt
 from hil.config import Config
-from hil.controller import LAWS, Controller
+from hil.controller import Controller
 from hil.errors import LogError, StartupError
 from hil.operator import SOURCE_SAFETY, OperatorMixin
 from hil.safety import FAULT_NAMES, Health
-from hil.setpoint import Smoother
+from hil.smoother import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
     FRAME_FD,
@@ -540,7 +540,7 @@ class ControlLoop(OperatorMixin):
         q, dq, f_int = self.q, self.dq, self.f_int
         for i in range(rounds):
             sp = smoother.step(self.dt_s)
-            law = tuple(LAWS.values())[i % len(LAWS)]
+            law = tuple(Law)[i % len(Law)]
             wrench, posture = smoother.wrench, smoother.posture_args(q)
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
@@ -595,7 +595,7 @@ class ControlLoop(OperatorMixin):
         health_bits = all(r.joint_fresh) + 2 * r.ft_fresh + 4 * drive_fault + 8 * bus_error + 16 * slip
         health = _HEALTHS[health_bits]
         sp = self.smoother.step(self.dt_s)
-        law = LAWS[self.smoother.law]
+        law = self.smoother.law
         t_setpoints = time.monotonic_ns() if timed else 0
         wrench = self.smoother.wrench
         posture = self.smoother.posture_args(self.q)

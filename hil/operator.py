@@ -121,7 +121,7 @@ class OperatorMixin:
             **self._input_counts(),
             "x": list(self._last_x),
             "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
-                                                 "M": sp.M.tolist(), "law": self.smoother.law},
+                                                 "M": sp.M.tolist(), "law": self.smoother.law.label},
         }
 
     def _handle_commands(self) -> None:

@@ -1,34 +1,47 @@
-"""Setpoint validation and smoothing: pure functions, no Zenoh, no clock.
+"""Setpoint validation: pure functions, no Zenoh, no clock.
 
 A setpoint message (JSON) may carry any of ``x0`` [m], ``v0`` [m/s], ``K`` [N/m], ``B`` [N s/m];
 absent keys keep their current target. K and B may be a number (isotropic), a list of m numbers
 (diagonal) or an m×m matrix. Every accepted value is finite, of the right shape, inside the
 configured limits, with K and B symmetric positive semi-definite and X0 inside the workspace box.
 A refused setpoint raises :class:`~hil.errors.SetpointError` naming what was wrong and what is
-allowed; the caller leaves the active setpoint untouched.
+allowed; the caller leaves the active setpoint untouched. The motion toward an accepted target
+is :mod:`hil.smoother`'s.
 
-The :class:`Smoother` moves the active setpoint toward the target along the straight segment
-between them, at most ``max_x0_speed`` for X0 and ``max_*_rate`` per second for the largest
-element change of K and B; a convex combination of PSD matrices stays PSD, so every
-intermediate gain is valid.
+:func:`psd_problem` is the gain rule both the setpoints and the config (:mod:`hil.config_fields`)
+apply; this module needs only the config's types, for annotations, so the config may import it.
 """
 from __future__ import annotations
 
 import math
 import reprlib
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from control.laws import Setpoint
-from hil.config import ControllerConfig, LimitsConfig, psd_problem
+from control.laws import Law
 from hil.errors import SetpointError
 from hil.payload import loads
+
+if TYPE_CHECKING:
+    from hil.config import LimitsConfig
 
 SETPOINT_KEYS = ("x0", "v0", "K", "B", "M", "wrench", "posture", "posture_stiffness",
                  "posture_damping", "law")
 _KEY_SET = frozenset(SETPOINT_KEYS)
-LAW_NAMES = ("stiffness", "inertia")
+_LAW_OF = {law.label: law for law in Law}  # a setpoint names its law
+
+
+def psd_problem(a: np.ndarray) -> tuple[str | None, np.ndarray]:
+    """Why the square matrix ``a`` is not a valid gain (symmetric positive semi-definite, to a
+    tolerance relative to its size), or None; with its eigenvalues. Used by config and setpoints."""
+    tol = 1e-9 * max(1.0, float(np.abs(a).max()))
+    if not np.allclose(a, a.T, rtol=0, atol=tol):
+        return "must be symmetric", np.array([])
+    eig = np.linalg.eigvalsh(0.5 * a + 0.5 * a.T)  # (halves first: no overflow to inf near float max)
+    if eig.min() < -tol:
+        return f"must be positive semi-definite (smallest eigenvalue {eig.min():.6g})", eig
+    return None, eig
 
 _GAIN = {"oneOf": [{"type": "number", "minimum": 0}, {"type": "array", "items": {"type": "number"}},
                    {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}]}
@@ -54,7 +67,7 @@ SETPOINT_JSON_SCHEMA = {
                     "description": "null-space posture q_d [rad], one per joint (redundant arms)"},
         "posture_stiffness": {"type": "number", "minimum": 0, "description": "[N m/rad]"},
         "posture_damping": {"type": "number", "minimum": 0, "description": "[N m s/rad]"},
-        "law": {"enum": list(LAW_NAMES), "description": "stiffness: Jacobian-transpose K, B (eq. 4, 7); "
+        "law": {"enum": list(Law.labels()), "description": "stiffness: Jacobian-transpose K, B (eq. 4, 7); "
                 "inertia: inertia shaping with force feedback (eq. 15)"},
     },
 }
@@ -70,7 +83,7 @@ class SetpointRequest(NamedTuple):
     K: np.ndarray | None = None
     B: np.ndarray | None = None
     M: np.ndarray | None = None
-    law: str | None = None
+    law: Law | None = None
     wrench: np.ndarray | None = None
     posture: np.ndarray | None = None
     posture_stiffness: float | None = None
@@ -216,9 +229,10 @@ def validate_setpoint(msg, limits: LimitsConfig, task_dim: int, n_joints: int | 
             raise SetpointError(f"wrench = {wrench.tolist()}: largest component exceeds the limit "
                                 f"{limits.wrench_max_n:g} N")
     if "law" in msg:
-        law = msg["law"]
-        if law not in LAW_NAMES:
-            raise SetpointError(f"law = {_show(law)}: allowed are {list(LAW_NAMES)}")
+        name = msg["law"]
+        law = _LAW_OF.get(name) if type(name) is str else None
+        if law is None:
+            raise SetpointError(f"law = {_show(name)}: allowed are {list(Law.labels())}")
     posture = pk = pd = None
     if "posture" in msg:
         if n_joints is None:
@@ -240,146 +254,3 @@ def validate_setpoint(msg, limits: LimitsConfig, task_dim: int, n_joints: int | 
 
 
 _new_tuple = tuple.__new__
-
-
-def _frozen(a: np.ndarray) -> np.ndarray:
-    """``a``, made read-only (a value that is replaced, never changed in place)."""
-    a.flags.writeable = False
-    return a
-
-
-def _toward(active: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
-    """Along the segment active → target, at most ``max_step`` in any element. Once there it
-    returns ``target`` itself, so a settled gain costs one identity test a cycle (the arrays
-    are never modified in place)."""
-    if active is target:
-        return target
-    delta = target - active
-    size = float(np.abs(delta).max()) if delta.size else 0.0
-    if size <= max_step:
-        return target
-    return active + (max_step / size) * delta
-
-
-def _toward_orientation(ra: np.ndarray, rt: np.ndarray, max_angle: float) -> np.ndarray:
-    """Step from orientation ``ra`` toward ``rt`` by at most ``max_angle`` [rad] along the
-    shortest way: φ on the circle (1 value), or the geodesic on SO(3) (rotation vectors, 3 values).
-    Interpolating rotation vectors linearly would swing the wrong way round near |r| = π."""
-    if ra.size == 1:
-        d = math.remainder(float(rt[0] - ra[0]), 2 * math.pi)
-        if abs(d) <= max_angle:
-            return rt.copy()
-        return np.array([ra[0] + math.copysign(max_angle, d)])
-    import pinocchio as pin
-
-    Ra = pin.exp3(ra)
-    dr = pin.log3(pin.exp3(rt).dot(Ra.T))
-    angle = float(np.linalg.norm(dr))
-    if angle <= max_angle:
-        return rt.copy()
-    return pin.log3(pin.exp3(dr * (max_angle / angle)).dot(Ra))
-
-
-class Smoother:
-    """Rate-limited motion of the active setpoint toward the target."""
-
-    def __init__(self, cfg: ControllerConfig, x_start: np.ndarray):
-        m = len(cfg.x0_m)
-        K = np.array(cfg.stiffness_n_m, dtype=float)
-        B = np.array(cfg.damping_n_s_m, dtype=float)
-        M = np.array(cfg.inertia_kg, dtype=float)
-        self.active = Setpoint(np.array(x_start, dtype=float), np.zeros(m), K, B, M)
-        self.target = Setpoint(np.array(cfg.x0_m, dtype=float), np.zeros(m), K.copy(), B.copy(), M.copy())
-        self.law = cfg.law  # switches at once; the torque-rate limit smooths the change
-        self.wrench_target = np.zeros(m)
-        self.wrench = np.zeros(m)  # active feed-forward force, rate-limited like the gains
-        self.posture: np.ndarray | None = None  # null-space posture target (q_d)
-        # k [N m/rad], d [N m s/rad]: read-only, replaced by a new array when a gain changes (like
-        # every value here), so posture_args can hand out the same tuple while nothing changed
-        self.posture_gains = _frozen(np.zeros(2))
-        self._posture_args: tuple = (None, None)  # (the gains array it was made of, the tuple)
-        self.cfg = cfg
-
-    def rebase(self, x_now: np.ndarray) -> None:
-        """Restart the active X0 from the measured end-point (after a stop): no jump on enable."""
-        a = self.active
-        self.active = Setpoint(np.array(x_now, dtype=float), np.zeros_like(a.v0), a.K, a.B, a.M)
-
-    def step_error(self, req: SetpointRequest, max_step_m: float) -> str | None:
-        """Why ``req`` moves the target X0 too far at once (position part), or None."""
-        if req.x0 is None:
-            return None
-        npos = 3 if len(req.x0) == 6 else 2
-        # math.dist on lists: a fifth of np.linalg.norm's cost, on the loop thread per setpoint
-        step = math.dist(req.x0[:npos].tolist(), self.target.x0[:npos].tolist())
-        if step > max_step_m:
-            return (f"x0 = {req.x0.tolist()}: a step of {step:.4g} m from the current target "
-                    f"{self.target.x0.tolist()}; at most {max_step_m:g} m is allowed in one setpoint")
-        return None
-
-    def hold(self) -> None:
-        """Stop where the active X0 is now: target X0 = active X0, V0 = 0 (a stale stream)."""
-        a, t = self.active, self.target
-        self.target = Setpoint(a.x0.copy(), np.zeros_like(t.v0), t.K, t.B, t.M)
-
-    def apply(self, req: SetpointRequest) -> None:
-        t = self.target
-        self.target = Setpoint(
-            t.x0 if req.x0 is None else req.x0, t.v0 if req.v0 is None else req.v0,
-            t.K if req.K is None else req.K, t.B if req.B is None else req.B,
-            t.M if req.M is None else req.M,
-        )
-        if req.law is not None:
-            self.law = req.law
-        if req.wrench is not None:
-            self.wrench_target = req.wrench
-        if req.posture is not None:
-            self.posture = req.posture
-        if req.posture_stiffness is not None or req.posture_damping is not None:
-            k, d = self.posture_gains.tolist()
-            self.posture_gains = _frozen(np.array([
-                k if req.posture_stiffness is None else req.posture_stiffness,
-                d if req.posture_damping is None else req.posture_damping]))
-
-    def posture_args(self, q_now: np.ndarray) -> tuple:
-        """(q_d, k, d) for the law; without a posture target the current q is held softly. The
-        same tuple while the target and the gains are the same objects (a new one when either
-        is replaced): the loop's recorder tests it by identity, and it saves the gains'
-        conversion to floats a cycle."""
-        if self.posture is None:
-            self.posture = np.array(q_now, dtype=float)
-        gains, args = self._posture_args
-        if gains is not self.posture_gains or args[0] is not self.posture:
-            gains = self.posture_gains
-            args = (self.posture, *gains.tolist())
-            self._posture_args = (gains, args)
-        return args
-
-    def step(self, dt_s: float) -> Setpoint:
-        a, t, c = self.active, self.target, self.cfg
-        if (a.x0 is t.x0 and a.v0 is t.v0 and a.K is t.K and a.B is t.B and a.M is t.M
-                and self.wrench is self.wrench_target):
-            return a  # settled: the steps below would rebuild this very setpoint
-        m = len(t.x0)
-        npos = 3 if m == 6 else 2
-        dx = t.x0[:npos] - a.x0[:npos]
-        dist = math.sqrt(float(dx.dot(dx)))
-        max_dx = c.max_x0_speed_m_s * dt_s
-        if dist == 0.0 and (m == npos or a.x0 is t.x0):
-            x0 = t.x0
-        else:
-            x0 = t.x0.copy()
-        if dist > max_dx:
-            x0[:npos] = a.x0[:npos] + (max_dx / dist) * dx
-        if m > npos and x0 is not t.x0:
-            x0[npos:] = _toward_orientation(a.x0[npos:], t.x0[npos:], c.max_rotation_speed_rad_s * dt_s)
-            if np.array_equal(x0, t.x0):
-                x0 = t.x0
-        self.active = Setpoint(
-            x0, t.v0,
-            _toward(a.K, t.K, c.max_stiffness_rate_n_m_s * dt_s),
-            _toward(a.B, t.B, c.max_damping_rate_n_s_m_s * dt_s),
-            _toward(a.M, t.M, c.max_inertia_rate_kg_s * dt_s),
-        )
-        self.wrench = _toward(self.wrench, self.wrench_target, c.max_wrench_rate_n_s * dt_s)
-        return self.active

@@ -11,7 +11,7 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from control.laws import Setpoint
+from control.laws import Law, Setpoint
 from hil.config import parse_config
 from hil.controller import LawTerms
 from hil.errors import LogError
@@ -214,9 +214,9 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
         run(20)
         loop.smoother.apply(SetpointRequest(posture_stiffness=0.0, posture_damping=0.0))
         run(10)
-        loop.smoother.law = "inertia"
+        loop.smoother.law = Law.INERTIA
         run(10)
-        loop.smoother.law = "stiffness"
+        loop.smoother.law = Law.STIFFNESS
         run(10)
         # Room for the SYNC group (one 2-byte frame), not for the replies: they and the torques spill
         loop._fend = loop._fbase + FRAME_GROUP.size + len(frame_table((0,), (0,), (2,))) + 2

@@ -7,7 +7,9 @@ import pytest
 
 from hil.config import embedded_default
 from hil.errors import SetpointError
-from hil.setpoint import SetpointRequest, Smoother, parse_setpoint
+from control.laws import Law
+from hil.setpoint import SetpointRequest, parse_setpoint
+from hil.smoother import Smoother
 
 CFG = embedded_default()
 
@@ -89,7 +91,7 @@ def test_hold_stops_at_the_active_x0():
 
 def test_inertia_and_law_are_validated():
     np.testing.assert_array_equal(parse({"M": 2.0}).M, 2.0 * np.eye(2))
-    assert parse({"law": "inertia"}).law == "inertia"
+    assert parse({"law": "inertia"}).law is Law.INERTIA
     with pytest.raises(SetpointError, match="below the limit 0.2 kg"):
         parse({"M": [2.0, 0.0]})
     with pytest.raises(SetpointError, match=r"law = 'admittance': allowed are \['stiffness', 'inertia'\]"):

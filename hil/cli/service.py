@@ -96,7 +96,10 @@ def _cmd_send(args) -> int:
 
 def register(sub) -> None:
     """Add ``demo``, ``run`` and ``send`` to ``hil``'s sub-parsers."""
-    from hil.demo import DURATION_RANGE_S, LAWS, SCENARIOS
+    from control.laws import Law
+    from hil.demo import DURATION_RANGE_S, SCENARIOS
+
+    laws = Law.labels()
 
     ranges = ", ".join(f"{lo:g}..{hi:g} s for {name}" for name, (lo, hi) in DURATION_RANGE_S.items())
     d = sub.add_parser("demo", help=HELP["demo"])
@@ -109,7 +112,7 @@ def register(sub) -> None:
     d.add_argument("--scenario", default="wall", choices=SCENARIOS,
                    help="wall (press into a wall, change K) or perturbation (known force pulses in free "
                         "space, then hil identify) [default wall]")
-    d.add_argument("--law", default="stiffness", choices=LAWS,
+    d.add_argument("--law", default="stiffness", choices=laws,
                    help="stiffness (eq. 4, 7) or inertia (eq. 15) [default stiffness]")
     d.set_defaults(func=_cmd_demo)
 
@@ -138,7 +141,7 @@ def register(sub) -> None:
             sp.add_argument("--k", help="stiffness [N/m]: one number, a diagonal, or a matrix row-major")
             sp.add_argument("--b", help="damping [N s/m]: same forms as --k")
             sp.add_argument("--m", help="apparent inertia M [kg] for the inertia-shaping law: same forms as --k")
-            sp.add_argument("--law", choices=LAWS, help="the law to switch to")
+            sp.add_argument("--law", choices=laws, help="the law to switch to")
         else:
             from hil.commands import COMMANDS
 
