@@ -8,7 +8,7 @@ that names each key once through :class:`hil.config_fields.Section`. The vocabul
 
 A log records :meth:`Config.to_toml`, the effective values (after any ``dataclasses.replace`` or
 reload), which parse back to the same :class:`Config`; and the facts its readers need without
-the parser (:meth:`Config.record`, read by :func:`logs.reader.recorded_config`).
+the parser (:meth:`Config.as_record`, read by :func:`logs.reader.recorded_config`).
 """
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ from hil.config_fields import REQUIRED, Section, endpoint_problem, path_kind, wo
 from hil.errors import ConfigError, SetpointError
 from hil.safety import StopCategory
 from hil.setpoint import parse_setpoint
+from logs.schema import CONFIG_RECORD_FORMAT
 
 __all__ = ["Config", "RobotConfig", "LoopConfig", "BusConfig", "ZenohConfig", "ControllerConfig",
            "LimitsConfig", "SafetyConfig", "SimConfig", "RecordConfig", "RobotKind", "BusInterface",
@@ -207,7 +208,7 @@ class Config:
         (every float exact, degrees chosen so they convert back to the same radians)."""
         return _to_toml(self)
 
-    def record(self, from_cycle: int = 0) -> dict:
+    def as_record(self, from_cycle: int = 0) -> dict:
         """What a log records of this config (logs.reader.recorded_config reads it): the TOML of
         the effective values and the facts readers need without the parser, and the first cycle
         it applies to (0 at the start; a reload's next cycle)."""
@@ -215,7 +216,7 @@ class Config:
                 "rate_hz": self.loop.rate_hz, "embedded": self.sim.embedded, "from_cycle": int(from_cycle)}
 
 
-CONFIG_RECORD_FORMAT = "effective-toml"  # logs.schema.CONFIG_RECORD_FORMAT, which logs reads
+
 SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "safety", "sim", "record")
 LIVE_SECTIONS = ("controller", "limits", "safety")  # what a running loop may take (apply_live_config)
 

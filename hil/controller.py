@@ -102,6 +102,14 @@ class Controller:
         self._redundant = self.model.nv > self.model.task_dim  # a null space for the posture
         self._out: tuple | None = None  # (CycleBuffer, its StiffnessTerms views), see _into
 
+    def apply_live_config(self, cfg: Config) -> None:
+        """Take a reloaded config's limits, safety reactions and gravity compensation (the loop
+        at a reload and replay at the recorded cycle: the same torques from the same cycle on).
+        The safety stage keeps its state (latched faults, the last torque, a ramp)."""
+        self.cfg = cfg
+        self.safety.set_limits(safety_spec(cfg))
+        self.gravity_compensation = cfg.controller.gravity_compensation
+
     def law(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
             law: int = Law.STIFFNESS, wrench: np.ndarray | None = None,
             posture: tuple | None = None, out: CycleBuffer | None = None) -> LawTerms:

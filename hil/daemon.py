@@ -17,7 +17,6 @@ Logs go to stderr, one line per event, for journald.
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import signal
 import sys
@@ -25,10 +24,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-import numpy as np
-
-from hil.config import Config, load_config
-from hil.controller import safety_spec
+from hil.config import load_config
 from hil.errors import BusLoadError, ConfigError, HilError
 from hil.operator import SOURCE_DAEMON
 from hil.sdnotify import Notifier
@@ -36,7 +32,7 @@ from hil.service import Service, check_bus_budget
 
 log = logging.getLogger("hil")
 HOOK_EVERY = 50  # the daemon's per-cycle hook runs every 50th cycle (20 Hz at 1 kHz)
-LIVE = ("limits", "safety", "controller")  # what SIGHUP may change
+LEVEL_INFO, LEVEL_ERROR = 2, 4  # foxglove.Log's levels, as the loop's events take them
 EXIT_START_FAILED, EXIT_CONFIG, EXIT_LOOP_ERROR = 1, 2, 3
 
 
@@ -46,27 +42,15 @@ def setup_logging() -> None:
 
 
 def reload_config(service: Service, path: Path) -> tuple[bool, str]:
-    """Apply gains and limits from ``path``; anything else must be unchanged."""
+    """Apply gains and limits from ``path`` (:meth:`hil.loop.ControlLoop.apply_live_config`):
+    anything else must be unchanged. (ok, what happened)."""
     try:
         new = load_config(path)
+        service.cfg = service.loop.apply_live_config(new)
     except ConfigError as exc:
         return False, f"reload refused, old config stays: {exc}"
     except (UnicodeDecodeError, ValueError) as exc:  # (load_config refuses what it knows as ConfigError)
         return False, f"reload refused, old config stays: {path}: {exc}"
-    old = service.cfg
-    fixed = [f.name for f in dataclasses.fields(Config)
-             if f.name not in LIVE + ("source",) and getattr(new, f.name) != getattr(old, f.name)]
-    if fixed:
-        return False, f"reload refused, old config stays: [{', '.join(fixed)}] cannot change while running; restart"
-    loop = service.loop
-    loop.safety.set_limits(safety_spec(new))
-    service.zenoh.cfg = new  # setpoint validation uses the new limits
-    loop.smoother.cfg = new.controller
-    t = loop.smoother.target
-    loop.smoother.target = t._replace(K=np.array(new.controller.stiffness_n_m, dtype=float),
-                                      B=np.array(new.controller.damping_n_s_m, dtype=float))
-    loop.cfg = dataclasses.replace(loop.cfg, limits=new.limits, safety=new.safety, controller=new.controller)
-    service.cfg = loop.cfg
     return True, "reloaded gains and limits"
 
 
@@ -105,7 +89,7 @@ class Daemon:
                 ok, message = False, (f"reload refused, old config stays: applying it failed "
                                       f"({type(exc).__name__}: {exc})")
             (log.info if ok else log.error)("SIGHUP: %s", message)
-            loop._event(2 if ok else 4, "reload", message, SOURCE_DAEMON)
+            loop.event(LEVEL_INFO if ok else LEVEL_ERROR, "reload", message, SOURCE_DAEMON)
             self.notifier.ready(self.status_line(loop))
         return self.stop_requested
 

@@ -30,6 +30,7 @@ import math
 import struct
 import sys
 import time
+import dataclasses
 from dataclasses import dataclass
 
 import can
@@ -42,9 +43,9 @@ from drivers.e2e import E2EStatus
 from control.laws import Law, Setpoint
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
 from hil import rt
-from hil.config import Config
+from hil.config import LIVE_SECTIONS, SECTIONS, Config
 from hil.controller import Controller
-from hil.errors import LogError, StartupError
+from hil.errors import ConfigError, LogError, StartupError
 from hil.operator import SOURCE_SAFETY, OperatorMixin
 from hil.safety import FAULT_NAMES, Health
 from hil.smoother import Smoother
@@ -728,6 +729,35 @@ class ControlLoop(OperatorMixin):
             sys.setswitchinterval(self._old_switch)
             rt.restore()
             self._prepared = False
+
+    def apply_live_config(self, new: Config) -> Config:
+        """Take a reloaded config's [controller], [limits] and [safety] from the next cycle on,
+        recorded with that cycle (/hil/config, so replay applies it there too); returns the
+        config now running. Anything else that differs cannot change live: ConfigError naming
+        each such key, and the running config stays. Call it between cycles (a run's hook)."""
+        old = self.cfg
+        fixed = [f"[{name}] {key}" for name in SECTIONS if name not in LIVE_SECTIONS
+                 for key, value in dataclasses.asdict(getattr(new, name)).items()
+                 if value != dataclasses.asdict(getattr(old, name))[key]]
+        if fixed:
+            raise ConfigError(f"{', '.join(fixed)} cannot change while running (only "
+                              f"{', '.join(f'[{s}]' for s in LIVE_SECTIONS)} can); restart to change "
+                              f"{'it' if len(fixed) == 1 else 'them'}")
+        cfg = dataclasses.replace(old, controller=new.controller, limits=new.limits, safety=new.safety,
+                                  source=new.source)
+        self.controller.apply_live_config(cfg)
+        if self.setpoints is not None:
+            self.setpoints.cfg = cfg  # setpoints are validated against the new limits
+        self.smoother.cfg = cfg.controller
+        t = self.smoother.target
+        self.smoother.target = t._replace(K=np.array(cfg.controller.stiffness_n_m, dtype=float),
+                                          B=np.array(cfg.controller.damping_n_s_m, dtype=float))
+        self._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
+        self.max_gap_ns = int(round(cfg.safety.max_cycle_gap_ms * 1e6))
+        self.cfg = cfg
+        if self.recorder is not None:
+            self.recorder.config(time.time_ns(), cfg.as_record(from_cycle=self.cycles))
+        return cfg
 
     def run(self, duration_s: float | None = None, stop=None, hook=None, hook_every: int = 50) -> LoopSummary:
         """Run cycles for ``duration_s`` (or until ``stop`` is set, or ``hook(self)`` returns

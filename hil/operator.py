@@ -91,6 +91,11 @@ class OperatorMixin:
         self._event(2, "input_counts", json.dumps(self._input_counts()), SOURCE_OPERATOR)
 
     # --- commands and events ------------------------------------------------------------------
+    def event(self, level: int, kind: str, text: str, source: str) -> None:
+        """Record, keep and publish an event from outside the loop (the daemon's reloads), on
+        the loop's thread: see _event."""
+        self._event(level, kind, text, source)
+
     def _event(self, level: int, kind: str, text: str, source: str) -> None:
         """Record (/hil/log), keep (``events``) and publish (``hil/<robot>/events``) an event.
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import math
 import time
-import tomllib
 
 import numpy as np
 import zenoh
@@ -32,7 +31,7 @@ from hil.safety import Health
 from hil.zenoh_io import key, session_config, wait_for_subscriber
 from logs.player import Clock, recorded_messages
 from logs.progress import Progress
-from logs.reader import config_text, iter_cycles
+from logs.reader import RecordedConfig, iter_cycles_and_configs, recorded_config
 from logs.replay import as_paths, check_one_run
 from logs.schema import (
     HEALTH_BUS_ERROR,
@@ -81,8 +80,9 @@ def verify(path, tolerance: float = 0.0, progress: bool | None = None) -> dict:
     if not (isinstance(tolerance, (int, float)) and tolerance >= 0):  # also refuses NaN
         raise LogError(f"replay --verify: tolerance {tolerance!r} must be a number >= 0 [N m]")
     check_one_run(paths)
-    cfg = parse_config(config_text(paths[0]), f"{paths[0]} (recorded config)")
+    cfg = parse_config(recorded_config(paths[0]).toml, f"{paths[0]} (recorded config)")
     ctrl = Controller(cfg)
+    changes: list[tuple[RecordedConfig, str]] = []  # reloads not yet in force: (config, where)
     n = 0
     max_cmd = max_lim = 0.0
     first_diff = None
@@ -90,7 +90,13 @@ def verify(path, tolerance: float = 0.0, progress: bool | None = None) -> dict:
     for p in paths:
         bar = Progress(p.stat().st_size if p.is_file() else 0, f"verify {p.name}", progress)
         try:
-            for rec in iter_cycles(p, progress=bar.update):
+            for rec in iter_cycles_and_configs(p, progress=bar.update):
+                if isinstance(rec, RecordedConfig):
+                    changes.append((rec, f"{p} (config recorded from cycle {rec.from_cycle})"))
+                    continue
+                while changes and changes[0][0].from_cycle <= rec["cycle"]:
+                    (change, where), *changes = changes
+                    ctrl.apply_live_config(parse_config(change.toml, where))
                 sp = Setpoint(_floats(rec["x0"]), _floats(rec["v0"]), _floats(rec["K"]), _floats(rec["B"]),
                       _floats(rec["M"]))
                 ctrl.safety.apply_commands(rec["commands"])
@@ -141,10 +147,10 @@ def check_endpoint(endpoint: str) -> str:
 
 
 def robot_name(path) -> str:
-    try:
-        return tomllib.loads(config_text(path))["robot"]["name"]
-    except (KeyError, tomllib.TOMLDecodeError) as exc:
-        raise LogError(f"{path}: the recorded config names no [robot] name; give --robot") from exc
+    name = recorded_config(path).robot
+    if name is None:
+        raise LogError(f"{path}: the recorded config names no [robot] name; give --robot")
+    return name
 
 
 def state_of(rec: dict) -> dict:

@@ -53,7 +53,7 @@ def run_meta(cfg: Config, model) -> dict:
     return {
         "n_joints": model.nv,
         "task_dim": model.task_dim,
-        "config_toml": cfg.source,
+        "config": cfg.as_record(),  # the effective values (a replaced or reloaded config's own)
         "run": {
             "hil": __version__, "python": platform.python_version(), "numpy": np.__version__,
             "pinocchio": pinocchio.__version__, "python-can": can.__version__,

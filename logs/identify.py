@@ -34,14 +34,14 @@ from typing import Callable
 
 import numpy as np
 
+from control.laws import Law
 from hil.errors import LogError
-from logs.reader import LogFile, require_cycles
+from logs.reader import LogFile, RecordedConfig, config_of_metadata, require_cycles
 from logs.schema import TOPIC_CYCLE, TOPIC_PERTURBATION
 
 AXIS_NAMES = {1: ("x",), 2: ("x", "y"), 3: ("x", "y", "phi"), 6: ("x", "y", "z", "rx", "ry", "rz")}
 # F/T components matching each task-space layout: planar (x, y[, phi]) uses Fx, Fy[, Tz].
 FT_COMPONENTS = {1: (0,), 2: (0, 1), 3: (0, 1, 5), 6: (0, 1, 2, 3, 4, 5)}
-LAW_INERTIA = 1  # the cycle record's ``law`` field: 0 stiffness + damping, 1 inertia shaping
 # Below this R² on a pushed axis the model does not describe the force well: the estimates are
 # reported with a warning (known pulses on the embedded sim give R² > 0.99).
 POOR_FIT_R2 = 0.95
@@ -211,19 +211,13 @@ def _num(v):
     return v if math.isfinite(v) else None
 
 
-def _timebase(cfg_text: str | None, timebase: str) -> tuple[str, float | None]:
+def _timebase(cfg: RecordedConfig | None, timebase: str) -> tuple[str, float | None]:
     """("cycles" | "clock", period [s] from the config). The embedded sim advances its plant one
     period per SYNC (lockstep), so its time is the cycle count, whatever the wall clock did."""
-    import tomllib
-
-    try:
-        cfg = tomllib.loads(cfg_text or "")
-    except tomllib.TOMLDecodeError:
-        cfg = {}
-    rate = cfg.get("loop", {}).get("rate_hz")
-    period = 1.0 / float(rate) if isinstance(rate, (int, float)) and rate > 0 else None
+    rate = None if cfg is None else cfg.rate_hz
+    period = 1.0 / rate if rate else None
     if timebase == "auto":
-        timebase = "cycles" if cfg.get("sim", {}).get("embedded") is True else "clock"
+        timebase = "cycles" if cfg is not None and cfg.embedded else "clock"
     return timebase, period
 
 
@@ -267,7 +261,8 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     if "wrench" in recs[0]:
         # A feed-forward wrench joins the spring: M dV/dt = K(X0-X) + B(V0-V) + W + F_ext.
         force = force + np.array([r["wrench"] for r in recs], dtype=float)
-    timebase, period = _timebase(log.metadata.get("config", {}).get("toml"), timebase)
+    cfg = config_of_metadata(log.metadata, str(log.path)) if "config" in log.metadata else None
+    timebase, period = _timebase(cfg, timebase)
     t_mono = np.array([r["t_mono_ns"] for r in recs], dtype=float)
     dt = float(np.median(np.diff(t_mono))) / 1e9 if len(t_mono) > 1 else 0.0
     if timebase == "cycles":
@@ -299,10 +294,10 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     est = identify_arrays(x[sel], v, x0, v0, force[sel], dt, hold=(source == "perturbation"),
                           cutoff_hz=cutoff_hz, max_lag=max_lag, segments=segments)
     Kc, Bc = take("K"), take("B")
-    if "M" in recs[0] and all(int(recs[i].get("law", 0)) == LAW_INERTIA for i in sel):
+    if "M" in recs[0] and all(int(recs[i].get("law", 0)) == Law.INERTIA for i in sel):
         Mc, m_source = take("M").mean(axis=0), "recorded M (inertia-shaping law: commanded apparent inertia)"
     else:
-        Mc, m_source = _arm_inertia(log.metadata.get("config", {}).get("toml"), take("q"), arm_model)
+        Mc, m_source = _arm_inertia(None if cfg is None else cfg.toml, take("q"), arm_model)
     names = AXIS_NAMES.get(m, tuple(str(i) for i in range(m)))
     axes = []
     for i in range(m):

@@ -15,14 +15,14 @@ import io
 import json
 import struct
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterable, Iterator, NamedTuple
 
 from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from hil.errors import LogError
-from logs.schema import TOPIC_CAN, TOPIC_CYCLE, frames_of
+from logs.schema import CONFIG_RECORD_FORMAT, TOPIC_CAN, TOPIC_CONFIG, TOPIC_CYCLE, frames_of
 
 try:
     from zstandard import ZstdError
@@ -202,11 +202,79 @@ def read_metadata(path: str | Path) -> dict[str, dict]:
     return LogFile(path).read_metadata()
 
 
-def config_text(path: str | Path) -> str:
-    meta = read_metadata(path)
+class RecordedConfig(NamedTuple):
+    """A config a log recorded: its TOML (what hil.config.parse_config reads back) and the facts
+    its readers need without the parser. ``effective``: the TOML is the config the loop ran
+    (hil.config.Config.to_toml); False for a log recorded before that, whose TOML is the config
+    file's original text (the same config unless the service changed it in memory, which the
+    controller's replay never depended on: the demo's sim settings)."""
+
+    toml: str
+    robot: str | None
+    rate_hz: float | None
+    embedded: bool
+    from_cycle: int = 0
+    effective: bool = True
+
+
+def _config_of_text(text: str) -> RecordedConfig:
+    """The facts of a log recorded before the effective config: read from its original TOML
+    text, the one place in ``logs`` that reads a config's TOML."""
+    import tomllib
+
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        raw = {}
+    section = lambda name: raw.get(name) if isinstance(raw.get(name), dict) else {}  # noqa: E731
+    name = section("robot").get("name")
+    rate = section("loop").get("rate_hz")
+    return RecordedConfig(text, name if isinstance(name, str) else None,
+                          float(rate) if isinstance(rate, (int, float)) and not isinstance(rate, bool)
+                          and rate > 0 else None,
+                          section("sim").get("embedded") is True, 0, False)
+
+
+def _config_of_record(rec: dict, where: str) -> RecordedConfig:
+    """A config record (logs.schema.CONFIG_SCHEMA): a /hil/config message's JSON, or the "config"
+    metadata, whose values are JSON text (logs.writer.config_metadata)."""
+    try:
+        if rec.get("format") is None:
+            return _config_of_text(rec["toml"])
+        if rec["format"] != CONFIG_RECORD_FORMAT:
+            raise LogError(f"{where}: config record format {rec['format']!r}; this version reads "
+                           f"{CONFIG_RECORD_FORMAT!r} (and the original TOML of older logs)")
+        value = lambda key: rec[key] if not isinstance(rec[key], str) else json.loads(rec[key])  # noqa: E731
+        robot, rate, embedded, from_cycle = rec["robot"], value("rate_hz"), value("embedded"), value("from_cycle")
+        if not (isinstance(robot, str) and isinstance(rate, (int, float)) and isinstance(embedded, bool)
+                and isinstance(from_cycle, int)):
+            raise ValueError("a field of the wrong type")
+        return RecordedConfig(rec["toml"], robot, float(rate), embedded, from_cycle, True)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise LogError(f"{where}: the recorded config is malformed ({type(exc).__name__}: {exc})") from None
+
+
+def config_of_metadata(meta: dict[str, dict], where: str = "log") -> RecordedConfig:
+    """The config in force at a file's first cycle, from its metadata (``LogFile.metadata``)."""
     if "config" not in meta or "toml" not in meta["config"]:
-        raise LogError(f"{path}: no 'config' metadata (expected a run log written by hil)")
-    return meta["config"]["toml"]
+        raise LogError(f"{where}: no 'config' metadata (expected a run log written by hil)")
+    return _config_of_record(meta["config"], where)
+
+
+def recorded_config(path: str | Path) -> RecordedConfig:
+    """The config in force at the file's first cycle (its "config" metadata)."""
+    return config_of_metadata(read_metadata(path), str(path))
+
+
+def config_changes(path: str | Path) -> list[RecordedConfig]:
+    """The configs a reload put in force during the file (/hil/config), in order."""
+    return [_config_of_record(json.loads(msg.data), f"{path} ({TOPIC_CONFIG})")
+            for _ch, msg in LogFile(path).messages(topics=[TOPIC_CONFIG])]
+
+
+def config_text(path: str | Path) -> str:
+    """The TOML of the config in force at the file's first cycle."""
+    return recorded_config(path).toml
 
 
 def iter_messages(path: str | Path, topic: str) -> Iterator[tuple[int, dict]]:
@@ -231,4 +299,20 @@ def iter_cycles(path: str | Path, progress: Callable[[int], None] | None = None)
     for _ch, msg in log.messages(topics=[TOPIC_CYCLE], progress=progress):
         seen = True
         yield json.loads(msg.data)
+    require_cycles(log, seen)
+
+
+def iter_cycles_and_configs(path: str | Path, progress: Callable[[int], None] | None = None
+                            ) -> Iterator[dict | RecordedConfig]:
+    """Every /hil/cycle record (a dict) and every config a reload put in force (a
+    :class:`RecordedConfig`, before the first cycle it applies to), in file order; LogError if
+    the file has no /hil/cycle channel."""
+    log = LogFile(path)
+    seen = False
+    for ch, msg in log.messages(topics=[TOPIC_CYCLE, TOPIC_CONFIG], progress=progress):
+        if ch.topic == TOPIC_CYCLE:
+            seen = True
+            yield json.loads(msg.data)
+        else:
+            yield _config_of_record(json.loads(msg.data), f"{path} ({TOPIC_CONFIG})")
     require_cycles(log, seen)

@@ -49,6 +49,7 @@ from logs.schema import (
     CYCLE_HEADER,
     CYCLE_FRAMES_HEADER,
     KIND_CYCLE,
+    KIND_CONFIG,
     KIND_CYCLE_FRAMES,
     KIND_EVENT,
     KIND_FRAMES,
@@ -166,7 +167,7 @@ class Recorder:
                  rotate_mib: float | None = None, rotate_s: float | None = None,
                  flush_s: float | None = FLUSH_S, ring_bytes: int = RING_BYTES):
         """path: the .mcap file (with rotation, files ``<stem>-0001.mcap``... beside it).
-        meta: the run's metadata (``n_joints``, ``task_dim``, ``config_toml``, ``run``).
+        meta: the run's metadata (``n_joints``, ``task_dim``, ``config`` (hil.config.Config.as_record), ``run``).
         rotate_mib / rotate_s: start a new file every N MiB / N s of recorded time (None: off).
         flush_s: the writer closes a chunk at least this often [s] (None: only when full).
         ring_bytes: capacity of the hand-off ring; max_backlog_bytes: of the local backlog
@@ -423,6 +424,11 @@ class Recorder:
         next call (``/hil/perturbation``, see logs.schema.PERTURBATION_SCHEMA)."""
         rec = {"t_ns": int(t_ns), "cycle": cycle, "force": [float(f) for f in force], "source": source}
         self._put(KIND_PERTURBATION, json.dumps(rec).encode())
+
+    def config(self, t_ns: int, record: dict) -> None:
+        """The config in force from ``record["from_cycle"]`` on (hil.config.Config.as_record), after
+        a reload: /hil/config, and the "config" metadata of the files that follow."""
+        self._put(KIND_CONFIG, json.dumps({**record, "t_ns": t_ns}).encode())
 
     def _stats_payload(self) -> bytes:
         body = json.dumps({"t_ns": time.time_ns(), "handed": self._pos.handed, "dropped": self.dropped}).encode()

@@ -21,12 +21,15 @@ TOPIC_CAN = "/hil/can"
 TOPIC_SETPOINT = "/hil/setpoint"
 TOPIC_LOG = "/hil/log"
 TOPIC_PERTURBATION = "/hil/perturbation"
+TOPIC_CONFIG = "/hil/config"
 
 # Record kinds on the loop → writer pipe: u8 kind, u32 length, payload.
 KIND_META, KIND_CYCLE, KIND_FRAMES, KIND_SETPOINT, KIND_EVENT = 1, 2, 3, 4, 5
 # JSON payloads: the recorder's own counts (handed, dropped), sent when drops happen and at
 # close; a known external force applied to the end-point (PERTURBATION_SCHEMA below).
 KIND_STATS, KIND_PERTURBATION = 6, 7
+# JSON payload: the config in force from a cycle on (a reload), CONFIG_SCHEMA below.
+KIND_CONFIG = 9
 RECORD_HEADER = struct.Struct("<BI")
 # In the shared-memory ring (below) only: a single byte KIND_WRAP at the write position means
 # "the next record starts at the beginning of the ring" (records never straddle its end).
@@ -384,6 +387,26 @@ PERTURBATION_SCHEMA = {
         "source": {"type": "string", "description": "who applied it, e.g. 'sim'"},
     },
     "required": ["t_ns", "force"],
+}
+
+# The effective config: the "config" metadata of each file holds the one in force at the file's
+# first cycle, and a reload adds a /hil/config message (from its next cycle on). Its TOML is
+# hil.config.Config.to_toml(); the facts beside it are what readers need without the parser.
+# A log recorded before this carries only {"toml": the original text of the config file}.
+CONFIG_RECORD_FORMAT = "effective-toml"
+CONFIG_SCHEMA = {
+    "title": "hil.Config",
+    "type": "object",
+    "properties": {
+        "format": {"const": CONFIG_RECORD_FORMAT},
+        "toml": {"type": "string", "description": "the effective config, as TOML hil.config parses"},
+        "robot": {"type": "string", "description": "[robot] name"},
+        "rate_hz": {"type": "number", "description": "[loop] rate_hz"},
+        "embedded": {"type": "boolean", "description": "[sim] embedded: the lockstep sim ran in the process"},
+        "from_cycle": {"type": "integer", "description": "the first cycle this config applies to"},
+        "t_ns": {"type": "integer", "description": "wall-clock time it was applied [ns]"},
+    },
+    "required": ["format", "toml", "robot", "rate_hz", "embedded", "from_cycle"],
 }
 
 # Metadata names (MCAP metadata records) beside "config" and "run".

@@ -180,9 +180,9 @@ def run_meta(spec: SyntheticSpec) -> dict:
     --to-zenoh read a synthetic run as they read a real one. That is why this function, alone in
     ``logs``, imports from ``hil``: inside the function, for this fixture of the tests and of
     ``logs.bench``, never on the recording or reading path."""
-    from hil.config import embedded_default_text
+    from hil.config import embedded_default
 
-    return {"n_joints": spec.n_joints, "task_dim": len(spec.x0), "config_toml": embedded_default_text(),
+    return {"n_joints": spec.n_joints, "task_dim": len(spec.x0), "config": embedded_default().as_record(),
             "run": {"synthetic": "logs.synthetic", "K": spec.K, "B": spec.B, "M": spec.M,
                     "started_unix_ns": time.time_ns()}}
 

@@ -41,6 +41,7 @@ from mcap.writer import CompressionType, Writer
 
 from logs.schema import (
     CAN_FRAMES_SCHEMA,
+    CONFIG_SCHEMA,
     CYCLE_HEADER,
     EVENT_BAD_RECORD,
     EVENT_RECORDS_DROPPED,
@@ -48,6 +49,7 @@ from logs.schema import (
     FRAME_FD,
     FRAME_REJECTED,
     FRAME_TX,
+    KIND_CONFIG,
     KIND_CYCLE,
     KIND_CYCLE_FRAMES,
     KIND_EVENT,
@@ -69,6 +71,7 @@ from logs.schema import (
     RING_W_WRITE,
     SETPOINT_SCHEMA,
     TOPIC_CAN,
+    TOPIC_CONFIG,
     TOPIC_CYCLE,
     TOPIC_LOG,
     TOPIC_PERTURBATION,
@@ -137,6 +140,12 @@ class Policy:
         return self.rotate_bytes is not None or self.rotate_ns is not None
 
 
+def config_metadata(record: dict) -> dict[str, str]:
+    """A config record (logs.schema.CONFIG_SCHEMA) as MCAP metadata, whose values are strings:
+    numbers and booleans as JSON writes them (logs.reader.recorded_config reads them back)."""
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in record.items() if k != "t_ns"}
+
+
 class Segment:
     """One MCAP file of the run: its writer, channels and counts."""
 
@@ -163,7 +172,7 @@ class Segment:
         self._channel(TOPIC_SETPOINT, SETPOINT_SCHEMA)
         self._channel(TOPIC_LOG, FOXGLOVE_LOG_SCHEMA)
         self._channel(TOPIC_PERTURBATION, PERTURBATION_SCHEMA)
-        self.w.add_metadata("config", {"toml": meta["config_toml"]})
+        self.w.add_metadata("config", config_metadata(meta["config"]))
         self.w.add_metadata("run", {k: str(v) for k, v in meta["run"].items()})
         if segment is not None:
             self.w.add_metadata(META_SEGMENT, {k: str(v) for k, v in segment.items()})
@@ -341,6 +350,16 @@ class McapSink:
         self._add(TOPIC_PERTURBATION, int(rec["t_ns"]), rec)
         self._count("perturbations")
 
+    def on_config(self, payload: bytes) -> None:
+        rec = json.loads(payload)
+        for key in CONFIG_SCHEMA["required"]:
+            if key not in rec:
+                raise ValueError(f"config record without {key!r}")
+        if TOPIC_CONFIG not in self.seg.ch:  # (a run without a reload has no /hil/config channel)
+            self.seg._channel(TOPIC_CONFIG, CONFIG_SCHEMA)
+        self._add(TOPIC_CONFIG, int(rec["t_ns"]), rec, sequence=int(rec["from_cycle"]))
+        self.meta["config"] = {k: v for k, v in rec.items() if k != "t_ns"}  # for the files that follow
+
     def on_stats(self, payload: bytes) -> None:
         stats = json.loads(payload)
         before = 0 if self.recorder_stats is None else int(self.recorder_stats.get("dropped", 0))
@@ -372,7 +391,7 @@ class McapSink:
 
     _handlers = {KIND_META: on_meta, KIND_CYCLE: on_cycle, KIND_FRAMES: on_frames, KIND_CYCLE_FRAMES: on_cycle_frames,
                  KIND_SETPOINT: on_setpoint, KIND_EVENT: on_event,
-                 KIND_PERTURBATION: on_perturbation, KIND_STATS: on_stats}
+                 KIND_PERTURBATION: on_perturbation, KIND_STATS: on_stats, KIND_CONFIG: on_config}
 
     def finish(self) -> None:
         extra = {}
