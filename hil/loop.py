@@ -748,10 +748,11 @@ class ControlLoop(OperatorMixin):
         self.controller.apply_live_config(cfg)
         if self.setpoints is not None:
             self.setpoints.cfg = cfg  # setpoints are validated against the new limits
-        self.smoother.cfg = cfg.controller
-        t = self.smoother.target
-        self.smoother.target = t._replace(K=np.array(cfg.controller.stiffness_n_m, dtype=float),
-                                          B=np.array(cfg.controller.damping_n_s_m, dtype=float))
+        if self.smoother is not None:  # (made at start-up, from self.cfg)
+            self.smoother.cfg = cfg.controller
+            t = self.smoother.target
+            self.smoother.target = t._replace(K=np.array(cfg.controller.stiffness_n_m, dtype=float),
+                                              B=np.array(cfg.controller.damping_n_s_m, dtype=float))
         self._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
         self.max_gap_ns = int(round(cfg.safety.max_cycle_gap_ms * 1e6))
         self.cfg = cfg

@@ -120,3 +120,76 @@ def test_check_refuses_a_socketcan_config_above_the_bus_load_limit():
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(root / "arm7-fd.toml"),
                         "--check"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip().endswith(": OK"), r.stderr
+
+
+# --- the effective config as TOML, and the vocabularies ----------------------------------------
+def _same(a, b) -> bool:
+    import dataclasses
+
+    return dataclasses.replace(a, source="") == dataclasses.replace(b, source="")
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_to_toml_parses_back_to_the_same_config(path):
+    cfg = load_config(path)
+    assert _same(parse_config(cfg.to_toml()), cfg)
+
+
+def test_to_toml_writes_the_values_a_replace_made_not_the_original_text():
+    import dataclasses
+
+    from control.laws import Law
+    from control.urdf import panda_urdf_path
+    from hil.config import RobotKind
+    from hil.safety import StopCategory
+
+    base = embedded_default()
+    cfg = dataclasses.replace(
+        base,
+        sim=dataclasses.replace(base.sim, wall_x_m=None, pulses=((0.5, 0.1, 8.0, 0.0, 0.0),)),
+        controller=dataclasses.replace(base.controller, law=Law.INERTIA),
+        safety=dataclasses.replace(base.safety, reactions=(("stale_state", StopCategory.HOLD),)
+                                   + base.safety.reactions[1:]),
+        record=dataclasses.replace(base.record, dir='runs/"quoted" \\ back\tslash é \x7f'),
+    )
+    again = parse_config(cfg.to_toml())
+    assert _same(again, cfg)
+    assert again.sim.wall_x_m is None and again.controller.law is Law.INERTIA
+    assert dict(again.safety.reactions)["stale_state"] is StopCategory.HOLD
+    # degrees that are no round number still give back the very radians
+    text = _with("q_init_deg = [10.0, 80.0]", "q_init_deg = [12.3456789012345, 79.99999999999]")
+    cfg = parse_config(text)
+    assert _same(parse_config(cfg.to_toml()), cfg)
+    urdf = parse_config(load_config(SHIPPED[[p.name for p in SHIPPED].index("panda-embedded.toml")]).to_toml()
+                        .replace('model = "panda"', f'model = "urdf"\nurdf = "{panda_urdf_path()}"\n'
+                                 'tip_frame = "panda_hand_tcp"'))
+    assert urdf.robot.model is RobotKind.URDF and _same(parse_config(urdf.to_toml()), urdf)
+
+
+def test_the_vocabularies_are_enums_that_compare_as_the_files_words():
+    from control.laws import Law
+    from control.model import TaskSpace
+    from hil.config import BusInterface, RobotKind
+
+    cfg = embedded_default()
+    assert cfg.robot.model is RobotKind.PLANAR and cfg.robot.task_space is TaskSpace.XY
+    assert cfg.bus.interface is BusInterface.INPROC and cfg.bus.interface == "inproc"
+    assert cfg.controller.law is Law.STIFFNESS and cfg.controller.law == 0
+    assert Law.labels() == ("stiffness", "inertia") and Law.of("inertia") is Law.INERTIA
+    with pytest.raises(ValueError, match=r"'admittance': allowed are \['stiffness', 'inertia'\]"):
+        Law.of("admittance")
+    with pytest.raises(ConfigError, match=r"\[controller\] law = 'admittance': allowed values are "
+                                          r"\['stiffness', 'inertia'\]"):
+        parse_config(_with('law = "stiffness"', 'law = "admittance"'))
+    with pytest.raises(ConfigError, match=r"\[robot\] task_space = 'xyz': allowed values are "
+                                          r"\['xy', 'xyphi', 'spatial'\]"):
+        parse_config(_with('name = "demo-arm"', 'name = "demo-arm"\ntask_space = "xyz"'))
+
+
+def test_an_unknown_key_is_named_with_every_allowed_key_of_its_section():
+    with pytest.raises(ConfigError) as e:
+        parse_config(_with("torque_nm = [60.0, 30.0]", "torque_nm = [60.0, 30.0]\ntorque_max = 1"))
+    message = str(e.value)
+    assert message.startswith("[limits] unknown key(s) ['torque_max']")
+    for key in ("torque_nm", "stiffness_max_n_m", "workspace_min_m", "workspace_max_m", "max_x0_step_m"):
+        assert repr(key) in message

@@ -12,8 +12,9 @@ import pytest
 
 from hil.client import HilClient
 from hil.config import embedded_default_text
+from hil.replay import verify
 from hil.zenoh_io import free_tcp_port
-from logs.reader import iter_cycles
+from logs.reader import config_changes, iter_cycles
 
 
 class FakeSystemd:
@@ -65,7 +66,8 @@ def test_ready_watchdog_reload_and_controlled_stop(daemon):
         assert client.command("status")["ok"]
         # A valid reload: new stiffness and torque limits.
         cfg.write_text(cfg.read_text().replace("stiffness_n_m = [[300.0, 0.0], [0.0, 300.0]]",
-                                               "stiffness_n_m = [[500.0, 0.0], [0.0, 500.0]]"))
+                                               "stiffness_n_m = [[500.0, 0.0], [0.0, 500.0]]").replace(
+                                               "torque_nm = [60.0, 30.0]", "torque_nm = [40.0, 20.0]"))
         proc.send_signal(signal.SIGHUP)
         systemd.wait_for("RELOADING=1", 3.0)
         systemd.wait_for("READY=1", 3.0)
@@ -93,6 +95,10 @@ def test_ready_watchdog_reload_and_controlled_stop(daemon):
     assert len(logs) == 1
     cycles = [r["cycle"] for r in iter_cycles(logs[0])]  # a finished, indexed file
     assert cycles == list(range(len(cycles))) and len(cycles) > cycles_before
+    # The reload is recorded with its cycle (the refused one is not), and replay follows it.
+    (change,) = config_changes(logs[0])
+    assert 0 < change.from_cycle < cycles_before and "torque_nm = [40.0, 20.0]" in change.toml
+    assert verify(logs[0])["bit_exact"]
 
 
 def test_check_mode_exit_codes(tmp_path):
