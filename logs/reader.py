@@ -272,11 +272,6 @@ def config_changes(path: str | Path) -> list[RecordedConfig]:
             for _ch, msg in LogFile(path).messages(topics=[TOPIC_CONFIG])]
 
 
-def config_text(path: str | Path) -> str:
-    """The TOML of the config in force at the file's first cycle."""
-    return recorded_config(path).toml
-
-
 def iter_messages(path: str | Path, topic: str) -> Iterator[tuple[int, dict]]:
     """(log_time ns, decoded JSON) for each message on ``topic``, in file (= recording) order."""
     log = LogFile(path)
