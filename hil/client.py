@@ -27,9 +27,9 @@ def zenoh_message(exc: Exception) -> str:
 
 
 def check_connect(endpoint: str) -> str:
-    """An endpoint to connect to, checked as the config's are (:func:`hil.config.endpoint_problem`:
+    """An endpoint to connect to, checked as the config's are (:func:`hil.config_fields.endpoint_problem`:
     PROTO/HOST:PORT, never a multicast address)."""
-    from hil.config import endpoint_problem
+    from hil.config_fields import endpoint_problem
 
     problem = endpoint_problem(endpoint)
     if problem:

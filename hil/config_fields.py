@@ -19,7 +19,6 @@ from typing import Any, TypeVar
 import numpy as np
 
 from hil.errors import ConfigError
-from hil.setpoint import psd_problem
 
 REQUIRED: Any = object()  # the default of a key that must be given
 E = TypeVar("E", bound=enum.Enum)
@@ -147,6 +146,10 @@ class Section:
         value = self.value(key, default)
         if not isinstance(value, list) or len(value) != n:
             raise self.fail(key, value, f"must be a {n}x{n} list of lists")
+        # (imported here: hil.setpoint loads control, and with it Pinocchio; endpoint_problem's
+        # users, the CLI's --connect among them, import this module without parsing a config)
+        from hil.setpoint import psd_problem
+
         rows = tuple(self.check_vec(f"{key}[{i}]", row, n) for i, row in enumerate(value))
         problem, _ = psd_problem(np.array(rows))
         if problem:
