@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import math
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -24,7 +23,7 @@ import numpy as np
 
 from control.laws import Law
 from control.model import TaskSpace
-from hil.config_fields import REQUIRED, Section, endpoint_problem, path_kind, word
+from hil.config_fields import REQUIRED, Section, degrees_back, endpoint_problem, path_kind, toml_value
 from hil.errors import ConfigError, SetpointError
 from hil.safety import StopCategory
 from hil.setpoint import parse_setpoint
@@ -443,41 +442,6 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
 
 
 # --- back to TOML ------------------------------------------------------------------------------
-def _degrees(rad: float) -> float:
-    """A float d in degrees that the reader's np.deg2rad turns back into exactly ``rad``. Every
-    radian value of a parsed config came from such a d; math.degrees lands within an ulp or two."""
-    d = math.degrees(rad)
-    for _ in range(8):
-        if float(np.deg2rad(d)) == rad:
-            return d
-        d = math.nextafter(d, math.inf if float(np.deg2rad(d)) < rad else -math.inf)
-    raise ConfigError(f"{rad!r} rad has no degree value that reads back to it exactly")
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, enum.Enum):
-        return _toml_value(word(v))
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)  # the shortest text that reads back to the same float; TOML's syntax
-    if isinstance(v, str):
-        out = []
-        for ch in v:
-            if ch in '"\\':
-                out.append("\\" + ch)
-            elif ord(ch) < 0x20 or ord(ch) == 0x7F:
-                out.append(f"\\u{ord(ch):04x}")
-            else:
-                out.append(ch)
-        return '"' + "".join(out) + '"'
-    if isinstance(v, (tuple, list)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"no TOML form for {type(v).__name__}")
-
-
 def _config_tables(cfg: Config) -> dict[str, dict]:
     r, sf = cfg.robot, cfg.safety
     robot: dict = {"name": r.name, "model": r.model}
@@ -485,12 +449,12 @@ def _config_tables(cfg: Config) -> dict[str, dict]:
         robot |= {"links_m": r.links_m, "masses_kg": r.masses_kg}
     if r.model == RobotKind.URDF:
         robot |= {"urdf": r.urdf, "tip_frame": r.tip_frame}
-    robot |= {"gravity_m_s2": r.gravity_m_s2, "q_init_deg": tuple(map(_degrees, r.q_init_rad)),
+    robot |= {"gravity_m_s2": r.gravity_m_s2, "q_init_deg": tuple(map(degrees_back, r.q_init_rad)),
               "task_space": r.task_space}
     safety = {f.name: getattr(sf, f.name) for f in dataclasses.fields(sf)
               if f.name not in ("joint_min_rad", "joint_max_rad", "reactions")}
-    safety |= {"joint_min_deg": tuple(map(_degrees, sf.joint_min_rad)),
-               "joint_max_deg": tuple(map(_degrees, sf.joint_max_rad))}
+    safety |= {"joint_min_deg": tuple(map(degrees_back, sf.joint_min_rad)),
+               "joint_max_deg": tuple(map(degrees_back, sf.joint_max_rad))}
     tables = {"robot": robot}
     for name in SECTIONS[1:]:
         if name == "safety":
@@ -506,7 +470,7 @@ def _to_toml(cfg: Config) -> str:
     lines = ["# The effective config of this run (hil.config.Config.to_toml)."]
     for name, table in _config_tables(cfg).items():
         lines += ["", f"[{name}]"]
-        lines += [f"{key} = {_toml_value(v)}" for key, v in table.items() if v is not None]
+        lines += [f"{key} = {toml_value(v)}" for key, v in table.items() if v is not None]
     return "\n".join(lines) + "\n"
 
 

@@ -228,3 +228,40 @@ def word(v: enum.Enum) -> str:
     """How the config file writes an enum member (what :meth:`Section.choice` reads): its value,
     or an int enum's lower-case name (``Law.INERTIA`` → "inertia")."""
     return v.name.lower() if isinstance(v, int) else v.value
+
+
+# --- back to TOML (hil.config.Config.to_toml) --------------------------------------------------
+def degrees_back(rad: float) -> float:
+    """A float d in degrees that the reader's np.deg2rad turns back into exactly ``rad``. Every
+    radian value of a parsed config came from such a d; math.degrees lands within an ulp or two."""
+    d = math.degrees(rad)
+    for _ in range(8):
+        if float(np.deg2rad(d)) == rad:
+            return d
+        d = math.nextafter(d, math.inf if float(np.deg2rad(d)) < rad else -math.inf)
+    raise ConfigError(f"{rad!r} rad has no degree value that reads back to it exactly")
+
+
+def toml_value(v) -> str:
+    """``v`` (a number, bool, string, enum, or a list of them) as TOML that reads back to it."""
+    if isinstance(v, enum.Enum):
+        return toml_value(word(v))
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)  # the shortest text that reads back to the same float; TOML's syntax
+    if isinstance(v, str):
+        out = []
+        for ch in v:
+            if ch in '"\\':
+                out.append("\\" + ch)
+            elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+                out.append(f"\\u{ord(ch):04x}")
+            else:
+                out.append(ch)
+        return '"' + "".join(out) + '"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML form for {type(v).__name__}")

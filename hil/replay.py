@@ -4,7 +4,9 @@
   the safety stage are the same code the loop ran (:class:`hil.controller.Controller`), fed with
   the recorded joint state, F/T sample and active setpoint of each cycle; the stateful safety
   stage is re-run in order over the recorded health bits and commands. For the same code and
-  config the torques are bit-exact: JSON keeps every float64 exactly.
+  config the torques are bit-exact: JSON keeps every float64 exactly. The config is the one the
+  log recorded (:func:`logs.reader.recorded_config`), and a reload's (``/hil/config``) is put in
+  force at the cycle the loop put it in force.
 - ``--to-zenoh``: /hil/cycle state to ``hil/<robot>/state`` (the loop's telemetry fields, every
   ``state_every``-th cycle, marked ``"replayed": true``) and the received setpoints, as they were
   received, to ``hil/<robot>/setpoint``, at the recorded pace (:class:`logs.player.Clock`). The
