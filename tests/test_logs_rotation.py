@@ -53,3 +53,36 @@ def test_rotation_options_are_checked(tmp_path):
 
     with pytest.raises(LogError, match="rotate_s = 0"):
         Recorder(tmp_path / "x.mcap", run_meta(SyntheticSpec()), rotate_s=0)
+
+
+def test_a_file_after_a_reload_records_the_config_then_in_force(tmp_path):
+    """A reload's config (/hil/config, from its cycle on) is the "config" metadata of the files
+    that follow, so a later file read alone still names the config its cycles ran."""
+    import dataclasses
+
+    from hil.config import embedded_default, parse_config
+    from logs.reader import config_changes, recorded_config
+    from logs.recorder import Recorder
+    from logs.synthetic import feed, run_meta
+
+    spec = SyntheticSpec(duration_s=1.0)
+    base = embedded_default()
+    new = dataclasses.replace(base, limits=dataclasses.replace(base.limits, torque_nm=(40.0, 20.0)))
+    rec = Recorder(tmp_path / "run.mcap", run_meta(spec), rotate_s=0.5)
+
+    def before_cycle(k, t_wall_ns):
+        if k == 300:
+            rec.config(t_wall_ns, new.as_record(from_cycle=300))
+
+    try:
+        feed(rec, spec, before_cycle=before_cycle)
+    finally:
+        counts = rec.close()
+    first, second = [tmp_path / p.rsplit("/", 1)[1] for p in counts["files"]]
+    assert recorded_config(first).from_cycle == 0
+    assert parse_config(recorded_config(first).toml).limits == base.limits
+    (change,) = config_changes(first)
+    assert change.from_cycle == 300 and parse_config(change.toml).limits == new.limits
+    later = recorded_config(second)
+    assert later.from_cycle == 300 and later.effective and parse_config(later.toml).limits == new.limits
+    assert config_changes(second) == []
