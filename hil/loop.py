@@ -26,11 +26,11 @@ from __future__ import annotations
 
 import array
 import copy
+import dataclasses
 import math
 import struct
 import sys
 import time
-import dataclasses
 from dataclasses import dataclass
 
 import can
