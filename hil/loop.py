@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import array
 import copy
+import dataclasses
 import math
 import struct
 import sys
@@ -35,7 +36,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from control.laws import Setpoint
+from control.laws import Law, Setpoint
 from drivers.bus_health import BusHealth, BusState
 from drivers.codec import generate
 from drivers.cycle_frames import CycleCodec, TxCounters
@@ -46,12 +47,12 @@ from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol,
 from drivers.replies import check_protocol_versions
 from drivers.sender import SafeSender
 from hil import rt
-from hil.config import Config
-from hil.controller import LAWS, Controller
-from hil.errors import LogError, StartupError
+from hil.config import LIVE_SECTIONS, SECTIONS, Config
+from hil.controller import Controller
+from hil.errors import ConfigError, LogError, StartupError
 from hil.operator import SOURCE_SAFETY, EventKind, Level, NullOperatorIO, Operator, OperatorIO, state_message
 from hil.safety import Health
-from hil.setpoint import Smoother
+from hil.smoother import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
     CYCLE_FRAMES_HEADER,
@@ -545,7 +546,7 @@ class ControlLoop:
         q, dq, f_int = self.q, self.dq, self.f_int
         for i in range(rounds):
             sp = smoother.step(self.dt_s)
-            law = tuple(LAWS.values())[i % len(LAWS)]
+            law = tuple(Law)[i % len(Law)]
             wrench, posture = smoother.wrench, smoother.posture_args(q)
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
@@ -600,7 +601,7 @@ class ControlLoop:
         health_bits = all(r.joint_fresh) + 2 * r.ft_fresh + 4 * drive_fault + 8 * bus_error + 16 * slip
         health = _HEALTHS[health_bits]
         sp = self.smoother.step(self.dt_s)
-        law = LAWS[self.smoother.law]
+        law = self.smoother.law
         t_setpoints = time.monotonic_ns() if timed else 0
         wrench = self.smoother.wrench
         posture = self.smoother.posture_args(self.q)
@@ -726,6 +727,36 @@ class ControlLoop:
             sys.setswitchinterval(self._old_switch)
             rt.restore()
             self._prepared = False
+
+    def apply_live_config(self, new: Config) -> Config:
+        """Take a reloaded config's [controller], [limits] and [safety] from the next cycle on,
+        recorded with that cycle (/hil/config, so replay applies it there too); returns the
+        config now running. Anything else that differs cannot change live: ConfigError naming
+        each such key, and the running config stays. Call it between cycles (a run's hook)."""
+        old = self.cfg
+        fixed = [f"[{name}] {key}" for name in SECTIONS if name not in LIVE_SECTIONS
+                 for key, value in dataclasses.asdict(getattr(new, name)).items()
+                 if value != dataclasses.asdict(getattr(old, name))[key]]
+        if fixed:
+            raise ConfigError(f"{', '.join(fixed)} cannot change while running (only "
+                              f"{', '.join(f'[{s}]' for s in LIVE_SECTIONS)} can); restart to change "
+                              f"{'it' if len(fixed) == 1 else 'them'}")
+        cfg = dataclasses.replace(old, controller=new.controller, limits=new.limits, safety=new.safety,
+                                  source=new.source)
+        self.controller.apply_live_config(cfg)
+        self.operator.cfg = cfg
+        self.operator.io.apply_config(cfg)  # setpoints are validated against the new limits
+        if self.smoother is not None:  # (made at start-up, from self.cfg)
+            self.smoother.cfg = cfg.controller
+            t = self.smoother.target
+            self.smoother.target = t._replace(K=np.array(cfg.controller.stiffness_n_m, dtype=float),
+                                              B=np.array(cfg.controller.damping_n_s_m, dtype=float))
+        self.operator._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
+        self.max_gap_ns = int(round(cfg.safety.max_cycle_gap_ms * 1e6))
+        self.cfg = cfg
+        if self.recorder is not None:
+            self.recorder.config(time.time_ns(), cfg.as_record(from_cycle=self.cycles))
+        return cfg
 
     def run(self, duration_s: float | None = None, stop=None, hook=None, hook_every: int = 50) -> LoopSummary:
         """Run cycles for ``duration_s`` (or until ``stop`` is set, or ``hook(self)`` returns

@@ -168,6 +168,9 @@ class OperatorIO(Protocol):
     def publish_event(self, event: Event) -> None:
         """An event, as it is kept."""
 
+    def apply_config(self, cfg) -> None:
+        """A live reload's config: setpoints are validated against its limits from now on."""
+
 
 class NullOperatorIO:
     """No network: nothing to poll, nowhere to publish (tests, and a loop without Zenoh)."""
@@ -190,6 +193,9 @@ class NullOperatorIO:
         pass
 
     def publish_event(self, event: Event) -> None:
+        pass
+
+    def apply_config(self, cfg) -> None:
         pass
 
 
@@ -400,7 +406,7 @@ class Operator:
             **self.input_counts(),
             "x": list(loop.last_x),
             "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
-                                                 "M": sp.M.tolist(), "law": self.smoother.law},
+                                                 "M": sp.M.tolist(), "law": self.smoother.law.label},
         }
 
     def handle_commands(self) -> None:

@@ -144,6 +144,9 @@ class ZenohLink:
     def publish_event(self, event: Event) -> None:
         self._events.put(event.to_json())
 
+    def apply_config(self, cfg) -> None:
+        self.cfg = cfg
+
     def poll(self, limit: int = SETPOINT_RING, max_bytes: int | None = None,
              first_may_exceed: bool = True) -> list[SetpointMessage]:
         """The newest setpoints waiting, validated: at most ``limit`` of them, together at most
