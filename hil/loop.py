@@ -24,13 +24,11 @@ frames joined): the same bytes (tests/test_recorder_pack.py).
 """
 from __future__ import annotations
 
-import array
 import copy
 import math
 import struct
 import sys
 import time
-from dataclasses import dataclass
 
 import can
 import numpy as np
@@ -45,8 +43,10 @@ from hil import rt
 from hil.config import Config
 from hil.controller import LAWS, Controller
 from hil.errors import LogError, StartupError
+from hil.loop_stats import LoopStats, LoopSummary
 from hil.operator import SOURCE_SAFETY, OperatorMixin
 from hil.safety import FAULT_NAMES, Health
+from hil.schedule import next_slot
 from hil.setpoint import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
@@ -74,8 +74,6 @@ from logs.schema import (
 )
 
 STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
-STATS_WINDOW_S = 60.0  # timing percentiles cover the last minute: a daemon's memory stays flat
-STATS_TRIM_EVERY = 1024
 WARM_UP_ROUNDS = 50  # computations of a cycle run before the drives are enabled (_warm_up)
 _TWO_F8 = struct.Struct("<dd")
 
@@ -151,35 +149,6 @@ _UNSET = object()  # in _static_cache: nothing written yet (None is a value a se
 NO_STATIC = (_UNSET,) * 13
 
 
-@dataclass
-class LoopSummary:
-    cycles: int
-    duration_s: float
-    rate_hz: float
-    deadline_misses: int
-    overrun_max_us: float
-    skipped_periods: int
-    wake_late_p50_us: float
-    wake_late_p99_us: float
-    wake_late_max_us: float
-    compute_p50_us: float
-    compute_p99_us: float
-    records: int
-    dropped_records: int
-    rejected_frames: int
-    missing_frames: int
-    setpoints_accepted: int
-    setpoints_rejected: int
-    setpoints_superseded: int = 0
-    schedule_slips: int = 0  # gaps longer than [safety] max_cycle_gap_ms (each latched schedule_slip)
-    schedule_gap_max_ms: float = 0.0
-    loop_error: str | None = None  # the exception that stopped the loop (a fault), or None
-
-
-def _pct(a: array.array, p: float) -> float:
-    return float(np.percentile(np.frombuffer(a, dtype=float), p)) if len(a) else 0.0
-
-
 class ControlLoop(OperatorMixin):
     def __init__(self, cfg: Config, controller: Controller, protocol: Protocol, bus: can.BusABC,
                  recorder: Recorder | None, setpoints, embedded=None):
@@ -247,7 +216,6 @@ class ControlLoop(OperatorMixin):
         self.smoother: Smoother | None = None
         self.period_ns = cfg.loop.period_ns
         self.phase_timing = cfg.loop.phase_timing
-        self._t_end = 0
         self.dt_s = self.period_ns / 1e9
         self.spin_ns = int(cfg.loop.spin_us * 1e3)
         # Setpoints taken in the wait's spin, up to EARLY_POLL_GUARD_US before the deadline (none
@@ -266,18 +234,11 @@ class ControlLoop(OperatorMixin):
         self.events: list[dict] = []  # faults and command results, newest last (bounded)
         self.rt_report: rt.RtReport | None = None
         self._prepared = False
-        # statistics
-        self.late_us = array.array("d")
-        self.compute_us = array.array("d")
-        self.deadline_misses = 0
-        self.overrun_max_us = 0.0  # the largest overrun past a deadline
-        self.wake_late_max_us = 0.0
-        self.skipped_periods = 0  # schedule slots dropped after a late cycle
-        # Per cycle, ns: setpoints+SYNC, embedded sim, receive+decode, law, safety, encode+send
-        self.phase_ns = array.array("q")
-        self.record_ns = array.array("q")  # the recorder hand-off, after the torques are out
-        self._stats_cap = int(STATS_WINDOW_S * cfg.loop.rate_hz)
-        self.cycles = 0
+        # A gap between two cycles' torque commands longer than [safety] max_cycle_gap_ms latches
+        # schedule_slip (the drives' watchdog would cut torque): known at the wake-up after it,
+        # before that cycle's torques, or (a stall inside a cycle) once that cycle's torques are out.
+        self.stats = LoopStats(self.period_ns, cfg.loop.rate_hz, int(round(cfg.safety.max_cycle_gap_ms * 1e6)))
+        self._gap_text = ""
         self.rejected_frames = 0
         self.missing_frames = 0
         self.setpoints_accepted = 0
@@ -289,14 +250,6 @@ class ControlLoop(OperatorMixin):
         self._setpoint_bytes = cfg.zenoh.max_payload_bytes  # and their payloads' bytes
         self._refusal_windows: dict[str, list] = {}  # kind -> [cycle of the next event, counted since]
         self._refusal_window_cycles = max(1, int(round(cfg.loop.rate_hz)))  # one second
-        # A gap between two cycles' torque commands longer than this latches schedule_slip
-        # (the drives' watchdog would cut torque): known at the wake-up after it, before that
-        # cycle's torques, or (a stall inside a cycle) once that cycle's torques are out.
-        self.max_gap_ns = int(round(cfg.safety.max_cycle_gap_ms * 1e6))
-        self.gap_max_ns = 0  # the longest gap seen
-        self._gap_carried = 0  # a gap found at the end of the last cycle (see cycle)
-        self.schedule_slips = 0  # gaps longer than max_gap_ns
-        self._gap_text = ""
         self.loop_error: str | None = None  # set when an unexpected exception stopped the loop
         self._setpoints_to_log: list = []  # taken, not yet recorded (OperatorMixin._log_setpoints)
 
@@ -565,15 +518,10 @@ class ControlLoop(OperatorMixin):
     # --- the cycle -----------------------------------------------------------------------------
     def cycle(self, k: int, t_start_ns: int) -> None:
         t_wake = time.monotonic_ns()
-        gap = t_wake - self._t_end if self._t_end else 0  # since the last cycle's torques
-        if self._gap_carried > gap:  # the last cycle's own torques came that late (a stall inside it)
-            gap = self._gap_carried
-        self._gap_carried = 0
-        slip = gap > self.max_gap_ns
-        if gap > self.gap_max_ns:
-            self.gap_max_ns = gap
+        stats = self.stats
+        gap = stats.wake(t_wake)  # (0 unless longer than the watchdog allows)
+        slip = gap > 0
         if slip:
-            self.schedule_slips += 1
             self._gap_text = (f"{gap / 1e6:.1f} ms without a torque command (cycle {k}), longer than "
                               f"[safety] max_cycle_gap_ms = {self.cfg.safety.max_cycle_gap_ms:g} ms")
         self._handle_commands()
@@ -620,35 +568,15 @@ class ControlLoop(OperatorMixin):
             self._log_setpoints()
         self._setpoint_budget = self.cfg.zenoh.setpoints_per_cycle  # (for the next cycle's, from its wait on)
         self._setpoint_bytes = self.cfg.zenoh.max_payload_bytes
-        if not slip and self._t_end and t_end - self._t_end > self.max_gap_ns:
-            # Stopped inside this cycle (after its wake-up, before its torques): the gap is only
-            # known now, the torques already out; the next cycle takes it as its own slip.
-            self._gap_carried = t_end - self._t_end
-        self._t_end = t_end
+        overrun, late_us, compute_us = stats.cycle(k, t_start_ns, t_wake, t_end, slip)
         # The last finite end-point, as floats (x may be the record's, rewritten next cycle): one
         # tolist serves the test and the copy (~4k instructions less than x.dot(x) and x.copy()).
         x = terms.x.tolist()
         if math.isfinite(sum(x)) or all(map(math.isfinite, x)):  # a finite sum: every x is (cheap test first)
             self._last_x = x
         self._last_health = health
-        overrun = t_end > t_start_ns + self.period_ns
-        if overrun:
-            self.deadline_misses += 1
-            self.overrun_max_us = max(self.overrun_max_us, (t_end - t_start_ns - self.period_ns) / 1e3)
-        late_us = (t_wake - t_start_ns) / 1e3
-        compute_us = (t_end - t_wake) / 1e3
-        self.late_us.append(late_us)
-        if late_us > self.wake_late_max_us:
-            self.wake_late_max_us = late_us
-        self.compute_us.append(compute_us)
-        self.cycles += 1
-        if k % STATS_TRIM_EVERY == 0:
-            self._trim_stats()
         if timed:
-            # One extend of a tuple, in PHASES order (~4k instructions less than 7 appends)
-            self.phase_ns.extend((t_sync - t_wake, t_served - t_sync, t_decoded - t_served,
-                                  t_setpoints - t_decoded, t_law - t_setpoints, t_safety - t_law,
-                                  t_end - t_safety))
+            stats.phases(t_wake, t_sync, t_served, t_decoded, t_setpoints, t_law, t_safety, t_end)
         if self.recorder is not None:
             t_record = time.monotonic_ns() if timed else 0
             if rejected > 65535:
@@ -683,7 +611,7 @@ class ControlLoop(OperatorMixin):
                                      late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
             self._foff = self._fbase
             if timed:  # the hand-off alone: completing the record, copying it out
-                self.record_ns.append(time.monotonic_ns() - t_record)
+                stats.record_ns.append(time.monotonic_ns() - t_record)
         if self._pulses is not None:
             self._record_perturbation(k, t_start_ns)
         if k % STATE_DECIMATION == 0:
@@ -733,7 +661,7 @@ class ControlLoop(OperatorMixin):
         """Run cycles for ``duration_s`` (or until ``stop`` is set, or ``hook(self)`` returns
         True; the hook runs on this thread every ``hook_every`` cycles). Returns statistics."""
         self.prepare()
-        period, spin = self.period_ns, self.spin_ns
+        period, spin, stats = self.period_ns, self.spin_ns, self.stats
         t_first = time.monotonic_ns()  # at once: the drives were just enabled, their watchdog runs
         t_end = None if duration_s is None else t_first + int(round(duration_s * 1e9))
         t_next = t_first
@@ -757,17 +685,10 @@ class ControlLoop(OperatorMixin):
                 except Exception as exc:  # noqa: BLE001 - an unexpected exception is a fault, not a traceback
                     self._loop_failed(exc, k)
                     break
-                t_next += period
-                late = self._t_end - t_next  # the torques' time: no clock read
-                if late > period // 2:
-                    # Too late to start this slot usefully: skip to the next period boundary
-                    # instead of running cycles back to back. Counted, never absorbed (slots
-                    # past the end of a timed run are not counted).
-                    n = late // period + 1
-                    if t_end is not None:
-                        n = min(n, max(0, -(-(t_end - t_next) // period)))
-                    t_next += (late // period + 1) * period
-                    self.skipped_periods += n
+                # The next slot from the torques' time (no clock read); a late cycle skips slots
+                t_next, skipped = next_slot(t_next, stats.t_torques, period, t_end)
+                if skipped:
+                    stats.skipped_periods += skipped
         finally:
             self.unprepare()
         elapsed = (time.monotonic_ns() - t_first) / 1e9
@@ -922,48 +843,22 @@ class ControlLoop(OperatorMixin):
                            + (f" ({'; '.join(bad)})" if bad else ""))
         return b
 
-    def _trim_stats(self) -> None:
-        """Keep the per-cycle timing arrays to the last STATS_WINDOW_S (they would grow ~80 bytes
-        a cycle, ~290 MB an hour at 1 kHz). Counters and maxima (misses, skips, worst overrun,
-        worst wake-up) stay totals over the run."""
-        cap = self._stats_cap
-        for a, width in ((self.late_us, 1), (self.compute_us, 1), (self.record_ns, 1),
-                         (self.phase_ns, len(self.PHASES))):
-            if len(a) > 2 * cap * width:
-                del a[:len(a) - cap * width]
-
-    # Phases of a cycle, timed when [loop] phase_timing is on: operator commands + SYNC out, the
-    # embedded target's turn, receive + decode the replies, setpoints + smoothing, the law, the
-    # safety stage, encode + send the torques. ``record`` (the hand-off) is timed apart.
-    PHASES = ("commands_sync", "sim", "receive_decode", "setpoints", "law", "safety", "encode_send")
-
-    def phase_percentiles(self, pct=(50, 99)) -> dict:
-        """Per phase of the cycle, the given percentiles [us]; ``record`` is the hand-off."""
-        out = {}
-        if len(self.phase_ns):
-            a = np.frombuffer(self.phase_ns, dtype=np.int64).reshape(-1, len(self.PHASES)) / 1e3
-            for i, name in enumerate(self.PHASES):
-                out[name] = {f"p{p}": float(np.percentile(a[:, i], p)) for p in pct}
-        if len(self.record_ns):
-            r = np.frombuffer(self.record_ns, dtype=np.int64) / 1e3
-            out["record"] = {f"p{p}": float(np.percentile(r, p)) for p in pct}
-        return out
-
     def summary(self, elapsed_s: float) -> LoopSummary:
         rec = self.recorder
-        return LoopSummary(
-            cycles=self.cycles, duration_s=elapsed_s,
-            rate_hz=self.cycles / elapsed_s if elapsed_s > 0 else 0.0,
-            deadline_misses=self.deadline_misses,
-            overrun_max_us=self.overrun_max_us,
-            skipped_periods=self.skipped_periods,
-            wake_late_p50_us=_pct(self.late_us, 50), wake_late_p99_us=_pct(self.late_us, 99),
-            wake_late_max_us=self.wake_late_max_us,
-            compute_p50_us=_pct(self.compute_us, 50), compute_p99_us=_pct(self.compute_us, 99),
-            records=0 if rec is None else rec.handed, dropped_records=0 if rec is None else rec.dropped,
+        return self.stats.summary(
+            elapsed_s, records=0 if rec is None else rec.handed, dropped_records=0 if rec is None else rec.dropped,
             rejected_frames=self.rejected_frames, missing_frames=self.missing_frames,
             setpoints_accepted=self.setpoints_accepted, setpoints_rejected=self.setpoints_rejected,
-            setpoints_superseded=self._input_counts()["setpoints_superseded"],
-            schedule_slips=self.schedule_slips, schedule_gap_max_ms=self.gap_max_ns / 1e6,
-            loop_error=self.loop_error,
-        )
+            setpoints_superseded=self._input_counts()["setpoints_superseded"], loop_error=self.loop_error)
+
+    # The stats as the operator's status, the daemon's status line and hil.bench read them (on
+    # the loop until they read loop.stats).
+    PHASES = LoopStats.PHASES
+    cycles = property(lambda self: self.stats.cycles)
+    deadline_misses = property(lambda self: self.stats.deadline_misses)
+    skipped_periods = property(lambda self: self.stats.skipped_periods)
+    gap_max_ns = property(lambda self: self.stats.gap_max_ns)
+    late_us = property(lambda self: self.stats.late_us)
+    compute_us = property(lambda self: self.stats.compute_us)
+    phase_ns = property(lambda self: self.stats.phase_ns)
+    record_ns = property(lambda self: self.stats.record_ns)

@@ -121,21 +121,22 @@ def test_a_drive_swapped_while_running_is_a_latched_drive_fault_not_a_crash(embe
 def test_timing_statistics_stay_bounded_in_a_long_run(embedded_cfg):
     import time
 
-    from hil.loop import STATS_TRIM_EVERY
+    from hil.loop_stats import STATS_TRIM_EVERY
 
     service = Service(embedded_cfg, None)
     loop = service.loop
     try:
         loop.startup()
-        loop._stats_cap = 100
+        loop.stats.window_cycles = 100
         for k in range(3 * STATS_TRIM_EVERY + 1):
             loop.cycle(k, time.monotonic_ns())
         loop.shutdown()
     finally:
         loop.unprepare()
         service.close()
-    bound = 2 * loop._stats_cap + STATS_TRIM_EVERY
-    assert loop.cycles == 3 * STATS_TRIM_EVERY + 1
-    assert len(loop.late_us) <= bound and len(loop.compute_us) <= bound
-    assert len(loop.phase_ns) <= bound * len(loop.PHASES)
-    assert loop.summary(1.0).wake_late_max_us >= max(loop.late_us)  # the maximum is over the run
+    stats = loop.stats
+    bound = 2 * stats.window_cycles + STATS_TRIM_EVERY
+    assert stats.cycles == 3 * STATS_TRIM_EVERY + 1
+    assert len(stats.late_us) <= bound and len(stats.compute_us) <= bound
+    assert len(stats.phase_ns) <= bound * len(stats.PHASES)
+    assert loop.summary(1.0).wake_late_max_us >= max(stats.late_us)  # the maximum is over the run

@@ -185,7 +185,7 @@ def test_refusal_events_are_one_a_second_with_the_count(embedded_cfg):
     try:
         for _ in range(100):
             loop._refused("setpoint_refused", "x0: bad")
-        loop.cycles += loop._refusal_window_cycles
+        loop.stats.cycles += loop._refusal_window_cycles
         loop._refused("setpoint_refused", "x0: worse")
         loop._refused("setpoint_refused", "x0: worst")
         loop._report_refusals()
@@ -289,7 +289,7 @@ def test_a_gap_longer_than_the_limit_latches_schedule_slip_and_replays(embedded_
 
         def hook(loop):
             if loop.cycles == 100:
-                loop._t_end -= 250_000_000  # the last torques 250 ms further back
+                loop.stats.t_torques -= 250_000_000  # the last torques 250 ms further back
             return loop.cycles >= 200
 
         loop.run(None, hook=hook, hook_every=100)
@@ -330,7 +330,7 @@ def test_a_stall_inside_a_cycle_latches_schedule_slip_in_the_next(embedded_cfg, 
 
     def stalling_law(*a, **kw):
         if loop.cycles == 100:  # (the warm-up's calls come before the cycles)
-            loop._t_end -= 250_000_000
+            loop.stats.t_torques -= 250_000_000
         return law(*a, **kw)
 
     try:
@@ -342,7 +342,7 @@ def test_a_stall_inside_a_cycle_latches_schedule_slip_in_the_next(embedded_cfg, 
         service.close()
     recs = list(iter_cycles(path))
     assert [r["cycle"] for r in recs if r["health"] & HEALTH_SCHEDULE_SLIP] == [101]
-    assert loop.schedule_slips == 1 and loop.gap_max_ns >= 250_000_000
+    assert loop.stats.schedule_slips == 1 and loop.stats.gap_max_ns >= 250_000_000
     (ev,) = _events(path, "schedule_slip")
     assert "ms without a torque command (cycle 101)" in ev["message"]
     assert verify(path)["bit_exact"]

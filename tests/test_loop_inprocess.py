@@ -274,8 +274,8 @@ def test_without_phase_timing_every_cycle_is_still_timed_recorded_and_replays(em
     cfg = dataclasses.replace(embedded_cfg, loop=dataclasses.replace(embedded_cfg.loop, phase_timing=False))
     path = tmp_path / "untimed.mcap"
     summary, service = run_with(cfg, path, [{"x0": [0.5, 0.35]}], 0.5)
-    assert len(service.loop.phase_ns) == 0
-    assert "law" not in service.loop.phase_percentiles()
+    assert len(service.loop.stats.phase_ns) == 0
+    assert "law" not in service.loop.stats.phase_percentiles()
     recs = list(iter_cycles(path))
     assert len(recs) == summary.cycles > 400 and summary.compute_p50_us > 0
     assert all(r["compute_us"] > 0 for r in recs)
