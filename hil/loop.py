@@ -13,20 +13,16 @@ Python callback thread competes for the GIL) in the wait's spin and once in the 
 its replies (``_spin_polling``); records leave through the non-blocking
 :class:`~logs.recorder.Recorder`.
 
-The cycle record is built where its parts are made, in one staged ring record (``_stage``):
-the reply collector writes q, dq and F_int into its values, the stiffness law its terms, the
-safety stage the limited torque, and every batch of frames sent or received is packed after
-them as it goes (one frame group a batch, by a function generated for the batch's ids, lengths
-and flags: ``_frame_logger``); the hand-off after the torques packs the header and the timing
-and hands the whole record over, one copy into the ring. Another law (inertia shaping), a
-failed law, or a cycle with more frames than the stage holds goes as parts (values joined,
-frames joined): the same bytes (tests/test_recorder_pack.py).
+The cycle record is built where its parts are made, in one staged ring record
+(:class:`logs.stage.CycleStage`, ``stage``): the reply collector writes q, dq and F_int into
+its values, the stiffness law its terms, the safety stage the limited torque, every batch of
+frames sent or received is logged into it as it goes, and its hand-off after the torques hands
+the whole record over, one copy into the ring.
 """
 from __future__ import annotations
 
 import copy
 import math
-import struct
 import sys
 import time
 
@@ -34,15 +30,13 @@ import can
 import numpy as np
 
 from drivers.bus import BusHealth, BusState, SafeSender, fast_bus, frames_of
-from drivers.codec import generate
 from drivers.cycle_codec import CycleCodec, TxCounters, check_protocol_versions
 from drivers.e2e import E2EStatus
-from control.laws import Setpoint
 from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
 from hil import rt
 from hil.config import Config
 from hil.controller import LAWS, Controller
-from hil.errors import LogError, StartupError
+from hil.errors import StartupError
 from hil.loop_stats import LoopStats, LoopSummary
 from hil.operator import SOURCE_SAFETY, OperatorMixin
 from hil.safety import FAULT_NAMES, Health
@@ -51,81 +45,24 @@ from hil.setpoint import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
     FRAME_FD,
-    Fault,
-    CYCLE_FRAMES_HEADER,
     FRAME_REJECTED,
-    FRAME_TX,
     HEALTH_BUS_ERROR,
     HEALTH_DRIVE_FAULT,
     HEALTH_FT_FRESH,
     HEALTH_SCHEDULE_SLIP,
     HEALTH_STATE_FRESH,
-    KIND_CYCLE_FRAMES,
-    RECORD_HEADER,
-    STAGE_HEAD_AT,
-    STAGE_HEADER_AT,
-    STAGE_SIZES,
-    STAGE_SIZES_AT,
-    STAGE_VALUES_AT,
-    CycleBuffer,
     CycleLayout,
-    frame_table,
-    pack_frames,
+    Fault,
 )
+from logs.stage import CycleStage
 
 STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
 WARM_UP_ROUNDS = 50  # computations of a cycle run before the drives are enabled (_warm_up)
-_TWO_F8 = struct.Struct("<dd")
-
-
-FRAMES_BYTES = 64 << 10  # room for a cycle's logged frames in the stage (~2900 classic; more spill)
-# Frame loggers (_frame_logger) compiled in a run at most: a cycle's batches are a few shapes (SYNC,
-# the replies with or without a heartbeat, the torques), while a node sending frames of ever new
-# ids or lengths would otherwise have one compiled (~0.2 ms) a batch; past this, new shapes take
-# the general packing. And a batch of more frames than this is not compiled (one argument a frame).
-LOGGERS_COMPILED = 32
-LOGGER_FRAMES_MAX = 64
 # Setpoints are polled in the wait's spin every EARLY_POLL_EVERY_NS until this long before the
 # deadline (ControlLoop._spin_polling), and once more in the cycle after its replies.
 EARLY_POLL_GUARD_US = 60
 EARLY_POLL_GUARD_NS = EARLY_POLL_GUARD_US * 1000
 EARLY_POLL_EVERY_NS = 20_000
-
-
-def _frame_logger(received: bool, ids: tuple, flags: tuple, lengths: tuple):
-    """A generated function that logs a batch of frames of these ids, flags and payload lengths
-    as one frame group (logs.schema FRAME_GROUP) into a staged record: the checks that the batch
-    is of this shape (one comparison a field, on locals and constants) and one ``pack_into`` of
-    the time, the group's table (packed here, once) and the payloads. Per frame that is a
-    fraction of packing each frame's header (~1.4k instructions a ``pack_into``): a batch repeats
-    its shape every cycle.
-
-    ``received``: ``log(stage, off, fend, msgs)`` for received messages of one timestamp object
-    (what ``_log_received`` sees: one batch as the in-process bus stamps it, one frame on a real
-    bus), the time from it; else ``log(stage, off, fend, t, frames)`` for sent ``(id, data)``
-    pairs at wall time ``t``. Returns the offset after the group, or 0 (nothing written) when
-    the batch is not of this shape or does not fit before ``fend``."""
-    n = len(ids)
-    table = frame_table(ids, flags, lengths)
-    packer = struct.Struct(f"<q{len(table)}s" + "".join(f"{k}s" for k in lengths))
-    if received:
-        unpack, args = ", ".join(f"m{j}" for j in range(n)), "stage, off, fend, msgs"
-        t = "int(ts * 1e9) if ts else time_ns()"
-        checks = [f"m{j}.arbitration_id != {fid}" for j, fid in enumerate(ids)]
-        checks += [f"{'not ' if fl & FRAME_FD else ''}m{j}.is_fd" for j, fl in enumerate(flags)]
-        checks += [f"m{j}.timestamp is not ts" for j in range(1, n)]
-        checks += [f"len(d{j} := m{j}.data) != {k}" for j, k in enumerate(lengths)]
-        body = ["    try:", f"        {unpack}, = msgs", "    except ValueError:", "        return 0",
-                "    ts = m0.timestamp"]
-    else:
-        unpack, args, t = ", ".join(f"(i{j}, d{j})" for j in range(n)), "stage, off, fend, t, frames", "t"
-        checks = [f"i{j} != {fid}" for j, fid in enumerate(ids)] + [f"len(d{j}) != {k}" for j, k in enumerate(lengths)]
-        body = ["    try:", f"        {unpack}, = frames", "    except ValueError:", "        return 0"]
-    body += [f"    if {' or '.join(checks)}:", "        return 0",
-             f"    end = off + {packer.size}", "    if end > fend:", "        return 0",
-             f"    pack(stage, off, {t}, table, {', '.join(f'd{j}' for j in range(n))})", "    return end"]
-    ns = {"pack": packer.pack_into, "table": table, "time_ns": time.time_ns}
-    return generate("log_frames", args, body, ns, f"<frame logger {'rx' if received else 'tx'} {n}>")
 
 
 # The 32 Health values, by their record's health bits (logs.schema HEALTH_*, which are Health's
@@ -140,13 +77,6 @@ _HEALTHS = tuple(Health(*(bool(bits & (1 << i)) for i in range(5))) for bits in 
 _ERROR_ACTIVE, _DRIVE_FAULT = BusState.ERROR_ACTIVE, DriveState.FAULT
 _TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
 _SCHEDULE_SLIP = Fault.SCHEDULE_SLIP
-_NDARRAY = np.ndarray
-# The fields _static writes (the setpoint's, the wrench, the posture target), in its order.
-_STATIC = ("x0", "v0", "K", "B", "M", "wrench", "posture")
-if Setpoint._fields != _STATIC[:5]:  # _static unpacks a Setpoint in _STATIC's order
-    raise ImportError(f"hil.loop: Setpoint fields {Setpoint._fields} are not {_STATIC[:5]}")
-_UNSET = object()  # in _static_cache: nothing written yet (None is a value a setpoint may hold)
-NO_STATIC = (_UNSET,) * 13
 
 
 class ControlLoop(OperatorMixin):
@@ -159,45 +89,13 @@ class ControlLoop(OperatorMixin):
         self.model = controller.model
         n, m = protocol.n_joints, self.model.task_dim
         self.layout = CycleLayout(n, m)
-        self._record_bytes = 8 * self.layout.size
-        self._static_cache: tuple = NO_STATIC  # see _static
-        if sys.byteorder != "little":
-            raise LogError("the cycle record is packed little-endian; this host is big-endian")
-        # The cycle's ring record, staged where its parts are made (logs.schema STAGE_*): the
-        # header, then the values (a CycleBuffer: the collector writes q, dq and F_int there,
-        # the stiffness law its terms, _static the setpoint's values when they change), then
-        # the logged frames (a frame group a batch sent or received, logs.schema FRAME_GROUP,
-        # packed as it goes by a logger generated for the batch's shape, _frame_logger; up to
-        # _foff, past the stage's room into _spill). The hand-off packs the cycle header and
-        # the timing (the kind byte is written here, the record's sizes when the frames' length
-        # changes: _stage_sizes), copies the limited torque and hands the whole record over: one
-        # copy.
-        self._stage = bytearray(STAGE_VALUES_AT + self._record_bytes + FRAMES_BYTES)
-        self._stage[STAGE_HEADER_AT] = KIND_CYCLE_FRAMES
-        self._stagev = memoryview(self._stage)
-        self._buf = CycleBuffer(self.layout, self._stage, STAGE_VALUES_AT)
-        self._fbase = self._foff = STAGE_VALUES_AT + self._record_bytes
-        self._fend = len(self._stage)
-        self._spill: list[bytes] = []
-        # The frame loggers (_frame_logger) in use, sent and received, by a batch's first id and
-        # number of frames (the shape such a batch had last: the cycle's batches each start with
-        # their own id, and the replies with the drives' heartbeats, every 100 ms, are longer
-        # than without: keyed by the id alone, each would evict the other's logger and both be
-        # packed the general way, ~70 us on a 7-DOF heartbeat cycle and ~20 us on the next),
-        # every one compiled, by shape, and the shapes to compile (_learn, _compile_loggers).
-        self._tx_loggers: dict[tuple[int, int], object] = {}
-        self._rx_loggers: dict[tuple[int, int], object] = {}
-        self._loggers: dict[tuple, object] = {}
-        self._to_compile: list[tuple] = []
-        # the record's length field without the frames (logs.schema CYCLE_FRAMES_HEADER)
-        self._len0 = CYCLE_FRAMES_HEADER.size - RECORD_HEADER.size + self._record_bytes
-        self._stage_sizes(self._fbase)  # (the record as handed over: _record, see _stage_sizes)
-        self._put = None if recorder is None else recorder.staged_put(self._stage, STAGE_HEADER_AT, STAGE_HEAD_AT)
-        self._static_views = tuple(self._buf.flat[k] for k in (*_STATIC, "law", "posture_gains"))
+        # The cycle's record, staged where its parts are made (logs.stage.CycleStage)
+        self.stage = CycleStage(self.layout, recorder)
         # The per-cycle codec is the one place that knows the frames (classic or CAN FD packed);
         # the collector decodes, supervises end to end and applies only valid frames.
         self.codec = CycleCodec(protocol, fd=cfg.bus.fd)
-        self.collector = self.codec.collector(out=(self._buf.q, self._buf.dq, self._buf.f_int))
+        values = self.stage.values
+        self.collector = self.codec.collector(out=(values.q, values.dq, values.f_int))
         self.tx = TxCounters()
         # Only the frames the codec makes for the controller go on the bus (drivers.bus.SafeSender).
         self.sender = SafeSender(bus, allowed_ids=self.codec.tx_ids())
@@ -263,55 +161,8 @@ class ControlLoop(OperatorMixin):
         t_ns = time.monotonic_ns()
         if self.recorder is None or not frames:
             return t_ns
-        t = t_ns + self.wall_offset_ns
-        if oks is None and not self._spill:  # every frame handed to the bus: its logger, if it has one
-            log = self._tx_loggers.get((frames[0][0], len(frames)))
-            if log is not None:
-                end = log(self._stage, self._foff, self._fend, t, frames)
-                if end:
-                    self._foff = end
-                    return t_ns
-        ids = tuple(fid for fid, _data in frames)
-        payloads = [data for _fid, data in frames]
-        flags = tuple(FRAME_TX | (FRAME_FD if len(data) > 8 else 0) | (0 if ok else FRAME_REJECTED)
-                      for data, ok in zip(payloads, oks or (True,) * len(frames)))
-        self._log_bytes(pack_frames(t, ids, flags, payloads))
-        if oks is None:
-            self._learn(self._tx_loggers, False, ids, flags, tuple(map(len, payloads)))
+        self.stage.log_tx(frames, oks, t_ns + self.wall_offset_ns)
         return t_ns
-
-    def _learn(self, loggers: dict, received: bool, ids: tuple, flags: tuple, lengths: tuple) -> None:
-        """A batch of this shape was logged the general way: the logger of its shape for the
-        next batch that starts with its first id and has as many frames, at once if it was
-        compiled before, else once compiled (_compile_loggers, within LOGGERS_COMPILED)."""
-        key = (received, ids, flags, lengths)
-        log = self._loggers.get(key)
-        if log is not None:
-            loggers[ids[0], len(ids)] = log
-        elif len(ids) <= LOGGER_FRAMES_MAX:
-            self._to_compile.append((loggers, key))
-
-    def _compile_loggers(self) -> None:
-        """Compile the loggers of the shapes _learn saw (~0.2 ms for the replies of a 7-DOF arm):
-        called where the cycle's torques are out, so a new shape never delays them."""
-        for loggers, key in self._to_compile:
-            log = self._loggers.get(key)
-            if log is None:
-                if len(self._loggers) >= LOGGERS_COMPILED:
-                    break
-                log = self._loggers[key] = _frame_logger(*key)
-            loggers[key[1][0], len(key[1])] = log
-        self._to_compile.clear()
-
-    def _log_bytes(self, group: bytes) -> None:
-        """A packed frame group into the cycle's record: into the stage while it has room, then
-        (a cycle of thousands of frames, a babbling node) after it in ``_spill``."""
-        off = self._foff
-        if not self._spill and off + len(group) <= self._fend:
-            self._stage[off:off + len(group)] = group
-            self._foff = off + len(group)
-        else:
-            self._spill.append(group)
 
     def _nmt(self, command: NmtCommand) -> None:
         self._send_all((self.codec.nmt_frame(command, 0, self.tx),))
@@ -350,17 +201,7 @@ class ControlLoop(OperatorMixin):
             if status is not ok and status is not None:
                 break
         else:
-            # By the logger of the shape a batch starting with the same id had last (here, not
-            # in _log_received: on a real bus this runs for every frame, one at a time)
-            if msgs and not self._spill:
-                log = self._rx_loggers.get((msgs[0].arbitration_id, len(msgs)))
-                if log is not None:
-                    end = log(self._stage, self._foff, self._fend, msgs)
-                    if end:
-                        self._foff = end
-                        return
-            if msgs:
-                self._log_received(msgs)
+            self.stage.log_rx(msgs)
             return
         # The frames before this one as they were; this one refused, or an error frame (not
         # logged); the rest frame by frame.
@@ -375,29 +216,7 @@ class ControlLoop(OperatorMixin):
             status = feed(msg.arbitration_id, msg.data)
             rows.append((msg.timestamp, msg.arbitration_id, (FRAME_FD if msg.is_fd else 0)
                          | (FRAME_REJECTED if status is not ok and status is not None else 0), msg.data))
-        self._log_rows(rows)
-
-    def _log_received(self, msgs) -> None:
-        """Received data frames, none refused, that their logger (if any) did not take: the
-        general way, and the logger of their shape learnt when they share one timestamp (a batch
-        of the in-process bus, a frame of a real one)."""
-        rows = [(m.timestamp, m.arbitration_id, FRAME_FD if m.is_fd else 0, m.data) for m in msgs]
-        self._log_rows(rows)
-        ts = rows[0][0]
-        if all(r[0] is ts for r in rows):
-            ids, flags, payloads = zip(*((fid, fl, data) for _ts, fid, fl, data in rows))
-            self._learn(self._rx_loggers, True, ids, flags, tuple(map(len, payloads)))
-
-    def _log_rows(self, rows: list) -> None:
-        """Received frames ``(timestamp, id, flags, payload)``, the general way: a frame group
-        for each run of one timestamp object, at its time (the clock now without one)."""
-        start = 0
-        for i in range(1, len(rows) + 1):
-            if i == len(rows) or rows[i][0] is not rows[start][0]:
-                ts, part = rows[start][0], rows[start:i]
-                self._log_bytes(pack_frames(int(ts * 1e9) if ts else time.time_ns(), [r[1] for r in part],
-                                            [r[2] for r in part], [r[3] for r in part]))
-                start = i
+        self.stage.log_rows(rows)
 
     def _receive(self, deadline_ns: int) -> None:
         """Feed replies to the collector: with the embedded target, what it sent in its turn;
@@ -457,7 +276,7 @@ class ControlLoop(OperatorMixin):
             raise StartupError(f"no valid joint state within {timeout_s} s of SYNC ({'; '.join(bad)})")
         self.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q))
         self._warm_up()
-        self._compile_loggers()  # (of the SYNC and the replies: compiling waits for nobody yet)
+        self.stage.compile_loggers()  # (of the SYNC and the replies: compiling waits for nobody yet)
         self._nmt(NmtCommand.ENABLE)
         heartbeats = list(r.heartbeats)
         n = self.protocol.n_joints
@@ -477,9 +296,8 @@ class ControlLoop(OperatorMixin):
                        if s is not DriveState.ENABLED]
         if not_enabled:
             raise StartupError("drives did not enable: " + "; ".join(not_enabled))
-        self._foff = self._fbase  # the start-up's frames are not part of any cycle record
-        self._spill.clear()
-        self._compile_loggers()  # (of the commands sent while enabling)
+        self.stage.discard()  # the start-up's frames are not part of any cycle record
+        self.stage.compile_loggers()  # (of the commands sent while enabling)
 
     def _warm_up(self, rounds: int = WARM_UP_ROUNDS) -> None:
         """Run the cycle's computations on the state just read, nothing sent and nothing kept,
@@ -495,12 +313,12 @@ class ControlLoop(OperatorMixin):
             sp = smoother.step(self.dt_s)
             law = tuple(LAWS.values())[i % len(LAWS)]
             wrench, posture = smoother.wrench, smoother.posture_args(q)
-            terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self._buf)
+            terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self.stage.values)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
             frames_of(self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx))
             if self.recorder is not None:  # the hand-off's Python steps (cycle), nothing handed over
-                self._static(sp, law, wrench, posture)
-                self._pack_values(0.0, 0.0, terms, sp, res.tau, law, wrench, posture)
+                self.stage.set_static(sp, law, wrench, posture)
+                self.stage.pack_values(0.0, 0.0, (q, dq, f_int), terms, sp, res.tau, law, wrench, posture)
 
     def shutdown(self) -> None:
         """Torque off, drives disabled; the refusals not yet counted by an event, and the run's
@@ -549,9 +367,10 @@ class ControlLoop(OperatorMixin):
         posture = self.smoother.posture_args(self.q)
         # Controller.compute is these two steps; the loop times them apart (replay uses compute,
         # and its bit-exact tests hold the two paths together).
-        terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench, posture, out=self._buf)
+        stage = self.stage
+        terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench, posture, out=stage.values)
         t_law = time.monotonic_ns() if timed else 0
-        res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health, out=self._buf.tau_limited)
+        res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health, out=stage.values.tau_limited)
         t_safety = time.monotonic_ns() if timed else 0
         flags = res.flags
         for fault, reason in res.new_faults:
@@ -579,37 +398,9 @@ class ControlLoop(OperatorMixin):
             stats.phases(t_wake, t_sync, t_served, t_decoded, t_setpoints, t_law, t_safety, t_end)
         if self.recorder is not None:
             t_record = time.monotonic_ns() if timed else 0
-            if rejected > 65535:
-                rejected = 65535
-            if missing > 65535:
-                missing = 65535
-            # The record is staged whole when the law wrote its terms into the record buffer (q,
-            # dq and F_int are there from the collector) and no frame spilled past the stage: then
-            # only the setpoint's values, when they changed (_static), the limited torque (the
-            # safety stage writes it there when torque is on) and the header are missing. Else
-            # (another law, a failed one, a spill) the record goes as parts: _hand_off_parts. The
-            # recorder copies the record into its ring at once (no system call, nothing kept):
-            # the stage is refilled next cycle. (Written out here, not in a method: a call with
-            # these arguments costs ~0.5k instructions a cycle.)
-            b, c = self._buf, self._static_cache
-            if terms.tau is b.tau_cmd and not self._spill:
-                if sp is not c[0] or law != c[1] or wrench is not c[2] or posture is not c[3]:
-                    self._static(sp, law, wrench, posture)
-                if res.tau is not b.tau_limited:
-                    b.tau_limited[...] = res.tau
-                if self._foff != self._record_end:  # (most cycles log frames of the same lengths)
-                    self._stage_sizes(self._foff)
-                # The header packed and the record copied into the ring in one call (compiled:
-                # Recorder.staged_put); False: no room known, the recorder's Python paths take it.
-                if not self._put(self._record_n, self._record_nf, k, t_start_ns, t_start_ns + self.wall_offset_ns,
-                                 flags, rejected, missing, overrun, health_bits, cmd_bits, res.category,
-                                 late_us, compute_us):
-                    self.recorder.cycle(None, self._record, self._record_nf)
-            else:
-                self._hand_off_parts((k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing,
-                                      overrun, health_bits, cmd_bits, res.category),
-                                     late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
-            self._foff = self._fbase
+            stage.hand_off(k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing, overrun,
+                           health_bits, cmd_bits, res.category, late_us, compute_us, terms, sp, res.tau, law, wrench,
+                           posture, (self.q, self.dq, self.f_int))
             if timed:  # the hand-off alone: completing the record, copying it out
                 stats.record_ns.append(time.monotonic_ns() - t_record)
         if self._pulses is not None:
@@ -621,8 +412,8 @@ class ControlLoop(OperatorMixin):
                          "dq": self.dq.tolist(), "x": x, "x0": sp.x0.tolist(),
                          "f_int": self.f_int.tolist(), "tau": res.tau.tolist(),
                          "stop_category": res.category, "fault_flags": int(flags)})
-        if self._to_compile:  # frame loggers for shapes seen this cycle, now that its torques are out
-            self._compile_loggers()
+        if stage.to_compile:  # frame loggers for shapes seen this cycle, now that its torques are out
+            stage.compile_loggers()
 
     def _record_perturbation(self, k: int, t_start_ns: int) -> None:
         """The embedded sim's scripted push, recorded when it changes (``/hil/perturbation``):
@@ -706,8 +497,7 @@ class ControlLoop(OperatorMixin):
         self.loop_error = f"cycle {k}: {type(exc).__name__}: {exc}{at}"
         n = self.protocol.n_joints
         try:
-            self._foff = self._fbase  # (the failed cycle's half-made record is not handed over)
-            self._spill.clear()
+            self.stage.discard()  # (the failed cycle's half-made record is not handed over)
             self._send_all([*self.codec.command_frames(np.zeros(n), _TORQUE_OFF, self.tx),
                             self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
         except Exception as send_exc:  # noqa: BLE001 - the event says so; shutdown() sends again
@@ -736,113 +526,6 @@ class ControlLoop(OperatorMixin):
                 t_poll = clock() + every
             t = clock()
 
-    def _static(self, sp, law, wrench, posture) -> None:
-        """Write the values that rarely change into the record buffer: X0, V0, K, B, M, the
-        wrench and the posture target (each only when the smoother hands over a new object: it
-        never changes an array in place), the law and the posture gains (when they changed).
-        Called only when the setpoint, wrench or posture object or the law changes; a moving
-        setpoint brings a new one (a new x0) every cycle, so this is on the hand-off's path then:
-        the seven tests are written out (a loop over them cost ~2k instructions more).
-        _static_cache = (setpoint, law, wrench, posture tuple (the smoother hands out the same
-        one while its target and gains stay), the 7 objects last written in _STATIC's order, the
-        two gains)."""
-        c = self._static_cache
-        x0, v0, K, B, M = sp  # (a Setpoint's fields are _STATIC's first five: checked on import)
-        p, gain_k, gain_d = posture
-        if x0 is not c[4]:
-            self._write_static(0, x0)
-        if v0 is not c[5]:
-            self._write_static(1, v0)
-        if K is not c[6]:
-            self._write_static(2, K)
-        if B is not c[7]:
-            self._write_static(3, B)
-        if M is not c[8]:
-            self._write_static(4, M)
-        if wrench is not c[9]:
-            self._write_static(5, wrench)
-        if p is not c[10]:
-            self._write_static(6, p)
-        views = self._static_views
-        if law != c[1]:
-            views[7][0] = law
-        if gain_k != c[11] or gain_d != c[12]:
-            pg = views[8]
-            pg[0] = gain_k
-            pg[1] = gain_d
-        self._static_cache = (sp, law, wrench, posture, x0, v0, K, B, M, wrench, p, gain_k, gain_d)
-
-    def _write_static(self, i: int, a) -> None:
-        """The values of ``a`` into the record's field ``_STATIC[i]`` (LogError naming it when
-        the sizes differ: nothing half-written is trusted later)."""
-        view = self._static_views[i]
-        # An array of the field's size: copied with ndarray methods and [...] (np.size and
-        # np.ravel are Python functions, ~1 us each; [:] costs a slice object more).
-        if a.__class__ is _NDARRAY and a.size == view.size:
-            view[...] = a.ravel()
-            return
-        try:
-            if np.size(a) != view.size:
-                raise ValueError
-            view[...] = np.ravel(a)
-        except (ValueError, TypeError):
-            self._static_cache = NO_STATIC
-            raise LogError(f"cycle record: {_STATIC[i]} has {np.size(a)} values, the layout "
-                           f"{view.size}") from None
-
-    def _stage_sizes(self, end: int) -> None:
-        """The staged record now ends at ``end`` (its frames' length changed): its length and
-        frame bytes into the header, and ``_record``, the view of it that is handed over (kept
-        while the length stays: no new view a cycle), ``_record_nf``, its frame bytes."""
-        nf = end - self._fbase
-        STAGE_SIZES.pack_into(self._stage, STAGE_SIZES_AT, self._len0 + nf, nf)
-        self._record, self._record_nf, self._record_end = self._stagev[STAGE_HEADER_AT:end], nf, end
-        self._record_n = end - STAGE_HEADER_AT
-
-    def _hand_off_parts(self, header: tuple, late_us, compute_us, terms, sp, tau_limited, law, wrench,
-                        posture) -> None:
-        """The hand-off of a record that is not staged whole: its values joined (_pack_values),
-        its frames those in the stage and in _spill."""
-        values = self._pack_values(late_us, compute_us, terms, sp, tau_limited, law, wrench, posture)
-        frames = self._stagev[self._fbase:self._foff]
-        if self._spill:
-            frames = b"".join((frames, *self._spill))
-            self._spill.clear()
-        self.recorder.cycle(header, values, frames)
-
-    def _pack_values(self, late_us, compute_us, terms, sp, tau_limited, law, wrench, posture) -> bytes:
-        """The cycle record's float64 payload, in the order of logs.schema.cycle_fields, as one
-        ``bytes.join`` of the arrays' own buffers (no ``tobytes()`` each) and of the packed
-        timing; the setpoint's values, the law and the posture gains from the record buffer
-        (written by _static when they change). For terms the law did not write into the record."""
-        c = self._static_cache
-        if sp is not c[0] or law != c[1] or wrench is not c[2] or posture is not c[3]:
-            self._static(sp, law, wrench, posture)
-        x0, v0, K, B, M, w, p, lw, pg = self._static_views
-        try:
-            b = b"".join((_TWO_F8.pack(late_us, compute_us), self.q, self.dq, self.f_int, terms.x, terms.v,
-                          x0, v0, K, B, terms.f_elastic, terms.f_viscous, terms.tau_impedance,
-                          terms.tau_gravity, terms.tau, tau_limited, lw, M, terms.tau_force,
-                          terms.tau_dynamics, w, p, pg, terms.tau_posture))
-        except TypeError:  # a non-contiguous array (no plain buffer): convert each
-            f = [np.ascontiguousarray(a, dtype="<f8") for a in (
-                self.q, self.dq, self.f_int, terms.x, terms.v, terms.f_elastic, terms.f_viscous, terms.tau_impedance,
-                terms.tau_gravity, terms.tau, tau_limited, terms.tau_force, terms.tau_dynamics, terms.tau_posture)]
-            b = b"".join((_TWO_F8.pack(late_us, compute_us), *f[:5], x0, v0, K, B, *f[5:11], lw,
-                          M, *f[11:13], w, p, pg, f[13]))
-        if len(b) != self._record_bytes:
-            sizes = {name: np.size(a) for name, a in (
-                     ("q", self.q), ("dq", self.dq), ("f_int", self.f_int),
-                     ("x", terms.x), ("v", terms.v), ("f_elastic", terms.f_elastic), ("f_viscous", terms.f_viscous),
-                     ("tau_impedance", terms.tau_impedance), ("tau_gravity", terms.tau_gravity), ("tau_cmd", terms.tau),
-                     ("tau_limited", tau_limited), ("tau_force", terms.tau_force), ("tau_dynamics", terms.tau_dynamics),
-                     ("tau_posture", terms.tau_posture))}
-            bad = [f"{k} has {n} values, the layout {self.layout.slices[k][0].stop - self.layout.slices[k][0].start}"
-                   for k, n in sizes.items() if n != self.layout.slices[k][0].stop - self.layout.slices[k][0].start]
-            raise LogError(f"cycle record has {len(b)} bytes, the layout says {self._record_bytes}"
-                           + (f" ({'; '.join(bad)})" if bad else ""))
-        return b
-
     def summary(self, elapsed_s: float) -> LoopSummary:
         rec = self.recorder
         return self.stats.summary(
@@ -862,3 +545,5 @@ class ControlLoop(OperatorMixin):
     compute_us = property(lambda self: self.stats.compute_us)
     phase_ns = property(lambda self: self.stats.phase_ns)
     record_ns = property(lambda self: self.stats.record_ns)
+    # hil.bench times the staged put by replacing it here (until it does so on loop.stage)
+    _put = property(lambda self: self.stage.put, lambda self, put: setattr(self.stage, "put", put))

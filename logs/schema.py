@@ -66,8 +66,8 @@ LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAU
 # group's wall ns and frame count n (FRAME_GROUP), then its table, n arbitration ids (u32), n flags
 # (u8: FRAME_*), n payload lengths (u8), then the n payloads back to back. A group and not a header
 # a frame: a cycle's batches (SYNC, replies, torques) repeat their ids, lengths and flags, so the
-# loop packs a batch as its time, a table made once and the payloads, in one call (hil.loop's
-# _frame_logger), where a header a frame cost a pack of its own.
+# loop packs a batch as its time, a table made once and the payloads, in one call (logs.stage's
+# frame_logger), where a header a frame cost a pack of its own.
 FRAME_GROUP = struct.Struct("<qI")
 FRAME_TX, FRAME_FD, FRAME_REJECTED = 1, 2, 4
 

@@ -12,9 +12,8 @@ import pytest
 
 from drivers.bus import Frame
 from drivers.e2e import E2EStatus
-from hil import loop as loop_module
-from hil.loop import _frame_logger
 from hil.service import Service
+from logs import stage as stage_module
 from logs.reader import iter_frames, iter_messages
 from logs.schema import (
     FRAME_FD,
@@ -28,6 +27,7 @@ from logs.schema import (
     pack_frames,
     unpack_frames,
 )
+from logs.stage import frame_logger
 from logs.synthetic import SyntheticSpec, run_meta
 from logs.writer import McapSink, parse_records
 
@@ -93,7 +93,7 @@ def test_generated_loggers_pack_their_shape_and_nothing_else():
             setattr(msgs[j], attr, value)
         return msgs
 
-    rx = _frame_logger(True, ids, (0, 0, 0), lengths)
+    rx = frame_logger(True, ids, (0, 0, 0), lengths)
     expected = pack_frames(1_500_000_000, ids, (0, 0, 0), [bytes(range(n)) for n in lengths])
     assert rx(stage, 10, len(stage), fresh()) == 10 + len(expected)
     assert bytes(stage[10:10 + len(expected)]) == expected
@@ -103,14 +103,14 @@ def test_generated_loggers_pack_their_shape_and_nothing_else():
         assert rx(stage, 10, len(stage), msgs) == 0
     assert rx(stage, 10, 10 + len(expected) - 1, fresh()) == 0  # no room
     assert stage == bytes(len(stage))
-    fd = _frame_logger(True, (0x191,), (FRAME_FD,), (64,))
+    fd = frame_logger(True, (0x191,), (FRAME_FD,), (64,))
     m = Frame(0x191, bytes(64), is_fd=True, timestamp=2.0)
     assert fd(stage, 0, len(stage), [m]) == len(pack_frames(0, (0x191,), (FRAME_FD,), (bytes(64),)))
     m.is_fd = False
     assert fd(stage, 0, len(stage), [m]) == 0
 
     flags = (FRAME_TX, FRAME_TX | FRAME_FD)
-    tx = _frame_logger(False, (0x80, 0x200), flags, (2, 12))
+    tx = frame_logger(False, (0x80, 0x200), flags, (2, 12))
     frames = [(0x80, b"\x01\x02"), (0x200, bytes(12))]
     expected = pack_frames(77, (0x80, 0x200), flags, [b"\x01\x02", bytes(12)])
     assert tx(stage, 0, len(stage), 77, frames) == len(expected) and bytes(stage[:len(expected)]) == expected
@@ -188,14 +188,14 @@ def test_the_loop_logs_every_frame_as_it_came_and_went(embedded_cfg, tmp_path):
     try:
         loop.startup()
         taken = spy_frames(loop)
-        first = len(loop._loggers)
+        first = len(loop.stage.compiled)
         for c in range(60):
             loop.cycle(c, loop.period_ns * c + 10**12)
         in_cycles = len(taken)  # (the shut-down's frames are in no cycle's record)
         loop.shutdown()
     finally:
         service.close()
-    assert first and len(loop._loggers) <= loop_module.LOGGERS_COMPILED
+    assert first and len(loop.stage.compiled) <= stage_module.LOGGERS_COMPILED
     frames = [f for _t, f in iter_frames(tmp_path / "run.mcap")]
     rx = [f for f in frames if f["dir"] == "rx"]
     assert [(f["id"], f["fd"], f["rejected"], f["data"]) for f in rx] == [
@@ -215,53 +215,59 @@ def test_the_loop_logs_every_frame_as_it_came_and_went(embedded_cfg, tmp_path):
 def test_new_shapes_past_the_compiled_bound_take_the_general_packing(embedded_cfg, tmp_path, monkeypatch):
     """A node sending frames of ever new lengths: loggers compiled (where a cycle's torques are
     out) up to LOGGERS_COMPILED, then the general packing; every frame logged either way."""
-    monkeypatch.setattr(loop_module, "LOGGERS_COMPILED", 5)
+    monkeypatch.setattr(stage_module, "LOGGERS_COMPILED", 5)
     service = Service(embedded_cfg, tmp_path / "run.mcap")
     loop = service.loop
+    stage = loop.stage
     try:
-        loop._foff = loop._fbase
+        stage.discard()
         sent = []
         for n in range(12):
             m = Frame(0x7B0, bytes(range(n)), timestamp=1.0 + n)
             sent.append(m)
+            general = stage.packed_generally
             loop._take_all([m])
-            assert len(loop._loggers) == min(n, 5)  # nothing compiled while frames are taken
-            loop._compile_loggers()  # (as the cycle does at its end)
+            assert stage.packed_generally == general + 1  # a new shape: the general packing
+            assert len(stage.compiled) == min(n, 5)  # nothing compiled while frames are taken
+            stage.compile_loggers()  # (as the cycle does at its end)
             loop._take_all([Frame(0x7B0, bytes(range(n)), timestamp=1.0 + n)])  # its logger, when compiled
-        logged = unpack_frames(loop._stagev[loop._fbase:loop._foff])
-        assert len(loop._loggers) == 5  # lengths 0..4; the last of them still the one in use
-        assert loop._rx_loggers[0x7B0, 1] is loop._loggers[(True, (0x7B0,), (0,), (4,))]
+            assert stage.packed_generally == general + 1 + (n >= 5)
+        logged = unpack_frames(stage.frames())
+        assert len(stage.compiled) == 5  # lengths 0..4; the last of them still the one in use
+        assert stage.rx_loggers[0x7B0, 1] is stage.compiled[(True, (0x7B0,), (0,), (4,))]
         assert logged == [(int(m.timestamp * 1e9), 0x7B0, FRAME_FD if m.is_fd else 0, m.data)
                           for m in sent for _twice in (0, 1)]
-        loop._foff = loop._fbase
+        stage.discard()
     finally:
         service.close()
 
 
-def test_batches_of_one_first_id_and_other_lengths_keep_their_own_loggers(embedded_cfg, tmp_path, monkeypatch):
+def test_batches_of_one_first_id_and_other_lengths_keep_their_own_loggers(embedded_cfg, tmp_path):
     """The replies with the drives' heartbeats (every 100 ms) start with the same id as the
     replies without: each shape keeps its compiled logger (by first id and number of frames),
     so after both were seen once neither is packed the general way again."""
     service = Service(embedded_cfg, tmp_path / "run.mcap")
     loop = service.loop
+    stage = loop.stage
     general = []
-    log_received = loop._log_received
-    monkeypatch.setattr(loop, "_log_received", lambda msgs: (general.append(len(msgs)), log_received(msgs)))
     try:
-        loop._foff = loop._fbase
+        stage.discard()
         sent = []
         for k in range(8):
             n = 5 if k % 3 == 2 else 3  # a longer batch now and then, the same first id
             ts = 2.0 + k  # one timestamp object for the batch, as the in-process bus stamps it
             batch = [Frame(0x7C0 + i, bytes([k, i]), timestamp=ts) for i in range(n)]
+            before = stage.packed_generally
             loop._take_all(batch)
-            loop._compile_loggers()  # (as the cycle does at its end)
+            if stage.packed_generally > before:
+                general.append(n)
+            stage.compile_loggers()  # (as the cycle does at its end)
             sent += batch
         assert general == [3, 5]  # each shape the general way once, when first seen
-        assert loop._rx_loggers[0x7C0, 3] is loop._loggers[(True, (0x7C0, 0x7C1, 0x7C2), (0,) * 3, (2,) * 3)]
-        assert loop._rx_loggers[0x7C0, 5] is loop._loggers[(True, tuple(range(0x7C0, 0x7C5)), (0,) * 5, (2,) * 5)]
-        logged = unpack_frames(loop._stagev[loop._fbase:loop._foff])
+        assert stage.rx_loggers[0x7C0, 3] is stage.compiled[(True, (0x7C0, 0x7C1, 0x7C2), (0,) * 3, (2,) * 3)]
+        assert stage.rx_loggers[0x7C0, 5] is stage.compiled[(True, tuple(range(0x7C0, 0x7C5)), (0,) * 5, (2,) * 5)]
+        logged = unpack_frames(stage.frames())
         assert logged == [(int(m.timestamp * 1e9), m.arbitration_id, 0, m.data) for m in sent]
-        loop._foff = loop._fbase
+        stage.discard()
     finally:
         service.close()

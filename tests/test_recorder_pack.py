@@ -1,4 +1,4 @@
-"""The loop's cycle record: packed by parts (ControlLoop._pack_values / _static: bit for bit the
+"""The loop's cycle record: packed by parts (CycleStage.pack_values / set_static: bit for bit the
 layout's float64 array, whatever the arrays look like, the rarely-changing values re-read
 whenever the smoother hands over a new object) and staged in place (the collector and the law
 writing into the record, handed over as one ring record): both give the same bytes, for every
@@ -15,11 +15,11 @@ from control.laws import Setpoint
 from hil.config import parse_config
 from hil.controller import LawTerms
 from hil.errors import LogError
-from hil.loop import _STATIC, NO_STATIC, ControlLoop
 from hil.service import Service
 from hil.setpoint import SetpointRequest
 from hil.zenoh_io import free_tcp_port
 from logs.reader import iter_cycles, iter_frames
+from logs.stage import CycleStage
 from logs.schema import (
     CYCLE_FRAMES_HEADER,
     CYCLE_HEADER,
@@ -37,19 +37,15 @@ N, M = 7, 6
 
 
 class Stub:
-    """What _pack_values needs of a ControlLoop."""
-
-    _pack_values = ControlLoop._pack_values
-    _static = ControlLoop._static
-    _write_static = ControlLoop._write_static
+    """A CycleStage without a recorder, and the state (q, dq, f_int) its records are packed of."""
 
     def __init__(self, rng):
-        self.layout = CycleLayout(N, M)
-        self._record_bytes = 8 * self.layout.size
-        self._static_cache = NO_STATIC
-        self._buf = CycleBuffer(self.layout)
-        self._static_views = tuple(self._buf.flat[k] for k in (*_STATIC, "law", "posture_gains"))
+        self.stage = CycleStage(CycleLayout(N, M))
+        self.layout = self.stage.layout
         self.q, self.dq, self.f_int = rng.normal(size=N), rng.normal(size=N), rng.normal(size=6)
+
+    def pack(self, late_us, compute_us, *args):
+        return self.stage.pack_values(late_us, compute_us, (self.q, self.dq, self.f_int), *args)
 
 
 def terms(rng, law=0):
@@ -94,12 +90,12 @@ def test_packing_is_the_layout_bit_for_bit_and_follows_new_objects():
         t = terms(rng, law)
         tau_lim = rng.normal(size=N)
         args = (3.0 + k, 200.0 - k, t, sp, tau_lim, law, wrench, posture)
-        assert loop._pack_values(*args) == expected(loop, *args), k
+        assert loop.pack(*args) == expected(loop, *args), k
     # Special values pass through untouched (-0.0, NaN with a payload, inf).
     t = terms(rng)
     t.x[:3] = (-0.0, np.frombuffer(b"\x01\x00\x00\x00\x00\x00\xf8\x7f", "<f8")[0], np.inf)
     args = (1.0, 2.0, t, sp, rng.normal(size=N), 0, wrench, posture)
-    assert loop._pack_values(*args) == expected(loop, *args)
+    assert loop.pack(*args) == expected(loop, *args)
 
 
 def test_odd_arrays_are_converted_and_wrong_sizes_named():
@@ -112,13 +108,13 @@ def test_odd_arrays_are_converted_and_wrong_sizes_named():
     t = t._replace(tau_gravity=rng.normal(size=2 * N)[::2])
     posture = (rng.normal(size=N), 1.0, 0.0)
     args = (1.0, 2.0, t, sp_odd, rng.normal(size=N), 0, np.zeros(M), posture)
-    assert loop._pack_values(*args) == expected(loop, *args)
+    assert loop.pack(*args) == expected(loop, *args)
     with pytest.raises(LogError, match="tau_cmd has 6 values"):
-        loop._pack_values(1.0, 2.0, t._replace(tau=np.zeros(6)), sp, rng.normal(size=N), 0, np.zeros(M), posture)
+        loop.pack(1.0, 2.0, t._replace(tau=np.zeros(6)), sp, rng.normal(size=N), 0, np.zeros(M), posture)
     with pytest.raises(LogError, match="x0 has 5 values"):
-        loop._pack_values(1.0, 2.0, t, sp._replace(x0=np.zeros(5)), rng.normal(size=N), 0, np.zeros(M), posture)
+        loop.pack(1.0, 2.0, t, sp._replace(x0=np.zeros(5)), rng.normal(size=N), 0, np.zeros(M), posture)
     with pytest.raises(LogError, match="M has 1 values"):  # a setpoint without M, as at the start
-        Stub(rng)._pack_values(1.0, 2.0, t, sp._replace(M=None), rng.normal(size=N), 0, np.zeros(M), posture)
+        Stub(rng).pack(1.0, 2.0, t, sp._replace(M=None), rng.normal(size=N), 0, np.zeros(M), posture)
 
 
 # --- the staged record against the packed one, in the running loop -------------------------------
@@ -145,12 +141,13 @@ def split_record(rec: bytes, layout: CycleLayout):
 def test_staged_record_is_the_packed_record(config, tmp_path):
     """Every cycle of a run goes to the recorder staged (one ring record built in place) when the
     stiffness law runs, as parts otherwise; each staged record is byte for byte the record the
-    parts give (the header, _pack_values of the same inputs, the frames), through stiffness,
+    parts give (the header, CycleStage.pack_values of the same inputs, the frames), through stiffness,
     the posture term on and off, inertia shaping and back, a stage without room for the frames
     and torque off; the file holds every cycle with those values and every frame."""
     cfg = shipped(config)
     service = Service(cfg, tmp_path / "run.mcap")
     loop, rec = service.loop, service.recorder
+    stage = loop.stage
     layout = loop.layout
     staged, parts, expected = [], [], []
     real_cycle, real_law, real_step = rec.cycle, loop.controller.law, loop.safety.step
@@ -173,7 +170,8 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
         terms, sp, law, wrench, posture = inputs["law"]
         head, vals, fb = split_record(raw, layout)
         late, comp = struct.unpack_from("<dd", vals)
-        packed = ControlLoop._pack_values(loop, late, comp, terms, sp, inputs["tau_limited"], law, wrench, posture)
+        packed = stage.pack_values(late, comp, (loop.q, loop.dq, loop.f_int), terms, sp, inputs["tau_limited"], law,
+                                   wrench, posture)
         assert vals == packed, f"cycle {head[0]}: staged values differ from the packed ones"
         assert raw == CYCLE_FRAMES_HEADER.pack(KIND_CYCLE_FRAMES, len(raw) - RECORD_HEADER.size, len(fb),
                                                *head) + packed + fb
@@ -184,8 +182,8 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
     def spy_put(n, nf, *header):  # the staged hand-off (Recorder.staged_put)
         ok = real_put(n, nf, *header)
         if ok:  # (else the record goes on to cycle(None, ...))
-            assert len(loop._record) == n
-            check_staged(bytes(loop._record), nf)
+            assert len(stage.record) == n
+            check_staged(bytes(stage.record), nf)
         return ok
 
     def spy_cycle(header, values, frames):
@@ -197,8 +195,8 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
             expected.append((header[0], bytes(values), fb))
         return real_cycle(header, values, frames)
 
-    real_put = loop._put
-    rec.cycle, loop.controller.law, loop.safety.step, loop._put = spy_cycle, spy_law, spy_step, spy_put
+    real_put = stage.put
+    rec.cycle, loop.controller.law, loop.safety.step, stage.put = spy_cycle, spy_law, spy_step, spy_put
     try:
         loop.startup()
         k = 0
@@ -219,16 +217,16 @@ def test_staged_record_is_the_packed_record(config, tmp_path):
         loop.smoother.law = "stiffness"
         run(10)
         # Room for the SYNC group (one 2-byte frame), not for the replies: they and the torques spill
-        loop._fend = loop._fbase + FRAME_GROUP.size + len(frame_table((0,), (0,), (2,))) + 2
+        stage.set_frame_room(FRAME_GROUP.size + len(frame_table((0,), (0,), (2,))) + 2)
         run(5)
-        loop._fend = len(loop._stage)
+        stage.set_frame_room(None)
         run(5)
         loop.safety.disable()  # torque off: the limited torque is zeros of the stage's own
         run(5)
         loop.shutdown()
     finally:
         del rec.cycle, loop.controller.law, loop.safety.step
-        loop._put = real_put
+        stage.put = real_put
         service.close()
     n = 85
     assert len(staged) == n - 15 and len(parts) == 15  # inertia shaping and the spilled cycles by parts
