@@ -116,28 +116,27 @@ class Daemon:
         signal.signal(signal.SIGINT, self._on_term)
         signal.signal(signal.SIGHUP, self._on_hup)
         self.service = service = Service(cfg, out)
-        try:
-            loop = service.loop
-            loop.startup()
+
+        def up() -> None:
             log.info("up: robot %s, %s bus %s, %g Hz, zenoh %s, recording %s", cfg.robot.name,
                      cfg.bus.interface, cfg.bus.channel, cfg.loop.rate_hz, ",".join(cfg.zenoh.listen), out)
             self._t0 = time.monotonic()
             self.notifier.ready(f"running, recording {out}")
-            try:
-                summary = loop.run(None, hook=self.hook, hook_every=HOOK_EVERY)
-            finally:
-                self.notifier.stopping()
-                loop.shutdown()
-            for line in (loop.rt_report.applied if loop.rt_report else []):
-                log.info("rt: %s", line)
-            log.info("stopped: %d cycles, %.1f Hz, %d deadline misses, %d periods skipped (%d schedule "
-                     "slips, longest gap %.1f ms), %d records dropped", summary.cycles, summary.rate_hz,
-                     summary.deadline_misses, summary.skipped_periods, summary.schedule_slips,
-                     summary.schedule_gap_max_ms, summary.dropped_records)
-            if summary.loop_error:
-                log.error("loop_error: %s; torque off, drives disabled (exit 3)", summary.loop_error)
+
+        try:
+            with service:
+                summary = service.run(None, hook=self.hook, hook_every=HOOK_EVERY, ready=up,
+                                      stopping=self.notifier.stopping)
+                loop = service.loop
+                for line in (loop.rt_report.applied if loop.rt_report else []):
+                    log.info("rt: %s", line)
+                log.info("stopped: %d cycles, %.1f Hz, %d deadline misses, %d periods skipped (%d schedule "
+                         "slips, longest gap %.1f ms), %d records dropped", summary.cycles, summary.rate_hz,
+                         summary.deadline_misses, summary.skipped_periods, summary.schedule_slips,
+                         summary.schedule_gap_max_ms, summary.dropped_records)
+                if summary.loop_error:
+                    log.error("loop_error: %s; torque off, drives disabled (exit 3)", summary.loop_error)
         finally:
-            service.close()
             self.notifier.close()
         log.info("log finished: %s (%s cycles)", out, (service.writer_counts or {}).get("cycles"))
         return EXIT_LOOP_ERROR if summary.loop_error else 0

@@ -270,25 +270,23 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         steps = script(cfg, duration_s)
         if law != "stiffness":
             steps[0][1]["law"] = law
-    service = Service(cfg, mcap_path)
-    publisher = None
-    try:
-        publisher = start_publisher(endpoint, cfg.robot.name, steps)
-        service.loop.startup()
-        publisher.stdin.write("go\n")
-        publisher.stdin.flush()
+    with Service(cfg, mcap_path) as service:
+        publisher = None
+
+        def go() -> None:  # the drives are enabled: the publisher's script starts
+            publisher.stdin.write("go\n")
+            publisher.stdin.flush()
+
         try:
-            summary = service.loop.run(duration_s)
+            publisher = start_publisher(endpoint, cfg.robot.name, steps)
+            summary = service.run(duration_s, ready=go)
         finally:
-            service.loop.shutdown()
-    finally:
-        if publisher is not None:
-            try:
-                publisher.communicate(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                publisher.kill()
-                publisher.wait()
-        service.close()
+            if publisher is not None:
+                try:
+                    publisher.communicate(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    publisher.kill()
+                    publisher.wait()
     counts = service.writer_counts or {}
     identification = identification_error = None
     if scenario == "perturbation":

@@ -17,6 +17,7 @@ from hil import __version__
 from hil.config import Config
 from hil.controller import Controller, build_model
 from hil.loop import ControlLoop
+from hil.loop_stats import LoopSummary
 from hil.zenoh_io import SetpointServer
 from logs.recorder import Recorder
 from sim_target.plant import ForcePulse, WallSpec
@@ -64,7 +65,10 @@ def run_meta(cfg: Config, model) -> dict:
 
 
 class Service:
-    """Everything one run needs, opened in order and closed in reverse."""
+    """Everything one run needs, opened in order and closed in reverse. A context manager:
+    ``with Service(cfg, path) as service: summary = service.run(...)`` closes it (the recorder
+    finished, Zenoh and the buses closed) however the block ends; :meth:`run` shuts the drives
+    down (torque off, disabled) however the loop ends."""
 
     def __init__(self, cfg: Config, mcap_path: Path | None):
         self.cfg = cfg
@@ -98,6 +102,40 @@ class Service:
         except BaseException:
             self.close()
             raise
+
+    def __enter__(self) -> Service:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+    def run(self, duration_s: float | None = None, hook=None, hook_every: int = 50, ready=None,
+            stopping=None) -> LoopSummary:
+        """Start-up (the arm's position read, the drives enabled), the loop for ``duration_s``
+        (None: until ``hook(loop)``, run every ``hook_every`` cycles on the loop's thread, returns
+        True), then the shut-down (torque off, the drives disabled), after the loop however it
+        ended and after a start-up that failed (the drives may have been enabled). ``ready()``:
+        called once the drives are enabled, before the first cycle; ``stopping()``: once the
+        loop has ended, before the shut-down. Returns the loop's summary."""
+        loop = self.loop
+        try:
+            loop.startup()
+        except BaseException as exc:
+            try:
+                loop.shutdown()
+            except Exception as shut_exc:  # noqa: BLE001 - the start-up's error is the one to report
+                exc.add_note(f"the shut-down after it failed too ({type(shut_exc).__name__}: {shut_exc})")
+            raise
+        try:
+            if ready is not None:
+                ready()
+            return loop.run(duration_s, hook=hook, hook_every=hook_every)
+        finally:
+            try:
+                if stopping is not None:
+                    stopping()
+            finally:
+                loop.shutdown()
 
     def close(self) -> None:
         """Undo the loop's real-time settings (a start-up that failed, or one never followed by
