@@ -10,6 +10,7 @@ import numpy as np
 
 from hil.bench.machine import steal_ms, steal_ns
 from hil.bench.report import p50_p99_max
+from hil.schedule import next_slot
 
 STALL_GAP_US = 20.0  # cpu_stalls records every gap in its clock reads longer than this
 STALL_SPIN_MS, STALL_REST_MS = 9.0, 1.0  # cpu_stalls watches 90 % of the time (RT throttling: 95 %)
@@ -104,12 +105,8 @@ def ideal_loop(gaps: np.ndarray, t0: int, t_end: int, period_ns: int, work_ns: i
         slot.append(t_next)
         poll.append(t_poll)
         done.append(t_done)
-        t_next += period_ns
-        late = t_done - t_next
-        if late > period_ns // 2:
-            k = late // period_ns + 1
-            skipped += min(k, max(0, -(-(t_end - t_next) // period_ns)))
-            t_next += k * period_ns
+        t_next, passed = next_slot(t_next, t_done, period_ns, t_end)  # the loop's own rule
+        skipped += passed
     return {"slot": np.array(slot, dtype=np.int64), "poll": np.array(poll, dtype=np.int64),
             "done": np.array(done, dtype=np.int64), "skipped": skipped, "period_ns": period_ns}
 

@@ -67,6 +67,7 @@ def paced(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, fifo_pr
     cyclictest), its skip rule, CPU and scheduling policy; the samples, as many as the periods of
     ``seconds``. The references that run like the loop (python_probe, paced_work) share it."""
     from hil import rt
+    from hil.schedule import next_slot
 
     cpus = os.sched_getaffinity(0)
     n = max(1, int(round(seconds * 1e9 / period_ns)))
@@ -82,10 +83,7 @@ def paced(seconds: float, period_ns: int, spin_ns: int, cpu: int | None, fifo_pr
             while clock() < t_next:
                 pass
             out[k] = sample(t_next)
-            t_next += period_ns
-            behind = clock() - t_next
-            if behind > period_ns // 2:
-                t_next += (behind // period_ns + 1) * period_ns
+            t_next, _ = next_slot(t_next, clock(), period_ns)  # the loop's own skip rule
     finally:
         rt.restore()
         os.sched_setaffinity(0, cpus)
