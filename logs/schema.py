@@ -21,6 +21,9 @@ TOPIC_CAN = "/hil/can"
 TOPIC_SETPOINT = "/hil/setpoint"
 TOPIC_LOG = "/hil/log"
 TOPIC_PERTURBATION = "/hil/perturbation"
+# Live only (hil.live's Foxglove WebSocket server, not in the MCAP): the loop's status, as
+# ``hil send cmd status`` answers it.
+TOPIC_STATE = "/hil/state"
 
 # Record kinds on the loop → writer pipe: u8 kind, u32 length, payload.
 KIND_META, KIND_CYCLE, KIND_FRAMES, KIND_SETPOINT, KIND_EVENT = 1, 2, 3, 4, 5
@@ -276,6 +279,18 @@ def cycle_json_schema(layout: CycleLayout) -> dict:
             "required": list(props)}
 
 
+def cycle_message(header: tuple, values: np.ndarray, layout: CycleLayout) -> dict:
+    """The /hil/cycle JSON message of one cycle record: ``header``, CYCLE_HEADER's fields
+    unpacked, and ``values``, the record's float64 array (``layout.size`` of them). The MCAP
+    writer and the live view (hil.live) both make their message here, so the two are the same."""
+    (cycle, t_mono, _t_wall, faults, rejected, missing, overrun, health, commands, category) = header
+    rec = {"cycle": cycle, "t_mono_ns": t_mono, "fault_flags": faults,
+           "rejected_frames": rejected, "missing_frames": missing, "overrun": bool(overrun),
+           "health": health, "commands": commands, "stop_category": category}
+    rec.update(layout.unpack(values))
+    return rec
+
+
 CAN_FRAME_SCHEMA = {
     "title": "hil.CanFrame",
     "type": "object",
@@ -321,6 +336,39 @@ SETPOINT_SCHEMA = {
     },
     "required": ["accepted", "setpoint"],
 }
+
+# /hil/state (live only): the loop's status, the dict ``hil send cmd status`` answers with
+# (hil.operator's status()). Its keys are required; more may come (no additionalProperties).
+_COUNT = {"type": "integer", "minimum": 0}
+_MATRIX = {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}
+STATE_SCHEMA = {
+    "title": "hil.State",
+    "type": "object",
+    "properties": {
+        "robot": {"type": "string", "description": "[robot] name"},
+        "cycles": dict(_COUNT, description="cycles run"),
+        "rate_hz": {"type": "number", "description": "[loop] rate_hz"},
+        "deadline_misses": dict(_COUNT, description="cycles whose torques went out after their deadline"),
+        "enabled": {"type": "boolean", "description": "torque enabled and no fault latched"},
+        "stop_category": {"type": "integer", "description": "-1 none, 0 torque off, 1 ramp down, 2 hold"},
+        "latched_faults": {"type": "object", "additionalProperties": {"type": "string"},
+                           "description": "latched fault name -> why it latched"},
+        "drives": {"type": "array", "items": {"type": "string"}, "description": "each drive's state"},
+        "skipped_periods": dict(_COUNT, description="periods skipped after a late cycle"),
+        "schedule_gap_max_ms": {"type": "number", "description": "longest gap between torque commands [ms]"},
+        "rejected_frames": dict(_COUNT, description="frames rejected by E2E checks"),
+        "missing_frames": dict(_COUNT, description="replies missing at their deadline"),
+        "setpoints_accepted": _COUNT, "setpoints_rejected": _COUNT, "setpoints_superseded": _COUNT,
+        "commands_run": _COUNT, "commands_refused": _COUNT,
+        "x": {"type": "array", "items": {"type": "number"}, "description": "last finite end-point X [m]"},
+        "setpoint": {"type": ["object", "null"], "description": "the active setpoint (null before the first)",
+                     "properties": {"x0": {"type": "array", "items": {"type": "number"}},
+                                    "K": _MATRIX, "B": _MATRIX, "M": _MATRIX,
+                                    "law": {"type": "string", "enum": ["stiffness", "inertia"]}},
+                     "required": ["x0", "K", "B", "M", "law"]},
+    },
+}
+STATE_SCHEMA["required"] = list(STATE_SCHEMA["properties"])
 
 # Foxglove's Log schema, so the Log panel shows faults and events. ``name`` is, as Foxglove defines
 # it, the component (node, logger) that produced the record: the module that decided the event,

@@ -75,6 +75,7 @@ from logs.schema import (
     TOPIC_SETPOINT,
     CycleLayout,
     cycle_json_schema,
+    cycle_message,
     log_message,
     segment_path,
     unpack_frames,
@@ -276,10 +277,8 @@ class McapSink:
         if len(values) != self.layout.size:
             raise ValueError(f"cycle {cycle} carries {len(values)} values; the layout for "
                              f"{self.layout.n_joints} joints, task dim {self.layout.task_dim} has {self.layout.size}")
-        rec = {"cycle": cycle, "t_mono_ns": t_mono, "fault_flags": faults,
-               "rejected_frames": rejected, "missing_frames": missing, "overrun": bool(overrun),
-               "health": health, "commands": commands, "stop_category": category}
-        rec.update(self.layout.unpack(values))
+        rec = cycle_message((cycle, t_mono, t_wall, faults, rejected, missing, overrun, health, commands,
+                             category), values, self.layout)
         self._add(TOPIC_CYCLE, t_wall, rec, sequence=cycle)
         seg = self.seg
         seg.counts["cycles"] += 1
