@@ -62,9 +62,9 @@ DEFAULT_ADDRESS = "127.0.0.1:8765"  # Foxglove's own default connection string
 DEFAULT_CYCLE_RATE_HZ = 50.0
 DEFAULT_STATE_RATE_HZ = 5.0
 EVENTS_MAX = 1024
-# Messages the SDK keeps per client before it drops the oldest (its default is 1024): a few
-# seconds of every topic, without holding megabytes for a client that stopped reading.
-CLIENT_BACKLOG = 256
+# Messages the SDK keeps per client before it drops that client's oldest (uncounted here): its
+# own default, about 15 s of every topic at the default rates, or a burst of 1024 events.
+CLIENT_BACKLOG = 1024
 # The server thread looks for new data this often at most [s] (and at least twice a cycle period).
 POLL_S = 0.010
 _NF = struct.Struct("<I")
