@@ -49,8 +49,9 @@ class FoxgloveClient:
 
     def __init__(self, url: str):
         self._stack = contextlib.ExitStack()
+        # (close_timeout: a client that stopped reading cannot finish the closing handshake)
         self.ws = self._stack.enter_context(connect(url, subprotocols=SUBPROTOCOLS, open_timeout=RECV_S,
-                                                    max_size=None))
+                                                    close_timeout=0.5, max_size=None))
         self.server_info = self._json()
         assert self.server_info["op"] == "serverInfo"
         self.channels = {}
