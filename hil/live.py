@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import collections
 import ipaddress
+import socket
 import statistics
 import struct
 import threading
@@ -67,6 +68,9 @@ EVENTS_MAX = 1024
 CLIENT_BACKLOG = 1024
 # The server thread looks for new data this often at most [s] (and at least twice a cycle period).
 POLL_S = 0.010
+# The SDK's stop() returns before its listener is closed (a few ms later, on its own threads):
+# close() waits at most this long for the port to be free [s].
+CLOSE_WAIT_S = 2.0
 _NF = struct.Struct("<I")
 _NEVER = -(1 << 63)  # a due time every time stamp is past
 
@@ -100,6 +104,23 @@ def parse_address(text: str, allow_remote: bool = False) -> tuple[str, int]:
                           "another 127.x.y.z) and ::1. Serving the live view to other machines must be "
                           "asked for explicitly (allow_remote)")
     return str(ip), port
+
+
+def _wait_port_free(host: str, port: int, timeout_s: float) -> bool:
+    """Until nothing listens on host:port (a probe binds it, as a new server would, with
+    SO_REUSEADDR), at most ``timeout_s``; whether it is free."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    end = time.monotonic() + timeout_s
+    while True:
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                probe.bind((host, port))
+                return True
+            except OSError:
+                if time.monotonic() >= end:
+                    return False
+        time.sleep(0.001)
 
 
 def _positive(name: str, value: float) -> float:
@@ -164,12 +185,14 @@ class LiveServer:
         self._state: tuple | None = None  # (seq, wall ns, status dict)
         self._events: collections.deque = collections.deque(maxlen=events_max)
         self.events_offered = 0
+        self.offer_errors = 0
+        self.last_offer_error: str | None = None
         # Server side (counts written only by pump's thread)
         self._cycle_sent_seq = self._state_sent_seq = 0
         self.cycles_sent = self.cycles_dropped = self.cycles_unwatched = self.cycles_failed = 0
         self.events_sent = self.events_unwatched = self.events_failed = 0
         self.states_sent = self.states_dropped = self.states_unwatched = self.states_failed = 0
-        self.bad_records = 0
+        self.bad_records = self.thread_errors = 0
         self.last_error: str | None = None
 
         import foxglove  # here: the SDK (and its runtime) loads only when the live view is on
@@ -197,21 +220,34 @@ class LiveServer:
         return f"ws://{host}:{self.port}"
 
     # --- the loop's side: store and return ----------------------------------------------------
+    def cycle_due(self, t_ns: int) -> bool:
+        """Whether offer_cycle would take a cycle at ``t_ns``: for a caller that must build the
+        record first (a loop without a recorder, whose record is not staged), so it builds one
+        only when it is due."""
+        return t_ns >= self._cycle_due
+
     def offer_cycle(self, record, t_ns: int, header: tuple | None = None) -> bool:
         """Offer this cycle's record; it is taken (copied) only when a sample is due by ``t_ns``
         (the cycle's start, any clock that only grows: the loop's monotonic time), at
         ``cycle_rate_hz``. ``record``: with ``header`` None, a whole ring record of kind
         KIND_CYCLE_FRAMES or KIND_CYCLE (the loop's staged record, once its header is packed);
-        else the float64 values (array or bytes) and ``header`` CYCLE_HEADER's fields. Returns
-        whether it was taken."""
+        else the float64 values (an array, or bytes) and ``header`` CYCLE_HEADER's
+        fields. Returns whether it was taken (a record that is no buffer is counted in
+        ``offer_errors``, never raised: the loop goes on)."""
         if t_ns < self._cycle_due:
             return False
         due = self._cycle_due + self._cycle_period_ns
         # (the mean rate holds while cycles come; after a gap, the next sample a period on)
         self._cycle_due = due if due > t_ns else t_ns + self._cycle_period_ns
+        try:
+            data = bytes(record)
+        except (TypeError, BufferError, ValueError) as exc:  # not a buffer: never the loop's error
+            self.offer_errors += 1
+            self.last_offer_error = f"offer_cycle: {type(exc).__name__}: {exc}"
+            return False
         seq = self._cycle_seq + 1
         self._cycle_seq = seq
-        self._cycle = (seq, header, bytes(record))
+        self._cycle = (seq, header, data)
         return True
 
     def event(self, ev: dict) -> None:
@@ -309,9 +345,15 @@ class LiveServer:
         return n
 
     def _run(self, poll_s: float) -> None:
-        while not self._stop.wait(poll_s):
-            self.pump()
-        self.pump()  # what came before close
+        while True:
+            stopping = self._stop.wait(poll_s)
+            try:
+                self.pump()  # (after close was asked: what came before it)
+            except Exception as exc:  # noqa: BLE001 - the view must outlive a bug in one message
+                self.thread_errors += 1
+                self.last_error = f"server thread: {type(exc).__name__}: {exc}"
+            if stopping:
+                return
 
     def stats(self) -> dict:
         """What was offered and what became of it. cycles_offered: samples taken (at the rate);
@@ -332,10 +374,13 @@ class LiveServer:
                 "states_offered": self._state_seq, "states_sent": self.states_sent,
                 "states_dropped": self.states_dropped, "states_unwatched": self.states_unwatched,
                 "states_failed": self.states_failed,
-                "bad_records": self.bad_records, "last_error": self.last_error}
+                "bad_records": self.bad_records, "thread_errors": self.thread_errors,
+                "last_error": self.last_error, "offer_errors": self.offer_errors,
+                "last_offer_error": self.last_offer_error}
 
     def close(self) -> None:
-        """Stop the server thread and the server (the port is free after). Idempotent."""
+        """Stop the server thread and the server; returns once the port is free (or after
+        CLOSE_WAIT_S, with last_error saying it was not). Idempotent."""
         if self._thread is not None:
             self._stop.set()
             self._thread.join()
@@ -345,6 +390,8 @@ class LiveServer:
             self._server = None
             for ch in (self._ch_cycle, self._ch_log, self._ch_state):
                 ch.close()
+            if not _wait_port_free(self.host, self.port, CLOSE_WAIT_S):
+                self.last_error = f"close: {self.url} still listening {CLOSE_WAIT_S} s after the server stopped"
 
     def __enter__(self) -> "LiveServer":
         return self

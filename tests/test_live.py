@@ -221,6 +221,9 @@ def test_a_malformed_record_is_counted_not_sent_and_the_server_goes_on(live, cli
     assert msg["cycle"] == 2
     s = live.stats()
     assert (s["cycles_offered"], s["cycles_sent"], s["cycles_failed"]) == (3, 1, 2)
+    # Something that is no buffer (a list of floats): refused and counted, never raised into the loop
+    assert live.offer_cycle([0.5] * LAYOUT.size, 3 * 10**9, header=header(3, 3 * 10**9, 7)) is False
+    assert live.stats()["offer_errors"] == 1 and "offer_cycle" in live.last_offer_error
 
 
 @pytest.mark.parametrize("step_ms", [1, 3, 4])
@@ -233,7 +236,8 @@ def test_cycles_go_at_the_configured_rate_by_their_time(step_ms, live, client):
     values = np.zeros(LAYOUT.size)
     for k in range(10_000 // step_ms):
         t = k * step
-        live.offer_cycle(values, t, header=header(k, t, t))
+        due = live.cycle_due(t)
+        assert live.offer_cycle(values, t, header=header(k, t, t)) is due
         live.pump()
     got = client.messages(500)
     times = [msg["t_mono_ns"] for _, _, msg in got]
@@ -397,8 +401,10 @@ def test_close_stops_the_thread_and_frees_the_port():
     live.close()
     live.close()  # idempotent
     assert not thread.is_alive()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", port))  # free again
+    with socket.socket() as s:  # free again: nothing listens there (bound as a server binds)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
+    assert live.last_error is None
     with LiveServer(f"127.0.0.1:{port}", LAYOUT, threaded=False) as again:
         assert again.port == port
 
