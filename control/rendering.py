@@ -169,6 +169,15 @@ class GainCheck:
                 f"{self.radius(K, B):.4f} (stable below 1) {basis}; lower K, or bring B between "
                 f"{np.max(floor):.4g} and {np.min(b_max):.4g}")
 
+    def for_inertia(self, M: np.ndarray) -> "GainCheck":
+        """The check for the inertia-shaping law, whose K and B act on the commanded inertia M
+        (M dV/dt = K[X0 − X] + B[V0 − V] + F_int), not on the arm's: M's own bound, the same
+        rate and margin. (Whether the arm can render M at all, the F/T loop's gain, is not
+        checked here: docs/safety.md.)"""
+        Winv = np.linalg.inv(np.asarray(M, dtype=float))
+        return GainCheck(np.diag(np.sum(np.abs(0.5 * (Winv + Winv.T)), axis=1)), self.rate_hz, self.margin,
+                         self.delay_cycles)
+
     def _mass_text(self) -> str:
         m = self.lightest_kg
         return "[" + ", ".join(f"{v:.3g}" for v in m) + "]" if m.size > 1 else f"{m[0]:.3g}"

@@ -93,6 +93,9 @@ class LoopConfig:
     lock_memory: bool  # mlockall
     cpu_dma_latency_us: int  # PM QoS request while running; -1 = none
     phase_timing: bool = True  # time each phase of the cycle (four more clock reads a cycle)
+    # Enable the drives at start (the arm moves to hold its X0): only where nobody can be near
+    # it, a simulation; a real arm comes up disabled until an operator's ``enable``.
+    enable_on_start: bool = False
 
     @property
     def period_ns(self) -> int:
@@ -165,12 +168,22 @@ class SafetyConfig:
     hold_damping_nm_s: tuple[float, ...]
     reactions: tuple[tuple[str, StopCategory], ...]  # (fault name, its stop category)
     max_cycle_gap_ms: float = 20.0  # longer without a torque command latches schedule_slip
+    # Beyond torque (docs/safety.md). Not given: no joint has a brake, and the limits below.
+    brakes: tuple[bool, ...] = ()  # per joint: a holding brake (else a stop holds gravity)
+    joint_speed_max_rad_s: tuple[float, ...] = ()
+    endpoint_speed_max_m_s: float = 1.0
+    contact_force_max_n: float = 100.0
+    oscillation_reversals: int = 10  # velocity reversals in a window that latch oscillation; 0: off
+    oscillation_window_s: float = 0.5
+    oscillation_min_speed_rad_s: float = 0.05
+    recovery_margin_deg: float = 1.0  # how much further out a joint recovering its range may go
+    gain_margin: float = 2.0  # of the gains the sampled loop renders (control/rendering.py)
 
 
 _T, _R, _H = StopCategory.TORQUE_OFF, StopCategory.RAMP_DOWN, StopCategory.HOLD
 REACTION_DEFAULTS = {"stale_state": _R, "stale_ft": _H, "non_finite": _T, "drive_fault": _T,
                      "joint_limit": _H, "bus_error": _R, "schedule_slip": _T, "joint_speed": _H, "oscillation": _H,
-                     "endpoint_speed": _H, "contact_force": _H}
+                     "endpoint_speed": _H, "contact_force": _H, "ft_overload": _H}
 
 
 @dataclass(frozen=True)
@@ -272,6 +285,7 @@ def _loop(s: Section) -> LoopConfig:
         lock_memory=s.flag("lock_memory", False),
         cpu_dma_latency_us=s.whole("cpu_dma_latency_us", -1, lo=-1, hi=10000),
         phase_timing=s.flag("phase_timing", True),
+        enable_on_start=s.flag("enable_on_start", False),
     )
     if loop.reply_timeout_us * 1e3 >= loop.period_ns:
         raise ConfigError(f"[loop] reply_timeout_us = {loop.reply_timeout_us}: must be shorter than "
@@ -385,6 +399,15 @@ def _safety(s: Section, robot: RobotConfig, loop: LoopConfig) -> SafetyConfig:
         reactions=reactions,
         # (the drives' watchdog time, 20 ms by default here and in the sim; at least 2 periods)
         max_cycle_gap_ms=s.num("max_cycle_gap_ms", 20.0, lo=2e3 / loop.rate_hz, hi=10_000.0),
+        brakes=s.flags("brakes", [False] * n, n=n),
+        joint_speed_max_rad_s=s.vec("joint_speed_max_rad_s", [3.0] * n, n=n, lo=0, lo_open=True),
+        endpoint_speed_max_m_s=s.num("endpoint_speed_max_m_s", 1.0, lo=0, hi=100.0, lo_open=True),
+        contact_force_max_n=s.num("contact_force_max_n", 100.0, lo=0, hi=1e5, lo_open=True),
+        oscillation_reversals=s.whole("oscillation_reversals", 10, lo=0, hi=10_000),
+        oscillation_window_s=s.num("oscillation_window_s", 0.5, lo=0, hi=60.0, lo_open=True),
+        oscillation_min_speed_rad_s=s.num("oscillation_min_speed_rad_s", 0.05, lo=0, hi=100.0),
+        recovery_margin_deg=s.num("recovery_margin_deg", 1.0, lo=0, hi=90.0),
+        gain_margin=s.num("gain_margin", 2.0, lo=1.0, hi=100.0),
     )
     if any(lo >= hi for lo, hi in zip(safety.joint_min_rad, safety.joint_max_rad)):
         raise ConfigError("[safety] joint_min_deg must be below joint_max_deg for every joint")

@@ -178,6 +178,13 @@ class Section:
             raise self.fail(key, value, "must be true or false")
         return value
 
+    def flags(self, key: str, default: Any, n: int) -> tuple[bool, ...]:
+        """A list of ``n`` true / false."""
+        value = self.value(key, default)
+        if not isinstance(value, list | tuple) or len(value) != n or not all(isinstance(v, bool) for v in value):
+            raise self.fail(key, value, f"must be a list of {n} true / false, one a joint")
+        return tuple(value)
+
     def cpu(self, key: str, default: Any) -> str | int:
         """"auto", "off" or a CPU this process may run on."""
         value = self.value(key, default)

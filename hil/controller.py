@@ -5,6 +5,8 @@ the torque after the safety stage. Same code, same config, same inputs → the s
 """
 from __future__ import annotations
 
+import math
+
 from typing import NamedTuple
 
 import numpy as np
@@ -14,6 +16,7 @@ from control.inertia_shaping import inertia_shaping
 from control.laws import Law, Setpoint, StiffnessTerms, stiffness_damping
 from control.model import RobotModel, TaskSpace, planar_chain
 from control.posture import posture_torque
+from control.rendering import GainCheck, mobility_bound
 from control.urdf import load_urdf, panda
 from hil.errors import ConfigError
 from hil.config import Config, parse_config
@@ -41,6 +44,36 @@ def recorded_model(config_toml: str) -> RobotModel:
     return build_model(parse_config(config_toml, "recorded config"))
 
 
+_MOBILITY_BOUNDS: dict = {}  # (robot, joint range) -> the diagonal mobility bound (a few thousand ABA-free solves)
+
+
+def gain_check(cfg: Config, model: RobotModel) -> GainCheck:
+    """What the loop at the config's rate can render on this arm (control/rendering.py): the
+    lightest apparent mass over the joint range, the config's gain margin."""
+    s = cfg.safety
+    key = (cfg.robot, s.joint_min_rad, s.joint_max_rad)
+    D = _MOBILITY_BOUNDS.get(key)
+    if D is None:
+        D = _MOBILITY_BOUNDS[key] = mobility_bound(model, np.array(s.joint_min_rad), np.array(s.joint_max_rad),
+                                                   poses=(cfg.robot.q_init_rad,))[0]
+    return GainCheck(D, cfg.loop.rate_hz, margin=s.gain_margin)
+
+
+def gains_problem(check: GainCheck, law: Law, K, B, M, what: str = "") -> str | None:
+    """Why the loop cannot render K and B (under ``law``: on the arm's mass, or on M for the
+    inertia law), or None."""
+    return (check if law == Law.STIFFNESS else check.for_inertia(M)).problem(K, B, what)
+
+
+def check_config_gains(cfg: Config, check: GainCheck) -> None:
+    """The config's initial gains through the same check as a setpoint's: ConfigError naming them."""
+    c = cfg.controller
+    why = gains_problem(check, c.law, np.array(c.stiffness_n_m), np.array(c.damping_n_s_m), np.array(c.inertia_kg),
+                        "[controller] damping_n_s_m / stiffness_n_m:")
+    if why:
+        raise ConfigError(why)
+
+
 def safety_spec(cfg: Config) -> SafetySpec:
     s = cfg.safety
     names = {f.name.lower(): f for f in Fault}
@@ -48,6 +81,12 @@ def safety_spec(cfg: Config) -> SafetySpec:
         torque_limit_nm=cfg.limits.torque_nm, torque_rate_nm_s=s.torque_rate_nm_s,
         joint_min_rad=s.joint_min_rad, joint_max_rad=s.joint_max_rad, stale_cycles=s.stale_cycles,
         ramp_time_s=s.ramp_time_s, hold_damping_nm_s=s.hold_damping_nm_s,
+        brakes=s.brakes, joint_speed_max_rad_s=s.joint_speed_max_rad_s,
+        oscillation_reversals=s.oscillation_reversals, oscillation_window_s=s.oscillation_window_s,
+        oscillation_min_speed_rad_s=s.oscillation_min_speed_rad_s,
+        recovery_margin_rad=math.radians(s.recovery_margin_deg),
+        endpoint_speed_max_m_s=s.endpoint_speed_max_m_s, contact_force_max_n=s.contact_force_max_n,
+        linear_dims=cfg.robot.position_dim,
         reactions={names[name]: StopCategory(cat) for name, cat in s.reactions},
     )
 
@@ -186,4 +225,5 @@ class Controller:
                 health: Health, law: int = Law.STIFFNESS, wrench: np.ndarray | None = None,
                 posture: tuple | None = None) -> CycleOutput:
         terms = self.law(q, dq, f_int, sp, law, wrench, posture)
-        return CycleOutput(terms, self.safety.step(terms.tau, q, dq, terms.tau_gravity, health))
+        return CycleOutput(terms, self.safety.step(terms.tau, q, dq, terms.tau_gravity, health, v_task=terms.v,
+                                                   f_int=f_int))

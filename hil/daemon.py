@@ -133,6 +133,9 @@ def main(config: str, check: bool) -> int:
         daemon = Daemon(Path(config))
         if check:
             check_bus_budget(daemon.cfg)
+            from hil.controller import build_model, check_config_gains, gain_check
+
+            check_config_gains(daemon.cfg, gain_check(daemon.cfg, build_model(daemon.cfg)))
     except (ConfigError, BusLoadError) as exc:
         if check:  # a command-line check: the CLI's form, as every other subcommand's errors
             print(f"hil run: error: {exc}", file=sys.stderr)

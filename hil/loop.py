@@ -36,12 +36,12 @@ from drivers.cycle_frames import CycleCodec, TxCounters
 from drivers.e2e import E2EStatus
 from drivers.fast_bus import fast_bus
 from drivers.frame import frames_of
-from drivers.protocol import PROTOCOL_VERSION, DriveState, NmtCommand, Protocol, TorqueMode
+from drivers.protocol import PROTOCOL_VERSION, DriveState, FtStatus, NmtCommand, Protocol, TorqueMode
 from drivers.replies import check_protocol_versions
 from drivers.sender import SafeSender
 from hil import rt
 from hil.config import LIVE_SECTIONS, SECTIONS, Config
-from hil.controller import Controller
+from hil.controller import Controller, check_config_gains, gain_check
 from hil.errors import ConfigError, StartupError
 from hil.loop_stats import LoopStats, LoopSummary
 from hil.operator import SOURCE_SAFETY, EventKind, Level, NullOperatorIO, Operator, OperatorIO, state_message
@@ -55,6 +55,7 @@ from logs.schema import (
     HEALTH_BUS_ERROR,
     HEALTH_DRIVE_FAULT,
     HEALTH_FT_FRESH,
+    HEALTH_FT_SATURATED,
     HEALTH_SCHEDULE_SLIP,
     HEALTH_STATE_FRESH,
     CycleLayout,
@@ -75,12 +76,14 @@ EARLY_POLL_EVERY_NS = 20_000
 # five flags as the bits 1, 2, 4, 8, 16 in its order): the cycle makes the bits, then takes the Health.
 if (HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR) != (1, 2, 4, 8):
     raise ImportError("hil.loop: the health bits (logs.schema HEALTH_*) are no longer 1, 2, 4, 8 in Health's order")
-if HEALTH_SCHEDULE_SLIP != 16 or Health._fields[4] != "schedule_slip":
+if HEALTH_SCHEDULE_SLIP != 16 or Health._fields[4] != "schedule_slip" or HEALTH_FT_SATURATED != 32 \
+        or Health._fields[5] != "ft_saturated":
     raise ImportError("hil.loop: the schedule-slip health bit is no longer 16, Health's fifth flag")
-_HEALTHS = tuple(Health(*(bool(bits & (1 << i)) for i in range(5))) for bits in range(32))
+_HEALTHS = tuple(Health(*(bool(bits & (1 << i)) for i in range(6))) for bits in range(64))
 # Enum members the cycle tests, as module constants: a member looked up on its Enum class
 # (``TorqueMode.TORQUE``) costs ~850 instructions a time, a module constant ~50.
 _ERROR_ACTIVE, _DRIVE_FAULT = BusState.ERROR_ACTIVE, DriveState.FAULT
+_FT_SATURATED = FtStatus.SATURATED
 _TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
 _SCHEDULE_SLIP = Fault.SCHEDULE_SLIP
 
@@ -93,6 +96,10 @@ class ControlLoop:
         self.cfg, self.controller, self.protocol, self.bus = cfg, controller, protocol, bus
         self.recorder, self.embedded = recorder, embedded
         self.model = controller.model
+        # What gains the loop renders at its rate on this arm: the config's own (refused at
+        # construction, ConfigError), every setpoint's and every reload's (control/rendering.py)
+        self.gain_check = gain_check(cfg, self.model)
+        check_config_gains(cfg, self.gain_check)
         n, m = protocol.n_joints, self.model.task_dim
         self.layout = CycleLayout(n, m)
         # The cycle's record, staged where its parts are made (logs.stage.CycleStage)
@@ -276,15 +283,25 @@ class ControlLoop:
     # --- start-up and shut-down ----------------------------------------------------------------
     def startup(self, timeout_s: float = 1.0) -> None:
         """Read the arm's position with the drives disabled, check every drive's protocol
-        version in its heartbeat, then enable the drives."""
+        version in its heartbeat, then enable the drives ([loop] enable_on_start; else they stay
+        disabled until an operator's ``enable``)."""
         self.prepare()
         r, _, _ = self._exchange(int(timeout_s * 1e9))
         if not all(r.joint_fresh):
             bad = [f"joint {j + 1}: {st.value}" for j, st in enumerate(r.joint_status) if st is not E2EStatus.OK]
             raise StartupError(f"no valid joint state within {timeout_s} s of SYNC ({'; '.join(bad)})")
-        self.smoother = self.operator.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q))
+        self.smoother = self.operator.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q),
+                                                          self.gain_check)
         self._warm_up()
         self.stage.compile_loggers()  # (of the SYNC and the replies: compiling waits for nobody yet)
+        if not self.cfg.loop.enable_on_start:
+            # No motion without an operator: the drives stay disabled, torque off, until an
+            # ``enable`` command (Operator.safety_commands enables them, bumpless).
+            self.safety.enabled = False
+            check_protocol_versions(r.heartbeats, self.protocol.n_joints)
+            self.drive_state = tuple(self.collector.drive_state)
+            self.stage.discard()
+            return
         self._nmt(NmtCommand.ENABLE)
         heartbeats = list(r.heartbeats)
         n = self.protocol.n_joints
@@ -322,7 +339,7 @@ class ControlLoop:
             law = tuple(Law)[i % len(Law)]
             wrench, posture = smoother.wrench, smoother.posture_args(q)
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self.stage.values)
-            res = safety.step(terms.tau, q, dq, terms.tau_gravity, health)
+            res = safety.step(terms.tau, q, dq, terms.tau_gravity, health, v_task=terms.v, f_int=f_int)
             frames_of(self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx))
             if self.recorder is not None:  # the hand-off's Python steps (cycle), nothing handed over
                 self.stage.set_static(sp, law, wrench, posture)
@@ -366,7 +383,8 @@ class ControlLoop:
         # The record's health bits (logs.schema HEALTH_*: 1, 2, 4, 8 in Health's order, checked on
         # import), and the Health of those bits from a table (no named tuple made, no look-up of
         # its bits: ~1k instructions less than either)
-        health_bits = all(r.joint_fresh) + 2 * r.ft_fresh + 4 * drive_fault + 8 * bus_error + 16 * slip
+        health_bits = (all(r.joint_fresh) + 2 * r.ft_fresh + 4 * drive_fault + 8 * bus_error + 16 * slip
+                       + 32 * (r.ft_sensor is _FT_SATURATED))
         health = _HEALTHS[health_bits]
         sp = self.smoother.step(self.dt_s)
         law = self.smoother.law
@@ -378,7 +396,8 @@ class ControlLoop:
         stage = self.stage
         terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench, posture, out=stage.values)
         t_law = time.monotonic_ns() if timed else 0
-        res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health, out=stage.values.tau_limited)
+        res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health, out=stage.values.tau_limited,
+                               v_task=terms.v, f_int=self.f_int)
         t_safety = time.monotonic_ns() if timed else 0
         flags = res.flags
         for fault, reason in res.new_faults:
@@ -464,7 +483,12 @@ class ControlLoop:
                               f"{'it' if len(fixed) == 1 else 'them'}")
         cfg = dataclasses.replace(old, controller=new.controller, limits=new.limits, safety=new.safety,
                                   source=new.source)
+        check = gain_check(cfg, self.model)  # (the new gain margin; the same arm and rate)
+        check_config_gains(cfg, check)
         self.controller.apply_live_config(cfg)
+        self.gain_check = check
+        if self.smoother is not None:
+            self.smoother.gain_check = check
         self.operator.cfg = cfg
         self.operator.io.apply_config(cfg)  # setpoints are validated against the new limits
         if self.smoother is not None:  # (made at start-up, from self.cfg)

@@ -59,6 +59,7 @@ class EventKind(StrEnum):
     OSCILLATION = "oscillation"
     ENDPOINT_SPEED = "endpoint_speed"
     CONTACT_FORCE = "contact_force"
+    FT_OVERLOAD = "ft_overload"
     LOOP_ERROR = "loop_error"  # an exception no part of the cycle expected: the loop stopped
     # the operator's
     SETPOINT_STALE = "setpoint_stale"

@@ -40,6 +40,7 @@ from logs.schema import (
     HEALTH_BUS_ERROR,
     HEALTH_DRIVE_FAULT,
     HEALTH_FT_FRESH,
+    HEALTH_FT_SATURATED,
     HEALTH_SCHEDULE_SLIP,
     HEALTH_STATE_FRESH,
     TOPIC_CYCLE,
@@ -51,7 +52,7 @@ from logs.schema import (
 def health_of(bits: int) -> Health:
     return Health(bool(bits & HEALTH_STATE_FRESH), bool(bits & HEALTH_FT_FRESH),
                   bool(bits & HEALTH_DRIVE_FAULT), bool(bits & HEALTH_BUS_ERROR),
-                  bool(bits & HEALTH_SCHEDULE_SLIP))
+                  bool(bits & HEALTH_SCHEDULE_SLIP), bool(bits & HEALTH_FT_SATURATED))
 
 
 def _floats(values) -> np.ndarray:

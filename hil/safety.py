@@ -76,6 +76,7 @@ class Health(NamedTuple):
     drive_fault: bool  # some drive reports FAULT
     bus_error: bool  # bus state degraded or a send failed
     schedule_slip: bool = False  # this cycle came after a gap longer than [safety] max_cycle_gap_ms
+    ft_saturated: bool = False  # this cycle's F/T sample is at the end of its range (an overload)
 
 
 @dataclass(frozen=True)
@@ -290,6 +291,10 @@ class SafetyStage:
         if not finite:
             present.add(Fault.NON_FINITE)
             self._latch(Fault.NON_FINITE, "the law produced a non-finite torque", new)
+        if health.ft_saturated:
+            present.add(Fault.FT_OVERLOAD)
+            self._latch(Fault.FT_OVERLOAD, "the F/T sensor reads at the end of its range: the contact force is "
+                        "larger than it can measure", new)
         if speeding >= 0:
             present.add(Fault.JOINT_SPEED)
             self._latch(Fault.JOINT_SPEED, f"joint {speeding + 1} at {dq[speeding]:.3g} rad/s is faster than its "
@@ -407,7 +412,7 @@ class SafetyStage:
         # small numpy calls; IntFlag arithmetic alone costs ~1 us an operation). The fault causes
         # are tested here cheaply; only when one is there does _causes name and latch them.
         spec = self.spec
-        state_fresh, ft_fresh, drive_fault, bus_error, slip = health
+        state_fresh, ft_fresh, drive_fault, bus_error, slip, ft_saturated = health
         bad_state = self._bad_state = 0 if state_fresh else self._bad_state + 1
         bad_ft = self._bad_ft = 0 if ft_fresh else self._bad_ft + 1
         # One pass over the joints: the first one outside its range, and the law's torque through
@@ -432,7 +437,7 @@ class SafetyStage:
         finite = math.isfinite(sum(tau_list)) or bool(np.isfinite(tau_law).all())
         stale = spec.stale_cycles
         if (bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or slip or joint >= 0 or not finite
-                or speeding >= 0 or oscillating >= 0 or v2 > self._v2_max or f2 > self._f2_max):
+                or ft_saturated or speeding >= 0 or oscillating >= 0 or v2 > self._v2_max or f2 > self._f2_max):
             present, new, flags = self._causes(health, q, joint, finite, dq, speeding, oscillating, v2, f2)
         else:
             present, new, flags = _NO_CAUSE, [], 0

@@ -59,7 +59,7 @@ def _toward_orientation(ra: np.ndarray, rt: np.ndarray, max_angle: float) -> np.
 class Smoother:
     """Rate-limited motion of the active setpoint toward the target."""
 
-    def __init__(self, cfg: ControllerConfig, x_start: np.ndarray):
+    def __init__(self, cfg: ControllerConfig, x_start: np.ndarray, gain_check=None):
         m = len(cfg.x0_m)
         K = np.array(cfg.stiffness_n_m, dtype=float)
         B = np.array(cfg.damping_n_s_m, dtype=float)
@@ -75,14 +75,27 @@ class Smoother:
         self.posture_gains = _frozen(np.zeros(2))
         self._posture_args: tuple = (None, None)  # (the gains array it was made of, the tuple)
         self.cfg = cfg
+        # control.rendering.GainCheck of the loop's rate and arm: what a setpoint's gains must pass
+        self.gain_check = gain_check
 
     def rebase(self, x_now: np.ndarray) -> None:
-        """Restart the active X0 from the measured end-point (after a stop): no jump on enable."""
-        a = self.active
-        self.active = Setpoint(np.array(x_now, dtype=float), np.zeros_like(a.v0), a.K, a.B, a.M)
+        """A bumpless enable: X0 (active and target) at the measured end-point, V0 = 0, the
+        active K and B (and the feed-forward force) from zero, ramping to the target gains at
+        their rates. The arm holds where it is until an operator sends a new X0."""
+        a, t = self.active, self.target
+        x = np.array(x_now, dtype=float)
+        self.active = Setpoint(x, np.zeros_like(a.v0), np.zeros_like(a.K), np.zeros_like(a.B), a.M)
+        self.target = Setpoint(x.copy(), np.zeros_like(t.v0), t.K, t.B, t.M)
+        self.wrench = np.zeros_like(self.wrench)
 
     def step_error(self, req: SetpointRequest, max_step_m: float) -> str | None:
-        """Why ``req`` moves the target X0 too far at once (position part), or None."""
+        """Why ``req`` cannot be taken, or None: it moves the target X0 too far at once (position
+        part), or its gains (with the ones it keeps) are more than the sampled loop renders."""
+        if self.gain_check is not None and (req.K is not None or req.B is not None or req.M is not None
+                                            or req.law is not None):
+            why = self._gains_error(req)
+            if why is not None:
+                return why
         if req.x0 is None:
             return None
         npos = 3 if len(req.x0) == 6 else 2
@@ -91,6 +104,23 @@ class Smoother:
         if step > max_step_m:
             return (f"x0 = {req.x0.tolist()}: a step of {step:.4g} m from the current target "
                     f"{self.target.x0.tolist()}; at most {max_step_m:g} m is allowed in one setpoint")
+        return None
+
+    def _gains_error(self, req: SetpointRequest) -> str | None:
+        """The new gains, and the corners of the ramp to them from the active ones (K and B move
+        at their own rates, so the path passes near (new K, active B) and (active K, new B); the
+        stable region is convex, so its corners inside mean the whole ramp is)."""
+        from hil.controller import gains_problem  # (hil.controller imports the config; not at load)
+
+        t, a = self.target, self.active
+        K = t.K if req.K is None else req.K
+        B = t.B if req.B is None else req.B
+        M = t.M if req.M is None else req.M
+        law = self.law if req.law is None else req.law
+        for k, b in ((K, B), (K, a.B), (a.K, B)):
+            why = gains_problem(self.gain_check, law, k, b, M, "setpoint refused:")
+            if why is not None:
+                return why
         return None
 
     def hold(self) -> None:

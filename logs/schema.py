@@ -44,6 +44,7 @@ KIND_WRAP = 0
 CYCLE_HEADER = struct.Struct("<qqqIHHBBBb")
 HEALTH_STATE_FRESH, HEALTH_FT_FRESH, HEALTH_DRIVE_FAULT, HEALTH_BUS_ERROR = 1, 2, 4, 8
 HEALTH_SCHEDULE_SLIP = 16  # this cycle came after a gap longer than [safety] max_cycle_gap_ms
+HEALTH_FT_SATURATED = 32  # this cycle's F/T sample reads at the end of its range
 COMMAND_ENABLE, COMMAND_DISABLE, COMMAND_RESET = 1, 2, 4
 
 
@@ -67,12 +68,13 @@ class Fault(enum.IntFlag):
     OSCILLATION = 1024  # a joint's velocity reversed too often: the sampled loop is vibrating
     ENDPOINT_SPEED = 2048  # the end-point moved faster than its speed limit
     CONTACT_FORCE = 4096  # the F/T sensor's force is above the contact-force limit
+    FT_OVERLOAD = 8192  # the F/T sensor is saturated: the real load is larger than it can measure
 
 
 # The faults that latch (the others, torque and rate limiting, the stage does as a matter of course).
 LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
             Fault.JOINT_LIMIT, Fault.BUS_ERROR, Fault.SCHEDULE_SLIP, Fault.JOINT_SPEED, Fault.OSCILLATION,
-            Fault.ENDPOINT_SPEED, Fault.CONTACT_FORCE)
+            Fault.ENDPOINT_SPEED, Fault.CONTACT_FORCE, Fault.FT_OVERLOAD)
 # CAN frames, in groups of frames that share one time (a batch sent or received at once): the
 # group's wall ns and frame count n (FRAME_GROUP), then its table, n arbitration ids (u32), n flags
 # (u8: FRAME_*), n payload lengths (u8), then the n payloads back to back. A group and not a header
@@ -259,7 +261,7 @@ def _array_schema(shape: tuple[int, ...], description: str) -> dict:
 FAULT_FLAGS_DESCRIPTION = ("what the safety stage saw or did this cycle, a bit set: 1 torque limited, 2 stale "
                            "state, 4 stale F/T, 8 non-finite torque, 16 drive fault, 32 joint limit, 64 rate "
                            "limited, 128 bus error, 256 schedule slip, 512 joint speed, 1024 oscillation, 2048 end-point "
-                           "speed, 4096 contact force (1 and 64 are limiting, the others latching faults)")
+                           "speed, 4096 contact force, 8192 F/T overload (1 and 64 are limiting, the others latching faults)")
 
 
 def cycle_json_schema(layout: CycleLayout) -> dict:

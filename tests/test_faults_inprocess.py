@@ -140,3 +140,31 @@ def test_timing_statistics_stay_bounded_in_a_long_run(embedded_cfg):
     assert len(stats.late_us) <= bound and len(stats.compute_us) <= bound
     assert len(stats.phase_ns) <= bound * len(stats.PHASES)
     assert loop.summary(1.0).wake_late_max_us >= max(stats.late_us)  # the maximum is over the run
+
+
+def test_a_saturated_ft_sample_is_an_overload_fault_held_and_replayed(embedded_cfg, tmp_path):
+    """The sim's F/T saturates for 5 cycles (a force beyond its range): the cycle's health says
+    so (recorded), ft_overload latches with its reaction (hold), the law's torque no longer goes
+    out, and replay reproduces it bit for bit."""
+    from hil.safety import Fault
+    from logs.schema import HEALTH_FT_SATURATED
+    from sim_target.faults import FaultInjector, FaultSpec
+
+    path = tmp_path / "ft.mcap"
+    service = Service(embedded_cfg, path)
+    target, _bus = service.embedded
+    target.faults = FaultInjector((FaultSpec("ft_saturate", start_cycle=300, cycles=5),), service.protocol)
+    try:
+        service.loop.startup()
+        service.loop.run(0.6)
+        service.loop.shutdown()
+    finally:
+        service.close()
+    latched = service.loop.safety.latched
+    assert Fault.FT_OVERLOAD in latched and "end of its range" in latched[Fault.FT_OVERLOAD], latched
+    recs = list(iter_cycles(path))
+    first = next(i for i, r in enumerate(recs) if r["health"] & HEALTH_FT_SATURATED)
+    assert all(r["stop_category"] == 2 for r in recs[first:]), "expected the hold from the first saturated sample"
+    kinds = [event_kind(m) for _t, m in iter_messages(path, TOPIC_LOG)]
+    assert "ft_overload" in kinds, kinds
+    assert verify(path)["bit_exact"]

@@ -17,6 +17,8 @@ from control.rendering import (
 )
 from hil.config import embedded_default
 from hil.controller import build_model
+from hil.errors import ConfigError
+from hil.safety import Fault
 from hil.service import Service
 from logs.reader import iter_cycles
 
@@ -105,10 +107,16 @@ def test_accepted_gains_are_stable_at_every_sampled_pose(check_250, arm, kd, bd,
         assert spectral_radius(closed_loop_update(W, K, B, check_250.period_s)) < 1.0, (q, K, B)
 
 
-def _run_at_250_hz(cfg, B, path):
+def _run_at_250_hz(cfg, B, path, monkeypatch=None, monitor=True):
+    """2 s of the embedded arm at 250 Hz with damping B; with ``monkeypatch``, past the gain
+    check (to show what it prevents); ``monitor`` False: the oscillation monitor off too."""
     cfg = dataclasses.replace(
         cfg, loop=dataclasses.replace(cfg.loop, rate_hz=250.0),
-        controller=dataclasses.replace(cfg.controller, damping_n_s_m=((B, 0.0), (0.0, B))))
+        controller=dataclasses.replace(cfg.controller, damping_n_s_m=((B, 0.0), (0.0, B))),
+        safety=dataclasses.replace(cfg.safety, oscillation_reversals=cfg.safety.oscillation_reversals if monitor else 0))
+    if monkeypatch is not None:
+        import hil.loop
+        monkeypatch.setattr(hil.loop, "check_config_gains", lambda cfg, check: None)
     service = Service(cfg, path)
     try:
         service.loop.startup()
@@ -116,6 +124,7 @@ def _run_at_250_hz(cfg, B, path):
         service.loop.shutdown()
     finally:
         service.close()
+    _run_at_250_hz.latched = set(service.loop.safety.latched)
     recs = list(iter_cycles(path))
     v = np.array([r["v"] for r in recs])
     tau = np.array([r["tau_limited"] for r in recs])
@@ -126,16 +135,86 @@ def _run_at_250_hz(cfg, B, path):
     return reversals, float(np.ptp(tau[late], axis=0).max()), len(recs)
 
 
-def test_lockstep_sim_a_damping_just_inside_renders_without_oscillation(embedded_cfg, tmp_path, check_250):
+def test_lockstep_sim_a_damping_just_inside_renders_without_oscillation(embedded_cfg, tmp_path, check_250,
+                                                                        monkeypatch):
     """The start-up step to X0 at 250 Hz with B at 95 % of the bound: the end-point settles, and its
-    velocity does not alternate; B past the bound (bypassing the check) chatters."""
+    velocity does not alternate, no fault; B past the bound (run past the check and with the
+    oscillation monitor off) chatters; with the monitor on, it latches oscillation."""
     B_in = 0.95 * float(check_250.damping_max().min())
     assert check_250.problem(300.0 * np.eye(2), B_in * np.eye(2)) is None
     reversals, swing, n = _run_at_250_hz(embedded_cfg, B_in, tmp_path / "inside.mcap")
-    assert n >= 400
+    assert n >= 400 and not _run_at_250_hz.latched, _run_at_250_hz.latched
     print(f"B = {B_in:.1f}: {reversals} velocity reversals, torque swing {swing:.3g} N m")
     assert reversals <= 4 and swing < 1.0, (reversals, swing)
-    reversals, swing, n = _run_at_250_hz(embedded_cfg, 250.0, tmp_path / "outside.mcap")
-    print(f"B = 250: {reversals} velocity reversals, torque swing {swing:.3g} N m")
     assert check_250.problem(300.0 * np.eye(2), 250.0 * np.eye(2)) is not None
+    with pytest.raises(ConfigError, match="damping B.0..0. = 250 exceeds"):
+        Service(dataclasses.replace(embedded_cfg, loop=dataclasses.replace(embedded_cfg.loop, rate_hz=250.0),
+                                    controller=dataclasses.replace(embedded_cfg.controller,
+                                                                   damping_n_s_m=((250.0, 0.0), (0.0, 250.0)))),
+                tmp_path / "refused.mcap")
+    reversals, swing, n = _run_at_250_hz(embedded_cfg, 250.0, tmp_path / "outside.mcap", monkeypatch, monitor=False)
+    print(f"B = 250: {reversals} velocity reversals, torque swing {swing:.3g} N m")
     assert reversals > 50 and swing > 5.0, (reversals, swing)
+    _run_at_250_hz(embedded_cfg, 250.0, tmp_path / "monitored.mcap", monkeypatch)
+    assert Fault.OSCILLATION in _run_at_250_hz.latched, _run_at_250_hz.latched
+
+
+def test_at_250_hz_a_setpoint_with_b_500_is_refused_naming_damping_and_bound_and_b_30_accepted(embedded_cfg,
+                                                                                                  tmp_path):
+    """Issue 20's case through the loop: setpoints over Zenoh to the embedded arm at 250 Hz."""
+    from test_loop_inprocess import run_with
+
+    from logs.reader import iter_messages
+    from logs.schema import TOPIC_SETPOINT
+
+    cfg = dataclasses.replace(embedded_cfg, loop=dataclasses.replace(embedded_cfg.loop, rate_hz=250.0))
+    path = tmp_path / "run.mcap"
+    run_with(cfg, path, [{"B": 500.0}, {"B": 30.0}], 1.0)
+    verdicts = [m for _t, m in iter_messages(path, TOPIC_SETPOINT)]
+    assert [v["accepted"] for v in verdicts] == [False, True], verdicts
+    why = verdicts[0]["error"]
+    assert "damping B[0][0] = 500 exceeds 46.28" in why and "250 Hz" in why, why
+
+
+def test_a_config_whose_gains_the_loop_cannot_render_is_refused_at_check(tmp_path):
+    import subprocess
+    import sys
+
+    from hil.config import embedded_default_text
+
+    text = embedded_default_text().replace("rate_hz = 1000", "rate_hz = 100")
+    assert "rate_hz = 100\n" in text
+    cfg = tmp_path / "slow.toml"
+    cfg.write_text(text.replace('reply_timeout_us = 500', 'reply_timeout_us = 6000'))
+    p = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(cfg), "--check"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert "damping B[0][0] = 30 exceeds 18.51" in p.stderr and "100 Hz" in p.stderr, p.stderr
+
+
+def _press_wall(cfg, wall_stiffness, path):
+    """2 s at 250 Hz pressing X0 5 cm into a wall at x = 0.5 m of the given stiffness (B = 30,
+    inside the check); the faults latched."""
+    cfg = dataclasses.replace(
+        cfg, loop=dataclasses.replace(cfg.loop, rate_hz=250.0),
+        controller=dataclasses.replace(cfg.controller, x0_m=(0.55, 0.55)),
+        sim=dataclasses.replace(cfg.sim, wall_x_m=0.5, wall_stiffness_n_m=wall_stiffness, substeps=16),
+        # the impact's force peak would latch contact_force first and stop the push: the limit is
+        # raised here so that the monitor alone is what stops the chatter
+        safety=dataclasses.replace(cfg.safety, contact_force_max_n=1e4))
+    service = Service(cfg, path)
+    try:
+        service.loop.startup()
+        service.loop.run(2.0)
+        service.loop.shutdown()
+    finally:
+        service.close()
+    return set(service.loop.safety.latched)
+
+
+def test_the_oscillation_monitor_stops_what_validation_cannot_rule_out(embedded_cfg, tmp_path):
+    """B = 30 N s/m at 250 Hz passes the check, but against a wall of 10^6 N/m (far stiffer than
+    anything the check models) the contact chatters: the monitor latches oscillation. Against
+    the demo's 5000 N/m wall it does not."""
+    assert _press_wall(embedded_cfg, 5000.0, tmp_path / "soft.mcap") == set()
+    assert Fault.OSCILLATION in _press_wall(embedded_cfg, 1e6, tmp_path / "stiff.mcap")

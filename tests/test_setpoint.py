@@ -224,3 +224,21 @@ def test_step_error_measures_the_position_step():
     ok = SetpointRequest(x0=np.array([0.45 + 0.18, 0.55 + 0.24]))  # 0.3 m exactly
     assert sm.step_error(ok, 0.3) is None
     assert "a step of 0.3 m" in sm.step_error(ok, 0.2999)
+
+
+def test_an_enable_rebases_bumpless_x0_at_the_measured_pose_gains_from_zero():
+    """Smoother.rebase (the enable): X0, active and target, at the measured end-point, V0 = 0,
+    the active K and B zero and ramping to the target's at their rates."""
+    from hil.config import embedded_default
+    from hil.smoother import Smoother
+
+    c = embedded_default().controller
+    s = Smoother(c, np.array([0.3, 0.2]))
+    s.rebase([0.31, 0.22])
+    np.testing.assert_array_equal(s.active.x0, [0.31, 0.22])
+    np.testing.assert_array_equal(s.target.x0, [0.31, 0.22])
+    assert not s.active.K.any() and not s.active.B.any()
+    np.testing.assert_array_equal(s.target.K, c.stiffness_n_m)
+    sp = s.step(0.001)
+    assert 0 < sp.K[0][0] <= c.max_stiffness_rate_n_m_s * 0.001 + 1e-12
+    np.testing.assert_array_equal(sp.x0, [0.31, 0.22])

@@ -38,7 +38,17 @@ def model_config(model: str, rate_hz: float = 1000.0, fd: bool = False):
     text, n = re.subn(r'^channel = "[^"]*"', f'channel = "bench-{port}"', text, flags=re.MULTILINE)
     if n != 1:
         raise HilError(f"bench: hil/configs/{name} has {n} [bus] channel lines, expected 1")
-    return parse_config(text, f"hil/configs/{name} ({model}, {rate_hz:g} Hz{', CAN FD' if fd else ''}, bench)")
+    cfg = parse_config(text, f"hil/configs/{name} ({model}, {rate_hz:g} Hz{', CAN FD' if fd else ''}, bench)")
+    if rate_hz < 1000.0:
+        # The shipped gains are chosen for 1 kHz; slower, the loop renders less (docs/safety.md).
+        # K T² and B T kept as they are at 1 kHz: the same closed loop per cycle, the same work.
+        import dataclasses
+
+        c, f = cfg.controller, rate_hz / 1000.0
+        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(
+            c, stiffness_n_m=tuple(tuple(v * f * f for v in row) for row in c.stiffness_n_m),
+            damping_n_s_m=tuple(tuple(v * f for v in row) for row in c.damping_n_s_m)))
+    return cfg
 
 
 def loop_cpu(cfg) -> int | None:

@@ -249,9 +249,9 @@ def check_every_cycle_recorded(rig: Rig, recs: list[dict]) -> None:
 
 
 def drive_phases(rig: Rig, phases: list[tuple[str, list[float], float]]) -> None:
-    """Each phase's setpoint (X0, K; B = 30) over Zenoh, then two seconds of cycles under it."""
+    """Each phase's setpoint (X0, K; B = 12) over Zenoh, then two seconds of cycles under it."""
     for _name, x0, k in phases:
-        reply = rig.client.command("setpoint", setpoint={"x0": x0, "K": k, "B": 30.0})
+        reply = rig.client.command("setpoint", setpoint={"x0": x0, "K": k, "B": 12.0})
         assert reply == {"ok": True, "accepted": True}, reply
         rig.expect_running(int(2.0 * RATE_HZ))
 
@@ -300,8 +300,9 @@ def report_phases(recs: list[dict], seen: list[tuple]) -> None:
 def test_setpoints_over_zenoh_drive_the_loop_on_vcan(rig):
     """X tracks X0 in free space; against the wall the contact force is the commanded spring."""
     rig.start("lockstep")
+    # (At 100 Hz this light arm renders at most ~450 N/m with the gain margin: docs/safety.md.)
     phases = [("free", [0.50, 0.40], 300.0), ("wall K=300", [0.65, 0.40], 300.0),
-              ("wall K=600", [0.65, 0.40], 600.0)]
+              ("wall K=400", [0.65, 0.40], 400.0)]
     drive_phases(rig, phases)
     refused = rig.client.command("setpoint", setpoint={"K": [[300.0, 5.0], [0.0, 300.0]]})
     assert refused["ok"] is False and "symmetric" in refused["error"]
