@@ -25,12 +25,14 @@ from control.laws import Law
 from control.model import TaskSpace
 from hil.config_fields import REQUIRED, Section, degrees_back, endpoint_problem, path_kind, toml_value
 from hil.errors import ConfigError, SetpointError
+from hil.live import parse_address  # (the Foxglove SDK itself loads only when a server starts)
 from hil.safety import StopCategory
 from hil.setpoint import parse_setpoint
 from logs.schema import CONFIG_RECORD_FORMAT
 
 __all__ = ["Config", "RobotConfig", "LoopConfig", "BusConfig", "ZenohConfig", "ControllerConfig",
-           "LimitsConfig", "SafetyConfig", "SimConfig", "RecordConfig", "RobotKind", "BusInterface",
+           "LimitsConfig", "SafetyConfig", "SimConfig", "RecordConfig",
+           "LiveConfig", "RobotKind", "BusInterface",
            "Law", "TaskSpace", "StopCategory", "endpoint_problem", "parse_config", "load_config",
            "embedded_default", "embedded_default_text", "SECTIONS", "LIVE_SECTIONS"]
 
@@ -191,6 +193,17 @@ class RecordConfig:
 
 
 @dataclass(frozen=True)
+class LiveConfig:
+    """``[live]``: the Foxglove live view (hil.live.LiveServer); off unless ``foxglove`` is set."""
+
+    foxglove: str = ""  # "HOST:PORT" (e.g. "127.0.0.1:8765"; port 0: any free one); "" = off
+    cycle_rate_hz: float = 50.0  # /hil/cycle samples a second, by the cycles' own time
+    state_rate_hz: float = 5.0  # /hil/state messages a second
+    events_max: int = 1024  # events waiting for the server thread before the oldest are dropped
+    allow_remote: bool = False  # a non-loopback host (the server has no authentication)
+
+
+@dataclass(frozen=True)
 class Config:
     robot: RobotConfig
     loop: LoopConfig
@@ -201,6 +214,7 @@ class Config:
     safety: SafetyConfig
     sim: SimConfig
     record: RecordConfig
+    live: LiveConfig = LiveConfig()
     source: str = ""  # the text it was parsed from; a log records to_toml(), the effective values
 
     def to_toml(self) -> str:
@@ -217,7 +231,7 @@ class Config:
 
 
 
-SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "safety", "sim", "record")
+SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "safety", "sim", "record", "live")
 LIVE_SECTIONS = ("controller", "limits", "safety")  # what a running loop may take (apply_live_config)
 
 
@@ -418,6 +432,20 @@ def _record(s: Section) -> RecordConfig:
     return record
 
 
+def _live(s: Section) -> LiveConfig:
+    allow_remote = s.flag("allow_remote", False)
+    foxglove = s.value("foxglove", "")
+    if foxglove != "":
+        parse_address(foxglove, allow_remote)  # ConfigError naming [live] foxglove and what is allowed
+    return LiveConfig(
+        foxglove=foxglove,
+        cycle_rate_hz=s.num("cycle_rate_hz", 50.0, lo=0, hi=10_000.0, lo_open=True),
+        state_rate_hz=s.num("state_rate_hz", 5.0, lo=0, hi=1000.0, lo_open=True),
+        events_max=s.integer("events_max", 1024, 1, 1 << 20),
+        allow_remote=allow_remote,
+    )
+
+
 def parse_config(text: str, origin: str = "<string>") -> Config:
     """Validate TOML text into a :class:`Config`."""
     try:
@@ -437,9 +465,10 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
     safety = _safety(sections["safety"], robot, loop)
     sim = _sim(sections["sim"], bus)
     record = _record(sections["record"])
+    live = _live(sections["live"])
     for section in sections.values():  # (after every value: a bad value is named before a typo)
         section.check_unknown()
-    return Config(robot, loop, bus, zenoh, controller, limits, safety, sim, record, source=text)
+    return Config(robot, loop, bus, zenoh, controller, limits, safety, sim, record, live, source=text)
 
 
 # --- back to TOML ------------------------------------------------------------------------------

@@ -149,12 +149,34 @@ def split_record(data: bytes) -> tuple[tuple, memoryview]:
     return CYCLE_HEADER.unpack_from(mv), mv[CYCLE_HEADER.size:]
 
 
-def log_record(ev: dict) -> dict:
-    """The /hil/log message of an event (the loop's event dict: t_ns, level, name, message),
-    as the MCAP writer writes it (foxglove.Log)."""
+def log_record(ev) -> dict:
+    """The /hil/log message of an event (the loop's :class:`hil.operator.Event`, or a dict
+    with its t_ns, level, name and message), as the MCAP writer writes it (foxglove.Log)."""
+    if not isinstance(ev, dict):
+        ev = ev._asdict()  # (an Event: converted here, on the server thread, not in the loop)
     t = int(ev["t_ns"])
-    return {"level": ev["level"], "name": ev["name"], "message": ev["message"], "file": "", "line": 0,
+    return {"level": int(ev["level"]), "name": ev["name"], "message": ev["message"], "file": "", "line": 0,
             "timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}}
+
+
+class NullLive:
+    """No live view (``[live] foxglove`` empty): the loop-side calls of :class:`LiveServer`,
+    doing nothing, so the loop calls them with no test of whether a server is there."""
+
+    def cycle_due(self, t_ns: int) -> bool:
+        return False
+
+    def offer_cycle(self, record, t_ns: int, header: tuple | None = None) -> bool:
+        return False
+
+    def event(self, ev) -> None:
+        pass
+
+    def offer_state(self, make: Callable[[], dict], t_ns: int) -> bool:
+        return False
+
+    def close(self) -> None:
+        pass
 
 
 class LiveServer:
@@ -250,9 +272,10 @@ class LiveServer:
         self._cycle = (seq, header, data)
         return True
 
-    def event(self, ev: dict) -> None:
-        """Offer an event: a dict with t_ns (wall) [ns], level (foxglove.Log's), name (the
-        component) and message ("<kind>: <text>"), as the loop keeps and publishes it."""
+    def event(self, ev) -> None:
+        """Offer an event: the loop's :class:`hil.operator.Event` (or a dict) with t_ns (wall)
+        [ns], level (foxglove.Log's), name (the component) and message ("<kind>: <text>"), as
+        the loop keeps and publishes it."""
         self.events_offered += 1
         self._events.append(ev)
 
@@ -321,10 +344,12 @@ class LiveServer:
                 self.events_unwatched += 1
                 continue
             try:
-                self._ch_log.log(orjson.dumps(log_record(ev)), log_time=int(ev["t_ns"]))
+                rec = log_record(ev)
+                ts = rec["timestamp"]
+                self._ch_log.log(orjson.dumps(rec), log_time=ts["sec"] * 1_000_000_000 + ts["nsec"])
                 self.events_sent += 1
                 n += 1
-            except (ValueError, TypeError, KeyError, orjson.JSONEncodeError) as exc:
+            except (ValueError, TypeError, KeyError, AttributeError, orjson.JSONEncodeError) as exc:
                 self.events_failed += 1
                 self._failed("event", exc)
         slot = self._state

@@ -146,6 +146,17 @@ class ControlLoop:
         self.operator = Operator(cfg, NullOperatorIO() if io is None else io, self.safety, recorder, self._nmt,
                                  self, self.model.task_dim)
 
+    @property
+    def live(self):
+        """The live view (hil.live.LiveServer; a NullLive when off): set it before prepare(),
+        so the real-time settings move its threads off the loop's CPU. The operator holds it
+        (its events go there too); the cycle offers its record and status."""
+        return self.operator.live
+
+    @live.setter
+    def live(self, live) -> None:
+        self.operator.live = live
+
     # The operator's input counts, as the summary reports them
     @property
     def setpoints_accepted(self) -> int:
@@ -401,20 +412,45 @@ class ControlLoop:
         self.last_health = health
         if timed:
             stats.phases(t_wake, t_sync, t_served, t_decoded, t_setpoints, t_law, t_safety, t_end)
+        live_due = operator.live.cycle_due(t_start_ns)  # (False with the live view off: NullLive)
+        staged = False
         if self.recorder is not None:
+            # Whether the hand-off sends the record staged whole (its header packed in place),
+            # which the live view then copies; else it is packed for the view (_offer_live).
+            staged = live_due and terms.tau is stage.values.tau_cmd and not stage._spill
             t_record = time.monotonic_ns() if timed else 0
             stage.hand_off(k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing, overrun,
                            health_bits, cmd_bits, res.category, late_us, compute_us, terms, sp, res.tau, law, wrench,
                            posture, (self.q, self.dq, self.f_int))
             if timed:  # the hand-off alone: completing the record, copying it out
                 stats.record_ns.append(time.monotonic_ns() - t_record)
+        if live_due:
+            self._offer_live(staged, (k, t_start_ns, t_start_ns + self.wall_offset_ns, flags, rejected, missing,
+                                      overrun, health_bits, cmd_bits, res.category),
+                             late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
         if self._pulses is not None:
             self._record_perturbation(k, t_start_ns)
         if k % STATE_DECIMATION == 0:
             operator.publish_state(state_message(k, t_start_ns + self.wall_offset_ns, self.q, self.dq, x, sp.x0,
                                                  self.f_int, res.tau, res.category, int(flags)))
+            operator.live.offer_state(operator.status, t_start_ns)
         if stage.to_compile:  # frame loggers for shapes seen this cycle, now that its torques are out
             stage.compile_loggers()
+
+    def _offer_live(self, staged: bool, header: tuple, late_us, compute_us, terms, sp, tau_limited, law, wrench,
+                    posture) -> None:
+        """A /hil/cycle sample is due: the record the recorder just took, staged whole, or (no
+        recorder, another law, frames spilled past the stage) this cycle's values packed as
+        the recorder packs them (CycleStage.pack_values: the same bytes), with its header."""
+        live = self.operator.live
+        if staged:
+            live.offer_cycle(self.stage.record, header[1])
+            return
+        k, t_mono, t_wall, flags, rejected, missing, overrun, health, commands, category = header
+        values = self.stage.pack_values(late_us, compute_us, (self.q, self.dq, self.f_int), terms, sp, tau_limited,
+                                        law, wrench, posture)
+        live.offer_cycle(values, t_mono, (k, t_mono, t_wall, int(flags), min(rejected, 65535), min(missing, 65535),
+                                          overrun, health, commands, int(category)))
 
     def _record_perturbation(self, k: int, t_start_ns: int) -> None:
         """The embedded sim's scripted push, recorded when it changes (``/hil/perturbation``):

@@ -23,6 +23,7 @@ from drivers.protocol import DriveState, NmtCommand
 from hil.commands import parse_command, reply_error, reply_ok
 from hil.config import Config
 from hil.errors import CommandError, SetpointError
+from hil.live import NullLive
 from hil.payload import ERROR_TEXT_MAX, RECORD_TEXT_MAX, clip, loads
 from hil.safety import FAULT_NAMES, Health
 from hil.setpoint import SetpointRequest, validate_setpoint
@@ -239,6 +240,8 @@ class Operator:
         self.task_dim = task_dim
         self._nmt = nmt
         self.smoother = None  # the loop's, from its start-up on (ControlLoop.startup)
+        # The live view (hil.live.LiveServer, set as ControlLoop.live), or one that does nothing
+        self.live = NullLive()
         self.events: list[Event] = []  # faults and command results, newest last (EVENTS_KEPT)
         self.setpoints_accepted = 0
         self.setpoints_rejected = 0
@@ -386,6 +389,7 @@ class Operator:
         if self.recorder is not None:
             self.recorder.event(t, level, source, ev.message)
         self.io.publish_event(ev)
+        self.live.event(ev)
         return ev
 
     def publish_state(self, state: dict) -> None:

@@ -77,6 +77,7 @@ class Service:
         self.controller = Controller(cfg, self.model)
         self._closers: list = []
         self.recorder = None
+        self.live = None  # the live view's hil.live.LiveServer, with [live] foxglove set
         self.mcap_path = mcap_path
         self.writer_counts: dict | None = None
         try:
@@ -99,6 +100,17 @@ class Service:
             self._closers.append(self.zenoh.close)
             self.loop = ControlLoop(cfg, self.controller, self.protocol, self.bus, self.recorder,
                                     self.zenoh, embedded)
+            # The live view, when asked for: given to the loop before its prepare() (the real-time
+            # settings then move the server's threads off the loop's CPU); closed after the loop.
+            if cfg.live.foxglove:
+                from hil.live import LiveServer
+
+                lc = cfg.live
+                self.live = LiveServer(lc.foxglove, self.loop.layout, cycle_rate_hz=lc.cycle_rate_hz,
+                                       state_rate_hz=lc.state_rate_hz, events_max=lc.events_max,
+                                       allow_remote=lc.allow_remote, name=f"hil {cfg.robot.name}")
+                self._closers.append(self.live.close)
+                self.loop.live = self.live
         except BaseException:
             self.close()
             raise

@@ -48,6 +48,13 @@ BAD = [
     ("[record]", "[recording]", r"unknown section\(s\) \['recording'\]"),
     ("rate_hz = 1000", "rate_hz = 1000\nspin_usec = 5", r"\[loop\] unknown key\(s\) \['spin_usec'\] .*allowed are \[.*'spin_us'"),
     ("rate_hz = 1000", "rate_hz = 1000\nphase_timing = 0", r"\[loop\] phase_timing = 0: must be true or false"),
+    # [live]: the Foxglove server's address, loopback unless allow_remote
+    ('foxglove = ""', 'foxglove = "0.0.0.0:8765"', r"\[live\] foxglove = '0.0.0.0:8765': host 0.0.0.0 is not a loopback"),
+    ('foxglove = ""', 'foxglove = "localhost:8765"', r"\[live\] foxglove = 'localhost:8765': host 'localhost' is not an IP"),
+    ('foxglove = ""', 'foxglove = "127.0.0.1:99999"', r"\[live\] foxglove = '127.0.0.1:99999': port 99999 is outside"),
+    ('foxglove = ""', 'foxglove = 8765', r"\[live\] foxglove = 8765: give \"HOST:PORT\" as a string"),
+    ("cycle_rate_hz = 50.0", "cycle_rate_hz = 0", r"\[live\] cycle_rate_hz = 0: allowed range is \(0, "),
+    ("events_max = 1024", "events_max = 0", r"\[live\] events_max = 0: must be an integer in \[1, "),
 ]
 
 
@@ -55,6 +62,19 @@ BAD = [
 def test_bad_values_name_key_value_and_what_is_allowed(old, new, message):
     with pytest.raises(ConfigError, match=message):
         parse_config(_with(old, new))
+
+
+def test_the_live_view_is_off_by_default_and_not_live_reloadable():
+    from hil.config import LIVE_SECTIONS, SECTIONS
+
+    assert all(load_config(p).live.foxglove == "" for p in SHIPPED)
+    assert "live" in SECTIONS and "live" not in LIVE_SECTIONS
+    cfg = parse_config(_with('foxglove = ""', 'foxglove = "[::1]:0"'))
+    assert cfg.live.foxglove == "[::1]:0"
+    remote = parse_config(_with('foxglove = ""\n', 'foxglove = "192.0.2.1:8765"\n')
+                          .replace("allow_remote = false", "allow_remote = true"))
+    assert remote.live.allow_remote and remote.live.foxglove == "192.0.2.1:8765"
+    assert _same(parse_config(remote.to_toml()), remote)
 
 
 def test_missing_required_key_is_named():
