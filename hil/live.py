@@ -241,6 +241,12 @@ class LiveServer:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"ws://{host}:{self.port}"
 
+    def watched(self) -> dict[str, bool]:
+        """{topic: whether a client is subscribed to it} (the SDK takes subscriptions on its own
+        threads: a caller that needs a subscriber waits on this)."""
+        return {TOPIC_CYCLE: self._ch_cycle.has_sinks(), TOPIC_LOG: self._ch_log.has_sinks(),
+                TOPIC_STATE: self._ch_state.has_sinks()}
+
     # --- the loop's side: store and return ----------------------------------------------------
     def cycle_due(self, t_ns: int) -> bool:
         """Whether offer_cycle would take a cycle at ``t_ns``: for a caller that must build the

@@ -145,6 +145,7 @@ class ControlLoop:
         # Setpoints, commands, events and status (the loop is its LoopCounters view)
         self.operator = Operator(cfg, NullOperatorIO() if io is None else io, self.safety, recorder, self._nmt,
                                  self, self.model.task_dim)
+        self.live = self.operator.live  # (a NullLive until the service sets its LiveServer: see live)
 
     @property
     def live(self):
@@ -156,6 +157,7 @@ class ControlLoop:
     @live.setter
     def live(self, live) -> None:
         self.operator.live = live
+        self._live_cycle_due = live.cycle_due  # (looked up once: the cycle calls it every cycle)
 
     # The operator's input counts, as the summary reports them
     @property
@@ -412,7 +414,7 @@ class ControlLoop:
         self.last_health = health
         if timed:
             stats.phases(t_wake, t_sync, t_served, t_decoded, t_setpoints, t_law, t_safety, t_end)
-        live_due = operator.live.cycle_due(t_start_ns)  # (False with the live view off: NullLive)
+        live_due = self._live_cycle_due(t_start_ns)  # (False with the live view off: NullLive)
         staged = False
         if self.recorder is not None:
             # Whether the hand-off sends the record staged whole (its header packed in place),

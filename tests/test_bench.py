@@ -398,3 +398,40 @@ def test_instructions_take_no_time_options():
     p = subprocess.run([sys.executable, "-m", "hil.bench", "--instructions", "--quick"], capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 2 and "--instructions counts instructions, not time" in p.stderr, p.stderr
+
+
+# --- the live view's section (hil/bench/live.py) -------------------------------------------------
+def test_only_live_runs_the_loop_with_the_live_view_off_and_on(tmp_path):
+    out = tmp_path / "live.md"
+    p = subprocess.run([sys.executable, "-m", "hil.bench", "--quick", "--seconds", "0.3", "--only", "live",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert out.with_suffix(".json").exists(), p.stderr[-2000:]
+    r = json.loads(out.with_suffix(".json").read_text())
+    assert r["plan"]["sections"] == ["live"] and "loop" not in r and r["errors"] == [], r["errors"]
+    lv = r["live"]
+    assert lv["model"] == "7-DOF" and lv["cycle_rate_hz"] == 50.0
+    for key in ("off", "on"):
+        c = lv[key]
+        assert set(c) >= {"cycles", "deadline_misses", "skipped_periods", "compute_p50_us", "compute_p99_us",
+                          "cycle_p50_us", "cycle_p99_us"}
+        assert c["cycles"] > 0 and c["compute_p99_us"] >= c["compute_p50_us"] > 0
+    assert "server" not in lv["off"] and "client" not in lv["off"]
+    server, client = lv["on"]["server"], lv["on"]["client"]
+    # every sample the loop offered reached the subscribed client (or was superseded, counted)
+    assert server["cycles_offered"] > 0 and server["cycles_unwatched"] == 0 and server["bad_records"] == 0
+    assert client["/hil/cycle"] == server["cycles_sent"] > 0 and client["/hil/state"] == server["states_sent"] > 0
+    assert client["/hil/log"] == server["events_sent"] >= 1  # (at least the shut-down's input counts)
+    assert not report.unexplained(r)
+    md = out.read_text()
+    assert "## The live view's cost" in md and "| on, a client subscribed |" in md and "## The loop at 1 kHz" not in md
+
+
+def test_the_live_section_is_refused_without_its_clients_package(monkeypatch, tmp_path):
+    import importlib.util
+
+    from hil.bench import live as bench_live
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "websockets" else real(name, *a))
+    with pytest.raises(BenchUnavailable, match="needs the Python package websockets"):
+        bench_live.live_section(0.1, tmp_path)

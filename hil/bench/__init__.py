@@ -36,7 +36,10 @@ What is measured (``--quick``: 3 s a case, under a minute in all; full: 10 s a c
   and while another process (``hil.flood``) sends setpoints (every other one 60 kB) as fast as it
   can, alone and with commands; per cycle, the time in the operator's steps (commands, the
   setpoint polls, their records), inside the cycle and in the wait before it, and the loop's
-  misses, skipped periods and longest gap beside the quiet run's.
+  misses, skipped periods and longest gap beside the quiet run's;
+- the live view's cost (``live``, :mod:`hil.bench.live`): the 7-DOF loop with the Foxglove live
+  view off and on with a client in another process subscribed to its three topics; misses and
+  compute p50/p99 of both (no target; needs the ``websockets`` package for the client).
 
 Every figure is a finite number, or ``null`` with an entry in ``errors`` saying why: kind
 ``not measured`` (a reference or a measurement failed, e.g. cyclictest not installed) or ``none
@@ -44,7 +47,7 @@ met the limit`` (e.g. no swept rate kept misses <= 0.1 %). ``hil bench`` exits 1
 could not be measured, 0 otherwise; a missed target is a result (``targets[].pass`` false).
 
 ``--only SECTION[,SECTION]`` runs a part (``SECTIONS``: wake, loop, recording, setpoint,
-scaling, law, profile, flood, vcan; recording, scaling and profile bring the loop cases with
+scaling, law, profile, flood, vcan, live; recording, scaling and profile bring the loop cases with
 them) and judges only the targets those sections measure. ``vcan`` (:mod:`hil.bench.vcan`)
 measures the loop on a real SocketCAN vcan0 where one exists, and says so where none does; it
 has no target.

@@ -346,9 +346,35 @@ def _md_flood(r: dict) -> list[str]:
     return out + [""]
 
 
+def _md_live(r: dict) -> list[str]:
+    if "live" not in r:
+        return []
+    lv = r["live"]
+    if lv is None:
+        return ["## The live view's cost", "", "Not measured (see the figures without a value).", ""]
+    rows = []
+    for name, key in (("off", "off"), ("on, a client subscribed", "on")):
+        c = lv[key]
+        rows.append([name, str(c["cycles"]), str(c["deadline_misses"]), str(c["skipped_periods"]),
+                     f"{_f(c['compute_p50_us'])} / {_f(c['compute_p99_us'])}",
+                     f"{_f(c['cycle_p50_us'])} / {_f(c['cycle_p99_us'])}",
+                     f"{_f(c['record_handoff_p50_us'])} / {_f(c['record_handoff_p99_us'])}"])
+    out = ["## The live view's cost", "",
+           f"The {lv['model']} loop at {lv['rate_hz']:g} Hz with the recorder, {lv['seconds']:g} s each, the Foxglove "
+           f"live view (`[live] foxglove`) off and on with a client in another process subscribed to /hil/cycle "
+           f"({lv['cycle_rate_hz']:g} Hz), /hil/log and /hil/state ({lv['state_rate_hz']:g} Hz) [µs].", ""]
+    out += _table(["live view", "cycles", "misses", "skipped", "compute p50/p99", "cycle p50/p99",
+                   "hand-off p50/p99"], rows)
+    s, cl = lv["on"]["server"], lv["on"]["client"]
+    out += [f"Sent: {s['cycles_sent']} cycles ({s['cycles_dropped']} superseded), {s['states_sent']} states, "
+            f"{s['events_sent']} events; the client read {cl.get('/hil/cycle', 0)} cycles, "
+            f"{cl.get('/hil/state', 0)} states, {cl.get('/hil/log', 0)} events.", ""]
+    return out
+
+
 def markdown(r: dict) -> str:
     out = (_md_head(r) + _md_loop(r) + _md_wake(r) + _md_recording(r) + _md_latency(r) + _md_scaling(r)
-           + _md_law(r) + _md_flood(r) + _md_vcan(r) + _md_where(r))
+           + _md_law(r) + _md_flood(r) + _md_live(r) + _md_vcan(r) + _md_where(r))
     if r["errors"]:
         out += ["## Figures without a value", ""]
         out += _table(["figure", "kind", "reason"], [[f"`{e['figure']}`", e["kind"], e["reason"]] for e in r["errors"]])

@@ -24,6 +24,8 @@ SECTIONS = {
     "flood": "the operator side's share of a cycle under a flood of setpoints and commands, against a quiet run",
     "vcan": "the loop on a real SocketCAN vcan0 against hil sim in another process, and the bus's round trip "
             "(where vcan0 exists; reported, no target)",
+    "live": "the 7-DOF loop with the Foxglove live view off and on with a subscribed client: misses and compute "
+            "(reported, no target; needs the websockets package)",
 }
 NEEDS_LOOP = ("recording", "scaling", "profile")
 

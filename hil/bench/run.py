@@ -96,6 +96,11 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
 
             report["vcan"] = _section(report, ["vcan"], vcan_section, plan.seconds,
                                       max(200, int(100 * plan.seconds)), progress)
+        if "live" in want:
+            from hil.bench.live import live_section
+
+            progress(f"live: the {TARGET_MODEL} loop, the live view off and on with a client ({plan.seconds:g} s each)")
+            report["live"] = _section(report, ["live"], live_section, plan.seconds, tmp)
     report["machine"]["load_average_end"] = list(os.getloadavg())
     report["targets"] = targets(report)
     bad = unexplained(report)
