@@ -91,3 +91,13 @@ def test_the_service_refuses_a_bad_address_with_the_configs_words(embedded_cfg):
     cfg = dataclasses.replace(embedded_cfg, live=dataclasses.replace(embedded_cfg.live, foxglove="10.0.0.1:8765"))
     with pytest.raises(ConfigError, match=r"\[live\] foxglove = '10.0.0.1:8765': host 10.0.0.1 is not a loopback"):
         Service(cfg, None)
+
+
+def test_the_null_live_view_is_never_due_and_takes_everything_silently():
+    import time
+
+    null = NullLive()
+    for t in (0, time.monotonic_ns(), (1 << 63) - 1, -1):
+        assert null.cycle_due(t) is False and null.offer_cycle(b"", t) is False
+        assert null.offer_state(lambda: {"never": "built"}, t) is False
+    assert null.event({"t_ns": 0}) is None
