@@ -103,6 +103,8 @@ class Daemon:
         def up() -> None:
             log.info("up: robot %s, %s bus %s, %g Hz, zenoh %s, recording %s", cfg.robot.name,
                      cfg.bus.interface, cfg.bus.channel, cfg.loop.rate_hz, ",".join(cfg.zenoh.listen), out)
+            if service.live is not None:
+                log.info("live view (Foxglove WebSocket): %s", service.live.url)
             self._t0 = time.monotonic()
             self.notifier.ready(f"running, recording {out}")
 

@@ -52,6 +52,7 @@ TORQUE_LIMITED, RATE_LIMITED = int(Fault.TORQUE_LIMITED), int(Fault.RATE_LIMITED
 FAULT_NAMES = {f: f.name.lower() for f in LATCHING}
 _NO_CAUSE: frozenset = frozenset()  # SafetyStage._cause_present on the good path
 _new_tuple = tuple.__new__
+_hypot = math.hypot
 _FLAGS: dict[int, Fault] = {}  # Fault(bits), built once per combination (an IntFlag call is ~0.4 us)
 
 
@@ -174,6 +175,7 @@ class SafetyStage:
         self._unbraked = [j + 1 for j in range(n) if not (spec.brakes[j] if j < len(spec.brakes) else False)]
         speed = spec.joint_speed_max_rad_s or (math.inf,) * n
         self._speed_max = tuple(float(v) for v in speed)
+        self._speed_floor = min(self._speed_max) if self._speed_max else math.inf
         # squared, so the cycle compares sums of squares (no square root on the good path)
         self._v2_max = spec.endpoint_speed_max_m_s ** 2
         self._f2_max = spec.contact_force_max_n ** 2
@@ -323,6 +325,16 @@ class SafetyStage:
         start again every window (so a vibration is caught within two windows)."""
         speeding = oscillating = -1
         wmin, n_max, sign, rev = self._osc_wmin, self._osc_n, self._sign, self._reversals
+        hi, lo = max(dq_list), min(dq_list)
+        if hi < wmin and lo > -wmin and hi <= self._speed_floor and -lo <= self._speed_floor:
+            # (every joint slower than the reversal minimum and every speed limit, as at rest: no
+            # sign to keep, nobody too fast; two C calls instead of the loop)
+            self._window_left -= 1
+            if self._window_left <= 0:
+                self._window_left = self._osc_cycles
+                for j in range(len(rev)):
+                    rev[j] = 0
+            return -1, -1
         for j, (w, top) in enumerate(zip(dq_list, self._speed_max)):
             if (w > top or w < -top) and speeding < 0:
                 speeding = j
@@ -427,11 +439,11 @@ class SafetyStage:
             joint = joint_seen
         self._q_last = q_list
         speeding, oscillating = self._watch_motion(dq.tolist())
-        v2 = f2 = 0.0
+        v2 = f2 = 0.0  # (math.hypot of the list: a third of a generator's sum of squares)
         if v_task is not None and self._v2_max < math.inf:
-            v2 = sum(c * c for c in v_task.tolist()[:self._lin])
+            v2 = _hypot(*v_task.tolist()[:self._lin]) ** 2
         if f_int is not None and self._f2_max < math.inf:
-            f2 = sum(c * c for c in f_int.tolist()[:3])
+            f2 = _hypot(*f_int.tolist()[:3]) ** 2
         # A finite sum means every τ is finite; only NaN, inf or an overflow of the sum takes the
         # element-wise test (~3k instructions less for 7 joints than math.isfinite(tau_law.dot(tau_law))).
         finite = math.isfinite(sum(tau_list)) or bool(np.isfinite(tau_law).all())
