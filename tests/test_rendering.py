@@ -107,6 +107,18 @@ def test_accepted_gains_are_stable_at_every_sampled_pose(check_250, arm, kd, bd,
         assert spectral_radius(closed_loop_update(W, K, B, check_250.period_s)) < 1.0, (q, K, B)
 
 
+def _run_service(cfg, path, seconds=2.0) -> set:
+    """Start, run ``seconds`` and stop the in-process loop of ``cfg``; the faults latched."""
+    service = Service(cfg, path)
+    try:
+        service.loop.startup()
+        service.loop.run(seconds)
+        service.loop.shutdown()
+    finally:
+        service.close()
+    return set(service.loop.safety.latched)
+
+
 def _run_at_250_hz(cfg, B, path, monkeypatch=None, monitor=True):
     """2 s of the embedded arm at 250 Hz with damping B; with ``monkeypatch``, past the gain
     check (to show what it prevents); ``monitor`` False: the oscillation monitor off too."""
@@ -117,14 +129,7 @@ def _run_at_250_hz(cfg, B, path, monkeypatch=None, monitor=True):
     if monkeypatch is not None:
         import hil.loop
         monkeypatch.setattr(hil.loop, "check_config_gains", lambda cfg, check: None)
-    service = Service(cfg, path)
-    try:
-        service.loop.startup()
-        service.loop.run(2.0)
-        service.loop.shutdown()
-    finally:
-        service.close()
-    _run_at_250_hz.latched = set(service.loop.safety.latched)
+    _run_at_250_hz.latched = _run_service(cfg, path)
     recs = list(iter_cycles(path))
     v = np.array([r["v"] for r in recs])
     tau = np.array([r["tau_limited"] for r in recs])
@@ -202,14 +207,7 @@ def _press_wall(cfg, wall_stiffness, path):
         # the impact's force peak would latch contact_force first and stop the push: the limit is
         # raised here so that the monitor alone is what stops the chatter
         safety=dataclasses.replace(cfg.safety, contact_force_max_n=1e4))
-    service = Service(cfg, path)
-    try:
-        service.loop.startup()
-        service.loop.run(2.0)
-        service.loop.shutdown()
-    finally:
-        service.close()
-    return set(service.loop.safety.latched)
+    return _run_service(cfg, path)
 
 
 def test_the_oscillation_monitor_stops_what_validation_cannot_rule_out(embedded_cfg, tmp_path):
