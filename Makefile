@@ -45,13 +45,15 @@ demo: install
 
 VCAN_ARGS ?=
 
-# The whole suite: unit, property, in-process loop, daemon and CLI tests, then the vcan layer
+# The whole suite: ruff (a lint error fails it too), unit, property, in-process loop, daemon and CLI tests, then the vcan layer
 # (separate processes on a real SocketCAN vcan0; in User-Mode Linux where the kernel has no CAN,
 # tests/vcan/run.py). Both always run; the target fails if either fails. pytest exits 5 when it
 # collected nothing, which fails it too.
 test: install debian-deps
 	@rc=0; \
-	$(PY) -m pytest $(PYTEST_ARGS) || rc=$$?; \
+	echo "make test: ruff (pyproject.toml [tool.ruff])"; \
+	$(VENV)/bin/ruff check . || rc=$$?; \
+	$(PY) -m pytest $(PYTEST_ARGS) || { s=$$?; [ $$rc -ne 0 ] || rc=$$s; }; \
 	echo "make test: the vcan layer (tests/vcan/run.py)"; \
 	$(PY) tests/vcan/run.py $(VCAN_ARGS) || { s=$$?; [ $$rc -ne 0 ] || rc=$$s; }; \
 	if [ $$rc -ne 0 ]; then echo "make test: FAILED (exit status $$rc)" >&2; fi; \

@@ -179,7 +179,8 @@ def check_bus_load(load: BusLoad) -> None:
     else:
         hint = "raise the data bit rate or lower the loop rate"
     raise BusLoadError(
-        f"{'' if load.protocol == 'hil-arm' else load.protocol + ' '}bus load {load.load_percent:.0f} % of {kind} at {load.rate_hz:g} Hz for {load.n_joints} "
+        f"{'' if load.protocol == 'hil-arm' else load.protocol + ' '}bus load {load.load_percent:.0f} % of {kind} "
+        f"at {load.rate_hz:g} Hz for {load.n_joints} "
         f"joints{' and F/T' if load.ft else ''} ({load.frames_per_cycle} frames, "
         f"{load.bits_per_cycle:.0f} worst-case bits a cycle) is above the {load.limit_percent:g} % "
         f"limit; {hint}, or lower the rate to at most "

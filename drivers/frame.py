@@ -11,10 +11,10 @@ import can
 class Frame(can.Message):
     """A :class:`can.Message` of this project's kind (standard 11-bit ID, data frame, CAN FD with
     bit-rate switch when ``is_fd``; by default, when longer than 8 bytes), built in ~0.2 us
-    instead of ``can.Message(...)``'s ~0.7 us (measured here): a control cycle of the 7-DOF arm builds 17. Every attribute of a
-    ``can.Message`` is set, so buses, python-can's tools and ``copy`` treat it as one. ``data``
-    is kept as given (the codecs' ``bytes``, which nobody can change after sending), not copied
-    into a ``bytearray``; ``dlc`` is its length."""
+    instead of ``can.Message(...)``'s ~0.7 us (measured here): a control cycle of the 7-DOF arm
+    builds 17. Every attribute of a ``can.Message`` is set, so buses, python-can's tools and
+    ``copy`` treat it as one. ``data`` is kept as given (the codecs' ``bytes``, which nobody can
+    change after sending), not copied into a ``bytearray``; ``dlc`` is its length."""
 
     __slots__ = ()
 

@@ -295,7 +295,7 @@ class Operator:
         if got:
             self._last_setpoint_cycle = now
         elif (now - self._last_setpoint_cycle > self._stale_cycles
-              and any(self.smoother.target.v0.tolist())):  # (cheapest test first; any() of the list: 0.6 us less than ndarray.any())
+              and any(self.smoother.target.v0.tolist())):  # (cheapest first; any() of a list: 0.6 us less)
             # A moving stream went silent: stop following V0, hold the pose where X0 is now.
             self.smoother.hold()
             self.event(Level.WARNING, EventKind.SETPOINT_STALE, f"no setpoint for "

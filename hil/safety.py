@@ -397,7 +397,8 @@ class SafetyStage:
             return int(StopCategory.HOLD)
         if not self._fell_noted:
             self._fell_noted = True
-            note = (f"joint state lost: {'torque off' if category == StopCategory.TORQUE_OFF else 'torque ramps down'}, "
+            stop = "torque off" if category == StopCategory.TORQUE_OFF else "torque ramps down"
+            note = (f"joint state lost: {stop}, "
                     f"joint(s) {joints} have no brake and the arm may fall")
             if new:
                 f, why = new[0]

@@ -131,9 +131,10 @@ def _finite_array(key: str, value, shape_hint: str) -> np.ndarray:
 # The fast path. A setpoint is parsed on the loop thread between its poll and the cycle's torques,
 # so its cost is setpoint latency; and a stream's messages come 10-100 cycles apart, so the code
 # runs cold every time: the verdict of an {"x0": ...} message took 80 us at p50 there with the
-# general path (numpy on 2-element arrays) alone, 45 us with this one (measured in the loop). The plain shapes a stream sends (a list of m JSON numbers, a number or
-# m numbers for a gain, inside the limits) are checked in plain Python and give the same arrays;
-# anything else, including every refusal, takes the general path, so the reasons are unchanged.
+# general path (numpy on 2-element arrays) alone, 45 us with this one (measured in the loop).
+# The plain shapes a stream sends (a list of m JSON numbers, a number or m numbers for a gain,
+# inside the limits) are checked in plain Python and give the same arrays; anything else,
+# including every refusal, takes the general path, so the reasons are unchanged.
 def _plain_floats(value, m: int) -> list[float] | None:
     """``value`` as m finite floats when it is a list of m JSON numbers (no bools), else None."""
     if type(value) is not list or len(value) != m:

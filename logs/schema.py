@@ -260,8 +260,9 @@ def _array_schema(shape: tuple[int, ...], description: str) -> dict:
 # Fault's bits, in words (tests/test_logs_writer.py checks that the two agree)
 FAULT_FLAGS_DESCRIPTION = ("what the safety stage saw or did this cycle, a bit set: 1 torque limited, 2 stale "
                            "state, 4 stale F/T, 8 non-finite torque, 16 drive fault, 32 joint limit, 64 rate "
-                           "limited, 128 bus error, 256 schedule slip, 512 joint speed, 1024 oscillation, 2048 end-point "
-                           "speed, 4096 contact force, 8192 F/T overload (1 and 64 are limiting, the others latching faults)")
+                           "limited, 128 bus error, 256 schedule slip, 512 joint speed, 1024 oscillation, "
+                           "2048 end-point speed, 4096 contact force, 8192 F/T overload (1 and 64 are limiting, "
+                           "the others latching faults)")
 
 
 def cycle_json_schema(layout: CycleLayout) -> dict:

@@ -155,7 +155,8 @@ class MitMotors:
         p, v = self._device_state(m, self.arm.q, self.arm.dq)
         t = self._device_torque(m, self.arm.q, self.arm.dq)
         if j.variant == "damiao":
-            err = 0xD if m.latched else m.error if m.error else (mit.DAMIAO_ENABLED if m.enabled else mit.DAMIAO_DISABLED)
+            idle = mit.DAMIAO_ENABLED if m.enabled else mit.DAMIAO_DISABLED
+            err = 0xD if m.latched else m.error if m.error else idle
             data = mit.pack_reply("damiao", m.ranges, j.command_id, p, v, t, self.temperature_motor[k],
                                   self.temperature_driver[k], err)
         else:

@@ -9,9 +9,7 @@ import json
 import math
 import os
 import random
-from pathlib import Path
 
-import can
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st

@@ -6,8 +6,9 @@
 [--ft] --bitrate B [--fd --data-bitrate D]``). ``--protocol mit|mit-katz|odrive`` costs a real
 drive protocol's cycle instead of hil-arm's (classic CAN; ``--buses N`` spreads the joints over N
 buses as evenly as it can, the busiest one is reported, and ``buses_needed`` says how many it
-takes to fit). Exit code 0 if the load fits the limit, 1 if not, 2 for bad input. ``--json`` prints one object with ``frames_per_cycle``, ``bits_per_cycle``,
-``load_percent``, ``fits`` and the cost of every frame.
+takes to fit). Exit code 0 if the load fits the limit, 1 if not, 2 for bad input. ``--json``
+prints one object with ``frames_per_cycle``, ``bits_per_cycle``, ``load_percent``, ``fits`` and
+the cost of every frame.
 """
 from __future__ import annotations
 
@@ -145,7 +146,8 @@ def _run_drive_protocol(args: argparse.Namespace) -> int:
             print(f"{f.name:20s} {f.length:5d} {f.per_cycle:9.3g} {f.nominal_bits:6d} {f.time_us:8.1f}")
         print(f"load            {load.load_percent:.1f} % (limit {load.limit_percent:g} %): "
               + ("fits" if load.fits else "DOES NOT FIT"))
-        print("buses needed    " + (f"{needed}" if needed else f"more than {args.joints} (one joint alone does not fit)"))
+        print("buses needed    " + (f"{needed}" if needed
+                                     else f"more than {args.joints} (one joint alone does not fit)"))
     return EXIT_FITS if load.fits else EXIT_DOES_NOT_FIT
 
 
