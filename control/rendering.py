@@ -145,8 +145,21 @@ class GainCheck:
 
     def problem(self, K: np.ndarray, B: np.ndarray, what: str = "") -> str | None:
         K, B = np.asarray(K, dtype=float), np.asarray(B, dtype=float)
-        if self.radius(K, B) < 1.0:
+        # The small-gain floor, B > 3 K T / 2, does not depend on the mass, so it must hold along
+        # every direction whatever the arm's W: on the eigenvalues when K or B is coupled (on the
+        # bound's diagonal alone, K = diag(1, 125) with B = [[1, .5], [.5, 1]] at 250 Hz passed and
+        # grew at some poses, 1.00003 a cycle; hypothesis found it).
+        coupled = bool(np.count_nonzero(B - np.diag(np.diag(B))) or np.count_nonzero(K - np.diag(np.diag(K))))
+        b_low = float(np.linalg.eigvalsh(0.5 * (B + B.T))[0])
+        k_high = float(np.linalg.eigvalsh(0.5 * (K + K.T))[-1])
+        floor = float(damping_min(k_high, self.period_s, self.delay_cycles))
+        if self.radius(K, B) < 1.0 and (b_low > floor or not coupled):
             return None
+        if coupled and not b_low > floor:
+            where = f"{what} " if what else ""
+            return (f"{where}damping's smallest eigenvalue {b_low:.4g} is too low for stiffness's largest eigenvalue "
+                    f"{k_high:.4g}: a sampled spring at {self.rate_hz:g} Hz needs B > {floor:.4g} (3 K T / 2) "
+                    "along every direction (docs/safety.md)")
         rate = f"{self.rate_hz:g} Hz"
         basis = (f"(the arm's lightest apparent mass {self._mass_text()}, a {self.delay_cycles}-cycle delay, "
                  f"gain margin {self.margin:g}; docs/safety.md)")

@@ -216,3 +216,10 @@ def test_the_oscillation_monitor_stops_what_validation_cannot_rule_out(embedded_
     the demo's 5000 N/m wall it does not."""
     assert _press_wall(embedded_cfg, 5000.0, tmp_path / "soft.mcap") == set()
     assert Fault.OSCILLATION in _press_wall(embedded_cfg, 1e6, tmp_path / "stiff.mcap")
+
+
+def test_a_coupled_lightly_damped_pair_is_refused_along_its_weakest_direction(check_250):
+    """The case hypothesis found: K = diag(1, 125), B = [[1, .5], [.5, 1]] at 250 Hz passed on the
+    bound's diagonal and grew at some poses; B's smallest eigenvalue 0.5 is below 3 K T / 2 = 0.75."""
+    msg = check_250.problem(np.diag([1.0, 125.0]), np.array([[1.0, 0.5], [0.5, 1.0]]))
+    assert msg is not None and "smallest eigenvalue 0.5" in msg and "B > 0.75" in msg, msg
