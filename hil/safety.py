@@ -325,36 +325,29 @@ class SafetyStage:
         start again every window (so a vibration is caught within two windows)."""
         speeding = oscillating = -1
         wmin, n_max, sign, rev = self._osc_wmin, self._osc_n, self._sign, self._reversals
-        hi, lo = max(dq_list), min(dq_list)
-        if hi < wmin and lo > -wmin and hi <= self._speed_floor and -lo <= self._speed_floor:
-            # (every joint slower than the reversal minimum and every speed limit, as at rest: no
-            # sign to keep, nobody too fast; two C calls instead of the loop)
-            self._window_left -= 1
-            if self._window_left <= 0:
-                self._window_left = self._osc_cycles
-                for j in range(len(rev)):
-                    rev[j] = 0
-            return -1, -1
-        for j, (w, top) in enumerate(zip(dq_list, self._speed_max)):
-            if (w > top or w < -top) and speeding < 0:
-                speeding = j
-            if w > wmin:
-                s = 1
-            elif w < -wmin:
-                s = -1
-            else:
-                continue
-            if s != sign[j]:
-                if sign[j]:
-                    rev[j] += 1
-                    if n_max and rev[j] >= n_max and oscillating < 0:
-                        oscillating = j
-                sign[j] = s
+        fastest = max(max(dq_list), -min(dq_list))
+        # (every joint slower than the reversal minimum and every speed limit, as at rest: no sign
+        # to keep, nobody too fast; the C calls above instead of the loop)
+        if not (fastest < wmin and fastest <= self._speed_floor):
+            for j, (w, top) in enumerate(zip(dq_list, self._speed_max)):
+                if (w > top or w < -top) and speeding < 0:
+                    speeding = j
+                if w > wmin:
+                    s = 1
+                elif w < -wmin:
+                    s = -1
+                else:
+                    continue
+                if s != sign[j]:
+                    if sign[j]:
+                        rev[j] += 1
+                        if n_max and rev[j] >= n_max and oscillating < 0:
+                            oscillating = j
+                    sign[j] = s
         self._window_left -= 1
         if self._window_left <= 0:
             self._window_left = self._osc_cycles
-            for j in range(len(rev)):
-                rev[j] = 0
+            rev[:] = [0] * len(rev)
         return speeding, oscillating
 
     def _recover(self, q_list: list, tau: np.ndarray) -> tuple[np.ndarray, int]:
