@@ -23,6 +23,7 @@ import numpy as np
 
 from control.laws import Law
 from control.model import TaskSpace
+from drivers.joints import joints_from_list
 from hil.config_fields import REQUIRED, Section, degrees_back, endpoint_problem, path_kind, toml_value
 from hil.errors import ConfigError, SetpointError
 from hil.live import parse_address  # (the Foxglove SDK itself loads only when a server starts)
@@ -228,6 +229,9 @@ class Config:
     sim: SimConfig
     record: RecordConfig
     live: LiveConfig = LiveConfig()
+    # [[joint]] tables: one drive a joint, in the joints' order (drivers.joints.JointSpec; MIT
+    # mode and ODrive, over one or several buses). Empty: hil-arm drives on [bus] channel.
+    joints: tuple = ()
     source: str = ""  # the text it was parsed from; a log records to_toml(), the effective values
 
     def to_toml(self) -> str:
@@ -475,9 +479,10 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{origin}: not valid TOML: {exc}") from exc
-    unknown = sorted(set(raw) - set(SECTIONS))
+    unknown = sorted(set(raw) - set(SECTIONS) - {"joint"})
     if unknown:
-        raise ConfigError(f"{origin}: unknown section(s) {unknown}; allowed are {list(SECTIONS)}")
+        raise ConfigError(f"{origin}: unknown section(s) {unknown}; allowed are {list(SECTIONS)} and "
+                          "[[joint]] tables")
     sections = {name: Section(raw, name) for name in SECTIONS}
     robot = _robot(sections["robot"])
     loop = _loop(sections["loop"])
@@ -489,9 +494,42 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
     sim = _sim(sections["sim"], bus)
     record = _record(sections["record"])
     live = _live(sections["live"])
+    joints = _joints(raw.get("joint"), robot, bus, controller, limits)
     for section in sections.values():  # (after every value: a bad value is named before a typo)
         section.check_unknown()
-    return Config(robot, loop, bus, zenoh, controller, limits, safety, sim, record, live, source=text)
+    return Config(robot, loop, bus, zenoh, controller, limits, safety, sim, record, live, joints=joints,
+                  source=text)
+
+
+def _joints(tables, robot: RobotConfig, bus: BusConfig, controller: ControllerConfig, limits: LimitsConfig) -> tuple:
+    """``[[joint]]``: a drive per joint (drivers.joints), one table a joint in the joints' order;
+    none: the hil-arm drives on ``[bus] channel``."""
+    if tables is None:
+        return ()
+    joints = joints_from_list(tables)
+    if len(joints) != robot.n_joints:
+        raise ConfigError(f"[[joint]]: {len(joints)} tables for an arm of {robot.n_joints} joints; give one "
+                          "table a joint, in the joints' order")
+    hil = [j.name for j in joints if j.protocol == "hil-arm"]
+    if hil:
+        raise ConfigError(f"[[joint]] {', '.join(hil)}: protocol 'hil-arm' is configured by [robot] and [bus] "
+                          "(no [[joint]] tables); [[joint]] tables are for protocols 'mit' and 'odrive'")
+    if bus.fd:
+        raise ConfigError("[bus] fd = true: MIT-mode and ODrive drives speak classic CAN; set fd = false")
+    if controller.law == Law.INERTIA:
+        raise ConfigError("[controller] law = \"inertia\" needs a force/torque sensor, and this arm's "
+                          "[[joint]] drives have none (the F/T sensor comes with the hil-arm protocol); "
+                          "use law = \"stiffness\"")
+    for j, limit in zip(joints, limits.torque_nm):
+        if j.ranges is not None:
+            # An MIT frame cannot carry more than ±t_max (the codec clamps): a larger limit would
+            # let the safety stage pass torques the drive never applies.
+            t_joint = abs(j.torque_to_joint(j.ranges.t_max))
+            if limit > t_joint * (1 + 1e-12):
+                raise ConfigError(f"[limits] torque_nm = {limit:g} for joint {j.name}: more than its drive's "
+                                  f"range ±{t_joint:g} N m (t_max {j.ranges.t_max:g} of "
+                                  f"{j.model or 'its [[joint]] table'}); at most {t_joint:g}")
+    return joints
 
 
 # --- back to TOML ------------------------------------------------------------------------------
@@ -524,7 +562,18 @@ def _to_toml(cfg: Config) -> str:
     for name, table in _config_tables(cfg).items():
         lines += ["", f"[{name}]"]
         lines += [f"{key} = {toml_value(v)}" for key, v in table.items() if v is not None]
+    for j in cfg.joints:
+        lines += ["", "[[joint]]"]
+        lines += [f"{key} = {toml_value(v)}" for key, v in joint_table(j).items()]
     return "\n".join(lines) + "\n"
+
+
+def joint_table(j) -> dict:
+    """A JointSpec as the ``[[joint]]`` table that reads back to it (MIT ranges as numbers)."""
+    out = {f.name: getattr(j, f.name) for f in dataclasses.fields(j) if f.name != "ranges"}
+    if j.ranges is not None:
+        out |= j.ranges._asdict()
+    return {k: v for k, v in out.items() if v is not None}
 
 
 def load_config(path: str | Path) -> Config:

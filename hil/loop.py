@@ -100,28 +100,18 @@ class ControlLoop:
         # construction, ConfigError), every setpoint's and every reload's (control/rendering.py)
         self.gain_check = gain_check(cfg, self.model)
         check_config_gains(cfg, self.gain_check)
-        n, m = protocol.n_joints, self.model.task_dim
+        n, m = self.model.nv, self.model.task_dim
+        self.n_joints = n
         self.layout = CycleLayout(n, m)
         # The cycle's record, staged where its parts are made (logs.stage.CycleStage)
         self.stage = CycleStage(self.layout, recorder)
-        # The per-cycle codec is the one place that knows the frames (classic or CAN FD packed);
-        # the collector decodes, supervises end to end and applies only valid frames.
-        self.codec = CycleCodec(protocol, fd=cfg.bus.fd)
-        values = self.stage.values
-        self.collector = self.codec.collector(out=(values.q, values.dq, values.f_int))
-        self.tx = TxCounters()
-        # Only the frames the codec makes for the controller go on the bus (drivers.sender.SafeSender).
-        self.sender = SafeSender(bus, allowed_ids=self.codec.tx_ids())
-        # The bus's ways to read what is waiting, looked up once (_receive).
-        fast = fast_bus(bus)
-        self._drain, self._recv_nowait = fast.drain, fast.recv_nowait
-        self.bus_health = BusHealth()
+        self._open_drives()
         self.q = np.zeros(n)
         self.dq = np.zeros(n)
         self.f_int = np.zeros(6)
         self.drive_state: tuple = (DriveState.BOOT,) * n
         self._pulses = None
-        if embedded is not None and getattr(embedded[0].plant, "pulses", ()):
+        if embedded is not None and getattr(embedded[0], "plant", None) is not None and embedded[0].plant.pulses:
             self._pulses = embedded[0].plant.pulses
         self._last_pulse = None
         self.smoother: Smoother | None = None
@@ -153,6 +143,25 @@ class ControlLoop:
         self.operator = Operator(cfg, NullOperatorIO() if io is None else io, self.safety, recorder, self._nmt,
                                  self, self.model.task_dim)
         self.live = self.operator.live  # (a NullLive until the service sets its LiveServer: see live)
+
+    def _open_drives(self) -> None:
+        """The drives' side: hil-arm protocol 1 on one bus (an arm on several buses, in other
+        protocols, is hil.drive_loop.DriveLoop's). The per-cycle codec is the one place that
+        knows the frames (classic or CAN FD packed); the collector decodes, supervises end to
+        end and applies only valid frames, into the record's q, dq and F_int."""
+        protocol, bus = self.protocol, self.bus
+        if protocol.n_joints != self.n_joints:
+            raise ConfigError(f"the arm has {self.n_joints} joints and the drives' protocol {protocol.n_joints}")
+        self.codec = CycleCodec(protocol, fd=self.cfg.bus.fd)
+        values = self.stage.values
+        self.collector = self.codec.collector(out=(values.q, values.dq, values.f_int))
+        self.tx = TxCounters()
+        # Only the frames the codec makes for the controller go on the bus (drivers.sender.SafeSender).
+        self.sender = SafeSender(bus, allowed_ids=self.codec.tx_ids())
+        # The bus's ways to read what is waiting, looked up once (_receive).
+        fast = fast_bus(bus)
+        self._drain, self._recv_nowait = fast.drain, fast.recv_nowait
+        self.bus_health = BusHealth()
 
     @property
     def live(self):
@@ -353,10 +362,14 @@ class ControlLoop:
             wrench, posture = smoother.wrench, smoother.posture_args(q)
             terms = self.controller.law(q, dq, f_int, sp, law, wrench, posture, out=self.stage.values)
             res = safety.step(terms.tau, q, dq, terms.tau_gravity, health, v_task=terms.v, f_int=f_int)
-            frames_of(self.codec.command_frames(res.tau, TorqueMode.OFF, scratch_tx))
+            self._warm_frames(res.tau, scratch_tx)
             if self.recorder is not None:  # the hand-off's Python steps (cycle), nothing handed over
                 self.stage.set_static(sp, law, wrench, posture)
                 self.stage.pack_values(0.0, 0.0, (q, dq, f_int), terms, sp, res.tau, law, wrench, posture)
+
+    def _warm_frames(self, tau, scratch_tx) -> None:
+        """The torque frames encoded as the cycle does, sent nowhere (_warm_up)."""
+        frames_of(self.codec.command_frames(tau, TorqueMode.OFF, scratch_tx))
 
     def shutdown(self) -> None:
         """Torque off, drives disabled; the refusals not yet counted by an event, and the run's
@@ -418,11 +431,7 @@ class ControlLoop:
                 reason = self._gap_text
             operator.event(Level.ERROR, EventKind.of_fault(fault),
                            f"{reason}; stop category {self.safety.spec.reactions[fault]}", SOURCE_SAFETY)
-        mode = _TORQUE if res.torque_on else _TORQUE_OFF
-        out = self.codec.command_frames(res.tau, mode, self.tx)
-        if res.disable:
-            out = [*out, self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)]
-        t_end = self._send_all(out)
+        t_end = self._send_commands(res)
         operator.end_cycle()
         overrun, late_us, compute_us = stats.cycle(k, t_start_ns, t_wake, t_end, slip)
         # The last finite end-point, as floats (x may be the record's, rewritten next cycle): one
@@ -457,6 +466,14 @@ class ControlLoop:
             operator.live.offer_state(operator.status, t_start_ns)
         if stage.to_compile:  # frame loggers for shapes seen this cycle, now that its torques are out
             stage.compile_loggers()
+
+    def _send_commands(self, res) -> int:
+        """The cycle's torque commands (and the disable the safety stage asks for) sent; the
+        clock after the last [ns]."""
+        out = self.codec.command_frames(res.tau, _TORQUE if res.torque_on else _TORQUE_OFF, self.tx)
+        if res.disable:
+            out = [*out, self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)]
+        return self._send_all(out)
 
     def _offer_live(self, staged: bool, header: tuple, late_us, compute_us, terms, sp, tau_limited, law, wrench,
                     posture) -> None:
@@ -588,11 +605,9 @@ class ControlLoop:
         where = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         at = f" at {where.filename.rsplit('/', 1)[-1]}:{where.lineno} ({where.name})" if where else ""
         self.loop_error = f"cycle {k}: {type(exc).__name__}: {exc}{at}"
-        n = self.protocol.n_joints
         try:
             self.stage.discard()  # (the failed cycle's half-made record is not handed over)
-            self._send_all([*self.codec.command_frames(np.zeros(n), _TORQUE_OFF, self.tx),
-                            self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
+            self._send_stop()
         except Exception as send_exc:  # noqa: BLE001 - the event says so; shutdown() sends again
             self.loop_error += f"; the stop's frames failed too ({type(send_exc).__name__}: {send_exc})"
         try:
@@ -600,6 +615,11 @@ class ControlLoop:
                                 "stopped", SOURCE_SAFETY)
         except Exception as event_exc:  # noqa: BLE001 - (a dead recorder): loop_error still says it
             self.loop_error += f"; its event was not recorded ({type(event_exc).__name__}: {event_exc})"
+
+    def _send_stop(self) -> None:
+        """Zero torque and the drives disabled, at once."""
+        self._send_all([*self.codec.command_frames(np.zeros(self.n_joints), _TORQUE_OFF, self.tx),
+                        self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
 
     def _spin_polling(self, t_next: int) -> None:
         """The wait's spin, taking setpoints as it goes (every EARLY_POLL_EVERY_NS, until

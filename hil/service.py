@@ -82,24 +82,36 @@ class Service:
         self.writer_counts: dict | None = None
         try:
             check_bus_budget(cfg)
-            spec = BusSpec(cfg.bus.interface, cfg.bus.channel, cfg.bus.fd, cfg.bus.bitrate)
-            self.bus = open_bus(spec)
-            self._closers.append(self.bus.shutdown)
-            embedded = None
-            if cfg.sim.embedded:
-                target_bus = open_bus(spec)
-                self._closers.append(target_bus.shutdown)
-                target = SimTarget(build_model(cfg), self.protocol, 1.0 / cfg.loop.rate_hz,
-                                   cfg.robot.q_init_rad, sim_spec(cfg))
-                embedded = (target, target_bus)
-            self.embedded = embedded
+            if cfg.joints:
+                self._open_drive_lanes(cfg)
+            else:
+                spec = BusSpec(cfg.bus.interface, cfg.bus.channel, cfg.bus.fd, cfg.bus.bitrate)
+                self.bus = open_bus(spec)
+                self._closers.append(self.bus.shutdown)
+                embedded = None
+                if cfg.sim.embedded:
+                    target_bus = open_bus(spec)
+                    self._closers.append(target_bus.shutdown)
+                    target = SimTarget(build_model(cfg), self.protocol, 1.0 / cfg.loop.rate_hz,
+                                       cfg.robot.q_init_rad, sim_spec(cfg))
+                    embedded = (target, target_bus)
+                self.embedded = embedded
             if mcap_path is not None:
-                self.recorder = Recorder(mcap_path, run_meta(cfg, self.model))
+                meta = run_meta(cfg, self.model)
+                if cfg.joints:
+                    meta["buses"] = list(self.channels)
+                self.recorder = Recorder(mcap_path, meta)
             self.zenoh = ZenohLink(cfg, self.model.task_dim)
             self.zenoh.open()
             self._closers.append(self.zenoh.close)
-            self.loop = ControlLoop(cfg, self.controller, self.protocol, self.bus, self.recorder,
-                                    self.zenoh, embedded)
+            if cfg.joints:
+                from hil.drive_loop import DriveLoop
+
+                self.loop = DriveLoop(cfg, self.controller, self.lanes, self.buses, self.recorder, self.zenoh,
+                                      self.embedded)
+            else:
+                self.loop = ControlLoop(cfg, self.controller, self.protocol, self.bus, self.recorder,
+                                        self.zenoh, self.embedded)
             # The live view, when asked for: given to the loop before its prepare() (the real-time
             # settings then move the server's threads off the loop's CPU); closed after the loop.
             if cfg.live.foxglove:
@@ -114,6 +126,34 @@ class Service:
         except BaseException:
             self.close()
             raise
+
+    def _open_drive_lanes(self, cfg: Config) -> None:
+        """An arm on [[joint]] drives: a protocol lane per bus and protocol, a bus per channel
+        (and, embedded, the device twins on each channel's far end)."""
+        from drivers.drive_set import channels_of, lanes_for
+
+        self.lanes = lanes_for(cfg.joints)
+        self.channels = channels_of(self.lanes)
+        self.buses = []
+        for channel in self.channels:
+            ids = frozenset().union(*(lane.protocol.rx_ids() for lane in self.lanes if lane.channel == channel))
+            # (kernel filters on a real bus, which may carry other traffic; in-process, every frame
+            # is looked at: one of an ID no lane reads is counted as foreign)
+            keep = tuple(sorted(ids)) if cfg.bus.interface == "socketcan" else ()
+            bus = open_bus(BusSpec(cfg.bus.interface, channel, False, cfg.bus.bitrate, receive_ids=keep))
+            self._closers.append(bus.shutdown)
+            self.buses.append(bus)
+        self.bus = self.buses[0]
+        self.embedded = None
+        if cfg.sim.embedded:
+            from sim_target.drive_twins import DriveTwins
+
+            far = {}
+            for channel in self.channels:
+                far[channel] = open_bus(BusSpec(cfg.bus.interface, channel, False, cfg.bus.bitrate))
+                self._closers.append(far[channel].shutdown)
+            self.embedded = DriveTwins(build_model(cfg), cfg.joints, cfg.robot.q_init_rad, sim_spec(cfg),
+                                       1.0 / cfg.loop.rate_hz, far, cfg.limits.torque_nm)
 
     def __enter__(self) -> Service:
         return self

@@ -83,6 +83,10 @@ LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAU
 # frame_logger), where a header a frame cost a pack of its own.
 FRAME_GROUP = struct.Struct("<qI")
 FRAME_TX, FRAME_FD, FRAME_REJECTED = 1, 2, 4
+# The arm's bus a frame was on (an arm on several buses: drivers.drive_set channels, in the
+# run's meta as "buses"), in the flags' upper five bits; 0 for a one-bus arm and older logs.
+FRAME_BUS_SHIFT = 3
+FRAME_BUS_MAX = 31
 
 
 def frame_table(ids, flags, lengths) -> bytes:
@@ -305,7 +309,9 @@ CAN_FRAME_SCHEMA = {
         "id": {"type": "integer", "description": "11-bit arbitration ID"},
         "dir": {"type": "string", "enum": ["rx", "tx"]},
         "fd": {"type": "boolean"},
-        "rejected": {"type": "boolean", "description": "rejected by E2E checks (CRC, counter)"},
+        "rejected": {"type": "boolean", "description": "rejected by the protocol's checks (E2E CRC and counter; "
+                     "ID, length, range, motor id)"},
+        "bus": {"type": "integer", "description": "the arm's bus number (the run's meta lists the channels)"},
         "dlc": {"type": "integer"},
         "data": {"type": "array", "items": {"type": "integer"}},
     },

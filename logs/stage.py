@@ -27,6 +27,7 @@ from drivers.codec import generate
 from hil.errors import LogError
 from logs.schema import (
     CYCLE_FRAMES_HEADER,
+    FRAME_BUS_SHIFT,
     FRAME_FD,
     FRAME_REJECTED,
     FRAME_TX,
@@ -139,11 +140,12 @@ class CycleStage:
         self._static_cache: tuple = NO_STATIC  # see set_static
 
     # --- frames ----------------------------------------------------------------------------------
-    def log_tx(self, frames, oks, t: int) -> None:
+    def log_tx(self, frames, oks, t: int, bus: int = 0) -> None:
         """A batch of ``(frame_id, data)`` frames sent at wall time ``t`` [ns]; ``oks``: None when
-        the bus took every frame, else a bool a frame (False: refused, logged as such)."""
+        the bus took every frame, else a bool a frame (False: refused, logged as such). ``bus``:
+        the arm's bus number (logs.schema FRAME_BUS_SHIFT; 0 on a one-bus arm)."""
         if oks is None and not self._spill:  # every frame handed to the bus: its logger, if it has one
-            log = self.tx_loggers.get((frames[0][0], len(frames)))
+            log = self.tx_loggers.get((frames[0][0] + (bus << 29), len(frames)))
             if log is not None:
                 end = log(self._stage, self._foff, self._fend, t, frames)
                 if end:
@@ -151,14 +153,15 @@ class CycleStage:
                     return
         ids = tuple(fid for fid, _data in frames)
         payloads = [data for _fid, data in frames]
-        flags = tuple(FRAME_TX | (FRAME_FD if len(data) > 8 else 0) | (0 if ok else FRAME_REJECTED)
+        bits = bus << FRAME_BUS_SHIFT
+        flags = tuple(FRAME_TX | bits | (FRAME_FD if len(data) > 8 else 0) | (0 if ok else FRAME_REJECTED)
                       for data, ok in zip(payloads, oks or (True,) * len(frames)))
         self.packed_generally += 1
         self._log_bytes(pack_frames(t, ids, flags, payloads))
         if oks is None:
-            self._learn(self.tx_loggers, False, ids, flags, tuple(map(len, payloads)))
+            self._learn(self.tx_loggers, False, ids, flags, tuple(map(len, payloads)), bus)
 
-    def log_rx(self, msgs) -> None:
+    def log_rx(self, msgs, bus: int = 0) -> None:
         """Received data frames (``can.Message``), none refused: by the logger of the shape a
         batch starting with the same id had last, else the general way (and the logger of
         their shape learnt when they share one timestamp: a batch of the in-process bus, a
@@ -166,19 +169,20 @@ class CycleStage:
         if not msgs:
             return
         if not self._spill:
-            log = self.rx_loggers.get((msgs[0].arbitration_id, len(msgs)))
+            log = self.rx_loggers.get((msgs[0].arbitration_id + (bus << 29), len(msgs)))
             if log is not None:
                 end = log(self._stage, self._foff, self._fend, msgs)
                 if end:
                     self._foff = end
                     return
-        rows = [(m.timestamp, m.arbitration_id, FRAME_FD if m.is_fd else 0, m.data) for m in msgs]
+        bits = bus << FRAME_BUS_SHIFT
+        rows = [(m.timestamp, m.arbitration_id, (FRAME_FD if m.is_fd else 0) | bits, m.data) for m in msgs]
         self.packed_generally += 1
         self.log_rows(rows)
         ts = rows[0][0]
         if all(r[0] is ts for r in rows):
             ids, flags, payloads = zip(*((fid, fl, data) for _ts, fid, fl, data in rows))
-            self._learn(self.rx_loggers, True, ids, flags, tuple(map(len, payloads)))
+            self._learn(self.rx_loggers, True, ids, flags, tuple(map(len, payloads)), bus)
 
     def log_rows(self, rows: list) -> None:
         """Received frames ``(timestamp, id, flags, payload)`` (flags logs.schema FRAME_*: a
@@ -219,27 +223,27 @@ class CycleStage:
         else:
             self._spill.append(group)
 
-    def _learn(self, loggers: dict, received: bool, ids: tuple, flags: tuple, lengths: tuple) -> None:
+    def _learn(self, loggers: dict, received: bool, ids: tuple, flags: tuple, lengths: tuple, bus: int = 0) -> None:
         """A batch of this shape was logged the general way: the logger of its shape for the
         next batch that starts with its first id and has as many frames, at once if it was
         compiled before, else once compiled (compile_loggers, within LOGGERS_COMPILED)."""
         key = (received, ids, flags, lengths)
         log = self.compiled.get(key)
         if log is not None:
-            loggers[ids[0], len(ids)] = log
+            loggers[ids[0] + (bus << 29), len(ids)] = log
         elif len(ids) <= LOGGER_FRAMES_MAX:
-            self.to_compile.append((loggers, key))
+            self.to_compile.append((loggers, key, bus))
 
     def compile_loggers(self) -> None:
         """Compile the loggers of the shapes seen since (~0.2 ms for the replies of a 7-DOF arm):
         the loop calls this where the cycle's torques are out, so a new shape never delays them."""
-        for loggers, key in self.to_compile:
+        for loggers, key, bus in self.to_compile:
             log = self.compiled.get(key)
             if log is None:
                 if len(self.compiled) >= LOGGERS_COMPILED:
                     break
                 log = self.compiled[key] = frame_logger(*key)
-            loggers[key[1][0], len(key[1])] = log
+            loggers[key[1][0] + (bus << 29), len(key[1])] = log
         self.to_compile.clear()
 
     # --- values ----------------------------------------------------------------------------------

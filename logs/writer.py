@@ -46,6 +46,7 @@ from logs.schema import (
     EVENT_BAD_RECORD,
     EVENT_RECORDS_DROPPED,
     FOXGLOVE_LOG_SCHEMA,
+    FRAME_BUS_SHIFT,
     FRAME_FD,
     FRAME_REJECTED,
     FRAME_TX,
@@ -302,10 +303,15 @@ class McapSink:
     def on_frames(self, payload: bytes) -> None:
         """The frames of the cycle recorded last (they follow its record; frame groups, see
         logs.schema): one /hil/can message, at the first frame's time."""
+        rows = unpack_frames(payload)
         frames = [{"t_ns": t, "id": fid, "dir": "tx" if flags & FRAME_TX else "rx",
                    "fd": bool(flags & FRAME_FD), "rejected": bool(flags & FRAME_REJECTED),
                    "dlc": len(data), "data": list(data)}
-                  for t, fid, flags, data in unpack_frames(payload)]
+                  for t, fid, flags, data in rows]
+        if any(row[2] >> FRAME_BUS_SHIFT for row in rows):
+            # an arm on several buses: each frame says its bus (absent: bus 0, a one-bus arm's)
+            for f, row in zip(frames, rows):
+                f["bus"] = row[2] >> FRAME_BUS_SHIFT
         if frames:
             self._add(TOPIC_CAN, frames[0]["t_ns"], {"cycle": self.last_cycle, "frames": frames})
             self._count("frames", len(frames))

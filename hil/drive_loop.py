@@ -1,0 +1,414 @@
+"""The control loop on drives of the market: MIT mode and ODrive, an arm on several buses.
+
+:class:`DriveLoop` is :class:`~hil.loop.ControlLoop` — the same schedule, operator side,
+law, safety stage, record and replay — with the drives' side played through the protocol
+lanes of :mod:`drivers.drive_set` (one :class:`~drivers.drive_protocol.DriveProtocol` per bus
+and protocol) instead of hil-arm's SYNC. A cycle:
+
+1. each lane's :meth:`begin_cycle` frames (a SYNC-driven protocol's SYNC; none for MIT mode
+   and ODrive), then the embedded twins' turn (:class:`sim_target.drive_twins.DriveTwins`);
+2. every bus read, each frame fed to the lane that reads its ID, until every lane is
+   :attr:`complete` or ``[loop] reply_timeout_us`` has passed: a command–reply lane (MIT)
+   waits for the replies to the last cycle's commands, a streamed one (ODrive) for nothing;
+3. each lane's :meth:`finish` judges its joints per pattern (a command without its reply is
+   MISSING, a streamed sample older than its ``max_age_s`` is STALE) and its q, dq are
+   scattered into the arm's joint order, the record's arrays;
+4. law and safety stage as for hil-arm; the torques go out as each lane's frames, a batch per
+   bus; a disable the safety stage asks for is each protocol's disable.
+
+Every frame sent or received is in the cycle's record with its bus number (``/hil/can``
+``bus``; the run's meta lists the channels). The arm has no F/T sensor on these drives (part
+2 adds one): F_int is zero and never stale, and the inertia-shaping law is refused at load.
+
+Start-up plays each lane's bring-up up to its enable (:func:`~drivers.drive_protocol.split_at_enable`:
+presence, configuration, DaMiao's ranges read and adopted, a zero-torque command that reads
+the arm), then either the enable frames ([loop] enable_on_start) or one zero-torque round, so
+that the first cycle has its feedback. The enable is not waited for in start-up: an ODrive
+reports closed loop only in its next heartbeat (up to 100 ms), and an arm waiting that long at
+zero torque would sag; the cycles hold it from the first one, and a joint that does not
+report enabled within the bring-up's own time for it is a drive fault, with an event naming it.
+"""
+from __future__ import annotations
+
+import time
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from drivers.bus_health import BusHealth, BusState
+from drivers.drive_protocol import DriveFault, FrameVerdict, SequenceRunner, Until, split_at_enable
+from drivers.drive_set import DriveLane, channels_of
+from drivers.fast_bus import fast_bus
+from drivers.frame import frames_of
+from drivers.protocol import DriveState, NmtCommand
+from drivers.sender import SafeSender
+from hil.errors import StartupError
+from hil.loop import ControlLoop
+from hil.operator import SOURCE_SAFETY, EventKind, Level
+from hil.smoother import Smoother
+from logs.schema import FRAME_BUS_SHIFT, FRAME_FD, FRAME_REJECTED
+
+_OK = FrameVerdict.OK
+_ENABLED, _FAULT = DriveState.ENABLED, DriveState.FAULT
+_ERROR_ACTIVE = BusState.ERROR_ACTIVE
+WAIT_SLICE_S = 100e-6  # a blocking read on one bus waits at most this long before the others are looked at
+
+
+class ArmReplies(NamedTuple):
+    """One cycle's feedback of every lane, in the arm's joint order (the fields the cycle reads
+    of hil-arm's :class:`~drivers.replies.CycleReplies`)."""
+
+    q: np.ndarray
+    dq: np.ndarray
+    f_int: np.ndarray
+    drive_state: tuple
+    joint_fresh: tuple
+    joint_status: tuple
+    ft_fresh: bool
+    ft_sensor: object
+    rejected: int
+    missing: int
+    heartbeats: tuple = ()
+
+
+class _AnyTripped:
+    """The senders of every bus, as the cycle asks one sender: has any stopped sending?"""
+
+    def __init__(self, senders: Sequence[SafeSender]):
+        self.senders = tuple(senders)
+
+    @property
+    def tripped(self) -> bool:
+        return any(s.tripped for s in self.senders)
+
+
+class _WorstHealth:
+    """The buses' error states, as the cycle asks one: active unless any bus is not."""
+
+    def __init__(self, healths: Sequence[BusHealth]):
+        self.healths = tuple(healths)
+
+    @property
+    def state(self) -> BusState:
+        for h in self.healths:
+            if h.state is not _ERROR_ACTIVE:
+                return h.state
+        return _ERROR_ACTIVE
+
+
+class DriveLoop(ControlLoop):
+    """The loop on ``lanes`` (drivers.drive_set.lanes_for) over ``buses`` (the arm's buses, by
+    number: channels_of(lanes)'s order). ``twins``: the embedded device twins
+    (sim_target.drive_twins.DriveTwins), served from this thread at each cycle's start."""
+
+    def __init__(self, cfg, controller, lanes: Sequence[DriveLane], buses: Sequence, recorder, io=None,
+                 twins=None):
+        self.lanes = tuple(lanes)
+        self.channels = channels_of(self.lanes)
+        if len(buses) != len(self.channels):
+            raise ValueError(f"{len(buses)} buses for the {len(self.channels)} channels {list(self.channels)}")
+        if len(self.channels) - 1 > (0xFF >> FRAME_BUS_SHIFT):
+            raise StartupError(f"{len(self.channels)} buses: a record tells at most {(0xFF >> FRAME_BUS_SHIFT) + 1} apart")
+        self.buses = tuple(buses)
+        self.twins = twins
+        super().__init__(cfg, controller, None, None, recorder, io, None if twins is None else (twins, None))
+
+    # --- the drives' side ------------------------------------------------------------------------
+    def _open_drives(self) -> None:
+        n = self.n_joints
+        covered = sorted(j for lane in self.lanes for j in lane.joints)
+        if covered != list(range(n)):
+            raise StartupError(f"the drive lanes drive joints {covered}; the arm has joints 0..{n - 1}")
+        nb = len(self.buses)
+        tx = [frozenset().union(*(lane.protocol.tx_ids() for lane in self.lanes if lane.bus == b)) for b in range(nb)]
+        # Only the frames the lanes' protocols send go on each bus (drivers.sender.SafeSender).
+        self._senders = [SafeSender(bus, allowed_ids=ids) for bus, ids in zip(self.buses, tx)]
+        self.sender = _AnyTripped(self._senders)
+        self._healths = [BusHealth() for _ in range(nb)]
+        self.bus_health = _WorstHealth(self._healths)
+        fast = [fast_bus(bus) for bus in self.buses]
+        self._drains = [f.drain for f in fast]
+        self._nowaits = [f.recv_nowait for f in fast]
+        # Each received ID to the feed of the lane that reads it, per bus.
+        self._route: list[dict] = [{} for _ in range(nb)]
+        for lane in self.lanes:
+            for fid in lane.protocol.rx_ids():
+                self._route[lane.bus][fid] = lane.protocol.feed
+        self._index = [np.array(lane.joints, dtype=np.intp) for lane in self.lanes]
+        self.foreign_frames = 0  # frames of IDs no lane reads
+        self._states: list = [DriveState.BOOT] * n
+        self._fresh: list = [False] * n
+        self._status: list = [FrameVerdict.MISSING] * n
+        self._faults: list = [(DriveFault.NONE, 0)] * n
+        self._names = [""] * n
+        for lane in self.lanes:
+            for k, j in enumerate(lane.joints):
+                self._names[j] = lane.protocol.joints[k].name if hasattr(lane.protocol, "joints") else f"J{j + 1}"
+        self.stage.values.f_int[:] = 0.0  # no F/T sensor on these drives
+        self.temperatures = np.full((n, 2), np.nan)  # motor, driver [deg C], the latest reported
+        self._enable_by = None  # the cycle by which every joint must report enabled (after an enable)
+        # how long an enable may take: the longest of the bring-ups' enabling steps' own limits
+        self._enable_timeout_s = max((step.timeout_s for lane in self.lanes
+                                      for step in split_at_enable(lane.protocol.bringup())[1]), default=0.5)
+        self._enable_failed: list[str] = []
+
+    def _send_on(self, bus: int, frames) -> int:
+        """Frames on one bus, as one batch, logged with its bus number; the clock after [ns]."""
+        oks = self._senders[bus].send_many(frames_of(frames))
+        t_ns = time.monotonic_ns()
+        if self.recorder is not None and frames:
+            self.stage.log_tx(frames, oks, t_ns + self.wall_offset_ns, bus)
+        return t_ns
+
+    def _send_lanes(self, per_lane) -> int:
+        """``per_lane``: each lane's frames (in self.lanes' order), sent a batch per bus."""
+        out: list[list] = [[] for _ in self.buses]
+        for lane, frames in zip(self.lanes, per_lane):
+            out[lane.bus] += frames
+        t_ns = time.monotonic_ns()
+        for b, frames in enumerate(out):
+            if frames:
+                t_ns = self._send_on(b, frames)
+        return t_ns
+
+    def _send_all(self, frames) -> int:
+        raise NotImplementedError("DriveLoop sends per lane (_send_lanes): frames belong to a bus")
+
+    def _serve_embedded(self, advance: bool = True) -> None:
+        if self.twins is not None:
+            self.twins.serve(advance)
+
+    def _take(self, b: int, msgs) -> None:
+        """Received frames of bus ``b``: error frames to its health, data frames to the lane that
+        reads their ID (the verdict logged with them), every data frame to the record."""
+        route, health = self._route[b], self._healths[b]
+        clean = True
+        verdicts = []
+        for msg in msgs:
+            if msg.is_error_frame:
+                health.observe(msg)
+                clean = False
+                verdicts.append(None)
+                continue
+            feed = route.get(msg.arbitration_id)
+            if feed is None:
+                self.foreign_frames += 1
+                verdicts.append(None)
+                continue
+            v = feed(msg.arbitration_id, msg.data, msg.timestamp)
+            verdicts.append(v)
+            if v is not _OK:
+                clean = False
+        if self.recorder is None:
+            return
+        if clean:
+            self.stage.log_rx(msgs, b)
+            return
+        bits = b << FRAME_BUS_SHIFT
+        self.stage.log_rows([(m.timestamp, m.arbitration_id, bits | (FRAME_FD if m.is_fd else 0)
+                              | (FRAME_REJECTED if v is not None and v is not _OK else 0), m.data)
+                             for m, v in zip(msgs, verdicts) if not m.is_error_frame])
+
+    def _receive(self, deadline_ns: int) -> None:
+        """Every bus read; on real buses, until every lane is complete or ``deadline_ns``."""
+        for b, drain in enumerate(self._drains):
+            msgs = drain()
+            if msgs:
+                self._take(b, msgs)
+        if self.twins is not None:  # the twins have had their turn: everything is in
+            return
+        lanes = self.lanes
+        while not all(lane.protocol.complete for lane in lanes):
+            got = False
+            for b, nowait in enumerate(self._nowaits):
+                msg = nowait()
+                while msg is not None:
+                    got = True
+                    self._take(b, (msg,))
+                    msg = nowait()
+            if got:
+                continue
+            remaining = deadline_ns - time.monotonic_ns()
+            if remaining <= 0:
+                return
+            waiting = next(lane for lane in lanes if not lane.protocol.complete)
+            msg = self.buses[waiting.bus].recv(timeout=min(remaining / 1e9, WAIT_SLICE_S))
+            if msg is not None:
+                self._take(waiting.bus, (msg,))
+
+    def _finish(self) -> ArmReplies:
+        """Each lane's feedback judged and scattered into the arm's order (the record's q, dq)."""
+        now_s = time.time()  # the frames' receive times are wall-clock (kernel or in-process bus)
+        values = self.stage.values
+        q, dq = values.q, values.dq
+        states, fresh, status = self._states, self._fresh, self._status
+        rejected = missing = 0
+        for lane, idx in zip(self.lanes, self._index):
+            rep = lane.protocol.finish(now_s)
+            q[idx] = rep.q
+            dq[idx] = rep.dq
+            rejected += rep.rejected
+            missing += rep.missing
+            self.foreign_frames += rep.foreign
+            for k, j in enumerate(lane.joints):
+                states[j] = rep.drive_state[k]
+                fresh[j] = rep.joint_fresh[k]
+                status[j] = rep.joint_status[k]
+                fault = (rep.fault[k], rep.vendor_fault[k])
+                if fault != self._faults[j]:
+                    self._fault_changed(j, lane, fault)
+                self.temperatures[j] = (rep.temperature_motor[k], rep.temperature_driver[k])
+        if self._enable_by is not None:
+            self._check_enabled()
+        drive_state = tuple(states)
+        if self._enable_failed:
+            drive_state = tuple(_FAULT if self._names[j] in self._enable_failed else s
+                                for j, s in enumerate(drive_state))
+        return ArmReplies(q, dq, values.f_int, drive_state, tuple(fresh), tuple(status), True, None, rejected,
+                          missing)
+
+    def _fault_changed(self, j: int, lane: DriveLane, fault) -> None:
+        """A joint's drive fault came or went: an event naming it, the vendor's code kept."""
+        self._faults[j] = fault
+        kind, code = fault
+        name = self._names[j]
+        if kind is DriveFault.NONE and not code:
+            self.operator.event(Level.INFO, EventKind.DRIVE_FAULT, f"joint {name} ({lane.protocol.name} on "
+                                f"{lane.channel}): drive fault cleared", SOURCE_SAFETY)
+        else:
+            self.operator.event(Level.ERROR, EventKind.DRIVE_FAULT, f"joint {name} ({lane.protocol.name} on "
+                                f"{lane.channel}): drive fault {kind.name.lower()} (vendor code 0x{code:X})",
+                                SOURCE_SAFETY)
+
+    def _check_enabled(self) -> None:
+        if all(s is _ENABLED for s in self._states):
+            self._enable_by = None
+            return
+        if self.stats.cycles < self._enable_by:
+            return
+        late = [self._names[j] for j, s in enumerate(self._states) if s is not _ENABLED]
+        self._enable_by = None
+        self._enable_failed = late
+        self.operator.event(Level.ERROR, EventKind.DRIVE_FAULT, f"joint(s) {', '.join(late)} did not report "
+                            f"enabled within {self._enable_timeout_s:g} s of the enable; treated as a drive fault",
+                            SOURCE_SAFETY)
+
+    def _exchange(self, timeout_ns: int):
+        now_s = time.time()
+        begin = [lane.protocol.begin_cycle(now_s) for lane in self.lanes]
+        t_sync = self._send_lanes(begin) if any(begin) else time.monotonic_ns()
+        if self.twins is not None:
+            self.twins.serve()
+            t_served = time.monotonic_ns() if self.phase_timing else t_sync
+        else:
+            t_served = t_sync
+        self._receive(t_sync + timeout_ns)
+        r = self._finish()
+        self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
+        return r, t_sync, t_served
+
+    def _send_commands(self, res) -> int:
+        if res.disable:  # (each protocol's disable removes torque by itself)
+            return self._send_lanes([lane.protocol.disable_frames() for lane in self.lanes])
+        tau, on = res.tau, res.torque_on
+        return self._send_lanes([lane.protocol.command_frames(tau[idx], on)
+                                 for lane, idx in zip(self.lanes, self._index)])
+
+    def _send_stop(self) -> None:
+        self._send_lanes([[*lane.protocol.command_frames(np.zeros(len(lane.joints)), False),
+                           *lane.protocol.disable_frames()] for lane in self.lanes])
+
+    def _nmt(self, command: NmtCommand) -> None:
+        """The operator's enable, disable and fault reset, as each protocol's frames."""
+        if command is NmtCommand.ENABLE:
+            self._send_lanes([enable_frames(lane.protocol) for lane in self.lanes])
+            self._enable_by = self.stats.cycles + max(1, int(self._enable_timeout_s * self.cfg.loop.rate_hz))
+        elif command is NmtCommand.DISABLE:
+            self._send_lanes([lane.protocol.disable_frames() for lane in self.lanes])
+        else:
+            self._enable_failed = []
+            self._send_lanes([lane.protocol.clear_fault_frames() for lane in self.lanes])
+
+    # --- start-up and shut-down ------------------------------------------------------------------
+    def _play(self, sequences, what: str, required: bool = True) -> list[str]:
+        """Play one sequence per lane (bring-up or shut-down steps), together: their frames sent,
+        the twins served, every bus read, until each is done; StartupError naming the lane and
+        the step that failed (``required``), else its text in the notes returned."""
+        runners = [SequenceRunner(steps, lane.protocol.waiting_for, lane.protocol.keepalive_frames)
+                   for lane, steps in zip(self.lanes, sequences)]
+        notes: list[str] = []
+        while not all(r.done for r in runners):
+            now = time.time()
+            self._send_lanes([r.due(now) for r in runners])
+            self._serve_embedded()
+            self._receive(time.monotonic_ns() + 1_000_000)
+            if self.twins is None:
+                time.sleep(0.0005)
+            now = time.time()
+            for r in runners:
+                r.poll(now)
+        for lane, r in zip(self.lanes, runners):
+            notes += [f"{lane.protocol.name} on {lane.channel}: {n}" for n in r.notes]
+            if r.failed is not None:
+                text = f"{what}, {lane.protocol.name} on {lane.channel}: {r.failed}"
+                if required:
+                    raise StartupError(text)
+                notes.append(text)
+        return notes
+
+    def startup(self, timeout_s: float = 1.0) -> None:
+        """Each lane's bring-up to torque off, the arm read, then the enable sent (module doc)."""
+        self.prepare()
+        notes = self._play([split_at_enable(lane.protocol.bringup())[0] for lane in self.lanes], "bring-up")
+        for lane in self.lanes:
+            adopt = getattr(lane.protocol, "adopt_registers", None)
+            if adopt is not None:
+                try:
+                    notes += adopt()
+                except Exception as exc:  # ConfigError: a motor that would misread every frame
+                    raise StartupError(f"bring-up, {lane.protocol.name} on {lane.channel}: {exc}") from exc
+        for note in notes:
+            self.operator.event(Level.WARNING, EventKind.DRIVE_FAULT, note, SOURCE_SAFETY)
+        r = self._finish()
+        if not all(r.joint_fresh):
+            bad = [f"joint {self._names[j]}: {st.value}" for j, st in enumerate(r.joint_status) if st is not _OK]
+            raise StartupError(f"no valid joint state after the bring-up ({'; '.join(bad)})")
+        self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
+        self.smoother = self.operator.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q),
+                                                          self.gain_check)
+        self._warm_up()
+        self.stage.compile_loggers()
+        if self.cfg.loop.enable_on_start:
+            self._nmt(NmtCommand.ENABLE)
+        else:
+            # No motion without an operator: torque off until an ``enable`` command. One
+            # zero-torque round, so that the first cycle has feedback (MIT answers commands only).
+            self.safety.enabled = False
+            self._send_lanes([lane.protocol.keepalive_frames(time.time()) for lane in self.lanes])
+        self.stage.discard()  # the start-up's frames are not part of any cycle record
+        self.stage.compile_loggers()
+
+    def _warm_frames(self, tau, scratch_tx=None) -> None:
+        for lane, idx in zip(self.lanes, self._index):
+            frames_of(lane.protocol.command_frames(tau[idx], False))
+
+    def shutdown(self) -> None:
+        """Torque off and every drive disabled (each lane's shut-down, its steps' own time limits);
+        the refusals not yet counted by an event, and the run's input counts, recorded."""
+        self.operator.finish()
+        self._play([lane.protocol.shutdown() for lane in self.lanes], "shut-down", required=False)
+
+
+def enable_frames(protocol) -> list:
+    """A protocol's enable: its own ``enable_frames``, else the frames of its bring-up's enabling
+    steps (the steps from the first that waits for ENABLED on)."""
+    own = getattr(protocol, "enable_frames", None)
+    if own is not None:
+        return list(own())
+    out: list = []
+    for step in split_at_enable(protocol.bringup())[1]:
+        out += list(step.frames() if callable(step.frames) else step.frames)
+    return out
+
+
+__all__ = ["ArmReplies", "DriveLoop", "enable_frames", "Until"]

@@ -1,0 +1,124 @@
+"""The simulated drives of an arm configured by ``[[joint]]`` tables, behind its buses.
+
+One :class:`~sim_target.twin_arm.TwinArm` holds the plant (the same :class:`Plant`, wall,
+pulses and friction as :class:`~sim_target.target.SimTarget`); each (bus, protocol) group of
+joints gets its device twin (:class:`~sim_target.mit_drive.MitMotors`,
+:class:`~sim_target.odrive_drive.OdriveAxes`) on that bus's far end. :meth:`serve` is the
+devices' turn: every frame the controller sent since the last turn goes to its twin, and what
+the twins answer or stream goes back on the same bus.
+
+Clock: ``lockstep`` (the embedded default, deterministic): the devices' time is a count of
+periods, advanced one period a turn (``serve(advance=True)``, at the start of each of the
+loop's cycles), so a turn first steps the plant to the new time under the torques applied so
+far, then handles the frames. An MIT motor so answers cycle k's commands with its state at
+t_{k+1}, before it applies them: the controller reads that state in cycle k+1 and its
+torques act from t_{k+1} on, one period after the state they were computed from (the real
+command-reply timing, and the one-cycle delay ``control.rendering`` validates gains for).
+``realtime``: the devices' time is the monotonic clock (``hil sim --protocol``).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, Sequence
+
+import can
+import numpy as np
+
+from control.model import RobotModel
+from drivers.fast_bus import fast_bus
+from drivers.frame import frames_of
+from drivers.joints import JointSpec, by_bus
+from sim_target.plant import Plant
+from sim_target.target import SimSpec
+from sim_target.twin_arm import TwinArm
+
+
+class DriveTwins:
+    """The arm's device twins (module doc). ``buses``: the device end of each channel, by
+    channel name. ``torque_limits_nm``: each joint's torque the drive applies at most, at the
+    joint [N m] (ODrive's current limit; MIT motors saturate at their T_MAX)."""
+
+    def __init__(self, model: RobotModel, joints: Sequence[JointSpec], q0, spec: SimSpec, period_s: float,
+                 buses: dict[str, can.BusABC], torque_limits_nm: Sequence[float], clock: str = "lockstep"):
+        from sim_target.mit_drive import MitMotors
+        from sim_target.odrive_drive import OdriveAxes
+
+        if clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
+        self.period_s = period_s
+        self.plant = Plant(model, q0, spec.wall, spec.substeps, spec.friction, spec.payload_kg, spec.pulses,
+                           spec.integrator)
+        self._periods = 0
+        self._t0 = time.monotonic()
+        self._clock: Callable[[], float] = self._lockstep_t if clock == "lockstep" else self._realtime_t
+        self.arm = TwinArm(self.plant, dt_s=period_s if clock == "lockstep" else period_s / 2, brakes=spec.brakes)
+        index = {id(j): k for k, j in enumerate(joints)}
+        self.twins: list[tuple[str, object]] = []
+        for (channel, kind), specs in by_bus(joints).items():
+            ks = [index[id(j)] for j in specs]
+            if kind == "mit":
+                twin = MitMotors(specs, self.arm, ks, clock=self._clock)
+            elif kind == "odrive":
+                g = [j.gear_ratio if j.reports == "motor" else 1.0 for j in specs]
+                limit = max(torque_limits_nm[k] / gk for k, gk in zip(ks, g))
+                twin = OdriveAxes(specs, self.arm, ks, clock=self._clock, torque_limit_nm=limit)
+            else:
+                raise ValueError(f"no simulated {kind} drive")
+            self.twins.append((channel, twin))
+        self.buses = dict(buses)
+        missing = sorted({c for c, _ in self.twins} - set(self.buses))
+        if missing:
+            raise ValueError(f"no device-side bus for channel(s) {missing}")
+        self._drain = {c: fast_bus(b).drain for c, b in self.buses.items()}
+        self._by_channel: dict[str, list] = {}
+        for channel, twin in self.twins:
+            self._by_channel.setdefault(channel, []).append(twin)
+        self.frames_in = self.frames_out = 0
+
+    def _lockstep_t(self) -> float:
+        return self._periods * self.period_s
+
+    def _realtime_t(self) -> float:
+        return time.monotonic() - self._t0
+
+    @property
+    def t(self) -> float:
+        """The devices' time [s]."""
+        return self._clock()
+
+    def serve(self, advance: bool = True) -> int:
+        """The devices' turn (module doc): lockstep, one period on first (``advance``); every
+        frame waiting on each bus to its twin; the answers and what fell due sent back, a batch
+        per bus. Returns the frames sent."""
+        if advance:
+            self._periods += 1
+        sent = 0
+        for channel, twins in self._by_channel.items():
+            out: list = []
+            for msg in self._drain[channel]():
+                if msg.is_error_frame:
+                    continue
+                self.frames_in += 1
+                for twin in twins:
+                    out += twin.handle(msg.arbitration_id, bytes(msg.data))
+            for twin in twins:
+                out += twin.tick()
+            if out:
+                frames = [(f[0], f[1]) for f in out]
+                self.buses[channel].send_many(frames_of(frames))
+                sent += len(frames)
+        self.frames_out += sent
+        return sent
+
+    def twin_of(self, channel: str, kind: str):
+        """The twin of the ``kind`` ("mit" or "odrive") joints on ``channel`` (fault injection)."""
+        from sim_target.mit_drive import MitMotors
+
+        for c, twin in self.twins:
+            if c == channel and isinstance(twin, MitMotors) == (kind == "mit"):
+                return twin
+        raise KeyError(f"no {kind} twin on {channel}")
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.plant.q
