@@ -46,7 +46,7 @@ from hil.errors import StartupError
 from hil.loop import ControlLoop
 from hil.operator import SOURCE_SAFETY, EventKind, Level
 from hil.smoother import Smoother
-from logs.schema import FRAME_BUS_SHIFT, FRAME_FD, FRAME_REJECTED
+from logs.schema import FRAME_BUS_MAX, FRAME_BUS_SHIFT, FRAME_FD, FRAME_REJECTED
 
 _OK = FrameVerdict.OK
 _ENABLED, _FAULT = DriveState.ENABLED, DriveState.FAULT
@@ -107,8 +107,8 @@ class DriveLoop(ControlLoop):
         self.channels = channels_of(self.lanes)
         if len(buses) != len(self.channels):
             raise ValueError(f"{len(buses)} buses for the {len(self.channels)} channels {list(self.channels)}")
-        if len(self.channels) - 1 > (0xFF >> FRAME_BUS_SHIFT):
-            raise StartupError(f"{len(self.channels)} buses: a record tells at most {(0xFF >> FRAME_BUS_SHIFT) + 1} apart")
+        if len(self.channels) - 1 > FRAME_BUS_MAX:
+            raise StartupError(f"{len(self.channels)} buses: a record tells at most {FRAME_BUS_MAX + 1} apart")
         self.buses = tuple(buses)
         self.twins = twins
         super().__init__(cfg, controller, None, None, recorder, io, None if twins is None else (twins, None))
