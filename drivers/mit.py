@@ -112,13 +112,21 @@ def clamped_uint(x: float, x_min: float, x_max: float, bits: int) -> int:
     """``x`` clamped to [x_min, x_max] and converted: always within 0..2^bits-1. NaN refused."""
     if not x == x:
         raise EncodeRangeError(f"MIT value {x!r}: not a number")
-    if x < x_min:
-        x = x_min
-    elif x > x_max:
-        x = x_max
-    u = float_to_uint(x, x_min, x_max, bits)
-    top = (1 << bits) - 1
-    return 0 if u < 0 else top if u > top else u
+    return _clamped_encoder(x_min, x_max, bits)(x)
+
+
+@functools.lru_cache(maxsize=64)
+def _clamped_encoder(x_min: float, x_max: float, bits: int):
+    """clamped_uint for one range, its constants rounded once (the same integers: the firmware's
+    float_to_uint of a value clamped to the range, whose f32(x_min) and span do not change)."""
+    lo, span, top = f32(x_min), f32(f32(x_max) - f32(x_min)), (1 << bits) - 1
+    scale = float(top)
+
+    def encode(x: float) -> int:
+        x = x_min if x < x_min else x_max if x > x_max else x
+        u = int(_f32(_f32(_f32(_f32(x) - lo) * scale) / span))
+        return 0 if u < 0 else top if u > top else u
+    return encode
 
 
 # --- frames -------------------------------------------------------------------------------------
@@ -147,9 +155,10 @@ def unpack_command(r: MitRanges, data: bytes) -> tuple[float, float, float, floa
     if len(data) != 8:
         raise FrameLengthError(f"MIT command has {len(data)} data bytes, must be 8")
     p, v, kp, kd, t = unpack_fields(data)
-    return (uint_to_float(p, -r.p_max, r.p_max, 16), uint_to_float(v, -r.v_max, r.v_max, 12),
-            uint_to_float(kp, 0.0, r.kp_max, 12), uint_to_float(kd, 0.0, r.kd_max, 12),
-            uint_to_float(t, -r.t_max, r.t_max, 12))
+    # (decode_table: uint_to_float of every raw value, looked up)
+    return (decode_table(-r.p_max, r.p_max, 16)[p], decode_table(-r.v_max, r.v_max, 12)[v],
+            decode_table(0.0, r.kp_max, 12)[kp], decode_table(0.0, r.kd_max, 12)[kd],
+            decode_table(-r.t_max, r.t_max, 12)[t])
 
 
 class MitReply(NamedTuple):

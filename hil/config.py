@@ -591,6 +591,11 @@ def embedded_default_text() -> str:
     return resources.files("hil").joinpath("configs", EMBEDDED_DEFAULT).read_text()
 
 
+def shipped_config(name: str) -> Config:
+    """A config shipped in hil/configs, by file name."""
+    return parse_config(resources.files("hil").joinpath("configs", name).read_text(), f"hil/configs/{name}")
+
+
 def embedded_default() -> Config:
     """The shipped config that runs the sim target inside the process, on the virtual bus."""
     return parse_config(embedded_default_text(), f"hil/configs/{EMBEDDED_DEFAULT}")

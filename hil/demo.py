@@ -32,7 +32,7 @@ import numpy as np
 
 from control.laws import Law
 from hil import rt
-from hil.config import Config, embedded_default
+from hil.config import Config, embedded_default, shipped_config
 from hil.errors import HilError, LogError
 from hil.service import Service, write_json
 from hil.zenoh_io import free_tcp_port
@@ -55,6 +55,10 @@ def script(cfg: Config, duration_s: float) -> list[tuple[float, dict, str]]:
 
 
 PHASES = (("K = 300 N/m", 0.42, 0.55), ("K = 600 N/m", 0.85, 1.0))
+# The embedded twin of each drive protocol (hil/configs): the same 2-link arm, wall and script.
+PROTOCOL_CONFIGS = {"hil": "embedded-sim.toml", "mit": "mit-2link-embedded.toml",
+                    "odrive": "odrive-2link-embedded.toml"}
+PROTOCOL_TITLES = {"hil": "hil-arm drives", "mit": "AK motors in MIT mode", "odrive": "ODrives (CANSimple)"}
 SCENARIOS = ("wall", "perturbation")
 PUSH_N = 8.0  # the perturbation scenario's pulses [N]
 # Allowed --duration per scenario [s] (why: the module docstring).
@@ -157,16 +161,26 @@ def start_publisher(endpoint: str, robot: str, steps) -> subprocess.Popen:
     return proc
 
 
-def _series(mcap_path: Path):
-    """(t [s of wall time: skipped periods leave gaps], X, X0, -F_int x: the arm's push on the
-    environment along +x [N] (the wall pushes the end-point along -x), K_xx [N/m], torques sent
-    [N m]) for every recorded cycle. Streamed: only these columns are kept."""
+def wall_push_n(cfg: Config, x: float, v: float) -> float:
+    """The arm's push on the sim's wall along +x [N] at end-point x [m] moving at v [m/s]: the
+    wall's own law (sim_target.plant.Plant.contact_force), for an arm without an F/T sensor."""
+    s = cfg.sim
+    if s.wall_x_m is None or x <= s.wall_x_m:
+        return 0.0
+    return max(s.wall_stiffness_n_m * (x - s.wall_x_m) + s.wall_damping_n_s_m * v, 0.0)
+
+
+def _series(mcap_path: Path, cfg: Config | None = None):
+    """(t [s of wall time: skipped periods leave gaps], X, X0, the arm's push on the environment
+    along +x [N] (-F_int x from the F/T sensor, the wall pushing the end-point along -x; with
+    ``cfg`` of an arm without one, the wall's law at the recorded X, V), K_xx [N/m], torques
+    sent [N m]) for every recorded cycle. Streamed: only these columns are kept."""
     t_ns, x, x0, f, kxx, tau = [], [], [], [], [], []
     for r in iter_cycles(mcap_path):
         t_ns.append(r["t_mono_ns"])
         x.append(r["x"])
         x0.append(r["x0"])
-        f.append(-r["f_int"][0])
+        f.append(-r["f_int"][0] if cfg is None else wall_push_n(cfg, r["x"][0], r["v"][0]))
         kxx.append(r["K"][0][0])
         tau.append(r["tau_limited"])
     t_ns = np.array(t_ns, dtype=np.int64)
@@ -186,7 +200,7 @@ _MEASURED = ("k_cmd_n_m", "contact_force_n", "k_times_displacement_n", "predicte
 
 def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
     """Read the log back: contact force against commanded stiffness in each phase."""
-    series = _series(mcap_path)
+    series = _series(mcap_path, cfg if cfg.joints else None)
     t, x, x0, f, kxx, _tau = series
     wall, kw = cfg.sim.wall_x_m, cfg.sim.wall_stiffness_n_m
     phases = []
@@ -247,19 +261,26 @@ def plot(series, cfg: Config, path: Path) -> None:
 
 
 def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bool = True,
-             scenario: str = "wall", law: str = "stiffness") -> dict:
+             scenario: str = "wall", law: str = "stiffness", protocol: str = "hil") -> dict:
     if scenario not in SCENARIOS:
         raise ValueError(f"--scenario {scenario!r}: allowed are {list(SCENARIOS)}")
     if law not in Law.labels():
         raise ValueError(f"--law {law!r}: allowed are {list(Law.labels())}")
+    if protocol not in PROTOCOL_CONFIGS:
+        raise ValueError(f"--protocol {protocol!r}: allowed are {list(PROTOCOL_CONFIGS)}")
+    if protocol != "hil" and law != Law.STIFFNESS.label:
+        raise ValueError(f"--law {law} with --protocol {protocol}: the inertia-shaping law needs a force/torque "
+                         "sensor, and the MIT and ODrive twins have none; use --law stiffness, or --protocol hil")
     duration_s = check_duration(duration_s, scenario)
-    base = embedded_default()
+    base = embedded_default() if protocol == "hil" else shipped_config(PROTOCOL_CONFIGS[protocol])
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
+    # Own channel names (the in-process buses of two demos at once never meet)
     cfg = dataclasses.replace(
         base,
         zenoh=dataclasses.replace(base.zenoh, listen=(endpoint,), connect=()),
         bus=dataclasses.replace(base.bus, channel=f"hil-demo-{port}"),
+        joints=tuple(dataclasses.replace(j, channel=f"{j.channel}-{port}") for j in base.joints),
     )
     out = prepare_out(out_dir)
     mcap_path = out / "run.mcap"
@@ -296,7 +317,7 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
             identification = identify(mcap_path, force_source="perturbation", arm_model=recorded_model)
         except LogError as exc:  # the run is recorded; say why there is no estimate
             identification_error = str(exc)
-        result = {"phases": [], "max_contact_force_n": 0.0, "series": _series(mcap_path)}
+        result = {"phases": [], "max_contact_force_n": 0.0, "series": _series(mcap_path, cfg if cfg.joints else None)}
     else:
         result = analyse(mcap_path, cfg, duration_s)
     series = result.pop("series")
@@ -331,6 +352,10 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         "phases": result["phases"],
         "scenario": scenario,
         "law": law,
+        "protocol": protocol,
+        "contact_force_from": "the F/T sensor" if not cfg.joints else
+        "the wall's law at the recorded end-point (no F/T sensor on these drives)",
+        "buses": sorted({j.channel for j in cfg.joints}) or [cfg.bus.channel],
         "identification": None if identification is None else {
             "axes": identification["axes"], "force_source": identification["force_source"],
             "warnings": identification.get("warnings", [])},
@@ -348,7 +373,7 @@ def format_report(r: dict) -> str:
     title = ("hil demo: planar 2-link arm, wall at x = 0.6 m" if r.get("scenario", "wall") == "wall"
              else "hil demo: planar 2-link arm, known force pulses in free space")
     lines = [
-        f"{title}, law {r.get('law', 'stiffness')}",
+        f"{title}, law {r.get('law', 'stiffness')}, {PROTOCOL_TITLES[r.get('protocol', 'hil')]}",
         f"  loop      {r['cycles']} cycles at {r['rate_hz']:.1f} Hz, {r['deadline_misses']} deadline misses "
         f"(worst {r['overrun_max_us']:.0f} us over), {r['skipped_periods']} periods skipped, "
         f"wake p99 {r['wake_late_p99_us']:.0f} us, "
@@ -366,7 +391,7 @@ def format_report(r: dict) -> str:
         "",
     ]
     if r["phases"]:
-        lines += [
+        lines += [f"  contact force from {r.get('contact_force_from', 'the F/T sensor')}"] + [
             f"  {'phase':<13}{'K cmd':>9}{'F contact':>11}{'K(X0-X)':>10}{'predicted':>11}"
             f"{'K rendered':>12}{'error':>8}",
             f"  {'':<13}{'[N/m]':>9}{'[N]':>11}{'[N]':>10}{'[N]':>11}{'[N/m]':>12}{'[%]':>8}",

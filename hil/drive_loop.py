@@ -111,6 +111,12 @@ class DriveLoop(ControlLoop):
             raise StartupError(f"{len(self.channels)} buses: a record tells at most {FRAME_BUS_MAX + 1} apart")
         self.buses = tuple(buses)
         self.twins = twins
+        # The protocols' clock [s], which their frames' receive times and ages are on: the wall
+        # clock of the kernel's (or the in-process bus's) receive stamps; with the embedded twins,
+        # their lockstep time, so that every verdict (a streamed sample's age, a step's time
+        # limit) is the same however the machine schedules the loop.
+        self._clock_s = time.time if twins is None else (lambda: twins.t)
+        self._stamped = twins is None
         super().__init__(cfg, controller, None, None, recorder, io, None if twins is None else (twins, None))
 
     # --- the drives' side ------------------------------------------------------------------------
@@ -182,6 +188,7 @@ class DriveLoop(ControlLoop):
         """Received frames of bus ``b``: error frames to its health, data frames to the lane that
         reads their ID (the verdict logged with them), every data frame to the record."""
         route, health = self._route[b], self._healths[b]
+        t_twins = None if self._stamped else self._clock_s()
         clean = True
         verdicts = []
         for msg in msgs:
@@ -195,7 +202,7 @@ class DriveLoop(ControlLoop):
                 self.foreign_frames += 1
                 verdicts.append(None)
                 continue
-            v = feed(msg.arbitration_id, msg.data, msg.timestamp)
+            v = feed(msg.arbitration_id, msg.data, msg.timestamp if t_twins is None else t_twins)
             verdicts.append(v)
             if v is not _OK:
                 clean = False
@@ -238,7 +245,7 @@ class DriveLoop(ControlLoop):
 
     def _finish(self) -> ArmReplies:
         """Each lane's feedback judged and scattered into the arm's order (the record's q, dq)."""
-        now_s = time.time()  # the frames' receive times are wall-clock (kernel or in-process bus)
+        now_s = self._clock_s()
         values = self.stage.values
         q, dq = values.q, values.dq
         states, fresh, status = self._states, self._fresh, self._status
@@ -294,7 +301,7 @@ class DriveLoop(ControlLoop):
                             SOURCE_SAFETY)
 
     def _exchange(self, timeout_ns: int):
-        now_s = time.time()
+        now_s = self._clock_s()
         begin = [lane.protocol.begin_cycle(now_s) for lane in self.lanes]
         t_sync = self._send_lanes(begin) if any(begin) else time.monotonic_ns()
         if self.twins is not None:
@@ -338,13 +345,13 @@ class DriveLoop(ControlLoop):
                    for lane, steps in zip(self.lanes, sequences)]
         notes: list[str] = []
         while not all(r.done for r in runners):
-            now = time.time()
+            now = self._clock_s()
             self._send_lanes([r.due(now) for r in runners])
             self._serve_embedded()
             self._receive(time.monotonic_ns() + 1_000_000)
             if self.twins is None:
                 time.sleep(0.0005)
-            now = time.time()
+            now = self._clock_s()
             for r in runners:
                 r.poll(now)
         for lane, r in zip(self.lanes, runners):
@@ -384,7 +391,7 @@ class DriveLoop(ControlLoop):
             # No motion without an operator: torque off until an ``enable`` command. One
             # zero-torque round, so that the first cycle has feedback (MIT answers commands only).
             self.safety.enabled = False
-            self._send_lanes([lane.protocol.keepalive_frames(time.time()) for lane in self.lanes])
+            self._send_lanes([lane.protocol.keepalive_frames(self._clock_s()) for lane in self.lanes])
         self.stage.discard()  # the start-up's frames are not part of any cycle record
         self.stage.compile_loggers()
 

@@ -67,6 +67,7 @@ class MitMotors:
         self._by_index = {m.index: m for m in self.motors}
         self.frames_in = self.frames_out = 0
         self.silent: set[int] = set()  # motor positions (0-based in this bus) that never answer
+        self._ticked_at = None
         arm.attach(self, list(indices))
 
     # --- the arm's side -------------------------------------------------------------------------
@@ -96,6 +97,9 @@ class MitMotors:
     def tick(self) -> list[tuple[int, bytes]]:
         """Advance to the clock and run the timeouts. An MIT motor never sends on its own: []."""
         now = self.clock()
+        if now == self._ticked_at:  # (a cycle's frames come at one lockstep time: once is enough)
+            return []
+        self._ticked_at = now
         self.arm.advance_to(now)
         for m in self.motors:
             tmo = m.joint.timeout_s

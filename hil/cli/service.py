@@ -12,7 +12,7 @@ def _cmd_demo(args) -> int:
     from hil.demo import format_report, run_demo
 
     report = run_demo(args.duration, args.out, make_plot=not args.no_plot, scenario=args.scenario,
-                      law=args.law)
+                      law=args.law, protocol=args.protocol)
     if args.json:
         print(json.dumps(report))
     else:
@@ -114,6 +114,9 @@ def register(sub) -> None:
                         "space, then hil identify) [default wall]")
     d.add_argument("--law", default="stiffness", choices=laws,
                    help="stiffness (eq. 4, 7) or inertia (eq. 15) [default stiffness]")
+    d.add_argument("--protocol", default="hil", choices=("hil", "mit", "odrive"),
+                   help="the drives of the embedded twin: hil (hil-arm protocol 1, with an F/T sensor), mit (AK "
+                        "motors in MIT mode), odrive (ODrive CANSimple) [default hil]")
     d.set_defaults(func=_cmd_demo)
 
     rn = sub.add_parser("run", help=HELP["run"])

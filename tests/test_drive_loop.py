@@ -1,0 +1,275 @@
+"""The loop on drives of the market (issue 19): MIT mode (AK, DaMiao over four buses) and ODrive,
+against their embedded twins in lockstep. Every frame is recorded with its bus and decodes
+with the vendor's layout to the recorded torques and positions; replay is bit-exact; a silent
+joint, a drive's fault and a joint that never enables each end in their defined reaction."""
+import dataclasses
+import math
+import struct
+
+import numpy as np
+import pytest
+
+from drivers import mit
+from drivers import odrive as od
+from drivers.drive_set import lanes_for
+from hil.config import ConfigError, parse_config, shipped_config
+from hil.drive_loop import DriveLoop
+from hil.replay import verify
+from hil.service import Service
+from hil.zenoh_io import free_tcp_port
+from logs.reader import iter_cycles, iter_messages
+from logs.schema import TOPIC_CAN, TOPIC_LOG, Fault
+
+CONFIGS = {"mit": "mit-2link-embedded.toml", "odrive": "odrive-2link-embedded.toml",
+           "damiao": "damiao-7dof-embedded.toml"}
+
+
+def drive_cfg(name: str, **loop):
+    """A shipped [[joint]] config on its own channels and Zenoh port, at normal priority."""
+    base = shipped_config(CONFIGS[name])
+    port = free_tcp_port()
+    return dataclasses.replace(
+        base, zenoh=dataclasses.replace(base.zenoh, listen=(f"tcp/127.0.0.1:{port}",)),
+        loop=dataclasses.replace(base.loop, sched_fifo_priority=0, cpu_affinity="off", **loop),
+        joints=tuple(dataclasses.replace(j, channel=f"{j.channel}-{port}") for j in base.joints))
+
+
+def run(cfg, path, cycles=1200, at=None):
+    """Start-up, the loop for ``cycles`` cycles (counted, not timed: the lockstep twins make
+    them the same on a loaded machine), ``at[k](service)`` after cycle k - 1, shut-down.
+    Returns (summary, service)."""
+    at = dict(at or {})
+    with Service(cfg, path) as service:
+        def hook(loop):
+            if loop.cycles in at:
+                at.pop(loop.cycles)(service)
+            return loop.cycles >= cycles
+        service.loop.startup()
+        try:
+            summary = service.loop.run(None, hook=hook, hook_every=1)
+        finally:
+            service.loop.shutdown()
+    assert summary.loop_error is None, summary.loop_error
+    return summary, service
+
+
+def events(path):
+    return [m["message"] for _t, m in iter_messages(path, TOPIC_LOG)]
+
+
+@pytest.fixture(scope="module", params=["mit", "odrive", "damiao"])
+def ran(request, tmp_path_factory):
+    cfg = drive_cfg(request.param)
+    path = tmp_path_factory.mktemp(request.param) / "run.mcap"
+    summary, service = run(cfg, path)
+    return request.param, cfg, path, summary, service
+
+
+def test_the_arm_holds_its_pose_and_every_cycle_is_recorded(ran):
+    name, cfg, path, summary, service = ran
+    assert isinstance(service.loop, DriveLoop)
+    cycles = list(iter_cycles(path))
+    assert [r["cycle"] for r in cycles] == list(range(summary.cycles)) and summary.cycles > 200
+    assert summary.missing_frames == 0 and summary.rejected_frames == 0 and summary.loop_error is None
+    limited = int(Fault.TORQUE_LIMITED | Fault.RATE_LIMITED)  # (not faults)
+    assert all(r["fault_flags"] & ~limited == 0 and r["health"] & 1 for r in cycles)  # state fresh, no fault
+    # gravity compensated at the config's X0: the end-point stays within a few mm of it
+    dim = 3 if name == "damiao" else 2
+    x, x0 = np.array(cycles[-1]["x"][:dim]), np.array(cycles[-1]["x0"][:dim])
+    # (the Panda's pose at rest sits ~2 cm from X0 with its rotational stiffness, on hil-arm too)
+    assert np.linalg.norm(x - x0) < (3e-2 if name == "damiao" else 1e-2), (x, x0)
+    settled = np.array([r["x"][:dim] for r in cycles[-100:]])
+    assert np.ptp(settled, axis=0).max() < 2e-3  # and at rest there
+
+
+def test_replay_is_bit_exact(ran):
+    _name, _cfg, path, summary, _ = ran
+    report = verify(path)
+    assert report["cycles"] == summary.cycles and report["bit_exact"] and report["ok"], report
+
+
+def test_the_sender_puts_only_the_lanes_frames_on_each_bus(ran):
+    _name, cfg, _path, _summary, service = ran
+    loop = service.loop
+    for b, sender in enumerate(loop._senders):
+        ids = frozenset().union(*(lane.protocol.tx_ids() for lane in loop.lanes if lane.bus == b))
+        assert sender.allowed_ids == ids and sender.refused == 0 and sender.sent > 0
+
+
+def _by_cycle(path):
+    out = {}
+    for _t, msg in iter_messages(path, TOPIC_CAN):
+        out.setdefault(msg["cycle"], []).extend(msg["frames"])
+    return out
+
+
+def test_every_frame_is_recorded_with_its_bus_and_decodes_to_the_recorded_values(ran):
+    """Each cycle's torque frames, decoded with the vendor's layout, are the recorded limited
+    torques (MIT: to its 12-bit torque step; ODrive: float32 at the motor); each cycle's replies
+    decode to the recorded joint positions exactly."""
+    name, cfg, path, _summary, _ = ran
+    frames = _by_cycle(path)
+    joints = cfg.joints
+    channels = list(dict.fromkeys(j.channel for j in joints))
+    cmd_of = {}
+    for k, j in enumerate(joints):
+        fid = j.command_id if j.protocol == "mit" else od.arbitration_id(j.command_id, od.Cmd.SET_INPUT_TORQUE)
+        cmd_of[(channels.index(j.channel), fid)] = k
+    checked = 0
+    for r in list(iter_cycles(path))[5:]:
+        tx = [f for f in frames.get(r["cycle"], []) if f["dir"] == "tx"]
+        rx = [f for f in frames.get(r["cycle"], []) if f["dir"] == "rx"]
+        assert len(tx) == len(joints), tx
+        assert {f.get("bus", 0) for f in tx} == set(range(len(channels)))
+        for f in tx:
+            k = cmd_of[(f.get("bus", 0), f["id"])]
+            j, data = joints[k], bytes(f["data"])
+            if j.protocol == "mit":
+                t_dev = mit.unpack_command(j.ranges, data)[4]
+                assert mit.unpack_command(j.ranges, data)[:4] == mit.unpack_command(
+                    j.ranges, mit.pack_command(j.ranges, 0, 0, 0, 0, 0))[:4]  # p = v = kp = kd = 0: pure torque
+                step = 2 * j.ranges.t_max / 4095
+                assert abs(j.torque_to_joint(t_dev) - r["tau_limited"][k]) <= step, (k, t_dev, r["tau_limited"][k])
+            else:
+                t_dev = struct.unpack("<f", data)[0]
+                want = np.float32(r["tau_limited"][k] * j.direction / j.gear_ratio)
+                assert t_dev == want
+        q = [math.nan] * len(joints)
+        for f in rx:
+            for k, j in enumerate(joints):
+                if channels.index(j.channel) != f.get("bus", 0):
+                    continue
+                data = bytes(f["data"])
+                if j.protocol == "mit" and f["id"] == j.reply_id and (j.variant != "damiao" or data[0] & 0xF == j.command_id):
+                    if j.variant != "damiao" and data[0] != j.command_id:
+                        continue
+                    q[k] = j.position_to_joint(mit.unpack_reply(j.variant, j.ranges, data).p)
+                elif j.protocol == "odrive" and f["id"] == od.arbitration_id(j.command_id, od.Cmd.GET_ENCODER_ESTIMATES):
+                    q[k] = j.position_to_joint(od.decode_pair(data, "estimates")[0] * od.TWO_PI)
+        assert q == r["q"], (r["cycle"], q, r["q"])
+        checked += 1
+    assert checked > 100
+
+
+@pytest.mark.parametrize("name", ["mit", "damiao", "odrive"])
+def test_a_silent_joint_is_stale_and_the_arm_is_stopped(name, tmp_path):
+    cfg = drive_cfg(name)
+    path = tmp_path / "run.mcap"
+
+    def silence(service):
+        service.embedded.twins[-1][1].silent.add(0)
+
+    summary, service = run(cfg, path, 300, at={100: silence})
+    cycles = list(iter_cycles(path))
+    faulted = [r for r in cycles if r["fault_flags"] & Fault.STALE_STATE]
+    assert faulted, "the silent joint was never judged stale"
+    first = faulted[0]["cycle"]
+    assert 100 < first <= 100 + cfg.safety.stale_cycles + 3
+    category = int(dict(cfg.safety.reactions)["stale_state"])
+    assert all(r["stop_category"] == category for r in cycles[first:])
+    assert any("stale_state" in e for e in events(path))
+    assert summary.missing_frames > 0
+
+
+@pytest.mark.parametrize("name, inject", [
+    ("mit", lambda tw: tw.inject_fault(1, 2)),  # AK: over-current in byte 7
+    ("damiao", lambda tw: tw.inject_fault(0, 0xB)),  # DaMiao ERR nibble: over-temperature
+    ("odrive", lambda tw: tw.inject_error(1, 0x1)),  # ODrive axis error, back to IDLE
+])
+def test_a_drives_fault_is_a_drive_fault_with_the_joint_and_vendor_code_named(name, inject, tmp_path):
+    cfg = drive_cfg(name)
+    path = tmp_path / "run.mcap"
+    run(cfg, path, 300, at={100: lambda service: inject(service.embedded.twins[-1][1])})
+    cycles = list(iter_cycles(path))
+    faulted = [r for r in cycles if r["fault_flags"] & Fault.DRIVE_FAULT]
+    assert faulted and faulted[0]["cycle"] >= 100
+    text = [e for e in events(path) if "drive fault" in e and "vendor code" in e]
+    assert text, events(path)
+    assert "0x" in text[0]
+
+
+def test_a_joint_that_never_enables_is_a_drive_fault_after_its_enable_time(tmp_path):
+    """An ODrive that ignores Set_Axis_State: the loop does not wait in start-up (the arm would
+    sag at zero torque); when the bring-up's time for the enable has passed, a drive fault."""
+    cfg = drive_cfg("odrive")
+    path = tmp_path / "run.mcap"
+    def deafen(service):
+        twin = service.embedded.twins[0][1]
+        real = twin.handle
+
+        def deaf(frame_id, data):
+            if frame_id == od.arbitration_id(1, od.Cmd.SET_AXIS_STATE):
+                return twin.tick()
+            return real(frame_id, data)
+        twin.handle = deaf
+
+    with Service(cfg, path) as service:
+        deafen(service)
+        service.loop.startup()
+        try:
+            service.loop.run(None, hook=lambda loop: loop.cycles >= 1300, hook_every=10)
+        finally:
+            service.loop.shutdown()
+    msgs = events(path)
+    assert any("elbow did not report enabled" in e for e in msgs), msgs
+    assert any(r["fault_flags"] & Fault.DRIVE_FAULT for r in iter_cycles(path))
+
+
+def test_without_enable_on_start_the_drives_stay_disabled_and_nothing_moves(tmp_path):
+    cfg = drive_cfg("mit", enable_on_start=False)
+    cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, gravity_m_s2=(0.0, 0.0, -9.81)))
+    path = tmp_path / "run.mcap"
+    summary, service = run(cfg, path, 300)
+    cycles = list(iter_cycles(path))
+    assert all(r["tau_limited"] == [0.0, 0.0] for r in cycles)
+    assert cycles[0]["q"] == cycles[-1]["q"]
+    tx = [f for _t, m in iter_messages(path, TOPIC_CAN) for f in m["frames"] if f["dir"] == "tx"]
+    assert not any(bytes(f["data"]) == mit.ENABLE for f in tx)
+    assert all(s.name == "DISABLED" for s in service.loop.drive_state)
+
+
+def test_the_7dof_damiao_arm_is_on_four_buses_within_the_budget():
+    from drivers.bus_load import slots_load
+
+    cfg = shipped_config(CONFIGS["damiao"])
+    lanes = lanes_for(cfg.joints)
+    assert len({lane.channel for lane in lanes}) == 4
+    for lane in lanes:
+        load = slots_load(lane.protocol.cycle_slots(cfg.loop.rate_hz), len(lane.joints), cfg.loop.rate_hz,
+                          cfg.bus.bitrate, "mit")
+        assert load.load_percent < load.limit_percent == 70, (lane.channel, load)
+    assert [j.command_id for j in cfg.joints] == list(range(1, 8))
+    assert [j.reply_id for j in cfg.joints] == list(range(0x11, 0x18))
+    assert [j.model for j in cfg.joints] == ["DM8009"] * 2 + ["DM4340"] * 2 + ["DM4310"] * 3
+
+
+JOINT = """
+[[joint]]
+name = "a"
+channel = "c0"
+protocol = "mit"
+variant = "ak"
+model = "AK80-9"
+command_id = 1
+"""
+
+
+def _two_link(extra: str) -> str:
+    from hil.config import embedded_default_text
+    return embedded_default_text().replace("torque_nm = [60.0, 30.0]", "torque_nm = [18.0, 18.0]") + extra
+
+
+def test_joint_tables_are_checked_against_the_arm_and_the_law():
+    with pytest.raises(ConfigError, match="1 tables for an arm of 2 joints"):
+        parse_config(_two_link(JOINT))
+    two = JOINT + JOINT.replace('name = "a"', 'name = "b"').replace("command_id = 1", "command_id = 2")
+    cfg = parse_config(_two_link(two))
+    assert [j.name for j in cfg.joints] == ["a", "b"]
+    assert parse_config(cfg.to_toml()).joints == cfg.joints  # the recorded config reads back
+    with pytest.raises(ConfigError, match="more than its drive's range"):
+        parse_config(_two_link(two).replace("torque_nm = [18.0, 18.0]", "torque_nm = [60.0, 18.0]"))
+    with pytest.raises(ConfigError, match="needs a force/torque sensor"):
+        parse_config(_two_link(two).replace('law = "stiffness"', 'law = "inertia"', 1))
+    hil = two.replace('protocol = "mit"\nvariant = "ak"\nmodel = "AK80-9"', 'protocol = "hil-arm"')
+    with pytest.raises(ConfigError, match="hil-arm"):
+        parse_config(_two_link(hil))
