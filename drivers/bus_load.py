@@ -237,3 +237,22 @@ def load_for_config(cfg, data_bitrate: int | None = None, limit_percent: float |
     return bus_load(cfg.robot.n_joints, cfg.loop.rate_hz, ft=True, bitrate=bus.bitrate, fd=bus.fd,
                     data_bitrate=dbr if bus.fd else None,
                     limit_percent=DEFAULT_LIMIT_PERCENT if limit_percent is None else limit_percent)
+
+
+def loads_for_joints(cfg, limit_percent: float | None = None) -> list[tuple[str, BusLoad]]:
+    """(channel, its :class:`BusLoad`) for every bus of a config's ``[[joint]]`` drives: the
+    frames of every protocol lane on that bus (drivers.drive_set), at the loop's rate and
+    ``[bus] bitrate``. Each bus has its own budget; the service checks each at start."""
+    from drivers.drive_set import lanes_for
+
+    rate, limit = cfg.loop.rate_hz, DEFAULT_LIMIT_PERCENT if limit_percent is None else limit_percent
+    by_channel: dict[str, list] = {}
+    for lane in lanes_for(cfg.joints):
+        by_channel.setdefault(lane.channel, []).append(lane)
+    out = []
+    for channel, lanes in by_channel.items():
+        slots = tuple(s for lane in lanes for s in lane.protocol.cycle_slots(rate))
+        out.append((channel, slots_load(slots, sum(len(lane.joints) for lane in lanes), rate, cfg.bus.bitrate,
+                                        "+".join(dict.fromkeys(lane.protocol.name for lane in lanes)),
+                                        limit_percent=limit)))
+    return out

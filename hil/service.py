@@ -15,6 +15,7 @@ from drivers.bus import BusSpec, open_bus
 from drivers.protocol import Protocol
 from hil import __version__
 from hil.config import Config
+from hil.errors import HilError
 from hil.controller import Controller, build_model
 from hil.loop import ControlLoop
 from hil.loop_stats import LoopSummary
@@ -35,9 +36,15 @@ def sim_spec(cfg: Config) -> SimSpec:
 def check_bus_budget(cfg: Config) -> None:
     """Refuse a real bus above 70 % worst-case load (the in-process buses have no wire)."""
     if cfg.bus.interface == "socketcan":
-        from drivers.bus_load import check_bus_load, load_for_config
+        from drivers.bus_load import check_bus_load, load_for_config, loads_for_joints
 
-        check_bus_load(load_for_config(cfg))
+        if not cfg.joints:
+            check_bus_load(load_for_config(cfg))
+        for channel, load in loads_for_joints(cfg) if cfg.joints else ():
+            try:
+                check_bus_load(load)
+            except HilError as exc:
+                raise type(exc)(f"bus {channel}: {exc}") from None
 
 
 def _version(distribution: str) -> str:

@@ -76,6 +76,8 @@ def run_bus_load(args: argparse.Namespace) -> int:
 
         try:
             cfg = load_config(args.config)
+            if cfg.joints:
+                return _report_joint_buses(cfg, args)
             load = load_for_config(cfg, args.data_bitrate, args.limit)
         except HilError as exc:
             return _fail(str(exc))
@@ -115,6 +117,26 @@ def run_bus_load(args: argparse.Namespace) -> int:
         print(f"load            {load.load_percent:.1f} % (limit {load.limit_percent:g} %): "
               + ("fits" if load.fits else "DOES NOT FIT"))
     return EXIT_FITS if load.fits else EXIT_DOES_NOT_FIT
+
+
+def _report_joint_buses(cfg, args: argparse.Namespace) -> int:
+    """A config of [[joint]] drives: every bus's own budget (each must fit)."""
+    from drivers.bus_load import loads_for_joints
+
+    if args.data_bitrate is not None:
+        return _fail("--data-bitrate: [[joint]] drives speak classic CAN")
+    loads = loads_for_joints(cfg, args.limit)
+    fits = all(load.fits for _c, load in loads)
+    if args.json:
+        print(json.dumps({"config": args.config, "fits": fits,
+                          "buses": [{"channel": c, **load.to_dict()} for c, load in loads]}))
+    else:
+        print(f"{cfg.robot.n_joints} joints on {len(loads)} bus(es) at {cfg.loop.rate_hz:g} Hz, classic "
+              f"{cfg.bus.bitrate / 1e6:g} Mbit/s each ({args.config})")
+        for channel, load in loads:
+            print(f"  {channel:16s} {load.protocol:8s} {load.n_joints} joints  {load.load_percent:5.1f} % "
+                  f"(limit {load.limit_percent:g} %): " + ("fits" if load.fits else "DOES NOT FIT"))
+    return EXIT_FITS if fits else EXIT_DOES_NOT_FIT
 
 
 def _run_drive_protocol(args: argparse.Namespace) -> int:
