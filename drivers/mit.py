@@ -285,11 +285,26 @@ class MitProtocol:
         self._pending_special = [None] * n  # the special frame whose reply settles the state
         self._reading_registers = False
         self._rejected = self._foreign = 0
+        self._last_error = [-1] * n  # the error code of each joint's last reply (-1: none yet)
+        self._steady: list = [None] * n  # the state _state_from left (None: call it again)
+        self._dec = [self._tables(r) for r in self._ranges]
+        self._units = [self._unit_constants(j) for j in joints]
 
     @staticmethod
     def _torque_constants(r: MitRanges) -> tuple[float, float, float]:
         """(t_max, x_min and span as C floats) of the torque field's conversion."""
         return r.t_max, f32(-r.t_max), f32(f32(r.t_max) - f32(-r.t_max))
+
+    @staticmethod
+    def _tables(r: MitRanges) -> tuple:
+        """The decode tables of a reply's p, v and t (unpack_reply's)."""
+        return (decode_table(-r.p_max, r.p_max, 16), decode_table(-r.v_max, r.v_max, 12),
+                decode_table(-r.t_max, r.t_max, 12))
+
+    @staticmethod
+    def _unit_constants(j: JointSpec) -> tuple[int, float, float]:
+        """(direction, the gear ratio on the device's side (1 at the output), zero offset)."""
+        return j.direction, j.gear_ratio if j.reports == "motor" else 1.0, j.zero_offset_rad
 
     @staticmethod
     def _zero_fields(r: MitRanges) -> tuple[int, int, int, int]:
@@ -430,6 +445,7 @@ class MitProtocol:
                 self._ranges[i] = r._replace(p_max=got[0], v_max=got[1], t_max=got[2])
                 self._zero[i] = self._zero_fields(self._ranges[i])
                 self._t_enc[i] = self._torque_constants(self._ranges[i])
+                self._dec[i] = self._tables(self._ranges[i])
         self._reading_registers = False
         return notes
 
@@ -473,32 +489,48 @@ class MitProtocol:
                 self.registers[i][reg[0]] = reg[1]
                 self.last_rx_s[i] = t_s
                 return FrameVerdict.OK
-        try:
-            rep = unpack_reply(j.variant, self._ranges[i], data)
-        except FrameLengthError:
+        if len(data) not in REPLY_LENGTHS[j.variant]:
             return self._reject(i, FrameVerdict.BAD_LENGTH)
-        if j.variant == "damiao" and rep.motor_id != j.command_id & 0xF:
+        damiao = j.variant == "damiao"
+        if damiao and data[0] & 0xF != j.command_id & 0xF:
             return self._reject(i, FrameVerdict.BAD_VALUE)
         if not self._awaiting[i]:
             return self._reject(i, FrameVerdict.UNSOLICITED)
         self._awaiting[i] = False
-        self._qv[i] = j.position_to_joint(rep.p)
-        self._dqv[i] = j.velocity_to_joint(rep.v)
-        self._tauv[i] = j.torque_to_joint(rep.t)
-        self._tmv[i], self._tdv[i] = rep.temperature_motor, rep.temperature_driver
+        # unpack_reply's values, by its tables (self._dec), in the joint's units: JointSpec's
+        # conversions written out, in their order of operations (the same floats)
+        ptab, vtab, ttab = self._dec[i]
+        d, g, z = self._units[i]
+        self._qv[i] = d * (ptab[(data[1] << 8) | data[2]] / g - z)
+        self._dqv[i] = d * vtab[(data[3] << 4) | (data[4] >> 4)] / g
+        self._tauv[i] = d * ttab[((data[4] & 0xF) << 8) | data[5]] * g
+        if damiao:
+            self._tmv[i], self._tdv[i] = float(data[7]), float(data[6])
+            error = data[0] >> 4
+        elif len(data) == 8:
+            self._tmv[i] = float(data[6])
+            error = data[7]
+        else:
+            error = 0
         self.last_rx_s[i] = t_s
-        self._state_from(i, j, rep)
+        if error != self._last_error[i] or self._pending_special[i] is not None or self.state[i] is not \
+                self._steady[i]:
+            self._state_from(i, j, error)
+            self._last_error[i] = error
         self._fresh[i] = True
         self._status[i] = FrameVerdict.OK
         return FrameVerdict.OK
 
-    def _state_from(self, i: int, j: JointSpec, rep: MitReply) -> None:
-        """The drive's state: DaMiao says it (ERR nibble); Katz and AK do not, so it follows the
-        special frame this reply answers (the reply is sent before the frame is applied, so
-        the frame has taken effect once it is answered), and AK's error code faults it."""
+    def _state_from(self, i: int, j: JointSpec, error: int) -> None:
+        """The drive's state from a reply's error code (AK byte 7, DaMiao's ERR nibble; 0 none):
+        DaMiao says it (ERR nibble); Katz and AK do not, so it follows the special frame this
+        reply answers (the reply is sent before the frame is applied, so the frame has taken
+        effect once it is answered), and AK's error code faults it. ``_steady`` is the state a
+        reply with the same error and no special frame leaves (feed skips this call then)."""
         special, self._pending_special[i] = self._pending_special[i], None
+        self._steady[i] = None
         if j.variant == "damiao":
-            err = rep.error
+            err = error
             self.vendor_fault[i] = err if err >= 0x8 else 0
             if err == DAMIAO_ENABLED:
                 self.state[i], self.fault[i] = DriveState.ENABLED, DriveFault.NONE
@@ -507,10 +539,12 @@ class MitProtocol:
             else:
                 self.state[i] = DriveState.FAULT
                 self.fault[i] = DAMIAO_ERRORS.get(err, DriveFault.INTERNAL)
+            self._steady[i] = self.state[i]
             return
-        if rep.error:
-            self.state[i], self.vendor_fault[i] = DriveState.FAULT, rep.error
-            self.fault[i] = AK_ERRORS.get(rep.error, DriveFault.INTERNAL)
+        if error:
+            self.state[i], self.vendor_fault[i] = DriveState.FAULT, error
+            self.fault[i] = AK_ERRORS.get(error, DriveFault.INTERNAL)
+            self._steady[i] = self.state[i]
             return
         self.vendor_fault[i], self.fault[i] = 0, DriveFault.NONE
         if special == ENABLE:
@@ -519,6 +553,7 @@ class MitProtocol:
             self.state[i] = DriveState.DISABLED
         elif self.state[i] is DriveState.BOOT or self.state[i] is DriveState.FAULT:
             self.state[i] = DriveState.DISABLED
+        self._steady[i] = self.state[i]
 
     def finish(self, now_s: float) -> DriveReplies:
         """Close the cycle: a joint whose last command got no reply is MISSING. Counts of

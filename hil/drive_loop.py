@@ -151,7 +151,9 @@ class DriveLoop(ControlLoop):
             for k, j in enumerate(lane.joints):
                 self._names[j] = lane.protocol.joints[k].name if hasattr(lane.protocol, "joints") else f"J{j + 1}"
         self.stage.values.f_int[:] = 0.0  # no F/T sensor on these drives
-        self.temperatures = np.full((n, 2), np.nan)  # motor, driver [deg C], the latest reported
+        self._replies: list = [None] * len(self.lanes)  # each lane's last DriveReplies
+        self._drive_state, self._joint_fresh, self._joint_status = tuple(self._states), (False,) * n, \
+            tuple(self._status)
         self._enable_by = None  # the cycle by which every joint must report enabled (after an enable)
         # how long an enable may take: the longest of the bring-ups' enabling steps' own limits
         self._enable_timeout_s = max((step.timeout_s for lane in self.lanes
@@ -248,15 +250,35 @@ class DriveLoop(ControlLoop):
         now_s = self._clock_s()
         values = self.stage.values
         q, dq = values.q, values.dq
-        states, fresh, status = self._states, self._fresh, self._status
         rejected = missing = 0
-        for lane, idx in zip(self.lanes, self._index):
+        replies = self._replies
+        changed = False
+        for i, (lane, idx) in enumerate(zip(self.lanes, self._index)):
             rep = lane.protocol.finish(now_s)
             q[idx] = rep.q
             dq[idx] = rep.dq
             rejected += rep.rejected
             missing += rep.missing
             self.foreign_frames += rep.foreign
+            last = replies[i]
+            # (the joints' verdicts, states and faults rarely change: compared whole, gathered
+            # joint by joint only when they did)
+            if last is None or rep.joint_status != last.joint_status or rep.drive_state != last.drive_state \
+                    or rep.vendor_fault != last.vendor_fault or rep.fault != last.fault:
+                changed = True
+            replies[i] = rep
+        if changed:
+            self._gather()
+        if self._enable_by is not None:
+            self._check_enabled()
+        return ArmReplies(q, dq, values.f_int, self._drive_state, self._joint_fresh, self._joint_status, True,
+                          None, rejected, missing)
+
+    def _gather(self) -> None:
+        """The joints' verdicts, states and faults from the lanes' last replies, in the arm's order;
+        an event for each fault that came or went."""
+        states, fresh, status = self._states, self._fresh, self._status
+        for lane, rep in zip(self.lanes, self._replies):
             for k, j in enumerate(lane.joints):
                 states[j] = rep.drive_state[k]
                 fresh[j] = rep.joint_fresh[k]
@@ -264,15 +286,22 @@ class DriveLoop(ControlLoop):
                 fault = (rep.fault[k], rep.vendor_fault[k])
                 if fault != self._faults[j]:
                     self._fault_changed(j, lane, fault)
-                self.temperatures[j] = (rep.temperature_motor[k], rep.temperature_driver[k])
-        if self._enable_by is not None:
-            self._check_enabled()
+        self._joint_fresh, self._joint_status = tuple(fresh), tuple(status)
         drive_state = tuple(states)
         if self._enable_failed:
             drive_state = tuple(_FAULT if self._names[j] in self._enable_failed else s
                                 for j, s in enumerate(drive_state))
-        return ArmReplies(q, dq, values.f_int, drive_state, tuple(fresh), tuple(status), True, None, rejected,
-                          missing)
+        self._drive_state = drive_state
+
+    @property
+    def temperatures(self) -> np.ndarray:
+        """(motor, driver) temperature of each joint [deg C], the latest reported (NaN: none)."""
+        out = np.full((self.n_joints, 2), np.nan)
+        for lane, rep in zip(self.lanes, self._replies):
+            if rep is not None:
+                out[list(lane.joints), 0] = rep.temperature_motor
+                out[list(lane.joints), 1] = rep.temperature_driver
+        return out
 
     def _fault_changed(self, j: int, lane: DriveLane, fault) -> None:
         """A joint's drive fault came or went: an event naming it, the vendor's code kept."""
@@ -296,6 +325,7 @@ class DriveLoop(ControlLoop):
         late = [self._names[j] for j, s in enumerate(self._states) if s is not _ENABLED]
         self._enable_by = None
         self._enable_failed = late
+        self._gather()
         self.operator.event(Level.ERROR, EventKind.DRIVE_FAULT, f"joint(s) {', '.join(late)} did not report "
                             f"enabled within {self._enable_timeout_s:g} s of the enable; treated as a drive fault",
                             SOURCE_SAFETY)
@@ -333,7 +363,9 @@ class DriveLoop(ControlLoop):
         elif command is NmtCommand.DISABLE:
             self._send_lanes([lane.protocol.disable_frames() for lane in self.lanes])
         else:
-            self._enable_failed = []
+            if self._enable_failed:
+                self._enable_failed = []
+                self._gather()
             self._send_lanes([lane.protocol.clear_fault_frames() for lane in self.lanes])
 
     # --- start-up and shut-down ------------------------------------------------------------------

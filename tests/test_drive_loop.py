@@ -28,8 +28,11 @@ def drive_cfg(name: str, **loop):
     """A shipped [[joint]] config on its own channels and Zenoh port, at normal priority."""
     base = shipped_config(CONFIGS[name])
     port = free_tcp_port()
+    # (the lockstep twins' physics does not see a wall-clock gap, and a loaded machine stalls the
+    # loop for tens of ms now and then: the schedule-slip fault is not what these tests are about)
     return dataclasses.replace(
         base, zenoh=dataclasses.replace(base.zenoh, listen=(f"tcp/127.0.0.1:{port}",)),
+        safety=dataclasses.replace(base.safety, max_cycle_gap_ms=10_000.0),
         loop=dataclasses.replace(base.loop, sched_fifo_priority=0, cpu_affinity="off", **loop),
         joints=tuple(dataclasses.replace(j, channel=f"{j.channel}-{port}") for j in base.joints))
 

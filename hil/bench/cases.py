@@ -18,6 +18,10 @@ def _frames_per_cycle(loop) -> int:
     from drivers.cycle_frames import TxCounters
     from drivers.protocol import TorqueMode
 
+    lanes = getattr(loop, "lanes", None)
+    if lanes is not None:  # drive protocols (hil.drive_loop): their cyclic frames, by the bus-load model
+        return round(sum(s.per_cycle for lane in lanes for s in lane.protocol.cycle_slots(loop.cfg.loop.rate_hz)
+                         if s.cyclic))
     tx = 1 + len(loop.codec.command_frames(np.zeros(loop.protocol.n_joints), TorqueMode.TORQUE, TxCounters()))
     return tx + len(loop.codec.expected_reply_ids())
 
@@ -45,8 +49,9 @@ def loop_figures(model: str, cfg, loop, summary, record: bool, writer_counts: di
     ctrl = comp - sim
     slots = summary.cycles + summary.skipped_periods
     fig = {
-        "model": model, "dof": loop.protocol.n_joints, "task_dim": loop.model.task_dim,
+        "model": model, "dof": loop.n_joints, "task_dim": loop.model.task_dim,
         "bus": "CAN FD" if cfg.bus.fd else "classic", "record": record,
+        "buses": len(getattr(loop, "channels", (cfg.bus.channel,))),
         "rate_hz_target": cfg.loop.rate_hz, "rate_hz": summary.rate_hz, "duration_s": summary.duration_s,
         "cycles": summary.cycles, "deadline_misses": summary.deadline_misses,
         "skipped_periods": summary.skipped_periods, "missing_frames": summary.missing_frames,

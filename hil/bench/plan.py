@@ -26,6 +26,8 @@ SECTIONS = {
             "(where vcan0 exists; reported, no target)",
     "live": "the 7-DOF loop with the Foxglove live view off and on with a subscribed client: misses and compute "
             "(reported, no target; needs the websockets package)",
+    "drives": "the 7-DOF loop on hil-arm, MIT mode (DaMiao, four buses) and ODrive (three buses) in turn: compute "
+              "p99 each against hil-arm's",
 }
 NEEDS_LOOP = ("recording", "scaling", "profile")
 

@@ -101,6 +101,11 @@ def run_bench(plan: Plan, command: str = "hil bench") -> Report:
 
             progress(f"live: the {TARGET_MODEL} loop, the live view off and on with a client ({plan.seconds:g} s each)")
             report["live"] = _section(report, ["live"], live_section, plan.seconds, tmp)
+        if "drives" in want:
+            from hil.bench.drives import drives_section
+
+            report["drives"] = _section(report, ["drives"], drives_section, plan.compute_rounds,
+                                        plan.compute_round_seconds, tmp, progress)
     report["machine"]["load_average_end"] = list(os.getloadavg())
     report["targets"] = targets(report)
     bad = unexplained(report)

@@ -13,6 +13,7 @@ TARGETS = {  # id: (text, limit; the setpoint latency's is raw Zenoh p99 + one p
     "compute_7dof": ("cycle compute p99 <= 200 us for the 7-DOF model", 200.0),
     "record_handoff": ("record hand-off p99 <= 10 us", 10.0),
     "setpoint_latency": ("setpoint latency p99 <= raw Zenoh p99 + one period", None),
+    "drive_compute_7dof": ("7-DOF cycle compute p99 on MIT mode and ODrive <= 1.3 x on hil-arm", 1.3),
 }
 
 
@@ -52,6 +53,16 @@ def targets(report: dict) -> list[dict]:
         else:
             rows.append(("setpoint_latency", report["setpoint_latency_p99_us"], "us",
                          "2-link; limit = raw Zenoh p99 + one period"))
+    dr = report.get("drives")
+    if "drives" in report:
+        if dr:
+            per = dr["protocols"]
+            worst = max((p for p in per if p != "hil-arm"), key=lambda p: per[p]["ratio_to_hil_arm"] or 0.0)
+            rows.append(("drive_compute_7dof", dr["worst_ratio"], "x hil-arm",
+                         f"worst protocol ({worst}): median of {dr['rounds']} rounds' p99 "
+                         + ", ".join(f"{p} {per[p]['compute_p99_us']:.1f} us" for p in per)))
+        else:
+            rows.append(("drive_compute_7dof", None, "x hil-arm", "the drives section failed"))
     period_us = (report.get("setpoint_latency") or {}).get("period_us", 1e6 / model_config("2-link").loop.rate_hz)
     out = []
     floor, ct = report.get("deadline_miss_floor"), report.get("cyclictest_p99_us")
@@ -65,6 +76,9 @@ def targets(report: dict) -> list[dict]:
         "loop's rate, CPU and policy: p99 {p99_us:.1f} us".format(**report["paced_work"]) + (
             "" if not report.get("compute_rounds") else
             "; in each round, after the loop: median p99 {reference_p99_us:.1f} us".format(**report["compute_rounds"])),
+        "drive_compute_7dof": "not measured" if not dr else
+        "the 7-DOF loop on hil-arm in the same rounds: median p99 {:.1f} us".format(
+            dr["protocols"]["hil-arm"]["compute_p99_us"]),
         "setpoint_latency": "not measured" if raw is None else (
             f"raw Zenoh p99 {spr['raw_p99_us']:.1f} us (median of the rounds'; pooled {raw:.1f} us)" if spr else
             f"raw Zenoh p99 {raw:.1f} us") + (
