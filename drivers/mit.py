@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import functools
 import math
+from bisect import bisect_right
 import struct
 from typing import NamedTuple, Sequence
 
@@ -82,6 +83,12 @@ def f32(x: float) -> float:
 
 
 _f32 = f32
+_INF = math.inf
+_OK = FrameVerdict.OK
+
+
+def _same(a):
+    return a
 
 
 def float_to_uint(x: float, x_min: float, x_max: float, bits: int) -> int:
@@ -127,6 +134,45 @@ def _clamped_encoder(x_min: float, x_max: float, bits: int):
         u = int(_f32(_f32(_f32(_f32(x) - lo) * scale) / span))
         return 0 if u < 0 else top if u > top else u
     return encode
+
+
+@functools.lru_cache(maxsize=64)
+def torque_steps(t_max: float, bits: int = 12) -> list[float]:
+    """The steps of float_to_uint(x, -t_max, t_max, bits) over [-t_max, t_max]: for each k in
+    1..2^bits-1 the smallest C float at which the firmware's result reaches k. Its result for a
+    value x in the range is then the count of steps at or below f32(x) (``bisect_right``): each
+    float32 operation of the conversion is monotonic, so the result is a staircase in f32(x).
+    Found by bisection on the floats' order, every k at once, with numpy's float32 arithmetic
+    (IEEE single precision, as the firmware's)."""
+    lo32, hi32 = np.float32(-t_max), np.float32(t_max)
+    span, scale = np.float32(hi32 - lo32), np.float32((1 << bits) - 1)
+
+    def to_key(x32):  # the float32s in order, as integers
+        b = np.asarray(x32, dtype=np.float32).view(np.int32).astype(np.int64)
+        return np.where(b >= 0, b, -(b & 0x7FFFFFFF))
+
+    def to_float(key):
+        b = np.where(key >= 0, key, (-key) | 0x80000000).astype(np.uint32)
+        return b.view(np.float32)
+
+    def result(key):
+        with np.errstate(over="ignore"):
+            return (((to_float(key) - lo32) * scale) / span).astype(np.int64)
+
+    k = np.arange(1, 1 << bits, dtype=np.int64)
+    lo = np.full(k.shape, int(to_key(lo32)), dtype=np.int64)  # result(lo) = 0 < k
+    hi = np.full(k.shape, int(to_key(hi32)), dtype=np.int64)  # result(hi) = 2^bits - 1 >= k
+    if int(result(hi[:1])[0]) != (1 << bits) - 1:
+        raise ValueError(f"torque_steps: the conversion of t_max = {t_max} is not the top value")
+    while True:
+        open_ = hi - lo > 1
+        if not open_.any():
+            break
+        mid = (lo + hi) // 2
+        up = result(mid) >= k
+        hi = np.where(open_ & up, mid, hi)
+        lo = np.where(open_ & ~up, mid, lo)
+    return to_float(hi).astype(np.float64).tolist()
 
 
 # --- frames -------------------------------------------------------------------------------------
@@ -285,15 +331,24 @@ class MitProtocol:
         self._pending_special = [None] * n  # the special frame whose reply settles the state
         self._reading_registers = False
         self._rejected = self._foreign = 0
+        self._all_true, self._all_false, self._all_missing = [True] * n, [False] * n, [FrameVerdict.MISSING] * n
         self._last_error = [-1] * n  # the error code of each joint's last reply (-1: none yet)
         self._steady: list = [None] * n  # the state _state_from left (None: call it again)
         self._dec = [self._tables(r) for r in self._ranges]
+        self._frame_heads = [self._head(i) for i in range(n)]
         self._units = [self._unit_constants(j) for j in joints]
 
     @staticmethod
-    def _torque_constants(r: MitRanges) -> tuple[float, float, float]:
-        """(t_max, x_min and span as C floats) of the torque field's conversion."""
-        return r.t_max, f32(-r.t_max), f32(f32(r.t_max) - f32(-r.t_max))
+    def _torque_constants(r: MitRanges) -> tuple[float, list[float]]:
+        """(t_max, the steps of the torque field's conversion: torque_steps)."""
+        return r.t_max, torque_steps(r.t_max)
+
+    def _head(self, i: int) -> tuple[int, bytes, int]:
+        """(ID, the first six bytes, byte 6's high nibble) of joint i's pure-torque command: p = v =
+        kp = kd = 0, only the 12-bit torque changes (pack_fields' layout)."""
+        p, v, kp, kd = self._zero[i]
+        return (self.joints[i].command_id, bytes((p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8),
+                                                  kp & 0xFF, kd >> 4)), (kd & 0xF) << 4)
 
     @staticmethod
     def _tables(r: MitRanges) -> tuple:
@@ -328,29 +383,36 @@ class MitProtocol:
         at the device)."""
         if not math.isfinite(tau_nm):
             raise EncodeRangeError(f"joint {self.joints[i].name}: torque {tau_nm!r} is not finite")
-        j, (t_max, lo, span), (p, v, kp, kd) = self.joints[i], self._t_enc[i], self._zero[i]
-        t = j.torque_to_device(tau_nm)
+        (t_max, steps), (ident, head, last) = self._t_enc[i], self._frame_heads[i]
+        t = self.joints[i].torque_to_device(tau_nm)
         t = -t_max if t < -t_max else t_max if t > t_max else t
-        # float_to_uint(t, -t_max, t_max, 12), its constants rounded once (tests: the same bytes)
-        u = int(_f32(_f32(_f32(_f32(t) - lo) * 4095.0) / span))
-        u = 0 if u < 0 else 4095 if u > 4095 else u
-        return j.command_id, bytes((p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF, kd >> 4,
-                                    ((kd & 0xF) << 4) | (u >> 8), u & 0xFF))
+        u = bisect_right(steps, _f32(t))  # float_to_uint of the clamped value (torque_steps)
+        return ident, head + bytes((last | (u >> 8), u & 0xFF))
 
     def command_frames(self, torques_nm: Sequence[float], torque_on: bool) -> list[tuple[int, bytes]]:
         tau = torques_nm.tolist() if isinstance(torques_nm, np.ndarray) else list(torques_nm)
         if len(tau) != self.n_joints:
             raise ProtocolError(f"command_frames: {len(tau)} torques for {self.n_joints} joints")
-        out = [self.torque_frame(i, t if torque_on else 0.0) for i, t in enumerate(tau)]
+        if not torque_on:
+            tau = [0.0] * self.n_joints
+        out = []
+        f32, bisect = _f32, bisect_right
+        for t, j, (t_max, steps), (ident, head, last) in zip(tau, self.joints, self._t_enc, self._frame_heads):
+            if not (-_INF < t < _INF):  # (not finite; a NaN fails the test too)
+                raise EncodeRangeError(f"joint {j.name}: torque {t!r} is not finite")
+            d = j.direction * t / (j.gear_ratio if j.reports == "motor" else 1.0)  # JointSpec.torque_to_device
+            d = -t_max if d < -t_max else t_max if d > t_max else d
+            u = bisect(steps, f32(d))
+            out.append((ident, head + bytes((last | (u >> 8), u & 0xFF))))
         self._new_round()
         return out
 
     def _new_round(self) -> None:
         """Commands went out: each joint now waits for its one reply."""
-        n = self.n_joints
-        self._awaiting = [True] * n
-        self._fresh = [False] * n
-        self._status = [FrameVerdict.MISSING] * n
+        # (in place: the fast feeds hold these lists)
+        self._awaiting[:] = self._all_true
+        self._fresh[:] = self._all_false
+        self._status[:] = self._all_missing
 
     def _special(self, frame: bytes) -> list[tuple[int, bytes]]:
         self._new_round()
@@ -446,6 +508,7 @@ class MitProtocol:
                 self._zero[i] = self._zero_fields(self._ranges[i])
                 self._t_enc[i] = self._torque_constants(self._ranges[i])
                 self._dec[i] = self._tables(self._ranges[i])
+                self._frame_heads[i] = self._head(i)
         self._reading_registers = False
         return notes
 
@@ -518,8 +581,70 @@ class MitProtocol:
             self._state_from(i, j, error)
             self._last_error[i] = error
         self._fresh[i] = True
-        self._status[i] = FrameVerdict.OK
-        return FrameVerdict.OK
+        self._status[i] = _OK
+        return _OK
+
+    def feeds(self) -> dict:
+        """{reply ID: fn(data, t_s) -> FrameVerdict}: :meth:`feed` for each reply ID, made for the
+        common case (a reply awaited, of the right length and motor id, with the same error code
+        and no special frame pending: only the values change), which it takes with every
+        constant bound; any other frame it hands to :meth:`feed`. Make them again after
+        :meth:`adopt_registers` (the ranges, hence the tables, may change)."""
+        out = {}
+        for fid, route in self._route.items():
+            if isinstance(route, dict):
+                joints = {mid: self._fast_feed(i) for mid, i in route.items()}
+                out[fid] = self._shared_feed(fid, joints)
+            else:
+                out[fid] = self._fast_feed(route, fid)
+        return out
+
+    def _shared_feed(self, fid: int, joints: dict):
+        slow, get = self.feed, joints.get
+
+        def feed_shared(data, t_s):  # Katz / AK: the motors of a master id told apart by byte 0
+            f = get(data[0]) if data else None
+            return f(data, t_s) if f is not None else slow(fid, data, t_s)
+        return feed_shared
+
+    def _fast_feed(self, i: int, fid: int | None = None):
+        j = self.joints[i]
+        fid = j.reply_id if fid is None else fid
+        damiao, lengths = j.variant == "damiao", REPLY_LENGTHS[j.variant]
+        mid = j.command_id & 0xF
+        ptab, vtab, ttab = self._dec[i]
+        d, g, z = self._units[i]
+        awaiting, fresh, status, last_rx = self._awaiting, self._fresh, self._status, self.last_rx_s
+        last_error, pending, state, steady = self._last_error, self._pending_special, self.state, self._steady
+        qv, dqv, tauv, tmv, tdv = self._qv, self._dqv, self._tauv, self._tmv, self._tdv
+        slow, this = self.feed, self
+
+        def feed_joint(data, t_s):
+            n = len(data)
+            if n not in lengths or this._reading_registers or not awaiting[i]:
+                return slow(fid, data, t_s)
+            b0 = data[0]
+            if damiao:
+                if b0 & 0xF != mid:
+                    return slow(fid, data, t_s)
+                error = b0 >> 4
+            else:
+                error = data[7] if n == 8 else 0
+            if error != last_error[i] or pending[i] is not None or state[i] is not steady[i]:
+                return slow(fid, data, t_s)
+            awaiting[i] = False
+            qv[i] = d * (ptab[(data[1] << 8) | data[2]] / g - z)  # (feed's conversions, the same floats)
+            dqv[i] = d * vtab[(data[3] << 4) | (data[4] >> 4)] / g
+            tauv[i] = d * ttab[((data[4] & 0xF) << 8) | data[5]] * g
+            if damiao:
+                tmv[i], tdv[i] = float(data[7]), float(data[6])
+            elif n == 8:
+                tmv[i] = float(data[6])
+            last_rx[i] = t_s
+            fresh[i] = True
+            status[i] = _OK
+            return _OK
+        return feed_joint
 
     def _state_from(self, i: int, j: JointSpec, error: int) -> None:
         """The drive's state from a reply's error code (AK byte 7, DaMiao's ERR nibble; 0 none):
@@ -555,20 +680,22 @@ class MitProtocol:
             self.state[i] = DriveState.DISABLED
         self._steady[i] = self.state[i]
 
-    def finish(self, now_s: float) -> DriveReplies:
+    def finish(self, now_s: float, views: bool = False) -> DriveReplies:
         """Close the cycle: a joint whose last command got no reply is MISSING. Counts of
-        rejected and foreign frames are those since the last finish."""
-        n = self.n_joints
-        out = DriveReplies(self.q.copy(), self.dq.copy(), self.tau.copy(), self.t_motor.copy(),
-                           self.t_driver.copy(), tuple(self.state), tuple(self.fault),
+        rejected and foreign frames are those since the last finish. ``views``: the arrays are
+        this protocol's own, rewritten by the next replies (for a caller that copies them out
+        at once, as the loop does)."""
+        c = _same if views else np.copy
+        out = DriveReplies(c(self.q), c(self.dq), c(self.tau), c(self.t_motor),
+                           c(self.t_driver), tuple(self.state), tuple(self.fault),
                            tuple(self.vendor_fault), tuple(self._fresh), tuple(self._status),
-                           tuple(now_s - t for t in self.last_rx_s), self._rejected,
+                           tuple([now_s - t for t in self.last_rx_s]), self._rejected,
                            self._fresh.count(False), self._foreign)
         # the round is judged: a reply still to come is late (UNSOLICITED), a second finish
         # without a command in between has nothing fresh
-        self._awaiting = [False] * n
-        self._fresh = [False] * n
-        self._status = [FrameVerdict.MISSING] * n
+        self._awaiting[:] = self._all_false
+        self._fresh[:] = self._all_false
+        self._status[:] = self._all_missing
         self._rejected = self._foreign = 0
         return out
 

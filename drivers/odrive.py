@@ -419,9 +419,10 @@ class OdriveProtocol:
             self.t_driver[i], self.t_motor[i] = x, y
         return FrameVerdict.OK
 
-    def finish(self, now_s: float) -> DriveReplies:
+    def finish(self, now_s: float, views: bool = False) -> DriveReplies:
         """Judge each joint by age: its latest estimate within ``max_age_s`` and its latest
-        heartbeat within ``heartbeat_timeout_s`` is fresh; else STALE (MISSING: never)."""
+        heartbeat within ``heartbeat_timeout_s`` is fresh; else STALE (MISSING: never).
+        ``views``: the arrays are this protocol's own, rewritten by the next frames."""
         fresh, status, ages, states, faults, vendor = [], [], [], [], [], []
         for i, (j, a) in enumerate(zip(self.joints, self.axes)):
             age = now_s - a.est_t
@@ -440,8 +441,9 @@ class OdriveProtocol:
             err = a.hb.axis_error if a.hb is not None else 0
             vendor.append(err)
             faults.append(fault_of(err, j.variant))
-        out = DriveReplies(self.q.copy(), self.dq.copy(), self.tau.copy(), self.t_motor.copy(),
-                           self.t_driver.copy(), tuple(states), tuple(faults), tuple(vendor), tuple(fresh),
+        c = (lambda a: a) if views else np.copy
+        out = DriveReplies(c(self.q), c(self.dq), c(self.tau), c(self.t_motor),
+                           c(self.t_driver), tuple(states), tuple(faults), tuple(vendor), tuple(fresh),
                            tuple(status), tuple(ages), self._rejected, fresh.count(False), self._foreign)
         self._rejected = self._foreign = 0  # (counts since the last finish)
         self._bad = [None] * self.n_joints

@@ -135,12 +135,16 @@ class DriveLoop(ControlLoop):
         fast = [fast_bus(bus) for bus in self.buses]
         self._drains = [f.drain for f in fast]
         self._nowaits = [f.recv_nowait for f in fast]
-        # Each received ID to the feed of the lane that reads it, per bus.
-        self._route: list[dict] = [{} for _ in range(nb)]
-        for lane in self.lanes:
-            for fid in lane.protocol.rx_ids():
-                self._route[lane.bus][fid] = lane.protocol.feed
-        self._index = [np.array(lane.joints, dtype=np.intp) for lane in self.lanes]
+        self._make_routes()
+        # Each lane's joints in the arm: a slice where they are consecutive (the shipped configs'),
+        # else an index array; and each bus's lanes, for the commands (one batch a bus).
+        self._index = [slice(lane.joints[0], lane.joints[-1] + 1) if list(lane.joints) == list(
+            range(lane.joints[0], lane.joints[-1] + 1)) else np.array(lane.joints, dtype=np.intp)
+            for lane in self.lanes]
+        self._picks = [ix if isinstance(ix, slice) else lane.joints for ix, lane in zip(self._index, self.lanes)]
+        self._bus_lanes = [[(lane.protocol, pick) for lane, pick in zip(self.lanes, self._picks) if lane.bus == b]
+                           for b in range(nb)]
+        self._views = [_takes_views(lane.protocol) for lane in self.lanes]
         self.foreign_frames = 0  # frames of IDs no lane reads
         self._states: list = [DriveState.BOOT] * n
         self._fresh: list = [False] * n
@@ -159,6 +163,18 @@ class DriveLoop(ControlLoop):
         self._enable_timeout_s = max((step.timeout_s for lane in self.lanes
                                       for step in split_at_enable(lane.protocol.bringup())[1]), default=0.5)
         self._enable_failed: list[str] = []
+
+    def _make_routes(self) -> None:
+        """Each received ID to ``fn(data, t_s)``, the feed of the lane that reads it, per bus:
+        the protocol's own fast feeds where it has them (``feeds()``: MIT mode), else its feed."""
+        self._route = [{} for _ in self.buses]
+        for lane in self.lanes:
+            fast = lane.protocol.feeds() if hasattr(lane.protocol, "feeds") else {}
+            for fid in lane.protocol.rx_ids():
+                f = fast.get(fid)
+                if f is None:
+                    f = (lambda feed, fid: lambda data, t_s: feed(fid, data, t_s))(lane.protocol.feed, fid)
+                self._route[lane.bus][fid] = f
 
     def _send_on(self, bus: int, frames) -> int:
         """Frames on one bus, as one batch, logged with its bus number; the clock after [ns]."""
@@ -204,7 +220,7 @@ class DriveLoop(ControlLoop):
                 self.foreign_frames += 1
                 verdicts.append(None)
                 continue
-            v = feed(msg.arbitration_id, msg.data, msg.timestamp if t_twins is None else t_twins)
+            v = feed(msg.data, msg.timestamp if t_twins is None else t_twins)
             verdicts.append(v)
             if v is not _OK:
                 clean = False
@@ -253,8 +269,8 @@ class DriveLoop(ControlLoop):
         rejected = missing = 0
         replies = self._replies
         changed = False
-        for i, (lane, idx) in enumerate(zip(self.lanes, self._index)):
-            rep = lane.protocol.finish(now_s)
+        for i, (lane, idx, views) in enumerate(zip(self.lanes, self._index, self._views)):
+            rep = lane.protocol.finish(now_s, views=True) if views else lane.protocol.finish(now_s)
             q[idx] = rep.q
             dq[idx] = rep.dq
             rejected += rep.rejected
@@ -347,9 +363,18 @@ class DriveLoop(ControlLoop):
     def _send_commands(self, res) -> int:
         if res.disable:  # (each protocol's disable removes torque by itself)
             return self._send_lanes([lane.protocol.disable_frames() for lane in self.lanes])
-        tau, on = res.tau, res.torque_on
-        return self._send_lanes([lane.protocol.command_frames(tau[idx], on)
-                                 for lane, idx in zip(self.lanes, self._index)])
+        tau, on = res.tau.tolist(), res.torque_on
+        t_ns = 0
+        for b, lanes in enumerate(self._bus_lanes):
+            if len(lanes) == 1:
+                protocol, pick = lanes[0]
+                frames = protocol.command_frames(tau[pick] if type(pick) is slice else [tau[j] for j in pick], on)
+            else:
+                frames = []
+                for protocol, pick in lanes:
+                    frames += protocol.command_frames(tau[pick] if type(pick) is slice else [tau[j] for j in pick], on)
+            t_ns = self._send_on(b, frames)
+        return t_ns
 
     def _send_stop(self) -> None:
         self._send_lanes([[*lane.protocol.command_frames(np.zeros(len(lane.joints)), False),
@@ -406,6 +431,7 @@ class DriveLoop(ControlLoop):
                     notes += adopt()
                 except Exception as exc:  # ConfigError: a motor that would misread every frame
                     raise StartupError(f"bring-up, {lane.protocol.name} on {lane.channel}: {exc}") from exc
+        self._make_routes()  # (after the ranges a drive reported were adopted: its tables changed)
         for note in notes:
             self.operator.event(Level.WARNING, EventKind.DRIVE_FAULT, note, SOURCE_SAFETY)
         r = self._finish()
@@ -429,13 +455,23 @@ class DriveLoop(ControlLoop):
 
     def _warm_frames(self, tau, scratch_tx=None) -> None:
         for lane, idx in zip(self.lanes, self._index):
-            frames_of(lane.protocol.command_frames(tau[idx], False))
+            frames_of(lane.protocol.command_frames(np.asarray(tau)[idx], False))
 
     def shutdown(self) -> None:
         """Torque off and every drive disabled (each lane's shut-down, its steps' own time limits);
         the refusals not yet counted by an event, and the run's input counts, recorded."""
         self.operator.finish()
         self._play([lane.protocol.shutdown() for lane in self.lanes], "shut-down", required=False)
+
+
+def _takes_views(protocol) -> bool:
+    """Whether ``protocol.finish`` can hand its own arrays (``views=True``) rather than copies."""
+    import inspect
+
+    try:
+        return "views" in inspect.signature(protocol.finish).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def enable_frames(protocol) -> list:

@@ -206,3 +206,18 @@ def test_bus_slots_per_joint():
     assert [(s.length, s.per_cycle) for s in slots] == [(8, 1.0)] * 6
     assert [s.length for s in mit.MitProtocol(joints("ak", 1)).cycle_slots(1000)] == [8, 8]
     assert motor_model("dm4340").ranges.t_max == 28.0
+
+
+@pytest.mark.parametrize("t_max", [1.0, 10.0, 18.0, 28.0, 54.0, 65.0, 144.0, 200.0])
+def test_torque_steps_give_the_firmware_conversion_at_every_step_and_between(t_max):
+    """The encoder's staircase (mit.torque_steps, a bisect) is the firmware's float_to_uint of the
+    clamped torque: at each step's float32 and at the float32 just below it, and at random torques."""
+    from bisect import bisect_right
+
+    steps = mit.torque_steps(t_max)
+    assert len(steps) == 4095 and steps == sorted(steps)
+    below = np.nextafter(np.array(steps, dtype=np.float32), np.float32(-np.inf)).astype(float).tolist()
+    rng = np.random.default_rng(int(t_max * 10))
+    xs = steps + below + rng.uniform(-t_max, t_max, 5000).tolist() + [-t_max, t_max, 0.0]
+    for x in xs:
+        assert bisect_right(steps, mit.f32(x)) == mit.clamped_uint(x, -t_max, t_max, 12), x
