@@ -309,6 +309,23 @@ class DriveLoop(ControlLoop):
                                 for j, s in enumerate(drive_state))
         self._drive_state = drive_state
 
+    def joint_details(self) -> list[dict]:
+        """Each joint's drive as the status reports it: its name, protocol and bus, state, last
+        verdict, normalised fault and the vendor's code, and temperatures [deg C] (None: not
+        reported)."""
+        temps = self.temperatures
+        out = []
+        for lane, rep in zip(self.lanes, self._replies):
+            for k, j in enumerate(lane.joints):
+                tm, td = temps[j]
+                out.append({"name": self._names[j], "protocol": lane.protocol.name, "bus": lane.channel,
+                            "state": self._states[j].name.lower(), "verdict": self._status[j].value,
+                            "fault": self._faults[j][0].name.lower(), "vendor_fault": int(self._faults[j][1]),
+                            "temperature_motor_c": None if tm != tm else float(tm),
+                            "temperature_driver_c": None if td != td else float(td)})
+        out.sort(key=lambda d: self._names.index(d["name"]))
+        return out
+
     @property
     def temperatures(self) -> np.ndarray:
         """(motor, driver) temperature of each joint [deg C], the latest reported (NaN: none)."""

@@ -412,6 +412,8 @@ class Operator:
             "x": list(loop.last_x),
             "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
                                                  "M": sp.M.tolist(), "law": self.smoother.law.label},
+            # drives of the market ([[joint]] tables): each joint's protocol, bus, fault, temperatures
+            **({"joints": loop.joint_details()} if hasattr(loop, "joint_details") else {}),
         }
 
     def handle_commands(self) -> None:

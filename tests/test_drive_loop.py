@@ -85,6 +85,16 @@ def test_the_arm_holds_its_pose_and_every_cycle_is_recorded(ran):
     assert np.ptp(settled, axis=0).max() < 2e-3  # and at rest there
 
 
+def test_the_status_names_each_joints_drive(ran):
+    name, cfg, _path, _summary, service = ran
+    joints = service.loop.operator.status()["joints"]
+    assert [j["name"] for j in joints] == [j.name for j in cfg.joints]
+    assert {j["bus"] for j in joints} == {j.channel for j in cfg.joints}
+    assert all(j["fault"] == "none" and j["vendor_fault"] == 0 for j in joints)
+    if name == "damiao":  # DaMiao reports both temperatures, the twin 30 and 35 deg C
+        assert all(j["temperature_motor_c"] == 30.0 and j["temperature_driver_c"] == 35.0 for j in joints)
+
+
 def test_replay_is_bit_exact(ran):
     _name, _cfg, path, summary, _ = ran
     report = verify(path)
