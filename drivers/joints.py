@@ -27,16 +27,21 @@ from typing import Any, Mapping
 from drivers.motor_models import MitRanges, motor_model
 from hil.errors import ConfigError
 
-PROTOCOLS = {"hil-arm": ("1",), "mit": ("katz", "ak", "damiao"), "odrive": ("0.6", "0.5")}
+PROTOCOLS = {"hil-arm": ("1",), "mit": ("katz", "ak", "damiao"), "odrive": ("0.6", "0.5"), "cia402": ("cst",)}
 SIDES = ("output", "motor")
-_DEFAULT_SIDE = {"hil-arm": "output", "mit": "output", "odrive": "motor"}
+# (a CiA 402 drive counts its motor encoder's increments and its torque is the motor's)
+_DEFAULT_SIDE = {"hil-arm": "output", "mit": "output", "odrive": "motor", "cia402": "motor"}
 # The controller's feedback staleness bound when a joint does not set max_age_s [s]: a
 # command-reply or SYNC-driven joint's feedback is judged by presence each cycle; a streamed
 # one by age (ODrive's estimates at 1 ms: a sample may be two periods old before it is stale).
-_DEFAULT_MAX_AGE_S = {"hil-arm": 0.0, "mit": 0.0, "odrive": 0.0025}
+_DEFAULT_MAX_AGE_S = {"hil-arm": 0.0, "mit": 0.0, "odrive": 0.0025, "cia402": 0.0}
 _KEYS = ("name", "channel", "protocol", "variant", "command_id", "reply_id", "model", "direction",
          "zero_offset_rad", "gear_ratio", "reports", "torque_constant_nm_per_a", "timeout_s",
-         "max_age_s", "feedback_period_s", "p_max", "v_max", "t_max", "kp_max", "kd_max")
+         "max_age_s", "feedback_period_s", "p_max", "v_max", "t_max", "kp_max", "kd_max",
+         "encoder_increments_per_rev", "velocity_units_per_rev_s", "rated_torque_nm", "max_torque_permille")
+# CiA 402 scaling (PROTOCOLS.md 4.2): 0x6064 in increments, 0x606C in the drive's velocity unit,
+# 0x6071/0x6077 in per mille of the rated torque 0x6076, limited by 0x6072
+_CIA402_KEYS = ("encoder_increments_per_rev", "velocity_units_per_rev_s", "rated_torque_nm", "max_torque_permille")
 
 
 @dataclass(frozen=True)
@@ -47,7 +52,9 @@ class JointSpec:
     ``ranges``: MIT scaling (None for other protocols). ``timeout_s``: the drive's own command
     timeout, as set in the drive (Katz CAN_TIMEOUT, DaMiao TIMEOUT, ODrive watchdog) [s], used
     by its simulated twin and the docs; ``max_age_s``: how old a streamed sample may be [s];
-    ``feedback_period_s``: a streamed drive's feedback period (ODrive encoder_msg_rate_ms)."""
+    ``feedback_period_s``: a streamed drive's feedback period (ODrive encoder_msg_rate_ms).
+    CiA 402: ``encoder_increments_per_rev``, ``velocity_units_per_rev_s``, ``rated_torque_nm``,
+    ``max_torque_permille`` convert 0x6064, 0x606C and the per-mille torques (fields below)."""
 
     name: str
     channel: str
@@ -65,6 +72,12 @@ class JointSpec:
     timeout_s: float = 0.02
     max_age_s: float = 0.0
     feedback_period_s: float = 0.001
+    # CiA 402 only (None elsewhere): increments of 0x6064 per device revolution; 0x606C units per
+    # device rev/s (increments/s by default; 60 for a drive reporting rpm); 0x6076 [N m]; 0x6072
+    encoder_increments_per_rev: float | None = None
+    velocity_units_per_rev_s: float | None = None
+    rated_torque_nm: float | None = None
+    max_torque_permille: int | None = None
 
     @property
     def _g(self) -> float:
@@ -144,6 +157,8 @@ def joint_from_dict(d: Mapping[str, Any], where: str = "joint") -> JointSpec:
         command_id = _int(d, "command_id", where, 0, 0x3E)  # 0x3F: fw 0.6's "unaddressed"
     elif protocol == "hil-arm":
         command_id = _int(d, "command_id", where, 1, 7)
+    elif protocol == "cia402":
+        command_id = _int(d, "command_id", where, 1, 127)  # the CANopen node id
     else:
         command_id = _int(d, "command_id", where, 1, 0x7FE)  # 0x7FF: DaMiao's register access
     reply_id = None
@@ -191,6 +206,11 @@ def joint_from_dict(d: Mapping[str, Any], where: str = "joint") -> JointSpec:
             if key in d:
                 raise ConfigError(f"{where}.{key}: MIT ranges apply to protocol 'mit' only")
     reports = _choice(d, "reports", where, SIDES, _DEFAULT_SIDE[protocol])
+    cia = _cia402_fields(d, where) if protocol == "cia402" else {}
+    if protocol != "cia402":
+        for key in _CIA402_KEYS:
+            if key in d:
+                raise ConfigError(f"{where}.{key}: applies to protocol 'cia402' only")
     return JointSpec(
         name=name, channel=channel, protocol=protocol, variant=variant, command_id=command_id,
         reply_id=reply_id, model=model, ranges=ranges, direction=direction,
@@ -199,7 +219,23 @@ def joint_from_dict(d: Mapping[str, Any], where: str = "joint") -> JointSpec:
         torque_constant_nm_per_a=_num(d, "torque_constant_nm_per_a", where, None, positive=True),
         timeout_s=_num(d, "timeout_s", where, 0.02, nonneg=True),
         max_age_s=_num(d, "max_age_s", where, _DEFAULT_MAX_AGE_S[protocol], nonneg=True),
-        feedback_period_s=_num(d, "feedback_period_s", where, 0.001, positive=True))
+        feedback_period_s=_num(d, "feedback_period_s", where, 0.001, positive=True), **cia)
+
+
+def _cia402_fields(d: Mapping, where: str) -> dict:
+    """The CiA 402 scaling keys: the encoder resolution and the rated torque are required (no
+    default is right for every drive: read them from the drive's data sheet or 0x608F, 0x6076)."""
+    for key in ("encoder_increments_per_rev", "rated_torque_nm"):
+        if key not in d:
+            raise ConfigError(f"{where}.{key} is required for protocol 'cia402' (encoder_increments_per_rev: "
+                              "0x6064 increments per revolution at the encoder's side; rated_torque_nm: 0x6076 "
+                              "/ 1000)")
+    enc = _num(d, "encoder_increments_per_rev", where, None, positive=True)
+    per_mille = _int(d, "max_torque_permille", where, 1, 0x7FFF, default=1000)
+    return dict(encoder_increments_per_rev=enc,
+                velocity_units_per_rev_s=_num(d, "velocity_units_per_rev_s", where, enc, positive=True),
+                rated_torque_nm=_num(d, "rated_torque_nm", where, None, positive=True),
+                max_torque_permille=per_mille)
 
 
 def joints_from_list(tables, where: str = "joint") -> tuple[JointSpec, ...]:
