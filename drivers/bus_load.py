@@ -46,13 +46,16 @@ def classic_frame_bits(n_bytes: int, extended: bool = False) -> int:
     return g + 8 * n_bytes + 13 + (g + 8 * n_bytes - 1) // 4
 
 
-def fd_frame_bits(n_bytes: int) -> tuple[int, int]:
-    """Worst-case (nominal-rate bits, data-rate bits) of a CAN FD frame with bit-rate switch."""
+def fd_frame_bits(n_bytes: int, extended: bool = False) -> tuple[int, int]:
+    """Worst-case (nominal-rate bits, data-rate bits) of a CAN FD frame with bit-rate switch.
+    extended: a 29-bit identifier, whose arbitration phase is SOF, base ID, SRR, IDE, the 18
+    extension bits, RRS, FDF, res, BRS (36 bits instead of 17; moteus commands are such)."""
     if n_bytes not in FD_LENGTHS:
         raise ValueError(f"a CAN FD frame has one of {FD_LENGTHS} data bytes, got {n_bytes}")
-    arb_stuff = (17 - 1) // 4
-    nominal = 17 + arb_stuff + 13
-    dynamic_stuff = (17 + 5 + 8 * n_bytes - 1) // 4 - arb_stuff
+    arb = 36 if extended else 17
+    arb_stuff = (arb - 1) // 4
+    nominal = arb + arb_stuff + 13
+    dynamic_stuff = (arb + 5 + 8 * n_bytes - 1) // 4 - arb_stuff
     crc, fixed_stuff = (17, 6) if n_bytes <= 16 else (21, 7)
     data = 1 + 4 + 8 * n_bytes + dynamic_stuff + 4 + crc + fixed_stuff
     return nominal, data
@@ -203,9 +206,7 @@ def slots_load(slots, n_joints: int, rate_hz: float, bitrate: int, protocol: str
     cyclic = occasional = 0.0
     for s in slots:
         if s.fd:
-            if s.extended:
-                raise ValueError(f"{s.name}: extended CAN FD frames are not modelled")
-            nb, db = fd_frame_bits(s.length)
+            nb, db = fd_frame_bits(s.length, extended=s.extended)
         else:
             nb, db = classic_frame_bits(s.length, extended=s.extended), 0
         t_us = (nb / bitrate + (db / dbr if db else 0.0)) * 1e6

@@ -27,14 +27,15 @@ from typing import Any, Mapping
 from drivers.motor_models import MitRanges, motor_model
 from hil.errors import ConfigError
 
-PROTOCOLS = {"hil-arm": ("1",), "mit": ("katz", "ak", "damiao"), "odrive": ("0.6", "0.5"), "cia402": ("cst",)}
+PROTOCOLS = {"hil-arm": ("1",), "mit": ("katz", "ak", "damiao"), "odrive": ("0.6", "0.5"), "cia402": ("cst",),
+             "moteus": ("fd",)}
 SIDES = ("output", "motor")
 # (a CiA 402 drive counts its motor encoder's increments and its torque is the motor's)
-_DEFAULT_SIDE = {"hil-arm": "output", "mit": "output", "odrive": "motor", "cia402": "motor"}
+_DEFAULT_SIDE = {"hil-arm": "output", "mit": "output", "odrive": "motor", "cia402": "motor", "moteus": "output"}
 # The controller's feedback staleness bound when a joint does not set max_age_s [s]: a
 # command-reply or SYNC-driven joint's feedback is judged by presence each cycle; a streamed
 # one by age (ODrive's estimates at 1 ms: a sample may be two periods old before it is stale).
-_DEFAULT_MAX_AGE_S = {"hil-arm": 0.0, "mit": 0.0, "odrive": 0.0025, "cia402": 0.0}
+_DEFAULT_MAX_AGE_S = {"hil-arm": 0.0, "mit": 0.0, "odrive": 0.0025, "cia402": 0.0, "moteus": 0.0}
 _KEYS = ("name", "channel", "protocol", "variant", "command_id", "reply_id", "model", "direction",
          "zero_offset_rad", "gear_ratio", "reports", "torque_constant_nm_per_a", "timeout_s",
          "max_age_s", "feedback_period_s", "p_max", "v_max", "t_max", "kp_max", "kd_max",
@@ -157,8 +158,8 @@ def joint_from_dict(d: Mapping[str, Any], where: str = "joint") -> JointSpec:
         command_id = _int(d, "command_id", where, 0, 0x3E)  # 0x3F: fw 0.6's "unaddressed"
     elif protocol == "hil-arm":
         command_id = _int(d, "command_id", where, 1, 7)
-    elif protocol == "cia402":
-        command_id = _int(d, "command_id", where, 1, 127)  # the CANopen node id
+    elif protocol in ("cia402", "moteus"):
+        command_id = _int(d, "command_id", where, 1, 127)  # the CANopen node id, the moteus servo id
     else:
         command_id = _int(d, "command_id", where, 1, 0x7FE)  # 0x7FF: DaMiao's register access
     reply_id = None

@@ -25,7 +25,7 @@ def test_odrive_defaults_motor_side_and_a_streamed_age():
 
 
 @pytest.mark.parametrize("change, match", [
-    ({"protocol": "canopen"}, r"protocol = 'canopen': allowed are \['hil-arm', 'mit', 'odrive', 'cia402'\]"),
+    ({"protocol": "canopen"}, r"protocol = 'canopen': allowed are \['hil-arm', 'mit', 'odrive', 'cia402', 'moteus'\]"),
     ({"variant": "robstride"}, r"variant = 'robstride': allowed are \['katz', 'ak', 'damiao'\]"),
     ({"direction": 0}, r"direction = 0: allowed are 1 and -1"),
     ({"reply_id": 0}, r"reply_id = 0: must be an integer in 1\.\.2046"),
