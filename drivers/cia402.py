@@ -308,7 +308,8 @@ class Cia402Protocol:
     """The CiA 402 drives of one bus, in CST. SYNC-driven (:mod:`drivers.drive_protocol`).
 
     heartbeat_period_s: the drives' producer heartbeat (0x1017, set by
-    :mod:`drivers.cia402_setup`); a drive silent for ``heartbeat_timeout_s`` [s] is STALE.
+    :mod:`drivers.cia402_setup`); a drive silent for ``heartbeat_timeout_s`` [s] is STALE
+    (None: the heartbeat is not judged, for drives that produce none).
     host_node_id, host_heartbeat_period_s: if set, this host produces a heartbeat
     (``0x700 + host_node_id``, operational) every period from :meth:`begin_cycle` and the
     keep-alives, for drives configured to consume it (0x1016). Not thread-safe."""
@@ -317,7 +318,7 @@ class Cia402Protocol:
     pattern = ExchangePattern.SYNC_DRIVEN
 
     def __init__(self, joints: Sequence[JointSpec], heartbeat_period_s: float = 0.1,
-                 heartbeat_timeout_s: float = 0.35, host_node_id: int | None = None,
+                 heartbeat_timeout_s: float | None = 0.35, host_node_id: int | None = None,
                  host_heartbeat_period_s: float | None = None):
         joints = tuple(joints)
         if not joints:
@@ -584,7 +585,8 @@ class Cia402Protocol:
         fresh, status, ages, states, faults, vendor = [], [], [], [], [], []
         for i, nd in enumerate(self.nodes):
             if nd.got1 and nd.got2:
-                v = FrameVerdict.OK if now_s - nd.hb_t <= self.heartbeat_timeout_s else FrameVerdict.STALE
+                hb_ok = self.heartbeat_timeout_s is None or now_s - nd.hb_t <= self.heartbeat_timeout_s
+                v = FrameVerdict.OK if hb_ok else FrameVerdict.STALE
             else:
                 v = nd.bad or FrameVerdict.MISSING
             fresh.append(v is FrameVerdict.OK)

@@ -260,7 +260,10 @@ def unpack_reply(data: bytes) -> tuple[int, float, float, float, int]:
     need = (Register.MODE, Register.POSITION, Register.VELOCITY, Register.TORQUE, Register.FAULT)
     if not all(r in rep for r in need):
         raise FrameLengthError(f"moteus reply lacks registers {[hex(r) for r in need if r not in rep]}")
-    return (int(rep[Register.MODE][1]), *(scaled(r, *rep[r]) for r in need[1:4]), int(rep[Register.FAULT][1]))
+    mode, fault = rep[Register.MODE][1], rep[Register.FAULT][1]
+    if not (math.isfinite(mode) and math.isfinite(fault)):
+        raise ProtocolError(f"moteus reply: mode {mode!r} or fault {fault!r} is not a number")
+    return (int(mode), *(scaled(r, *rep[r]) for r in need[1:4]), int(fault))
 
 
 # --- the protocol -------------------------------------------------------------------------------

@@ -215,6 +215,11 @@ def test_missing_unsolicited_stale_and_bad_frames():
     assert p.finish(0.5).joint_status == (FrameVerdict.STALE,) * 2
     p.begin_cycle(0.501)
     assert p.finish(0.501).joint_status == (FrameVerdict.MISSING,) * 2
+    p = c4.Cia402Protocol(joints(1), heartbeat_timeout_s=None)  # a drive without a heartbeat
+    p.begin_cycle(0.0)
+    p.feed(0x181, c4.pack_tpdo1(0x1237, 0), 0.0)
+    p.feed(0x281, c4.pack_tpdo2(0, 0), 0.0)
+    assert p.finish(0.0).joint_status == (FrameVerdict.OK,)
 
 
 ids = st.sampled_from([0x181, 0x281, 0x81, 0x701, 0x182, 0x282, 0x82, 0x702, 0x7FF, 0x080])

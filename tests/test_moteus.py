@@ -77,7 +77,13 @@ def test_the_worked_reply_of_moteus_docs_parses_as_moteus_does():
     assert t == pytest.approx(ref[mf.Register.TORQUE]) == pytest.approx(-1.44)
 
 
-@given(data=st.binary(max_size=20))
+def f32_reply(mode: float) -> bytes:
+    import struct
+    return bytes((0x2C, 0x04, 0x00)) + struct.pack("<4f", mode, 0.0, 0.0, 0.0) + bytes((0x21, 0x0F, 0x00))
+
+
+@given(data=st.one_of(st.binary(max_size=20), st.sampled_from([f32_reply(math.nan), f32_reply(math.inf),
+                                                               f32_reply(10.0)])))
 @settings(max_examples=200, deadline=None)
 def test_feed_never_raises(data):
     p = mf.MoteusProtocol([joint(1)])
