@@ -396,8 +396,10 @@ class MoteusProtocol:
             return None
         try:
             mode, p, v, t, fault = unpack_reply(bytes(data))
-        except ProtocolError:  # (FrameLengthError too)
+        except FrameLengthError:
             return self._reject(i, FrameVerdict.BAD_LENGTH)
+        except ProtocolError:  # an unknown sub-frame, a mode that is not a number
+            return self._reject(i, FrameVerdict.BAD_VALUE)
         if not (math.isfinite(p) and math.isfinite(v)):
             return self._reject(i, FrameVerdict.BAD_VALUE)
         if not self._awaiting[i]:

@@ -15,7 +15,7 @@ from hypothesis import given, settings, strategies as st
 
 from drivers import cia402 as c4
 from drivers.bus_load import check_bus_load, classic_frame_bits, slots_load
-from drivers.drive_protocol import DriveFault, DriveState, FrameVerdict, Until, split_at_enable
+from drivers.drive_protocol import DriveFault, DriveProtocol, DriveState, FrameVerdict, Until, split_at_enable
 from drivers.joints import joint_from_dict
 from hil.errors import BusLoadError, ConfigError, EncodeRangeError, FrameLengthError
 from sim_target.cia402_drive import DEFAULT_EDS
@@ -244,6 +244,7 @@ def test_feed_never_raises_and_judges_every_frame_it_reads(frames):
 # --- bring-up steps, config, bus budget ---------------------------------------------------------
 def test_bringup_is_the_state_machine_one_transition_a_step():
     p = c4.Cia402Protocol(joints())
+    assert isinstance(p, DriveProtocol) and p.pattern.value == "sync_driven"
     steps = p.bringup()
     assert [s.until for s in steps] == [Until.PRESENT, Until.ANSWERED, Until.ANSWERED, Until.ANSWERED,
                                         Until.ANSWERED, Until.ENABLED]

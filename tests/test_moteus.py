@@ -18,7 +18,7 @@ from moteus.transport import Transport
 from control.model import planar_chain
 from drivers import moteus_fd as mf
 from drivers.bus_load import check_bus_load, slots_load
-from drivers.drive_protocol import DriveFault, DriveState, FrameVerdict, SequenceRunner, Until
+from drivers.drive_protocol import DriveFault, DriveProtocol, DriveState, FrameVerdict, SequenceRunner, Until
 from drivers.joints import joint_from_dict
 from hil.errors import BusLoadError, EncodeRangeError
 from sim_target.moteus_drive import MoteusServos
@@ -206,6 +206,7 @@ def test_a_fault_code_is_the_drive_fault_and_a_stop_clears_it():
 
 def test_replies_are_judged_one_per_command():
     clock, arm, twin, p = up()
+    assert isinstance(p, DriveProtocol) and p.pattern.value == "command_reply"
     cycle(p, twin, clock, [0.0, 0.0])
     twin.silent.add(0)
     out = cycle(p, twin, clock, [0.0, 0.0])
@@ -215,4 +216,6 @@ def test_replies_are_judged_one_per_command():
     assert p.feed(0x200, good, clock.t) is FrameVerdict.UNSOLICITED  # no command since the last finish
     p.command_frames([0.0, 0.0], True)
     assert p.feed(0x200, good[:9], clock.t) is FrameVerdict.BAD_LENGTH
+    assert p.feed(0x200, f32_reply(math.nan), clock.t) is FrameVerdict.BAD_VALUE
+    assert p.feed(0x200, b"\x77" + good[1:], clock.t) is FrameVerdict.BAD_VALUE  # an unknown sub-frame
     assert p.feed(0x200, good, clock.t) is FrameVerdict.OK
