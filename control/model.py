@@ -168,6 +168,13 @@ class RobotModel:
         pin.forwardKinematics(m, d, q)
         return pin.updateFramePlacement(m, d, self.tip_id).translation.copy()
 
+    def tip_rotation(self, q: np.ndarray) -> np.ndarray:
+        """The end-point frame's axes in world axes, (3, 3) (a copy): the flange a force/torque
+        sensor is mounted on (drivers.ft_device.task_wrench)."""
+        m, d = self.pin_model, self.data
+        pin.forwardKinematics(m, d, q)
+        return pin.updateFramePlacement(m, d, self.tip_id).rotation.copy()
+
     def kinematics(self, q: np.ndarray, dq: np.ndarray, drift: bool = True,
                    out: tuple[np.ndarray, np.ndarray] | None = None) -> Kinematics:
         """L(θ), J(θ), V = J ω and J̇ ω in one pass.

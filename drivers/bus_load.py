@@ -250,10 +250,19 @@ def loads_for_joints(cfg, limit_percent: float | None = None) -> list[tuple[str,
     by_channel: dict[str, list] = {}
     for lane in lanes_for(cfg.joints):
         by_channel.setdefault(lane.channel, []).append(lane)
+    from drivers.drive_set import ft_lane_for
+
+    lanes_all = [lane for group in by_channel.values() for lane in group]
+    ft = ft_lane_for(getattr(cfg, "ft", None), cfg.robot.gravity_m_s2, lanes_all)
+    if ft is not None:
+        by_channel.setdefault(ft.channel, [])
     out = []
     for channel, lanes in by_channel.items():
         slots = tuple(s for lane in lanes for s in lane.protocol.cycle_slots(rate))
+        names = [lane.protocol.name for lane in lanes]
+        if ft is not None and ft.channel == channel:
+            slots += tuple(ft.device.cycle_slots(rate))
+            names.append(ft.device.name)
         out.append((channel, slots_load(slots, sum(len(lane.joints) for lane in lanes), rate, cfg.bus.bitrate,
-                                        "+".join(dict.fromkeys(lane.protocol.name for lane in lanes)),
-                                        limit_percent=limit)))
+                                        "+".join(dict.fromkeys(names)), limit_percent=limit)))
     return out

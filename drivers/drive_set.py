@@ -52,9 +52,9 @@ def lanes_for(joints: Sequence[JointSpec]) -> tuple[DriveLane, ...]:
             channels.append(channel)
         lanes.append(DriveLane(channel, channels.index(channel), make_protocol(specs),
                                tuple(index[id(j)] for j in specs)))
-    for a in lanes:
-        for b in lanes:
-            if a is not b and a.channel == b.channel and a.bus <= b.bus and id(a) < id(b):
+    for i, a in enumerate(lanes):
+        for b in lanes[i + 1:]:
+            if a.channel == b.channel:
                 clash = (a.protocol.tx_ids() | a.protocol.rx_ids()) & (b.protocol.tx_ids() | b.protocol.rx_ids())
                 if clash:
                     raise ConfigError(f"bus {a.channel}: {a.protocol.name} and {b.protocol.name} joints both use "
@@ -62,9 +62,47 @@ def lanes_for(joints: Sequence[JointSpec]) -> tuple[DriveLane, ...]:
     return tuple(lanes)
 
 
-def channels_of(lanes: Sequence[DriveLane]) -> tuple[str, ...]:
-    """The arm's buses by number."""
+def channels_of(lanes: Sequence[DriveLane], ft: "FtLane | None" = None) -> tuple[str, ...]:
+    """The arm's buses by number (the F/T sensor's last, when it has a bus of its own)."""
     out: dict[int, str] = {}
     for lane in lanes:
         out.setdefault(lane.bus, lane.channel)
+    if ft is not None:
+        out.setdefault(ft.bus, ft.channel)
     return tuple(out[k] for k in sorted(out))
+
+
+@dataclass(frozen=True)
+class FtLane:
+    """The arm's force/torque sensor (a drivers.ft_device.FtDevice) on bus ``channel``, the
+    arm's bus number ``bus``; ``mount`` and ``tool`` turn its reading into F_int
+    (drivers.ft_device.task_wrench, with ``gravity`` [m/s^2] in the base frame)."""
+
+    channel: str
+    bus: int
+    device: object
+    mount: object
+    tool: object
+    gravity: tuple
+
+
+def ft_lane_for(ft_cfg, gravity, lanes: Sequence[DriveLane]) -> FtLane | None:
+    """The sensor of a config's ``[ft]`` (hil.config.FtConfig), on one of the joints' buses or a
+    bus of its own (numbered after theirs); None without one."""
+    if ft_cfg is None or str(ft_cfg.device) == "none":
+        return None
+    from drivers.ft_device import mounting, tool_load
+    from drivers.rft import RftSensor
+
+    channels = list(channels_of(lanes))
+    bus = channels.index(ft_cfg.channel) if ft_cfg.channel in channels else len(channels)
+    device = RftSensor(ft_cfg.rx_id, ft_cfg.tx_id1, ft_cfg.tx_id2, ft_cfg.output_rate_hz,
+                       ft_cfg.filter_cutoff_hz or None, ft_cfg.tare, max_age_s=ft_cfg.max_age_s or None)
+    ids = device.tx_ids() | device.rx_ids()
+    for lane in lanes:
+        if lane.channel == ft_cfg.channel and ids & (lane.protocol.tx_ids() | lane.protocol.rx_ids()):
+            raise ConfigError(f"[ft] on bus {ft_cfg.channel}: the sensor's IDs "
+                              f"{sorted(hex(i) for i in ids & (lane.protocol.tx_ids() | lane.protocol.rx_ids()))} "
+                              f"are {lane.protocol.name} joints' too; give it other ids or another bus")
+    return FtLane(ft_cfg.channel, bus, device, mounting(ft_cfg.mount_rotation, ft_cfg.mount_offset_m),
+                  tool_load(ft_cfg.tool_mass_kg, ft_cfg.tool_com_m), tuple(gravity))

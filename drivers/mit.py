@@ -115,6 +115,18 @@ def decode_table(x_min: float, x_max: float, bits: int) -> tuple[float, ...]:
     return tuple(table.astype(np.float64).tolist())
 
 
+@functools.lru_cache(maxsize=64)
+def reply_table(x_min: float, x_max: float, bits: int) -> tuple[float, ...]:
+    """The value a reply's raw field stands for, every raw value 0..2^bits-1: the middle of the
+    values the motor's float_to_uint sends as it. The firmware truncates, so uint_to_float's
+    value (decode_table) is the lower end of that step: a motor at rest would report a velocity
+    of minus half a step (-12 mrad/s at ±50 rad/s, 12 bits), which the damping turns into a
+    standing force (B J times it: ~0.3 N with B = 30 N s/m on the 2-link arm). The top raw value
+    is x_max's own (only a value clamped to x_max sends it)."""
+    low = decode_table(x_min, x_max, bits)
+    return tuple((a + b) / 2.0 for a, b in zip(low, low[1:])) + (low[-1],)
+
+
 def clamped_uint(x: float, x_min: float, x_max: float, bits: int) -> int:
     """``x`` clamped to [x_min, x_max] and converted: always within 0..2^bits-1. NaN refused."""
     if not x == x:
@@ -242,12 +254,13 @@ def pack_reply(variant: str, r: MitRanges, motor_id: int, p: float, v: float, t:
 
 
 def unpack_reply(variant: str, r: MitRanges, data: bytes) -> MitReply:
-    """Decode a reply; FrameLengthError for a length the variant does not send."""
+    """Decode a reply, each value at the middle of its step (reply_table); FrameLengthError for
+    a length the variant does not send."""
     if len(data) not in REPLY_LENGTHS[variant]:
         raise FrameLengthError(f"a {variant} MIT reply has {REPLY_LENGTHS[variant]} data bytes, got {len(data)}")
-    p = decode_table(-r.p_max, r.p_max, 16)[(data[1] << 8) | data[2]]
-    v = decode_table(-r.v_max, r.v_max, 12)[(data[3] << 4) | (data[4] >> 4)]
-    t = decode_table(-r.t_max, r.t_max, 12)[((data[4] & 0xF) << 8) | data[5]]
+    p = reply_table(-r.p_max, r.p_max, 16)[(data[1] << 8) | data[2]]
+    v = reply_table(-r.v_max, r.v_max, 12)[(data[3] << 4) | (data[4] >> 4)]
+    t = reply_table(-r.t_max, r.t_max, 12)[((data[4] & 0xF) << 8) | data[5]]
     nan = math.nan
     if variant == "damiao":
         return MitReply(data[0] & 0xF, p, v, t, float(data[7]), float(data[6]), data[0] >> 4)
@@ -352,9 +365,9 @@ class MitProtocol:
 
     @staticmethod
     def _tables(r: MitRanges) -> tuple:
-        """The decode tables of a reply's p, v and t (unpack_reply's)."""
-        return (decode_table(-r.p_max, r.p_max, 16), decode_table(-r.v_max, r.v_max, 12),
-                decode_table(-r.t_max, r.t_max, 12))
+        """The decode tables of a reply's p, v and t (unpack_reply's: reply_table)."""
+        return (reply_table(-r.p_max, r.p_max, 16), reply_table(-r.v_max, r.v_max, 12),
+                reply_table(-r.t_max, r.t_max, 12))
 
     @staticmethod
     def _unit_constants(j: JointSpec) -> tuple[int, float, float]:

@@ -31,7 +31,8 @@ from hil.safety import StopCategory
 from hil.setpoint import parse_setpoint
 from logs.schema import CONFIG_RECORD_FORMAT
 
-__all__ = ["Config", "RobotConfig", "LoopConfig", "BusConfig", "ZenohConfig", "ControllerConfig",
+__all__ = ["Config", "FtConfig", "FtDeviceKind", "RobotConfig",
+           "LoopConfig", "BusConfig", "ZenohConfig", "ControllerConfig",
            "LimitsConfig", "SafetyConfig", "SimConfig", "RecordConfig",
            "LiveConfig", "RobotKind", "BusInterface",
            "Law", "TaskSpace", "StopCategory", "endpoint_problem", "parse_config", "load_config",
@@ -206,6 +207,36 @@ class RecordConfig:
     dir: str
 
 
+class FtDeviceKind(enum.StrEnum):
+    """``[ft] device``: the force/torque sensor of an arm on [[joint]] drives (a hil-arm arm's
+    sensor is on its hil-arm bus, with its drives)."""
+
+    NONE = "none"
+    RFT = "rft"  # Robotous RFT on CAN (drivers/rft.py)
+
+
+@dataclass(frozen=True)
+class FtConfig:
+    """``[ft]``: the F/T sensor of an arm on [[joint]] drives (drivers.ft_device, drivers.rft).
+    The wrench it measures (in its own axes) is turned into F_int, the environment's wrench on
+    the end-point in the base frame about the flange, with the sensor's mounting on the flange
+    and the tool's weight removed (drivers.ft_device.task_wrench)."""
+
+    device: FtDeviceKind = FtDeviceKind.NONE
+    channel: str = ""  # its bus (one of the joints' or its own)
+    rx_id: int = 0x64  # the sensor's command ID; it answers on tx_id1, tx_id2
+    tx_id1: int = 0x01
+    tx_id2: int = 0x02
+    output_rate_hz: int = 1000
+    filter_cutoff_hz: float = 0.0  # the sensor's own low-pass; 0 = off
+    tare: bool = True  # bias at bring-up (with the tool on: then tool_mass_kg = 0)
+    max_age_s: float = 0.0  # a sample older than this is stale; 0 = two output periods
+    mount_rotation: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))  # the sensor's axes in the flange frame
+    mount_offset_m: tuple = (0.0, 0.0, 0.0)  # its origin in the flange frame [m]
+    tool_mass_kg: float = 0.0
+    tool_com_m: tuple = (0.0, 0.0, 0.0)  # the tool's centre of mass in the sensor frame [m]
+
+
 @dataclass(frozen=True)
 class LiveConfig:
     """``[live]``: the Foxglove live view (hil.live.LiveServer); off unless ``foxglove`` is set."""
@@ -229,6 +260,7 @@ class Config:
     sim: SimConfig
     record: RecordConfig
     live: LiveConfig = LiveConfig()
+    ft: FtConfig = FtConfig()
     # [[joint]] tables: one drive a joint, in the joints' order (drivers.joints.JointSpec; MIT
     # mode and ODrive, over one or several buses). Empty: hil-arm drives on [bus] channel.
     joints: tuple = ()
@@ -248,7 +280,7 @@ class Config:
 
 
 
-SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "safety", "sim", "record", "live")
+SECTIONS = ("robot", "loop", "bus", "zenoh", "controller", "limits", "safety", "sim", "record", "live", "ft")
 LIVE_SECTIONS = ("controller", "limits", "safety")  # what a running loop may take (apply_live_config)
 
 
@@ -473,6 +505,41 @@ def _live(s: Section) -> LiveConfig:
     )
 
 
+def _ft(s: Section) -> FtConfig:
+    from drivers import rft
+    from drivers.ft_device import mounting, tool_load
+
+    device = s.choice("device", FtDeviceKind.NONE, FtDeviceKind)
+    if device is FtDeviceKind.NONE:
+        return FtConfig()
+    rate = s.integer("output_rate_hz", 1000, 1, 1000)
+    if rate not in rft.OUTPUT_RATES:
+        raise ConfigError(f"[ft] output_rate_hz = {rate}: the RFT streams at {sorted(rft.OUTPUT_RATES)} Hz")
+    cutoff = s.num("filter_cutoff_hz", 0.0, lo=0.0)
+    if cutoff and cutoff not in rft.FILTER_CUTOFFS:
+        raise ConfigError(f"[ft] filter_cutoff_hz = {cutoff:g}: 0 (off) or one of {sorted(rft.FILTER_CUTOFFS)} Hz")
+    rot = s.value("mount_rotation", FtConfig.mount_rotation)
+    off = s.vec("mount_offset_m", list(FtConfig.mount_offset_m), n=3)
+    try:
+        m = mounting(rot, off)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"[ft] mount_rotation = {rot!r}: a 3 x 3 rotation, rows of numbers ({exc})") from None
+    except ConfigError as exc:
+        raise ConfigError(f"[ft] {exc}") from None
+    mass, com = s.num("tool_mass_kg", 0.0, lo=0.0), s.vec("tool_com_m", list(FtConfig.tool_com_m), n=3)
+    tool_load(mass, com)
+    cfg = FtConfig(device=device, channel=s.text("channel"), rx_id=s.integer("rx_id", 0x64, 0, 0x7FF),
+                   tx_id1=s.integer("tx_id1", 0x01, 0, 0x7FF), tx_id2=s.integer("tx_id2", 0x02, 0, 0x7FF),
+                   output_rate_hz=rate, filter_cutoff_hz=cutoff, tare=s.flag("tare", True),
+                   max_age_s=s.num("max_age_s", 0.0, lo=0.0, hi=1.0),
+                   mount_rotation=tuple(tuple(float(v) for v in row) for row in m.rotation),
+                   mount_offset_m=tuple(off), tool_mass_kg=mass, tool_com_m=tuple(com))
+    if len({cfg.rx_id, cfg.tx_id1, cfg.tx_id2}) != 3:
+        raise ConfigError(f"[ft] rx_id, tx_id1, tx_id2 = 0x{cfg.rx_id:X}, 0x{cfg.tx_id1:X}, 0x{cfg.tx_id2:X}: "
+                          "three different IDs")
+    return cfg
+
+
 def parse_config(text: str, origin: str = "<string>") -> Config:
     """Validate TOML text into a :class:`Config`."""
     try:
@@ -494,17 +561,22 @@ def parse_config(text: str, origin: str = "<string>") -> Config:
     sim = _sim(sections["sim"], bus)
     record = _record(sections["record"])
     live = _live(sections["live"])
-    joints = _joints(raw.get("joint"), robot, bus, controller, limits)
+    ft = _ft(sections["ft"])
+    joints = _joints(raw.get("joint"), robot, bus, controller, limits, ft)
     for section in sections.values():  # (after every value: a bad value is named before a typo)
         section.check_unknown()
-    return Config(robot, loop, bus, zenoh, controller, limits, safety, sim, record, live, joints=joints,
+    return Config(robot, loop, bus, zenoh, controller, limits, safety, sim, record, live, ft=ft, joints=joints,
                   source=text)
 
 
-def _joints(tables, robot: RobotConfig, bus: BusConfig, controller: ControllerConfig, limits: LimitsConfig) -> tuple:
+def _joints(tables, robot: RobotConfig, bus: BusConfig, controller: ControllerConfig, limits: LimitsConfig,
+            ft: FtConfig) -> tuple:
     """``[[joint]]``: a drive per joint (drivers.joints), one table a joint in the joints' order;
     none: the hil-arm drives on ``[bus] channel``."""
     if tables is None:
+        if ft.device is not FtDeviceKind.NONE:
+            raise ConfigError(f"[ft] device = \"{ft.device}\" is for an arm on [[joint]] drives; a hil-arm arm's "
+                              "F/T sensor is on its hil-arm bus: set device = \"none\" or remove [ft]")
         return ()
     joints = joints_from_list(tables)
     if len(joints) != robot.n_joints:
@@ -516,10 +588,9 @@ def _joints(tables, robot: RobotConfig, bus: BusConfig, controller: ControllerCo
                           "(no [[joint]] tables); [[joint]] tables are for protocols 'mit' and 'odrive'")
     if bus.fd:
         raise ConfigError("[bus] fd = true: MIT-mode and ODrive drives speak classic CAN; set fd = false")
-    if controller.law == Law.INERTIA:
-        raise ConfigError("[controller] law = \"inertia\" needs a force/torque sensor, and this arm's "
-                          "[[joint]] drives have none (the F/T sensor comes with the hil-arm protocol); "
-                          "use law = \"stiffness\"")
+    if controller.law == Law.INERTIA and ft.device is FtDeviceKind.NONE:
+        raise ConfigError("[controller] law = \"inertia\" needs a force/torque sensor, and this arm has none "
+                          "([ft] device = \"none\"): configure one in [ft], or use law = \"stiffness\"")
     for j, limit in zip(joints, limits.torque_nm):
         if j.ranges is not None:
             # An MIT frame cannot carry more than ±t_max (the codec clamps): a larger limit would
@@ -554,6 +625,8 @@ def _config_tables(cfg: Config) -> dict[str, dict]:
         else:
             section = getattr(cfg, name)
             tables[name] = {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
+            if name == "ft" and section.device is FtDeviceKind.NONE:
+                tables[name] = {"device": section.device}  # (no sensor: its other keys are not read)
     return tables
 
 

@@ -161,6 +161,12 @@ def start_publisher(endpoint: str, robot: str, steps) -> subprocess.Popen:
     return proc
 
 
+def has_ft(cfg: Config) -> bool:
+    """Whether the arm measures F_int: a hil-arm arm always (its sensor is on its bus), one on
+    [[joint]] drives when [ft] names a sensor."""
+    return not cfg.joints or str(cfg.ft.device) != "none"
+
+
 def wall_push_n(cfg: Config, x: float, v: float) -> float:
     """The arm's push on the sim's wall along +x [N] at end-point x [m] moving at v [m/s]: the
     wall's own law (sim_target.plant.Plant.contact_force), for an arm without an F/T sensor."""
@@ -200,7 +206,7 @@ _MEASURED = ("k_cmd_n_m", "contact_force_n", "k_times_displacement_n", "predicte
 
 def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
     """Read the log back: contact force against commanded stiffness in each phase."""
-    series = _series(mcap_path, cfg if cfg.joints else None)
+    series = _series(mcap_path, None if has_ft(cfg) else cfg)
     t, x, x0, f, kxx, _tau = series
     wall, kw = cfg.sim.wall_x_m, cfg.sim.wall_stiffness_n_m
     phases = []
@@ -268,9 +274,6 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         raise ValueError(f"--law {law!r}: allowed are {list(Law.labels())}")
     if protocol not in PROTOCOL_CONFIGS:
         raise ValueError(f"--protocol {protocol!r}: allowed are {list(PROTOCOL_CONFIGS)}")
-    if protocol != "hil" and law != Law.STIFFNESS.label:
-        raise ValueError(f"--law {law} with --protocol {protocol}: the inertia-shaping law needs a force/torque "
-                         "sensor, and the MIT and ODrive twins have none; use --law stiffness, or --protocol hil")
     duration_s = check_duration(duration_s, scenario)
     base = embedded_default() if protocol == "hil" else shipped_config(PROTOCOL_CONFIGS[protocol])
     port = free_tcp_port()
@@ -281,6 +284,7 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         zenoh=dataclasses.replace(base.zenoh, listen=(endpoint,), connect=()),
         bus=dataclasses.replace(base.bus, channel=f"hil-demo-{port}"),
         joints=tuple(dataclasses.replace(j, channel=f"{j.channel}-{port}") for j in base.joints),
+        ft=base.ft if str(base.ft.device) == "none" else dataclasses.replace(base.ft, channel=f"{base.ft.channel}-{port}"),
     )
     out = prepare_out(out_dir)
     mcap_path = out / "run.mcap"
@@ -317,7 +321,7 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
             identification = identify(mcap_path, force_source="perturbation", arm_model=recorded_model)
         except LogError as exc:  # the run is recorded; say why there is no estimate
             identification_error = str(exc)
-        result = {"phases": [], "max_contact_force_n": 0.0, "series": _series(mcap_path, cfg if cfg.joints else None)}
+        result = {"phases": [], "max_contact_force_n": 0.0, "series": _series(mcap_path, None if has_ft(cfg) else cfg)}
     else:
         result = analyse(mcap_path, cfg, duration_s)
     series = result.pop("series")
@@ -353,8 +357,9 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         "scenario": scenario,
         "law": law,
         "protocol": protocol,
-        "contact_force_from": "the F/T sensor" if not cfg.joints else
-        "the wall's law at the recorded end-point (no F/T sensor on these drives)",
+        "contact_force_from": ("the F/T sensor (hil-arm's)" if not cfg.joints else
+                               f"the F/T sensor ({cfg.ft.device} on {cfg.ft.channel})") if has_ft(cfg) else
+        "the wall's law at the recorded end-point (the arm has no F/T sensor)",
         "buses": sorted({j.channel for j in cfg.joints}) or [cfg.bus.channel],
         "identification": None if identification is None else {
             "axes": identification["axes"], "force_source": identification["force_source"],

@@ -17,8 +17,11 @@ and protocol) instead of hil-arm's SYNC. A cycle:
    bus; a disable the safety stage asks for is each protocol's disable.
 
 Every frame sent or received is in the cycle's record with its bus number (``/hil/can``
-``bus``; the run's meta lists the channels). The arm has no F/T sensor on these drives (part
-2 adds one): F_int is zero and never stale, and the inertia-shaping law is refused at load.
+``bus``; the run's meta lists the channels). An F/T sensor is optional, a device of its own
+on one of the buses (``[ft]``, :class:`~drivers.drive_set.FtLane`: a Robotous RFT): its reading,
+judged by its age, becomes F_int (:func:`drivers.ft_device.task_wrench`: base frame, the tool's
+weight removed); without one F_int is zero and never stale, and the inertia-shaping law is
+refused at load.
 
 Start-up plays each lane's bring-up up to its enable (:func:`~drivers.drive_protocol.split_at_enable`:
 presence, configuration, DaMiao's ranges read and adopted, a zero-torque command that reads
@@ -37,10 +40,11 @@ import numpy as np
 
 from drivers.bus_health import BusHealth, BusState
 from drivers.drive_protocol import DriveFault, FrameVerdict, SequenceRunner, Until, split_at_enable
-from drivers.drive_set import DriveLane, channels_of
+from drivers.drive_set import DriveLane, FtLane, channels_of
+from drivers.ft_device import FtStatus as SensorStatus, task_wrench
 from drivers.fast_bus import fast_bus
 from drivers.frame import frames_of
-from drivers.protocol import DriveState, NmtCommand
+from drivers.protocol import DriveState, FtStatus, NmtCommand
 from drivers.sender import SafeSender
 from hil.errors import StartupError
 from hil.loop import ControlLoop
@@ -51,6 +55,8 @@ from logs.schema import FRAME_BUS_MAX, FRAME_BUS_SHIFT, FRAME_FD, FRAME_REJECTED
 _OK = FrameVerdict.OK
 _ENABLED, _FAULT = DriveState.ENABLED, DriveState.FAULT
 _ERROR_ACTIVE = BusState.ERROR_ACTIVE
+_FT_SATURATED = FtStatus.SATURATED  # (the hil-arm sensor's status the safety stage reads)
+_RFT_SATURATED, _RFT_OVERLOAD = SensorStatus.SATURATED, SensorStatus.OVERLOAD
 WAIT_SLICE_S = 100e-6  # a blocking read on one bus waits at most this long before the others are looked at
 
 
@@ -102,9 +108,10 @@ class DriveLoop(ControlLoop):
     (sim_target.drive_twins.DriveTwins), served from this thread at each cycle's start."""
 
     def __init__(self, cfg, controller, lanes: Sequence[DriveLane], buses: Sequence, recorder, io=None,
-                 twins=None):
+                 twins=None, ft: FtLane | None = None):
         self.lanes = tuple(lanes)
-        self.channels = channels_of(self.lanes)
+        self.ft = ft
+        self.channels = channels_of(self.lanes, ft)
         if len(buses) != len(self.channels):
             raise ValueError(f"{len(buses)} buses for the {len(self.channels)} channels {list(self.channels)}")
         if len(self.channels) - 1 > FRAME_BUS_MAX:
@@ -127,6 +134,8 @@ class DriveLoop(ControlLoop):
             raise StartupError(f"the drive lanes drive joints {covered}; the arm has joints 0..{n - 1}")
         nb = len(self.buses)
         tx = [frozenset().union(*(lane.protocol.tx_ids() for lane in self.lanes if lane.bus == b)) for b in range(nb)]
+        if self.ft is not None:
+            tx[self.ft.bus] = tx[self.ft.bus] | self.ft.device.tx_ids()
         # Only the frames the lanes' protocols send go on each bus (drivers.sender.SafeSender).
         self._senders = [SafeSender(bus, allowed_ids=ids) for bus, ids in zip(self.buses, tx)]
         self.sender = _AnyTripped(self._senders)
@@ -154,7 +163,8 @@ class DriveLoop(ControlLoop):
         for lane in self.lanes:
             for k, j in enumerate(lane.joints):
                 self._names[j] = lane.protocol.joints[k].name if hasattr(lane.protocol, "joints") else f"J{j + 1}"
-        self.stage.values.f_int[:] = 0.0  # no F/T sensor on these drives
+        self.stage.values.f_int[:] = 0.0  # (stays zero without an F/T sensor)
+        self._ft_rejected = 0
         self._replies: list = [None] * len(self.lanes)  # each lane's last DriveReplies
         self._drive_state, self._joint_fresh, self._joint_status = tuple(self._states), (False,) * n, \
             tuple(self._status)
@@ -175,6 +185,10 @@ class DriveLoop(ControlLoop):
                 if f is None:
                     f = (lambda feed, fid: lambda data, t_s: feed(fid, data, t_s))(lane.protocol.feed, fid)
                 self._route[lane.bus][fid] = f
+        if self.ft is not None:
+            for fid in self.ft.device.rx_ids():
+                self._route[self.ft.bus][fid] = (lambda feed, fid: lambda data, t_s: feed(fid, data, t_s))(
+                    self.ft.device.feed, fid)
 
     def _send_on(self, bus: int, frames) -> int:
         """Frames on one bus, as one batch, logged with its bus number; the clock after [ns]."""
@@ -287,8 +301,25 @@ class DriveLoop(ControlLoop):
             self._gather()
         if self._enable_by is not None:
             self._check_enabled()
-        return ArmReplies(q, dq, values.f_int, self._drive_state, self._joint_fresh, self._joint_status, True,
-                          None, rejected, missing)
+        ft_fresh, ft_status = True, None
+        if self.ft is not None:
+            ft_fresh, ft_status = self._read_ft(now_s, q)
+            rejected += self._ft_rejected
+        return ArmReplies(q, dq, values.f_int, self._drive_state, self._joint_fresh, self._joint_status, ft_fresh,
+                          ft_status, rejected, missing)
+
+    def _read_ft(self, now_s: float, q) -> tuple[bool, object]:
+        """The sensor's reading, judged by age, as F_int: the environment's wrench on the end-point
+        in the base frame, about the flange, the tool's weight removed, at this cycle's pose.
+        (fresh, the hil-arm F/T status the safety stage reads: SATURATED for a sample at the end
+        of its range or one the sensor flags overloaded, which latches ft_overload; else None)."""
+        ft = self.ft
+        r = ft.device.finish(now_s)
+        self._ft_rejected = r.rejected
+        self.foreign_frames += r.foreign
+        self.stage.values.f_int[:] = task_wrench(r.wrench, self.model.tip_rotation(q), ft.mount, ft.tool,
+                                                 gravity=ft.gravity)
+        return r.fresh, _FT_SATURATED if r.status is _RFT_SATURATED or r.status is _RFT_OVERLOAD else None
 
     def _gather(self) -> None:
         """The joints' verdicts, states and faults from the lanes' last replies, in the arm's order;
@@ -411,15 +442,21 @@ class DriveLoop(ControlLoop):
             self._send_lanes([lane.protocol.clear_fault_frames() for lane in self.lanes])
 
     # --- start-up and shut-down ------------------------------------------------------------------
-    def _play(self, sequences, what: str, required: bool = True) -> list[str]:
-        """Play one sequence per lane (bring-up or shut-down steps), together: their frames sent,
-        the twins served, every bus read, until each is done; StartupError naming the lane and
-        the step that failed (``required``), else its text in the notes returned."""
+    def _play(self, sequences, what: str, required: bool = True, ft_steps=()) -> list[str]:
+        """Play one sequence per lane (bring-up or shut-down steps), and the sensor's
+        ``ft_steps``, together: their frames sent, the twins served, every bus read, until each
+        is done; StartupError naming the lane and the step that failed (``required``), else its
+        text in the notes returned."""
         runners = [SequenceRunner(steps, lane.protocol.waiting_for, lane.protocol.keepalive_frames)
                    for lane, steps in zip(self.lanes, sequences)]
+        ft_runner = None if self.ft is None else SequenceRunner(ft_steps, self.ft.device.waiting_for)
         notes: list[str] = []
-        while not all(r.done for r in runners):
+        while not all(r.done for r in runners) or (ft_runner is not None and not ft_runner.done):
             now = self._clock_s()
+            if ft_runner is not None:
+                frames = ft_runner.due(now)
+                if frames:
+                    self._send_on(self.ft.bus, frames)
             self._send_lanes([r.due(now) for r in runners])
             self._serve_embedded()
             self._receive(time.monotonic_ns() + 1_000_000)
@@ -428,7 +465,18 @@ class DriveLoop(ControlLoop):
             now = self._clock_s()
             for r in runners:
                 r.poll(now)
-        for lane, r in zip(self.lanes, runners):
+            if ft_runner is not None:
+                ft_runner.poll(now)
+        sensors = [] if ft_runner is None else [(self.ft, ft_runner)]
+        for lane, r in [*zip(self.lanes, runners), *sensors]:
+            if lane is self.ft:
+                notes += [f"F/T sensor on {lane.channel}: {n}" for n in r.notes]
+                if r.failed is not None:
+                    text = f"{what}, the F/T sensor ({lane.device.name}) on {lane.channel}: {r.failed}"
+                    if required:
+                        raise StartupError(text)
+                    notes.append(text)
+                continue
             notes += [f"{lane.protocol.name} on {lane.channel}: {n}" for n in r.notes]
             if r.failed is not None:
                 text = f"{what}, {lane.protocol.name} on {lane.channel}: {r.failed}"
@@ -440,7 +488,8 @@ class DriveLoop(ControlLoop):
     def startup(self, timeout_s: float = 1.0) -> None:
         """Each lane's bring-up to torque off, the arm read, then the enable sent (module doc)."""
         self.prepare()
-        notes = self._play([split_at_enable(lane.protocol.bringup())[0] for lane in self.lanes], "bring-up")
+        notes = self._play([split_at_enable(lane.protocol.bringup())[0] for lane in self.lanes], "bring-up",
+                           ft_steps=() if self.ft is None else self.ft.device.bringup())
         for lane in self.lanes:
             adopt = getattr(lane.protocol, "adopt_registers", None)
             if adopt is not None:
@@ -455,6 +504,9 @@ class DriveLoop(ControlLoop):
         if not all(r.joint_fresh):
             bad = [f"joint {self._names[j]}: {st.value}" for j, st in enumerate(r.joint_status) if st is not _OK]
             raise StartupError(f"no valid joint state after the bring-up ({'; '.join(bad)})")
+        if not r.ft_fresh:
+            raise StartupError(f"no F/T sample from the {self.ft.device.name} sensor on {self.ft.channel} after "
+                               "its bring-up (it streams once started: is it on that bus, at these IDs?)")
         self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
         self.smoother = self.operator.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q),
                                                           self.gain_check)
@@ -478,7 +530,8 @@ class DriveLoop(ControlLoop):
         """Torque off and every drive disabled (each lane's shut-down, its steps' own time limits);
         the refusals not yet counted by an event, and the run's input counts, recorded."""
         self.operator.finish()
-        self._play([lane.protocol.shutdown() for lane in self.lanes], "shut-down", required=False)
+        self._play([lane.protocol.shutdown() for lane in self.lanes], "shut-down", required=False,
+                   ft_steps=() if self.ft is None else self.ft.device.shutdown())
 
 
 def _takes_views(protocol) -> bool:

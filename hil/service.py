@@ -115,7 +115,7 @@ class Service:
                 from hil.drive_loop import DriveLoop
 
                 self.loop = DriveLoop(cfg, self.controller, self.lanes, self.buses, self.recorder, self.zenoh,
-                                      self.embedded)
+                                      self.embedded, self.ft)
             else:
                 self.loop = ControlLoop(cfg, self.controller, self.protocol, self.bus, self.recorder,
                                         self.zenoh, self.embedded)
@@ -137,13 +137,16 @@ class Service:
     def _open_drive_lanes(self, cfg: Config) -> None:
         """An arm on [[joint]] drives: a protocol lane per bus and protocol, a bus per channel
         (and, embedded, the device twins on each channel's far end)."""
-        from drivers.drive_set import channels_of, lanes_for
+        from drivers.drive_set import channels_of, ft_lane_for, lanes_for
 
         self.lanes = lanes_for(cfg.joints)
-        self.channels = channels_of(self.lanes)
+        self.ft = ft_lane_for(cfg.ft, cfg.robot.gravity_m_s2, self.lanes)
+        self.channels = channels_of(self.lanes, self.ft)
         self.buses = []
         for channel in self.channels:
             ids = frozenset().union(*(lane.protocol.rx_ids() for lane in self.lanes if lane.channel == channel))
+            if self.ft is not None and self.ft.channel == channel:
+                ids = ids | self.ft.device.rx_ids()
             # (kernel filters on a real bus, which may carry other traffic; in-process, every frame
             # is looked at: one of an ID no lane reads is counted as foreign)
             keep = tuple(sorted(ids)) if cfg.bus.interface == "socketcan" else ()
@@ -160,7 +163,8 @@ class Service:
                 far[channel] = open_bus(BusSpec(cfg.bus.interface, channel, False, cfg.bus.bitrate))
                 self._closers.append(far[channel].shutdown)
             self.embedded = DriveTwins(build_model(cfg), cfg.joints, cfg.robot.q_init_rad, sim_spec(cfg),
-                                       1.0 / cfg.loop.rate_hz, far, cfg.limits.torque_nm)
+                                       1.0 / cfg.loop.rate_hz, far, cfg.limits.torque_nm, ft=cfg.ft,
+                                       gravity=cfg.robot.gravity_m_s2)
 
     def __enter__(self) -> Service:
         return self

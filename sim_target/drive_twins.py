@@ -39,7 +39,11 @@ class DriveTwins:
     joint [N m] (ODrive's current limit; MIT motors saturate at their T_MAX)."""
 
     def __init__(self, model: RobotModel, joints: Sequence[JointSpec], q0, spec: SimSpec, period_s: float,
-                 buses: dict[str, can.BusABC], torque_limits_nm: Sequence[float], clock: str = "lockstep"):
+                 buses: dict[str, can.BusABC], torque_limits_nm: Sequence[float], clock: str = "lockstep",
+                 ft=None, gravity=(0.0, 0.0, -9.81)):
+        """ft: the arm's ``[ft]`` (hil.config.FtConfig) with a sensor: its twin
+        (sim_target.rft_sensor.RftTwin) on its channel, reading the plant's contact force at the
+        flange in its own axes (and the tool's weight), as mounted."""
         from sim_target.mit_drive import MitMotors
         from sim_target.odrive_drive import OdriveAxes
 
@@ -65,6 +69,10 @@ class DriveTwins:
             else:
                 raise ValueError(f"no simulated {kind} drive")
             self.twins.append((channel, twin))
+        self.ft_twin = None
+        if ft is not None and str(ft.device) != "none":
+            self.ft_twin = self._ft_twin(ft, gravity)
+            self.twins.append((ft.channel, self.ft_twin))
         self.buses = dict(buses)
         missing = sorted({c for c, _ in self.twins} - set(self.buses))
         if missing:
@@ -74,6 +82,24 @@ class DriveTwins:
         for channel, twin in self.twins:
             self._by_channel.setdefault(channel, []).append(twin)
         self.frames_in = self.frames_out = 0
+
+    def _ft_twin(self, ft, gravity):
+        """The sensor's twin: the wall's (and the pulses') force on the end-point, which is the
+        flange, in the sensor's axes, with the moment it has about the sensor's origin, plus the
+        tool's weight as the sensor feels it (drivers.ft_device.tool_gravity)."""
+        from drivers.ft_device import mounting, tool_gravity, tool_load
+        from sim_target.rft_sensor import RftTwin
+
+        mount, tool = mounting(ft.mount_rotation, ft.mount_offset_m), tool_load(ft.tool_mass_kg, ft.tool_com_m)
+        plant, arm_model = self.plant, self.plant.arm
+
+        def load(_t: float) -> np.ndarray:
+            r_bf = arm_model.tip_rotation(plant.q)
+            r_bs = r_bf @ mount.rotation
+            f = np.asarray(plant.last_contact_force, dtype=float)
+            moment = np.cross(-(r_bf @ mount.offset_m), f)  # about the sensor's origin
+            return np.concatenate((r_bs.T @ f, r_bs.T @ moment)) + tool_gravity(r_bf, mount, tool, gravity)
+        return RftTwin(load, clock=self._clock, rx_id=ft.rx_id, tx_id1=ft.tx_id1, tx_id2=ft.tx_id2)
 
     def _lockstep_t(self) -> float:
         return self._periods * self.period_s

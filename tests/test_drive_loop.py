@@ -56,6 +56,13 @@ def run(cfg, path, cycles=1200, at=None):
     return summary, service
 
 
+def drive_twin(service):
+    """The twin of the last bus's drives (not the F/T sensor's)."""
+    from sim_target.rft_sensor import RftTwin
+
+    return [t for _c, t in service.embedded.twins if not isinstance(t, RftTwin)][-1]
+
+
 def events(path):
     return [m["message"] for _t, m in iter_messages(path, TOPIC_LOG)]
 
@@ -106,6 +113,8 @@ def test_the_sender_puts_only_the_lanes_frames_on_each_bus(ran):
     loop = service.loop
     for b, sender in enumerate(loop._senders):
         ids = frozenset().union(*(lane.protocol.tx_ids() for lane in loop.lanes if lane.bus == b))
+        if loop.ft is not None and loop.ft.bus == b:
+            ids |= loop.ft.device.tx_ids()
         assert sender.allowed_ids == ids and sender.refused == 0 and sender.sent > 0
 
 
@@ -141,7 +150,7 @@ def test_every_frame_is_recorded_with_its_bus_and_decodes_to_the_recorded_values
                 t_dev = mit.unpack_command(j.ranges, data)[4]
                 assert mit.unpack_command(j.ranges, data)[:4] == mit.unpack_command(
                     j.ranges, mit.pack_command(j.ranges, 0, 0, 0, 0, 0))[:4]  # p = v = kp = kd = 0: pure torque
-                step = 2 * j.ranges.t_max / 4095
+                step = 2 * j.ranges.t_max / 4095 + 1e-5  # (the step, and float32 rounding near t_max)
                 assert abs(j.torque_to_joint(t_dev) - r["tau_limited"][k]) <= step, (k, t_dev, r["tau_limited"][k])
             else:
                 t_dev = struct.unpack("<f", data)[0]
@@ -170,7 +179,7 @@ def test_a_silent_joint_is_stale_and_the_arm_is_stopped(name, tmp_path):
     path = tmp_path / "run.mcap"
 
     def silence(service):
-        service.embedded.twins[-1][1].silent.add(0)
+        drive_twin(service).silent.add(0)
 
     summary, service = run(cfg, path, 300, at={100: silence})
     cycles = list(iter_cycles(path))
@@ -192,7 +201,7 @@ def test_a_silent_joint_is_stale_and_the_arm_is_stopped(name, tmp_path):
 def test_a_drives_fault_is_a_drive_fault_with_the_joint_and_vendor_code_named(name, inject, tmp_path):
     cfg = drive_cfg(name)
     path = tmp_path / "run.mcap"
-    run(cfg, path, 300, at={100: lambda service: inject(service.embedded.twins[-1][1])})
+    run(cfg, path, 300, at={100: lambda service: inject(drive_twin(service))})
     cycles = list(iter_cycles(path))
     faulted = [r for r in cycles if r["fault_flags"] & Fault.DRIVE_FAULT]
     assert faulted and faulted[0]["cycle"] >= 100
@@ -286,3 +295,59 @@ def test_joint_tables_are_checked_against_the_arm_and_the_law():
     hil = two.replace('protocol = "mit"\nvariant = "ak"\nmodel = "AK80-9"', 'protocol = "hil-arm"')
     with pytest.raises(ConfigError, match="hil-arm"):
         parse_config(_two_link(hil))
+
+
+def _with_pulse(name: str, fx: float, fy: float):
+    """The 2-link twin in free space (no wall) with a known push on the end-point from 0.3 s to 0.6 s."""
+    cfg = drive_cfg(name)
+    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, wall_x_m=None, pulses=((0.3, 0.3, fx, fy, 0.0),)))
+
+
+@pytest.mark.parametrize("name", ["mit", "odrive"])
+def test_the_ft_sensor_measures_the_push_on_the_end_point_as_f_int(name, tmp_path):
+    """The RFT twin reads the plant's force at the flange in its own axes; the loop turns it back
+    into F_int in the base frame: the known push, to the sensor's 0.02 N step."""
+    cfg = _with_pulse(name, 6.0, -4.0)
+    path = tmp_path / "run.mcap"
+    run(cfg, path, 800)
+    cycles = list(iter_cycles(path))
+    period = 1.0 / cfg.loop.rate_hz
+    during = [r for r in cycles if 0.32 <= (r["cycle"] + 1) * period <= 0.58]
+    before = [r for r in cycles if 0.05 <= (r["cycle"] + 1) * period <= 0.28]
+    assert len(during) > 200 and len(before) > 200
+    for r in during:
+        np.testing.assert_allclose(r["f_int"][:3], [6.0, -4.0, 0.0], atol=0.03)
+    for r in before:
+        np.testing.assert_allclose(r["f_int"][:3], [0.0, 0.0, 0.0], atol=0.03)
+    assert all(r["health"] & 2 for r in cycles)  # F/T fresh every cycle
+
+
+def test_a_silent_ft_sensor_is_stale_ft_and_an_overload_is_ft_overload(tmp_path):
+    from sim_target.rft_sensor import RftTwin
+
+    def sensor(service):
+        return next(t for _c, t in service.embedded.twins if isinstance(t, RftTwin))
+
+    cfg = drive_cfg("mit")
+    path = tmp_path / "silent.mcap"
+    run(cfg, path, 200, at={100: lambda service: setattr(sensor(service), "silent", True)})
+    cycles = list(iter_cycles(path))
+    stale = [r for r in cycles if r["fault_flags"] & Fault.STALE_FT]
+    assert stale and 100 < stale[0]["cycle"] <= 100 + cfg.safety.stale_cycles + 3
+    assert all(r["stop_category"] == int(dict(cfg.safety.reactions)["stale_ft"]) for r in cycles[stale[0]["cycle"]:])
+
+    cfg = _with_pulse("mit", 6.0, 0.0)
+    path = tmp_path / "overload.mcap"
+    run(cfg, path, 700, at={100: lambda service: setattr(sensor(service), "_rated", np.full(6, 5.0))})
+    cycles = list(iter_cycles(path))
+    over = [r for r in cycles if r["fault_flags"] & Fault.FT_OVERLOAD]
+    assert over and over[0]["cycle"] * (1.0 / cfg.loop.rate_hz) >= 0.29
+    assert any("ft_overload" in e for e in events(path))
+
+
+def test_the_inertia_law_is_allowed_with_an_ft_sensor_and_refused_without():
+    text = shipped_config(CONFIGS["mit"]).source.replace('law = "stiffness"', 'law = "inertia"', 1)
+    assert parse_config(text).controller.law.label == "inertia"
+    bare = text[:text.index("\n[ft]")]
+    with pytest.raises(ConfigError, match="needs a force/torque sensor"):
+        parse_config(bare)

@@ -221,3 +221,19 @@ def test_torque_steps_give_the_firmware_conversion_at_every_step_and_between(t_m
     xs = steps + below + rng.uniform(-t_max, t_max, 5000).tolist() + [-t_max, t_max, 0.0]
     for x in xs:
         assert bisect_right(steps, mit.f32(x)) == mit.clamped_uint(x, -t_max, t_max, 12), x
+
+
+def test_a_motor_at_rest_reports_zero_velocity_not_minus_half_a_step():
+    """The firmware truncates: zero velocity is sent as the raw value whose uint_to_float is
+    -12 mrad/s (at ±50 rad/s, 12 bits). Replies are decoded at the middle of the step, so a
+    motor at rest reads 0 (to float32 rounding) and a value's error is at most half a step."""
+    r = MitRanges(12.5, 50.0, 18.0)
+    data = mit.pack_reply("ak", r, 1, 0.0, 0.0, 0.0)
+    raw_v = (data[3] << 4) | (data[4] >> 4)
+    assert mit.uint_to_float(raw_v, -50.0, 50.0, 12) == pytest.approx(-50.0 / 4095, rel=1e-4)
+    rep = mit.unpack_reply("ak", r, data)
+    assert abs(rep.v) < 1e-5 and abs(rep.p) < 1e-5 and abs(rep.t) < 1e-5
+    rng = np.random.default_rng(7)
+    for v in rng.uniform(-49.9, 49.9, 2000):
+        got = mit.unpack_reply("ak", r, mit.pack_reply("ak", r, 1, 0.0, float(v), 0.0)).v
+        assert abs(got - v) <= 0.5 * 100.0 / 4095 + 1e-5
