@@ -284,7 +284,8 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         zenoh=dataclasses.replace(base.zenoh, listen=(endpoint,), connect=()),
         bus=dataclasses.replace(base.bus, channel=f"hil-demo-{port}"),
         joints=tuple(dataclasses.replace(j, channel=f"{j.channel}-{port}") for j in base.joints),
-        ft=base.ft if str(base.ft.device) == "none" else dataclasses.replace(base.ft, channel=f"{base.ft.channel}-{port}"),
+        ft=base.ft if str(base.ft.device) == "none" else dataclasses.replace(base.ft,
+                                                                             channel=f"{base.ft.channel}-{port}"),
     )
     out = prepare_out(out_dir)
     mcap_path = out / "run.mcap"
@@ -321,7 +322,8 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
             identification = identify(mcap_path, force_source="perturbation", arm_model=recorded_model)
         except LogError as exc:  # the run is recorded; say why there is no estimate
             identification_error = str(exc)
-        result = {"phases": [], "max_contact_force_n": 0.0, "series": _series(mcap_path, None if has_ft(cfg) else cfg)}
+        result = {"phases": [], "max_contact_force_n": 0.0,
+                  "series": _series(mcap_path, None if has_ft(cfg) else cfg)}
     else:
         result = analyse(mcap_path, cfg, duration_s)
     series = result.pop("series")
