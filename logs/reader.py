@@ -44,6 +44,19 @@ class _Limited(io.RawIOBase):
     def readable(self) -> bool:
         return True
 
+    def read(self, size: int = -1) -> bytes:
+        """At most ``size`` bytes, never more than are left. (RawIOBase.read would first make a
+        buffer of ``size`` bytes: a damaged record length of 2^31 asked the reader for 2 GB, a
+        MemoryError where memory was short, the fuzz test found, instead of a LogError.)"""
+        n = self.remaining if size is None or size < 0 else min(size, self.remaining)
+        if n <= 0:
+            return b""
+        data = self.f.read(n)
+        self.remaining -= len(data)
+        if self.on_read is not None:
+            self.on_read(len(data))
+        return data
+
     def readinto(self, b) -> int:
         n = min(len(b), self.remaining)
         if n <= 0:

@@ -219,3 +219,22 @@ def test_a_damaged_log_gives_results_or_a_log_error_in_every_reader(recorded, tm
             run()
         except HilError as exc:
             assert str(exc), name
+
+
+def test_a_huge_record_length_is_not_read_into_memory(tmp_path):
+    """A record length damaged to 2^31 - 1 makes the mcap library ask the reader's stream for
+    that many bytes: the stream hands over what the file has, without first making a buffer of
+    that size (which was a MemoryError where memory was short, not a LogError)."""
+    import tracemalloc
+
+    from logs.reader import _Limited
+
+    src = tmp_path / "f.bin"
+    src.write_bytes(b"x" * 1000)
+    with src.open("rb") as f:
+        lim = _Limited(f, 1000)
+        tracemalloc.start()
+        data = lim.read((1 << 31) - 1)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    assert data == b"x" * 1000 and peak < 1 << 20, peak
