@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+from drivers.bus_load import DEFAULT_LIMIT_PERCENT, BusLoad, slots_load
 from drivers.drive_protocol import DriveProtocol
 from drivers.joints import JointSpec, by_bus
 from hil.errors import ConfigError
@@ -106,3 +107,27 @@ def ft_lane_for(ft_cfg, gravity, lanes: Sequence[DriveLane]) -> FtLane | None:
                               f"are {lane.protocol.name} joints' too; give it other ids or another bus")
     return FtLane(ft_cfg.channel, bus, device, mounting(ft_cfg.mount_rotation, ft_cfg.mount_offset_m),
                   tool_load(ft_cfg.tool_mass_kg, ft_cfg.tool_com_m), tuple(gravity))
+
+
+def loads_for_joints(cfg, limit_percent: float | None = None) -> list[tuple[str, BusLoad]]:
+    """(channel, its :class:`BusLoad`) for every bus of a config's ``[[joint]]`` drives: the
+    frames of every protocol lane on that bus (drivers.drive_set), at the loop's rate and
+    ``[bus] bitrate``. Each bus has its own budget; the service checks each at start."""
+    rate, limit = cfg.loop.rate_hz, DEFAULT_LIMIT_PERCENT if limit_percent is None else limit_percent
+    by_channel: dict[str, list] = {}
+    for lane in lanes_for(cfg.joints):
+        by_channel.setdefault(lane.channel, []).append(lane)
+    lanes_all = [lane for group in by_channel.values() for lane in group]
+    ft = ft_lane_for(getattr(cfg, "ft", None), cfg.robot.gravity_m_s2, lanes_all)
+    if ft is not None:
+        by_channel.setdefault(ft.channel, [])
+    out = []
+    for channel, lanes in by_channel.items():
+        slots = tuple(s for lane in lanes for s in lane.protocol.cycle_slots(rate))
+        names = [lane.protocol.name for lane in lanes]
+        if ft is not None and ft.channel == channel:
+            slots += tuple(ft.device.cycle_slots(rate))
+            names.append(ft.device.name)
+        out.append((channel, slots_load(slots, sum(len(lane.joints) for lane in lanes), rate, cfg.bus.bitrate,
+                                        "+".join(dict.fromkeys(names)), limit_percent=limit)))
+    return out

@@ -36,7 +36,8 @@ def sim_spec(cfg: Config) -> SimSpec:
 def check_bus_budget(cfg: Config) -> None:
     """Refuse a real bus above 70 % worst-case load (the in-process buses have no wire)."""
     if cfg.bus.interface == "socketcan":
-        from drivers.bus_load import check_bus_load, load_for_config, loads_for_joints
+        from drivers.bus_load import check_bus_load, load_for_config
+        from drivers.drive_set import loads_for_joints
 
         if not cfg.joints:
             check_bus_load(load_for_config(cfg))

@@ -121,7 +121,7 @@ def run_bus_load(args: argparse.Namespace) -> int:
 
 def _report_joint_buses(cfg, args: argparse.Namespace) -> int:
     """A config of [[joint]] drives: every bus's own budget (each must fit)."""
-    from drivers.bus_load import loads_for_joints
+    from drivers.drive_set import loads_for_joints
 
     if args.data_bitrate is not None:
         return _fail("--data-bitrate: [[joint]] drives speak classic CAN")
