@@ -70,6 +70,8 @@ from drivers.mit_frames import _INF, _OK, _f32, _same
 from drivers.motor_models import MitRanges
 from hil.errors import ConfigError, EncodeRangeError, ProtocolError
 
+_new_tuple = tuple.__new__
+
 __all__ = ["f32", "float_to_uint", "uint_to_float", "decode_table", "reply_table", "clamped_uint",
            "torque_steps", "pack_fields", "unpack_fields", "pack_command", "unpack_command", "MitReply",
            "pack_reply", "unpack_reply", "register_read", "register_reply", "parse_register_reply",
@@ -132,6 +134,7 @@ class MitProtocol:
         self._reading_registers = False
         self._rejected = self._foreign = 0
         self._all_true, self._all_false, self._all_missing = [True] * n, [False] * n, [FrameVerdict.MISSING] * n
+        self._good = ((True,) * n, (FrameVerdict.OK,) * n, 0)
         self._last_error = [-1] * n  # the error code of each joint's last reply (-1: none yet)
         self._steady: list = [None] * n  # the state _state_from left (None: call it again)
         self._dec = [self._tables(r) for r in self._ranges]
@@ -486,11 +489,16 @@ class MitProtocol:
         this protocol's own, rewritten by the next replies (for a caller that copies them out
         at once, as the loop does)."""
         c = _same if views else np.copy
-        out = DriveReplies(c(self.q), c(self.dq), c(self.tau), c(self.t_motor),
-                           c(self.t_driver), tuple(self.state), tuple(self.fault),
-                           tuple(self.vendor_fault), tuple(self._fresh), tuple(self._status),
-                           tuple([now_s - t for t in self.last_rx_s]), self._rejected,
-                           self._fresh.count(False), self._foreign)
+        fresh = self._fresh
+        if False in fresh:
+            fresh_t, status_t, missing = tuple(fresh), tuple(self._status), fresh.count(False)
+        else:  # (every joint answered: the tuples of a good cycle, made once)
+            fresh_t, status_t, missing = self._good
+        # (tuple.__new__: a NamedTuple's own __new__ is a Python function, ~1 us a call)
+        out = _new_tuple(DriveReplies, (c(self.q), c(self.dq), c(self.tau), c(self.t_motor), c(self.t_driver),
+                                        tuple(self.state), tuple(self.fault), tuple(self.vendor_fault), fresh_t,
+                                        status_t, tuple([now_s - t for t in self.last_rx_s]), self._rejected,
+                                        missing, self._foreign))
         # the round is judged: a reply still to come is late (UNSOLICITED), a second finish
         # without a command in between has nothing fresh
         self._awaiting[:] = self._all_false
