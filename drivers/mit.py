@@ -25,60 +25,15 @@ from drivers.drive_protocol import (
     Until,
 )
 from drivers.joints import JointSpec
-from drivers.mit_frames import (  # the frames, re-exported (module doc)
-    AK_ERRORS,
-    clamped_uint,
-    CLEAR_ERROR,
-    CTRL_MODE_MIT,
-    DAMIAO_DISABLED,
-    DAMIAO_ENABLED,
-    DAMIAO_ERRORS,
-    DAMIAO_REGISTER_ID,
-    decode_table,
-    DISABLE,
-    ENABLE,
-    f32,
-    float_to_uint,
-    MitReply,
-    pack_command,
-    pack_fields,
-    pack_reply,
-    parse_register_reply,
-    REG_READ,
-    REG_REFRESH,
-    REG_SAVE,
-    REG_WRITE,
-    register_read,
-    register_reply,
-    REPLY_LENGTHS,
-    reply_table,
-    RID_CTRL_MODE,
-    RID_PMAX,
-    RID_TIMEOUT,
-    RID_TMAX,
-    RID_VMAX,
-    SET_ZERO,
-    SPECIAL_FRAMES,
-    SPECIAL_PREFIX,
-    torque_steps,
-    uint_to_float,
-    unpack_command,
-    unpack_fields,
-    unpack_reply,
-)
+from drivers import mit_frames as _frames
+from drivers.mit_frames import *  # the frames, re-exported (module doc; ruff: F403, F405 off here)
 from drivers.mit_frames import _INF, _OK, _f32, _same
 from drivers.motor_models import MitRanges
 from hil.errors import ConfigError, EncodeRangeError, ProtocolError
 
 _new_tuple = tuple.__new__
 
-__all__ = ["f32", "float_to_uint", "uint_to_float", "decode_table", "reply_table", "clamped_uint",
-           "torque_steps", "pack_fields", "unpack_fields", "pack_command", "unpack_command", "MitReply",
-           "pack_reply", "unpack_reply", "register_read", "register_reply", "parse_register_reply",
-           "SPECIAL_PREFIX", "ENABLE", "DISABLE", "SET_ZERO", "CLEAR_ERROR", "SPECIAL_FRAMES",
-           "DAMIAO_REGISTER_ID", "REG_READ", "REG_WRITE", "REG_SAVE", "REG_REFRESH", "RID_TIMEOUT",
-           "RID_CTRL_MODE", "RID_PMAX", "RID_VMAX", "RID_TMAX", "CTRL_MODE_MIT", "AK_ERRORS",
-           "DAMIAO_DISABLED", "DAMIAO_ENABLED", "DAMIAO_ERRORS", "REPLY_LENGTHS", "MitProtocol", "mit_slots"]
+__all__ = [*_frames.__all__, "MitProtocol", "mit_slots"]
 
 
 # --- the protocol -------------------------------------------------------------------------------

@@ -467,19 +467,13 @@ class DriveLoop(ControlLoop):
                 r.poll(now)
             if ft_runner is not None:
                 ft_runner.poll(now)
-        sensors = [] if ft_runner is None else [(self.ft, ft_runner)]
-        for lane, r in [*zip(self.lanes, runners), *sensors]:
-            if lane is self.ft:
-                notes += [f"F/T sensor on {lane.channel}: {n}" for n in r.notes]
-                if r.failed is not None:
-                    text = f"{what}, the F/T sensor ({lane.device.name}) on {lane.channel}: {r.failed}"
-                    if required:
-                        raise StartupError(text)
-                    notes.append(text)
-                continue
-            notes += [f"{lane.protocol.name} on {lane.channel}: {n}" for n in r.notes]
+        played = [(f"{lane.protocol.name} on {lane.channel}", r) for lane, r in zip(self.lanes, runners)]
+        if ft_runner is not None:
+            played.append((f"the F/T sensor ({self.ft.device.name}) on {self.ft.channel}", ft_runner))
+        for who, r in played:
+            notes += [f"{who}: {n}" for n in r.notes]
             if r.failed is not None:
-                text = f"{what}, {lane.protocol.name} on {lane.channel}: {r.failed}"
+                text = f"{what}, {who}: {r.failed}"
                 if required:
                     raise StartupError(text)
                 notes.append(text)
