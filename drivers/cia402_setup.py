@@ -22,6 +22,7 @@ canopen's SDO client blocks for each transfer (tens of ms on a real bus): this i
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import NamedTuple, Sequence
 
 import canopen
@@ -30,6 +31,9 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from drivers import cia402 as c4
 from drivers.joints import JointSpec
 from hil.errors import StartupError
+
+# The generic CST drive's EDS shipped with the project (its default mapping is the PDO plan)
+DEFAULT_EDS = Path(c4.__file__).parent / "eds" / "cia402_cst_minimal.eds"
 
 # (name, communication index, mapping index, COB-ID base, entries)
 _PLAN = (("RPDO1", 0x1400, 0x1600, c4.RPDO1_BASE, c4.RPDO1_MAP),

@@ -16,6 +16,9 @@ from drivers.joints import JointSpec, by_bus
 from hil.errors import ConfigError
 
 
+LANE_PROTOCOLS = ("mit", "odrive", "cia402")  # what the loop drives (moteus: its codec and twin, not yet)
+
+
 @dataclass(frozen=True)
 class DriveLane:
     """``protocol`` drives the arm's joints ``joints`` (0-based, in the protocol's order) on the
@@ -38,8 +41,12 @@ def make_protocol(specs: Sequence[JointSpec]) -> DriveProtocol:
         from drivers.odrive import OdriveProtocol
 
         return OdriveProtocol(specs)
+    if kind == "cia402":
+        from drivers.cia402 import Cia402Protocol
+
+        return Cia402Protocol(specs)
     raise ConfigError(f"joint {specs[0].name}: protocol {kind!r} has no drive-protocol lane here "
-                      "(hil-arm is configured by [robot] and [bus]); allowed are 'mit' and 'odrive'")
+                      f"(hil-arm is configured by [robot] and [bus]); allowed are {list(LANE_PROTOCOLS)}")
 
 
 def lanes_for(joints: Sequence[JointSpec]) -> tuple[DriveLane, ...]:

@@ -582,12 +582,18 @@ def _joints(tables, robot: RobotConfig, bus: BusConfig, controller: ControllerCo
     if len(joints) != robot.n_joints:
         raise ConfigError(f"[[joint]]: {len(joints)} tables for an arm of {robot.n_joints} joints; give one "
                           "table a joint, in the joints' order")
+    from drivers.drive_set import LANE_PROTOCOLS
+
     hil = [j.name for j in joints if j.protocol == "hil-arm"]
     if hil:
         raise ConfigError(f"[[joint]] {', '.join(hil)}: protocol 'hil-arm' is configured by [robot] and [bus] "
-                          "(no [[joint]] tables); [[joint]] tables are for protocols 'mit' and 'odrive'")
+                          f"(no [[joint]] tables); [[joint]] tables are for protocols {list(LANE_PROTOCOLS)}")
+    later = [f"{j.name} ({j.protocol})" for j in joints if j.protocol not in LANE_PROTOCOLS]
+    if later:
+        raise ConfigError(f"[[joint]] {', '.join(later)}: the loop does not drive this protocol yet (its codec and "
+                          f"simulated twin exist, docs/drives/); the loop drives {list(LANE_PROTOCOLS)}")
     if bus.fd:
-        raise ConfigError("[bus] fd = true: MIT-mode and ODrive drives speak classic CAN; set fd = false")
+        raise ConfigError(f"[bus] fd = true: the {list(LANE_PROTOCOLS)} drives speak classic CAN; set fd = false")
     if controller.law == Law.INERTIA and ft.device is FtDeviceKind.NONE:
         raise ConfigError("[controller] law = \"inertia\" needs a force/torque sensor, and this arm has none "
                           "([ft] device = \"none\"): configure one in [ft], or use law = \"stiffness\"")

@@ -479,9 +479,40 @@ class DriveLoop(ControlLoop):
                 notes.append(text)
         return notes
 
+    def _configure_over_sdo(self) -> None:
+        """CiA 402 lanes: each drive's PDO mapping, mode (CST), SYNC period and heartbeats written
+        and read back over SDO (drivers.cia402_setup) before the bring-up. canopen's SDO client
+        runs over the lane's bus for this only, with its own reader thread, stopped before the
+        loop reads the bus; with the embedded twins, over their in-process network."""
+        from drivers.cia402_setup import DEFAULT_EDS, configure_all
+
+        for lane in self.lanes:
+            if lane.protocol.name != "cia402":
+                continue
+            joints = lane.protocol.joints
+            if self.twins is not None:
+                from sim_target.cia402_drive import host_network
+
+                configure_all(host_network(self.twins.twin_of(lane.channel, "cia402")), joints, str(DEFAULT_EDS),
+                              self.cfg.loop.rate_hz, lane.protocol.heartbeat_period_s)
+                continue
+            import can
+            import canopen
+
+            bus = self.buses[lane.bus]
+            network = canopen.Network(bus)
+            network.notifier = can.Notifier(bus, network.listeners, 0.1)
+            try:
+                configure_all(network, joints, str(DEFAULT_EDS), self.cfg.loop.rate_hz,
+                              lane.protocol.heartbeat_period_s)
+            finally:
+                network.notifier.stop()
+            self._drains[lane.bus]()  # (the SDO answers the thread did not take)
+
     def startup(self, timeout_s: float = 1.0) -> None:
         """Each lane's bring-up to torque off, the arm read, then the enable sent (module doc)."""
         self.prepare()
+        self._configure_over_sdo()
         notes = self._play([split_at_enable(lane.protocol.bringup())[0] for lane in self.lanes], "bring-up",
                            ft_steps=() if self.ft is None else self.ft.device.bringup())
         for lane in self.lanes:

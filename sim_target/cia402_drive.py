@@ -43,7 +43,7 @@ from drivers import cia402 as c4
 from drivers.joints import JointSpec
 from sim_target.twin_arm import TwinArm
 
-DEFAULT_EDS = Path(c4.__file__).parent / "eds" / "cia402_cst_minimal.eds"
+from drivers.cia402_setup import DEFAULT_EDS  # noqa: E402 - (one definition, in drivers)
 ABORT_NOT_MAPPABLE, ABORT_PDO_TOO_LONG = 0x06040041, 0x06040042
 # the error register (0x1001) bit of an EMCY code's class (CiA 301 7.5.2.2)
 _REGISTER_BITS = ((0xF000, 0x2000, 0x02), (0xF000, 0x3000, 0x04), (0xF000, 0x4000, 0x08), (0xFF00, 0x8100, 0x10))

@@ -33,6 +33,9 @@ from sim_target.target import SimSpec
 from sim_target.twin_arm import TwinArm
 
 
+_KIND_OF = {"MitMotors": "mit", "OdriveAxes": "odrive", "Cia402Drives": "cia402", "RftTwin": "rft"}
+
+
 class DriveTwins:
     """The arm's device twins (module doc). ``buses``: the device end of each channel, by
     channel name. ``torque_limits_nm``: each joint's torque the drive applies at most, at the
@@ -62,6 +65,10 @@ class DriveTwins:
             ks = [index[id(j)] for j in specs]
             if kind == "mit":
                 twin = MitMotors(specs, self.arm, ks, clock=self._clock)
+            elif kind == "cia402":
+                from sim_target.cia402_drive import Cia402Drives
+
+                twin = Cia402Drives(specs, self.arm, ks, clock=self._clock)
             elif kind == "odrive":
                 g = [j.gear_ratio if j.reports == "motor" else 1.0 for j in specs]
                 limit = max(torque_limits_nm[k] / gk for k, gk in zip(ks, g))
@@ -137,11 +144,9 @@ class DriveTwins:
         return sent
 
     def twin_of(self, channel: str, kind: str):
-        """The twin of the ``kind`` ("mit" or "odrive") joints on ``channel`` (fault injection)."""
-        from sim_target.mit_drive import MitMotors
-
+        """The twin of the ``kind`` ("mit", "odrive", "cia402", "rft") device(s) on ``channel``."""
         for c, twin in self.twins:
-            if c == channel and isinstance(twin, MitMotors) == (kind == "mit"):
+            if c == channel and _KIND_OF.get(type(twin).__name__) == kind:
                 return twin
         raise KeyError(f"no {kind} twin on {channel}")
 
