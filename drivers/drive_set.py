@@ -16,7 +16,7 @@ from drivers.joints import JointSpec, by_bus
 from hil.errors import ConfigError
 
 
-LANE_PROTOCOLS = ("mit", "odrive", "cia402")  # what the loop drives (moteus: its codec and twin, not yet)
+LANE_PROTOCOLS = ("mit", "odrive", "cia402", "moteus")  # what the loop drives
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,10 @@ def make_protocol(specs: Sequence[JointSpec]) -> DriveProtocol:
         from drivers.cia402 import Cia402Protocol
 
         return Cia402Protocol(specs)
+    if kind == "moteus":
+        from drivers.moteus_fd import MoteusProtocol
+
+        return MoteusProtocol(specs)
     raise ConfigError(f"joint {specs[0].name}: protocol {kind!r} has no drive-protocol lane here "
                       f"(hil-arm is configured by [robot] and [bus]); allowed are {list(LANE_PROTOCOLS)}")
 
@@ -136,5 +140,7 @@ def loads_for_joints(cfg, limit_percent: float | None = None) -> list[tuple[str,
             slots += tuple(ft.device.cycle_slots(rate))
             names.append(ft.device.name)
         out.append((channel, slots_load(slots, sum(len(lane.joints) for lane in lanes), rate, cfg.bus.bitrate,
-                                        "+".join(dict.fromkeys(names)), limit_percent=limit)))
+                                        "+".join(dict.fromkeys(names)),
+                                        data_bitrate=cfg.bus.data_bitrate if cfg.bus.fd else None,
+                                        limit_percent=limit)))
     return out

@@ -592,8 +592,14 @@ def _joints(tables, robot: RobotConfig, bus: BusConfig, controller: ControllerCo
     if later:
         raise ConfigError(f"[[joint]] {', '.join(later)}: the loop does not drive this protocol yet (its codec and "
                           f"simulated twin exist, docs/drives/); the loop drives {list(LANE_PROTOCOLS)}")
-    if bus.fd:
-        raise ConfigError(f"[bus] fd = true: the {list(LANE_PROTOCOLS)} drives speak classic CAN; set fd = false")
+    moteus = [j.name for j in joints if j.protocol == "moteus"]
+    if moteus and not bus.fd:
+        raise ConfigError(f"[[joint]] {', '.join(moteus)}: moteus speaks CAN FD (16-byte frames, bit-rate switch); "
+                          "set [bus] fd = true")
+    if bus.fd and len(moteus) != len(joints):
+        classic = [f"{j.name} ({j.protocol})" for j in joints if j.protocol != "moteus"]
+        raise ConfigError(f"[bus] fd = true: {', '.join(classic)} speak classic CAN; CAN FD is for an arm of moteus "
+                          "servos only (set fd = false)")
     if controller.law == Law.INERTIA and ft.device is FtDeviceKind.NONE:
         raise ConfigError("[controller] law = \"inertia\" needs a force/torque sensor, and this arm has none "
                           "([ft] device = \"none\"): configure one in [ft], or use law = \"stiffness\"")

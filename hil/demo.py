@@ -57,9 +57,10 @@ def script(cfg: Config, duration_s: float) -> list[tuple[float, dict, str]]:
 PHASES = (("K = 300 N/m", 0.42, 0.55), ("K = 600 N/m", 0.85, 1.0))
 # The embedded twin of each drive protocol (hil/configs): the same 2-link arm, wall and script.
 PROTOCOL_CONFIGS = {"hil": "embedded-sim.toml", "mit": "mit-2link-embedded.toml",
-                    "odrive": "odrive-2link-embedded.toml", "cia402": "cia402-2link-embedded.toml"}
+                    "odrive": "odrive-2link-embedded.toml", "cia402": "cia402-2link-embedded.toml",
+                    "moteus": "moteus-2link-embedded.toml"}
 PROTOCOL_TITLES = {"hil": "hil-arm drives", "mit": "AK motors in MIT mode", "odrive": "ODrives (CANSimple)",
-                   "cia402": "CiA 402 drives (CST)"}
+                   "cia402": "CiA 402 drives (CST)", "moteus": "moteus servos (CAN FD)"}
 SCENARIOS = ("wall", "perturbation")
 PUSH_N = 8.0  # the perturbation scenario's pulses [N]
 # Allowed --duration per scenario [s] (why: the module docstring).

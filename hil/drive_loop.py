@@ -138,6 +138,7 @@ class DriveLoop(ControlLoop):
             tx[self.ft.bus] = tx[self.ft.bus] | self.ft.device.tx_ids()
         # Only the frames the lanes' protocols send go on each bus (drivers.sender.SafeSender).
         self._senders = [SafeSender(bus, allowed_ids=ids) for bus, ids in zip(self.buses, tx)]
+        self._extended = [any(i > 0x7FF for i in ids) for ids in tx]
         self.sender = _AnyTripped(self._senders)
         self._healths = [BusHealth() for _ in range(nb)]
         self.bus_health = _WorstHealth(self._healths)
@@ -191,8 +192,14 @@ class DriveLoop(ControlLoop):
                     self.ft.device.feed, fid)
 
     def _send_on(self, bus: int, frames) -> int:
-        """Frames on one bus, as one batch, logged with its bus number; the clock after [ns]."""
-        oks = self._senders[bus].send_many(frames_of(frames))
+        """Frames on one bus, as one batch, logged with its bus number; the clock after [ns]. An ID
+        past 11 bits goes as an extended (29-bit) frame (moteus's commands)."""
+        msgs = frames_of(frames)
+        if self._extended[bus]:
+            for m in msgs:
+                if m.arbitration_id > 0x7FF:
+                    m.is_extended_id = True
+        oks = self._senders[bus].send_many(msgs)
         t_ns = time.monotonic_ns()
         if self.recorder is not None and frames:
             self.stage.log_tx(frames, oks, t_ns + self.wall_offset_ns, bus)

@@ -151,7 +151,7 @@ class Service:
             # (kernel filters on a real bus, which may carry other traffic; in-process, every frame
             # is looked at: one of an ID no lane reads is counted as foreign)
             keep = tuple(sorted(ids)) if cfg.bus.interface == "socketcan" else ()
-            bus = open_bus(BusSpec(cfg.bus.interface, channel, False, cfg.bus.bitrate, receive_ids=keep))
+            bus = open_bus(BusSpec(cfg.bus.interface, channel, cfg.bus.fd, cfg.bus.bitrate, receive_ids=keep))
             self._closers.append(bus.shutdown)
             self.buses.append(bus)
         self.bus = self.buses[0]
@@ -161,7 +161,7 @@ class Service:
 
             far = {}
             for channel in self.channels:
-                far[channel] = open_bus(BusSpec(cfg.bus.interface, channel, False, cfg.bus.bitrate))
+                far[channel] = open_bus(BusSpec(cfg.bus.interface, channel, cfg.bus.fd, cfg.bus.bitrate))
                 self._closers.append(far[channel].shutdown)
             self.embedded = DriveTwins(build_model(cfg), cfg.joints, cfg.robot.q_init_rad, sim_spec(cfg),
                                        1.0 / cfg.loop.rate_hz, far, cfg.limits.torque_nm, ft=cfg.ft,

@@ -33,7 +33,8 @@ from sim_target.target import SimSpec
 from sim_target.twin_arm import TwinArm
 
 
-_KIND_OF = {"MitMotors": "mit", "OdriveAxes": "odrive", "Cia402Drives": "cia402", "RftTwin": "rft"}
+_KIND_OF = {"MitMotors": "mit", "OdriveAxes": "odrive", "Cia402Drives": "cia402", "MoteusServos": "moteus",
+            "RftTwin": "rft"}
 
 
 class DriveTwins:
@@ -65,6 +66,11 @@ class DriveTwins:
             ks = [index[id(j)] for j in specs]
             if kind == "mit":
                 twin = MitMotors(specs, self.arm, ks, clock=self._clock)
+            elif kind == "moteus":
+                from sim_target.moteus_drive import MoteusServos
+
+                twin = MoteusServos(specs, self.arm, ks, clock=self._clock,
+                                    max_torque_nm=max(torque_limits_nm[k] for k in ks))
             elif kind == "cia402":
                 from sim_target.cia402_drive import Cia402Drives
 

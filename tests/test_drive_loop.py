@@ -11,6 +11,7 @@ import pytest
 
 from drivers import cia402 as c4
 from drivers import mit
+from drivers import moteus_fd as mf
 from drivers import odrive as od
 from drivers.drive_set import lanes_for
 from hil.config import ConfigError, parse_config, shipped_config
@@ -22,7 +23,8 @@ from logs.reader import iter_cycles, iter_messages
 from logs.schema import TOPIC_CAN, TOPIC_LOG, Fault
 
 CONFIGS = {"mit": "mit-2link-embedded.toml", "odrive": "odrive-2link-embedded.toml",
-           "damiao": "damiao-7dof-embedded.toml", "cia402": "cia402-2link-embedded.toml"}
+           "damiao": "damiao-7dof-embedded.toml", "cia402": "cia402-2link-embedded.toml",
+           "moteus": "moteus-2link-embedded.toml"}
 
 
 def drive_cfg(name: str, **loop):
@@ -68,7 +70,7 @@ def events(path):
     return [m["message"] for _t, m in iter_messages(path, TOPIC_LOG)]
 
 
-@pytest.fixture(scope="module", params=["mit", "odrive", "damiao", "cia402"])
+@pytest.fixture(scope="module", params=["mit", "odrive", "damiao", "cia402", "moteus"])
 def ran(request, tmp_path_factory):
     cfg = drive_cfg(request.param)
     path = tmp_path_factory.mktemp(request.param) / "run.mcap"
@@ -136,8 +138,9 @@ def test_every_frame_is_recorded_with_its_bus_and_decodes_to_the_recorded_values
     channels = list(dict.fromkeys(j.channel for j in joints))
     cmd_of = {}
     for k, j in enumerate(joints):
-        fid = {"mit": j.command_id, "cia402": c4.RPDO1_BASE + j.command_id}.get(
-            j.protocol, od.arbitration_id(j.command_id, od.Cmd.SET_INPUT_TORQUE))
+        fid = {"mit": j.command_id, "cia402": c4.RPDO1_BASE + j.command_id,
+               "moteus": mf.command_id(j.command_id)}.get(j.protocol, od.arbitration_id(j.command_id,
+                                                                                     od.Cmd.SET_INPUT_TORQUE))
         cmd_of[(channels.index(j.channel), fid)] = k
     checked = 0
     for r in list(iter_cycles(path))[5:]:
@@ -154,6 +157,12 @@ def test_every_frame_is_recorded_with_its_bus_and_decodes_to_the_recorded_values
                     j.ranges, mit.pack_command(j.ranges, 0, 0, 0, 0, 0))[:4]  # p = v = kp = kd = 0: pure torque
                 step = 2 * j.ranges.t_max / 4095 + 1e-5  # (the step, and float32 rounding near t_max)
                 assert abs(j.torque_to_joint(t_dev) - r["tau_limited"][k]) <= step, (k, t_dev, r["tau_limited"][k])
+            elif j.protocol == "moteus":  # the feed-forward torque, int16 of 0.01 N m; kp, kd scales 0
+                writes = mf.parse_subframes(data)[0]
+                res, raw = writes[mf.Register.COMMAND_FEEDFORWARD_TORQUE]
+                assert writes[mf.Register.COMMAND_KP_SCALE][1] == writes[mf.Register.COMMAND_KD_SCALE][1] == 0
+                assert abs(j.torque_to_joint(mf.scaled(mf.Register.COMMAND_FEEDFORWARD_TORQUE, res, raw))
+                           - r["tau_limited"][k]) <= 0.01 + 1e-9  # (truncated, as the moteus package does)
             elif j.protocol == "cia402":  # per mille of the rated torque, at the motor, rounded
                 permille = c4.unpack_rpdo1(data)[1]
                 assert abs(j.torque_to_joint(permille * j.rated_torque_nm / 1000.0) - r["tau_limited"][k]) <= \
@@ -172,6 +181,8 @@ def test_every_frame_is_recorded_with_its_bus_and_decodes_to_the_recorded_values
                     if j.variant != "damiao" and data[0] != j.command_id:
                         continue
                     q[k] = j.position_to_joint(mit.unpack_reply(j.variant, j.ranges, data).p)
+                elif j.protocol == "moteus" and f["id"] == mf.reply_id(j.command_id):
+                    q[k] = j.position_to_joint(mf.unpack_reply(data)[1] * 2 * math.pi)
                 elif j.protocol == "cia402" and f["id"] == c4.TPDO1_BASE + j.command_id:
                     inc = c4.unpack_tpdo1(data)[1]
                     q[k] = j.position_to_joint(inc * (2 * math.pi / j.encoder_increments_per_rev))
@@ -182,7 +193,7 @@ def test_every_frame_is_recorded_with_its_bus_and_decodes_to_the_recorded_values
     assert checked > 100
 
 
-@pytest.mark.parametrize("name", ["mit", "damiao", "odrive", "cia402"])
+@pytest.mark.parametrize("name", ["mit", "damiao", "odrive", "cia402", "moteus"])
 def test_a_silent_joint_is_stale_and_the_arm_is_stopped(name, tmp_path):
     cfg = drive_cfg(name)
     path = tmp_path / "run.mcap"
@@ -207,6 +218,7 @@ def test_a_silent_joint_is_stale_and_the_arm_is_stopped(name, tmp_path):
     ("damiao", lambda tw: tw.inject_fault(0, 0xB)),  # DaMiao ERR nibble: over-temperature
     ("odrive", lambda tw: tw.inject_error(1, 0x1)),  # ODrive axis error, back to IDLE
     ("cia402", lambda tw: tw.inject_fault(0, 0x4310)),  # CiA 402: EMCY over-temperature, state FAULT
+    ("moteus", lambda tw: tw.inject_fault(1, 38)),  # moteus: mode 1 (fault), code 38
 ])
 def test_a_drives_fault_is_a_drive_fault_with_the_joint_and_vendor_code_named(name, inject, tmp_path):
     cfg = drive_cfg(name)

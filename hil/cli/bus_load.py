@@ -131,8 +131,10 @@ def _report_joint_buses(cfg, args: argparse.Namespace) -> int:
         print(json.dumps({"config": args.config, "fits": fits,
                           "buses": [{"channel": c, **load.to_dict()} for c, load in loads]}))
     else:
-        print(f"{cfg.robot.n_joints} joints on {len(loads)} bus(es) at {cfg.loop.rate_hz:g} Hz, classic "
-              f"{cfg.bus.bitrate / 1e6:g} Mbit/s each ({args.config})")
+        kind = (f"CAN FD {cfg.bus.bitrate / 1e6:g}/{cfg.bus.data_bitrate / 1e6:g} Mbit/s" if cfg.bus.fd
+                else f"classic {cfg.bus.bitrate / 1e6:g} Mbit/s")
+        print(f"{cfg.robot.n_joints} joints on {len(loads)} bus(es) at {cfg.loop.rate_hz:g} Hz, {kind} each "
+              f"({args.config})")
         for channel, load in loads:
             print(f"  {channel:16s} {load.protocol:8s} {load.n_joints} joints  {load.load_percent:5.1f} % "
                   f"(limit {load.limit_percent:g} %): " + ("fits" if load.fits else "DOES NOT FIT"))

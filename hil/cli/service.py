@@ -114,9 +114,10 @@ def register(sub) -> None:
                         "space, then hil identify) [default wall]")
     d.add_argument("--law", default="stiffness", choices=laws,
                    help="stiffness (eq. 4, 7) or inertia (eq. 15) [default stiffness]")
-    d.add_argument("--protocol", default="hil", choices=("hil", "mit", "odrive", "cia402"),
+    d.add_argument("--protocol", default="hil", choices=("hil", "mit", "odrive", "cia402", "moteus"),
                    help="the drives of the embedded twin: hil (hil-arm protocol 1), mit (AK motors in MIT mode), "
-                        "odrive (ODrive CANSimple), cia402 (CiA 402 drives in CST); each with an F/T sensor "
+                        "odrive (ODrive CANSimple), cia402 (CiA 402 drives in CST), moteus (mjbots moteus on CAN FD); "
+                        "each with an F/T sensor "
                         "[default hil]")
     d.set_defaults(func=_cmd_demo)
 
