@@ -24,7 +24,7 @@ from logs.schema import TOPIC_CAN, TOPIC_LOG, Fault
 
 CONFIGS = {"mit": "mit-2link-embedded.toml", "odrive": "odrive-2link-embedded.toml",
            "damiao": "damiao-7dof-embedded.toml", "cia402": "cia402-2link-embedded.toml",
-           "moteus": "moteus-2link-embedded.toml"}
+           "moteus": "moteus-2link-embedded.toml", "cia402-7dof": "cia402-7dof-embedded.toml"}
 
 
 def drive_cfg(name: str, **loop):
@@ -373,3 +373,19 @@ def test_the_inertia_law_is_allowed_with_an_ft_sensor_and_refused_without():
     bare = text[:text.index("\n[ft]")]
     with pytest.raises(ConfigError, match="needs a force/torque sensor"):
         parse_config(bare)
+
+
+def test_the_7dof_cia402_arm_runs_on_three_buses_at_500_hz(tmp_path):
+    """Seven CiA 402 drives, three a bus at most (each bus within its budget), the SDO set-up and
+    the state machine for every drive, then cycles without a missing TPDO or a fault."""
+    from drivers.drive_set import loads_for_joints
+
+    cfg = drive_cfg("cia402-7dof")
+    loads = loads_for_joints(cfg)
+    assert len(loads) == 3 and all(load.fits for _c, load in loads)
+    path = tmp_path / "run.mcap"
+    summary, service = run(cfg, path, 300)
+    assert summary.missing_frames == 0 and summary.rejected_frames == 0
+    assert all(s.name == "ENABLED" for s in service.loop.drive_state)
+    limited = int(Fault.TORQUE_LIMITED | Fault.RATE_LIMITED)
+    assert all(r["fault_flags"] & ~limited == 0 for r in iter_cycles(path))
