@@ -419,6 +419,35 @@ class OdriveProtocol:
             self.t_driver[i], self.t_motor[i] = x, y
         return FrameVerdict.OK
 
+    def feeds(self) -> dict:
+        """{ID: fn(data, t_s) -> FrameVerdict}: :meth:`feed` for each ID it reads, the encoder
+        estimates (the frame of every cycle) made for their common case (8 bytes, finite values)
+        with every constant bound; any other frame it hands to :meth:`feed`."""
+        out = {}
+        for fid, (i, cmd) in self._by_id.items():
+            if cmd == Cmd.GET_ENCODER_ESTIMATES:
+                out[fid] = self._estimates_feed(fid, i)
+            else:
+                out[fid] = (lambda fid: lambda data, t_s: self.feed(fid, data, t_s))(fid)
+        return out
+
+    def _estimates_feed(self, fid: int, i: int):
+        j, axis, slow = self.joints[i], self.axes[i], self.feed
+        unpack, q, dq, two_pi, ok, inf = _FF.unpack, self.q, self.dq, TWO_PI, FrameVerdict.OK, math.inf
+        d, g, z = j.direction, j.gear_ratio if j.reports == "motor" else 1.0, j.zero_offset_rad
+
+        def feed_estimates(data, t_s):
+            if len(data) != 8:
+                return slow(fid, data, t_s)
+            x, y = unpack(data)
+            if not (-inf < x < inf and -inf < y < inf):
+                return slow(fid, data, t_s)
+            q[i] = d * (x * two_pi / g - z)  # (JointSpec's conversions written out: the same floats)
+            dq[i] = d * (y * two_pi) / g
+            axis.est_t = t_s
+            return ok
+        return feed_estimates
+
     def finish(self, now_s: float, views: bool = False) -> DriveReplies:
         """Judge each joint by age: its latest estimate within ``max_age_s`` and its latest
         heartbeat within ``heartbeat_timeout_s`` is fresh; else STALE (MISSING: never).

@@ -138,9 +138,9 @@ def test_every_frame_is_recorded_with_its_bus_and_decodes_to_the_recorded_values
     channels = list(dict.fromkeys(j.channel for j in joints))
     cmd_of = {}
     for k, j in enumerate(joints):
-        fid = {"mit": j.command_id, "cia402": c4.RPDO1_BASE + j.command_id,
-               "moteus": mf.command_id(j.command_id)}.get(j.protocol, od.arbitration_id(j.command_id,
-                                                                                     od.Cmd.SET_INPUT_TORQUE))
+        fid = {"mit": lambda: j.command_id, "cia402": lambda: c4.RPDO1_BASE + j.command_id,
+               "moteus": lambda: mf.command_id(j.command_id),
+               "odrive": lambda: od.arbitration_id(j.command_id, od.Cmd.SET_INPUT_TORQUE)}[j.protocol]()
         cmd_of[(channels.index(j.channel), fid)] = k
     checked = 0
     for r in list(iter_cycles(path))[5:]:
