@@ -29,15 +29,30 @@ star-shaped about 0 in (k, b)), so D stands for every pose.
 For matrices the check is the closed loop itself: the spectral radius of the (3m × 3m) update
 of [X, V, F] with the force of the previous sample, W = g D, for the given K and B.
 
+The inertia law's F/T loop (:class:`ForceLoopCheck`). Eq. 15 feeds the measured F_int back
+through I J⁺ M⁻¹ F − J' F. Against a rigid contact the arm does not move, so the contact force
+over a period is the static balance of the torque held over it: with μ = u' J J⁺ M⁻¹ u / u' W u
+along the contact's direction u, the force sampled two periods later is (1 − μ) times the one
+sampled now, plus the spring's constant share. The loop is z² = 1 − μ (z^(d+1) with d cycles of
+delay; ZOH adds nothing, the force is constant over a held period): it converges exactly when
+0 < μ < 2, at the rate √|1 − μ| a cycle, whatever the rate. μ is made of the law's own numbers
+(its model's I, J, the damped inverse and the commanded M), not of the arm's true inertia, so
+the margin is not the mass margin above but one on the loop gain: |1 − μ| < 1/g_F. It is checked
+at the arm's pose: the arm's heaviest apparent mass over a joint range is unbounded at a
+stretched-out pose (118 kg with the damped inverse on the embedded arm), so a joint-range bound
+would refuse every M.
+
 Pure functions on numpy: no bus, clock or I/O.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
+from control.inertia_shaping import DEFAULT_POLICY, InverseMode, InversePolicy, damped_inverse
 from control.mobility import endpoint_mobility
 from control.model import RobotModel
 
@@ -123,6 +138,7 @@ class GainCheck:
     rate_hz: float
     margin: float = 2.0
     delay_cycles: int = DELAY_CYCLES
+    force_loop: "ForceLoopCheck | None" = None  # the inertia law's M against its F/T loop
 
     @property
     def period_s(self) -> float:
@@ -139,9 +155,24 @@ class GainCheck:
         return damping_max(self.lightest_kg, self.period_s, self.margin, self.delay_cycles)
 
     def radius(self, K: np.ndarray, B: np.ndarray) -> float:
-        """The spectral radius of the closed loop with the margin (stable below 1)."""
-        return spectral_radius(closed_loop_update(self.margin * self.W_bound, K, B, self.period_s,
-                                                  self.delay_cycles))
+        """The spectral radius of the closed loop with the margin (stable below 1). Where K has a
+        null space (K = 0: a damper alone), the positions along it are neutral, not growing
+        (eigenvalue 1: nothing pulls them, so nothing vibrates): the radius is the rest's."""
+        K, B = np.asarray(K, dtype=float), np.asarray(B, dtype=float)
+        A = closed_loop_update(self.margin * self.W_bound, K, B, self.period_s, self.delay_cycles)
+        Ks = 0.5 * (K + K.T)
+        w, V = np.linalg.eigh(Ks)
+        null = np.abs(w) <= 1e-12 * max(float(np.max(np.abs(w))), 1.0)
+        if not null.any() or np.count_nonzero(K - Ks):
+            return spectral_radius(A)
+        # x = Q ξ + N η (Q: K's range, N: its null space): η feeds nothing back, so it is an
+        # eigenvalue-1 block of its own; the rest is the update of [ξ, v, (F)].
+        n = K.shape[0]
+        Q = V[:, ~null]
+        keep = np.vstack([np.hstack([Q.T, np.zeros((Q.shape[1], A.shape[0] - n))]),
+                          np.hstack([np.zeros((A.shape[0] - n, n)), np.eye(A.shape[0] - n)])])
+        lift = keep.T  # (the reduced coordinates back to [x, v, F]: x = Q ξ)
+        return spectral_radius(keep @ A @ lift)
 
     def problem(self, K: np.ndarray, B: np.ndarray, what: str = "") -> str | None:
         K, B = np.asarray(K, dtype=float), np.asarray(B, dtype=float)
@@ -194,3 +225,97 @@ class GainCheck:
     def _mass_text(self) -> str:
         m = self.lightest_kg
         return "[" + ", ".join(f"{v:.3g}" for v in m) + "]" if m.size > 1 else f"{m[0]:.3g}"
+
+
+class ForceLoop(NamedTuple):
+    """The inertia law's F/T loop against a rigid contact at one pose (module doc).
+
+    gain: the largest |1 − μ| over contact directions (and over a contact in every direction at
+    once, the eigenvalues of 1 − W⁻¹ J J⁺ M⁻¹); direction: the unit u where it is reached (None
+    when the contact in every direction is worse); mass_kg: the law's apparent mass Λ along u
+    (u' J J⁺ u / u' W u: the arm's 1/(u' W u) where the inverse is exact); mass_range_kg: the
+    lightest and heaviest such Λ at the pose."""
+
+    gain: float
+    direction: np.ndarray | None
+    mass_kg: float
+    mass_range_kg: tuple[float, float]
+
+
+def _sym_inverse_sqrt(W: np.ndarray) -> np.ndarray:
+    """L⁻¹ with W = L L' (W symmetric positive definite; an exactly singular W is nudged by
+    1e-12 of its trace: its null directions have μ = 0/0, and J J⁺ vanishes there too)."""
+    try:
+        return np.linalg.inv(np.linalg.cholesky(W))
+    except np.linalg.LinAlgError:
+        return np.linalg.inv(np.linalg.cholesky(W + 1e-12 * max(np.trace(W), 1e-300) * np.eye(len(W))))
+
+
+def force_loop(model: RobotModel, q: np.ndarray, M: np.ndarray,
+               policy: InversePolicy = DEFAULT_POLICY) -> ForceLoop | None:
+    """The F/T loop of eq. 15 with inertia M at q (module doc), or None where the law uses no
+    force feedback (``Fallback.STIFFNESS`` near a singularity)."""
+    q = np.asarray(q, dtype=float)
+    M = np.asarray(M, dtype=float)
+    J = model.kinematics(q, np.zeros(model.nv)).J
+    Jp, _lam2, _smin, mode = damped_inverse(J, policy)
+    if mode is InverseMode.STIFFNESS:
+        return None
+    W = endpoint_mobility(model, q)
+    P = J @ Jp  # J J⁺: 1 for an exact (or Moore-Penrose) inverse, below 1 where damped
+    C = P @ np.linalg.inv(M)
+    Li = _sym_inverse_sqrt(W)
+    # μ(u) = u' C u / u' W u: with u = L⁻ᵀ v, the eigenvalues of L⁻¹ sym(C) L⁻ᵀ
+    mu, V = np.linalg.eigh(Li @ (0.5 * (C + C.T)) @ Li.T)
+    lam = np.linalg.eigvalsh(Li @ (0.5 * (P + P.T)) @ Li.T)  # the same for M = 1: Λ
+    i = int(np.argmax(np.abs(1.0 - mu)))
+    u = Li.T @ V[:, i]
+    u /= np.linalg.norm(u)
+    gain = float(abs(1.0 - mu[i]))
+    every = float(np.max(np.abs(1.0 - np.linalg.eigvals(np.linalg.solve(W, C)))))
+    mass = float(u @ P @ u / (u @ W @ u))
+    if every > gain:
+        return ForceLoop(every, None, mass, (float(lam[0]), float(lam[-1])))
+    return ForceLoop(gain, u, mass, (float(lam[0]), float(lam[-1])))
+
+
+@dataclass(frozen=True, eq=False)
+class ForceLoopCheck:
+    """Whether the inertia law's F/T loop converges with M at a pose, with ``margin`` on the
+    loop gain: |1 − μ| < 1 / margin (module doc). ``pose``: where the check is made when no pose
+    is given (the config's start pose)."""
+
+    model: RobotModel
+    pose: np.ndarray
+    rate_hz: float
+    margin: float = 1.25
+    policy: InversePolicy = DEFAULT_POLICY
+
+    @property
+    def gain_max(self) -> float:
+        """The largest F/T loop gain |1 − μ| accepted."""
+        return 1.0 / self.margin
+
+    def inertia_range_kg(self, mass_range_kg: tuple[float, float]) -> tuple[float, float]:
+        """For M = m 1: the m the check accepts, given the law's lightest and heaviest apparent
+        mass at the pose (open interval)."""
+        g = self.gain_max
+        lo, hi = mass_range_kg
+        return hi / (1.0 + g), (lo / (1.0 - g) if g < 1.0 else math.inf)
+
+    def problem(self, M: np.ndarray, q: np.ndarray | None = None, what: str = "") -> str | None:
+        """None when the F/T loop with M converges with the margin at q (default: ``pose``), else
+        a sentence naming the gain, its bound and the rate."""
+        M = np.asarray(M, dtype=float)
+        loop = force_loop(self.model, self.pose if q is None else q, M, self.policy)
+        if loop is None or loop.gain < self.gain_max:
+            return None
+        where = f"{what} " if what else ""
+        along = ("against a contact in every direction at once" if loop.direction is None else
+                 "along u = [" + ", ".join(f"{v:.3g}" for v in loop.direction) + "]")
+        lo, hi = self.inertia_range_kg(loop.mass_range_kg)
+        return (f"{where}inertia M = {M.tolist()}: the F/T loop's gain |1 - Λ M⁻¹| is {loop.gain:.3g} {along} at "
+                f"the arm's pose (apparent mass Λ = {loop.mass_kg:.3g} kg there); the loop at {self.rate_hz:g} Hz, "
+                f"with its one-cycle delay, converges against a rigid contact only below 1, and with "
+                f"force_loop_margin {self.margin:g} the gain must stay below {self.gain_max:.3g}: M = m 1 needs "
+                f"{lo:.3g} < m < {hi:.3g} kg at this pose (docs/safety.md)")

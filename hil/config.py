@@ -180,6 +180,7 @@ class SafetyConfig:
     oscillation_min_speed_rad_s: float = 0.05
     recovery_margin_deg: float = 1.0  # how much further out a joint recovering its range may go
     gain_margin: float = 2.0  # of the gains the sampled loop renders (control/rendering.py)
+    force_loop_margin: float = 1.25  # of the inertia law's F/T loop gain (control/rendering.py)
 
 
 _T, _R, _H = StopCategory.TORQUE_OFF, StopCategory.RAMP_DOWN, StopCategory.HOLD
@@ -422,6 +423,7 @@ def _safety(s: Section, robot: RobotConfig, loop: LoopConfig) -> SafetyConfig:
         oscillation_min_speed_rad_s=s.num("oscillation_min_speed_rad_s", 0.05, lo=0, hi=100.0),
         recovery_margin_deg=s.num("recovery_margin_deg", 1.0, lo=0, hi=90.0),
         gain_margin=s.num("gain_margin", 2.0, lo=1.0, hi=100.0),
+        force_loop_margin=s.num("force_loop_margin", 1.25, lo=1.0, hi=100.0),
     )
     if any(lo >= hi for lo, hi in zip(safety.joint_min_rad, safety.joint_max_rad)):
         raise ConfigError("[safety] joint_min_deg must be below joint_max_deg for every joint")

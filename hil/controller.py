@@ -16,7 +16,7 @@ from control.inertia_shaping import inertia_shaping
 from control.laws import Law, Setpoint, StiffnessTerms, stiffness_damping
 from control.model import RobotModel, TaskSpace, planar_chain
 from control.posture import posture_torque
-from control.rendering import GainCheck, mobility_bound
+from control.rendering import ForceLoopCheck, GainCheck, mobility_bound
 from control.urdf import load_urdf, panda
 from hil.errors import ConfigError
 from hil.config import Config, parse_config
@@ -49,27 +49,37 @@ _MOBILITY_BOUNDS: dict = {}  # (robot, joint range) -> the diagonal mobility bou
 
 def gain_check(cfg: Config, model: RobotModel) -> GainCheck:
     """What the loop at the config's rate can render on this arm (control/rendering.py): the
-    lightest apparent mass over the joint range, the config's gain margin."""
+    lightest apparent mass over the joint range, the config's gain margin; and the inertia law's
+    F/T loop, at the pose a check is made at (the config's start pose unless one is given)."""
     s = cfg.safety
     key = (cfg.robot, s.joint_min_rad, s.joint_max_rad)
     D = _MOBILITY_BOUNDS.get(key)
     if D is None:
         D = _MOBILITY_BOUNDS[key] = mobility_bound(model, np.array(s.joint_min_rad), np.array(s.joint_max_rad),
                                                    poses=(cfg.robot.q_init_rad,))[0]
-    return GainCheck(D, cfg.loop.rate_hz, margin=s.gain_margin)
+    force = ForceLoopCheck(model, np.array(cfg.robot.q_init_rad), cfg.loop.rate_hz, margin=s.force_loop_margin)
+    return GainCheck(D, cfg.loop.rate_hz, margin=s.gain_margin, force_loop=force)
 
 
-def gains_problem(check: GainCheck, law: Law, K, B, M, what: str = "") -> str | None:
+def gains_problem(check: GainCheck, law: Law, K, B, M, what: str = "", q=None) -> str | None:
     """Why the loop cannot render K and B (under ``law``: on the arm's mass, or on M for the
-    inertia law), or None."""
-    return (check if law == Law.STIFFNESS else check.for_inertia(M)).problem(K, B, what)
+    inertia law, whose M must also keep its F/T loop converging at the pose q: the check's own
+    default pose when None), or None."""
+    if law == Law.STIFFNESS:
+        return check.problem(K, B, what)
+    why = check.for_inertia(M).problem(K, B, what)
+    if why is None and check.force_loop is not None:
+        why = check.force_loop.problem(M, q, what)
+    return why
 
 
 def check_config_gains(cfg: Config, check: GainCheck) -> None:
     """The config's initial gains through the same check as a setpoint's: ConfigError naming them."""
     c = cfg.controller
+    what = ("[controller] damping_n_s_m / stiffness_n_m / inertia_kg:" if c.law == Law.INERTIA else
+            "[controller] damping_n_s_m / stiffness_n_m:")
     why = gains_problem(check, c.law, np.array(c.stiffness_n_m), np.array(c.damping_n_s_m), np.array(c.inertia_kg),
-                        "[controller] damping_n_s_m / stiffness_n_m:")
+                        what)
     if why:
         raise ConfigError(why)
 

@@ -3,7 +3,9 @@
 The :class:`Smoother` moves the active setpoint toward the target along the straight segment
 between them, at most ``max_x0_speed`` for X0 and ``max_*_rate`` per second for the largest
 element change of K and B; a convex combination of PSD matrices stays PSD, so every
-intermediate gain is valid. The targets it takes were validated by :mod:`hil.setpoint`.
+intermediate gain is valid. The targets it takes were validated by :mod:`hil.setpoint`, and the
+gains of the whole ramp to them by :meth:`Smoother.step_error` (docs/safety.md: the vertices of the
+ramp, which bound it where the renderable region is convex).
 """
 from __future__ import annotations
 
@@ -56,6 +58,49 @@ def _toward_orientation(ra: np.ndarray, rt: np.ndarray, max_angle: float) -> np.
     return pin.log3(pin.exp3(dr * (max_angle / angle)).dot(Ra))
 
 
+RAMP_SAMPLES = 8  # points checked along each straight piece of a ramp the proof does not cover
+
+
+def ramp_vertices(start: tuple, end: tuple, rates: tuple) -> list[tuple]:
+    """The corners of the path :meth:`Smoother.step` takes from the gains ``start`` (K, B, M) to
+    ``end``: each moves along its own segment at its own rate (``rates``, per second, of the
+    largest element change), so the path is straight until the first of them arrives, then
+    bends. Returns start, a point at each arrival, end (a gain whose rate is 0 never moves)."""
+    durations = []
+    for x0, x1, rate in zip(start, end, rates):
+        size = float(np.abs(np.asarray(x1) - np.asarray(x0)).max()) if np.size(x1) else 0.0
+        durations.append(0.0 if size == 0.0 else (size / rate if rate > 0 else math.inf))
+    times = sorted({d for d in durations if 0.0 < d < math.inf})
+    points = [tuple(np.asarray(x, dtype=float) for x in start)]
+    for s in times[:-1]:
+        points.append(tuple(x0 + (min(1.0, s / d) if d > 0 else 1.0) * (x1 - x0)
+                            for x0, x1, d in zip(points[0], end, durations)))
+    points.append(tuple(np.asarray(x, dtype=float) for x in end))
+    return points
+
+
+def ramp_is_convex(start: tuple, end: tuple, law) -> bool:
+    """Whether the renderable region is convex along this ramp (docs/safety.md): diagonal K and
+    B at both ends (then along it), and, under the inertia law, one M throughout."""
+    from control.laws import Law
+
+    def diagonal(x):
+        x = np.asarray(x)
+        return not np.count_nonzero(x - np.diag(np.diag(x)))
+
+    if not all(diagonal(x) for x in (*start[:2], *end[:2])):
+        return False
+    return law == Law.STIFFNESS or np.array_equal(start[2], end[2])
+
+
+def subdivide(points: list[tuple], n: int) -> list[tuple]:
+    """``points`` with n − 1 evenly spaced points inserted on each straight piece between them."""
+    out = [points[0]]
+    for p, q in zip(points, points[1:]):
+        out.extend(tuple(x + (i / n) * (y - x) for x, y in zip(p, q)) for i in range(1, n + 1))
+    return out
+
+
 class Smoother:
     """Rate-limited motion of the active setpoint toward the target."""
 
@@ -77,6 +122,9 @@ class Smoother:
         self.cfg = cfg
         # control.rendering.GainCheck of the loop's rate and arm: what a setpoint's gains must pass
         self.gain_check = gain_check
+        # The measured q of the latest cycle (posture_args takes it every cycle): the pose the
+        # inertia law's F/T loop is checked at (None before the first: the check's own pose)
+        self.q_now: np.ndarray | None = None
 
     def rebase(self, x_now: np.ndarray) -> None:
         """A bumpless enable: X0 (active and target) at the measured end-point, V0 = 0, the
@@ -107,18 +155,25 @@ class Smoother:
         return None
 
     def _gains_error(self, req: SetpointRequest) -> str | None:
-        """The new gains, and the corners of the ramp to them from the active ones (K and B move
-        at their own rates, so the path passes near (new K, active B) and (active K, new B); the
-        stable region is convex, so its corners inside mean the whole ramp is)."""
+        """The gains of every cycle of the ramp from the active ones to the new ones (K, B and M
+        move at their own rates, so the path bends where the first of them arrives: its vertices
+        are checked, docs/safety.md proves the segments between them renderable where the region
+        is convex (diagonal K and B, one M); elsewhere points along each segment are checked too),
+        under the law the setpoint leaves in force, at the arm's pose (the inertia law's F/T loop)."""
         from hil.controller import gains_problem  # (hil.controller imports the config; not at load)
 
-        t, a = self.target, self.active
-        K = t.K if req.K is None else req.K
-        B = t.B if req.B is None else req.B
-        M = t.M if req.M is None else req.M
+        t, a, c = self.target, self.active, self.cfg
+        end = (t.K if req.K is None else req.K, t.B if req.B is None else req.B, t.M if req.M is None else req.M)
         law = self.law if req.law is None else req.law
-        for k, b in ((K, B), (K, a.B), (a.K, B)):
-            why = gains_problem(self.gain_check, law, k, b, M, "setpoint refused:")
+        start = (a.K, a.B, a.M)
+        points = ramp_vertices(start, end, (c.max_stiffness_rate_n_m_s, c.max_damping_rate_n_s_m_s,
+                                            c.max_inertia_rate_kg_s))
+        if not ramp_is_convex(start, end, law):
+            points = subdivide(points, RAMP_SAMPLES)
+        if not (np.any(a.K) or np.any(a.B)):
+            points = points[1:]  # (no spring, no damper: nothing to render, e.g. right after an enable)
+        for k, b, m in points:
+            why = gains_problem(self.gain_check, law, k, b, m, "setpoint refused:", self.q_now)
             if why is not None:
                 return why
         return None
@@ -152,6 +207,7 @@ class Smoother:
         same tuple while the target and the gains are the same objects (a new one when either
         is replaced): the loop's recorder tests it by identity, and it saves the gains'
         conversion to floats a cycle."""
+        self.q_now = q_now
         if self.posture is None:
             self.posture = np.array(q_now, dtype=float)
         gains, args = self._posture_args

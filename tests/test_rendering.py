@@ -5,6 +5,7 @@ refusals' wording, and the lockstep sim: a damping just inside the bound renders
 oscillation, and one beyond it (past the check, to show what the check prevents) chatters.
 """
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -223,3 +224,121 @@ def test_a_coupled_lightly_damped_pair_is_refused_along_its_weakest_direction(ch
     bound's diagonal and grew at some poses; B's smallest eigenvalue 0.5 is below 3 K T / 2 = 0.75."""
     msg = check_250.problem(np.diag([1.0, 125.0]), np.array([[1.0, 0.5], [0.5, 1.0]]))
     assert msg is not None and "smallest eigenvalue 0.5" in msg and "B > 0.75" in msg, msg
+
+
+# --- the inertia law's M against its F/T loop (ForceLoopCheck) ---------------------------------
+
+# A pose of the embedded arm whose heaviest direction is the wall's normal (x): q = (-60°, 60°),
+# the end-point at (0.65, -0.433) m, 2.57 kg along x, 0.49 kg across.
+CONTACT_Q = (-math.pi / 3, math.pi / 3)
+
+
+def test_the_rigid_contact_force_loop_is_z2_equals_1_minus_mu(arm):
+    """Against a rigid contact, the force sampled two periods on is (1 − μ) times today's plus a
+    constant: the measured force sequence of the law's own torque, computed here by the static
+    balance of a held torque, follows it exactly, and μ is Λ/m along the contact's direction."""
+    from control.inertia_shaping import inertia_shaping
+    from control.laws import Setpoint
+
+    model, *_ = arm
+    q = np.array(CONTACT_Q)
+    m = 1.7
+    sp = Setpoint(model.endpoint(q) + np.array([0.05, 0.0]), np.zeros(2), 300.0 * np.eye(2), 30.0 * np.eye(2),
+                  m * np.eye(2))
+    u = np.array([1.0, 0.0])  # the wall's normal: the arm cannot move along it
+    W = endpoint_mobility(model, q)
+    J = model.kinematics(q, np.zeros(2)).J
+    lam_u = 1.0 / (u @ W @ u)
+    f = [0.0, 0.0]  # the measured force along u, two periods of delay from sample to sample
+    for _ in range(30):
+        t = inertia_shaping(model, q, np.zeros(2), sp, f[-2] * u, gravity_compensation=False)
+        # the arm at rest against the wall: W (J'^-1 τ along u) + W f_wall u = 0 along u
+        a_free = u @ (J @ np.linalg.solve(model.mass_matrix(q), t.tau))
+        f.append(-a_free * lam_u)
+    mu = (u @ (J @ np.linalg.pinv(J)) @ u) * lam_u / m
+    steady = -300.0 * 0.05
+    for k in range(4, len(f)):
+        assert f[k] - steady == pytest.approx((1.0 - mu) * (f[k - 2] - steady), abs=1e-9)
+
+
+def test_the_force_loop_check_names_the_inertia_its_bound_and_the_rate(arm):
+    """At the start pose M = 2 (the configs') and 1.5 (the demo's) pass; M = 1 is past the rigid
+    contact's own bound (gain 1.2), M = 20 past the margin on the light side; the reason names M,
+    the gain, its bound and the rate."""
+    from hil.controller import gain_check
+
+    model, _lo, _hi, cfg = arm
+    check = gain_check(cfg, model).force_loop
+    assert check.problem(2.0 * np.eye(2)) is None and check.problem(1.5 * np.eye(2)) is None
+    why = check.problem(1.0 * np.eye(2))
+    assert why is not None and "inertia M = [[1.0, 0.0], [0.0, 1.0]]" in why and "is 1.2 along" in why, why
+    assert "1000 Hz" in why and "below 0.8" in why and "1.22 < m < 2.49 kg" in why, why
+    assert check.problem(20.0 * np.eye(2)) is not None
+    lo, hi = check.inertia_range_kg(check_range := tuple(
+        __import__("control.rendering", fromlist=["force_loop"]).force_loop(model, check.pose, np.eye(2)).mass_range_kg))
+    for m, ok in ((lo * 1.001, True), (lo * 0.999, False), (hi * 0.999, True), (hi * 1.001, False)):
+        assert (check.problem(m * np.eye(2)) is None) == ok, (m, check_range)
+
+
+def test_the_inertia_laws_k_and_b_check_stays_on_m(arm):
+    """for_inertia is unchanged by the F/T loop's check: K and B are checked on M alone."""
+    from hil.controller import gain_check
+
+    model, _lo, _hi, cfg = arm
+    check = gain_check(cfg, model)
+    on_m = check.for_inertia(2.0 * np.eye(2))
+    assert on_m.force_loop is None and np.allclose(on_m.W_bound, 0.5 * np.eye(2))
+    assert on_m.damping_max() == pytest.approx(damping_max(2.0, 1e-3, 2.0))
+
+
+def _press_with_inertia(cfg, m, path, monkeypatch=None):
+    """3 s of the inertia law with M = m 1 at CONTACT_Q, X0 pressed 5 cm into a stiff, well damped
+    wall (10⁷ N/m, 3·10⁴ N s/m: its contact settles within a period at 1 kHz, as a rigid one does)
+    on the end-point; with ``monkeypatch``,
+    past the gain check. (velocity reversals and force swing in the second second, faults, cycles)"""
+    from hil.config import Law
+
+    model = build_model(cfg)
+    x = model.endpoint(np.array(CONTACT_Q))
+    cfg = dataclasses.replace(
+        cfg, robot=dataclasses.replace(cfg.robot, q_init_rad=CONTACT_Q),
+        controller=dataclasses.replace(cfg.controller, law=Law.INERTIA, x0_m=(x[0] + 0.05, x[1]),
+                                       inertia_kg=((m, 0.0), (0.0, m))),
+        sim=dataclasses.replace(cfg.sim, wall_x_m=float(x[0]), wall_stiffness_n_m=1e7, wall_damping_n_s_m=3e4,
+                                substeps=64),
+        safety=dataclasses.replace(cfg.safety, contact_force_max_n=1e4))
+    if monkeypatch is not None:
+        import hil.loop
+        monkeypatch.setattr(hil.loop, "check_config_gains", lambda cfg, check: None)
+    latched = _run_service(cfg, path, 3.0)
+    f = np.array([r["f_int"][0] for r in iter_cycles(path)])
+    late = f[len(f) // 2:]
+    step = np.diff(late)
+    step = step[np.abs(step) > 1e-3]  # [N]: the settled force's rounding is not a vibration
+    alternating = float(np.mean(np.diff(np.sign(step)) != 0)) if step.size > 1 else 0.0
+    return float(np.ptp(late)), alternating, latched, len(f), float(np.mean(late))
+
+
+def test_lockstep_sim_an_inertia_just_inside_the_force_loop_bound_presses_a_wall_without_oscillation(
+        embedded_cfg, tmp_path, monkeypatch):
+    """The inertia law pressing a near-rigid wall along the arm's heaviest direction: M just inside
+    the check (at the pose) settles to the spring's force, no fault; just outside is refused at
+    construction; past the rigid contact's own bound (run around the check) the contact chatters
+    and latches a fault."""
+    from control.rendering import force_loop
+    from hil.controller import gain_check
+
+    model = build_model(embedded_cfg)
+    check = dataclasses.replace(gain_check(embedded_cfg, model).force_loop, pose=np.array(CONTACT_Q))
+    lo, _hi = check.inertia_range_kg(force_loop(model, np.array(CONTACT_Q), np.eye(2)).mass_range_kg)
+    assert 1.40 < lo < 1.45, lo
+    swing, alternating, latched, n, f_mean = _press_with_inertia(embedded_cfg, 1.01 * lo, tmp_path / "inside.mcap")
+    print(f"M = {1.01 * lo:.3f}: F/T swing {swing:.3g} N, alternating {alternating:.2f}, mean {f_mean:.3g} N")
+    assert n >= 300 and not latched, (n, latched)  # (cycles as the machine's load allows)
+    assert swing < 0.5 and f_mean == pytest.approx(-15.0, rel=0.05), (swing, f_mean)  # K (X0 - X) = 15 N
+    with pytest.raises(ConfigError, match=r"inertia M = .*F/T loop's gain .* 1000 Hz"):
+        _press_with_inertia(embedded_cfg, 0.99 * lo, tmp_path / "refused.mcap")
+    # μ = 2.3: the force alternates every cycle, held at ±2 N only by the torque-rate limit
+    swing, alternating, latched, n, _ = _press_with_inertia(embedded_cfg, 1.1, tmp_path / "outside.mcap", monkeypatch)
+    print(f"M = 1.1 past the check: F/T swing {swing:.3g} N, alternating {alternating:.2f}, faults {latched}")
+    assert swing > 2.0 and alternating > 0.9, (swing, alternating)
