@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from control.mobility import endpoint_mobility
@@ -342,3 +342,75 @@ def test_lockstep_sim_an_inertia_just_inside_the_force_loop_bound_presses_a_wall
     swing, alternating, latched, n, _ = _press_with_inertia(embedded_cfg, 1.1, tmp_path / "outside.mcap", monkeypatch)
     print(f"M = 1.1 past the check: F/T swing {swing:.3g} N, alternating {alternating:.2f}, faults {latched}")
     assert swing > 2.0 and alternating > 0.9, (swing, alternating)
+
+
+# --- the ramp between the corners (hil.smoother) -----------------------------------------------
+
+def _smoother_at(cfg, check, K, B):
+    from control.laws import Setpoint
+    from hil.smoother import Smoother
+
+    s = Smoother(cfg.controller, np.array(cfg.controller.x0_m), check)
+    a = s.active
+    s.active = Setpoint(a.x0, a.v0, K, B, a.M)
+    s.target = Setpoint(s.target.x0, s.target.v0, K, B, a.M)
+    return s
+
+
+@given(ka=st.lists(st.floats(1.0, 1500.0), min_size=2, max_size=2),
+       kt=st.lists(st.floats(1.0, 1500.0), min_size=2, max_size=2),
+       ba=st.lists(st.floats(4.0, 45.0), min_size=2, max_size=2),
+       bt=st.lists(st.floats(4.0, 45.0), min_size=2, max_size=2),
+       k_rate=st.floats(1000.0, 1e5), b_rate=st.floats(100.0, 1e4))
+@settings(max_examples=200, deadline=None)
+def test_every_gain_a_checked_ramp_passes_through_is_renderable(check_250, arm, ka, kt, ba, bt, k_rate, b_rate):
+    """Drawn ramps of diagonal gains at 250 Hz: where the smoother accepts a setpoint (its ramp's
+    vertices pass), every gain pair its own steps pass through, cycle by cycle, passes the check."""
+    from hil.setpoint import SetpointRequest
+
+    cfg = arm[3]
+    cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, max_stiffness_rate_n_m_s=k_rate,
+                                                                  max_damping_rate_n_s_m_s=b_rate))
+    Ka, Ba, Kt, Bt = np.diag(ka), np.diag(ba), np.diag(kt), np.diag(bt)
+    assume(check_250.problem(Ka, Ba) is None)  # (the active gains were accepted once)
+    s = _smoother_at(cfg, check_250, Ka, Ba)
+    req = SetpointRequest(K=Kt, B=Bt)
+    assume(s.step_error(req, 1.0) is None)
+    s.apply(req)
+    for _ in range(100_000):
+        a = s.step(1.0 / 250.0)
+        assert check_250.problem(a.K, a.B) is None, (a.K, a.B)
+        if a.K is s.target.K and a.B is s.target.B:
+            break
+    else:
+        raise AssertionError("the ramp did not arrive")
+
+
+def test_a_ramp_whose_bend_is_unrenderable_is_refused_though_both_ends_are_fine(check_250, arm):
+    """From a soft spring with light damping to a stiff one with more: K arrives first (its rate is
+    far faster), so the ramp passes (K = 1000, B ≈ 3.5), a spring the loop cannot damp at 250 Hz
+    (it needs B > 6), though the gains at both ends render."""
+    from hil.setpoint import SetpointRequest
+
+    cfg = arm[3]
+    Ka, Ba, Kt, Bt = 10.0 * np.eye(2), 1.0 * np.eye(2), 1000.0 * np.eye(2), 30.0 * np.eye(2)
+    assert check_250.problem(Ka, Ba) is None and check_250.problem(Kt, Bt) is None
+    s = _smoother_at(cfg, check_250, Ka, Ba)  # 2000 N/m/s and 200 N s/m/s: K's ramp 0.5 s, B's 0.145 s
+    assert s.step_error(SetpointRequest(K=Kt, B=Bt), 1.0) is None  # B arrives first: fine
+    slow_b = dataclasses.replace(cfg.controller, max_damping_rate_n_s_m_s=5.0)
+    s = _smoother_at(dataclasses.replace(cfg, controller=slow_b), check_250, Ka, Ba)
+    why = s.step_error(SetpointRequest(K=Kt, B=Bt), 1.0)
+    assert why is not None and "too low for stiffness K[0][0] = 1000" in why, why
+
+
+def test_right_after_an_enable_a_damping_setpoint_is_accepted(check_250, arm):
+    """The enable's ramp starts from no spring and no damper (renderable: nothing to vibrate), and
+    a damper alone (K = 0) renders: the path from there to the new gains passes."""
+    from hil.setpoint import SetpointRequest
+
+    s = _smoother_at(arm[3], check_250, 300.0 * np.eye(2), 30.0 * np.eye(2))
+    s.rebase(np.array(arm[3].controller.x0_m))
+    assert s.step_error(SetpointRequest(B=40.0 * np.eye(2)), 1.0) is None
+    assert check_250.problem(np.zeros((2, 2)), 30.0 * np.eye(2)) is None
+    assert check_250.problem(np.zeros((2, 2)), 60.0 * np.eye(2)) is not None  # B past m/(g T) still refused
+
