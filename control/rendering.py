@@ -42,6 +42,15 @@ at the arm's pose: the arm's heaviest apparent mass over a joint range is unboun
 stretched-out pose (118 kg with the damped inverse on the embedded arm), so a joint-range bound
 would refuse every M.
 
+The posture of a redundant arm (:class:`PostureCheck`). Its torque N'(k (q_d − q) − d ω), with
+the dynamically consistent N' (control/posture.py), accelerates the joints by Y_N τ,
+Y_N = I⁻¹ N' = I⁻¹ − I⁻¹ J' (J I⁻¹ J')⁻¹ J I⁻¹: symmetric, positive semi-definite, zero along
+the task's directions (the posture does not move the end-point, the task's force does not move
+the null space). With scalar gains k 1 and d 1 the sampled loop decouples along Y_N's eigenvectors
+into the scalar loop above with mass 1/w per eigenvalue w > 0: the same region, with k T² w and
+d T w. Lighter is worse again, and Y_N ≼ I⁻¹ is bounded over any joint range, so the bound is the
+largest eigenvalue over the joint range, with the K, B margin (an arm that much lighter).
+
 Pure functions on numpy: no bus, clock or I/O.
 """
 from __future__ import annotations
@@ -139,6 +148,7 @@ class GainCheck:
     margin: float = 2.0
     delay_cycles: int = DELAY_CYCLES
     force_loop: "ForceLoopCheck | None" = None  # the inertia law's M against its F/T loop
+    posture: "PostureCheck | None" = None  # a redundant arm's null-space posture gains
 
     @property
     def period_s(self) -> float:
@@ -216,8 +226,8 @@ class GainCheck:
     def for_inertia(self, M: np.ndarray) -> "GainCheck":
         """The check for the inertia-shaping law, whose K and B act on the commanded inertia M
         (M dV/dt = K[X0 − X] + B[V0 − V] + F_int), not on the arm's: M's own bound, the same
-        rate and margin. (Whether the arm can render M at all, the F/T loop's gain, is not
-        checked here: docs/safety.md.)"""
+        rate and margin. (Whether the law's F/T loop converges with M is ``force_loop``'s
+        question, not this one's: docs/safety.md.)"""
         Winv = np.linalg.inv(np.asarray(M, dtype=float))
         return GainCheck(np.diag(np.sum(np.abs(0.5 * (Winv + Winv.T)), axis=1)), self.rate_hz, self.margin,
                          self.delay_cycles)
@@ -319,3 +329,69 @@ class ForceLoopCheck:
                 f"with its one-cycle delay, converges against a rigid contact only below 1, and with "
                 f"force_loop_margin {self.margin:g} the gain must stay below {self.gain_max:.3g}: M = m 1 needs "
                 f"{lo:.3g} < m < {hi:.3g} kg at this pose (docs/safety.md)")
+
+
+def null_space_mobility(model: RobotModel, q: np.ndarray) -> np.ndarray:
+    """Y_N = I⁻¹ N' at q (n, n), symmetric: the joint acceleration per unit of posture torque
+    (module doc)."""
+    q = np.asarray(q, dtype=float)
+    I = model.mass_matrix(q)
+    J = model.kinematics(q, np.zeros(model.nv)).J
+    X = np.linalg.solve(I, J.T)  # I⁻¹ J'
+    Y = np.linalg.inv(I) - X @ np.linalg.solve(J @ X, X.T)
+    return 0.5 * (Y + Y.T)
+
+
+def null_space_mobility_bound(model: RobotModel, q_min: np.ndarray, q_max: np.ndarray, samples: int = 2048,
+                              seed: int = 0, poses: tuple = ()) -> tuple[float, np.ndarray]:
+    """The largest eigenvalue of Y_N [1/(kg m²)] over the sampled q of the joint box (and
+    ``poses``), and the q where it was reached. Deterministic for a seed; infinite limits as ±π."""
+    lo = np.where(np.isfinite(q_min), q_min, -math.pi)
+    hi = np.where(np.isfinite(q_max), q_max, math.pi)
+    rng = np.random.default_rng(seed)
+    best, where = 0.0, None
+    for q in [np.asarray(p, dtype=float) for p in poses] + list(lo + (hi - lo) * rng.random((samples, lo.size))):
+        w = float(np.linalg.eigvalsh(null_space_mobility(model, q))[-1])
+        if where is None or w > best:
+            best, where = w, q
+    return best, where
+
+
+@dataclass(frozen=True)
+class PostureCheck:
+    """What posture gains (k [N m/rad], d [N m s/rad]) the loop at ``rate_hz`` renders in the null
+    space of an arm whose null-space mobility is at most ``w_max`` (module doc), with ``margin``."""
+
+    w_max: float  # [1/(kg m²)]: see null_space_mobility_bound
+    rate_hz: float
+    margin: float = 2.0
+    delay_cycles: int = DELAY_CYCLES
+
+    @property
+    def lightest_kg_m2(self) -> float:
+        """The lightest null-space inertia of the bound [kg m²]."""
+        return 1.0 / self.w_max if self.w_max > 0 else math.inf
+
+    def damping_max(self) -> float:
+        """The largest posture damping alone the loop renders, with the margin [N m s/rad]."""
+        return damping_max(self.lightest_kg_m2, 1.0 / self.rate_hz, self.margin, self.delay_cycles)
+
+    def problem(self, k: float, d: float, what: str = "") -> str | None:
+        """None for a posture the loop renders stably with the margin (off, k = d = 0, included),
+        else a sentence naming the gain, the bound and the rate."""
+        T = 1.0 / self.rate_hz
+        gw = self.margin * self.w_max * T
+        if k == 0.0 and (d == 0.0 or d * gw < (1.0 if self.delay_cycles else 2.0)):
+            return None  # off, or a damper alone (the posture's positions are neutral)
+        if k > 0.0 and scalar_stable(k * T * gw, d * gw, self.delay_cycles):
+            return None
+        where = f"{what} " if what else ""
+        basis = (f"(the arm's lightest null-space inertia {self.lightest_kg_m2:.3g} kg m² over the joint range, a "
+                 f"{self.delay_cycles}-cycle delay, gain margin {self.margin:g}; docs/safety.md)")
+        if d >= self.damping_max():
+            return (f"{where}posture_damping = {d:g} exceeds {self.damping_max():.4g} N m s/rad, the largest the loop "
+                    f"renders in the null space at {self.rate_hz:g} Hz {basis}")
+        floor = damping_min(k, T, self.delay_cycles)
+        return (f"{where}posture_damping = {d:g} is too low for posture_stiffness = {k:g}: at {self.rate_hz:g} Hz the "
+                f"null-space posture needs a damping above {floor:.4g} (3 k T / 2, more as k grows) and below "
+                f"{self.damping_max():.4g} N m s/rad {basis}")

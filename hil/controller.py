@@ -16,7 +16,7 @@ from control.inertia_shaping import inertia_shaping
 from control.laws import Law, Setpoint, StiffnessTerms, stiffness_damping
 from control.model import RobotModel, TaskSpace, planar_chain
 from control.posture import posture_torque
-from control.rendering import ForceLoopCheck, GainCheck, mobility_bound
+from control.rendering import ForceLoopCheck, GainCheck, PostureCheck, mobility_bound, null_space_mobility_bound
 from control.urdf import load_urdf, panda
 from hil.errors import ConfigError
 from hil.config import Config, parse_config
@@ -44,21 +44,27 @@ def recorded_model(config_toml: str) -> RobotModel:
     return build_model(parse_config(config_toml, "recorded config"))
 
 
-_MOBILITY_BOUNDS: dict = {}  # (robot, joint range) -> the diagonal mobility bound (a few thousand ABA-free solves)
+# (robot, joint range) -> (the diagonal mobility bound, the null-space one or None): a few thousand solves each
+_MOBILITY_BOUNDS: dict = {}
 
 
 def gain_check(cfg: Config, model: RobotModel) -> GainCheck:
     """What the loop at the config's rate can render on this arm (control/rendering.py): the
-    lightest apparent mass over the joint range, the config's gain margin; and the inertia law's
-    F/T loop, at the pose a check is made at (the config's start pose unless one is given)."""
+    lightest apparent mass over the joint range, the config's gain margin; the inertia law's F/T
+    loop, at the pose a check is made at (the config's start pose unless one is given); and, on a
+    redundant arm, the posture gains on the lightest null-space inertia over the joint range."""
     s = cfg.safety
     key = (cfg.robot, s.joint_min_rad, s.joint_max_rad)
-    D = _MOBILITY_BOUNDS.get(key)
-    if D is None:
-        D = _MOBILITY_BOUNDS[key] = mobility_bound(model, np.array(s.joint_min_rad), np.array(s.joint_max_rad),
-                                                   poses=(cfg.robot.q_init_rad,))[0]
+    bounds = _MOBILITY_BOUNDS.get(key)
+    if bounds is None:
+        lo, hi, start = np.array(s.joint_min_rad), np.array(s.joint_max_rad), (cfg.robot.q_init_rad,)
+        D = mobility_bound(model, lo, hi, poses=start)[0]
+        w = null_space_mobility_bound(model, lo, hi, poses=start)[0] if model.nv > model.task_dim else None
+        bounds = _MOBILITY_BOUNDS[key] = (D, w)
+    D, w = bounds
     force = ForceLoopCheck(model, np.array(cfg.robot.q_init_rad), cfg.loop.rate_hz, margin=s.force_loop_margin)
-    return GainCheck(D, cfg.loop.rate_hz, margin=s.gain_margin, force_loop=force)
+    posture = None if w is None else PostureCheck(w, cfg.loop.rate_hz, margin=s.gain_margin)
+    return GainCheck(D, cfg.loop.rate_hz, margin=s.gain_margin, force_loop=force, posture=posture)
 
 
 def gains_problem(check: GainCheck, law: Law, K, B, M, what: str = "", q=None) -> str | None:

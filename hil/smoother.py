@@ -138,10 +138,16 @@ class Smoother:
 
     def step_error(self, req: SetpointRequest, max_step_m: float) -> str | None:
         """Why ``req`` cannot be taken, or None: it moves the target X0 too far at once (position
-        part), or its gains (with the ones it keeps) are more than the sampled loop renders."""
+        part), or its gains (with the ones it keeps, along the whole ramp to them) or its posture
+        gains are more than the sampled loop renders."""
         if self.gain_check is not None and (req.K is not None or req.B is not None or req.M is not None
                                             or req.law is not None):
             why = self._gains_error(req)
+            if why is not None:
+                return why
+        if (self.gain_check is not None and self.gain_check.posture is not None
+                and (req.posture_stiffness is not None or req.posture_damping is not None)):
+            why = self.posture_error(req.posture_stiffness, req.posture_damping)
             if why is not None:
                 return why
         if req.x0 is None:
@@ -177,6 +183,19 @@ class Smoother:
             if why is not None:
                 return why
         return None
+
+    def posture_error(self, k: float | None = None, d: float | None = None, check=None,
+                      what: str = "setpoint refused:") -> str | None:
+        """Why the null-space posture gains (k, d) — None keeps the running one — are more than
+        the loop renders in the null space (control.rendering.PostureCheck, of ``check`` or the
+        smoother's own), or None. They take effect at once (no ramp), so the pair is all there is
+        to check. With no gains given: the running ones, e.g. against a reloaded config's check."""
+        check = self.gain_check if check is None else check
+        posture = None if check is None else check.posture
+        if posture is None:
+            return None
+        k0, d0 = self.posture_gains.tolist()
+        return posture.problem(k0 if k is None else float(k), d0 if d is None else float(d), what)
 
     def hold(self) -> None:
         """Stop where the active X0 is now: target X0 = active X0, V0 = 0 (a stale stream)."""

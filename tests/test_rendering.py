@@ -414,3 +414,130 @@ def test_right_after_an_enable_a_damping_setpoint_is_accepted(check_250, arm):
     assert check_250.problem(np.zeros((2, 2)), 30.0 * np.eye(2)) is None
     assert check_250.problem(np.zeros((2, 2)), 60.0 * np.eye(2)) is not None  # B past m/(g T) still refused
 
+
+
+# --- the posture gains of a redundant arm (PostureCheck) ----------------------------------------
+
+@pytest.fixture(scope="module")
+def three_link():
+    from pathlib import Path
+
+    from hil.config import load_config
+    from hil.controller import gain_check
+
+    cfg = load_config(Path(__file__).parent.parent / "hil" / "configs" / "planar3-embedded.toml")
+    model = build_model(cfg)
+    return cfg, model, gain_check(cfg, model)
+
+
+def test_the_null_space_mobility_is_the_posture_torques_joint_acceleration(three_link):
+    """Y_N τ is I⁻¹ of the posture torque (the projector of control/posture.py), and Y_N is zero
+    along the task: J Y_N = 0."""
+    from control.posture import posture_torque
+    from control.rendering import null_space_mobility
+
+    cfg, model, _ = three_link
+    rng = np.random.default_rng(5)
+    for q in rng.uniform(-2.5, 2.5, (8, 3)):
+        J = model.kinematics(q, np.zeros(3)).J
+        I = model.mass_matrix(q)
+        y = rng.normal(size=3)
+        tau = posture_torque(J, q, np.zeros(3), q + y / 7.0, 7.0, 0.0, I)  # N' y
+        Y = null_space_mobility(model, q)
+        np.testing.assert_allclose(Y @ y, np.linalg.solve(I, tau), atol=1e-6)  # (its 1e-9 regularisation)
+        np.testing.assert_allclose(J @ Y, 0.0, atol=1e-8)
+
+
+def test_accepted_posture_gains_are_stable_in_the_null_space_at_every_sampled_pose(three_link):
+    """What PostureCheck accepts is stable, with the margin, along every null-space direction of
+    the arm's own Y_N at sampled poses; a damping 1 % past its bound is refused, 1 % inside is not."""
+    from control.rendering import null_space_mobility
+
+    cfg, model, check = three_link
+    p = check.posture
+    T = 1.0 / p.rate_hz
+    rng = np.random.default_rng(9)
+    qs = np.array(cfg.safety.joint_min_rad) + (np.array(cfg.safety.joint_max_rad) - np.array(cfg.safety.joint_min_rad)) \
+        * rng.random((64, 3))
+    ws = [w for q in qs for w in np.linalg.eigvalsh(null_space_mobility(model, q)) if w > 1e-9]
+    accepted = 0
+    for k, d in zip(rng.uniform(0.0, 100.0, 300), rng.uniform(0.0, 6.0, 300)):
+        if p.problem(k, d) is not None:
+            continue
+        accepted += 1
+        for w in ws:
+            A = closed_loop_update(np.array([[p.margin * w]]), np.array([[max(k, 1e-9)]]), np.array([[d]]), T)
+            assert spectral_radius(A) < 1.0 + 1e-12, (k, d, w)
+    assert accepted > 100
+    d_max = p.damping_max()
+    assert p.problem(0.0, 0.99 * d_max) is None and p.problem(4.0, 0.99 * d_max) is None
+    why = p.problem(4.0, 1.01 * d_max)
+    assert why is not None and f"posture_damping = {1.01 * d_max:g} exceeds {d_max:.4g}" in why and "1000 Hz" in why, why
+    why = p.problem(100.0, 0.1)
+    assert why is not None and "too low for posture_stiffness = 100" in why, why
+    assert p.problem(0.0, 0.0) is None  # off
+
+
+def _posture_run(embedded_cfg, tmp_path, name, d, monkeypatch=None):
+    """2 s of the planar 3-link holding its end-point, posture target (0.6, 0.6, 0.6) with k = 4 and
+    damping d; with ``monkeypatch``, past the check. (verdicts, the torque's amplitude at half the
+    loop rate and its swing, the largest over the joints in the second second, and the faults)"""
+    from test_loop_inprocess import run_with, three_link_cfg
+
+    from logs.reader import iter_messages
+    from logs.schema import TOPIC_SETPOINT
+
+    cfg = three_link_cfg(embedded_cfg)
+    if monkeypatch is not None:
+        import hil.smoother
+        monkeypatch.setattr(hil.smoother.Smoother, "posture_error", lambda self, *a, **k: None)
+    x = build_model(cfg).endpoint(np.array(cfg.robot.q_init_rad))
+    path = tmp_path / f"{name}.mcap"
+    _summary, service = run_with(cfg, path, [
+        {"x0": x.tolist(), "K": 800.0, "B": 60.0, "posture": [0.6, 0.6, 0.6], "posture_stiffness": 4.0,
+         "posture_damping": d}], 2.0)
+    verdicts = [m for _t, m in iter_messages(path, TOPIC_SETPOINT)]
+    tau = np.array([r["tau_limited"] for r in iter_cycles(path)])
+    late = tau[len(tau) // 2:]
+    # a vibration at half the loop rate of amplitude A has second differences of 4 A; a motion, ~0
+    chatter = float(np.median(np.abs(np.diff(late, 2, axis=0)), axis=0).max()) / 4.0
+    return verdicts, chatter, float(np.ptp(late, axis=0).max()), set(service.loop.safety.latched)
+
+
+def test_lockstep_sim_a_posture_damping_just_inside_renders_and_one_outside_is_refused(embedded_cfg, tmp_path,
+                                                                                       three_link, monkeypatch):
+    """The planar 3-link at 1 kHz: a posture damping at 95 % of the bound moves the self-motion
+    without a vibration; 101 % is refused naming posture_damping, its bound and the rate; 60 N m s/rad
+    (past the check, the null-space inertia at this pose is 0.016 kg m²) runs away into a fault."""
+    d_max = three_link[2].posture.damping_max()
+    verdicts, chatter, swing, latched = _posture_run(embedded_cfg, tmp_path, "inside", 0.95 * d_max)
+    print(f"d = {0.95 * d_max:.3g}: chatter {chatter:.3g} N m, swing {swing:.3g} N m")
+    assert [v["accepted"] for v in verdicts] == [True] and not latched, (verdicts, latched)
+    assert chatter < 0.01 and swing < 1.0, (chatter, swing)
+    verdicts, *_ = _posture_run(embedded_cfg, tmp_path, "refused", 1.01 * d_max)
+    assert [v["accepted"] for v in verdicts] == [False], verdicts
+    assert "posture_damping" in verdicts[0]["error"] and f"exceeds {d_max:.4g}" in verdicts[0]["error"], verdicts
+    assert "1000 Hz" in verdicts[0]["error"]
+    # 60 N m s/rad on 0.016 kg m²: |1 - d T / I| = 2.7 a cycle: the self-motion runs away until a
+    # speed or oscillation fault holds the arm
+    verdicts, chatter, swing, latched = _posture_run(embedded_cfg, tmp_path, "outside", 60.0, monkeypatch)
+    print(f"d = 60 past the check: chatter {chatter:.3g} N m, swing {swing:.3g} N m, faults {latched}")
+    assert [v["accepted"] for v in verdicts] == [True], verdicts
+    assert latched & {Fault.OSCILLATION, Fault.JOINT_SPEED, Fault.ENDPOINT_SPEED}, latched
+
+
+def test_the_running_posture_gains_are_checked_against_a_new_check(three_link):
+    """Smoother.posture_error with no gains: the running ones, against the smoother's check or a
+    given one (a reload's: a larger gain margin can leave them outside)."""
+    from hil.controller import gain_check
+    from hil.setpoint import SetpointRequest
+
+    cfg, model, check = three_link
+    s = _smoother_at(cfg, check, 800.0 * np.eye(2), 60.0 * np.eye(2))
+    d = 0.9 * check.posture.damping_max()
+    assert s.step_error(SetpointRequest(posture_stiffness=4.0, posture_damping=d), 1.0) is None
+    s.apply(SetpointRequest(posture_stiffness=4.0, posture_damping=d))
+    assert s.posture_error() is None
+    stricter = gain_check(dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, gain_margin=4.0)), model)
+    why = s.posture_error(check=stricter, what="reload refused:")
+    assert why is not None and why.startswith("reload refused: posture_damping") and "gain margin 4" in why, why
