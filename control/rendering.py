@@ -170,11 +170,14 @@ class GainCheck:
         (eigenvalue 1: nothing pulls them, so nothing vibrates): the radius is the rest's."""
         K, B = np.asarray(K, dtype=float), np.asarray(B, dtype=float)
         A = closed_loop_update(self.margin * self.W_bound, K, B, self.period_s, self.delay_cycles)
+        rho = spectral_radius(A)
+        if rho < 1.0:
+            return rho  # (K's null space, if any, would have made it 1: nothing to set aside)
         Ks = 0.5 * (K + K.T)
         w, V = np.linalg.eigh(Ks)
         null = np.abs(w) <= 1e-12 * max(float(np.max(np.abs(w))), 1.0)
         if not null.any() or np.count_nonzero(K - Ks):
-            return spectral_radius(A)
+            return rho
         # x = Q ξ + N η (Q: K's range, N: its null space): η feeds nothing back, so it is an
         # eigenvalue-1 block of its own; the rest is the update of [ξ, v, (F)].
         n = K.shape[0]

@@ -67,14 +67,14 @@ def gain_check(cfg: Config, model: RobotModel) -> GainCheck:
     return GainCheck(D, cfg.loop.rate_hz, margin=s.gain_margin, force_loop=force, posture=posture)
 
 
-def gains_problem(check: GainCheck, law: Law, K, B, M, what: str = "", q=None) -> str | None:
+def gains_problem(check: GainCheck, law: Law, K, B, M, what: str = "", q=None, force_loop: bool = True) -> str | None:
     """Why the loop cannot render K and B (under ``law``: on the arm's mass, or on M for the
     inertia law, whose M must also keep its F/T loop converging at the pose q: the check's own
-    default pose when None), or None."""
+    default pose when None; ``force_loop`` False leaves that to the caller), or None."""
     if law == Law.STIFFNESS:
         return check.problem(K, B, what)
     why = check.for_inertia(M).problem(K, B, what)
-    if why is None and check.force_loop is not None:
+    if why is None and force_loop and check.force_loop is not None:
         why = check.force_loop.problem(M, q, what)
     return why
 

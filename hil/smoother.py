@@ -58,7 +58,7 @@ def _toward_orientation(ra: np.ndarray, rt: np.ndarray, max_angle: float) -> np.
     return pin.log3(pin.exp3(dr * (max_angle / angle)).dot(Ra))
 
 
-RAMP_SAMPLES = 8  # points checked along each straight piece of a ramp the proof does not cover
+RAMP_SAMPLES = 4  # pieces each straight part of a ramp the proof does not cover is checked in
 
 
 def ramp_vertices(start: tuple, end: tuple, rates: tuple) -> list[tuple]:
@@ -79,18 +79,30 @@ def ramp_vertices(start: tuple, end: tuple, rates: tuple) -> list[tuple]:
     return points
 
 
-def ramp_is_convex(start: tuple, end: tuple, law) -> bool:
+def _diagonal(x) -> bool:
+    x = np.asarray(x)
+    return not np.count_nonzero(x - np.diag(np.diag(x)))
+
+
+def ramp_is_convex(start: tuple, end: tuple) -> bool:
     """Whether the renderable region is convex along this ramp (docs/safety.md): diagonal K and
-    B at both ends (then along it), and, under the inertia law, one M throughout."""
-    from control.laws import Law
+    B at both ends (then along it), and diagonal M (each axis then a scalar loop of its own)."""
+    return all(_diagonal(x) for x in (*start, *end))
 
-    def diagonal(x):
-        x = np.asarray(x)
-        return not np.count_nonzero(x - np.diag(np.diag(x)))
 
-    if not all(diagonal(x) for x in (*start[:2], *end[:2])):
-        return False
-    return law == Law.STIFFNESS or np.array_equal(start[2], end[2])
+def _lighter(M0: np.ndarray, M1: np.ndarray) -> np.ndarray:
+    """Per axis the lighter of two diagonal inertias: the one whose K, B region is smallest."""
+    return np.diag(np.minimum(np.diag(M0), np.diag(M1)))
+
+
+def _inertias_along(M0: np.ndarray, M1: np.ndarray) -> list[np.ndarray]:
+    """The M of the ramp M0 → M1 the F/T loop is checked at: both ends, and points between
+    unless both are multiples of 1 (μ = Λ/m then moves monotonically from one end to the other)."""
+    if np.array_equal(M0, M1):
+        return [M1]
+    scalar = all(_diagonal(M) and np.all(np.diag(M) == M[0, 0]) for M in (M0, M1))
+    n = 1 if scalar else RAMP_SAMPLES
+    return [M0 + (i / n) * (M1 - M0) for i in range(n + 1)]
 
 
 def subdivide(points: list[tuple], n: int) -> list[tuple]:
@@ -161,25 +173,38 @@ class Smoother:
         return None
 
     def _gains_error(self, req: SetpointRequest) -> str | None:
-        """The gains of every cycle of the ramp from the active ones to the new ones (K, B and M
-        move at their own rates, so the path bends where the first of them arrives: its vertices
-        are checked, docs/safety.md proves the segments between them renderable where the region
-        is convex (diagonal K and B, one M); elsewhere points along each segment are checked too),
-        under the law the setpoint leaves in force, at the arm's pose (the inertia law's F/T loop)."""
+        """The gains of every cycle of the ramp from the active ones to the new ones, under the law
+        the setpoint leaves in force (docs/safety.md, "The ramp between the corners"). K and B
+        move at their own rates, so their path bends where the first arrives: its vertices are
+        checked, which bounds the whole path where the region is convex (diagonal K and B), on
+        the lighter M of the ramp's two ends (per axis, for diagonal M: the region only grows with
+        M). Elsewhere points along each piece are checked too, on the M of the same cycle. The
+        inertia law's F/T loop is checked at the arm's pose for M at both ends, and between them
+        unless M is a multiple of 1 at both (then the loop gain is monotone along the ramp)."""
+        from control.laws import Law
         from hil.controller import gains_problem  # (hil.controller imports the config; not at load)
 
         t, a, c = self.target, self.active, self.cfg
         end = (t.K if req.K is None else req.K, t.B if req.B is None else req.B, t.M if req.M is None else req.M)
         law = self.law if req.law is None else req.law
         start = (a.K, a.B, a.M)
+        check, what = self.gain_check, "setpoint refused:"
         points = ramp_vertices(start, end, (c.max_stiffness_rate_n_m_s, c.max_damping_rate_n_s_m_s,
                                             c.max_inertia_rate_kg_s))
-        if not ramp_is_convex(start, end, law):
-            points = subdivide(points, RAMP_SAMPLES)
         if not (np.any(a.K) or np.any(a.B)):
             points = points[1:]  # (no spring, no damper: nothing to render, e.g. right after an enable)
-        for k, b, m in points:
-            why = gains_problem(self.gain_check, law, k, b, m, "setpoint refused:", self.q_now)
+        if law == Law.INERTIA and check.force_loop is not None:
+            for m in _inertias_along(start[2], end[2]):
+                why = check.force_loop.problem(m, self.q_now, what)
+                if why is not None:
+                    return why
+        if ramp_is_convex(start, end):
+            light = _lighter(start[2], end[2]) if law == Law.INERTIA else None
+            kb = [(k, b, light) for k, b, _m in points]
+        else:
+            kb = subdivide(points, RAMP_SAMPLES)
+        for k, b, m in kb:
+            why = gains_problem(check, law, k, b, m, what, self.q_now, force_loop=False)
             if why is not None:
                 return why
         return None

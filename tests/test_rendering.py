@@ -541,3 +541,39 @@ def test_the_running_posture_gains_are_checked_against_a_new_check(three_link):
     stricter = gain_check(dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, gain_margin=4.0)), model)
     why = s.posture_error(check=stricter, what="reload refused:")
     assert why is not None and why.startswith("reload refused: posture_damping") and "gain margin 4" in why, why
+
+
+@given(ka=st.floats(1.0, 1500.0), kt=st.floats(1.0, 1500.0), ba=st.floats(4.0, 45.0), bt=st.floats(4.0, 45.0),
+       ma=st.lists(st.floats(1.25, 2.4), min_size=2, max_size=2),
+       mt=st.lists(st.floats(0.3, 3.0), min_size=2, max_size=2), m_rate=st.floats(0.5, 50.0))
+@settings(max_examples=60, deadline=None)
+def test_every_gain_and_inertia_an_accepted_inertia_law_ramp_passes_through_is_renderable(
+        arm, ka, kt, ba, bt, ma, mt, m_rate):
+    """The inertia law at 250 Hz, K, B and a diagonal M ramping together at their own rates:
+    where the smoother accepts the setpoint, every cycle's K and B render on that cycle's M, and
+    that M's F/T loop converges with the margin at the arm's pose."""
+    from control.laws import Law, Setpoint
+    from hil.controller import gain_check
+    from hil.setpoint import SetpointRequest
+
+    model, _lo, _hi, cfg = arm
+    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, rate_hz=250.0),
+                              controller=dataclasses.replace(cfg.controller, max_inertia_rate_kg_s=m_rate))
+    check = gain_check(cfg, model)
+    Ka, Ba, Ma = ka * np.eye(2), ba * np.eye(2), np.diag(ma)
+    assume(check.for_inertia(Ma).problem(Ka, Ba) is None and check.force_loop.problem(Ma) is None)
+    s = _smoother_at(cfg, check, Ka, Ba)
+    s.active = s.active._replace(M=Ma)
+    s.target = s.target._replace(M=Ma)
+    s.law = Law.INERTIA
+    req = SetpointRequest(K=kt * np.eye(2), B=bt * np.eye(2), M=np.diag(mt))
+    assume(s.step_error(req, 1.0) is None)
+    s.apply(req)
+    for _ in range(100_000):
+        a: Setpoint = s.step(1.0 / 250.0)
+        assert check.for_inertia(a.M).problem(a.K, a.B) is None, (a.K, a.B, a.M)
+        assert check.force_loop.problem(a.M) is None, a.M
+        if a.K is s.target.K and a.B is s.target.B and a.M is s.target.M:
+            break
+    else:
+        raise AssertionError("the ramp did not arrive")
