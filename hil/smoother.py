@@ -84,10 +84,12 @@ def _diagonal(x) -> bool:
     return not np.count_nonzero(x - np.diag(np.diag(x)))
 
 
-def ramp_is_convex(start: tuple, end: tuple) -> bool:
+def ramp_is_convex(start: tuple, end: tuple, inertia: bool = False) -> bool:
     """Whether the renderable region is convex along this ramp (docs/safety.md): diagonal K and
-    B at both ends (then along it), and diagonal M (each axis then a scalar loop of its own)."""
-    return all(_diagonal(x) for x in (*start, *end))
+    B at both ends (then along it), and under the inertia law (K and B act on M) diagonal M too
+    (each axis then a scalar loop of its own)."""
+    return all(_diagonal(x) for x in (*start[:2], *end[:2])) and (
+        not inertia or (_diagonal(start[2]) and _diagonal(end[2])))
 
 
 def _lighter(M0: np.ndarray, M1: np.ndarray) -> np.ndarray:
@@ -191,18 +193,19 @@ class Smoother:
         check, what = self.gain_check, "setpoint refused:"
         points = ramp_vertices(start, end, (c.max_stiffness_rate_n_m_s, c.max_damping_rate_n_s_m_s,
                                             c.max_inertia_rate_kg_s))
-        if not (np.any(a.K) or np.any(a.B)):
-            points = points[1:]  # (no spring, no damper: nothing to render, e.g. right after an enable)
-        if law == Law.INERTIA and check.force_loop is not None:
+        inertia = law == Law.INERTIA
+        if inertia and check.force_loop is not None:
             for m in _inertias_along(start[2], end[2]):
                 why = check.force_loop.problem(m, self.q_now, what)
                 if why is not None:
                     return why
-        if ramp_is_convex(start, end):
-            light = _lighter(start[2], end[2]) if law == Law.INERTIA else None
+        if ramp_is_convex(start, end, inertia):
+            light = _lighter(start[2], end[2]) if inertia else None
             kb = [(k, b, light) for k, b, _m in points]
         else:
             kb = subdivide(points, RAMP_SAMPLES)
+        if not (np.any(a.K) or np.any(a.B)):
+            kb = kb[1:]  # (no spring, no damper: nothing to render, e.g. right after an enable)
         for k, b, m in kb:
             why = gains_problem(check, law, k, b, m, what, self.q_now, force_loop=False)
             if why is not None:
