@@ -540,6 +540,10 @@ class ControlLoop:
                                   source=new.source)
         check = gain_check(cfg, self.model)  # (the new gain margin; the same arm and rate)
         check_config_gains(cfg, check)
+        if self.smoother is not None:  # the running posture gains against the new margin
+            why = self.smoother.posture_error(check=check, what="reload refused:")
+            if why:
+                raise ConfigError(why)
         self.controller.apply_live_config(cfg)
         self.gain_check = check
         if self.smoother is not None:
@@ -547,10 +551,18 @@ class ControlLoop:
         self.operator.cfg = cfg
         self.operator.io.apply_config(cfg)  # setpoints are validated against the new limits
         if self.smoother is not None:  # (made at start-up, from self.cfg)
-            self.smoother.cfg = cfg.controller
+            # The gains and the law the reloaded file changes, toward which the smoother ramps as
+            # for a setpoint; what it leaves as it was stays as the operator's setpoints made it.
+            was, now = old.controller, cfg.controller
+            self.smoother.cfg = now
             t = self.smoother.target
-            self.smoother.target = t._replace(K=np.array(cfg.controller.stiffness_n_m, dtype=float),
-                                              B=np.array(cfg.controller.damping_n_s_m, dtype=float))
+            changed = {name: np.array(getattr(now, key), dtype=float)
+                       for name, key in (("K", "stiffness_n_m"), ("B", "damping_n_s_m"), ("M", "inertia_kg"))
+                       if getattr(now, key) != getattr(was, key)}
+            if changed:
+                self.smoother.target = t._replace(**changed)
+            if now.law != was.law:
+                self.smoother.law = now.law
         self.operator._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
         self.stats.max_gap_ns = int(round(cfg.safety.max_cycle_gap_ms * 1e6))
         self.cfg = cfg

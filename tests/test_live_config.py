@@ -168,3 +168,57 @@ def test_a_log_recorded_before_the_effective_config_still_replays_bit_exactly(em
     assert robot_name(old) == "demo-arm"
     result = verify(old)
     assert result["bit_exact"] and result["cycles"] == len(list(iter_cycles(path))), result
+
+
+def test_a_reload_whose_margin_the_running_posture_gains_break_is_refused(tmp_path):
+    """A redundant arm holding posture gains inside the null-space bound at the running gain
+    margin; a reload raising [safety] gain_margin so far that they are past it is refused, naming
+    the posture gain, and the running config stays."""
+    import numpy as np
+
+    from hil.config import shipped_config
+    from hil.zenoh_io import free_tcp_port
+
+    base = shipped_config("planar3-embedded.toml")
+    cfg = dataclasses.replace(base, zenoh=dataclasses.replace(base.zenoh, listen=(f"tcp/127.0.0.1:{free_tcp_port()}",)),
+                              bus=dataclasses.replace(base.bus, channel=f"posture-{free_tcp_port()}"),
+                              loop=dataclasses.replace(base.loop, sched_fifo_priority=0, cpu_affinity="off"))
+    with Service(cfg, None) as service:
+        loop = service.loop
+        loop.startup()
+        bound = loop.smoother.gain_check.posture
+        assert bound is not None
+        d = 0.9 * bound.damping_max()  # inside the bound at the running margin
+        loop.smoother.posture_gains = np.array([0.0, d])
+        assert loop.smoother.posture_error() is None
+        stricter = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, gain_margin=cfg.safety.gain_margin * 4))
+        with pytest.raises(ConfigError, match="reload refused:.*posture"):
+            loop.apply_live_config(stricter)
+        assert loop.cfg.safety.gain_margin == cfg.safety.gain_margin
+        loop.shutdown()
+
+
+def test_a_reload_applies_the_gains_and_law_it_changes_and_leaves_the_others(embedded_cfg):
+    """The reloaded file's M and law reach the smoother (its target and law); a reload that
+    changes only a limit leaves the operator's K as the setpoint made it."""
+    import numpy as np
+
+    from control.laws import Law
+
+    with Service(embedded_cfg, None) as service:
+        loop = service.loop
+        loop.startup()
+        s = loop.smoother
+        s.target = s.target._replace(K=np.diag([450.0, 450.0]))  # as an operator's setpoint left it
+        limits_only = dataclasses.replace(embedded_cfg, limits=dataclasses.replace(embedded_cfg.limits,
+                                                                                   wrench_max_n=40.0))
+        loop.apply_live_config(limits_only)
+        np.testing.assert_array_equal(s.target.K, np.diag([450.0, 450.0]))
+        c = embedded_cfg.controller
+        law_and_m = dataclasses.replace(limits_only, controller=dataclasses.replace(
+            c, law=Law.INERTIA, inertia_kg=((2.2, 0.0), (0.0, 2.2))))
+        loop.apply_live_config(law_and_m)
+        assert s.law == Law.INERTIA
+        np.testing.assert_array_equal(s.target.M, np.diag([2.2, 2.2]))
+        np.testing.assert_array_equal(s.target.K, np.diag([450.0, 450.0]))
+        loop.shutdown()
