@@ -113,6 +113,13 @@ class BusConfig:
     data_bitrate: int = 5_000_000  # CAN FD data phase [bit/s]
 
 
+class ZenohMode(enum.StrEnum):
+    """``[zenoh] mode``: how the session joins Zenoh (multicast scouting and gossip off in both)."""
+
+    PEER = "peer"  # listens on its own endpoints; connects to peers or routers named in connect
+    CLIENT = "client"  # through the routers in connect only; listens nowhere unless listen is given
+
+
 @dataclass(frozen=True)
 class ZenohConfig:
     listen: tuple[str, ...]
@@ -127,6 +134,14 @@ class ZenohConfig:
     # ~50-400 us.)
     setpoints_per_cycle: int = 2
     commands_per_cycle: int = 1
+    mode: ZenohMode = ZenohMode.PEER
+    # hil/<robot>/state messages a second, by cycle count: every round(rate_hz / state_rate_hz)-th
+    # cycle (at most every cycle), so a loop at 250 Hz publishes 50 a second as one at 1 kHz does.
+    state_rate_hz: float = 50.0
+
+    def state_every(self, loop_rate_hz: float) -> int:
+        """The cycles between two hil/<robot>/state messages at ``loop_rate_hz``."""
+        return max(1, round(loop_rate_hz / self.state_rate_hz))
 
 
 @dataclass(frozen=True)
@@ -318,13 +333,21 @@ def _bus(s: Section) -> BusConfig:
 
 
 def _zenoh(s: Section) -> ZenohConfig:
+    mode = s.choice("mode", ZenohMode.PEER, ZenohMode)
+    connect = s.endpoints("connect", [])
+    if mode == ZenohMode.CLIENT and not connect:
+        raise ConfigError('[zenoh] mode = "client": connect must name the router(s) to go through, '
+                          'e.g. connect = ["tcp/127.0.0.1:7447"] (or use mode = "peer")')
     return ZenohConfig(
-        listen=s.endpoints("listen", ["tcp/127.0.0.1:7447"]),
-        connect=s.endpoints("connect", []),
+        # a client is reached through its routers: it listens only where it is told to
+        listen=s.endpoints("listen", ["tcp/127.0.0.1:7447"] if mode == ZenohMode.PEER else []),
+        connect=connect,
         config_file=s.existing_file("config_file", None, "Zenoh JSON5 config file"),
         max_payload_bytes=s.integer("max_payload_bytes", 65536, 256, 16 << 20),
         setpoints_per_cycle=s.integer("setpoints_per_cycle", 2, 1, 64),
         commands_per_cycle=s.integer("commands_per_cycle", 1, 1, 64),
+        mode=mode,
+        state_rate_hz=s.num("state_rate_hz", 50.0, lo=0.0, hi=4000.0, lo_open=True),
     )
 
 

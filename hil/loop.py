@@ -63,7 +63,6 @@ from logs.schema import (
 )
 from logs.stage import CycleStage
 
-STATE_DECIMATION = 20  # publish hil/<robot>/state every 20th cycle (50 Hz at 1 kHz)
 WARM_UP_ROUNDS = 50  # computations of a cycle run before the drives are enabled (_warm_up)
 # Setpoints are polled in the wait's spin every EARLY_POLL_EVERY_NS until this long before the
 # deadline (ControlLoop._spin_polling), and once more in the cycle after its replies.
@@ -451,7 +450,7 @@ class ControlLoop:
                              late_us, compute_us, terms, sp, res.tau, law, wrench, posture)
         if self._pulses is not None:
             self._record_perturbation(k, t_start_ns)
-        if k % STATE_DECIMATION == 0:
+        if k % operator.state_every == 0:  # ([zenoh] state_rate_hz, as cycles)
             operator.publish_state(state_message(k, t_start_ns + self.wall_offset_ns, self.q, self.dq, x, sp.x0,
                                                  self.f_int, res.tau, res.category, int(flags)))
             operator.live.offer_state(operator.status, t_start_ns)

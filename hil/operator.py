@@ -165,7 +165,7 @@ class OperatorIO(Protocol):
         """Answer ``query`` (once)."""
 
     def publish_state(self, state: dict) -> None:
-        """The decimated telemetry (:func:`state_message`)."""
+        """The telemetry, [zenoh] state_rate_hz a second (:func:`state_message`)."""
 
     def publish_event(self, event: Event) -> None:
         """An event, as it is kept."""
@@ -218,7 +218,7 @@ class LoopCounters(Protocol):
 
 def state_message(cycle: int, t_ns: int, q, dq, x: list, x0, f_int, tau, stop_category: int,
                   fault_flags: int, replayed: bool = False) -> dict:
-    """The hil/<robot>/state telemetry message (the loop's every STATE_DECIMATION cycles, and
+    """The hil/<robot>/state telemetry message (the loop's every Operator.state_every cycles, and
     hil replay --to-zenoh's from a record, with ``replayed``). Arrays as numpy arrays or lists."""
     msg = {"cycle": cycle, "t_ns": t_ns, "q": _as_list(q), "dq": _as_list(dq), "x": _as_list(x),
            "x0": _as_list(x0), "f_int": _as_list(f_int), "tau": _as_list(tau),
@@ -265,6 +265,9 @@ class Operator:
         self.work_bound = cfg.zenoh.setpoints_per_cycle + cfg.zenoh.commands_per_cycle + 1
         self.work_max = 0
         self._work = 0
+        # hil/<robot>/state goes out on every state_every-th cycle: [zenoh] state_rate_hz as a
+        # cycle count, computed once (the loop's one test a cycle is then k % state_every)
+        self.state_every = cfg.zenoh.state_every(cfg.loop.rate_hz)
 
     # --- setpoints ------------------------------------------------------------------------------
     def drain_setpoints(self) -> None:
@@ -410,6 +413,7 @@ class Operator:
             "rejected_frames": loop.rejected_frames, "missing_frames": loop.missing_frames,
             **self.input_counts(),
             "x": list(loop.last_x),
+            "torque_limit_nm": list(self.cfg.limits.torque_nm),  # (what hil watch draws the torques against)
             "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
                                                  "M": sp.M.tolist(), "law": self.smoother.law.label},
         }

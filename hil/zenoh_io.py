@@ -20,13 +20,23 @@ from hil.operator import Event, SetpointMessage, verdict, verdict_of
 from hil.setpoint import SETPOINT_JSON_SCHEMA
 
 
-def session_config(listen=(), connect=(), config_file: str | None = None) -> zenoh.Config:
-    """A peer session on exactly these endpoints, scouting and gossip off.
+SESSION_MODES = ("peer", "client")  # hil.config.ZenohMode's values; a router is zenohd's job
 
+
+def session_config(listen=(), connect=(), config_file: str | None = None, mode: str = "peer") -> zenoh.Config:
+    """A ``mode`` session ("peer" or "client") on exactly these endpoints, scouting and gossip off.
+
+    A client reaches everything through the routers in ``connect`` (and listens only on
+    ``listen``, usually empty); a peer listens on ``listen`` and connects to ``connect``.
     ``config_file``: a Zenoh JSON5 config whose security settings (TLS, user/password
     authentication, access control) are used as they are; endpoints, mode and scouting are then
     set here, so a file can never turn multicast scouting back on.
     """
+    mode = str(mode)
+    if mode not in SESSION_MODES:
+        raise ConfigError(f"Zenoh mode {mode!r}: allowed are {', '.join(map(repr, SESSION_MODES))}")
+    if mode == "client" and not connect:
+        raise ConfigError("a Zenoh client needs a router to connect to, e.g. tcp/127.0.0.1:7447")
     if config_file:
         try:
             conf = zenoh.Config.from_file(str(config_file))
@@ -35,7 +45,7 @@ def session_config(listen=(), connect=(), config_file: str | None = None) -> zen
                               f"config ({exc})") from exc
     else:
         conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -80,7 +90,7 @@ def link_config(cfg: Config) -> zenoh.Config:
     """The controller's session: :func:`session_config` on ``[zenoh]``'s endpoints and file, every
     query it receives taken as congestion control DROP, and DROP_WAIT_US to wait for room."""
     z = cfg.zenoh
-    conf = session_config(z.listen, z.connect, z.config_file)
+    conf = session_config(z.listen, z.connect, z.config_file, z.mode)
     # (after the file's own rules, if it has any)
     conf.insert_json5("qos/network", json.dumps(json.loads(conf.get_json("qos/network")) + _REPLIES_NEVER_BLOCK))
     conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(DROP_WAIT_US))
@@ -94,7 +104,7 @@ class ZenohLink:
     - queryable ``hil/<robot>/cmd`` (commands), polled by ``poll_commands()``;
     - queryable ``hil/<robot>/status`` (the status command's reply, as a read), ``poll_status()``;
     - queryable ``hil/<robot>/schema``: the setpoint JSON Schema;
-    - publishers ``hil/<robot>/state`` (decimated telemetry) and ``hil/<robot>/events``
+    - publishers ``hil/<robot>/state`` (telemetry, ``[zenoh] state_rate_hz`` a second) and ``hil/<robot>/events``
       (refused setpoints, faults, command results);
     - liveliness token ``hil/<robot>/alive``.
 

@@ -13,6 +13,7 @@ EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 # `hil --help` lists them. tests/test_cli.py holds each command's HELP to the help its module gives.
 GROUPS = (
     ("hil.cli.service", "register", ("demo", "run", "send")),
+    ("hil.cli.fleet", "register", ("list", "watch")),
     ("hil.cli.logs", "register", ("replay", "logs", "identify")),
     ("sim_target.cli", "register", ("sim",)),
     ("hil.bench", "register", ("bench",)),
@@ -22,6 +23,8 @@ HELP = {
     "demo": "run the whole loop on the embedded default: push against a wall",
     "run": "the daemon (systemd Type=notify)",
     "send": "send a setpoint or a command to a running controller",
+    "list": "the arms reachable over Zenoh (liveliness), one line each with their state",
+    "watch": "a live terminal view of one running arm (q or Ctrl-C quits)",
     "replay": "replay a run's MCAP file: verify, to a CAN bus, to Zenoh, CSV, plot",
     "logs": "inspect and repair run logs: info, recover",
     "identify": "estimate the rendered K, B, M per axis from a logged perturbation",
@@ -70,3 +73,42 @@ def seconds(text: str) -> float:
     if not (math.isfinite(v) and 0 < v <= 3600):
         raise argparse.ArgumentTypeError(f"{text!r}: give seconds in (0, 3600]")
     return v
+
+
+def zenoh_target(args, need_robot: bool = True) -> tuple[str | None, tuple[str, ...], str | None, str]:
+    """(robot, endpoints, Zenoh JSON5 file, mode) from ``--config`` (the controller's own: its
+    robot, its routers or its listen endpoints, its file and mode) and the options, which win."""
+    from hil.client import check_robot
+    from hil.errors import HilError
+
+    robot, connect, zenoh_file, mode = None, (), None, "peer"
+    if args.config:
+        from hil.config import load_config
+
+        cfg = load_config(args.config)
+        z = cfg.zenoh
+        robot = cfg.robot.name
+        connect = tuple(z.connect) or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in z.listen)
+        zenoh_file, mode = z.config_file, str(z.mode)
+    robot = (args.robot or robot) if need_robot else None
+    connect = tuple(args.connect or ()) or connect
+    if not connect or (need_robot and not robot):
+        raise HilError("give --config FILE, or both --connect ENDPOINT and --robot NAME" if need_robot
+                       else "give --connect ENDPOINT (a router or a controller), or --config FILE")
+    if robot is not None:
+        check_robot(robot)
+    return robot, connect, args.zenoh_config or zenoh_file, args.mode or mode
+
+
+def add_zenoh_options(p, robot: bool = True) -> None:
+    """The options that find the controllers: --config, --connect, --mode, --zenoh-config (--robot)."""
+    p.add_argument("--config", help="find robot, endpoints and mode in this config")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint PROTO/HOST:PORT of a controller or router, e.g. tcp/127.0.0.1:7447 "
+                        "(repeat for more)")
+    p.add_argument("--mode", choices=("peer", "client"),
+                   help="Zenoh session mode: peer, or client through the router(s) in --connect "
+                        "[default the config's [zenoh] mode, else peer]")
+    if robot:
+        p.add_argument("--robot", help="robot name (the <robot> in hil/<robot>/...)")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 file with TLS / user-password settings")

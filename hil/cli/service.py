@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 import sys
 
-from hil.cli.common import EXIT_FAIL, EXIT_OK, HELP, seconds
+from hil.cli.common import EXIT_FAIL, EXIT_OK, HELP, add_zenoh_options, seconds, zenoh_target
 from hil.errors import HilError
 
 
@@ -32,18 +32,9 @@ def _cmd_run(args) -> int:
 
 def _client(args):
     from hil.client import HilClient
-    from hil.config import load_config
 
-    if args.config:
-        cfg = load_config(args.config)
-        robot = cfg.robot.name
-        connect = tuple(cfg.zenoh.connect) or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in cfg.zenoh.listen)
-    else:
-        if not (args.connect and args.robot):
-            raise HilError("give --config FILE, or both --connect ENDPOINT and --robot NAME")
-        robot, connect = args.robot, tuple(args.connect)
-    zenoh_file = args.zenoh_config or (cfg.zenoh.config_file if args.config else None)
-    return HilClient(robot, connect, zenoh_file)
+    robot, connect, zenoh_file, mode = zenoh_target(args)
+    return HilClient(robot, connect, zenoh_file, mode=mode)
 
 
 def _floats(text: str, what: str) -> list[float]:
@@ -126,11 +117,7 @@ def register(sub) -> None:
     for name in ("setpoint", "cmd"):
         sp = se_sub.add_parser(name, help={"setpoint": "send a setpoint (x0, v0, K, B) and wait for the verdict",
                                            "cmd": "send a command (status, enable, ...) and wait for the reply"}[name])
-        sp.add_argument("--config", help="find robot and endpoints in this config")
-        sp.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="Zenoh endpoint PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447 (repeat for more)")
-        sp.add_argument("--robot", help="robot name (the <robot> in hil/<robot>/...)")
-        sp.add_argument("--zenoh-config", help="Zenoh JSON5 file with TLS / user-password settings")
+        add_zenoh_options(sp)
         sp.add_argument("--timeout", type=seconds, default=3.0, metavar="S",
                         help="seconds to wait for the reply, in (0, 3600] [default 3]")
         sp.add_argument("--json", action="store_true", help="print the reply as one JSON object")
