@@ -496,7 +496,7 @@ class ControlLoop:
         cpu = None if lc.cpu_affinity == "off" else rt.loop_cpu(None if lc.cpu_affinity == "auto" else lc.cpu_affinity)
         writer_pid = None if self.recorder is None else self.recorder.proc.pid
         self.rt_report = rt.apply(cpu, lc.sched_fifo_priority, lc.lock_memory, writer_pid,
-                                  lc.cpu_dma_latency_us)
+                                  lc.cpu_dma_latency_us, owner=self.cfg.robot.name)
         self._prepared = True
 
     def unprepare(self) -> None:
