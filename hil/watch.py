@@ -82,7 +82,8 @@ def render(view: WatchState, now: datetime | None = None) -> list[str]:
                      f"{st.get('deadline_misses', 0)}   skipped periods {st.get('skipped_periods', 0)}   "
                      f"cycle {st.get('cycles', 0)}")
         enabled = "yes" if st.get("enabled") else "NO"
-        lines.append(f"enabled   {enabled}   stop category {st.get('stop_category', 0)}   drives "
+        category = st.get("stop_category", -1)  # (-1: no stop)
+        lines.append(f"enabled   {enabled}   stop {'none' if category < 0 else f'category {category}'}   drives "
                      + ", ".join(st.get("drives", [])))
         faults = st.get("latched_faults") or {}
         lines.append("faults    " + ("none" if not faults else
