@@ -109,6 +109,7 @@ def test_setpoints_commands_state_and_events_reach_the_arm_named(fleet):
         for client in (left, right):
             wait_until(f"{client.robot} at the config's X0", lambda: client.status()["setpoint"]["x0"] == x0)
         before = {"left": x0, "right": x0}
+        settled = right.status()["cycles"]  # right's states from here on carry that X0
         # A setpoint to left only
         reply = left.command("setpoint", setpoint={"x0": [0.50, 0.50]})
         assert reply == {"ok": True, "accepted": True}, reply
@@ -116,8 +117,9 @@ def test_setpoints_commands_state_and_events_reach_the_arm_named(fleet):
         assert right.status()["setpoint"]["x0"] == before["right"]
         # State: left's stream carries left's X0 once it is there, right's the old one
         wait_until("a left state at the new X0", lambda: any(m["x0"] == [0.50, 0.50] for m in left_state.drain()))
-        wait_until("right states", lambda: right_state.drain())
-        assert all(m["x0"] == before["right"] for m in right_state.drain())
+        states = wait_until("right states after the setpoint to left",
+                            lambda: [m for m in right_state.drain() if m["cycle"] > settled])
+        assert all(m["x0"] == before["right"] for m in states), states[-1]
         # A command to right only: right disabled, left still enabled; right's event, not left's
         assert right.command("disable")["ok"]
         wait_until("right disabled", lambda: right.status()["enabled"] is False)

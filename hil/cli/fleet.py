@@ -11,7 +11,8 @@ import os
 import sys
 import time
 
-from hil.cli.common import EXIT_FAIL, EXIT_OK, HELP, add_zenoh_options, positive_float, seconds, zenoh_target
+from hil.cli.common import (EXIT_FAIL, EXIT_OK, HELP, add_zenoh_options, positive_float, positive_int, seconds,
+                            zenoh_target)
 
 
 def arm_rows(session, timeout_s: float) -> list[dict]:
@@ -127,6 +128,6 @@ def register(sub) -> None:
     add_zenoh_options(w, robot=False)
     w.add_argument("--hz", type=positive_float("--hz"), default=4.0,
                    help="redraws a second [default 4]")
-    w.add_argument("--updates", type=int, default=None, metavar="N",
+    w.add_argument("--updates", type=positive_int("--updates"), default=None, metavar="N",
                    help="stop after N redraws (for a capture) [default: until q or Ctrl-C]")
     w.set_defaults(func=_cmd_watch)
