@@ -110,3 +110,24 @@ def test_the_loop_publishes_state_on_every_state_every_th_cycle():
     finally:
         service.close()
     assert recorder.cycles and recorder.cycles == list(range(0, loop.cycles, 5))
+
+
+def test_hil_send_and_list_follow_the_arms_config_and_the_options_win(tmp_path):
+    from argparse import Namespace
+
+    from hil.cli.common import zenoh_target
+
+    text = embedded_default_text()
+    start, end = text.index("[zenoh]"), text.index("[controller]")
+    path = tmp_path / "left.toml"
+    path.write_text(text[:start] + '[zenoh]\nmode = "client"\nconnect = ["tcp/127.0.0.1:7448"]\n\n' + text[end:])
+    args = Namespace(config=str(path), connect=None, robot=None, mode=None, zenoh_config=None)
+    assert zenoh_target(args) == ("demo-arm", ("tcp/127.0.0.1:7448",), None, "client")
+    args = Namespace(config=str(path), connect=["tcp/127.0.0.1:7449"], robot="right", mode="peer", zenoh_config=None)
+    assert zenoh_target(args) == ("right", ("tcp/127.0.0.1:7449",), None, "peer")
+    args = Namespace(config=None, connect=["tcp/127.0.0.1:7449"], mode=None, zenoh_config=None)
+    assert zenoh_target(args, need_robot=False) == (None, ("tcp/127.0.0.1:7449",), None, "peer")
+    with pytest.raises(HilError, match="give --connect ENDPOINT"):
+        zenoh_target(Namespace(config=None, connect=None, mode=None, zenoh_config=None), need_robot=False)
+    with pytest.raises(HilError, match="--robot 'a b'"):
+        zenoh_target(Namespace(config=None, connect=["tcp/127.0.0.1:1"], robot="a b", mode=None, zenoh_config=None))
