@@ -532,6 +532,14 @@ class DriveLoop(ControlLoop):
         self._make_routes()  # (after the ranges a drive reported were adopted: its tables changed)
         for note in notes:
             self.operator.event(Level.WARNING, EventKind.DRIVE_FAULT, note, SOURCE_SAFETY)
+        if self.twins is None:
+            # A streamed drive's latest sample may be a period or two old when the last step
+            # ended: the arm is read from what comes in over the next two feedback periods.
+            periods = [j.feedback_period_s for lane in self.lanes if lane.protocol.name == "odrive"
+                       for j in lane.protocol.joints]
+            if periods:
+                time.sleep(2 * max(periods))
+            self._receive(time.monotonic_ns())
         r = self._finish()
         if not all(r.joint_fresh):
             bad = [f"joint {self._names[j]}: {st.value}" for j, st in enumerate(r.joint_status) if st is not _OK]
