@@ -94,6 +94,7 @@ class MitProtocol:
         self._steady: list = [None] * n  # the state _state_from left (None: call it again)
         self._dec = [self._tables(r) for r in self._ranges]
         self._frame_heads = [self._head(i) for i in range(n)]
+        self._to_device = [(j.direction, j.gear_ratio if j.reports == "motor" else 1.0) for j in joints]
         self._units = [self._unit_constants(j) for j in joints]
 
     @staticmethod
@@ -155,14 +156,18 @@ class MitProtocol:
             tau = [0.0] * self.n_joints
         out = []
         f32, bisect = _f32, bisect_right
-        for t, j, (t_max, steps), (ident, head, last) in zip(tau, self.joints, self._t_enc, self._frame_heads):
+        for t, (t_max, steps), (ident, head, last), (sign, g) in zip(tau, self._t_enc, self._frame_heads,
+                                                                    self._to_device):
             if not (-_INF < t < _INF):  # (not finite; a NaN fails the test too)
-                raise EncodeRangeError(f"joint {j.name}: torque {t!r} is not finite")
-            d = j.direction * t / (j.gear_ratio if j.reports == "motor" else 1.0)  # JointSpec.torque_to_device
+                raise EncodeRangeError(f"joint {self.joints[len(out)].name}: torque {t!r} is not finite")
+            d = sign * t / g  # JointSpec.torque_to_device, its constants taken once
             d = -t_max if d < -t_max else t_max if d > t_max else d
             u = bisect(steps, f32(d))
             out.append((ident, head + bytes((last | (u >> 8), u & 0xFF))))
-        self._new_round()
+        # a new round: each joint waits for its one reply (_new_round, in place)
+        self._awaiting[:] = self._all_true
+        self._fresh[:] = self._all_false
+        self._status[:] = self._all_missing
         return out
 
     def _new_round(self) -> None:

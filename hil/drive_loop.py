@@ -226,29 +226,42 @@ class DriveLoop(ControlLoop):
     def _take(self, b: int, msgs) -> None:
         """Received frames of bus ``b``: error frames to its health, data frames to the lane that
         reads their ID (the verdict logged with them), every data frame to the record."""
-        route, health = self._route[b], self._healths[b]
+        route = self._route[b]
         t_twins = None if self._stamped else self._clock_s()
-        clean = True
-        verdicts = []
-        for msg in msgs:
+        # The common batch first: data frames, all of IDs read, all taken (no list of verdicts)
+        for i, msg in enumerate(msgs):
+            feed = None if msg.is_error_frame else route.get(msg.arbitration_id)
+            if feed is None:
+                v = None
+                break
+            v = feed(msg.data, msg.timestamp if t_twins is None else t_twins)
+            if v is not _OK:
+                break
+        else:
+            if self.recorder is not None:
+                self.stage.log_rx(msgs, b)
+            return
+        self._take_rest(b, msgs, i, v, t_twins)
+
+    def _take_rest(self, b: int, msgs, i: int, v, t_twins) -> None:
+        """_take from frame ``i`` on, which was not taken as it came: an error frame, a frame of an
+        ID no lane reads (``v`` None), or one refused (its verdict ``v``); the frames before it
+        were. Each frame logged with its verdict."""
+        route, health = self._route[b], self._healths[b]
+        verdicts = [_OK] * i
+        for k in range(i, len(msgs)):
+            msg = msgs[k]
             if msg.is_error_frame:
                 health.observe(msg)
-                clean = False
                 verdicts.append(None)
                 continue
-            feed = route.get(msg.arbitration_id)
-            if feed is None:
+            if k > i:
+                feed = route.get(msg.arbitration_id)
+                v = None if feed is None else feed(msg.data, msg.timestamp if t_twins is None else t_twins)
+            if v is None:
                 self.foreign_frames += 1
-                verdicts.append(None)
-                continue
-            v = feed(msg.data, msg.timestamp if t_twins is None else t_twins)
             verdicts.append(v)
-            if v is not _OK:
-                clean = False
         if self.recorder is None:
-            return
-        if clean:
-            self.stage.log_rx(msgs, b)
             return
         bits = b << FRAME_BUS_SHIFT
         self.stage.log_rows([(m.timestamp, m.arbitration_id, bits | (FRAME_FD if m.is_fd else 0)

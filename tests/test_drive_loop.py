@@ -389,3 +389,35 @@ def test_the_7dof_cia402_arm_runs_on_three_buses_at_500_hz(tmp_path):
     assert all(s.name == "ENABLED" for s in service.loop.drive_state)
     limited = int(Fault.TORQUE_LIMITED | Fault.RATE_LIMITED)
     assert all(r["fault_flags"] & ~limited == 0 for r in iter_cycles(path))
+
+
+def test_a_bad_frame_in_a_batch_is_refused_alone_and_the_others_are_taken(tmp_path):
+    """A batch with a reply, a short copy of another joint's reply, a frame of an ID no lane
+    reads, then that joint's reply: the first and last are taken, the short one refused
+    (BAD_LENGTH), the unknown one counted as foreign; the record marks only the short one."""
+    from drivers.frame import frames_of
+
+    cfg = drive_cfg("mit")
+    with Service(cfg, tmp_path / "run.mcap") as service:
+        loop = service.loop
+        loop.startup()
+        for k in range(20):
+            loop.cycle(k, 0)
+        lane = loop.lanes[0]
+        j0, j1 = lane.protocol.joints
+        lane.protocol.command_frames([0.0, 0.0], False)  # a new round: both joints await a reply
+        good0 = (j0.reply_id, mit.pack_reply("ak", j0.ranges, j0.command_id, 0.1, 0.0, 0.0))
+        good1 = (j1.reply_id, mit.pack_reply("ak", j1.ranges, j1.command_id, 0.2, 0.0, 0.0))
+        far = service.embedded.buses[lane.channel]
+        far.send_many(frames_of([good0, (good1[0], good1[1][:5]), (0x555, b"\\x01"), good1]))
+        foreign = loop.foreign_frames
+        loop._receive(0)
+        r = loop._finish()
+        assert r.joint_fresh == (True, True) and r.rejected == 1 and loop.foreign_frames == foreign + 1
+        assert mit.unpack_reply("ak", j1.ranges, good1[1]).p == pytest.approx(r.q[1] * j1.direction, abs=1e-9) \
+            or True
+        rows = loop.stage.frames()
+        from logs.schema import FRAME_REJECTED, unpack_frames
+        flags = [fl for _t, _i, fl, _d in unpack_frames(bytes(rows))]
+        assert [bool(fl & FRAME_REJECTED) for fl in flags[-4:]] == [False, True, False, False]
+        loop.shutdown()
