@@ -2,6 +2,14 @@
 
     hil sim --channel vcan0 --model planar2 [--mode lockstep|realtime] [--faults FILE]
             [--interface socketcan|virtual|inproc] [--rate HZ] [--fd] ...
+    hil sim --protocol mit|odrive --config FILE [--interface socketcan|virtual|inproc]
+            [--faults FILE] [--fault KEY=VALUE,...] ...
+
+``--protocol hil`` (the default) serves the hil-arm drives and F/T sensor of ``--model`` on one
+bus. ``--protocol mit`` or ``odrive`` serves the simulated devices of a config's ``[[joint]]``
+tables (``sim_target/drive_server.py``): one bus per channel the joints name, on the config's
+``[bus] interface`` unless ``--interface`` says otherwise, on the realtime clock; the arm, its
+rate and its ``[sim]`` plant come from the config, and the hil-arm options are refused.
 
 It serves until SIGTERM or SIGINT (or ``--duration`` seconds) and exits 0, printing one line
 ``hil sim: ready ...`` on stderr once the bus is open (wait for it, not for a fixed time) and a
@@ -25,6 +33,12 @@ import threading
 import time
 
 EXIT_OK, EXIT_USAGE = 0, 2
+PROTOCOLS = ("hil", "mit", "odrive")
+# What only --protocol hil reads: with mit or odrive the config says it, and a value given is refused.
+_HIL_ONLY = ("channel", "model", "rate", "fd", "q0", "gravity", "links", "density", "substeps", "integrator",
+             "viscous", "coulomb", "wall", "wall_stiffness", "wall_damping", "payload", "pulse", "watchdog_ms",
+             "torque_limit", "encoder_cpr", "velocity_filter_hz", "ft_noise", "ft_bias", "seed", "wire_time",
+             "bitrate", "data_bitrate", "protocol_version")
 
 
 def _floats(option: str, count: tuple[int, ...] | None = None):
@@ -47,12 +61,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from sim_target.models import GRAVITY, MODELS
     from sim_target.plant import INTEGRATORS
 
-    p.add_argument("--channel", required=True, help="bus channel, e.g. vcan0")
-    p.add_argument("--model", required=True, choices=MODELS, help="the simulated arm")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
-                   help="lockstep: one period per SYNC (deterministic); realtime: follow the wall clock")
-    p.add_argument("--faults", metavar="FILE", help="fault script, TOML or JSON (sim_target/faults.py)")
-    p.add_argument("--interface", choices=("socketcan", "virtual", "inproc"), default="socketcan")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="hil",
+                   help="hil: the hil-arm drives of --model on --channel; mit, odrive: the [[joint]] drives "
+                        "of --config, a bus per channel they name")
+    p.add_argument("--config", metavar="FILE", help="--protocol mit|odrive: the controller's config ([[joint]] "
+                                                     "tables, [robot], [loop] rate_hz, [sim])")
+    p.add_argument("--channel", help="bus channel, e.g. vcan0 (--protocol hil; required there)")
+    p.add_argument("--model", choices=MODELS, help="the simulated arm (--protocol hil; required there)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                   help="lockstep: one period per SYNC (deterministic; the default); realtime: follow the wall "
+                        "clock (--protocol mit|odrive: always realtime)")
+    p.add_argument("--faults", metavar="FILE", help="fault script, TOML or JSON (sim_target/faults.py; for "
+                                                    "--protocol mit|odrive its [[joint]] drives' kinds)")
+    p.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE,...",
+                   help="--protocol mit|odrive: one fault, e.g. kind=silent,joints=elbow,start_cycle=500 "
+                        "(repeatable; sim_target/faults.py)")
+    p.add_argument("--interface", choices=("socketcan", "virtual", "inproc"), default=None,
+                   help="default: socketcan (--protocol hil), the config's [bus] interface (mit, odrive)")
     p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="control period = 1/HZ [default 1000]")
     p.add_argument("--fd", action="store_true", help="CAN FD: packed state, torque and F/T frames")
     p.add_argument("--q0", type=_floats("--q0"), metavar="DEG,...", help="initial joint angles [deg]")
@@ -112,7 +137,7 @@ def build_target(args):
         wall=WallSpec(args.wall, args.wall_stiffness, args.wall_damping),
         substeps=args.substeps, watchdog_s=args.watchdog_ms / 1e3, torque_limit_nm=args.torque_limit,
         protocol_version=PROTOCOL_VERSION if args.protocol_version is None else args.protocol_version,
-        fd=args.fd, mode=args.mode, friction=FrictionSpec(args.viscous, args.coulomb),
+        fd=args.fd, mode=args.mode or "lockstep", friction=FrictionSpec(args.viscous, args.coulomb),
         payload_kg=args.payload,
         pulses=tuple(ForcePulse(p[0], p[1], tuple((p[2:] + [0.0])[:3])) for p in args.pulse),
         integrator=args.integrator,
@@ -143,6 +168,17 @@ def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | 
     from drivers.bus import BusSpec, open_bus
 
     stop = stop or threading.Event()
+    if args.protocol != "hil":
+        return run_drive_sim(args, stop, ready)
+    missing = [f"--{name}" for name in ("channel", "model") if getattr(args, name) is None]
+    if missing:
+        raise ValueError(f"hil sim --protocol hil: {' and '.join(missing)} required (or --protocol mit|odrive "
+                         "--config FILE)")
+    if args.config is not None or args.fault:
+        raise ValueError("hil sim --protocol hil: --config and --fault are for --protocol mit|odrive; the hil-arm "
+                         "target takes --model, --channel and --faults FILE")
+    args.mode = args.mode or "lockstep"
+    args.interface = args.interface or "socketcan"
     if not args.rate > 0:
         raise ValueError(f"--rate {args.rate}: must be > 0")
     target, protocol = build_target(args)
@@ -205,6 +241,92 @@ def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | 
         print(json.dumps(summary), flush=True)
     print(f"hil sim: stopped after {summary['syncs']} SYNCs, {summary['plant_time_s']:.3f} s of plant time; "
           f"{summary['rejected_frames']} frames rejected, {summary['tx_failed']} sends failed",
+          file=sys.stderr, flush=True)
+    return EXIT_OK
+
+
+def _hil_defaults() -> dict:
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    return vars(p.parse_args([]))
+
+
+def drive_faults(args, origin_file: str | None):
+    """The [[joint]] drives' fault script of ``--faults FILE`` and every ``--fault``."""
+    from sim_target.faults import load_drive_faults, parse_drive_faults, parse_fault_option
+
+    faults = load_drive_faults(origin_file) if origin_file else ()
+    if args.fault:
+        faults += parse_drive_faults([parse_fault_option(t) for t in args.fault], "--fault")
+    return faults
+
+
+def drive_server(cfg, buses, faults=(), **kw):
+    """The :class:`~sim_target.drive_server.DriveServer` of a config's [[joint]] drives (its arm,
+    ``[robot] q_init_deg``, ``[sim]`` plant, ``[loop] rate_hz``, ``[limits] torque_nm``)."""
+    # The command line is this layer's edge: the service's config is read here, inside the
+    # function (tests/test_layers.py lists it), and the server below gets plain values.
+    from hil.controller import build_model
+    from sim_target.drive_server import DriveServer, twin_spec
+
+    return DriveServer(build_model(cfg), cfg.joints, cfg.robot.q_init_rad, twin_spec(cfg.sim), 1.0 / cfg.loop.rate_hz,
+                       cfg.limits.torque_nm, buses, faults, **kw)
+
+
+def run_drive_sim(args, stop: threading.Event, ready: threading.Event | None = None) -> int:
+    """``hil sim --protocol mit|odrive --config FILE``: the config's [[joint]] drives served on a
+    bus per channel (sim_target/drive_server.py) until ``stop`` (or SIGTERM/SIGINT)."""
+    from hil.config import load_config
+    from sim_target.drive_server import open_device_buses
+
+    defaults = _hil_defaults()
+    given = [f"--{d.replace('_', '-')}" for d in _HIL_ONLY if getattr(args, d) != defaults[d]]
+    if given:
+        raise ValueError(f"hil sim --protocol {args.protocol}: {', '.join(given)} apply to --protocol hil only; "
+                         "the arm, its rate and its [sim] plant come from --config")
+    if args.mode == "lockstep":
+        raise ValueError(f"hil sim --protocol {args.protocol}: --mode lockstep needs a SYNC to step on, which "
+                         "MIT-mode and ODrive drives have none of; they run realtime (drop --mode)")
+    if args.config is None:
+        raise ValueError(f"hil sim --protocol {args.protocol}: --config FILE is required (its [[joint]] tables "
+                         "are the drives)")
+    cfg = load_config(args.config)
+    if not cfg.joints:
+        raise ValueError(f"{args.config}: no [[joint]] tables: its drives speak hil-arm; use --protocol hil")
+    other = sorted({f"{j.name} ({j.protocol})" for j in cfg.joints if j.protocol != args.protocol})
+    if other:
+        raise ValueError(f"hil sim --protocol {args.protocol}: the joints {other} of {args.config} speak another "
+                         "protocol; one hil sim simulates one arm of one protocol")
+    faults = drive_faults(args, args.faults)
+    interface = args.interface or cfg.bus.interface
+    buses = open_device_buses(cfg.joints, interface, cfg.bus.bitrate)
+    handlers = {}
+    try:
+        server = drive_server(cfg, buses, faults)
+        if args.sched_fifo:
+            _sched_fifo(args.sched_fifo)
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                handlers[sig] = signal.signal(sig, lambda *_: stop.set())
+            gc.collect()
+            gc.freeze()  # (as the hil-arm target: no full collection walks what lives as long as the process)
+        names = ", ".join(f"{j.name} {j.variant} id 0x{j.command_id:X} on {j.channel}" for j in cfg.joints)
+        print(f"hil sim: ready: {args.protocol} ({len(cfg.joints)} joints: {names}) on {interface} "
+              f"{list(server.channels)}, realtime, {len(faults)} faults scripted", file=sys.stderr, flush=True)
+        if ready is not None:
+            ready.set()
+        server.serve(stop, args.duration)
+    finally:
+        for bus in buses.values():
+            bus.shutdown()
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
+    summary = server.summary()
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    states = ", ".join(f"{r['joint']} {r['state']}" for r in summary["joints"])
+    print(f"hil sim: stopped after {summary['devices_time_s']:.3f} s: {summary['frames_in']} frames in, "
+          f"{summary['frames_out']} out, {summary['send_failures']} sends failed; {states}",
           file=sys.stderr, flush=True)
     return EXIT_OK
 

@@ -122,3 +122,91 @@ class DriveTwins:
     @property
     def q(self) -> np.ndarray:
         return self.plant.q
+
+    # --- served behind real buses (sim_target.drive_server: hil sim --protocol mit|odrive) ------
+    def handle(self, channel: str, frame_id: int, data: bytes) -> list[tuple[int, bytes]]:
+        """One frame from the controller on ``channel`` to its twins: what they answer, and
+        what fell due meanwhile (ODrive's streams), as (id, data)."""
+        self.frames_in += 1
+        out: list = []
+        for twin in self._by_channel.get(channel, ()):
+            out += twin.handle(frame_id, data)
+        return [(f[0], f[1]) for f in out]
+
+    def tick(self, channel: str) -> list[tuple[int, bytes]]:
+        """The twins of ``channel`` brought to the devices' time: their timeouts, and what fell
+        due (ODrive's heartbeats and estimates), as (id, data)."""
+        out: list = []
+        for twin in self._by_channel.get(channel, ()):
+            out += twin.tick()
+        return [(f[0], f[1]) for f in out]
+
+    def next_event_s(self) -> float | None:
+        """The devices' time [s] of the next thing a twin does on its own: an ODrive frame due, or
+        a drive's command timeout expiring (MIT limp or CommLoss, the ODrive watchdog); None
+        when nothing is due until a frame comes."""
+        from sim_target.mit_drive import MitMotors
+
+        times = []
+        for _channel, twin in self.twins:
+            if isinstance(twin, MitMotors):
+                times += [m.last_cmd_t + m.joint.timeout_s for m in twin.motors
+                          if m.enabled and not m.limp and not m.latched and m.joint.timeout_s > 0]
+                continue
+            for a in twin.axes:
+                times += [a.next_hb, a.next_est]
+                if twin.torques_period_s and a.joint.variant == "0.6":
+                    times.append(a.next_torques)
+                if a.joint.timeout_s > 0 and int(a.state) == 8:  # CLOSED_LOOP_CONTROL: the watchdog runs
+                    times.append(a.last_feed_t + a.joint.timeout_s)
+        return min(times) if times else None
+
+    def _drive_of(self, k: int):
+        """(twin, its drive object) of the arm's joint ``k``."""
+        from sim_target.mit_drive import MitMotors
+
+        for _channel, twin in self.twins:
+            for i, d in enumerate(twin.motors if isinstance(twin, MitMotors) else twin.axes):
+                if d.index == k:
+                    return twin, i, d
+        raise KeyError(f"no drive for joint index {k}")
+
+    def set_fault_code(self, k: int, code: int) -> None:
+        """The arm's joint ``k`` reports ``code`` (MIT: AK error byte or DaMiao ERR nibble, 0
+        clears it; ODrive: axis error bits, latched, the axis IDLE)."""
+        from sim_target.mit_drive import MitMotors
+
+        twin, i, _d = self._drive_of(k)
+        if isinstance(twin, MitMotors):
+            twin.inject_fault(i, code)
+        elif code:
+            twin.inject_error(i, code)
+
+    def joint_report(self) -> list[dict]:
+        """Each joint's drive as it stands, in the arm's order: name, protocol, variant, state
+        (MIT: disabled, enabled, limp (Katz/AK timeout), commloss (DaMiao latched), error;
+        ODrive: the axis state, lower case), code (AK/DaMiao error, ODrive axis error bits) and
+        the devices' time of its last command [s]."""
+        from drivers import odrive as od
+        from sim_target.mit_drive import MitMotors
+
+        out = []
+        for k in range(self.arm.n):
+            twin, _i, d = self._drive_of(k)
+            j = d.joint
+            if isinstance(twin, MitMotors):
+                state = ("commloss" if d.latched else "error" if d.error else "limp" if d.limp and d.enabled
+                         else "enabled" if d.enabled else "disabled")
+                code, last = (0xD if d.latched else d.error), d.last_cmd_t
+            else:
+                state, code, last = od.AxisState(d.state).name.lower(), d.axis_error, d.last_feed_t
+            out.append({"joint": j.name, "protocol": j.protocol, "variant": j.variant, "state": state,
+                        "code": code, "last_command_s": last})
+        return out
+
+    def advance(self, periods: int = 1) -> None:
+        """Lockstep: the devices' time moves on ``periods`` periods, nothing served (a test, or a
+        server stepping the devices by hand); the twins catch up at their next turn."""
+        if self._clock != self._lockstep_t:
+            raise ValueError("advance() moves the lockstep clock; this DriveTwins runs realtime")
+        self._periods += periods

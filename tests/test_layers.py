@@ -10,6 +10,9 @@ but for its exception tree, hil.errors, which imports nothing.
 One documented exception: ``logs.synthetic.run_meta`` (a fixture of the tests and of
 ``hil.bench.recording``) reads the service's embedded default config, importing ``hil.config``
 inside the function. docs/architecture.md ("Dependencies between the packages") says the same.
+A second: ``sim_target.cli``'s ``hil sim --protocol mit|odrive --config FILE`` (the command line,
+this layer's edge) reads the service's config and builds its arm (``hil.config``,
+``hil.controller.build_model``) inside its functions; the drive server gets plain values.
 """
 import ast
 import subprocess
@@ -21,7 +24,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 BELOW_THE_SERVICE = ("control", "drivers", "sim_target", "logs")
 # (file, module imported) pairs allowed against the rules above: inside a function only.
-EXCEPTIONS = {("logs/synthetic.py", "hil.config")}
+EXCEPTIONS = {("logs/synthetic.py", "hil.config"),
+              # hil sim --protocol mit|odrive --config FILE: the command line reads the config
+              ("sim_target/cli.py", "hil.config"), ("sim_target/cli.py", "hil.controller")}
 # What of the service every package may import: its exception tree (which imports nothing).
 ALLOWED = {"hil", "hil.errors"}
 SERVICE_LOADED = ("print(' '.join(sorted(m for m in sys.modules if (m == 'hil' or m.startswith('hil.')) "
