@@ -17,6 +17,7 @@ GROUPS = (
     ("sim_target.cli", "register", ("sim",)),
     ("hil.bench", "register", ("bench",)),
     ("hil.cli.analyze", "register_command", ("analyze",)),
+    ("hil.cli.drives", "register", ("scan", "drive")),
 )
 HELP = {
     "demo": "run the whole loop on the embedded default: push against a wall",
@@ -28,6 +29,8 @@ HELP = {
     "sim": "the simulated drives and F/T sensor, serving a CAN bus",
     "bench": "performance figures against references measured in the same run",
     "analyze": "the paper's analyses (mobility, stiffness) and the bus budget",
+    "scan": "list the MIT-mode and ODrive drives that answer on a bus, moving nothing",
+    "drive": "one [[joint]] drive: enable, disable, zero or status (bring-up, calibration)",
 }
 
 
