@@ -225,7 +225,7 @@ def test_arm_holds_then_each_drive_reacts_to_its_timeout_when_the_controller_sto
 
 @pytest.mark.parametrize("key", ["mit-ak", "odrive"])
 def test_silent_joint_is_detected_and_the_arm_safely_stopped(drive_rig, key):
-    start = 400  # the elbow's commands (ODrive: its bring-up's keep-alives count too): ~4 s at 100 Hz
+    start = 700  # the elbow's commands (ODrive: its bring-up's keep-alives count too): ~7 s at 100 Hz
     rig = drive_rig(key)
     rig.start("--fault", f"kind=silent,joints=elbow,start_cycle={start}")
     rig.expect_running(int(2 * RATE_HZ))
