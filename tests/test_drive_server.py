@@ -312,3 +312,49 @@ def test_fault_option_of_the_command_line():
         parse_fault_option("kind=silent,elbow")
     with pytest.raises(ConfigError, match="is not a number"):
         parse_fault_option("kind=drop,start_cycle=soon")
+
+
+class RecordingBus:
+    """A device-side bus that records how long each blocking read was asked to wait."""
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.timeouts = []
+
+    def recv(self, timeout=None):
+        self.timeouts.append(timeout)
+        return None
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+
+@pytest.mark.parametrize("protocol,variant", [("mit", "ak"), ("odrive", "0.6")])
+def test_the_serve_loop_blocks_until_the_next_thing_a_drive_does(rigs, protocol, variant):
+    """Never a zero wait (no spinning): at most MAX_WAIT_S, or until the next stream frame or
+    command timeout falls due (and just past it)."""
+    from sim_target.drive_server import EVENT_SLACK_S, MAX_WAIT_S
+
+    r = rigs(protocol, variant, timeout_s=0.02)
+    (channel,) = r.server.buses
+    rec = RecordingBus(r.server.buses[channel])
+    r.server.buses[channel] = rec
+    r.server.turn()
+    r.server.wait()
+    if protocol == "mit":  # disabled: nothing happens until a frame comes
+        assert rec.timeouts == [MAX_WAIT_S]
+    else:  # streams from t = 0 every 1 ms: the next one is 1 ms after the present (lockstep t = 0)
+        assert rec.timeouts == [pytest.approx(0.001 + EVENT_SLACK_S)]
+    r.server.buses[channel] = rec.bus
+    r.bringup()
+    for _ in range(5):
+        r.cycle()
+    r.server.buses[channel] = rec
+    rec.timeouts.clear()
+    r.server.turn()
+    r.server.wait()
+    if protocol == "mit":  # enabled: until its command timeout expires
+        last = min(x["last_command_s"] for x in r.server.twins.joint_report())
+        assert rec.timeouts == [pytest.approx(last + 0.02 - r.t + EVENT_SLACK_S)]
+    else:
+        assert 0 < rec.timeouts[0] <= 0.001 + EVENT_SLACK_S + 1e-12
