@@ -189,6 +189,7 @@ def test_arm_holds_then_each_drive_reacts_to_its_timeout_when_the_controller_sto
     rig.ctl.signal(signal.SIGSTOP)
     try:
         lines = rig.sim_lines("no command for", 2, 30.0)  # each drive's own account, as it reacts
+        time.sleep(2 * TIMEOUT_S)  # well past [safety] max_cycle_gap_ms (= the drives' timeout) when it resumes
     finally:
         rig.ctl.signal(signal.SIGCONT)
     st = rig.wait_status("the controller stops the arm", lambda s: bool(s["latched_faults"]), 20.0)
