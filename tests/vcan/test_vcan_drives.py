@@ -199,8 +199,10 @@ def test_arm_holds_then_each_drive_reacts_to_its_timeout_when_the_controller_sto
     rig.stop_controller()
     summary = rig.stop_sim()
 
-    reactions = summary["reactions"]
-    assert sorted(r["joint"] for r in reactions) == ["elbow", "shoulder"], reactions
+    # the freeze's: each joint's first (a controller that stops the arm may let a drive time out again)
+    reactions = [next(r for r in summary["reactions"] if r["joint"] == name) for name in ("shoulder", "elbow")
+                 if any(r["joint"] == name for r in summary["reactions"])]
+    assert [r["joint"] for r in reactions] == ["shoulder", "elbow"], summary["reactions"]
     assert {r["reaction"] for r in reactions} == {REACTION[key]}, reactions
     for r in reactions:  # never before the drive's own timeout (the devices' clock is the wall clock)
         assert r["detected_s"] - r["last_command_s"] > TIMEOUT_S, r
