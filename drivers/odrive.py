@@ -362,7 +362,9 @@ class OdriveProtocol:
         out = []
         for i, (j, a) in enumerate(zip(self.joints, self.axes)):
             if until is Until.PRESENT:
-                ok = a.hb is not None and a.est_t > -math.inf
+                # heard since the step began: frames queued on the socket before the bring-up (a
+                # full receive buffer keeps the oldest, drops the newest) are no proof of presence
+                ok = a.hb is not None and a.hb_t >= since_s and a.est_t >= since_s
             elif until is Until.ANSWERED:
                 ok = a.hb_t >= since_s
             elif until is Until.ENABLED:

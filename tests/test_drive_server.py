@@ -13,7 +13,7 @@ import pytest
 from drive_rig import Host, drive_config
 
 from drivers import mit, odrive as od
-from drivers.drive_protocol import DriveFault, DriveState, FrameVerdict, SequenceRunner
+from drivers.drive_protocol import DriveFault, DriveState, FrameVerdict, SequenceRunner, Until
 from drivers.drive_set import make_protocol
 from hil.errors import ConfigError
 from sim_target.cli import drive_server
@@ -358,3 +358,21 @@ def test_the_serve_loop_blocks_until_the_next_thing_a_drive_does(rigs, protocol,
         assert rec.timeouts == [pytest.approx(last + 0.02 - r.t + EVENT_SLACK_S)]
     else:
         assert 0 < rec.timeouts[0] <= 0.001 + EVENT_SLACK_S + 1e-12
+
+
+def test_odrive_presence_needs_frames_heard_since_the_bring_up_began():
+    """A socket's backlog (frames queued before the bring-up; a full receive buffer drops the
+    newest) is no proof that an axis is there now: PRESENT waits for frames from then on, so
+    that the start-up's first judgement is not of samples seconds old (stale, as seen on vcan)."""
+    cfg = drive_config("odrive", "0.6")
+    p = make_protocol(cfg.joints)
+    for k in (0, 1):
+        p.feed(od.arbitration_id(k, od.Cmd.HEARTBEAT), od.encode_heartbeat(od.Heartbeat(0, 1, 0, False)), 0.0)
+        p.feed(od.arbitration_id(k, od.Cmd.GET_ENCODER_ESTIMATES), od.encode_pair(0.1, 0.0), 0.0)
+    assert p.waiting_for(Until.PRESENT, 1.0) == ["shoulder", "elbow"]
+    for k in (0, 1):
+        p.feed(od.arbitration_id(k, od.Cmd.GET_ENCODER_ESTIMATES), od.encode_pair(0.1, 0.0), 1.001)
+    assert p.waiting_for(Until.PRESENT, 1.0) == ["shoulder", "elbow"]  # and a heartbeat
+    for k in (0, 1):
+        p.feed(od.arbitration_id(k, od.Cmd.HEARTBEAT), od.encode_heartbeat(od.Heartbeat(0, 1, 0, False)), 1.05)
+    assert p.waiting_for(Until.PRESENT, 1.0) == []
