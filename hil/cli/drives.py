@@ -17,9 +17,10 @@
    their heartbeats off): a DaMiao register read (ID 0x7FF, op 0x33) of CTRL_MODE, MST_ID,
    PMAX, VMAX, TMAX to each id of ``--ids``: a register read changes nothing in the motor;
 3. the same, unless ``--no-probe``, and only when step 1 heard no traffic at all: to each id
-   that did not answer as a DaMiao motor, one zero-torque MIT command (p = v = kp = kd = t_ff = 0, bytes ``7F FF 7F F0 00 00 07 FF``, clamped and packed as the
-   controller does), one id at a time. A disabled motor ignores the command and answers it (the
-   Katz firmware replies to every frame, before it applies it). An *enabled* motor would apply
+   that did not answer as a DaMiao motor, one zero-torque MIT command (p = v = kp = kd = t_ff = 0,
+   bytes ``7F FF 7F F0 00 00 07 FF``, clamped and packed as the controller does), one id at a
+   time. A disabled motor ignores the command and answers it (the Katz firmware replies to every
+   frame, before it applies it). An *enabled* motor would apply
    it (zero torque: the joint goes limp), which is why a bus that carries another host's
    commands is never probed;
 4. ``--protocol odrive`` or none, unless ``--no-version``: Get_Version (0x00, an RTR frame) to
@@ -172,7 +173,8 @@ def scan(link: _Link, protocol: str | None, ids, listen_s: float = DEFAULT_LISTE
                 damiao[i] = regs
         for i, regs in damiao.items():
             devices.append({"protocol": "mit", "variant": "damiao", "id": i, "reply_id": regs.get("reply_id"),
-                            "state": None, "registers": {DAMIAO_RIDS[k]: v for k, v in regs.items() if k in DAMIAO_RIDS},
+                            "state": None,
+                            "registers": {DAMIAO_RIDS[k]: v for k, v in regs.items() if k in DAMIAO_RIDS},
                             "firmware": None})
         rest = [i for i in ids if i not in damiao]
         if not probe:
@@ -329,7 +331,8 @@ def drive_status(link: _Link, proto, joint) -> dict:
            "state": rep.drive_state[0].name.lower(), "fault": rep.fault[0].name.lower(),
            "vendor_fault": rep.vendor_fault[0], "q_rad": q if answered else None,
            "q_deg": math.degrees(q) if answered else None, "device_position_rad": p_dev if answered else None,
-           "temperature_motor_c": _num(rep.temperature_motor[0]), "temperature_driver_c": _num(rep.temperature_driver[0]),
+           "temperature_motor_c": _num(rep.temperature_motor[0]),
+           "temperature_driver_c": _num(rep.temperature_driver[0]),
            "zero_offset_rad_for_this_pose": (p_dev / g) if answered else None, "notes": notes}
     if joint.protocol == "mit" and joint.variant == "damiao" and proto.registers[0]:
         out["registers"] = {DAMIAO_RIDS.get(k, str(k)): v for k, v in proto.registers[0].items()}

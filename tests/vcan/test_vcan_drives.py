@@ -232,8 +232,8 @@ def test_silent_joint_is_detected_and_the_arm_safely_stopped(drive_rig, key):
     rig = drive_rig(key)
     rig.start("--fault", f"kind=silent,joints=elbow,start_cycle={start}")
     rig.expect_running(int(2 * RATE_HZ))
-    st = rig.wait_status("stale_state latched", lambda s: "stale_state" in s["latched_faults"], 60.0)
-    st = rig.wait_status("the ramp done, the drives disabled", lambda s: not s["enabled"], 20.0)
+    rig.wait_status("stale_state latched", lambda s: "stale_state" in s["latched_faults"], 60.0)
+    rig.wait_status("the ramp done, the drives disabled", lambda s: not s["enabled"], 20.0)
     rig.stop_controller()
     summary = rig.stop_sim()
     assert summary["faults_injected"].get("silent", 0) > 0, summary
