@@ -35,7 +35,7 @@ pytestmark = pytest.mark.vcan
 
 CONFIGS = REPO / "tests" / "vcan" / "configs"
 RATE_HZ = 100.0  # the configs' [loop] rate_hz
-TIMEOUT_S = 0.1  # the configs' [[joint]] timeout_s: the drives' own
+TIMEOUT_S = 0.3  # the configs' [[joint]] timeout_s: the drives' own
 READY_S = 90.0  # bounds a failed start-up only: imports take ~6 s a process in UML
 FIFO_PRIORITY = 40  # hil sim's, as the configs' [loop] sched_fifo_priority (see test_vcan_loop.py)
 ROBOTS = {"mit-ak": "mit-arm", "mit-damiao": "damiao-arm", "odrive": "odrive-arm"}
