@@ -134,18 +134,23 @@ def parse_faults(raw: Any, origin: str = "<faults>") -> tuple[FaultSpec, ...]:
     return tuple(out)
 
 
-def load_faults(path: str | Path) -> tuple[FaultSpec, ...]:
-    """Read a TOML (``.toml``) or JSON (anything else) fault script."""
+def read_script(path: str | Path):
+    """A fault script's contents, TOML (``.toml``) or JSON (anything else); ConfigError naming the
+    file for one that cannot be read or parsed."""
     p = Path(path)
     try:
         text = p.read_text()
     except OSError as exc:
         raise ConfigError(f"cannot read fault script {p}: {exc.strerror}") from exc
     try:
-        raw = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
+        return tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
         raise ConfigError(f"{p}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'}: {exc}") from exc
-    return parse_faults(raw, str(p))
+
+
+def load_faults(path: str | Path) -> tuple[FaultSpec, ...]:
+    """Read a TOML (``.toml``) or JSON (anything else) fault script."""
+    return parse_faults(read_script(path), str(Path(path)))
 
 
 class FaultInjector:
@@ -382,16 +387,7 @@ def parse_drive_faults(raw: Any, origin: str = "<faults>") -> tuple[DriveFaultSp
 
 def load_drive_faults(path: str | Path) -> tuple[DriveFaultSpec, ...]:
     """Read a [[joint]] drives' fault script, TOML (``.toml``) or JSON (anything else)."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(f"cannot read fault script {p}: {exc.strerror}") from exc
-    try:
-        raw = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{p}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'}: {exc}") from exc
-    return parse_drive_faults(raw, str(p))
+    return parse_drive_faults(read_script(path), str(Path(path)))
 
 
 def parse_fault_option(text: str) -> dict:
