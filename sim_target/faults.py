@@ -103,20 +103,27 @@ class FaultSpec:
 _FIELDS = {f for f in FaultSpec.__dataclass_fields__}
 
 
-def parse_faults(raw: Any, origin: str = "<faults>") -> tuple[FaultSpec, ...]:
-    """A script from parsed TOML/JSON: ``{"fault": [{...}, ...]}`` or a bare list."""
+def _script_tables(raw: Any, origin: str, fields: set) -> list[tuple[int, dict]]:
+    """(i, table) of each fault of a script (``{"fault": [{...}, ...]}`` or a bare list), each a
+    table of keys in ``fields``; ConfigError naming what is not."""
     items = raw.get("fault", []) if isinstance(raw, dict) else raw
     if isinstance(raw, dict) and set(raw) - {"fault"}:
         raise ConfigError(f"{origin}: unknown key(s) {sorted(set(raw) - {'fault'})}; faults go in [[fault]]")
     if not isinstance(items, list):
         raise ConfigError(f"{origin}: 'fault' must be a list of tables, got {items!r}")
-    out = []
     for i, item in enumerate(items):
         if not isinstance(item, dict):
             raise ConfigError(f"{origin}: fault[{i}] = {item!r} must be a table")
-        unknown = set(item) - _FIELDS
+        unknown = set(item) - fields
         if unknown:
-            raise ConfigError(f"{origin}: fault[{i}] has unknown key(s) {sorted(unknown)}; allowed {sorted(_FIELDS)}")
+            raise ConfigError(f"{origin}: fault[{i}] has unknown key(s) {sorted(unknown)}; allowed {sorted(fields)}")
+    return list(enumerate(items))
+
+
+def parse_faults(raw: Any, origin: str = "<faults>") -> tuple[FaultSpec, ...]:
+    """A script from parsed TOML/JSON: ``{"fault": [{...}, ...]}`` or a bare list."""
+    out = []
+    for i, item in _script_tables(raw, origin, _FIELDS):
         kw = dict(item)
         if "frames" in kw:
             fr = kw["frames"]
@@ -345,10 +352,7 @@ class DriveFaultSpec:
         if not self.joints or not all(isinstance(j, str) and j for j in self.joints):
             raise ConfigError(f"{where}: joints = {list(self.joints)!r} must name joints (or '*')")
 
-    def active(self, cycle: int, t: float) -> bool:
-        if self.start_cycle is not None:
-            return cycle >= self.start_cycle and (self.cycles is None or cycle < self.start_cycle + self.cycles)
-        return t >= self.start_s and (self.duration_s is None or t < self.start_s + self.duration_s)
+    active = FaultSpec.active  # (the same window fields, the same rule)
 
 
 _DRIVE_FIELDS = set(DriveFaultSpec.__dataclass_fields__)
@@ -356,19 +360,8 @@ _DRIVE_FIELDS = set(DriveFaultSpec.__dataclass_fields__)
 
 def parse_drive_faults(raw: Any, origin: str = "<faults>") -> tuple[DriveFaultSpec, ...]:
     """A [[joint]] drives' script from parsed TOML/JSON: ``{"fault": [{...}, ...]}`` or a bare list."""
-    items = raw.get("fault", []) if isinstance(raw, dict) else raw
-    if isinstance(raw, dict) and set(raw) - {"fault"}:
-        raise ConfigError(f"{origin}: unknown key(s) {sorted(set(raw) - {'fault'})}; faults go in [[fault]]")
-    if not isinstance(items, list):
-        raise ConfigError(f"{origin}: 'fault' must be a list of tables, got {items!r}")
     out = []
-    for i, item in enumerate(items):
-        if not isinstance(item, dict):
-            raise ConfigError(f"{origin}: fault[{i}] = {item!r} must be a table")
-        unknown = set(item) - _DRIVE_FIELDS
-        if unknown:
-            raise ConfigError(f"{origin}: fault[{i}] has unknown key(s) {sorted(unknown)}; allowed "
-                              f"{sorted(_DRIVE_FIELDS)}")
+    for i, item in _script_tables(raw, origin, _DRIVE_FIELDS):
         if "kind" not in item:
             raise ConfigError(f"{origin}: fault[{i}] has no kind; allowed kinds are {list(DRIVE_KINDS)}")
         kw = dict(item)
