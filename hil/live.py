@@ -1,29 +1,34 @@
-"""The live view: an optional Foxglove WebSocket server in the daemon (``[live] foxglove``).
+"""The live view: an optional Foxglove WebSocket server for the daemon (``[live] foxglove``).
 
 Foxglove (Open connection → Foxglove WebSocket → ``ws://127.0.0.1:8765``) then shows the run as
 it happens, with the MCAP's topics and JSON schemas, so a layout made for a recorded file works
 live: ``/hil/cycle`` (the recorder's cycle message, at ``cycle_rate_hz``), ``/hil/log`` (every
 event, foxglove.Log) and ``/hil/state`` (the loop's status, as ``hil send cmd status`` answers).
-The server is the ``foxglove-sdk`` package's (its WebSocket server runs on threads of its own).
+The server is the ``foxglove-sdk`` package's.
 
-The loop never waits for it. The loop-side calls only store a reference or append to a bounded
-deque and return at once, under no lock:
+The server runs in a process of its own (:class:`LiveProcess`, ``serve`` in a child Python):
+the JSON encoding of a cycle (tens of microseconds) and the SDK's calls need the interpreter,
+and on a thread of the loop's process they held the GIL the loop waits for (``hil bench
+--only live`` quotes the loop with the view on and off). The loop's side (:class:`LiveFeed`)
+sends bytes on a local SOCK_SEQPACKET socket, non-blocking, one message a send, and never waits:
 
-- :meth:`LiveServer.offer_cycle` takes a cycle only when one is due by the cycle's own time
+- :meth:`LiveFeed.offer_cycle` takes a cycle only when one is due by the cycle's own time
   (``cycle_rate_hz``: by time, not every N-th cycle, so the rate holds whatever the loop's
-  rate), copies its bytes (one ``bytes()``) into a slot where the newest wins; a sample the
-  server thread had not sent yet is counted as dropped. Most cycles cost one comparison.
-- :meth:`LiveServer.event` appends to a deque of at most ``events_max``; the oldest are
-  dropped (and counted) when the server thread falls behind.
-- :meth:`LiveServer.offer_state` / :meth:`LiveServer.state`: the newest status wins, at
-  ``state_rate_hz``.
+  rate) and sends its bytes as they are (the staged record, no copy). Most cycles cost one
+  comparison.
+- :meth:`LiveFeed.event` sends the event's JSON; :meth:`LiveFeed.offer_state` builds the
+  status and sends its JSON when one is due (``state_rate_hz``).
+- A full socket (the view process behind) or a gone one (it died) loses that message, counted
+  (``*_lost``); the loop goes on.
 
-A server thread (``pump``) does the JSON encoding (the same message as the MCAP writer's, made
-by :func:`logs.schema.cycle_message`) and hands the bytes to the SDK, which keeps a bounded
-backlog per client and drops a slow client's oldest messages: nothing here waits for a client.
-With no client subscribed to a topic nothing is encoded for it. The thread holds the GIL while it
-encodes (tens of us, ``cycle_rate_hz`` times a second): the cost the loop can see, quoted by
-``hil bench`` with the live view on and off.
+The view process keeps the newest cycle and state (newest wins, the others counted as dropped)
+and at most ``events_max`` events, encodes what a client subscribed to, and hands it to the SDK,
+which keeps a bounded backlog per client and drops a slow client's oldest: nothing waits for a
+client. It runs at a lower priority (nice) on the CPUs the loop does not use (hil.rt moves it
+there with the MCAP writer), and exits when the loop's end of the socket closes.
+
+:class:`LocalLive` is the same pair in one process, with no thread: whoever drives it calls
+:meth:`LocalLive.pump` (tests do, to send on a simulated clock).
 
 Network rule: the server binds to a loopback address only (127.0.0.1, ::1) unless
 ``allow_remote`` is passed; nothing a client sends is acted on (no client publish, services or
@@ -33,10 +38,13 @@ from __future__ import annotations
 
 import collections
 import ipaddress
+import os
+import select
 import socket
 import statistics
 import struct
-import threading
+import subprocess
+import sys
 import time
 from typing import Callable
 
@@ -160,8 +168,10 @@ def log_record(ev) -> dict:
 
 
 class NullLive:
-    """No live view (``[live] foxglove`` empty): the loop-side calls of :class:`LiveServer`,
+    """No live view (``[live] foxglove`` empty): the loop-side calls of :class:`LiveFeed`,
     doing nothing, so the loop calls them with no test of whether a server is there."""
+
+    pid = None
 
     def cycle_due(self, t_ns: int) -> bool:
         return False
@@ -179,42 +189,162 @@ class NullLive:
         pass
 
 
-class LiveServer:
-    """A Foxglove WebSocket server for one loop: ``address`` "HOST:PORT" (loopback unless
-    ``allow_remote``), the cycle record's ``layout``. Started on construction; :meth:`close`
-    (or ``with``) stops its thread and the server and frees the port.
+# --- the wire between the loop and the view process: one message a send (SOCK_SEQPACKET) -------
+TAG_RECORD = b"R"  # a ring record of kind KIND_CYCLE or KIND_CYCLE_FRAMES (the loop's staged record)
+TAG_CYCLE = b"C"   # CYCLE_HEADER's fields packed, then the float64 values
+TAG_EVENT = b"E"   # the event's JSON (t_ns, level, name, message, ...)
+TAG_STATE = b"S"   # u64 wall time [ns], then the status's JSON
+TAG_QUERY = b"Q"   # + b"stats" or b"watched": answered with TAG_ANSWER + JSON
+TAG_STOP = b"X"    # send what came before, stop the server, answer the final stats, exit
+TAG_ANSWER = b"A"
+TAG_READY = b"+"   # the view process's first message: JSON {"port"}; or TAG_FAILED + the reason
+TAG_FAILED = b"!"
+MESSAGE_MAX = 1 << 20  # the largest message either side takes [bytes] (a 7-DOF cycle is ~1.5 kB)
+SOCKET_BUFFER = 1 << 20  # each direction's buffer: ~10 s of cycles at the default rate
+START_TIMEOUT_S = 30.0  # the view process's start (Python, numpy, the SDK) and its server's bind
+ANSWER_TIMEOUT_S = 10.0  # a query's answer (stats, watched: never asked in the loop's cycle)
+VIEW_NICE = 5  # the view process yields to the MCAP writer on the CPUs they share
+_T = struct.Struct("<Q")
 
-    ``threaded=False``: no server thread; whoever drives it calls :meth:`pump` (tests do, to
-    send on a simulated clock). The loop-side calls (``offer_cycle``, ``event``,
-    ``offer_state``, ``state``) are for one thread, the loop's."""
 
-    def __init__(self, address: str, layout: CycleLayout, *, cycle_rate_hz: float = DEFAULT_CYCLE_RATE_HZ,
-                 state_rate_hz: float = DEFAULT_STATE_RATE_HZ, events_max: int = EVENTS_MAX,
-                 allow_remote: bool = False, name: str = "hil", client_backlog: int = CLIENT_BACKLOG,
-                 threaded: bool = True):
-        self.host, port = parse_address(address, allow_remote)
+class LiveFeed:
+    """The loop's side of the live view: the due times, and each message handed to ``send``
+    (a callable taking a list of buffers, sent as one message; it raises BlockingIOError when
+    the view cannot take it now, OSError when the view is gone). Every call returns at once;
+    nothing raises into the loop."""
+
+    pid: int | None = None  # the view process's (LiveProcess), for hil.rt to move off the loop's CPU
+
+    def __init__(self, send: Callable[[list], object], layout: CycleLayout, *,
+                 cycle_rate_hz: float = DEFAULT_CYCLE_RATE_HZ, state_rate_hz: float = DEFAULT_STATE_RATE_HZ):
         self.cycle_rate_hz = _positive("cycle_rate_hz", cycle_rate_hz)
         self.state_rate_hz = _positive("state_rate_hz", state_rate_hz)
-        if not (isinstance(events_max, int) and events_max >= 1):
-            raise ConfigError(f"[live] events_max = {events_max!r}: must be an integer >= 1")
         self.layout = layout
-        # Loop side: the due times (by the callers' clock) and the newest-wins slots.
+        self._send = send
         self._cycle_period_ns = round(1e9 / self.cycle_rate_hz)
         self._state_period_ns = round(1e9 / self.state_rate_hz)
         self._cycle_due = self._state_due = _NEVER
-        self._cycle_seq = self._state_seq = 0
-        self._cycle: tuple | None = None  # (seq, header or None, bytes)
-        self._state: tuple | None = None  # (seq, wall ns, status dict)
-        self._events: collections.deque = collections.deque(maxlen=events_max)
-        self.events_offered = 0
+        self.cycles_offered = self.events_offered = self.states_offered = 0
+        self.cycles_lost = self.events_lost = self.states_lost = 0  # not taken by the view: full or gone
+        self.events_failed = self.states_failed = 0  # could not be encoded here
         self.offer_errors = 0
         self.last_offer_error: str | None = None
-        # Server side (counts written only by pump's thread)
-        self._cycle_sent_seq = self._state_sent_seq = 0
+
+    def _put(self, parts: list, kind: str) -> bool:
+        try:
+            self._send(parts)
+            return True
+        except BlockingIOError:  # the view process is behind: this one is lost, the next may go
+            pass
+        except OSError as exc:  # (gone: each later message fails here too, as cheaply)
+            self.last_offer_error = f"{kind}: the view process did not take it: {type(exc).__name__}: {exc}"
+        setattr(self, f"{kind}s_lost", getattr(self, f"{kind}s_lost") + 1)
+        return False
+
+    def cycle_due(self, t_ns: int) -> bool:
+        """Whether offer_cycle would take a cycle at ``t_ns``: for a caller that must build the
+        record first (a loop without a recorder, whose record is not staged), so it builds one
+        only when it is due."""
+        return t_ns >= self._cycle_due
+
+    def offer_cycle(self, record, t_ns: int, header: tuple | None = None) -> bool:
+        """Offer this cycle's record; it is sent only when a sample is due by ``t_ns`` (the
+        cycle's start, any clock that only grows: the loop's monotonic time), at
+        ``cycle_rate_hz``. ``record``: with ``header`` None, a whole ring record of kind
+        KIND_CYCLE_FRAMES or KIND_CYCLE (the loop's staged record, once its header is packed);
+        else the float64 values (an array, or bytes) and ``header`` CYCLE_HEADER's fields.
+        Returns whether it was taken (a record that is no buffer is counted in
+        ``offer_errors``, never raised: the loop goes on)."""
+        if t_ns < self._cycle_due:
+            return False
+        due = self._cycle_due + self._cycle_period_ns
+        # (the mean rate holds while cycles come; after a gap, the next sample a period on)
+        self._cycle_due = due if due > t_ns else t_ns + self._cycle_period_ns
+        try:
+            if header is None:
+                parts = [TAG_RECORD, memoryview(record)]
+            else:
+                parts = [TAG_CYCLE, CYCLE_HEADER.pack(*header), memoryview(record)]
+        except (TypeError, BufferError, ValueError, struct.error) as exc:  # not a buffer: never the loop's error
+            self.offer_errors += 1
+            self.last_offer_error = f"offer_cycle: {type(exc).__name__}: {exc}"
+            return False
+        self.cycles_offered += 1
+        self._put(parts, "cycle")
+        return True
+
+    def event(self, ev) -> None:
+        """Offer an event: the loop's :class:`hil.operator.Event` (or a dict) with t_ns (wall)
+        [ns], level (foxglove.Log's), name (the component) and message ("<kind>: <text>"), as
+        the loop keeps and publishes it."""
+        self.events_offered += 1
+        try:
+            data = orjson.dumps(ev if isinstance(ev, dict) else ev._asdict())
+        except (TypeError, AttributeError, orjson.JSONEncodeError) as exc:
+            self.events_failed += 1
+            self.last_offer_error = f"event: {type(exc).__name__}: {exc}"
+            return
+        self._put([TAG_EVENT, data], "event")
+
+    def offer_state(self, make: Callable[[], dict], t_ns: int) -> bool:
+        """Call ``make`` (the loop's ``status``) and offer its dict when a state is due by
+        ``t_ns`` (as offer_cycle's), at ``state_rate_hz``; returns whether it did."""
+        if t_ns < self._state_due:
+            return False
+        due = self._state_due + self._state_period_ns
+        self._state_due = due if due > t_ns else t_ns + self._state_period_ns
+        self.state(make())
+        return True
+
+    def state(self, status: dict, t_wall_ns: int | None = None) -> None:
+        """Offer a status dict now (newest wins); ``t_wall_ns`` its time, else now."""
+        self.states_offered += 1
+        try:
+            data = orjson.dumps(status)
+        except (TypeError, orjson.JSONEncodeError) as exc:
+            self.states_failed += 1
+            self.last_offer_error = f"state: {type(exc).__name__}: {exc}"
+            return
+        self._put([TAG_STATE, _T.pack(time.time_ns() if t_wall_ns is None else t_wall_ns), data], "state")
+
+    def _merge(self, view: dict) -> dict:
+        """The view's counts with this side's: offered = sent + dropped + unwatched + pending +
+        failed for each kind, once the view has taken what was sent (dropped: lost here, or
+        superseded or pushed out there)."""
+        out = dict(view)
+        for kind in ("cycle", "event", "state"):
+            offered, lost = getattr(self, f"{kind}s_offered"), getattr(self, f"{kind}s_lost")
+            out[f"{kind}s_offered"] = offered
+            out[f"{kind}s_lost"] = lost
+            out[f"{kind}s_dropped"] = lost + view.get(f"{kind}s_dropped", 0)
+        out["events_failed"] = self.events_failed + view.get("events_failed", 0)
+        out["states_failed"] = self.states_failed + view.get("states_failed", 0)
+        out["offer_errors"] = self.offer_errors
+        out["last_offer_error"] = self.last_offer_error
+        return out
+
+
+class LiveServer:
+    """The server side: a Foxglove WebSocket server on ``address`` "HOST:PORT" (loopback unless
+    ``allow_remote``) for cycle records of ``layout``, fed messages by :meth:`receive` and
+    sending what is new at each :meth:`pump`. One thread calls both (the view process's). Started
+    on construction; :meth:`close` stops the server and frees the port."""
+
+    def __init__(self, address: str, layout: CycleLayout, *, events_max: int = EVENTS_MAX,
+                 allow_remote: bool = False, name: str = "hil", client_backlog: int = CLIENT_BACKLOG):
+        self.host, port = parse_address(address, allow_remote)
+        if not (isinstance(events_max, int) and events_max >= 1):
+            raise ConfigError(f"[live] events_max = {events_max!r}: must be an integer >= 1")
+        self.layout = layout
+        self._cycle: tuple | None = None  # (tag, message) of the newest cycle not yet sent
+        self._state: bytes | None = None  # the newest state message not yet sent
+        self._events: collections.deque = collections.deque()
+        self.events_max = events_max
+        self.cycles_received = self.events_received = self.states_received = 0
         self.cycles_sent = self.cycles_dropped = self.cycles_unwatched = self.cycles_failed = 0
-        self.events_sent = self.events_unwatched = self.events_failed = 0
-        self.states_sent = self.states_dropped = self.states_unwatched = self.states_failed = 0
-        self.bad_records = self.thread_errors = 0
+        self.events_sent = self.events_dropped = self.events_unwatched = self.events_failed = 0
+        self.states_sent = self.states_dropped = self.states_unwatched = 0
+        self.bad_records = self.bad_messages = 0
         self.last_error: str | None = None
 
         import foxglove  # here: the SDK (and its runtime) loads only when the live view is on
@@ -229,12 +359,6 @@ class LiveServer:
         except RuntimeError as exc:  # the SDK's FoxgloveError, e.g. the port in use
             raise ConfigError(f"[live] foxglove = {address!r}: the live view's server did not start: {exc}") from exc
         self.port: int = self._server.port
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        if threaded:
-            poll = min(POLL_S, 0.5 / self.cycle_rate_hz, 0.5 / self.state_rate_hz)
-            self._thread = threading.Thread(target=self._run, args=(poll,), name="hil-live", daemon=True)
-            self._thread.start()
 
     @property
     def url(self) -> str:
@@ -247,66 +371,38 @@ class LiveServer:
         return {TOPIC_CYCLE: self._ch_cycle.has_sinks(), TOPIC_LOG: self._ch_log.has_sinks(),
                 TOPIC_STATE: self._ch_state.has_sinks()}
 
-    # --- the loop's side: store and return ----------------------------------------------------
-    def cycle_due(self, t_ns: int) -> bool:
-        """Whether offer_cycle would take a cycle at ``t_ns``: for a caller that must build the
-        record first (a loop without a recorder, whose record is not staged), so it builds one
-        only when it is due."""
-        return t_ns >= self._cycle_due
-
-    def offer_cycle(self, record, t_ns: int, header: tuple | None = None) -> bool:
-        """Offer this cycle's record; it is taken (copied) only when a sample is due by ``t_ns``
-        (the cycle's start, any clock that only grows: the loop's monotonic time), at
-        ``cycle_rate_hz``. ``record``: with ``header`` None, a whole ring record of kind
-        KIND_CYCLE_FRAMES or KIND_CYCLE (the loop's staged record, once its header is packed);
-        else the float64 values (an array, or bytes) and ``header`` CYCLE_HEADER's
-        fields. Returns whether it was taken (a record that is no buffer is counted in
-        ``offer_errors``, never raised: the loop goes on)."""
-        if t_ns < self._cycle_due:
-            return False
-        due = self._cycle_due + self._cycle_period_ns
-        # (the mean rate holds while cycles come; after a gap, the next sample a period on)
-        self._cycle_due = due if due > t_ns else t_ns + self._cycle_period_ns
-        try:
-            data = bytes(record)
-        except (TypeError, BufferError, ValueError) as exc:  # not a buffer: never the loop's error
-            self.offer_errors += 1
-            self.last_offer_error = f"offer_cycle: {type(exc).__name__}: {exc}"
-            return False
-        seq = self._cycle_seq + 1
-        self._cycle_seq = seq
-        self._cycle = (seq, header, data)
-        return True
-
-    def event(self, ev) -> None:
-        """Offer an event: the loop's :class:`hil.operator.Event` (or a dict) with t_ns (wall)
-        [ns], level (foxglove.Log's), name (the component) and message ("<kind>: <text>"), as
-        the loop keeps and publishes it."""
-        self.events_offered += 1
-        self._events.append(ev)
-
-    def offer_state(self, make: Callable[[], dict], t_ns: int) -> bool:
-        """Call ``make`` (the loop's ``status``) and offer its dict when a state is due by
-        ``t_ns`` (as offer_cycle's), at ``state_rate_hz``; returns whether it did."""
-        if t_ns < self._state_due:
-            return False
-        due = self._state_due + self._state_period_ns
-        self._state_due = due if due > t_ns else t_ns + self._state_period_ns
-        self.state(make())
-        return True
-
-    def state(self, status: dict, t_wall_ns: int | None = None) -> None:
-        """Offer a status dict now (newest wins); ``t_wall_ns`` its time, else now."""
-        seq = self._state_seq + 1
-        self._state_seq = seq
-        self._state = (seq, time.time_ns() if t_wall_ns is None else t_wall_ns, status)
-
-    # --- the server's side ----------------------------------------------------------------------
-    def _cycle_json(self, header: tuple | None, data: bytes) -> tuple[int, bytes]:
-        if header is None:
-            header, raw = split_record(data)
+    def receive(self, msg: bytes) -> None:
+        """Take one message of the loop's (TAG_RECORD, TAG_CYCLE, TAG_EVENT, TAG_STATE): the
+        newest cycle and state win; at most ``events_max`` events wait, the oldest pushed out."""
+        tag = msg[:1]
+        if tag == TAG_RECORD or tag == TAG_CYCLE:
+            self.cycles_received += 1
+            if self._cycle is not None:
+                self.cycles_dropped += 1  # superseded before it was sent
+            self._cycle = msg
+        elif tag == TAG_EVENT:
+            self.events_received += 1
+            if len(self._events) >= self.events_max:
+                self._events.popleft()
+                self.events_dropped += 1
+            self._events.append(msg)
+        elif tag == TAG_STATE:
+            self.states_received += 1
+            if self._state is not None:
+                self.states_dropped += 1
+            self._state = msg
         else:
-            raw = data
+            self.bad_messages += 1
+            self.last_error = f"message of tag {tag!r}: not one of the loop's"
+
+    def _cycle_json(self, msg: bytes) -> tuple[int, bytes]:
+        if msg[:1] == TAG_RECORD:
+            header, raw = split_record(memoryview(msg)[1:])
+        else:
+            if len(msg) < 1 + CYCLE_HEADER.size:
+                raise ValueError(f"cycle message of {len(msg)} bytes: shorter than its header")
+            header = CYCLE_HEADER.unpack_from(msg, 1)
+            raw = memoryview(msg)[1 + CYCLE_HEADER.size:]
         if len(raw) != 8 * self.layout.size:
             raise ValueError(f"cycle {header[0]} carries {len(raw)} value bytes; the layout for "
                              f"{self.layout.n_joints} joints, task dim {self.layout.task_dim} has "
@@ -323,15 +419,12 @@ class LiveServer:
         """Send what is new: the newest cycle, every queued event, the newest state. Returns the
         messages handed to the server. Never waits for a client."""
         n = 0
-        slot = self._cycle
-        if slot is not None and slot[0] != self._cycle_sent_seq:
-            seq, header, data = slot
-            self.cycles_dropped += seq - self._cycle_sent_seq - 1  # superseded before they were sent
-            self._cycle_sent_seq = seq
+        msg, self._cycle = self._cycle, None
+        if msg is not None:
             if self._ch_cycle.has_sinks():
                 try:
-                    t, msg = self._cycle_json(header, data)
-                    self._ch_cycle.log(msg, log_time=t)
+                    t, data = self._cycle_json(msg)
+                    self._ch_cycle.log(data, log_time=t)
                     self.cycles_sent += 1
                     n += 1
                 except (ValueError, TypeError, IndexError, struct.error) as exc:
@@ -342,15 +435,12 @@ class LiveServer:
         q = self._events
         watched = self._ch_log.has_sinks()
         while q:
-            try:
-                ev = q.popleft()
-            except IndexError:  # (cannot happen with one consumer; kept for safety of the thread)
-                break
+            msg = q.popleft()
             if not watched:
                 self.events_unwatched += 1
                 continue
             try:
-                rec = log_record(ev)
+                rec = log_record(orjson.loads(memoryview(msg)[1:]))
                 ts = rec["timestamp"]
                 self._ch_log.log(orjson.dumps(rec), log_time=ts["sec"] * 1_000_000_000 + ts["nsec"])
                 self.events_sent += 1
@@ -358,64 +448,37 @@ class LiveServer:
             except (ValueError, TypeError, KeyError, AttributeError, orjson.JSONEncodeError) as exc:
                 self.events_failed += 1
                 self._failed("event", exc)
-        slot = self._state
-        if slot is not None and slot[0] != self._state_sent_seq:
-            seq, t, status = slot
-            self.states_dropped += seq - self._state_sent_seq - 1
-            self._state_sent_seq = seq
+        msg, self._state = self._state, None
+        if msg is not None:
             if self._ch_state.has_sinks():
-                try:
-                    self._ch_state.log(orjson.dumps(status), log_time=t)
-                    self.states_sent += 1
-                    n += 1
-                except (TypeError, orjson.JSONEncodeError) as exc:
-                    self.states_failed += 1
-                    self._failed("state", exc)
+                (t,) = _T.unpack_from(msg, 1)
+                self._ch_state.log(bytes(memoryview(msg)[1 + _T.size:]), log_time=t)
+                self.states_sent += 1
+                n += 1
             else:
                 self.states_unwatched += 1
         return n
 
-    def _run(self, poll_s: float) -> None:
-        while True:
-            stopping = self._stop.wait(poll_s)
-            try:
-                self.pump()  # (after close was asked: what came before it)
-            except Exception as exc:  # noqa: BLE001 - the view must outlive a bug in one message
-                self.thread_errors += 1
-                self.last_error = f"server thread: {type(exc).__name__}: {exc}"
-            if stopping:
-                return
-
     def stats(self) -> dict:
-        """What was offered and what became of it. cycles_offered: samples taken (at the rate);
-        *_dropped: superseded or pushed out before the server thread took them; *_unwatched:
-        taken while no client subscribed to the topic (not encoded). Once the thread has caught
-        up, offered = sent + dropped + unwatched + pending + failed (bad_records: all the
-        records that could not be encoded; last_error says why the last one was not)."""
-        pending_events = len(self._events)
-        cycle_pending = 1 if self._cycle is not None and self._cycle[0] != self._cycle_sent_seq else 0
-        return {"url": self.url, "cycles_offered": self._cycle_seq, "cycles_sent": self.cycles_sent,
+        """What was received and what became of it: *_dropped superseded (cycles, states) or
+        pushed out (events) before they were sent; *_unwatched taken while no client subscribed
+        to the topic (not encoded); bad_records: the records that could not be encoded
+        (last_error says why the last one was not)."""
+        return {"url": self.url,
+                "cycles_received": self.cycles_received, "cycles_sent": self.cycles_sent,
                 "cycles_dropped": self.cycles_dropped, "cycles_unwatched": self.cycles_unwatched,
-                "cycles_pending": cycle_pending, "cycles_failed": self.cycles_failed,
-                "events_offered": self.events_offered, "events_sent": self.events_sent,
-                "events_dropped": max(0, self.events_offered - self.events_sent - self.events_unwatched
-                                      - self.events_failed - pending_events),
-                "events_unwatched": self.events_unwatched, "events_pending": pending_events,
-                "events_failed": self.events_failed,
-                "states_offered": self._state_seq, "states_sent": self.states_sent,
+                "cycles_pending": int(self._cycle is not None), "cycles_failed": self.cycles_failed,
+                "events_received": self.events_received, "events_sent": self.events_sent,
+                "events_dropped": self.events_dropped, "events_unwatched": self.events_unwatched,
+                "events_pending": len(self._events), "events_failed": self.events_failed,
+                "states_received": self.states_received, "states_sent": self.states_sent,
                 "states_dropped": self.states_dropped, "states_unwatched": self.states_unwatched,
-                "states_failed": self.states_failed,
-                "bad_records": self.bad_records, "thread_errors": self.thread_errors,
-                "last_error": self.last_error, "offer_errors": self.offer_errors,
-                "last_offer_error": self.last_offer_error}
+                "states_pending": int(self._state is not None),
+                "bad_records": self.bad_records, "bad_messages": self.bad_messages, "last_error": self.last_error}
 
     def close(self) -> None:
-        """Stop the server thread and the server; returns once the port is free (or after
-        CLOSE_WAIT_S, with last_error saying it was not). Idempotent."""
-        if self._thread is not None:
-            self._stop.set()
-            self._thread.join()
-            self._thread = None
+        """Stop the server; returns once the port is free (or after CLOSE_WAIT_S, with
+        last_error saying it was not). Idempotent."""
         if self._server is not None:
             self._server.stop()
             self._server = None
@@ -424,19 +487,212 @@ class LiveServer:
             if not _wait_port_free(self.host, self.port, CLOSE_WAIT_S):
                 self.last_error = f"close: {self.url} still listening {CLOSE_WAIT_S} s after the server stopped"
 
-    def __enter__(self) -> "LiveServer":
+
+class LocalLive(LiveFeed):
+    """The feed and the server in one process, with no thread: each message goes straight to
+    the server, and the caller sends with :meth:`pump` (tests, on a simulated clock)."""
+
+    def __init__(self, address: str, layout: CycleLayout, *, cycle_rate_hz: float = DEFAULT_CYCLE_RATE_HZ,
+                 state_rate_hz: float = DEFAULT_STATE_RATE_HZ, events_max: int = EVENTS_MAX,
+                 allow_remote: bool = False, name: str = "hil", client_backlog: int = CLIENT_BACKLOG):
+        super().__init__(self._deliver, layout, cycle_rate_hz=cycle_rate_hz, state_rate_hz=state_rate_hz)
+        self.server = LiveServer(address, layout, events_max=events_max, allow_remote=allow_remote, name=name,
+                                 client_backlog=client_backlog)
+        self.port, self.url = self.server.port, self.server.url
+
+    def _deliver(self, parts: list) -> None:
+        self.server.receive(b"".join(parts))
+
+    def pump(self) -> int:
+        return self.server.pump()
+
+    def watched(self) -> dict[str, bool]:
+        return self.server.watched()
+
+    def stats(self) -> dict:
+        return self._merge(self.server.stats())
+
+    def close(self) -> None:
+        self.server.close()
+
+    def __enter__(self) -> "LocalLive":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
 
 
+class LiveProcess(LiveFeed):
+    """The daemon's live view: the server in a child process (``serve``). The loop's messages go
+    on a data socket the loop's end of which never blocks; queries, their answers and the stop
+    on a control socket (so a query from another thread cannot change how the loop's sends
+    behave). Construction returns once the server listens (``port``, ``url``), or raises
+    ConfigError with the child's reason (e.g. the port in use). :meth:`close` (or ``with``) has
+    it send what it holds, stop and exit; its final counts stay in :meth:`stats`."""
+
+    def __init__(self, address: str, layout: CycleLayout, *, cycle_rate_hz: float = DEFAULT_CYCLE_RATE_HZ,
+                 state_rate_hz: float = DEFAULT_STATE_RATE_HZ, events_max: int = EVENTS_MAX,
+                 allow_remote: bool = False, name: str = "hil", client_backlog: int = CLIENT_BACKLOG):
+        host, _ = parse_address(address, allow_remote)  # (the config's words, before anything starts)
+        if not (isinstance(events_max, int) and events_max >= 1):
+            raise ConfigError(f"[live] events_max = {events_max!r}: must be an integer >= 1")
+        data, data_far = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        ctl, ctl_far = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        data.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
+        data_far.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER)
+        data.setblocking(False)
+        ctl.settimeout(ANSWER_TIMEOUT_S)
+        self._data, self._ctl = data, ctl
+        super().__init__(data.sendmsg, layout, cycle_rate_hz=cycle_rate_hz, state_rate_hz=state_rate_hz)
+        spec = {"data_fd": data_far.fileno(), "control_fd": ctl_far.fileno(), "address": address,
+                "n_joints": layout.n_joints, "task_dim": layout.task_dim, "events_max": events_max,
+                "allow_remote": allow_remote, "name": name, "client_backlog": client_backlog}
+        self._final: dict | None = None
+        try:
+            self._proc = subprocess.Popen([sys.executable, "-c", "import sys; from hil.live import serve; "
+                                           "sys.exit(serve(sys.argv[1]))", orjson.dumps(spec).decode()],
+                                          pass_fds=(data_far.fileno(), ctl_far.fileno()), stdin=subprocess.DEVNULL)
+        finally:
+            data_far.close()
+            ctl_far.close()
+        self.pid = self._proc.pid
+        try:
+            first = self._answer(START_TIMEOUT_S, "its start")
+        except ConfigError:
+            self._kill()
+            raise
+        if first[:1] != TAG_READY:
+            self._kill()
+            raise ConfigError(first[1:].decode(errors="replace") if first[:1] == TAG_FAILED else
+                              f"[live] the view process answered its start with {first[:64]!r}")
+        self.port: int = orjson.loads(first[1:])["port"]
+        self.url = f"ws://[{host}]:{self.port}" if ":" in host else f"ws://{host}:{self.port}"
+
+    def _answer(self, timeout_s: float, what: str) -> bytes:
+        self._ctl.settimeout(timeout_s)
+        try:
+            msg = self._ctl.recv(MESSAGE_MAX)
+        except TimeoutError:
+            raise ConfigError(f"[live] the view process gave no answer to {what} within {timeout_s:g} s") from None
+        if not msg:
+            try:
+                code = self._proc.wait(timeout=CLOSE_WAIT_S)
+            except subprocess.TimeoutExpired:
+                code = "still running"
+            raise ConfigError(f"[live] the view process closed its end ({code}) before it answered {what}")
+        return msg
+
+    def _ask(self, name: bytes) -> dict:
+        self._ctl.sendall(TAG_QUERY + name)
+        msg = self._answer(ANSWER_TIMEOUT_S, name.decode())
+        if msg[:1] != TAG_ANSWER:
+            raise ConfigError(f"[live] the view process answered {name.decode()} with {msg[:64]!r}")
+        return orjson.loads(msg[1:])
+
+    def watched(self) -> dict[str, bool]:
+        """{topic: whether a client is subscribed to it}, asked of the view process."""
+        return self._ask(b"watched")
+
+    def stats(self) -> dict:
+        """Both sides' counts (LiveFeed._merge): asked of the view process while it runs (it
+        first takes everything sent before the question), its final ones after close."""
+        return self._merge(self._final if self._final is not None else self._ask(b"stats"))
+
+    def _kill(self) -> None:
+        self._data.close()
+        self._ctl.close()
+        if self._proc.poll() is None:
+            self._proc.kill()
+        self._proc.wait()
+
+    def close(self) -> None:
+        """The view process sends what it holds, stops its server (the port is free again once
+        this returns) and exits; idempotent."""
+        if self._ctl.fileno() < 0:
+            return
+        try:
+            self._ctl.sendall(TAG_STOP)
+            msg = self._answer(ANSWER_TIMEOUT_S + CLOSE_WAIT_S, "stop")
+            self._final = orjson.loads(msg[1:]) if msg[:1] == TAG_ANSWER else {"last_error": repr(msg[:64])}
+            self._proc.wait(timeout=ANSWER_TIMEOUT_S)
+        except (OSError, ConfigError, subprocess.TimeoutExpired, orjson.JSONDecodeError) as exc:
+            self._final = {"last_error": f"close: {type(exc).__name__}: {exc}"}
+        finally:
+            self._kill()
+
+    def __enter__(self) -> "LiveProcess":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _drain(data: socket.socket, server: LiveServer) -> bool:
+    """Every message waiting on the data socket into the server; False once the loop's end closed."""
+    while True:
+        try:
+            msg = data.recv(MESSAGE_MAX, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return True
+        if not msg:
+            return False
+        server.receive(msg)
+
+
+def serve(spec_json: str) -> int:
+    """The view process (LiveProcess's child): the server, fed from the data socket, until the
+    loop asks it to stop or its end closes (the loop's process is gone)."""
+    spec = orjson.loads(spec_json)
+    data = socket.socket(fileno=spec["data_fd"])
+    ctl = socket.socket(fileno=spec["control_fd"])
+    try:
+        os.nice(VIEW_NICE)
+    except OSError:
+        pass
+    try:
+        server = LiveServer(spec["address"], CycleLayout(spec["n_joints"], spec["task_dim"]),
+                            events_max=spec["events_max"], allow_remote=spec["allow_remote"], name=spec["name"],
+                            client_backlog=spec["client_backlog"])
+    except ConfigError as exc:
+        ctl.sendall(TAG_FAILED + str(exc).encode())
+        return 1
+    ctl.sendall(TAG_READY + orjson.dumps({"port": server.port}))
+    errors = 0
+    open_ = True
+    try:
+        while open_:
+            ready, _, _ = select.select([data, ctl], [], [], POLL_S)
+            if data in ready:
+                open_ = _drain(data, server)
+            if ctl in ready:
+                msg = ctl.recv(MESSAGE_MAX)
+                if not msg:
+                    return 0
+                open_ = _drain(data, server) and open_  # (what was sent before the question first)
+                if msg[:1] == TAG_STOP:
+                    server.pump()
+                    server.close()
+                    ctl.sendall(TAG_ANSWER + orjson.dumps({**server.stats(), "thread_errors": errors}))
+                    return 0
+                answer = server.watched() if msg == TAG_QUERY + b"watched" else {**server.stats(),
+                                                                                "thread_errors": errors}
+                ctl.sendall(TAG_ANSWER + orjson.dumps(answer))
+            try:
+                server.pump()
+            except Exception as exc:  # noqa: BLE001 - the view must outlive a bug in one message
+                errors += 1
+                server.last_error = f"pump: {type(exc).__name__}: {exc}"
+        return 0
+    finally:
+        server.close()
+
+
 def offer_cost(n_joints: int = 7, task_dim: int = 6, calls: int = 20_000, rate_hz: float = 1000.0,
                cycle_rate_hz: float = DEFAULT_CYCLE_RATE_HZ, frame_bytes: int = 17 * 12) -> dict:
-    """The loop-side cost of :meth:`LiveServer.offer_cycle` on a staged record (the loop's path):
-    a server on 127.0.0.1 (an ephemeral port) with its thread running and no client, ``calls``
+    """The loop-side cost of :meth:`LiveFeed.offer_cycle` on a staged record (the loop's path):
+    a view process serving 127.0.0.1 (an ephemeral port) with no client, ``calls``
     offers on simulated cycle times ``1/rate_hz`` apart. Returns the median and 99th percentile
-    [ns] over all calls, and the median of the calls that took a sample (a copy). For ``hil
+    [ns] over all calls, and the median of the calls that took a sample (a send). For ``hil
     bench``; the numbers depend on this machine, so no test asserts them."""
     layout = CycleLayout(n_joints, task_dim)
     values = np.arange(layout.size, dtype="<f8")
@@ -446,7 +702,7 @@ def offer_cost(n_joints: int = 7, task_dim: int = 6, calls: int = 20_000, rate_h
     step = round(1e9 / rate_hz)
     clock = time.perf_counter_ns
     all_ns, taken_ns = [], []
-    with LiveServer("127.0.0.1:0", layout, cycle_rate_hz=cycle_rate_hz) as live:
+    with LiveProcess("127.0.0.1:0", layout, cycle_rate_hz=cycle_rate_hz) as live:
         offer = live.offer_cycle
         for k in range(calls):
             t0 = clock()

@@ -164,7 +164,7 @@ class ControlLoop:
 
     @property
     def live(self):
-        """The live view (hil.live.LiveServer; a NullLive when off): set it before prepare(),
+        """The live view (hil.live.LiveProcess; a NullLive when off): set it before prepare(),
         so the real-time settings move its threads off the loop's CPU. The operator holds it
         (its events go there too); the cycle offers its record and status."""
         return self.operator.live
@@ -511,8 +511,9 @@ class ControlLoop:
         sys.setswitchinterval(0.0005)
         lc = self.cfg.loop
         cpu = None if lc.cpu_affinity == "off" else rt.loop_cpu(None if lc.cpu_affinity == "auto" else lc.cpu_affinity)
-        writer_pid = None if self.recorder is None else self.recorder.proc.pid
-        self.rt_report = rt.apply(cpu, lc.sched_fifo_priority, lc.lock_memory, writer_pid,
+        helpers = {"MCAP writer": None if self.recorder is None else self.recorder.proc.pid,
+                   "live view": self.operator.live.pid}
+        self.rt_report = rt.apply(cpu, lc.sched_fifo_priority, lc.lock_memory, helpers,
                                   lc.cpu_dma_latency_us, owner=self.cfg.robot.name)
         self._prepared = True
 

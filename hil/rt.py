@@ -161,11 +161,12 @@ def release_cpus() -> None:
         os.close(fd)  # (closing it drops the lock)
 
 
-def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, writer_pid: int | None,
+def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, helpers: dict[str, int | None] | None,
           cpu_latency_us: int = -1, owner: str | None = None) -> RtReport:
-    """Apply the settings to the calling thread (the loop); returns what took effect. With an
-    ``owner`` (the arm's name), ``cpu`` is claimed first (:func:`claim_cpu`): refused, nothing
-    else is applied."""
+    """Apply the settings to the calling thread (the loop); returns what took effect. The
+    ``helpers`` ({what: pid or None}: the MCAP writer, the live view) are moved to the other
+    CPUs with this process's other threads. With an ``owner`` (the arm's name), ``cpu`` is
+    claimed first (:func:`claim_cpu`): refused, nothing else is applied."""
     global _saved_affinity, _saved_policy
     report = RtReport()
     if cpu is not None and owner is not None:
@@ -178,9 +179,10 @@ def apply(cpu: int | None, fifo_priority: int, lock_memory: bool, writer_pid: in
             os.sched_setaffinity(0, {cpu})
             report.applied.append(f"loop thread pinned to CPU {cpu}")
             pin_other_threads(rest, report)
-            if writer_pid is not None:
-                os.sched_setaffinity(writer_pid, rest)
-                report.applied.append(f"MCAP writer process moved to CPUs {sorted(rest)}")
+            for what, pid in (helpers or {}).items():
+                if pid is not None:
+                    os.sched_setaffinity(pid, rest)
+                    report.applied.append(f"{what} process moved to CPUs {sorted(rest)}")
         except OSError as exc:
             report.refused.append(f"CPU affinity {cpu}: {exc.strerror}")
     else:

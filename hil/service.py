@@ -85,7 +85,7 @@ class Service:
         self.controller = Controller(cfg, self.model)
         self._closers: list = []
         self.recorder = None
-        self.live = None  # the live view's hil.live.LiveServer, with [live] foxglove set
+        self.live = None  # the live view's hil.live.LiveProcess, with [live] foxglove set
         self.mcap_path = mcap_path
         self.writer_counts: dict | None = None
         try:
@@ -121,12 +121,12 @@ class Service:
                 self.loop = ControlLoop(cfg, self.controller, self.protocol, self.bus, self.recorder,
                                         self.zenoh, self.embedded)
             # The live view, when asked for: given to the loop before its prepare() (the real-time
-            # settings then move the server's threads off the loop's CPU); closed after the loop.
+            # settings then move its process off the loop's CPU); closed after the loop.
             if cfg.live.foxglove:
-                from hil.live import LiveServer
+                from hil.live import LiveProcess
 
                 lc = cfg.live
-                self.live = LiveServer(lc.foxglove, self.loop.layout, cycle_rate_hz=lc.cycle_rate_hz,
+                self.live = LiveProcess(lc.foxglove, self.loop.layout, cycle_rate_hz=lc.cycle_rate_hz,
                                        state_rate_hz=lc.state_rate_hz, events_max=lc.events_max,
                                        allow_remote=lc.allow_remote, name=f"hil {cfg.robot.name}")
                 self._closers.append(self.live.close)

@@ -19,7 +19,7 @@ from websockets.sync.client import connect
 
 from hil.config import load_config
 from hil.errors import ConfigError
-from hil.live import LiveServer, log_record, offer_cost, parse_address
+from hil.live import LiveProcess, LocalLive, log_record, offer_cost, parse_address
 from logs.reader import iter_messages
 from logs.schema import (
     CYCLE_HEADER,
@@ -97,13 +97,12 @@ class FoxgloveClient:
         self._stack.close()
 
 
-def wait_subscribed(live: LiveServer, *topics: str) -> None:
+def wait_subscribed(live, *topics: str) -> None:
     """Until the server has taken the subscriptions (the SDK handles them on its own threads)."""
     import time
 
-    chans = {TOPIC_CYCLE: live._ch_cycle, TOPIC_LOG: live._ch_log, TOPIC_STATE: live._ch_state}
     end = time.monotonic() + RECV_S
-    while not all(chans[t].has_sinks() for t in topics):
+    while not all(live.watched()[t] for t in topics):
         if time.monotonic() > end:
             raise AssertionError(f"the server never saw the subscriptions to {topics}")
         time.sleep(0.005)
@@ -123,7 +122,7 @@ def staged_record(head: tuple, values: np.ndarray, frames: bytes = FRAMES) -> by
 
 @pytest.fixture
 def live():
-    server = LiveServer("127.0.0.1:0", LAYOUT, threaded=False, client_backlog=2048)
+    server = LocalLive("127.0.0.1:0", LAYOUT, client_backlog=2048)
     yield server
     server.close()
 
@@ -155,14 +154,19 @@ def test_rates_and_sizes_are_checked_before_anything_starts():
     for kw, name in (({"cycle_rate_hz": 0}, "cycle_rate_hz"), ({"state_rate_hz": float("inf")}, "state_rate_hz"),
                      ({"events_max": 0}, "events_max")):
         with pytest.raises(ConfigError, match=name):
-            LiveServer("127.0.0.1:0", LAYOUT, **kw)
+            LocalLive("127.0.0.1:0", LAYOUT, **kw)
+        with pytest.raises(ConfigError, match=name):
+            LiveProcess("127.0.0.1:0", LAYOUT, **kw)
     with pytest.raises(ConfigError, match="not a loopback"):
-        LiveServer("10.0.0.1:0", LAYOUT)
+        LiveProcess("10.0.0.1:0", LAYOUT)
 
 
 def test_a_port_in_use_is_a_clear_error(live):
     with pytest.raises(ConfigError, match=f"127.0.0.1:{live.port}.*did not start"):
-        LiveServer(f"127.0.0.1:{live.port}", LAYOUT, threaded=False)
+        LocalLive(f"127.0.0.1:{live.port}", LAYOUT)
+    # from the view process too: its reason, in the loop's process
+    with pytest.raises(ConfigError, match=f"127.0.0.1:{live.port}.*did not start"):
+        LiveProcess(f"127.0.0.1:{live.port}", LAYOUT)
 
 
 # --- the protocol ----------------------------------------------------------------------------
@@ -208,7 +212,7 @@ def test_the_cycle_message_is_the_recorders(live, client, tmp_path):
         validator.validate(msg)
         assert msg == rec
     assert got[1][2]["tau_cmd"] == [None] * 7 and got[0][2]["overrun"] is True
-    assert live.stats()["cycles_sent"] == 2 and live.bad_records == 0
+    assert live.stats()["cycles_sent"] == 2 and live.server.bad_records == 0
 
 
 def test_a_malformed_record_is_counted_not_sent_and_the_server_goes_on(live, client):
@@ -218,7 +222,7 @@ def test_a_malformed_record_is_counted_not_sent_and_the_server_goes_on(live, cli
     live.pump()
     live.offer_cycle(np.zeros(LAYOUT.size - 1), 10**9, header=header(1, 10**9, 5))  # one value short
     live.pump()
-    assert live.bad_records == 2 and "the layout for 7 joints" in live.last_error
+    assert live.server.bad_records == 2 and "the layout for 7 joints" in live.server.last_error
     live.offer_cycle(np.zeros(LAYOUT.size), 2 * 10**9, header=header(2, 2 * 10**9, 6))
     live.pump()
     [(_, _, msg)] = client.messages(1)
@@ -252,9 +256,9 @@ def test_cycles_go_at_the_configured_rate_by_their_time(step_ms, live, client):
 
 
 def test_events_all_arrive_as_the_recorder_writes_them(tmp_path):
-    """Through the server thread: every event, in order, valid against foxglove.Log's schema,
+    """Through the view process: every event, in order, valid against foxglove.Log's schema,
     and the message the MCAP writer writes for it."""
-    with LiveServer("127.0.0.1:0", LAYOUT, events_max=1024) as live:
+    with LiveProcess("127.0.0.1:0", LAYOUT, events_max=1024) as live:
         c = FoxgloveClient(live.url)
         try:
             c.subscribe(TOPIC_LOG)
@@ -284,7 +288,7 @@ def test_events_all_arrive_as_the_recorder_writes_them(tmp_path):
 
 
 def test_the_newest_wins_and_every_drop_is_counted():
-    with LiveServer("127.0.0.1:0", LAYOUT, threaded=False, events_max=16) as live:
+    with LocalLive("127.0.0.1:0", LAYOUT, events_max=16) as live:
         client = FoxgloveClient(live.url)
         try:
             client.subscribe(TOPIC_CYCLE, TOPIC_LOG, TOPIC_STATE)
@@ -305,7 +309,7 @@ def test_the_newest_wins_and_every_drop_is_counted():
     assert (s["states_offered"], s["states_sent"], s["states_dropped"]) == (10, 1, 9)
 
 
-def _offer_many_then_pump_once(live: LiveServer) -> None:
+def _offer_many_then_pump_once(live: LocalLive) -> None:
     values = np.zeros(LAYOUT.size)
     for k in range(100):  # a second apart: every one due, none sent in between
         live.offer_cycle(values, k * 10**9, header=header(k, k * 10**9, k))
@@ -349,7 +353,7 @@ def test_nothing_is_encoded_for_a_topic_nobody_watches(live):
 
 
 # --- never blocking ----------------------------------------------------------------------------
-def _stalled_client(live: LiveServer) -> FoxgloveClient:
+def _stalled_client(live) -> FoxgloveClient:
     """A client that subscribes to everything and then never reads (its socket buffers fill)."""
     c = FoxgloveClient(live.url)
     c.subscribe(TOPIC_CYCLE, TOPIC_LOG, TOPIC_STATE)
@@ -375,11 +379,12 @@ def test_a_client_that_never_reads_never_blocks_the_send(live):
         c.close()
 
 
-def test_offers_never_wait_for_the_server_thread_or_a_stalled_client():
-    """100,000 cycles and events offered as fast as the loop can, with the server thread running
-    and a client that never reads: every call returns, close() stops the thread, and the counts
-    balance: what was not sent was dropped (counted) or found nobody watching."""
-    live = LiveServer("127.0.0.1:0", LAYOUT, events_max=256)
+def test_offers_never_wait_for_the_view_process_or_a_stalled_client():
+    """100,000 cycles and events offered as fast as the loop can, to the view process with a
+    client that never reads: every call returns, close() stops the process, and the counts
+    balance: what was not sent was dropped (lost on a full socket, superseded or pushed out:
+    counted) or found nobody watching."""
+    live = LiveProcess("127.0.0.1:0", LAYOUT, events_max=256)
     c = _stalled_client(live)
     try:
         values = np.zeros(LAYOUT.size)
@@ -390,27 +395,58 @@ def test_offers_never_wait_for_the_server_thread_or_a_stalled_client():
     finally:
         live.close()
         c.close()
-    assert live._thread is None
+    assert live._proc.poll() == 0
     s = live.stats()
     assert s["cycles_offered"] == 5000 and s["events_offered"] == 100_000
     assert s["cycles_sent"] + s["cycles_dropped"] + s["cycles_unwatched"] + s["cycles_failed"] == 5000
     assert s["events_sent"] + s["events_dropped"] + s["events_unwatched"] + s["events_failed"] == 100_000
     assert s["cycles_pending"] == s["events_pending"] == 0 and s["bad_records"] == 0
+    assert s["cycles_offered"] == s["cycles_lost"] + s["cycles_received"]
+    assert s["events_offered"] == s["events_lost"] + s["events_received"]
 
 
-def test_close_stops_the_thread_and_frees_the_port():
-    live = LiveServer("127.0.0.1:0", LAYOUT)
-    port, thread = live.port, live._thread
-    assert port > 0 and thread.is_alive() and live.url == f"ws://127.0.0.1:{port}"
+def test_close_stops_the_view_process_and_frees_the_port():
+    live = LiveProcess("127.0.0.1:0", LAYOUT)
+    port, proc = live.port, live._proc
+    assert port > 0 and proc.poll() is None and live.url == f"ws://127.0.0.1:{port}"
     live.close()
     live.close()  # idempotent
-    assert not thread.is_alive()
+    assert proc.poll() == 0
     with socket.socket() as s:  # free again: nothing listens there (bound as a server binds)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", port))
-    assert live.last_error is None
-    with LiveServer(f"127.0.0.1:{port}", LAYOUT, threaded=False) as again:
+    assert live.stats()["last_error"] is None
+    with LocalLive(f"127.0.0.1:{port}", LAYOUT) as again:
         assert again.port == port
+
+
+def test_a_view_process_that_dies_costs_the_loop_nothing_but_counts():
+    """The view process killed under a running feed: each later offer returns (lost, counted,
+    the reason kept), nothing raises into the loop, and close() still returns."""
+    live = LiveProcess("127.0.0.1:0", LAYOUT)
+    try:
+        live._proc.kill()
+        live._proc.wait()
+        values = np.zeros(LAYOUT.size)
+        for k in range(100):
+            assert live.offer_cycle(values, k * 10**9, header=header(k, k * 10**9, k))
+            live.event({"t_ns": k, "level": 2, "name": "hil.operator", "message": "enable: ok"})
+            live.state({"cycles": k})
+        assert (live.cycles_lost, live.events_lost, live.states_lost) == (100, 100, 100)
+        assert "view process did not take it" in live.last_offer_error
+    finally:
+        live.close()
+    assert "close" in live.stats()["last_error"]
+
+
+def test_the_loop_process_gone_ends_the_view_process():
+    """The loop's ends of the sockets closed (its process died): the view process exits by
+    itself, its server stopped (no orphan keeps the port)."""
+    live = LiveProcess("127.0.0.1:0", LAYOUT)
+    proc = live._proc
+    live._data.close()
+    live._ctl.close()
+    assert proc.wait(timeout=RECV_S) == 0
 
 
 def test_the_loop_side_cost_function_runs():
@@ -439,7 +475,7 @@ def test_a_running_loops_record_and_status_go_live_as_recorded(embedded_cfg, tmp
         service.close()
     layout = service.loop.layout
     by_cycle = {r["cycle"]: r for r in iter_cycles(path)}
-    with LiveServer("127.0.0.1:0", layout, threaded=False) as live:
+    with LocalLive("127.0.0.1:0", layout) as live:
         c = FoxgloveClient(live.url)
         try:
             c.subscribe(TOPIC_CYCLE, TOPIC_STATE)

@@ -9,7 +9,7 @@ import jsonschema
 import pytest
 
 from control.laws import Law
-from hil.live import LiveServer, NullLive
+from hil.live import LiveProcess, NullLive
 from hil.service import Service
 from hil.zenoh_io import SetpointPublisher
 from logs.reader import iter_cycles, iter_messages
@@ -41,7 +41,7 @@ def test_the_running_loop_serves_its_cycles_events_and_state_as_recorded(embedde
     path = tmp_path / "run.mcap"
     with Service(cfg, path) as service:
         live = service.live
-        assert isinstance(live, LiveServer) and service.loop.live is live and live.port > 0
+        assert isinstance(live, LiveProcess) and service.loop.live is live and live.port > 0
         assert live.url == f"ws://127.0.0.1:{live.port}"
         client = FoxgloveClient(live.url)
         pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
