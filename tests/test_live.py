@@ -19,7 +19,8 @@ from websockets.sync.client import connect
 
 from hil.config import load_config
 from hil.errors import ConfigError
-from hil.live import LiveProcess, LocalLive, log_record, offer_cost, parse_address
+from hil.live import LiveProcess, offer_cost, parse_address
+from hil.live_server import LocalLive, log_record
 from logs.reader import iter_messages
 from logs.schema import (
     CYCLE_HEADER,
