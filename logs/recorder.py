@@ -38,7 +38,6 @@ import select
 import struct
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -65,9 +64,9 @@ from logs.schema import (
     RING_W_MAGIC,
     RING_W_READ,
     RING_W_WRITE,
-    STAGE_HEAD,
     pack_frames,
 )
+from logs.ring import RingCursor, ring_fd
 from logs.writer import FLUSH_S, Policy
 
 RING_BYTES = 8 << 20  # ~3.5 s of 7-DOF cycles with their frames at 1 kHz
@@ -76,90 +75,6 @@ _CYCLE_KINDS, _CYCLE_FRAMES_KINDS = [KIND_CYCLE], [KIND_CYCLE, KIND_FRAMES]
 _F8 = np.dtype("<f8")
 _NDARRAY = np.ndarray
 _join = b"".join
-
-
-class PyRingCursor:
-    """The ring's write position and the loop's staged put, in Python: the reference for the
-    compiled ``logs._handoff.RingCursor`` (the same attributes and results, byte for byte:
-    tests/test_recorder_ring.py), and what runs where that module was not built (reported:
-    HANDOFF_COMPILED). See logs/_handoff.c for what each part is."""
-
-    __slots__ = ("off", "base", "room_end", "handed", "_ring", "_ctl", "_write_word", "_stage",
-                 "_record_at", "_head_at")
-
-    def __init__(self, ring: memoryview, ctl: memoryview, write_word: int):
-        self._ring, self._ctl, self._write_word = ring, ctl, write_word
-        self.off = self.base = self.handed = 0
-        self.room_end = len(ring)
-        self._stage = None
-
-    def bind_stage(self, stage, record_at: int, head_at: int) -> None:
-        if not (0 <= head_at and head_at + STAGE_HEAD.size <= len(stage) and 0 <= record_at <= len(stage)):
-            raise ValueError(f"RingCursor.bind_stage: record_at {record_at} / head_at {head_at} outside "
-                             f"the {len(stage)}-byte stage")
-        self._stage, self._record_at, self._head_at = memoryview(stage), record_at, head_at
-
-    def put(self, n: int, nf: int, cycle: int, t_mono_ns: int, t_wall_ns: int, flags: int, rejected: int,
-            missing: int, overrun: int, health: int, commands: int, category: int, wake_late_us: float,
-            compute_us: float) -> bool:
-        if self._stage is None:
-            if self.room_end < 0:
-                return False  # released (the recorder closed): its Python paths say so
-            raise ValueError("RingCursor.put: no stage bound (bind_stage)")
-        a = self._record_at
-        if n < 0 or a + n > len(self._stage):
-            raise ValueError(f"RingCursor.put: a {n}-byte record does not fit the {len(self._stage)}-byte "
-                             f"stage from {a}")
-        try:
-            STAGE_HEAD.pack_into(self._stage, self._head_at, cycle, t_mono_ns, t_wall_ns, flags, rejected, missing,
-                                 overrun, health, commands, category, wake_late_us, compute_us)
-        except struct.error as exc:  # (as the compiled cursor: a wrong type, or out of range)
-            raise (TypeError if "not an" in str(exc) else OverflowError)(f"RingCursor.put: {exc}") from None
-        off = self.off
-        end = off + n
-        if end > self.room_end or end > len(self._ring):
-            return False
-        self._ring[off:end] = self._stage[a:a + n]
-        self._ctl[self._write_word] = self.base + end  # after the bytes
-        self.off = end
-        self.handed += 2 if nf else 1
-        return True
-
-    def release(self) -> None:
-        self._ring = self._ctl = self._stage = None
-        self.room_end = -1
-
-
-try:
-    from logs._handoff import HEAD_SIZE as _C_HEAD_SIZE, RingCursor
-except ImportError:  # not built (a source tree on sys.path without the extension): reported
-    RingCursor, HANDOFF_COMPILED = PyRingCursor, False
-else:
-    HANDOFF_COMPILED = True
-    if STAGE_HEAD.format != "<qqqIHHBBBbdd" or _C_HEAD_SIZE != STAGE_HEAD.size:  # (what the C packs)
-        raise LogError(f"logs._handoff packs the stage header as <qqqIHHBBBbdd ({_C_HEAD_SIZE} bytes); "
-                       f"logs.schema.STAGE_HEAD is now {STAGE_HEAD.format}: change and rebuild the extension")
-
-
-def _ring_fd(size: int) -> int:
-    """A file of ``size`` bytes to share with the writer: a memfd where there is one (Linux),
-    else an unlinked temporary file (in /dev/shm when it exists, so it stays in memory)."""
-    fd = None
-    if hasattr(os, "memfd_create"):
-        try:
-            fd = os.memfd_create("hil-handoff-ring", os.MFD_CLOEXEC)
-        except OSError:
-            fd = None
-    if fd is None:
-        d = "/dev/shm" if os.path.isdir("/dev/shm") else None
-        with tempfile.TemporaryFile(dir=d) as f:
-            fd = os.dup(f.fileno())
-    try:
-        os.ftruncate(fd, size)
-    except OSError:
-        os.close(fd)
-        raise
-    return fd
 
 
 class Recorder:
@@ -250,7 +165,7 @@ class Recorder:
         """Create, map and touch the ring; returns its file descriptor (for the writer)."""
         self._cap = capacity
         size = RING_CONTROL_BYTES + capacity
-        fd = _ring_fd(size)
+        fd = ring_fd(size)
         try:
             self._mm = mmap.mmap(fd, size)
         except OSError:

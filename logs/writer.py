@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import mmap
 import os
 import select
 import signal
@@ -39,6 +38,7 @@ import numpy as np
 import orjson
 from mcap.writer import CompressionType, Writer
 
+from logs.ring import RingReader, parse_records
 from logs.schema import (
     CAN_FRAMES_SCHEMA,
     CONFIG_SCHEMA,
@@ -59,17 +59,9 @@ from logs.schema import (
     KIND_PERTURBATION,
     KIND_SETPOINT,
     KIND_STATS,
-    KIND_WRAP,
     META_RECORDER,
     META_SEGMENT,
     PERTURBATION_SCHEMA,
-    RECORD_HEADER,
-    RING_CONTROL_BYTES,
-    RING_MAGIC,
-    RING_W_CAPACITY,
-    RING_W_MAGIC,
-    RING_W_READ,
-    RING_W_WRITE,
     SETPOINT_SCHEMA,
     TOPIC_CAN,
     TOPIC_CONFIG,
@@ -412,95 +404,6 @@ class McapSink:
         return dict(self.counts, first_cycle=self.first_cycle, last_cycle=self.last_cycle,
                     path=str(self.segments[0].path), files=[str(s.path) for s in self.segments],
                     segments=[s.summary() for s in self.segments])
-
-
-def parse_records(buf: bytearray, sink: McapSink) -> int:
-    """Hand every complete record in ``buf`` to ``sink``; returns the bytes consumed."""
-    off = 0
-    hsize = RECORD_HEADER.size
-    while len(buf) - off >= hsize:
-        kind, length = RECORD_HEADER.unpack_from(buf, off)
-        end = off + hsize + length
-        if end > len(buf):
-            break
-        sink.handle(kind, bytes(buf[off + hsize:end]))
-        off = end
-    return off
-
-
-class RingReader:
-    """The writer's side of the hand-off ring (layout in :mod:`logs.schema`).
-
-    ``drain`` takes the records the loop has published, hands them to the sink in order, and
-    publishes how far it got (the loop reuses that space). It takes records only up to the write
-    position it saw at its *previous* poll (>= SLICE_REST_S earlier): the loop stores its bytes before
-    the position, and this one-poll lag means no record is read whose bytes might not yet be
-    visible on a weakly ordered CPU. The final drain (the loop closed its end, or died) takes all.
-    """
-
-    def __init__(self, fd: int):
-        size = os.fstat(fd).st_size
-        if size <= RING_CONTROL_BYTES:
-            raise ValueError(f"ring file descriptor {fd}: {size} bytes, too small for a ring")
-        self.mm = mmap.mmap(fd, size)
-        self.ctl = memoryview(self.mm)[:RING_CONTROL_BYTES].cast("Q")
-        if self.ctl[RING_W_MAGIC] != RING_MAGIC:
-            raise ValueError(f"ring file descriptor {fd}: not a hand-off ring (bad magic)")
-        self.cap = int(self.ctl[RING_W_CAPACITY])
-        if RING_CONTROL_BYTES + self.cap > size:
-            raise ValueError(f"ring file descriptor {fd}: capacity {self.cap} past the end of the file")
-        self.r = int(self.ctl[RING_W_READ])
-        self._w_prev = self.r
-        self.behind = False  # the last drain stopped at its budget with records left
-        self.records = 0
-        self.bad = 0
-
-    def drain(self, sink: "McapSink", final: bool = False, budget_s: float | None = None) -> int:
-        """Hand the published records to ``sink``; returns how many. With ``budget_s``, stop
-        after the first record that ends past that much time (at least one record is taken;
-        ``behind`` then says records are left); the next call goes on from there."""
-        w_now = int(self.ctl[RING_W_WRITE])
-        target = w_now if final else self._w_prev
-        self._w_prev = w_now
-        self.behind = False
-        r, cap, mm, base = self.r, self.cap, self.mm, RING_CONTROL_BYTES
-        if not r <= target <= r + cap:  # a torn or foreign value: try again at the next poll
-            return 0
-        hsize = RECORD_HEADER.size
-        n = 0
-        clock = time.perf_counter
-        deadline = None if budget_s is None else clock() + budget_s
-        while r < target:
-            off = r % cap
-            if mm[base + off] == KIND_WRAP:
-                r += cap - off
-                continue
-            kind, length = RECORD_HEADER.unpack_from(mm, base + off)
-            end = off + hsize + length
-            if end > cap or r + hsize + length > target:
-                # Cannot happen with a well-behaved loop: report it, resynchronise at the target.
-                self.bad += 1
-                sink.ring_error(f"hand-off ring: record of kind {kind}, {length} bytes at "
-                                f"position {r} runs past the published data; skipped to {target}")
-                r = target
-                break
-            payload = mm[base + off + hsize:base + end]
-            r += hsize + length
-            sink.handle(kind, payload)
-            n += 1
-            if n % 256 == 0:
-                self.ctl[RING_W_READ] = r  # give the loop its space back during a long drain
-            if deadline is not None and r < target and clock() >= deadline:
-                self.behind = True  # at least one record a call: always progress
-                break
-        self.r = r
-        self.ctl[RING_W_READ] = r
-        self.records += n
-        return n
-
-    def close(self) -> None:
-        self.ctl.release()
-        self.mm.close()
 
 
 def run(path: str, inp: int = 0, policy: Policy | None = None, announce=None,

@@ -29,7 +29,8 @@ from logs.schema import (
 )
 from logs.stage import frame_logger
 from logs.synthetic import SyntheticSpec, run_meta
-from logs.writer import McapSink, parse_records
+from logs.ring import parse_records
+from logs.writer import McapSink
 
 
 def random_groups(rng, n_groups):

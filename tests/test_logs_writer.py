@@ -9,7 +9,8 @@ from logs.reader import LogFile
 from logs.recorder import Recorder
 from logs.schema import CYCLE_HEADER, KIND_CYCLE, KIND_META, RECORD_HEADER
 from logs.synthetic import SyntheticSpec, run_meta, synthetic_cycles
-from logs.writer import McapSink, Policy, close_chunk, parse_records
+from logs.ring import parse_records
+from logs.writer import McapSink, Policy, close_chunk
 
 
 def cycles_on_disk(path):

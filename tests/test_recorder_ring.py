@@ -15,7 +15,8 @@ import pytest
 
 from hil.errors import LogError
 from logs.reader import LogFile
-from logs.recorder import HANDOFF_COMPILED, PyRingCursor, Recorder, RingCursor, _ring_fd
+from logs.recorder import Recorder
+from logs.ring import HANDOFF_COMPILED, PyRingCursor, RingCursor, ring_fd
 from logs.schema import (
     CYCLE_FRAMES_HEADER,
     KIND_CYCLE_FRAMES,
@@ -36,7 +37,7 @@ from logs.schema import (
     STAGE_VALUES_AT,
 )
 from logs.synthetic import FRAME_PLAN, SyntheticSpec, feed, read_back, run_meta, synthetic_cycles
-from logs.writer import RingReader
+from logs.ring import RingReader
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -157,7 +158,7 @@ class Ring:
 
     def __init__(self, cap: int):
         self.cap = cap
-        self.fd = _ring_fd(RING_CONTROL_BYTES + cap)
+        self.fd = ring_fd(RING_CONTROL_BYTES + cap)
         self.mm = mmap.mmap(self.fd, RING_CONTROL_BYTES + cap)
         self.ctl = memoryview(self.mm)[:RING_CONTROL_BYTES].cast("Q")
         self.ctl[RING_W_CAPACITY] = cap
@@ -257,7 +258,7 @@ def test_the_writer_reports_a_record_that_runs_past_the_published_data():
 
 
 def test_the_writer_refuses_a_file_that_is_not_a_ring(tmp_path):
-    fd = _ring_fd(8192)
+    fd = ring_fd(8192)
     try:
         with pytest.raises(ValueError, match="bad magic"):
             RingReader(fd)

@@ -19,7 +19,7 @@ def profile_cycle(model: str, cycles: int, tmp: Path) -> dict:
     import pstats
 
     from hil.service import Service
-    from logs.recorder import HANDOFF_COMPILED
+    from logs.ring import HANDOFF_COMPILED
 
     cfg = model_config(model)
     cpus = os.sched_getaffinity(0)

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from logs.recorder import Recorder, _ring_fd
+from logs.recorder import Recorder
+from logs.ring import RingReader, ring_fd
 from logs.schema import (
     CYCLE_FRAMES_HEADER,
     KIND_CYCLE_FRAMES,
@@ -36,7 +37,7 @@ from logs.schema import (
     RING_W_WRITE,
 )
 from logs.synthetic import SyntheticSpec, run_meta, synthetic_cycles
-from logs.writer import CHUNK_SIZE, McapSink, Policy, RingReader, json_bytes
+from logs.writer import CHUNK_SIZE, McapSink, Policy, json_bytes
 
 
 def _handoff_bytes(spec: SyntheticSpec) -> tuple[bytes, int]:
@@ -58,7 +59,7 @@ def _handoff_bytes(spec: SyntheticSpec) -> tuple[bytes, int]:
 def _ring_holding(data: bytes) -> int:
     """A hand-off ring (file descriptor) that holds ``data`` (whole records), published."""
     size = RING_CONTROL_BYTES + len(data)
-    fd = _ring_fd(size)
+    fd = ring_fd(size)
     with mmap.mmap(fd, size) as mm:
         ctl = memoryview(mm)[:RING_CONTROL_BYTES].cast("Q")
         ctl[RING_W_CAPACITY], ctl[RING_W_MAGIC] = len(data), RING_MAGIC

@@ -55,7 +55,7 @@ def _section(report: Report, paths: list[str], fn, *args):
 def run_bench(plan: Plan, command: str = "hil bench") -> Report:
     """Every measurement, in order; ``command``: how it was started, for the report."""
     from drivers.codec import FRAMES_COMPILED
-    from logs.recorder import HANDOFF_COMPILED
+    from logs.ring import HANDOFF_COMPILED
 
     report = Report()
     report.update(schema=SCHEMA, command=command, generated_unix_s=time.time(),
@@ -136,7 +136,7 @@ def _wake(report: Report, plan: Plan, loop_rt: LoopRt, tmp: Path) -> tuple:
 def _loop(report: Report, plan: Plan, loop_rt: LoopRt, tmp: Path, ct, stall_gaps, wake: bool) -> list[dict]:
     """The loop's cases, their floors and wake ratios (with the wake section), the compute
     target's reference and rounds, and the worst record hand-off."""
-    from logs.recorder import HANDOFF_COMPILED
+    from logs.ring import HANDOFF_COMPILED
 
     cases = []
     for model in MODELS:
