@@ -3,9 +3,11 @@ against their embedded twins in lockstep. Every frame is recorded with its bus a
 with the vendor's layout to the recorded torques and positions; replay is bit-exact; a silent
 joint, a drive's fault and a joint that never enables each end in their defined reaction."""
 import dataclasses
+import functools
 import math
 import struct
 
+import moteus
 import numpy as np
 import pytest
 
@@ -121,6 +123,27 @@ def test_the_sender_puts_only_the_lanes_frames_on_each_bus(ran):
         assert sender.allowed_ids == ids and sender.refused == 0 and sender.sent > 0
 
 
+@functools.lru_cache(maxsize=None)
+def _canopen_node(node_id: int):
+    """A CiA 402 node of the twin's EDS with its PDO maps as the object dictionary has them (the
+    mapping the loop writes and reads back from the twin at start-up: tests/test_cia402.py)."""
+    import canopen
+
+    from sim_target.cia402_drive import DEFAULT_EDS
+
+    node = canopen.Network().add_node(node_id, str(DEFAULT_EDS))
+    node.rpdo.read(from_od=True)
+    node.tpdo.read(from_od=True)
+    return node
+
+
+def _canopen_pdo(joint, kind: str, number: int, data: bytes) -> dict:
+    """A recorded PDO frame decoded by canopen's PDO map: {variable name: raw value}."""
+    pdo = getattr(_canopen_node(joint.command_id), kind)[number]
+    pdo.data = bytearray(data)
+    return {v.name: v.raw for v in pdo.map}
+
+
 def _by_cycle(path):
     out = {}
     for _t, msg in iter_messages(path, TOPIC_CAN):
@@ -163,8 +186,14 @@ def test_every_frame_is_recorded_with_its_bus_and_decodes_to_the_recorded_values
                 assert writes[mf.Register.COMMAND_KP_SCALE][1] == writes[mf.Register.COMMAND_KD_SCALE][1] == 0
                 assert abs(j.torque_to_joint(mf.scaled(mf.Register.COMMAND_FEEDFORWARD_TORQUE, res, raw))
                            - r["tau_limited"][k]) <= 0.01 + 1e-9  # (truncated, as the moteus package does)
+                # the vendor's own parser reads the recorded frame as the same command
+                ref = moteus.protocol.parse_registers(data).command
+                assert ref[mf.Register.COMMAND_FEEDFORWARD_TORQUE] == mf.scaled(
+                    mf.Register.COMMAND_FEEDFORWARD_TORQUE, res, raw)
+                assert ref[mf.Register.COMMAND_KP_SCALE] == ref[mf.Register.COMMAND_KD_SCALE] == 0
             elif j.protocol == "cia402":  # per mille of the rated torque, at the motor, rounded
                 permille = c4.unpack_rpdo1(data)[1]
+                assert _canopen_pdo(j, "rpdo", 1, data)["Target torque"] == permille  # (canopen's PDO map)
                 assert abs(j.torque_to_joint(permille * j.rated_torque_nm / 1000.0) - r["tau_limited"][k]) <= \
                     0.5 * j.rated_torque_nm / 1000.0 * j.gear_ratio + 1e-9
             else:
@@ -183,8 +212,11 @@ def test_every_frame_is_recorded_with_its_bus_and_decodes_to_the_recorded_values
                     q[k] = j.position_to_joint(mit.unpack_reply(j.variant, j.ranges, data).p)
                 elif j.protocol == "moteus" and f["id"] == mf.reply_id(j.command_id):
                     q[k] = j.position_to_joint(mf.unpack_reply(data)[1] * 2 * math.pi)
+                    ref = moteus.protocol.parse_registers(data).response  # (the vendor's parser)
+                    assert ref[mf.Register.POSITION] == mf.unpack_reply(data)[1], (ref, data.hex())
                 elif j.protocol == "cia402" and f["id"] == c4.TPDO1_BASE + j.command_id:
                     inc = c4.unpack_tpdo1(data)[1]
+                    assert _canopen_pdo(j, "tpdo", 1, data)["Position actual value"] == inc
                     q[k] = j.position_to_joint(inc * (2 * math.pi / j.encoder_increments_per_rev))
                 elif j.protocol == "odrive" and f["id"] == od.arbitration_id(j.command_id, od.Cmd.GET_ENCODER_ESTIMATES):
                     q[k] = j.position_to_joint(od.decode_pair(data, "estimates")[0] * od.TWO_PI)
