@@ -154,55 +154,15 @@ def joint_from_dict(d: Mapping[str, Any], where: str = "joint") -> JointSpec:
     if protocol == "mit" and "variant" not in d:
         raise ConfigError(f"{where}.variant is required for protocol 'mit': one of {list(variants)}")
     variant = _choice(d, "variant", where, variants, variants[0])
-    if protocol == "odrive":
-        command_id = _int(d, "command_id", where, 0, 0x3E)  # 0x3F: fw 0.6's "unaddressed"
-    elif protocol == "hil-arm":
-        command_id = _int(d, "command_id", where, 1, 7)
-    elif protocol in ("cia402", "moteus"):
-        command_id = _int(d, "command_id", where, 1, 127)  # the CANopen node id, the moteus servo id
-    else:
-        command_id = _int(d, "command_id", where, 1, 0x7FE)  # 0x7FF: DaMiao's register access
-    reply_id = None
-    if protocol == "mit":
-        if variant == "damiao":
-            if "reply_id" not in d:
-                raise ConfigError(f"{where}.reply_id is required for DaMiao motors (their master id, "
-                                  "e.g. command_id + 0x10; never 0)")
-            reply_id = _int(d, "reply_id", where, 1, 0x7FE)
-            if reply_id == command_id:
-                raise ConfigError(f"{where}.reply_id = 0x{reply_id:X}: must differ from command_id")
-        else:
-            reply_id = _int(d, "reply_id", where, 0, 0x7FE, default=0)
-    elif "reply_id" in d:
-        raise ConfigError(f"{where}.reply_id: {protocol} drives reply on their own ids; remove the key")
+    command_id, reply_id = _ids(d, where, protocol, variant)
     direction = d.get("direction", 1)
     if direction not in (1, -1) or isinstance(direction, bool):
         raise ConfigError(f"{where}.direction = {direction!r}: allowed are 1 and -1")
     model = d.get("model")
     if model is not None and not isinstance(model, str):
         raise ConfigError(f"{where}.model = {model!r}: must be a model name")
-    ranges = None
-    if protocol == "mit":
-        base = None
-        if model is not None:
-            try:
-                m = motor_model(model)
-            except ConfigError as exc:
-                raise ConfigError(f"{where}.model: {exc}") from None
-            if (m.family == "damiao") != (variant == "damiao"):  # (Katz and AK speak one layout)
-                raise ConfigError(f"{where}.model = {model!r} is a {m.family} motor; variant is {variant!r}")
-            base = m.ranges
-        fields = {}
-        for key in ("p_max", "v_max", "t_max", "kp_max", "kd_max"):
-            v = _num(d, key, where, getattr(base, key) if base is not None else None, positive=True)
-            if v is None and key in ("kp_max", "kd_max"):
-                v = getattr(MitRanges(1, 1, 1), key)
-            if v is None:
-                raise ConfigError(f"{where}.{key}: give a model (one of the table in "
-                                  f"drivers/motor_models.py) or p_max, v_max and t_max")
-            fields[key] = v
-        ranges = MitRanges(**fields)
-    else:
+    ranges = _mit_ranges(d, where, variant, model) if protocol == "mit" else None
+    if protocol != "mit":
         for key in ("p_max", "v_max", "t_max", "kp_max", "kd_max"):
             if key in d:
                 raise ConfigError(f"{where}.{key}: MIT ranges apply to protocol 'mit' only")
@@ -221,6 +181,56 @@ def joint_from_dict(d: Mapping[str, Any], where: str = "joint") -> JointSpec:
         timeout_s=_num(d, "timeout_s", where, 0.02, nonneg=True),
         max_age_s=_num(d, "max_age_s", where, _DEFAULT_MAX_AGE_S[protocol], nonneg=True),
         feedback_period_s=_num(d, "feedback_period_s", where, 0.001, positive=True), **cia)
+
+
+def _ids(d: Mapping, where: str, protocol: str, variant: str) -> tuple[int, int | None]:
+    """command_id in its protocol's range, and reply_id (MIT only: DaMiao's master id, required;
+    Katz/AK's, default 0); a reply_id of another protocol refused."""
+    if protocol == "odrive":
+        command_id = _int(d, "command_id", where, 0, 0x3E)  # 0x3F: fw 0.6's "unaddressed"
+    elif protocol == "hil-arm":
+        command_id = _int(d, "command_id", where, 1, 7)
+    elif protocol in ("cia402", "moteus"):
+        command_id = _int(d, "command_id", where, 1, 127)  # the CANopen node id, the moteus servo id
+    else:
+        command_id = _int(d, "command_id", where, 1, 0x7FE)  # 0x7FF: DaMiao's register access
+    if protocol != "mit":
+        if "reply_id" in d:
+            raise ConfigError(f"{where}.reply_id: {protocol} drives reply on their own ids; remove the key")
+        return command_id, None
+    if variant != "damiao":
+        return command_id, _int(d, "reply_id", where, 0, 0x7FE, default=0)
+    if "reply_id" not in d:
+        raise ConfigError(f"{where}.reply_id is required for DaMiao motors (their master id, "
+                          "e.g. command_id + 0x10; never 0)")
+    reply_id = _int(d, "reply_id", where, 1, 0x7FE)
+    if reply_id == command_id:
+        raise ConfigError(f"{where}.reply_id = 0x{reply_id:X}: must differ from command_id")
+    return command_id, reply_id
+
+
+def _mit_ranges(d: Mapping, where: str, variant: str, model: str | None) -> MitRanges:
+    """An MIT joint's ranges: its model's (drivers/motor_models.py), each overridable by key,
+    or given whole (p_max, v_max, t_max; kp_max, kd_max default to the Katz firmware's)."""
+    base = None
+    if model is not None:
+        try:
+            m = motor_model(model)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}.model: {exc}") from None
+        if (m.family == "damiao") != (variant == "damiao"):  # (Katz and AK speak one layout)
+            raise ConfigError(f"{where}.model = {model!r} is a {m.family} motor; variant is {variant!r}")
+        base = m.ranges
+    fields = {}
+    for key in ("p_max", "v_max", "t_max", "kp_max", "kd_max"):
+        v = _num(d, key, where, getattr(base, key) if base is not None else None, positive=True)
+        if v is None and key in ("kp_max", "kd_max"):
+            v = getattr(MitRanges(1, 1, 1), key)
+        if v is None:
+            raise ConfigError(f"{where}.{key}: give a model (one of the table in "
+                              f"drivers/motor_models.py) or p_max, v_max and t_max")
+        fields[key] = v
+    return MitRanges(**fields)
 
 
 def _cia402_fields(d: Mapping, where: str) -> dict:

@@ -84,69 +84,90 @@ def _flag(data: bytes, key: bytes) -> bool | None:
     return None
 
 
+class _Tally:
+    """What ``info`` counts while it reads a log, message by message."""
+
+    def __init__(self):
+        self.per_topic: dict[int, dict] = {}
+        self.cycles = CycleTracker()
+        self.overruns = 0
+        self.flag_bits: dict[int, int] = {}  # fault_flags value -> cycles with it
+        self.recorder_warnings: list[str] = []
+        self.input_counts = None  # the run's last input_counts event (hil.operator): what the network sent
+        self.cycle_times: list[int] = []
+        self.t_first = self.t_last = None
+
+    def add(self, ch, msg) -> None:
+        t = msg.log_time
+        c = self.per_topic.get(ch.id)
+        if c is None:
+            c = self.per_topic[ch.id] = {"count": 0, "first_ns": t, "last_ns": t}
+        c["count"] += 1
+        c["first_ns"], c["last_ns"] = min(c["first_ns"], t), max(c["last_ns"], t)
+        self.t_first = t if self.t_first is None else min(self.t_first, t)
+        self.t_last = t if self.t_last is None else max(self.t_last, t)
+        if ch.topic == TOPIC_CYCLE:
+            self._cycle(msg)
+        elif ch.topic == TOPIC_LOG:
+            self._event(json.loads(msg.data))
+
+    def _cycle(self, msg) -> None:
+        """A cycle's number, overrun and fault flags, read without parsing the JSON when the
+        writer's own layout allows (the flags' usual value, the overrun's literal)."""
+        self.cycle_times.append(msg.log_time)
+        over = _flag(msg.data, b'"overrun"')
+        flags = 0 if b'"fault_flags": 0,' in msg.data else None
+        if over is None:
+            rec = json.loads(msg.data)
+            over, flags = bool(rec.get("overrun")), int(rec.get("fault_flags") or 0)
+            k = int(rec["cycle"])
+        else:
+            k = msg.sequence
+            if flags is None:
+                m = _FAULT_FLAGS.search(msg.data)
+                flags = int(m.group(1)) if m else int(json.loads(msg.data).get("fault_flags") or 0)
+        self.cycles.add(k)
+        self.overruns += bool(over)
+        if flags:
+            self.flag_bits[flags] = self.flag_bits.get(flags, 0) + 1
+
+    def _event(self, rec: dict) -> None:
+        kind = event_kind(rec)
+        if kind == EVENT_RECORDS_DROPPED:
+            self.recorder_warnings.append(rec.get("message", ""))
+        elif kind == "input_counts":
+            try:
+                self.input_counts = json.loads(rec.get("message", "").split(": ", 1)[1])
+            except (IndexError, ValueError):
+                self.input_counts = None  # (a damaged record: the counts are not shown)
+
+    def channels(self, log) -> list[dict]:
+        out = []
+        for cid, ch in sorted(log.channels.items()):
+            c = self.per_topic.get(cid, {"count": 0, "first_ns": None, "last_ns": None})
+            schema = log.schemas.get(ch.schema_id)
+            out.append({"topic": ch.topic, "id": cid, "schema": schema.name if schema else None,
+                        "encoding": ch.message_encoding, "messages": c["count"],
+                        "first_ns": c["first_ns"], "last_ns": c["last_ns"]})
+        return out
+
+
 def info(path, progress: bool | None = None) -> dict:
     log = LogFile(path)
-    per_topic: dict[int, dict] = {}
-    cycles = CycleTracker()
-    overruns = 0
-    flag_bits: dict[int, int] = {}  # fault_flags value -> cycles with it
-    recorder_warnings = []
-    input_counts = None  # the run's last input_counts event (hil.operator): what the network sent
-    cycle_times: list[int] = []
-    t_first = t_last = None
+    tally = _Tally()
     bar = Progress(log.size, f"info {log.path.name}", progress)
     try:
         for ch, msg in log.messages(progress=bar.update):
-            c = per_topic.get(ch.id)
-            if c is None:
-                c = per_topic[ch.id] = {"count": 0, "first_ns": msg.log_time, "last_ns": msg.log_time}
-            c["count"] += 1
-            c["first_ns"] = min(c["first_ns"], msg.log_time)
-            c["last_ns"] = max(c["last_ns"], msg.log_time)
-            t_first = msg.log_time if t_first is None else min(t_first, msg.log_time)
-            t_last = msg.log_time if t_last is None else max(t_last, msg.log_time)
-            if ch.topic == TOPIC_CYCLE:
-                cycle_times.append(msg.log_time)
-                over = _flag(msg.data, b'"overrun"')
-                flags = 0 if b'"fault_flags": 0,' in msg.data else None
-                if over is None:
-                    rec = json.loads(msg.data)
-                    over, flags = bool(rec.get("overrun")), int(rec.get("fault_flags") or 0)
-                    k = int(rec["cycle"])
-                else:
-                    k = msg.sequence
-                    if flags is None:
-                        m = _FAULT_FLAGS.search(msg.data)
-                        flags = int(m.group(1)) if m else int(json.loads(msg.data).get("fault_flags") or 0)
-                cycles.add(k)
-                overruns += bool(over)
-                if flags:
-                    flag_bits[flags] = flag_bits.get(flags, 0) + 1
-            elif ch.topic == TOPIC_LOG:
-                rec = json.loads(msg.data)
-                kind = event_kind(rec)
-                if kind == EVENT_RECORDS_DROPPED:
-                    recorder_warnings.append(rec.get("message", ""))
-                elif kind == "input_counts":
-                    try:
-                        input_counts = json.loads(rec.get("message", "").split(": ", 1)[1])
-                    except (IndexError, ValueError):
-                        input_counts = None  # (a damaged record: the counts are not shown)
+            tally.add(ch, msg)
     finally:
         bar.close()
+    cycles, flag_bits, t_first, t_last = tally.cycles, tally.flag_bits, tally.t_first, tally.t_last
     require_cycles(log, cycles.count > 0)
-    channels = []
-    for cid, ch in sorted(log.channels.items()):
-        c = per_topic.get(cid, {"count": 0, "first_ns": None, "last_ns": None})
-        schema = log.schemas.get(ch.schema_id)
-        channels.append({"topic": ch.topic, "id": cid, "schema": schema.name if schema else None,
-                         "encoding": ch.message_encoding, "messages": c["count"],
-                         "first_ns": c["first_ns"], "last_ns": c["last_ns"]})
-    period_ns, slips, skipped = _schedule(cycle_times)
+    channels = tally.channels(log)
+    period_ns, slips, skipped = _schedule(tally.cycle_times)
     rec_meta = log.metadata.get(META_RECORDER)
-    dropped = None if rec_meta is None else int(rec_meta.get("dropped", 0))
     duration = 0.0 if t_first is None else (t_last - t_first) / 1e9
-    result = {
+    return {
         "path": str(log.path),
         "size_bytes": log.size,
         "complete": not log.truncated,
@@ -165,24 +186,23 @@ def info(path, progress: bool | None = None) -> dict:
         "missing_cycles": cycles.missing,
         "duplicate_cycles": cycles.duplicates,
         "out_of_order_cycles": cycles.out_of_order,
-        "overruns": overruns,
+        "overruns": tally.overruns,
         "period_ns": period_ns,
         "schedule_slips": slips,
         "skipped_periods": skipped,
-        "longest_gap_ms": _longest_gap_ms(cycle_times),
+        "longest_gap_ms": _longest_gap_ms(tally.cycle_times),
         # cycles with a latching fault's bit; per flag, the cycles with it (limiting included)
         "fault_cycles": sum(n for v, n in flag_bits.items() if any(v & f for f in LATCHING)),
         "flag_cycles": {f.name.lower(): sum(n for v, n in flag_bits.items() if v & f)
                         for f in Fault if f and any(v & f for v in flag_bits)},
-        "dropped_records": dropped,
+        "dropped_records": None if rec_meta is None else int(rec_meta.get("dropped", 0)),
         "handed_records": None if rec_meta is None else int(rec_meta.get("handed", 0)),
-        "recorder_warnings": recorder_warnings,
-        "input_counts": input_counts if isinstance(input_counts, dict) else None,
+        "recorder_warnings": tally.recorder_warnings,
+        "input_counts": tally.input_counts if isinstance(tally.input_counts, dict) else None,
         "metadata": sorted({name for name, _ in log.metadata_records}),
         "segment": log.metadata.get(META_SEGMENT),
         "run": log.metadata.get("run"),
     }
-    return result
 
 
 def _longest_gap_ms(times: list[int]) -> float | None:

@@ -41,6 +41,29 @@ def check_output(dst: Path, src: Path, overwrite: bool = False) -> None:
         raise LogError(f"{dst}: cannot write the output: the folder {parent} is not writable")
 
 
+class _Copy:
+    """The output's writer and its ids for the input's schemas and channels (registered the
+    first time each is needed, so the copy keeps the input's order)."""
+
+    def __init__(self, w: Writer, log: LogFile):
+        self.w, self.log = w, log
+        self.schema_ids: dict[int, int] = {}
+        self.channel_ids: dict[int, int] = {}
+
+    def channel(self, cid: int, ch) -> int:
+        out = self.channel_ids.get(cid)
+        if out is None:
+            sid = 0
+            if ch.schema_id and ch.schema_id in self.log.schemas:
+                if ch.schema_id not in self.schema_ids:
+                    s = self.log.schemas[ch.schema_id]
+                    self.schema_ids[ch.schema_id] = self.w.register_schema(s.name, s.encoding, s.data)
+                sid = self.schema_ids[ch.schema_id]
+            out = self.channel_ids[cid] = self.w.register_channel(ch.topic, ch.message_encoding, sid,
+                                                                  dict(ch.metadata))
+        return out
+
+
 def recover(src, dst, progress: bool | None = None, overwrite: bool = False) -> dict:
     """Copy what ``src`` holds to ``dst`` (written as ``dst.part``, renamed when complete).
     An existing ``dst`` is refused unless ``overwrite``; the input is never the output."""
@@ -56,24 +79,14 @@ def recover(src, dst, progress: bool | None = None, overwrite: bool = False) -> 
         with open(tmp, "wb") as f:
             w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
             w.start(profile="", library="hil-impedance (recovered)")
-            schema_ids: dict[int, int] = {}
-            channel_ids: dict[int, int] = {}
+            copy = _Copy(w, log)
             meta_done = 0
             for ch, msg in log.messages(progress=bar.update):
                 # Metadata and schemas seen so far go out before the messages that follow them.
                 for name, data in log.metadata_records[meta_done:]:
                     w.add_metadata(name, data)
                 meta_done = len(log.metadata_records)
-                if ch.id not in channel_ids:
-                    sid = 0
-                    if ch.schema_id:
-                        if ch.schema_id not in schema_ids:
-                            s = log.schemas[ch.schema_id]
-                            schema_ids[ch.schema_id] = w.register_schema(s.name, s.encoding, s.data)
-                        sid = schema_ids[ch.schema_id]
-                    channel_ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sid,
-                                                            dict(ch.metadata))
-                w.add_message(channel_ids[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+                w.add_message(copy.channel(ch.id, ch), msg.log_time, msg.data, msg.publish_time, msg.sequence)
                 counts[ch.topic] = counts.get(ch.topic, 0) + 1
                 first_t = msg.log_time if first_t is None else min(first_t, msg.log_time)
                 last_t = msg.log_time if last_t is None else max(last_t, msg.log_time)
@@ -82,17 +95,8 @@ def recover(src, dst, progress: bool | None = None, overwrite: bool = False) -> 
                     last_cycle_t = msg.log_time
             for name, data in log.metadata_records[meta_done:]:
                 w.add_metadata(name, data)
-            # Channels with no message left (e.g. /hil/perturbation) are kept as well.
-            for cid, ch in sorted(log.channels.items()):
-                if cid not in channel_ids:
-                    sid = 0
-                    if ch.schema_id and ch.schema_id in log.schemas:
-                        if ch.schema_id not in schema_ids:
-                            s = log.schemas[ch.schema_id]
-                            schema_ids[ch.schema_id] = w.register_schema(s.name, s.encoding, s.data)
-                        sid = schema_ids[ch.schema_id]
-                    channel_ids[cid] = w.register_channel(ch.topic, ch.message_encoding, sid,
-                                                          dict(ch.metadata))
+            for cid, ch in sorted(log.channels.items()):  # (channels with no message left are kept too)
+                copy.channel(cid, ch)
             require_cycles(log, cycles.count > 0)
             report = {
                 "source": str(src),

@@ -17,10 +17,8 @@ TARGETS = {  # id: (text, limit; the setpoint latency's is raw Zenoh p99 + one p
 }
 
 
-def targets(report: dict) -> list[dict]:
-    """Each target of the issue whose sections ran (``--only``), with its measured value,
-    pass/fail, and the reference measured in the same run that it is read against (``reference``,
-    a sentence)."""
+def _measured_rows(report: dict) -> list[tuple]:
+    """(target id, measured value, unit, case) of each target whose sections ran."""
     rows = []
     if "loop" in report:
         t7 = next(c for c in report["loop"] if c["model"] == TARGET_MODEL and c["record"] and c["bus"] == "classic")
@@ -63,6 +61,17 @@ def targets(report: dict) -> list[dict]:
                          + ", ".join(f"{p} {per[p]['compute_p99_us']:.1f} us" for p in per)))
         else:
             rows.append(("drive_compute_7dof", None, "x hil-arm", "the drives section failed"))
+    return rows
+
+
+def targets(report: dict) -> list[dict]:
+    """Each target of the issue whose sections ran (``--only``), with its measured value,
+    pass/fail, and the reference measured in the same run that it is read against (``reference``,
+    a sentence)."""
+    rows = _measured_rows(report)
+    raw = report.get("zenoh_raw_p99_us")
+    spr = report.get("setpoint_rounds")
+    dr = report.get("drives")
     period_us = (report.get("setpoint_latency") or {}).get("period_us", 1e6 / model_config("2-link").loop.rate_hz)
     out = []
     floor, ct = report.get("deadline_miss_floor"), report.get("cyclictest_p99_us")
