@@ -329,8 +329,15 @@ def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
         assert 0 <= c["operator_work_max"] <= c["operator_work_bound"]
         assert c["operator_in_cycle_max_us"] >= c["operator_in_cycle_p99_us"] >= c["operator_in_cycle_p50_us"] >= 0
         assert c["cycles"] > 0 and set(c["latched_faults"]) <= {"schedule_slip"}  # (see tests/test_flood.py)
+        # the run's record, read as `hil logs info` reads it: every cycle there, its schedule figured
+        li = c["log_info"]
+        assert li["cycles"] == c["cycles"] and li["dropped_records"] == 0 and li["skipped_periods"] >= 0
+        st = c["status"]  # a third process asked for status throughout
+        assert st["asked"] >= 1 and 0 <= st["answered"] <= st["asked"]
+    assert quiet["status"]["answered"] >= 1  # (answered on a quiet loop; how many in time is the bench's figure)
     assert [t["id"] for t in r["targets"]] == [] and report.unexplained(r) == []
-    assert "## The operator side under a flood" in out.read_text()
+    text = out.read_text()
+    assert "## The operator side under a flood" in text and "hil logs info: slips / skipped / gap" in text
 
 
 # --- the vcan section (hil/bench/vcan.py) -------------------------------------------------------

@@ -1,6 +1,9 @@
-"""The operator side under a flood: the 2-link loop as ``hil run`` runs it, quiet or while
-``hil.flood`` in another process sends setpoints (and commands) as fast as it can; the time per
-cycle in the operator's steps, inside the cycle and in the wait before it."""
+"""The operator side under a flood: the 2-link loop as ``hil run`` runs it, recording, quiet or
+while ``hil.flood`` in another process sends setpoints (and commands) as fast as it can; the time
+per cycle in the operator's steps, inside the cycle and in the wait before it; what ``hil logs
+info`` says of the run's record (its schedule: slips, periods skipped, the longest gap); and
+whether status answered throughout, asked by a third process (``python -m hil.bench.flood
+status``, an operator's ``hil send cmd status``) every STATUS_EVERY_S."""
 from __future__ import annotations
 
 import json
@@ -15,20 +18,27 @@ from hil.bench.configs import model_config
 from hil.errors import HilError
 
 OPERATOR_STEPS = ("handle_commands", "drain_setpoints", "end_cycle")  # (hil.operator.Operator's)
+STATUS_EVERY_S = 0.1  # the status poller asks this often
+STATUS_TIMEOUT_S = 1.0  # and counts a reply later than this as not answered
 
 
 def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
-    """The 2-link loop for ``seconds`` (recorder off), quiet or under hil.flood (with its
-    commands, or setpoints alone as in issue 23's report); per cycle the
-    time in OPERATOR_STEPS inside the cycle and in the wait before it (each step timed by a
-    wrapper around it: ~1 us of its own a call)."""
+    """The 2-link loop for ``seconds``, recording, quiet or under hil.flood (with its commands,
+    or setpoints alone as in issue 23's report), a status poller asking throughout; per cycle
+    the time in OPERATOR_STEPS inside the cycle and in the wait before it (each step timed by a
+    wrapper around it: ~1 us of its own a call); ``log_info``: logs.info of the record."""
+    import tempfile
     import threading
+    from pathlib import Path
 
     from hil.service import Service
+    from logs.info import info
 
     cfg = model_config("2-link")
     cpus = os.sched_getaffinity(0)
-    service = Service(cfg, None)
+    tmp = tempfile.TemporaryDirectory(prefix="hil-bench-flood-")
+    path = Path(tmp.name) / "run.mcap"
+    service = Service(cfg, path)
     loop = service.loop
     in_cycle, in_wait = _time_operator_steps(loop)
     started, done, sent = threading.Event(), threading.Event(), {}
@@ -45,8 +55,13 @@ def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
         t.join()
         os.sched_setaffinity(0, cpus)
         service.close()
-    if not sent:
-        raise HilError("hil.flood reported nothing" if flood else "the quiet run did not finish")
+    try:
+        if not sent:
+            raise HilError("hil.flood reported nothing" if flood else "the quiet run did not finish")
+        rec = info(path, progress=False)
+    finally:
+        tmp.cleanup()
+    status = sent.pop("status")
     per_cycle = np.array([in_cycle.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
     per_wait = np.array([in_wait.get(k, 0) for k in range(loop.cycles)], dtype=float) / 1e3
     counts = loop.operator.input_counts()
@@ -63,6 +78,9 @@ def flood_case(seconds: float, flood: bool, commands: bool = True) -> dict:
         "operator_work_max": loop.operator.work_max, "operator_work_bound": loop.operator.work_bound,
         **counts,
         "latched_faults": sorted(n for n in loop.operator.status()["latched_faults"]),
+        "log_info": {k: rec[k] for k in ("cycles", "schedule_slips", "skipped_periods", "longest_gap_ms",
+                                         "overruns", "dropped_records")},
+        "status": status,
         "rt": loop.rt_report.as_dict() if loop.rt_report is not None else {"applied": [], "refused": []},
     }
 
@@ -100,24 +118,58 @@ def _time_operator_steps(loop) -> tuple[dict, dict]:
 
 
 def _peer(cfg, seconds: float, flood: bool, commands: bool, started, done, sent: dict) -> None:
-    """The other side, once ``started``: hil.flood for ``seconds`` (its report into ``sent``), or
-    quiet; ``done`` set at the end either way."""
+    """The other side, once ``started``: the status poller, and hil.flood for ``seconds`` (its
+    report into ``sent``) or quiet; ``done`` set at the end either way."""
     try:
         if not started.wait(60.0):
             return
-        if flood:
-            p = subprocess.run([sys.executable, "-m", "hil.flood", "--connect", cfg.zenoh.listen[0],
-                                "--robot", cfg.robot.name, "--seconds", f"{seconds:g}",
-                                *(() if commands else ("--no-commands",))],
-                               capture_output=True, text=True, timeout=seconds + 60)
-            if p.returncode != 0:
-                raise HilError(f"hil.flood failed: {p.stderr.strip()[-300:]}")
-            sent.update(json.loads(p.stdout))
-        else:
-            time.sleep(seconds)
-            sent.update(setpoints=0, big_setpoints=0, bytes=0, commands=0, seconds=seconds)
+        connect, robot = cfg.zenoh.listen[0], cfg.robot.name
+        poller = subprocess.Popen([sys.executable, "-m", "hil.bench.flood", "status", connect, robot, f"{seconds:g}"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            if flood:
+                p = subprocess.run([sys.executable, "-m", "hil.flood", "--connect", connect, "--robot", robot,
+                                    "--seconds", f"{seconds:g}", *(() if commands else ("--no-commands",))],
+                                   capture_output=True, text=True, timeout=seconds + 60)
+                if p.returncode != 0:
+                    raise HilError(f"hil.flood failed: {p.stderr.strip()[-300:]}")
+                report = json.loads(p.stdout)
+            else:
+                time.sleep(seconds)
+                report = dict(setpoints=0, big_setpoints=0, bytes=0, commands=0, seconds=seconds)
+            out, err = poller.communicate(timeout=seconds + 60)
+        finally:
+            if poller.poll() is None:
+                poller.kill()
+                poller.wait()
+        if poller.returncode != 0:
+            raise HilError(f"the status poller failed: {err.strip()[-300:]}")
+        sent.update(report, status=json.loads(out))
     finally:
         done.set()
+
+
+def poll_status(connect: str, robot: str, seconds: float) -> dict:
+    """Ask ``robot``'s status every STATUS_EVERY_S for ``seconds`` (as an operator's ``hil send
+    cmd status`` does, from its own process): how many were asked, answered within
+    STATUS_TIMEOUT_S, and the slowest answer [ms]."""
+    from hil.client import HilClient
+
+    asked = answered = 0
+    slowest = 0.0
+    with HilClient(robot, (connect,)) as arm:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            t0 = time.monotonic()
+            asked += 1
+            try:
+                if arm.status(timeout_s=STATUS_TIMEOUT_S).get("ok"):
+                    answered += 1
+                    slowest = max(slowest, (time.monotonic() - t0) * 1e3)
+            except HilError:
+                pass  # (no reply in time: not answered)
+            time.sleep(max(0.0, STATUS_EVERY_S - (time.monotonic() - t0)))
+    return {"asked": asked, "answered": answered, "slowest_ms": slowest}
 
 
 def skipped_over_quiet(quiet: dict | None, *flooded: dict | None) -> list[float | None]:
@@ -128,3 +180,10 @@ def skipped_over_quiet(quiet: dict | None, *flooded: dict | None) -> list[float 
         return [None for _ in flooded]
     floor = max(quiet["skipped_periods"], 1) / max(quiet["cycles"], 1)
     return [None if f is None else f["skipped_periods"] / max(f["cycles"], 1) / floor for f in flooded]
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 5 and sys.argv[1] == "status":
+        print(json.dumps(poll_status(sys.argv[2], sys.argv[3], float(sys.argv[4]))))
+        sys.exit(0)
+    sys.exit("usage: python -m hil.bench.flood status CONNECT ROBOT SECONDS")

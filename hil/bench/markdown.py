@@ -318,10 +318,14 @@ def _md_flood(r: dict) -> list[str]:
     for name, c in (("quiet", f.get("quiet")), ("hil.flood, setpoints alone", f.get("setpoints_only")),
                     ("hil.flood, setpoints and commands", f.get("flooded"))):
         if c is None:
-            rows.append([name] + ["-"] * 8)
+            rows.append([name] + ["-"] * 10)
             continue
+        li, st = c.get("log_info") or {}, c.get("status") or {}
         rows.append([name, str(c["cycles"]), str(c["deadline_misses"]), str(c["skipped_periods"]),
                      _f(c["schedule_gap_max_ms"]),
+                     f"{li.get('schedule_slips', '-')} / {li.get('skipped_periods', '-')} / "
+                     f"{_f(li['longest_gap_ms']) if li.get('longest_gap_ms') is not None else '-'}",
+                     f"{st.get('answered', '-')} / {st.get('asked', '-')} ({_f(st.get('slowest_ms', 0.0))} ms)",
                      f"{_f(c['operator_in_cycle_p50_us'])} / {_f(c['operator_in_cycle_p99_us'])} / "
                      f"{_f(c['operator_in_cycle_max_us'])}",
                      f"{_f(c['operator_in_wait_p99_us'])} / {_f(c['operator_in_wait_max_us'])}",
@@ -330,8 +334,11 @@ def _md_flood(r: dict) -> list[str]:
     out = ["## The operator side under a flood", "",
            "The 2-link loop at 1 kHz as `hil run` runs it, quiet and while another process (`hil.flood`) sends "
            "setpoints (every other one 60 kB, refused) as fast as it can, alone (issue 23's flood) and with "
-           "commands. Operator time: commands, setpoint polls and verdicts, their records, per cycle [µs].", ""]
-    out += _table(["run", "cycles", "misses", "skipped", "longest gap [ms]", "operator in cycle p50/p99/max",
+           "commands. Operator time: commands, setpoint polls and verdicts, their records, per cycle [µs]. "
+           "`hil logs info` of each run's record: schedule slips / periods skipped / longest gap [ms]. Status "
+           "asked by a third process every 0.1 s: answered within 1 s / asked (the slowest answer).", ""]
+    out += _table(["run", "cycles", "misses", "skipped", "longest gap [ms]", "hil logs info: slips / skipped / gap",
+                   "status answered / asked", "operator in cycle p50/p99/max",
                    "in the wait p99/max", "setpoints acc/ref/superseded", "commands run/refused"], rows)
     ratios = f.get("skipped_over_quiet") or [None, None]
     for (name, key), ratio in zip((("setpoints alone", "setpoints_only"), ("with commands", "flooded")), ratios):
