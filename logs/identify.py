@@ -1,22 +1,51 @@
 """``hil identify``: the rendered stiffness, damping and inertia, estimated from a logged push.
 
-Model (Hogan 1985, eq. 12–13): the end-point behaves as
-    M dV/dt = K (X0 − X) + B (V0 − V) + F_ext,
-so F_ext = K (X − X0) + B (V − V0) + M dV/dt, linear in K, B, M (a recorded feed-forward
-wrench W, which the law adds to the spring, is added to F_ext). Least squares regresses the
-external force on (X − X0, V − V0, dV/dt) and a constant (F/T bias, residual gravity) over the
-axes that were pushed; with one axis pushed this is the per-axis regression, with several it
-also estimates the cross terms (a full K, B, M over those axes).
+Model. Hogan (1985, eq. 12–13) asks the end-point to behave as
+    M dV/dt = K (X0 − X) + B (V0 − V) + W + F_ext
+(W: a recorded feed-forward wrench, which the law adds to the spring). The loop renders it as a
+sampled law: cycle j reads X_j, V_j (at t_j) and the F/T sample F_int,j, and the task wrench it
+computes is held by the drives over one period, ``d`` periods later (the law delay: over
+[t_{j+d}, t_{j+d+1})). In the task space the arm is Λ(q) dV/dt = F_act + F_ext (+ gravity and
+velocity terms the law cancels); over interval i = [t_i, t_{i+1}) the mean acceleration is
+exactly a_i = (V_{i+1} − V_i) / dt, the velocity change under the held torque. So:
+
+- the stiffness law, F_act,j = K(X0−X)_j + B(V0−V)_j + W_j (M is the arm's own Λ):
+      M a_i = K(X0−X)_{i−d} + B(V0−V)_{i−d} + W_{i−d} + F_ext,i
+- the inertia-shaping law (eq. 15), F_act,j = Λ M⁻¹ (K(X0−X)_j + B(V0−V)_j + W_j + F_int,j) − F_int,j:
+      M a_i = K(X0−X)_{i−d} + B(V0−V)_{i−d} + W_{i−d} + F_int,{i−d} + C (F_ext,i − F_int,{i−d}),
+  C = M Λ⁻¹. With d = 0 and F_int = F_ext this is Hogan's equation. With d ≥ 1 the law answers a
+  change of F_ext d cycles late, and for those cycles the arm meets the change with its own
+  inertia Λ, not M: at each step of a pulse it gains the velocity Λ⁻¹ ΔF d·dt where M⁻¹ ΔF d·dt
+  was asked for. A model without the C term reads that extra velocity as a smaller M: the
+  estimator before this one found M 1.33 kg for 1.5 commanded on MIT-mode drives.
+
+The regression is linear in K, B, M and C (C a free matrix over the pushed axes: no arm model is
+needed, and Λ's slow change over a small push is second order), with a constant (F/T bias,
+residual gravity) per pushed axis, over the axes that were pushed (with one axis this is the
+per-axis regression; with several it also estimates the cross terms).
+
+Why it is unbiased. Every term but a_i is what the law itself used in cycle i − d (the recorded
+X, V, F_int, K, B, W) or the known force F_ext, and the equations hold exactly for the interval
+means; least squares on exact regressors recovers the parameters, and zero-mean noise on the
+left-hand side (the F/T sample's) leaves the estimate unbiased. What is left is noise in a_i,
+from the drives' velocity resolution (MIT mode's 12-bit velocity: 0.024 rad/s), an error in a
+regressor that biases M toward zero in proportion to its variance after the filter below, which
+is why the default cutoff is 10 Hz. (The velocity, not a second difference of X: the drives
+resolve V far better than X, moteus's int16 position being 1e-4 rev.)
+
+The law delay comes from the record (``delay="auto"``): 0 for the hil-arm drives' SYNC loop in
+the lockstep sim (the sim steps the plant under the last torques, then samples: the torques
+computed from that sample act over the next step), 1 for [[joint]] drives (a command-reply
+drive answers cycle k's command with its state before it applies it, as drivers of the market
+do; sim_target.drive_twins plays every protocol so). ``delay=N`` sets it.
 
 Numerics:
 - The force is either the known perturbation (``/hil/perturbation``, zero-order hold: it acts
-  over a cycle's whole interval) or the F/T sample ``f_int`` (sampled at the cycle start). The
-  equation is written at the middle of each cycle interval: X, V averaged over its two ends,
-  dV/dt = (V[k+1] − V[k]) / dt, which is second-order accurate for a held force.
-- Differentiating V amplifies its noise, and noise in a regressor biases least squares toward
-  zero. Every signal of the regression (both sides) goes through the same zero-phase Gaussian
-  low-pass (−3 dB at ``cutoff_hz``, default 20 Hz); a linear filter applied to every term keeps
-  the linear equation exact, and the derivative is a central difference of the filtered V.
+  over a cycle's whole interval) or the F/T sample ``f_int`` (sampled at the cycle start: its
+  interval value is the trapezoid mean).
+- Differentiating V amplifies its noise. Every signal of the regression (both sides) goes
+  through the same zero-phase Gaussian low-pass (−3 dB at ``cutoff_hz``, default 10 Hz); a
+  linear filter applied to every term keeps the linear equation exact.
 - A force timing offset of whole cycles (the sim applying a pulse one cycle late) is found by
   trying lags of ``-max_lag..max_lag`` cycles and keeping the smallest residual.
 - Cycle gaps split the run into contiguous segments, each filtered and differentiated alone.
@@ -30,6 +59,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from typing import Callable
 
 import numpy as np
@@ -45,12 +75,22 @@ FT_COMPONENTS = {1: (0,), 2: (0, 1), 3: (0, 1, 5), 6: (0, 1, 2, 3, 4, 5)}
 # Below this R² on a pushed axis the model does not describe the force well: the estimates are
 # reported with a warning (known pulses on the embedded sim give R² > 0.99).
 POOR_FIT_R2 = 0.95
+DEFAULT_CUTOFF_HZ = 10.0
+# The law delay of each kind of arm in the record (module doc): hil-arm drives, [[joint]] drives.
+LAW_DELAY_HIL_ARM, LAW_DELAY_JOINT_DRIVES = 0, 1
 
 
 def check_max_lag(max_lag) -> int:
     if isinstance(max_lag, bool) or not isinstance(max_lag, (int, np.integer)) or max_lag < 0:
         raise LogError(f"identify: max-lag {max_lag!r}: max-lag must be >= 0 (a whole number of cycles)")
     return int(max_lag)
+
+
+def check_delay(delay) -> int:
+    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
+        raise LogError(f"identify: delay {delay!r}: the law delay must be a whole number of cycles >= 0 "
+                       "(or \"auto\": from the record)")
+    return int(delay)
 
 
 def gaussian_kernel(cutoff_hz: float, dt: float) -> np.ndarray:
@@ -69,55 +109,70 @@ def _filter(a: np.ndarray, g: np.ndarray) -> np.ndarray:
     return np.stack([np.convolve(a[:, j], g, mode="valid") for j in range(a.shape[1])], axis=1)
 
 
-def segment_rows(x, v, x0, v0, f, dt: float, g: np.ndarray, hold: bool, lag: int):
-    """Filtered regressors (e, ev, a) and force of one contiguous segment, at interval middles.
+def segment_rows(x, v, x0, v0, force, f_int, wrench, dt: float, g: np.ndarray, hold: bool, lag: int,
+                 delay: int):
+    """Filtered rows (y, e, ev, a, dF) of the sampled-law model (module doc) for one contiguous
+    segment; dF is None without force feedback (``f_int`` None: the stiffness law).
 
-    x, v, x0, v0, f: (n, m). ``hold``: f[k] acts over [t_k, t_k+1) (perturbation); else f is
-    sampled at t_k and its interval value is the trapezoid mean. ``lag``: the force was recorded
-    ``lag`` cycles late, so f[k + lag] acts over cycle k's interval (negative: early).
+    x, v, x0, v0, force, f_int, wrench: (n, m). Row i: y = F_int[i-d] + W[i-d] (force feedback)
+    or F_ext,i + W[i-d] (none); e = (X - X0)[i-d]; ev = (V - V0)[i-d]; a = (V[i+1] - V[i]) / dt;
+    dF = F_ext,i - F_int[i-d]. F_ext,i is ``force[i + lag]`` (``hold``: the force acts over
+    interval i) or the mean of ``force[i + lag]`` and ``force[i + lag + 1]`` (sampled): a force
+    recorded ``lag`` cycles late (negative: early). ``delay`` = d.
     """
     n = len(x)
-    lag = -lag  # below: f[k] pairs with the state of cycle k + lag
-    if lag > 0:
-        f = f[:n - lag] if n > lag else f[:0]
-        x, v, x0, v0 = x[lag:], v[lag:], x0[lag:], v0[lag:]
-    elif lag < 0:
-        f = f[-lag:]
-        x, v, x0, v0 = x[:lag], v[:lag], x0[:lag], v0[:lag]
-    if len(x) < len(g) + 2:
+    lo = max(delay, -lag, 0)
+    hi = min(n - 1, n - lag - (0 if hold else 1))  # i + 1 < n for a; i + lag (+ 1) < n
+    if hi - lo < len(g) + 2:
         return None
-    e = x - x0
-    ev = v - v0
-    e_mid = 0.5 * (e[:-1] + e[1:])
-    ev_mid = 0.5 * (ev[:-1] + ev[1:])
-    a_mid = np.diff(v, axis=0) / dt
-    f_mid = f[:-1] if hold else 0.5 * (f[:-1] + f[1:])
-    return tuple(_filter(s, g) for s in (e_mid, ev_mid, a_mid, f_mid))
+    i = np.arange(lo, hi)
+    src = i - delay
+    fe = force[i + lag] if hold else 0.5 * (force[i + lag] + force[i + lag + 1])
+    w = 0.0 if wrench is None else wrench[src]
+    if f_int is None:
+        y, df = fe + w, None
+    else:
+        y, df = f_int[src] + w, fe - f_int[src]
+    a = (v[i + 1] - v[i]) / dt
+    rows = [_filter(s, g) for s in (y, (x - x0)[src], (v - v0)[src], a)]
+    return (*rows, None if df is None else _filter(df, g))
 
 
 def _solve(rows, excited: list[int]):
-    e = np.concatenate([r[0] for r in rows])
-    ev = np.concatenate([r[1] for r in rows])
-    a = np.concatenate([r[2] for r in rows])
-    f = np.concatenate([r[3] for r in rows])
+    """Least squares over the stacked rows (y, e, ev, a, dF): y[:, E] on e[:, E], ev[:, E],
+    a[:, E] (and dF[:, E] when given) and a constant. Returns (theta, residuals, y[:, E], cond)."""
+    y, e, ev, a = (np.concatenate([r[k] for r in rows]) for k in range(4))
     E = excited
-    phi = np.hstack([e[:, E], ev[:, E], a[:, E], np.ones((len(e), 1))])
+    parts = [e[:, E], ev[:, E], a[:, E]]
+    if rows[0][4] is not None:
+        parts.append(np.concatenate([r[4] for r in rows])[:, E])
+    phi = np.hstack(parts + [np.ones((len(e), 1))])
     scale = phi.std(axis=0)
     scale[-1] = 1.0
     scale[scale == 0] = 1.0
-    theta_s, _res, _rank, sv = np.linalg.lstsq(phi / scale, f[:, E], rcond=None)
+    theta_s, _res, _rank, sv = np.linalg.lstsq(phi / scale, y[:, E], rcond=None)
     theta = theta_s / scale[:, None]
-    resid = f[:, E] - phi @ theta
+    resid = y[:, E] - phi @ theta
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
-    return theta, resid, f[:, E], cond
+    return theta, resid, y[:, E], cond
 
 
-def identify_arrays(x, v, x0, v0, force, dt: float, *, hold: bool = True, cutoff_hz: float = 20.0,
-                    max_lag: int = 2, segments=None, excite_ratio: float = 0.05) -> dict:
+def identify_arrays(x, v, x0, v0, force, dt: float, *, hold: bool = True, cutoff_hz: float = DEFAULT_CUTOFF_HZ,
+                    max_lag: int = 2, segments=None, excite_ratio: float = 0.05, f_int=None, wrench=None,
+                    delay: int = 0) -> dict:
     """Estimate K, B, M (m, m) from arrays (n, m). ``segments``: list of (start, stop) index
-    ranges that are contiguous in time (default: all). Returns matrices over the pushed axes."""
+    ranges that are contiguous in time (default: all). Returns matrices over the pushed axes.
+
+    force: the external force F_ext per cycle (held over the cycle: ``hold``; else sampled at its
+    start). f_int: the F/T sample the law fed back each cycle (the inertia-shaping law), or None
+    (the stiffness law: no force feedback). wrench: the recorded feed-forward wrench, or None.
+    delay: the law delay d [cycles] (module doc). ``feedthrough`` is C (with force feedback).
+    """
     max_lag = check_max_lag(max_lag)
+    delay = check_delay(delay)
     x, v, x0, v0, force = (np.asarray(a, dtype=float) for a in (x, v, x0, v0, force))
+    f_int = None if f_int is None else np.asarray(f_int, dtype=float)
+    wrench = None if wrench is None else np.asarray(wrench, dtype=float)
     n, m = x.shape
     if not cutoff_hz > 0 or not cutoff_hz < 0.5 / dt:
         raise LogError(f"identify: cutoff_hz = {cutoff_hz} must be in (0, {0.5 / dt:g}) Hz (Nyquist)")
@@ -127,11 +182,12 @@ def identify_arrays(x, v, x0, v0, force, dt: float, *, hold: bool = True, cutoff
     if not np.any(std > 0):
         raise LogError("identify: the external force never changes; nothing was pushed")
     excited = [j for j in range(m) if std[j] > excite_ratio * std.max()]
+    cut = (lambda a_, b_, s: None if s is None else s[a_:b_])  # noqa: E731
     best = None
     for lag in range(-max_lag, max_lag + 1):
         rows = [r for a, b in segments
-                if (r := segment_rows(x[a:b], v[a:b], x0[a:b], v0[a:b], force[a:b], dt, g, hold, lag))
-                is not None]
+                if (r := segment_rows(x[a:b], v[a:b], x0[a:b], v0[a:b], force[a:b], cut(a, b, f_int),
+                                      cut(a, b, wrench), dt, g, hold, lag, delay)) is not None]
         if not rows:
             continue
         theta, resid, fy, cond = _solve(rows, excited)
@@ -139,24 +195,25 @@ def identify_arrays(x, v, x0, v0, force, dt: float, *, hold: bool = True, cutoff
         if best is None or sse < best[0]:
             best = (sse, lag, theta, resid, fy, cond, sum(len(r[0]) for r in rows))
     if best is None:
-        raise LogError(f"identify: too few contiguous cycles (need more than {len(g) + 2 + max_lag} "
+        raise LogError(f"identify: too few contiguous cycles (need more than {len(g) + 2 + max_lag + delay} "
                        f"in a row for a {cutoff_hz} Hz filter)")
     _sse, lag, theta, resid, fy, cond, n_rows = best
     p = len(excited)
-    if n_rows < 20 * (3 * p + 1):
-        raise LogError(f"identify: only {n_rows} usable samples for {3 * p + 1} unknowns per axis "
-                       f"(need {20 * (3 * p + 1)}); the run has too few contiguous cycles in the window")
-    K = np.full((m, m), np.nan)
-    B = np.full((m, m), np.nan)
-    M = np.full((m, m), np.nan)
+    n_par = theta.shape[0]
+    if n_rows < 20 * n_par:
+        raise LogError(f"identify: only {n_rows} usable samples for {n_par} unknowns per axis "
+                       f"(need {20 * n_par}); the run has too few contiguous cycles in the window")
+    K, B, M, C = (np.full((m, m), np.nan) for _ in range(4))
     for col, i in enumerate(excited):
         K[i, excited] = theta[0:p, col]
         B[i, excited] = theta[p:2 * p, col]
         M[i, excited] = theta[2 * p:3 * p, col]
+        if n_par > 3 * p + 1:
+            C[i, excited] = -theta[3 * p:4 * p, col]  # (y = ... - C dF)
     var = fy.var(axis=0)
     r2 = 1.0 - resid.var(axis=0) / np.where(var > 0, var, 1.0)
-    return {"K": K, "B": B, "M": M, "offset": theta[-1], "excited": excited, "lag": lag,
-            "r2": r2, "resid_rms": np.sqrt((resid ** 2).mean(axis=0)), "samples": n_rows,
+    return {"K": K, "B": B, "M": M, "feedthrough": C, "offset": theta[-1], "excited": excited, "lag": lag,
+            "delay": delay, "r2": r2, "resid_rms": np.sqrt((resid ** 2).mean(axis=0)), "samples": n_rows,
             "condition": cond, "kernel_samples": len(g)}
 
 
@@ -211,6 +268,18 @@ def _num(v):
     return v if math.isfinite(v) else None
 
 
+def law_delay(cfg: RecordedConfig | None) -> int:
+    """The law delay of the recorded arm (module doc): LAW_DELAY_JOINT_DRIVES when its config has
+    [[joint]] tables, else (hil-arm drives, or no config recorded) LAW_DELAY_HIL_ARM."""
+    if cfg is None:
+        return LAW_DELAY_HIL_ARM
+    try:
+        joints = tomllib.loads(cfg.toml).get("joint")
+    except tomllib.TOMLDecodeError:
+        joints = None
+    return LAW_DELAY_JOINT_DRIVES if joints else LAW_DELAY_HIL_ARM
+
+
 def _timebase(cfg: RecordedConfig | None, timebase: str) -> tuple[str, float | None]:
     """("cycles" | "clock", period [s] from the config). The embedded sim advances its plant one
     period per SYNC (lockstep), so its time is the cycle count, whatever the wall clock did."""
@@ -222,8 +291,9 @@ def _timebase(cfg: RecordedConfig | None, timebase: str) -> tuple[str, float | N
 
 
 def identify(path, *, force_source: str = "auto", start_s: float | None = None,
-             end_s: float | None = None, cutoff_hz: float = 20.0, max_lag: int = 2,
-             timebase: str = "auto", arm_model: Callable[[str], object] | None = None) -> dict:
+             end_s: float | None = None, cutoff_hz: float = DEFAULT_CUTOFF_HZ, max_lag: int = 2,
+             timebase: str = "auto", arm_model: Callable[[str], object] | None = None,
+             delay: int | str = "auto") -> dict:
     """Estimate the rendered impedance from a log. force_source: auto | perturbation | f_int.
     start_s / end_s: window from the first cycle [s]; default: around the pushes.
     timebase: cycles (lockstep sim: cycle k is at k periods), clock (recorded cycle start
@@ -231,12 +301,15 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     arm_model: the robot model (``control.RobotModel``) of the recorded config's TOML text, for
     the commanded M of a window that ran the stiffness law (the arm's own end-point inertia);
     the service passes :func:`hil.controller.recorded_model` (logs never imports the service).
-    Without it, that M is reported unknown."""
+    Without it, that M is reported unknown.
+    delay: the law delay in cycles (module doc), or "auto": :func:`law_delay` of the record."""
     if force_source not in ("auto", "perturbation", "f_int"):
         raise LogError(f"force source {force_source!r}: use auto, perturbation or f_int")
     if timebase not in ("auto", "cycles", "clock"):
         raise LogError(f"timebase {timebase!r}: use auto, cycles or clock")
     max_lag = check_max_lag(max_lag)
+    if delay != "auto":
+        delay = check_delay(delay)
     log = LogFile(path)
     recs, perts = [], []
     for ch, msg in log.messages(topics=[TOPIC_CYCLE, TOPIC_PERTURBATION]):
@@ -258,9 +331,8 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
         force = _perturbation_series(perts, cycles, times, m)
     else:
         force = np.array([r["f_int"] for r in recs], dtype=float)[:, list(FT_COMPONENTS[m])]
-    if "wrench" in recs[0]:
-        # A feed-forward wrench joins the spring: M dV/dt = K(X0-X) + B(V0-V) + W + F_ext.
-        force = force + np.array([r["wrench"] for r in recs], dtype=float)
+    # A feed-forward wrench joins the spring: M dV/dt = K(X0-X) + B(V0-V) + W + F_ext.
+    wrench = np.array([r["wrench"] for r in recs], dtype=float) if "wrench" in recs[0] else None
     cfg = config_of_metadata(log.metadata, str(log.path)) if "config" in log.metadata else None
     timebase, period = _timebase(cfg, timebase)
     t_mono = np.array([r["t_mono_ns"] for r in recs], dtype=float)
@@ -291,10 +363,16 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     segments = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
     take = lambda key: np.array([recs[i][key] for i in sel], dtype=float)  # noqa: E731
     v, x0, v0 = take("v"), take("x0"), take("v0")
+    inertia_law = "M" in recs[0] and all(int(recs[i].get("law", 0)) == Law.INERTIA for i in sel)
+    # The inertia-shaping law feeds the F/T sample back (f_int, in the task axes); the stiffness law
+    # does not, and a window mixing the two laws is fitted as if none did.
+    f_fed = take("f_int")[:, list(FT_COMPONENTS[m])] if inertia_law else None
     est = identify_arrays(x[sel], v, x0, v0, force[sel], dt, hold=(source == "perturbation"),
-                          cutoff_hz=cutoff_hz, max_lag=max_lag, segments=segments)
+                          cutoff_hz=cutoff_hz, max_lag=max_lag, segments=segments, f_int=f_fed,
+                          wrench=None if wrench is None else wrench[sel],
+                          delay=law_delay(cfg) if delay == "auto" else delay)
     Kc, Bc = take("K"), take("B")
-    if "M" in recs[0] and all(int(recs[i].get("law", 0)) == Law.INERTIA for i in sel):
+    if inertia_law:
         Mc, m_source = take("M").mean(axis=0), "recorded M (inertia-shaping law: commanded apparent inertia)"
     else:
         Mc, m_source = _arm_inertia(None if cfg is None else cfg.toml, take("q"), arm_model)
@@ -331,7 +409,8 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     poor = [f"{a['axis']} (R2 {a['r2']:.3f})" for a in axes if a["r2"] is not None and a["r2"] < POOR_FIT_R2]
     if poor:
         warnings.append(f"poor fit on axis {', '.join(poor)}, below {POOR_FIT_R2}: the model "
-                        "M dV/dt = K(X0-X) + B(V0-V) + F explains the force badly, so the estimates are unreliable")
+                        f"M dV/dt = K(X0-X) + B(V0-V) + F, the law acting {est['delay']} cycles after its "
+                        "sample, explains the force badly, so the estimates are unreliable")
     return {
         "path": str(log.path),
         "axes": axes,
@@ -341,6 +420,9 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
         "samples": est["samples"],
         "segments": len(segments),
         "force_lag_cycles": est["lag"],
+        "law_delay_cycles": est["delay"],
+        "law_delay_from": "the record" if delay == "auto" else "given",
+        "force_feedback": f_fed is not None,
         "cutoff_hz": cutoff_hz,
         "timebase": timebase,
         "commanded_constant": bool(np.ptp(Kc, axis=0).max() < 1e-9 and np.ptp(Bc, axis=0).max() < 1e-9),
@@ -350,7 +432,8 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
         "warnings": warnings,
         "matrices": {"axes": [names[i] for i in est["excited"]],
                      "K_est": est["K"][sub].tolist(), "B_est": est["B"][sub].tolist(),
-                     "M_est": est["M"][sub].tolist()},
+                     "M_est": est["M"][sub].tolist(),
+                     "feedthrough_est": est["feedthrough"][sub].tolist() if f_fed is not None else None},
     }
 
 
@@ -359,7 +442,8 @@ def format_identify(r: dict) -> str:
         return f"{'-':>10}" if v is None else fmt.format(v)
 
     lines = [f"{r['path']}: force from {r['force_source']}, window {r['window_s'][0]:.3f}..{r['window_s'][1]:.3f} s, "
-             f"{r['samples']} samples, lag {r['force_lag_cycles']} cycles, m: {r['m_source']}",
+             f"{r['samples']} samples, force lag {r['force_lag_cycles']} cycles, law delay {r['law_delay_cycles']} "
+             f"cycles ({r['law_delay_from']}), m: {r['m_source']}",
              f"  {'axis':<6}{'K cmd':>10}{'K est':>10}{'B cmd':>10}{'B est':>10}{'M cmd':>10}{'M est':>10}{'R2':>10}"]
     for a in r["axes"]:
         lines.append(f"  {a['axis']:<6}{f(a['k_cmd'])}{f(a['k_est'])}{f(a['b_cmd'])}{f(a['b_est'])}"

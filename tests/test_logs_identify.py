@@ -113,8 +113,8 @@ def test_too_few_contiguous_samples_is_refused_not_fitted():
     spec = SyntheticSpec(duration_s=2.5)
     x, v, x0, v0, f, _ = simulate(spec)
     short = [(a, a + 60) for a in range(150, 2400, 100)]  # many 60-cycle pieces: ~1 sample each
-    with pytest.raises(LogError, match="usable samples"):
-        identify_arrays(x, v, x0, v0, f, 1e-3, segments=short)
+    with pytest.raises(LogError, match="usable samples"):  # (a 20 Hz kernel: 55 samples long)
+        identify_arrays(x, v, x0, v0, f, 1e-3, segments=short, cutoff_hz=20.0)
     est = identify_arrays(x, v, x0, v0, f, 1e-3, segments=[(0, 1200), (1300, 2500)])  # one gap
     check(est, spec)
 

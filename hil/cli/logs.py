@@ -141,9 +141,12 @@ def _cmd_identify(args) -> int:
     if args.max_lag < 0:
         raise HilError(f"--max-lag {args.max_lag}: max-lag must be >= 0 (cycles of force timing offset "
                        "to search either way)")
+    if args.delay != "auto" and not (args.delay.isdigit()):
+        raise HilError(f"--delay {args.delay}: the law delay is auto (from the record) or a whole number of "
+                       "cycles >= 0")
     r = identify(args.log, force_source=args.force, start_s=args.start, end_s=args.end,
                  cutoff_hz=args.cutoff_hz, max_lag=args.max_lag, timebase=args.timebase,
-                 arm_model=recorded_model)
+                 arm_model=recorded_model, delay=args.delay if args.delay == "auto" else int(args.delay))
     _emit(args, r, format_identify(r))
     return EXIT_OK
 
@@ -196,6 +199,8 @@ def register(sub) -> None:
     rc.add_argument("--json", action="store_true", help="print JSON: recovered_cycles, first_cycle, last_cycle...")
     rc.set_defaults(func=_guard("logs recover", _cmd_recover))
 
+    from logs.identify import DEFAULT_CUTOFF_HZ
+
     d = sub.add_parser("identify", help=HELP["identify"])
     d.add_argument("log", help="the run's .mcap file")
     d.add_argument("--force", choices=("auto", "perturbation", "f_int"), default="auto",
@@ -203,7 +208,11 @@ def register(sub) -> None:
                         "[default: pulses when recorded]")
     d.add_argument("--start", type=float, default=None, help="window start, from the first cycle [s]")
     d.add_argument("--end", type=float, default=None, help="window end, from the first cycle [s]")
-    d.add_argument("--cutoff-hz", type=float, default=20.0, help="low-pass on every signal [Hz, default 20]")
+    d.add_argument("--cutoff-hz", type=float, default=DEFAULT_CUTOFF_HZ,
+                   help=f"low-pass on every signal [Hz, default {DEFAULT_CUTOFF_HZ:g}]")
+    d.add_argument("--delay", default="auto", metavar="N",
+                   help="cycles from the law's sample to its torques acting: auto (from the record: 0 for "
+                        "hil-arm drives, 1 for [[joint]] drives) or N >= 0 [default auto]")
     d.add_argument("--max-lag", type=int, default=2, metavar="N",
                    help="search force timing offsets of -N..N cycles, N >= 0 [default 2]")
     d.add_argument("--timebase", choices=("auto", "cycles", "clock"), default="auto",
