@@ -131,10 +131,25 @@ def prepare_out(out_dir) -> Path:
 
 
 def perturbation_setup(cfg: Config, duration_s: float, law: str):
-    """Free space (no wall); known force pulses along x then y, in the sim's (lockstep) time."""
+    """Free space (no wall); known force pulses along x then y, in the sim's (lockstep) time.
+
+    Each pulse starts and ends a thousandth of a period before a period boundary: the plant's
+    clock is a sum of periods, a few ulp off the boundary, and a pulse edge on the boundary itself
+    may fall either side of it, so that the force acts over part of a period (its first
+    sub-step, or all but it) while the F/T sample says the whole. Just before the boundary,
+    every sub-step of a period and the sample at its start agree: the force is held over whole
+    periods, as ``hil identify`` models it."""
     d = duration_s
-    pulses = ((0.25 * d, 0.1 * d, PUSH_N, 0.0, 0.0), (0.55 * d, 0.1 * d, 0.0, PUSH_N, 0.0),
-              (0.8 * d, 0.08 * d, -PUSH_N, -PUSH_N, 0.0))
+    period = 1.0 / cfg.loop.rate_hz
+
+    def edge(t: float) -> float:
+        return round(t / period) * period - 1e-3 * period
+
+    def pulse(start: float, length: float, fx: float, fy: float):
+        return (edge(start), round(length / period) * period, fx, fy, 0.0)
+
+    pulses = (pulse(0.25 * d, 0.1 * d, PUSH_N, 0.0), pulse(0.55 * d, 0.1 * d, 0.0, PUSH_N),
+              pulse(0.8 * d, 0.08 * d, -PUSH_N, -PUSH_N))
     cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, wall_x_m=None, pulses=pulses))
     steps = [(0.0, {"x0": [0.45, 0.40], "K": 300.0, "B": 25.0, "M": 1.5, "law": law},
               f"hold X0 in free space, K = 300 N/m, B = 25 N s/m, law {law}")]

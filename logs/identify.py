@@ -110,7 +110,7 @@ def _filter(a: np.ndarray, g: np.ndarray) -> np.ndarray:
 
 
 def segment_rows(x, v, x0, v0, force, f_int, wrench, dt: float, g: np.ndarray, hold: bool, lag: int,
-                 delay: int):
+                 delay: int, clipped=None):
     """Filtered rows (y, e, ev, a, dF) of the sampled-law model (module doc) for one contiguous
     segment; dF is None without force feedback (``f_int`` None: the stiffness law).
 
@@ -118,7 +118,8 @@ def segment_rows(x, v, x0, v0, force, f_int, wrench, dt: float, g: np.ndarray, h
     or F_ext,i + W[i-d] (none); e = (X - X0)[i-d]; ev = (V - V0)[i-d]; a = (V[i+1] - V[i]) / dt;
     dF = F_ext,i - F_int[i-d]. F_ext,i is ``force[i + lag]`` (``hold``: the force acts over
     interval i) or the mean of ``force[i + lag]`` and ``force[i + lag + 1]`` (sampled): a force
-    recorded ``lag`` cycles late (negative: early). ``delay`` = d.
+    recorded ``lag`` cycles late (negative: early). ``delay`` = d. ``clipped``: the task wrench the
+    safety stage took off the law's (J⁺ᵀ (τ_limited − τ_cmd), module doc), added where it acts.
     """
     n = len(x)
     lo = max(delay, -lag, 0)
@@ -129,10 +130,11 @@ def segment_rows(x, v, x0, v0, force, f_int, wrench, dt: float, g: np.ndarray, h
     src = i - delay
     fe = force[i + lag] if hold else 0.5 * (force[i + lag] + force[i + lag + 1])
     w = 0.0 if wrench is None else wrench[src]
+    c = 0.0 if clipped is None else clipped[src]
     if f_int is None:
-        y, df = fe + w, None
+        y, df = fe + w + c, None
     else:
-        y, df = f_int[src] + w, fe - f_int[src]
+        y, df = f_int[src] + w, fe - f_int[src] + c
     a = (v[i + 1] - v[i]) / dt
     rows = [_filter(s, g) for s in (y, (x - x0)[src], (v - v0)[src], a)]
     return (*rows, None if df is None else _filter(df, g))
@@ -159,7 +161,7 @@ def _solve(rows, excited: list[int]):
 
 def identify_arrays(x, v, x0, v0, force, dt: float, *, hold: bool = True, cutoff_hz: float = DEFAULT_CUTOFF_HZ,
                     max_lag: int = 2, segments=None, excite_ratio: float = 0.05, f_int=None, wrench=None,
-                    delay: int = 0) -> dict:
+                    delay: int = 0, clipped=None) -> dict:
     """Estimate K, B, M (m, m) from arrays (n, m). ``segments``: list of (start, stop) index
     ranges that are contiguous in time (default: all). Returns matrices over the pushed axes.
 
@@ -167,12 +169,14 @@ def identify_arrays(x, v, x0, v0, force, dt: float, *, hold: bool = True, cutoff
     start). f_int: the F/T sample the law fed back each cycle (the inertia-shaping law), or None
     (the stiffness law: no force feedback). wrench: the recorded feed-forward wrench, or None.
     delay: the law delay d [cycles] (module doc). ``feedthrough`` is C (with force feedback).
+    clipped: (n, m) the task wrench the safety stage took off the law's each cycle, or None.
     """
     max_lag = check_max_lag(max_lag)
     delay = check_delay(delay)
     x, v, x0, v0, force = (np.asarray(a, dtype=float) for a in (x, v, x0, v0, force))
     f_int = None if f_int is None else np.asarray(f_int, dtype=float)
     wrench = None if wrench is None else np.asarray(wrench, dtype=float)
+    clipped = None if clipped is None else np.asarray(clipped, dtype=float)
     n, m = x.shape
     if not cutoff_hz > 0 or not cutoff_hz < 0.5 / dt:
         raise LogError(f"identify: cutoff_hz = {cutoff_hz} must be in (0, {0.5 / dt:g}) Hz (Nyquist)")
@@ -187,7 +191,7 @@ def identify_arrays(x, v, x0, v0, force, dt: float, *, hold: bool = True, cutoff
     for lag in range(-max_lag, max_lag + 1):
         rows = [r for a, b in segments
                 if (r := segment_rows(x[a:b], v[a:b], x0[a:b], v0[a:b], force[a:b], cut(a, b, f_int),
-                                      cut(a, b, wrench), dt, g, hold, lag, delay)) is not None]
+                                      cut(a, b, wrench), dt, g, hold, lag, delay, cut(a, b, clipped))) is not None]
         if not rows:
             continue
         theta, resid, fy, cond = _solve(rows, excited)
@@ -261,6 +265,26 @@ def _arm_inertia(cfg_text: str | None, q: np.ndarray, arm_model) -> tuple[np.nda
         return np.mean(Ms, axis=0), "arm model: (J I^-1 J')^-1 at the recorded q (the stiffness law renders it)"
     except Exception as exc:  # noqa: BLE001 - the estimate stands without a commanded M
         return None, f"unknown ({type(exc).__name__}: {exc})"
+
+
+def _clipped_wrench(cfg_text: str | None, q: np.ndarray, tau_cmd: np.ndarray, tau_limited: np.ndarray,
+                    arm_model) -> np.ndarray | None:
+    """The task wrench the safety stage took off the law's, J⁺ᵀ (τ_limited − τ_cmd) per cycle
+    (n, m) (its torque-rate limit acts at the steps of a push), or None without an arm model
+    (then the cycles it limited are fitted as if it had not)."""
+    d_tau = tau_limited - tau_cmd
+    hit = np.flatnonzero(np.any(d_tau != 0.0, axis=1))
+    if cfg_text is None or arm_model is None or not len(hit):
+        return None
+    try:
+        model = arm_model(cfg_text)
+    except Exception:  # noqa: BLE001 - the estimate stands without the correction
+        return None
+    out = np.zeros((len(q), model.task_dim))
+    for k in hit:
+        J = model.kinematics(q[k], np.zeros_like(q[k]), drift=False).J
+        out[k] = np.linalg.lstsq(J.T, d_tau[k], rcond=None)[0]
+    return out
 
 
 def _num(v):
@@ -343,11 +367,18 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     t_rel = (t_mono - t_mono[0]) / 1e9
     if not dt > 0:
         raise LogError(f"{log.path}: cannot tell the cycle period (fewer than two cycles)")
-    # Window: given, or from 0.2 s before the first push to 1 s after the last one ends.
+    # Window: given, or from 0.2 s before the first push to 1 s after the last one ends, but not
+    # before the last change of the commanded law, K, B or M ahead of the first push (a setpoint
+    # that arrived late: the model is that of one law with constant gains).
     if start_s is None and end_s is None and source == "perturbation":
         active = np.flatnonzero(np.any(force != 0, axis=1))
         if len(active):
             lo, hi = t_rel[active[0]] - 0.2, t_rel[active[-1]] + 1.0
+            gains = np.array([[r.get("law", 0), *np.ravel(r["K"]), *np.ravel(r["B"]), *np.ravel(r.get("M", ()))]
+                              for r in recs[:active[0] + 1]], dtype=float)
+            changed = np.flatnonzero(np.any(np.diff(gains, axis=0) != 0, axis=1))
+            if len(changed):
+                lo = max(lo, t_rel[changed[-1] + 1])
         else:
             lo, hi = t_rel[0], t_rel[-1]
     else:
@@ -367,10 +398,12 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     # The inertia-shaping law feeds the F/T sample back (f_int, in the task axes); the stiffness law
     # does not, and a window mixing the two laws is fitted as if none did.
     f_fed = take("f_int")[:, list(FT_COMPONENTS[m])] if inertia_law else None
+    clipped = _clipped_wrench(None if cfg is None else cfg.toml, take("q"), take("tau_cmd"),
+                              take("tau_limited"), arm_model) if "tau_cmd" in recs[0] else None
     est = identify_arrays(x[sel], v, x0, v0, force[sel], dt, hold=(source == "perturbation"),
                           cutoff_hz=cutoff_hz, max_lag=max_lag, segments=segments, f_int=f_fed,
                           wrench=None if wrench is None else wrench[sel],
-                          delay=law_delay(cfg) if delay == "auto" else delay)
+                          delay=law_delay(cfg) if delay == "auto" else delay, clipped=clipped)
     Kc, Bc = take("K"), take("B")
     if inertia_law:
         Mc, m_source = take("M").mean(axis=0), "recorded M (inertia-shaping law: commanded apparent inertia)"
