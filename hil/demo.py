@@ -62,6 +62,12 @@ PROTOCOL_CONFIGS = {"hil": "embedded-sim.toml", "mit": "mit-2link-embedded.toml"
 PROTOCOL_TITLES = {"hil": "hil-arm drives", "mit": "AK motors in MIT mode", "odrive": "ODrives (CANSimple)",
                    "cia402": "CiA 402 drives (CST)", "moteus": "moteus servos (CAN FD)"}
 SCENARIOS = ("wall", "perturbation")
+# --ft: the F/T sensor of the demo's arm. "hil": the hil-arm drives' own sensor, on their bus
+# (--protocol hil); "rft": a Robotous RFT (drivers/rft.py), the sensor of every [[joint]] twin's
+# config ([ft]: MIT mode and ODrive on a bus of its own, CiA 402 on the elbow's bus, moteus on a
+# classic bus of its own, where each bus budget has room).
+FT_SENSORS = ("hil", "rft")
+DEFAULT_FT = {"hil": "hil", "mit": "rft", "odrive": "rft", "cia402": "rft", "moteus": "rft"}
 PUSH_N = 8.0  # the perturbation scenario's pulses [N]
 # Allowed --duration per scenario [s] (why: the module docstring).
 DURATION_RANGE_S = {"wall": (2.0, 600.0), "perturbation": (1.0, 600.0)}
@@ -283,16 +289,38 @@ def plot(series, cfg: Config, path: Path) -> None:
     plt.close(fig)
 
 
+def check_ft(ft: str | None, protocol: str) -> str:
+    """The F/T sensor for ``protocol``: ``ft``, or the protocol's own (DEFAULT_FT) when None; a
+    ValueError naming what each protocol can carry otherwise."""
+    if ft is None:
+        return DEFAULT_FT[protocol]
+    if ft not in FT_SENSORS:
+        raise ValueError(f"--ft {ft!r}: allowed are {list(FT_SENSORS)}")
+    if ft == "hil" and protocol != "hil":
+        raise ValueError(f"--ft hil --protocol {protocol}: the hil-arm F/T sensor answers on the hil-arm drives' "
+                         f"bus, with --protocol hil only; an arm on {PROTOCOL_TITLES[protocol]} carries the "
+                         "Robotous RFT (--ft rft, its default)")
+    if ft == "rft" and protocol == "hil":
+        raise ValueError("--ft rft --protocol hil: an arm on hil-arm drives reads its F/T sensor in the hil-arm "
+                         "replies and cannot take a Robotous RFT on its bus (hil.config refuses [ft] without "
+                         "[[joint]] drives); the RFT rides with --protocol mit, odrive, cia402 or moteus")
+    return ft
+
+
 def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bool = True,
-             scenario: str = "wall", law: str = "stiffness", protocol: str = "hil") -> dict:
+             scenario: str = "wall", law: str = "stiffness", protocol: str = "hil", ft: str | None = None) -> dict:
     if scenario not in SCENARIOS:
         raise ValueError(f"--scenario {scenario!r}: allowed are {list(SCENARIOS)}")
     if law not in Law.labels():
         raise ValueError(f"--law {law!r}: allowed are {list(Law.labels())}")
     if protocol not in PROTOCOL_CONFIGS:
         raise ValueError(f"--protocol {protocol!r}: allowed are {list(PROTOCOL_CONFIGS)}")
+    ft = check_ft(ft, protocol)
     duration_s = check_duration(duration_s, scenario)
     base = embedded_default() if protocol == "hil" else shipped_config(PROTOCOL_CONFIGS[protocol])
+    if (ft == "rft") != (str(base.ft.device) == "rft"):  # (a shipped config changed under the table above)
+        raise HilError(f"{PROTOCOL_CONFIGS[protocol]}: its [ft] device is {base.ft.device!r}, not the {ft!r} "
+                       "sensor --ft asked for")
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     # Own channel names (the in-process buses of two demos at once never meet)
@@ -376,6 +404,7 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         "scenario": scenario,
         "law": law,
         "protocol": protocol,
+        "ft": ft,
         "contact_force_from": ("the F/T sensor (hil-arm's)" if not cfg.joints else
                                f"the F/T sensor ({cfg.ft.device} on {cfg.ft.channel})") if has_ft(cfg) else
         "the wall's law at the recorded end-point (the arm has no F/T sensor)",

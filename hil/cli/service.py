@@ -12,7 +12,7 @@ def _cmd_demo(args) -> int:
     from hil.demo import format_report, run_demo
 
     report = run_demo(args.duration, args.out, make_plot=not args.no_plot, scenario=args.scenario,
-                      law=args.law, protocol=args.protocol)
+                      law=args.law, protocol=args.protocol, ft=args.ft)
     if args.json:
         print(json.dumps(report))
     else:
@@ -88,7 +88,7 @@ def _cmd_send(args) -> int:
 def register(sub) -> None:
     """Add ``demo``, ``run`` and ``send`` to ``hil``'s sub-parsers."""
     from control.laws import Law
-    from hil.demo import DURATION_RANGE_S, SCENARIOS
+    from hil.demo import DURATION_RANGE_S, FT_SENSORS, SCENARIOS
 
     laws = Law.labels()
 
@@ -110,6 +110,11 @@ def register(sub) -> None:
                         "odrive (ODrive CANSimple), cia402 (CiA 402 drives in CST), moteus (mjbots moteus on CAN FD); "
                         "each with an F/T sensor "
                         "[default hil]")
+    d.add_argument("--ft", default=None, choices=FT_SENSORS,
+                   help="the F/T sensor: hil (the hil-arm drives' own, on their bus; --protocol hil only) or rft "
+                        "(a simulated Robotous RFT: on its own bus for mit, odrive and moteus, on the elbow's bus "
+                        "for cia402, where each bus budget has room; not with --protocol hil, whose loop reads "
+                        "F/T in the hil-arm replies) [default: hil for --protocol hil, rft for the others]")
     d.set_defaults(func=_cmd_demo)
 
     rn = sub.add_parser("run", help=HELP["run"])
