@@ -117,6 +117,7 @@ def test_demo_perturbation_inertia_then_identify(tmp_path, protocol, ft, delay):
     assert r["law_delay_cycles"] == delay and r["law_delay_from"] == "the record" and r["force_feedback"]
     assert [a["axis"] for a in r["axes"]] == ["x", "y"]
     for a in r["axes"]:
+        assert a["excited"], (a, report["timing_warning"])  # (a run that skipped its later pulses says why)
         assert (a["k_cmd"], a["b_cmd"], a["m_cmd"]) == pytest.approx((300.0, 25.0, 1.5)), a
         assert abs(a["k_err_percent"]) < 2 and abs(a["b_err_percent"]) < 5 and abs(a["m_err_percent"]) < 5, a
     # The demo's own table is the same identification.
