@@ -1,54 +1,14 @@
 """``hil identify``: the rendered stiffness, damping and inertia, estimated from a logged push.
 
-Model. Hogan (1985, eq. 12–13) asks the end-point to behave as
-    M dV/dt = K (X0 − X) + B (V0 − V) + W + F_ext
-(W: a recorded feed-forward wrench, which the law adds to the spring). The loop renders it as a
-sampled law: cycle j reads X_j, V_j (at t_j) and the F/T sample F_int,j, and the task wrench it
-computes is held by the drives over one period, ``d`` periods later (the law delay: over
-[t_{j+d}, t_{j+d+1})). In the task space the arm is Λ(q) dV/dt = F_act + F_ext (+ gravity and
-velocity terms the law cancels); over interval i = [t_i, t_{i+1}) the mean acceleration is
-exactly a_i = (V_{i+1} − V_i) / dt, the velocity change under the held torque. So:
-
-- the stiffness law, F_act,j = K(X0−X)_j + B(V0−V)_j + W_j (M is the arm's own Λ):
-      M a_i = K(X0−X)_{i−d} + B(V0−V)_{i−d} + W_{i−d} + F_ext,i
-- the inertia-shaping law (eq. 15), F_act,j = Λ M⁻¹ (K(X0−X)_j + B(V0−V)_j + W_j + F_int,j) − F_int,j:
-      M a_i = K(X0−X)_{i−d} + B(V0−V)_{i−d} + W_{i−d} + F_int,{i−d} + C (F_ext,i − F_int,{i−d}),
-  C = M Λ⁻¹. With d = 0 and F_int = F_ext this is Hogan's equation. With d ≥ 1 the law answers a
-  change of F_ext d cycles late, and for those cycles the arm meets the change with its own
-  inertia Λ, not M: at each step of a pulse it gains the velocity Λ⁻¹ ΔF d·dt where M⁻¹ ΔF d·dt
-  was asked for. A model without the C term reads that extra velocity as a smaller M: the
-  estimator before this one found M 1.33 kg for 1.5 commanded on MIT-mode drives.
-
-The regression is linear in K, B, M and C (C a free matrix over the pushed axes: no arm model is
-needed, and Λ's slow change over a small push is second order), with a constant (F/T bias,
-residual gravity) per pushed axis, over the axes that were pushed (with one axis this is the
-per-axis regression; with several it also estimates the cross terms).
-
-Why it is unbiased. Every term but a_i is what the law itself used in cycle i − d (the recorded
-X, V, F_int, K, B, W) or the known force F_ext, and the equations hold exactly for the interval
-means; least squares on exact regressors recovers the parameters, and zero-mean noise on the
-left-hand side (the F/T sample's) leaves the estimate unbiased. What is left is noise in a_i,
-from the drives' velocity resolution (MIT mode's 12-bit velocity: 0.024 rad/s), an error in a
-regressor that biases M toward zero in proportion to its variance after the filter below, which
-is why the default cutoff is 10 Hz. (The velocity, not a second difference of X: the drives
-resolve V far better than X, moteus's int16 position being 1e-4 rev.)
+The model and the estimator on arrays: :mod:`logs.identify_fit`; here the log is read into
+them (the window, its contiguous segments, the force source) and the estimates are reported
+against what was commanded.
 
 The law delay comes from the record (``delay="auto"``): 0 for the hil-arm drives' SYNC loop in
 the lockstep sim (the sim steps the plant under the last torques, then samples: the torques
 computed from that sample act over the next step), 1 for [[joint]] drives (a command-reply
 drive answers cycle k's command with its state before it applies it, as drivers of the market
 do; sim_target.drive_twins plays every protocol so). ``delay=N`` sets it.
-
-Numerics:
-- The force is either the known perturbation (``/hil/perturbation``, zero-order hold: it acts
-  over a cycle's whole interval) or the F/T sample ``f_int`` (sampled at the cycle start: its
-  interval value is the trapezoid mean).
-- Differentiating V amplifies its noise. Every signal of the regression (both sides) goes
-  through the same zero-phase Gaussian low-pass (−3 dB at ``cutoff_hz``, default 10 Hz); a
-  linear filter applied to every term keeps the linear equation exact.
-- A force timing offset of whole cycles (the sim applying a pulse one cycle late) is found by
-  trying lags of ``-max_lag..max_lag`` cycles and keeping the smallest residual.
-- Cycle gaps split the run into contiguous segments, each filtered and differentiated alone.
 
 What was commanded: K and B as recorded in each cycle; M as recorded when every cycle of the
 window ran the inertia-shaping law (``law`` = 1, ``M`` field), otherwise the arm's own
@@ -67,6 +27,7 @@ import numpy as np
 from control.laws import Law
 from hil.errors import LogError
 from logs.reader import LogFile, RecordedConfig, config_of_metadata, require_cycles
+from logs.identify_fit import DEFAULT_CUTOFF_HZ, check_delay, check_max_lag, identify_arrays
 from logs.schema import TOPIC_CYCLE, TOPIC_PERTURBATION
 
 AXIS_NAMES = {1: ("x",), 2: ("x", "y"), 3: ("x", "y", "phi"), 6: ("x", "y", "z", "rx", "ry", "rz")}
@@ -75,153 +36,10 @@ FT_COMPONENTS = {1: (0,), 2: (0, 1), 3: (0, 1, 5), 6: (0, 1, 2, 3, 4, 5)}
 # Below this R² on a pushed axis the model does not describe the force well: the estimates are
 # reported with a warning (known pulses on the embedded sim give R² > 0.99).
 POOR_FIT_R2 = 0.95
-DEFAULT_CUTOFF_HZ = 10.0
 # The law delay of each kind of arm in the record (module doc): hil-arm drives, [[joint]] drives.
 LAW_DELAY_HIL_ARM, LAW_DELAY_JOINT_DRIVES = 0, 1
 
 
-def check_max_lag(max_lag) -> int:
-    if isinstance(max_lag, bool) or not isinstance(max_lag, (int, np.integer)) or max_lag < 0:
-        raise LogError(f"identify: max-lag {max_lag!r}: max-lag must be >= 0 (a whole number of cycles)")
-    return int(max_lag)
-
-
-def check_delay(delay) -> int:
-    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
-        raise LogError(f"identify: delay {delay!r}: the law delay must be a whole number of cycles >= 0 "
-                       "(or \"auto\": from the record)")
-    return int(delay)
-
-
-def gaussian_kernel(cutoff_hz: float, dt: float) -> np.ndarray:
-    """Unit-gain Gaussian FIR with −3 dB at ``cutoff_hz``: H(f) = exp(−2π²σ²f²)."""
-    # |H(fc)| = 1/sqrt(2)  <=>  2 pi^2 sigma^2 fc^2 = ln(2)/2
-    sigma = math.sqrt(math.log(2)) / (2 * math.pi * cutoff_hz) / dt  # [samples]
-    sigma = max(sigma, 0.5)
-    half = int(math.ceil(4 * sigma))
-    t = np.arange(-half, half + 1)
-    g = np.exp(-0.5 * (t / sigma) ** 2)
-    return g / g.sum()
-
-
-def _filter(a: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """'valid' convolution along axis 0 (no edge effects: the ends are dropped)."""
-    return np.stack([np.convolve(a[:, j], g, mode="valid") for j in range(a.shape[1])], axis=1)
-
-
-def segment_rows(x, v, x0, v0, force, f_int, wrench, dt: float, g: np.ndarray, hold: bool, lag: int,
-                 delay: int, clipped=None):
-    """Filtered rows (y, e, ev, a, dF) of the sampled-law model (module doc) for one contiguous
-    segment; dF is None without force feedback (``f_int`` None: the stiffness law).
-
-    x, v, x0, v0, force, f_int, wrench: (n, m). Row i: y = F_int[i-d] + W[i-d] (force feedback)
-    or F_ext,i + W[i-d] (none); e = (X - X0)[i-d]; ev = (V - V0)[i-d]; a = (V[i+1] - V[i]) / dt;
-    dF = F_ext,i - F_int[i-d]. F_ext,i is ``force[i + lag]`` (``hold``: the force acts over
-    interval i) or the mean of ``force[i + lag]`` and ``force[i + lag + 1]`` (sampled): a force
-    recorded ``lag`` cycles late (negative: early). ``delay`` = d. ``clipped``: the task wrench the
-    safety stage took off the law's (J⁺ᵀ (τ_limited − τ_cmd), module doc), added where it acts.
-    """
-    n = len(x)
-    lo = max(delay, -lag, 0)
-    hi = min(n - 1, n - lag - (0 if hold else 1))  # i + 1 < n for a; i + lag (+ 1) < n
-    if hi - lo < len(g) + 2:
-        return None
-    i = np.arange(lo, hi)
-    src = i - delay
-    fe = force[i + lag] if hold else 0.5 * (force[i + lag] + force[i + lag + 1])
-    w = 0.0 if wrench is None else wrench[src]
-    c = 0.0 if clipped is None else clipped[src]
-    if f_int is None:
-        y, df = fe + w + c, None
-    else:
-        y, df = f_int[src] + w, fe - f_int[src] + c
-    a = (v[i + 1] - v[i]) / dt
-    rows = [_filter(s, g) for s in (y, (x - x0)[src], (v - v0)[src], a)]
-    return (*rows, None if df is None else _filter(df, g))
-
-
-def _solve(rows, excited: list[int]):
-    """Least squares over the stacked rows (y, e, ev, a, dF): y[:, E] on e[:, E], ev[:, E],
-    a[:, E] (and dF[:, E] when given) and a constant. Returns (theta, residuals, y[:, E], cond)."""
-    y, e, ev, a = (np.concatenate([r[k] for r in rows]) for k in range(4))
-    E = excited
-    parts = [e[:, E], ev[:, E], a[:, E]]
-    if rows[0][4] is not None:
-        parts.append(np.concatenate([r[4] for r in rows])[:, E])
-    phi = np.hstack(parts + [np.ones((len(e), 1))])
-    scale = phi.std(axis=0)
-    scale[-1] = 1.0
-    scale[scale == 0] = 1.0
-    theta_s, _res, _rank, sv = np.linalg.lstsq(phi / scale, y[:, E], rcond=None)
-    theta = theta_s / scale[:, None]
-    resid = y[:, E] - phi @ theta
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
-    return theta, resid, y[:, E], cond
-
-
-def identify_arrays(x, v, x0, v0, force, dt: float, *, hold: bool = True, cutoff_hz: float = DEFAULT_CUTOFF_HZ,
-                    max_lag: int = 2, segments=None, excite_ratio: float = 0.05, f_int=None, wrench=None,
-                    delay: int = 0, clipped=None) -> dict:
-    """Estimate K, B, M (m, m) from arrays (n, m). ``segments``: list of (start, stop) index
-    ranges that are contiguous in time (default: all). Returns matrices over the pushed axes.
-
-    force: the external force F_ext per cycle (held over the cycle: ``hold``; else sampled at its
-    start). f_int: the F/T sample the law fed back each cycle (the inertia-shaping law), or None
-    (the stiffness law: no force feedback). wrench: the recorded feed-forward wrench, or None.
-    delay: the law delay d [cycles] (module doc). ``feedthrough`` is C (with force feedback).
-    clipped: (n, m) the task wrench the safety stage took off the law's each cycle, or None.
-    """
-    max_lag = check_max_lag(max_lag)
-    delay = check_delay(delay)
-    x, v, x0, v0, force = (np.asarray(a, dtype=float) for a in (x, v, x0, v0, force))
-    f_int = None if f_int is None else np.asarray(f_int, dtype=float)
-    wrench = None if wrench is None else np.asarray(wrench, dtype=float)
-    clipped = None if clipped is None else np.asarray(clipped, dtype=float)
-    n, m = x.shape
-    if not cutoff_hz > 0 or not cutoff_hz < 0.5 / dt:
-        raise LogError(f"identify: cutoff_hz = {cutoff_hz} must be in (0, {0.5 / dt:g}) Hz (Nyquist)")
-    g = gaussian_kernel(cutoff_hz, dt)
-    segments = segments or [(0, n)]
-    std = force.std(axis=0)
-    if not np.any(std > 0):
-        raise LogError("identify: the external force never changes; nothing was pushed")
-    excited = [j for j in range(m) if std[j] > excite_ratio * std.max()]
-    cut = (lambda a_, b_, s: None if s is None else s[a_:b_])  # noqa: E731
-    best = None
-    for lag in range(-max_lag, max_lag + 1):
-        rows = [r for a, b in segments
-                if (r := segment_rows(x[a:b], v[a:b], x0[a:b], v0[a:b], force[a:b], cut(a, b, f_int),
-                                      cut(a, b, wrench), dt, g, hold, lag, delay, cut(a, b, clipped))) is not None]
-        if not rows:
-            continue
-        theta, resid, fy, cond = _solve(rows, excited)
-        sse = float(np.sum(resid ** 2))
-        if best is None or sse < best[0]:
-            best = (sse, lag, theta, resid, fy, cond, sum(len(r[0]) for r in rows))
-    if best is None:
-        raise LogError(f"identify: too few contiguous cycles (need more than {len(g) + 2 + max_lag + delay} "
-                       f"in a row for a {cutoff_hz} Hz filter)")
-    _sse, lag, theta, resid, fy, cond, n_rows = best
-    p = len(excited)
-    n_par = theta.shape[0]
-    if n_rows < 20 * n_par:
-        raise LogError(f"identify: only {n_rows} usable samples for {n_par} unknowns per axis "
-                       f"(need {20 * n_par}); the run has too few contiguous cycles in the window")
-    K, B, M, C = (np.full((m, m), np.nan) for _ in range(4))
-    for col, i in enumerate(excited):
-        K[i, excited] = theta[0:p, col]
-        B[i, excited] = theta[p:2 * p, col]
-        M[i, excited] = theta[2 * p:3 * p, col]
-        if n_par > 3 * p + 1:
-            C[i, excited] = -theta[3 * p:4 * p, col]  # (y = ... - C dF)
-    var = fy.var(axis=0)
-    r2 = 1.0 - resid.var(axis=0) / np.where(var > 0, var, 1.0)
-    return {"K": K, "B": B, "M": M, "feedthrough": C, "offset": theta[-1], "excited": excited, "lag": lag,
-            "delay": delay, "r2": r2, "resid_rms": np.sqrt((resid ** 2).mean(axis=0)), "samples": n_rows,
-            "condition": cond, "kernel_samples": len(g)}
-
-
-# --- from a log --------------------------------------------------------------------------------
 def _perturbation_series(msgs: list[dict], cycles: np.ndarray, times: np.ndarray, m: int) -> np.ndarray:
     """Zero-order-hold force per cycle from /hil/perturbation messages."""
     f = np.zeros((len(cycles), m))
@@ -314,6 +132,90 @@ def _timebase(cfg: RecordedConfig | None, timebase: str) -> tuple[str, float | N
     return timebase, period
 
 
+def _force(log, force_source: str, recs: list, perts: list, cycles: np.ndarray, m: int) -> tuple[str, np.ndarray]:
+    """(the force source used, the external force per cycle): the recorded pulses, or the F/T
+    sample in the task axes."""
+    source = force_source
+    if source == "auto":
+        source = "perturbation" if perts else "f_int"
+    if source == "f_int":
+        return source, np.array([r["f_int"] for r in recs], dtype=float)[:, list(FT_COMPONENTS[m])]
+    if not perts:
+        raise LogError(f"{log.path}: no {TOPIC_PERTURBATION} messages (the force pulses were not "
+                       "recorded); use --force f_int to regress on the F/T sample")
+    return source, _perturbation_series(perts, cycles, np.array([r["_t"] for r in recs]), m)
+
+
+def _segments(c: np.ndarray, tm: np.ndarray, dt: float) -> list[tuple[int, int]]:
+    """The window's runs contiguous in index and in time (the loop skips schedule slots after a
+    late cycle), as (start, end) indices."""
+    breaks = np.flatnonzero((np.diff(c) != 1) | (np.abs(np.diff(tm) / 1e9 - dt) > 0.25 * dt)) + 1
+    bounds = np.concatenate([[0], breaks, [len(c)]])
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def _window(start_s, end_s, source: str, force: np.ndarray, t_rel: np.ndarray, recs: list) -> tuple[float, float]:
+    """The fit's window [s from the first cycle]: given, or from 0.2 s before the first push to
+    1 s after the last one ends, but not before the last change of the commanded law, K, B or M
+    ahead of the first push (a setpoint that arrived late: the model is that of one law with
+    constant gains)."""
+    if start_s is None and end_s is None and source == "perturbation":
+        active = np.flatnonzero(np.any(force != 0, axis=1))
+        if not len(active):
+            return t_rel[0], t_rel[-1]
+        lo, hi = t_rel[active[0]] - 0.2, t_rel[active[-1]] + 1.0
+        gains = np.array([[r.get("law", 0), *np.ravel(r["K"]), *np.ravel(r["B"]), *np.ravel(r.get("M", ()))]
+                          for r in recs[:active[0] + 1]], dtype=float)
+        changed = np.flatnonzero(np.any(np.diff(gains, axis=0) != 0, axis=1))
+        if len(changed):
+            lo = max(lo, t_rel[changed[-1] + 1])
+        return lo, hi
+    return (t_rel[0] if start_s is None else start_s), (t_rel[-1] if end_s is None else end_s)
+
+
+def _axes(est: dict, Kc: np.ndarray, Bc: np.ndarray, Mc, names: tuple) -> list[dict]:
+    """Per task axis: the commanded and estimated K, B, M (their diagonals), the errors, and the
+    fit's offset, R2 and residual (an axis no push excited has no estimate)."""
+    axes = []
+    for i, name in enumerate(names):
+        pushed = i in est["excited"]
+        col = est["excited"].index(i) if pushed else None
+        a = {
+            "axis": name,
+            "k_cmd": _num(Kc[:, i, i].mean()), "k_est": _num(est["K"][i, i]) if pushed else None,
+            "b_cmd": _num(Bc[:, i, i].mean()), "b_est": _num(est["B"][i, i]) if pushed else None,
+            "m_cmd": None if Mc is None else _num(Mc[i, i]),
+            "m_est": _num(est["M"][i, i]) if pushed else None,
+            "excited": pushed,
+            "offset_n": _num(est["offset"][col]) if pushed else None,
+            "r2": _num(est["r2"][col]) if pushed else None,
+            "resid_rms_n": _num(est["resid_rms"][col]) if pushed else None,
+        }
+        for key in ("k", "b", "m"):
+            cmd, e = a[f"{key}_cmd"], a[f"{key}_est"]
+            a[f"{key}_err_percent"] = (100.0 * (e - cmd) / cmd) if (cmd and e is not None) else None
+        axes.append(a)
+    return axes
+
+
+def _warnings(pulses_recorded: bool, max_lag: int, est: dict, axes: list[dict]) -> list[str]:
+    warnings = []
+    if not pulses_recorded:
+        warnings.append(f"the file has no recorded perturbation pulses ({TOPIC_PERTURBATION}): the force is the "
+                        "F/T sample f_int, and without a known excitation the estimates may not be the rendered "
+                        "impedance (a run made for it: `hil demo --scenario perturbation`)")
+    if max_lag > 0 and abs(est["lag"]) == max_lag:
+        warnings.append(f"the force timing offset found, {est['lag']} cycles, is at the edge of the search range "
+                        f"-{max_lag}..{max_lag}: the true offset may lie outside it, or the model does not fit "
+                        "(try a larger --max-lag)")
+    poor = [f"{a['axis']} (R2 {a['r2']:.3f})" for a in axes if a["r2"] is not None and a["r2"] < POOR_FIT_R2]
+    if poor:
+        warnings.append(f"poor fit on axis {', '.join(poor)}, below {POOR_FIT_R2}: the model "
+                        f"M dV/dt = K(X0-X) + B(V0-V) + F, the law acting {est['delay']} cycles after its "
+                        "sample, explains the force badly, so the estimates are unreliable")
+    return warnings
+
+
 def identify(path, *, force_source: str = "auto", start_s: float | None = None,
              end_s: float | None = None, cutoff_hz: float = DEFAULT_CUTOFF_HZ, max_lag: int = 2,
              timebase: str = "auto", arm_model: Callable[[str], object] | None = None,
@@ -342,19 +244,9 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     if not recs:
         raise LogError(f"{log.path}: the {TOPIC_CYCLE} channel has no messages")
     cycles = np.array([r["cycle"] for r in recs])
-    times = np.array([r["_t"] for r in recs])
     x = np.array([r["x"] for r in recs], dtype=float)
     m = x.shape[1]
-    source = force_source
-    if source == "auto":
-        source = "perturbation" if perts else "f_int"
-    if source == "perturbation":
-        if not perts:
-            raise LogError(f"{log.path}: no {TOPIC_PERTURBATION} messages (the force pulses were not "
-                           "recorded); use --force f_int to regress on the F/T sample")
-        force = _perturbation_series(perts, cycles, times, m)
-    else:
-        force = np.array([r["f_int"] for r in recs], dtype=float)[:, list(FT_COMPONENTS[m])]
+    source, force = _force(log, force_source, recs, perts, cycles, m)
     # A feed-forward wrench joins the spring: M dV/dt = K(X0-X) + B(V0-V) + W + F_ext.
     wrench = np.array([r["wrench"] for r in recs], dtype=float) if "wrench" in recs[0] else None
     cfg = config_of_metadata(log.metadata, str(log.path)) if "config" in log.metadata else None
@@ -367,31 +259,11 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     t_rel = (t_mono - t_mono[0]) / 1e9
     if not dt > 0:
         raise LogError(f"{log.path}: cannot tell the cycle period (fewer than two cycles)")
-    # Window: given, or from 0.2 s before the first push to 1 s after the last one ends, but not
-    # before the last change of the commanded law, K, B or M ahead of the first push (a setpoint
-    # that arrived late: the model is that of one law with constant gains).
-    if start_s is None and end_s is None and source == "perturbation":
-        active = np.flatnonzero(np.any(force != 0, axis=1))
-        if len(active):
-            lo, hi = t_rel[active[0]] - 0.2, t_rel[active[-1]] + 1.0
-            gains = np.array([[r.get("law", 0), *np.ravel(r["K"]), *np.ravel(r["B"]), *np.ravel(r.get("M", ()))]
-                              for r in recs[:active[0] + 1]], dtype=float)
-            changed = np.flatnonzero(np.any(np.diff(gains, axis=0) != 0, axis=1))
-            if len(changed):
-                lo = max(lo, t_rel[changed[-1] + 1])
-        else:
-            lo, hi = t_rel[0], t_rel[-1]
-    else:
-        lo = t_rel[0] if start_s is None else start_s
-        hi = t_rel[-1] if end_s is None else end_s
+    lo, hi = _window(start_s, end_s, source, force, t_rel, recs)
     sel = np.flatnonzero((t_rel >= lo - 1e-12) & (t_rel <= hi + 1e-12))
     if len(sel) < 3:
         raise LogError(f"{log.path}: the window {lo:.3f}..{hi:.3f} s holds {len(sel)} cycles")
-    # Contiguous in index and in time (the loop skips schedule slots after a late cycle).
-    c, tm = cycles[sel], t_mono[sel]
-    breaks = np.flatnonzero((np.diff(c) != 1) | (np.abs(np.diff(tm) / 1e9 - dt) > 0.25 * dt)) + 1
-    bounds = np.concatenate([[0], breaks, [len(c)]])
-    segments = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+    segments = _segments(cycles[sel], t_mono[sel], dt)
     take = lambda key: np.array([recs[i][key] for i in sel], dtype=float)  # noqa: E731
     v, x0, v0 = take("v"), take("x0"), take("v0")
     inertia_law = "M" in recs[0] and all(int(recs[i].get("law", 0)) == Law.INERTIA for i in sel)
@@ -410,40 +282,9 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     else:
         Mc, m_source = _arm_inertia(None if cfg is None else cfg.toml, take("q"), arm_model)
     names = AXIS_NAMES.get(m, tuple(str(i) for i in range(m)))
-    axes = []
-    for i in range(m):
-        pushed = i in est["excited"]
-        col = est["excited"].index(i) if pushed else None
-        axes.append({
-            "axis": names[i],
-            "k_cmd": _num(Kc[:, i, i].mean()), "k_est": _num(est["K"][i, i]) if pushed else None,
-            "b_cmd": _num(Bc[:, i, i].mean()), "b_est": _num(est["B"][i, i]) if pushed else None,
-            "m_cmd": None if Mc is None else _num(Mc[i, i]),
-            "m_est": _num(est["M"][i, i]) if pushed else None,
-            "excited": pushed,
-            "offset_n": _num(est["offset"][col]) if pushed else None,
-            "r2": _num(est["r2"][col]) if pushed else None,
-            "resid_rms_n": _num(est["resid_rms"][col]) if pushed else None,
-        })
-    for a in axes:
-        for key in ("k", "b", "m"):
-            cmd, e = a[f"{key}_cmd"], a[f"{key}_est"]
-            a[f"{key}_err_percent"] = (100.0 * (e - cmd) / cmd) if (cmd and e is not None) else None
+    axes = _axes(est, Kc, Bc, Mc, names)
     sub = np.ix_(est["excited"], est["excited"])
-    warnings = []
-    if not perts:
-        warnings.append(f"the file has no recorded perturbation pulses ({TOPIC_PERTURBATION}): the force is the "
-                        "F/T sample f_int, and without a known excitation the estimates may not be the rendered "
-                        "impedance (a run made for it: `hil demo --scenario perturbation`)")
-    if max_lag > 0 and abs(est["lag"]) == max_lag:
-        warnings.append(f"the force timing offset found, {est['lag']} cycles, is at the edge of the search range "
-                        f"-{max_lag}..{max_lag}: the true offset may lie outside it, or the model does not fit "
-                        "(try a larger --max-lag)")
-    poor = [f"{a['axis']} (R2 {a['r2']:.3f})" for a in axes if a["r2"] is not None and a["r2"] < POOR_FIT_R2]
-    if poor:
-        warnings.append(f"poor fit on axis {', '.join(poor)}, below {POOR_FIT_R2}: the model "
-                        f"M dV/dt = K(X0-X) + B(V0-V) + F, the law acting {est['delay']} cycles after its "
-                        "sample, explains the force badly, so the estimates are unreliable")
+    warnings = _warnings(bool(perts), max_lag, est, axes)
     return {
         "path": str(log.path),
         "axes": axes,

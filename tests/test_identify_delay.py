@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from hil.errors import LogError
-from logs.identify import LAW_DELAY_HIL_ARM, LAW_DELAY_JOINT_DRIVES, identify_arrays, law_delay
+from logs.identify import LAW_DELAY_HIL_ARM, LAW_DELAY_JOINT_DRIVES, law_delay
+from logs.identify_fit import identify_arrays
 from logs.reader import RecordedConfig
 
 HIL = [sys.executable, "-m", "hil.cli"]

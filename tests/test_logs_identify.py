@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from hil.errors import LogError
-from logs.identify import gaussian_kernel, identify, identify_arrays
+from logs.identify import identify
+from logs.identify_fit import gaussian_kernel, identify_arrays
 from logs.synthetic import Pulse, SyntheticSpec, force_series, integrate, write_synthetic
 
 LOGS = [sys.executable, "-m", "hil.cli.logs"]
