@@ -132,6 +132,40 @@ def _timebase(cfg: RecordedConfig | None, timebase: str) -> tuple[str, float | N
     return timebase, period
 
 
+def _checked(force_source: str, timebase: str, max_lag, delay) -> tuple[int, int | str]:
+    """identify's options checked before the log is read: (max_lag, delay)."""
+    if force_source not in ("auto", "perturbation", "f_int"):
+        raise LogError(f"force source {force_source!r}: use auto, perturbation or f_int")
+    if timebase not in ("auto", "cycles", "clock"):
+        raise LogError(f"timebase {timebase!r}: use auto, cycles or clock")
+    return check_max_lag(max_lag), (delay if delay == "auto" else check_delay(delay))
+
+
+def _read(log: LogFile) -> tuple[list[dict], list[dict]]:
+    """The cycle records and the perturbation records of ``log`` (each with its log time, ``_t``)."""
+    recs, perts = [], []
+    for ch, msg in log.messages(topics=[TOPIC_CYCLE, TOPIC_PERTURBATION]):
+        (recs if ch.topic == TOPIC_CYCLE else perts).append(json.loads(msg.data) | {"_t": msg.log_time})
+    require_cycles(log, bool(recs))
+    if not recs:
+        raise LogError(f"{log.path}: the {TOPIC_CYCLE} channel has no messages")
+    return recs, perts
+
+
+def _times(log, cfg, timebase: str, recs: list, cycles: np.ndarray) -> tuple[str, np.ndarray, float]:
+    """(the time base used, each cycle's time [ns], the period [s]): the recorded cycle starts,
+    or (time base "cycles") cycle k at k periods of the recorded config."""
+    timebase, period = _timebase(cfg, timebase)
+    t_mono = np.array([r["t_mono_ns"] for r in recs], dtype=float)
+    dt = float(np.median(np.diff(t_mono))) / 1e9 if len(t_mono) > 1 else 0.0
+    if timebase == "cycles":
+        dt = period or dt
+        t_mono = t_mono[0] + (cycles - cycles[0]) * dt * 1e9
+    if not dt > 0:
+        raise LogError(f"{log.path}: cannot tell the cycle period (fewer than two cycles)")
+    return timebase, t_mono, dt
+
+
 def _force(log, force_source: str, recs: list, perts: list, cycles: np.ndarray, m: int) -> tuple[str, np.ndarray]:
     """(the force source used, the external force per cycle): the recorded pulses, or the F/T
     sample in the task axes."""
@@ -229,20 +263,9 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     the service passes :func:`hil.controller.recorded_model` (logs never imports the service).
     Without it, that M is reported unknown.
     delay: the law delay in cycles (module doc), or "auto": :func:`law_delay` of the record."""
-    if force_source not in ("auto", "perturbation", "f_int"):
-        raise LogError(f"force source {force_source!r}: use auto, perturbation or f_int")
-    if timebase not in ("auto", "cycles", "clock"):
-        raise LogError(f"timebase {timebase!r}: use auto, cycles or clock")
-    max_lag = check_max_lag(max_lag)
-    if delay != "auto":
-        delay = check_delay(delay)
+    max_lag, delay = _checked(force_source, timebase, max_lag, delay)
     log = LogFile(path)
-    recs, perts = [], []
-    for ch, msg in log.messages(topics=[TOPIC_CYCLE, TOPIC_PERTURBATION]):
-        (recs if ch.topic == TOPIC_CYCLE else perts).append(json.loads(msg.data) | {"_t": msg.log_time})
-    require_cycles(log, bool(recs))
-    if not recs:
-        raise LogError(f"{log.path}: the {TOPIC_CYCLE} channel has no messages")
+    recs, perts = _read(log)
     cycles = np.array([r["cycle"] for r in recs])
     x = np.array([r["x"] for r in recs], dtype=float)
     m = x.shape[1]
@@ -250,15 +273,8 @@ def identify(path, *, force_source: str = "auto", start_s: float | None = None,
     # A feed-forward wrench joins the spring: M dV/dt = K(X0-X) + B(V0-V) + W + F_ext.
     wrench = np.array([r["wrench"] for r in recs], dtype=float) if "wrench" in recs[0] else None
     cfg = config_of_metadata(log.metadata, str(log.path)) if "config" in log.metadata else None
-    timebase, period = _timebase(cfg, timebase)
-    t_mono = np.array([r["t_mono_ns"] for r in recs], dtype=float)
-    dt = float(np.median(np.diff(t_mono))) / 1e9 if len(t_mono) > 1 else 0.0
-    if timebase == "cycles":
-        dt = period or dt
-        t_mono = t_mono[0] + (cycles - cycles[0]) * dt * 1e9
+    timebase, t_mono, dt = _times(log, cfg, timebase, recs, cycles)
     t_rel = (t_mono - t_mono[0]) / 1e9
-    if not dt > 0:
-        raise LogError(f"{log.path}: cannot tell the cycle period (fewer than two cycles)")
     lo, hi = _window(start_s, end_s, source, force, t_rel, recs)
     sel = np.flatnonzero((t_rel >= lo - 1e-12) & (t_rel <= hi + 1e-12))
     if len(sel) < 3:
