@@ -28,7 +28,6 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-import numpy as np
 
 from control.laws import Law
 from hil import rt
@@ -36,7 +35,7 @@ from hil.config import Config, embedded_default, shipped_config
 from hil.errors import HilError, LogError
 from hil.service import Service, write_json
 from hil.zenoh_io import free_tcp_port
-from logs.reader import iter_cycles
+from hil.demo_analysis import analyse, cycle_series, has_ft, plot
 
 WALL_DEPTH_M = 0.05  # how far X0 is pressed past the wall
 
@@ -54,7 +53,6 @@ def script(cfg: Config, duration_s: float) -> list[tuple[float, dict, str]]:
     ]
 
 
-PHASES = (("K = 300 N/m", 0.42, 0.55), ("K = 600 N/m", 0.85, 1.0))
 # The embedded twin of each drive protocol (hil/configs): the same 2-link arm, wall and script.
 PROTOCOL_CONFIGS = {"hil": "embedded-sim.toml", "mit": "mit-2link-embedded.toml",
                     "odrive": "odrive-2link-embedded.toml", "cia402": "cia402-2link-embedded.toml",
@@ -71,8 +69,6 @@ DEFAULT_FT = {"hil": "hil", "mit": "rft", "odrive": "rft", "cia402": "rft", "mot
 PUSH_N = 8.0  # the perturbation scenario's pulses [N]
 # Allowed --duration per scenario [s] (why: the module docstring).
 DURATION_RANGE_S = {"wall": (2.0, 600.0), "perturbation": (1.0, 600.0)}
-# A phase counts as in contact when the arm was past the wall in at least this share of its window.
-CONTACT_SHARE = 0.99
 # The loop kept the designed schedule unless it ran slower than this share of the configured rate,
 # or skipped more than this share of its period slots.
 MIN_RATE_SHARE = 0.9
@@ -184,111 +180,6 @@ def start_publisher(endpoint: str, robot: str, steps) -> subprocess.Popen:
     return proc
 
 
-def has_ft(cfg: Config) -> bool:
-    """Whether the arm measures F_int: a hil-arm arm always (its sensor is on its bus), one on
-    [[joint]] drives when [ft] names a sensor."""
-    return not cfg.joints or str(cfg.ft.device) != "none"
-
-
-def wall_push_n(cfg: Config, x: float, v: float) -> float:
-    """The arm's push on the sim's wall along +x [N] at end-point x [m] moving at v [m/s]: the
-    wall's own law (sim_target.plant.Plant.contact_force), for an arm without an F/T sensor."""
-    s = cfg.sim
-    if s.wall_x_m is None or x <= s.wall_x_m:
-        return 0.0
-    return max(s.wall_stiffness_n_m * (x - s.wall_x_m) + s.wall_damping_n_s_m * v, 0.0)
-
-
-def _series(mcap_path: Path, cfg: Config | None = None):
-    """(t [s of wall time: skipped periods leave gaps], X, X0, the arm's push on the environment
-    along +x [N] (-F_int x from the F/T sensor, the wall pushing the end-point along -x; with
-    ``cfg`` of an arm without one, the wall's law at the recorded X, V), K_xx [N/m], torques
-    sent [N m]) for every recorded cycle. Streamed: only these columns are kept."""
-    t_ns, x, x0, f, kxx, tau = [], [], [], [], [], []
-    for r in iter_cycles(mcap_path):
-        t_ns.append(r["t_mono_ns"])
-        x.append(r["x"])
-        x0.append(r["x0"])
-        f.append(-r["f_int"][0] if cfg is None else wall_push_n(cfg, r["x"][0], r["v"][0]))
-        kxx.append(r["K"][0][0])
-        tau.append(r["tau_limited"])
-    t_ns = np.array(t_ns, dtype=np.int64)
-    t = (t_ns - t_ns[0]) / 1e9 if len(t_ns) else t_ns.astype(float)
-    return t, np.array(x, dtype=float), np.array(x0, dtype=float), np.array(f, dtype=float), \
-        np.array(kxx, dtype=float), np.array(tau, dtype=float)
-
-
-def _finite(v: float) -> float | None:
-    return v if math.isfinite(v) else None
-
-
-# A phase's measured figures (None where its window holds no cycle, or no contact for the last two).
-_MEASURED = ("k_cmd_n_m", "contact_force_n", "k_times_displacement_n", "predicted_force_n",
-             "rendered_stiffness_n_m", "penetration_mm", "force_error_percent")
-
-
-def analyse(mcap_path: Path, cfg: Config, duration_s: float) -> dict:
-    """Read the log back: contact force against commanded stiffness in each phase."""
-    series = _series(mcap_path, None if has_ft(cfg) else cfg)
-    t, x, x0, f, kxx, _tau = series
-    wall, kw = cfg.sim.wall_x_m, cfg.sim.wall_stiffness_n_m
-    phases = []
-    for name, a, b in PHASES:
-        sel = (t >= a * duration_s) & (t < b * duration_s)
-        row = {"phase": name, "window_s": [a * duration_s, b * duration_s], "cycles": int(np.sum(sel)),
-               "contact": False, "contact_share": 0.0, **dict.fromkeys(_MEASURED)}
-        phases.append(row)
-        if not row["cycles"]:
-            continue  # no cycle recorded in the window: nothing measured
-        share = float(np.mean(x[sel, 0] > wall))
-        contact = share >= CONTACT_SHARE
-        k_cmd = float(np.mean(kxx[sel]))
-        f_meas = float(np.mean(f[sel]))
-        spring = float(np.mean(kxx[sel] * (x0[sel, 0] - x[sel, 0])))
-        d = float(np.mean(x0[sel, 0])) - wall
-        disp = float(np.mean(x0[sel, 0] - x[sel, 0]))
-        row.update({
-            "contact": contact, "contact_share": share,
-            "k_cmd_n_m": k_cmd, "contact_force_n": f_meas,
-            "k_times_displacement_n": spring,
-            "predicted_force_n": k_cmd * kw * d / (k_cmd + kw),  # springs K and K_wall in series
-            # Only a phase spent in contact measures the rendered stiffness.
-            "rendered_stiffness_n_m": _finite(f_meas / disp) if contact and disp > 0 else None,
-            "penetration_mm": float(np.mean(x[sel, 0]) - wall) * 1e3,
-            "force_error_percent": _finite(100.0 * (f_meas - spring) / spring) if contact and spring else None,
-        })
-    return {"phases": phases, "max_contact_force_n": float(f.max()) if len(f) else 0.0,
-            "series": series}
-
-
-def plot(series, cfg: Config, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t, x, x0, f, kxx, tau = series
-    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    ax[0].plot(t, x[:, 0], label="X (end-point x)")
-    ax[0].plot(t, x0[:, 0], "--", label="X0 (virtual position x)")
-    if cfg.sim.wall_x_m is not None:
-        ax[0].axhline(cfg.sim.wall_x_m, color="k", lw=0.8, label="wall")
-    ax[0].set_ylabel("x [m]")
-    ax[0].legend(loc="lower right")
-    ax[1].plot(t, f, label="-F/T x (sign flipped: the arm's push on the environment)")
-    ax[1].plot(t, kxx * (x0[:, 0] - x[:, 0]), "--", label="K (X0 - X), x")
-    ax[1].set_ylabel("force along +x [N]")
-    ax[1].legend(loc="upper left")
-    for j in range(tau.shape[1]):
-        ax[2].plot(t, tau[:, j], label=f"joint {j + 1}")
-    ax[2].set_ylabel("torque [N m]")
-    ax[2].set_xlabel("time [s]")
-    ax[2].legend(loc="upper left")
-    fig.suptitle("hil demo: Hogan stiffness control against a wall")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def check_ft(ft: str | None, protocol: str) -> str:
     """The F/T sensor for ``protocol``: ``ft``, or the protocol's own (DEFAULT_FT) when None; a
     ValueError naming what each protocol can carry otherwise."""
@@ -307,23 +198,16 @@ def check_ft(ft: str | None, protocol: str) -> str:
     return ft
 
 
-def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bool = True,
-             scenario: str = "wall", law: str = "stiffness", protocol: str = "hil", ft: str | None = None) -> dict:
-    if scenario not in SCENARIOS:
-        raise ValueError(f"--scenario {scenario!r}: allowed are {list(SCENARIOS)}")
-    if law not in Law.labels():
-        raise ValueError(f"--law {law!r}: allowed are {list(Law.labels())}")
-    if protocol not in PROTOCOL_CONFIGS:
-        raise ValueError(f"--protocol {protocol!r}: allowed are {list(PROTOCOL_CONFIGS)}")
-    ft = check_ft(ft, protocol)
-    duration_s = check_duration(duration_s, scenario)
+def demo_config(protocol: str, ft: str) -> tuple:
+    """The demo's config of ``protocol`` (the embedded default, or the shipped [[joint]] twin's) on
+    a free loopback port and its own channel names (the in-process buses of two demos at once
+    never meet); (config, its Zenoh endpoint)."""
     base = embedded_default() if protocol == "hil" else shipped_config(PROTOCOL_CONFIGS[protocol])
     if (ft == "rft") != (str(base.ft.device) == "rft"):  # (a shipped config changed under the table above)
         raise HilError(f"{PROTOCOL_CONFIGS[protocol]}: its [ft] device is {base.ft.device!r}, not the {ft!r} "
                        "sensor --ft asked for")
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    # Own channel names (the in-process buses of two demos at once never meet)
     cfg = dataclasses.replace(
         base,
         zenoh=dataclasses.replace(base.zenoh, listen=(endpoint,), connect=()),
@@ -332,14 +216,12 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         ft=base.ft if str(base.ft.device) == "none" else dataclasses.replace(base.ft,
                                                                              channel=f"{base.ft.channel}-{port}"),
     )
-    out = prepare_out(out_dir)
-    mcap_path = out / "run.mcap"
-    if scenario == "perturbation":
-        cfg, steps = perturbation_setup(cfg, duration_s, law)
-    else:
-        steps = script(cfg, duration_s)
-        if law != Law.STIFFNESS.label:
-            steps[0][1]["law"] = law
+    return cfg, endpoint
+
+
+def _run(cfg, mcap_path: Path, endpoint: str, steps: list, duration_s: float) -> tuple:
+    """The service for ``duration_s``, the publisher's script starting once the drives are
+    enabled; (the loop's summary, the writer's counts)."""
     with Service(cfg, mcap_path) as service:
         publisher = None
 
@@ -357,27 +239,12 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
                 except subprocess.TimeoutExpired:
                     publisher.kill()
                     publisher.wait()
-    counts = service.writer_counts or {}
-    identification = identification_error = None
-    if scenario == "perturbation":
-        from hil.controller import recorded_model
-        from logs.identify import identify
+    return summary, service.writer_counts or {}
 
-        try:
-            identification = identify(mcap_path, force_source="perturbation", arm_model=recorded_model)
-        except LogError as exc:  # the run is recorded; say why there is no estimate
-            identification_error = str(exc)
-        result = {"phases": [], "max_contact_force_n": 0.0,
-                  "series": _series(mcap_path, None if has_ft(cfg) else cfg)}
-    else:
-        result = analyse(mcap_path, cfg, duration_s)
-    series = result.pop("series")
-    files = {"mcap": str(mcap_path)}
-    if make_plot:
-        plot(series, cfg, out / "demo.png")
-        files["plot"] = str(out / "demo.png")
-    warning = timing_warning(summary.rate_hz, cfg.loop.rate_hz, summary.cycles, summary.skipped_periods)
-    report = {
+
+def _run_figures(summary, counts: dict, cfg, duration_s: float, warning: str | None) -> dict:
+    """The report's figures of the run itself: rate, timing, records, frames, setpoints."""
+    return {
         "cycles": summary.cycles,
         "rate_hz": summary.rate_hz,
         "configured_rate_hz": cfg.loop.rate_hz,
@@ -399,6 +266,50 @@ def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bo
         "missing_frames": summary.missing_frames,
         "setpoints_accepted": summary.setpoints_accepted,
         "setpoints_rejected": summary.setpoints_rejected,
+    }
+
+
+def run_demo(duration_s: float = 3.0, out_dir: Path | None = None, make_plot: bool = True,
+             scenario: str = "wall", law: str = "stiffness", protocol: str = "hil", ft: str | None = None) -> dict:
+    if scenario not in SCENARIOS:
+        raise ValueError(f"--scenario {scenario!r}: allowed are {list(SCENARIOS)}")
+    if law not in Law.labels():
+        raise ValueError(f"--law {law!r}: allowed are {list(Law.labels())}")
+    if protocol not in PROTOCOL_CONFIGS:
+        raise ValueError(f"--protocol {protocol!r}: allowed are {list(PROTOCOL_CONFIGS)}")
+    ft = check_ft(ft, protocol)
+    duration_s = check_duration(duration_s, scenario)
+    cfg, endpoint = demo_config(protocol, ft)
+    out = prepare_out(out_dir)
+    mcap_path = out / "run.mcap"
+    if scenario == "perturbation":
+        cfg, steps = perturbation_setup(cfg, duration_s, law)
+    else:
+        steps = script(cfg, duration_s)
+        if law != Law.STIFFNESS.label:
+            steps[0][1]["law"] = law
+    summary, counts = _run(cfg, mcap_path, endpoint, steps, duration_s)
+    identification = identification_error = None
+    if scenario == "perturbation":
+        from hil.controller import recorded_model
+        from logs.identify import identify
+
+        try:
+            identification = identify(mcap_path, force_source="perturbation", arm_model=recorded_model)
+        except LogError as exc:  # the run is recorded; say why there is no estimate
+            identification_error = str(exc)
+        result = {"phases": [], "max_contact_force_n": 0.0,
+                  "series": cycle_series(mcap_path, None if has_ft(cfg) else cfg)}
+    else:
+        result = analyse(mcap_path, cfg, duration_s)
+    series = result.pop("series")
+    files = {"mcap": str(mcap_path)}
+    if make_plot:
+        plot(series, cfg, out / "demo.png")
+        files["plot"] = str(out / "demo.png")
+    warning = timing_warning(summary.rate_hz, cfg.loop.rate_hz, summary.cycles, summary.skipped_periods)
+    report = {
+        **_run_figures(summary, counts, cfg, duration_s, warning),
         "max_contact_force_n": result["max_contact_force_n"],
         "phases": result["phases"],
         "scenario": scenario,

@@ -101,7 +101,8 @@ def test_demo_out_must_be_a_usable_folder_without_a_run(tmp_path):
 def test_a_phase_without_contact_says_so(tmp_path):
     """A run that never reaches the wall (synthetic: free space at x = 0.5 m, wall at 0.6 m)."""
     from hil.config import embedded_default
-    from hil.demo import analyse, format_report
+    from hil.demo import format_report
+    from hil.demo_analysis import analyse
     from logs.synthetic import SyntheticSpec, write_synthetic
 
     write_synthetic(tmp_path / "run.mcap", SyntheticSpec(duration_s=2.0))
