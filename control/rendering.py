@@ -264,32 +264,55 @@ def _sym_inverse_sqrt(W: np.ndarray) -> np.ndarray:
         return np.linalg.inv(np.linalg.cholesky(W + 1e-12 * max(np.trace(W), 1e-300) * np.eye(len(W))))
 
 
-def force_loop(model: RobotModel, q: np.ndarray, M: np.ndarray,
-               policy: InversePolicy = DEFAULT_POLICY) -> ForceLoop | None:
-    """The F/T loop of eq. 15 with inertia M at q (module doc), or None where the law uses no
-    force feedback (``Fallback.STIFFNESS`` near a singularity)."""
+def force_loop_steps(model: RobotModel, q: np.ndarray, M: np.ndarray, policy: InversePolicy = DEFAULT_POLICY):
+    """:func:`force_loop` in parts: a generator that yields None after each of its
+    ``FORCE_LOOP_STEPS`` - 1 first parts and returns (StopIteration's value) the ForceLoop, or None
+    where the law uses no force feedback. A loop that re-checks M as the arm moves advances it one
+    part a cycle, so that no cycle carries the whole computation (docs/safety.md). q and M are
+    taken as given at the first part: pass arrays nobody changes meanwhile."""
     q = np.asarray(q, dtype=float)
     M = np.asarray(M, dtype=float)
     J = model.kinematics(q, np.zeros(model.nv)).J
     Jp, _lam2, _smin, mode = damped_inverse(J, policy)
     if mode is InverseMode.STIFFNESS:
         return None
-    W = endpoint_mobility(model, q)
+    yield None
+    W = J @ np.linalg.solve(model.mass_matrix(q), J.T)  # (control.mobility.endpoint_mobility's steps)
+    W = 0.5 * (W + W.T)
+    yield None
     P = J @ Jp  # J J⁺: 1 for an exact (or Moore-Penrose) inverse, below 1 where damped
     C = P @ np.linalg.inv(M)
     Li = _sym_inverse_sqrt(W)
+    yield None
     # μ(u) = u' C u / u' W u: with u = L⁻ᵀ v, the eigenvalues of L⁻¹ sym(C) L⁻ᵀ
     mu, V = np.linalg.eigh(Li @ (0.5 * (C + C.T)) @ Li.T)
-    lam = np.linalg.eigvalsh(Li @ (0.5 * (P + P.T)) @ Li.T)  # the same for M = 1: Λ
     i = int(np.argmax(np.abs(1.0 - mu)))
     u = Li.T @ V[:, i]
     u /= np.linalg.norm(u)
     gain = float(abs(1.0 - mu[i]))
+    yield None
     every = float(np.max(np.abs(1.0 - np.linalg.eigvals(np.linalg.solve(W, C)))))
+    yield None
+    lam = np.linalg.eigvalsh(Li @ (0.5 * (P + P.T)) @ Li.T)  # the same for M = 1: Λ
     mass = float(u @ P @ u / (u @ W @ u))
     if every > gain:
         return ForceLoop(every, None, mass, (float(lam[0]), float(lam[-1])))
     return ForceLoop(gain, u, mass, (float(lam[0]), float(lam[-1])))
+
+
+FORCE_LOOP_STEPS = 6  # the parts of force_loop_steps: the cycles a re-check spread one a cycle takes
+
+
+def force_loop(model: RobotModel, q: np.ndarray, M: np.ndarray,
+               policy: InversePolicy = DEFAULT_POLICY) -> ForceLoop | None:
+    """The F/T loop of eq. 15 with inertia M at q (module doc), or None where the law uses no
+    force feedback (``Fallback.STIFFNESS`` near a singularity). (force_loop_steps, run whole.)"""
+    steps = force_loop_steps(model, q, M, policy)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
 
 
 @dataclass(frozen=True, eq=False)
@@ -303,6 +326,9 @@ class ForceLoopCheck:
     rate_hz: float
     margin: float = 1.25
     policy: InversePolicy = DEFAULT_POLICY
+
+    def __deepcopy__(self, memo) -> "ForceLoopCheck":
+        return self  # (a value, never changed: a copied safety stage shares it and its model)
 
     @property
     def gain_max(self) -> float:
@@ -320,18 +346,31 @@ class ForceLoopCheck:
         """None when the F/T loop with M converges with the margin at q (default: ``pose``), else
         a sentence naming the gain, its bound and the rate."""
         M = np.asarray(M, dtype=float)
-        loop = force_loop(self.model, self.pose if q is None else q, M, self.policy)
+        return self.verdict(force_loop(self.model, self.pose if q is None else q, M, self.policy), M, what)
+
+    def steps(self, M: np.ndarray, q: np.ndarray):
+        """:meth:`problem` at q in FORCE_LOOP_STEPS parts (:func:`force_loop_steps`; its result
+        goes to :meth:`verdict`)."""
+        return force_loop_steps(self.model, q, M, self.policy)
+
+    def verdict(self, loop: ForceLoop | None, M: np.ndarray, what: str = "",
+                where: str = "the arm's pose") -> str | None:
+        """:meth:`problem`'s answer for the F/T loop ``loop`` of M (None: no force feedback there)."""
         if loop is None or loop.gain < self.gain_max:
             return None
-        where = f"{what} " if what else ""
+        M = np.asarray(M, dtype=float)
+        head = f"{what} " if what else ""
         along = ("against a contact in every direction at once" if loop.direction is None else
                  "along u = [" + ", ".join(f"{v:.3g}" for v in loop.direction) + "]")
         lo, hi = self.inertia_range_kg(loop.mass_range_kg)
-        return (f"{where}inertia M = {M.tolist()}: the F/T loop's gain |1 - Λ M⁻¹| is {loop.gain:.3g} {along} at "
-                f"the arm's pose (apparent mass Λ = {loop.mass_kg:.3g} kg there); the loop at {self.rate_hz:g} Hz, "
+        allowed = (f"M = m 1 needs {lo:.3g} < m < {hi:.3g} kg at this pose" if lo < hi else
+                   f"no M = m 1 passes at this pose (the heaviest direction needs m > {lo:.3g} kg, the lightest "
+                   f"m < {hi:.3g} kg)")
+        return (f"{head}inertia M = {M.tolist()}: the F/T loop's gain |1 - Λ M⁻¹| is {loop.gain:.3g} {along} at "
+                f"{where} (apparent mass Λ = {loop.mass_kg:.3g} kg there); the loop at {self.rate_hz:g} Hz, "
                 f"with its one-cycle delay, converges against a rigid contact only below 1, and with "
-                f"force_loop_margin {self.margin:g} the gain must stay below {self.gain_max:.3g}: M = m 1 needs "
-                f"{lo:.3g} < m < {hi:.3g} kg at this pose (docs/safety.md)")
+                f"force_loop_margin {self.margin:g} the gain must stay below {self.gain_max:.3g}: {allowed} "
+                "(docs/safety.md)")
 
 
 def null_space_mobility(model: RobotModel, q: np.ndarray) -> np.ndarray:

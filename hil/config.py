@@ -23,6 +23,7 @@ import numpy as np
 
 from control.laws import Law
 from control.model import TaskSpace
+from control.rendering import FORCE_LOOP_STEPS
 from drivers.joints import joints_from_list
 from hil.config_fields import REQUIRED, Section, degrees_back, endpoint_problem, path_kind, toml_value
 from hil.errors import ConfigError, SetpointError
@@ -198,12 +199,18 @@ class SafetyConfig:
     recovery_margin_deg: float = 1.0  # how much further out a joint recovering its range may go
     gain_margin: float = 2.0  # of the gains the sampled loop renders (control/rendering.py)
     force_loop_margin: float = 1.25  # of the inertia law's F/T loop gain (control/rendering.py)
+    # F/T force changes reversing in a window that latch force_oscillation; 0: off (docs/safety.md)
+    force_oscillation_reversals: int = 40
+    force_oscillation_window_s: float = 0.5
+    force_oscillation_min_step_n: float = 0.5  # smaller cycle-to-cycle changes are noise, not counted
+    force_loop_recheck_hz: float = 4.0  # the inertia law's F/T loop re-checked at the measured pose; 0: off
 
 
 _T, _R, _H = StopCategory.TORQUE_OFF, StopCategory.RAMP_DOWN, StopCategory.HOLD
 REACTION_DEFAULTS = {"stale_state": _R, "stale_ft": _H, "non_finite": _T, "drive_fault": _T,
                      "joint_limit": _H, "bus_error": _R, "schedule_slip": _T, "joint_speed": _H, "oscillation": _H,
-                     "endpoint_speed": _H, "contact_force": _H, "ft_overload": _H}
+                     "endpoint_speed": _H, "contact_force": _H, "ft_overload": _H, "force_oscillation": _H,
+                     "force_loop_gain": _H}
 
 
 @dataclass(frozen=True)
@@ -483,7 +490,20 @@ def _safety(s: Section, robot: RobotConfig, loop: LoopConfig) -> SafetyConfig:
         recovery_margin_deg=s.num("recovery_margin_deg", 1.0, lo=0, hi=90.0),
         gain_margin=s.num("gain_margin", 2.0, lo=1.0, hi=100.0),
         force_loop_margin=s.num("force_loop_margin", 1.25, lo=1.0, hi=100.0),
+        force_oscillation_reversals=s.whole("force_oscillation_reversals", 40, lo=0, hi=100_000),
+        force_oscillation_window_s=s.num("force_oscillation_window_s", 0.5, lo=0, hi=60.0, lo_open=True),
+        force_oscillation_min_step_n=s.num("force_oscillation_min_step_n", 0.5, lo=0, hi=1000.0, lo_open=True),
+        # (a re-check is spread over FORCE_LOOP_STEPS cycles, one part a cycle: at most every other
+        # cycle carries one)
+        force_loop_recheck_hz=s.num("force_loop_recheck_hz", min(4.0, loop.rate_hz / (2 * FORCE_LOOP_STEPS)), lo=0,
+                                    hi=loop.rate_hz / (2 * FORCE_LOOP_STEPS)),
     )
+    window = int(round(safety.force_oscillation_window_s * loop.rate_hz))
+    if safety.force_oscillation_reversals > max(1, window):
+        raise ConfigError(f"[safety] force_oscillation_reversals = {safety.force_oscillation_reversals}: more "
+                          f"reversals than the {max(1, window)} cycles of force_oscillation_window_s = "
+                          f"{safety.force_oscillation_window_s:g} s at [loop] rate_hz = {loop.rate_hz:g} (at most one "
+                          "a cycle): it could never latch; allowed are 0 (off) to the window's cycles")
     if any(lo >= hi for lo, hi in zip(safety.joint_min_rad, safety.joint_max_rad)):
         raise ConfigError("[safety] joint_min_deg must be below joint_max_deg for every joint")
     if any(not lo <= q <= hi for lo, q, hi in zip(safety.joint_min_rad, robot.q_init_rad, safety.joint_max_rad)):

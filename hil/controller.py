@@ -62,9 +62,15 @@ def gain_check(cfg: Config, model: RobotModel) -> GainCheck:
         w = null_space_mobility_bound(model, lo, hi, poses=start)[0] if model.nv > model.task_dim else None
         bounds = _MOBILITY_BOUNDS[key] = (D, w)
     D, w = bounds
-    force = ForceLoopCheck(model, np.array(cfg.robot.q_init_rad), cfg.loop.rate_hz, margin=s.force_loop_margin)
+    force = force_loop_check(cfg, model)
     posture = None if w is None else PostureCheck(w, cfg.loop.rate_hz, margin=s.gain_margin)
     return GainCheck(D, cfg.loop.rate_hz, margin=s.gain_margin, force_loop=force, posture=posture)
+
+
+def force_loop_check(cfg: Config, model: RobotModel) -> ForceLoopCheck:
+    """The inertia law's F/T loop check of the config (its rate and margin; at the start pose
+    unless a pose is given): a setpoint's, and the safety stage's re-check as the arm moves."""
+    return ForceLoopCheck(model, np.array(cfg.robot.q_init_rad), cfg.loop.rate_hz, margin=cfg.safety.force_loop_margin)
 
 
 def gains_problem(check: GainCheck, law: Law, K, B, M, what: str = "", q=None, force_loop: bool = True) -> str | None:
@@ -103,6 +109,9 @@ def safety_spec(cfg: Config) -> SafetySpec:
         recovery_margin_rad=math.radians(s.recovery_margin_deg),
         endpoint_speed_max_m_s=s.endpoint_speed_max_m_s, contact_force_max_n=s.contact_force_max_n,
         linear_dims=cfg.robot.position_dim,
+        force_oscillation_reversals=s.force_oscillation_reversals,
+        force_oscillation_window_s=s.force_oscillation_window_s,
+        force_oscillation_min_step_n=s.force_oscillation_min_step_n, force_loop_recheck_hz=s.force_loop_recheck_hz,
         reactions={names[name]: StopCategory(cat) for name, cat in s.reactions},
     )
 
@@ -152,6 +161,7 @@ class Controller:
         self.cfg = cfg
         self.model = model if model is not None else build_model(cfg)
         self.safety = SafetyStage(safety_spec(cfg), 1.0 / cfg.loop.rate_hz)
+        self.safety.set_force_loop(force_loop_check(cfg, self.model))
         self.gravity_compensation = cfg.controller.gravity_compensation
         self._nv = self.model.nv
         self._redundant = self.model.nv > self.model.task_dim  # a null space for the posture
@@ -163,6 +173,7 @@ class Controller:
         The safety stage keeps its state (latched faults, the last torque, a ramp)."""
         self.cfg = cfg
         self.safety.set_limits(safety_spec(cfg))
+        self.safety.set_force_loop(force_loop_check(cfg, self.model))
         self.gravity_compensation = cfg.controller.gravity_compensation
 
     def law(self, q: np.ndarray, dq: np.ndarray, f_int: np.ndarray, sp: Setpoint,
@@ -242,4 +253,4 @@ class Controller:
                 posture: tuple | None = None) -> CycleOutput:
         terms = self.law(q, dq, f_int, sp, law, wrench, posture)
         return CycleOutput(terms, self.safety.step(terms.tau, q, dq, terms.tau_gravity, health, v_task=terms.v,
-                                                   f_int=f_int))
+                                                   f_int=f_int, law=law, inertia=sp.M))

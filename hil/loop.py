@@ -422,7 +422,7 @@ class ControlLoop:
         terms = self.controller.law(self.q, self.dq, self.f_int, sp, law, wrench, posture, out=stage.values)
         t_law = time.monotonic_ns() if timed else 0
         res = self.safety.step(terms.tau, self.q, self.dq, terms.tau_gravity, health, out=stage.values.tau_limited,
-                               v_task=terms.v, f_int=self.f_int)
+                               v_task=terms.v, f_int=self.f_int, law=law, inertia=sp.M)
         t_safety = time.monotonic_ns() if timed else 0
         flags = res.flags
         for fault, reason in res.new_faults:

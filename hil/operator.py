@@ -61,6 +61,8 @@ class EventKind(StrEnum):
     ENDPOINT_SPEED = "endpoint_speed"
     CONTACT_FORCE = "contact_force"
     FT_OVERLOAD = "ft_overload"
+    FORCE_OSCILLATION = "force_oscillation"
+    FORCE_LOOP_GAIN = "force_loop_gain"
     LOOP_ERROR = "loop_error"  # an exception no part of the cycle expected: the loop stopped
     # the operator's
     SETPOINT_STALE = "setpoint_stale"

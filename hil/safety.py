@@ -29,6 +29,15 @@ speed limit JOINT_SPEED, and a joint whose velocity reverses at least ``oscillat
 ``oscillation_min_speed_rad_s``) latches OSCILLATION: the sampled loop is vibrating, which gain
 validation cannot rule out against an environment stiffer than modelled or a wrong model.
 
+The contact can chatter while the joints barely move (against a near-rigid wall, an inertia law
+whose F/T loop is past its bound: docs/safety.md), so the measured force is watched too: an axis
+of the F/T sample's force whose cycle-to-cycle change reverses its sign at least
+``force_oscillation_reversals`` times within ``force_oscillation_window_s`` (counting only changes
+larger than ``force_oscillation_min_step_n``, above the sensor's noise) latches FORCE_OSCILLATION.
+Under the inertia law the stage also re-checks, at ``force_loop_recheck_hz``, the law's F/T loop
+gain with the commanded M at the measured pose (control.rendering.ForceLoopCheck, spread one part
+a cycle over FORCE_LOOP_STEPS cycles); M outside the margin there latches FORCE_LOOP_GAIN.
+
 A joint-limit fault can be reset while the joint is still outside its range: the stage then
 recovers that joint, passing only torque that pushes it back toward its range, until it is back
 inside; if it goes further out than ``recovery_margin_rad`` beyond where the reset found it, the
@@ -45,6 +54,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from control.laws import Law
+from control.rendering import FORCE_LOOP_STEPS
+
 # Fault (the bits of the cycle record's fault_flags) and LATCHING are defined with the record.
 from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET, LATCHING, Fault
 
@@ -53,6 +65,7 @@ FAULT_NAMES = {f: f.name.lower() for f in LATCHING}
 _NO_CAUSE: frozenset = frozenset()  # SafetyStage._cause_present on the good path
 _new_tuple = tuple.__new__
 _hypot = math.hypot
+_INERTIA = Law.INERTIA
 _FLAGS: dict[int, Fault] = {}  # Fault(bits), built once per combination (an IntFlag call is ~0.4 us)
 
 
@@ -99,6 +112,10 @@ class SafetySpec:
     endpoint_speed_max_m_s: float = math.inf  # |V| of the task's linear part
     contact_force_max_n: float = math.inf  # |F_int| of its force part (the F/T sensor's)
     linear_dims: int = 3  # how many of V's leading components are linear (2 for a planar arm)
+    force_oscillation_reversals: int = 0  # F/T force change reversals in the window that latch; 0: off
+    force_oscillation_window_s: float = 0.5
+    force_oscillation_min_step_n: float = 0.5  # a smaller change of the force from the last cycle is noise
+    force_loop_recheck_hz: float = 0.0  # the inertia law's F/T loop at the measured pose; 0: off
 
 
 class SafetyResult(NamedTuple):
@@ -166,6 +183,10 @@ class SafetyStage:
         self.recovering: dict[int, float] = {}  # joint -> how far outside its range the reset found it [rad]
         self._fell_noted = False  # the event that the arm may fall was given for this loss of state
         self._category = -1  # the stop category the last cycle applied
+        self.force_loop = None  # control.rendering.ForceLoopCheck: the re-check's (set_force_loop)
+        self._fl_steps = None  # the re-check in progress: force_loop_steps, one part a cycle
+        self._fl_at: tuple = ()  # (M, q) it is made with
+        self._fl_bad: str | None = None  # the last re-check's reason when M was outside its margin
 
     def set_limits(self, spec: SafetySpec) -> None:
         """(Re)load the limits (at start, and on SIGHUP)."""
@@ -186,6 +207,18 @@ class SafetyStage:
         self._sign = [0] * n  # the sign of each joint's last velocity above the minimum
         self._reversals = [0] * n  # reversals in the current window
         self._window_left = self._osc_cycles
+        self._fosc_n = int(spec.force_oscillation_reversals)
+        self._fosc_cycles = max(1, int(round(spec.force_oscillation_window_s / self.dt)))
+        self._fosc_floor = float(spec.force_oscillation_min_step_n)
+        self._f_prev = [math.nan] * 3  # the last cycle's force (NaN: no change counted from it)
+        self._f_sign = [0] * 3  # the sign of each axis's last change above the floor
+        self._f_reversals = [0] * 3
+        self._f_window_left = self._fosc_cycles
+        hz = float(spec.force_loop_recheck_hz)
+        # cycles from one re-check's start to the next (at least twice its parts: no cycle carries two)
+        self._fl_every = max(2 * FORCE_LOOP_STEPS, int(round(1.0 / (hz * self.dt)))) if hz > 0 else 0
+        self._fl_left = self._fl_every
+        self._fl_steps = None
         self.limit = np.array(spec.torque_limit_nm, dtype=float)
         self._neg_limit = -self.limit
         self.rate = np.array(spec.torque_rate_nm_s, dtype=float) * self.dt
@@ -197,6 +230,13 @@ class SafetyStage:
         # per joint: (j, qmin, qmax, limit, -limit, rate, -rate), for _range_and_limits
         self._joint_bounds = tuple((j, lo, hi, lim, -lim, r, -r) for j, (lo, hi, lim, r) in enumerate(
             zip(self.qmin.tolist(), self.qmax.tolist(), self.limit.tolist(), self.rate.tolist())))
+
+    def set_force_loop(self, check) -> None:
+        """The inertia law's F/T loop check the re-check uses (a control.rendering.ForceLoopCheck,
+        or None: none), at start and at a reload; a re-check in progress is dropped."""
+        self.force_loop = check
+        self._fl_steps = None
+        self._fl_left = self._fl_every
 
     # --- commands ------------------------------------------------------------------------------
     @property
@@ -265,11 +305,13 @@ class SafetyStage:
             new.append((fault, reason))
 
     def _causes(self, health: Health, q: np.ndarray, joint: int, finite: bool, dq: np.ndarray = None,
-                speeding: int = -1, oscillating: int = -1, v2: float = 0.0, f2: float = 0.0) -> tuple[set, list, int]:
+                speeding: int = -1, oscillating: int = -1, v2: float = 0.0, f2: float = 0.0,
+                chattering: int = -1) -> tuple[set, list, int]:
         """The fault causes present this cycle, those newly latched and their flag bits: off the
         good path (stale data, a drive or bus fault, joint ``joint`` (>= 0) out of range, a
         non-finite torque, joint ``speeding`` too fast, joint ``oscillating`` vibrating), so
-        ``step`` calls it only when one of them is there."""
+        ``step`` calls it only when one of them is there; force axis ``chattering`` reversing, the
+        F/T loop's gain at the pose outside its margin)."""
         spec, new, present = self.spec, [], set()
         if self._bad_state >= spec.stale_cycles:
             present.add(Fault.STALE_STATE)
@@ -313,6 +355,14 @@ class SafetyStage:
             present.add(Fault.OSCILLATION)
             self._latch(Fault.OSCILLATION, f"joint {oscillating + 1} reversed its velocity {self._osc_n} times "
                         f"within {self.spec.oscillation_window_s:g} s: the loop is vibrating", new)
+        if chattering >= 0:
+            present.add(Fault.FORCE_OSCILLATION)
+            self._latch(Fault.FORCE_OSCILLATION, f"the contact force along {'xyz'[chattering]} changed direction "
+                        f"{self._fosc_n} times within {self.spec.force_oscillation_window_s:g} s by more than "
+                        f"{self._fosc_floor:g} N a cycle: the contact is chattering", new)
+        if self._fl_bad is not None:
+            present.add(Fault.FORCE_LOOP_GAIN)
+            self._latch(Fault.FORCE_LOOP_GAIN, self._fl_bad, new)
         flags = 0
         for f in present:
             flags |= int(f)
@@ -349,6 +399,51 @@ class SafetyStage:
             self._window_left = self._osc_cycles
             rev[:] = [0] * len(rev)
         return speeding, oscillating
+
+    def _watch_force(self, f: list, prev: list) -> int:
+        """The first force axis whose change from the last cycle's force ``prev`` reversed its sign
+        ``force_oscillation_reversals`` times in the window, -1 for none. Only changes larger than
+        the floor count (the sensor's noise and quantisation are below it); a NaN compares false and
+        counts nothing. ``step`` restarts the counts every window, as the joint-velocity monitor's."""
+        chattering = -1
+        floor, n_max, sign, rev = self._fosc_floor, self._fosc_n, self._f_sign, self._f_reversals
+        for j, (x, p) in enumerate(zip(f, prev)):
+            d = x - p
+            if d > floor:
+                s = 1
+            elif d < -floor:
+                s = -1
+            else:
+                continue
+            if s != sign[j]:
+                if sign[j]:
+                    rev[j] += 1
+                    if rev[j] >= n_max and chattering < 0:
+                        chattering = j
+                sign[j] = s
+        return chattering
+
+    def _recheck_force_loop(self, q: np.ndarray, M: np.ndarray) -> None:
+        """One cycle of the inertia law's F/T loop re-check at the measured pose: every
+        ``_fl_every`` cycles a check starts at this cycle's q and M, and advances one part a cycle
+        (control.rendering.force_loop_steps); its verdict is kept in ``_fl_bad`` (a cause while
+        it stands, until a later check passes)."""
+        self._fl_left -= 1
+        if self._fl_left <= 0:
+            self._fl_left = self._fl_every
+            if self._fl_steps is None:
+                self._fl_at = (np.array(M, dtype=float), np.array(q, dtype=float))  # (q: the collector's array)
+                self._fl_steps = self.force_loop.steps(*self._fl_at)
+        steps = self._fl_steps
+        if steps is None:
+            return
+        try:
+            next(steps)
+        except StopIteration as done:
+            self._fl_steps = None
+            M, q = self._fl_at
+            pose = "the measured pose q = [" + ", ".join(f"{math.degrees(v):.1f}" for v in q.tolist()) + "] deg"
+            self._fl_bad = self.force_loop.verdict(done.value, M, "re-checked as the arm moved:", pose)
 
     def _recover(self, q_list: list, tau: np.ndarray) -> tuple[np.ndarray, int]:
         """Recovery after a joint-limit reset (module doc): the torque with each recovering joint's
@@ -403,12 +498,14 @@ class SafetyStage:
 
     def step(self, tau_law: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_gravity: np.ndarray,
              health: Health, out: np.ndarray | None = None, v_task: np.ndarray | None = None,
-             f_int: np.ndarray | None = None) -> SafetyResult:
+             f_int: np.ndarray | None = None, law: int = 0, inertia: np.ndarray | None = None) -> SafetyResult:
         """The torque to send and the stage's verdict for this cycle (module doc).
 
         v_task: the end-point velocity V (its first ``linear_dims`` components are checked against
         the end-point speed limit); f_int: the F/T sample (its first three, the force, against the
-        contact-force limit). None: not checked this cycle. NaN never exceeds a limit.
+        contact-force limit, and to the force-oscillation monitor). None: not checked this cycle.
+        NaN never exceeds a limit. law, inertia: the cycle's law and the M it commands; under the
+        inertia law, the F/T loop's re-check at the pose (``set_force_loop``) takes them.
 
         out: an (n,) float64 array for the limited torque (the loop's cycle record): written, and
         returned as ``tau``, whenever torque is on (with it off, ``tau`` is an array of zeros of
@@ -434,17 +531,36 @@ class SafetyStage:
         self._q_last = q_list
         speeding, oscillating = self._watch_motion(dq.tolist())
         v2 = f2 = 0.0  # (math.hypot of the list: a third of a generator's sum of squares)
+        chattering = -1
         if v_task is not None and self._v2_max < math.inf:
             v2 = _hypot(*v_task.tolist()[:self._lin]) ** 2
-        if f_int is not None and self._f2_max < math.inf:
-            f2 = _hypot(*f_int.tolist()[:3]) ** 2
+        if f_int is not None:
+            f3 = f_int.tolist()[:3]
+            if self._f2_max < math.inf:
+                f2 = _hypot(*f3) ** 2
+            if self._fosc_n:
+                prev, self._f_prev = self._f_prev, f3
+                # (no change beyond the floor, as in free space or a settled contact: nothing to count,
+                # one C call; NaN fails the test and takes the per-axis pass, which counts nothing for it)
+                if not _hypot(f3[0] - prev[0], f3[1] - prev[1], f3[2] - prev[2]) <= self._fosc_floor:
+                    chattering = self._watch_force(f3, prev)
+                self._f_window_left -= 1
+                if self._f_window_left <= 0:
+                    self._f_window_left = self._fosc_cycles
+                    self._f_reversals[:] = (0, 0, 0)
+        if law == _INERTIA and self._fl_every and self.force_loop is not None and inertia is not None:
+            self._recheck_force_loop(q, inertia)
+        elif self._fl_bad is not None or self._fl_steps is not None:  # (another law: no F/T loop to check)
+            self._fl_bad = self._fl_steps = None
         # A finite sum means every τ is finite; only NaN, inf or an overflow of the sum takes the
         # element-wise test (~3k instructions less for 7 joints than math.isfinite(tau_law.dot(tau_law))).
         finite = math.isfinite(sum(tau_list)) or bool(np.isfinite(tau_law).all())
         stale = spec.stale_cycles
         if (bad_state >= stale or bad_ft >= stale or drive_fault or bus_error or slip or joint >= 0 or not finite
-                or ft_saturated or speeding >= 0 or oscillating >= 0 or v2 > self._v2_max or f2 > self._f2_max):
-            present, new, flags = self._causes(health, q, joint, finite, dq, speeding, oscillating, v2, f2)
+                or ft_saturated or speeding >= 0 or oscillating >= 0 or v2 > self._v2_max or f2 > self._f2_max
+                or chattering >= 0 or self._fl_bad is not None):
+            present, new, flags = self._causes(health, q, joint, finite, dq, speeding, oscillating, v2, f2,
+                                               chattering)
         else:
             present, new, flags = _NO_CAUSE, [], 0
         self._cause_present = present

@@ -69,12 +69,15 @@ class Fault(enum.IntFlag):
     ENDPOINT_SPEED = 2048  # the end-point moved faster than its speed limit
     CONTACT_FORCE = 4096  # the F/T sensor's force is above the contact-force limit
     FT_OVERLOAD = 8192  # the F/T sensor is saturated: the real load is larger than it can measure
+    FORCE_OSCILLATION = 16384  # the F/T force's cycle-to-cycle change reversed too often: the contact chatters
+    FORCE_LOOP_GAIN = 32768  # the inertia law's F/T loop gain at the measured pose is outside its margin
 
 
 # The faults that latch (the others, torque and rate limiting, the stage does as a matter of course).
 LATCHING = (Fault.STALE_STATE, Fault.STALE_FT, Fault.NON_FINITE, Fault.DRIVE_FAULT,
             Fault.JOINT_LIMIT, Fault.BUS_ERROR, Fault.SCHEDULE_SLIP, Fault.JOINT_SPEED, Fault.OSCILLATION,
-            Fault.ENDPOINT_SPEED, Fault.CONTACT_FORCE, Fault.FT_OVERLOAD)
+            Fault.ENDPOINT_SPEED, Fault.CONTACT_FORCE, Fault.FT_OVERLOAD, Fault.FORCE_OSCILLATION,
+            Fault.FORCE_LOOP_GAIN)
 # CAN frames, in groups of frames that share one time (a batch sent or received at once): the
 # group's wall ns and frame count n (FRAME_GROUP), then its table, n arbitration ids (u32), n flags
 # (u8: FRAME_*), n payload lengths (u8), then the n payloads back to back. A group and not a header
@@ -265,7 +268,8 @@ def _array_schema(shape: tuple[int, ...], description: str) -> dict:
 FAULT_FLAGS_DESCRIPTION = ("what the safety stage saw or did this cycle, a bit set: 1 torque limited, 2 stale "
                            "state, 4 stale F/T, 8 non-finite torque, 16 drive fault, 32 joint limit, 64 rate "
                            "limited, 128 bus error, 256 schedule slip, 512 joint speed, 1024 oscillation, "
-                           "2048 end-point speed, 4096 contact force, 8192 F/T overload (1 and 64 are limiting, "
+                           "2048 end-point speed, 4096 contact force, 8192 F/T overload, 16384 force oscillation, "
+                           "32768 F/T loop gain at the pose (1 and 64 are limiting, "
                            "the others latching faults)")
 
 

@@ -108,16 +108,22 @@ def test_accepted_gains_are_stable_at_every_sampled_pose(check_250, arm, kd, bd,
         assert spectral_radius(closed_loop_update(W, K, B, check_250.period_s)) < 1.0, (q, K, B)
 
 
-def _run_service(cfg, path, seconds=2.0) -> set:
-    """Start, run ``seconds`` and stop the in-process loop of ``cfg``; the faults latched."""
+def _run_service(cfg, path, seconds=2.0, ft_noise_n=0.0) -> dict:
+    """Start, run ``seconds`` and stop the in-process loop of ``cfg``; the faults latched, with
+    their reasons.
+    ft_noise_n: the simulated F/T sensor's Gaussian noise [N] (then quantised by its frame)."""
     service = Service(cfg, path)
+    if ft_noise_n:
+        from sim_target.sensors import FtSensor, SensorSpec
+
+        service.embedded[0].ft_sensor = FtSensor(SensorSpec(ft_noise_force_n=ft_noise_n, seed=11))
     try:
         service.loop.startup()
         service.loop.run(seconds)
         service.loop.shutdown()
     finally:
         service.close()
-    return set(service.loop.safety.latched)
+    return dict(service.loop.safety.latched)
 
 
 def _run_at_250_hz(cfg, B, path, monkeypatch=None, monitor=True):
@@ -215,7 +221,7 @@ def test_the_oscillation_monitor_stops_what_validation_cannot_rule_out(embedded_
     """B = 30 N s/m at 250 Hz passes the check, but against a wall of 10^6 N/m (far stiffer than
     anything the check models) the contact chatters: the monitor latches oscillation. Against
     the demo's 5000 N/m wall it does not."""
-    assert _press_wall(embedded_cfg, 5000.0, tmp_path / "soft.mcap") == set()
+    assert _press_wall(embedded_cfg, 5000.0, tmp_path / "soft.mcap") == {}
     assert Fault.OSCILLATION in _press_wall(embedded_cfg, 1e6, tmp_path / "stiff.mcap")
 
 
@@ -291,27 +297,32 @@ def test_the_inertia_laws_k_and_b_check_stays_on_m(arm):
     assert on_m.damping_max() == pytest.approx(damping_max(2.0, 1e-3, 2.0))
 
 
-def _press_with_inertia(cfg, m, path, monkeypatch=None):
+def _press_with_inertia(cfg, m, path, monkeypatch=None, ft_noise_n=0.0, **safety):
     """3 s of the inertia law with M = m 1 at CONTACT_Q, X0 pressed 5 cm into a stiff, well damped
     wall (10⁷ N/m, 3·10⁴ N s/m: its contact settles within a period at 1 kHz, as a rigid one does)
     on the end-point; with ``monkeypatch``,
-    past the gain check. (velocity reversals and force swing in the second second, faults, cycles)"""
+    past the gain check; ``safety``: [safety] keys. (force swing, how often its change alternates,
+    faults, cycles, mean force, in the second half; ``.records``: every cycle's f_int[0],
+    fault_flags and stop_category)"""
     from hil.config import Law
 
     model = build_model(cfg)
     x = model.endpoint(np.array(CONTACT_Q))
     cfg = dataclasses.replace(
         cfg, robot=dataclasses.replace(cfg.robot, q_init_rad=CONTACT_Q),
-        controller=dataclasses.replace(cfg.controller, law=Law.INERTIA, x0_m=(x[0] + 0.05, x[1]),
+        controller=dataclasses.replace(cfg.controller, law=Law.INERTIA, x0_m=(float(x[0]) + 0.05, float(x[1])),
                                        inertia_kg=((m, 0.0), (0.0, m))),
         sim=dataclasses.replace(cfg.sim, wall_x_m=float(x[0]), wall_stiffness_n_m=1e7, wall_damping_n_s_m=3e4,
                                 substeps=64),
-        safety=dataclasses.replace(cfg.safety, contact_force_max_n=1e4))
+        safety=dataclasses.replace(cfg.safety, contact_force_max_n=1e4, **safety))
     if monkeypatch is not None:
         import hil.loop
         monkeypatch.setattr(hil.loop, "check_config_gains", lambda cfg, check: None)
-    latched = _run_service(cfg, path, 3.0)
-    f = np.array([r["f_int"][0] for r in iter_cycles(path)])
+    latched = _run_service(cfg, path, 3.0, ft_noise_n)
+    recs = list(iter_cycles(path))
+    f = np.array([r["f_int"][0] for r in recs])
+    _press_with_inertia.records = (f, np.array([r["fault_flags"] for r in recs]),
+                                   np.array([r["stop_category"] for r in recs]))
     late = f[len(f) // 2:]
     step = np.diff(late)
     step = step[np.abs(step) > 1e-3]  # [N]: the settled force's rounding is not a vibration
@@ -324,7 +335,7 @@ def test_lockstep_sim_an_inertia_just_inside_the_force_loop_bound_presses_a_wall
     """The inertia law pressing a near-rigid wall along the arm's heaviest direction: M just inside
     the check (at the pose) settles to the spring's force, no fault; just outside is refused at
     construction; past the rigid contact's own bound (run around the check) the contact chatters
-    and latches a fault."""
+    (the force monitors off: what they stop is the next test's)."""
     from control.rendering import force_loop
     from hil.controller import gain_check
 
@@ -339,9 +350,148 @@ def test_lockstep_sim_an_inertia_just_inside_the_force_loop_bound_presses_a_wall
     with pytest.raises(ConfigError, match=r"inertia M = .*F/T loop's gain .* 1000 Hz"):
         _press_with_inertia(embedded_cfg, 0.99 * lo, tmp_path / "refused.mcap")
     # μ = 2.3: the force alternates every cycle, held at ±2 N only by the torque-rate limit
-    swing, alternating, latched, n, _ = _press_with_inertia(embedded_cfg, 1.1, tmp_path / "outside.mcap", monkeypatch)
+    swing, alternating, latched, n, _ = _press_with_inertia(embedded_cfg, 1.1, tmp_path / "outside.mcap", monkeypatch,
+                                                            force_oscillation_reversals=0, force_loop_recheck_hz=0.0)
     print(f"M = 1.1 past the check: F/T swing {swing:.3g} N, alternating {alternating:.2f}, faults {latched}")
     assert swing > 2.0 and alternating > 0.9, (swing, alternating)
+    assert not latched, latched  # the joint-velocity monitor and the contact-force limit do not see it
+
+
+def _force_reversals(f, floor, window):
+    """The force monitor's count, offline: per window of cycles, the sign reversals of the force's
+    changes larger than ``floor``; the largest count of any window."""
+    d = np.diff(f)
+    worst = 0
+    sign = 0
+    for start in range(0, len(d), window):
+        count = 0
+        for x in d[start:start + window]:
+            s = 1 if x > floor else -1 if x < -floor else 0
+            if s and s != sign:
+                count += bool(sign)
+                sign = s
+        worst = max(worst, count)
+    return worst
+
+
+def test_lockstep_sim_the_force_oscillation_monitor_stops_the_wall_chatter_the_joint_monitor_cannot_see(
+        embedded_cfg, tmp_path, monkeypatch):
+    """M = 1.1 kg (μ ≈ 2.3) past the F/T-loop check against the near-rigid wall, with the pose
+    re-check off so that the force monitor alone acts: force_oscillation latches within a window
+    and the reversal count of the chatter's start (the counts restart every window), and its
+    reaction is the configured one (2, hold, by default; 0, torque off, when configured on an arm
+    with brakes). The joint-velocity monitor does not latch; replay --verify is bit-exact."""
+    s = embedded_cfg.safety
+    window = int(round(s.force_oscillation_window_s * embedded_cfg.loop.rate_hz))
+    for reaction, category in ((None, 2), (0, 0)):
+        safety = {"force_loop_recheck_hz": 0.0}
+        if reaction is not None:
+            safety["reactions"] = tuple((f, (reaction if f == "force_oscillation" else c)) for f, c in s.reactions)
+            safety["brakes"] = (True, True)  # (without brakes a category 0 stop holds: docs/safety.md)
+        _swing, _alt, latched, _n, _ = _press_with_inertia(embedded_cfg, 1.1, tmp_path / f"chatter{reaction}.mcap",
+                                                           monkeypatch, **safety)
+        f, flags, categories = _press_with_inertia.records
+        assert Fault.FORCE_OSCILLATION in latched and Fault.OSCILLATION not in latched, latched
+        assert "contact is chattering" in latched[Fault.FORCE_OSCILLATION], latched
+        tripped = int(np.flatnonzero(flags & int(Fault.FORCE_OSCILLATION))[0])
+        # the chatter's start: the first change larger than the monitor's floor whose sign the next reverses
+        d = np.diff(f)
+        big = np.abs(d) > s.force_oscillation_min_step_n
+        start = int(np.flatnonzero(big[:-1] & big[1:] & (np.sign(d[:-1]) != np.sign(d[1:])))[0])
+        print(f"reaction {category}: chatter from cycle {start}, force_oscillation at cycle {tripped}")
+        assert 0 < tripped - start <= window + s.force_oscillation_reversals + 1, (start, tripped)
+        assert set(categories[tripped:].tolist()) == {category}, set(categories[tripped:].tolist())
+    from hil.replay import verify  # the stage re-runs the monitor over the recorded F/T samples
+
+    assert verify(tmp_path / "chatter0.mcap")["bit_exact"]
+
+
+def test_lockstep_sim_a_contact_that_settles_does_not_trip_the_force_monitor_nor_does_sensor_noise(
+        embedded_cfg, tmp_path):
+    """M inside the bound (1.01 of it at the pose) pressing the near-rigid wall, every monitor on,
+    the F/T sensor ideal and then with 0.05 N of Gaussian noise (five times the frame's 0.01 N
+    step), which the inertia law feeds back: no fault; the force's changes reverse (offline, the
+    monitor's count) far fewer times a window than force_oscillation_reversals."""
+    from control.rendering import force_loop
+    from hil.controller import force_loop_check
+
+    model = build_model(embedded_cfg)
+    check = dataclasses.replace(force_loop_check(embedded_cfg, model), pose=np.array(CONTACT_Q))
+    lo, _hi = check.inertia_range_kg(force_loop(model, np.array(CONTACT_Q), np.eye(2)).mass_range_kg)
+    s = embedded_cfg.safety
+    window = int(round(s.force_oscillation_window_s * embedded_cfg.loop.rate_hz))
+    for noise in (0.0, 0.05):
+        swing, _alt, latched, n, f_mean = _press_with_inertia(embedded_cfg, 1.01 * lo, tmp_path / f"n{noise}.mcap",
+                                                              ft_noise_n=noise)
+        f = _press_with_inertia.records[0]
+        worst = _force_reversals(f, s.force_oscillation_min_step_n, window)
+        print(f"noise {noise} N: swing {swing:.3g} N, mean {f_mean:.3g} N, most reversals in a window {worst}")
+        assert n >= 300 and not latched, (noise, latched)
+        assert f_mean == pytest.approx(-15.0, rel=0.05), f_mean
+        assert worst < s.force_oscillation_reversals // 2, worst
+
+
+def _move_with_inertia(cfg, m, q_to, path):
+    """3 s of the inertia law with M = m 1 in free space, from the config's start pose to the
+    end-point of q_to (the start-up step to X0), without gravity; the faults latched, the first
+    cycle of each, the last q and every cycle's q."""
+    from hil.config import Law
+
+    model = build_model(cfg)
+    x = model.endpoint(np.array(q_to))
+    cfg = dataclasses.replace(
+        cfg, controller=dataclasses.replace(cfg.controller, law=Law.INERTIA, x0_m=(float(x[0]), float(x[1])),
+                                            inertia_kg=((m, 0.0), (0.0, m))),
+        robot=dataclasses.replace(cfg.robot, gravity_m_s2=(0.0, 0.0, 0.0)),  # (a horizontal arm: it gets to X0)
+        sim=dataclasses.replace(cfg.sim, wall_x_m=None))  # (free space: no wall)
+    latched = _run_service(cfg, path, 3.0)
+    recs = list(iter_cycles(path))
+    q_end = np.array(recs[-1]["q"])
+    flags = np.array([r["fault_flags"] for r in recs])
+    first = {f: int(np.flatnonzero(flags & int(f))[0]) for f in latched}
+    return latched, first, q_end, np.array([r["q"] for r in recs])
+
+
+def test_lockstep_sim_the_force_loop_is_re_checked_as_the_arm_moves_into_a_heavier_pose(embedded_cfg, tmp_path):
+    """M = 1.5 kg passes at the start pose (10°, 80°: 1.22 < m < 2.49 there). The arm moving in
+    free space (no wall, no gravity) to an elbow of 60° (1.43 < m there) stays inside: no fault.
+    Moving on toward 35° (4.5 kg along the heaviest direction there: past the rigid contact's own
+    bound) latches force_loop_gain, naming M, the gain and the measured pose, within one re-check
+    period (4 Hz) and the check's FORCE_LOOP_STEPS cycles of the first cycle whose pose is
+    outside; nothing else latches (free space: no contact to chatter); replay --verify is
+    bit-exact."""
+    from control.rendering import FORCE_LOOP_STEPS, force_loop
+    from hil.controller import force_loop_check
+
+    model = build_model(embedded_cfg)
+    check = force_loop_check(embedded_cfg, model)
+    m = 1.5
+    start = np.array(embedded_cfg.robot.q_init_rad)
+    assert check.problem(m * np.eye(2), start) is None
+    q1 = start[0]
+    inside, outside = (q1, math.radians(60.0)), (q1, math.radians(35.0))
+    assert check.problem(m * np.eye(2), np.array(inside)) is None
+    assert check.problem(m * np.eye(2), np.array(outside)) is not None
+    latched, _first, q_end, qs = _move_with_inertia(embedded_cfg, m, inside, tmp_path / "inside.mcap")
+    assert not latched, latched
+    assert abs(math.degrees(q_end[1]) - 60.0) < 1.0, np.degrees(q_end)  # (it got there)
+    worst = max(force_loop(model, q, m * np.eye(2)).gain for q in qs[::50])
+    print(f"inside: elbow at {math.degrees(q_end[1]):.1f} deg, the largest F/T loop gain on the way {worst:.3f}")
+    assert worst < check.gain_max, worst
+    latched, first, q_end, qs = _move_with_inertia(embedded_cfg, m, outside, tmp_path / "outside.mcap")
+    print(f"outside: elbow at {math.degrees(q_end[1]):.1f} deg at the end, faults {latched}")
+    assert set(latched) == {Fault.FORCE_LOOP_GAIN}, latched
+    why = latched[Fault.FORCE_LOOP_GAIN]
+    assert why.startswith("re-checked as the arm moved: inertia M = [[1.5, 0.0], [0.0, 1.5]]") and \
+        "the measured pose q = [" in why and "below 0.8" in why, why
+    # the first cycle whose pose is outside (the check at the recorded q of each cycle)
+    left = next(k for k, q in enumerate(qs) if force_loop(model, q, m * np.eye(2)).gain >= check.gain_max)
+    every = int(round(embedded_cfg.loop.rate_hz / embedded_cfg.safety.force_loop_recheck_hz))
+    print(f"outside the range from cycle {left}, force_loop_gain at cycle {first[Fault.FORCE_LOOP_GAIN]}")
+    assert 0 < first[Fault.FORCE_LOOP_GAIN] - left <= every + FORCE_LOOP_STEPS, (left, first)
+    from hil.replay import verify  # the stage re-runs the re-check over the recorded q and M: the same cycle
+
+    assert verify(tmp_path / "outside.mcap")["bit_exact"]
 
 
 # --- the ramp between the corners (hil.smoother) -----------------------------------------------
