@@ -520,6 +520,12 @@ class DriveLoop(ControlLoop):
             import canopen
 
             bus = self.buses[lane.bus]
+            # A kernel-filtered bus (socketcan: the lanes' rx_ids) lets the drives' SDO answers
+            # through while configuring, and only then.
+            kept = getattr(bus, "filters", None)
+            if kept:
+                bus.set_filters([*kept, *({"can_id": i, "can_mask": 0x7FF, "extended": False}
+                                          for i in sorted(lane.protocol.setup_ids()))])
             network = canopen.Network(bus)
             network.notifier = can.Notifier(bus, network.listeners, 0.1)
             try:
@@ -527,6 +533,8 @@ class DriveLoop(ControlLoop):
                               lane.protocol.heartbeat_period_s)
             finally:
                 network.notifier.stop()
+                if kept:
+                    bus.set_filters(kept)
             self._drains[lane.bus]()  # (the SDO answers the thread did not take)
 
     def startup(self, timeout_s: float = 1.0) -> None:

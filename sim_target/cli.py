@@ -2,7 +2,7 @@
 
     hil sim --channel vcan0 --model planar2 [--mode lockstep|realtime] [--faults FILE]
             [--interface socketcan|virtual|inproc] [--rate HZ] [--fd] ...
-    hil sim --protocol mit|odrive --config FILE [--interface socketcan|virtual|inproc]
+    hil sim --protocol mit|odrive|cia402|moteus --config FILE [--interface socketcan|virtual|inproc]
             [--faults FILE] [--fault KEY=VALUE,...] ...
 
 ``--protocol hil`` (the default) serves the hil-arm drives and F/T sensor of ``--model`` on one
@@ -10,6 +10,10 @@ bus. ``--protocol mit`` or ``odrive`` serves the simulated devices of a config's
 tables (``sim_target/drive_server.py``): one bus per channel the joints name, on the config's
 ``[bus] interface`` unless ``--interface`` says otherwise, on the realtime clock; the arm, its
 rate and its ``[sim]`` plant come from the config, and the hil-arm options are refused.
+``cia402`` and ``moteus`` serve those drives the same way (CiA 402: SDO, NMT, SYNC, heartbeats,
+EMCY; moteus: CAN FD when ``[bus] fd``), and the config's ``[ft]`` Robotous RFT beside them on its
+channel; their faults are ``fault_code`` (an EMCY code, a moteus fault, the sensor's overload bits
+with ``joints=ft``).
 
 It serves until SIGTERM or SIGINT (or ``--duration`` seconds) and exits 0, printing one line
 ``hil sim: ready ...`` on stderr once the bus is open (wait for it, not for a fixed time) and a
@@ -33,7 +37,8 @@ import threading
 import time
 
 EXIT_OK, EXIT_USAGE = 0, 2
-PROTOCOLS = ("hil", "mit", "odrive")
+PROTOCOLS = ("hil", "mit", "odrive", "cia402", "moteus")
+SERVED = ("cia402", "moteus")  # served with an [ft] sensor beside them (sim_target.drive_server.ServedTwins)
 # What only --protocol hil reads: with mit or odrive the config says it, and a value given is refused.
 _HIL_ONLY = ("channel", "model", "rate", "fd", "q0", "gravity", "links", "density", "substeps", "integrator",
              "viscous", "coulomb", "wall", "wall_stiffness", "wall_damping", "payload", "pulse", "watchdog_ms",
@@ -62,20 +67,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from sim_target.plant import INTEGRATORS
 
     p.add_argument("--protocol", choices=PROTOCOLS, default="hil",
-                   help="hil: the hil-arm drives of --model on --channel; mit, odrive: the [[joint]] drives "
-                        "of --config, a bus per channel they name")
-    p.add_argument("--config", metavar="FILE", help="--protocol mit|odrive: the controller's config ([[joint]] "
-                                                     "tables, [robot], [loop] rate_hz, [sim])")
+                   help="hil: the hil-arm drives of --model on --channel; mit, odrive, cia402, moteus: the "
+                        "[[joint]] drives of --config, a bus per channel they name (cia402, moteus: and its [ft] "
+                        "sensor)")
+    p.add_argument("--config", metavar="FILE", help="--protocol mit|odrive|cia402|moteus: the controller's config "
+                                                     "([[joint]] tables, [robot], [loop] rate_hz, [sim], [ft])")
     p.add_argument("--channel", help="bus channel, e.g. vcan0 (--protocol hil; required there)")
     p.add_argument("--model", choices=MODELS, help="the simulated arm (--protocol hil; required there)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                    help="lockstep: one period per SYNC (deterministic; the default); realtime: follow the wall "
-                        "clock (--protocol mit|odrive: always realtime)")
+                        "clock (--protocol mit|odrive|cia402|moteus: always realtime)")
     p.add_argument("--faults", metavar="FILE", help="fault script, TOML or JSON (sim_target/faults.py; for "
-                                                    "--protocol mit|odrive its [[joint]] drives' kinds)")
+                                                    "--protocol mit|odrive|cia402|moteus its [[joint]] drives' kinds)")
     p.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE,...",
-                   help="--protocol mit|odrive: one fault, e.g. kind=silent,joints=elbow,start_cycle=500 "
-                        "(repeatable; sim_target/faults.py)")
+                   help="--protocol mit|odrive|cia402|moteus: one fault, e.g. kind=silent,joints=elbow,"
+                        "start_cycle=500 (repeatable; sim_target/faults.py; cia402, moteus: kind=fault_code)")
     p.add_argument("--interface", choices=("socketcan", "virtual", "inproc"), default=None,
                    help="default: socketcan (--protocol hil), the config's [bus] interface (mit, odrive)")
     p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="control period = 1/HZ [default 1000]")
@@ -172,11 +178,11 @@ def run_sim(args, stop: threading.Event | None = None, ready: threading.Event | 
         return run_drive_sim(args, stop, ready)
     missing = [f"--{name}" for name in ("channel", "model") if getattr(args, name) is None]
     if missing:
-        raise ValueError(f"hil sim --protocol hil: {' and '.join(missing)} required (or --protocol mit|odrive "
-                         "--config FILE)")
+        raise ValueError(f"hil sim --protocol hil: {' and '.join(missing)} required (or --protocol "
+                         "mit|odrive|cia402|moteus --config FILE)")
     if args.config is not None or args.fault:
-        raise ValueError("hil sim --protocol hil: --config and --fault are for --protocol mit|odrive; the hil-arm "
-                         "target takes --model, --channel and --faults FILE")
+        raise ValueError("hil sim --protocol hil: --config and --fault are for --protocol mit|odrive|cia402|moteus; "
+                         "the hil-arm target takes --model, --channel and --faults FILE")
     args.mode = args.mode or "lockstep"
     args.interface = args.interface or "socketcan"
     if not args.rate > 0:
@@ -274,7 +280,7 @@ def drive_server(cfg, buses, faults=(), **kw):
 
 
 def run_drive_sim(args, stop: threading.Event, ready: threading.Event | None = None) -> int:
-    """``hil sim --protocol mit|odrive --config FILE``: the config's [[joint]] drives served on a
+    """``hil sim --protocol mit|odrive|cia402|moteus --config FILE``: the config's [[joint]] drives served on a
     bus per channel (sim_target/drive_server.py) until ``stop`` (or SIGTERM/SIGINT)."""
     from hil.config import load_config
     from sim_target.drive_server import open_device_buses
@@ -284,6 +290,9 @@ def run_drive_sim(args, stop: threading.Event, ready: threading.Event | None = N
     if given:
         raise ValueError(f"hil sim --protocol {args.protocol}: {', '.join(given)} apply to --protocol hil only; "
                          "the arm, its rate and its [sim] plant come from --config")
+    if args.mode == "lockstep" and args.protocol in SERVED:
+        raise ValueError(f"hil sim --protocol {args.protocol}: --mode lockstep is not served: the drives' time is "
+                         "the wall clock (their timeouts, heartbeats and the sensor's stream run on it); drop --mode")
     if args.mode == "lockstep":
         raise ValueError(f"hil sim --protocol {args.protocol}: --mode lockstep needs a SYNC to step on, which "
                          "MIT-mode and ODrive drives have none of; they run realtime (drop --mode)")
@@ -299,10 +308,16 @@ def run_drive_sim(args, stop: threading.Event, ready: threading.Event | None = N
                          "protocol; one hil sim simulates one arm of one protocol")
     faults = drive_faults(args, args.faults)
     interface = args.interface or cfg.bus.interface
-    buses = open_device_buses(cfg.joints, interface, cfg.bus.bitrate)
+    served = args.protocol in SERVED
+    ft = cfg.ft if served else None  # (MIT-mode and ODrive arms: the drives only, as before)
+    if served:
+        buses = open_device_buses(cfg.joints, interface, cfg.bus.bitrate, fd=cfg.bus.fd, ft=ft,
+                                  data_bitrate=cfg.bus.data_bitrate)
+    else:
+        buses = open_device_buses(cfg.joints, interface, cfg.bus.bitrate)
     handlers = {}
     try:
-        server = drive_server(cfg, buses, faults)
+        server = drive_server(cfg, buses, faults, **({"ft": ft, "gravity": cfg.robot.gravity_m_s2} if served else {}))
         if args.sched_fifo:
             _sched_fifo(args.sched_fifo)
         if threading.current_thread() is threading.main_thread():
@@ -311,8 +326,11 @@ def run_drive_sim(args, stop: threading.Event, ready: threading.Event | None = N
             gc.collect()
             gc.freeze()  # (as the hil-arm target: no full collection walks what lives as long as the process)
         names = ", ".join(f"{j.name} {j.variant} id 0x{j.command_id:X} on {j.channel}" for j in cfg.joints)
+        if served and server.twins.ft_twin is not None:
+            names += f"; the F/T sensor {cfg.ft.device} 0x{cfg.ft.rx_id:X} on {cfg.ft.channel}"
         print(f"hil sim: ready: {args.protocol} ({len(cfg.joints)} joints: {names}) on {interface} "
-              f"{list(server.channels)}, realtime, {len(faults)} faults scripted", file=sys.stderr, flush=True)
+              f"{list(server.channels)}, realtime{', CAN FD' if served and cfg.bus.fd else ''}, "
+              f"{len(faults)} faults scripted", file=sys.stderr, flush=True)
         if ready is not None:
             ready.set()
         server.serve(stop, args.duration)
@@ -325,6 +343,8 @@ def run_drive_sim(args, stop: threading.Event, ready: threading.Event | None = N
     if args.json:
         print(json.dumps(summary), flush=True)
     states = ", ".join(f"{r['joint']} {r['state']}" for r in summary["joints"])
+    if "ft" in summary:
+        states += f"; F/T sensor: {summary['ft']['samples']} samples, {summary['ft']['overloaded']} overloaded"
     print(f"hil sim: stopped after {summary['devices_time_s']:.3f} s: {summary['frames_in']} frames in, "
           f"{summary['frames_out']} out, {summary['send_failures']} sends failed; {states}",
           file=sys.stderr, flush=True)

@@ -15,16 +15,29 @@ in-process buses), never longer than until the next thing a twin does on its own
 
 Scripted faults (:class:`~sim_target.faults.DriveFaultSpec`: drop, delay, silent, corrupt,
 fault_code) are applied to what leaves, by joint, counting each joint's commands as its cycles.
+
+``hil sim --protocol cia402|moteus`` serves those twins the same way (:class:`ServedTwins`):
+CiA 402 drives answer the host's SDO, NMT and SYNC (TPDOs on each SYNC, the RPDO applied, the
+heartbeat on its own schedule, the RPDO timeout's EMCY 0x8250), moteus servos their CAN FD
+queries (the mode-11 timeout latched); the config's ``[ft]`` Robotous RFT beside them, streaming
+at its output rate. Their scripted faults are ``fault_code`` only (:class:`TwinFaults`): a CiA
+402 joint sends the EMCY ``code`` and goes to FAULT, a moteus joint goes to mode 1 with fault
+``code``, and the sensor (``joints = ["ft"]``) reads past its rated range on the axes whose
+overload bits ``code`` sets (Fx 0x20 ... Tz 0x01), so that it flags them overloaded itself.
 """
 from __future__ import annotations
 
 import select
 import sys
 import threading
+from collections import Counter
 from typing import Callable, Mapping, Sequence
 
 import can
+import numpy as np
 
+from hil.errors import ConfigError
+from sim_target.drive_twins import DriveTwins
 from sim_target.faults import DriveFaultInjector, DriveFaultSpec
 
 MAX_WAIT_S = 0.05  # a turn at least this often (the stop flag, a plant that must follow the clock)
@@ -51,22 +64,35 @@ def channels_of_joints(joints) -> tuple[str, ...]:
     return tuple(out)
 
 
-def receive_ids(joints, channel: str) -> tuple[int, ...]:
+def receive_ids(joints, channel: str, ft=None) -> tuple[int, ...]:
     """Every ID the drives on ``channel`` read (the kernel filters of the device side): MIT
-    command ids (and 0x7FF, DaMiao's registers), every CANSimple command of each ODrive node."""
-    from drivers import mit, odrive as od
+    command ids (and 0x7FF, DaMiao's registers), every CANSimple command of each ODrive node;
+    CiA 402: NMT, SYNC, each node's RPDO and SDO request; the ``[ft]`` sensor's command ID.
+    A channel with moteus servos has no filter, () (their commands are 29-bit IDs, the filters
+    11-bit ones: the twin drops what is not addressed to a servo of its own)."""
+    from drivers import cia402 as c4, mit, odrive as od
 
     ids: set[int] = set()
     for j in joints:
         if j.channel != channel:
             continue
+        if j.protocol == "moteus":
+            return ()
         if j.protocol == "mit":
             ids.add(j.command_id)
             if j.variant == "damiao":
                 ids.add(mit.DAMIAO_REGISTER_ID)
+        elif j.protocol == "cia402":
+            ids |= {c4.NMT_ID, c4.SYNC_ID, c4.RPDO1_BASE + j.command_id, c4.SDO_RX_BASE + j.command_id}
         else:
             ids |= {od.arbitration_id(j.command_id, c) for c in od.Cmd}
+    if _serves_ft(ft) and ft.channel == channel:
+        ids.add(ft.rx_id)
     return tuple(sorted(ids))
+
+
+def _serves_ft(ft) -> bool:
+    return ft is not None and str(ft.device) != "none"
 
 
 class DriveServer:
@@ -76,22 +102,36 @@ class DriveServer:
     controller's) and ``torque_limits_nm`` as for :class:`DriveTwins`. ``faults``: a script;
     ``say``: where the reactions and the injected faults are told (stderr by default).
     ``clock``: ``realtime`` (hil sim); ``lockstep`` for tests that step the devices' time by
-    hand (``server.twins.advance(n)``) between turns."""
+    hand (``server.twins.advance(n)``) between turns. ``ft``: the config's ``[ft]``
+    (hil.config.FtConfig), its sensor served beside CiA 402 or moteus drives, reading the plant
+    as mounted, with the tool's weight under ``gravity`` [m/s^2]."""
 
     def __init__(self, model, joints, q0, spec, period_s: float, torque_limits_nm, buses: Mapping[str, can.BusABC],
                  faults: Sequence[DriveFaultSpec] = (), say: Callable[[str], None] | None = None,
-                 clock: str = "realtime"):
+                 clock: str = "realtime", ft=None, gravity=(0.0, 0.0, -9.81)):
         from drivers.fast_bus import fast_bus
-        from sim_target.drive_twins import DriveTwins
 
         if not joints:
             raise ValueError("no [[joint]] drives to serve (a hil-arm arm is hil sim --protocol hil's)")
         self.joints = tuple(joints)
+        kinds = {j.protocol for j in self.joints}
+        served = bool(kinds & set(SERVED_PROTOCOLS)) or _serves_ft(ft)
+        if served and kinds - set(SERVED_PROTOCOLS):
+            raise ValueError(f"joints of {sorted(kinds)}: hil sim serves an [ft] sensor and CiA 402 or moteus "
+                             "drives, and MIT-mode or ODrive drives, each arm on its own (one protocol an arm)")
         self.channels = channels_of_joints(self.joints)
+        if _serves_ft(ft) and ft.channel not in self.channels:
+            self.channels += (ft.channel,)
         self.buses = {c: fast_bus(buses[c]) for c in self.channels}
-        self.twins = DriveTwins(model, self.joints, q0, spec, period_s, dict(self.buses), torque_limits_nm,
-                                clock=clock)
-        self.faults = DriveFaultInjector(faults, self.joints)
+        if served:
+            self.twins = ServedTwins(model, self.joints, q0, spec, period_s, dict(self.buses), torque_limits_nm,
+                                     clock=clock, ft=ft if _serves_ft(ft) else None, gravity=gravity)
+            self.faults = TwinFaults(faults, self.joints, has_ft=_serves_ft(ft))
+        else:
+            self.twins = DriveTwins(model, self.joints, q0, spec, period_s, dict(self.buses), torque_limits_nm,
+                                    clock=clock)
+            self.faults = DriveFaultInjector(faults, self.joints)
+        self._served = served
         self.say = say or (lambda text: print(f"hil sim: {text}", file=sys.stderr, flush=True))
         self.turns = self.frames_in = self.frames_out = self.send_failures = 0
         self.reactions: list[dict] = []  # each drive's timeout reaction, as it happened
@@ -142,11 +182,17 @@ class DriveServer:
         errors = self.buses[channel].send_many(frames_of(frames))
         failed = 0 if errors is None else sum(e is not None for e in errors)
         self.send_failures += failed
+        if self._served:
+            self.twins.note_sent(channel, frames)
         return len(frames) - failed
 
     def _apply_codes(self) -> None:
         for k, code in self.faults.codes(self.twins.t):
             self.twins.set_fault_code(k, code)
+            if k == len(self.joints):  # (TwinFaults: the F/T sensor)
+                self.say(f"fault injected: the F/T sensor ({self.twins.ft_twin_name}) "
+                         + (f"overloaded (bits 0x{code:02X})" if code else "overload cleared"))
+                continue
             j = self.joints[k]
             self.say(f"fault injected: joint {j.name} ({j.protocol} {j.variant}) "
                      + (f"reports code 0x{code:X}" if code else "fault code cleared"))
@@ -165,6 +211,10 @@ class DriveServer:
                 reaction = "CommLoss latched (ERR 0xD, torque off until FB or enable)"
             elif r["state"] == "idle" and before == "closed_loop_control" and r["code"] & _watchdog_bit(r):
                 reaction = "IDLE with WATCHDOG_TIMER_EXPIRED"
+            elif r["state"] == "fault" and r["protocol"] == "cia402" and r["code"] == RPDO_TIMEOUT_EMCY:
+                reaction = "FAULT, EMCY 0x8250 (RPDO timeout: torque off until a fault reset)"
+            elif r["state"] == "timeout" and r["protocol"] == "moteus":
+                reaction = "mode 11 (timeout) latched (damped, position commands ignored until a stop)"
             if reaction is None:
                 continue
             t = self.twins.t
@@ -205,12 +255,236 @@ class DriveServer:
             self.wait()
 
     def summary(self) -> dict:
-        """What the drives did (``hil sim --json``)."""
-        return {"protocols": sorted({j.protocol for j in self.joints}), "channels": list(self.channels),
-                "devices_time_s": round(self.twins.t, 6), "plant_time_s": round(self.twins.plant.t, 6),
-                "turns": self.turns, "frames_in": self.frames_in, "frames_out": self.frames_out,
-                "send_failures": self.send_failures, "joints": self.twins.joint_report(),
-                "reactions": list(self.reactions), "faults_injected": dict(self.faults.counts)}
+        """What the drives did (``hil sim --json``); with an [ft] sensor served, ``ft`` too
+        (streaming, the samples sent, and how many were flagged overloaded)."""
+        out = {"protocols": sorted({j.protocol for j in self.joints}), "channels": list(self.channels),
+               "devices_time_s": round(self.twins.t, 6), "plant_time_s": round(self.twins.plant.t, 6),
+               "turns": self.turns, "frames_in": self.frames_in, "frames_out": self.frames_out,
+               "send_failures": self.send_failures, "joints": self.twins.joint_report(),
+               "reactions": list(self.reactions), "faults_injected": dict(self.faults.counts)}
+        if isinstance(self.twins, ServedTwins) and self.twins.ft_twin is not None:
+            out["ft"] = self.twins.ft_report()
+        return out
+
+
+SERVED_PROTOCOLS = ("cia402", "moteus")  # the drives ServedTwins serves (beside an [ft] sensor)
+RPDO_TIMEOUT_EMCY = 0x8250  # CiA 402 twin: no RPDO for the joint's timeout_s in operation enabled
+OVERLOAD_FACTOR = 1.5  # an overloaded axis reads this many times its rated range (past it: flagged)
+
+
+class ServedTwins(DriveTwins):
+    """The embedded twins (DriveTwins: the same code runs) of CiA 402 or moteus drives and an
+    [ft] RFT, behind real buses: what :class:`DriveServer` asks of them (next_event_s,
+    set_fault_code, joint_report) for these kinds, and what left counted (:meth:`note_sent`)."""
+
+    def __init__(self, model, joints, q0, spec, period_s, buses, torque_limits_nm, clock="realtime", ft=None,
+                 gravity=(0.0, 0.0, -9.81)):
+        from drivers import cia402 as c4
+
+        super().__init__(model, joints, q0, spec, period_s, buses, torque_limits_nm, clock=clock, ft=ft,
+                         gravity=gravity)
+        self._ft_extra = np.zeros(6)  # added to the sensor's true load while an overload is injected
+        self.ft_samples = self.ft_overloaded = 0
+        self._ft_channel = None if ft is None else ft.channel
+        if self.ft_twin is not None:
+            true_load, extra = self.ft_twin.load, self._ft_extra
+            self.ft_twin.load = lambda t: true_load(t) + extra
+        self.emcy: dict[int, int] = {}  # joint index -> the last EMCY code its drive sent (0: a reset)
+        self._emcy_ids = {(j.channel, c4.EMCY_BASE + j.command_id): k for k, j in enumerate(joints)
+                          if j.protocol == "cia402"}
+
+    ft_twin_name = "rft"
+
+    def _drive_of(self, k: int):
+        for _channel, twin in self.twins:
+            for i, d in enumerate(getattr(twin, "drives", None) or getattr(twin, "servos", ())):
+                if d.index == k:
+                    return twin, i, d
+        raise KeyError(f"no drive for joint index {k}")
+
+    def next_event_s(self) -> float | None:
+        """The devices' time of the next thing a twin does on its own: a CiA 402 drive's
+        heartbeat, or its RPDO or host-heartbeat timeout; a moteus servo's timeout; the
+        sensor's next streamed sample. None: nothing until a frame comes."""
+        from drivers import cia402 as c4
+        from drivers import moteus_fd as mf
+
+        times = []
+        for _channel, twin in self.twins:
+            if hasattr(twin, "drives"):
+                for d in twin.drives:
+                    if d.pending:
+                        times.append(self.t)
+                    if d.params[(0x1017, 0)] > 0:
+                        times.append(d.next_hb)
+                    if d.state is c4.State.OPERATION_ENABLED:
+                        if d.joint.timeout_s > 0:
+                            times.append(d.last_rpdo_t + d.joint.timeout_s)
+                        consumer = d.params[(0x1016, 1)] & 0xFFFF
+                        if consumer:
+                            times.append(d.last_host_hb_t + consumer / 1000.0)
+            elif hasattr(twin, "servos"):
+                times += [s.last_cmd_t + s.joint.timeout_s for s in twin.servos
+                          if s.mode == mf.Mode.POSITION and s.joint.timeout_s > 0]
+            elif twin.streaming:
+                times.append(twin._next)
+        return min(times) if times else None
+
+    def set_fault_code(self, k: int, code: int) -> None:
+        """Joint ``k``: a CiA 402 drive sends EMCY ``code`` and faults (a fault reset
+        clears it); a moteus servo goes to mode 1 with fault ``code`` (a stop clears it);
+        0 does nothing (the host clears them). ``k`` = the joints' count: the sensor,
+        ``code`` its overload bits (0: its true reading again)."""
+        from drivers import rft
+
+        if k == self.arm.n:
+            rated = self.ft_twin._rated
+            self._ft_extra[:] = [OVERLOAD_FACTOR * r if code & bit else 0.0
+                                 for bit, r in zip(rft.OVERLOAD_BITS, rated)]
+            return
+        if code:
+            twin, i, _d = self._drive_of(k)
+            twin.inject_fault(i, code)
+
+    def joint_report(self) -> list[dict]:
+        """Each joint's drive as it stands, in the arm's order (as DriveTwins'): CiA 402
+        the state machine's state and the last EMCY code it sent; moteus the mode and its
+        fault code."""
+        from drivers import moteus_fd as mf
+
+        out = []
+        for k in range(self.arm.n):
+            twin, _i, d = self._drive_of(k)
+            j = d.joint
+            if hasattr(twin, "drives"):
+                state, code, last = d.state.name.lower(), self.emcy.get(k, 0), d.last_rpdo_t
+            else:
+                state, code, last = mf.Mode(d.mode).name.lower(), int(d.fault), d.last_cmd_t
+            out.append({"joint": j.name, "protocol": j.protocol, "variant": j.variant, "state": state,
+                        "code": code, "last_command_s": last})
+        return out
+
+    def note_sent(self, channel: str, frames) -> None:
+        """What left on ``channel``: each CiA 402 drive's EMCY code (what crossed the bus)
+        and the sensor's samples, counted with those flagged overloaded."""
+        from drivers import cia402 as c4
+        from drivers import rft
+
+        for fid, data in frames:
+            k = self._emcy_ids.get((channel, fid))
+            if k is not None and len(data) == 8:
+                self.emcy[k] = c4.unpack_emcy(data).code
+            elif self.ft_twin is not None and channel == self._ft_channel and len(data) == 8:
+                if fid == self.ft_twin.tx_id1 and data[0] == rft.Command.FT_CONT:
+                    self.ft_samples += 1
+                elif fid == self.ft_twin.tx_id2 and data[5] & 0x3F:  # (byte 13 of the 16: the overload bits)
+                    self.ft_overloaded += 1
+
+    def ft_report(self) -> dict:
+        """The sensor: streaming, its rate, the samples sent and those flagged overloaded."""
+        return {"device": "rft", "streaming": self.ft_twin.streaming, "rate_hz": self.ft_twin.rate_hz,
+                "samples": self.ft_samples, "overloaded": self.ft_overloaded,
+                "overload_bits_injected": [bool(x) for x in self._ft_extra]}
+
+
+class TwinFaults:
+    """The scripted faults of CiA 402 or moteus drives and an [ft] sensor (module doc): kind
+    ``fault_code`` only, the same window rule as :class:`DriveFaultInjector`'s, in each joint's
+    commands (a CiA 402 joint's RPDOs, a moteus servo's command frames) or the devices' time;
+    the sensor (``joints = ["ft"]``, index ``len(joints)`` in :meth:`codes`) counts the arm's
+    cycles (its first joint's commands). The interface DriveServer calls, as the injector's."""
+
+    SENSOR = "ft"
+
+    def __init__(self, faults: Sequence[DriveFaultSpec], joints, has_ft: bool = False):
+        from drivers import cia402 as c4
+
+        self.faults = tuple(faults)
+        self.joints = tuple(joints)
+        self.counts: Counter = Counter()
+        names = {j.name: k for k, j in enumerate(self.joints)}
+        if has_ft:
+            if self.SENSOR in names:
+                raise ConfigError(f"a [[joint]] is named {self.SENSOR!r}, the name faults give the [ft] sensor; "
+                                  "rename the joint")
+            names[self.SENSOR] = len(self.joints)
+        self._targets: list[frozenset[int]] = []
+        for f in self.faults:
+            if f.kind != "fault_code":
+                raise ConfigError(f"fault kind {f.kind!r}: for CiA 402 and moteus drives and the [ft] sensor hil sim "
+                                  "injects kind 'fault_code' only (CiA 402: the EMCY code; moteus: the fault code; "
+                                  "the sensor: its overload bits)")
+            ks = set()
+            for name in f.joints:
+                if name == "*":
+                    ks |= set(range(len(self.joints)))
+                elif name in names:
+                    ks.add(names[name])
+                else:
+                    raise ConfigError(f"fault {f.kind!r}: {name!r} is not a [[joint]] of the config"
+                                      + (" nor the [ft] sensor ('ft')" if has_ft else "")
+                                      + f"; allowed are {sorted(names)}")
+            for k in ks:
+                self._check(f, k)
+            self._targets.append(frozenset(ks))
+        self.cycles = [0] * (len(self.joints) + 1)  # commands received, per joint; the sensor: the arm's
+        self._commands: dict[tuple[str, int], int] = {}
+        for k, j in enumerate(self.joints):
+            if j.protocol == "cia402":
+                self._commands[(j.channel, c4.RPDO1_BASE + j.command_id)] = k
+        self._moteus = {(j.channel, j.command_id): k for k, j in enumerate(self.joints) if j.protocol == "moteus"}
+        self._code_on: dict[tuple[int, int], bool] = {}
+
+    def _check(self, f: DriveFaultSpec, k: int) -> None:
+        if k == len(self.joints):
+            if not 0 < f.code <= 0x3F:
+                raise ConfigError(f"fault 'fault_code' on the F/T sensor: code 0x{f.code:X} must be its overload "
+                                  "bits, 0x01..0x3F (Fx 0x20, Fy 0x10, Fz 0x08, Tx 0x04, Ty 0x02, Tz 0x01)")
+            return
+        j = self.joints[k]
+        where = f"fault 'fault_code' on joint {j.name} ({j.protocol})"
+        if j.protocol == "cia402" and not 0x1000 <= f.code <= 0xFFFF:
+            raise ConfigError(f"{where}: code 0x{f.code:X} must be an EMCY error code, 0x1000..0xFFFF "
+                              "(e.g. 0x2310 over current)")
+        if j.protocol == "moteus" and not 0 < f.code <= 0xFF:
+            raise ConfigError(f"{where}: code {f.code} must be a moteus fault code, 1..255 (e.g. 38 over "
+                              "temperature)")
+
+    def command(self, channel: str, frame_id: int, data: bytes) -> list[tuple[int, bytes]]:
+        """A frame from the controller: a joint's command counts a cycle of it (the first
+        joint's, a cycle of the arm's too). Nothing is held: []."""
+        k = self._commands.get((channel, frame_id))
+        if k is None and frame_id > 0x7FF:
+            k = self._moteus.get((channel, frame_id & 0x7F))
+        if k is not None:
+            self.cycles[k] += 1
+            if k == 0:
+                self.cycles[-1] += 1
+        return []
+
+    def outgoing(self, channel: str, frames, t: float) -> list[tuple[int, bytes]]:
+        """What the twins send, all of it (fault_code acts in the twins), as (id, data)."""
+        return [(f[0], f[1]) for f in frames]
+
+    def codes(self, t: float) -> list[tuple[int, int]]:
+        """(joint, code) for every fault to set now (a window opening), and (the sensor, 0)
+        when its window closes (a drive keeps its fault until the host clears it)."""
+        out = []
+        for i, (f, ks) in enumerate(zip(self.faults, self._targets)):
+            for k in ks:
+                on = f.active(self.cycles[k], t)
+                if on != self._code_on.get((i, k), False):
+                    self._code_on[(i, k)] = on
+                    if on:
+                        self.counts["fault_code"] += 1
+                        out.append((k, f.code))
+                    elif k == len(self.joints):
+                        out.append((k, 0))
+        return out
+
+    @property
+    def has_codes(self) -> bool:
+        return bool(self.faults)
 
 
 def _watchdog_bit(report: dict) -> int:
@@ -220,16 +494,20 @@ def _watchdog_bit(report: dict) -> int:
                else od.AxisError05.WATCHDOG_TIMER_EXPIRED)
 
 
-def open_device_buses(joints, interface: str, bitrate: int = 1_000_000) -> dict[str, can.BusABC]:
-    """The device end of every channel the joints name, on ``interface``, filtered to the IDs
-    the drives read."""
+def open_device_buses(joints, interface: str, bitrate: int = 1_000_000, fd: bool = False,
+                      ft=None, data_bitrate: int = 5_000_000) -> dict[str, can.BusABC]:
+    """The device end of every channel the joints (and the served ``[ft]`` sensor) name, on
+    ``interface``, filtered to the IDs the devices read; ``fd``: CAN FD (``[bus] fd``: moteus)."""
     from drivers.bus import BusSpec, open_bus
 
+    channels = channels_of_joints(joints)
+    if _serves_ft(ft) and ft.channel not in channels:
+        channels += (ft.channel,)
     out = {}
     try:
-        for channel in channels_of_joints(joints):
-            out[channel] = open_bus(BusSpec(interface, channel, False, bitrate,
-                                            receive_ids=receive_ids(joints, channel), receive_timestamps=False))
+        for channel in channels:
+            out[channel] = open_bus(BusSpec(interface, channel, fd, bitrate, data_bitrate,
+                                            receive_ids=receive_ids(joints, channel, ft), receive_timestamps=False))
     except BaseException:
         for bus in out.values():
             bus.shutdown()

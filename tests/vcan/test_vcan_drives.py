@@ -38,7 +38,9 @@ RATE_HZ = 100.0  # the configs' [loop] rate_hz
 TIMEOUT_S = 0.3  # the configs' [[joint]] timeout_s: the drives' own
 READY_S = 90.0  # bounds a failed start-up only: imports take ~6 s a process in UML
 FIFO_PRIORITY = 40  # hil sim's, as the configs' [loop] sched_fifo_priority (see test_vcan_loop.py)
-ROBOTS = {"mit-ak": "mit-arm", "mit-damiao": "damiao-arm", "odrive": "odrive-arm"}
+ROBOTS = {"mit-ak": "mit-arm", "mit-damiao": "damiao-arm", "odrive": "odrive-arm", "cia402": "cia402-arm",
+          "moteus": "moteus-arm"}
+PROTOCOLS = {"mit-ak": "mit", "mit-damiao": "mit", "odrive": "odrive", "cia402": "cia402", "moteus": "moteus"}
 REACTION = {"mit-ak": "limp", "mit-damiao": "commloss", "odrive": "idle"}
 
 
@@ -61,7 +63,7 @@ class DriveRig:
 
     def __init__(self, tmp: Path, key: str):
         self.tmp, self.key = tmp, key
-        self.protocol = "odrive" if key == "odrive" else "mit"
+        self.protocol = PROTOCOLS[key]
         self.procs = Procs()
         self.port = free_tcp_port()
         self.notify = NotifySocket(tmp / "notify.sock")
