@@ -126,7 +126,7 @@ class DriveServer:
         if served:
             self.twins = ServedTwins(model, self.joints, q0, spec, period_s, dict(self.buses), torque_limits_nm,
                                      clock=clock, ft=ft if _serves_ft(ft) else None, gravity=gravity)
-            self.faults = TwinFaults(faults, self.joints, has_ft=_serves_ft(ft))
+            self.faults = TwinFaults(faults, self.joints, has_ft=_serves_ft(ft), counting=self.twins.in_operation)
         else:
             self.twins = DriveTwins(model, self.joints, q0, spec, period_s, dict(self.buses), torque_limits_nm,
                                     clock=clock)
@@ -330,6 +330,15 @@ class ServedTwins(DriveTwins):
                 times.append(twin._next)
         return min(times) if times else None
 
+    def in_operation(self, k: int) -> bool:
+        """Whether joint ``k``'s drive runs the loop's commands: CiA 402 operation enabled,
+        moteus position mode."""
+        from drivers import cia402 as c4
+        from drivers import moteus_fd as mf
+
+        twin, _i, d = self._drive_of(k)
+        return d.state is c4.State.OPERATION_ENABLED if hasattr(twin, "drives") else d.mode == mf.Mode.POSITION
+
     def set_fault_code(self, k: int, code: int) -> None:
         """Joint ``k``: a CiA 402 drive sends EMCY ``code`` and faults (a fault reset
         clears it); a moteus servo goes to mode 1 with fault ``code`` (a stop clears it);
@@ -390,13 +399,17 @@ class ServedTwins(DriveTwins):
 class TwinFaults:
     """The scripted faults of CiA 402 or moteus drives and an [ft] sensor (module doc): kind
     ``fault_code`` only, the same window rule as :class:`DriveFaultInjector`'s, in each joint's
-    commands (a CiA 402 joint's RPDOs, a moteus servo's command frames) or the devices' time;
-    the sensor (``joints = ["ft"]``, index ``len(joints)`` in :meth:`codes`) counts the arm's
-    cycles (its first joint's commands). The interface DriveServer calls, as the injector's."""
+    commands or the devices' time. A joint's commands count while ``counting(k)`` (its drive
+    in operation: a CiA 402 joint's RPDOs in operation enabled, a moteus servo's command frames
+    in position mode), so that they are the loop's cycles and not the bring-up's keep-alives
+    (a number that depends on how fast the drives answered); the sensor (``joints = ["ft"]``,
+    index ``len(joints)`` in :meth:`codes`) counts the arm's cycles (its first joint's). The
+    interface DriveServer calls, as the injector's."""
 
     SENSOR = "ft"
 
-    def __init__(self, faults: Sequence[DriveFaultSpec], joints, has_ft: bool = False):
+    def __init__(self, faults: Sequence[DriveFaultSpec], joints, has_ft: bool = False,
+                 counting: Callable[[int], bool] = lambda k: True):
         from drivers import cia402 as c4
 
         self.faults = tuple(faults)
@@ -434,6 +447,7 @@ class TwinFaults:
                 self._commands[(j.channel, c4.RPDO1_BASE + j.command_id)] = k
         self._moteus = {(j.channel, j.command_id): k for k, j in enumerate(self.joints) if j.protocol == "moteus"}
         self._code_on: dict[tuple[int, int], bool] = {}
+        self._counting = counting
 
     def _check(self, f: DriveFaultSpec, k: int) -> None:
         if k == len(self.joints):
@@ -456,7 +470,7 @@ class TwinFaults:
         k = self._commands.get((channel, frame_id))
         if k is None and frame_id > 0x7FF:
             k = self._moteus.get((channel, frame_id & 0x7F))
-        if k is not None:
+        if k is not None and self._counting(k):
             self.cycles[k] += 1
             if k == 0:
                 self.cycles[-1] += 1

@@ -13,7 +13,8 @@ moteus servo goes to fault mode with code 38 over temperature) latches drive_fau
 its vendor code, and the arm takes the stop the config's reactions give an arm without brakes
 (drive_fault = 0: hold, category 2, while the joint state is valid); the RFT flagging Fx
 overloaded (``joints=ft,code=0x20``) latches ft_overload (reaction 2: hold). Faults start at a
-count of the joint's commands, so each test runs a few seconds past the bring-up.
+count of the joint's commands in operation (the loop's cycles, not the bring-up's keep-alives:
+sim_target/drive_server.py TwinFaults), so each test runs five seconds past the bring-up.
 """
 from __future__ import annotations
 
@@ -28,7 +29,9 @@ from vcanlib import report
 
 pytestmark = pytest.mark.vcan
 
-FAULT_AT = 400  # the joint's commands (bring-up's included): ~4 s at 100 Hz, after expect_running's 1 s
+# the joint's commands in operation, the loop's cycles: 5 s at 100 Hz; the controller's status
+# was seen reachable only from cycle ~300 in User-Mode Linux (its Zenoh session's start)
+FAULT_AT = 500
 HOLD = 2  # drive_fault = 0 on an arm without brakes: hold while the joint state is valid (hil/safety.py)
 DRIVE_FAULT = {"cia402": ("elbow", 0x2310, "over_current"), "moteus": ("shoulder", 38, "over_temperature")}
 
@@ -52,9 +55,14 @@ def events(path, kind: str) -> list[str]:
 
 
 def started(rig) -> dict:
-    """The bring-up's outcome: every joint enabled on its protocol, nothing latched, for 1 s."""
-    st = rig.expect_running(int(1 * RATE_HZ))
+    """The bring-up's outcome, at the first status (before the scripted fault): every joint
+    enabled on its protocol, nothing latched."""
+    st = rig.status()
+    assert st["cycles"] < FAULT_AT - RATE_HZ / 5, (
+        f"the controller's status was reachable only at cycle {st['cycles']}, too close to the fault at the "
+        f"joint's command {FAULT_AT}: raise FAULT_AT")
     joints = st["joints"]
+    assert st["enabled"] and not st["latched_faults"], st
     assert [(j["name"], j["protocol"], j["state"]) for j in joints] == [
         ("shoulder", rig.protocol, "enabled"), ("elbow", rig.protocol, "enabled")], joints
     return st
