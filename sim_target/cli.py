@@ -39,7 +39,7 @@ import time
 EXIT_OK, EXIT_USAGE = 0, 2
 PROTOCOLS = ("hil", "mit", "odrive", "cia402", "moteus")
 SERVED = ("cia402", "moteus")  # served with an [ft] sensor beside them (sim_target.drive_server.ServedTwins)
-# What only --protocol hil reads: with mit or odrive the config says it, and a value given is refused.
+# What only --protocol hil reads: with a [[joint]] protocol the config says it, and a value given is refused.
 _HIL_ONLY = ("channel", "model", "rate", "fd", "q0", "gravity", "links", "density", "substeps", "integrator",
              "viscous", "coulomb", "wall", "wall_stiffness", "wall_damping", "payload", "pulse", "watchdog_ms",
              "torque_limit", "encoder_cpr", "velocity_filter_hz", "ft_noise", "ft_bias", "seed", "wire_time",
@@ -83,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--protocol mit|odrive|cia402|moteus: one fault, e.g. kind=silent,joints=elbow,"
                         "start_cycle=500 (repeatable; sim_target/faults.py; cia402, moteus: kind=fault_code)")
     p.add_argument("--interface", choices=("socketcan", "virtual", "inproc"), default=None,
-                   help="default: socketcan (--protocol hil), the config's [bus] interface (mit, odrive)")
+                   help="default: socketcan (--protocol hil), the config's [bus] interface (the [[joint]] protocols)")
     p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="control period = 1/HZ [default 1000]")
     p.add_argument("--fd", action="store_true", help="CAN FD: packed state, torque and F/T frames")
     p.add_argument("--q0", type=_floats("--q0"), metavar="DEG,...", help="initial joint angles [deg]")

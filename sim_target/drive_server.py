@@ -117,8 +117,8 @@ class DriveServer:
         kinds = {j.protocol for j in self.joints}
         served = bool(kinds & set(SERVED_PROTOCOLS)) or _serves_ft(ft)
         if served and kinds - set(SERVED_PROTOCOLS):
-            raise ValueError(f"joints of {sorted(kinds)}: hil sim serves an [ft] sensor and CiA 402 or moteus "
-                             "drives, and MIT-mode or ODrive drives, each arm on its own (one protocol an arm)")
+            raise ValueError(f"joints of {sorted(kinds)}: hil sim serves CiA 402 and moteus drives (and an [ft] "
+                             "sensor beside them) apart from MIT-mode and ODrive ones; one protocol an arm")
         self.channels = channels_of_joints(self.joints)
         if _serves_ft(ft) and ft.channel not in self.channels:
             self.channels += (ft.channel,)
