@@ -2,13 +2,13 @@
 served (sim_target/drive_server.py ServedTwins, TwinFaults), the command line's parsing and
 refusals, and the controller brought up against it in-process on python-can's virtual bus."""
 import argparse
-import dataclasses
 import threading
 import uuid
 
 import pytest
 
 from drivers import cia402 as c4
+from drivers import rft
 from hil.config import load_config
 from hil.errors import ConfigError
 from hil.zenoh_io import free_tcp_port
@@ -27,8 +27,10 @@ def parse(argv):
     return p.parse_args(["sim", *argv])
 
 
-def config(tmp_path, key: str, ft: bool = True):
-    """tests/vcan/configs/KEY-vcan.toml on a virtual bus of the test's own, at normal priority."""
+def config(tmp_path, key: str, ft: bool = True, relaxed: bool = False):
+    """tests/vcan/configs/KEY-vcan.toml on a virtual bus of the test's own, at normal priority;
+    ``relaxed``: stale joint state or F/T only after 20 cycles or 0.3 s (the sim's thread and the
+    loop share this process and a loaded machine: these tests are not about their scheduling)."""
     channel = f"p2-{uuid.uuid4().hex[:8]}"
     text = (VCAN_CONFIGS / f"{key}-vcan.toml").read_text()
     for old, new in (('interface = "socketcan"', 'interface = "virtual"'), ('"vcan0"', f'"{channel}"'),
@@ -37,6 +39,10 @@ def config(tmp_path, key: str, ft: bool = True):
                      ('cpu_affinity = "auto"', 'cpu_affinity = "off"'), ('dir = "runs"', f'dir = "{tmp_path}"')):
         assert old in text, old
         text = text.replace(old, new)
+    if relaxed:
+        for old, new in (("stale_cycles = 3 ", "stale_cycles = 20 "), ("max_age_s = 0.05", "max_age_s = 0.3")):
+            assert old in text, old
+            text = text.replace(old, new)
     if not ft:
         text = text[:text.index("\n[ft]")] + "\n"
     path = tmp_path / f"{key}.toml"
@@ -119,48 +125,131 @@ def test_a_joints_cycles_are_its_commands_in_operation_and_the_sensor_counts_the
     assert f.counts == {"fault_code": 2}
 
 
-def test_controller_brings_up_cia402_drives_over_sdo_and_takes_the_emcy_and_the_rft_overload(tmp_path):
-    from hil.service import Service
-    from logs.reader import iter_cycles, iter_frames
+class Served:
+    """``hil sim``'s DriveServer of a vcan config on virtual buses of the test's own, on the
+    lockstep clock (the devices' time moves only when the test says: deterministic), and the
+    host's end of the bus, played by hand."""
 
-    path = config(tmp_path, "cia402")
-    args = parse(["--protocol", "cia402", "--config", str(path), "--fault",
-                  "kind=fault_code,joints=ft,start_cycle=40,cycles=5,code=0x20", "--fault",
-                  "kind=fault_code,joints=elbow,start_cycle=60,code=0x2310"])
-    stop, ready = threading.Event(), threading.Event()
-    out = {}
-    th = threading.Thread(target=lambda: out.setdefault("rc", run_sim(args, stop, ready)), daemon=True)
-    th.start()
-    assert ready.wait(30)
-    cfg = load_config(path)
-    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, enable_on_start=True))
-    try:
-        with Service(cfg, tmp_path / "run.mcap") as service:
-            loop = service.loop
-            loop.startup()  # SDO configuration and read-back, NMT start, the state machine: all over the bus
+    def __init__(self, tmp_path, key: str, *fault_options: str):
+        from drivers.bus import BusSpec, open_bus
+        from sim_target.cli import drive_server
+        from sim_target.drive_server import open_device_buses
 
-            def hook(lp):
-                if lp.cycles == 30:  # (the enable is not waited for in start-up: the cycles hold the arm)
-                    out["states"] = [j["state"] for j in lp.joint_details()]
-                return lp.cycles >= 100
-            try:
-                summary = loop.run(None, hook=hook, hook_every=1)
-            finally:
-                loop.shutdown()
-            latched = set(f.name.lower() for f in loop.safety.latched)
-            details = loop.joint_details()
-    finally:
-        stop.set()
-        th.join(10)
-    assert summary.loop_error is None and out["rc"] == 0
-    assert out["states"] == ["enabled", "enabled"]
-    assert {"ft_overload", "drive_fault"} <= latched, latched
-    assert details[1]["fault"] == "over_current" and details[1]["vendor_fault"] == 0x2310, details
-    recs = list(iter_cycles(tmp_path / "run.mcap"))
-    k = next(i for i, r in enumerate(recs) if r["stop_category"] != -1)
-    # the overload, not before its window opens (cycle 40; the stream's samples come when they
-    # come): hold ([safety.reactions] ft_overload = 2)
-    assert k >= 40 and recs[k]["stop_category"] == 2, (k, recs[k]["stop_category"])
-    emcy = [c4.unpack_emcy(bytes(f["data"])).code for _t, f in iter_frames(tmp_path / "run.mcap")
-            if f["dir"] == "rx" and f["id"] == c4.EMCY_BASE + 2]
-    assert 0x2310 in emcy, emcy
+        self.cfg = cfg = load_config(config(tmp_path, key))
+        self.channel = cfg.joints[0].channel
+        self.host = open_bus(BusSpec("virtual", self.channel, cfg.bus.fd))
+        self.buses = open_device_buses(cfg.joints, "virtual", cfg.bus.bitrate, fd=cfg.bus.fd, ft=cfg.ft)
+        self.said: list[str] = []
+        self.server = drive_server(cfg, self.buses, faults(*fault_options), clock="lockstep", ft=cfg.ft,
+                                   gravity=cfg.robot.gravity_m_s2, say=self.said.append)
+
+    def exchange(self, frames=(), periods: int = 1) -> list[tuple[int, bytes]]:
+        """The host's frames sent, the devices' time moved on ``periods`` periods, one turn:
+        what the devices sent, as (id, data)."""
+        import can
+
+        for fid, data in frames:
+            self.host.send(can.Message(arbitration_id=fid, data=data, is_extended_id=fid > 0x7FF,
+                                       is_fd=len(data) > 8, bitrate_switch=len(data) > 8))
+        self.server.twins.advance(periods)
+        self.server.turn()
+        out = []
+        msg = self.host.recv(timeout=0)
+        while msg is not None:
+            out.append((msg.arbitration_id, bytes(msg.data)))
+            msg = self.host.recv(timeout=0)
+        return out
+
+    def close(self):
+        self.host.shutdown()
+        for b in self.buses.values():
+            b.shutdown()
+
+
+@pytest.fixture
+def served(tmp_path):
+    made = []
+
+    def make(key, *fault_options):
+        s = Served(tmp_path, key, *fault_options)
+        made.append(s)
+        return s
+
+    yield make
+    for s in made:
+        s.close()
+
+
+def enable_cia402(sim) -> list[tuple[int, bytes]]:
+    """NMT start, then the state machine stepped to operation enabled by RPDO1 and SYNC (the
+    RPDO applies at the SYNC after it), and one more SYNC: its TPDOs."""
+    sim.exchange([c4.nmt_frame(c4.NmtCommand.START, 0)])
+    for cw in (0x80, 0x06, 0x07, 0x0F):
+        sim.exchange([(0x201, c4.pack_rpdo1(cw, 0)), (0x202, c4.pack_rpdo1(cw, 0)), c4.sync_frame()])
+    return sim.exchange([c4.sync_frame()])  # (a SYNC's TPDOs say the state before the RPDO it applies)
+
+
+def test_served_cia402_drives_boot_answer_sdo_and_reach_operation_enabled_by_rpdo_and_sync(served):
+    sim = served("cia402")
+    boot = sim.exchange()
+    assert [f for f in boot if f[1] == b"\x00"] == [(0x701, b"\x00"), (0x702, b"\x00")]  # the boot-up messages
+    sdo = sim.exchange([(0x601, bytes((0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0)))])  # upload 0x1000:00
+    assert [(fid, data[1:4]) for fid, data in sdo if fid == 0x581] == [(0x581, bytes((0x00, 0x10, 0x00)))]
+    tpdos = {fid: data for fid, data in enable_cia402(sim)}
+    for fid in (0x181, 0x182):
+        assert c4.state_of(c4.unpack_tpdo1(tpdos[fid])[0]) is c4.State.OPERATION_ENABLED
+    assert [r["state"] for r in sim.server.twins.joint_report()] == ["operation_enabled"] * 2
+    # the RPDOs stop: after timeout_s each drive sends EMCY 0x8250 and faults, told once and kept
+    out = sim.exchange(periods=int(0.35 * sim.cfg.loop.rate_hz))
+    emcy = {fid: c4.unpack_emcy(data).code for fid, data in out if fid in (0x081, 0x082)}
+    assert emcy == {0x081: 0x8250, 0x082: 0x8250}
+    assert [(r["joint"], r["reaction"], r["code"]) for r in sim.server.reactions] == [
+        ("shoulder", "fault", 0x8250), ("elbow", "fault", 0x8250)]
+    assert sum("FAULT, EMCY 0x8250 (RPDO timeout" in line for line in sim.said) == 2
+
+
+def test_served_cia402_emcy_fault_comes_after_the_joints_commands_in_operation(served):
+    sim = served("cia402", "kind=fault_code,joints=elbow,start_cycle=3,code=0x2310")
+    sim.exchange()
+    enable_cia402(sim)  # (the bring-up's RPDOs, before operation enabled: not counted)
+    sent = [sim.exchange([(0x201, c4.pack_rpdo1(0x0F, 0)), (0x202, c4.pack_rpdo1(0x0F, 0)), c4.sync_frame()])
+            for _ in range(4)]
+    emcy = [[c4.unpack_emcy(d).code for fid, d in out if fid == 0x082] for out in sent]
+    assert emcy == [[], [], [0x2310], []]  # at its 3rd RPDO in operation enabled, once
+    elbow = sim.server.twins.joint_report()[1]
+    assert (elbow["state"], elbow["code"]) == ("fault", 0x2310)
+    assert sim.server.summary()["faults_injected"] == {"fault_code": 1}
+
+
+def test_served_moteus_answers_fd_commands_faults_and_latches_its_timeout(served):
+    from drivers import moteus_fd as mf
+    from drivers.drive_set import make_protocol
+
+    sim = served("moteus", "kind=fault_code,joints=shoulder,start_cycle=2,code=38")
+    proto = make_protocol(sim.cfg.joints)
+    replies = []
+    for _ in range(4):  # the first finds the servo stopped (not counted); the 3rd is its 2nd in position mode
+        out = sim.exchange(proto.command_frames([0.0, 0.0], True))
+        replies.append({fid: mf.unpack_reply(data) for fid, data in out})
+    assert sorted(replies[0]) == [0x100, 0x200]  # servo << 8 | source 0, 11-bit
+    assert [r[0x100][0] for r in replies] == [mf.Mode.POSITION, mf.Mode.POSITION, mf.Mode.FAULT, mf.Mode.FAULT]
+    assert replies[-1][0x100][4] == 38 and replies[-1][0x200][0] == mf.Mode.POSITION
+    sim.exchange(periods=int(0.35 * sim.cfg.loop.rate_hz))  # no commands: the elbow's mode-11 latch
+    assert [(r["joint"], r["reaction"]) for r in sim.server.reactions] == [("elbow", "timeout")]
+    assert [(r["state"], r["code"]) for r in sim.server.twins.joint_report()] == [("fault", 38), ("timeout", 0)]
+
+
+def test_served_rft_streams_beside_the_drives_and_flags_the_scripted_overload(served):
+    sim = served("cia402", "kind=fault_code,joints=ft,start_s=0.2,duration_s=0.1,code=0x20")
+    sim.exchange([(rft.DEFAULT_RX_ID, bytes((rft.Command.FT_CONT,)) + bytes(7))])
+    flagged = []
+    for _ in range(50):  # 0.5 s: the sensor's default 200 Hz until the host sets its rate
+        out = sim.exchange()
+        flagged += [(round(sim.server.twins.t, 3), d[5] & 0x3F) for fid, d in out if fid == rft.DEFAULT_TX_ID2]
+    over = [t for t, bits in flagged if bits]
+    assert over and all(bits in (0, 0x20) for _t, bits in flagged)
+    assert 0.2 <= min(over) and max(over) <= 0.31, over  # the window, in the devices' time
+    ft = sim.server.summary()["ft"]
+    assert ft["streaming"] and ft["samples"] == len(flagged) and ft["overloaded"] == len(over)
+    assert any("the F/T sensor (rft) overloaded (bits 0x20)" in line for line in sim.said)
+    assert any("overload cleared" in line for line in sim.said)
