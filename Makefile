@@ -29,9 +29,9 @@ debian-deps:
 	$(call deb_package,command -v cyclictest,rt-tests,cyclictest)
 
 # Debian's own python3 makes venvs only with python3-venv (ensurepip): installed when missing.
-# The record hand-off (logs/_handoff.c) and the frame codecs (drivers/_frames.c) are compiled at
-# install: a C compiler and Python's headers.
-$(STAMP): pyproject.toml logs/_handoff.c drivers/_frames.c
+# The record hand-off (logs/_handoff.c), the frame codecs (drivers/_frames.c) and the drive protocols'
+# exchange (drivers/_drives.c) are compiled at install: a C compiler and Python's headers.
+$(STAMP): pyproject.toml logs/_handoff.c drivers/_frames.c drivers/_drives.c
 	$(call deb_package,$(PYTHON) -c 'import ensurepip; import venv',python3-venv,venv for $(PYTHON))
 	$(call deb_package,command -v cc,gcc,a C compiler)
 	$(call deb_package,$(PYTHON) -c 'import os$(comma) sys$(comma) sysconfig; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"]$(comma) "Python.h")))',python3-dev,Python headers for $(PYTHON))

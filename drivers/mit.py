@@ -31,6 +31,11 @@ from drivers.mit_frames import _INF, _OK, _f32, _same
 from drivers.motor_models import MitRanges
 from hil.errors import ConfigError, EncodeRangeError, ProtocolError
 
+try:  # the commands and replies of a cycle compiled (drivers/_drives.c); the Python here is its reference
+    from drivers import _drives
+except ImportError:  # pragma: no cover - the tests require it built
+    _drives = None
+
 _new_tuple = tuple.__new__
 
 __all__ = [*_frames.__all__, "MitProtocol", "mit_slots"]
@@ -96,6 +101,7 @@ class MitProtocol:
         self._frame_heads = [self._head(i) for i in range(n)]
         self._to_device = [(j.direction, j.gear_ratio if j.reports == "motor" else 1.0) for j in joints]
         self._units = [self._unit_constants(j) for j in joints]
+        self._encoder = self._compiled_encoder()
 
     @staticmethod
     def _torque_constants(r: MitRanges) -> tuple[float, list[float]]:
@@ -108,6 +114,15 @@ class MitProtocol:
         p, v, kp, kd = self._zero[i]
         return (self.joints[i].command_id, bytes((p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8),
                                                   kp & 0xFF, kd >> 4)), (kd & 0xF) << 4)
+
+    def _compiled_encoder(self):
+        """command_frames' encoding in C (drivers/_drives.c), from the same constants; None where
+        it was not built."""
+        if _drives is None:
+            return None
+        return _drives.MitEncoder(tuple((ident, head, last, float(sign), float(g), t_max, steps)
+                                        for (ident, head, last), (sign, g), (t_max, steps)
+                                        in zip(self._frame_heads, self._to_device, self._t_enc)))
 
     @staticmethod
     def _tables(r: MitRanges) -> tuple:
@@ -152,6 +167,17 @@ class MitProtocol:
         tau = torques_nm.tolist() if isinstance(torques_nm, np.ndarray) else list(torques_nm)
         if len(tau) != self.n_joints:
             raise ProtocolError(f"command_frames: {len(tau)} torques for {self.n_joints} joints")
+        out = None if self._encoder is None else self._encoder.frames(tau, torque_on)
+        if out is None:  # (not built, or a torque that is not a finite float: the reference raises)
+            out = self._command_frames_reference(tau, torque_on)
+        # a new round: each joint waits for its one reply (_new_round, in place)
+        self._awaiting[:] = self._all_true
+        self._fresh[:] = self._all_false
+        self._status[:] = self._all_missing
+        return out
+
+    def _command_frames_reference(self, tau: list, torque_on: bool) -> list[tuple[int, bytes]]:
+        """command_frames' frames in Python: what the compiled encoder (MitEncoder) is held to."""
         if not torque_on:
             tau = [0.0] * self.n_joints
         out = []
@@ -164,10 +190,6 @@ class MitProtocol:
             d = -t_max if d < -t_max else t_max if d > t_max else d
             u = bisect(steps, f32(d))
             out.append((ident, head + bytes((last | (u >> 8), u & 0xFF))))
-        # a new round: each joint waits for its one reply (_new_round, in place)
-        self._awaiting[:] = self._all_true
-        self._fresh[:] = self._all_false
-        self._status[:] = self._all_missing
         return out
 
     def _new_round(self) -> None:
@@ -272,6 +294,7 @@ class MitProtocol:
                 self._t_enc[i] = self._torque_constants(self._ranges[i])
                 self._dec[i] = self._tables(self._ranges[i])
                 self._frame_heads[i] = self._head(i)
+        self._encoder = self._compiled_encoder()
         self._reading_registers = False
         return notes
 
@@ -371,6 +394,18 @@ class MitProtocol:
         return feed_shared
 
     def _fast_feed(self, i: int, fid: int | None = None):
+        """Joint ``i``'s feed of its common case (feeds): compiled (drivers/_drives.c MitFeed) where
+        built, else the Python feed_joint it is held to (_fast_feed_reference)."""
+        if _drives is None:
+            return self._fast_feed_reference(i, fid)
+        j = self.joints[i]
+        return _drives.MitFeed(self, i, j.reply_id if fid is None else fid, j.variant == "damiao",
+                               REPLY_LENGTHS[j.variant], j.command_id & 0xF, self._dec[i], self._units[i],
+                               (self._awaiting, self._fresh, self._status, self.last_rx_s, self._last_error,
+                                self._pending_special, self.state, self._steady),
+                               (self.q, self.dq, self.tau, self.t_motor, self.t_driver), _OK)
+
+    def _fast_feed_reference(self, i: int, fid: int | None = None):
         j = self.joints[i]
         fid = j.reply_id if fid is None else fid
         damiao, lengths = j.variant == "damiao", REPLY_LENGTHS[j.variant]

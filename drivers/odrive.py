@@ -46,7 +46,18 @@ from drivers.drive_protocol import (
 from drivers.joints import JointSpec
 from hil.errors import ConfigError, EncodeRangeError, FrameLengthError, ProtocolError
 
+try:  # the commands and estimates of a cycle compiled (drivers/_drives.c); the Python here is its reference
+    from drivers import _drives
+except ImportError:  # pragma: no cover - the tests require it built
+    _drives = None
+
 TWO_PI = 2.0 * math.pi
+_new_tuple = tuple.__new__
+
+
+def _same(a):
+    return a
+
 _F, _FF, _II, _I = struct.Struct("<f"), struct.Struct("<ff"), struct.Struct("<II"), struct.Struct("<I")
 
 
@@ -298,6 +309,13 @@ class OdriveProtocol:
         self.t_motor, self.t_driver = np.full(n, math.nan), np.full(n, math.nan)
         self._rejected = self._foreign = 0
         self._bad = [None] * n
+        self._max_ages = [j.max_age_s for j in joints]
+        self._good = ((True,) * n, (FrameVerdict.OK,) * n)  # the verdicts of a cycle with every axis in time
+        self._hb_seen: list | None = None  # the heartbeats finish last judged, and what they said:
+        self._hb_said: tuple = ()  # (states, faults, vendor codes)
+        self._encoder = None if _drives is None else _drives.OdriveEncoder(tuple(
+            (fid, float(j.direction), j.gear_ratio if j.reports == "motor" else 1.0)
+            for fid, j in zip(self._torque_ids, joints)))
 
     def tx_ids(self) -> frozenset[int]:
         return frozenset(arbitration_id(j.command_id, c) for j in self.joints
@@ -312,6 +330,12 @@ class OdriveProtocol:
         tau = torques_nm.tolist() if isinstance(torques_nm, np.ndarray) else list(torques_nm)
         if len(tau) != self.n_joints:
             raise ProtocolError(f"command_frames: {len(tau)} torques for {self.n_joints} joints")
+        out = None if self._encoder is None else self._encoder.frames(tau, torque_on)
+        # (not built, or a torque the compiled encoder does not take: the reference raises)
+        return self._command_frames_reference(tau, torque_on) if out is None else out
+
+    def _command_frames_reference(self, tau: list, torque_on: bool) -> list[tuple[int, bytes]]:
+        """command_frames' frames in Python: what the compiled encoder (OdriveEncoder) is held to."""
         out = []
         pack = _F.pack
         for fid, j, t in zip(self._torque_ids, self.joints, tau):
@@ -434,6 +458,16 @@ class OdriveProtocol:
         return out
 
     def _estimates_feed(self, fid: int, i: int):
+        """Axis ``i``'s estimates feed (feeds): compiled (drivers/_drives.c OdriveFeed) where built,
+        else the Python feed_estimates it is held to (_estimates_feed_reference)."""
+        if _drives is None:
+            return self._estimates_feed_reference(fid, i)
+        j = self.joints[i]
+        return _drives.OdriveFeed(self.feed, i, fid, self.q, self.dq, self.axes[i],
+                                  (j.direction, j.gear_ratio if j.reports == "motor" else 1.0, j.zero_offset_rad),
+                                  TWO_PI, FrameVerdict.OK)
+
+    def _estimates_feed_reference(self, fid: int, i: int):
         j, axis, slow = self.joints[i], self.axes[i], self.feed
         unpack, q, dq, two_pi, ok, inf = _FF.unpack, self.q, self.dq, TWO_PI, FrameVerdict.OK, math.inf
         d, g, z = j.direction, j.gear_ratio if j.reports == "motor" else 1.0, j.zero_offset_rad
@@ -453,11 +487,49 @@ class OdriveProtocol:
     def finish(self, now_s: float, views: bool = False) -> DriveReplies:
         """Judge each joint by age: its latest estimate within ``max_age_s`` and its latest
         heartbeat within ``heartbeat_timeout_s`` is fresh; else STALE (MISSING: never).
-        ``views``: the arrays are this protocol's own, rewritten by the next frames."""
-        fresh, status, ages, states, faults, vendor = [], [], [], [], [], []
+        ``views``: the arrays are this protocol's own, rewritten by the next frames (for a caller
+        that copies them out at once, as the loop does)."""
+        axes, timeout = self.axes, self.heartbeat_timeout_s
+        ages = tuple([now_s - a.est_t for a in axes])
+        # The common cycle: every axis in time, the verdicts of a good cycle (made once); else each
+        # judged (_verdicts, the reference)
+        fresh_t, status_t = self._good
+        missing = 0
+        for a, age, max_age in zip(axes, ages, self._max_ages):
+            if a.est_t == -math.inf or a.hb is None or age > max_age or now_s - a.hb_t > timeout:
+                fresh_t, status_t = self._verdicts(now_s)
+                missing = fresh_t.count(False)
+                break
+        # The states and faults follow the heartbeats (a few a second): worked out when one changed
+        hbs = [a.hb for a in axes]
+        if hbs != self._hb_seen:
+            self._hb_seen = hbs
+            self._hb_said = self._heartbeats_say()
+        states_t, faults_t, vendor_t = self._hb_said
+        c = _same if views else np.copy
+        # (tuple.__new__: a NamedTuple's own __new__ is a Python function, ~1 us a call)
+        out = _new_tuple(DriveReplies, (c(self.q), c(self.dq), c(self.tau), c(self.t_motor), c(self.t_driver),
+                                        states_t, faults_t, vendor_t, fresh_t, status_t, ages, self._rejected,
+                                        missing, self._foreign))
+        self._rejected = self._foreign = 0  # (counts since the last finish)
+        self._bad = [None] * self.n_joints
+        return out
+
+    def _heartbeats_say(self) -> tuple[tuple, tuple, tuple]:
+        """(states, faults, vendor codes) of the joints, from their latest heartbeats."""
+        states, faults, vendor = [], [], []
+        for i, (j, a) in enumerate(zip(self.joints, self.axes)):
+            states.append(self._state(i))
+            err = a.hb.axis_error if a.hb is not None else 0
+            vendor.append(err)
+            faults.append(fault_of(err, j.variant))
+        return tuple(states), tuple(faults), tuple(vendor)
+
+    def _verdicts(self, now_s: float) -> tuple[tuple, tuple]:
+        """(fresh, status) of each joint, judged by age (finish)."""
+        fresh, status = [], []
         for i, (j, a) in enumerate(zip(self.joints, self.axes)):
             age = now_s - a.est_t
-            ages.append(age)
             if a.est_t == -math.inf or a.hb is None:
                 v = FrameVerdict.MISSING
             elif age > j.max_age_s or now_s - a.hb_t > self.heartbeat_timeout_s:
@@ -468,17 +540,7 @@ class OdriveProtocol:
                 v = self._bad[i]
             fresh.append(v is FrameVerdict.OK)
             status.append(v)
-            states.append(self._state(i))
-            err = a.hb.axis_error if a.hb is not None else 0
-            vendor.append(err)
-            faults.append(fault_of(err, j.variant))
-        c = (lambda a: a) if views else np.copy
-        out = DriveReplies(c(self.q), c(self.dq), c(self.tau), c(self.t_motor),
-                           c(self.t_driver), tuple(states), tuple(faults), tuple(vendor), tuple(fresh),
-                           tuple(status), tuple(ages), self._rejected, fresh.count(False), self._foreign)
-        self._rejected = self._foreign = 0  # (counts since the last finish)
-        self._bad = [None] * self.n_joints
-        return out
+        return tuple(fresh), tuple(status)
 
     # --- bus load -------------------------------------------------------------------------------
     def cycle_slots(self, rate_hz: float, torques_period_s: float | None = None) -> tuple[FrameSlot, ...]:

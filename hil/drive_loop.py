@@ -52,6 +52,11 @@ from hil.operator import SOURCE_SAFETY, EventKind, Level
 from hil.smoother import Smoother
 from logs.schema import FRAME_BUS_MAX, FRAME_BUS_SHIFT, FRAME_FD, FRAME_REJECTED
 
+try:  # a bus's received batch fed in one call (drivers/_drives.c take); DriveLoop._take_reference is its reference
+    from drivers._drives import take as _take_batch
+except ImportError:  # pragma: no cover - the tests require it built
+    _take_batch = None
+
 _OK = FrameVerdict.OK
 _ENABLED, _FAULT = DriveState.ENABLED, DriveState.FAULT
 _ERROR_ACTIVE = BusState.ERROR_ACTIVE
@@ -226,6 +231,19 @@ class DriveLoop(ControlLoop):
     def _take(self, b: int, msgs) -> None:
         """Received frames of bus ``b``: error frames to its health, data frames to the lane that
         reads their ID (the verdict logged with them), every data frame to the record."""
+        if _take_batch is None:
+            return self._take_reference(b, msgs)
+        t_twins = None if self._stamped else self._clock_s()
+        # The common batch in one call (the reference's loop below): None when every frame was taken
+        stop = _take_batch(self._route[b], msgs, t_twins, _OK)
+        if stop is None:
+            if self.recorder is not None:
+                self.stage.log_rx(msgs, b)
+            return
+        self._take_rest(b, msgs, stop[0], stop[1], t_twins)
+
+    def _take_reference(self, b: int, msgs) -> None:
+        """_take in Python: what the compiled batch (drivers/_drives.c take) is held to."""
         route = self._route[b]
         t_twins = None if self._stamped else self._clock_s()
         # The common batch first: data frames, all of IDs read, all taken (no list of verdicts)
