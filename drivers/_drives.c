@@ -806,8 +806,97 @@ fail:
     return NULL;
 }
 
+/* === MIT finish ================================================================================ */
+/* mit_round(state, fault, vendor_fault, fresh, status, last_rx_s, now_s, good): the fields of
+ * MitProtocol.finish's DriveReplies that are not arrays nor counts: (tuple(state), tuple(fault),
+ * tuple(vendor_fault), fresh, status, ages, missing), fresh, status and missing those of ``good``
+ * (the good cycle's, made once) when no joint's fresh is False, else tuple(fresh),
+ * tuple(status), fresh.count(False); ages (now_s - t for t in last_rx_s). */
+static PyObject *
+drives_mit_round(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "mit_round(state, fault, vendor_fault, fresh, status, last_rx_s, now_s, good)");
+        return NULL;
+    }
+    for (int k = 0; k < 6; k++)
+        if (check_list(args[k], 0, "mit_round's lists") < 0)
+            return NULL;
+    PyObject *fresh = args[3], *good = args[7];
+    int now_float = PyFloat_CheckExact(args[6]);
+    double now = now_float ? PyFloat_AS_DOUBLE(args[6]) : 0.0;
+    if (!PyTuple_CheckExact(good) || PyTuple_GET_SIZE(good) != 3) {
+        PyErr_SetString(PyExc_TypeError, "mit_round: good is (fresh, status, missing)");
+        return NULL;
+    }
+    Py_ssize_t n = PyList_GET_SIZE(args[5]), missing = 0;
+    for (Py_ssize_t k = 0; k < PyList_GET_SIZE(fresh); k++) { /* fresh.count(False): == False */
+        int eq = PyObject_RichCompareBool(PyList_GET_ITEM(fresh, k), Py_False, Py_EQ);
+        if (eq < 0)
+            return NULL;
+        missing += eq;
+    }
+    PyObject *ages = PyTuple_New(n);
+    if (ages == NULL)
+        return NULL;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        PyObject *t = PyList_GET_ITEM(args[5], k), *a;
+        if (now_float && PyFloat_CheckExact(t))
+            a = PyFloat_FromDouble(now - PyFloat_AS_DOUBLE(t));
+        else
+            a = PyNumber_Subtract(args[6], t);
+        if (a == NULL) {
+            Py_DECREF(ages);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(ages, k, a);
+    }
+    PyObject *st = PyList_AsTuple(args[0]), *fa = PyList_AsTuple(args[1]), *ve = PyList_AsTuple(args[2]);
+    PyObject *fr = NULL, *ss = NULL, *mi = NULL;
+    if (missing) {
+        fr = PyList_AsTuple(fresh);
+        ss = PyList_AsTuple(args[4]);
+        mi = PyLong_FromSsize_t(missing);
+    } else {
+        fr = PyTuple_GET_ITEM(good, 0);
+        ss = PyTuple_GET_ITEM(good, 1);
+        mi = PyTuple_GET_ITEM(good, 2);
+        Py_INCREF(fr);
+        Py_INCREF(ss);
+        Py_INCREF(mi);
+    }
+    if (st == NULL || fa == NULL || ve == NULL || fr == NULL || ss == NULL || mi == NULL) {
+        Py_XDECREF(st);
+        Py_XDECREF(fa);
+        Py_XDECREF(ve);
+        Py_XDECREF(fr);
+        Py_XDECREF(ss);
+        Py_XDECREF(mi);
+        Py_DECREF(ages);
+        return NULL;
+    }
+    PyObject *out = PyTuple_New(7);
+    if (out == NULL) {
+        Py_DECREF(st);
+        Py_DECREF(fa);
+        Py_DECREF(ve);
+        Py_DECREF(fr);
+        Py_DECREF(ss);
+        Py_DECREF(mi);
+        Py_DECREF(ages);
+        return NULL;
+    }
+    PyObject *items[7] = {st, fa, ve, fr, ss, ages, mi};
+    for (int k = 0; k < 7; k++)
+        PyTuple_SET_ITEM(out, k, items[k]);
+    return out;
+}
+
 /* --- module ------------------------------------------------------------------------------- */
 static PyMethodDef drives_methods[] = {
+    {"mit_round", (PyCFunction)(void (*)(void))drives_mit_round, METH_FASTCALL,
+     "mit_round(state, fault, vendor_fault, fresh, status, last_rx_s, now_s, good): MitProtocol.finish's "
+     "tuples (drivers.mit)."},
     {"take", (PyCFunction)(void (*)(void))drives_take, METH_FASTCALL,
      "take(route, msgs, t_twins, ok): a bus's received batch fed (hil.drive_loop DriveLoop._take); None when "
      "every frame was taken ok, else (index, verdict) of the first that was not."},

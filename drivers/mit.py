@@ -27,7 +27,7 @@ from drivers.drive_protocol import (
 from drivers.joints import JointSpec
 from drivers import mit_frames as _frames
 from drivers.mit_frames import *  # the frames, re-exported (module doc; ruff: F403, F405 off here)
-from drivers.mit_frames import _INF, _OK, _f32, _same
+from drivers.mit_frames import _INF, _OK, _f32
 from drivers.motor_models import MitRanges
 from hil.errors import ConfigError, EncodeRangeError, ProtocolError
 
@@ -483,17 +483,19 @@ class MitProtocol:
         rejected and foreign frames are those since the last finish. ``views``: the arrays are
         this protocol's own, rewritten by the next replies (for a caller that copies them out
         at once, as the loop does)."""
-        c = _same if views else np.copy
-        fresh = self._fresh
-        if False in fresh:
-            fresh_t, status_t, missing = tuple(fresh), tuple(self._status), fresh.count(False)
-        else:  # (every joint answered: the tuples of a good cycle, made once)
-            fresh_t, status_t, missing = self._good
+        if _drives is None:
+            state_t, fault_t, vendor_t, fresh_t, status_t, ages_t, missing = self._round_reference(now_s)
+        else:  # (the same tuples in one call)
+            state_t, fault_t, vendor_t, fresh_t, status_t, ages_t, missing = _drives.mit_round(
+                self.state, self.fault, self.vendor_fault, self._fresh, self._status, self.last_rx_s, now_s,
+                self._good)
+        if views:  # (the arrays as they are)
+            arrays = (self.q, self.dq, self.tau, self.t_motor, self.t_driver)
+        else:
+            arrays = (self.q.copy(), self.dq.copy(), self.tau.copy(), self.t_motor.copy(), self.t_driver.copy())
         # (tuple.__new__: a NamedTuple's own __new__ is a Python function, ~1 us a call)
-        out = _new_tuple(DriveReplies, (c(self.q), c(self.dq), c(self.tau), c(self.t_motor), c(self.t_driver),
-                                        tuple(self.state), tuple(self.fault), tuple(self.vendor_fault), fresh_t,
-                                        status_t, tuple([now_s - t for t in self.last_rx_s]), self._rejected,
-                                        missing, self._foreign))
+        out = _new_tuple(DriveReplies, (*arrays, state_t, fault_t, vendor_t, fresh_t, status_t, ages_t,
+                                        self._rejected, missing, self._foreign))
         # the round is judged: a reply still to come is late (UNSOLICITED), a second finish
         # without a command in between has nothing fresh
         self._awaiting[:] = self._all_false
@@ -501,6 +503,18 @@ class MitProtocol:
         self._status[:] = self._all_missing
         self._rejected = self._foreign = 0
         return out
+
+    def _round_reference(self, now_s: float) -> tuple:
+        """finish's tuples (drives_mit_round in drivers/_drives.c is held to this): the states,
+        faults, vendor codes, fresh, status (the good cycle's, made once, when every joint
+        answered), ages and the count missing."""
+        fresh = self._fresh
+        if False in fresh:
+            fresh_t, status_t, missing = tuple(fresh), tuple(self._status), fresh.count(False)
+        else:  # (every joint answered: the tuples of a good cycle, made once)
+            fresh_t, status_t, missing = self._good
+        return (tuple(self.state), tuple(self.fault), tuple(self.vendor_fault), fresh_t, status_t,
+                tuple([now_s - t for t in self.last_rx_s]), missing)
 
     # --- bus load -------------------------------------------------------------------------------
     def cycle_slots(self, rate_hz: float) -> tuple[FrameSlot, ...]:

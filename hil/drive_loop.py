@@ -313,6 +313,8 @@ class DriveLoop(ControlLoop):
             if msg is not None:
                 self._take(waiting.bus, (msg,))
 
+    _scatter = None  # (the record's q, dq, and per lane its copies: _scatter_plan)
+
     def _finish(self) -> ArmReplies:
         """Each lane's feedback judged and scattered into the arm's order (the record's q, dq)."""
         now_s = self._clock_s()
@@ -321,10 +323,18 @@ class DriveLoop(ControlLoop):
         rejected = missing = 0
         replies = self._replies
         changed = False
-        for i, (lane, idx, views) in enumerate(zip(self.lanes, self._index, self._views)):
+        plan = self._scatter
+        if plan is None or plan[0] is not q or plan[1] is not dq:
+            plan = self._scatter = _scatter_plan(self.lanes, self._index, self._views, q, dq)
+        for i, (lane, idx, views, copy) in enumerate(zip(self.lanes, self._index, self._views, plan[2])):
             rep = lane.protocol.finish(now_s, views=True) if views else lane.protocol.finish(now_s)
-            q[idx] = rep.q
-            dq[idx] = rep.dq
+            if copy is not None and rep.q is copy[0] and rep.dq is copy[1]:
+                # (the lane's own arrays into the record's, as bytes: a third of numpy's slice assignment)
+                copy[2][:] = copy[4]
+                copy[3][:] = copy[5]
+            else:
+                q[idx] = rep.q
+                dq[idx] = rep.dq
             rejected += rep.rejected
             missing += rep.missing
             self.foreign_frames += rep.foreign
@@ -603,6 +613,26 @@ class DriveLoop(ControlLoop):
         self.operator.finish()
         self._play([lane.protocol.shutdown() for lane in self.lanes], "shut-down", required=False,
                    ft_steps=() if self.ft is None else self.ft.device.shutdown())
+
+
+def _scatter_plan(lanes, index, views, q, dq) -> tuple:
+    """(q, dq, per lane: None, or where the lane hands its own arrays (views) to a slice of the
+    record's, (its q, its dq, the record's q and dq slices, its q and dq) as memoryviews)."""
+    out = []
+    for lane, idx, own in zip(lanes, index, views):
+        src_q, src_dq = getattr(lane.protocol, "q", None), getattr(lane.protocol, "dq", None)
+        copy = None
+        if own and isinstance(idx, slice) and isinstance(src_q, np.ndarray) and isinstance(src_dq, np.ndarray):
+            try:
+                mv = (memoryview(q)[idx], memoryview(dq)[idx], memoryview(src_q), memoryview(src_dq))
+            except (TypeError, ValueError):  # (an array that is not a plain buffer: numpy's assignment)
+                mv = None
+            plain = mv is not None and all(m.format == "d" and m.ndim == 1 and m.c_contiguous and not m.readonly
+                                           for m in mv)
+            if plain and mv[0].shape == mv[2].shape and mv[1].shape == mv[3].shape:
+                copy = (src_q, src_dq, *mv)
+        out.append(copy)
+    return q, dq, out
 
 
 def _takes_views(protocol) -> bool:

@@ -408,3 +408,21 @@ def test_odrive_finish_is_as_it_was(views):
         got = p.finish(t, views=views)
         assert (got[5:10] + (bits(got.age_s),) + got[11:]) == want, step
         assert bits(got.q) == bits(q) and (got.q is p.q) is views
+
+
+def test_mit_round_is_the_reference():
+    p = mit.MitProtocol(mit_joints("damiao"))
+    rng = random.Random(4)
+    for step in range(3000):
+        for i in range(p.n_joints):
+            p._fresh[i] = rng.random() < 0.8
+            p._status[i] = FrameVerdict.OK if p._fresh[i] else rng.choice(list(FrameVerdict))
+            p.last_rx_s[i] = rng.choice([-INF, rng.uniform(0, 10), 3, NAN])
+        now = rng.choice([rng.uniform(0, 10), 5, INF, np.float64(2.5)])
+        got, want = _drives.mit_round(p.state, p.fault, p.vendor_fault, p._fresh, p._status, p.last_rx_s, now,
+                                      p._good), p._round_reference(now)
+        assert got[:5] + got[6:] == want[:5] + want[6:] and bits(got[5]) == bits(want[5])
+        assert [type(a) for a in got[5]] == [type(a) for a in want[5]]
+        assert (got[3] is p._good[0]) is all(p._fresh)
+    with pytest.raises(TypeError, match="mit_round"):
+        _drives.mit_round([], [], [], [], [], [], 0.0)
