@@ -52,6 +52,11 @@ from hil.operator import SOURCE_SAFETY, EventKind, Level
 from hil.smoother import Smoother
 from logs.schema import FRAME_BUS_MAX, FRAME_BUS_SHIFT, FRAME_FD, FRAME_REJECTED
 
+try:  # a bus's received batch fed in one call (drivers/_drives.c take); DriveLoop._take_reference is its reference
+    from drivers._drives import take as _take_batch
+except ImportError:  # pragma: no cover - the tests require it built
+    _take_batch = None
+
 _OK = FrameVerdict.OK
 _ENABLED, _FAULT = DriveState.ENABLED, DriveState.FAULT
 _ERROR_ACTIVE = BusState.ERROR_ACTIVE
@@ -226,6 +231,19 @@ class DriveLoop(ControlLoop):
     def _take(self, b: int, msgs) -> None:
         """Received frames of bus ``b``: error frames to its health, data frames to the lane that
         reads their ID (the verdict logged with them), every data frame to the record."""
+        if _take_batch is None:
+            return self._take_reference(b, msgs)
+        t_twins = None if self._stamped else self._clock_s()
+        # The common batch in one call (the reference's loop below): None when every frame was taken
+        stop = _take_batch(self._route[b], msgs, t_twins, _OK)
+        if stop is None:
+            if self.recorder is not None:
+                self.stage.log_rx(msgs, b)
+            return
+        self._take_rest(b, msgs, stop[0], stop[1], t_twins)
+
+    def _take_reference(self, b: int, msgs) -> None:
+        """_take in Python: what the compiled batch (drivers/_drives.c take) is held to."""
         route = self._route[b]
         t_twins = None if self._stamped else self._clock_s()
         # The common batch first: data frames, all of IDs read, all taken (no list of verdicts)
@@ -295,6 +313,8 @@ class DriveLoop(ControlLoop):
             if msg is not None:
                 self._take(waiting.bus, (msg,))
 
+    _scatter = None  # (the record's q, dq, and per lane its copies: _scatter_plan)
+
     def _finish(self) -> ArmReplies:
         """Each lane's feedback judged and scattered into the arm's order (the record's q, dq)."""
         now_s = self._clock_s()
@@ -303,10 +323,18 @@ class DriveLoop(ControlLoop):
         rejected = missing = 0
         replies = self._replies
         changed = False
-        for i, (lane, idx, views) in enumerate(zip(self.lanes, self._index, self._views)):
+        plan = self._scatter
+        if plan is None or plan[0] is not q or plan[1] is not dq:
+            plan = self._scatter = _scatter_plan(self.lanes, self._index, self._views, q, dq)
+        for i, (lane, idx, views, copy) in enumerate(zip(self.lanes, self._index, self._views, plan[2])):
             rep = lane.protocol.finish(now_s, views=True) if views else lane.protocol.finish(now_s)
-            q[idx] = rep.q
-            dq[idx] = rep.dq
+            if copy is not None and rep.q is copy[0] and rep.dq is copy[1]:
+                # (the lane's own arrays into the record's, as bytes: a third of numpy's slice assignment)
+                copy[2][:] = copy[4]
+                copy[3][:] = copy[5]
+            else:
+                q[idx] = rep.q
+                dq[idx] = rep.dq
             rejected += rep.rejected
             missing += rep.missing
             self.foreign_frames += rep.foreign
@@ -593,6 +621,26 @@ class DriveLoop(ControlLoop):
         self.operator.finish()
         self._play([lane.protocol.shutdown() for lane in self.lanes], "shut-down", required=False,
                    ft_steps=() if self.ft is None else self.ft.device.shutdown())
+
+
+def _scatter_plan(lanes, index, views, q, dq) -> tuple:
+    """(q, dq, per lane: None, or where the lane hands its own arrays (views) to a slice of the
+    record's, (its q, its dq, the record's q and dq slices, its q and dq) as memoryviews)."""
+    out = []
+    for lane, idx, own in zip(lanes, index, views):
+        src_q, src_dq = getattr(lane.protocol, "q", None), getattr(lane.protocol, "dq", None)
+        copy = None
+        if own and isinstance(idx, slice) and isinstance(src_q, np.ndarray) and isinstance(src_dq, np.ndarray):
+            try:
+                mv = (memoryview(q)[idx], memoryview(dq)[idx], memoryview(src_q), memoryview(src_dq))
+            except (TypeError, ValueError):  # (an array that is not a plain buffer: numpy's assignment)
+                mv = None
+            plain = mv is not None and all(m.format == "d" and m.ndim == 1 and m.c_contiguous and not m.readonly
+                                           for m in mv)
+            if plain and mv[0].shape == mv[2].shape and mv[1].shape == mv[3].shape:
+                copy = (src_q, src_dq, *mv)
+        out.append(copy)
+    return q, dq, out
 
 
 def _takes_views(protocol) -> bool:
