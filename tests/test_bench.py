@@ -43,13 +43,17 @@ def _explained(path, errors):
 
 @pytest.fixture(scope="module")
 def ran(tmp_path_factory):
+    # A wait, not a pass threshold: on two workers the bench's processes share the cores with the
+    # other worker's tests, and on a loaded machine the quick run took more than 180 s (the first
+    # test to use this fixture waits for it: see its timeout mark below).
     out = tmp_path_factory.mktemp("bench") / "bench.md"
     p = subprocess.run([sys.executable, "-m", "hil.bench", "--quick", "--seconds", "0.3", "--out", str(out)],
-                       capture_output=True, text=True, timeout=180)
+                       capture_output=True, text=True, timeout=600)
     assert out.exists() and out.with_suffix(".json").exists(), p.stderr[-2000:]
     return p, json.loads(out.with_suffix(".json").read_text()), out.read_text()
 
 
+@pytest.mark.timeout(900)  # it runs first in this module, so it waits for the bench run (``ran``)
 def test_report_has_the_issue_figures(ran):
     _, r, _ = ran
     assert r["schema"] == report.SCHEMA and r["plan"]["mode"] == "quick"

@@ -31,11 +31,12 @@ def run_with(cfg, path, setpoints, duration_s):
     return summary, service
 
 
-@pytest.fixture
-def ran(embedded_cfg, tmp_path):
-    """1.5 s at 1 kHz, with setpoints published from a second Zenoh session."""
-    cfg = embedded_cfg
-    path = tmp_path / "run.mcap"
+@pytest.fixture(scope="module")
+def ran(module_embedded_cfg, tmp_path_factory):
+    """1.5 s at 1 kHz, with setpoints published from a second Zenoh session; one run that the
+    tests below only read."""
+    cfg = module_embedded_cfg
+    path = tmp_path_factory.mktemp("ran") / "run.mcap"
     summary, service = run_with(cfg, path, [
         {"x0": [0.5, 0.35], "K": 400.0, "B": 40.0},
         {"K": [[400.0, 1.0], [0.0, 400.0]]},  # refused: not symmetric

@@ -107,34 +107,34 @@ def test_setpoints_commands_state_and_events_reach_the_arm_named(fleet):
         left_state, right_state = left.subscribe_state(), right.subscribe_state()
         x0 = [0.45, 0.55]  # the shipped config's, where both arms' active X0 moves from their start
         for client in (left, right):
-            wait_until(f"{client.robot} at the config's X0", lambda: client.status()["setpoint"]["x0"] == x0)
+            wait_until(f"{client.robot} at the config's X0", lambda: client.status(timeout_s=WAIT_S)["setpoint"]["x0"] == x0)
         before = {"left": x0, "right": x0}
-        settled = right.status()["cycles"]  # right's states from here on carry that X0
+        settled = right.status(timeout_s=WAIT_S)["cycles"]  # right's states from here on carry that X0
         # A setpoint to left only
-        reply = left.command("setpoint", setpoint={"x0": [0.50, 0.50]})
+        reply = left.command("setpoint", timeout_s=WAIT_S, setpoint={"x0": [0.50, 0.50]})
         assert reply == {"ok": True, "accepted": True}, reply
-        wait_until("left's X0 at the new target", lambda: left.status()["setpoint"]["x0"] == [0.50, 0.50])
-        assert right.status()["setpoint"]["x0"] == before["right"]
+        wait_until("left's X0 at the new target", lambda: left.status(timeout_s=WAIT_S)["setpoint"]["x0"] == [0.50, 0.50])
+        assert right.status(timeout_s=WAIT_S)["setpoint"]["x0"] == before["right"]
         # State: left's stream carries left's X0 once it is there, right's the old one
         wait_until("a left state at the new X0", lambda: any(m["x0"] == [0.50, 0.50] for m in left_state.drain()))
         states = wait_until("right states after the setpoint to left",
                             lambda: [m for m in right_state.drain() if m["cycle"] > settled])
         assert all(m["x0"] == before["right"] for m in states), states[-1]
         # A command to right only: right disabled, left still enabled; right's event, not left's
-        assert right.command("disable")["ok"]
-        wait_until("right disabled", lambda: right.status()["enabled"] is False)
-        assert left.status()["enabled"] is True
+        assert right.command("disable", timeout_s=WAIT_S)["ok"]
+        wait_until("right disabled", lambda: right.status(timeout_s=WAIT_S)["enabled"] is False)
+        assert left.status(timeout_s=WAIT_S)["enabled"] is True
         events = wait_until("right's disable event",
                             lambda: [e for e in right_events.drain() if e["kind"] == "disable"])
         assert events[0]["name"] and "disable" in events[0]["message"]
-        assert right.command("enable")["ok"]
-        wait_until("right enabled again", lambda: right.status()["enabled"] is True)
+        assert right.command("enable", timeout_s=WAIT_S)["ok"]
+        wait_until("right enabled again", lambda: right.status(timeout_s=WAIT_S)["enabled"] is True)
         assert not [e for e in left_events.drain() if e["kind"] in ("disable", "enable")]
         # A refused setpoint on left's stream: left's event
         left.stream({"K": [[1.0, 2.0], [3.0, 4.0]]})  # not symmetric
         wait_until("left's refusal event",
                    lambda: [e for e in left_events.drain() if e["kind"] == "setpoint_refused"])
-        assert right.status()["setpoints_rejected"] == 0
+        assert right.status(timeout_s=WAIT_S)["setpoints_rejected"] == 0
     assert all(p.poll() is None for p in procs.values())
 
 
@@ -179,11 +179,11 @@ def test_a_router_restart_is_survived(fleet):
             wait_until(f"{client.robot}'s status after the restart", lambda: status_or_none(client))
         wait_until("left's state after the restart",
                    lambda: any(m["cycle"] > last_before for m in left_state.drain()))
-        assert left.command("setpoint", setpoint={"x0": [0.48, 0.52]})["ok"]
-        wait_until("left's X0 after the restart", lambda: left.status()["setpoint"]["x0"] == [0.48, 0.52])
-        assert right.command("status")["ok"]
+        assert left.command("setpoint", timeout_s=WAIT_S, setpoint={"x0": [0.48, 0.52]})["ok"]
+        wait_until("left's X0 after the restart", lambda: left.status(timeout_s=WAIT_S)["setpoint"]["x0"] == [0.48, 0.52])
+        assert right.command("status", timeout_s=WAIT_S)["ok"]
         for client in (left, right):
-            status = client.status()
+            status = client.status(timeout_s=WAIT_S)
             assert status["enabled"] is True
             assert set(status["latched_faults"]) <= {"schedule_slip"}  # (a stall of this machine)
         session = open_session((endpoint,), mode="client")
