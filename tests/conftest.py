@@ -56,3 +56,24 @@ def _memoized_integrate(integrate):
 
 # Before the test modules import it (``from logs.synthetic import integrate``).
 logs.synthetic.integrate = _memoized_integrate(logs.synthetic.integrate)
+
+
+# Under pytest-xdist the controller collects nothing and never loads tests/vcan/conftest.py: its
+# workers deselect the vcan tests there and hand the count over (workeroutput), and the
+# controller's summary says it as a one-process run does.
+_VCAN_DESELECTED = pytest.StashKey[int]()
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    n = getattr(node, "workeroutput", {}).get("vcan_deselected", 0)  # (every worker collects them all)
+    node.config.stash[_VCAN_DESELECTED] = max(n, node.config.stash.get(_VCAN_DESELECTED, 0))
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    n = config.stash.get(_VCAN_DESELECTED, 0)
+    if n:
+        terminalreporter.write_line(
+            f"vcan: {n} tests on a real SocketCAN vcan0 were deselected here; they run through "
+            "tests/vcan/run.py (`make test` runs it next; alone: `make test-vcan`), in User-Mode Linux "
+            "where this kernel has no CAN")

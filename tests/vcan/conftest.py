@@ -44,18 +44,11 @@ def pytest_collection_modifyitems(config, items):
         items[:] = [i for i in items if i.get_closest_marker("vcan") is None]
         config.hook.pytest_deselected(items=vcan)
         config.stash[_DESELECTED] = len(vcan)
-        if hasattr(config, "workeroutput"):  # a pytest-xdist worker: its controller writes the summary
+        if hasattr(config, "workeroutput"):  # a pytest-xdist worker: tests/conftest.py's controller says it
             config.workeroutput["vcan_deselected"] = len(vcan)
 
 
 _DESELECTED = pytest.StashKey[int]()
-
-
-@pytest.hookimpl(optionalhook=True)
-def pytest_testnodedown(node, error):
-    """pytest-xdist's controller: every worker collects (and deselects) the same tests."""
-    n = getattr(node, "workeroutput", {}).get("vcan_deselected", 0)
-    node.config.stash[_DESELECTED] = max(n, node.config.stash.get(_DESELECTED, 0))
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
