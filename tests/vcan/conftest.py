@@ -44,6 +44,8 @@ def pytest_collection_modifyitems(config, items):
         items[:] = [i for i in items if i.get_closest_marker("vcan") is None]
         config.hook.pytest_deselected(items=vcan)
         config.stash[_DESELECTED] = len(vcan)
+        if hasattr(config, "workeroutput"):  # a pytest-xdist worker: tests/conftest.py's controller says it
+            config.workeroutput["vcan_deselected"] = len(vcan)
 
 
 _DESELECTED = pytest.StashKey[int]()
