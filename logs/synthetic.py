@@ -72,8 +72,27 @@ def force_series(spec: SyntheticSpec) -> np.ndarray:
     return f
 
 
+# integrate's results by input: its RK4 runs in Python (~80k small matrix products for a 2 s run)
+# and the tests build the same few synthetic runs many times over (a bounded cache: oldest out).
+_INTEGRATED: dict = {}
+_INTEGRATED_MAX = 16
+
+
 def integrate(spec: SyntheticSpec, force: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact-enough (RK4, ``substeps`` per cycle) X and V at each cycle's start, from rest at X0."""
+    """Exact-enough (RK4, ``substeps`` per cycle) X and V at each cycle's start, from rest at X0.
+    A pure function of the spec's dynamics and the force series, so computed once per distinct
+    input (each caller gets its own copies: none can change what another reads)."""
+    force = np.asarray(force, dtype=float)
+    key = (repr((spec.K, spec.B, spec.M, spec.x0, spec.rate_hz, spec.substeps)), force.shape, force.tobytes())
+    got = _INTEGRATED.get(key)
+    if got is None:
+        got = _INTEGRATED[key] = _rk4(spec, force)
+        while len(_INTEGRATED) > _INTEGRATED_MAX:
+            del _INTEGRATED[next(iter(_INTEGRATED))]
+    return got[0].copy(), got[1].copy()
+
+
+def _rk4(spec: SyntheticSpec, force: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     K, B, M = (np.asarray(a, dtype=float) for a in (spec.K, spec.B, spec.M))
     Minv = np.linalg.inv(M)
     x0 = np.asarray(spec.x0, dtype=float)

@@ -1,10 +1,7 @@
 import dataclasses
-import functools
 
-import numpy as np
 import pytest
 
-import logs.synthetic
 from hil.config import embedded_default
 from hil.zenoh_io import free_tcp_port
 
@@ -31,31 +28,6 @@ def embedded_cfg():
 def module_embedded_cfg():
     """``embedded_cfg`` for a module-scoped fixture: one run that several tests read."""
     return _embedded_cfg()
-
-
-def _memoized_integrate(integrate):
-    """logs.synthetic.integrate, computed once per distinct input in this process.
-
-    Its RK4 runs in Python (~80k small matrix products for a 2 s run) and a dozen tests build the
-    same synthetic run (the same spec, the same pulses): they now share one integration. It is a
-    pure function of the spec's dynamics and the force series, so the key is exactly those; each
-    caller gets its own copies, so none can change what another reads."""
-    cache = {}
-
-    @functools.wraps(integrate)
-    def memo(spec, force):
-        force = np.asarray(force, dtype=float)
-        key = (spec.K, spec.B, spec.M, spec.x0, spec.rate_hz, spec.substeps, force.shape, force.tobytes())
-        if key not in cache:
-            cache[key] = integrate(spec, force)
-        xs, vs = cache[key]
-        return xs.copy(), vs.copy()
-
-    return memo
-
-
-# Before the test modules import it (``from logs.synthetic import integrate``).
-logs.synthetic.integrate = _memoized_integrate(logs.synthetic.integrate)
 
 
 # Under pytest-xdist the controller collects nothing and never loads tests/vcan/conftest.py: its
