@@ -6,6 +6,9 @@ STAMP  := $(VENV)/.installed-stamp
 # The unit suite runs on PYTEST_WORKERS processes (pytest-xdist; 0 = in this process, no workers),
 # whole files to a worker (--dist loadfile): a module's shared set-up (a fleet of daemons, a
 # recorded run its tests read) is made once, and its tests keep their order (docs/testing.md).
+# The tests marked realtime (a loop run in real time, asserted on: the demo end to end) run after
+# them, alone: beside another worker the demo's loop had its schedule slip 129 ms once (latching
+# schedule_slip and a stop), which no user running the demo alone meets.
 PYTEST_WORKERS ?= 2
 PYTEST_XDIST   := -n $(PYTEST_WORKERS) --dist loadfile
 PYTEST_ARGS ?=
@@ -58,7 +61,9 @@ test: install debian-deps
 	@rc=0; \
 	echo "make test: ruff (pyproject.toml [tool.ruff])"; \
 	$(VENV)/bin/ruff check . || rc=$$?; \
-	$(PY) -m pytest $(PYTEST_XDIST) $(PYTEST_ARGS) || { s=$$?; [ $$rc -ne 0 ] || rc=$$s; }; \
+	$(PY) -m pytest $(PYTEST_XDIST) -m "not realtime" $(PYTEST_ARGS) || { s=$$?; [ $$rc -ne 0 ] || rc=$$s; }; \
+	echo "make test: the real-time runs, alone (pytest -m realtime)"; \
+	$(PY) -m pytest -m realtime $(PYTEST_ARGS) || { s=$$?; [ $$rc -ne 0 ] || rc=$$s; }; \
 	echo "make test: the vcan layer (tests/vcan/run.py)"; \
 	$(PY) tests/vcan/run.py $(VCAN_ARGS) || { s=$$?; [ $$rc -ne 0 ] || rc=$$s; }; \
 	if [ $$rc -ne 0 ]; then echo "make test: FAILED (exit status $$rc)" >&2; fi; \
@@ -71,7 +76,8 @@ test-vcan: install
 	$(PY) tests/vcan/run.py --repeat $(REPEAT) $(VCAN_ARGS)
 
 test-unit: install debian-deps
-	$(PY) -m pytest -m "not slow" $(PYTEST_XDIST) $(PYTEST_ARGS)
+	$(PY) -m pytest -m "not slow and not realtime" $(PYTEST_XDIST) $(PYTEST_ARGS) && \
+	$(PY) -m pytest -m "realtime and not slow" $(PYTEST_ARGS)
 
 # The fuzz layer (tests/test_fuzz.py) at length: FUZZ_EXAMPLES examples a property (the normal
 # suite runs 40), e.g. make fuzz FUZZ_EXAMPLES=20000. Random each run; a failure prints the

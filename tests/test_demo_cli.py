@@ -6,6 +6,9 @@ from pathlib import Path
 
 import pytest
 
+# What a demo run did in real time: run alone (make test runs the realtime tests after the rest)
+pytestmark = pytest.mark.realtime
+
 HIL = [sys.executable, "-m", "hil.cli"]
 
 
