@@ -38,7 +38,7 @@ import numpy as np
 
 from hil.errors import ConfigError
 from sim_target.drive_twins import DriveTwins
-from sim_target.faults import DriveFaultInjector, DriveFaultSpec
+from sim_target.faults import DriveFaultInjector, DriveFaultSpec, fault_targets
 
 MAX_WAIT_S = 0.05  # a turn at least this often (the stop flag, a plant that must follow the clock)
 EVENT_SLACK_S = 1e-4  # wake this long after a twin's next event, so that it has fallen due
@@ -427,19 +427,10 @@ class TwinFaults:
                 raise ConfigError(f"fault kind {f.kind!r}: for CiA 402 and moteus drives and the [ft] sensor hil sim "
                                   "injects kind 'fault_code' only (CiA 402: the EMCY code; moteus: the fault code; "
                                   "the sensor: its overload bits)")
-            ks = set()
-            for name in f.joints:
-                if name == "*":
-                    ks |= set(range(len(self.joints)))
-                elif name in names:
-                    ks.add(names[name])
-                else:
-                    raise ConfigError(f"fault {f.kind!r}: {name!r} is not a [[joint]] of the config"
-                                      + (" nor the [ft] sensor ('ft')" if has_ft else "")
-                                      + f"; allowed are {sorted(names)}")
+            ks = fault_targets(f, names, len(self.joints), " nor the [ft] sensor ('ft')" if has_ft else "")
             for k in ks:
                 self._check(f, k)
-            self._targets.append(frozenset(ks))
+            self._targets.append(ks)
         self.cycles = [0] * (len(self.joints) + 1)  # commands received, per joint; the sensor: the arm's
         self._commands: dict[tuple[str, int], int] = {}
         for k, j in enumerate(self.joints):

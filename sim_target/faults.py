@@ -411,6 +411,22 @@ def parse_fault_option(text: str) -> dict:
     return table
 
 
+def fault_targets(fault, names: dict[str, int], n_joints: int, also: str = "") -> frozenset[int]:
+    """The indices a fault script's entry names: each of ``fault.joints`` a name of ``names``
+    ({name: index}), or "*" for every one of the ``n_joints`` joints. ConfigError for a name
+    that is none of them (``also``: what else a name may be, in the reason)."""
+    ks: set[int] = set()
+    for name in fault.joints:
+        if name == "*":
+            ks |= set(range(n_joints))
+        elif name in names:
+            ks.add(names[name])
+        else:
+            raise ConfigError(f"fault {fault.kind!r}: joint {name!r} is not a [[joint]] of the config{also}; "
+                              f"allowed are {sorted(names)}")
+    return frozenset(ks)
+
+
 class DriveFaultInjector:
     """Applies a [[joint]] drives' script (the table above) to what the simulated drives send,
     counting each joint's commands as its cycles. ``joints``: the arm's JointSpecs, in order.
@@ -429,18 +445,10 @@ class DriveFaultInjector:
         names = {j.name: k for k, j in enumerate(self.joints)}
         self._targets: list[frozenset[int]] = []
         for f in self.faults:
-            ks: set[int] = set()
-            for name in f.joints:
-                if name == "*":
-                    ks |= set(range(len(self.joints)))
-                elif name in names:
-                    ks.add(names[name])
-                else:
-                    raise ConfigError(f"fault {f.kind!r}: joint {name!r} is not a [[joint]] of the config; "
-                                      f"joints are {sorted(names)}")
+            ks = fault_targets(f, names, len(self.joints))
             for k in sorted(ks):
                 self._check(f, self.joints[k])
-            self._targets.append(frozenset(ks))
+            self._targets.append(ks)
         self.cycles = [0] * len(self.joints)  # commands received, per joint
         # which joint a received command feeds, and which joint a sent frame is of
         self._commands: dict[tuple[str, int], int] = {}
