@@ -259,7 +259,7 @@ def _hil_defaults() -> dict:
 
 def drive_faults(args, origin_file: str | None):
     """The [[joint]] drives' fault script of ``--faults FILE`` and every ``--fault``."""
-    from sim_target.faults import load_drive_faults, parse_drive_faults, parse_fault_option
+    from sim_target.drive_faults import load_drive_faults, parse_drive_faults, parse_fault_option
 
     faults = load_drive_faults(origin_file) if origin_file else ()
     if args.fault:

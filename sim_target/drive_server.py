@@ -13,7 +13,7 @@ Between turns it waits on the buses (``select`` on the sockets, or a blocking ``
 in-process buses), never longer than until the next thing a twin does on its own
 (:meth:`DriveTwins.next_event_s`), so it neither spins a core nor lets a stream fall behind.
 
-Scripted faults (:class:`~sim_target.faults.DriveFaultSpec`: drop, delay, silent, corrupt,
+Scripted faults (:class:`~sim_target.drive_faults.DriveFaultSpec`: drop, delay, silent, corrupt,
 fault_code) are applied to what leaves, by joint, counting each joint's commands as its cycles.
 
 ``hil sim --protocol cia402|moteus`` serves those twins the same way (:class:`ServedTwins`):
@@ -38,7 +38,7 @@ import numpy as np
 
 from hil.errors import ConfigError
 from sim_target.drive_twins import DriveTwins
-from sim_target.faults import DriveFaultInjector, DriveFaultSpec, fault_targets
+from sim_target.drive_faults import DriveFaultInjector, DriveFaultSpec, fault_targets
 
 MAX_WAIT_S = 0.05  # a turn at least this often (the stop flag, a plant that must follow the clock)
 EVENT_SLACK_S = 1e-4  # wake this long after a twin's next event, so that it has fallen due

@@ -18,7 +18,7 @@ from drivers.drive_set import make_protocol
 from hil.errors import ConfigError
 from sim_target.cli import drive_server
 from sim_target.drive_server import open_device_buses, receive_ids
-from sim_target.faults import DriveFaultInjector, DriveFaultSpec, parse_drive_faults, parse_fault_option
+from sim_target.drive_faults import DriveFaultInjector, DriveFaultSpec, parse_drive_faults, parse_fault_option
 
 OK, MISSING, STALE = FrameVerdict.OK, FrameVerdict.MISSING, FrameVerdict.STALE
 # An ODrive's bring-up feeds its watchdog with zero-torque commands until the heartbeat says closed

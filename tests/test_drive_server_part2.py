@@ -14,7 +14,7 @@ from hil.errors import ConfigError
 from hil.zenoh_io import free_tcp_port
 from sim_target.cli import register, run_sim
 from sim_target.drive_server import TwinFaults, receive_ids
-from sim_target.faults import parse_drive_faults, parse_fault_option
+from sim_target.drive_faults import parse_drive_faults, parse_fault_option
 
 from drive_rig import ROOT
 
