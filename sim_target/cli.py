@@ -130,7 +130,8 @@ def build_target(args):
     from sim_target.models import build_sim_model
     from sim_target.plant import ForcePulse, FrictionSpec, WallSpec
     from sim_target.sensors import SensorSpec
-    from sim_target.target import SimSpec, SimTarget, WireSpec
+    from sim_target.sim_spec import SimSpec, WireSpec
+    from sim_target.target import SimTarget
 
     model = build_sim_model(args.model, args.gravity, args.links, args.density)
     n = model.nv

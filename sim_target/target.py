@@ -22,35 +22,31 @@ Frames from the controller are checked end to end (CRC, counter sequence) and re
 Replies pass through the scripted :class:`~sim_target.faults.FaultInjector`. With ``wire`` set,
 every frame — received or sent — occupies the bus for its worst-case duration at the
 configured bit rate(s) (:mod:`drivers.bus_load`), and replies are released only when the
-emulated bus has carried them: an overloaded bus shows up as late frames.
+emulated bus has carried them: an overloaded bus shows up as late frames. The bus side (serving a
+bus, the emulated wire) is the base :class:`~sim_target.target_bus.TargetBus`; the settings are
+:class:`~sim_target.sim_spec.SimSpec`.
 """
 from __future__ import annotations
 
 import collections
 import operator
 import time
-from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable
 
 import can
 import numpy as np
 
 from control.model import RobotModel
-from drivers.bus_load import frame_time_s
 from drivers.cycle_frames import TxCounters
 from drivers.e2e import E2EChecker, E2EStatus
-from drivers.fast_bus import fast_bus
 from drivers.frame import Frame, frames_of
 from drivers.protocol import (
     ID_FT_FD,
     ID_FT_FORCE,
     ID_FT_TORQUE,
     ID_HEARTBEAT,
-    ID_NMT,
     ID_STATE_FD,
     ID_SYNC,
-    ID_TORQUE_FD,
-    PROTOCOL_VERSION,
     DriveState,
     FaultCode,
     FrameKind,
@@ -60,62 +56,19 @@ from drivers.protocol import (
 )
 from drivers.sender import SafeSender
 from hil.errors import ProtocolError
-from sim_target.faults import FaultInjector, FaultSpec
-from sim_target.plant import ForcePulse, FrictionSpec, Plant, WallSpec
-from sim_target.sensors import FtSensor, JointSensors, SensorSpec
+from sim_target.faults import FaultInjector
+from sim_target.plant import Plant
+from sim_target.sensors import FtSensor, JointSensors
+from sim_target.sim_spec import SimSpec
+from sim_target.target_bus import TargetBus
 
 FAULT_NONE = int(FaultCode.NONE)
 FAULT_WATCHDOG = int(FaultCode.WATCHDOG)
 FAULT_POSITION_LIMIT = int(FaultCode.POSITION_LIMIT)
-MODES = ("lockstep", "realtime")
 POSITION_RANGE_RAD = 8.388607
 VELOCITY_RANGE_RAD_S = 83.88607
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
-
-
-@dataclass(frozen=True)
-class WireSpec:
-    """Emulated wire: nominal and (CAN FD) data-phase bit rates [bit/s]."""
-
-    bitrate: int = 1_000_000
-    data_bitrate: int = 5_000_000
-
-
-@dataclass(frozen=True)
-class SimSpec:
-    """Simulated target settings.
-
-    torque_limit_nm: per-drive saturation [N m] (one value, or one per joint). fd: reply with
-    the packed CAN FD frames. mode: ``lockstep`` or ``realtime`` (module doc). friction,
-    payload_kg (a body of mass Me held at the end-point), pulses (external force pulses),
-    integrator: see :mod:`sim_target.plant`. sensors: :mod:`sim_target.sensors`. wire: emulate
-    frame durations (None: frames take no time). faults: a fault script. brakes: a joint whose
-    drive is not enabled is locked by its holding brake (False: it moves freely).
-    """
-
-    wall: WallSpec = field(default_factory=WallSpec)
-    substeps: int = 4
-    watchdog_s: float = 0.020
-    heartbeat_period_s: float = 0.100
-    torque_limit_nm: float | tuple[float, ...] = 100.0
-    protocol_version: int = PROTOCOL_VERSION
-    fd: bool = False
-    mode: str = "lockstep"
-    friction: FrictionSpec = field(default_factory=FrictionSpec)
-    payload_kg: float = 0.0
-    pulses: tuple[ForcePulse, ...] = ()
-    integrator: str = "semi_implicit_euler"
-    sensors: SensorSpec = field(default_factory=SensorSpec)
-    wire: WireSpec | None = None
-    faults: tuple[FaultSpec, ...] = ()
-    brakes: bool = True  # joints of drives that are not enabled are held (holding brakes)
-
-    def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if not self.watchdog_s > 0:
-            raise ValueError(f"watchdog_s must be > 0, got {self.watchdog_s}")
 
 
 class Drive:
@@ -140,7 +93,7 @@ class Drive:
         self.armed = False
 
 
-class SimTarget:
+class SimTarget(TargetBus):
     """Reacts to frames from the controller; ``serve(bus)`` drains the bus and replies.
 
     clock: wall clock [s] for realtime mode and wire-time emulation (monotonic by default).
@@ -425,79 +378,3 @@ class SimTarget:
             c = inj.counter(fid, counter, cycle, t) if scripted else counter
             out.append((fid, encode(c, order(values))))
         return out
-
-    # --- the bus -------------------------------------------------------------------------------
-    def _frame_time(self, msg: can.Message) -> float:
-        w = self.spec.wire
-        return frame_time_s(len(msg.data), bool(msg.is_fd), w.bitrate, w.data_bitrate)
-
-    def _queue(self, msgs: Sequence[can.Message], now: float) -> None:
-        for m in msgs:
-            self._bus_free_t = max(self._bus_free_t, now) + self._frame_time(m)
-            self._outbox.append((self._bus_free_t, m))
-
-    def next_release_s(self) -> float | None:
-        """When the next emulated-wire frame is due (clock time), or None."""
-        return self._outbox[0][0] if self._outbox else None
-
-    def serve(self, bus: can.BusABC) -> int:
-        """Handle every frame waiting on ``bus`` and send the replies. Returns frames handled.
-
-        Sends go through a :class:`~drivers.sender.SafeSender` (``self.sender``): a full TX queue
-        is counted, never raised. With wire emulation, replies leave when the wire has carried
-        them; call again (or :meth:`flush`) to release later ones.
-        """
-        n = 0
-        if bus is not self._polled:  # (the loop serves one bus every cycle: looked up once)
-            self._polled, self._poll = bus, fast_bus(bus).recv_nowait
-        poll = self._poll
-        while True:
-            msg = poll()
-            if msg is None:
-                break
-            n += 1
-            self.process(msg, bus)
-        self._emit(self.tick(), bus)
-        if self.spec.wire is not None:
-            self.flush(bus)
-        return n
-
-    def process(self, msg: can.Message, bus: can.BusABC) -> None:
-        """Handle one received frame and send (or, with wire emulation, queue) its replies.
-
-        Realtime: the plant is first brought up to the wall clock, so that a command is applied
-        (and the watchdog fed) at the time it is read, not at the plant time of the last tick
-        (a sim kept off the CPU for 50 ms stamped NMT ENABLE 50 ms in the past, and its
-        watchdog tripped on the next step)."""
-        if self.spec.mode == "realtime":
-            self._catch_up()
-        replies = self.handle(msg)
-        if self.spec.wire is not None:
-            now = self.clock()
-            self._bus_free_t = max(self._bus_free_t, now) + self._frame_time(msg)
-        if replies or self.sender is None:  # (a torque command has no reply: nothing to emit)
-            self._emit(replies, bus)
-
-    def _emit(self, msgs: list[can.Message], bus: can.BusABC) -> None:
-        if self.sender is None or self.sender.bus is not bus:
-            self.sender = SafeSender(bus)
-        if self.spec.wire is not None:
-            self._queue(msgs, self.clock())
-        elif msgs:
-            self.sender.send_many(msgs)  # one batch (one call on the in-process bus)
-
-    def read_ids(self) -> tuple[int, ...]:
-        """The frames the target reads (for kernel filters): NMT, SYNC, torque commands."""
-        p = self.protocol
-        return tuple(sorted({ID_NMT, ID_SYNC, ID_TORQUE_FD, *p.torque_ids()}))
-
-    def flush(self, bus: can.BusABC) -> int:
-        """Send every emulated-wire frame whose time has come; returns how many."""
-        if self.sender is None or self.sender.bus is not bus:
-            self.sender = SafeSender(bus)
-        now = self.clock()
-        k = 0
-        while self._outbox and self._outbox[0][0] <= now:
-            self.sender.send(self._outbox.popleft()[1])
-            k += 1
-        return k

@@ -14,7 +14,8 @@ from drivers.protocol import ID_HEARTBEAT, ID_SYNC, FtStatus, Protocol
 from hil.errors import ConfigError
 from sim_target.faults import FaultSpec, load_faults, parse_faults
 from sim_target.plant import WallSpec
-from sim_target.target import SimSpec, SimTarget, WireSpec
+from sim_target.sim_spec import SimSpec, WireSpec
+from sim_target.target import SimTarget
 
 OK, REPEATED, WRONG, BAD, MISSING = (E2EStatus.OK, E2EStatus.REPEATED, E2EStatus.WRONG_SEQUENCE,
                                      E2EStatus.BAD_CRC, E2EStatus.MISSING)
