@@ -78,10 +78,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="lockstep: one period per SYNC (deterministic; the default); realtime: follow the wall "
                         "clock (--protocol mit|odrive|cia402|moteus: always realtime)")
     p.add_argument("--faults", metavar="FILE", help="fault script, TOML or JSON (sim_target/faults.py; for "
-                                                    "--protocol mit|odrive|cia402|moteus its [[joint]] drives' kinds)")
+                                                    "--protocol mit|odrive|cia402|moteus its [[joint]] drives' kinds: "
+                                                    "sim_target/drive_faults.py)")
     p.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE,...",
                    help="--protocol mit|odrive|cia402|moteus: one fault, e.g. kind=silent,joints=elbow,"
-                        "start_cycle=500 (repeatable; sim_target/faults.py; cia402, moteus: kind=fault_code)")
+                        "start_cycle=500 (repeatable; sim_target/drive_faults.py; cia402, moteus: kind=fault_code)")
     p.add_argument("--interface", choices=("socketcan", "virtual", "inproc"), default=None,
                    help="default: socketcan (--protocol hil), the config's [bus] interface (the [[joint]] protocols)")
     p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="control period = 1/HZ [default 1000]")
