@@ -146,7 +146,8 @@ def _named(cycle: tuple[str, ...]) -> str:
 
 def test_the_import_graph_knows_the_modules():
     graph = import_graph()
-    assert "hil.config" in graph and "hil.setpoint" in graph["hil.config"]
+    assert "hil.config" in graph and "hil.config_control" in graph["hil.config"]
+    assert "hil.setpoint" in graph["hil.config_control"]
     assert "hil.config_fields" in graph["hil.config"]
 
 
