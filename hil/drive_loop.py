@@ -23,33 +23,28 @@ judged by its age, becomes F_int (:func:`drivers.ft_device.task_wrench`: base fr
 weight removed); without one F_int is zero and never stale, and the inertia-shaping law is
 refused at load.
 
-Start-up plays each lane's bring-up up to its enable (:func:`~drivers.drive_protocol.split_at_enable`:
-presence, configuration, DaMiao's ranges read and adopted, a zero-torque command that reads
-the arm), then either the enable frames ([loop] enable_on_start) or one zero-torque round, so
-that the first cycle has its feedback. The enable is not waited for in start-up: an ODrive
-reports closed loop only in its next heartbeat (up to 100 ms), and an arm waiting that long at
-zero torque would sag; the cycles hold it from the first one, and a joint that does not
-report enabled within the bring-up's own time for it is a drive fault, with an event naming it.
+Start-up and shut-down, the lanes' configuration phase, are :class:`hil.drive_startup.DriveStartup`'s;
+the feedback's judgement (step 3) and the joints' status are :class:`hil.drive_feedback.DriveFeedback`'s;
+this module is the drives' side of the cycle: the buses opened, frames sent and received.
 """
 from __future__ import annotations
 
 import time
-from typing import NamedTuple, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from drivers.bus_health import BusHealth, BusState
-from drivers.drive_protocol import DriveFault, FrameVerdict, SequenceRunner, Until, split_at_enable
+from drivers.drive_protocol import DriveFault, FrameVerdict, Until, split_at_enable
 from drivers.drive_set import DriveLane, FtLane, channels_of
-from drivers.ft_device import FtStatus as SensorStatus, task_wrench
 from drivers.fast_bus import fast_bus
 from drivers.frame import frames_of
-from drivers.protocol import DriveState, FtStatus, NmtCommand
+from drivers.protocol import DriveState, NmtCommand
 from drivers.sender import SafeSender
+from hil.drive_feedback import ArmReplies, DriveFeedback, _takes_views
+from hil.drive_startup import DriveStartup, enable_frames
 from hil.errors import StartupError
 from hil.loop import ControlLoop
-from hil.operator import SOURCE_SAFETY, EventKind, Level
-from hil.smoother import Smoother
 from logs.schema import FRAME_BUS_MAX, FRAME_BUS_SHIFT, FRAME_FD, FRAME_REJECTED
 
 try:  # a bus's received batch fed in one call (drivers/_drives.c take); DriveLoop._take_reference is its reference
@@ -58,28 +53,8 @@ except ImportError:  # pragma: no cover - the tests require it built
     _take_batch = None
 
 _OK = FrameVerdict.OK
-_ENABLED, _FAULT = DriveState.ENABLED, DriveState.FAULT
 _ERROR_ACTIVE = BusState.ERROR_ACTIVE
-_FT_SATURATED = FtStatus.SATURATED  # (the hil-arm sensor's status the safety stage reads)
-_RFT_SATURATED, _RFT_OVERLOAD = SensorStatus.SATURATED, SensorStatus.OVERLOAD
 WAIT_SLICE_S = 100e-6  # a blocking read on one bus waits at most this long before the others are looked at
-
-
-class ArmReplies(NamedTuple):
-    """One cycle's feedback of every lane, in the arm's joint order (the fields the cycle reads
-    of hil-arm's :class:`~drivers.replies.CycleReplies`)."""
-
-    q: np.ndarray
-    dq: np.ndarray
-    f_int: np.ndarray
-    drive_state: tuple
-    joint_fresh: tuple
-    joint_status: tuple
-    ft_fresh: bool
-    ft_sensor: object
-    rejected: int
-    missing: int
-    heartbeats: tuple = ()
 
 
 class _AnyTripped:
@@ -107,7 +82,7 @@ class _WorstHealth:
         return _ERROR_ACTIVE
 
 
-class DriveLoop(ControlLoop):
+class DriveLoop(DriveStartup, DriveFeedback, ControlLoop):
     """The loop on ``lanes`` (drivers.drive_set.lanes_for) over ``buses`` (the arm's buses, by
     number: channels_of(lanes)'s order). ``twins``: the embedded device twins
     (sim_target.drive_twins.DriveTwins), served from this thread at each cycle's start."""
@@ -313,135 +288,6 @@ class DriveLoop(ControlLoop):
             if msg is not None:
                 self._take(waiting.bus, (msg,))
 
-    _scatter = None  # (the record's q, dq, and per lane its copies: _scatter_plan)
-
-    def _finish(self) -> ArmReplies:
-        """Each lane's feedback judged and scattered into the arm's order (the record's q, dq)."""
-        now_s = self._clock_s()
-        values = self.stage.values
-        q, dq = values.q, values.dq
-        rejected = missing = 0
-        replies = self._replies
-        changed = False
-        plan = self._scatter
-        if plan is None or plan[0] is not q or plan[1] is not dq:
-            plan = self._scatter = _scatter_plan(self.lanes, self._index, self._views, q, dq)
-        for i, (lane, idx, views, copy) in enumerate(zip(self.lanes, self._index, self._views, plan[2])):
-            rep = lane.protocol.finish(now_s, views=True) if views else lane.protocol.finish(now_s)
-            if copy is not None and rep.q is copy[0] and rep.dq is copy[1]:
-                # (the lane's own arrays into the record's, as bytes: a third of numpy's slice assignment)
-                copy[2][:] = copy[4]
-                copy[3][:] = copy[5]
-            else:
-                q[idx] = rep.q
-                dq[idx] = rep.dq
-            rejected += rep.rejected
-            missing += rep.missing
-            self.foreign_frames += rep.foreign
-            last = replies[i]
-            # (the joints' verdicts, states and faults rarely change: compared whole, gathered
-            # joint by joint only when they did)
-            if last is None or rep.joint_status != last.joint_status or rep.drive_state != last.drive_state \
-                    or rep.vendor_fault != last.vendor_fault or rep.fault != last.fault:
-                changed = True
-            replies[i] = rep
-        if changed:
-            self._gather()
-        if self._enable_by is not None:
-            self._check_enabled()
-        ft_fresh, ft_status = True, None
-        if self.ft is not None:
-            ft_fresh, ft_status = self._read_ft(now_s, q)
-            rejected += self._ft_rejected
-        return ArmReplies(q, dq, values.f_int, self._drive_state, self._joint_fresh, self._joint_status, ft_fresh,
-                          ft_status, rejected, missing)
-
-    def _read_ft(self, now_s: float, q) -> tuple[bool, object]:
-        """The sensor's reading, judged by age, as F_int: the environment's wrench on the end-point
-        in the base frame, about the flange, the tool's weight removed, at this cycle's pose.
-        (fresh, the hil-arm F/T status the safety stage reads: SATURATED for a sample at the end
-        of its range or one the sensor flags overloaded, which latches ft_overload; else None)."""
-        ft = self.ft
-        r = ft.device.finish(now_s)
-        self._ft_rejected = r.rejected
-        self.foreign_frames += r.foreign
-        self.stage.values.f_int[:] = task_wrench(r.wrench, self.model.tip_rotation(q), ft.mount, ft.tool,
-                                                 gravity=ft.gravity)
-        return r.fresh, _FT_SATURATED if r.status is _RFT_SATURATED or r.status is _RFT_OVERLOAD else None
-
-    def _gather(self) -> None:
-        """The joints' verdicts, states and faults from the lanes' last replies, in the arm's order;
-        an event for each fault that came or went."""
-        states, fresh, status = self._states, self._fresh, self._status
-        for lane, rep in zip(self.lanes, self._replies):
-            for k, j in enumerate(lane.joints):
-                states[j] = rep.drive_state[k]
-                fresh[j] = rep.joint_fresh[k]
-                status[j] = rep.joint_status[k]
-                fault = (rep.fault[k], rep.vendor_fault[k])
-                if fault != self._faults[j]:
-                    self._fault_changed(j, lane, fault)
-        self._joint_fresh, self._joint_status = tuple(fresh), tuple(status)
-        drive_state = tuple(states)
-        if self._enable_failed:
-            drive_state = tuple(_FAULT if self._names[j] in self._enable_failed else s
-                                for j, s in enumerate(drive_state))
-        self._drive_state = drive_state
-
-    def joint_details(self) -> list[dict]:
-        """Each joint's drive as the status reports it: its name, protocol and bus, state, last
-        verdict, normalised fault and the vendor's code, and temperatures [deg C] (None: not
-        reported)."""
-        temps = self.temperatures
-        out = []
-        for lane, rep in zip(self.lanes, self._replies):
-            for k, j in enumerate(lane.joints):
-                tm, td = temps[j]
-                out.append({"name": self._names[j], "protocol": lane.protocol.name, "bus": lane.channel,
-                            "state": self._states[j].name.lower(), "verdict": self._status[j].value,
-                            "fault": self._faults[j][0].name.lower(), "vendor_fault": int(self._faults[j][1]),
-                            "temperature_motor_c": None if tm != tm else float(tm),
-                            "temperature_driver_c": None if td != td else float(td)})
-        out.sort(key=lambda d: self._names.index(d["name"]))
-        return out
-
-    @property
-    def temperatures(self) -> np.ndarray:
-        """(motor, driver) temperature of each joint [deg C], the latest reported (NaN: none)."""
-        out = np.full((self.n_joints, 2), np.nan)
-        for lane, rep in zip(self.lanes, self._replies):
-            if rep is not None:
-                out[list(lane.joints), 0] = rep.temperature_motor
-                out[list(lane.joints), 1] = rep.temperature_driver
-        return out
-
-    def _fault_changed(self, j: int, lane: DriveLane, fault) -> None:
-        """A joint's drive fault came or went: an event naming it, the vendor's code kept."""
-        self._faults[j] = fault
-        kind, code = fault
-        name = self._names[j]
-        if kind is DriveFault.NONE and not code:
-            self.operator.event(Level.INFO, EventKind.DRIVE_FAULT, f"joint {name} ({lane.protocol.name} on "
-                                f"{lane.channel}): drive fault cleared", SOURCE_SAFETY)
-        else:
-            self.operator.event(Level.ERROR, EventKind.DRIVE_FAULT, f"joint {name} ({lane.protocol.name} on "
-                                f"{lane.channel}): drive fault {kind.name.lower()} (vendor code 0x{code:X})",
-                                SOURCE_SAFETY)
-
-    def _check_enabled(self) -> None:
-        if all(s is _ENABLED for s in self._states):
-            self._enable_by = None
-            return
-        if self.stats.cycles < self._enable_by:
-            return
-        late = [self._names[j] for j, s in enumerate(self._states) if s is not _ENABLED]
-        self._enable_by = None
-        self._enable_failed = late
-        self._gather()
-        self.operator.event(Level.ERROR, EventKind.DRIVE_FAULT, f"joint(s) {', '.join(late)} did not report "
-                            f"enabled within {self._enable_timeout_s:g} s of the enable; treated as a drive fault",
-                            SOURCE_SAFETY)
-
     def _exchange(self, timeout_ns: int):
         now_s = self._clock_s()
         begin = [lane.protocol.begin_cycle(now_s) for lane in self.lanes]
@@ -488,181 +334,5 @@ class DriveLoop(ControlLoop):
                 self._enable_failed = []
                 self._gather()
             self._send_lanes([lane.protocol.clear_fault_frames() for lane in self.lanes])
-
-    # --- start-up and shut-down ------------------------------------------------------------------
-    def _play(self, sequences, what: str, required: bool = True, ft_steps=()) -> list[str]:
-        """Play one sequence per lane (bring-up or shut-down steps), and the sensor's
-        ``ft_steps``, together: their frames sent, the twins served, every bus read, until each
-        is done; StartupError naming the lane and the step that failed (``required``), else its
-        text in the notes returned."""
-        runners = [SequenceRunner(steps, lane.protocol.waiting_for, lane.protocol.keepalive_frames)
-                   for lane, steps in zip(self.lanes, sequences)]
-        ft_runner = None if self.ft is None else SequenceRunner(ft_steps, self.ft.device.waiting_for)
-        notes: list[str] = []
-        while not all(r.done for r in runners) or (ft_runner is not None and not ft_runner.done):
-            now = self._clock_s()
-            if ft_runner is not None:
-                frames = ft_runner.due(now)
-                if frames:
-                    self._send_on(self.ft.bus, frames)
-            self._send_lanes([r.due(now) for r in runners])
-            self._serve_embedded()
-            self._receive(time.monotonic_ns() + 1_000_000)
-            if self.twins is None:
-                time.sleep(0.0005)
-            now = self._clock_s()
-            for r in runners:
-                r.poll(now)
-            if ft_runner is not None:
-                ft_runner.poll(now)
-        played = [(f"{lane.protocol.name} on {lane.channel}", r) for lane, r in zip(self.lanes, runners)]
-        if ft_runner is not None:
-            played.append((f"the F/T sensor ({self.ft.device.name}) on {self.ft.channel}", ft_runner))
-        for who, r in played:
-            notes += [f"{who}: {n}" for n in r.notes]
-            if r.failed is not None:
-                text = f"{what}, {who}: {r.failed}"
-                if required:
-                    raise StartupError(text)
-                notes.append(text)
-        return notes
-
-    def _configure_over_sdo(self) -> None:
-        """CiA 402 lanes: each drive's PDO mapping, mode (CST), SYNC period and heartbeats written
-        and read back over SDO (drivers.cia402_setup) before the bring-up. canopen's SDO client
-        runs over the lane's bus for this only, with its own reader thread, stopped before the
-        loop reads the bus; with the embedded twins, over their in-process network."""
-        from drivers.cia402_setup import DEFAULT_EDS, configure_all
-
-        for lane in self.lanes:
-            if lane.protocol.name != "cia402":
-                continue
-            joints = lane.protocol.joints
-            if self.twins is not None:
-                from sim_target.cia402_drive import host_network
-
-                configure_all(host_network(self.twins.twin_of(lane.channel, "cia402")), joints, str(DEFAULT_EDS),
-                              self.cfg.loop.rate_hz, lane.protocol.heartbeat_period_s)
-                continue
-            import can
-            import canopen
-
-            bus = self.buses[lane.bus]
-            # A kernel-filtered bus (socketcan: the lanes' rx_ids) lets the drives' SDO answers
-            # through while configuring, and only then.
-            kept = getattr(bus, "filters", None)
-            if kept:
-                bus.set_filters([*kept, *({"can_id": i, "can_mask": 0x7FF, "extended": False}
-                                          for i in sorted(lane.protocol.setup_ids()))])
-            network = canopen.Network(bus)
-            network.notifier = can.Notifier(bus, network.listeners, 0.1)
-            try:
-                configure_all(network, joints, str(DEFAULT_EDS), self.cfg.loop.rate_hz,
-                              lane.protocol.heartbeat_period_s)
-            finally:
-                network.notifier.stop()
-                if kept:
-                    bus.set_filters(kept)
-            self._drains[lane.bus]()  # (the SDO answers the thread did not take)
-
-    def startup(self, timeout_s: float = 1.0) -> None:
-        """Each lane's bring-up to torque off, the arm read, then the enable sent (module doc)."""
-        self.prepare()
-        self._configure_over_sdo()
-        notes = self._play([split_at_enable(lane.protocol.bringup())[0] for lane in self.lanes], "bring-up",
-                           ft_steps=() if self.ft is None else self.ft.device.bringup())
-        for lane in self.lanes:
-            adopt = getattr(lane.protocol, "adopt_registers", None)
-            if adopt is not None:
-                try:
-                    notes += adopt()
-                except Exception as exc:  # ConfigError: a motor that would misread every frame
-                    raise StartupError(f"bring-up, {lane.protocol.name} on {lane.channel}: {exc}") from exc
-        self._make_routes()  # (after the ranges a drive reported were adopted: its tables changed)
-        for note in notes:
-            self.operator.event(Level.WARNING, EventKind.DRIVE_FAULT, note, SOURCE_SAFETY)
-        if self.twins is None:
-            # A streamed drive's latest sample may be a period or two old when the last step
-            # ended: the arm is read from what comes in over the next two feedback periods.
-            periods = [j.feedback_period_s for lane in self.lanes if lane.protocol.name == "odrive"
-                       for j in lane.protocol.joints]
-            if periods:
-                time.sleep(2 * max(periods))
-            self._receive(time.monotonic_ns())
-        r = self._finish()
-        if not all(r.joint_fresh):
-            bad = [f"joint {self._names[j]}: {st.value}" for j, st in enumerate(r.joint_status) if st is not _OK]
-            raise StartupError(f"no valid joint state after the bring-up ({'; '.join(bad)})")
-        if not r.ft_fresh:
-            raise StartupError(f"no F/T sample from the {self.ft.device.name} sensor on {self.ft.channel} after "
-                               "its bring-up (it streams once started: is it on that bus, at these IDs?)")
-        self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
-        self.smoother = self.operator.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q),
-                                                          self.gain_check)
-        self._warm_up()
-        self.stage.compile_loggers()
-        if self.cfg.loop.enable_on_start:
-            self._nmt(NmtCommand.ENABLE)
-        else:
-            # No motion without an operator: torque off until an ``enable`` command. One
-            # zero-torque round, so that the first cycle has feedback (MIT answers commands only).
-            self.safety.enabled = False
-            self._send_lanes([lane.protocol.keepalive_frames(self._clock_s()) for lane in self.lanes])
-        self.stage.discard()  # the start-up's frames are not part of any cycle record
-        self.stage.compile_loggers()
-
-    def _warm_frames(self, tau, scratch_tx=None) -> None:
-        for lane, idx in zip(self.lanes, self._index):
-            frames_of(lane.protocol.command_frames(np.asarray(tau)[idx], False))
-
-    def shutdown(self) -> None:
-        """Torque off and every drive disabled (each lane's shut-down, its steps' own time limits);
-        the refusals not yet counted by an event, and the run's input counts, recorded."""
-        self.operator.finish()
-        self._play([lane.protocol.shutdown() for lane in self.lanes], "shut-down", required=False,
-                   ft_steps=() if self.ft is None else self.ft.device.shutdown())
-
-
-def _scatter_plan(lanes, index, views, q, dq) -> tuple:
-    """(q, dq, per lane: None, or where the lane hands its own arrays (views) to a slice of the
-    record's, (its q, its dq, the record's q and dq slices, its q and dq) as memoryviews)."""
-    out = []
-    for lane, idx, own in zip(lanes, index, views):
-        src_q, src_dq = getattr(lane.protocol, "q", None), getattr(lane.protocol, "dq", None)
-        copy = None
-        if own and isinstance(idx, slice) and isinstance(src_q, np.ndarray) and isinstance(src_dq, np.ndarray):
-            try:
-                mv = (memoryview(q)[idx], memoryview(dq)[idx], memoryview(src_q), memoryview(src_dq))
-            except (TypeError, ValueError):  # (an array that is not a plain buffer: numpy's assignment)
-                mv = None
-            plain = mv is not None and all(m.format == "d" and m.ndim == 1 and m.c_contiguous and not m.readonly
-                                           for m in mv)
-            if plain and mv[0].shape == mv[2].shape and mv[1].shape == mv[3].shape:
-                copy = (src_q, src_dq, *mv)
-        out.append(copy)
-    return q, dq, out
-
-
-def _takes_views(protocol) -> bool:
-    """Whether ``protocol.finish`` can hand its own arrays (``views=True``) rather than copies."""
-    import inspect
-
-    try:
-        return "views" in inspect.signature(protocol.finish).parameters
-    except (TypeError, ValueError):
-        return False
-
-
-def enable_frames(protocol) -> list:
-    """A protocol's enable: its own ``enable_frames``, else the frames of its bring-up's enabling
-    steps (the steps from the first that waits for ENABLED on)."""
-    own = getattr(protocol, "enable_frames", None)
-    if own is not None:
-        return list(own())
-    out: list = []
-    for step in split_at_enable(protocol.bringup())[1]:
-        out += list(step.frames() if callable(step.frames) else step.frames)
-    return out
-
 
 __all__ = ["ArmReplies", "DriveLoop", "enable_frames", "Until"]

@@ -22,7 +22,6 @@ the whole record over, one copy into the ring.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 import sys
 import time
@@ -31,18 +30,13 @@ import can
 import numpy as np
 
 from control.laws import Law
-from drivers.bus_health import BusHealth, BusState
-from drivers.cycle_frames import CycleCodec, TxCounters
-from drivers.e2e import E2EStatus
-from drivers.fast_bus import fast_bus
-from drivers.frame import frames_of
-from drivers.protocol import PROTOCOL_VERSION, DriveState, FtStatus, NmtCommand, Protocol, TorqueMode
-from drivers.replies import check_protocol_versions
-from drivers.sender import SafeSender
-from hil import rt
-from hil.config import LIVE_SECTIONS, SECTIONS, Config
+from drivers.bus_health import BusState
+from drivers.cycle_frames import TxCounters
+from drivers.protocol import DriveState, FtStatus, Protocol
+from hil import reload, rt
+from hil.arm_drives import HilArmDrives
+from hil.config import Config
 from hil.controller import Controller, check_config_gains, gain_check
-from hil.errors import ConfigError, StartupError
 from hil.loop_stats import LoopStats, LoopSummary
 from hil.operator import SOURCE_SAFETY, EventKind, Level, NullOperatorIO, Operator, OperatorIO, state_message
 from hil.safety import Health
@@ -50,8 +44,6 @@ from hil.schedule import next_slot
 from hil.smoother import Smoother
 from logs.recorder import Recorder
 from logs.schema import (
-    FRAME_FD,
-    FRAME_REJECTED,
     HEALTH_BUS_ERROR,
     HEALTH_DRIVE_FAULT,
     HEALTH_FT_FRESH,
@@ -80,14 +72,16 @@ if HEALTH_SCHEDULE_SLIP != 16 or Health._fields[4] != "schedule_slip" or HEALTH_
     raise ImportError("hil.loop: the schedule-slip health bit is no longer 16, Health's fifth flag")
 _HEALTHS = tuple(Health(*(bool(bits & (1 << i)) for i in range(6))) for bits in range(64))
 # Enum members the cycle tests, as module constants: a member looked up on its Enum class
-# (``TorqueMode.TORQUE``) costs ~850 instructions a time, a module constant ~50.
+# (``BusState.ERROR_ACTIVE``) costs ~850 instructions a time, a module constant ~50.
 _ERROR_ACTIVE, _DRIVE_FAULT = BusState.ERROR_ACTIVE, DriveState.FAULT
 _FT_SATURATED = FtStatus.SATURATED
-_TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
 _SCHEDULE_SLIP = Fault.SCHEDULE_SLIP
 
 
-class ControlLoop:
+class ControlLoop(HilArmDrives):
+    """The schedule (run), the cycle, the record and the operator side, over hil-arm's drives on
+    one bus (hil.arm_drives.HilArmDrives; hil.drive_loop.DriveLoop: over the drive lanes)."""
+
     def __init__(self, cfg: Config, controller: Controller, protocol: Protocol, bus: can.BusABC,
                  recorder: Recorder | None, io: OperatorIO | None = None, embedded=None):
         """io: the operator's network (a hil.zenoh_io.ZenohLink; None: no network, NullOperatorIO).
@@ -133,7 +127,6 @@ class ControlLoop:
         # schedule_slip (the drives' watchdog would cut torque): known at the wake-up after it,
         # before that cycle's torques, or (a stall inside a cycle) once that cycle's torques are out.
         self.stats = LoopStats(self.period_ns, cfg.loop.rate_hz, int(round(cfg.safety.max_cycle_gap_ms * 1e6)))
-        self._gap_text = ""
         self.rejected_frames = 0
         self.missing_frames = 0
         self._gap_text = ""  # the last slip's description, for its event
@@ -142,25 +135,6 @@ class ControlLoop:
         self.operator = Operator(cfg, NullOperatorIO() if io is None else io, self.safety, recorder, self._nmt,
                                  self, self.model.task_dim)
         self.live = self.operator.live  # (a NullLive until the service sets its LiveServer: see live)
-
-    def _open_drives(self) -> None:
-        """The drives' side: hil-arm protocol 1 on one bus (an arm on several buses, in other
-        protocols, is hil.drive_loop.DriveLoop's). The per-cycle codec is the one place that
-        knows the frames (classic or CAN FD packed); the collector decodes, supervises end to
-        end and applies only valid frames, into the record's q, dq and F_int."""
-        protocol, bus = self.protocol, self.bus
-        if protocol.n_joints != self.n_joints:
-            raise ConfigError(f"the arm has {self.n_joints} joints and the drives' protocol {protocol.n_joints}")
-        self.codec = CycleCodec(protocol, fd=self.cfg.bus.fd)
-        values = self.stage.values
-        self.collector = self.codec.collector(out=(values.q, values.dq, values.f_int))
-        self.tx = TxCounters()
-        # Only the frames the codec makes for the controller go on the bus (drivers.sender.SafeSender).
-        self.sender = SafeSender(bus, allowed_ids=self.codec.tx_ids())
-        # The bus's ways to read what is waiting, looked up once (_receive).
-        fast = fast_bus(bus)
-        self._drain, self._recv_nowait = fast.drain, fast.recv_nowait
-        self.bus_health = BusHealth()
 
     @property
     def live(self):
@@ -186,165 +160,7 @@ class ControlLoop:
     def _input_counts(self) -> dict:
         return self.operator.input_counts()
 
-    # --- bus helpers ---------------------------------------------------------------------------
-    def _send_all(self, frames) -> int:
-        """Send ``(frame_id, data)`` frames (CAN FD with bit-rate switch when longer than 8
-        bytes, as ``CycleCodec.to_message``), as one batch; returns the clock after the last one
-        [ns], which is also the time the recorder gets for them (one clock read per batch: in
-        User-Mode Linux, where the vcan tests run, every clock read is a system call of 10-35 us)."""
-        oks = self.sender.send_many(frames_of(frames))
-        t_ns = time.monotonic_ns()
-        if self.recorder is None or not frames:
-            return t_ns
-        self.stage.log_tx(frames, oks, t_ns + self.wall_offset_ns)
-        return t_ns
-
-    def _nmt(self, command: NmtCommand) -> None:
-        self._send_all((self.codec.nmt_frame(command, 0, self.tx),))
-
-    def _serve_embedded(self) -> None:
-        if self.embedded is not None:
-            target, target_bus = self.embedded
-            target.serve(target_bus)
-
-    def _take_all(self, msgs) -> None:
-        """Received frames: an error frame updates the bus state; a data frame goes to the
-        collector (decoded, checked end to end, applied if valid) and to the record. A frame
-        with a generated feed (the collector's ``feeds``: every reply of a classic bus) is
-        handed to it directly, any other to ``feed``."""
-        feed, fast, observe = self.collector.feed, self.collector.feeds.get, self.bus_health.observe
-        if self.recorder is None:
-            for msg in msgs:
-                if not (msg.is_error_frame and observe(msg)):
-                    fid = msg.arbitration_id
-                    f = fast(fid)
-                    if f is not None:
-                        f(msg.data)
-                    else:
-                        feed(fid, msg.data)
-            return
-        # The batch is logged as a whole when every frame was a data frame the end-to-end check
-        # did not refuse (the loop stops at the first that is not); else frame by frame.
-        ok = E2EStatus.OK
-        it = iter(msgs)
-        for msg in it:
-            if msg.is_error_frame and observe(msg):
-                break
-            fid, data = msg.arbitration_id, msg.data
-            f = fast(fid)
-            status = f(data) if f is not None else feed(fid, data)
-            if status is not ok and status is not None:
-                break
-        else:
-            self.stage.log_rx(msgs)
-            return
-        # The frames before this one as they were; this one refused, or an error frame (not
-        # logged); the rest frame by frame.
-        rest = list(it)
-        rows = [(m.timestamp, m.arbitration_id, FRAME_FD if m.is_fd else 0, m.data)
-                for m in msgs[:len(msgs) - len(rest) - 1]]
-        if not msg.is_error_frame:
-            rows.append((msg.timestamp, fid, (FRAME_FD if msg.is_fd else 0) | FRAME_REJECTED, data))
-        for msg in rest:
-            if msg.is_error_frame and observe(msg):
-                continue
-            status = feed(msg.arbitration_id, msg.data)
-            rows.append((msg.timestamp, msg.arbitration_id, (FRAME_FD if msg.is_fd else 0)
-                         | (FRAME_REJECTED if status is not ok and status is not None else 0), msg.data))
-        self.stage.log_rows(rows)
-
-    def _receive(self, deadline_ns: int) -> None:
-        """Feed replies to the collector: with the embedded target, what it sent in its turn;
-        on a real bus, until every reply is in or ``deadline_ns``."""
-        bus, take_all = self.bus, self._take_all
-        if self.embedded is not None:  # the target has had its turn: every reply is in
-            take_all(self._drain())
-            return
-        nowait = self._recv_nowait
-        col = self.collector
-        while not col.complete:
-            # What has arrived costs one read a frame; the clock is read only to wait.
-            msg = nowait()
-            if msg is None:
-                remaining = deadline_ns - time.monotonic_ns()
-                if remaining <= 0:
-                    return
-                msg = bus.recv(timeout=remaining / 1e9)
-                if msg is None:
-                    return
-            take_all((msg,))
-
-    def _exchange(self, timeout_ns: int):
-        """SYNC, the embedded target's turn, the replies: one cycle's input. Returns
-        (CycleReplies, t_sync, t_served): the clock after SYNC left and after the embedded
-        target's turn (t_sync without one, or when ``phase_timing`` is off)."""
-        sync = self.codec.sync_frame(self.tx)
-        t_sync = self._send_all((sync,))
-        self.collector.start_cycle(self.tx[sync[0]])
-        if self.embedded is not None:
-            self._serve_embedded()
-            t_served = time.monotonic_ns() if self.phase_timing else t_sync
-        else:
-            t_served = t_sync
-        self._receive(t_sync + timeout_ns)
-        # q, dq and F_int as the collector's arrays (the record's, see __init__): the cycle is done
-        # with them before the next one feeds the collector
-        r = self.collector.finish(views=True)
-        self.q, self.dq, self.f_int, self.drive_state = r.q, r.dq, r.f_int, r.drive_state
-        for hb in r.heartbeats:
-            # At start-up check_protocol_versions refuses such drives; a drive swapped while
-            # running is a drive fault for the safety stage (latched), not an exception.
-            if hb.protocol_version != PROTOCOL_VERSION and not self._foreign_version:
-                self._foreign_version = True
-                self.operator.event(Level.ERROR, EventKind.DRIVE_FAULT, f"joint {hb.joint + 1} drive now speaks "
-                                    f"protocol version {hb.protocol_version}; this controller speaks "
-                                    f"{PROTOCOL_VERSION}", SOURCE_SAFETY)
-        return r, t_sync, t_served
-
-    # --- start-up and shut-down ----------------------------------------------------------------
-    def startup(self, timeout_s: float = 1.0) -> None:
-        """Read the arm's position with the drives disabled, check every drive's protocol
-        version in its heartbeat, then enable the drives ([loop] enable_on_start; else they stay
-        disabled until an operator's ``enable``)."""
-        self.prepare()
-        r, _, _ = self._exchange(int(timeout_s * 1e9))
-        if not all(r.joint_fresh):
-            bad = [f"joint {j + 1}: {st.value}" for j, st in enumerate(r.joint_status) if st is not E2EStatus.OK]
-            raise StartupError(f"no valid joint state within {timeout_s} s of SYNC ({'; '.join(bad)})")
-        self.smoother = self.operator.smoother = Smoother(self.cfg.controller, self.model.endpoint(self.q),
-                                                          self.gain_check)
-        self._warm_up()
-        self.stage.compile_loggers()  # (of the SYNC and the replies: compiling waits for nobody yet)
-        if not self.cfg.loop.enable_on_start:
-            # No motion without an operator: the drives stay disabled, torque off, until an
-            # ``enable`` command (Operator.safety_commands enables them, bumpless).
-            self.safety.enabled = False
-            check_protocol_versions(r.heartbeats, self.protocol.n_joints)
-            self.drive_state = tuple(self.collector.drive_state)
-            self.stage.discard()
-            return
-        self._nmt(NmtCommand.ENABLE)
-        heartbeats = list(r.heartbeats)
-        n = self.protocol.n_joints
-        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
-        while time.monotonic_ns() < deadline:
-            # Zero-torque commands keep the drives' watchdog fed until the first cycle.
-            self._send_all(self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx))
-            self._serve_embedded()
-            self.collector.start_cycle(None)
-            self._receive(time.monotonic_ns() + 2_000_000)
-            heartbeats += self.collector.finish().heartbeats
-            if all(s is DriveState.ENABLED for s in self.collector.drive_state):
-                break
-        check_protocol_versions(heartbeats, self.protocol.n_joints)
-        self.drive_state = tuple(self.collector.drive_state)
-        not_enabled = [f"joint {j + 1}: {s.name.lower()}" for j, s in enumerate(self.drive_state)
-                       if s is not DriveState.ENABLED]
-        if not_enabled:
-            raise StartupError("drives did not enable: " + "; ".join(not_enabled))
-        self.stage.discard()  # the start-up's frames are not part of any cycle record
-        self.stage.compile_loggers()  # (of the commands sent while enabling)
-
+    # --- start-up: the warm-up, which each drives side's startup runs before the enable ------------
     def _warm_up(self, rounds: int = WARM_UP_ROUNDS) -> None:
         """Run the cycle's computations on the state just read, nothing sent and nothing kept,
         before the drives are enabled. The first runs of a code path are slow (its pages faulted
@@ -365,22 +181,6 @@ class ControlLoop:
             if self.recorder is not None:  # the hand-off's Python steps (cycle), nothing handed over
                 self.stage.set_static(sp, law, wrench, posture)
                 self.stage.pack_values(0.0, 0.0, (q, dq, f_int), terms, sp, res.tau, law, wrench, posture)
-
-    def _warm_frames(self, tau, scratch_tx) -> None:
-        """The torque frames encoded as the cycle does, sent nowhere (_warm_up)."""
-        frames_of(self.codec.command_frames(tau, TorqueMode.OFF, scratch_tx))
-
-    def shutdown(self) -> None:
-        """Torque off, drives disabled; the refusals not yet counted by an event, and the run's
-        input counts, recorded."""
-        self.operator.finish()
-        n = self.protocol.n_joints
-        self._send_all([*self.codec.command_frames(np.zeros(n), TorqueMode.OFF, self.tx),
-                        self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
-        self._serve_embedded()
-        self.collector.start_cycle(None)
-        self._receive(time.monotonic_ns() + 2_000_000)
-        self.collector.finish()
 
     # --- the cycle -----------------------------------------------------------------------------
     def cycle(self, k: int, t_start_ns: int) -> None:
@@ -405,9 +205,8 @@ class ControlLoop:
         self.missing_frames += missing
         bus_error = self.sender.tripped or self.bus_health.state is not _ERROR_ACTIVE
         drive_fault = self._foreign_version or _DRIVE_FAULT in r.drive_state
-        # The record's health bits (logs.schema HEALTH_*: 1, 2, 4, 8 in Health's order, checked on
-        # import), and the Health of those bits from a table (no named tuple made, no look-up of
-        # its bits: ~1k instructions less than either)
+        # The record's health bits (logs.schema HEALTH_*, in Health's order, checked on import) and
+        # the Health of those bits from a table (no named tuple made, no look-up of its bits)
         health_bits = (all(r.joint_fresh) + 2 * r.ft_fresh + 4 * drive_fault + 8 * bus_error + 16 * slip
                        + 32 * (r.ft_sensor is _FT_SATURATED))
         health = _HEALTHS[health_bits]
@@ -433,8 +232,7 @@ class ControlLoop:
         t_end = self._send_commands(res)
         operator.end_cycle()
         overrun, late_us, compute_us = stats.cycle(k, t_start_ns, t_wake, t_end, slip)
-        # The last finite end-point, as floats (x may be the record's, rewritten next cycle): one
-        # tolist serves the test and the copy (~4k instructions less than x.dot(x) and x.copy()).
+        # The last finite end-point, as floats (x may be the record's, rewritten next cycle): one tolist, two uses
         x = terms.x.tolist()
         if math.isfinite(sum(x)) or all(map(math.isfinite, x)):  # a finite sum: every x is (cheap test first)
             self.last_x = x
@@ -465,14 +263,6 @@ class ControlLoop:
             operator.live.offer_state(operator.status, t_start_ns)
         if stage.to_compile:  # frame loggers for shapes seen this cycle, now that its torques are out
             stage.compile_loggers()
-
-    def _send_commands(self, res) -> int:
-        """The cycle's torque commands (and the disable the safety stage asks for) sent; the
-        clock after the last [ns]."""
-        out = self.codec.command_frames(res.tau, _TORQUE if res.torque_on else _TORQUE_OFF, self.tx)
-        if res.disable:
-            out = [*out, self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)]
-        return self._send_all(out)
 
     def _offer_live(self, staged: bool, header: tuple, late_us, compute_us, terms, sp, tau_limited, law, wrench,
                     posture) -> None:
@@ -525,50 +315,9 @@ class ControlLoop:
 
     def apply_live_config(self, new: Config) -> Config:
         """Take a reloaded config's [controller], [limits] and [safety] from the next cycle on,
-        recorded with that cycle (/hil/config, so replay applies it there too); returns the
-        config now running. Anything else that differs cannot change live: ConfigError naming
-        each such key, and the running config stays. Call it between cycles (a run's hook)."""
-        old = self.cfg
-        fixed = [f"[{name}] {key}" for name in SECTIONS if name not in LIVE_SECTIONS
-                 for key, value in dataclasses.asdict(getattr(new, name)).items()
-                 if value != dataclasses.asdict(getattr(old, name))[key]]
-        if fixed:
-            raise ConfigError(f"{', '.join(fixed)} cannot change while running (only "
-                              f"{', '.join(f'[{s}]' for s in LIVE_SECTIONS)} can); restart to change "
-                              f"{'it' if len(fixed) == 1 else 'them'}")
-        cfg = dataclasses.replace(old, controller=new.controller, limits=new.limits, safety=new.safety,
-                                  source=new.source)
-        check = gain_check(cfg, self.model)  # (the new gain margin; the same arm and rate)
-        check_config_gains(cfg, check)
-        if self.smoother is not None:  # the running posture gains against the new margin
-            why = self.smoother.posture_error(check=check, what="reload refused:")
-            if why:
-                raise ConfigError(why)
-        self.controller.apply_live_config(cfg)
-        self.gain_check = check
-        if self.smoother is not None:
-            self.smoother.gain_check = check
-        self.operator.cfg = cfg
-        self.operator.io.apply_config(cfg)  # setpoints are validated against the new limits
-        if self.smoother is not None:  # (made at start-up, from self.cfg)
-            # The gains and the law the reloaded file changes, toward which the smoother ramps as
-            # for a setpoint; what it leaves as it was stays as the operator's setpoints made it.
-            was, now = old.controller, cfg.controller
-            self.smoother.cfg = now
-            t = self.smoother.target
-            changed = {name: np.array(getattr(now, key), dtype=float)
-                       for name, key in (("K", "stiffness_n_m"), ("B", "damping_n_s_m"), ("M", "inertia_kg"))
-                       if getattr(now, key) != getattr(was, key)}
-            if changed:
-                self.smoother.target = t._replace(**changed)
-            if now.law != was.law:
-                self.smoother.law = now.law
-        self.operator._stale_cycles = int(cfg.controller.setpoint_timeout_s * cfg.loop.rate_hz)
-        self.stats.max_gap_ns = int(round(cfg.safety.max_cycle_gap_ms * 1e6))
-        self.cfg = cfg
-        if self.recorder is not None:
-            self.recorder.config(time.time_ns(), cfg.as_record(from_cycle=self.cycles))
-        return cfg
+        recorded with that cycle; returns the config now running (hil.reload.apply_live_config).
+        Call it between cycles (a run's hook)."""
+        return reload.apply_live_config(self, new)
 
     def run(self, duration_s: float | None = None, stop=None, hook=None, hook_every: int = 50) -> LoopSummary:
         """Run cycles for ``duration_s`` (or until ``stop`` is set, or ``hook(self)`` returns
@@ -627,11 +376,6 @@ class ControlLoop:
                                 "stopped", SOURCE_SAFETY)
         except Exception as event_exc:  # noqa: BLE001 - (a dead recorder): loop_error still says it
             self.loop_error += f"; its event was not recorded ({type(event_exc).__name__}: {event_exc})"
-
-    def _send_stop(self) -> None:
-        """Zero torque and the drives disabled, at once."""
-        self._send_all([*self.codec.command_frames(np.zeros(self.n_joints), _TORQUE_OFF, self.tx),
-                        self.codec.nmt_frame(NmtCommand.DISABLE, 0, self.tx)])
 
     def _spin_polling(self, t_next: int) -> None:
         """The wait's spin, taking setpoints as it goes (every EARLY_POLL_EVERY_NS, until
