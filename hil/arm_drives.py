@@ -13,7 +13,7 @@ arm on several buses). A drives side provides to the loop:
 
 Needs from the loop: ``cfg``, ``protocol``, ``bus``, ``embedded``, ``recorder``, ``stage``,
 ``n_joints``, ``wall_offset_ns``, ``phase_timing``, ``operator``, ``safety``, ``model``,
-``gain_check``, ``smoother``, ``_foreign_version`` and ``_warm_up()``.
+``gain_check``, ``smoother``, ``_foreign_version``, ``prepare()`` and ``_warm_up()``.
 """
 from __future__ import annotations
 
@@ -34,8 +34,8 @@ from hil.operator import SOURCE_SAFETY, EventKind, Level
 from hil.smoother import Smoother
 from logs.schema import FRAME_FD, FRAME_REJECTED
 
-# Enum members the cycle sends with, as module constants: a member looked up on its Enum class
-# (``TorqueMode.TORQUE``) costs ~850 instructions a time, a module constant ~50.
+# Enum members the cycle sends with, as module constants (as hil.loop's): a member looked up on
+# its Enum class each cycle (``TorqueMode.TORQUE``) costs far more than a global read.
 _TORQUE, _TORQUE_OFF = TorqueMode.TORQUE, TorqueMode.OFF
 
 

@@ -5,8 +5,9 @@ not take; the joints' status as the operator's status reports it.
 
 Needs from the loop (a DriveLoop): ``lanes``, ``ft``, ``model``, ``stage``, ``stats``,
 ``operator``, ``n_joints``, ``foreign_frames``, ``_clock_s``, ``_index``, ``_views``, ``_names``,
-``_replies``, ``_states``, ``_fresh``, ``_status``, ``_faults``, ``_enable_by``,
-``_enable_timeout_s``, ``_enable_failed`` and ``_ft_rejected`` (made by DriveLoop._open_drives).
+``_replies``, ``_states``, ``_fresh``, ``_status``, ``_faults``, ``_drive_state``, ``_joint_fresh``,
+``_joint_status``, ``_enable_by``, ``_enable_timeout_s``, ``_enable_failed`` and ``_ft_rejected``
+(made by DriveLoop._open_drives).
 """
 from __future__ import annotations
 
@@ -41,7 +42,6 @@ class ArmReplies(NamedTuple):
     rejected: int
     missing: int
     heartbeats: tuple = ()
-
 
 
 class DriveFeedback:

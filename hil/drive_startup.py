@@ -12,9 +12,9 @@ bring-up's own time for it is a drive fault, with an event naming it (DriveFeedb
 Shut-down plays each lane's shut-down steps.
 
 Needs from the loop (a DriveLoop): ``lanes``, ``ft``, ``buses``, ``twins``, ``cfg``, ``model``,
-``operator``, ``safety``, ``stage``, ``gain_check``, ``_names``, ``_drains``, ``_clock_s``, and its
-``_send_on``, ``_send_lanes``, ``_serve_embedded``, ``_receive``, ``_finish``, ``_make_routes``,
-``_nmt``, ``_warm_up``, ``prepare``.
+``operator``, ``safety``, ``stage``, ``gain_check``, ``_names``, ``_index``, ``_drains``,
+``_clock_s``, and its ``_send_on``, ``_send_lanes``, ``_serve_embedded``, ``_receive``,
+``_finish``, ``_make_routes``, ``_nmt``, ``_warm_up``, ``prepare``.
 """
 from __future__ import annotations
 
