@@ -1,8 +1,16 @@
 """``hil scan`` and ``hil drive`` against the simulated drives (DriveServer, realtime, in a thread)
 on the project's in-process bus: what answers is found, nothing moves, and each action does
-what the drive does."""
+what the drive does.
+
+The tool's answer windows (``--listen``, 50 ms a probe) are wall-clock waits for hardware that
+answers in microseconds; the drives here are a thread that a loaded machine may not run for
+longer than that. So the tests' link (:class:`PacedLink`) measures every window on the served
+drives' side instead: in their own clock, and only once the server has taken two whole turns
+since the window opened (then it has read and answered every frame sent before it). What scan
+decides from what it heard is the product's; when it heard it is not the machine's."""
 import json
 import threading
+import time
 import uuid
 
 import pytest
@@ -14,6 +22,38 @@ from hil.cli.main import main
 from hil.config import parse_config
 from sim_target.cli import drive_server
 from sim_target.drive_server import open_device_buses
+
+
+WAIT_S = 30.0  # a server that took no turn for this long fails the test (a bound, never a pass criterion)
+
+
+class PacedLink(_Link):
+    """``_Link`` whose windows end by the served drives' progress, not this machine's clock: a
+    window of ``seconds`` lasts until the drives' clock has advanced by ``seconds`` and the server
+    has finished two turns (every frame sent before the window is answered by then), or until
+    ``done(frames)`` holds, as the tool's own window does."""
+
+    def __init__(self, interface: str, channel: str, server):
+        super().__init__(interface, channel)
+        self.server = server
+
+    def collect(self, seconds: float, done=None) -> list:
+        server = self.server
+        got = []
+        t_dev, turns = server.twins.t + seconds, server.turns + 2
+        bound = time.monotonic() + WAIT_S
+        while not (done is not None and done(got)):
+            if server.twins.t >= t_dev and server.turns >= turns:
+                while (msg := self.bus.recv(timeout=0.0)) is not None:  # what the last turns sent
+                    if not msg.is_error_frame:
+                        got.append(msg)
+                break
+            assert time.monotonic() < bound, f"the drive server took no turn in {WAIT_S} s (turns {server.turns})"
+            msg = self.bus.recv(timeout=0.01)
+            if msg is not None and not msg.is_error_frame:
+                got.append(msg)
+        self.heard += got
+        return got
 
 
 class Served:
@@ -31,24 +71,39 @@ class Served:
         self.th = threading.Thread(target=self.server.serve, args=(self.stop,), daemon=True)
         self.th.start()
 
+    def link(self) -> PacedLink:
+        return PacedLink("inproc", self.channel, self.server)
+
     def states(self):
         return [j["state"] for j in self.server.twins.joint_report()]
 
     def close(self):
         self.stop.set()
-        self.th.join(10)
+        self.th.join(WAIT_S)
         for b in self.dev.values():
             b.shutdown()
         assert not self.th.is_alive()
 
 
 @pytest.fixture
-def served(tmp_path):
+def served(tmp_path, monkeypatch):
+    """Drives served in a thread; ``hil scan`` and ``hil drive`` (through main) talk to them over
+    a :class:`PacedLink`."""
+    from hil.cli import drives
+
     made = []
+    by_channel = {}
+
+    def link(interface, channel):
+        server = by_channel.get(channel)
+        return _Link(interface, channel) if server is None else PacedLink(interface, channel, server)
+
+    monkeypatch.setattr(drives, "_Link", link)
 
     def make(*a, **kw):
         s = Served(tmp_path, *a, **kw)
         made.append(s)
+        by_channel.update(dict.fromkeys(s.dev, s.server))
         return s
 
     yield make
@@ -56,9 +111,11 @@ def served(tmp_path):
         s.close()
 
 
-def run_scan(channel, protocol=None, **kw):
-    link = _Link("inproc", channel)
+def run_scan(served_drives, protocol=None, before=None, **kw):
+    link = served_drives.link()
     try:
+        if before is not None:
+            before()  # (with the link open: what it sends now is heard in the listen window)
         return scan(link, protocol, list(range(1, 9)), listen_s=0.25, **kw)
     finally:
         link.close()
@@ -75,7 +132,7 @@ def test_the_zero_torque_probe_is_the_controllers_zero_command_for_any_ranges():
 def test_scan_finds_ak_motors_with_the_zero_torque_probe_and_moves_nothing(served):
     s = served("mit", "ak")
     q0 = s.server.twins.plant.q.copy()
-    out = run_scan(s.channel)
+    out = run_scan(s)
     found = [(d["protocol"], d["variant"], d["id"], d["reply_id"], d["reply_bytes"], d["error"]) for d in out["devices"]]
     assert found == [("mit", "ak", 1, 0, 8, 0), ("mit", "ak", 2, 0, 8, 0)]
     assert out["devices"][0]["temperature_c"] == 30
@@ -86,7 +143,7 @@ def test_scan_finds_ak_motors_with_the_zero_torque_probe_and_moves_nothing(serve
 
 def test_scan_reads_damiao_registers_and_sends_them_no_command(served):
     s = served("mit", "damiao")
-    out = run_scan(s.channel, "mit")
+    out = run_scan(s, "mit")
     found = [(d["variant"], d["id"], d["reply_id"], d["registers"]["CTRL_MODE"], d["registers"]["TMAX"])
              for d in out["devices"]]
     assert found == [("damiao", 1, 0x11, 1, 54.0), ("damiao", 2, 0x12, 1, 28.0)]
@@ -97,7 +154,7 @@ def test_scan_reads_damiao_registers_and_sends_them_no_command(served):
 
 def test_scan_finds_odrives_by_heartbeat_and_sends_no_mit_frame_on_their_bus(served):
     s = served("odrive", "0.6")
-    out = run_scan(s.channel)
+    out = run_scan(s)
     found = [(d["protocol"], d["id"], d["state"], d["axis_error"]) for d in out["devices"]]
     assert found == [("odrive", 0, "IDLE", 0), ("odrive", 1, "IDLE", 0)]
     assert out["sent"] == ["Get_Version (0x00, RTR) to ODrive nodes [0, 1]"]
@@ -111,21 +168,12 @@ def test_scan_never_probes_a_bus_with_another_hosts_traffic(served):
 
     s = served("mit", "ak")
     other = open_bus(BusSpec("inproc", s.channel))
-    stop = threading.Event()
-
-    def chatter():  # another host on the bus
-        while not stop.wait(0.01):
-            other.send(Frame(0x123, b"\x01\x02"))
-
-    th = threading.Thread(target=chatter, daemon=True)
-    th.start()
-    try:
-        out = run_scan(s.channel, "mit")
+    try:  # another host on the bus: a frame of its traffic while scan listens
+        out = run_scan(s, "mit", before=lambda: other.send(Frame(0x123, b"\x01\x02")))
     finally:
-        stop.set()
-        th.join(5)
         other.shutdown()
     assert out["devices"] == [] and any("no zero-torque MIT command was sent" in n for n in out["notes"])
+    assert s.states() == ["disabled", "disabled"]
 
 
 def test_scan_cli_json_and_exit_status(served, capsys):
