@@ -1,4 +1,5 @@
 import dataclasses
+import time
 
 import pytest
 
@@ -16,6 +17,44 @@ def _embedded_cfg():
         bus=dataclasses.replace(base.bus, channel=f"test-{port}"),
         loop=dataclasses.replace(base.loop, cpu_affinity="off"),
     )
+
+
+# The longest a test waits for something the machine must do (a thread, a process, the network):
+# it bounds a failure only, never a pass criterion (a loaded machine is slow, not wrong).
+WAIT_S = 60.0
+
+
+def steady(cfg):
+    """``cfg`` with the longest allowed [safety] max_cycle_gap_ms: the embedded target is
+    lockstep (its physics never sees a wall-clock gap) and a loaded machine stalls the loop for
+    tens of ms now and then, so schedule_slip is not what a test of the loop's behaviour is about
+    (tests/test_hostile_input.py and tests/test_daemon.py test it, with their own limits)."""
+    return dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, max_cycle_gap_ms=10_000.0))
+
+
+def run_cycles(loop, cycles: int, until=None, hook=None, bound_s: float = WAIT_S):
+    """``loop.run`` for ``cycles`` more cycles, counted, not timed (with the lockstep embedded target
+    they are the same cycles on a loaded machine), and on until ``until(loop)`` holds (something
+    another thread or process does: a reply, a message); ``hook(loop)`` after every cycle. Fails,
+    saying what it waited for, if that takes longer than ``bound_s`` of the wall clock."""
+    t_bound = time.monotonic() + bound_s
+    end = loop.cycles + cycles
+    late = []
+
+    def every(lp):
+        if hook is not None:
+            hook(lp)
+        if lp.cycles >= end and (until is None or until(lp)):
+            return True
+        if time.monotonic() > t_bound:
+            late.append(lp.cycles)
+            return True
+        return False
+
+    summary = loop.run(None, hook=every, hook_every=1)
+    assert not late, (f"after {late[0]} cycles and {bound_s} s the loop had not run {cycles} cycles"
+                      + ("" if until is None else f" with {getattr(until, '__doc__', None) or until} done"))
+    return summary
 
 
 @pytest.fixture

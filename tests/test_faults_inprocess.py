@@ -1,9 +1,9 @@
 """Fault reactions end to end in-process: the sim goes silent, the loop stops the arm, and
 the operator recovers it over Zenoh with reset_fault and enable."""
 import threading
-import time
 
 import numpy as np
+from conftest import WAIT_S, run_cycles, steady
 
 from hil.client import HilClient
 from hil.replay import verify
@@ -13,7 +13,10 @@ from logs.schema import TOPIC_LOG, event_kind
 
 
 def test_silent_target_ramps_down_disables_and_recovers_on_command(embedded_cfg, tmp_path):
-    cfg = embedded_cfg
+    """Cycles 500-899 the drives do not answer SYNC; then the operator's commands, answered by
+    the running loop, and 1000 cycles more. (Counted in cycles, the lockstep target's time; the
+    commands take what Zenoh takes on this machine.)"""
+    cfg = steady(embedded_cfg)
     path = tmp_path / "fault.mcap"
     service = Service(cfg, path)
     target, _bus = service.embedded
@@ -27,25 +30,35 @@ def test_silent_target_ramps_down_disables_and_recovers_on_command(embedded_cfg,
     target.handle = handle
     replies = {}
     client = HilClient(cfg.robot.name, cfg.zenoh.listen)
+    answering = threading.Event()  # the drives answer again: the operator's turn
+    commanded = []  # the cycle the operator's last reply came back at
+
+    def script(loop):
+        silent["on"] = 500 <= loop.cycles < 900  # the drives stop answering SYNC for 400 cycles
+        if loop.cycles == 1000:
+            answering.set()
+
+    def recovered(loop):
+        """the operator's commands, then 1000 cycles"""
+        if replies.get("status") is not None and not commanded:
+            commanded.append(loop.cycles)
+        return bool(commanded) and loop.cycles >= commanded[0] + 1000
 
     def operator():
-        time.sleep(0.5)
-        silent["on"] = True  # the drives stop answering SYNC
-        time.sleep(0.4)
-        silent["on"] = False
-        time.sleep(0.1)
-        replies["enable_while_latched"] = client.command("enable")
-        replies["reset"] = client.command("reset_fault")
-        replies["enable"] = client.command("enable")
-        replies["status"] = client.command("status")
+        if not answering.wait(WAIT_S):
+            return
+        replies["enable_while_latched"] = client.command("enable", timeout_s=WAIT_S)
+        replies["reset"] = client.command("reset_fault", timeout_s=WAIT_S)
+        replies["enable"] = client.command("enable", timeout_s=WAIT_S)
+        replies["status"] = client.command("status", timeout_s=WAIT_S)
 
     try:
-        assert client.wait_for_robot(5.0)
+        assert client.wait_for_robot(WAIT_S)
         service.loop.startup()
         th = threading.Thread(target=operator)
         th.start()
-        service.loop.run(2.0)
-        th.join(5.0)
+        run_cycles(service.loop, 1000, until=recovered, hook=script)
+        th.join(WAIT_S)
         service.loop.shutdown()
     finally:
         client.close()
@@ -107,9 +120,9 @@ def test_a_drive_swapped_while_running_is_a_latched_drive_fault_not_a_crash(embe
     service, target = _service_with_target_version(embedded_cfg, 1)
     try:
         service.loop.startup()
-        service.loop.run(0.2)
+        run_cycles(service.loop, 200)
         target.spec = dataclasses.replace(target.spec, protocol_version=2)  # the next heartbeat says 2
-        summary = service.loop.run(0.3)
+        summary = run_cycles(service.loop, 300)
         service.loop.shutdown()
     finally:
         service.close()
@@ -151,12 +164,12 @@ def test_a_saturated_ft_sample_is_an_overload_fault_held_and_replayed(embedded_c
     from sim_target.faults import FaultInjector, FaultSpec
 
     path = tmp_path / "ft.mcap"
-    service = Service(embedded_cfg, path)
+    service = Service(steady(embedded_cfg), path)
     target, _bus = service.embedded
     target.faults = FaultInjector((FaultSpec("ft_saturate", start_cycle=300, cycles=5),), service.protocol)
     try:
         service.loop.startup()
-        service.loop.run(0.6)
+        run_cycles(service.loop, 600)
         service.loop.shutdown()
     finally:
         service.close()

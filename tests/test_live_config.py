@@ -5,6 +5,7 @@ bit-exactly still."""
 import dataclasses
 
 import pytest
+from conftest import run_cycles, steady
 
 from hil.config import parse_config
 from hil.daemon import reload_config
@@ -28,11 +29,13 @@ def _tighter(cfg):
     )
 
 
-def _run(cfg, path, hook=None, duration_s=0.6):
+def _run(cfg, path, hook=None, cycles=600):
+    """``cycles`` of the embedded arm (counted, not timed: the lockstep target makes them the same
+    cycles on a loaded machine); ``hook(loop)`` after every cycle."""
     service = Service(cfg, path)
     try:
         service.loop.startup()
-        summary = service.loop.run(duration_s, hook=hook, hook_every=50)
+        summary = run_cycles(service.loop, cycles, hook=hook)
         service.loop.shutdown()
     finally:
         service.close()
@@ -67,19 +70,19 @@ def _copy_log(path, out, keep_config_messages=True, config_meta=None):
 
 @pytest.fixture
 def reloaded(embedded_cfg, tmp_path):
-    """0.6 s at 1 kHz; the limits tightened (in-process, as SIGHUP does) before cycle RELOAD_AT."""
-    new = _tighter(embedded_cfg)
+    """600 cycles at 1 kHz; the limits tightened (in-process, as SIGHUP does) before cycle RELOAD_AT."""
+    cfg = steady(embedded_cfg)
+    new = _tighter(cfg)
     applied = []
 
     def hook(loop):
         if loop.cycles == RELOAD_AT:
             applied.append(loop.apply_live_config(new))
-        return False
 
     path = tmp_path / "reload.mcap"
-    service, summary = _run(embedded_cfg, path, hook)
-    assert len(applied) == 1 and summary.cycles > RELOAD_AT + 100
-    return embedded_cfg, new, path, service
+    service, summary = _run(cfg, path, hook)
+    assert len(applied) == 1 and summary.cycles == 600
+    return cfg, new, path, service
 
 
 def test_a_reload_is_recorded_with_the_cycle_it_applies_from(reloaded):
@@ -160,7 +163,7 @@ def test_a_log_recorded_before_the_effective_config_still_replays_bit_exactly(em
     from hil.config import embedded_default_text
 
     path = tmp_path / "run.mcap"
-    _run(embedded_cfg, path, duration_s=0.3)
+    _run(embedded_cfg, path, cycles=300)
     old = _copy_log(path, tmp_path / "old-format.mcap", config_meta={"toml": embedded_default_text()})
     rc = recorded_config(old)
     assert not rc.effective and rc.toml == embedded_default_text()

@@ -3,6 +3,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import WAIT_S, run_cycles, steady
 
 from drivers.cycle_frames import CycleCodec
 from drivers.protocol import Protocol
@@ -13,17 +14,30 @@ from logs.reader import iter_cycles, iter_frames, iter_messages
 from logs.schema import TOPIC_SETPOINT
 
 
-def run_with(cfg, path, setpoints, duration_s):
-    """Start the service, publish ``setpoints`` from a second Zenoh session, run, stop. Returns
-    the loop's summary and the service (closed)."""
+def run_with(cfg, path, setpoints, cycles):
+    """Start the service, publish ``setpoints`` from a second Zenoh session, run until every one
+    has its verdict and ``cycles`` cycles since, stop. Returns the loop's summary and the service
+    (closed). (Counted in cycles: the embedded target is lockstep, so the same cycles whatever
+    this machine's load; Zenoh delivers the setpoints when it does.)"""
+    cfg = steady(cfg)
     service = Service(cfg, path)
     pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
+    taken = []
+
+    def verdicts(loop):
+        if not taken and loop.setpoints_accepted + loop.setpoints_rejected == len(setpoints):
+            taken.append(loop.cycles)
+
+    def settled(loop):
+        """every setpoint's verdict, and the cycles after it"""
+        return bool(taken) and loop.cycles >= taken[0] + cycles
+
     try:
-        assert pub.wait_for_subscriber(5.0), "publisher never matched the loop's subscriber"
+        assert pub.wait_for_subscriber(WAIT_S), "publisher never matched the loop's subscriber"
         service.loop.startup()
         for sp in setpoints:
             pub.put(sp)
-        summary = service.loop.run(duration_s)
+        summary = run_cycles(service.loop, cycles, until=settled, hook=verdicts)
         service.loop.shutdown()
     finally:
         pub.close()
@@ -33,14 +47,14 @@ def run_with(cfg, path, setpoints, duration_s):
 
 @pytest.fixture(scope="module")
 def ran(module_embedded_cfg, tmp_path_factory):
-    """1.5 s at 1 kHz, with setpoints published from a second Zenoh session; one run that the
-    tests below only read."""
+    """1500 cycles at 1 kHz after the setpoints published from a second Zenoh session got their
+    verdicts; one run that the tests below only read."""
     cfg = module_embedded_cfg
     path = tmp_path_factory.mktemp("ran") / "run.mcap"
     summary, service = run_with(cfg, path, [
         {"x0": [0.5, 0.35], "K": 400.0, "B": 40.0},
         {"K": [[400.0, 1.0], [0.0, 400.0]]},  # refused: not symmetric
-    ], 1.5)
+    ], 1500)
     return cfg, path, summary, service.writer_counts, service.loop.sender
 
 
@@ -56,9 +70,9 @@ def test_the_loops_sender_puts_only_its_own_frames_on_the_bus(ran):
 def test_every_cycle_is_recorded_once_in_order(ran):
     cfg, path, summary, counts = ran[:4]
     cycles = [r["cycle"] for r in iter_cycles(path)]
-    # 1.5 s of 1 ms slots: each ran a cycle or was skipped after a late one (counted).
-    assert summary.cycles + summary.skipped_periods in (1500, 1501)
-    assert summary.cycles > 1000
+    # (how many 1 ms slots were skipped after a late cycle is this machine's: tests/test_schedule.py
+    # counts them on a simulated clock)
+    assert summary.cycles > 1500
     assert cycles == list(range(summary.cycles))
     assert counts["cycles"] == summary.cycles and counts["dropped"] == 0
     # Every overrun the loop counted is in the log, and no other.
@@ -137,7 +151,7 @@ def test_inertia_shaping_law_in_the_loop_tracks_and_replays(embedded_cfg, tmp_pa
     path = tmp_path / "inertia.mcap"
     _summary, service = run_with(cfg, path, [
         {"law": "inertia", "M": 1.5, "x0": [0.5, 0.35], "K": 300.0, "B": 40.0},
-    ], 1.5)
+    ], 1500)
     recs = list(iter_cycles(path))
     laws = [r["law"] for r in recs]
     assert set(laws) <= {0, 1} and laws[-1] == 1  # the setpoint switched the law to inertia shaping
@@ -154,7 +168,7 @@ def test_a_stale_moving_stream_holds_the_last_pose(embedded_cfg, tmp_path):
     path = tmp_path / "stale.mcap"
     _summary, service = run_with(cfg, path, [
         {"x0": [0.5, 0.4], "v0": [0.05, 0.0]},  # then silence
-    ], 1.0)
+    ], 1000)
     from logs.schema import TOPIC_LOG, event_kind
 
     events = [m for _t, m in iter_messages(path, TOPIC_LOG) if event_kind(m) == "setpoint_stale"]
@@ -173,7 +187,7 @@ def test_feed_forward_wrench_shifts_the_equilibrium_by_k_inverse_f(embedded_cfg,
     path = tmp_path / f"wrench-{law}.mcap"
     _summary, service = run_with(cfg, path, [
         {"x0": [0.5, 0.35], "K": 400.0, "B": 40.0, "M": 1.5, "law": law, "wrench": [8.0, -4.0]},
-    ], 2.0)
+    ], 2000)
     last = list(iter_cycles(path))[-1]
     np.testing.assert_allclose(last["wrench"], [8.0, -4.0])
     np.testing.assert_allclose(last["x"], [0.5 + 8.0 / 400.0, 0.35 - 4.0 / 400.0], atol=1.5e-3)
@@ -200,7 +214,7 @@ def test_null_space_posture_moves_joints_without_moving_the_end_point(embedded_c
     _summary, service = run_with(cfg, path, [
         {"x0": x_start.tolist(), "K": 800.0, "B": 60.0, "posture": [0.6, 0.6, 0.6],
          "posture_stiffness": 4.0, "posture_damping": 0.8},
-    ], 2.0)
+    ], 2000)
     recs = list(iter_cycles(path))
     q0, q1 = np.array(recs[0]["q"]), np.array(recs[-1]["q"])
     target = np.array([0.6, 0.6, 0.6])
@@ -228,26 +242,31 @@ def test_state_events_schema_and_liveliness_over_zenoh(embedded_cfg, tmp_path):
     from hil.client import HilClient
     from hil.zenoh_io import session_config
 
-    cfg = embedded_cfg
+    cfg = steady(embedded_cfg)
     service = Service(cfg, None)
     watcher = zenoh.open(session_config(connect=cfg.zenoh.listen))
     states, events = [], []
     subs = [watcher.declare_subscriber(f"hil/{cfg.robot.name}/state", lambda s: states.append(s.payload.to_bytes())),
             watcher.declare_subscriber(f"hil/{cfg.robot.name}/events", lambda s: events.append(s.payload.to_bytes()))]
     client = HilClient(cfg.robot.name, cfg.zenoh.listen)
+
+    def heard(_loop):
+        """the schema's reply, 10 states and the refusal's event"""
+        return "schema" in got and len(states) >= 10 and any(b"setpoint_refused" in e for e in events)
+
     try:
-        assert client.wait_for_robot(5.0)
-        alive = list(watcher.liveliness().get(f"hil/{cfg.robot.name}/alive", timeout=2.0))
+        assert client.wait_for_robot(WAIT_S)
+        alive = list(watcher.liveliness().get(f"hil/{cfg.robot.name}/alive", timeout=WAIT_S))
         assert any(r.ok is not None for r in alive), "no liveliness token hil/<robot>/alive"
         import threading
 
         service.loop.startup()
         client.stream({"K": [[300.0, 5.0], [0.0, 300.0]]})  # refused: goes to the events topic
         got = {}
-        asker = threading.Thread(target=lambda: got.update(schema=client.schema()))
+        asker = threading.Thread(target=lambda: got.update(schema=client.schema(timeout_s=WAIT_S)))
         asker.start()  # answered by the running loop
-        service.loop.run(0.7)
-        asker.join(3.0)
+        run_cycles(service.loop, 700, until=heard)
+        asker.join(WAIT_S)
         service.loop.shutdown()
         schema = got["schema"]
     finally:
@@ -274,11 +293,11 @@ def test_without_phase_timing_every_cycle_is_still_timed_recorded_and_replays(em
 
     cfg = dataclasses.replace(embedded_cfg, loop=dataclasses.replace(embedded_cfg.loop, phase_timing=False))
     path = tmp_path / "untimed.mcap"
-    summary, service = run_with(cfg, path, [{"x0": [0.5, 0.35]}], 0.5)
+    summary, service = run_with(cfg, path, [{"x0": [0.5, 0.35]}], 500)
     assert len(service.loop.stats.phase_ns) == 0
     assert "law" not in service.loop.stats.phase_percentiles()
     recs = list(iter_cycles(path))
-    assert len(recs) == summary.cycles > 400 and summary.compute_p50_us > 0
+    assert len(recs) == summary.cycles > 500 and summary.compute_p50_us > 0
     assert all(r["compute_us"] > 0 for r in recs)
     tx = [m for _t, m in iter_frames(path) if m["dir"] == "tx"]
     t_mono = {r["cycle"]: r["t_mono_ns"] for r in recs}

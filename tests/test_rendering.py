@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import run_cycles, steady
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
@@ -109,9 +110,10 @@ def test_accepted_gains_are_stable_at_every_sampled_pose(check_250, arm, kd, bd,
 
 
 def _run_service(cfg, path, seconds=2.0, ft_noise_n=0.0) -> dict:
-    """Start, run ``seconds`` and stop the in-process loop of ``cfg``; the faults latched, with
-    their reasons.
+    """Start, run ``seconds`` of cycles (counted: the lockstep embedded arm's seconds, whatever this
+    machine's load) and stop the in-process loop of ``cfg``; the faults latched, with their reasons.
     ft_noise_n: the simulated F/T sensor's Gaussian noise [N] (then quantised by its frame)."""
+    cfg = steady(cfg)
     service = Service(cfg, path)
     if ft_noise_n:
         from sim_target.sensors import FtSensor, SensorSpec
@@ -119,7 +121,7 @@ def _run_service(cfg, path, seconds=2.0, ft_noise_n=0.0) -> dict:
         service.embedded[0].ft_sensor = FtSensor(SensorSpec(ft_noise_force_n=ft_noise_n, seed=11))
     try:
         service.loop.startup()
-        service.loop.run(seconds)
+        run_cycles(service.loop, round(seconds * cfg.loop.rate_hz))
         service.loop.shutdown()
     finally:
         service.close()
@@ -155,7 +157,7 @@ def test_lockstep_sim_a_damping_just_inside_renders_without_oscillation(embedded
     B_in = 0.95 * float(check_250.damping_max().min())
     assert check_250.problem(300.0 * np.eye(2), B_in * np.eye(2)) is None
     reversals, swing, n = _run_at_250_hz(embedded_cfg, B_in, tmp_path / "inside.mcap")
-    assert n >= 400 and not _run_at_250_hz.latched, _run_at_250_hz.latched
+    assert n == 500 and not _run_at_250_hz.latched, _run_at_250_hz.latched
     print(f"B = {B_in:.1f}: {reversals} velocity reversals, torque swing {swing:.3g} N m")
     assert reversals <= 4 and swing < 1.0, (reversals, swing)
     assert check_250.problem(300.0 * np.eye(2), 250.0 * np.eye(2)) is not None
@@ -181,7 +183,7 @@ def test_at_250_hz_a_setpoint_with_b_500_is_refused_naming_damping_and_bound_and
 
     cfg = dataclasses.replace(embedded_cfg, loop=dataclasses.replace(embedded_cfg.loop, rate_hz=250.0))
     path = tmp_path / "run.mcap"
-    run_with(cfg, path, [{"B": 500.0}, {"B": 30.0}], 1.0)
+    run_with(cfg, path, [{"B": 500.0}, {"B": 30.0}], 250)
     verdicts = [m for _t, m in iter_messages(path, TOPIC_SETPOINT)]
     assert [v["accepted"] for v in verdicts] == [False, True], verdicts
     why = verdicts[0]["error"]
@@ -629,7 +631,7 @@ def test_accepted_posture_gains_are_stable_in_the_null_space_at_every_sampled_po
 
 
 def _posture_run(embedded_cfg, tmp_path, name, d, monkeypatch=None):
-    """2 s of the planar 3-link holding its end-point, posture target (0.6, 0.6, 0.6) with k = 4 and
+    """2000 cycles (2 s) of the planar 3-link holding its end-point, posture target (0.6, 0.6, 0.6) with k = 4 and
     damping d; with ``monkeypatch``, past the check. (verdicts, the torque's amplitude at half the
     loop rate and its swing, the largest over the joints in the second second, and the faults)"""
     from test_loop_inprocess import run_with, three_link_cfg
@@ -645,7 +647,7 @@ def _posture_run(embedded_cfg, tmp_path, name, d, monkeypatch=None):
     path = tmp_path / f"{name}.mcap"
     _summary, service = run_with(cfg, path, [
         {"x0": x.tolist(), "K": 800.0, "B": 60.0, "posture": [0.6, 0.6, 0.6], "posture_stiffness": 4.0,
-         "posture_damping": d}], 2.0)
+         "posture_damping": d}], 2000)
     verdicts = [m for _t, m in iter_messages(path, TOPIC_SETPOINT)]
     tau = np.array([r["tau_limited"] for r in iter_cycles(path)])
     late = tau[len(tau) // 2:]
