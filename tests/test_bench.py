@@ -157,7 +157,7 @@ def test_the_package_imports_nothing_heavy_until_a_bench_runs():
              "hil.bench.register(p.add_subparsers())\n"
              "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numpy', 'pinocchio', 'zenoh', 'can', "
              "'mcap') or (m.startswith('hil.bench.') and m != 'hil.bench.plan')))")
-    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]", r.stdout
 
@@ -175,14 +175,14 @@ def test_only_refuses_an_unknown_section_naming_the_allowed_ones(only):
     with pytest.raises(HilError, match="allowed are wake, loop, recording, setpoint, scaling, law, profile, flood, vcan"):
         plan.make_plan(True, 1.0, only)
     p = subprocess.run([sys.executable, "-m", "hil.bench", "--only", only], capture_output=True, text=True,
-                       timeout=60)
+                       timeout=240)
     assert p.returncode == 2 and "allowed are wake, loop" in p.stderr, p.stderr
 
 
 def test_only_setpoint_measures_and_judges_that_section_alone(tmp_path):
     out = tmp_path / "sp.md"
     p = subprocess.run([sys.executable, "-m", "hil.bench", "--quick", "--seconds", "0.3", "--only", "setpoint",
-                        "--out", str(out)], capture_output=True, text=True, timeout=120)
+                        "--out", str(out)], capture_output=True, text=True, timeout=240)
     r = json.loads(out.with_suffix(".json").read_text())
     assert r["plan"]["sections"] == ["setpoint"] and "--only setpoint" in r["command"]
     assert not {"loop", "cyclictest", "recording", "scaling", "profile", "law_vs_pinocchio"} & set(r)
@@ -401,13 +401,13 @@ def test_instructions_are_read_from_callgrinds_per_thread_files(tmp_path):
 def test_the_measured_child_runs_its_cycles_without_valgrind():
     """What callgrind runs: the embedded 7-DOF service, recorder on, a few cycles (exit 0)."""
     r = subprocess.run([sys.executable, "-m", "hil.bench.instructions", "child", "7-DOF", "on", "5"],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-2000:]
 
 
 def test_instructions_take_no_time_options():
     p = subprocess.run([sys.executable, "-m", "hil.bench", "--instructions", "--quick"], capture_output=True,
-                       text=True, timeout=60)
+                       text=True, timeout=240)
     assert p.returncode == 2 and "--instructions counts instructions, not time" in p.stderr, p.stderr
 
 

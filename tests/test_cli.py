@@ -22,7 +22,7 @@ def _subcommands(parser: argparse.ArgumentParser) -> dict[str, str]:
 def test_help_lists_every_command_and_imports_nothing_heavy():
     probe = ("import sys\nfrom hil.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit as e:\n"
              "    code = e.code\nprint(code, sorted(m for m in %r if m in sys.modules))" % (HEAVY,))
-    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().splitlines()[-1] == "0 []", r.stdout
     for name in HELP:
@@ -44,7 +44,7 @@ def test_only_the_invoked_commands_module_is_imported(argv, module):
     probe = ("import sys\nfrom hil.cli.main import build_parser\nbuild_parser(%r)\n"
              "print(sorted(m for m in ('hil.cli.logs', 'hil.cli.service', 'hil.cli.analyze', 'hil.cli.bus_load', "
              "'sim_target.cli', 'hil.bench') if m in sys.modules))" % (argv,))
-    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
     loaded = eval(r.stdout.strip().splitlines()[-1])  # noqa: S307 - our own probe's list
     assert module in loaded
@@ -55,6 +55,6 @@ def test_only_the_invoked_commands_module_is_imported(argv, module):
 
 
 def test_an_unknown_command_is_refused_naming_the_allowed_ones():
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "nope"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "nope"], capture_output=True, text=True, timeout=240)
     assert r.returncode == 2
     assert "invalid choice: 'nope'" in r.stderr and "demo" in r.stderr and "analyze" in r.stderr

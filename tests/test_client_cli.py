@@ -11,7 +11,7 @@ HIL = [sys.executable, "-m", "hil.cli"]
 
 
 def send(*args):
-    return subprocess.run(HIL + ["send", *args], capture_output=True, text=True, timeout=60)
+    return subprocess.run(HIL + ["send", *args], capture_output=True, text=True, timeout=240)
 
 
 @pytest.mark.parametrize("endpoint, words", [

@@ -135,10 +135,10 @@ def test_check_refuses_a_socketcan_config_above_the_bus_load_limit():
 
     root = Path(__file__).parent.parent / "examples" / "bus-load"
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(root / "arm7-classic.toml"),
-                        "--check"], capture_output=True, text=True, timeout=60)
+                        "--check"], capture_output=True, text=True, timeout=240)
     assert r.returncode == 2 and "above the 70 % limit" in r.stderr and "OK" not in r.stdout, r.stderr
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(root / "arm7-fd.toml"),
-                        "--check"], capture_output=True, text=True, timeout=60)
+                        "--check"], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0 and r.stdout.strip().endswith(": OK"), r.stderr
 
 

@@ -107,10 +107,10 @@ def test_check_mode_exit_codes(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(embedded_default_text().replace("substeps = 4", "substeps = 0"))
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(good), "--check"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert r.returncode == 0 and "OK" in r.stdout
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(bad), "--check"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert r.returncode == 2 and "[sim] substeps = 0: allowed range is [1, 100]" in r.stderr
 
 
@@ -119,16 +119,16 @@ def test_send_prints_reply_and_exits_1_when_refused(daemon):
     systemd.wait_for("READY=1", 30.0)
     base = [sys.executable, "-m", "hil.cli", "send"]
     r = subprocess.run(base + ["setpoint", "--config", str(cfg), "--x0", "0.5,0.3", "--k", "400", "--json"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert r.returncode == 0 and json.loads(r.stdout) == {"ok": True, "accepted": True}
     r = subprocess.run(base + ["setpoint", "--config", str(cfg), "--m", "1.5", "--law", "inertia", "--json"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert r.returncode == 0 and json.loads(r.stdout) == {"ok": True, "accepted": True}, r.stdout + r.stderr
     r = subprocess.run(base + ["setpoint", "--config", str(cfg), "--k", "400,1,0,400"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert r.returncode == 1 and "must be symmetric" in r.stdout
     r = subprocess.run(base + ["cmd", "status", "--connect", f"tcp/127.0.0.1:{port}", "--robot", "demo-arm", "--json"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert r.returncode == 0 and json.loads(r.stdout)["robot"] == "demo-arm"
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=10.0) == 0

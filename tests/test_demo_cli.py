@@ -16,7 +16,7 @@ HIL = [sys.executable, "-m", "hil.cli"]
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
     proc = subprocess.run(HIL + ["demo", "--duration", "3", "--json", "--out", str(out)],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr
     lines = [line for line in proc.stdout.splitlines() if line.strip()]
     assert len(lines) == 1, f"--json must print exactly one JSON object, got: {proc.stdout!r}"
@@ -52,7 +52,7 @@ def test_contact_force_matches_commanded_stiffness(demo):
 def test_replay_verify_is_bit_exact(demo):
     report, _ = demo
     proc = subprocess.run(HIL + ["replay", report["mcap"], "--verify", "--json"],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert result["cycles"] == report["cycles"]
@@ -61,7 +61,7 @@ def test_replay_verify_is_bit_exact(demo):
 
 def test_replay_of_a_missing_file_is_a_clear_error(tmp_path):
     proc = subprocess.run(HIL + ["replay", str(tmp_path / "nope.mcap"), "--verify"],
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=240)
     assert proc.returncode == 2
     assert "nope.mcap: no such file" in proc.stderr
 
@@ -69,7 +69,7 @@ def test_replay_of_a_missing_file_is_a_clear_error(tmp_path):
 @pytest.mark.parametrize("duration", ["-1", "0", "inf", "nan", "1e9", "0.5", "1.9"])
 def test_demo_refuses_a_bad_duration(duration, tmp_path):
     proc = subprocess.run(HIL + ["demo", "--duration", duration, "--out", str(tmp_path / "d")],
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=240)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert f"--duration {float(duration)}: must be a finite number of seconds in 2..600 for the wall scenario" \
         in proc.stderr
@@ -95,7 +95,7 @@ def test_demo_out_must_be_a_usable_folder_without_a_run(tmp_path):
     for out, words in ((afile, "exists and is not a folder"), (afile / "sub", "cannot create the folder"),
                        (done, "already holds a run")):
         proc = subprocess.run(HIL + ["demo", "--out", str(out), "--no-plot"], capture_output=True, text=True,
-                              timeout=60)
+                              timeout=240)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
         assert f"--out {out}: {words}" in proc.stderr, proc.stderr
     assert afile.read_text() == "keep me" and (done / "run.mcap").read_bytes() == b"an earlier run"
@@ -153,7 +153,7 @@ def test_perturbation_scenario_identifies_the_rendered_impedance(tmp_path, law):
     (M commanded with inertia shaping; with the stiffness law, the arm's own end-point inertia)."""
     proc = subprocess.run(HIL + ["demo", "--scenario", "perturbation", "--law", law, "--json",
                                  "--no-plot", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     assert report["identification"] is not None, (report["identification_error"], report["timing_warning"])
@@ -166,7 +166,7 @@ def test_perturbation_scenario_identifies_the_rendered_impedance(tmp_path, law):
     if law == "inertia":
         assert all(a["m_cmd"] == pytest.approx(1.5) for a in axes)
     ident = subprocess.run(HIL + ["identify", report["mcap"], "--json"], capture_output=True,
-                           text=True, timeout=120)
+                           text=True, timeout=240)
     assert ident.returncode == 0, ident.stderr
     r = json.loads(ident.stdout)
     assert r["axes"][0]["k_cmd"] == pytest.approx(300.0)

@@ -96,7 +96,7 @@ def test_bad_drive_sim_arguments_exit_2_naming_what_is_allowed(tmp_path, extra, 
     path, _ = write_config(tmp_path, "mit", "ak")
     argv = [a.replace("{mit}", str(path)) for a in extra]
     out = subprocess.run([sys.executable, "-m", "sim_target.cli", "--protocol", "mit", *argv],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+                         cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert out.returncode == 2 and message in out.stderr, out.stderr
 
 

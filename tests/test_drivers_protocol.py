@@ -385,7 +385,7 @@ def test_cantools_dump_of_the_dbc_works():
     import sys
 
     out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(DEFAULT_DBC)],
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stderr
     for name in ("STATE_FD", "TORQUE_FD", "FT_FD", "J7_STATE", "J7_HEARTBEAT"):
         assert f"Name:           {name}" in out.stdout

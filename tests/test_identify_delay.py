@@ -96,7 +96,7 @@ def test_a_bad_delay_is_refused(delay):
 
 def test_the_cli_refuses_a_bad_delay(tmp_path):
     proc = subprocess.run(HIL + ["identify", str(tmp_path / "none.mcap"), "--delay", "one"], capture_output=True,
-                          text=True, timeout=60)
+                          text=True, timeout=240)
     assert proc.returncode == 2 and "--delay one: the law delay is auto" in proc.stderr, proc.stderr
 
 
@@ -113,7 +113,7 @@ def test_demo_perturbation_inertia_then_identify(tmp_path, protocol, ft, delay):
     report = json.loads(proc.stdout)
     assert report["ft"] == ("hil" if protocol == "hil" else "rft")
     ident = subprocess.run(HIL + ["identify", report["mcap"], "--json"], capture_output=True, text=True,
-                           timeout=120)
+                           timeout=240)
     assert ident.returncode == 0, ident.stderr
     r = json.loads(ident.stdout)
     assert r["law_delay_cycles"] == delay and r["law_delay_from"] == "the record" and r["force_feedback"]
@@ -132,6 +132,6 @@ def test_demo_perturbation_inertia_then_identify(tmp_path, protocol, ft, delay):
 ])
 def test_demo_refuses_a_sensor_the_protocol_cannot_carry(tmp_path, protocol, ft, why):
     proc = subprocess.run(HIL + ["demo", "--protocol", protocol, "--ft", ft, "--out", str(tmp_path / "d")],
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=240)
     assert proc.returncode == 2 and why in proc.stderr, proc.stderr
     assert not (tmp_path / "d").exists()

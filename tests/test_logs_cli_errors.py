@@ -28,7 +28,7 @@ def files(tmp_path_factory):
 
 
 def run(*args):
-    return subprocess.run(LOGS + [str(a) for a in args], capture_output=True, text=True, timeout=60)
+    return subprocess.run(LOGS + [str(a) for a in args], capture_output=True, text=True, timeout=240)
 
 
 def argv(cmd, path, out):

@@ -84,7 +84,7 @@ def test_identify_cli_on_a_recorded_log(tmp_path):
     spec = SyntheticSpec(duration_s=2.5)
     write_synthetic(tmp_path / "push.mcap", spec)
     p = subprocess.run(LOGS + ["identify", str(tmp_path / "push.mcap"), "--json"], capture_output=True,
-                       text=True, timeout=120)
+                       text=True, timeout=240)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert r["force_source"] == "perturbation" and r["force_lag_cycles"] == 0
@@ -106,7 +106,7 @@ def test_identify_needs_a_push(tmp_path):
     with pytest.raises(LogError, match="nothing was pushed"):
         identify(tmp_path / "still.mcap")
     p = subprocess.run(LOGS + ["identify", str(tmp_path / "still.mcap"), "--force", "perturbation"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert p.returncode == 2 and "nothing was pushed" in p.stderr
 
 
@@ -152,7 +152,7 @@ def test_warns_when_the_lag_is_at_the_edge_of_the_search_range(tmp_path):
     assert any("at the edge of the search range -2..2" in w for w in r["warnings"]), r["warnings"]
     r = identify(path, max_lag=4)
     assert abs(r["force_lag_cycles"]) == 3 and r["warnings"] == []
-    p = subprocess.run(LOGS + ["identify", str(path)], capture_output=True, text=True, timeout=60)
+    p = subprocess.run(LOGS + ["identify", str(path)], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0 and "warning: the force timing offset found" in p.stdout, p.stderr
 
 

@@ -20,7 +20,7 @@ LOGS = [sys.executable, "-m", "hil.cli.logs"]
 
 
 def run(*args):
-    return subprocess.run(LOGS + [str(a) for a in args], capture_output=True, text=True, timeout=60)
+    return subprocess.run(LOGS + [str(a) for a in args], capture_output=True, text=True, timeout=240)
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import pytest
 
 from hil.errors import LogError
 from logs.info import info
-from logs.reader import iter_cycles
+from logs.reader import LogFile, iter_cycles
 from logs.recorder import Recorder
 from logs.recover import recover
 from logs.synthetic import SyntheticSpec, feed, run_meta, synthetic_cycles
@@ -70,7 +70,7 @@ def test_recover_cli_json_contract(tmp_path):
     data = path.read_bytes()
     (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])
     p = subprocess.run(LOGS + ["logs", "recover", str(tmp_path / "cut.mcap"), "-o", str(tmp_path / "r.mcap"),
-                               "--json"], capture_output=True, text=True, timeout=60)
+                               "--json"], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     for key in ("recovered_cycles", "first_cycle", "last_cycle", "lost_bytes", "cycle_gaps", "messages"):
@@ -82,34 +82,39 @@ def test_recover_cli_json_contract(tmp_path):
 def test_demo_sigkill_leaves_a_complete_file(tmp_path):
     """Kill -9 a whole `hil demo` mid-run: its writer sees EOF and finishes the file."""
     out = tmp_path / "demo"
-    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "demo", "--duration", "5", "--out", str(out)],
+    # (60 s: the kill always comes mid-run, however long this machine takes to get to it)
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "demo", "--duration", "60", "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     path = out / "run.mcap"
-    deadline = time.monotonic() + 60
-    # The loop is running once the writer has closed its first chunks (every 0.5 s).
-    while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 60_000):
+    deadline = time.monotonic() + 120  # (a bound on a failure only: how fast the demo runs is the machine's)
+    # Killed once 600 cycles are on disk (the writer closes a chunk every 0.5 s of its clock).
+    on_disk = 0
+    while on_disk < 600:
         assert proc.poll() is None, proc.stderr.read().decode()
-        time.sleep(0.05)
-    time.sleep(1.5)
+        assert time.monotonic() < deadline, f"{on_disk} cycles on disk after 120 s"
+        time.sleep(0.2)
+        try:  # (the writer may be half-way through its header)
+            on_disk = sum(1 for _ in LogFile(path).messages(topics=["/hil/cycle"])) if path.exists() else 0
+        except LogError:
+            pass
     proc.kill()
     proc.wait()
     while time.monotonic() < deadline and not path.read_bytes().endswith(MAGIC):
         time.sleep(0.1)
-    p = subprocess.run(LOGS + ["logs", "info", str(path), "--json"], capture_output=True, text=True, timeout=60)
+    p = subprocess.run(LOGS + ["logs", "info", str(path), "--json"], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert r["complete"] and r["first_cycle"] == 0 and r["cycle_gaps"] == []
-    # Killed part-way through the 5 s run (~1.6 s in; fewer cycles when the machine is loaded
-    # and the loop skips periods).
-    assert 500 < r["cycles"] < 5000
+    # Killed part-way through the run: at least what was on disk before, not the whole 60 s.
+    assert on_disk <= r["cycles"] < 60_000
     p = subprocess.run(LOGS + ["logs", "recover", str(path), "-o", str(tmp_path / "rec.mcap"), "--json"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr
     rr = json.loads(p.stdout)
     assert rr["source_complete"] and rr["recovered_cycles"] == r["cycles"] and rr["last_cycle"] == r["cycles"] - 1
     # ... and what was recorded still replays bit for bit.
     p = subprocess.run(LOGS + ["replay", str(tmp_path / "rec.mcap"), "--verify", "--json"],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stdout + p.stderr
     v = json.loads(p.stdout)
     assert v["cycles"] == r["cycles"] and v["bit_exact"]

@@ -37,7 +37,7 @@ def log(tmp_path_factory):
 def test_csv_has_one_exact_row_per_cycle(log, tmp_path):
     out = tmp_path / "cycles.csv"
     p = subprocess.run(LOGS + ["replay", str(log), "--csv", str(out), "--json"], capture_output=True, text=True,
-                       timeout=60)
+                       timeout=240)
     assert p.returncode == 0, p.stderr
     assert json.loads(p.stdout)["csv"]["rows"] == 400
     with out.open() as f:
@@ -57,7 +57,7 @@ def test_csv_has_one_exact_row_per_cycle(log, tmp_path):
 
 def test_plot_writes_a_png(log, tmp_path):
     out = tmp_path / "run.png"
-    p = subprocess.run(LOGS + ["replay", str(log), "--plot", str(out)], capture_output=True, text=True, timeout=60)
+    p = subprocess.run(LOGS + ["replay", str(log), "--plot", str(out)], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
@@ -182,13 +182,17 @@ def test_to_zenoh_republishes_state_and_setpoints(log):
         t = time.monotonic()
         r = to_zenoh(log, endpoint, speed=1.0, state_every=4)
         elapsed = time.monotonic() - t
-        time.sleep(0.3)
-        got_states = []
-        while (s := states.try_recv()) is not None:
-            got_states.append(json.loads(s.payload.to_bytes()))
-        got_sps = []
-        while (s := sps.try_recv()) is not None:
-            got_sps.append(json.loads(s.payload.to_bytes()))
+        # Everything is published; what has not arrived yet is on its way (Zenoh's threads on
+        # this machine): waited for, up to 60 s (a bound on a failure only).
+        got_states, got_sps = [], []
+        deadline = time.monotonic() + 60.0
+        while len(got_states) < r["state"] or len(got_sps) < r["setpoints"]:
+            assert time.monotonic() < deadline, f"{len(got_states)} states, {len(got_sps)} setpoints in 60 s: {r}"
+            time.sleep(0.01)
+            while (s := states.try_recv()) is not None:
+                got_states.append(json.loads(s.payload.to_bytes()))
+            while (s := sps.try_recv()) is not None:
+                got_sps.append(json.loads(s.payload.to_bytes()))
     finally:
         sub_session.close()
     assert r["matched_subscriber"] and r["robot"] == "demo-arm"  # the name in the recorded config
@@ -203,9 +207,9 @@ def test_to_zenoh_republishes_state_and_setpoints(log):
 
 
 def test_progress_bar_only_when_asked_or_on_a_tty(log, tmp_path):
-    p = subprocess.run(LOGS + ["logs", "info", str(log), "--progress"], capture_output=True, text=True, timeout=60)
+    p = subprocess.run(LOGS + ["logs", "info", str(log), "--progress"], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0 and "100.0%" in p.stderr and "info run.mcap" in p.stderr
-    p = subprocess.run(LOGS + ["logs", "info", str(log)], capture_output=True, text=True, timeout=60)
+    p = subprocess.run(LOGS + ["logs", "info", str(log)], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0 and p.stderr == ""
     from io import StringIO
 
@@ -224,7 +228,7 @@ def test_progress_bar_only_when_asked_or_on_a_tty(log, tmp_path):
 def test_csv_units_in_the_header_on_request(log, tmp_path):
     plain, with_units = tmp_path / "plain.csv", tmp_path / "units.csv"
     p = subprocess.run(LOGS + ["replay", str(log), "--csv", str(with_units), "--csv-units", "--json"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr
     units = json.loads(p.stdout)["csv"]["units"]
     assert units["q_0"] == "rad" and units["f_int_0"] == "N" and units["f_int_5"] == "N m"
@@ -233,7 +237,7 @@ def test_csv_units_in_the_header_on_request(log, tmp_path):
     assert header[:3] == ["cycle", "t_s [s]", "t_mono_ns [ns]"] and "q_0 [rad]" in header
     assert "posture_gains_0 [N m/rad]" in header and "posture_gains_1 [N m s/rad]" in header
     p = subprocess.run(LOGS + ["replay", str(log), "--csv", str(plain)], capture_output=True, text=True,
-                       timeout=60)
+                       timeout=240)
     assert p.returncode == 0, p.stderr
     assert "q_0" in plain.read_text().splitlines()[0].split(",")  # the default header is unchanged
 

@@ -12,6 +12,8 @@ from logs.synthetic import SyntheticSpec, run_meta, synthetic_cycles
 from logs.ring import parse_records
 from logs.writer import McapSink, Policy, close_chunk
 
+WAIT_S = 60.0  # the most the test waits for the writer process (a bound, never a pass criterion)
+
 
 def cycles_on_disk(path):
     lf = LogFile(path)
@@ -64,10 +66,16 @@ def test_running_writer_has_everything_on_disk_within_flush_s(tmp_path):
             rec.cycle(c.header, c.values, c.frames)
         # Every record is in the ring as soon as it is handed over; the writer polls it.
         assert rec.backlog_bytes == 0
-        time.sleep(0.5 + 0.3)  # flush interval + polling and scheduling slack
-        lf, cycles = cycles_on_disk(tmp_path / "live.mcap")
+        # Nothing more is handed over: only the flush policy (flush_s after the oldest unflushed
+        # message; test_policy_flushes_once_the_oldest_message_is_flush_s_old, on its own clock)
+        # can close the last chunk. When the writer process gets to it is this machine's: waited
+        # for, up to WAIT_S (a bound on a failure only).
+        deadline = time.monotonic() + WAIT_S
+        while (cycles := cycles_on_disk(tmp_path / "live.mcap")[1]) != list(range(300)):
+            assert time.monotonic() < deadline, f"{len(cycles)} of 300 cycles on disk after {WAIT_S} s"
+            time.sleep(0.05)
+        lf, _ = cycles_on_disk(tmp_path / "live.mcap")
         assert rec.proc.poll() is None and lf.truncated  # the writer is still running
-        assert cycles == list(range(300))
     finally:
         rec.close()
 

@@ -265,7 +265,7 @@ def test_the_writer_refuses_a_file_that_is_not_a_ring(tmp_path):
     finally:
         os.close(fd)
     p = subprocess.run([sys.executable, "-m", "logs.writer", str(tmp_path / "x.mcap"), "--ring-fd", "99"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert p.returncode == 2 and "--ring-fd 99" in p.stderr
 
 

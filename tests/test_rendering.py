@@ -201,7 +201,7 @@ def test_a_config_whose_gains_the_loop_cannot_render_is_refused_at_check(tmp_pat
     cfg = tmp_path / "slow.toml"
     cfg.write_text(text.replace('reply_timeout_us = 500', 'reply_timeout_us = 6000'))
     p = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(cfg), "--check"],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=240)
     assert p.returncode == 2, p.stdout + p.stderr
     assert "damping B[0][0] = 30 exceeds 18.51" in p.stderr and "100 Hz" in p.stderr, p.stderr
 

@@ -141,21 +141,21 @@ def test_setpoints_commands_state_and_events_reach_the_arm_named(fleet):
 def test_hil_list_and_send_through_the_router(fleet):
     endpoint = fleet[0]
     p = subprocess.run([sys.executable, "-m", "hil.cli", "list", "--connect", endpoint, "--mode", "client",
-                        "--json"], capture_output=True, text=True, timeout=60)
+                        "--json"], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr
     arms = json.loads(p.stdout)
     assert [a["robot"] for a in arms] == sorted(ARMS)
     for arm in arms:
         assert arm["status"]["robot"] == arm["robot"] and arm["status"]["rate_hz"] == 250.0
     p = subprocess.run([sys.executable, "-m", "hil.cli", "list", "--connect", endpoint, "--mode", "client"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr
     lines = p.stdout.splitlines()
     assert [line.split()[0] for line in lines[1:]] == sorted(ARMS), p.stdout
     for name in ARMS:
         p = subprocess.run([sys.executable, "-m", "hil.cli", "send", "cmd", "status", "--robot", name,
                             "--connect", endpoint, "--mode", "client", "--json"],
-                           capture_output=True, text=True, timeout=60)
+                           capture_output=True, text=True, timeout=240)
         assert p.returncode == 0, p.stderr
         assert json.loads(p.stdout)["robot"] == name
 

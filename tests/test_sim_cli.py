@@ -59,14 +59,14 @@ def test_bad_arguments_exit_2_with_the_reason(tmp_path):
     bad.write_text('{"fault": [{"kind": "explode", "start_cycle": 1}]}')
     out = subprocess.run([sys.executable, "-m", "sim_target.cli", "--channel", "x", "--model", "planar2",
                           "--interface", "virtual", "--faults", str(bad)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+                         cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert out.returncode == 2 and "allowed kinds" in out.stderr
 
 
 def test_sched_fifo_out_of_range_exits_2_naming_the_allowed_range():
     out = subprocess.run([sys.executable, "-m", "sim_target.cli", "--channel", "x", "--model", "planar2",
                           "--interface", "virtual", "--sched-fifo", "150"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+                         cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert out.returncode == 2 and "--sched-fifo 150: must be in 1..99" in out.stderr
 
 

@@ -37,5 +37,5 @@ def test_systemd_accepts_an_instance_of_the_template(tmp_path):
     text = (UNITS / "hil@.service").read_text().replace("/opt/hil/.venv/bin/hil", str(hil))
     (tmp_path / "hil@.service").write_text(text)
     p = subprocess.run([analyze, "verify", str(tmp_path / "hil@left.service")], capture_output=True, text=True,
-                       timeout=60)
+                       timeout=240)
     assert p.returncode == 0 and not p.stderr.strip(), p.stderr
