@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from conftest import WAIT_S, run_cycles
 
 from hil.client import HilClient
 from hil.config import ConfigError, embedded_default_text, parse_config
@@ -29,7 +30,7 @@ class Peer:
     def __init__(self, cfg):
         self.session = zenoh.open(session_config(connect=cfg.zenoh.listen))
         self.pub = self.session.declare_publisher(key(cfg.robot.name, "setpoint"))
-        assert wait_for_subscriber(self.pub, 5.0), "the peer never matched the loop's subscriber"
+        assert wait_for_subscriber(self.pub, WAIT_S), "the peer never matched the loop's subscriber"
 
     def close(self):
         self.pub.undeclare()
@@ -50,7 +51,12 @@ def test_the_nested_payload_of_the_issue_is_refused_and_the_loop_runs_on(embedde
         service.loop.startup()
         peer.pub.put(NESTED)
         peer.pub.put(b'{"x0": [0.5, 0.35]}')
-        summary = service.loop.run(0.5)
+
+        def both(loop):
+            """both setpoints' verdicts"""
+            return loop.setpoints_accepted + loop.setpoints_rejected >= 2
+
+        summary = run_cycles(service.loop, 500, until=both)
         service.loop.shutdown()
     finally:
         peer.close()
@@ -209,11 +215,11 @@ def test_commands_hostile_payloads_get_clear_refusals_and_status_answers(embedde
     try:
         service.loop.startup()
         with HilClient(cfg.robot.name, cfg.zenoh.listen) as client:
-            assert client.wait_for_robot(5.0)
+            assert client.wait_for_robot(WAIT_S)
 
             def ask(payload: bytes):
-                replies.append(client._query("cmd", payload, 5.0))
-                return client._query("cmd", b"status", 5.0)
+                replies.append(client._query("cmd", payload, WAIT_S))
+                return client._query("cmd", b"status", WAIT_S)
 
             statuses = []
 
@@ -264,7 +270,7 @@ def test_an_unexpected_exception_in_the_loop_is_a_fault_with_a_stop(embedded_cfg
     try:
         loop.startup()
         loop.controller.law = failing_law
-        summary = loop.run(2.0)
+        summary = loop.run(None, hook=lambda lp: lp.cycles >= 1000, hook_every=100)  # (the bug ends it first)
         loop.shutdown()
     finally:
         service.close()
@@ -278,19 +284,29 @@ def test_an_unexpected_exception_in_the_loop_is_a_fault_with_a_stop(embedded_cfg
     assert len(list(iter_cycles(path))) == 99  # every cycle that ran is recorded; the failed one is not
 
 
+GAP_NS = 6_000_000_000  # the gap the slip tests inject [ns]
+
+
+def unstalled(cfg):
+    """[safety] max_cycle_gap_ms = 5 s: only the injected gap is longer."""
+    return dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, max_cycle_gap_ms=5000.0))
+
+
 def test_a_gap_longer_than_the_limit_latches_schedule_slip_and_replays(embedded_cfg, tmp_path):
     """The cycle after a gap knows before its torques: its health bit (recorded, so replay
     reproduces the fault), the fault with its reaction, an event naming the gap. The gap is made
-    by moving the last torque time back (an injected clock's effect), not by waiting."""
+    by moving the last torque time back (an injected clock's effect), not by waiting; the limit is
+    5 s and the gap 6 s, so that a stall of this machine (tens of ms under load, now and then)
+    latches nothing before it."""
     path = tmp_path / "slip.mcap"
-    service = Service(embedded_cfg, path)
+    service = Service(unstalled(embedded_cfg), path)
     loop = service.loop
     try:
         loop.startup()
 
         def hook(loop):
             if loop.cycles == 100:
-                loop.stats.t_torques -= 250_000_000  # the last torques 250 ms further back
+                loop.stats.t_torques -= GAP_NS  # the last torques 6 s further back
             return loop.cycles >= 200
 
         loop.run(None, hook=hook, hook_every=100)
@@ -303,7 +319,7 @@ def test_a_gap_longer_than_the_limit_latches_schedule_slip_and_replays(embedded_
     # stage holds gravity (category 2) rather than let it fall (docs/safety.md).
     assert Fault.SCHEDULE_SLIP in loop.safety.latched and loop.safety.category == 2
     assert st["latched_faults"].keys() == {"schedule_slip"} and st["stop_category"] == 2
-    assert st["schedule_gap_max_ms"] >= 250.0
+    assert st["schedule_gap_max_ms"] >= GAP_NS / 1e6
     recs = list(iter_cycles(path))
     slipped = [r["cycle"] for r in recs if r["health"] & HEALTH_SCHEDULE_SLIP]
     assert slipped[0] == n
@@ -311,7 +327,7 @@ def test_a_gap_longer_than_the_limit_latches_schedule_slip_and_replays(embedded_
     assert "holding gravity: joint(s) 1, 2 have no brake" in loop.safety.latched[Fault.SCHEDULE_SLIP]
     ev = _events(path, "schedule_slip")
     assert len(ev) == 1 and "ms without a torque command (cycle %d)" % n in ev[0]["message"]
-    assert "[safety] max_cycle_gap_ms = 80 ms; stop category 0" in ev[0]["message"]
+    assert "[safety] max_cycle_gap_ms = 5000 ms; stop category 0" in ev[0]["message"]
     result = verify(path)
     assert result["bit_exact"], result
 
@@ -325,16 +341,17 @@ def test_a_config_path_the_system_cannot_look_at_is_the_configs_error():
 
 def test_a_stall_inside_a_cycle_latches_schedule_slip_in_the_next(embedded_cfg, tmp_path):
     """Stopped after its wake-up and before its torques (here: the gap injected from the law, as
-    a clock would see it), cycle 100 sends its torques 250 ms after the last ones; the gap is
-    known then, and cycle 101 latches the fault (once: one gap, one slip)."""
+    a clock would see it), cycle 100 sends its torques 6 s after the last ones (the limit: 5 s, past
+    any stall of this machine); the gap is known then, and cycle 101 latches the fault (once: one
+    gap, one slip)."""
     path = tmp_path / "slip-inside.mcap"
-    service = Service(embedded_cfg, path)
+    service = Service(unstalled(embedded_cfg), path)
     loop = service.loop
     law = loop.controller.law
 
     def stalling_law(*a, **kw):
         if loop.cycles == 100:  # (the warm-up's calls come before the cycles)
-            loop.stats.t_torques -= 250_000_000
+            loop.stats.t_torques -= GAP_NS
         return law(*a, **kw)
 
     try:
@@ -346,7 +363,7 @@ def test_a_stall_inside_a_cycle_latches_schedule_slip_in_the_next(embedded_cfg, 
         service.close()
     recs = list(iter_cycles(path))
     assert [r["cycle"] for r in recs if r["health"] & HEALTH_SCHEDULE_SLIP] == [101]
-    assert loop.stats.schedule_slips == 1 and loop.stats.gap_max_ns >= 250_000_000
+    assert loop.stats.schedule_slips == 1 and loop.stats.gap_max_ns >= GAP_NS
     (ev,) = _events(path, "schedule_slip")
     assert "ms without a torque command (cycle 101)" in ev["message"]
     assert verify(path)["bit_exact"]
