@@ -18,6 +18,7 @@ from drivers.protocol import ID_SYNC, DriveState, NmtCommand, Protocol, TorqueMo
 from sim_target.cli import add_arguments, register, run_sim
 
 ROOT = Path(__file__).resolve().parent.parent
+WAIT_S = 30.0  # the most a step waits for the target (a thread or a process): a bound, never a pass criterion
 
 
 def wait_ready(proc, timeout=60.0):
@@ -33,6 +34,7 @@ def wait_ready(proc, timeout=60.0):
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_sim_process_runs_until_signalled_and_exits_0(sig):
+    t_popen = time.monotonic()
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim_target.cli", "--channel", f"p-{uuid.uuid4().hex[:6]}",
          "--model", "planar3", "--interface", "virtual", "--mode", "realtime", "--json"],
@@ -44,13 +46,18 @@ def test_sim_process_runs_until_signalled_and_exits_0(sig):
         assert proc.poll() is None  # still serving
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=30)
+        elapsed_s = time.monotonic() - t_popen
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
     summary = json.loads(out)
-    assert summary["plant_time_s"] >= 0.2  # realtime: the plant followed the wall clock
-    assert summary["drive_states"] == ["disabled"] * 3 and summary["tx_sent"] >= 3  # heartbeats
+    # Realtime: the plant follows the wall clock, never ahead of it. How far it got before the
+    # signal is how much CPU this machine gave the process meanwhile (on a loaded one, maybe none:
+    # the handler can run before the first turn); following the clock is tested on an injected
+    # one (test_sim_target.py::test_realtime_mode_follows_the_clock_and_the_watchdog_trips_without_syncs).
+    assert 0.0 <= summary["plant_time_s"] <= elapsed_s
+    assert summary["syncs"] == 0 and summary["drive_states"] == ["disabled"] * 3  # nobody commanded it
     assert "stopped after" in err
 
 
@@ -95,20 +102,29 @@ def test_served_target_answers_a_controller_with_scripted_faults(tmp_path, fd):
     codec = CycleCodec(Protocol(2), fd=fd)
     col, tx = codec.collector(), TxCounters()
     results = []
+    replies = None  # the ids every cycle's replies carry (learnt from cycles 0-19, all complete)
     try:
         bus.send(codec.to_message(*codec.nmt_frame(NmtCommand.ENABLE, 0, tx)))
-        for _ in range(30):
+        for k in range(30):
             bus.send(codec.to_message(*codec.sync_frame(tx)))
             col.start_cycle(tx[ID_SYNC])
-            t_end = time.monotonic() + 0.5
-            while not col.complete and time.monotonic() < t_end:
+            seen = set()
+            # Cycles 20 and 21 lack the dropped frame: they end once the cycle's other replies are
+            # in (the target sends a cycle's replies in order, the joint states first, so the
+            # dropped one would have come before them); the others end when complete. How long
+            # the target's thread takes is this machine's (WAIT_S bounds a failure only).
+            t_end = time.monotonic() + WAIT_S
+            while not (col.complete or (k in (20, 21) and len(replies & seen) >= len(replies) - 1)):
+                assert time.monotonic() < t_end, f"cycle {k}: replies {sorted(seen)} in {WAIT_S} s"
                 m = bus.recv(timeout=0.05)
                 if m is not None:
                     col.feed(m.arbitration_id, m.data)
-            if results and len(results) in (20, 21):
-                time.sleep(0.05)  # a dropped frame: give it every chance to (not) arrive
-                while (m := bus.recv(timeout=0.0)) is not None:
-                    col.feed(m.arbitration_id, m.data)
+                    seen.add(m.arbitration_id)
+            while (m := bus.recv(timeout=0.0)) is not None:
+                col.feed(m.arbitration_id, m.data)
+                seen.add(m.arbitration_id)
+            if k < 20:
+                replies = seen if replies is None else replies & seen
             results.append(col.finish())
             for fid, data in codec.command_frames([0.1, 0.1], TorqueMode.TORQUE, tx):
                 bus.send(codec.to_message(fid, data))
