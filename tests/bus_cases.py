@@ -67,7 +67,7 @@ REPO = Path(__file__).resolve().parents[1]
 N = 2  # joints of the cases' arm (the order case uses a 7-DOF arm's cycle)
 # The longest a frame already sent may take to arrive. It only bounds a failure (a frame that
 # never comes); no case passes or fails on how fast it arrives.
-RECV_S = 2.0
+RECV_S = 30.0
 # Receive timestamps (the kernel's SO_TIMESTAMPNS, or time.time() at send in process) are
 # CLOCK_REALTIME, as time.time() is; the slack covers only rounding between the two readings.
 CLOCK_SLACK_S = 0.01

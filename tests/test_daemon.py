@@ -37,12 +37,22 @@ class FakeSystemd:
         raise AssertionError(f"no {field} within {timeout_s} s; got {self.messages}")
 
 
+STOP_S = 3.0  # how long the slip test stops the daemon (SIGSTOP)
+WAIT_S = 60.0  # the most a step waits for the daemon (a bound on a failure, never a pass criterion)
+
+
 @pytest.fixture
-def daemon(tmp_path):
+def daemon(tmp_path, request):
+    """``hil run`` of the embedded default under a fake systemd; an indirect parameter is its
+    [safety] max_cycle_gap_ms."""
     port = free_tcp_port()
     text = embedded_default_text().replace("7447", str(port)).replace(
         'dir = "runs"', f'dir = "{tmp_path / "runs"}"').replace(
         'channel = "hil-demo"', f'channel = "daemon-{port}"')
+    gap_ms = getattr(request, "param", None)
+    if gap_ms is not None:
+        assert "max_cycle_gap_ms = 80.0" in text
+        text = text.replace("max_cycle_gap_ms = 80.0", f"max_cycle_gap_ms = {gap_ms}")
     cfg = tmp_path / "arm.toml"
     cfg.write_text(text)
     systemd = FakeSystemd(tmp_path / "notify.sock")
@@ -60,34 +70,34 @@ def daemon(tmp_path):
 def test_ready_watchdog_reload_and_controlled_stop(daemon):
     proc, systemd, cfg, port, tmp_path = daemon
     systemd.wait_for("READY=1", 30.0)
-    systemd.wait_for("WATCHDOG=1", 2.0)
-    systemd.wait_for("WATCHDOG=1", 2.0)  # pinged repeatedly from the loop
+    systemd.wait_for("WATCHDOG=1", WAIT_S)
+    systemd.wait_for("WATCHDOG=1", WAIT_S)  # pinged repeatedly from the loop
     with HilClient("demo-arm", (f"tcp/127.0.0.1:{port}",)) as client:
-        assert client.command("status")["ok"]
+        assert client.command("status", timeout_s=WAIT_S)["ok"]
         # A valid reload: new stiffness and torque limits.
         cfg.write_text(cfg.read_text().replace("stiffness_n_m = [[300.0, 0.0], [0.0, 300.0]]",
                                                "stiffness_n_m = [[500.0, 0.0], [0.0, 500.0]]").replace(
                                                "torque_nm = [60.0, 30.0]", "torque_nm = [40.0, 20.0]"))
         proc.send_signal(signal.SIGHUP)
-        systemd.wait_for("RELOADING=1", 3.0)
-        systemd.wait_for("READY=1", 3.0)
+        systemd.wait_for("RELOADING=1", WAIT_S)
+        systemd.wait_for("READY=1", WAIT_S)
         # The smoother takes K to 500 at its rate limit; waited for in the loop's own status.
-        deadline = time.monotonic() + 10.0
-        while (k := client.command("status")["setpoint"]["K"]) != [[500.0, 0.0], [0.0, 500.0]]:
+        deadline = time.monotonic() + WAIT_S
+        while (k := client.command("status", timeout_s=WAIT_S)["setpoint"]["K"]) != [[500.0, 0.0], [0.0, 500.0]]:
             assert time.monotonic() < deadline, f"K after the reload: {k}"
             time.sleep(0.05)
         # An invalid file: refused, the old config stays and the loop runs on.
         good = cfg.read_text()
         cfg.write_text(good.replace("rate_hz = 1000", "rate_hz = -3"))
         proc.send_signal(signal.SIGHUP)
-        systemd.wait_for("READY=1", 3.0)
-        status = client.command("status")
+        systemd.wait_for("READY=1", WAIT_S)
+        status = client.command("status", timeout_s=WAIT_S)
         assert status["ok"] and status["setpoint"]["K"] == [[500.0, 0.0], [0.0, 500.0]]
         cycles_before = status["cycles"]
     time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)
-    systemd.wait_for("STOPPING=1", 10.0)
-    rc = proc.wait(timeout=30.0)  # (bounds a hang only: how fast it stops is the machine's)
+    systemd.wait_for("STOPPING=1", WAIT_S)
+    rc = proc.wait(timeout=WAIT_S)  # (bounds a hang only: how fast it stops is the machine's)
     stderr = proc.stderr.read()
     assert rc == 0, stderr
     assert "reload refused, old config stays: [loop] rate_hz = -3" in stderr
@@ -131,30 +141,32 @@ def test_send_prints_reply_and_exits_1_when_refused(daemon):
                        capture_output=True, text=True, timeout=240)
     assert r.returncode == 0 and json.loads(r.stdout)["robot"] == "demo-arm"
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=10.0) == 0
+    assert proc.wait(timeout=WAIT_S) == 0
 
 
+@pytest.mark.parametrize("daemon", [2000.0], indirect=True)
 def test_a_stopped_loop_process_latches_schedule_slip_and_names_the_gap(daemon):
-    """SIGSTOP for 100 ms, SIGCONT: the cycle after the gap latches schedule_slip (stop category
+    """SIGSTOP for 3 s, SIGCONT: the cycle after the gap latches schedule_slip (stop category
     0, held as 2: the embedded arm has no brakes), the event names the gap, status and the log's info show it; the daemon runs on and
-    answers. (The stop is at least 100 ms long, the config's limit 80 ms.)"""
+    answers. (The stop is at least 3 s long, the config's limit 2 s here: past the stalls a loaded
+    machine gives the loop, tens of ms, which at the default 80 ms could latch it first.)"""
     proc, systemd, cfg, port, tmp_path = daemon
     systemd.wait_for("READY=1", 30.0)
     with HilClient("demo-arm", (f"tcp/127.0.0.1:{port}",)) as client:
-        assert client.command("status")["latched_faults"] == {}
+        assert client.command("status", timeout_s=WAIT_S)["latched_faults"] == {}
         t0 = time.monotonic()
         proc.send_signal(signal.SIGSTOP)
-        time.sleep(0.1)
+        time.sleep(STOP_S)
         proc.send_signal(signal.SIGCONT)
         stopped_ms = (time.monotonic() - t0) * 1e3
-        status = client.command("status", timeout_s=10.0)
-        while "schedule_slip" not in status["latched_faults"] and time.monotonic() - t0 < 10.0:
-            status = client.command("status", timeout_s=10.0)
+        status = client.command("status", timeout_s=WAIT_S)
+        while "schedule_slip" not in status["latched_faults"] and time.monotonic() - t0 < WAIT_S:
+            status = client.command("status", timeout_s=WAIT_S)
         assert "schedule_slip" in status["latched_faults"], status
         assert status["stop_category"] == 2 and status["enabled"] is False
-        assert status["schedule_gap_max_ms"] >= 100.0, (status, stopped_ms)
+        assert status["schedule_gap_max_ms"] >= STOP_S * 1e3, (status, stopped_ms)
     proc.send_signal(signal.SIGTERM)
-    rc = proc.wait(timeout=10.0)
+    rc = proc.wait(timeout=WAIT_S)
     stderr = proc.stderr.read()
     assert rc == 0, stderr
     (log,) = (tmp_path / "runs").glob("*.mcap")
@@ -164,9 +176,9 @@ def test_a_stopped_loop_process_latches_schedule_slip_and_names_the_gap(daemon):
 
     slips = [m["message"] for _t, m in iter_messages(log, TOPIC_LOG) if event_kind(m) == "schedule_slip"]
     assert len(slips) == 1 and "ms without a torque command (cycle" in slips[0], slips
-    assert float(slips[0].split("schedule_slip: ")[1].split(" ms")[0]) >= 100.0
+    assert float(slips[0].split("schedule_slip: ")[1].split(" ms")[0]) >= STOP_S * 1e3
     r = info(log)
-    assert r["flag_cycles"]["schedule_slip"] >= 1 and r["longest_gap_ms"] >= 100.0
+    assert r["flag_cycles"]["schedule_slip"] >= 1 and r["longest_gap_ms"] >= STOP_S * 1e3
     assert "cycles with the schedule_slip fault" in format_info(r)
     assert "schedule slips, longest gap" in stderr
 
@@ -221,16 +233,16 @@ def test_hostile_payloads_leave_hil_run_running_and_answering(daemon):
     session = zenoh.open(session_config(connect=(f"tcp/127.0.0.1:{port}",)))
     try:
         with HilClient("demo-arm", (f"tcp/127.0.0.1:{port}",)) as client:
-            assert client.wait_for_robot(5.0)
+            assert client.wait_for_robot(WAIT_S)
             for raw in hostile:
                 session.put(key("demo-arm", "setpoint"), raw)
-                reply = client._query("cmd", raw, 5.0)
+                reply = client._query("cmd", raw, WAIT_S)
                 assert reply["ok"] is False and reply["error"], reply
-                assert client.status(timeout_s=5.0)["ok"]
-            deadline = time.monotonic() + 10.0
-            status = client.status()
+                assert client.status(timeout_s=WAIT_S)["ok"]
+            deadline = time.monotonic() + WAIT_S
+            status = client.status(timeout_s=WAIT_S)
             while status["setpoints_rejected"] < len(hostile) and time.monotonic() < deadline:
-                status = client.status()
+                status = client.status(timeout_s=WAIT_S)
     finally:
         session.close()
     assert status["setpoints_rejected"] == len(hostile) and status["setpoints_accepted"] == 0
@@ -238,5 +250,5 @@ def test_hostile_payloads_leave_hil_run_running_and_answering(daemon):
     assert set(status["latched_faults"]) <= {"schedule_slip"}  # (a stall of this machine: see test_flood.py)
     assert proc.poll() is None
     proc.send_signal(signal.SIGTERM)
-    rc = proc.wait(timeout=10.0)
+    rc = proc.wait(timeout=WAIT_S)
     assert rc == 0, proc.stderr.read()

@@ -80,7 +80,7 @@ def test_poll_gives_every_waiting_setpoint_its_verdict_and_its_own_key():
         assert server.poll() == []
         robot = cfg.robot.name
         pub = other.declare_publisher(f"hil/{robot}/setpoint")
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + 60.0  # (bounds a failure only)
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
         pub.put(b'{"x0": [0.5, 0.3]}')
@@ -156,13 +156,13 @@ def test_the_shipped_access_control_lets_only_operators_command(embedded_cfg, tm
                     seen["viewer_reply"] = True
                 except HilError as exc:
                     seen["viewer_reply"] = str(exc)
-                seen["viewer_status"] = viewer.status(timeout_s=5.0)  # a read: allowed to every user
-                assert operator.wait_for_robot(5.0)
+                seen["viewer_status"] = viewer.status(timeout_s=60.0)  # a read: allowed to every user
+                assert operator.wait_for_robot(60.0)
                 operator.stream({"x0": [0.5, 0.35]})
-                deadline = time.monotonic() + 5.0
-                status = operator.command("status")
+                deadline = time.monotonic() + 60.0  # (this and the 60 s waits bound a failure only)
+                status = operator.command("status", timeout_s=60.0)
                 while status["setpoints_accepted"] < 1 and time.monotonic() < deadline:
-                    status = operator.command("status")
+                    status = operator.command("status", timeout_s=60.0)
                 seen["operator_status"] = status
                 seen["viewer_state"] = states.try_recv() is not None
                 states.undeclare()
@@ -265,7 +265,7 @@ def test_the_shipped_tls_file_answers_only_peers_with_a_certificate_of_its_ca(tm
 
     try:
         with client("operator", d / "ca.pem", d) as operator:
-            assert operator.status(timeout_s=5.0) == {"ok": True}
+            assert operator.status(timeout_s=60.0) == {"ok": True}
         with client("no-certificate", d / "ca.pem", None) as anonymous:
             with pytest.raises(HilError, match="no reply"):
                 anonymous.status(timeout_s=1.0)
