@@ -4,9 +4,11 @@ client gets is what the MCAP holds for the same cycles; with the live view off n
 """
 import dataclasses
 import json
+import time
 
 import jsonschema
 import pytest
+from conftest import WAIT_S
 
 from control.laws import Law
 from hil.live import LiveProcess, NullLive
@@ -46,11 +48,16 @@ def test_the_running_loop_serves_its_cycles_events_and_state_as_recorded(embedde
         client = FoxgloveClient(live.url)
         pub = SetpointPublisher(cfg.robot.name, cfg.zenoh.listen)
         try:
-            assert pub.wait_for_subscriber(5.0), "publisher never matched the loop's subscriber"
+            assert pub.wait_for_subscriber(WAIT_S), "publisher never matched the loop's subscriber"
             client.subscribe(TOPIC_CYCLE, TOPIC_LOG, TOPIC_STATE)
             wait_subscribed(live, TOPIC_CYCLE, TOPIC_LOG, TOPIC_STATE)
-            # a refused setpoint (K not symmetric): an event while the loop runs
-            service.run(0.5, ready=lambda: pub.put({"K": [[400.0, 1.0], [0.0, 400.0]]}))
+            # a refused setpoint (K not symmetric): an event while the loop runs. 500 cycles and
+            # until its verdict (Zenoh delivers it when this machine lets it; WAIT_S bounds that)
+            bound = time.monotonic() + WAIT_S
+            service.run(None, hook=lambda loop: (loop.cycles >= 500 and loop.setpoints_rejected >= 1)
+                        or time.monotonic() > bound, hook_every=1,
+                        ready=lambda: pub.put({"K": [[400.0, 1.0], [0.0, 400.0]]}))
+            assert service.loop.setpoints_rejected == 1, f"no verdict on the setpoint in {WAIT_S} s"
             got = _until_event(client, "input_counts")  # (the shut-down's last event)
         finally:
             pub.close()
