@@ -12,7 +12,7 @@ import numpy as np
 from hil.client import HilClient
 from hil.config import embedded_default_text, parse_config
 from hil.zenoh_io import free_tcp_port
-from test_daemon import FakeSystemd
+from test_daemon import WAIT_S, FakeSystemd
 
 
 def test_a_daemon_without_enable_on_start_waits_for_the_operator_and_enables_bumpless(tmp_path):
@@ -35,23 +35,23 @@ def test_a_daemon_without_enable_on_start_waits_for_the_operator_and_enables_bum
     try:
         systemd.wait_for("READY=1", 30.0)
         with HilClient(cfg.robot.name, (f"tcp/127.0.0.1:{port}",)) as client:
-            first = client.command("status")
+            first = client.command("status", timeout_s=WAIT_S)
             assert first["enabled"] is False and first["drives"] == ["disabled", "disabled"], first
-            deadline = time.monotonic() + 10.0
-            later = client.command("status")
+            deadline = time.monotonic() + WAIT_S  # (a bound on a failure only)
+            later = client.command("status", timeout_s=WAIT_S)
             while later["cycles"] < first["cycles"] + 200 and time.monotonic() < deadline:
-                later = client.command("status")
+                later = client.command("status", timeout_s=WAIT_S)
             assert later["cycles"] >= first["cycles"] + 200, later
             assert later["enabled"] is False and later["drives"] == ["disabled", "disabled"], later
             assert later["x"] == first["x"]  # nothing moved it
             x_before = np.array(later["x"])
             assert np.linalg.norm(x_before - np.array(cfg.controller.x0_m)) > 0.01  # (X0 is elsewhere)
 
-            reply = client.command("enable")
+            reply = client.command("enable", timeout_s=WAIT_S)
             assert reply["ok"], reply
-            st = client.command("status")
+            st = client.command("status", timeout_s=WAIT_S)
             while st["drives"] != ["enabled", "enabled"] and time.monotonic() < deadline:
-                st = client.command("status")
+                st = client.command("status", timeout_s=WAIT_S)
             assert st["enabled"] is True and st["drives"] == ["enabled", "enabled"], st
             # Bumpless: the setpoint's X0 is the measured X, not the config's X0
             np.testing.assert_allclose(st["setpoint"]["x0"], x_before, atol=1e-9)

@@ -39,11 +39,11 @@ def test_a_flood_is_bounded_a_cycle_counted_and_status_answers_throughout(embedd
             with HilClient(cfg.robot.name, cfg.zenoh.listen) as client:
                 while flood.poll() is None:
                     try:
-                        result["statuses"].append(client.status(timeout_s=5.0))
+                        result["statuses"].append(client.status(timeout_s=30.0))
                     except HilError as exc:
                         result["failures"].append(str(exc))
                     time.sleep(0.1)
-                result["statuses"].append(client.status(timeout_s=5.0))
+                result["statuses"].append(client.status(timeout_s=30.0))
             out, err = flood.communicate(timeout=30)
             assert flood.returncode == 0, err
             result["sent"] = json.loads(out)

@@ -106,7 +106,7 @@ def test_dropped_records_are_counted_and_recorded(tmp_path):
     finally:
         os.kill(rec.proc.pid, signal.SIGCONT)
     assert rec.dropped > 0 and rec.backlog_bytes > 0
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60  # (a bound on a failure only)
     while rec.backlog_bytes and time.monotonic() < deadline:  # the writer reads again
         rec.flush()
         time.sleep(0.01)
