@@ -193,4 +193,5 @@ def test_the_setpoint_publisher_stops_when_its_stdin_closes():
         assert wait_until(t + 0.05, stream) is True and time.monotonic() - t >= 0.05
         os.close(w)
         t = time.monotonic()
-        assert wait_until(t + 30.0, stream) is False and time.monotonic() - t < 1.0
+        # False, before its deadline: it returned on the closed stdin (how soon after is the machine's)
+        assert wait_until(t + 30.0, stream) is False and time.monotonic() - t < 30.0

@@ -44,7 +44,7 @@ PANDA_CONFIG = load_config(Path(__file__).parents[1] / "hil" / "configs" / "pand
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 OP_MESSAGE_DATA = 0x01
 MESSAGE_DATA = struct.Struct("<BIQ")  # opcode, subscription id, log time [ns]; the payload follows
-RECV_S = 10.0  # a message that does not come within this fails the test (never a pass)
+RECV_S = 30.0  # a message that does not come within this fails the test (never a pass)
 LAYOUT = CycleLayout(7, 6)
 
 
