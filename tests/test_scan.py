@@ -1,15 +1,18 @@
-"""``hil scan`` and ``hil drive`` against the simulated drives (DriveServer, realtime, in a thread)
-on the project's in-process bus: what answers is found, nothing moves, and each action does
-what the drive does.
+"""``hil scan`` and ``hil drive`` against the simulated drives (DriveServer, on its lockstep
+clock) on the project's in-process bus: what answers is found, nothing moves, and each action
+does what the drive does.
 
 The tool's answer windows (``--listen``, 50 ms a probe) are wall-clock waits for hardware that
-answers in microseconds; the drives here are a thread that a loaded machine may not run for
-longer than that. So the tests' link (:class:`PacedLink`) measures every window on the served
-drives' side instead: in their own clock, and only once the server has taken two whole turns
-since the window opened (then it has read and answered every frame sent before it). What scan
-decides from what it heard is the product's; when it heard it is not the machine's."""
+answers in microseconds. Served in a realtime thread, the drives did not answer within them on a
+loaded machine (the twins' physics catching up with the wall clock took the thread longer than
+the clock moved: at load ~25 on 2 cores the server made 3 turns in 30 s). So the tests' link
+(:class:`LockstepLink`) serves the drives itself, in the tool's own thread: each window is that
+many periods of the drives' lockstep clock, a server turn each (every frame sent before the window
+is answered in its first turn), and ends early on the tool's own ``done(frames)``; hil drive's
+sequences time out on the same clock (``_Link.now``). What the tools decide from what they heard
+is the product's; when they heard it is not this machine's."""
 import json
-import threading
+import math
 import time
 import uuid
 
@@ -24,40 +27,39 @@ from sim_target.cli import drive_server
 from sim_target.drive_server import open_device_buses
 
 
-WAIT_S = 30.0  # a server that took no turn for this long fails the test (a bound, never a pass criterion)
-
-
-class PacedLink(_Link):
-    """``_Link`` whose windows end by the served drives' progress, not this machine's clock: a
-    window of ``seconds`` lasts until the drives' clock has advanced by ``seconds`` and the server
-    has finished two turns (every frame sent before the window is answered by then), or until
-    ``done(frames)`` holds, as the tool's own window does."""
+class LockstepLink(_Link):
+    """``_Link`` whose windows are the served drives' lockstep time: a window of ``seconds`` is
+    ``ceil(seconds / period)`` periods, the server taking a turn each (answering what was sent,
+    streaming what falls due) and the clock advancing one period after it; sooner once
+    ``done(frames)`` holds, as the tool's own window ends."""
 
     def __init__(self, interface: str, channel: str, server):
         super().__init__(interface, channel)
         self.server = server
+        self._epoch = time.time() - server.twins.t
+
+    def now(self) -> float:
+        """The drives' clock (as wall-clock seconds): what hil drive's sequences time out on."""
+        return self._epoch + self.server.twins.t
 
     def collect(self, seconds: float, done=None) -> list:
-        server = self.server
-        got = []
-        t_dev, turns = server.twins.t + seconds, server.turns + 2
-        bound = time.monotonic() + WAIT_S
-        while not (done is not None and done(got)):
-            if server.twins.t >= t_dev and server.turns >= turns:
-                while (msg := self.bus.recv(timeout=0.0)) is not None:  # what the last turns sent
-                    if not msg.is_error_frame:
-                        got.append(msg)
+        server, got = self.server, []
+        for _ in range(max(1, math.ceil(seconds / server.twins.period_s - 1e-9))):
+            server.turn()
+            while (msg := self.bus.recv(timeout=0.0)) is not None:
+                if not msg.is_error_frame:
+                    msg.timestamp = self.now()  # received in the drives' time, as now() reads it
+                    got.append(msg)
+            if done is not None and done(got):
                 break
-            assert time.monotonic() < bound, f"the drive server took no turn in {WAIT_S} s (turns {server.turns})"
-            msg = self.bus.recv(timeout=0.01)
-            if msg is not None and not msg.is_error_frame:
-                got.append(msg)
+            server.twins.advance(1)
         self.heard += got
         return got
 
 
 class Served:
-    """A [[joint]] config's drives served in a thread; its config file for hil drive."""
+    """A [[joint]] config's drives, served on their lockstep clock by whoever talks to them (a
+    :class:`LockstepLink`); its config file for hil drive."""
 
     def __init__(self, tmp_path, protocol, variant, **kw):
         self.channel = f"s-{uuid.uuid4().hex[:8]}"
@@ -66,29 +68,23 @@ class Served:
         self.path.write_text(text)
         self.cfg = parse_config(text)
         self.dev = open_device_buses(self.cfg.joints, "inproc")
-        self.server = drive_server(self.cfg, self.dev, say=lambda _t: None)
-        self.stop = threading.Event()
-        self.th = threading.Thread(target=self.server.serve, args=(self.stop,), daemon=True)
-        self.th.start()
+        self.server = drive_server(self.cfg, self.dev, say=lambda _t: None, clock="lockstep")
 
-    def link(self) -> PacedLink:
-        return PacedLink("inproc", self.channel, self.server)
+    def link(self) -> LockstepLink:
+        return LockstepLink("inproc", self.channel, self.server)
 
     def states(self):
         return [j["state"] for j in self.server.twins.joint_report()]
 
     def close(self):
-        self.stop.set()
-        self.th.join(WAIT_S)
         for b in self.dev.values():
             b.shutdown()
-        assert not self.th.is_alive()
 
 
 @pytest.fixture
 def served(tmp_path, monkeypatch):
-    """Drives served in a thread; ``hil scan`` and ``hil drive`` (through main) talk to them over
-    a :class:`PacedLink`."""
+    """Drives on their lockstep clock; ``hil scan`` and ``hil drive`` (through main) talk to them
+    over a :class:`LockstepLink`, which serves them."""
     from hil.cli import drives
 
     made = []
@@ -96,7 +92,7 @@ def served(tmp_path, monkeypatch):
 
     def link(interface, channel):
         server = by_channel.get(channel)
-        return _Link(interface, channel) if server is None else PacedLink(interface, channel, server)
+        return _Link(interface, channel) if server is None else LockstepLink(interface, channel, server)
 
     monkeypatch.setattr(drives, "_Link", link)
 

@@ -75,7 +75,9 @@ def _id_range(text: str) -> list[int]:
 
 
 class _Link:
-    """One bus, frames in and out, every received frame kept with its time."""
+    """One bus, frames in and out, every received frame kept with its time. ``now()`` is the
+    clock the drive sequences and freshness are judged on (CLOCK_REALTIME, as the frames' own
+    timestamps; a test's link to drives on a simulated clock gives theirs)."""
 
     def __init__(self, interface: str, channel: str):
         from drivers.bus import BusSpec, open_bus
@@ -90,6 +92,9 @@ class _Link:
             msg = can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_remote_frame=remote,
                               dlc=8 if remote else len(data))
             self.bus.send(msg)
+
+    def now(self) -> float:
+        return time.time()
 
     def collect(self, seconds: float, done=None) -> list:
         """Frames received for ``seconds`` (sooner once ``done(frames)`` holds)."""
@@ -290,10 +295,10 @@ def _play(link: _Link, proto, steps, what: str) -> list[str]:
 
     run = SequenceRunner(steps, proto.waiting_for, proto.keepalive_frames)
     while not run.done:
-        link.send(run.due(time.time()))
+        link.send(run.due(link.now()))
         for m in link.collect(0.002):
-            proto.feed(m.arbitration_id, bytes(m.data), m.timestamp or time.time())
-        run.poll(time.time())
+            proto.feed(m.arbitration_id, bytes(m.data), m.timestamp or link.now())
+        run.poll(link.now())
     if run.failed is not None:
         raise HilError(f"{what}: {run.failed}")
     return run.notes
@@ -304,25 +309,25 @@ def drive_status(link: _Link, proto, joint) -> dict:
     state, fault, temperatures, and the zero offset of the present pose."""
     from drivers.drive_protocol import Until
 
-    t0 = time.time()
+    t0 = link.now()
     notes: list[str] = []
     if joint.protocol == "mit":
         if joint.variant == "damiao":
             link.send(proto.register_reads())
             for m in link.collect(ANSWER_WAIT_S * 2, lambda _f: not proto.waiting_for(Until.RANGES_READ, t0)):
-                proto.feed(m.arbitration_id, bytes(m.data), time.time())
+                proto.feed(m.arbitration_id, bytes(m.data), link.now())
             try:  # (the motor's own ranges decode its reply)
                 notes = proto.adopt_registers()
             except HilError as exc:  # not in MIT mode: said, and its reply is not trusted
                 notes = [str(exc)]
         link.send(proto.keepalive_frames(t0))
         for m in link.collect(ANSWER_WAIT_S * 2, lambda _f: proto.complete):
-            proto.feed(m.arbitration_id, bytes(m.data), time.time())
+            proto.feed(m.arbitration_id, bytes(m.data), link.now())
     else:
         for m in link.collect(0.35, lambda _f: not proto.waiting_for(Until.ANSWERED, t0)
                               and not proto.waiting_for(Until.PRESENT, t0)):
-            proto.feed(m.arbitration_id, bytes(m.data), time.time())
-    rep = proto.finish(time.time())
+            proto.feed(m.arbitration_id, bytes(m.data), link.now())
+    rep = proto.finish(link.now())
     answered = rep.joint_fresh[0] or (joint.protocol == "odrive" and rep.age_s[0] < 0.35)
     q = float(rep.q[0])
     g = joint.gear_ratio if joint.reports == "motor" else 1.0
@@ -415,7 +420,7 @@ def drive_action(link: _Link, proto, joint, action: str) -> dict:
                 "the config if this pose is the joint's zero")
         if joint.variant == "ak":
             text += "; AK motors stay silent for about 1 s after a zero: wait before the next command"
-    rep = proto.finish(time.time())
+    rep = proto.finish(link.now())
     state = rep.drive_state[0].name.lower()
     failed = [n for n in notes if " within " in n]  # an optional step that timed out (shut-down)
     if failed:
