@@ -1,8 +1,19 @@
-"""``hil scan`` and ``hil drive`` against the simulated drives (DriveServer, realtime, in a thread)
-on the project's in-process bus: what answers is found, nothing moves, and each action does
-what the drive does."""
+"""``hil scan`` and ``hil drive`` against the simulated drives (DriveServer, on its lockstep
+clock) on the project's in-process bus: what answers is found, nothing moves, and each action
+does what the drive does.
+
+The tool's answer windows (``--listen``, 50 ms a probe) are wall-clock waits for hardware that
+answers in microseconds. Served in a realtime thread, the drives did not answer within them on a
+loaded machine (the twins' physics catching up with the wall clock took the thread longer than
+the clock moved: at load ~25 on 2 cores the server made 3 turns in 30 s). So the tests' link
+(:class:`LockstepLink`) serves the drives itself, in the tool's own thread: each window is that
+many periods of the drives' lockstep clock, a server turn each (every frame sent before the window
+is answered in its first turn), and ends early on the tool's own ``done(frames)``; hil drive's
+sequences time out on the same clock (``_Link.now``). What the tools decide from what they heard
+is the product's; when they heard it is not this machine's."""
 import json
-import threading
+import math
+import time
 import uuid
 
 import pytest
@@ -16,8 +27,39 @@ from sim_target.cli import drive_server
 from sim_target.drive_server import open_device_buses
 
 
+class LockstepLink(_Link):
+    """``_Link`` whose windows are the served drives' lockstep time: a window of ``seconds`` is
+    ``ceil(seconds / period)`` periods, the server taking a turn each (answering what was sent,
+    streaming what falls due) and the clock advancing one period after it; sooner once
+    ``done(frames)`` holds, as the tool's own window ends."""
+
+    def __init__(self, interface: str, channel: str, server):
+        super().__init__(interface, channel)
+        self.server = server
+        self._epoch = time.time() - server.twins.t
+
+    def now(self) -> float:
+        """The drives' clock (as wall-clock seconds): what hil drive's sequences time out on."""
+        return self._epoch + self.server.twins.t
+
+    def collect(self, seconds: float, done=None) -> list:
+        server, got = self.server, []
+        for _ in range(max(1, math.ceil(seconds / server.twins.period_s - 1e-9))):
+            server.turn()
+            while (msg := self.bus.recv(timeout=0.0)) is not None:
+                if not msg.is_error_frame:
+                    msg.timestamp = self.now()  # received in the drives' time, as now() reads it
+                    got.append(msg)
+            if done is not None and done(got):
+                break
+            server.twins.advance(1)
+        self.heard += got
+        return got
+
+
 class Served:
-    """A [[joint]] config's drives served in a thread; its config file for hil drive."""
+    """A [[joint]] config's drives, served on their lockstep clock by whoever talks to them (a
+    :class:`LockstepLink`); its config file for hil drive."""
 
     def __init__(self, tmp_path, protocol, variant, **kw):
         self.channel = f"s-{uuid.uuid4().hex[:8]}"
@@ -26,29 +68,38 @@ class Served:
         self.path.write_text(text)
         self.cfg = parse_config(text)
         self.dev = open_device_buses(self.cfg.joints, "inproc")
-        self.server = drive_server(self.cfg, self.dev, say=lambda _t: None)
-        self.stop = threading.Event()
-        self.th = threading.Thread(target=self.server.serve, args=(self.stop,), daemon=True)
-        self.th.start()
+        self.server = drive_server(self.cfg, self.dev, say=lambda _t: None, clock="lockstep")
+
+    def link(self) -> LockstepLink:
+        return LockstepLink("inproc", self.channel, self.server)
 
     def states(self):
         return [j["state"] for j in self.server.twins.joint_report()]
 
     def close(self):
-        self.stop.set()
-        self.th.join(10)
         for b in self.dev.values():
             b.shutdown()
-        assert not self.th.is_alive()
 
 
 @pytest.fixture
-def served(tmp_path):
+def served(tmp_path, monkeypatch):
+    """Drives on their lockstep clock; ``hil scan`` and ``hil drive`` (through main) talk to them
+    over a :class:`LockstepLink`, which serves them."""
+    from hil.cli import drives
+
     made = []
+    by_channel = {}
+
+    def link(interface, channel):
+        server = by_channel.get(channel)
+        return _Link(interface, channel) if server is None else LockstepLink(interface, channel, server)
+
+    monkeypatch.setattr(drives, "_Link", link)
 
     def make(*a, **kw):
         s = Served(tmp_path, *a, **kw)
         made.append(s)
+        by_channel.update(dict.fromkeys(s.dev, s.server))
         return s
 
     yield make
@@ -56,9 +107,11 @@ def served(tmp_path):
         s.close()
 
 
-def run_scan(channel, protocol=None, **kw):
-    link = _Link("inproc", channel)
+def run_scan(served_drives, protocol=None, before=None, **kw):
+    link = served_drives.link()
     try:
+        if before is not None:
+            before()  # (with the link open: what it sends now is heard in the listen window)
         return scan(link, protocol, list(range(1, 9)), listen_s=0.25, **kw)
     finally:
         link.close()
@@ -75,7 +128,7 @@ def test_the_zero_torque_probe_is_the_controllers_zero_command_for_any_ranges():
 def test_scan_finds_ak_motors_with_the_zero_torque_probe_and_moves_nothing(served):
     s = served("mit", "ak")
     q0 = s.server.twins.plant.q.copy()
-    out = run_scan(s.channel)
+    out = run_scan(s)
     found = [(d["protocol"], d["variant"], d["id"], d["reply_id"], d["reply_bytes"], d["error"]) for d in out["devices"]]
     assert found == [("mit", "ak", 1, 0, 8, 0), ("mit", "ak", 2, 0, 8, 0)]
     assert out["devices"][0]["temperature_c"] == 30
@@ -86,7 +139,7 @@ def test_scan_finds_ak_motors_with_the_zero_torque_probe_and_moves_nothing(serve
 
 def test_scan_reads_damiao_registers_and_sends_them_no_command(served):
     s = served("mit", "damiao")
-    out = run_scan(s.channel, "mit")
+    out = run_scan(s, "mit")
     found = [(d["variant"], d["id"], d["reply_id"], d["registers"]["CTRL_MODE"], d["registers"]["TMAX"])
              for d in out["devices"]]
     assert found == [("damiao", 1, 0x11, 1, 54.0), ("damiao", 2, 0x12, 1, 28.0)]
@@ -97,7 +150,7 @@ def test_scan_reads_damiao_registers_and_sends_them_no_command(served):
 
 def test_scan_finds_odrives_by_heartbeat_and_sends_no_mit_frame_on_their_bus(served):
     s = served("odrive", "0.6")
-    out = run_scan(s.channel)
+    out = run_scan(s)
     found = [(d["protocol"], d["id"], d["state"], d["axis_error"]) for d in out["devices"]]
     assert found == [("odrive", 0, "IDLE", 0), ("odrive", 1, "IDLE", 0)]
     assert out["sent"] == ["Get_Version (0x00, RTR) to ODrive nodes [0, 1]"]
@@ -111,21 +164,12 @@ def test_scan_never_probes_a_bus_with_another_hosts_traffic(served):
 
     s = served("mit", "ak")
     other = open_bus(BusSpec("inproc", s.channel))
-    stop = threading.Event()
-
-    def chatter():  # another host on the bus
-        while not stop.wait(0.01):
-            other.send(Frame(0x123, b"\x01\x02"))
-
-    th = threading.Thread(target=chatter, daemon=True)
-    th.start()
-    try:
-        out = run_scan(s.channel, "mit")
+    try:  # another host on the bus: a frame of its traffic while scan listens
+        out = run_scan(s, "mit", before=lambda: other.send(Frame(0x123, b"\x01\x02")))
     finally:
-        stop.set()
-        th.join(5)
         other.shutdown()
     assert out["devices"] == [] and any("no zero-torque MIT command was sent" in n for n in out["notes"])
+    assert s.states() == ["disabled", "disabled"]
 
 
 def test_scan_cli_json_and_exit_status(served, capsys):
