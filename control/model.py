@@ -105,6 +105,10 @@ class RobotModel:
         self._M, self._nle, self._g = self.data.M, self.data.nle, self.data.g
         for view in (self._p, self._R, self._M, self._nle, self._g):
             view.setflags(write=False)
+        # Whether pin.aba hands back an array of its own (this Pinocchio copies Data.ddq out) or
+        # a view into Data, which forward_dynamics must copy: asked once, at the neutral pose.
+        z = np.zeros(model.nv)
+        self._aba_owns = not np.shares_memory(pin.aba(model, self.data, pin.neutral(model), z, z), self.data.ddq)
 
     @property
     def nq(self) -> int:
@@ -166,7 +170,10 @@ class RobotModel:
         velocities, no Jacobian): the same numbers as ``kinematics(q, ·)`` gives (a copy)."""
         m, d = self.pin_model, self.data
         pin.forwardKinematics(m, d, q)
-        return pin.updateFramePlacement(m, d, self.tip_id).translation.copy()
+        pin.updateFramePlacement(m, d, self.tip_id)
+        # The live view of the placement just updated: no SE3.translation view made a call (the
+        # simulated plant asks this every sub-step)
+        return self._p.copy()
 
     def tip_rotation(self, q: np.ndarray) -> np.ndarray:
         """The end-point frame's axes in world axes, (3, 3) (a copy): the flange a force/torque
@@ -266,7 +273,9 @@ class RobotModel:
 
     def forward_dynamics(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """dω/dt from I dω/dt + C + S = tau (articulated-body algorithm)."""
-        return pin.aba(self.pin_model, self.data, q, dq, tau).copy()
+        ddq = pin.aba(self.pin_model, self.data, q, dq, tau)
+        # (the simulated plant asks this every sub-step: no second copy when aba made one)
+        return ddq if self._aba_owns else ddq.copy()
 
 
 def _rod_inertia(mass: float, length: float) -> pin.Inertia:

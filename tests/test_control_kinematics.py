@@ -195,3 +195,26 @@ def test_bad_urdf_inputs_name_what_is_wrong(tmp_path):
         load_urdf(good, tip_frame="hand")
     with pytest.raises(ValueError, match="gravity"):
         load_urdf(good, gravity=(0.0, float("nan"), 0.0))
+
+
+def test_forward_dynamics_and_tip_position_are_fresh_arrays_of_pinocchio_s_numbers():
+    """forward_dynamics is pin.aba's dω/dt and tip_position the tip frame's placement (from the
+    model's live views, without a copy made twice): the same bits, and arrays of their own that
+    a later call does not rewrite."""
+    model = panda(TaskSpace.SPATIAL)
+    rng = np.random.default_rng(7)
+    m, d = model.pin_model, model.pin_model.createData()
+    q1, q2 = PANDA_READY + 0.1 * rng.standard_normal(7), PANDA_READY + 0.1 * rng.standard_normal(7)
+    dq, tau1, tau2 = rng.standard_normal(7), rng.standard_normal(7), rng.standard_normal(7)
+    a1 = model.forward_dynamics(q1, dq, tau1)
+    assert (a1 == pin.aba(m, d, q1, dq, tau1)).all()
+    a2 = model.forward_dynamics(q2, dq, tau2)
+    assert (a1 == pin.aba(m, d, q1, dq, tau1)).all() and (a2 == pin.aba(m, d, q2, dq, tau2)).all()
+    assert not np.shares_memory(a1, model.data.ddq) and not np.shares_memory(a1, a2)
+    p1 = model.tip_position(q1)
+    pin.framesForwardKinematics(m, d, q1)
+    want1 = d.oMf[model.tip_id].translation.copy()
+    assert (p1 == want1).all()
+    p2 = model.tip_position(q2)
+    assert (p1 == want1).all() and not np.shares_memory(p1, p2)
+    assert (p2 == model.kinematics(q2, dq).x[:3]).all()
