@@ -133,7 +133,14 @@ class E2EChecker:
         self.counts: Counter[tuple[int, E2EStatus]] = Counter()
 
     def check(self, frame_id: int, counter: int) -> E2EStatus:
-        status = classify(self._last.get(frame_id), counter, None, self.max_delta)
+        # classify(last, counter, None, max_delta), inline: the simulated drives check every
+        # torque command with this, seven a cycle on the 7-DOF arm (tests hold the two together)
+        last = self._last.get(frame_id)
+        if last is None:
+            status = _OK
+        else:
+            step = (counter - last) % COUNTER_MODULO
+            status = _REPEATED if step == 0 else _OK if step <= self.max_delta else _WRONG_SEQUENCE
         if status is _OK:
             self._last[frame_id] = counter
         self.counts[(frame_id, status)] += 1

@@ -569,3 +569,21 @@ def test_compiled_encoder_of_unaligned_and_odd_signals_is_the_reference(which, c
             if codec.crc_bytes == 2:
                 ref[1] = crc >> 8
             assert want[1] == bytes(ref)
+
+
+def test_e2e_checker_gives_classify_s_verdict_and_moves_its_reference_only_on_ok():
+    """E2EChecker.check (classify's step rule written inline) against classify itself, for every
+    reference counter (or none), counter (also past 15) and max_delta."""
+    from drivers.e2e import classify
+
+    fid = ID_FT_FORCE
+    for max_delta in range(1, 16):
+        for last in (None, *range(16)):
+            for counter in range(20):
+                e = E2EChecker(max_delta=max_delta)
+                if last is not None:
+                    e._last[fid] = last
+                want = classify(last, counter, None, max_delta)
+                assert e.check(fid, counter) is want, (last, counter, max_delta)
+                assert e._last.get(fid) == (counter if want is E2EStatus.OK else last)
+                assert e.counts == {(fid, want): 1}
