@@ -98,7 +98,8 @@ def ft_feed(col, fid: int, layout: tuple, codec):
         f"    halves[{half}] = h = (counter, ({', '.join(names)},), st)",
         f"    o = halves[{1 - half}]",
         "    if o is not None and o[0] == counter:  # both halves of one sample",
-        f"        col._apply_ft({'h[1] + o[1]' if half == 0 else 'o[1] + h[1]'}, max(h[2], o[2]))",
+        # (max(h[2], o[2]) as its comparison: a builtin min or max call parses its arguments)
+        f"        col._apply_ft({'h[1] + o[1]' if half == 0 else 'o[1] + h[1]'}, o[2] if o[2] > h[2] else h[2])",
         "        halves[0] = halves[1] = None",
         "    return OK",
     ]
