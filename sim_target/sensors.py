@@ -103,7 +103,7 @@ class FtSensor:
                 return np.zeros(6), FtStatus.FAULT
             if abs(v) >= r:
                 saturated = True
-            clipped.append(min(max(v, -r), r))
+            clipped.append(-r if v < -r else r if v > r else v)  # min(max(v, -r), r) without two calls
         return np.array(clipped), FtStatus.SATURATED if saturated else FtStatus.OK
 
     def measure(self, force_n: np.ndarray, torque_nm: np.ndarray, fault: str | None = None

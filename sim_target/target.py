@@ -84,7 +84,8 @@ class Drive:
 
     def applied_torque(self, limit: float) -> float:
         if self.state is DriveState.ENABLED and self.mode is TorqueMode.TORQUE:
-            return float(min(max(self.torque_cmd, -limit), limit))  # np.clip of a float, ~10x cheaper
+            t = self.torque_cmd  # np.clip of a float, as comparisons (min and max calls parse arguments)
+            return float(-limit if t < -limit else limit if t > limit else t)
         return 0.0
 
     def trip(self, code: int) -> None:
@@ -352,9 +353,11 @@ class SimTarget(TargetBus):
         for j, d in enumerate(self.drives):
             if abs(q[j]) > POSITION_RANGE_RAD and d.state is not DriveState.FAULT:
                 d.trip(FAULT_POSITION_LIMIT)
-        # np.clip, on floats (NaN stays NaN, as there)
-        q = [min(max(v, -POSITION_RANGE_RAD), POSITION_RANGE_RAD) for v in q]
-        dq = [min(max(v, -VELOCITY_RANGE_RAD_S), VELOCITY_RANGE_RAD_S) for v in dq]
+        # np.clip, on floats (NaN stays NaN, as there), as comparisons: min(max(v, -r), r)'s
+        # values without two builtin calls a joint (each parses its arguments)
+        pr, vr = POSITION_RANGE_RAD, VELOCITY_RANGE_RAD_S
+        q = [-pr if v < -pr else pr if v > pr else v for v in q]
+        dq = [-vr if v < -vr else vr if v > vr else v for v in dq]
         states = [int(d.state) for d in self.drives]
         scripted = bool(inj.faults)  # without a script: no sensor fault, every counter the SYNC's
         f = self.plant.last_contact_force
