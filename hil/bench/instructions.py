@@ -37,6 +37,7 @@ WARM = 300  # cycles before counting: every path of a steady cycle taken, logger
 LOW, HIGH = 100, 300  # the two runs' counted cycles; their difference spans two heartbeats
 CASES = (("7-DOF", True), ("7-DOF", False), ("2-link", True))  # (model, recorder on)
 VALGRIND = "valgrind"
+SLIP_NEVER_MS = 1e9  # the measured child's [safety] max_cycle_gap_ms: no gap a valgrind cycle has is a slip
 
 
 def child(model: str, record: bool, cycles: int, warm: int = WARM) -> int:
@@ -47,8 +48,12 @@ def child(model: str, record: bool, cycles: int, warm: int = WARM) -> int:
     cfg = model_config(model)
     # No real-time settings: they change no instruction of a cycle, and SCHED_FIFO under valgrind
     # (a cycle takes ~50 ms) would hold a CPU for minutes.
+    # And no schedule_slip: under valgrind a cycle takes ~50 ms, on a loaded machine more than
+    # [safety] max_cycle_gap_ms, and the cycles then counted were the latched fault's path: a
+    # figure that changed with the machine's load.
     cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, sched_fifo_priority=0, cpu_affinity="off",
-                                                            lock_memory=False, cpu_dma_latency_us=-1))
+                                                            lock_memory=False, cpu_dma_latency_us=-1),
+                              safety=dataclasses.replace(cfg.safety, max_cycle_gap_ms=SLIP_NEVER_MS))
     with tempfile.TemporaryDirectory(prefix="hil-instructions-") as d:
         service = Service(cfg, Path(d) / "run.mcap" if record else None)
         try:
