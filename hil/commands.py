@@ -57,6 +57,17 @@ def parse_command(payload: bytes | None, max_bytes: int | None = None) -> Comman
     return Command(name, msg)
 
 
+def read_command(size: int, payload: bytes | None, limit: int) -> tuple[Command | None, str | None]:
+    """A command query's payload (its ``size``, and its bytes when at most ``limit``) as a
+    Command, or None and the refusal's reason (clipped): parse_command's rules, never raising."""
+    try:
+        if size > limit:
+            raise CommandError(f"command is {size} bytes; at most {limit} are allowed ([zenoh] max_payload_bytes)")
+        return parse_command(payload if payload is not None else b"", limit), None
+    except CommandError as exc:
+        return None, clip(str(exc))
+
+
 def reply_ok(**fields) -> bytes:
     return json.dumps({"ok": True, **fields}).encode()
 

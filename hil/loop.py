@@ -302,7 +302,7 @@ class ControlLoop(HilArmDrives):
         lc = self.cfg.loop
         cpu = None if lc.cpu_affinity == "off" else rt.loop_cpu(None if lc.cpu_affinity == "auto" else lc.cpu_affinity)
         helpers = {"MCAP writer": None if self.recorder is None else self.recorder.proc.pid,
-                   "live view": self.operator.live.pid}
+                   "live view": self.operator.live.pid, "operator link": self.operator.io.pid}
         self.rt_report = rt.apply(cpu, lc.sched_fifo_priority, lc.lock_memory, helpers,
                                   lc.cpu_dma_latency_us, owner=self.cfg.robot.name)
         self._prepared = True

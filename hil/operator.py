@@ -20,13 +20,12 @@ from enum import IntEnum, StrEnum
 from typing import Callable, NamedTuple, Protocol
 
 from drivers.protocol import DriveState, NmtCommand
-from hil.commands import parse_command, reply_error, reply_ok
+from hil.commands import reply_error, reply_ok
 from hil.config import Config
-from hil.errors import CommandError, SetpointError
+from hil.intake import SetpointMessage, verdict_of
 from hil.live import NullLive
-from hil.payload import ERROR_TEXT_MAX, RECORD_TEXT_MAX, clip, loads
+from hil.payload import RECORD_TEXT_MAX, clip
 from hil.safety import FAULT_NAMES, Health
-from hil.setpoint import SetpointRequest, validate_setpoint
 from logs.schema import COMMAND_DISABLE, COMMAND_ENABLE, COMMAND_RESET, Fault, log_message
 
 RESET_TIMEOUT_CYCLES = 200  # a reset_fault waits this long for the drives to leave FAULT
@@ -64,6 +63,7 @@ class EventKind(StrEnum):
     FORCE_OSCILLATION = "force_oscillation"
     FORCE_LOOP_GAIN = "force_loop_gain"
     LOOP_ERROR = "loop_error"  # an exception no part of the cycle expected: the loop stopped
+    OPERATOR_LINK_LOST = "operator_link_lost"  # the process that speaks Zenoh is gone: holding
     # the operator's
     SETPOINT_STALE = "setpoint_stale"
     SETPOINT_REFUSED = "setpoint_refused"
@@ -96,62 +96,14 @@ class Event(NamedTuple):
         return json.dumps(self._asdict()).encode()
 
 
-class SetpointMessage(NamedTuple):
-    """One received setpoint and its verdict, queued for the loop."""
-
-    t_ns: int  # wall-clock receive time
-    source: str
-    request: SetpointRequest | None  # None when refused
-    error: str | None
-    raw: str  # the payload as text (its first RECORD_TEXT_MAX bytes only, of a longer one)
-    msg: dict | None = None  # the parsed JSON object, when it was one (recorded as it is)
-    size: int = 0  # the payload's bytes
-
-
-def verdict(cfg: Config, task_dim: int, source: str, raw: bytes) -> SetpointMessage:
-    """``raw``'s verdict: refused for its size before it is decoded (hil.payload), then parsed
-    with its nesting bounded, then validated. Never raises for what a peer sent."""
-    t = time.time_ns()
-    limit = cfg.zenoh.max_payload_bytes
-    if len(raw) > limit:
-        return SetpointMessage(t, source, None, f"setpoint is {len(raw)} bytes; at most {limit} are "
-                               "allowed ([zenoh] max_payload_bytes)",
-                               raw[:ERROR_TEXT_MAX].decode("utf-8", errors="replace"), None, len(raw))
-    # The text is kept for the record, which holds at most RECORD_TEXT_MAX of it: a large
-    # payload is not decoded whole (its JSON is parsed from the bytes, UTF-8 checked there).
-    text = (raw if len(raw) <= RECORD_TEXT_MAX else raw[:RECORD_TEXT_MAX]).decode("utf-8", errors="replace")
-    try:
-        msg = loads(raw, "setpoint", SetpointError)
-    except SetpointError as exc:
-        return SetpointMessage(t, source, None, clip(str(exc)), text, None, len(raw))
-    return verdict_of(cfg, task_dim, source, msg, text, t)._replace(size=len(raw))
-
-
-def verdict_of(cfg: Config, task_dim: int, source: str, msg, text: str | None = None,
-               t_ns: int | None = None) -> SetpointMessage:
-    """The verdict of a parsed setpoint (any JSON value: a command's, or one from verdict())."""
-    t = time.time_ns() if t_ns is None else t_ns
-    if text is None:
-        try:
-            text = json.dumps(msg)
-        except (ValueError, TypeError, RecursionError):
-            text = clip(repr(msg))
-    as_dict = msg if type(msg) is dict else None
-    try:
-        req = validate_setpoint(msg, cfg.limits, task_dim, cfg.robot.n_joints)
-    except SetpointError as exc:
-        return SetpointMessage(t, source, None, clip(str(exc)), text, as_dict)
-    except Exception as exc:  # noqa: BLE001 - a bug a setpoint found refuses that setpoint, no more
-        return SetpointMessage(t, source, None, f"setpoint failed inside the controller "
-                               f"({type(exc).__name__}: {clip(str(exc))}); refused", text, as_dict)
-    return SetpointMessage(t, source, req, None, text, as_dict)
-
-
 class OperatorIO(Protocol):
     """The operator's network: what :class:`Operator` polls, answers and publishes, all from the
     loop thread. Every query a poll returns must get one ``reply()``."""
 
     superseded: int  # setpoints poll() skipped for a newer one of the same poll (never decoded)
+    busy: int  # queries refused because the loop already had too many waiting (answered "busy")
+    failure: str | None  # why the network can no longer be reached (its process died), else None
+    pid: int | None  # the process that speaks to the network, when it is not the loop's (hil.rt)
 
     def poll(self, limit: int, max_bytes: int | None = None, first_may_exceed: bool = True) -> list[SetpointMessage]:
         """The newest setpoints waiting, validated: at most ``limit``, together at most
@@ -162,6 +114,11 @@ class OperatorIO(Protocol):
 
     def poll_status(self, limit: int) -> list:
         """At most ``limit`` status reads waiting."""
+
+    def command(self, query, limit: int) -> tuple:
+        """A command query as (the Command, None, its setpoint's verdict or None: the caller
+        makes it then), or (None, the refusal's reason, None): hil.commands.read_command's rules
+        on a payload of at most ``limit`` bytes (a longer one is never copied)."""
 
     def reply(self, query, payload: bytes) -> None:
         """Answer ``query`` (once)."""
@@ -179,7 +136,8 @@ class OperatorIO(Protocol):
 class NullOperatorIO:
     """No network: nothing to poll, nowhere to publish (tests, and a loop without Zenoh)."""
 
-    superseded = 0
+    superseded = busy = 0
+    failure = pid = None
 
     def poll(self, limit: int, max_bytes: int | None = None, first_may_exceed: bool = True) -> list:
         return []
@@ -189,6 +147,9 @@ class NullOperatorIO:
 
     def poll_status(self, limit: int) -> list:
         return []
+
+    def command(self, query, limit: int) -> tuple:
+        raise ValueError("NullOperatorIO.command: it polls no queries, so there is none to read")
 
     def reply(self, query, payload: bytes) -> None:
         raise ValueError("NullOperatorIO.reply: it polls no queries, so there is none to answer")
@@ -251,6 +212,7 @@ class Operator:
         self.setpoints_superseded = 0  # not validated: a newer one came in the same cycle
         self.commands_run = 0
         self.commands_refused = 0
+        self.link_lost = False  # the operator link's process died (_link_lost)
         self._pending: dict[str, list] = {"enable": [], "disable": [], "reset_fault": []}
         self._reset_deadline = 0
         self._last_setpoint_cycle = 0
@@ -414,6 +376,7 @@ class Operator:
             "skipped_periods": loop.skipped_periods, "schedule_gap_max_ms": loop.gap_max_ns / 1e6,
             "rejected_frames": loop.rejected_frames, "missing_frames": loop.missing_frames,
             **self.input_counts(),
+            "commands_busy": self.io.busy, "operator_link_lost": self.link_lost,
             "x": list(loop.last_x),
             "torque_limit_nm": list(self.cfg.limits.torque_nm),  # (what hil watch draws the torques against)
             "setpoint": None if sp is None else {"x0": sp.x0.tolist(), "K": sp.K.tolist(), "B": sp.B.tolist(),
@@ -426,6 +389,8 @@ class Operator:
         """At the start of a cycle: at most [zenoh] commands_per_cycle commands run, one status
         read answered."""
         io = self.io
+        if io.failure is not None and not self.link_lost:
+            self._link_lost(io.failure)
         queries = io.poll_commands(self.cfg.zenoh.commands_per_cycle)
         if queries:
             self._work += len(queries)
@@ -446,17 +411,12 @@ class Operator:
 
     def _command(self, query) -> bytes | None:
         """Run one command; returns the reply, or None when it is answered later."""
-        limit = self.cfg.zenoh.max_payload_bytes
-        payload = query.payload
-        try:
-            if payload is not None and len(payload) > limit:  # (refused before it is copied out of Zenoh)
-                raise CommandError(f"command is {len(payload)} bytes; at most {limit} are allowed "
-                                   "([zenoh] max_payload_bytes)")
-            cmd = parse_command(payload.to_bytes() if payload is not None else b"", limit)
-        except CommandError as exc:
+        # (parsed where it was received: in the operator link's process, off the loop's CPU)
+        cmd, why, sp = self.io.command(query, self.cfg.zenoh.max_payload_bytes)
+        if cmd is None:
             self.commands_refused += 1
-            self._refused(EventKind.COMMAND_REFUSED, clip(str(exc)))
-            return reply_error(clip(str(exc)))
+            self._refused(EventKind.COMMAND_REFUSED, why)
+            return reply_error(why)
         self.commands_run += 1
         if cmd.name == "status":
             return reply_ok(**self.status())
@@ -466,7 +426,7 @@ class Operator:
                 return reply_error(f"setpoint not taken: already {self.cfg.zenoh.setpoints_per_cycle} this "
                                    "cycle ([zenoh] setpoints_per_cycle); send it again")
             self._setpoint_budget -= 1
-            msg = verdict_of(self.cfg, self.task_dim, "cmd", cmd.args["setpoint"])
+            msg = sp if sp is not None else verdict_of(self.cfg, self.task_dim, "cmd", cmd.args["setpoint"])
             self._take_setpoint(msg)
             return reply_ok(accepted=True) if msg.request is not None else reply_error(msg.error)
         if cmd.name == "reset_fault" and not self._pending["reset_fault"]:
@@ -474,6 +434,17 @@ class Operator:
             self._reset_deadline = self.loop.cycles + RESET_TIMEOUT_CYCLES
         self._pending[cmd.name].append(query)
         return None
+
+    def _link_lost(self, why: str) -> None:
+        """The operator link's process is gone: no setpoint, command or status can arrive any
+        more, so no one on the network could stop the arm. The defined reaction: hold the pose
+        where X0 is now (as a stale setpoint stream does) and an ERROR event; the safety stage
+        and the drives go on as they are (a disable from here is still a local stop)."""
+        self.link_lost = True
+        if self.smoother is not None:
+            self.smoother.hold()
+        self.event(Level.ERROR, EventKind.OPERATOR_LINK_LOST, f"{why}; no setpoint or command can arrive: "
+                   "holding the pose where X0 is now", SOURCE_OPERATOR)
 
     def safety_commands(self) -> int:
         """Apply pending enable / disable / reset_fault to the safety stage; returns the bits."""

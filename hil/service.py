@@ -19,7 +19,7 @@ from hil.errors import HilError
 from hil.controller import Controller, build_model
 from hil.loop import ControlLoop
 from hil.loop_stats import LoopSummary
-from hil.zenoh_io import ZenohLink
+from hil.link_process import LinkProcess
 from logs.recorder import Recorder
 from sim_target.plant import ForcePulse, WallSpec
 from sim_target.target import SimSpec, SimTarget
@@ -109,7 +109,8 @@ class Service:
                 if cfg.joints:
                     meta["buses"] = list(self.channels)
                 self.recorder = Recorder(mcap_path, meta)
-            self.zenoh = ZenohLink(cfg, self.model.task_dim)
+            # Zenoh in a process of its own (hil.link_process: the loop never waits on it)
+            self.zenoh = LinkProcess(cfg, self.model.task_dim)
             self.zenoh.open()
             self._closers.append(self.zenoh.close)
             if cfg.joints:

@@ -14,9 +14,10 @@ import time
 
 import zenoh
 
+from hil.commands import read_command
 from hil.config import Config
 from hil.errors import ConfigError
-from hil.operator import Event, SetpointMessage, verdict, verdict_of
+from hil.intake import SetpointMessage, newest_within, verdict, verdict_of
 from hil.setpoint import SETPOINT_JSON_SCHEMA
 
 
@@ -115,6 +116,8 @@ class ZenohLink:
         self.cfg, self.task_dim = cfg, task_dim
         self.session = None
         self.superseded = 0  # setpoints skipped by poll() for a newer one of the same poll
+        self.failure = self.pid = None  # (in the caller's process, which is there while it runs)
+        self.busy = 0  # (none refused for it: the caller takes the queries it polls)
 
     def open(self) -> None:
         self.session = zenoh.open(link_config(self.cfg))
@@ -143,6 +146,22 @@ class ZenohLink:
             q.drop()
         return _take(self._cmd, limit)
 
+    def command(self, query, limit: int) -> tuple:
+        """The query's command, parsed here (hil.operator.OperatorIO.command); a setpoint
+        command's verdict is the caller's to make."""
+        cmd, why = read_command(*self.payload(query, limit), limit)
+        return cmd, why, None
+
+    @staticmethod
+    def payload(query, limit: int) -> tuple[int, bytes | None]:
+        """A query's payload size, and its bytes when it has some and is at most ``limit``
+        bytes long (a longer one is never copied out of Zenoh)."""
+        p = query.payload
+        if p is None:
+            return 0, None
+        n = len(p)
+        return n, p.to_bytes() if n <= limit else None
+
     @staticmethod
     def reply(query, payload: bytes) -> None:
         query.reply(query.key_expr, payload)
@@ -151,7 +170,7 @@ class ZenohLink:
     def publish_state(self, state: dict) -> None:
         self._state.put(json.dumps(state).encode())
 
-    def publish_event(self, event: Event) -> None:
+    def publish_event(self, event) -> None:
         self._events.put(event.to_json())
 
     def apply_config(self, cfg) -> None:
@@ -175,27 +194,17 @@ class ZenohLink:
             if sample is None:
                 break
             samples.append(sample)
-        keep = []  # newest first
-        room = max_bytes
-        for s in reversed(samples):
-            if len(keep) == limit:
-                break
-            n = len(s.payload)
-            if room is not None and n > room and (keep or not first_may_exceed):
-                break
-            keep.append((s, n))
-            if room is not None:
-                room -= n
-        self.superseded += len(samples) - len(keep)
+        keep = newest_within([len(s.payload) for s in samples], limit, max_bytes, first_may_exceed)
+        self.superseded += len(samples) - keep
         # the sample's own key: a put on a wildcard key (hil/<robot>/*) arrives here too
-        return [self.verdict(str(s.key_expr), s.payload.to_bytes()) for s, _n in reversed(keep)]
+        return [self.verdict(str(s.key_expr), s.payload.to_bytes()) for s in samples[len(samples) - keep:]]
 
     def verdict(self, source: str, raw: bytes) -> SetpointMessage:
-        """``raw``'s verdict with this link's config (:func:`hil.operator.verdict`)."""
+        """``raw``'s verdict with this link's config (:func:`hil.intake.verdict`)."""
         return verdict(self.cfg, self.task_dim, source, raw)
 
     def verdict_of(self, source: str, msg) -> SetpointMessage:
-        """A parsed setpoint's verdict with this link's config (:func:`hil.operator.verdict_of`)."""
+        """A parsed setpoint's verdict with this link's config (:func:`hil.intake.verdict_of`)."""
         return verdict_of(self.cfg, self.task_dim, source, msg)
 
     def close(self) -> None:

@@ -234,18 +234,19 @@ def test_hostile_payloads_leave_hil_run_running_and_answering(daemon):
     try:
         with HilClient("demo-arm", (f"tcp/127.0.0.1:{port}",)) as client:
             assert client.wait_for_robot(WAIT_S)
-            for raw in hostile:
+            for i, raw in enumerate(hostile, 1):
                 session.put(key("demo-arm", "setpoint"), raw)
                 reply = client._query("cmd", raw, WAIT_S)
                 assert reply["ok"] is False and reply["error"], reply
-                assert client.status(timeout_s=WAIT_S)["ok"]
-            deadline = time.monotonic() + WAIT_S
-            status = client.status(timeout_s=WAIT_S)
-            while status["setpoints_rejected"] < len(hostile) and time.monotonic() < deadline:
+                # each setpoint's verdict before the next is sent: two in one cycle may be more
+                # bytes than a cycle takes ([zenoh] max_payload_bytes), the second superseded
+                deadline = time.monotonic() + WAIT_S
                 status = client.status(timeout_s=WAIT_S)
+                while status["setpoints_rejected"] + status["setpoints_superseded"] < i and time.monotonic() < deadline:
+                    status = client.status(timeout_s=WAIT_S)
     finally:
         session.close()
-    assert status["setpoints_rejected"] == len(hostile) and status["setpoints_accepted"] == 0
+    assert status["setpoints_rejected"] == len(hostile) and status["setpoints_accepted"] == 0, status
     assert status["commands_refused"] == len(hostile)
     assert set(status["latched_faults"]) <= {"schedule_slip"}  # (a stall of this machine: see test_flood.py)
     assert proc.poll() is None

@@ -15,7 +15,8 @@ from hil.client import HilClient
 from hil.config import ConfigError, embedded_default_text, parse_config
 from hil.replay import verify
 from hil.service import Service
-from hil.operator import NullOperatorIO, verdict
+from hil.intake import verdict
+from hil.operator import NullOperatorIO
 from hil.setpoint import parse_setpoint
 from hil.zenoh_io import SetpointMessage, ZenohLink, key, session_config, wait_for_subscriber
 from logs.reader import iter_cycles, iter_messages

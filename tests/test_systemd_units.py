@@ -30,6 +30,15 @@ def test_the_template_runs_one_config_an_arm_and_claims_cpus_in_the_run_dir():
     assert service["RestartPreventExitStatus"] == "2"  # hil.daemon's EXIT_CONFIG
 
 
+def test_a_stop_signals_the_daemon_alone_which_closes_its_helper_processes():
+    """KillMode=mixed: systemd's SIGTERM goes to the daemon only; the MCAP writer, the operator
+    link and the live view are closed by it, after the loop's shut-down (the writer, signalled
+    with it, lost the run's last records)."""
+    for name in ("hil.service", "hil@.service"):
+        service = read_unit(UNITS / name)["Service"]
+        assert service["KillMode"] == "mixed" and service["KillSignal"] == "SIGTERM", name
+
+
 def test_systemd_accepts_an_instance_of_the_template(tmp_path):
     analyze = shutil.which("systemd-analyze")
     assert analyze, "systemd-analyze is not installed (apt-get install systemd)"

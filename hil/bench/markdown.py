@@ -334,7 +334,8 @@ def _md_flood(r: dict) -> list[str]:
     out = ["## The operator side under a flood", "",
            "The 2-link loop at 1 kHz as `hil run` runs it, quiet and while another process (`hil.flood`) sends "
            "setpoints (every other one 60 kB, refused) as fast as it can, alone (issue 23's flood) and with "
-           "commands. Operator time: commands, setpoint polls and verdicts, their records, per cycle [µs]. "
+           "commands. Operator time on the loop thread: commands, setpoint polls (their verdicts are made in "
+           "the operator link's process), their records, per cycle [µs]. "
            "`hil logs info` of each run's record: schedule slips / periods skipped / longest gap [ms]. Status "
            "asked by a third process every 0.1 s: answered within 1 s / asked (the slowest answer).", ""]
     out += _table(["run", "cycles", "misses", "skipped", "longest gap [ms]", "hil logs info: slips / skipped / gap",
