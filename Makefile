@@ -79,12 +79,12 @@ test-unit: install debian-deps
 	$(PY) -m pytest -m "not slow and not realtime" $(PYTEST_XDIST) $(PYTEST_ARGS) && \
 	$(PY) -m pytest -m "realtime and not slow" $(PYTEST_ARGS)
 
-# The fuzz layer (tests/test_fuzz.py) at length: FUZZ_EXAMPLES examples a property (the normal
+# The fuzz layer (tests/hil/test_fuzz.py) at length: FUZZ_EXAMPLES examples a property (the normal
 # suite runs 40), e.g. make fuzz FUZZ_EXAMPLES=20000. Random each run; a failure prints the
 # example that found it, which hypothesis keeps in .hypothesis/ and tries first next time.
 FUZZ_EXAMPLES ?= 3000
 fuzz: install
-	HIL_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(PY) -m pytest -q tests/test_fuzz.py $(PYTEST_ARGS)
+	HIL_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(PY) -m pytest -q tests/hil/test_fuzz.py $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

@@ -1,5 +1,5 @@
 """The compiled paths of :class:`drivers.mit.MitProtocol` (drivers/_drives.c's ``MitEncoder``,
-``MitFeed`` and ``mit_round``) and the Python each is held to (tests/test_drives_compiled.py).
+``MitFeed`` and ``mit_round``) and the Python each is held to (tests/drivers/test_drives_compiled.py).
 
 :class:`MitCompiledPaths` is a base of ``MitProtocol``: its methods read the per-joint constants
 and the round's lists ``MitProtocol.__init__`` makes (``_frame_heads``, ``_t_enc``, ``_to_device``,

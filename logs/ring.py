@@ -28,7 +28,7 @@ from logs.schema import (
 class PyRingCursor:
     """The ring's write position and the loop's staged put, in Python: the reference for the
     compiled ``logs._handoff.RingCursor`` (the same attributes and results, byte for byte:
-    tests/test_recorder_ring.py), and what runs where that module was not built (reported:
+    tests/logs/test_recorder_ring.py), and what runs where that module was not built (reported:
     HANDOFF_COMPILED). See logs/_handoff.c for what each part is."""
 
     __slots__ = ("off", "base", "room_end", "handed", "_ring", "_ctl", "_write_word", "_stage",

@@ -264,7 +264,7 @@ def _array_schema(shape: tuple[int, ...], description: str) -> dict:
     return inner
 
 
-# Fault's bits, in words (tests/test_logs_writer.py checks that the two agree)
+# Fault's bits, in words (tests/logs/test_logs_writer.py checks that the two agree)
 FAULT_FLAGS_DESCRIPTION = ("what the safety stage saw or did this cycle, a bit set: 1 torque limited, 2 stale "
                            "state, 4 stale F/T, 8 non-finite torque, 16 drive fault, 32 joint limit, 64 rate "
                            "limited, 128 bus error, 256 schedule slip, 512 joint speed, 1024 oscillation, "

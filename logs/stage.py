@@ -9,7 +9,7 @@ sent or received, packed by a function generated for the batch's ids, lengths an
 :func:`frame_logger`). :meth:`~CycleStage.hand_off`, after the torques, packs the header and
 the timing and hands the whole record over, one copy into the ring. Another law (inertia
 shaping), a failed law, or a cycle with more frames than the stage holds goes as parts (values
-joined, frames joined): the same bytes (tests/test_recorder_pack.py).
+joined, frames joined): the same bytes (tests/logs/test_recorder_pack.py).
 
 The record's bytes are the contract (logs.schema); the micro-optimisations here each say why:
 this runs every cycle, inside the control loop's period.

@@ -273,7 +273,7 @@ def drive_server(cfg, buses, faults=(), **kw):
     """The :class:`~sim_target.drive_server.DriveServer` of a config's [[joint]] drives (its arm,
     ``[robot] q_init_deg``, ``[sim]`` plant, ``[loop] rate_hz``, ``[limits] torque_nm``)."""
     # The command line is this layer's edge: the service's config is read here, inside the
-    # function (tests/test_layers.py lists it), and the server below gets plain values.
+    # function (tests/hil/test_layers.py lists it), and the server below gets plain values.
     from hil.controller import build_model
     from sim_target.drive_server import DriveServer, twin_spec
 

@@ -3,7 +3,7 @@ supports (python-can's ``test/back2back_test.py`` pattern: one base class of cas
 subclass per interface).
 
 - ``inproc`` and ``virtual``: ``TestInprocBus`` and ``TestVirtualBus`` in
-  tests/test_drivers_bus.py (the normal suite);
+  tests/drivers/test_drivers_bus.py (the normal suite);
 - ``socketcan`` on a real vcan0: ``TestSocketcanBus`` in tests/vcan/test_vcan_bus.py (the vcan
   layer, ``make test-vcan``), which adds the one case that needs a third OS process.
 

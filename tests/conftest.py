@@ -28,7 +28,7 @@ def steady(cfg):
     """``cfg`` with the longest allowed [safety] max_cycle_gap_ms: the embedded target is
     lockstep (its physics never sees a wall-clock gap) and a loaded machine stalls the loop for
     tens of ms now and then, so schedule_slip is not what a test of the loop's behaviour is about
-    (tests/test_hostile_input.py and tests/test_daemon.py test it, with their own limits)."""
+    (tests/hil/test_hostile_input.py and tests/hil/test_daemon.py test it, with their own limits)."""
     return dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, max_cycle_gap_ms=10_000.0))
 
 

@@ -10,7 +10,7 @@ import math
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
 # (module, its function that registers them, the commands): the groups of commands, in the order
-# `hil --help` lists them. tests/test_cli.py holds each command's HELP to the help its module gives.
+# `hil --help` lists them. tests/hil/test_cli.py holds each command's HELP to the help its module gives.
 GROUPS = (
     ("hil.cli.service", "register", ("demo", "run", "send")),
     ("hil.cli.fleet", "register", ("list", "watch")),

@@ -332,7 +332,7 @@ def test_only_flood_measures_the_operator_side_quiet_and_flooded(tmp_path):
     for c in (quiet, alone, flooded):
         assert 0 <= c["operator_work_max"] <= c["operator_work_bound"]
         assert c["operator_in_cycle_max_us"] >= c["operator_in_cycle_p99_us"] >= c["operator_in_cycle_p50_us"] >= 0
-        assert c["cycles"] > 0 and set(c["latched_faults"]) <= {"schedule_slip"}  # (see tests/test_flood.py)
+        assert c["cycles"] > 0 and set(c["latched_faults"]) <= {"schedule_slip"}  # (see tests/hil/test_flood.py)
         # the run's record, read as `hil logs info` reads it: every cycle there, its schedule figured
         li = c["log_info"]
         assert li["cycles"] == c["cycles"] and li["dropped_records"] == 0 and li["skipped_periods"] >= 0

@@ -58,7 +58,7 @@ def _planar3():
     from hil.config import load_config
     from hil.controller import build_model
     from pathlib import Path
-    cfg = load_config(Path(__file__).parents[1] / "hil" / "configs" / "planar3-embedded.toml")
+    cfg = load_config(Path(__file__).parents[2] / "hil" / "configs" / "planar3-embedded.toml")
     return build_model(cfg), np.array(cfg.robot.q_init_rad)
 
 
@@ -87,7 +87,7 @@ def test_the_controller_uses_the_dynamically_consistent_projector():
     from hil.controller import Controller
     from pathlib import Path
     from control import Setpoint
-    cfg = load_config(Path(__file__).parents[1] / "hil" / "configs" / "planar3-embedded.toml")
+    cfg = load_config(Path(__file__).parents[2] / "hil" / "configs" / "planar3-embedded.toml")
     ctl = Controller(cfg)
     model = ctl.model
     q = np.array(cfg.robot.q_init_rad)

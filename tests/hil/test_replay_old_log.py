@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-OLD_LOG = Path(__file__).parent / "data" / "demo-wall-before-step.mcap"
+OLD_LOG = Path(__file__).parent.parent / "data" / "demo-wall-before-step.mcap"
 
 
 def test_the_old_demo_log_replays_bit_exact():

@@ -94,7 +94,7 @@ def test_not_toml_and_unreadable_file(tmp_path):
         load_config(tmp_path / "absent.toml")
 
 
-SHIPPED = sorted((Path(__file__).parent.parent / "hil" / "configs").glob("*.toml"))
+SHIPPED = sorted((Path(__file__).parent.parent.parent / "hil" / "configs").glob("*.toml"))
 
 
 def test_the_three_example_configs_are_shipped():
@@ -124,7 +124,7 @@ def test_the_shipped_setpoint_schema_file_is_the_one_the_service_publishes():
 
     from hil.setpoint import SETPOINT_JSON_SCHEMA
 
-    path = Path(__file__).parent.parent / "hil" / "schemas" / "setpoint.schema.json"
+    path = Path(__file__).parent.parent.parent / "hil" / "schemas" / "setpoint.schema.json"
     assert json.loads(path.read_text()) == SETPOINT_JSON_SCHEMA, (
         "hil/schemas/setpoint.schema.json is stale: regenerate it from hil.setpoint.SETPOINT_JSON_SCHEMA")
 
@@ -133,7 +133,7 @@ def test_check_refuses_a_socketcan_config_above_the_bus_load_limit():
     import subprocess
     import sys
 
-    root = Path(__file__).parent.parent / "examples" / "bus-load"
+    root = Path(__file__).parent.parent.parent / "examples" / "bus-load"
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(root / "arm7-classic.toml"),
                         "--check"], capture_output=True, text=True, timeout=240)
     assert r.returncode == 2 and "above the 70 % limit" in r.stderr and "OK" not in r.stdout, r.stderr

@@ -70,7 +70,7 @@ def test_the_loops_sender_puts_only_its_own_frames_on_the_bus(ran):
 def test_every_cycle_is_recorded_once_in_order(ran):
     cfg, path, summary, counts = ran[:4]
     cycles = [r["cycle"] for r in iter_cycles(path)]
-    # (how many 1 ms slots were skipped after a late cycle is this machine's: tests/test_schedule.py
+    # (how many 1 ms slots were skipped after a late cycle is this machine's: tests/hil/test_schedule.py
     # counts them on a simulated clock)
     assert summary.cycles > 1500
     assert cycles == list(range(summary.cycles))
@@ -200,7 +200,7 @@ def three_link_cfg(embedded_cfg):
 
     from hil.config import load_config
 
-    cfg = load_config(Path(__file__).parent.parent / "hil" / "configs" / "planar3-embedded.toml")
+    cfg = load_config(Path(__file__).parent.parent.parent / "hil" / "configs" / "planar3-embedded.toml")
     return dataclasses.replace(cfg, zenoh=embedded_cfg.zenoh, loop=embedded_cfg.loop,
                                bus=dataclasses.replace(cfg.bus, channel=embedded_cfg.bus.channel + "-3"))
 

@@ -577,7 +577,7 @@ def three_link():
     from hil.config import load_config
     from hil.controller import gain_check
 
-    cfg = load_config(Path(__file__).parent.parent / "hil" / "configs" / "planar3-embedded.toml")
+    cfg = load_config(Path(__file__).parent.parent.parent / "hil" / "configs" / "planar3-embedded.toml")
     model = build_model(cfg)
     return cfg, model, gain_check(cfg, model)
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BELOW_THE_SERVICE = ("control", "drivers", "sim_target", "logs")
 # (file, module imported) pairs allowed against the rules above: inside a function only.
 EXCEPTIONS = {("logs/synthetic.py", "hil.config"),

@@ -100,7 +100,7 @@ def test_the_cli_refuses_a_bad_delay(tmp_path):
     assert proc.returncode == 2 and "--delay one: the law delay is auto" in proc.stderr, proc.stderr
 
 
-@pytest.mark.realtime  # (a demo run in real time, asserted on: run alone, as tests/test_demo_cli.py)
+@pytest.mark.realtime  # (a demo run in real time, asserted on: run alone, as tests/hil/test_demo_cli.py)
 @pytest.mark.parametrize("protocol, ft, delay", [("hil", None, 0), ("cia402", "rft", 1), ("mit", "rft", 1)])
 def test_demo_perturbation_inertia_then_identify(tmp_path, protocol, ft, delay):
     """The issue's check: K, B, M within 2, 5, 5 % of the commanded, on hil-arm drives (law delay

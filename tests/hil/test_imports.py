@@ -4,13 +4,13 @@ The graph is built from the source with ``ast``: an edge A → B for every ``imp
 ``from B import ...`` in A, at module level or inside a function (a function-level import that
 closes a cycle only hides it), but not under ``if TYPE_CHECKING:`` (annotations only, never run).
 ``from P import name`` is an edge to the submodule ``P.name`` when that is a module of the project,
-else to the package ``P`` itself (its ``__init__``). tests/test_layers.py holds the rules between
+else to the package ``P`` itself (its ``__init__``). tests/hil/test_layers.py holds the rules between
 packages; this test holds the modules to a graph without cycles.
 """
 import ast
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("hil", "drivers", "control", "sim_target", "logs")
 
 # The cycles that remain, each as the modules of its strongly connected component, sorted. This

@@ -39,7 +39,7 @@ from logs.schema import (
 )
 from logs.writer import McapSink
 
-PANDA_CONFIG = load_config(Path(__file__).parents[1] / "hil" / "configs" / "panda-embedded.toml").as_record()
+PANDA_CONFIG = load_config(Path(__file__).parents[2] / "hil" / "configs" / "panda-embedded.toml").as_record()
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 OP_MESSAGE_DATA = 0x01

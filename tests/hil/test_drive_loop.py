@@ -126,7 +126,7 @@ def test_the_sender_puts_only_the_lanes_frames_on_each_bus(ran):
 @functools.lru_cache(maxsize=None)
 def _canopen_node(node_id: int):
     """A CiA 402 node of the twin's EDS with its PDO maps as the object dictionary has them (the
-    mapping the loop writes and reads back from the twin at start-up: tests/test_cia402.py)."""
+    mapping the loop writes and reads back from the twin at start-up: tests/drivers/test_cia402.py)."""
     import canopen
 
     from sim_target.cia402_drive import DEFAULT_EDS

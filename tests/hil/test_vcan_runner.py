@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-RUN_PY = Path(__file__).resolve().parent / "vcan" / "run.py"
+RUN_PY = Path(__file__).resolve().parent.parent / "vcan" / "run.py"
 
 
 @pytest.fixture(scope="module")

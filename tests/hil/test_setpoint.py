@@ -105,7 +105,7 @@ def test_orientation_is_smoothed_along_the_geodesic_on_so3():
 
     from hil.config import load_config
 
-    cfg = load_config(Path(__file__).parent.parent / "hil" / "configs" / "panda-embedded.toml")
+    cfg = load_config(Path(__file__).parent.parent.parent / "hil" / "configs" / "panda-embedded.toml")
     c = dataclasses.replace(cfg.controller, x0_m=(0.4, 0.0, 0.5, np.pi - 0.01, 0.0, 0.0))
     # Start near the same rotation written the other way round (|r| close to pi).
     start = np.array([0.4, 0.0, 0.5, -(np.pi - 0.03), 0.0, 0.0])

@@ -15,7 +15,7 @@ from drivers.bus_load import (
 from hil.cli.bus_load import register
 from hil.errors import BusLoadError
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "bus-load"
+EXAMPLES = Path(__file__).resolve().parent.parent.parent / "examples" / "bus-load"
 
 
 def test_classic_worst_case_bits():

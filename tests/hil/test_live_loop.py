@@ -1,5 +1,5 @@
 """The live view wired into the running service ([live] foxglove): the in-process loop serves
-its cycles, events and status to a Foxglove-protocol client (tests/test_live.py's), and what the
+its cycles, events and status to a Foxglove-protocol client (tests/hil/test_live.py's), and what the
 client gets is what the MCAP holds for the same cycles; with the live view off no server is made.
 """
 import dataclasses
@@ -16,7 +16,7 @@ from hil.service import Service
 from hil.zenoh_io import SetpointPublisher
 from logs.reader import iter_cycles, iter_messages
 from logs.schema import STATE_SCHEMA, TOPIC_CYCLE, TOPIC_LOG, TOPIC_STATE
-from tests.test_live import FoxgloveClient, wait_subscribed
+from tests.hil.test_live import FoxgloveClient, wait_subscribed
 
 
 def _live_cfg(cfg, law: Law = Law.STIFFNESS):

@@ -17,7 +17,7 @@ from drivers.e2e import E2EStatus
 from drivers.protocol import ID_SYNC, DriveState, NmtCommand, Protocol, TorqueMode
 from sim_target.cli import add_arguments, register, run_sim
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parent.parent.parent
 WAIT_S = 30.0  # the most a step waits for the target (a thread or a process): a bound, never a pass criterion
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from hil import rt
 
-UNITS = Path(__file__).resolve().parents[1] / "hil" / "systemd"
+UNITS = Path(__file__).resolve().parents[2] / "hil" / "systemd"
 
 
 def read_unit(path: Path) -> configparser.ConfigParser:

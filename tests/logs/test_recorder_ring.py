@@ -135,7 +135,7 @@ def test_a_killed_loop_process_leaves_every_record_it_handed_over(tmp_path):
     what is in the ring and finishes the file: complete, indexed, every cycle."""
     path = tmp_path / "killed.mcap"
     p = subprocess.run([sys.executable, "-c", KILL_SELF, str(path)], capture_output=True, text=True,
-                       timeout=120, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+                       timeout=120, cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
     assert p.returncode == -signal.SIGKILL, p.stderr
     writer_pid, n, backlog = map(int, p.stdout.split())
     assert n == 1500 and backlog == 0

@@ -6,7 +6,7 @@ chatter at the loop rate latches force_oscillation within a bounded number of cy
 sensor's noise and quantisation, a contact transient that settles at the F/T loop's margin and a
 slow push do not. The re-check latches force_loop_gain at a pose where M is outside, not at one
 inside, spreads its work one part a cycle, and stops with the law. The lockstep cases are in
-tests/test_rendering.py.
+tests/hil/test_rendering.py.
 """
 import dataclasses
 import math

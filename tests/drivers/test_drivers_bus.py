@@ -43,7 +43,7 @@ def test_the_back_to_back_cases_run_on_every_interface_open_bus_supports():
     assert sorted(i.name for i in INTERFACES) == sorted(SUPPORTED_INTERFACES)
     assert all(isinstance(i, Interface) for i in INTERFACES)
     here = {c.IFACE.name for c in (TestInprocBus, TestVirtualBus)}
-    vcan_file = Path(__file__).resolve().parent / "vcan" / "test_vcan_bus.py"
+    vcan_file = Path(__file__).resolve().parent.parent / "vcan" / "test_vcan_bus.py"
     vcan = set()
     for node in ast.walk(ast.parse(vcan_file.read_text())):
         if isinstance(node, ast.ClassDef) and any(getattr(b, "id", "") == "BusCases" for b in node.bases):

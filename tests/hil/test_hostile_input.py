@@ -334,7 +334,7 @@ def test_a_gap_longer_than_the_limit_latches_schedule_slip_and_replays(embedded_
 
 
 def test_a_config_path_the_system_cannot_look_at_is_the_configs_error():
-    """(Found by tests/test_fuzz.py: Path.exists raised OSError for a 3000-character name.)"""
+    """(Found by tests/hil/test_fuzz.py: Path.exists raised OSError for a 3000-character name.)"""
     toml = embedded_default_text().replace('dir = "runs"', 'dir = "' + "a" * 3000 + '"')
     with pytest.raises(ConfigError, match=r"\[record\] dir = 'a+'\.\.\.: not a usable path \(File name too long\)"):
         parse_config(toml)
