@@ -48,13 +48,15 @@ import subprocess
 import sys
 from typing import NamedTuple
 
+from hil import child_control
 from hil.commands import Command
 from hil.errors import ConfigError
 from hil.intake import SetpointMessage, decode_verdict, newest_within, verdict, verdict_of
 
 TAG_REPLY, TAG_STATE, TAG_EVENT = b"R", b"S", b"E"  # out (loop → child)
-TAG_CONFIG, TAG_STATS, TAG_STOP = b"C", b"?", b"X"  # control (loop → child)
-TAG_READY, TAG_FAILED, TAG_ANSWER = b"+", b"!", b"A"  # control (child → loop)
+TAG_CONFIG, TAG_STATS, TAG_STOP = b"C", b"?", child_control.TAG_STOP  # control (loop → child)
+TAG_READY, TAG_FAILED, TAG_ANSWER = b"+", b"!", child_control.TAG_ANSWER  # control (child → loop)
+WHO = "[zenoh] the operator link's process"  # (how its errors name it)
 QUERY_ID = struct.Struct("<Q")
 # The child's running count of the messages it has sent on each of its sockets, in a shared
 # page: a poll reads it (a memory read) and calls the kernel only when there is something new,
@@ -64,7 +66,7 @@ SENT = struct.Struct("Q")  # (native: a memoryview cast takes no byte order)
 SENT_INDEX = {"sp": 0, "cmd": 1, "st": 2, "busy": 3}  # (busy: the queries it answered "busy", a count too)
 LIVENESS_EVERY = 1000  # status polls between two looks at the status socket regardless: a closed one is the child gone
 SETPOINT_HEAD = struct.Struct("<QI")  # a setpoint message's: the child's superseded count, the payload's size
-MESSAGE_MAX = 1 << 20  # the largest control message either side takes (a pickled config is ~9 kB)
+MESSAGE_MAX = child_control.MESSAGE_MAX  # the largest control message either side takes (a config is ~9 kB)
 SETPOINT_MESSAGE_MAX = 32 << 10  # a verdict's message at most: the child drops its parsed value, then its text, to fit
 QUERY_MESSAGE_MAX = 64 << 10  # a forwarded query's message at most: its parsed command, or the refusal's reason
 # Reads a poll makes at most: the loop's setpoint socket holds fewer messages than this
@@ -167,20 +169,7 @@ class LinkProcess:
                               f"[zenoh] the operator link's process answered its start with {first[:64]!r}")
 
     def _answer(self, timeout_s: float, what: str) -> bytes:
-        self._ctl.settimeout(timeout_s)
-        try:
-            msg = self._ctl.recv(MESSAGE_MAX)
-        except TimeoutError:
-            raise ConfigError(f"[zenoh] the operator link's process gave no answer to {what} "
-                              f"within {timeout_s:g} s") from None
-        if not msg:
-            try:
-                code = self._proc.wait(timeout=ANSWER_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                code = "still running"
-            raise ConfigError(f"[zenoh] the operator link's process closed its end (exit {code}) before it "
-                              f"answered {what}")
-        return msg
+        return child_control.answer(self._ctl, self._proc, timeout_s, what, WHO, ANSWER_TIMEOUT_S)
 
     def stats(self) -> dict:
         """The child's counts (asked while it runs; its last ones after close) and this side's."""
@@ -197,12 +186,8 @@ class LinkProcess:
         if self._proc is None or self._ctl.fileno() < 0:
             return
         try:
-            self._ctl.sendall(TAG_STOP)
-            msg = self._answer(ANSWER_TIMEOUT_S, "stop")
-            self._final = pickle.loads(msg[1:]) if msg[:1] == TAG_ANSWER else {"last_error": repr(msg[:64])}
-            self._proc.wait(timeout=ANSWER_TIMEOUT_S)
-        except (OSError, ConfigError, subprocess.TimeoutExpired, pickle.UnpicklingError) as exc:
-            self._final = {"last_error": f"close: {type(exc).__name__}: {exc}"}
+            self._final = child_control.stop(self._ctl, self._proc, pickle.loads, pickle.UnpicklingError,
+                                             ANSWER_TIMEOUT_S, ANSWER_TIMEOUT_S, WHO)
         finally:
             self._kill()
 

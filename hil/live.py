@@ -49,6 +49,7 @@ from typing import Callable
 import numpy as np
 import orjson
 
+from hil import child_control
 from hil.errors import ConfigError
 from logs.schema import (
     CYCLE_HEADER,
@@ -155,11 +156,11 @@ TAG_CYCLE = b"C"   # CYCLE_HEADER's fields packed, then the float64 values
 TAG_EVENT = b"E"   # the event's JSON (t_ns, level, name, message, ...)
 TAG_STATE = b"S"   # u64 wall time [ns], then the status's JSON
 TAG_QUERY = b"Q"   # + b"stats" or b"watched": answered with TAG_ANSWER + JSON
-TAG_STOP = b"X"    # send what came before, stop the server, answer the final stats, exit
-TAG_ANSWER = b"A"
+TAG_STOP, TAG_ANSWER = child_control.TAG_STOP, child_control.TAG_ANSWER  # (stop, and a query's answer)
 TAG_READY = b"+"   # the view process's first message: JSON {"port"}; or TAG_FAILED + the reason
 TAG_FAILED = b"!"
-MESSAGE_MAX = 1 << 20  # the largest message either side takes [bytes] (a 7-DOF cycle is ~1.5 kB)
+MESSAGE_MAX = child_control.MESSAGE_MAX  # the largest message either side takes (a 7-DOF cycle is ~1.5 kB)
+WHO = "[live] the view process"  # (how its errors name it)
 SOCKET_BUFFER = 1 << 20  # each direction's buffer: ~10 s of cycles at the default rate
 START_TIMEOUT_S = 30.0  # the view process's start (Python, numpy, the SDK) and its server's bind
 ANSWER_TIMEOUT_S = 10.0  # a query's answer (stats, watched: never asked in the loop's cycle)
@@ -331,18 +332,7 @@ class LiveProcess(LiveFeed):
         self.url = f"ws://[{host}]:{self.port}" if ":" in host else f"ws://{host}:{self.port}"
 
     def _answer(self, timeout_s: float, what: str) -> bytes:
-        self._ctl.settimeout(timeout_s)
-        try:
-            msg = self._ctl.recv(MESSAGE_MAX)
-        except TimeoutError:
-            raise ConfigError(f"[live] the view process gave no answer to {what} within {timeout_s:g} s") from None
-        if not msg:
-            try:
-                code = self._proc.wait(timeout=CLOSE_WAIT_S)
-            except subprocess.TimeoutExpired:
-                code = "still running"
-            raise ConfigError(f"[live] the view process closed its end ({code}) before it answered {what}")
-        return msg
+        return child_control.answer(self._ctl, self._proc, timeout_s, what, WHO, CLOSE_WAIT_S)
 
     def _ask(self, name: bytes) -> dict:
         self._ctl.sendall(TAG_QUERY + name)
@@ -373,12 +363,8 @@ class LiveProcess(LiveFeed):
         if self._ctl.fileno() < 0:
             return
         try:
-            self._ctl.sendall(TAG_STOP)
-            msg = self._answer(ANSWER_TIMEOUT_S + CLOSE_WAIT_S, "stop")
-            self._final = orjson.loads(msg[1:]) if msg[:1] == TAG_ANSWER else {"last_error": repr(msg[:64])}
-            self._proc.wait(timeout=ANSWER_TIMEOUT_S)
-        except (OSError, ConfigError, subprocess.TimeoutExpired, orjson.JSONDecodeError) as exc:
-            self._final = {"last_error": f"close: {type(exc).__name__}: {exc}"}
+            self._final = child_control.stop(self._ctl, self._proc, orjson.loads, orjson.JSONDecodeError,
+                                             ANSWER_TIMEOUT_S + CLOSE_WAIT_S, ANSWER_TIMEOUT_S, WHO)
         finally:
             self._kill()
 
